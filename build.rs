@@ -1,0 +1,30 @@
+//! Link-time glue between pwm and the libtorch of the project's venv.
+//!
+//! torch-sys tells us where libtorch lives (`DEP_TCH_LIBTORCH_LIB`). We
+//! 1. set an rpath to it so `cargo run`/`cargo test` need no LD_LIBRARY_PATH, and
+//! 2. link `libtorch_cuda.so` with `--no-as-needed` when libtorch has it: cargo's
+//!    default `--as-needed` would drop it (nothing references its symbols
+//!    directly), leaving a binary that silently has no CUDA. The result still runs
+//!    on machines without a GPU; `tch::Cuda::is_available()` is then false.
+use std::path::PathBuf;
+
+fn main() {
+    println!("cargo:rerun-if-changed=build.rs");
+    println!("cargo:rerun-if-env-changed=PWM_NO_CUDA_LINK");
+    let Ok(lib_dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
+        println!("cargo:warning=torch-sys did not report a libtorch directory; no rpath set");
+        return;
+    };
+    let lib_dir = PathBuf::from(lib_dir);
+    println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
+    println!("cargo:rustc-env=PWM_LIBTORCH_LIB={}", lib_dir.display());
+    let has_cuda = lib_dir.join("libtorch_cuda.so").exists();
+    if has_cuda && std::env::var_os("PWM_NO_CUDA_LINK").is_none() {
+        println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
+        println!("cargo:rustc-link-arg=-ltorch_cuda");
+        println!("cargo:rustc-link-arg=-Wl,--as-needed");
+        println!("cargo:rustc-env=PWM_LINKED_CUDA=1");
+    } else {
+        println!("cargo:rustc-env=PWM_LINKED_CUDA=0");
+    }
+}

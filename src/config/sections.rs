@@ -1,0 +1,209 @@
+//! The typed sections every schedule shares: `[run]`, `[train]`, `[optim]`, `[checkpoint]`,
+//! `[logging]`, `[dist]`.
+//!
+//! Schedule-specific sections (`[model]`, `[tokenizer]`, `[data]`, `[schedule]`) are kept as raw
+//! TOML in [`super::Config`] and typed by the schedule that owns them, so that each component is
+//! handed exactly its own sub-config (the torchtitan habit) and a tiny CPU config and a paper-scale
+//! config share one schema.
+
+use serde::{Deserialize, Serialize};
+
+/// `[run]`: what to run, where, and how reproducibly.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Name of the run; the default run directory is `checkpoints/<name>`.
+    pub name: String,
+    /// Which schedule trains: `engine` (the engine's test language model), `tokenizer`,
+    /// `pretrain`, `finetune`.
+    pub schedule: String,
+    /// `cpu` (the debug mode) or `cuda` (one GPU per process, chosen by local rank).
+    pub device: String,
+    /// Seed of everything random: initial weights, data order, dropout.
+    pub seed: u64,
+    /// `fp32`, `bf16` (bf16 parameters, fp32 master weights and moments), `fp16` (with a dynamic
+    /// loss scaler) or `auto` (bf16 on CUDA, fp32 on CPU).
+    pub precision: String,
+    /// Deterministic kernels (always true in effect on CPU); on CUDA it trades speed for
+    /// bit-identical resume.
+    pub deterministic: bool,
+    /// Intra-op CPU threads; 0 keeps libtorch's default.
+    pub threads: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            name: "run".into(),
+            schedule: "engine".into(),
+            device: "cpu".into(),
+            seed: 0,
+            precision: "auto".into(),
+            deterministic: true,
+            threads: 0,
+        }
+    }
+}
+
+/// `[train]`: length and shape of the step loop.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Total optimizer steps of the schedule (the LR schedule is laid out over these).
+    pub steps: u64,
+    /// Samples per rank per micro-batch.
+    pub batch_size: usize,
+    /// Micro-batches accumulated into one optimizer step.
+    pub grad_accum: usize,
+    /// End the run after this step with a committed checkpoint, as a preemption would; the
+    /// schedule still follows `steps`. 0 = run to the end.
+    pub stop_at: u64,
+    /// Log metrics every this many steps.
+    pub log_every: u64,
+    /// Run the schedule's evaluation every this many steps (0 = only at the end).
+    pub eval_every: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self { steps: 100, batch_size: 8, grad_accum: 1, stop_at: 0, log_every: 10, eval_every: 0 }
+    }
+}
+
+/// `[optim]`: AdamW and the learning-rate schedule.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimConfig {
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Learning-rate floor reached at the end of a decaying schedule.
+    pub min_lr: f64,
+    /// Steps of linear warm-up from 0 to `lr`.
+    pub warmup_steps: u64,
+    /// After warm-up: `constant`, `cosine` or `linear` decay to `min_lr` at `train.steps`.
+    pub decay: String,
+    /// Adam β1.
+    pub beta1: f64,
+    /// Adam β2.
+    pub beta2: f64,
+    /// Adam ε.
+    pub eps: f64,
+    /// Decoupled weight decay (not applied to biases, norm weights or embeddings of norms).
+    pub weight_decay: f64,
+    /// Clip the global gradient norm to this value; 0 disables clipping.
+    pub clip_norm: f64,
+    /// What a non-finite loss or gradient norm does: `stop` with a clear message, or `skip` the
+    /// step (at most `max_skips` times in a run).
+    pub nonfinite: String,
+    /// Upper bound on skipped steps before the run stops anyway.
+    pub max_skips: u64,
+    /// fp16 dynamic loss scaler: initial scale.
+    pub loss_scale_init: f64,
+    /// fp16 dynamic loss scaler: steps without overflow before the scale doubles.
+    pub loss_scale_growth_interval: u64,
+    /// fp16 dynamic loss scaler: factor applied on overflow.
+    pub loss_scale_backoff: f64,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self {
+            lr: 1e-3,
+            min_lr: 0.0,
+            warmup_steps: 0,
+            decay: "constant".into(),
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.01,
+            clip_norm: 1.0,
+            nonfinite: "stop".into(),
+            max_skips: 10,
+            loss_scale_init: 65536.0,
+            loss_scale_growth_interval: 1000,
+            loss_scale_backoff: 0.5,
+        }
+    }
+}
+
+/// `[checkpoint]`: when to save, what to keep, how to resume.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CheckpointConfig {
+    /// Save every this many steps (0 = only at the end and on preemption).
+    pub every: u64,
+    /// Keep the newest `keep` checkpoints (at least 2); older ones are pruned after a commit.
+    pub keep: usize,
+    /// `auto`: resume from the newest valid checkpoint of the run directory when there is one;
+    /// `never`: refuse to start when the run directory already holds checkpoints.
+    pub resume: String,
+    /// Resume from exactly this step; the run refuses to start when it is not there. 0 = newest.
+    pub resume_step: u64,
+    /// A damaged checkpoint (bad checksum, missing file): `fallback` to the previous valid one
+    /// with a warning, or `refuse` to start.
+    pub on_corrupt: String,
+    /// Initial weights for a fresh run (a checkpoint directory or a model directory); ignored
+    /// when the run resumes.
+    pub init_from: String,
+}
+
+impl Default for CheckpointConfig {
+    fn default() -> Self {
+        Self {
+            every: 0,
+            keep: 2,
+            resume: "auto".into(),
+            resume_step: 0,
+            on_corrupt: "fallback".into(),
+            init_from: String::new(),
+        }
+    }
+}
+
+/// `[logging]`: logs, TensorBoard, progress bar.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoggingConfig {
+    /// `human` or `json` log lines on stderr.
+    pub format: String,
+    /// Log level (`error`, `warn`, `info`, `debug`, `trace`); `RUST_LOG` overrides it.
+    pub level: String,
+    /// Write TensorBoard event files under `<run dir>/tb/`.
+    pub tensorboard: bool,
+    /// Show a progress bar with ETA (only when stderr is a terminal).
+    pub progress: bool,
+    /// Every rank logs, not only rank 0.
+    pub all_ranks: bool,
+}
+
+impl Default for LoggingConfig {
+    fn default() -> Self {
+        Self {
+            format: "human".into(),
+            level: "info".into(),
+            tensorboard: true,
+            progress: true,
+            all_ranks: false,
+        }
+    }
+}
+
+/// `[dist]`: data parallelism across processes.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DistConfig {
+    /// `auto` (MPI when launched by mpirun, NCCL for CUDA tensors), `none`, `mpi`, `nccl`.
+    pub backend: String,
+    /// Gradient all-reduce bucket size in MiB.
+    pub bucket_mb: f64,
+    /// ZeRO stage 1: shard the fp32 master weights and Adam moments across ranks.
+    pub zero1: bool,
+    /// Seconds a collective may wait before every rank fails with a clear error.
+    pub timeout_s: f64,
+}
+
+impl Default for DistConfig {
+    fn default() -> Self {
+        Self { backend: "auto".into(), bucket_mb: 64.0, zero1: false, timeout_s: 300.0 }
+    }
+}

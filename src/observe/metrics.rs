@@ -1,0 +1,111 @@
+//! Per-step metrics to `metrics.jsonl` and TensorBoard, and the MFU peak table.
+
+use super::tensorboard::EventWriter;
+use anyhow::{Context, Result};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::Path;
+
+/// Dense bf16 peak TFLOP/s per GPU, matched by substring of the device name (ENGINE.md).
+/// The one place this fact lives.
+const PEAK_TFLOPS_BF16: &[(&str, f64)] = &[("H200", 989.0), ("H100", 989.0), ("A800", 312.0), ("A100", 312.0)];
+
+/// Peak bf16 TFLOP/s of the named device, if it is in the table.
+pub fn peak_tflops(device_name: &str) -> Option<f64> {
+    PEAK_TFLOPS_BF16.iter().find(|(k, _)| device_name.contains(k)).map(|(_, v)| *v)
+}
+
+/// One logged step (global values, already reduced over ranks).
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct StepRecord {
+    pub step: u64,
+    pub loss: f64,
+    /// Loss per task (`video`, `caption`, `text`, `traj`, …).
+    pub losses: BTreeMap<String, f64>,
+    pub grad_norm: f64,
+    pub lr: f64,
+    pub tokens_per_s: f64,
+    pub samples_per_s: f64,
+    pub step_time_s: f64,
+    pub data_wait_s: f64,
+    pub peak_mem_gib: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mfu: Option<f64>,
+    pub tokens_seen: u64,
+    pub samples_seen: u64,
+    pub skipped_steps: u64,
+    /// Extra schedule metrics (accuracy, PSNR, …).
+    pub extra: BTreeMap<String, f64>,
+}
+
+/// Where step records go: `metrics.jsonl` always, TensorBoard when enabled.
+pub struct MetricsSink {
+    jsonl: File,
+    tb: Option<EventWriter>,
+}
+
+impl MetricsSink {
+    pub fn open(run_dir: &Path, tensorboard: bool) -> Result<Self> {
+        let path = run_dir.join("metrics.jsonl");
+        let jsonl = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        let tb = if tensorboard { Some(EventWriter::create(&run_dir.join("tb"))?) } else { None };
+        Ok(Self { jsonl, tb })
+    }
+
+    pub fn record(&mut self, r: &StepRecord) -> Result<()> {
+        let mut line = serde_json::to_string(r)?;
+        line.push('\n');
+        self.jsonl.write_all(line.as_bytes()).context("cannot append to metrics.jsonl")?;
+        if let Some(tb) = &mut self.tb {
+            tb.scalar("train/loss", r.step, r.loss)?;
+            for (k, v) in &r.losses {
+                tb.scalar(&format!("train/loss_{k}"), r.step, *v)?;
+            }
+            tb.scalar("train/grad_norm", r.step, r.grad_norm)?;
+            tb.scalar("train/lr", r.step, r.lr)?;
+            tb.scalar("perf/tokens_per_s", r.step, r.tokens_per_s)?;
+            tb.scalar("perf/samples_per_s", r.step, r.samples_per_s)?;
+            tb.scalar("perf/step_time_s", r.step, r.step_time_s)?;
+            tb.scalar("perf/data_wait_s", r.step, r.data_wait_s)?;
+            tb.scalar("perf/peak_mem_gib", r.step, r.peak_mem_gib)?;
+            if let Some(m) = r.mfu {
+                tb.scalar("perf/mfu", r.step, m)?;
+            }
+            for (k, v) in &r.extra {
+                tb.scalar(&format!("eval/{k}"), r.step, *v)?;
+            }
+            tb.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Scalar outside the step record (evaluation results).
+    pub fn scalar(&mut self, tag: &str, step: u64, value: f64) -> Result<()> {
+        if let Some(tb) = &mut self.tb {
+            tb.scalar(tag, step, value)?;
+            tb.flush()?;
+        }
+        Ok(())
+    }
+
+    /// An RGB image to TensorBoard (no-op without it).
+    pub fn image(&mut self, tag: &str, step: u64, img: &image::RgbImage) -> Result<()> {
+        if let Some(tb) = &mut self.tb {
+            tb.image_rgb(tag, step, img.width(), img.height(), img.as_raw())?;
+            tb.flush()?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn peak_table_matches_by_name() {
+        assert_eq!(super::peak_tflops("NVIDIA H100 80GB HBM3"), Some(989.0));
+        assert_eq!(super::peak_tflops("NVIDIA A800-SXM4-80GB"), Some(312.0));
+        assert_eq!(super::peak_tflops("cpu"), None);
+    }
+}

@@ -1,0 +1,159 @@
+//! AdamW over flat buffers, owned by the framework so its whole state can be checkpointed.
+//!
+//! Update (identical to `torch.optim.AdamW`, single-tensor path):
+//! `p ← p·(1 − lr·wd)` on decayed elements; `m ← lerp(m, g, 1 − β1)`;
+//! `v ← β2·v + (1 − β2)·g²`; `p ← p − (lr / (1 − β1ᵗ)) · m / (√v / √(1 − β2ᵗ) + ε)`.
+//!
+//! Precision: the optimizer works on an fp32 master copy and fp32 moments. When the model's
+//! parameters are fp32 the master copy IS the parameter buffer; when they are bf16/fp16 the
+//! master is a separate fp32 buffer and the parameters are refreshed from it after each step
+//! (the Megatron / torchtitan layout). Under ZeRO-1 the optimizer holds only the slice
+//! `[shard.start, shard.end)` of the master and moments.
+
+use crate::config::OptimConfig;
+use anyhow::Result;
+use std::ops::Range;
+use tch::{Kind, Tensor};
+
+/// AdamW hyper-parameters (the learning rate comes from the schedule at each step).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdamWParams {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+}
+
+impl From<&OptimConfig> for AdamWParams {
+    fn from(c: &OptimConfig) -> Self {
+        Self { beta1: c.beta1, beta2: c.beta2, eps: c.eps, weight_decay: c.weight_decay }
+    }
+}
+
+/// AdamW state over a slice of the flat parameter buffer.
+#[derive(Debug)]
+pub struct AdamW {
+    pub hp: AdamWParams,
+    /// Steps taken (t in the bias corrections).
+    pub step: u64,
+    /// The slice of the flat buffer this optimizer owns (all of it without ZeRO).
+    pub shard: Range<i64>,
+    /// Elements `[0, decay_len)` of the FULL flat buffer are decayed.
+    pub decay_len: i64,
+    /// fp32 master weights of the shard, or None when the parameters themselves are fp32 and
+    /// unsharded (then the parameter buffer is the master).
+    pub master: Option<Tensor>,
+    pub exp_avg: Tensor,
+    pub exp_avg_sq: Tensor,
+}
+
+impl AdamW {
+    /// Creates the state for `shard` of `params` (the flat parameter buffer).
+    pub fn new(hp: AdamWParams, params: &Tensor, decay_len: i64, shard: Range<i64>) -> Self {
+        let len = shard.end - shard.start;
+        let device = params.device();
+        let whole = shard.start == 0 && shard.end == params.size()[0];
+        let master = if params.kind() == Kind::Float && whole {
+            None
+        } else {
+            Some(tch::no_grad(|| params.narrow(0, shard.start, len).to_kind(Kind::Float).detach()))
+        };
+        let zeros = || Tensor::zeros([len], (Kind::Float, device));
+        Self { hp, step: 0, shard, decay_len, master, exp_avg: zeros(), exp_avg_sq: zeros() }
+    }
+
+    /// The fp32 master weights of the shard (a view of the parameters when fp32 and unsharded).
+    pub fn master_view(&self, params: &Tensor) -> Tensor {
+        match &self.master {
+            Some(m) => m.shallow_clone(),
+            None => params.narrow(0, self.shard.start, self.shard.end - self.shard.start),
+        }
+    }
+
+    /// One AdamW step with learning rate `lr` on the shard. `grad_shard` holds the (already
+    /// averaged, clipped) gradients of the shard in any float dtype; `params` is the FULL flat
+    /// parameter buffer, whose shard is refreshed from the master afterwards.
+    pub fn step(&mut self, lr: f64, grad_shard: &Tensor, params: &Tensor) -> Result<()> {
+        self.step += 1;
+        let hp = self.hp.clone();
+        let t = self.step as i32;
+        let bias_correction1 = 1.0 - hp.beta1.powi(t);
+        let bias_correction2_sqrt = (1.0 - hp.beta2.powi(t)).sqrt();
+        let step_size = lr / bias_correction1;
+        tch::no_grad(|| -> Result<()> {
+            let g = if grad_shard.kind() == Kind::Float { grad_shard.shallow_clone() } else { grad_shard.to_kind(Kind::Float) };
+            let mut p = self.master_view(params);
+            // Decoupled weight decay on the decayed part of this shard.
+            let decay_end = self.decay_len.clamp(self.shard.start, self.shard.end) - self.shard.start;
+            if hp.weight_decay != 0.0 && decay_end > 0 {
+                let _ = p.narrow(0, 0, decay_end).f_mul_(1.0 - lr * hp.weight_decay)?;
+            }
+            let _ = self.exp_avg.f_lerp_(&g, 1.0 - hp.beta1)?;
+            let _ = self.exp_avg_sq.f_mul_(hp.beta2)?;
+            let _ = self.exp_avg_sq.f_addcmul_(&(&g * (1.0 - hp.beta2)), &g)?;
+            let mut denom = self.exp_avg_sq.f_sqrt()?.f_div_scalar(bias_correction2_sqrt)?;
+            let _ = denom.f_add_scalar_(hp.eps)?;
+            let _ = p.f_addcdiv_(&(&self.exp_avg * -step_size), &denom)?;
+            if self.master.is_some() {
+                let len = self.shard.end - self.shard.start;
+                let _ = params.narrow(0, self.shard.start, len).f_copy_(&p)?;
+            }
+            Ok(())
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    /// A scalar AdamW written out by hand, to check the tensor version element by element.
+    fn reference(p0: f64, grads: &[f64], lr: f64, hp: &AdamWParams, decay: bool) -> f64 {
+        let (mut p, mut m, mut v) = (p0, 0.0, 0.0);
+        for (i, g) in grads.iter().enumerate() {
+            let t = (i + 1) as i32;
+            if decay {
+                p *= 1.0 - lr * hp.weight_decay;
+            }
+            m = hp.beta1 * m + (1.0 - hp.beta1) * g;
+            v = hp.beta2 * v + (1.0 - hp.beta2) * g * g;
+            let mhat = m / (1.0 - hp.beta1.powi(t));
+            let vhat = v / (1.0 - hp.beta2.powi(t));
+            p -= lr * mhat / (vhat.sqrt() + hp.eps);
+        }
+        p
+    }
+
+    #[test]
+    fn matches_scalar_reference_with_and_without_decay() {
+        let hp = AdamWParams { beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
+        let params = Tensor::from_slice(&[1.0f32, -2.0, 0.5, 3.0]);
+        let mut opt = AdamW::new(hp.clone(), &params, 2, 0..4);
+        let grads = [[0.1f32, -0.3, 0.7, 0.2], [0.05, 0.2, -0.4, 0.0], [-0.2, 0.1, 0.3, 1.0]];
+        for g in &grads {
+            opt.step(1e-2, &Tensor::from_slice(g), &params).unwrap();
+        }
+        let got: Vec<f32> = Vec::try_from(&params).unwrap();
+        for (j, p0) in [1.0, -2.0, 0.5, 3.0].iter().enumerate() {
+            let gs: Vec<f64> = grads.iter().map(|g| g[j] as f64).collect();
+            let want = reference(*p0, &gs, 1e-2, &hp, j < 2);
+            assert!((got[j] as f64 - want).abs() < 1e-6, "elem {j}: {} vs {want}", got[j]);
+        }
+    }
+
+    #[test]
+    fn bf16_params_follow_the_fp32_master() {
+        let hp = AdamWParams { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 };
+        let params = Tensor::from_slice(&[1.0f32, 2.0]).to_kind(Kind::BFloat16);
+        let mut opt = AdamW::new(hp, &params, 0, 0..2);
+        assert!(opt.master.is_some());
+        for _ in 0..10 {
+            opt.step(1e-3, &Tensor::from_slice(&[1.0f32, 1.0]).to_kind(Kind::BFloat16), &params).unwrap();
+        }
+        let master: Vec<f32> = Vec::try_from(opt.master.as_ref().unwrap()).unwrap();
+        assert!((master[0] - 0.99).abs() < 1e-5, "{master:?}");
+        let p = params.to_kind(Kind::Float).to_device(Device::Cpu);
+        assert!((p.double_value(&[0]) - 0.99).abs() < 4e-3);
+    }
+}
