@@ -5,6 +5,10 @@
 //! tensors) back-ends implement the same trait. The communicator is a leaf: it knows tensors and
 //! ranks, nothing of models or checkpoints.
 
+mod env;
+
+pub use env::{from_environment, launcher_world_size, mpi_status};
+
 use anyhow::Result;
 use tch::Tensor;
 

@@ -86,10 +86,10 @@ impl AdamW {
             // Decoupled weight decay on the decayed part of this shard.
             let decay_end = self.decay_len.clamp(self.shard.start, self.shard.end) - self.shard.start;
             if hp.weight_decay != 0.0 && decay_end > 0 {
-                let _ = p.narrow(0, 0, decay_end).f_mul_(1.0 - lr * hp.weight_decay)?;
+                let _ = p.narrow(0, 0, decay_end).f_mul_scalar_(1.0 - lr * hp.weight_decay)?;
             }
             let _ = self.exp_avg.f_lerp_(&g, 1.0 - hp.beta1)?;
-            let _ = self.exp_avg_sq.f_mul_(hp.beta2)?;
+            let _ = self.exp_avg_sq.f_mul_scalar_(hp.beta2)?;
             let _ = self.exp_avg_sq.f_addcmul_(&(&g * (1.0 - hp.beta2)), &g)?;
             let mut denom = self.exp_avg_sq.f_sqrt()?.f_div_scalar(bias_correction2_sqrt)?;
             let _ = denom.f_add_scalar_(hp.eps)?;

@@ -75,7 +75,7 @@ impl FlatParams {
                 let numel = var.numel() as i64;
                 let shape = var.size();
                 let decay = decay_rule(&name, &var);
-                let view = data.narrow(0, offset, numel).view(shape.as_slice());
+                let mut view = data.narrow(0, offset, numel).view(shape.as_slice());
                 view.copy_(&var);
                 var.set_data(&view);
                 if decay {
@@ -118,7 +118,7 @@ impl FlatParams {
                     all = false;
                     continue;
                 }
-                let view = self.grad.narrow(0, slot.offset, slot.numel).view(slot.shape.as_slice());
+                let mut view = self.grad.narrow(0, slot.offset, slot.numel).view(slot.shape.as_slice());
                 if g.data_ptr() == view.data_ptr() {
                     continue;
                 }

@@ -1,0 +1,10 @@
+//! The training engine: the step loop shared by every schedule, with its optimizer,
+//! precision, checkpoint and logging plumbing. Schedules plug in through [`Task`].
+
+pub mod runtime;
+pub mod state;
+mod task;
+mod trainer;
+
+pub use task::{MicroBatch, Task};
+pub use trainer::{Engine, RunOutcome};

@@ -1,0 +1,94 @@
+//! Process-level set-up shared by every schedule: device, precision, threads, determinism,
+//! per-step seeding and the preemption signal flag.
+
+use crate::config::RunConfig;
+use anyhow::{bail, Result};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use tch::{Device, Kind};
+
+/// Resolves `run.device` for the process with local rank `local_rank` (one GPU per process).
+pub fn select_device(run: &RunConfig, local_rank: usize) -> Result<Device> {
+    match run.device.as_str() {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => {
+            if !tch::Cuda::is_available() {
+                let linked = env!("PWM_LINKED_CUDA") == "1";
+                bail!(
+                    "run.device = \"cuda\" but CUDA is not usable here ({}); run `pwm env` for details, or use --set run.device=cpu",
+                    if linked { "libtorch_cuda is linked but no GPU/driver was found" } else { "this binary was built against a libtorch without CUDA" }
+                );
+            }
+            let n = tch::Cuda::device_count() as usize;
+            if local_rank >= n {
+                bail!("local rank {local_rank} needs GPU {local_rank}, but only {n} are visible");
+            }
+            Ok(Device::Cuda(local_rank))
+        }
+        other => bail!("unknown device {other:?}"),
+    }
+}
+
+/// Parameter dtype for `run.precision` on `device` (`auto`: bf16 on CUDA, fp32 on CPU).
+pub fn param_kind(run: &RunConfig, device: Device) -> Kind {
+    match (run.precision.as_str(), device) {
+        ("bf16", _) => Kind::BFloat16,
+        ("fp16", _) => Kind::Half,
+        ("auto", Device::Cuda(_)) => Kind::BFloat16,
+        _ => Kind::Float,
+    }
+}
+
+/// Applies threads and determinism settings.
+pub fn configure_backend(run: &RunConfig, device: Device) {
+    if run.threads > 0 {
+        tch::set_num_threads(run.threads as i32);
+    }
+    if let Device::Cuda(_) = device {
+        tch::Cuda::cudnn_set_benchmark(!run.deterministic);
+    }
+}
+
+/// Seeds libtorch's generators for one micro-batch so that dropout and sampling are a pure
+/// function of (run seed, step, micro-batch, rank): resuming at any step reproduces the RNG
+/// stream without saving generator state.
+pub fn seed_micro_batch(seed: u64, step: u64, micro: usize, rank: usize) {
+    let mut x = seed ^ 0x9E37_79B9_7F4A_7C15;
+    for v in [step, micro as u64, rank as u64] {
+        x = splitmix64(x ^ v);
+    }
+    let s = (x >> 1) as i64;
+    tch::manual_seed(s);
+}
+
+/// One round of SplitMix64, a well-mixed 64-bit hash.
+pub fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Set by SIGTERM or SIGUSR1 (cluster preemption); the loop saves at the next step boundary.
+pub fn preemption_flag() -> Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGUSR1] {
+        signal_hook::flag::register(sig, Arc::clone(&flag))?;
+    }
+    Ok(flag)
+}
+
+pub fn is_set(flag: &AtomicBool) -> bool {
+    flag.load(Ordering::Relaxed)
+}
+
+/// Peak resident memory of this process in GiB (CPU runs), from /proc.
+pub fn peak_host_mem_gib() -> f64 {
+    let Ok(status) = std::fs::read_to_string("/proc/self/status") else { return 0.0 };
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map(|kb| kb / (1024.0 * 1024.0))
+        .unwrap_or(0.0)
+}

@@ -1,0 +1,36 @@
+//! Schedules: what `pwm train` trains, chosen by `run.schedule`. Each builds its task from its
+//! own typed config sections and hands it to the engine.
+
+pub mod engine_lm;
+
+use crate::config::Config;
+use crate::dist::Communicator;
+use crate::engine::runtime::{configure_backend, param_kind, preemption_flag, select_device};
+use crate::engine::{Engine, RunOutcome, Task};
+use anyhow::{bail, Context, Result};
+use std::path::Path;
+use tracing::info;
+
+/// Runs `cfg`'s schedule in `run_dir` on this process's rank of `comm`.
+pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result<RunOutcome> {
+    let device = select_device(&cfg.run, comm.local_rank())?;
+    configure_backend(&cfg.run, device);
+    let kind = param_kind(&cfg.run, device);
+    let mut task: Box<dyn Task> = match cfg.run.schedule.as_str() {
+        "engine" => Box::new(engine_lm::EngineLmTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
+        other => bail!("config {}: key `run.schedule`: schedule {other:?} is not available in this build", cfg.source.display()),
+    };
+    std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;
+    let resolved = cfg.to_toml()?;
+    if comm.rank() == 0 {
+        crate::io::durable::write_atomic(&run_dir.join("config.toml"), resolved.as_bytes())?;
+        info!("resolved config:\n{resolved}");
+    }
+    let preempt = preemption_flag()?;
+    let device_name = match device {
+        tch::Device::Cuda(_) => crate::cli::env::cuda_device_name().unwrap_or_else(|| "cuda".into()),
+        _ => "cpu".into(),
+    };
+    let engine = Engine { cfg: &cfg, run_dir, comm, preempt: &preempt, device_name };
+    engine.run(task.as_mut())
+}
