@@ -114,6 +114,16 @@ impl SafetensorsFile {
         self.parsed().tensor(name).map_err(|_| anyhow!("{}: no tensor named `{name}`", self.path.display()))
     }
 
+    /// Raw little-endian bytes, shape and kind of a tensor, borrowed from the mapping (no copy).
+    pub fn raw(&self, name: &str) -> Result<(&[u8], Vec<i64>, Kind)> {
+        let v = self.view(name)?;
+        let shape = v.shape().iter().map(|&d| d as i64).collect();
+        let kind = kind_of(v.dtype())?;
+        // Re-borrow the data from the mmap itself so the slice lives as long as `self`.
+        let start = v.data().as_ptr() as usize - self.mmap.as_ptr() as usize;
+        Ok((&self.mmap[start..start + v.data().len()], shape, kind))
+    }
+
     /// Reads one tensor onto the CPU.
     pub fn tensor(&self, name: &str) -> Result<Tensor> {
         let v = self.view(name)?;

@@ -1,0 +1,6 @@
+//! Data: the synthetic driving world's readers, real dataset readers, pre-tokenised shards, and
+//! the resumable, rank-sliced, prefetching loaders that feed the step loop.
+
+pub mod loader;
+pub mod sampler;
+pub mod shards;
