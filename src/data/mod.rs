@@ -2,5 +2,6 @@
 //! the resumable, rank-sliced, prefetching loaders that feed the step loop.
 
 pub mod loader;
+pub mod mix;
 pub mod sampler;
 pub mod shards;
