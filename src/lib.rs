@@ -15,6 +15,7 @@ pub mod demo;
 pub mod dist;
 pub mod engine;
 pub mod io;
+pub mod metrics;
 pub mod observe;
 pub mod optim;
 pub mod schedule;
