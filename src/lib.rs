@@ -7,6 +7,7 @@
 // Tensor names carry shape suffixes (`x_BLD`), the torchtitan convention.
 #![allow(non_snake_case)]
 
+pub mod bench;
 pub mod checkpoint;
 pub mod cli;
 pub mod config;

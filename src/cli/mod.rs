@@ -30,6 +30,13 @@ pub enum Command {
         #[command(subcommand)]
         command: CkptCommand,
     },
+    /// Benchmarks, printed as JSON lines.
+    Bench {
+        /// data, tokenizer, pretrain, train, forecast, plan, comm
+        which: String,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
     /// The whole pipeline on the embedded default (the synthetic world).
     Demo {
         /// Output directory of the demo run.
@@ -84,5 +91,6 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Ckpt { command: CkptCommand::Inspect { dir, json } } => ckpt::inspect(&dir, json),
         Command::Demo { out } => crate::demo::run(&out),
+        Command::Bench { which, device } => crate::bench::run(&which, &device),
     }
 }

@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Builds the release binary here and stages what a GPU-machine run needs in .device/
+# (git-ignored): the stripped binary and the configs. The device tool carries `.device`.
+#   benches/gpu/prepare.sh && <device run with carry [".device"]> bash benches/gpu/<script>.sh
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+cargo build --release --no-default-features
+mkdir -p .device
+cp target/release/pwm .device/pwm
+strip .device/pwm 2>/dev/null || true
+ldd .device/pwm | grep -q libtorch_cuda.so || { echo "the binary does not link libtorch_cuda.so: it would run on the CPU there" >&2; exit 1; }
+ls -la .device

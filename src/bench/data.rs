@@ -1,0 +1,51 @@
+//! `pwm bench data`: loader batches per second from memory-mapped token shards.
+
+use super::emit;
+use crate::data::loader::{Loader, LoaderSpec};
+use crate::data::shards::{FieldSpec, FieldType, Record, ShardDataset, ShardWriter, Value};
+use anyhow::Result;
+use serde_json::json;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Shapes of a pretraining clip record at paper scale: 24 frames × (448 context + 28 dynamic codes).
+const FRAMES: i64 = 24;
+const CTX: i64 = 448;
+const DYN: i64 = 28;
+
+pub fn run(device: &str) -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let records = 2048u64;
+    let fields = vec![
+        FieldSpec { name: "context".into(), dtype: FieldType::I16, shape: vec![FRAMES, CTX] },
+        FieldSpec { name: "dynamic".into(), dtype: FieldType::I16, shape: vec![FRAMES, DYN] },
+        FieldSpec { name: "caption".into(), dtype: FieldType::Text, shape: vec![] },
+    ];
+    let mut w = ShardWriter::create(dir.path(), "video_clips", fields, json!({}), 512)?;
+    for i in 0..records as i64 {
+        w.push(Record::from([
+            ("context".into(), Value::Int((0..FRAMES * CTX).map(|k| (i * 7 + k) % 8192).collect())),
+            ("dynamic".into(), Value::Int((0..FRAMES * DYN).map(|k| (i * 3 + k) % 8192).collect())),
+            ("caption".into(), Value::Text(format!("clip {i}: the ego vehicle keeps straight"))),
+        ]))?;
+    }
+    w.finish()?;
+    let ds = Arc::new(ShardDataset::open(dir.path(), true)?);
+    for prefetch in [0usize, 4] {
+        let batch = 8usize;
+        let spec = LoaderSpec { len: ds.len(), seed: 0, shuffle: true, batch, rank: 0, world: 1, prefetch };
+        let d = Arc::clone(&ds);
+        let mut loader = Loader::new(spec, Arc::new(move |i| d.get(i)))?;
+        let n = 200;
+        let t0 = Instant::now();
+        for _ in 0..n {
+            let b = loader.next_batch()?;
+            // Collate as a schedule would: one int64 tensor of codes per batch.
+            let codes: Vec<i64> = b.iter().flat_map(|r| r["dynamic"].ints().unwrap_or(&[]).to_vec()).collect();
+            let _t = tch::Tensor::from_slice(&codes);
+        }
+        let dt = t0.elapsed().as_secs_f64();
+        emit("data.loader", device, json!({"batch": batch, "prefetch": prefetch, "record_bytes": FRAMES * (CTX + DYN) * 2, "batches_per_s": n as f64 / dt, "samples_per_s": (n * batch) as f64 / dt}));
+    }
+    Ok(())
+}
