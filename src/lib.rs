@@ -16,10 +16,15 @@ pub mod demo;
 pub mod dist;
 pub mod engine;
 pub mod io;
+pub mod loss;
 pub mod metrics;
+pub mod model;
 pub mod observe;
 pub mod optim;
 pub mod schedule;
+pub mod sequence;
+pub mod vocab;
+pub mod world;
 
 /// The code version (`git describe`) recorded in checkpoints.
 pub fn code_version() -> &'static str {

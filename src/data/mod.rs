@@ -1,7 +1,10 @@
 //! Data: the synthetic driving world's readers, real dataset readers, pre-tokenised shards, and
 //! the resumable, rank-sliced, prefetching loaders that feed the step loop.
 
+pub mod frame;
 pub mod loader;
 pub mod mix;
+pub mod nuscenes;
+pub mod opendv;
 pub mod sampler;
 pub mod shards;

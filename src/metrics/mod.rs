@@ -1,4 +1,5 @@
 //! Evaluation metrics, defined exactly as METRICS.md, each protocol a switch named in reports.
 
 pub mod frechet;
+pub mod pdms;
 pub mod planning;

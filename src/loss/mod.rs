@@ -1,0 +1,13 @@
+//! Training losses of the world model, computed in fp32 whatever the logits' dtype:
+//! - [`dfl`]: the Dynamic Focal Loss over next-frame predictions (MODEL.md §4);
+//! - [`ce`]: per-token cross-entropy and the shifted next-token CE of the text tasks.
+//!
+//! Labels use [`IGNORE_INDEX`] (−100) for positions without a loss. Every reduction divides by a
+//! count kept on the device, so computing a loss never forces a CPU–GPU sync.
+
+pub mod ce;
+pub mod dfl;
+
+pub use crate::sequence::IGNORE_INDEX;
+pub use ce::{per_token_ce, shifted_cross_entropy};
+pub use dfl::{dynamic_focal_loss, DflConfig, DflNormalization};

@@ -1,0 +1,145 @@
+//! Preallocated key/value cache for incremental decoding (MODEL.md §7: text token by token, then
+//! each future frame of 30 tokens in ONE step).
+//!
+//! Keys and values of every layer live in buffers of `max_len` positions allocated once; a forward
+//! step appends a chunk of T tokens at positions `len .. len + T` and attends over `0 .. len + T`.
+//! The cache also remembers which cached positions were `[PAD]`, so later chunks keep those columns
+//! hidden. Masks for chunks come from the one mask rule in [`crate::sequence::mask`].
+//!
+//! Use it under `tch::no_grad`: appending copies into the buffers in place.
+//!
+//! Legend: B batch, H heads, M max_len, Dh head dim, T chunk length, K = len + T key columns.
+
+use crate::model::config::PhiConfig;
+use crate::sequence::mask::{additive_mask, visibility_mask};
+use anyhow::{bail, Context, Result};
+use tch::{Device, Kind, Tensor};
+
+/// How the rows of a chunk appended to the cache attend to each other.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChunkAttention {
+    /// Each row sees the cache and the rows before it (text, action tokens).
+    Causal,
+    /// Each row sees the cache and the whole chunk (an image frame fed in one step).
+    Bidirectional,
+}
+
+/// Per-layer key/value buffers plus the filled length.
+#[derive(Debug)]
+pub struct KvCache {
+    k_BHMDh: Vec<Tensor>,
+    v_BHMDh: Vec<Tensor>,
+    key_pad_BM: Tensor,
+    len: i64,
+    max_len: i64,
+    batch: i64,
+    kind: Kind,
+}
+
+impl KvCache {
+    /// Allocates buffers for `batch` sequences of up to `max_len` tokens, in `kind` on `device`
+    /// (use the model's parameter kind).
+    pub fn new(cfg: &PhiConfig, batch: i64, max_len: i64, kind: Kind, device: Device) -> Result<Self> {
+        if batch <= 0 || max_len <= 0 {
+            bail!("KvCache: batch ({batch}) and max_len ({max_len}) must be > 0");
+        }
+        if max_len > cfg.max_position_embeddings {
+            bail!("KvCache: max_len {max_len} exceeds model.max_position_embeddings = {}", cfg.max_position_embeddings);
+        }
+        let shape = [batch, cfg.num_heads, max_len, cfg.head_dim()];
+        let mut k = Vec::with_capacity(cfg.num_layers as usize);
+        let mut v = Vec::with_capacity(cfg.num_layers as usize);
+        for layer in 0..cfg.num_layers {
+            k.push(Tensor::f_zeros(shape, (kind, device)).with_context(|| format!("allocating KV cache layer {layer}"))?);
+            v.push(Tensor::f_zeros(shape, (kind, device))?);
+        }
+        let key_pad_BM = Tensor::f_zeros([batch, max_len], (Kind::Bool, device))?;
+        Ok(Self { k_BHMDh: k, v_BHMDh: v, key_pad_BM, len: 0, max_len, batch, kind })
+    }
+
+    /// Number of cached positions.
+    pub fn len(&self) -> i64 {
+        self.len
+    }
+    /// True when nothing is cached.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+    /// Capacity in positions.
+    pub fn max_len(&self) -> i64 {
+        self.max_len
+    }
+    /// Batch size the buffers were made for.
+    pub fn batch(&self) -> i64 {
+        self.batch
+    }
+    /// Forgets everything (buffers are reused).
+    pub fn reset(&mut self) {
+        self.len = 0;
+    }
+    /// Drops cached positions beyond `len` (e.g. to re-run a step).
+    pub fn truncate(&mut self, len: i64) -> Result<()> {
+        if len < 0 || len > self.len {
+            bail!("KvCache::truncate({len}) outside 0..={}", self.len);
+        }
+        self.len = len;
+        Ok(())
+    }
+
+    /// Records the pad flags of the next `t` positions and returns the additive mask
+    /// `[B, 1, t, len + t]` (in the cache's kind) for a chunk attending as `attn`.
+    /// `pad_BT`: optional bool `[B, t]`, true where the new token is `[PAD]`.
+    pub fn prepare_chunk(&mut self, t: i64, attn: ChunkAttention, pad_BT: Option<&Tensor>) -> Result<Tensor> {
+        self.check_room(t)?;
+        let dev = self.key_pad_BM.device();
+        let mut slot = self.key_pad_BM.f_narrow(1, self.len, t)?;
+        match pad_BT {
+            Some(p) => {
+                if p.size() != [self.batch, t] {
+                    bail!("KvCache: chunk pad flags must be [{}, {t}], got {:?}", self.batch, p.size());
+                }
+                slot.f_copy_(&p.f_to_kind(Kind::Bool)?.f_to_device(dev)?)?;
+            }
+            None => {
+                let _ = slot.f_fill_(0)?;
+            }
+        }
+        let k = self.len + t;
+        let horizon_T = match attn {
+            ChunkAttention::Causal => Tensor::f_arange_start(self.len + 1, k + 1, (Kind::Int64, dev))?,
+            ChunkAttention::Bidirectional => Tensor::f_full([t], k, (Kind::Int64, dev))?,
+        };
+        let horizon_BT = horizon_T.f_unsqueeze(0)?.f_expand([self.batch, t], false)?;
+        let mask = visibility_mask(&horizon_BT, &self.key_pad_BM.f_narrow(1, 0, k)?, self.len)?;
+        additive_mask(&mask, self.kind)
+    }
+
+    /// Errors when `t` more positions do not fit.
+    pub fn check_room(&self, t: i64) -> Result<()> {
+        if t <= 0 || self.len + t > self.max_len {
+            bail!("KvCache: cannot append {t} positions to {} cached (capacity {})", self.len, self.max_len);
+        }
+        Ok(())
+    }
+
+    /// Writes the chunk's keys/values of `layer` at `len .. len + T` and returns views of all
+    /// `len + T` cached keys and values. Called by attention; [`Self::advance`] commits the chunk.
+    pub fn append(&mut self, layer: usize, k_BHTDh: &Tensor, v_BHTDh: &Tensor) -> Result<(Tensor, Tensor)> {
+        let t = k_BHTDh.size()[2];
+        self.check_room(t)?;
+        let kb = self.k_BHMDh.get_mut(layer).with_context(|| format!("KvCache has no layer {layer}"))?;
+        kb.f_narrow(2, self.len, t)?.f_copy_(k_BHTDh)?;
+        let keys = kb.f_narrow(2, 0, self.len + t)?;
+        let vb = &mut self.v_BHMDh[layer];
+        vb.f_narrow(2, self.len, t)?.f_copy_(v_BHTDh)?;
+        let values = vb.f_narrow(2, 0, self.len + t)?;
+        Ok((keys, values))
+    }
+
+    /// Commits `t` appended positions (after every layer has appended them).
+    pub fn advance(&mut self, t: i64) -> Result<()> {
+        self.check_room(t)?;
+        self.len += t;
+        Ok(())
+    }
+}

@@ -1,0 +1,177 @@
+//! The whole transformer: token embedding → decoder blocks → final LayerNorm → lm_head (untied,
+//! with bias). Variable names equal the Hugging Face keys (`model.embed_tokens.weight`,
+//! `model.layers.{i}.…`, `model.final_layernorm.…`, `lm_head.{weight,bias}`), so a VarStore
+//! built at the root path loads and saves HF / Show-o checkpoints by name.
+//!
+//! The forward is split so that schedules can (a) replace embeddings at chosen positions (command,
+//! ego and action-query slots, MODEL.md §7) between [`Phi::embed`] and [`Phi::forward_embeds`], and
+//! (b) read final-LayerNorm hidden states at chosen positions (the action head) before
+//! [`Phi::lm_head`].
+//!
+//! Legend: B batch, L tokens, Lk key tokens (cached + L), D hidden, V vocab.
+
+use crate::model::block::DecoderLayer;
+use crate::model::config::PhiConfig;
+use crate::model::kv_cache::{ChunkAttention, KvCache};
+use crate::model::layers::{LayerNorm, Linear};
+use crate::model::rotary;
+use crate::sequence::mask::{additive_mask, masked_value};
+use anyhow::{bail, Context, Result};
+use tch::{nn, nn::Init, Kind, Tensor};
+
+/// Phi-1.5 with optional qk-layernorm (Show-o / PWM).
+#[derive(Debug)]
+pub struct Phi {
+    cfg: PhiConfig,
+    embed_tokens: Tensor,
+    layers: Vec<DecoderLayer>,
+    final_layernorm: LayerNorm,
+    lm_head: Linear,
+}
+
+impl Phi {
+    /// Creates all variables under `p` (normally the VarStore root) with the HF init
+    /// (normal(0, initializer_range) weights, zero biases, unit LayerNorms).
+    pub fn new(p: &nn::Path, cfg: &PhiConfig) -> Result<Self> {
+        cfg.validate()?;
+        let m = p / "model";
+        let embed_tokens = (&m / "embed_tokens")
+            .f_var("weight", &[cfg.vocab_size, cfg.hidden_size], Init::Randn { mean: 0.0, stdev: cfg.initializer_range })
+            .context("creating model.embed_tokens.weight")?;
+        let layers_p = &m / "layers";
+        let layers = (0..cfg.num_layers as usize)
+            .map(|i| DecoderLayer::new(&(&layers_p / i), cfg, i))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            embed_tokens,
+            layers,
+            final_layernorm: LayerNorm::new(&(&m / "final_layernorm"), cfg.hidden_size, cfg.layer_norm_eps)?,
+            lm_head: Linear::new(&(p / "lm_head"), cfg.hidden_size, cfg.vocab_size, cfg.initializer_range)?,
+        })
+    }
+
+    /// The configuration the model was built with.
+    pub fn config(&self) -> &PhiConfig {
+        &self.cfg
+    }
+
+    /// Kind of the parameters (activations follow it).
+    pub fn kind(&self) -> Kind {
+        self.embed_tokens.kind()
+    }
+
+    /// Token embeddings: int64 `ids_BL` → `x_BLD`. Out-of-range ids are an error on the CPU (on
+    /// CUDA a device-side assert: validate untrusted ids first, as `pwm logits` does).
+    pub fn embed(&self, ids_BL: &Tensor) -> Result<Tensor> {
+        Tensor::f_embedding(&self.embed_tokens, ids_BL, -1, false, false)
+            .with_context(|| format!("embedding ids of shape {:?} (vocab {})", ids_BL.size(), self.cfg.vocab_size))
+    }
+
+    /// Runs the blocks on embeddings `x_BLD` and returns the final-LayerNorm hidden states `h_BLD`.
+    ///
+    /// - `mask`: `None` = causal. Otherwise bool (true = attend) or additive float, shaped
+    ///   `[B|1, 1, L, Lk]`, converted to the activation dtype. With a cache, Lk = cached + L.
+    /// - `positions`: int64 `[L]` or `[B, L]`; default `offset .. offset + L` with offset = cached length.
+    /// - `cache`: appends this chunk's keys/values and advances it. An explicit mask then covers
+    ///   the cached columns too; pad flags of the chunk are only recorded by [`Self::forward_chunk`]
+    ///   / [`KvCache::prepare_chunk`], so prefer those when the chunk holds `[PAD]`.
+    pub fn forward_embeds(&self, x_BLD: &Tensor, mask: Option<&Tensor>, positions: Option<&Tensor>, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
+        let s = x_BLD.size();
+        if s.len() != 3 || s[2] != self.cfg.hidden_size {
+            bail!("forward_embeds: expected [B, L, {}] embeddings, got {s:?}", self.cfg.hidden_size);
+        }
+        let (b, l) = (s[0], s[1]);
+        let offset = cache.as_ref().map_or(0, |c| c.len());
+        if let Some(c) = cache.as_ref() {
+            c.check_room(l)?;
+            if c.batch() != b {
+                bail!("forward_embeds: batch {b} but the KV cache was made for {}", c.batch());
+            }
+        }
+        if offset + l > self.cfg.max_position_embeddings {
+            bail!("sequence of {} positions exceeds model.max_position_embeddings = {}", offset + l, self.cfg.max_position_embeddings);
+        }
+        let lk = offset + l;
+        let x = x_BLD.f_to_kind(self.kind())?;
+        let mask = match (mask, cache.as_deref_mut()) {
+            (Some(m), _) => Some(self.normalise_mask(m, b, l, lk)?),
+            // A cached step without a mask is a causal chunk; SDPA's is_causal cannot express it
+            // (it aligns the triangle top-left), so the mask is built explicitly.
+            (None, Some(c)) => Some(c.prepare_chunk(l, ChunkAttention::Causal, None)?),
+            (None, None) => None,
+        };
+        let positions = match positions {
+            Some(p) => p.shallow_clone(),
+            None => Tensor::f_arange_start(offset, offset + l, (Kind::Int64, x.device()))?,
+        };
+        let angles = rotary::angles(&positions, self.cfg.rotary_dim, self.cfg.rope_theta, x.kind())?;
+        let mut h = x;
+        for layer in &self.layers {
+            h = layer.forward(&h, &angles, mask.as_ref(), cache.as_deref_mut())?;
+        }
+        if let Some(c) = cache {
+            c.advance(l)?;
+        }
+        self.final_layernorm.forward(&h)
+    }
+
+    /// Appends one chunk (`x_BTD`) to `cache` with the chunk rows attending as `attn`
+    /// (bidirectional for a whole image frame), recording `pad_BT`; returns `h_BTD`.
+    pub fn forward_chunk(&self, x_BTD: &Tensor, cache: &mut KvCache, attn: ChunkAttention, pad_BT: Option<&Tensor>) -> Result<Tensor> {
+        let mask = cache.prepare_chunk(x_BTD.size()[1], attn, pad_BT)?;
+        self.forward_embeds(x_BTD, Some(&mask), None, Some(cache))
+    }
+
+    /// `h_BLD` → logits `[B, L, V]` (in the parameter dtype).
+    pub fn lm_head(&self, h_BLD: &Tensor) -> Result<Tensor> {
+        self.lm_head.forward(h_BLD)
+    }
+
+    /// ids → logits with an optional mask (see [`Self::forward_embeds`]); no cache.
+    pub fn forward(&self, ids_BL: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        let x = self.embed(ids_BL)?;
+        let h = self.forward_embeds(&x, mask, None, None)?;
+        self.lm_head(&h)
+    }
+
+    /// Checks a user mask's shape and converts it to an additive mask in the activation dtype.
+    fn normalise_mask(&self, m: &Tensor, b: i64, l: i64, lk: i64) -> Result<Tensor> {
+        let s = m.size();
+        let ok = s.len() == 4 && (s[0] == b || s[0] == 1) && s[1] == 1 && s[2] == l && s[3] == lk;
+        if !ok {
+            bail!("attention mask must be [{b} or 1, 1, {l}, {lk}], got {s:?}");
+        }
+        let m = m.f_to_device(self.embed_tokens.device())?;
+        match m.kind() {
+            Kind::Bool => additive_mask(&m, self.kind()),
+            // Clamp first: fp32's most negative value would round to -inf in bf16/fp16.
+            Kind::Float | Kind::Double | Kind::BFloat16 | Kind::Half => {
+                Ok(m.f_clamp_min(masked_value(self.kind())?)?.f_to_kind(self.kind())?)
+            }
+            k => bail!("attention mask must be bool or float, got {k:?}"),
+        }
+    }
+}
+
+/// Replaces the rows of `x_BLD` at positions `pos_BN` (int64, per sample) with `values_BND`,
+/// out of place so gradients reach both `x` and `values` (command / ego slots, action queries).
+pub fn replace_positions(x_BLD: &Tensor, pos_BN: &Tensor, values_BND: &Tensor) -> Result<Tensor> {
+    let (xs, ps, vs) = (x_BLD.size(), pos_BN.size(), values_BND.size());
+    if xs.len() != 3 || ps.len() != 2 || vs != [ps[0], ps[1], xs[2]] || ps[0] != xs[0] {
+        bail!("replace_positions: x {xs:?}, positions {ps:?} and values {vs:?} do not fit ([B,L,D], [B,N], [B,N,D])");
+    }
+    let idx_BND = pos_BN.f_unsqueeze(-1)?.f_expand([ps[0], ps[1], xs[2]], false)?;
+    Ok(x_BLD.f_scatter(1, &idx_BND, &values_BND.f_to_kind(x_BLD.kind())?)?)
+}
+
+/// Reads the rows of `h_BLD` at positions `pos_BN` (int64) → `[B, N, D]` (e.g. the action head's
+/// inputs at the action-query positions).
+pub fn gather_positions(h_BLD: &Tensor, pos_BN: &Tensor) -> Result<Tensor> {
+    let (hs, ps) = (h_BLD.size(), pos_BN.size());
+    if hs.len() != 3 || ps.len() != 2 || ps[0] != hs[0] {
+        bail!("gather_positions: h {hs:?} and positions {ps:?} do not fit ([B,L,D], [B,N])");
+    }
+    let idx_BND = pos_BN.f_unsqueeze(-1)?.f_expand([ps[0], ps[1], hs[2]], false)?;
+    Ok(h_BLD.f_gather(1, &idx_BND, false)?)
+}
