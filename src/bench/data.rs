@@ -1,4 +1,5 @@
-//! `pwm bench data`: loader batches per second from memory-mapped token shards.
+//! `pwm bench data`: synthetic frames per second and loader batches per second from
+//! memory-mapped token shards.
 
 use super::emit;
 use crate::data::loader::{Loader, LoaderSpec};
@@ -14,6 +15,21 @@ const CTX: i64 = 448;
 const DYN: i64 = 28;
 
 pub fn run(device: &str) -> Result<()> {
+    world_frames(device)?;
+    loader_batches(device)
+}
+
+/// Synthetic frames per second, both resolutions, rendering only (no disk).
+fn world_frames(device: &str) -> Result<()> {
+    let cfg = crate::world::SynthConfig::default();
+    let scenes = 4;
+    let fps = crate::world::bench_frames_per_second(&cfg, scenes)?;
+    emit("data.synth", device, json!({"scenes": scenes, "frames_per_scene": cfg.frames_per_scene, "hi": [cfg.hi.height, cfg.hi.width], "lo": [cfg.lo.height, cfg.lo.width], "threads": rayon::current_num_threads(), "frames_per_s": fps}));
+    Ok(())
+}
+
+/// Loader batches per second from memory-mapped shards of paper-scale clip records.
+fn loader_batches(device: &str) -> Result<()> {
     let dir = tempfile::tempdir()?;
     let records = 2048u64;
     let fields = vec![

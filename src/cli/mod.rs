@@ -2,6 +2,7 @@
 //! contract").
 
 pub mod ckpt;
+pub mod data;
 pub mod env;
 
 use crate::config::Config;
@@ -25,6 +26,26 @@ pub enum Command {
     },
     /// Train a schedule (engine test model, tokenizer, pretraining, fine-tuning).
     Train(TrainArgs),
+    /// Data generation and conversion.
+    Data {
+        #[command(subcommand)]
+        command: DataCommand,
+    },
+    /// Run a transformer on token ids and write its logits (checks a port against a reference).
+    Logits {
+        /// A Hugging Face, Show-o or pwm model directory.
+        #[arg(long)]
+        model: PathBuf,
+        /// safetensors file with an int64 tensor `ids` [B, L].
+        #[arg(long)]
+        ids: PathBuf,
+        /// Output safetensors file; gets the float32 tensor `logits` [B, L, V].
+        #[arg(long)]
+        out: PathBuf,
+        /// Optional safetensors file with a bool or additive `mask` [B, 1, L, L].
+        #[arg(long)]
+        mask: Option<PathBuf>,
+    },
     /// Checkpoint tools.
     Ckpt {
         #[command(subcommand)]
@@ -59,6 +80,28 @@ pub struct TrainArgs {
 }
 
 #[derive(Subcommand, Debug)]
+pub enum DataCommand {
+    /// Generate the synthetic driving world.
+    Synth {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 8)]
+        scenes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// native (PNG + JSON ground truth), nuscenes (v1.0 tables + JPEG) or opendv.
+        #[arg(long, default_value = "native")]
+        format: String,
+        /// Optional TOML file with a `SynthConfig` (sizes, rates, densities) for everything else.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Override a SynthConfig value: `--set fps=12` (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
+}
+
+#[derive(Subcommand, Debug)]
 pub enum CkptCommand {
     /// List what a checkpoint (or a run directory's newest checkpoint) holds, verifying it.
     Inspect {
@@ -90,6 +133,8 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Ckpt { command: CkptCommand::Inspect { dir, json } } => ckpt::inspect(&dir, json),
+        Command::Data { command: DataCommand::Synth { out, scenes, seed, format, config, set } } => data::synth(&out, scenes, seed, &format, config.as_deref(), &set),
+        Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
         Command::Demo { out } => crate::demo::run(&out),
         Command::Bench { which, device } => crate::bench::run(&which, &device),
     }
