@@ -23,6 +23,9 @@ pub mod observe;
 pub mod optim;
 pub mod schedule;
 pub mod sequence;
+pub mod text;
+pub mod tokenize;
+pub mod tokenizer;
 pub mod vocab;
 pub mod world;
 

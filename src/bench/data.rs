@@ -51,7 +51,7 @@ fn loader_batches(device: &str) -> Result<()> {
         let batch = 8usize;
         let spec = LoaderSpec { len: ds.len(), seed: 0, shuffle: true, batch, rank: 0, world: 1, prefetch };
         let d = Arc::clone(&ds);
-        let mut loader = Loader::new(spec, Arc::new(move |i| d.get(i)))?;
+        let mut loader = Loader::new(spec, Arc::new(move |i, _| d.get(i)))?;
         let n = 200;
         let t0 = Instant::now();
         for _ in 0..n {

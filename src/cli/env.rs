@@ -32,6 +32,7 @@ pub fn report() -> Vec<(String, String)> {
         ("cuda devices".into(), if cuda { tch::Cuda::device_count().to_string() } else { "0".into() }),
         ("cudnn available".into(), tch::Cuda::cudnn_is_available().to_string()),
         ("mpi".into(), crate::dist::mpi_status()),
+        ("nccl".into(), crate::dist::nccl_status()),
         ("threads (intra-op)".into(), tch::get_num_threads().to_string()),
         ("cpu cores".into(), std::thread::available_parallelism().map(|n| n.get().to_string()).unwrap_or_default()),
     ];

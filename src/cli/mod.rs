@@ -46,6 +46,14 @@ pub enum Command {
         #[arg(long)]
         mask: Option<PathBuf>,
     },
+    /// Encode a dataset into token shards (the `[data]` section says which and where).
+    Tokenize {
+        /// TOML config file.
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
     /// Checkpoint tools.
     Ckpt {
         #[command(subcommand)]
@@ -124,9 +132,15 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Env { json } => env::run(json),
         Command::Train(args) => {
             let (cfg, run_dir) = load_config(&args)?;
-            let comm = crate::dist::from_environment(&cfg.dist)?;
+            let device = crate::engine::runtime::select_device(&cfg.run, crate::dist::launcher_local_rank())?;
+            let comm = crate::dist::from_environment_on(&cfg.dist, device)?;
             crate::observe::init_logging(&cfg.logging, comm.rank());
-            let outcome = crate::schedule::train(cfg, &run_dir, comm.as_ref())?;
+            let outcome = match crate::schedule::train(cfg, &run_dir, comm.as_ref()) {
+                Ok(o) => o,
+                // One rank's error must end the whole job now, not after the collective timeout.
+                Err(e) if comm.world_size() > 1 => crate::dist::fail_job(comm.as_ref(), &e),
+                Err(e) => return Err(e),
+            };
             if comm.rank() == 0 {
                 println!("finished at step {} (loss {:.4}){}", outcome.step, outcome.last_loss, if outcome.stopped_early { ", stopped early with a checkpoint" } else { "" });
             }
@@ -134,6 +148,13 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Ckpt { command: CkptCommand::Inspect { dir, json } } => ckpt::inspect(&dir, json),
         Command::Data { command: DataCommand::Synth { out, scenes, seed, format, config, set } } => data::synth(&out, scenes, seed, &format, config.as_deref(), &set),
+        Command::Tokenize { config, set } => {
+            let cfg = Config::load(&config, &set)?;
+            crate::observe::init_logging(&cfg.logging, 0);
+            let out = crate::tokenize::run(&cfg)?;
+            println!("token shards in {}", out.display());
+            Ok(())
+        }
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
         Command::Demo { out } => crate::demo::run(&out),
         Command::Bench { which, device } => crate::bench::run(&which, &device),

@@ -12,8 +12,9 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Instant;
 
-/// Produces sample `index` of a dataset.
-pub type SampleFn<T> = Arc<dyn Fn(u64) -> Result<T> + Send + Sync>;
+/// Produces sample `index` of a dataset at global stream position `pos` (the position lets a
+/// sample vary between epochs, e.g. a random clip window, while staying deterministic).
+pub type SampleFn<T> = Arc<dyn Fn(u64, u64) -> Result<T> + Send + Sync>;
 
 /// Shape of the loader.
 #[derive(Debug, Clone)]
@@ -75,8 +76,7 @@ impl<T: Send + 'static> Loader<T> {
             let mut sampler = EpochSampler::new(spec.len, spec.seed, spec.shuffle);
             let mut cursor = start;
             loop {
-                let idx = sampler.rank_batch(cursor, spec.rank, spec.batch);
-                let batch = idx.into_iter().map(|i| sample(i)).collect::<Result<Vec<T>>>();
+                let batch = rank_samples(&mut sampler, &spec, cursor, &*sample);
                 if tx.send((cursor, batch)).is_err() {
                     return; // the loader was dropped or restored
                 }
@@ -91,8 +91,7 @@ impl<T: Send + 'static> Loader<T> {
         let t0 = Instant::now();
         let batch = if self.spec.prefetch == 0 {
             let mut sampler = EpochSampler::new(self.spec.len, self.spec.seed, self.spec.shuffle);
-            let idx = sampler.rank_batch(self.position.cursor, self.spec.rank, self.spec.batch);
-            idx.into_iter().map(|i| (self.sample)(i)).collect::<Result<Vec<T>>>()
+            rank_samples(&mut sampler, &self.spec, self.position.cursor, &*self.sample)
         } else {
             if self.worker.is_none() {
                 self.start_worker();
@@ -108,6 +107,13 @@ impl<T: Send + 'static> Loader<T> {
     }
 }
 
+/// This rank's samples of the step starting at `cursor`.
+fn rank_samples<T>(sampler: &mut EpochSampler, spec: &LoaderSpec, cursor: u64, sample: &(dyn Fn(u64, u64) -> Result<T> + Send + Sync)) -> Result<Vec<T>> {
+    let first = cursor + (spec.rank * spec.batch) as u64;
+    let idx = sampler.rank_batch(cursor, spec.rank, spec.batch);
+    idx.into_iter().zip(first..).map(|(i, pos)| sample(i, pos)).collect()
+}
+
 impl<T: Send + 'static> Drop for Loader<T> {
     fn drop(&mut self) {
         // Dropping the receiver ends the worker at its next send.
@@ -121,7 +127,7 @@ mod tests {
 
     fn loader(prefetch: usize, rank: usize, world: usize) -> Loader<u64> {
         let spec = LoaderSpec { len: 37, seed: 5, shuffle: true, batch: 3, rank, world, prefetch };
-        Loader::new(spec, Arc::new(|i| Ok(i * 10))).unwrap()
+        Loader::new(spec, Arc::new(|i, _| Ok(i * 10))).unwrap()
     }
 
     #[test]
@@ -156,7 +162,7 @@ mod tests {
     #[test]
     fn sample_errors_surface() {
         let spec = LoaderSpec { len: 4, seed: 0, shuffle: false, batch: 2, rank: 0, world: 1, prefetch: 1 };
-        let mut l: Loader<u64> = Loader::new(spec, Arc::new(|i| if i == 3 { Err(anyhow!("record {i} is corrupt")) } else { Ok(i) })).unwrap();
+        let mut l: Loader<u64> = Loader::new(spec, Arc::new(|i, _| if i == 3 { Err(anyhow!("record {i} is corrupt")) } else { Ok(i) })).unwrap();
         assert!(l.next_batch().is_ok());
         assert!(l.next_batch().unwrap_err().to_string().contains("record 3"));
     }

@@ -143,7 +143,9 @@ impl Engine<'_> {
             }
 
             // reduce: average gradients and losses over ranks (the scaler's factor comes out too).
-            self.comm.all_reduce_sum(&mut flat.grad)?;
+            if world > 1 {
+                crate::dist::all_reduce_buckets(self.comm, &mut flat.grad, crate::dist::bucket_bytes(&cfg.dist)?)?;
+            }
             let unscale = 1.0 / (scale * world as f64);
             if unscale != 1.0 {
                 tch::no_grad(|| {

@@ -2,6 +2,7 @@
 //! own typed config sections and hands it to the engine.
 
 pub mod engine_lm;
+pub mod pretrain;
 
 use crate::config::Config;
 use crate::dist::Communicator;
@@ -18,6 +19,7 @@ pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result
     let kind = param_kind(&cfg.run, device);
     let mut task: Box<dyn Task> = match cfg.run.schedule.as_str() {
         "engine" => Box::new(engine_lm::EngineLmTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
+        "pretrain" => Box::new(pretrain::PretrainTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
         other => bail!("config {}: key `run.schedule`: schedule {other:?} is not available in this build", cfg.source.display()),
     };
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;

@@ -1,0 +1,294 @@
+//! Schedule 2: PWM pretraining on token shards (MODEL.md §6). Next-frame video generation with
+//! the Dynamic Focal Loss, mixed 3:1:1 by batch with image captioning and text language
+//! modelling (loss weights 1.0 / 0.5 / 0.5).
+//!
+//! Data: one `video_clips` shard dataset (from `pwm tokenize`). Every task draws clips from it
+//! with its own stream: video takes a random window of `clip_frames` frames (context frames once
+//! every `context_every`), captioning a random frame's context codes and caption, text a random
+//! caption. The last `eval_clips` clips are held out for evaluation.
+//! Shapes: B batch, L sequence, V vocabulary.
+
+use crate::config::Config;
+use crate::data::loader::{Loader, LoaderSpec};
+use crate::data::mix::TaskMix;
+use crate::data::sampler::StreamPosition;
+use crate::data::shards::{Record, ShardDataset};
+use crate::engine::runtime::splitmix64;
+use crate::engine::{MicroBatch, Task};
+use crate::loss::{dynamic_focal_loss, shifted_cross_entropy, DflConfig};
+use crate::model::{Phi, PhiConfig};
+use crate::observe::MetricsSink;
+use crate::sequence::{build_caption_sample, build_text_sample, build_video_sample, collate, Batch, Sample, VideoFrame, VideoSeqConfig};
+use crate::text::TextTokenizer;
+use crate::vocab::{VocabConfig, VocabLayout};
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use tch::{nn, Device, Kind, Tensor};
+
+/// `[data]` of the pretraining schedule.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainData {
+    /// Token shards of `video_clips` (from `pwm tokenize`).
+    pub shards: PathBuf,
+    /// Frames per video sample (paper: 24 of the 40-frame clips).
+    pub clip_frames: usize,
+    /// A high-resolution context frame enters every this many frames (10 = once per second).
+    pub context_every: usize,
+    /// Clips held out (the last ones) for evaluation.
+    pub eval_clips: usize,
+    /// Batches prefetched per task stream.
+    pub prefetch: usize,
+}
+
+impl Default for PretrainData {
+    fn default() -> Self {
+        Self { shards: PathBuf::from("checkpoints/shards/synthetic"), clip_frames: 24, context_every: 10, eval_clips: 8, prefetch: 2 }
+    }
+}
+
+/// `[schedule]` of the pretraining schedule.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainSchedule {
+    /// Batches of each task in one mix cycle (3:1:1).
+    pub mix_video: u32,
+    pub mix_caption: u32,
+    pub mix_text: u32,
+    /// Loss weights (1.0 / 0.5 / 0.5).
+    pub weight_video: f64,
+    pub weight_caption: f64,
+    pub weight_text: f64,
+    pub dfl: DflConfig,
+}
+
+impl Default for PretrainSchedule {
+    fn default() -> Self {
+        Self { mix_video: 3, mix_caption: 1, mix_text: 1, weight_video: 1.0, weight_caption: 0.5, weight_text: 0.5, dfl: DflConfig::default() }
+    }
+}
+
+const TASKS: [&str; 3] = ["video", "caption", "text"];
+
+/// What the shards say about their tokens.
+struct ShardInfo {
+    layout: VocabLayout,
+    frames: usize,
+}
+
+fn shard_info(ds: &ShardDataset) -> Result<ShardInfo> {
+    let meta = &ds.index.meta;
+    let vocab: VocabConfig = serde_json::from_value(meta["vocab"].clone()).map_err(|e| anyhow!("{}: shard meta `vocab`: {e}", ds.dir.display()))?;
+    let frames = meta["frames"].as_u64().ok_or_else(|| anyhow!("{}: shard meta has no `frames`", ds.dir.display()))? as usize;
+    Ok(ShardInfo { layout: VocabLayout::new(&vocab)?, frames })
+}
+
+/// Builds the sample of `task` from clip record `rec`; `draw` seeds the random window/frame.
+fn make_sample(task: &str, rec: &Record, layout: &VocabLayout, seq: &VideoSeqConfig, clip_frames: usize, text: &TextTokenizer, draw: u64) -> Result<Sample> {
+    let ctx = rec["context"].ints()?;
+    let dynamic = rec["dynamic"].ints()?;
+    let captions: Vec<&str> = rec["captions"].text()?.lines().collect();
+    let frames = captions.len();
+    let pick = |n: usize| (splitmix64(draw) % n.max(1) as u64) as usize;
+    let (nc, nd) = (seq.context_tokens, seq.dynamic_tokens);
+    let codes = |v: &[i64], f: usize, n: usize| v[f * n..(f + 1) * n].iter().map(|&c| c as u32).collect::<Vec<u32>>();
+    match task {
+        "video" => {
+            let start = pick(frames - clip_frames + 1);
+            let ctx_at = seq.context_frames(clip_frames);
+            let fr: Vec<VideoFrame> = (0..clip_frames)
+                .map(|i| VideoFrame { dynamic: codes(dynamic, start + i, nd), context: ctx_at.contains(&i).then(|| codes(ctx, start + i, nc)) })
+                .collect();
+            build_video_sample(layout, seq, &fr)
+        }
+        "caption" => {
+            let f = pick(frames);
+            build_caption_sample(layout, &codes(ctx, f, nc), &text.encode(captions[f])?)
+        }
+        _ => build_text_sample(layout, &text.encode(captions[pick(frames)])?),
+    }
+}
+
+/// PWM pretraining.
+pub struct PretrainTask {
+    vs: nn::VarStore,
+    model: Phi,
+    layout: VocabLayout,
+    seq: VideoSeqConfig,
+    sched: PretrainSchedule,
+    data: PretrainData,
+    dataset: Arc<ShardDataset>,
+    text: Arc<TextTokenizer>,
+    mix: TaskMix,
+    loaders: BTreeMap<String, Loader<Sample>>,
+    n_train: u64,
+    device: Device,
+}
+
+impl PretrainTask {
+    pub fn new(cfg: &mut Config, device: Device, kind: Kind, rank: usize, world: usize) -> Result<Self> {
+        let file = cfg.source.display().to_string();
+        let data: PretrainData = cfg.section("data")?;
+        let sched: PretrainSchedule = cfg.section("schedule")?;
+        let mut model_cfg: PhiConfig = cfg.section("model")?;
+        let dataset = Arc::new(ShardDataset::open(&data.shards, true).with_context(|| format!("config {file}: data.shards"))?);
+        if dataset.index.kind != "video_clips" {
+            bail!("config {file}: data.shards = {}: holds `{}` records, pretraining needs `video_clips`", data.shards.display(), dataset.index.kind);
+        }
+        let info = shard_info(&dataset)?;
+        if model_cfg.vocab_size == 0 {
+            model_cfg.vocab_size = info.layout.total() as i64;
+        } else if model_cfg.vocab_size < info.layout.total() as i64 {
+            bail!("config {file}: key `model.vocab_size` = {} is smaller than the shards' vocabulary ({} ids)", model_cfg.vocab_size, info.layout.total());
+        }
+        if data.clip_frames == 0 || data.clip_frames > info.frames {
+            bail!("config {file}: key `data.clip_frames` = {} must be in 1..={} (frames per clip in the shards)", data.clip_frames, info.frames);
+        }
+        let meta = &dataset.index.meta;
+        let seq = VideoSeqConfig {
+            context_tokens: meta["context_tokens"].as_u64().unwrap_or(0) as usize,
+            dynamic_tokens: meta["dynamic_tokens"].as_u64().unwrap_or(0) as usize,
+            context_every: data.context_every,
+        };
+        let needed = seq.sequence_len(data.clip_frames) as i64;
+        if needed > model_cfg.max_position_embeddings {
+            bail!("config {file}: video samples are {needed} tokens, more than model.max_position_embeddings = {}", model_cfg.max_position_embeddings);
+        }
+        model_cfg.validate()?;
+        let text = Arc::new(TextTokenizer::load(&data.shards.join("tokenizer.json"))?);
+        crate::text::check_fits(&text, info.layout.text_vocab_size(), info.layout.sot(), &data.shards.join("tokenizer.json"))?;
+        let n_train = dataset.len().saturating_sub(data.eval_clips as u64);
+        if n_train == 0 {
+            bail!("config {file}: data.eval_clips = {} leaves no training clip of {}", data.eval_clips, dataset.len());
+        }
+        cfg.resolve_section("model", &model_cfg)?;
+        cfg.resolve_section("data", &data)?;
+        cfg.resolve_section("schedule", &sched)?;
+
+        tch::manual_seed(cfg.run.seed as i64);
+        let mut vs = nn::VarStore::new(device);
+        let model = Phi::new(&vs.root(), &model_cfg)?;
+        if kind != Kind::Float {
+            vs.set_kind(kind);
+        }
+        let mix = TaskMix::new(&[("video".into(), sched.mix_video), ("caption".into(), sched.mix_caption), ("text".into(), sched.mix_text)])?;
+        let mut loaders = BTreeMap::new();
+        for (t, task) in TASKS.iter().enumerate() {
+            let (ds, layout, seq, text, frames) = (Arc::clone(&dataset), info.layout.clone(), seq.clone(), Arc::clone(&text), data.clip_frames);
+            let task_name = task.to_string();
+            let seed = cfg.run.seed ^ ((t as u64 + 1) << 32);
+            let sample = Arc::new(move |i: u64, pos: u64| make_sample(&task_name, &ds.get(i)?, &layout, &seq, frames, &text, splitmix64(seed ^ pos)));
+            let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank, world, prefetch: data.prefetch };
+            loaders.insert(task.to_string(), Loader::new(spec, sample)?);
+        }
+        Ok(Self { vs, model, layout: info.layout, seq, sched, data, dataset, text, mix, loaders, n_train, device })
+    }
+
+    fn weight(&self, task: &str) -> f64 {
+        match task {
+            "video" => self.sched.weight_video,
+            "caption" => self.sched.weight_caption,
+            _ => self.sched.weight_text,
+        }
+    }
+
+    /// Loss of a collated batch of `task`.
+    fn loss(&self, task: &str, b: &Batch) -> Result<Tensor> {
+        let logits = self.model.forward(&b.ids_BL, Some(&b.mask_B1LL))?;
+        if task == "video" {
+            dynamic_focal_loss(&logits, &b.frame_labels_BL, &b.unchanged_BL, &self.sched.dfl)
+        } else {
+            shifted_cross_entropy(&logits, &b.text_labels_BL)
+        }
+    }
+
+    /// Held-out next-frame metrics: token accuracy vs the copy-previous-frame baseline, and
+    /// accuracy on the tokens that changed.
+    fn video_eval(&self) -> Result<BTreeMap<String, f64>> {
+        let mut samples = Vec::new();
+        for i in self.n_train..self.dataset.len() {
+            samples.push(make_sample("video", &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, 0)?);
+        }
+        let b = collate(&samples, &self.layout, None, self.device)?;
+        let logits = tch::no_grad(|| self.model.forward(&b.ids_BL, Some(&b.mask_B1LL)))?;
+        let dyn_range = self.layout.dynamic_range();
+        let (lo, n) = (dyn_range.start as i64, (dyn_range.end - dyn_range.start) as i64);
+        // Predictions restricted to the dynamic codes, as generation is.
+        let pred_BL = logits.narrow(2, lo, n).argmax(2, false) + lo;
+        let labels = &b.frame_labels_BL;
+        let is_code = labels.ge(lo).logical_and(&labels.lt(lo + n));
+        let correct = pred_BL.eq_tensor(labels).logical_and(&is_code);
+        let changed = is_code.logical_and(&b.unchanged_BL.logical_not());
+        let count = |t: &Tensor| t.to_kind(Kind::Float).sum(Kind::Float).double_value(&[]);
+        let (codes, changed_n) = (count(&is_code).max(1.0), count(&changed).max(1.0));
+        let copy = count(&b.unchanged_BL.logical_and(&is_code));
+        let loss = tch::no_grad(|| dynamic_focal_loss(&logits, labels, &b.unchanged_BL, &self.sched.dfl))?.double_value(&[]);
+        Ok(BTreeMap::from([
+            ("video_token_acc".to_string(), count(&correct) / codes),
+            ("video_copy_baseline_acc".to_string(), copy / codes),
+            ("video_changed_token_acc".to_string(), count(&correct.logical_and(&changed)) / changed_n),
+            ("video_dfl".to_string(), loss),
+        ]))
+    }
+
+    fn text_eval(&self, task: &str) -> Result<f64> {
+        let mut samples = Vec::new();
+        for i in self.n_train..self.dataset.len() {
+            samples.push(make_sample(task, &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, i)?);
+        }
+        let b = collate(&samples, &self.layout, None, self.device)?;
+        Ok(tch::no_grad(|| self.loss(task, &b))?.double_value(&[]))
+    }
+}
+
+impl Task for PretrainTask {
+    fn named_parameters(&self) -> Vec<(String, Tensor)> {
+        self.vs.variables().into_iter().collect()
+    }
+
+    fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
+        let task = self.mix.next_task().to_string();
+        let loader = self.loaders.get_mut(&task).expect("a loader per task");
+        let samples = loader.next_batch()?;
+        let data_wait_s = loader.take_wait();
+        let b = collate(&samples, &self.layout, None, self.device)?;
+        let tokens = samples.iter().map(|s| s.len() as u64).sum();
+        let loss = self.loss(&task, &b)?;
+        let weighted = &loss * self.weight(&task);
+        Ok(MicroBatch { parts: vec![(task, loss.detach())], loss: weighted, tokens, samples: samples.len() as u64, data_wait_s })
+    }
+
+    fn flops_per_token(&self) -> f64 {
+        let n: i64 = self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
+        6.0 * n as f64
+    }
+
+    fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
+        let mut m = self.video_eval()?;
+        m.insert("caption_loss".into(), self.text_eval("caption")?);
+        m.insert("text_loss".into(), self.text_eval("text")?);
+        if let Some(s) = sink {
+            for (k, v) in &m {
+                s.scalar(&format!("eval/{k}"), step, *v)?;
+            }
+        }
+        Ok(m)
+    }
+
+    fn state(&self) -> serde_json::Value {
+        let pos: BTreeMap<&String, StreamPosition> = self.loaders.iter().map(|(k, l)| (k, l.position())).collect();
+        serde_json::json!({ "mix_cursor": self.mix.cursor, "streams": pos })
+    }
+
+    fn load_state(&mut self, state: &serde_json::Value) -> Result<()> {
+        self.mix.cursor = state["mix_cursor"].as_u64().context("pretraining state has no `mix_cursor`")?;
+        for (k, l) in self.loaders.iter_mut() {
+            let pos: StreamPosition = serde_json::from_value(state["streams"][k].clone()).with_context(|| format!("pretraining state: stream `{k}`"))?;
+            l.restore(pos);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,209 @@
+//! `pwm tokenize`: a dataset (the synthetic world, or an OpenDV-layout root) → token shards
+//! that pretraining reads by memory mapping (DATA.md, "Pre-tokenised shards").
+//!
+//! Output directory:
+//! - `index.json` + `shard-*.safetensors`: one `video_clips` record per clip with the context
+//!   codes of every frame `[T, Nc]`, the dynamic codes `[T, Nd]`, the per-frame commands `[T]`
+//!   and the captions (one line per frame);
+//! - `tokenizer.json`: the text tokenizer (trained on the captions unless one is given);
+//! - the shard index's `meta` records the vocabulary layout the codes and text ids belong to.
+
+pub mod patch;
+
+use crate::config::Config;
+use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
+use crate::data::shards::{FieldSpec, FieldType, Record, ShardWriter, Value};
+use crate::observe::Progress;
+use crate::text::TextTokenizer;
+use crate::vocab::{VocabConfig, VocabLayout, NUM_NAMED_SPECIALS};
+use crate::world::{generate_scene, Resolution, SynthConfig};
+use anyhow::{bail, Context, Result};
+use image::RgbImage;
+use patch::{PatchCodec, PatchCodecConfig};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use tracing::info;
+
+/// `[data.codec]`: which image tokenizer makes the codes.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CodecConfig {
+    /// `patch` (the fixed mean-colour codec) or `learned` (a trained context-guided tokenizer).
+    pub kind: String,
+    /// Checkpoint of the learned tokenizer (`kind = "learned"`).
+    pub checkpoint: String,
+    pub patch: PatchCodecConfig,
+}
+
+impl Default for CodecConfig {
+    fn default() -> Self {
+        Self { kind: "patch".into(), checkpoint: String::new(), patch: PatchCodecConfig::default() }
+    }
+}
+
+/// `[data]` of `pwm tokenize`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TokenizeConfig {
+    /// `synthetic` (generated in memory from `[data.synth]`) or `opendv` (an OpenDV-layout root).
+    pub source: String,
+    /// Output directory of the shards.
+    pub out: PathBuf,
+    /// Clips per shard file.
+    pub records_per_shard: usize,
+    /// Text tokenizer to use (`tokenizer.json`); empty = train a word-level one on the captions.
+    pub text_tokenizer: String,
+    /// Words kept by the trained word-level tokenizer.
+    pub max_text_words: usize,
+    /// Resolutions the frames are tokenised at (context, dynamic).
+    pub context_resolution: [u32; 2],
+    pub dynamic_resolution: [u32; 2],
+    pub codec: CodecConfig,
+    pub synth: SynthConfig,
+    pub opendv: Option<OpenDvConfig>,
+}
+
+impl Default for TokenizeConfig {
+    fn default() -> Self {
+        Self {
+            source: "synthetic".into(),
+            out: PathBuf::from("checkpoints/shards/synthetic"),
+            records_per_shard: 256,
+            text_tokenizer: String::new(),
+            max_text_words: 512,
+            context_resolution: [256, 448],
+            dynamic_resolution: [128, 224],
+            codec: CodecConfig::default(),
+            synth: SynthConfig::default(),
+            opendv: None,
+        }
+    }
+}
+
+/// A clip ready to be tokenised.
+struct RawClip {
+    hi: Vec<RgbImage>,
+    lo: Vec<RgbImage>,
+    captions: Vec<String>,
+    commands: Vec<i64>,
+}
+
+fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
+    let scene = generate_scene(cfg, index)?;
+    let mut clip = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![] };
+    for f in scene.frames {
+        clip.hi.push(f.hi);
+        clip.lo.push(f.lo);
+        clip.captions.push(f.truth.caption);
+        clip.commands.push(f.truth.command as i64);
+    }
+    Ok(clip)
+}
+
+fn opendv_clip(clip: &crate::data::opendv::Clip, hi: Resolution, lo: Resolution) -> Result<RawClip> {
+    let mut out = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![] };
+    for p in &clip.frames {
+        out.hi.push(crate::data::frame::load_frame(p, hi)?);
+        out.lo.push(crate::data::frame::load_frame(p, lo)?);
+        out.captions.push(clip.caption.clone());
+        out.commands.push(clip.command as i64);
+    }
+    Ok(out)
+}
+
+/// Runs the tokenize job of `cfg` (its `[data]` section is a [`TokenizeConfig`]).
+pub fn run(cfg: &Config) -> Result<PathBuf> {
+    let tc: TokenizeConfig = cfg.section("data")?;
+    let file = cfg.source.display().to_string();
+    if tc.codec.kind != "patch" {
+        bail!("config {file}: key `data.codec.kind`: {:?} is not available in this build (have: \"patch\")", tc.codec.kind);
+    }
+    let codec = PatchCodec::new(&tc.codec.patch)?;
+    let res = |r: [u32; 2]| Resolution { height: r[0], width: r[1] };
+    let (hi, lo) = (res(tc.context_resolution), res(tc.dynamic_resolution));
+
+    // 1. Clips (in parallel; each is independent).
+    let clips: Vec<RawClip> = match tc.source.as_str() {
+        "synthetic" => {
+            let mut synth = tc.synth.clone();
+            synth.hi = hi;
+            synth.lo = lo;
+            synth.validate().with_context(|| format!("config {file}: [data.synth]"))?;
+            let bar = Progress::new("tokenize", synth.scenes as u64, cfg.logging.progress);
+            let clips = (0..synth.scenes).into_par_iter().map(|i| { let c = synthetic_clip(&synth, i); bar.inc(1); c }).collect::<Result<Vec<_>>>()?;
+            bar.finish();
+            clips
+        }
+        "opendv" => {
+            let Some(o) = &tc.opendv else { bail!("config {file}: data.source = \"opendv\" needs a [data.opendv] section") };
+            load_opendv_clips(o)?.par_iter().map(|c| opendv_clip(c, hi, lo)).collect::<Result<Vec<_>>>()?
+        }
+        other => bail!("config {file}: key `data.source`: expected \"synthetic\" or \"opendv\", got {other:?}"),
+    };
+    let frames = clips.first().map(|c| c.hi.len()).unwrap_or(0);
+    if frames == 0 || clips.iter().any(|c| c.hi.len() != frames) {
+        bail!("every clip must have the same, non-zero number of frames");
+    }
+
+    // 2. Text tokenizer and the vocabulary layout the ids belong to.
+    let text = if tc.text_tokenizer.is_empty() {
+        TextTokenizer::train_word_level(clips.iter().flat_map(|c| c.captions.iter().map(String::as_str)), tc.max_text_words)?
+    } else {
+        TextTokenizer::load(Path::new(&tc.text_tokenizer))?
+    };
+    let vocab = VocabConfig {
+        text_vocab_size: text.vocab_size(),
+        sot_eot_id: text.eot_id(),
+        num_specials: NUM_NAMED_SPECIALS,
+        context_codebook_size: codec.codebook_size(),
+        dynamic_codebook_size: codec.codebook_size(),
+        showo_compat_ids: false,
+    };
+    let layout = VocabLayout::new(&vocab)?;
+
+    // 3. Codes, in parallel over clips, written in clip order.
+    let [cr, cc] = codec.cfg.context_grid;
+    let [dr, dc] = codec.cfg.dynamic_grid;
+    let (nc, nd) = ((cr * cc) as i64, (dr * dc) as i64);
+    let t = frames as i64;
+    let fields = vec![
+        FieldSpec { name: "context".into(), dtype: FieldType::I16, shape: vec![t, nc] },
+        FieldSpec { name: "dynamic".into(), dtype: FieldType::I16, shape: vec![t, nd] },
+        FieldSpec { name: "command".into(), dtype: FieldType::I16, shape: vec![t] },
+        FieldSpec { name: "captions".into(), dtype: FieldType::Text, shape: vec![] },
+    ];
+    let meta = serde_json::json!({
+        "vocab": vocab,
+        "vocab_total": layout.total(),
+        "context_tokens": nc, "dynamic_tokens": nd, "frames": t,
+        "context_resolution": tc.context_resolution, "dynamic_resolution": tc.dynamic_resolution,
+        "codec": tc.codec, "source": tc.source, "fps": tc.synth.fps,
+        "code_version": crate::code_version(),
+    });
+    let encoded: Vec<Record> = clips
+        .par_iter()
+        .map(|c| -> Result<Record> {
+            let mut ctx = Vec::with_capacity((t * nc) as usize);
+            let mut dynamic = Vec::with_capacity((t * nd) as usize);
+            for (h, l) in c.hi.iter().zip(&c.lo) {
+                ctx.extend(codec.encode(h, codec.cfg.context_grid)?.into_iter().map(i64::from));
+                dynamic.extend(codec.encode(l, codec.cfg.dynamic_grid)?.into_iter().map(i64::from));
+            }
+            Ok(Record::from([
+                ("context".into(), Value::Int(ctx)),
+                ("dynamic".into(), Value::Int(dynamic)),
+                ("command".into(), Value::Int(c.commands.clone())),
+                ("captions".into(), Value::Text(c.captions.join("\n"))),
+            ]))
+        })
+        .collect::<Result<_>>()?;
+    let mut writer = ShardWriter::create(&tc.out, "video_clips", fields, meta, tc.records_per_shard)?;
+    for r in encoded {
+        writer.push(r)?;
+    }
+    let index = writer.finish()?;
+    text.save(&tc.out.join("tokenizer.json"))?;
+    info!("tokenized {} clips of {frames} frames into {} shard(s) in {}", clips.len(), index.shards.len(), tc.out.display());
+    Ok(tc.out)
+}
