@@ -109,10 +109,11 @@ fn assemble(dir: &Path, m: &Manifest, what: &str, numel: i64) -> Result<Option<T
         pieces.push(load_tensor(dir, m, name)?.to_kind(Kind::Float));
         expect = r[1];
     }
-    if expect != numel {
+    // Shards of a ZeRO-1 run cover the padded buffer, so they may end past the last parameter.
+    if expect < numel {
         bail!("{}: optimizer `{what}` covers {expect} elements, the model has {numel}", dir.display());
     }
-    Ok(Some(Tensor::cat(&pieces, 0)))
+    Ok(Some(Tensor::cat(&pieces, 0).narrow(0, 0, numel)))
 }
 
 /// Restores the optimizer's shard from a checkpoint saved with any world size.
@@ -131,7 +132,8 @@ pub fn load_optimizer(dir: &Path, m: &Manifest, flat: &FlatParams, opt: &mut Ada
             _ => opt.exp_avg_sq.shallow_clone(),
         };
         let src = match full {
-            Some(t) => t.narrow(0, opt.shard.start, len).to_device(device),
+            // Re-pad to this run's buffer so any shard of any world size can be cut from it.
+            Some(t) => t.constant_pad_nd([0, flat.padded_len() - n]).narrow(0, opt.shard.start, len).to_device(device),
             // No separate master saved (fp32 run): the parameters are the master.
             None if what == "master" => flat.data.narrow(0, opt.shard.start, len).to_kind(Kind::Float),
             None => bail!("{}: checkpoint has no optimizer `{what}`", dir.display()),

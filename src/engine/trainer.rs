@@ -56,12 +56,19 @@ impl Engine<'_> {
             task.init_from(Path::new(&cfg.checkpoint.init_from))?;
         }
 
-        let mut flat = FlatParams::adopt(task.named_parameters(), default_decay_rule)?;
+        // ZeRO-1: each rank keeps the optimizer state of one equal slice of the (padded) buffer.
+        let zero1 = cfg.dist.zero1 && world > 1;
+        let mut flat = FlatParams::adopt_padded(task.named_parameters(), default_decay_rule, world as i64)?;
         if resume.is_none() {
             // Every rank starts from rank 0's initial weights.
             self.comm.broadcast(&mut flat.data, 0)?;
         }
-        let shard = 0..flat.numel();
+        let shard = if zero1 {
+            let r = crate::dist::shard_range(flat.padded_len() as usize, world, rank);
+            r.start as i64..r.end as i64
+        } else {
+            0..flat.numel()
+        };
         let mut opt = AdamW::new(AdamWParams::from(&cfg.optim), &flat.data, flat.decay_len, shard);
         let fp16 = flat.kind() == Kind::Half;
         let o = &cfg.optim;
@@ -83,18 +90,22 @@ impl Engine<'_> {
                 bail!("{}: parameter layout differs from this model (was the config changed?)", rp.dir.display());
             }
             state::load_model(&rp.dir, &rp.manifest, &flat)?;
-            if let Some(m) = &mut opt.master {
-                tch::no_grad(|| m.copy_(&flat.data.to_kind(Kind::Float)));
-            }
             state::load_optimizer(&rp.dir, &rp.manifest, &flat, &mut opt, saved.adam_step)?;
-            if rp.manifest.world_size != world {
+            // Task states hold global stream positions (identical on every rank), which is what
+            // lets a run saved on N ranks resume on M; anything rank-specific cannot convert.
+            let rank_state = if rp.manifest.world_size == world {
+                &rp.manifest.ranks[rank]
+            } else if rp.manifest.ranks.windows(2).all(|w| w[0] == w[1]) {
+                info!("resharding: checkpoint saved with {} ranks, resuming with {world}", rp.manifest.world_size);
+                &rp.manifest.ranks[0]
+            } else {
                 bail!(
-                    "{} was saved with {} ranks; resuming with {world} needs the data position converted, which this schedule does not support",
+                    "{} was saved with {} ranks whose data positions differ; they cannot be converted to {world} ranks",
                     rp.dir.display(),
                     rp.manifest.world_size
                 );
-            }
-            task.load_state(&rp.manifest.ranks[rank])?;
+            };
+            task.load_state(rank_state)?;
             if rp.manifest.tensors.contains_key(state::EXTRA_FILE) || rp.manifest.files.contains_key(state::EXTRA_FILE) {
                 let extra = crate::io::safetensors::load_all(&rp.dir.join(state::EXTRA_FILE))?;
                 task.load_extra_tensors(&extra)?;
@@ -142,19 +153,11 @@ impl Engine<'_> {
                 wait += mb.data_wait_s;
             }
 
-            // reduce: average gradients and losses over ranks (the scaler's factor comes out too).
-            if world > 1 {
-                crate::dist::all_reduce_buckets(self.comm, &mut flat.grad, crate::dist::bucket_bytes(&cfg.dist)?)?;
-            }
-            let unscale = 1.0 / (scale * world as f64);
-            if unscale != 1.0 {
-                tch::no_grad(|| {
-                    let _ = flat.grad.g_mul_scalar_(unscale);
-                });
-            }
+            // reduce: average gradients (and take the loss scale out) over ranks.
+            let mut grad = self.reduce_gradients(&mut flat, &opt.shard, zero1, scale)?;
             // This host read of the norm and the loss is the step's one sync point: the
             // non-finite decision needs it.
-            let norm = grad_norm(&flat.grad).double_value(&[]);
+            let norm = self.global_norm(&grad, zero1)?;
             let mut host = vec![loss_sum.double_value(&[]) / accum as f64, tokens as f64, samples as f64];
             let part_names: Vec<String> = parts.keys().cloned().collect();
             host.extend(parts.values().map(|v| v.double_value(&[])));
@@ -184,9 +187,12 @@ impl Engine<'_> {
 
             // clip → step.
             if !refused {
-                clip_grad_norm(&mut flat.grad, norm, cfg.optim.clip_norm);
-                let g = flat.grad.narrow(0, opt.shard.start, opt.shard.end - opt.shard.start);
-                opt.step(lr, &g, &flat.data)?;
+                clip_grad_norm(&mut grad, norm, cfg.optim.clip_norm);
+                opt.step(lr, &grad, &flat.data)?;
+                if zero1 {
+                    // Every rank stepped its slice; gather the updated parameters everywhere.
+                    crate::dist::all_gather_flat(self.comm, &mut flat.data)?;
+                }
                 task.after_step(step)?;
             }
             ts.adam_step = opt.step;
@@ -261,6 +267,38 @@ impl Engine<'_> {
             info!("stopped at step {} (train.stop_at); the same command resumes", ts.step);
         }
         Ok(outcome)
+    }
+
+    /// The averaged gradient of the optimizer's shard: all-reduced in buckets (or, under ZeRO-1,
+    /// reduce-scattered to the shard), divided by world size and loss scale.
+    fn reduce_gradients(&self, flat: &mut FlatParams, shard: &std::ops::Range<i64>, zero1: bool, scale: f64) -> Result<Tensor> {
+        let world = self.comm.world_size();
+        let mut g = if zero1 {
+            let mut s = Tensor::zeros([shard.end - shard.start], (flat.kind(), flat.device()));
+            crate::dist::reduce_scatter_flat(self.comm, &flat.grad, &mut s)?;
+            s
+        } else {
+            if world > 1 {
+                crate::dist::all_reduce_buckets(self.comm, &mut flat.grad, crate::dist::bucket_bytes(&self.cfg.dist)?)?;
+            }
+            flat.grad.narrow(0, shard.start, shard.end - shard.start)
+        };
+        let unscale = 1.0 / (scale * world as f64);
+        if unscale != 1.0 {
+            tch::no_grad(|| {
+                let _ = g.g_mul_scalar_(unscale);
+            });
+        }
+        Ok(g)
+    }
+
+    /// Global L2 norm of the averaged gradient (summed over shards under ZeRO-1).
+    fn global_norm(&self, grad: &Tensor, zero1: bool) -> Result<f64> {
+        if !zero1 {
+            return Ok(grad_norm(grad).double_value(&[]));
+        }
+        let local = tch::no_grad(|| grad.to_kind(Kind::Float).square().sum(Kind::Float)).double_value(&[]);
+        Ok(self.comm.all_reduce_f64(&[local])?[0].sqrt())
     }
 
     /// Whether any rank received a preemption signal (all ranks agree).

@@ -56,7 +56,8 @@ impl AdamW {
         let master = if params.kind() == Kind::Float && whole {
             None
         } else {
-            Some(tch::no_grad(|| params.narrow(0, shard.start, len).to_kind(Kind::Float).detach()))
+            // A real copy: `to_kind` of an fp32 slice would alias the parameters.
+            Some(tch::no_grad(|| params.narrow(0, shard.start, len).to_kind(Kind::Float).copy().detach()))
         };
         let zeros = || Tensor::zeros([len], (Kind::Float, device));
         Self { hp, step: 0, shard, decay_len, master, exp_avg: zeros(), exp_avg_sq: zeros() }

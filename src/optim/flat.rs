@@ -33,10 +33,14 @@ pub struct ParamSlot {
 #[derive(Debug)]
 pub struct FlatParams {
     pub slots: Vec<ParamSlot>,
-    /// Flat parameters, in the model's dtype: [N].
+    /// Flat parameters, in the model's dtype: [N + padding]. The padding (zeros, never a
+    /// parameter) rounds the length up to a multiple of the data-parallel world size, so ZeRO-1
+    /// shards are equal slices (see `dist::shard_range`).
     pub data: Tensor,
-    /// Flat gradients, same dtype and layout: [N].
+    /// Flat gradients, same dtype and layout: [N + padding].
     pub grad: Tensor,
+    /// N: elements that belong to parameters.
+    numel: i64,
     /// Elements `[0, decay_len)` are weight-decayed.
     pub decay_len: i64,
     grads_bound: bool,
@@ -50,7 +54,12 @@ pub fn default_decay_rule(_name: &str, var: &Tensor) -> bool {
 
 impl FlatParams {
     /// Packs `vars` (name, variable) into a flat buffer. All must share dtype and device.
-    pub fn adopt(mut vars: Vec<(String, Tensor)>, decay_rule: impl Fn(&str, &Tensor) -> bool) -> Result<Self> {
+    pub fn adopt(vars: Vec<(String, Tensor)>, decay_rule: impl Fn(&str, &Tensor) -> bool) -> Result<Self> {
+        Self::adopt_padded(vars, decay_rule, 1)
+    }
+
+    /// As [`Self::adopt`], with the buffers padded to a multiple of `multiple` elements.
+    pub fn adopt_padded(mut vars: Vec<(String, Tensor)>, decay_rule: impl Fn(&str, &Tensor) -> bool, multiple: i64) -> Result<Self> {
         if vars.is_empty() {
             bail!("model has no trainable parameters");
         }
@@ -65,7 +74,9 @@ impl FlatParams {
             let (da, db) = (decay_rule(&a.0, &a.1), decay_rule(&b.0, &b.1));
             db.cmp(&da).then_with(|| a.0.cmp(&b.0))
         });
-        let total: i64 = vars.iter().map(|(_, v)| v.numel() as i64).sum();
+        let numel: i64 = vars.iter().map(|(_, v)| v.numel() as i64).sum();
+        let m = multiple.max(1);
+        let total = (numel + m - 1) / m * m;
         let data = Tensor::zeros([total], (kind, device));
         let mut slots = Vec::with_capacity(vars.len());
         let mut offset = 0;
@@ -86,11 +97,16 @@ impl FlatParams {
             }
         });
         let grad = Tensor::zeros([total], (kind, device));
-        Ok(Self { slots, data, grad, decay_len, grads_bound: false })
+        Ok(Self { slots, data, grad, numel, decay_len, grads_bound: false })
     }
 
-    /// Number of trainable elements.
+    /// Number of trainable elements (without the padding).
     pub fn numel(&self) -> i64 {
+        self.numel
+    }
+
+    /// Length of the padded buffers.
+    pub fn padded_len(&self) -> i64 {
         self.data.size()[0]
     }
 
