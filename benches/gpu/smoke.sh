@@ -20,3 +20,10 @@ g, c = cur("smoke-cuda.jsonl"), cur("smoke-cpu.jsonl")
 d = max(abs(a - b) for a, b in zip(g, c))
 print(f"engine LM loss: cuda bf16 final {g[-1]:.4f}, cpu fp32 final {c[-1]:.4f}, max |diff| over logged steps {d:.4f}")
 PY
+# NCCL on libtorch's stream, world size 1: equals the CPU/MPI result and is ordered after the
+# kernels that produced the tensor.
+if [ -x .device/dist_selftest ]; then
+  .device/dist_selftest nccl 2>&1 | tee "$OUT/nccl.txt"
+  .device/dist_selftest collectives --backend nccl --device cuda 2>&1 | tail -5 | tee -a "$OUT/nccl.txt"
+  .device/dist_selftest bench --backend nccl --device cuda 2>&1 | tail -12 | tee "$OUT/comm_bench.jsonl"
+fi
