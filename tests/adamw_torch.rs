@@ -24,7 +24,7 @@ fn adamw_matches_torch_optim_adamw() {
     common::run_python("adamw_reference.py", &[inp.to_str().unwrap(), out.to_str().unwrap()]);
 
     let params = p0.copy();
-    let mut opt = AdamW::new(hp, &params, decay_len, 0..n);
+    let mut opt = AdamW::new(hp, &params, decay_len, 0..n, false);
     for i in 0..k {
         opt.step(lr, &grads.get(i), &params).unwrap();
     }

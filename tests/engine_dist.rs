@@ -125,3 +125,81 @@ fn two_rank_checkpoint_resumes_on_one_two_and_three_ranks() {
         }
     }
 }
+
+/// Waits until `run`'s metrics.jsonl has at least `n` lines.
+fn wait_for_steps(run: &Path, n: usize) {
+    for _ in 0..600 {
+        let lines = std::fs::read_to_string(run.join("metrics.jsonl")).map(|t| t.lines().count()).unwrap_or(0);
+        if lines >= n {
+            return;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    panic!("run {} did not reach {n} logged steps", run.display());
+}
+
+/// Process ids of the `pwm` processes that descend from `root`.
+fn pwm_descendants(root: u32) -> Vec<u32> {
+    let out = Command::new("ps").args(["-eo", "pid=,ppid=,comm="]).output().unwrap();
+    let rows: Vec<(u32, u32, String)> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| {
+            let mut it = l.split_whitespace();
+            Some((it.next()?.parse().ok()?, it.next()?.parse().ok()?, it.next()?.to_string()))
+        })
+        .collect();
+    let mut family = vec![root];
+    let mut found = Vec::new();
+    while let Some(p) = family.pop() {
+        for (pid, ppid, comm) in &rows {
+            if *ppid == p {
+                family.push(*pid);
+                if comm == "pwm" {
+                    found.push(*pid);
+                }
+            }
+        }
+    }
+    found
+}
+
+#[test]
+fn sigterm_on_one_rank_checkpoints_every_rank_and_exits_zero() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_engine_config(d.path(), 100000, 0, "");
+    for np in [1usize, 2] {
+        if np == 2 && !have_mpirun() {
+            return;
+        }
+        let run = d.path().join(format!("np{np}"));
+        let mut args: Vec<String> = vec!["train".into(), "--config".into(), cfg.display().to_string(), "--run-dir".into(), run.display().to_string()];
+        args.extend(["--set".into(), "train.batch_size=2".into()]);
+        let mut child = if np == 1 {
+            pwm().args(&args).stderr(std::process::Stdio::piped()).spawn().unwrap()
+        } else {
+            Command::new("mpirun")
+                .args(["--allow-run-as-root", "--oversubscribe", "-np", "2"])
+                .arg(env!("CARGO_BIN_EXE_pwm"))
+                .args(&args)
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        };
+        wait_for_steps(&run, 3);
+        let target = if np == 1 { child.id() } else { *pwm_descendants(child.id()).last().expect("a rank process") };
+        assert!(Command::new("kill").args(["-TERM", &target.to_string()]).status().unwrap().success());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(out.status.success(), "np={np}: exit {:?}\n{err}", out.status);
+        assert!(err.contains("preemption signal"), "np={np}: {err}");
+        let store = pwm::checkpoint::CheckpointStore::new(&run, 2);
+        let (step, dir) = store.list().unwrap().first().cloned().expect("a committed checkpoint");
+        pwm::checkpoint::verify(&dir).unwrap();
+        assert!(step >= 3 && step < 100000);
+        // The same command resumes (stop it right after via stop_at).
+        let mut again = args.clone();
+        again.extend(["--set".into(), format!("train.stop_at={}", step + 2)]);
+        let o = if np == 1 { pwm().args(&again).output().unwrap() } else { train(2, &cfg, &run, &again[5..].iter().filter(|s| *s != "--set").cloned().collect::<Vec<_>>()) };
+        assert!(text(&o).contains(&format!("step-{step:08}")), "np={np}: {}", text(&o));
+    }
+}

@@ -41,8 +41,9 @@ pub fn layout_digest(flat: &FlatParams) -> String {
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// The files this rank writes: the model (rank 0) and extras (rank 0), and its optimizer shard.
-pub fn payload(rank: usize, flat: &FlatParams, opt: &AdamW, task: &dyn Task) -> Vec<FilePayload> {
+/// The files this rank writes: the model and extras (rank 0), and the optimizer state: its own
+/// shard under ZeRO-1, else (replicated state) rank 0 alone.
+pub fn payload(rank: usize, flat: &FlatParams, opt: &AdamW, task: &dyn Task, zero1: bool) -> Vec<FilePayload> {
     let mut files = Vec::new();
     if rank == 0 {
         let tensors = flat.named().map(|(n, t)| (n.to_string(), t.detach())).collect();
@@ -51,6 +52,9 @@ pub fn payload(rank: usize, flat: &FlatParams, opt: &AdamW, task: &dyn Task) -> 
         if !extra.is_empty() {
             files.push(FilePayload { name: EXTRA_FILE.into(), tensors: extra, flat_ranges: BTreeMap::new() });
         }
+    }
+    if !zero1 && rank != 0 {
+        return files;
     }
     let range = [opt.shard.start, opt.shard.end];
     let mut tensors = Vec::new();

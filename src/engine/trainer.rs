@@ -69,7 +69,7 @@ impl Engine<'_> {
         } else {
             0..flat.numel()
         };
-        let mut opt = AdamW::new(AdamWParams::from(&cfg.optim), &flat.data, flat.decay_len, shard);
+        let mut opt = AdamW::new(AdamWParams::from(&cfg.optim), &flat.data, flat.decay_len, shard, zero1);
         let fp16 = flat.kind() == Kind::Half;
         let o = &cfg.optim;
         let mut ts = TrainerState {
@@ -317,7 +317,7 @@ impl Engine<'_> {
             step: ts.step,
             trainer: serde_json::to_value(ts)?,
             config_toml: &self.cfg.to_toml()?,
-            files: state::payload(rank, flat, opt, task),
+            files: state::payload(rank, flat, opt, task, self.cfg.dist.zero1 && self.comm.world_size() > 1),
             rank_state: task.state(),
         };
         let dir = store.save(self.comm, req)?;

@@ -48,12 +48,13 @@ pub struct AdamW {
 }
 
 impl AdamW {
-    /// Creates the state for `shard` of `params` (the flat parameter buffer).
-    pub fn new(hp: AdamWParams, params: &Tensor, decay_len: i64, shard: Range<i64>) -> Self {
+    /// Creates the state for `shard` of `params` (the flat parameter buffer). `sharded` is true
+    /// under ZeRO-1 (this optimizer owns only a slice); then, as for non-fp32 parameters, the
+    /// fp32 master weights are a separate buffer.
+    pub fn new(hp: AdamWParams, params: &Tensor, decay_len: i64, shard: Range<i64>, sharded: bool) -> Self {
         let len = shard.end - shard.start;
         let device = params.device();
-        let whole = shard.start == 0 && shard.end == params.size()[0];
-        let master = if params.kind() == Kind::Float && whole {
+        let master = if params.kind() == Kind::Float && !sharded {
             None
         } else {
             // A real copy: `to_kind` of an fp32 slice would alias the parameters.
@@ -130,7 +131,7 @@ mod tests {
     fn matches_scalar_reference_with_and_without_decay() {
         let hp = AdamWParams { beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
         let params = Tensor::from_slice(&[1.0f32, -2.0, 0.5, 3.0]);
-        let mut opt = AdamW::new(hp.clone(), &params, 2, 0..4);
+        let mut opt = AdamW::new(hp.clone(), &params, 2, 0..4, false);
         let grads = [[0.1f32, -0.3, 0.7, 0.2], [0.05, 0.2, -0.4, 0.0], [-0.2, 0.1, 0.3, 1.0]];
         for g in &grads {
             opt.step(1e-2, &Tensor::from_slice(g), &params).unwrap();
@@ -147,7 +148,7 @@ mod tests {
     fn bf16_params_follow_the_fp32_master() {
         let hp = AdamWParams { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 };
         let params = Tensor::from_slice(&[1.0f32, 2.0]).to_kind(Kind::BFloat16);
-        let mut opt = AdamW::new(hp, &params, 0, 0..2);
+        let mut opt = AdamW::new(hp, &params, 0, 0..2, false);
         assert!(opt.master.is_some());
         for _ in 0..10 {
             opt.step(1e-3, &Tensor::from_slice(&[1.0f32, 1.0]).to_kind(Kind::BFloat16), &params).unwrap();
