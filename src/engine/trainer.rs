@@ -246,6 +246,9 @@ impl Engine<'_> {
                 outcome.eval = task.evaluate(ts.step, sink.as_mut())?;
                 if !outcome.eval.is_empty() {
                     info!(step = ts.step, metrics = ?outcome.eval, "eval");
+                    if let Some(s) = &mut sink {
+                        s.record_eval(ts.step, &outcome.eval)?;
+                    }
                 }
             }
 

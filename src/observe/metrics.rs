@@ -43,6 +43,7 @@ pub struct StepRecord {
 /// Where step records go: `metrics.jsonl` always, TensorBoard when enabled.
 pub struct MetricsSink {
     jsonl: File,
+    eval_jsonl: File,
     tb: Option<EventWriter>,
 }
 
@@ -50,8 +51,10 @@ impl MetricsSink {
     pub fn open(run_dir: &Path, tensorboard: bool) -> Result<Self> {
         let path = run_dir.join("metrics.jsonl");
         let jsonl = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        let epath = run_dir.join("eval.jsonl");
+        let eval_jsonl = OpenOptions::new().create(true).append(true).open(&epath).with_context(|| format!("cannot open {}", epath.display()))?;
         let tb = if tensorboard { Some(EventWriter::create(&run_dir.join("tb"))?) } else { None };
-        Ok(Self { jsonl, tb })
+        Ok(Self { jsonl, eval_jsonl, tb })
     }
 
     pub fn record(&mut self, r: &StepRecord) -> Result<()> {
@@ -79,6 +82,13 @@ impl MetricsSink {
             tb.flush()?;
         }
         Ok(())
+    }
+
+    /// An evaluation's metrics, one JSON line in `eval.jsonl`.
+    pub fn record_eval(&mut self, step: u64, metrics: &BTreeMap<String, f64>) -> Result<()> {
+        let mut line = serde_json::to_string(&serde_json::json!({ "step": step, "metrics": metrics }))?;
+        line.push('\n');
+        self.eval_jsonl.write_all(line.as_bytes()).context("cannot append to eval.jsonl")
     }
 
     /// Scalar outside the step record (evaluation results).

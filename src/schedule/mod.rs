@@ -3,6 +3,7 @@
 
 pub mod engine_lm;
 pub mod pretrain;
+pub mod tokenizer;
 
 use crate::config::Config;
 use crate::dist::Communicator;
@@ -19,6 +20,7 @@ pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result
     let kind = param_kind(&cfg.run, device);
     let mut task: Box<dyn Task> = match cfg.run.schedule.as_str() {
         "engine" => Box::new(engine_lm::EngineLmTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
+        "tokenizer" => Box::new(tokenizer::TokenizerTask::new(&mut cfg, device, comm.rank(), comm.world_size())?),
         "pretrain" => Box::new(pretrain::PretrainTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
         other => bail!("config {}: key `run.schedule`: schedule {other:?} is not available in this build", cfg.source.display()),
     };

@@ -1,0 +1,332 @@
+//! Schedule 1: the context-guided image tokenizer as a VQ-GAN (MODEL.md §5).
+//!
+//! Two stages, chosen by `tokenizer.train_high`:
+//! - `true`: train Q_h (MAGVIT-v2) alone on context-resolution frames. The paper starts from
+//!   Show-o's frozen Q_h; without those weights (the synthetic world) this stage makes one.
+//! - `false` (the paper's schedule): Q_h frozen (from `schedule.high_from`, a stage-1 run or a
+//!   Show-o `pytorch_model.safetensors`), Q_l trained. Each sample is a random window of
+//!   `window` frames: the first `context_frames` are the high-resolution context, `future_frames`
+//!   evenly spaced later ones are the low-resolution inputs; the L1 weight grows with a frame's
+//!   distance from the context.
+//! Both stages add the LFQ losses, a perceptual loss when configured, and a patch discriminator
+//! with hinge loss after `loss.disc_start_step`, with its own AdamW whose state is checkpointed.
+
+use crate::config::Config;
+use crate::data::sampler::{EpochSampler, StreamPosition};
+use crate::engine::runtime::splitmix64;
+use crate::engine::{MicroBatch, Task};
+use crate::observe::MetricsSink;
+use crate::optim::{default_decay_rule, AdamW, AdamWParams, FlatParams};
+use crate::tokenizer::{codebook_stats, psnr, ssim, ContextTokenizer, LossConfig, LfqOutput, PatchDiscriminator, TokenizerConfig, TokenizerLoss};
+use crate::world::{generate_scene, SynthConfig};
+use anyhow::{bail, Context, Result};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use tch::{nn, Device, Kind, Tensor};
+
+/// `[data]` of the tokenizer schedule.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TokenizerData {
+    /// The synthetic world the clips come from (frame sizes are taken from `[tokenizer]`).
+    pub synth: SynthConfig,
+    /// Scenes held out for evaluation (the last ones).
+    pub eval_scenes: usize,
+    /// Frames of one training window (paper: 30 of the 40-frame clips).
+    pub window: usize,
+    /// Low-resolution frames reconstructed per window (paper: 8).
+    pub future_frames: usize,
+}
+
+impl Default for TokenizerData {
+    fn default() -> Self {
+        Self { synth: SynthConfig::default(), eval_scenes: 2, window: 30, future_frames: 8 }
+    }
+}
+
+/// `[schedule]` of the tokenizer schedule.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TokenizerSchedule {
+    /// Q_h weights for the low-resolution stage: a pwm run directory / checkpoint of the
+    /// high stage, or a safetensors file in Show-o's MAGVIT-v2 layout. Empty = random Q_h
+    /// (only for tests).
+    pub high_from: String,
+    pub loss: LossConfig,
+    /// Learning rate of the discriminator's AdamW.
+    pub disc_lr: f64,
+}
+
+impl Default for TokenizerSchedule {
+    fn default() -> Self {
+        Self { high_from: String::new(), loss: LossConfig::default(), disc_lr: 2e-4 }
+    }
+}
+
+/// Frames of one scene as tensors in [−1, 1], [3, H, W].
+struct SceneFrames {
+    hi: Vec<Tensor>,
+    lo: Vec<Tensor>,
+}
+
+fn to_tensor(img: &RgbImage) -> Tensor {
+    let (w, h) = img.dimensions();
+    Tensor::from_slice(img.as_raw()).view([h as i64, w as i64, 3]).permute([2, 0, 1]).to_kind(Kind::Float) / 127.5 - 1.0
+}
+
+/// Key prefix of Q_h inside a full tokenizer checkpoint (the public PWM layout).
+const HIGH_PREFIX: &str = "context_vq_model.";
+
+/// The tokenizer schedule.
+pub struct TokenizerTask {
+    tok: ContextTokenizer,
+    disc: PatchDiscriminator,
+    disc_flat: FlatParams,
+    disc_opt: AdamW,
+    disc_lr: f64,
+    loss: TokenizerLoss,
+    data: TokenizerData,
+    scenes: Vec<SceneFrames>,
+    n_train: usize,
+    sampler: EpochSampler,
+    position: StreamPosition,
+    batch: usize,
+    rank: usize,
+    world: usize,
+    seed: u64,
+    device: Device,
+    /// The last micro-batch's targets and reconstructions (detached) for the discriminator.
+    last: Option<(Tensor, Tensor, u64)>,
+}
+
+impl TokenizerTask {
+    pub fn new(cfg: &mut Config, device: Device, rank: usize, world: usize) -> Result<Self> {
+        let file = cfg.source.display().to_string();
+        let tcfg: TokenizerConfig = cfg.section("tokenizer")?;
+        let mut data: TokenizerData = cfg.section("data")?;
+        let sched: TokenizerSchedule = cfg.section("schedule")?;
+        tcfg.validate().with_context(|| format!("config {file}: [tokenizer]"))?;
+        let [hh, hw] = tcfg.high.image_size;
+        let [lh, lw] = tcfg.low.arch.image_size;
+        data.synth.hi = crate::world::Resolution { height: hh as u32, width: hw as u32 };
+        data.synth.lo = crate::world::Resolution { height: lh as u32, width: lw as u32 };
+        data.synth.validate().with_context(|| format!("config {file}: [data.synth]"))?;
+        let ctx_frames = tcfg.low.context_frames as usize;
+        if data.window < ctx_frames + data.future_frames || data.window > data.synth.frames_per_scene {
+            bail!("config {file}: key `data.window` = {} must hold {} context + {} future frames and fit the {} frames of a scene", data.window, ctx_frames, data.future_frames, data.synth.frames_per_scene);
+        }
+        if data.eval_scenes >= data.synth.scenes {
+            bail!("config {file}: key `data.eval_scenes` = {} leaves no training scene of {}", data.eval_scenes, data.synth.scenes);
+        }
+        cfg.resolve_section("tokenizer", &tcfg)?;
+        cfg.resolve_section("data", &data)?;
+        cfg.resolve_section("schedule", &sched)?;
+
+        tch::manual_seed(cfg.run.seed as i64);
+        let mut tok = ContextTokenizer::new(&tcfg, device)?;
+        if !tcfg.train_high && !sched.high_from.is_empty() {
+            let (path, prefix) = resolve_high_weights(&sched.high_from)?;
+            let report = tok.load_high(&path, &prefix)?;
+            tracing::info!("Q_h from {}: {report:?}", path.display());
+        }
+        let disc = PatchDiscriminator::new(&sched.loss.discriminator, device)?;
+        let disc_flat = FlatParams::adopt(disc.vs.variables().into_iter().collect(), default_decay_rule)?;
+        let hp = AdamWParams { beta1: 0.5, beta2: 0.9, eps: 1e-8, weight_decay: 0.0 };
+        let disc_opt = AdamW::new(hp, &disc_flat.data, disc_flat.decay_len, 0..disc_flat.numel(), false);
+        let loss = TokenizerLoss::new(&sched.loss, device)?;
+
+        let scenes = (0..data.synth.scenes)
+            .map(|i| -> Result<SceneFrames> {
+                let s = generate_scene(&data.synth, i)?;
+                Ok(SceneFrames { hi: s.frames.iter().map(|f| to_tensor(&f.hi)).collect(), lo: s.frames.iter().map(|f| to_tensor(&f.lo)).collect() })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let n_train = data.synth.scenes - data.eval_scenes;
+        let sampler = EpochSampler::new(n_train as u64, cfg.run.seed, true);
+        Ok(Self {
+            tok, disc, disc_flat, disc_opt, disc_lr: sched.disc_lr, loss, data, scenes, n_train, sampler,
+            position: StreamPosition::default(), batch: cfg.train.batch_size, rank, world, seed: cfg.run.seed, device, last: None,
+        })
+    }
+
+    fn train_high(&self) -> bool {
+        self.tok.config().train_high
+    }
+
+    /// Context images [S·T, 3, H, W], future frames [S·F, 3, h, w] and each future frame's
+    /// distance (in frames) from the last context frame, for scenes and window starts.
+    fn window_batch(&self, picks: &[(usize, usize)]) -> (Tensor, Tensor, Tensor) {
+        let t = self.tok.config().low.context_frames as usize;
+        let f = self.data.future_frames;
+        let (mut ctx, mut fut, mut dist) = (Vec::new(), Vec::new(), Vec::new());
+        for &(scene, start) in picks {
+            let s = &self.scenes[scene];
+            for k in 0..t {
+                ctx.push(s.hi[start + k].shallow_clone());
+            }
+            let span = self.data.window - t;
+            for j in 0..f {
+                let off = t + (j * span) / f.max(1) + span / (2 * f.max(1));
+                fut.push(s.lo[start + off.min(self.data.window - 1)].shallow_clone());
+                dist.push((off + 1 - t) as f64);
+            }
+        }
+        (Tensor::stack(&ctx, 0).to_device(self.device), Tensor::stack(&fut, 0).to_device(self.device), Tensor::from_slice(&dist).to_kind(Kind::Float))
+    }
+
+    /// Reconstruction of a batch: (recon, target, distance, LFQ output).
+    fn reconstruct(&self, picks: &[(usize, usize)], train: bool, zero_context: bool) -> Result<(Tensor, Tensor, Tensor, LfqOutput)> {
+        let (ctx, fut, dist) = self.window_batch(picks);
+        if self.train_high() {
+            let enc = self.tok.high.encode(&ctx, train)?;
+            let (recon, _) = self.tok.high.decode_latent(&enc.quant.zq_BDHW, train)?;
+            let zeros = Tensor::zeros([ctx.size()[0]], (Kind::Float, Device::Cpu));
+            return Ok((recon, ctx, zeros, enc.quant));
+        }
+        let out = self.tok.forward_train(&ctx, &fut, train, zero_context)?;
+        Ok((out.recon_BCHW, fut, dist, out.low))
+    }
+
+    fn set_disc_trainable(&self, on: bool) {
+        for v in self.disc.vs.trainable_variables() {
+            let _ = v.set_requires_grad(on);
+        }
+    }
+
+    fn trainable_vs(&self) -> &nn::VarStore {
+        if self.train_high() { &self.tok.high_vs } else { &self.tok.low_vs }
+    }
+}
+
+/// Finds Q_h weights: a safetensors file (Show-o layout, no prefix), or a pwm run/checkpoint
+/// directory of either stage (stage 1 saves Q_h as its model; stage 2 carries it as extras).
+fn resolve_high_weights(from: &str) -> Result<(std::path::PathBuf, String)> {
+    let p = std::path::Path::new(from);
+    if p.is_file() {
+        return Ok((p.to_path_buf(), String::new()));
+    }
+    let dir = if p.join(crate::checkpoint::MANIFEST).exists() {
+        p.to_path_buf()
+    } else {
+        let store = crate::checkpoint::CheckpointStore::new(p, 2);
+        store.list()?.first().map(|(_, d)| d.clone()).with_context(|| format!("schedule.high_from = {from}: no checkpoint there"))?
+    };
+    crate::checkpoint::verify(&dir)?;
+    let extra = dir.join(crate::engine::state::EXTRA_FILE);
+    if extra.exists() && crate::io::safetensors::SafetensorsFile::open(&extra)?.names().iter().any(|n| n.starts_with(HIGH_PREFIX)) {
+        return Ok((extra, HIGH_PREFIX.into()));
+    }
+    Ok((dir.join(crate::engine::state::MODEL_FILE), String::new()))
+}
+
+impl Task for TokenizerTask {
+    fn named_parameters(&self) -> Vec<(String, Tensor)> {
+        self.trainable_vs().variables().into_iter().filter(|(_, v)| v.requires_grad()).collect()
+    }
+
+    fn micro_batch(&mut self, step: u64, _micro: usize) -> Result<MicroBatch> {
+        let t0 = std::time::Instant::now();
+        let idx = self.sampler.rank_batch(self.position.cursor, self.rank, self.batch);
+        let first = self.position.cursor + (self.rank * self.batch) as u64;
+        self.position.cursor += (self.world * self.batch) as u64;
+        let max_start = self.data.synth.frames_per_scene - self.data.window;
+        let picks: Vec<(usize, usize)> = idx.iter().zip(first..).map(|(&s, pos)| (s as usize, (splitmix64(self.seed ^ pos) % (max_start as u64 + 1)) as usize)).collect();
+        let data_wait_s = t0.elapsed().as_secs_f64();
+        let (recon, target, dist, lfq) = self.reconstruct(&picks, true, false)?;
+        // The generator's adversarial term must not leave gradients in the discriminator.
+        self.set_disc_trainable(false);
+        let terms = self.loss.generator_losses(&recon, &target, &dist, &lfq, Some(&self.disc), step);
+        self.set_disc_trainable(true);
+        let terms = terms?;
+        self.last = Some((target.detach(), recon.detach(), step));
+        let parts = vec![
+            ("l1".into(), terms.l1.detach()),
+            ("perceptual".into(), terms.perceptual.detach()),
+            ("adversarial".into(), terms.adversarial.detach()),
+            ("commit".into(), terms.commit.detach()),
+        ];
+        let pixels = recon.size().iter().product::<i64>() as u64;
+        Ok(MicroBatch { loss: terms.total, parts, tokens: pixels, samples: picks.len() as u64, data_wait_s })
+    }
+
+    fn after_step(&mut self, _step: u64) -> Result<()> {
+        let Some((real, fake, step)) = self.last.take() else { return Ok(()) };
+        let Some(d) = self.loss.discriminator_loss(&self.disc, &real, &fake, step)? else { return Ok(()) };
+        self.disc_flat.zero_grads();
+        d.loss.backward();
+        self.disc_flat.bind_grads();
+        let g = self.disc_flat.grad.shallow_clone();
+        self.disc_opt.step(self.disc_lr, &g, &self.disc_flat.data)
+    }
+
+    fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
+        let picks: Vec<(usize, usize)> = (self.n_train..self.scenes.len()).map(|s| (s, 0)).collect();
+        let (recon, target, _, lfq) = tch::no_grad(|| self.reconstruct(&picks, false, false))?;
+        let (r01, t01) = ((&recon.clamp(-1.0, 1.0) + 1.0) / 2.0, (&target + 1.0) / 2.0);
+        let branch = if self.train_high() { "high" } else { "low" };
+        let size = 1i64 << self.tok.config().high.latent_channels;
+        let stats = codebook_stats(&lfq.codes_BN, if self.train_high() { size } else { 1i64 << self.tok.config().low.arch.latent_channels })?;
+        let mut m = BTreeMap::from([
+            (format!("{branch}_psnr"), psnr(&r01, &t01, 1.0)?),
+            (format!("{branch}_ssim"), ssim(&r01, &t01, 1.0)?),
+            (format!("{branch}_codebook_usage"), stats.usage),
+            (format!("{branch}_perplexity"), stats.perplexity),
+        ]);
+        if !self.train_high() {
+            let (zr, _, _, _) = tch::no_grad(|| self.reconstruct(&picks, false, true))?;
+            m.insert("low_psnr_context_zeroed".into(), psnr(&((zr.clamp(-1.0, 1.0) + 1.0) / 2.0), &t01, 1.0)?);
+        }
+        if let Some(s) = sink {
+            for (k, v) in &m {
+                s.scalar(&format!("eval/{k}"), step, *v)?;
+            }
+            s.image(&format!("eval/{branch}_input_vs_recon"), step, &side_by_side(&t01.get(0), &r01.get(0)))?;
+        }
+        Ok(m)
+    }
+
+    fn state(&self) -> serde_json::Value {
+        serde_json::json!({ "stream": self.position })
+    }
+
+    fn load_state(&mut self, state: &serde_json::Value) -> Result<()> {
+        self.position = serde_json::from_value(state["stream"].clone()).context("tokenizer state has no `stream`")?;
+        Ok(())
+    }
+
+    /// The discriminator, its optimizer state, and (in stage 2) the frozen Q_h, so that the
+    /// checkpoint is a complete tokenizer.
+    fn extra_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut out = vec![
+            ("disc.params".to_string(), self.disc_flat.data.detach()),
+            ("disc.exp_avg".to_string(), self.disc_opt.exp_avg.detach()),
+            ("disc.exp_avg_sq".to_string(), self.disc_opt.exp_avg_sq.detach()),
+            ("disc.step".to_string(), Tensor::from_slice(&[self.disc_opt.step as i64])),
+        ];
+        if !self.train_high() {
+            out.extend(self.tok.high_vs.variables().into_iter().map(|(k, v)| (format!("{HIGH_PREFIX}{k}"), v.detach())));
+        }
+        out
+    }
+
+    fn load_extra_tensors(&mut self, tensors: &[(String, Tensor)]) -> Result<()> {
+        let get = |n: &str| tensors.iter().find(|(k, _)| k == n).map(|(_, t)| t.shallow_clone()).with_context(|| format!("checkpoint extras have no `{n}`"));
+        tch::no_grad(|| -> Result<()> {
+            self.disc_flat.data.copy_(&get("disc.params")?);
+            self.disc_opt.exp_avg.copy_(&get("disc.exp_avg")?);
+            self.disc_opt.exp_avg_sq.copy_(&get("disc.exp_avg_sq")?);
+            Ok(())
+        })?;
+        self.disc_opt.step = get("disc.step")?.int64_value(&[0]) as u64;
+        Ok(())
+    }
+}
+
+/// Input (left) and reconstruction (right), [3, H, W] in [0, 1], as one RGB image.
+fn side_by_side(a: &Tensor, b: &Tensor) -> RgbImage {
+    let both = Tensor::cat(&[a, b], 2).clamp(0.0, 1.0) * 255.0;
+    let (h, w) = (both.size()[1] as u32, both.size()[2] as u32);
+    let bytes: Vec<u8> = Vec::try_from(both.permute([1, 2, 0]).to_kind(Kind::Uint8).contiguous().view([-1])).unwrap_or_default();
+    RgbImage::from_raw(w, h, bytes).unwrap_or_else(|| RgbImage::new(w, h))
+}

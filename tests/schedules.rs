@@ -1,0 +1,93 @@
+//! The training schedules end to end on the synthetic world, through the binary, with the
+//! debug configs (shortened): the tokenizer's two stages and PWM pretraining on token shards.
+
+mod common;
+use common::*;
+use std::path::Path;
+
+fn train(cfg: &str, run: &Path, sets: &[String]) -> String {
+    let mut args = vec!["train".to_string(), "--config".into(), repo_file(cfg).display().to_string(), "--run-dir".into(), run.display().to_string()];
+    for s in sets.iter().chain(["logging.progress=false".to_string()].iter()) {
+        args.push("--set".into());
+        args.push(s.clone());
+    }
+    let o = pwm().args(&args).output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{cfg} failed:\n{t}");
+    t
+}
+
+/// Evaluation records of a run: (step, metrics).
+fn evals(run: &Path) -> Vec<(u64, serde_json::Value)> {
+    std::fs::read_to_string(run.join("eval.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["step"].as_u64().unwrap(), v["metrics"].clone())
+        })
+        .collect()
+}
+
+fn m(v: &serde_json::Value, k: &str) -> f64 {
+    v[k].as_f64().unwrap_or_else(|| panic!("no metric {k} in {v}"))
+}
+
+#[test]
+fn tokenizer_stages_learn_use_context_and_resume_exactly_with_the_discriminator() {
+    let d = tempfile::tempdir().unwrap();
+    let high = d.path().join("high");
+    train("configs/debug/tokenizer_high.toml", &high, &["train.steps=60".into(), "train.eval_every=0".into(), "schedule.loss.disc_start_step=1000".into()]);
+
+    let low = |name: &str, extra: &[&str]| {
+        let run = d.path().join(name);
+        let mut sets = vec![format!("schedule.high_from={}", high.display()), "train.steps=100".into(), "train.eval_every=5".into(), "schedule.loss.disc_start_step=80".into(), "checkpoint.every=50".into()];
+        sets.extend(extra.iter().map(|s| s.to_string()));
+        (run, sets)
+    };
+    let (a, sets_a) = low("low", &[]);
+    train("configs/debug/tokenizer.toml", &a, &sets_a);
+    let e = evals(&a);
+    let (first, last) = (&e[0].1, &e.last().unwrap().1);
+    assert!(m(last, "low_psnr") > m(first, "low_psnr") + 2.0, "low-res PSNR did not improve: {first} -> {last}");
+    assert!(m(last, "low_psnr") > m(last, "low_psnr_context_zeroed"), "context does not help: {last}");
+
+    // Stop after the discriminator started (step 80), resume: identical to the uninterrupted run.
+    let (b, mut sets_b) = low("low-resumed", &[]);
+    sets_b.push("train.stop_at=90".into());
+    train("configs/debug/tokenizer.toml", &b, &sets_b);
+    sets_b.pop();
+    let t = train("configs/debug/tokenizer.toml", &b, &sets_b);
+    assert!(t.contains("resumed from") && t.contains("step-00000090"), "{t}");
+    // The stopped run also logged its last step (90); compare the steps both logged.
+    let la = losses(&a);
+    let lb: Vec<(u64, f64)> = losses(&b).into_iter().filter(|(s, _)| la.iter().any(|(t, _)| t == s)).collect();
+    assert_eq!(la, lb);
+    for f in ["model.safetensors", "extra.safetensors", "optim-rank00000.safetensors"] {
+        let read = |r: &Path| std::fs::read(r.join("checkpoints/step-00000100").join(f)).unwrap();
+        assert!(read(&a) == read(&b), "{f} differs after resume");
+    }
+}
+
+#[test]
+fn pretraining_on_shards_learns_video_captions_and_text() {
+    let d = tempfile::tempdir().unwrap();
+    let shards = d.path().join("shards");
+    let o = pwm()
+        .args(["tokenize", "--config", repo_file("configs/debug/tokenize.toml").to_str().unwrap(), "--set", &format!("data.out={}", shards.display()), "--set", "logging.progress=false"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let run = d.path().join("pretrain");
+    train("configs/debug/pretrain.toml", &run, &[format!("data.shards={}", shards.display()), "train.eval_every=20".into()]);
+    let e = evals(&run);
+    let (first, last) = (&e[0].1, &e.last().unwrap().1);
+    for k in ["caption_loss", "text_loss", "video_dfl"] {
+        assert!(m(last, k) < m(first, k), "{k} did not fall: {first} -> {last}");
+    }
+    // Each task's loss appears in the training log (the 3:1:1 mix ran).
+    let log = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    for k in ["\"video\"", "\"caption\"", "\"text\""] {
+        assert!(log.contains(k), "no {k} loss in metrics.jsonl");
+    }
+}
