@@ -15,6 +15,7 @@ pub mod data;
 pub mod demo;
 pub mod dist;
 pub mod engine;
+pub mod forecast;
 pub mod io;
 pub mod loss;
 pub mod metrics;

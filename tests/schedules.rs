@@ -79,12 +79,21 @@ fn pretraining_on_shards_learns_video_captions_and_text() {
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let run = d.path().join("pretrain");
-    train("configs/debug/pretrain.toml", &run, &[format!("data.shards={}", shards.display()), "train.eval_every=20".into()]);
+    train("configs/debug/pretrain.toml", &run, &[format!("data.shards={}", shards.display()), "train.eval_every=25".into()]);
     let e = evals(&run);
     let (first, last) = (&e[0].1, &e.last().unwrap().1);
     for k in ["caption_loss", "text_loss", "video_dfl"] {
         assert!(m(last, k) < m(first, k), "{k} did not fall: {first} -> {last}");
     }
+    // A small model first learns to copy the previous frame: held-out next-frame accuracy
+    // reaches the copy baseline to within a point (beating it needs far longer training).
+    assert!(m(last, "video_token_acc") > m(last, "video_copy_baseline_acc") - 0.01, "{last}");
+    // Forecasting from the checkpoint: one forward call per frame, PNG strips and codes.
+    let o = pwm().args(["forecast", "--checkpoint", run.to_str().unwrap(), "--set", "forecast.frames=4"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let fc: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("forecast/forecast.json")).unwrap()).unwrap();
+    assert_eq!(fc[0]["forward_calls"], 4);
+    assert!(std::path::Path::new(fc[0]["png"].as_str().unwrap()).exists());
     // Each task's loss appears in the training log (the 3:1:1 mix ran).
     let log = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     for k in ["\"video\"", "\"caption\"", "\"text\""] {

@@ -4,6 +4,7 @@
 pub mod ckpt;
 pub mod data;
 pub mod env;
+pub mod forecast;
 
 use crate::config::Config;
 use anyhow::Result;
@@ -51,6 +52,16 @@ pub enum Command {
         /// TOML config file.
         #[arg(long)]
         config: PathBuf,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
+    /// Forecast future frames of held-out clips from a pretraining checkpoint (PNG + codes).
+    Forecast {
+        /// A run directory or one checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// `forecast.history`, `forecast.frames`, `forecast.clips`, `forecast.temperature`,
+        /// `forecast.out`, `forecast.device`.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
     },
@@ -155,6 +166,7 @@ pub fn run(cli: Cli) -> Result<()> {
             println!("token shards in {}", out.display());
             Ok(())
         }
+        Command::Forecast { checkpoint, set } => forecast::run(&checkpoint, &set),
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
         Command::Demo { out } => crate::demo::run(&out),
         Command::Bench { which, device } => crate::bench::run(&which, &device),

@@ -1,0 +1,130 @@
+//! Forecasting future frames with the world model (MODEL.md §4, §7): KV-cached generation in
+//! which each future frame is ONE forward step of its `dynamic_tokens + 2` tokens, because the
+//! output at position p of frame t predicts position p of frame t + 1.
+//!
+//! The prefix (history frames, with their context frames) is prefilled once; then every step
+//! feeds the frame just produced as one bidirectional chunk and reads the next frame from its
+//! logits, restricted to the dynamic codes. [`forecast_uncached`] is the reference: one full
+//! forward of the whole sequence per frame, no cache.
+
+use crate::model::{ChunkAttention, KvCache, Phi};
+use crate::sequence::{build_video_sample, collate, VideoFrame, VideoSeqConfig};
+use crate::vocab::VocabLayout;
+use anyhow::{bail, Result};
+use tch::{Device, Kind, Tensor};
+
+/// How the codes of a frame are chosen from the logits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Sampling {
+    Greedy,
+    /// Softmax sampling at a temperature (seeded through libtorch's generator).
+    Temperature(f64),
+}
+
+/// The generated frames (dynamic codes) and how many forward calls produced them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Forecast {
+    pub frames: Vec<Vec<u32>>,
+    pub forward_calls: usize,
+}
+
+/// The next frame's dynamic codes from the logits of the current frame's positions
+/// `[1, nd + 2, V]` (the sod/eod slots are fixed tokens, not sampled).
+fn next_frame(logits_BTV: &Tensor, layout: &VocabLayout, sampling: Sampling) -> Result<Vec<u32>> {
+    let r = layout.dynamic_range();
+    let (lo, n) = (r.start as i64, (r.end - r.start) as i64);
+    let t = logits_BTV.size()[1];
+    let codes_logits = logits_BTV.narrow(1, 1, t - 2).narrow(2, lo, n).to_kind(Kind::Float);
+    let idx = match sampling {
+        Sampling::Greedy => codes_logits.argmax(2, false),
+        Sampling::Temperature(temp) => {
+            let p = (codes_logits / temp.max(1e-6)).softmax(2, Kind::Float).squeeze_dim(0);
+            p.multinomial(1, true).squeeze_dim(1).unsqueeze(0)
+        }
+    };
+    Ok(Vec::<i64>::try_from(idx.view([-1]).to_device(Device::Cpu))?.into_iter().map(|c| c as u32).collect())
+}
+
+fn frame_ids(layout: &VocabLayout, codes: &[u32]) -> Result<Vec<i64>> {
+    let mut ids = vec![layout.sod() as i64];
+    for &c in codes {
+        ids.push(layout.dynamic_code(c)? as i64);
+    }
+    ids.push(layout.eod() as i64);
+    Ok(ids)
+}
+
+/// Forecasts `n_future` frames after `history` with a preallocated KV cache.
+pub fn forecast(model: &Phi, layout: &VocabLayout, seq: &VideoSeqConfig, history: &[VideoFrame], n_future: usize, sampling: Sampling) -> Result<Forecast> {
+    if history.is_empty() {
+        bail!("forecasting needs at least one history frame");
+    }
+    let device = model_device(model);
+    let frame_len = (seq.dynamic_tokens + 2) as i64;
+    let prefix = collate(&[build_video_sample(layout, seq, history)?], layout, None, device)?;
+    let l = prefix.ids_BL.size()[1];
+    let mut cache = KvCache::new(model.config(), 1, l + frame_len * n_future as i64, model.kind(), device)?;
+    tch::no_grad(|| {
+        let h = model.forward_embeds(&model.embed(&prefix.ids_BL)?, Some(&prefix.mask_B1LL), None, Some(&mut cache))?;
+        let mut logits = model.lm_head(&h.narrow(1, l - frame_len, frame_len))?;
+        let mut out = Forecast { frames: Vec::with_capacity(n_future), forward_calls: 1 };
+        for i in 0..n_future {
+            let codes = next_frame(&logits, layout, sampling)?;
+            if i + 1 < n_future {
+                let ids = Tensor::from_slice(&frame_ids(layout, &codes)?).view([1, frame_len]).to_device(device);
+                let h = model.forward_chunk(&model.embed(&ids)?, &mut cache, ChunkAttention::Bidirectional, None)?;
+                logits = model.lm_head(&h)?;
+                out.forward_calls += 1;
+            }
+            out.frames.push(codes);
+        }
+        Ok(out)
+    })
+}
+
+/// The same forecast without a cache: the whole sequence is run again for every frame.
+pub fn forecast_uncached(model: &Phi, layout: &VocabLayout, seq: &VideoSeqConfig, history: &[VideoFrame], n_future: usize) -> Result<Vec<Vec<u32>>> {
+    let device = model_device(model);
+    let frame_len = (seq.dynamic_tokens + 2) as i64;
+    let mut frames = history.to_vec();
+    let mut out = Vec::new();
+    for _ in 0..n_future {
+        let b = collate(&[build_video_sample(layout, seq, &frames)?], layout, None, device)?;
+        let l = b.ids_BL.size()[1];
+        let logits = tch::no_grad(|| model.forward(&b.ids_BL, Some(&b.mask_B1LL)))?;
+        let codes = next_frame(&logits.narrow(1, l - frame_len, frame_len), layout, Sampling::Greedy)?;
+        frames.push(VideoFrame { dynamic: codes.clone(), context: None });
+        out.push(codes);
+    }
+    Ok(out)
+}
+
+fn model_device(model: &Phi) -> Device {
+    model.embed(&Tensor::zeros([1, 1], (Kind::Int64, Device::Cpu))).map(|t| t.device()).unwrap_or(Device::Cpu)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::PhiConfig;
+    use crate::vocab::VocabConfig;
+    use tch::nn;
+
+    #[test]
+    fn cached_forecast_equals_uncached_and_costs_one_call_per_frame() {
+        let layout = VocabLayout::new(&VocabConfig { text_vocab_size: 20, sot_eot_id: 19, num_specials: 9, context_codebook_size: 16, dynamic_codebook_size: 16, showo_compat_ids: false }).unwrap();
+        let seq = VideoSeqConfig { dynamic_tokens: 4, context_tokens: 6, context_every: 3 };
+        let cfg = PhiConfig { vocab_size: layout.total() as i64, hidden_size: 32, num_layers: 2, num_heads: 4, intermediate_size: 64, rotary_dim: 4, max_position_embeddings: 256, ..PhiConfig::paper() };
+        tch::manual_seed(5);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let model = Phi::new(&vs.root(), &cfg).unwrap();
+        let history: Vec<VideoFrame> = (0..4u32)
+            .map(|t| VideoFrame { dynamic: (0..4).map(|k| (t * 3 + k) % 16).collect(), context: (t % 3 == 0).then(|| (0..6).map(|k| (t + k) % 16).collect()) })
+            .collect();
+        let cached = forecast(&model, &layout, &seq, &history, 5, Sampling::Greedy).unwrap();
+        assert_eq!(cached.forward_calls, 5, "prefill + one call per further frame");
+        let reference = forecast_uncached(&model, &layout, &seq, &history, 5).unwrap();
+        assert_eq!(cached.frames, reference);
+        assert!(cached.frames.iter().flatten().all(|&c| c < 16));
+    }
+}
