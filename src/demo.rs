@@ -1,17 +1,64 @@
-//! `pwm demo`: the whole pipeline on the embedded default. Until the synthetic world and the
-//! PWM schedules are in, it trains the engine's test model with the debug config.
+//! `pwm demo`: the pipeline on the embedded default (the synthetic world), on a CPU, with the
+//! debug configs: tokenizer stage 1 (Q_h) and stage 2 (Q_l with context), tokenizing the world
+//! into shards, PWM pretraining (3:1:1 with the Dynamic Focal Loss), forecasting held-out clips.
+//! It writes `report.md` with every stage's metrics and the forecast strips, plus TensorBoard
+//! logs under each stage's run directory. Planning fine-tuning and evaluation join it with their
+//! schedules.
 
-use anyhow::Result;
+use crate::config::Config;
+use crate::dist::SingleProcess;
+use anyhow::{Context, Result};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
 use std::path::Path;
 
-const ENGINE_CONFIG: &str = include_str!("../configs/debug/engine.toml");
+const TOKENIZER_HIGH: &str = include_str!("../configs/debug/tokenizer_high.toml");
+const TOKENIZER_LOW: &str = include_str!("../configs/debug/tokenizer.toml");
+const TOKENIZE: &str = include_str!("../configs/debug/tokenize.toml");
+const PRETRAIN: &str = include_str!("../configs/debug/pretrain.toml");
+
+fn config(text: &str, name: &str, sets: &[String]) -> Result<Config> {
+    Config::from_toml_str(text, Path::new(name), sets)
+}
+
+fn train(text: &str, name: &str, run_dir: &Path, sets: &[String]) -> Result<BTreeMap<String, f64>> {
+    println!("demo: {name} -> {}", run_dir.display());
+    let outcome = crate::schedule::train(config(text, name, sets)?, run_dir, &SingleProcess)?;
+    Ok(outcome.eval)
+}
 
 pub fn run(out: &Path) -> Result<()> {
-    let cfg = crate::config::Config::from_toml_str(ENGINE_CONFIG, Path::new("configs/debug/engine.toml"), &[])?;
-    crate::observe::init_logging(&cfg.logging, 0);
-    let comm = crate::dist::SingleProcess;
-    let outcome = crate::schedule::train(cfg, &out.join("engine"), &comm)?;
-    println!("demo: engine test model trained to step {} (loss {:.4}); eval {:?}", outcome.step, outcome.last_loss, outcome.eval);
-    println!("demo: run directory {}", out.join("engine").display());
+    let start = std::time::Instant::now();
+    crate::observe::init_logging(&crate::config::LoggingConfig { level: "warn".into(), ..Default::default() }, 0);
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let (high, low, shards, pretrain) = (out.join("tokenizer-high"), out.join("tokenizer"), out.join("shards"), out.join("pretrain"));
+
+    let high_eval = train(TOKENIZER_HIGH, "configs/debug/tokenizer_high.toml", &high, &[])?;
+    let low_eval = train(TOKENIZER_LOW, "configs/debug/tokenizer.toml", &low, &[format!("schedule.high_from={}", high.display())])?;
+    println!("demo: tokenize -> {}", shards.display());
+    crate::tokenize::run(&config(TOKENIZE, "configs/debug/tokenize.toml", &[format!("data.out={}", shards.display())])?)?;
+    let pre_eval = train(PRETRAIN, "configs/debug/pretrain.toml", &pretrain, &[format!("data.shards={}", shards.display())])?;
+    println!("demo: forecast");
+    crate::cli::forecast::run(&pretrain, &["forecast.frames=6".into(), "forecast.clips=3".into()])?;
+
+    let mut md = String::from("# pwm demo: the synthetic driving world\n\n");
+    let _ = writeln!(md, "Ran in {:.0} s on the CPU (`pwm demo`). Each stage's run directory holds its resolved config, `metrics.jsonl`, `eval.jsonl`, TensorBoard logs (`tb/`) and checkpoints.\n", start.elapsed().as_secs_f64());
+    for (title, dir, eval) in [("Tokenizer stage 1 (Q_h, context frames)", &high, &high_eval), ("Tokenizer stage 2 (Q_l, dynamic frames, with context)", &low, &low_eval), ("PWM pretraining (held-out clips)", &pretrain, &pre_eval)] {
+        let _ = writeln!(md, "## {title}\n\nRun: `{}`\n\n| metric | value |\n|---|---|", dir.display());
+        for (k, v) in eval {
+            let _ = writeln!(md, "| {k} | {v:.4} |");
+        }
+        md.push('\n');
+    }
+    md.push_str("Pretraining tokens come from the fixed mean-colour codec (`data.codec.kind = \"patch\"`); `video_copy_baseline_acc` is the accuracy of repeating the previous frame.\n\n## Forecasts (top: ground truth, bottom: forecast)\n\n");
+    let fc: serde_json::Value = serde_json::from_slice(&std::fs::read(pretrain.join("forecast/forecast.json"))?)?;
+    for c in fc.as_array().into_iter().flatten() {
+        let png = c["png"].as_str().unwrap_or_default();
+        let rel = Path::new(png).strip_prefix(out).map(|p| p.display().to_string()).unwrap_or_else(|_| png.to_string());
+        let _ = writeln!(md, "Clip {}: token accuracy {:.3}, {} forward calls for {} frames, {:.0} frames/s\n\n![forecast]({rel})\n", c["clip"], c["token_accuracy"].as_f64().unwrap_or(0.0), c["forward_calls"], c["forecast"].as_array().map(|a| a.len()).unwrap_or(0), c["frames_per_s"].as_f64().unwrap_or(0.0));
+    }
+    let report = out.join("report.md");
+    std::fs::write(&report, md).with_context(|| format!("cannot write {}", report.display()))?;
+    println!("demo: done in {:.0} s; report {}", start.elapsed().as_secs_f64(), report.display());
     Ok(())
 }
