@@ -1,0 +1,51 @@
+//! Every shipped config parses, and the sections its schedule owns type-check: tiny and paper
+//! configs share one schema.
+
+use pwm::config::Config;
+use std::path::Path;
+
+#[test]
+fn shipped_configs_parse_and_their_sections_type_check() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let mut checked = 0;
+    for sub in ["debug", "paper"] {
+        for entry in std::fs::read_dir(root.join(sub)).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                continue;
+            }
+            let cfg = Config::load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            let name = path.file_name().unwrap().to_string_lossy().to_string();
+            let r: anyhow::Result<()> = (|| {
+                match (cfg.run.schedule.as_str(), name.as_str()) {
+                    (_, "tokenize.toml") => drop(cfg.section::<pwm::tokenize::TokenizeConfig>("data")?),
+                    ("engine", _) => drop(cfg.section::<pwm::schedule::engine_lm::TestLmConfig>("model")?),
+                    ("tokenizer", _) => {
+                        let t: pwm::tokenizer::TokenizerConfig = cfg.section("tokenizer")?;
+                        t.validate()?;
+                        cfg.section::<pwm::schedule::tokenizer::TokenizerData>("data")?;
+                        cfg.section::<pwm::schedule::tokenizer::TokenizerSchedule>("schedule")?;
+                    }
+                    ("pretrain", _) => {
+                        cfg.section::<pwm::model::PhiConfig>("model")?;
+                        cfg.section::<pwm::schedule::pretrain::PretrainData>("data")?;
+                        cfg.section::<pwm::schedule::pretrain::PretrainSchedule>("schedule")?;
+                    }
+                    (other, _) => anyhow::bail!("unknown schedule {other}"),
+                }
+                Ok(())
+            })();
+            r.unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            checked += 1;
+        }
+    }
+    assert!(checked >= 7, "only {checked} configs found");
+}
+
+#[test]
+fn paper_pretrain_config_is_the_paper_model() {
+    let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/paper/pretrain.toml"), &[]).unwrap();
+    let m: pwm::model::PhiConfig = cfg.section("model").unwrap();
+    let p = pwm::model::PhiConfig::paper();
+    assert_eq!((m.vocab_size, m.hidden_size, m.num_layers, m.num_heads, m.intermediate_size), (p.vocab_size, p.hidden_size, p.num_layers, p.num_heads, p.intermediate_size));
+}
