@@ -4,6 +4,7 @@
 //! straight into `benches/results.jsonl` next to the PyTorch reference's lines.
 
 mod data;
+mod models;
 
 use anyhow::Result;
 use serde_json::{json, Value};
@@ -44,6 +45,8 @@ fn today() -> String {
 pub fn run(which: &str, device: &str) -> Result<()> {
     match which {
         "data" => data::run(device),
-        other => anyhow::bail!("benchmark {other:?} is not available in this build (have: data)"),
+        "tokenizer" => models::tokenizer(device),
+        "comm" => models::comm(device),
+        other => anyhow::bail!("benchmark {other:?} is not available in this build (have: data, tokenizer, comm)"),
     }
 }
