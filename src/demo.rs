@@ -36,7 +36,15 @@ pub fn run(out: &Path) -> Result<()> {
     let high_eval = train(TOKENIZER_HIGH, "configs/debug/tokenizer_high.toml", &high, &[])?;
     let low_eval = train(TOKENIZER_LOW, "configs/debug/tokenizer.toml", &low, &[format!("schedule.high_from={}", high.display())])?;
     println!("demo: tokenize -> {}", shards.display());
-    crate::tokenize::run(&config(TOKENIZE, "configs/debug/tokenize.toml", &[format!("data.out={}", shards.display())])?)?;
+    // The world is tokenised with the tokenizer just trained (at its frame sizes).
+    let tok_sets = [
+        format!("data.out={}", shards.display()),
+        "data.codec.kind=learned".to_string(),
+        format!("data.codec.checkpoint={}", low.display()),
+        "data.context_resolution=[32, 64]".to_string(),
+        "data.dynamic_resolution=[16, 32]".to_string(),
+    ];
+    crate::tokenize::run(&config(TOKENIZE, "configs/debug/tokenize.toml", &tok_sets)?)?;
     let pre_eval = train(PRETRAIN, "configs/debug/pretrain.toml", &pretrain, &[format!("data.shards={}", shards.display())])?;
     println!("demo: forecast");
     crate::cli::forecast::run(&pretrain, &["forecast.frames=6".into(), "forecast.clips=3".into()])?;
@@ -50,7 +58,7 @@ pub fn run(out: &Path) -> Result<()> {
         }
         md.push('\n');
     }
-    md.push_str("Pretraining tokens come from the fixed mean-colour codec (`data.codec.kind = \"patch\"`); `video_copy_baseline_acc` is the accuracy of repeating the previous frame.\n\n## Forecasts (top: ground truth, bottom: forecast)\n\n");
+    md.push_str("Pretraining tokens come from the tokenizer trained above (`data.codec.kind = \"learned\"`); `video_copy_baseline_acc` is the accuracy of repeating the previous frame.\n\n## Forecasts (top: ground truth, bottom: forecast, decoded by the tokenizer)\n\n");
     let fc: serde_json::Value = serde_json::from_slice(&std::fs::read(pretrain.join("forecast/forecast.json"))?)?;
     for c in fc.as_array().into_iter().flatten() {
         let png = c["png"].as_str().unwrap_or_default();

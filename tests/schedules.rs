@@ -67,6 +67,29 @@ fn tokenizer_stages_learn_use_context_and_resume_exactly_with_the_discriminator(
         let read = |r: &Path| std::fs::read(r.join("checkpoints/step-00000100").join(f)).unwrap();
         assert!(read(&a) == read(&b), "{f} differs after resume");
     }
+
+    // The trained tokenizer tokenises the world (448/28-style codes at this size: 128 and 8)
+    // and decodes its own codes back to frames.
+    let shards = d.path().join("shards");
+    let o = pwm()
+        .args(["tokenize", "--config", repo_file("configs/debug/tokenize.toml").to_str().unwrap()])
+        .args(["--set", &format!("data.out={}", shards.display()), "--set", "data.codec.kind=learned", "--set", &format!("data.codec.checkpoint={}", a.display())])
+        .args(["--set", "data.context_resolution=[32, 64]", "--set", "data.dynamic_resolution=[16, 32]", "--set", "data.synth.scenes=3", "--set", "logging.progress=false"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let ds = pwm::data::shards::ShardDataset::open(&shards, true).unwrap();
+    assert_eq!((ds.index.meta["context_tokens"].as_i64(), ds.index.meta["dynamic_tokens"].as_i64()), (Some(128), Some(8)));
+    let rec = ds.get(0).unwrap();
+    let (ctx, dynamic) = (rec["context"].ints().unwrap(), rec["dynamic"].ints().unwrap());
+    let codes = serde_json::json!({"context": [&ctx[..128], &ctx[128..256]], "dynamic": [&dynamic[..8], &dynamic[8..16]]});
+    let codes_file = d.path().join("codes.json");
+    std::fs::write(&codes_file, codes.to_string()).unwrap();
+    let frames = d.path().join("decoded");
+    let o = pwm().args(["decode", "--checkpoint", a.to_str().unwrap(), "--codes", codes_file.to_str().unwrap(), "--out", frames.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let img = image::open(frames.join("frame-0001.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (32, 16));
 }
 
 #[test]

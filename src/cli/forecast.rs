@@ -67,7 +67,10 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
     let vocab: VocabConfig = serde_json::from_value(meta["vocab"].clone())?;
     let layout = VocabLayout::new(&vocab)?;
     let codec_cfg: CodecConfig = serde_json::from_value(meta["codec"].clone())?;
-    let codec = PatchCodec::new(&codec_cfg.patch)?;
+    let codec = match codec_cfg.kind.as_str() {
+        "learned" => Strips::Learned(crate::tokenize::learned::LearnedCodec::load(Path::new(&codec_cfg.checkpoint), tch::Device::Cpu)?),
+        _ => Strips::Patch(PatchCodec::new(&codec_cfg.patch)?, codec_cfg.patch.dynamic_grid),
+    };
     let seq = VideoSeqConfig {
         context_tokens: meta["context_tokens"].as_u64().unwrap_or(0) as usize,
         dynamic_tokens: meta["dynamic_tokens"].as_u64().unwrap_or(0) as usize,
@@ -97,7 +100,8 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
         let secs = t0.elapsed().as_secs_f64();
         let truth: Vec<Vec<u32>> = (opts.history..opts.history + opts.frames).map(|f| codes(dynamic, f, seq.dynamic_tokens)).collect();
         let correct: usize = fc.frames.iter().flatten().zip(truth.iter().flatten()).filter(|(a, b)| a == b).count();
-        let strip = strip(&codec, codec_cfg.patch.dynamic_grid, lw, lh, &truth, &fc.frames)?;
+        let context: Vec<Vec<i64>> = (0..2).map(|f| ctx[f * seq.context_tokens..(f + 1) * seq.context_tokens].to_vec()).collect();
+        let strip = codec.strip(lw, lh, &context, &truth, &fc.frames)?;
         let png = out.join(format!("clip-{clip:05}.png"));
         strip.save(&png).with_context(|| format!("cannot write {}", png.display()))?;
         report.push(serde_json::json!({
@@ -112,15 +116,33 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
     Ok(())
 }
 
-/// Ground-truth frames (top row) above forecast frames (bottom row).
-fn strip(codec: &PatchCodec, grid: [u32; 2], w: u32, h: u32, truth: &[Vec<u32>], pred: &[Vec<u32>]) -> Result<RgbImage> {
-    let n = truth.len() as u32;
-    let mut img = RgbImage::new(w * n, h * 2 + 2);
-    for (row, frames) in [truth, pred].iter().enumerate() {
-        for (i, codes) in frames.iter().enumerate() {
-            let f = codec.decode(codes, grid, w, h)?;
-            image::imageops::replace(&mut img, &f, (i as u32 * w) as i64, (row as u32 * (h + 2)) as i64);
+/// How forecast codes become pictures: the codec the shards were made with.
+enum Strips {
+    Patch(PatchCodec, [u32; 2]),
+    Learned(crate::tokenize::learned::LearnedCodec),
+}
+
+impl Strips {
+    fn frames(&self, w: u32, h: u32, context: &[Vec<i64>], codes: &[Vec<u32>]) -> Result<Vec<RgbImage>> {
+        match self {
+            Strips::Patch(p, grid) => codes.iter().map(|c| p.decode(c, *grid, w, h)).collect(),
+            Strips::Learned(l) => {
+                let t = l.context_frames();
+                let rows: Vec<Vec<i64>> = codes.iter().map(|c| c.iter().map(|&x| x as i64).collect()).collect();
+                l.decode_dynamic(&context[..t.min(context.len())], &rows)
+            }
         }
     }
-    Ok(img)
+
+    /// Ground-truth frames (top row) above forecast frames (bottom row).
+    fn strip(&self, w: u32, h: u32, context: &[Vec<i64>], truth: &[Vec<u32>], pred: &[Vec<u32>]) -> Result<RgbImage> {
+        let n = truth.len() as u32;
+        let mut img = RgbImage::new(w * n, h * 2 + 2);
+        for (row, frames) in [truth, pred].iter().enumerate() {
+            for (i, f) in self.frames(w, h, context, frames)?.iter().enumerate() {
+                image::imageops::replace(&mut img, f, (i as u32 * w) as i64, (row as u32 * (h + 2)) as i64);
+            }
+        }
+        Ok(img)
+    }
 }

@@ -3,6 +3,7 @@
 
 pub mod ckpt;
 pub mod data;
+pub mod decode;
 pub mod env;
 pub mod forecast;
 
@@ -64,6 +65,17 @@ pub enum Command {
         /// `forecast.out`, `forecast.device`.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
+    },
+    /// Decode token codes to PNG frames with a trained tokenizer.
+    Decode {
+        /// A stage-2 tokenizer run or checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// JSON file `{"context": [[...]], "dynamic": [[...]]}`.
+        #[arg(long)]
+        codes: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Checkpoint tools.
     Ckpt {
@@ -166,6 +178,7 @@ pub fn run(cli: Cli) -> Result<()> {
             println!("token shards in {}", out.display());
             Ok(())
         }
+        Command::Decode { checkpoint, codes, out } => decode::run(&checkpoint, &codes, &out),
         Command::Forecast { checkpoint, set } => forecast::run(&checkpoint, &set),
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
         Command::Demo { out } => crate::demo::run(&out),

@@ -8,6 +8,7 @@
 //! - `tokenizer.json`: the text tokenizer (trained on the captions unless one is given);
 //! - the shard index's `meta` records the vocabulary layout the codes and text ids belong to.
 
+pub mod learned;
 pub mod patch;
 
 use crate::config::Config;
@@ -112,14 +113,73 @@ fn opendv_clip(clip: &crate::data::opendv::Clip, hi: Resolution, lo: Resolution)
     Ok(out)
 }
 
+/// The image codec of a tokenize job.
+pub enum Codec {
+    Patch(PatchCodec),
+    Learned(learned::LearnedCodec),
+}
+
+impl Codec {
+    fn new(cfg: &CodecConfig, file: &str) -> Result<Self> {
+        match cfg.kind.as_str() {
+            "patch" => Ok(Codec::Patch(PatchCodec::new(&cfg.patch)?)),
+            "learned" if cfg.checkpoint.is_empty() => bail!("config {file}: data.codec.kind = \"learned\" needs data.codec.checkpoint (a stage-2 tokenizer run)"),
+            "learned" => Ok(Codec::Learned(learned::LearnedCodec::load(Path::new(&cfg.checkpoint), tch::Device::Cpu)?)),
+            other => bail!("config {file}: key `data.codec.kind`: expected \"patch\" or \"learned\", got {other:?}"),
+        }
+    }
+
+    pub fn codebook_size(&self) -> u32 {
+        match self {
+            Codec::Patch(p) => p.codebook_size(),
+            Codec::Learned(l) => 1 << l.tok.config().high.latent_channels,
+        }
+    }
+
+    fn dynamic_codebook_size(&self) -> u32 {
+        match self {
+            Codec::Patch(p) => p.codebook_size(),
+            Codec::Learned(l) => 1 << l.tok.config().low.arch.latent_channels,
+        }
+    }
+
+    /// Codes per context frame and per dynamic frame.
+    fn tokens_per_frame(&self) -> (i64, i64) {
+        match self {
+            Codec::Patch(p) => {
+                let ([cr, cc], [dr, dc]) = (p.cfg.context_grid, p.cfg.dynamic_grid);
+                ((cr * cc) as i64, (dr * dc) as i64)
+            }
+            Codec::Learned(l) => {
+                let c = l.tok.config();
+                let [h, w] = c.high.latent_grid();
+                (h * w, c.low.codes_per_frame())
+            }
+        }
+    }
+
+    fn patch_clip(p: &PatchCodec, hi: &[RgbImage], lo: &[RgbImage]) -> Result<(Vec<i64>, Vec<i64>)> {
+        let (mut ctx, mut dynamic) = (Vec::new(), Vec::new());
+        for (h, l) in hi.iter().zip(lo) {
+            ctx.extend(p.encode(h, p.cfg.context_grid)?.into_iter().map(i64::from));
+            dynamic.extend(p.encode(l, p.cfg.dynamic_grid)?.into_iter().map(i64::from));
+        }
+        Ok((ctx, dynamic))
+    }
+}
+
 /// Runs the tokenize job of `cfg` (its `[data]` section is a [`TokenizeConfig`]).
 pub fn run(cfg: &Config) -> Result<PathBuf> {
     let tc: TokenizeConfig = cfg.section("data")?;
     let file = cfg.source.display().to_string();
-    if tc.codec.kind != "patch" {
-        bail!("config {file}: key `data.codec.kind`: {:?} is not available in this build (have: \"patch\")", tc.codec.kind);
+    let codec = Codec::new(&tc.codec, &file)?;
+    if let Codec::Learned(l) = &codec {
+        let c = l.tok.config();
+        let want = [c.high.image_size, c.low.arch.image_size].map(|[h, w]| [h as u32, w as u32]);
+        if [tc.context_resolution, tc.dynamic_resolution] != want {
+            bail!("config {file}: data.context_resolution / dynamic_resolution must be the tokenizer's image sizes {want:?} (from {})", l.source.display());
+        }
     }
-    let codec = PatchCodec::new(&tc.codec.patch)?;
     let res = |r: [u32; 2]| Resolution { height: r[0], width: r[1] };
     let (hi, lo) = (res(tc.context_resolution), res(tc.dynamic_resolution));
 
@@ -157,15 +217,13 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         sot_eot_id: text.eot_id(),
         num_specials: NUM_NAMED_SPECIALS,
         context_codebook_size: codec.codebook_size(),
-        dynamic_codebook_size: codec.codebook_size(),
+        dynamic_codebook_size: codec.dynamic_codebook_size(),
         showo_compat_ids: false,
     };
     let layout = VocabLayout::new(&vocab)?;
 
     // 3. Codes, in parallel over clips, written in clip order.
-    let [cr, cc] = codec.cfg.context_grid;
-    let [dr, dc] = codec.cfg.dynamic_grid;
-    let (nc, nd) = ((cr * cc) as i64, (dr * dc) as i64);
+    let (nc, nd) = codec.tokens_per_frame();
     let t = frames as i64;
     let fields = vec![
         FieldSpec { name: "context".into(), dtype: FieldType::I16, shape: vec![t, nc] },
@@ -181,23 +239,25 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         "codec": tc.codec, "source": tc.source, "fps": tc.synth.fps,
         "code_version": crate::code_version(),
     });
-    let encoded: Vec<Record> = clips
-        .par_iter()
-        .map(|c| -> Result<Record> {
-            let mut ctx = Vec::with_capacity((t * nc) as usize);
-            let mut dynamic = Vec::with_capacity((t * nd) as usize);
-            for (h, l) in c.hi.iter().zip(&c.lo) {
-                ctx.extend(codec.encode(h, codec.cfg.context_grid)?.into_iter().map(i64::from));
-                dynamic.extend(codec.encode(l, codec.cfg.dynamic_grid)?.into_iter().map(i64::from));
-            }
+    let record = |c: &RawClip, ctx: Vec<i64>, dynamic: Vec<i64>| -> Result<Record> {
             Ok(Record::from([
                 ("context".into(), Value::Int(ctx)),
                 ("dynamic".into(), Value::Int(dynamic)),
                 ("command".into(), Value::Int(c.commands.clone())),
                 ("captions".into(), Value::Text(c.captions.join("\n"))),
             ]))
-        })
-        .collect::<Result<_>>()?;
+    };
+    // The learned codec runs libtorch's own intra-op threads; the patch codec is plain Rust.
+    let encoded: Vec<Record> = match &codec {
+        Codec::Patch(p) => clips
+            .par_iter()
+            .map(|c| -> Result<Record> {
+                let (ctx, dynamic) = Codec::patch_clip(p, &c.hi, &c.lo)?;
+                record(c, ctx, dynamic)
+            })
+            .collect::<Result<_>>()?,
+        Codec::Learned(l) => clips.iter().map(|c| { let (ctx, dynamic) = l.encode_clip(&c.hi, &c.lo)?; record(c, ctx, dynamic) }).collect::<Result<_>>()?,
+    };
     let mut writer = ShardWriter::create(&tc.out, "video_clips", fields, meta, tc.records_per_shard)?;
     for r in encoded {
         writer.push(r)?;
