@@ -109,7 +109,7 @@ fn others(sim: &Simulation, f: usize, t: f64) -> String {
         .filter(|o| o.class.is_vehicle() && o.dynamic && o.lane == Some(e.lane))
         .filter_map(|o| o.sd.map(|(s, _)| (s - e.s, o)))
         .filter(|(g, _)| *g > 0.0 && *g < 35.0)
-        .min_by(|a, b| a.0.partial_cmp(&b.0).unwrap());
+        .min_by(|a, b| a.0.total_cmp(&b.0));
     match lead {
         Some((_, o)) => format!("a {} drives ahead in the same lane", o.class.noun()),
         None => "the lane ahead is clear".into(),

@@ -289,7 +289,7 @@ impl World {
                         v.dir > 0.0 && !v.parked && v.lc.is_none() && v.lane.abs_diff(ego_lane) == 1 && (4.0..25.0).contains(&g)
                             && self.map.junction_at(v.s).is_none()
                     })
-                    .min_by(|a, b| a.1.s.partial_cmp(&b.1.s).unwrap())
+                    .min_by(|a, b| a.1.s.total_cmp(&b.1.s))
                     .map(|(i, _)| i);
                 if let Some(i) = cand {
                     let v = &mut self.vehicles[i];
@@ -312,7 +312,7 @@ impl World {
                         let g = v.s - 0.5 * v.size[0] - ego_front;
                         v.dir > 0.0 && !v.parked && overlaps(v.d, ego_d, v.size[1], EGO_WIDTH) && (0.0..50.0).contains(&g) && v.v > 3.0
                     })
-                    .min_by(|a, b| a.1.s.partial_cmp(&b.1.s).unwrap())
+                    .min_by(|a, b| a.1.s.total_cmp(&b.1.s))
                     .map(|(i, _)| i);
                 if let Some(i) = lead {
                     let until = self.t + self.rng.gen_range(1.5..3.0);
