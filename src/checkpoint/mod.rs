@@ -7,4 +7,4 @@ mod store;
 
 pub use manifest::{FileEntry, Manifest, RankRecord, TensorEntry, MANIFEST};
 pub use resume::{find_resume_point, ResumePoint};
-pub use store::{failpoint, load_tensor, step_dir_name, verify, CheckpointStore, FilePayload, SaveRequest};
+pub use store::{failpoint, load_tensor, resolve_checkpoint_dir, step_dir_name, verify, CheckpointStore, FilePayload, SaveRequest};

@@ -167,6 +167,23 @@ impl CheckpointStore {
     }
 }
 
+/// A checkpoint step directory from what a user passes: the step directory itself, or a run
+/// directory (its newest committed checkpoint under `checkpoints/`).
+pub fn resolve_checkpoint_dir(dir: &Path) -> Result<PathBuf> {
+    if dir.join(MANIFEST).is_file() {
+        return Ok(dir.to_path_buf());
+    }
+    if !dir.is_dir() {
+        bail!("checkpoint {} does not exist", dir.display());
+    }
+    CheckpointStore::new(dir, 2)
+        .list()?
+        .into_iter()
+        .next()
+        .map(|(_, d)| d)
+        .ok_or_else(|| anyhow!("{} holds no committed checkpoint (no manifest.json, nor checkpoints/step-*/manifest.json)", dir.display()))
+}
+
 /// Reads and fully verifies a checkpoint directory: manifest format, every file present with
 /// the recorded size and CRC32C. Errors name the file.
 pub fn verify(dir: &Path) -> Result<Manifest> {

@@ -1,18 +1,16 @@
 //! `pwm forecast --checkpoint DIR`: future frames of held-out clips from a pretraining
 //! checkpoint, as codes (JSON) and PNG strips (ground truth above, forecast below).
 
-use crate::checkpoint::{verify, CheckpointStore, MANIFEST};
-use crate::config::{apply_override, Config};
+use crate::checkpoint::{resolve_checkpoint_dir, verify, MANIFEST};
+use crate::config::{command_options, Config};
 use crate::data::shards::ShardDataset;
 use crate::forecast::{forecast, Sampling};
 use crate::model::{load_phi, LoadOptions};
 use crate::schedule::pretrain::PretrainData;
 use crate::sequence::{VideoFrame, VideoSeqConfig};
-use crate::tokenize::patch::PatchCodec;
-use crate::tokenize::CodecConfig;
+use crate::tokenize::painter::FramePainter;
 use crate::vocab::{VocabConfig, VocabLayout};
-use anyhow::{anyhow, bail, Context, Result};
-use image::RgbImage;
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -40,37 +38,20 @@ impl Default for ForecastOptions {
     }
 }
 
-fn checkpoint_dir(dir: &Path) -> Result<PathBuf> {
-    if dir.join(MANIFEST).exists() {
-        return Ok(dir.to_path_buf());
-    }
-    let store = CheckpointStore::new(dir, 2);
-    store.list()?.first().map(|(_, d)| d.clone()).ok_or_else(|| anyhow!("{} holds no checkpoint (no manifest.json)", dir.display()))
-}
-
 pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
-    let ckpt = checkpoint_dir(dir)?;
+    let ckpt = resolve_checkpoint_dir(dir)?;
     let manifest = verify(&ckpt)?;
     let cfg = Config::from_toml_str(&manifest.config, &ckpt.join(MANIFEST), &[])?;
     if cfg.run.schedule != "pretrain" {
         bail!("{}: a `{}` checkpoint; forecasting needs a pretraining checkpoint", ckpt.display(), cfg.run.schedule);
     }
-    let mut table = toml::Table::new();
-    for s in sets {
-        let item = s.strip_prefix("forecast.").ok_or_else(|| anyhow!("--set {s}: pwm forecast takes forecast.* keys"))?;
-        apply_override(&mut table, item).with_context(|| format!("--set {s}"))?;
-    }
-    let opts: ForecastOptions = serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| anyhow!("--set forecast.{}: {}", e.path(), e.inner()))?;
+    let opts: ForecastOptions = command_options("forecast", "pwm forecast", sets)?;
     let data: PretrainData = cfg.section("data")?;
     let ds = ShardDataset::open(&data.shards, true)?;
     let meta = &ds.index.meta;
     let vocab: VocabConfig = serde_json::from_value(meta["vocab"].clone())?;
     let layout = VocabLayout::new(&vocab)?;
-    let codec_cfg: CodecConfig = serde_json::from_value(meta["codec"].clone())?;
-    let codec = match codec_cfg.kind.as_str() {
-        "learned" => Strips::Learned(crate::tokenize::learned::LearnedCodec::load(Path::new(&codec_cfg.checkpoint), tch::Device::Cpu)?),
-        _ => Strips::Patch(PatchCodec::new(&codec_cfg.patch)?, codec_cfg.patch.dynamic_grid),
-    };
+    let codec = FramePainter::from_meta(meta)?;
     let seq = VideoSeqConfig {
         context_tokens: meta["context_tokens"].as_u64().unwrap_or(0) as usize,
         dynamic_tokens: meta["dynamic_tokens"].as_u64().unwrap_or(0) as usize,
@@ -84,7 +65,6 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
     let loaded = load_phi(&ckpt, &LoadOptions { device, ..Default::default() })?;
     let out = if opts.out.is_empty() { dir.join("forecast") } else { PathBuf::from(&opts.out) };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let [lh, lw] = meta["dynamic_resolution"].as_array().map(|a| [a[0].as_u64().unwrap_or(32) as u32, a[1].as_u64().unwrap_or(56) as u32]).unwrap_or([32, 56]);
     let sampling = if opts.temperature > 0.0 { Sampling::Temperature(opts.temperature) } else { Sampling::Greedy };
     let mut report = Vec::new();
     for clip in ds.len().saturating_sub(opts.clips as u64)..ds.len() {
@@ -101,7 +81,7 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
         let truth: Vec<Vec<u32>> = (opts.history..opts.history + opts.frames).map(|f| codes(dynamic, f, seq.dynamic_tokens)).collect();
         let correct: usize = fc.frames.iter().flatten().zip(truth.iter().flatten()).filter(|(a, b)| a == b).count();
         let context: Vec<Vec<i64>> = (0..2).map(|f| ctx[f * seq.context_tokens..(f + 1) * seq.context_tokens].to_vec()).collect();
-        let strip = codec.strip(lw, lh, &context, &truth, &fc.frames)?;
+        let strip = codec.strip(&context, &truth, &fc.frames)?;
         let png = out.join(format!("clip-{clip:05}.png"));
         strip.save(&png).with_context(|| format!("cannot write {}", png.display()))?;
         report.push(serde_json::json!({
@@ -116,33 +96,3 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
     Ok(())
 }
 
-/// How forecast codes become pictures: the codec the shards were made with.
-enum Strips {
-    Patch(PatchCodec, [u32; 2]),
-    Learned(crate::tokenize::learned::LearnedCodec),
-}
-
-impl Strips {
-    fn frames(&self, w: u32, h: u32, context: &[Vec<i64>], codes: &[Vec<u32>]) -> Result<Vec<RgbImage>> {
-        match self {
-            Strips::Patch(p, grid) => codes.iter().map(|c| p.decode(c, *grid, w, h)).collect(),
-            Strips::Learned(l) => {
-                let t = l.context_frames();
-                let rows: Vec<Vec<i64>> = codes.iter().map(|c| c.iter().map(|&x| x as i64).collect()).collect();
-                l.decode_dynamic(&context[..t.min(context.len())], &rows)
-            }
-        }
-    }
-
-    /// Ground-truth frames (top row) above forecast frames (bottom row).
-    fn strip(&self, w: u32, h: u32, context: &[Vec<i64>], truth: &[Vec<u32>], pred: &[Vec<u32>]) -> Result<RgbImage> {
-        let n = truth.len() as u32;
-        let mut img = RgbImage::new(w * n, h * 2 + 2);
-        for (row, frames) in [truth, pred].iter().enumerate() {
-            for (i, f) in self.frames(w, h, context, frames)?.iter().enumerate() {
-                image::imageops::replace(&mut img, f, (i as u32 * w) as i64, (row as u32 * (h + 2)) as i64);
-            }
-        }
-        Ok(img)
-    }
-}

@@ -8,7 +8,7 @@
 mod overrides;
 mod sections;
 
-pub use overrides::apply_override;
+pub use overrides::{apply_override, command_options};
 pub use sections::*;
 
 use anyhow::{anyhow, bail, Context, Result};

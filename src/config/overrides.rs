@@ -1,6 +1,7 @@
 //! `--set section.key=value` command-line overrides applied to the raw TOML table.
 
-use anyhow::{bail, Result};
+use anyhow::{anyhow, bail, Context, Result};
+use serde::de::DeserializeOwned;
 
 /// Applies one `a.b.c=value` override. The value is parsed as a TOML value (`3`, `1e-4`,
 /// `true`, `"text"`, `[1, 2]`); anything that is not valid TOML is taken as a bare string, so
@@ -24,6 +25,17 @@ pub fn apply_override(table: &mut toml::Table, item: &str) -> Result<()> {
     }
     node.insert(keys[keys.len() - 1].to_string(), value);
     Ok(())
+}
+
+/// The options of a command from its `--set <prefix>.key=value` arguments (e.g. `forecast.frames=6`
+/// for `pwm forecast`); unknown keys and keys of another prefix are errors naming the argument.
+pub fn command_options<T: DeserializeOwned>(prefix: &str, command: &str, sets: &[String]) -> Result<T> {
+    let mut table = toml::Table::new();
+    for s in sets {
+        let item = s.strip_prefix(&format!("{prefix}.")).ok_or_else(|| anyhow!("--set {s}: {command} takes {prefix}.* keys"))?;
+        apply_override(&mut table, item).with_context(|| format!("--set {s}"))?;
+    }
+    serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| anyhow!("--set {prefix}.{}: {}", e.path(), e.inner()))
 }
 
 fn parse_value(raw: &str) -> toml::Value {

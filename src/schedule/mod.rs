@@ -2,6 +2,7 @@
 //! own typed config sections and hands it to the engine.
 
 pub mod engine_lm;
+pub mod finetune;
 pub mod pretrain;
 pub mod tokenizer;
 
@@ -22,6 +23,7 @@ pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result
         "engine" => Box::new(engine_lm::EngineLmTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
         "tokenizer" => Box::new(tokenizer::TokenizerTask::new(&mut cfg, device, comm.rank(), comm.world_size())?),
         "pretrain" => Box::new(pretrain::PretrainTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
+        "finetune" => Box::new(finetune::FinetuneTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
         other => bail!("config {}: key `run.schedule`: schedule {other:?} is not available in this build", cfg.source.display()),
     };
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;

@@ -5,10 +5,16 @@
 //! - `index.json` + `shard-*.safetensors`: one `video_clips` record per clip with the context
 //!   codes of every frame `[T, Nc]`, the dynamic codes `[T, Nd]`, the per-frame commands `[T]`
 //!   and the captions (one line per frame);
+//! - for the synthetic world, the planning truth of every frame (what fine-tuning trains on):
+//!   `ego` `[T, 9]` = global x, y, yaw, ego-frame vx, vy, ax, ay, yaw rate, speed; `waypoints`
+//!   `[T, W, 3]` (x, y, heading at 0.5 s steps in that frame's ego frame) and `waypoint_valid`
+//!   `[T, W]`; the shard meta then holds the `synth` config, so evaluation can regenerate each
+//!   scene's objects and map;
 //! - `tokenizer.json`: the text tokenizer (trained on the captions unless one is given);
 //! - the shard index's `meta` records the vocabulary layout the codes and text ids belong to.
 
 pub mod learned;
+pub mod painter;
 pub mod patch;
 
 use crate::config::Config;
@@ -82,18 +88,36 @@ impl Default for TokenizeConfig {
     }
 }
 
+/// Per-frame ego state stored in the `ego` field (see the module docs).
+pub const EGO_FIELDS: usize = 9;
+
+/// Planning truth of a clip, one entry per frame.
+#[derive(Default)]
+struct ClipTruth {
+    ego: Vec<f32>,
+    waypoints: Vec<f32>,
+    valid: Vec<i64>,
+}
+
 /// A clip ready to be tokenised.
 struct RawClip {
     hi: Vec<RgbImage>,
     lo: Vec<RgbImage>,
     captions: Vec<String>,
     commands: Vec<i64>,
+    truth: Option<ClipTruth>,
 }
 
 fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
     let scene = generate_scene(cfg, index)?;
-    let mut clip = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![] };
+    let mut clip = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![], truth: Some(ClipTruth::default()) };
     for f in scene.frames {
+        let t = &f.truth;
+        let truth = clip.truth.as_mut().expect("synthetic clips carry truth");
+        let [x, y, yaw] = t.ego_pose;
+        truth.ego.extend([x, y, yaw, t.velocity[0], t.velocity[1], t.acceleration[0], t.acceleration[1], t.yaw_rate, t.speed].map(|v| v as f32));
+        truth.waypoints.extend(t.waypoints.iter().flatten().map(|&v| v as f32));
+        truth.valid.extend(t.waypoint_valid.iter().map(|&v| v as i64));
         clip.hi.push(f.hi);
         clip.lo.push(f.lo);
         clip.captions.push(f.truth.caption);
@@ -103,7 +127,7 @@ fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
 }
 
 fn opendv_clip(clip: &crate::data::opendv::Clip, hi: Resolution, lo: Resolution) -> Result<RawClip> {
-    let mut out = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![] };
+    let mut out = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![], truth: None };
     for p in &clip.frames {
         out.hi.push(crate::data::frame::load_frame(p, hi)?);
         out.lo.push(crate::data::frame::load_frame(p, lo)?);
@@ -225,13 +249,23 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
     // 3. Codes, in parallel over clips, written in clip order.
     let (nc, nd) = codec.tokens_per_frame();
     let t = frames as i64;
-    let fields = vec![
+    let mut fields = vec![
         FieldSpec { name: "context".into(), dtype: FieldType::I16, shape: vec![t, nc] },
         FieldSpec { name: "dynamic".into(), dtype: FieldType::I16, shape: vec![t, nd] },
         FieldSpec { name: "command".into(), dtype: FieldType::I16, shape: vec![t] },
         FieldSpec { name: "captions".into(), dtype: FieldType::Text, shape: vec![] },
     ];
-    let meta = serde_json::json!({
+    let with_truth = clips.iter().all(|c| c.truth.is_some());
+    let w = tc.synth.future_waypoints as i64;
+    if with_truth {
+        fields.push(FieldSpec { name: "ego".into(), dtype: FieldType::F32, shape: vec![t, EGO_FIELDS as i64] });
+        fields.push(FieldSpec { name: "waypoints".into(), dtype: FieldType::F32, shape: vec![t, w, 3] });
+        fields.push(FieldSpec { name: "waypoint_valid".into(), dtype: FieldType::I16, shape: vec![t, w] });
+    }
+    let mut synth_used = tc.synth.clone();
+    synth_used.hi = hi;
+    synth_used.lo = lo;
+    let mut meta = serde_json::json!({
         "vocab": vocab,
         "vocab_total": layout.total(),
         "context_tokens": nc, "dynamic_tokens": nd, "frames": t,
@@ -239,13 +273,23 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         "codec": tc.codec, "source": tc.source, "fps": tc.synth.fps,
         "code_version": crate::code_version(),
     });
+    if with_truth {
+        meta["synth"] = serde_json::to_value(&synth_used)?;
+        meta["future_waypoints"] = serde_json::json!(w);
+    }
     let record = |c: &RawClip, ctx: Vec<i64>, dynamic: Vec<i64>| -> Result<Record> {
-            Ok(Record::from([
-                ("context".into(), Value::Int(ctx)),
-                ("dynamic".into(), Value::Int(dynamic)),
-                ("command".into(), Value::Int(c.commands.clone())),
-                ("captions".into(), Value::Text(c.captions.join("\n"))),
-            ]))
+        let mut r = Record::from([
+            ("context".into(), Value::Int(ctx)),
+            ("dynamic".into(), Value::Int(dynamic)),
+            ("command".into(), Value::Int(c.commands.clone())),
+            ("captions".into(), Value::Text(c.captions.join("\n"))),
+        ]);
+        if let (true, Some(truth)) = (with_truth, &c.truth) {
+            r.insert("ego".into(), Value::Float(truth.ego.clone()));
+            r.insert("waypoints".into(), Value::Float(truth.waypoints.clone()));
+            r.insert("waypoint_valid".into(), Value::Int(truth.valid.clone()));
+        }
+        Ok(r)
     };
     // The learned codec runs libtorch's own intra-op threads; the patch codec is plain Rust.
     let encoded: Vec<Record> = match &codec {

@@ -1,0 +1,194 @@
+//! Config sections of the planning fine-tuning schedule (MODEL.md §7): `[data]` says which
+//! frames and targets a sample holds, `[schedule]` the losses and the ablation switches,
+//! `[schedule.heads]` the sizes of the planning heads around the transformer.
+
+use crate::loss::DflConfig;
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// The two sequence styles of the paper.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum PlanningStyle {
+    /// 6 waypoints (x, y), 13-value ego status, answer text.
+    Nuscenes,
+    /// 8 waypoints (x, y, heading), 8-value ego vector, no text.
+    Navsim,
+}
+
+impl PlanningStyle {
+    /// Values per waypoint the action head predicts.
+    pub fn waypoint_dim(self) -> usize {
+        match self {
+            PlanningStyle::Nuscenes => 2,
+            PlanningStyle::Navsim => 3,
+        }
+    }
+
+    /// Length of the ego-status vector fed to the ego MLP.
+    pub fn ego_dim(self) -> usize {
+        match self {
+            PlanningStyle::Nuscenes => super::ego::NUSCENES_EGO_DIM,
+            PlanningStyle::Navsim => super::ego::NAVSIM_EGO_DIM,
+        }
+    }
+}
+
+/// `[data]` of the fine-tuning schedule: which frames of a token-shard clip form a sample.
+///
+/// A sample is anchored at a "current" frame t of a clip: history frames t − k·history_stride
+/// (k = history_frames … 1), the high-resolution context frames of the oldest history frame and
+/// of t, the future block t, t + future_stride, … (t itself is the input-only seed frame, see
+/// [`crate::sequence::planning`]), and the waypoints of frame t.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinetuneData {
+    /// Token shards of `video_clips` with planning truth (`pwm tokenize` on the synthetic world).
+    pub shards: PathBuf,
+    pub style: PlanningStyle,
+    pub history_frames: usize,
+    pub history_stride: usize,
+    /// Frames of the future block including the seed frame (paper: 11 nuScenes, 10 NAVSIM);
+    /// 0 switches forecasting off (no future block at all).
+    pub future_frames: usize,
+    pub future_stride: usize,
+    /// Waypoints planned (0.5 s apart): 6 nuScenes, 8 NAVSIM.
+    pub waypoints: usize,
+    /// `<|act|>` tokens closing the sequence (the last `waypoints` of them are action queries).
+    pub num_act: usize,
+    /// Clips held out (the last ones) for evaluation.
+    pub eval_clips: usize,
+    /// Batches prefetched.
+    pub prefetch: usize,
+    /// The system prompt (text).
+    pub system_prompt: String,
+}
+
+impl Default for FinetuneData {
+    fn default() -> Self {
+        Self {
+            shards: PathBuf::from("checkpoints/shards/synthetic"),
+            style: PlanningStyle::Nuscenes,
+            history_frames: 11,
+            history_stride: 1,
+            future_frames: 11,
+            future_stride: 3,
+            waypoints: 6,
+            num_act: 7,
+            eval_clips: 8,
+            prefetch: 2,
+            system_prompt: "You are an autonomous driving agent. Given the front camera history, the navigation command and the ego status, describe the scene, forecast the next frames and plan the trajectory.".into(),
+        }
+    }
+}
+
+impl FinetuneData {
+    /// Frames after the current one that a sample reaches forward to.
+    pub fn frames_after(&self) -> usize {
+        self.future_frames.saturating_sub(1) * self.future_stride
+    }
+
+    /// Valid current frames of a clip of `frames` frames: every history and future frame must
+    /// be inside the clip.
+    pub fn current_range(&self, frames: usize) -> std::ops::Range<usize> {
+        let lo = self.history_frames * self.history_stride.max(1);
+        let hi = frames.saturating_sub(self.frames_after());
+        lo..hi.max(lo)
+    }
+
+    pub fn validate(&self, file: &str, frames: usize, waypoints_in_shards: usize) -> Result<()> {
+        if self.history_stride == 0 || (self.future_frames > 1 && self.future_stride == 0) {
+            bail!("config {file}: data.history_stride and data.future_stride must be ≥ 1");
+        }
+        if self.current_range(frames).is_empty() {
+            bail!(
+                "config {file}: {} history frames × stride {} and {} future frames × stride {} do not fit in the shards' {frames}-frame clips",
+                self.history_frames, self.history_stride, self.future_frames, self.future_stride
+            );
+        }
+        if self.waypoints == 0 || self.waypoints > waypoints_in_shards {
+            bail!("config {file}: data.waypoints = {} must be in 1..={waypoints_in_shards} (waypoints stored in the shards)", self.waypoints);
+        }
+        if self.num_act < self.waypoints {
+            bail!("config {file}: data.num_act = {} must be at least data.waypoints = {}", self.num_act, self.waypoints);
+        }
+        Ok(())
+    }
+}
+
+/// Which text the answer block holds.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum TextTask {
+    /// No answer block.
+    None,
+    /// The scene description (road, light, other road users).
+    Scene,
+    /// The ego's next move ("the ego vehicle slows down and keeps straight").
+    Action,
+}
+
+/// `[schedule]` of the fine-tuning schedule: loss weights and the paper's ablation switches.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinetuneSchedule {
+    /// Loss weights (nuScenes 0.1 / 0.3 / 1.0; NAVSIM 0 / 0.3 / 1.0).
+    pub weight_text: f64,
+    pub weight_video: f64,
+    pub weight_traj: f64,
+    /// Feed the ego status (ego slot + MLP) or not.
+    pub ego_status: bool,
+    /// Dynamic Focal Loss on the future frames; false = plain cross-entropy (α = β = 1).
+    pub dfl: bool,
+    pub text_task: TextTask,
+    /// Greedy answer tokens generated at inference at most.
+    pub max_answer_tokens: usize,
+    #[serde(rename = "dfl_weights")]
+    pub dfl_cfg: DflConfig,
+    /// Widths of the planning heads.
+    pub heads: HeadsConfig,
+}
+
+impl Default for FinetuneSchedule {
+    fn default() -> Self {
+        Self {
+            weight_text: 0.1,
+            weight_video: 0.3,
+            weight_traj: 1.0,
+            ego_status: true,
+            dfl: true,
+            text_task: TextTask::Scene,
+            max_answer_tokens: 30,
+            dfl_cfg: DflConfig::default(),
+            heads: HeadsConfig::default(),
+        }
+    }
+}
+
+impl FinetuneSchedule {
+    /// The frame-loss weights in force: DFL's, or α = β = 1 (plain CE) with DFL off.
+    pub fn frame_loss(&self) -> DflConfig {
+        if self.dfl {
+            self.dfl_cfg.clone()
+        } else {
+            DflConfig { alpha_changed: 1.0, beta_static: 1.0, ..self.dfl_cfg.clone() }
+        }
+    }
+}
+
+/// `[schedule.heads]`: widths of the planning heads (MODEL.md §7: 1024).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct HeadsConfig {
+    /// Hidden width of the ego MLP (n → hidden SiLU → D).
+    pub ego_hidden: i64,
+    /// Hidden width of the action head (D → hidden SiLU → hidden → out).
+    pub action_hidden: i64,
+}
+
+impl Default for HeadsConfig {
+    fn default() -> Self {
+        Self { ego_hidden: 1024, action_hidden: 1024 }
+    }
+}

@@ -1,0 +1,274 @@
+//! `pwm eval --checkpoint` and `pwm plan`: run the fine-tuned planner with its KV-cached
+//! inference loop on the held-out clips of its shards, score it next to the baselines
+//! (constant velocity, an ego-status MLP fitted on the training clips, and optionally a second
+//! checkpoint such as the same model fine-tuned with forecasting off), and write the report:
+//! `metrics.json`, `report.md`, BEV plots and forecast strips (PNG), `predictions.json`.
+//!
+//! The synthetic world is regenerated from the `synth` config in the shard meta, so every clip
+//! gets its map, traffic and future boxes for collision and PDMS.
+
+use super::load::LoadedPlanner;
+use super::config::PlanningStyle;
+use super::infer::PlanOutput;
+use crate::config::command_options;
+use crate::eval::{constant_velocity, headings_of, render_bev, save_bev, score, synthetic_case, synthetic_cases, BevConfig, BevTrajectory, EgoMlp, EgoMlpConfig, EvalCase, EvalConfig, EvalReport};
+use crate::tokenize::painter::FramePainter;
+use crate::world::{SceneSim, SynthConfig};
+use anyhow::{anyhow, bail, Context, Result};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+/// `--set eval.*` (and `plan.*`) options.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalOptions {
+    /// Held-out clips to evaluate (0 = all of `data.eval_clips`).
+    pub clips: usize,
+    pub device: String,
+    /// Output directory (default `<run dir>/eval`).
+    pub out: String,
+    /// BEV plots and forecast strips written (the first clips).
+    pub pictures: usize,
+    /// Another fine-tuning checkpoint scored on the same clips (e.g. forecasting off).
+    pub compare: String,
+    /// Its row label.
+    pub compare_name: String,
+    /// Training scenes the ego-status MLP baseline is fitted on (0 = none: no MLP row).
+    pub mlp_scenes: usize,
+    pub mlp: EgoMlpConfig,
+    pub scoring: EvalConfig,
+    pub bev: BevConfig,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self {
+            clips: 0,
+            device: "cpu".into(),
+            out: String::new(),
+            pictures: 3,
+            compare: String::new(),
+            compare_name: "PWM, forecasting off".into(),
+            mlp_scenes: 64,
+            mlp: EgoMlpConfig::default(),
+            scoring: EvalConfig::default(),
+            bev: BevConfig::default(),
+        }
+    }
+}
+
+/// The synthetic world the planner's shards were made from.
+fn world_of(p: &LoadedPlanner) -> Result<SynthConfig> {
+    let meta = &p.dataset.index.meta;
+    serde_json::from_value(meta["synth"].clone())
+        .map_err(|e| anyhow!("{}: the shard meta has no usable `synth` config ({e}): evaluation needs shards tokenised from the synthetic world", p.dataset.dir.display()))
+}
+
+/// Waypoints of a plan as (x, y, heading), deriving headings from the path when the style has none.
+fn with_headings(out: &PlanOutput) -> Vec<[f64; 3]> {
+    if out.waypoints.first().is_some_and(|w| w.len() >= 3) {
+        out.waypoints.iter().map(|w| [w[0], w[1], w[2]]).collect()
+    } else {
+        headings_of(&out.waypoints.iter().map(|w| [w[0], w[1]]).collect::<Vec<_>>())
+    }
+}
+
+/// One planned clip.
+pub struct PlannedClip {
+    pub clip: u64,
+    pub current: usize,
+    pub output: PlanOutput,
+    pub waypoints: Vec<[f64; 3]>,
+    pub seconds: f64,
+}
+
+/// Plans the first `n` held-out clips (all with n = 0).
+pub fn plan_clips(p: &LoadedPlanner, n: usize) -> Result<Vec<PlannedClip>> {
+    let clips = p.eval_clips();
+    let take = if n == 0 { clips.end - clips.start } else { (n as u64).min(clips.end - clips.start) };
+    let mut out = Vec::new();
+    for clip in clips.start..clips.start + take {
+        let ex = p.example(clip)?;
+        let t0 = Instant::now();
+        let output = p.plan(&ex)?;
+        let seconds = t0.elapsed().as_secs_f64();
+        out.push(PlannedClip { clip, current: ex.current, waypoints: with_headings(&output), output, seconds });
+    }
+    Ok(out)
+}
+
+/// The evaluation cases of planned clips (clip index = scene index of the synthetic world).
+fn cases_of(world: &SynthConfig, planned: &[PlannedClip], waypoints: usize, with_pdm: bool) -> Result<Vec<EvalCase>> {
+    planned
+        .iter()
+        .map(|c| synthetic_case(world, &SceneSim::new(world, c.clip as usize)?, c.clip as usize, c.current, waypoints, with_pdm))
+        .collect()
+}
+
+/// Mean PSNR / SSIM of the forecast frames against the rendered ground-truth frames.
+fn forecast_quality(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainter, planned: &[PlannedClip]) -> Result<Option<(f64, f64)>> {
+    let stride = p.builder.data.future_stride;
+    let (mut preds, mut truths) = (Vec::new(), Vec::new());
+    for c in planned.iter().filter(|c| !c.output.frames.is_empty()) {
+        let sim = SceneSim::new(world, c.clip as usize)?;
+        let ctx = context_codes(p, c)?;
+        for (k, img) in painter.frames(&ctx, &c.output.frames)?.into_iter().enumerate() {
+            let f = c.current + (k + 1) * stride;
+            let real = sim.render(f, &sim.camera_lo, Default::default())?.image;
+            preds.push(image_tensor(&img)?);
+            truths.push(image_tensor(&real)?);
+        }
+    }
+    if preds.is_empty() {
+        return Ok(None);
+    }
+    let (a, b) = (Tensor::stack(&preds, 0), Tensor::stack(&truths, 0));
+    Ok(Some((crate::tokenizer::metrics::psnr(&a, &b, 1.0)?, crate::tokenizer::metrics::ssim(&a, &b, 1.0)?)))
+}
+
+fn image_tensor(img: &RgbImage) -> Result<Tensor> {
+    let (w, h) = img.dimensions();
+    Ok(Tensor::from_slice(img.as_raw()).f_view([h as i64, w as i64, 3])?.f_permute([2, 0, 1])?.f_to_kind(Kind::Float)? / 255.0)
+}
+
+/// Context-frame codes the learned decoder conditions on: the clip's current frame.
+fn context_codes(p: &LoadedPlanner, c: &PlannedClip) -> Result<Vec<Vec<i64>>> {
+    let rec = p.dataset.get(c.clip)?;
+    let nc = p.builder.facts.context_tokens;
+    let ctx = rec["context"].ints()?;
+    Ok((0..2).map(|k| {
+        let f = c.current.saturating_sub(1 - k);
+        ctx[f * nc..(f + 1) * nc].to_vec()
+    }).collect())
+}
+
+fn device_of(name: &str) -> Result<Device> {
+    crate::engine::runtime::select_device(&crate::config::RunConfig { device: name.to_string(), ..Default::default() }, 0)
+}
+
+fn output_dir(p: &LoadedPlanner, out: &str, default: &str) -> Result<PathBuf> {
+    let dir = if out.is_empty() {
+        // <run>/checkpoints/step-N → <run>/<default>
+        p.checkpoint.parent().and_then(Path::parent).map(|r| r.join(default)).unwrap_or_else(|| PathBuf::from(default))
+    } else {
+        PathBuf::from(out)
+    };
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    Ok(dir)
+}
+
+/// Writes the BEV plot and forecast strip of the first `n` planned clips.
+fn write_pictures(p: &LoadedPlanner, painter: &FramePainter, planned: &[PlannedClip], cases: &[EvalCase], cv: &[Vec<[f64; 3]>], n: usize, bev: &BevConfig, dir: &Path) -> Result<Vec<(PathBuf, Option<PathBuf>)>> {
+    let mut written = Vec::new();
+    for ((c, case), cv) in planned.iter().zip(cases).zip(cv).take(n) {
+        let extra = [BevTrajectory { points: cv, color: [150, 150, 150] }];
+        let bev_path = dir.join(format!("bev-clip{:05}.png", c.clip));
+        save_bev(&bev_path, &render_bev(case, Some(&c.waypoints), &extra, bev))?;
+        let strip_path = if c.output.frames.is_empty() {
+            None
+        } else {
+            let rec = p.dataset.get(c.clip)?;
+            let nd = p.builder.facts.dynamic_tokens;
+            let dynamic = rec["dynamic"].ints()?;
+            let stride = p.builder.data.future_stride;
+            let truth: Vec<Vec<u32>> = (1..=c.output.frames.len()).map(|k| {
+                let f = c.current + k * stride;
+                dynamic[f * nd..(f + 1) * nd].iter().map(|&v| v as u32).collect()
+            }).collect();
+            let path = dir.join(format!("forecast-clip{:05}.png", c.clip));
+            painter.strip(&context_codes(p, c)?, &truth, &c.output.frames)?.save(&path).with_context(|| format!("cannot write {}", path.display()))?;
+            Some(path)
+        };
+        written.push((bev_path, strip_path));
+    }
+    Ok(written)
+}
+
+/// Predictions in the `pwm eval --predictions` file format.
+fn predictions_json(cases: &[EvalCase], preds: &[Vec<[f64; 3]>], style: PlanningStyle) -> serde_json::Value {
+    let rows: Vec<_> = cases
+        .iter()
+        .zip(preds)
+        .map(|(c, p)| {
+            let wps: Vec<Vec<f64>> = p.iter().map(|w| if style == PlanningStyle::Navsim { w.to_vec() } else { w[..2].to_vec() }).collect();
+            serde_json::json!({ "sample_token": c.token, "waypoints": wps })
+        })
+        .collect();
+    serde_json::Value::Array(rows)
+}
+
+/// Everything `pwm eval --checkpoint` measured, for callers that render their own report (the demo).
+pub struct Evaluation {
+    pub report: EvalReport,
+    pub dir: PathBuf,
+    pub pictures: Vec<(PathBuf, Option<PathBuf>)>,
+}
+
+/// Evaluates a fine-tuning checkpoint (see the module docs).
+pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&Path>) -> Result<Evaluation> {
+    let device = device_of(&opts.device)?;
+    let p = LoadedPlanner::load(checkpoint, device)?;
+    let world = world_of(&p)?;
+    let data = &p.builder.data;
+    let with_pdm = data.style == PlanningStyle::Navsim && data.waypoints == 8;
+    let dir = match out {
+        Some(d) => { std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?; d.to_path_buf() }
+        None => output_dir(&p, &opts.out, "eval")?,
+    };
+    let planned = plan_clips(&p, opts.clips)?;
+    let cases = cases_of(&world, &planned, data.waypoints, with_pdm)?;
+    let ours: Vec<Vec<[f64; 3]>> = planned.iter().map(|c| c.waypoints.clone()).collect();
+    let cv: Vec<Vec<[f64; 3]>> = cases.iter().map(|c| constant_velocity(c, true)).collect();
+    let mut report = EvalReport::default();
+    report.methods.push(score(&cases, &ours, &opts.scoring)?.named("PWM (pwm)"));
+    if !opts.compare.is_empty() {
+        let other = LoadedPlanner::load(Path::new(&opts.compare), device)?;
+        if other.eval_clips() != p.eval_clips() || other.builder.eval_current() != p.builder.eval_current() {
+            bail!("eval.compare = {}: its held-out clips or evaluation frame differ from {}'s", opts.compare, checkpoint.display());
+        }
+        let theirs: Vec<Vec<[f64; 3]>> = plan_clips(&other, opts.clips)?.into_iter().map(|c| c.waypoints).collect();
+        report.methods.push(score(&cases, &theirs, &opts.scoring)?.named(opts.compare_name.clone()));
+    }
+    if opts.mlp_scenes > 0 {
+        let first_eval = p.eval_clips().start as usize;
+        let scenes = first_eval.saturating_sub(opts.mlp_scenes)..first_eval;
+        let train = synthetic_cases(&world, scenes, data.current_range(p.builder.facts.frames).start, 2, data.waypoints, false)?;
+        if !train.is_empty() {
+            let mlp = EgoMlp::fit(&train, &opts.mlp)?;
+            report.methods.push(score(&cases, &mlp.predict(&cases)?, &opts.scoring)?.named("ego-status MLP"));
+            report.extra.insert("mlp_train_cases".into(), train.len() as f64);
+        }
+    }
+    report.methods.push(score(&cases, &cv, &opts.scoring)?.named("constant velocity"));
+    let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
+    if let Some((psnr, ssim)) = forecast_quality(&p, &world, &painter, &planned)? {
+        report.extra.insert("forecast_psnr_db".into(), psnr);
+        report.extra.insert("forecast_ssim".into(), ssim);
+    }
+    let secs: Vec<f64> = planned.iter().map(|c| c.seconds).collect();
+    report.extra.insert("plan_latency_ms_mean".into(), 1e3 * secs.iter().sum::<f64>() / secs.len().max(1) as f64);
+    report.extra.insert("plan_forward_calls".into(), planned.first().map_or(0, |c| c.output.forward_calls) as f64);
+    report.extra.insert("clips".into(), planned.len() as f64);
+    report.notes.push(format!(
+        "{} held-out synthetic clips (scenes {:?}), current frame {} of each; {} style, {} waypoints at 0.5 s; forecasting {} frame(s); device {}.",
+        planned.len(), p.eval_clips(), p.builder.eval_current(), format!("{:?}", data.style).to_lowercase(), data.waypoints,
+        data.future_frames.saturating_sub(1), opts.device
+    ));
+    let pictures = write_pictures(&p, &painter, &planned, &cases, &cv, opts.pictures, &opts.bev, &dir)?;
+    let preds = dir.join("predictions.json");
+    crate::io::durable::write_atomic(&preds, &serde_json::to_vec_pretty(&predictions_json(&cases, &ours, data.style))?)?;
+    report.write(&dir)?;
+    Ok(Evaluation { report, dir, pictures })
+}
+
+/// `pwm eval --checkpoint DIR [--set eval.key=value]...`.
+pub fn eval_checkpoint(checkpoint: &Path, sets: &[String], out: Option<&Path>) -> Result<()> {
+    let opts: EvalOptions = command_options("eval", "pwm eval", sets)?;
+    let ev = evaluate_checkpoint(checkpoint, &opts, out)?;
+    println!("{}", ev.report.markdown());
+    println!("report: {}", ev.dir.display());
+    Ok(())
+}

@@ -1,0 +1,232 @@
+//! One fine-tuning example from a token-shard clip: the planning sequence of MODEL.md §7 built
+//! by [`build_planning_sample`] around a current frame, with its command, ego vector and
+//! waypoint targets; and the batch tensors the heads and the losses need.
+//!
+//! Legend: B batch, L tokens, M waypoints, O values per waypoint, E ego values.
+
+use super::config::{FinetuneData, FinetuneSchedule, PlanningStyle, TextTask};
+use super::ego::{navsim_ego_status, nuscenes_ego_status, EgoRow};
+use super::heads::SlotTensors;
+use crate::data::shards::{Record, ShardDataset};
+use crate::sequence::planning::{build_planning_sample, PlanningInput, PlanningSlots};
+use crate::sequence::{collate, Batch, Sample};
+use crate::text::TextTokenizer;
+use crate::vocab::{VocabConfig, VocabLayout};
+use anyhow::{anyhow, bail, Context, Result};
+use tch::{Device, Kind, Tensor};
+
+/// A built example.
+#[derive(Debug, Clone)]
+pub struct PlanningExample {
+    pub sample: Sample,
+    pub slots: PlanningSlots,
+    /// Clip index in the shards and its current frame.
+    pub clip: u64,
+    pub current: usize,
+    pub command: u8,
+    pub ego: Vec<f32>,
+    /// Waypoint targets `[M, O]` flattened, and which waypoints are valid.
+    pub target: Vec<f32>,
+    pub target_valid: Vec<bool>,
+}
+
+/// The answer text of a synthetic caption for a text task. Captions read
+/// "<road and light>; <other road users>; the ego vehicle <move>."
+pub fn answer_text(caption: &str, task: TextTask) -> Option<String> {
+    let (scene, action) = match caption.rfind("; the ego vehicle ") {
+        Some(i) => (&caption[..i], &caption[i + 2..]),
+        None => (caption, caption),
+    };
+    match task {
+        TextTask::None => None,
+        TextTask::Scene => Some(scene.trim_end_matches('.').to_string()),
+        TextTask::Action => Some(action.trim_end_matches('.').to_string()),
+    }
+}
+
+/// What the shards say about their tokens and planning truth.
+#[derive(Debug, Clone)]
+pub struct ShardFacts {
+    pub layout: VocabLayout,
+    pub frames: usize,
+    pub context_tokens: usize,
+    pub dynamic_tokens: usize,
+    pub fps: usize,
+    pub waypoints: usize,
+}
+
+impl ShardFacts {
+    pub fn of(ds: &ShardDataset) -> Result<Self> {
+        let meta = &ds.index.meta;
+        let dir = ds.dir.display();
+        let vocab: VocabConfig = serde_json::from_value(meta["vocab"].clone()).map_err(|e| anyhow!("{dir}: shard meta `vocab`: {e}"))?;
+        let num = |k: &str| meta[k].as_u64().map(|v| v as usize).ok_or_else(|| anyhow!("{dir}: shard meta has no `{k}`"));
+        if !ds.index.fields.iter().any(|f| f.name == "waypoints") {
+            bail!("{dir}: these shards hold no planning truth (`ego`, `waypoints`): fine-tuning needs shards tokenised from the synthetic world (pwm tokenize with data.source = \"synthetic\")");
+        }
+        Ok(Self {
+            layout: VocabLayout::new(&vocab)?,
+            frames: num("frames")?,
+            context_tokens: num("context_tokens")?,
+            dynamic_tokens: num("dynamic_tokens")?,
+            fps: num("fps")?,
+            waypoints: num("future_waypoints")?,
+        })
+    }
+}
+
+/// Builds examples from clip records.
+#[derive(Debug, Clone)]
+pub struct ExampleBuilder {
+    pub facts: ShardFacts,
+    pub data: FinetuneData,
+    pub sched: FinetuneSchedule,
+    prompt: Vec<u32>,
+}
+
+impl ExampleBuilder {
+    pub fn new(facts: ShardFacts, data: FinetuneData, sched: FinetuneSchedule, text: &TextTokenizer) -> Result<Self> {
+        let prompt = text.encode(&data.system_prompt).context("encoding data.system_prompt")?;
+        Ok(Self { facts, data, sched, prompt })
+    }
+
+    /// Values per waypoint.
+    pub fn waypoint_dim(&self) -> usize {
+        self.data.style.waypoint_dim()
+    }
+
+    /// The current frame used for evaluation: the middle of the valid range.
+    pub fn eval_current(&self) -> usize {
+        let r = self.data.current_range(self.facts.frames);
+        (r.start + r.end.saturating_sub(1)) / 2
+    }
+
+    /// The current frame of training draw `draw` (uniform over the valid range).
+    pub fn train_current(&self, draw: u64) -> usize {
+        let r = self.data.current_range(self.facts.frames);
+        r.start + (draw % (r.end - r.start).max(1) as u64) as usize
+    }
+
+    /// The ego vector of frame `t` of a record.
+    pub fn ego_vector(&self, rec: &Record, t: usize, command: u8) -> Result<Vec<f32>> {
+        let ego = rec["ego"].floats()?;
+        let now = EgoRow::from_field(ego, t);
+        Ok(match self.data.style {
+            PlanningStyle::Nuscenes => {
+                let back = self.facts.fps / 2;
+                let earlier = (t >= back).then(|| EgoRow::from_field(ego, t - back));
+                nuscenes_ego_status(&now, earlier.as_ref(), command)
+            }
+            PlanningStyle::Navsim => navsim_ego_status(&now, command),
+        })
+    }
+
+    /// Builds the example of clip `clip` at current frame `t`; `text` encodes the answer.
+    /// `future` replaces the ground-truth future frames (inference feeds its own forecast).
+    pub fn build(&self, rec: &Record, clip: u64, t: usize, text: &TextTokenizer) -> Result<PlanningExample> {
+        let (nc, nd) = (self.facts.context_tokens, self.facts.dynamic_tokens);
+        let codes = |v: &[i64], f: usize, n: usize| -> Vec<u32> { v[f * n..(f + 1) * n].iter().map(|&c| c as u32).collect() };
+        let (ctx, dynamic) = (rec["context"].ints()?, rec["dynamic"].ints()?);
+        let d = &self.data;
+        if !d.current_range(self.facts.frames).contains(&t) {
+            bail!("clip {clip}: current frame {t} is outside the valid range {:?}", d.current_range(self.facts.frames));
+        }
+        let first = t - d.history_frames * d.history_stride;
+        let history: Vec<Vec<u32>> = (0..d.history_frames).map(|k| codes(dynamic, first + k * d.history_stride, nd)).collect();
+        let future: Vec<Vec<u32>> = (0..d.future_frames).map(|k| codes(dynamic, t + k * d.future_stride, nd)).collect();
+        let command = rec["command"].ints()?[t] as u8;
+        let captions: Vec<&str> = rec["captions"].text()?.lines().collect();
+        let answer = match answer_text(captions.get(t).copied().unwrap_or(""), self.sched.text_task) {
+            Some(s) => Some(text.encode(&s)?),
+            None => None,
+        };
+        let input = PlanningInput {
+            system_prompt: &self.prompt,
+            history_context: &codes(ctx, first, nc),
+            history: &history,
+            current_context: &codes(ctx, t, nc),
+            with_ego: self.sched.ego_status,
+            answer: answer.as_deref(),
+            future: &future,
+            num_act: d.num_act,
+            num_queries: d.waypoints,
+        };
+        let (sample, slots) = build_planning_sample(&self.facts.layout, &input).with_context(|| format!("clip {clip}, frame {t}"))?;
+        let (wps, valid) = (rec["waypoints"].floats()?, rec["waypoint_valid"].ints()?);
+        let w = self.facts.waypoints;
+        let o = self.waypoint_dim();
+        let mut target = Vec::with_capacity(d.waypoints * o);
+        for k in 0..d.waypoints {
+            target.extend_from_slice(&wps[(t * w + k) * 3..(t * w + k) * 3 + o]);
+        }
+        let target_valid = (0..d.waypoints).map(|k| valid[t * w + k] != 0).collect();
+        Ok(PlanningExample { sample, slots, clip, current: t, command, ego: self.ego_vector(rec, t, command)?, target, target_valid })
+    }
+}
+
+/// A collated planning batch.
+pub struct PlanningBatch {
+    pub batch: Batch,
+    pub slots: SlotTensors,
+    /// Targets `[B, M, O]` and validity `[B, M]` (float 0/1).
+    pub target_BMO: Tensor,
+    pub valid_BM: Tensor,
+}
+
+/// Collates examples on `device`.
+pub fn collate_examples(examples: &[PlanningExample], layout: &VocabLayout, waypoint_dim: usize, device: Device) -> Result<PlanningBatch> {
+    let samples: Vec<Sample> = examples.iter().map(|e| e.sample.clone()).collect();
+    let batch = collate(&samples, layout, None, device)?;
+    let b = examples.len() as i64;
+    let m = examples[0].slots.action_queries.len() as i64;
+    let ints = |v: Vec<i64>, shape: &[i64]| -> Result<Tensor> { Ok(Tensor::from_slice(&v).f_view(shape)?.f_to_device(device)?) };
+    let floats = |v: Vec<f32>, shape: &[i64]| -> Result<Tensor> { Ok(Tensor::from_slice(&v).f_view(shape)?.f_to_device(device)?) };
+    let ego = match examples[0].slots.ego {
+        Some(_) => {
+            let pos = examples.iter().map(|e| e.slots.ego.map(|p| p as i64).ok_or_else(|| anyhow!("mixed ego slots in one batch"))).collect::<Result<Vec<_>>>()?;
+            let e = examples[0].ego.len() as i64;
+            Some((ints(pos, &[b, 1])?, floats(examples.iter().flat_map(|x| x.ego.iter().copied()).collect(), &[b, e])?))
+        }
+        None => None,
+    };
+    let slots = SlotTensors {
+        command_pos_B1: ints(examples.iter().map(|e| e.slots.command as i64).collect(), &[b, 1])?,
+        command_B: ints(examples.iter().map(|e| e.command as i64).collect(), &[b])?,
+        ego,
+        query_pos_BM: ints(examples.iter().flat_map(|e| e.slots.action_queries.iter().map(|&p| p as i64)).collect(), &[b, m])?,
+    };
+    let o = waypoint_dim as i64;
+    let target_BMO = floats(examples.iter().flat_map(|e| e.target.iter().copied()).collect(), &[b, m, o])?;
+    let valid: Vec<f32> = examples.iter().flat_map(|e| e.target_valid.iter().map(|&v| v as u8 as f32)).collect();
+    Ok(PlanningBatch { batch, slots, target_BMO, valid_BM: floats(valid, &[b, m])? })
+}
+
+/// Masked trajectory L1: mean |pred − target| over the values of valid waypoints.
+pub fn trajectory_l1(pred_BMO: &Tensor, target_BMO: &Tensor, valid_BM: &Tensor) -> Result<Tensor> {
+    let o = pred_BMO.size()[2] as f64;
+    let w = valid_BM.f_unsqueeze(-1)?;
+    let err = (pred_BMO.f_to_kind(Kind::Float)? - target_BMO).f_abs()?.f_mul(&w)?.f_sum(Kind::Float)?;
+    let n = valid_BM.f_sum(Kind::Float)?.f_clamp_min(1.0)? * o;
+    Ok(err.f_div(&n)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn answer_texts_split_the_caption() {
+        let c = "A two-lane road running straight under a clear sky; a car ahead brakes; the ego vehicle slows down and keeps straight.";
+        assert_eq!(answer_text(c, TextTask::Scene).unwrap(), "A two-lane road running straight under a clear sky; a car ahead brakes");
+        assert_eq!(answer_text(c, TextTask::Action).unwrap(), "the ego vehicle slows down and keeps straight");
+        assert!(answer_text(c, TextTask::None).is_none());
+    }
+
+    #[test]
+    fn masked_l1_ignores_missing_waypoints() {
+        let pred = Tensor::from_slice(&[1.0f32, 1.0, 5.0, 5.0]).view([1, 2, 2]);
+        let target = Tensor::zeros([1, 2, 2], (Kind::Float, Device::Cpu));
+        let valid = Tensor::from_slice(&[1.0f32, 0.0]).view([1, 2]);
+        assert!((trajectory_l1(&pred, &target, &valid).unwrap().double_value(&[]) - 1.0).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,86 @@
+//! A fine-tuned planner loaded from its checkpoint, with everything needed to build its
+//! inputs: the run config stored in the manifest, the token shards it was trained on and their
+//! text tokenizer.
+
+use super::config::{FinetuneData, FinetuneSchedule};
+use super::example::{collate_examples, ExampleBuilder, PlanningExample, ShardFacts};
+use super::heads::HEADS_PREFIX;
+use super::infer::{plan, PlanOutput};
+use super::PlannerModel;
+use crate::checkpoint::{resolve_checkpoint_dir, verify, MANIFEST};
+use crate::config::Config;
+use crate::data::shards::ShardDataset;
+use crate::model::{load_weights, ModelDir, PhiConfig};
+use crate::text::TextTokenizer;
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+use tch::{nn, Device};
+
+/// A planner ready to plan.
+pub struct LoadedPlanner {
+    /// The step directory it came from.
+    pub checkpoint: PathBuf,
+    pub cfg: Config,
+    pub vs: nn::VarStore,
+    pub model: PlannerModel,
+    pub builder: ExampleBuilder,
+    pub text: TextTokenizer,
+    pub dataset: ShardDataset,
+    pub device: Device,
+}
+
+impl LoadedPlanner {
+    /// Loads a fine-tuning checkpoint (a step directory or a run directory) on `device` in fp32.
+    pub fn load(dir: &Path, device: Device) -> Result<Self> {
+        let checkpoint = resolve_checkpoint_dir(dir)?;
+        let manifest = verify(&checkpoint)?;
+        let cfg = Config::from_toml_str(&manifest.config, &checkpoint.join(MANIFEST), &[])?;
+        if cfg.run.schedule != "finetune" {
+            bail!("{}: a `{}` checkpoint; planning needs a fine-tuning checkpoint (run.schedule = \"finetune\")", checkpoint.display(), cfg.run.schedule);
+        }
+        let data: FinetuneData = cfg.section("data")?;
+        let sched: FinetuneSchedule = cfg.section("schedule")?;
+        let model_cfg: PhiConfig = cfg.section("model")?;
+        let dataset = ShardDataset::open(&data.shards, true).with_context(|| format!("{}: data.shards of the run", checkpoint.display()))?;
+        let facts = ShardFacts::of(&dataset)?;
+        if facts.layout.total() as i64 > model_cfg.vocab_size {
+            bail!(
+                "{}: the shards' vocabulary ({} ids) does not fit the checkpoint's model (vocab_size {}): were the shards re-tokenised?",
+                data.shards.display(), facts.layout.total(), model_cfg.vocab_size
+            );
+        }
+        let text = TextTokenizer::load(&data.shards.join("tokenizer.json"))?;
+        let builder = ExampleBuilder::new(facts, data, sched, &text)?;
+        let vs = nn::VarStore::new(device);
+        let model = PlannerModel::new(&vs.root(), &model_cfg, &builder)?;
+        let src = ModelDir::open(&checkpoint)?;
+        load_weights(&vs, &src, None)?;
+        let _guard = tch::no_grad_guard();
+        for (name, mut var) in vs.variables() {
+            if name.starts_with(HEADS_PREFIX) {
+                let t = src.require(&name).with_context(|| format!("{}: the fine-tuning checkpoint lacks its planning heads", checkpoint.display()))?;
+                if t.size() != var.size() {
+                    bail!("{}: tensor {name:?} has shape {:?}, the run config implies {:?}", checkpoint.display(), t.size(), var.size());
+                }
+                var.f_copy_(&t.f_to_kind(var.kind())?.f_to_device(device)?)?;
+            }
+        }
+        Ok(Self { checkpoint, cfg, vs, model, builder, text, dataset, device })
+    }
+
+    /// Held-out clips (the last `data.eval_clips`).
+    pub fn eval_clips(&self) -> std::ops::Range<u64> {
+        self.dataset.len().saturating_sub(self.builder.data.eval_clips as u64)..self.dataset.len()
+    }
+
+    /// The example of `clip` at its evaluation frame.
+    pub fn example(&self, clip: u64) -> Result<PlanningExample> {
+        self.builder.build(&self.dataset.get(clip)?, clip, self.builder.eval_current(), &self.text)
+    }
+
+    /// Plans one example with the KV-cached inference loop.
+    pub fn plan(&self, ex: &PlanningExample) -> Result<PlanOutput> {
+        let pb = collate_examples(std::slice::from_ref(ex), &self.builder.facts.layout, self.builder.waypoint_dim(), self.device)?;
+        plan(&self.model, &self.builder.facts.layout, ex, &pb, self.builder.sched.max_answer_tokens)
+    }
+}

@@ -1,0 +1,42 @@
+//! Planning with the world model (MODEL.md §7): the fine-tuning sequence's examples and
+//! targets, the heads around the transformer, KV-cached planning inference and the
+//! checkpoint-level evaluation behind `pwm plan` / `pwm eval --checkpoint`.
+
+pub mod config;
+pub mod ego;
+pub mod evaluate;
+pub mod example;
+pub mod heads;
+pub mod infer;
+pub mod load;
+
+pub use evaluate::{eval_checkpoint, evaluate_checkpoint, EvalOptions};
+pub use load::LoadedPlanner;
+
+use crate::model::{Phi, PhiConfig};
+use anyhow::Result;
+use example::{ExampleBuilder, PlanningBatch};
+use heads::PlanningHeads;
+use tch::{nn, Tensor};
+
+/// The transformer plus its planning heads.
+#[derive(Debug)]
+pub struct PlannerModel {
+    pub phi: Phi,
+    pub heads: PlanningHeads,
+}
+
+impl PlannerModel {
+    /// Builds both at the VarStore root (`model.*`, `lm_head.*`, `planner.*`).
+    pub fn new(root: &nn::Path, model_cfg: &PhiConfig, builder: &ExampleBuilder) -> Result<Self> {
+        let phi = Phi::new(root, model_cfg)?;
+        let style = builder.data.style;
+        let heads = PlanningHeads::new(root, model_cfg.hidden_size, style.ego_dim() as i64, builder.data.waypoints as i64, style.waypoint_dim() as i64, &builder.sched.heads)?;
+        Ok(Self { phi, heads })
+    }
+
+    /// Teacher-forced forward of a batch: (logits `[B, L, V]`, waypoints `[B, M, O]`).
+    pub fn forward(&self, pb: &PlanningBatch) -> Result<(Tensor, Tensor)> {
+        self.heads.forward(&self.phi, &pb.batch.ids_BL, &pb.batch.mask_B1LL, &pb.slots)
+    }
+}

@@ -1,0 +1,213 @@
+//! Schedule 3: planning fine-tuning (MODEL.md §7). The PWM transformer reads history frames,
+//! the command and the ego status, answers in text, forecasts the future frames and plans the
+//! trajectory through its action queries.
+//!
+//! Loss = weight_text · shifted text CE + weight_video · future-frame DFL (plain CE with
+//! `schedule.dfl = false`) + weight_traj · masked trajectory L1. Switches: `data.future_frames`
+//! (0 = no forecasting), `schedule.ego_status`, `schedule.dfl`, `schedule.text_task`.
+//!
+//! Data: `video_clips` token shards with planning truth; each draw picks a clip and a current
+//! frame inside it (uniformly over the frames where history and future fit). The last
+//! `data.eval_clips` clips are held out; evaluation uses their middle frame.
+
+use crate::checkpoint::resolve_checkpoint_dir;
+use crate::config::Config;
+use crate::data::loader::{Loader, LoaderSpec};
+use crate::data::sampler::StreamPosition;
+use crate::data::shards::ShardDataset;
+use crate::engine::runtime::splitmix64;
+use crate::engine::{MicroBatch, Task};
+use crate::loss::{dynamic_focal_loss, shifted_cross_entropy};
+use crate::model::{load_weights, ModelDir, PhiConfig};
+use crate::observe::MetricsSink;
+use crate::planner::config::{FinetuneData, FinetuneSchedule, TextTask};
+use crate::planner::example::{collate_examples, trajectory_l1, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
+use crate::planner::heads::HEADS_PREFIX;
+use crate::planner::PlannerModel;
+use crate::text::TextTokenizer;
+use anyhow::{bail, Context, Result};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use tch::{nn, Device, Kind, Tensor};
+
+/// The fine-tuning task.
+pub struct FinetuneTask {
+    vs: nn::VarStore,
+    planner: PlannerModel,
+    builder: Arc<ExampleBuilder>,
+    text: Arc<TextTokenizer>,
+    dataset: Arc<ShardDataset>,
+    loader: Loader<PlanningExample>,
+    n_train: u64,
+    device: Device,
+}
+
+/// The transformer config of a fine-tuning run: `[model]`, or (when `[model]` is absent and
+/// `checkpoint.init_from` is set) the config of the model it starts from.
+pub fn finetune_model_config(cfg: &Config, vocab_total: i64) -> Result<PhiConfig> {
+    let file = cfg.source.display();
+    let mut model_cfg: PhiConfig = if cfg.model.is_empty() && !cfg.checkpoint.init_from.is_empty() {
+        let src = init_source(Path::new(&cfg.checkpoint.init_from))?;
+        ModelDir::open(&src)?.config
+    } else {
+        cfg.section("model")?
+    };
+    if model_cfg.vocab_size == 0 {
+        model_cfg.vocab_size = vocab_total;
+    } else if model_cfg.vocab_size < vocab_total {
+        bail!("config {file}: key `model.vocab_size` = {} is smaller than the shards' vocabulary ({vocab_total} ids)", model_cfg.vocab_size);
+    }
+    model_cfg.validate()?;
+    Ok(model_cfg)
+}
+
+/// A run or step directory (pwm) or a HF / Show-o model directory.
+fn init_source(path: &Path) -> Result<std::path::PathBuf> {
+    if path.join("checkpoints").is_dir() || path.join(crate::checkpoint::MANIFEST).is_file() {
+        resolve_checkpoint_dir(path)
+    } else {
+        Ok(path.to_path_buf())
+    }
+}
+
+impl FinetuneTask {
+    pub fn new(cfg: &mut Config, device: Device, kind: Kind, rank: usize, world: usize) -> Result<Self> {
+        let file = cfg.source.display().to_string();
+        let data: FinetuneData = cfg.section("data")?;
+        let sched: FinetuneSchedule = cfg.section("schedule")?;
+        let dataset = Arc::new(ShardDataset::open(&data.shards, true).with_context(|| format!("config {file}: data.shards"))?);
+        let facts = ShardFacts::of(&dataset).with_context(|| format!("config {file}: data.shards"))?;
+        data.validate(&file, facts.frames, facts.waypoints)?;
+        if sched.text_task != TextTask::None && sched.weight_text <= 0.0 {
+            bail!("config {file}: schedule.text_task = {:?} needs schedule.weight_text > 0 (or text_task = \"none\")", sched.text_task);
+        }
+        let model_cfg = finetune_model_config(cfg, facts.layout.total() as i64)?;
+        let text_path = data.shards.join("tokenizer.json");
+        let text = Arc::new(TextTokenizer::load(&text_path)?);
+        crate::text::check_fits(&text, facts.layout.text_vocab_size(), facts.layout.sot(), &text_path)?;
+        let n_train = dataset.len().saturating_sub(data.eval_clips as u64);
+        if n_train == 0 {
+            bail!("config {file}: data.eval_clips = {} leaves no training clip of {}", data.eval_clips, dataset.len());
+        }
+        let builder = Arc::new(ExampleBuilder::new(facts, data.clone(), sched.clone(), &text)?);
+        let probe = builder.build(&dataset.get(0)?, 0, builder.eval_current(), &text)?;
+        if probe.sample.len() as i64 > model_cfg.max_position_embeddings {
+            bail!("config {file}: planning samples are {} tokens, more than model.max_position_embeddings = {}", probe.sample.len(), model_cfg.max_position_embeddings);
+        }
+        cfg.resolve_section("model", &model_cfg)?;
+        cfg.resolve_section("data", &data)?;
+        cfg.resolve_section("schedule", &sched)?;
+
+        tch::manual_seed(cfg.run.seed as i64);
+        let mut vs = nn::VarStore::new(device);
+        let planner = PlannerModel::new(&vs.root(), &model_cfg, &builder)?;
+        if kind != Kind::Float {
+            vs.set_kind(kind);
+        }
+        let (ds, b, t) = (Arc::clone(&dataset), Arc::clone(&builder), Arc::clone(&text));
+        let seed = cfg.run.seed;
+        let sample = Arc::new(move |i: u64, pos: u64| b.build(&ds.get(i)?, i, b.train_current(splitmix64(seed ^ pos)), &t));
+        let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank, world, prefetch: data.prefetch };
+        let loader = Loader::new(spec, sample)?;
+        Ok(Self { vs, planner, builder, text, dataset, loader, n_train, device })
+    }
+
+    /// Weighted loss and its parts on a collated batch.
+    fn losses(&self, pb: &PlanningBatch) -> Result<(Tensor, Vec<(String, Tensor)>)> {
+        let sched = &self.builder.sched;
+        let (logits, wp) = self.planner.forward(pb)?;
+        let traj = trajectory_l1(&wp, &pb.target_BMO, &pb.valid_BM)?;
+        let mut loss = &traj * sched.weight_traj;
+        let mut parts = vec![("traj_l1".to_string(), traj.detach())];
+        if sched.text_task != TextTask::None {
+            let t = shifted_cross_entropy(&logits, &pb.batch.text_labels_BL)?;
+            loss = loss + &t * sched.weight_text;
+            parts.push(("text".into(), t.detach()));
+        }
+        if self.builder.data.future_frames > 1 && sched.weight_video > 0.0 {
+            let v = dynamic_focal_loss(&logits, &pb.batch.frame_labels_BL, &pb.batch.unchanged_BL, &sched.frame_loss())?;
+            loss = loss + &v * sched.weight_video;
+            parts.push(("video".into(), v.detach()));
+        }
+        Ok((loss, parts))
+    }
+
+    /// Held-out examples at their evaluation frame.
+    pub fn eval_examples(&self) -> Result<Vec<PlanningExample>> {
+        let t = self.builder.eval_current();
+        (self.n_train..self.dataset.len()).map(|i| self.builder.build(&self.dataset.get(i)?, i, t, &self.text)).collect()
+    }
+}
+
+impl Task for FinetuneTask {
+    fn named_parameters(&self) -> Vec<(String, Tensor)> {
+        self.vs.variables().into_iter().collect()
+    }
+
+    fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
+        let examples = self.loader.next_batch()?;
+        let data_wait_s = self.loader.take_wait();
+        let pb = collate_examples(&examples, &self.builder.facts.layout, self.builder.waypoint_dim(), self.device)?;
+        let tokens = examples.iter().map(|e| e.sample.len() as u64).sum();
+        let (loss, parts) = self.losses(&pb)?;
+        Ok(MicroBatch { loss, parts, tokens, samples: examples.len() as u64, data_wait_s })
+    }
+
+    fn flops_per_token(&self) -> f64 {
+        let n: i64 = self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
+        6.0 * n as f64
+    }
+
+    fn init_from(&mut self, path: &Path) -> Result<()> {
+        let src = ModelDir::open(&init_source(path)?)?;
+        load_weights(&self.vs, &src, Some(&self.builder.facts.layout))?;
+        // A fine-tuning checkpoint also carries the heads: take them when their shapes fit.
+        let _guard = tch::no_grad_guard();
+        let mut loaded = 0;
+        for (name, mut var) in self.vs.variables() {
+            if !name.starts_with(HEADS_PREFIX) {
+                continue;
+            }
+            if let Some(t) = src.tensor(&name)? {
+                if t.size() != var.size() {
+                    bail!("{}: tensor {name:?} has shape {:?}, the planner expects {:?}", src.dir.display(), t.size(), var.size());
+                }
+                var.f_copy_(&t.f_to_kind(var.kind())?.f_to_device(var.device())?)?;
+                loaded += 1;
+            }
+        }
+        tracing::info!(from = %src.dir.display(), heads_loaded = loaded, "initial weights");
+        Ok(())
+    }
+
+    fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
+        let examples = self.eval_examples()?;
+        let pb = collate_examples(&examples, &self.builder.facts.layout, self.builder.waypoint_dim(), self.device)?;
+        let (wp, parts) = tch::no_grad(|| -> Result<_> {
+            let (_, wp) = self.planner.forward(&pb)?;
+            Ok((wp, self.losses(&pb)?.1))
+        })?;
+        let mut m: BTreeMap<String, f64> = parts.into_iter().map(|(k, v)| (format!("eval_{k}"), v.double_value(&[]))).collect();
+        // Teacher-forced L2 (ground-truth frames and text in the sequence) of x, y.
+        let d = (wp.narrow(2, 0, 2) - pb.target_BMO.narrow(2, 0, 2)).square().sum_dim_intlist(2, false, Kind::Float).sqrt();
+        let l2 = (d * &pb.valid_BM).sum(Kind::Float) / pb.valid_BM.sum(Kind::Float).clamp_min(1.0);
+        m.insert("eval_l2_teacher_forced".into(), l2.double_value(&[]));
+        if let Some(s) = sink {
+            for (k, v) in &m {
+                s.scalar(&format!("eval/{k}"), step, *v)?;
+            }
+        }
+        Ok(m)
+    }
+
+    fn state(&self) -> serde_json::Value {
+        serde_json::json!({ "stream": self.loader.position() })
+    }
+
+    fn load_state(&mut self, state: &serde_json::Value) -> Result<()> {
+        let pos: StreamPosition = serde_json::from_value(state["stream"].clone()).context("fine-tuning state has no `stream`")?;
+        self.loader.restore(pos);
+        Ok(())
+    }
+}
