@@ -5,7 +5,9 @@ pub mod ckpt;
 pub mod data;
 pub mod decode;
 pub mod env;
+pub mod eval;
 pub mod forecast;
+pub mod plan;
 
 use crate::config::Config;
 use anyhow::Result;
@@ -56,6 +58,16 @@ pub enum Command {
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
     },
+    /// Plan held-out clips with a fine-tuning checkpoint: waypoints, answer text, forecast
+    /// frames (PNG) and a BEV plot per clip.
+    Plan {
+        /// A run directory or one checkpoint directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// `plan.clips`, `plan.device`, `plan.out`, `plan.bev.*`.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
     /// Forecast future frames of held-out clips from a pretraining checkpoint (PNG + codes).
     Forecast {
         /// A run directory or one checkpoint directory.
@@ -77,6 +89,9 @@ pub enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Planning metrics (Markdown + JSON): of a fine-tuned checkpoint (`--checkpoint`), or of
+    /// another planner's predictions on a nuScenes-layout dataset (`--dataset --predictions`).
+    Eval(eval::EvalArgs),
     /// Checkpoint tools.
     Ckpt {
         #[command(subcommand)]
@@ -180,6 +195,8 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Decode { checkpoint, codes, out } => decode::run(&checkpoint, &codes, &out),
         Command::Forecast { checkpoint, set } => forecast::run(&checkpoint, &set),
+        Command::Plan { checkpoint, set } => plan::run(&checkpoint, &set),
+        Command::Eval(args) => eval::run(&args),
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
         Command::Demo { out } => crate::demo::run(&out),
         Command::Bench { which, device } => crate::bench::run(&which, &device),

@@ -185,10 +185,14 @@ pub struct HeadsConfig {
     pub ego_hidden: i64,
     /// Hidden width of the action head (D → hidden SiLU → hidden → out).
     pub action_hidden: i64,
+    /// Metres per unit of the action head's output. Waypoints reach tens of metres while a
+    /// freshly initialised head outputs values near 0: a scale of ~10 puts the targets at O(1)
+    /// for the optimiser (1.0 = the raw head of the paper's code).
+    pub output_scale: f64,
 }
 
 impl Default for HeadsConfig {
     fn default() -> Self {
-        Self { ego_hidden: 1024, action_hidden: 1024 }
+        Self { ego_hidden: 1024, action_hidden: 1024, output_scale: 1.0 }
     }
 }

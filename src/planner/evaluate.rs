@@ -61,7 +61,7 @@ impl Default for EvalOptions {
 }
 
 /// The synthetic world the planner's shards were made from.
-fn world_of(p: &LoadedPlanner) -> Result<SynthConfig> {
+pub(crate) fn world_of(p: &LoadedPlanner) -> Result<SynthConfig> {
     let meta = &p.dataset.index.meta;
     serde_json::from_value(meta["synth"].clone())
         .map_err(|e| anyhow!("{}: the shard meta has no usable `synth` config ({e}): evaluation needs shards tokenised from the synthetic world", p.dataset.dir.display()))
@@ -101,7 +101,7 @@ pub fn plan_clips(p: &LoadedPlanner, n: usize) -> Result<Vec<PlannedClip>> {
 }
 
 /// The evaluation cases of planned clips (clip index = scene index of the synthetic world).
-fn cases_of(world: &SynthConfig, planned: &[PlannedClip], waypoints: usize, with_pdm: bool) -> Result<Vec<EvalCase>> {
+pub(crate) fn cases_of(world: &SynthConfig, planned: &[PlannedClip], waypoints: usize, with_pdm: bool) -> Result<Vec<EvalCase>> {
     planned
         .iter()
         .map(|c| synthetic_case(world, &SceneSim::new(world, c.clip as usize)?, c.clip as usize, c.current, waypoints, with_pdm))
@@ -145,11 +145,11 @@ fn context_codes(p: &LoadedPlanner, c: &PlannedClip) -> Result<Vec<Vec<i64>>> {
     }).collect())
 }
 
-fn device_of(name: &str) -> Result<Device> {
+pub(crate) fn device_of(name: &str) -> Result<Device> {
     crate::engine::runtime::select_device(&crate::config::RunConfig { device: name.to_string(), ..Default::default() }, 0)
 }
 
-fn output_dir(p: &LoadedPlanner, out: &str, default: &str) -> Result<PathBuf> {
+pub(crate) fn output_dir(p: &LoadedPlanner, out: &str, default: &str) -> Result<PathBuf> {
     let dir = if out.is_empty() {
         // <run>/checkpoints/step-N → <run>/<default>
         p.checkpoint.parent().and_then(Path::parent).map(|r| r.join(default)).unwrap_or_else(|| PathBuf::from(default))
@@ -161,7 +161,7 @@ fn output_dir(p: &LoadedPlanner, out: &str, default: &str) -> Result<PathBuf> {
 }
 
 /// Writes the BEV plot and forecast strip of the first `n` planned clips.
-fn write_pictures(p: &LoadedPlanner, painter: &FramePainter, planned: &[PlannedClip], cases: &[EvalCase], cv: &[Vec<[f64; 3]>], n: usize, bev: &BevConfig, dir: &Path) -> Result<Vec<(PathBuf, Option<PathBuf>)>> {
+pub(crate) fn write_pictures(p: &LoadedPlanner, painter: &FramePainter, planned: &[PlannedClip], cases: &[EvalCase], cv: &[Vec<[f64; 3]>], n: usize, bev: &BevConfig, dir: &Path) -> Result<Vec<(PathBuf, Option<PathBuf>)>> {
     let mut written = Vec::new();
     for ((c, case), cv) in planned.iter().zip(cases).zip(cv).take(n) {
         let extra = [BevTrajectory { points: cv, color: [150, 150, 150] }];

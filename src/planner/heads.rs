@@ -46,13 +46,14 @@ pub struct PlanningHeads {
     head_fc2: Linear,
     head_fc3: Linear,
     waypoint_dim: i64,
+    output_scale: f64,
 }
 
 impl PlanningHeads {
     /// Creates the heads under `root / planner` for a model of width `hidden`.
     pub fn new(root: &nn::Path, hidden: i64, ego_dim: i64, queries: i64, waypoint_dim: i64, cfg: &HeadsConfig) -> Result<Self> {
-        if cfg.ego_hidden <= 0 || cfg.action_hidden <= 0 {
-            bail!("heads.ego_hidden and heads.action_hidden must be positive");
+        if cfg.ego_hidden <= 0 || cfg.action_hidden <= 0 || cfg.output_scale <= 0.0 {
+            bail!("schedule.heads: ego_hidden, action_hidden and output_scale must be positive");
         }
         let p = root / HEADS_PREFIX;
         let std = 0.02;
@@ -65,6 +66,7 @@ impl PlanningHeads {
             head_fc2: Linear::new(&(&p / "action_head" / "fc2"), cfg.action_hidden, cfg.action_hidden, std)?,
             head_fc3: Linear::new(&(&p / "action_head" / "fc3"), cfg.action_hidden, waypoint_dim, std)?,
             waypoint_dim,
+            output_scale: cfg.output_scale,
         })
     }
 
@@ -114,7 +116,7 @@ impl PlanningHeads {
     pub fn waypoints_of(&self, h_BMD: &Tensor) -> Result<Tensor> {
         let y = self.head_fc1.forward(h_BMD)?.f_silu()?;
         let y = self.head_fc2.forward(&y)?.f_silu()?;
-        let out = self.head_fc3.forward(&y)?.f_to_kind(Kind::Float)?;
+        let out = self.head_fc3.forward(&y)?.f_to_kind(Kind::Float)? * self.output_scale;
         debug_assert_eq!(out.size()[2], self.waypoint_dim);
         Ok(out)
     }

@@ -10,6 +10,9 @@ pub mod heads;
 pub mod infer;
 pub mod load;
 
+#[cfg(test)]
+mod tests;
+
 pub use evaluate::{eval_checkpoint, evaluate_checkpoint, EvalOptions};
 pub use load::LoadedPlanner;
 

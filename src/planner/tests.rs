@@ -1,0 +1,137 @@
+//! Planner tests on a tiny model and a hand-built planning sequence: the slots receive their
+//! embeddings, the action head reads exactly the last m positions, and the KV-cached planning
+//! loop equals a teacher-forced full forward of the sequence it generated.
+
+use super::config::HeadsConfig;
+use super::example::{collate_examples, PlanningExample};
+use super::heads::PlanningHeads;
+use super::infer::plan;
+use super::PlannerModel;
+use crate::model::{Phi, PhiConfig};
+use crate::sequence::planning::{build_planning_sample, PlanningInput};
+use crate::vocab::{VocabConfig, VocabLayout, NUM_NAMED_SPECIALS};
+use tch::{nn::VarStore, Device, Kind, Tensor};
+
+fn layout() -> VocabLayout {
+    VocabLayout::new(&VocabConfig {
+        text_vocab_size: 20,
+        sot_eot_id: 19,
+        num_specials: NUM_NAMED_SPECIALS,
+        context_codebook_size: 8,
+        dynamic_codebook_size: 8,
+        showo_compat_ids: false,
+    })
+    .unwrap()
+}
+
+fn model(layout: &VocabLayout) -> (VarStore, PlannerModel) {
+    tch::manual_seed(5);
+    let vs = VarStore::new(Device::Cpu);
+    let cfg = PhiConfig {
+        vocab_size: layout.total() as i64,
+        hidden_size: 32,
+        num_layers: 2,
+        num_heads: 4,
+        intermediate_size: 64,
+        rotary_dim: 4,
+        max_position_embeddings: 256,
+        initializer_range: 0.2,
+        ..PhiConfig::paper()
+    };
+    let phi = Phi::new(&vs.root(), &cfg).unwrap();
+    let heads = PlanningHeads::new(&vs.root(), 32, 4, 3, 2, &HeadsConfig { ego_hidden: 16, action_hidden: 16, output_scale: 1.0 }).unwrap();
+    // Non-zero action queries, so that writing them is visible.
+    tch::no_grad(|| {
+        for (name, mut t) in vs.variables() {
+            if name.contains("action_queries") {
+                t.copy_(&(Tensor::randn(t.size(), (Kind::Float, Device::Cpu)) * 0.5));
+            }
+        }
+    });
+    (vs, PlannerModel { phi, heads })
+}
+
+fn example(layout: &VocabLayout, answer: &[u32], future: &[Vec<u32>]) -> PlanningExample {
+    let history = vec![vec![1u32, 2, 3], vec![2, 3, 4]];
+    let input = PlanningInput {
+        system_prompt: &[3, 4, 5],
+        history_context: &[1, 2],
+        history: &history,
+        current_context: &[3, 4],
+        with_ego: true,
+        answer: Some(answer),
+        future,
+        num_act: 4,
+        num_queries: 3,
+    };
+    let (sample, slots) = build_planning_sample(layout, &input).unwrap();
+    PlanningExample { sample, slots, clip: 0, current: 0, command: 1, ego: vec![0.5, -1.0, 2.0, 0.1], target: vec![0.0; 6], target_valid: vec![true; 3] }
+}
+
+#[test]
+fn slots_receive_their_embeddings() {
+    let l = layout();
+    let (_vs, m) = model(&l);
+    let ex = example(&l, &[7, 8], &[vec![1, 2, 3], vec![4, 5, 6]]);
+    let pb = collate_examples(std::slice::from_ref(&ex), &l, 2, Device::Cpu).unwrap();
+    let tokens = m.phi.embed(&pb.batch.ids_BL).unwrap();
+    let x = m.heads.fill_slots(&tokens, &pb.slots).unwrap();
+    let row = |t: &Tensor, p: usize| t.get(0).get(p as i64);
+    let vars: std::collections::HashMap<String, Tensor> = _vs.variables().into_iter().collect();
+    let close = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) < 1e-6;
+    assert!(close(&row(&x, ex.slots.command), &vars["planner.command_embed"].get(1)), "command 1's row at the command slot");
+    let ego = m.heads.ego_mlp(&Tensor::from_slice(&ex.ego).view([1, 4])).unwrap().get(0);
+    assert!(close(&row(&x, ex.slots.ego.unwrap()), &ego), "ego MLP output at the ego slot");
+    let queries = &vars["planner.action_queries"];
+    let n = ex.sample.len();
+    assert_eq!(ex.slots.action_queries, vec![n - 3, n - 2, n - 1], "the queries are the last m positions");
+    for (k, &p) in ex.slots.action_queries.iter().enumerate() {
+        assert!(close(&row(&x, p), &queries.get(k as i64)));
+    }
+    // The fourth-last <|act|> keeps its token embedding, as does every other position.
+    let changed: Vec<usize> = (0..n).filter(|&p| !close(&row(&x, p), &row(&tokens, p))).collect();
+    let mut want = vec![ex.slots.command, ex.slots.ego.unwrap()];
+    want.extend(&ex.slots.action_queries);
+    assert_eq!(changed, want);
+}
+
+#[test]
+fn action_head_reads_exactly_the_query_positions() {
+    let l = layout();
+    let (_vs, m) = model(&l);
+    let ex = example(&l, &[7, 8], &[vec![1, 2, 3], vec![4, 5, 6]]);
+    let pb = collate_examples(std::slice::from_ref(&ex), &l, 2, Device::Cpu).unwrap();
+    let n = ex.sample.len() as i64;
+    let h = Tensor::randn([1, n, 32], (Kind::Float, Device::Cpu));
+    let base = m.heads.waypoints(&h, &pb.slots.query_pos_BM).unwrap();
+    for p in 0..n {
+        let mut h2 = h.copy();
+        let _ = h2.get(0).get(p).f_add_scalar_(3.0).unwrap();
+        let moved = (m.heads.waypoints(&h2, &pb.slots.query_pos_BM).unwrap() - &base).abs().max().double_value(&[]) > 1e-6;
+        assert_eq!(moved, ex.slots.action_queries.contains(&(p as usize)), "position {p}");
+    }
+}
+
+#[test]
+fn cached_plan_equals_the_full_forward_of_its_own_output() {
+    let l = layout();
+    let (_vs, m) = model(&l);
+    let seed = vec![1u32, 2, 3];
+    let ex = example(&l, &[7, 8], &[seed.clone(), vec![4, 5, 6], vec![0, 1, 2]]);
+    let pb = collate_examples(std::slice::from_ref(&ex), &l, 2, Device::Cpu).unwrap();
+    let out = plan(&m, &l, &ex, &pb, 5).unwrap();
+    assert_eq!(out.frames.len(), 2, "two forecast frames after the seed");
+    // Rebuild the sequence with what the loop generated and run it uncached in one call.
+    let answer: Vec<u32> = out.answer.iter().copied().filter(|&t| t != l.eot()).collect();
+    let mut future = vec![seed];
+    future.extend(out.frames.iter().cloned());
+    let replay = example(&l, &answer, &future);
+    let rb = collate_examples(std::slice::from_ref(&replay), &l, 2, Device::Cpu).unwrap();
+    let (_, wp) = tch::no_grad(|| m.forward(&rb)).unwrap();
+    let cached = Tensor::from_slice(&out.waypoints.iter().flatten().map(|&v| v as f32).collect::<Vec<_>>()).view([1, 3, 2]);
+    let diff = (wp - cached).abs().max().double_value(&[]);
+    assert!(diff < 1e-4, "cached plan vs full forward: {diff}");
+    // prefill + answer tokens (+ eot) + 3 frames + the action chunk.
+    let text_calls = out.answer.len() + usize::from(out.answer.last() != Some(&l.eot()));
+    assert_eq!(out.forward_calls, 1 + text_calls + 3 + 1);
+}
