@@ -1,0 +1,37 @@
+//! Planning evaluation: the samples a planner is scored on, the baselines every report compares
+//! against, the scoring itself (L2 and collision under both published protocols, the NAVSIM PDM
+//! score where a scene carries one), the report (`metrics.json` + Markdown) and BEV plots.
+//!
+//! Layering (STYLE.md): evaluation uses `data`, `world` and `metrics` and never the engine, so a
+//! planner's outputs can be scored without a training run (`pwm eval --predictions`), and the
+//! fine-tuning schedule can score its own forecasts with the very same code.
+//!
+//! - [`cases`]: [`EvalCase`] = one sample (ground truth, mask, future boxes, ego status, optional
+//!   [`PdmScene`](crate::metrics::pdms::PdmScene)), built from the synthetic world
+//!   ([`synthetic_case`]) or from a nuScenes-layout dataroot ([`nuscenes_cases`]);
+//! - [`features`]: the ego-status vectors planners condition on ([`ego_status_13`],
+//!   [`navsim_ego_8`]);
+//! - [`pdm_scene`]: the synthetic world's map and traffic as a PDM scene;
+//! - [`baselines`]: constant velocity and the ego-status MLP;
+//! - [`score`]: predictions → [`MethodScores`];
+//! - [`report`]: [`EvalReport`] → `metrics.json` and `report.md`;
+//! - [`bev`]: bird's-eye-view PNGs of a case with its trajectories.
+
+pub mod baselines;
+pub mod bev;
+pub mod cases;
+pub mod features;
+pub mod nuscenes;
+pub mod pdm_scene;
+pub mod report;
+pub mod score;
+
+pub use baselines::{constant_velocity, EgoMlp, EgoMlpConfig};
+pub use bev::{render_bev, save_bev, BevConfig, BevTrajectory};
+pub use cases::{synthetic_case, synthetic_cases, EvalCase};
+pub use features::{ego_status_13, navsim_ego_8, EGO_STATUS_13, NAVSIM_EGO_8};
+pub use nuscenes::{find_nuscenes_version, nuscenes_cases};
+pub use pdm_scene::synthetic_pdm_scene;
+pub use report::{EvalReport, REPORT_JSON, REPORT_MD};
+pub use cases::headings_of;
+pub use score::{score, EvalConfig, Horizons, MethodScores, PdmsScores, ProtocolPair};
