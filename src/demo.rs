@@ -1,12 +1,15 @@
 //! `pwm demo`: the pipeline on the embedded default (the synthetic world), on a CPU, with the
 //! debug configs: tokenizer stage 1 (Q_h) and stage 2 (Q_l with context), tokenizing the world
-//! into shards, PWM pretraining (3:1:1 with the Dynamic Focal Loss), forecasting held-out clips.
-//! It writes `report.md` with every stage's metrics and the forecast strips, plus TensorBoard
-//! logs under each stage's run directory. Planning fine-tuning and evaluation join it with their
-//! schedules.
+//! into shards, PWM pretraining (3:1:1 with the Dynamic Focal Loss), forecasting held-out clips,
+//! planning fine-tuning from the pretraining run (with forecasting, and the same run with
+//! forecasting off as an ablation), and the planning evaluation against the baselines.
+//! It writes `report.md` with every stage's metrics, the metric tables, forecast strips and BEV
+//! plots, plus TensorBoard logs under each stage's run directory.
 
 use crate::config::Config;
 use crate::dist::SingleProcess;
+use crate::eval::EvalReport;
+use crate::planner::{evaluate_checkpoint, EvalOptions};
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -16,6 +19,7 @@ const TOKENIZER_HIGH: &str = include_str!("../configs/debug/tokenizer_high.toml"
 const TOKENIZER_LOW: &str = include_str!("../configs/debug/tokenizer.toml");
 const TOKENIZE: &str = include_str!("../configs/debug/tokenize.toml");
 const PRETRAIN: &str = include_str!("../configs/debug/pretrain.toml");
+const FINETUNE: &str = include_str!("../configs/debug/finetune_nuscenes.toml");
 
 fn config(text: &str, name: &str, sets: &[String]) -> Result<Config> {
     Config::from_toml_str(text, Path::new(name), sets)
@@ -48,10 +52,27 @@ pub fn run(out: &Path) -> Result<()> {
     let pre_eval = train(PRETRAIN, "configs/debug/pretrain.toml", &pretrain, &[format!("data.shards={}", shards.display())])?;
     println!("demo: forecast");
     crate::cli::forecast::run(&pretrain, &["forecast.frames=6".into(), "forecast.clips=3".into()])?;
+    let (finetune, no_forecast) = (out.join("finetune"), out.join("finetune-no-forecast"));
+    let ft_sets = |extra: &[&str]| -> Vec<String> {
+        let mut v = vec![format!("data.shards={}", shards.display()), format!("checkpoint.init_from={}", pretrain.display())];
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let ft_eval = train(FINETUNE, "configs/debug/finetune_nuscenes.toml", &finetune, &ft_sets(&[]))?;
+    train(FINETUNE, "configs/debug/finetune_nuscenes.toml", &no_forecast, &ft_sets(&["data.future_frames=0", "run.name=finetune-no-forecast-debug"]))?;
+    println!("demo: evaluate");
+    let opts = EvalOptions { compare: no_forecast.display().to_string(), ..Default::default() };
+    let ev = evaluate_checkpoint(&finetune, &opts, Some(&out.join("eval")))?;
 
     let mut md = String::from("# pwm demo: the synthetic driving world\n\n");
     let _ = writeln!(md, "Ran in {:.0} s on the CPU (`pwm demo`). Each stage's run directory holds its resolved config, `metrics.jsonl`, `eval.jsonl`, TensorBoard logs (`tb/`) and checkpoints.\n", start.elapsed().as_secs_f64());
-    for (title, dir, eval) in [("Tokenizer stage 1 (Q_h, context frames)", &high, &high_eval), ("Tokenizer stage 2 (Q_l, dynamic frames, with context)", &low, &low_eval), ("PWM pretraining (held-out clips)", &pretrain, &pre_eval)] {
+    let _ = writeln!(md, "{}\n", planning_verdict(&ev.report));
+    for (title, dir, eval) in [
+        ("Tokenizer stage 1 (Q_h, context frames)", &high, &high_eval),
+        ("Tokenizer stage 2 (Q_l, dynamic frames, with context)", &low, &low_eval),
+        ("PWM pretraining (held-out clips)", &pretrain, &pre_eval),
+        ("Planning fine-tuning (held-out clips, teacher-forced)", &finetune, &ft_eval),
+    ] {
         let _ = writeln!(md, "## {title}\n\nRun: `{}`\n\n| metric | value |\n|---|---|", dir.display());
         for (k, v) in eval {
             let _ = writeln!(md, "| {k} | {v:.4} |");
@@ -65,8 +86,32 @@ pub fn run(out: &Path) -> Result<()> {
         let rel = Path::new(png).strip_prefix(out).map(|p| p.display().to_string()).unwrap_or_else(|_| png.to_string());
         let _ = writeln!(md, "Clip {}: token accuracy {:.3}, {} forward calls for {} frames, {:.0} frames/s\n\n![forecast]({rel})\n", c["clip"], c["token_accuracy"].as_f64().unwrap_or(0.0), c["forward_calls"], c["forecast"].as_array().map(|a| a.len()).unwrap_or(0), c["frames_per_s"].as_f64().unwrap_or(0.0));
     }
+    md.push_str("## Planning evaluation (KV-cached inference on held-out clips)\n\n");
+    // The evaluation report's own Markdown, one heading level down.
+    for line in ev.report.markdown().lines().skip(1) {
+        let _ = writeln!(md, "{}", if line.starts_with('#') { format!("#{line}") } else { line.to_string() });
+    }
+    md.push_str("\n### BEV plots (green: ground truth, red: PWM, grey: constant velocity) and forecast strips\n\n");
+    for (bev, strip) in &ev.pictures {
+        let rel = |p: &Path| p.strip_prefix(out).map(|p| p.display().to_string()).unwrap_or_else(|_| p.display().to_string());
+        let _ = write!(md, "![bev]({}) ", rel(bev));
+        if let Some(s) = strip {
+            let _ = write!(md, "![forecast]({})", rel(s));
+        }
+        md.push_str("\n\n");
+    }
     let report = out.join("report.md");
     std::fs::write(&report, md).with_context(|| format!("cannot write {}", report.display()))?;
     println!("demo: done in {:.0} s; report {}", start.elapsed().as_secs_f64(), report.display());
     Ok(())
+}
+
+/// One sentence comparing PWM with constant velocity on L2 (default protocol, average).
+fn planning_verdict(report: &EvalReport) -> String {
+    let avg = |name: &str| report.methods.iter().find(|m| m.method == name).and_then(|m| m.l2_m.default.avg);
+    match (avg("PWM (pwm)"), avg("constant velocity")) {
+        (Some(p), Some(c)) if p < c => format!("**Planning: the fine-tuned model beats constant velocity on held-out scenes: L2 (ST-P3 avg) {p:.3} m vs {c:.3} m ({:.0} % lower).**", 100.0 * (c - p) / c),
+        (Some(p), Some(c)) => format!("**Planning: the fine-tuned model does NOT beat constant velocity on held-out scenes: L2 (ST-P3 avg) {p:.3} m vs {c:.3} m.**"),
+        _ => "**Planning: no L2 to compare.**".into(),
+    }
 }

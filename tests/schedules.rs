@@ -1,5 +1,6 @@
 //! The training schedules end to end on the synthetic world, through the binary, with the
-//! debug configs (shortened): the tokenizer's two stages and PWM pretraining on token shards.
+//! debug configs (shortened): the tokenizer's two stages, PWM pretraining on token shards, and
+//! planning fine-tuning from the pretraining run with `pwm plan` and `pwm eval` on its output.
 
 mod common;
 use common::*;
@@ -122,4 +123,72 @@ fn pretraining_on_shards_learns_video_captions_and_text() {
     for k in ["\"video\"", "\"caption\"", "\"text\""] {
         assert!(log.contains(k), "no {k} loss in metrics.jsonl");
     }
+    finetuning_from_the_pretraining_run(d.path(), &shards, &run);
+}
+
+/// Fine-tuning (both styles) from the pretraining run, then `pwm plan` and `pwm eval`, and the
+/// errors of bad inputs to them.
+fn finetuning_from_the_pretraining_run(dir: &Path, shards: &Path, pretrain: &Path) {
+    let ft = dir.join("finetune");
+    let sets = |extra: &[&str]| -> Vec<String> {
+        let mut v = vec![format!("data.shards={}", shards.display()), format!("checkpoint.init_from={}", pretrain.display()), "train.eval_every=30".into()];
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    train("configs/debug/finetune_nuscenes.toml", &ft, &sets(&["train.steps=90"]));
+    let e = evals(&ft);
+    let (first, last) = (&e[0].1, &e.last().unwrap().1);
+    for k in ["eval_traj_l1", "eval_text", "eval_video"] {
+        assert!(m(last, k) < m(first, k), "{k} did not fall: {first} -> {last}");
+    }
+    // pwm plan: KV-cached planning of held-out clips with pictures.
+    let o = pwm().args(["plan", "--checkpoint", ft.to_str().unwrap(), "--set", "plan.clips=1"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let plan: serde_json::Value = serde_json::from_slice(&std::fs::read(ft.join("plan/plan.json")).unwrap()).unwrap();
+    assert_eq!(plan[0]["waypoints"].as_array().unwrap().len(), 6);
+    assert_eq!(plan[0]["forecast"].as_array().unwrap().len(), 2, "seed + 2 forecast frames");
+    for k in ["bev_png", "forecast_png"] {
+        assert!(Path::new(plan[0][k].as_str().unwrap()).exists(), "{k}");
+    }
+    // pwm eval --checkpoint: the report with the baselines, and predictions that the other
+    // form of pwm eval could score.
+    let o = pwm().args(["eval", "--checkpoint", ft.to_str().unwrap(), "--set", "eval.mlp_scenes=16"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(ft.join("eval/metrics.json")).unwrap()).unwrap();
+    let methods: Vec<&str> = report["methods"].as_array().unwrap().iter().map(|r| r["method"].as_str().unwrap()).collect();
+    assert_eq!(methods, ["PWM (pwm)", "ego-status MLP", "constant velocity"]);
+    for r in report["methods"].as_array().unwrap() {
+        assert!(r["l2_m"]["default"]["avg"].as_f64().unwrap() > 0.0 && r["l2_m"]["uniad"]["avg"].as_f64().is_some(), "{r}");
+    }
+    assert!(report["extra"]["forecast_psnr_db"].as_f64().unwrap() > 5.0);
+    assert!(ft.join("eval/report.md").exists() && ft.join("eval/predictions.json").exists());
+
+    // NAVSIM style: 8 waypoints with heading, no text, PDMS with its sub-scores.
+    let nav = dir.join("finetune-navsim");
+    train("configs/debug/finetune_navsim.toml", &nav, &sets(&["train.steps=20"]));
+    let o = pwm().args(["eval", "--checkpoint", nav.to_str().unwrap(), "--set", "eval.mlp_scenes=0", "--set", "eval.clips=4"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(nav.join("eval/metrics.json")).unwrap()).unwrap();
+    let pdms = &report["methods"][0]["pdms"];
+    for k in ["score", "nc", "dac", "ep", "ttc", "comfort"] {
+        let v = pdms[k].as_f64().unwrap_or_else(|| panic!("no PDMS {k}: {pdms}"));
+        assert!((0.0..=1.0).contains(&v), "{k} = {v}");
+    }
+
+    // Bad inputs: clear errors, no panics.
+    let fails = |args: &[&str], want: &str| {
+        let o = pwm().args(args).output().unwrap();
+        let t = text(&o);
+        assert!(!o.status.success() && t.contains(want) && !t.contains("panicked"), "{args:?}: expected an error containing {want:?}, got:\n{t}");
+    };
+    fails(&["eval", "--checkpoint", dir.join("nope").to_str().unwrap()], "does not exist");
+    fails(&["plan", "--checkpoint", pretrain.to_str().unwrap()], "planning needs a fine-tuning checkpoint");
+    fails(&["eval", "--checkpoint", ft.to_str().unwrap(), "--set", "eval.clipz=3"], "clipz");
+    let other = dir.join("shards-4bit");
+    let o = pwm()
+        .args(["tokenize", "--config", repo_file("configs/debug/tokenize.toml").to_str().unwrap(), "--set", &format!("data.out={}", other.display()), "--set", "data.codec.patch.bits=4", "--set", "data.synth.scenes=20", "--set", "logging.progress=false"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    fails(&["eval", "--checkpoint", ft.to_str().unwrap(), "--set", &format!("eval.shards={}", other.display())], "does not match the checkpoint's model");
 }

@@ -64,7 +64,7 @@ pub enum Command {
         /// A run directory or one checkpoint directory.
         #[arg(long)]
         checkpoint: PathBuf,
-        /// `plan.clips`, `plan.device`, `plan.out`, `plan.bev.*`.
+        /// `plan.clips`, `plan.device`, `plan.out`, `plan.shards`, `plan.bev.*`.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
     },

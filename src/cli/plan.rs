@@ -22,18 +22,21 @@ struct PlanOptions {
     device: String,
     /// Output directory (default `<run dir>/plan`).
     out: String,
+    /// Token shards to plan on instead of the run's `data.shards`.
+    shards: String,
     bev: crate::eval::BevConfig,
 }
 
 impl Default for PlanOptions {
     fn default() -> Self {
-        Self { clips: 2, device: "cpu".into(), out: String::new(), bev: Default::default() }
+        Self { clips: 2, device: "cpu".into(), out: String::new(), shards: String::new(), bev: Default::default() }
     }
 }
 
 pub fn run(checkpoint: &Path, sets: &[String]) -> Result<()> {
     let opts: PlanOptions = command_options("plan", "pwm plan", sets)?;
-    let p = LoadedPlanner::load(checkpoint, device_of(&opts.device)?)?;
+    let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
+    let p = LoadedPlanner::load(checkpoint, device_of(&opts.device)?, shards)?;
     let world = world_of(&p)?;
     let dir = output_dir(&p, &opts.out, "plan")?;
     let planned = plan_clips(&p, opts.clips.max(1))?;

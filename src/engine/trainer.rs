@@ -118,7 +118,7 @@ impl Engine<'_> {
 
         let sched = LrSchedule::from_config(&cfg.optim, cfg.train.steps);
         let mut sink = if rank == 0 { Some(MetricsSink::open(self.run_dir, cfg.logging.tensorboard)?) } else { None };
-        let progress = Progress::new("train", cfg.train.steps, cfg.logging.progress && rank == 0);
+        let progress = Progress::new(&cfg.run.name, cfg.train.steps, cfg.logging.progress && rank == 0);
         progress.set_position(ts.step);
         let accum = cfg.train.grad_accum;
         let stop_at = if cfg.train.stop_at > 0 { cfg.train.stop_at.min(cfg.train.steps) } else { cfg.train.steps };

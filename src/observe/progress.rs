@@ -13,7 +13,7 @@ impl Progress {
     pub fn new(label: &str, total: u64, enabled: bool) -> Self {
         let bar = if enabled { ProgressBar::new(total) } else { ProgressBar::hidden() };
         bar.set_style(
-            ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} (eta {eta})")
+            ProgressStyle::with_template("{prefix:>24} [{bar:30}] {pos}/{len} {msg} (eta {eta})")
                 .unwrap_or_else(|_| ProgressStyle::default_bar())
                 .progress_chars("=> "),
         );

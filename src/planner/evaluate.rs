@@ -30,6 +30,8 @@ pub struct EvalOptions {
     pub device: String,
     /// Output directory (default `<run dir>/eval`).
     pub out: String,
+    /// Token shards to evaluate on instead of the run's `data.shards`.
+    pub shards: String,
     /// BEV plots and forecast strips written (the first clips).
     pub pictures: usize,
     /// Another fine-tuning checkpoint scored on the same clips (e.g. forecasting off).
@@ -49,6 +51,7 @@ impl Default for EvalOptions {
             clips: 0,
             device: "cpu".into(),
             out: String::new(),
+            shards: String::new(),
             pictures: 3,
             compare: String::new(),
             compare_name: "PWM, forecasting off".into(),
@@ -210,7 +213,8 @@ pub struct Evaluation {
 /// Evaluates a fine-tuning checkpoint (see the module docs).
 pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&Path>) -> Result<Evaluation> {
     let device = device_of(&opts.device)?;
-    let p = LoadedPlanner::load(checkpoint, device)?;
+    let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
+    let p = LoadedPlanner::load(checkpoint, device, shards)?;
     let world = world_of(&p)?;
     let data = &p.builder.data;
     let with_pdm = data.style == PlanningStyle::Navsim && data.waypoints == 8;
@@ -225,7 +229,7 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     let mut report = EvalReport::default();
     report.methods.push(score(&cases, &ours, &opts.scoring)?.named("PWM (pwm)"));
     if !opts.compare.is_empty() {
-        let other = LoadedPlanner::load(Path::new(&opts.compare), device)?;
+        let other = LoadedPlanner::load(Path::new(&opts.compare), device, shards)?;
         if other.eval_clips() != p.eval_clips() || other.builder.eval_current() != p.builder.eval_current() {
             bail!("eval.compare = {}: its held-out clips or evaluation frame differ from {}'s", opts.compare, checkpoint.display());
         }

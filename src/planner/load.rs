@@ -30,23 +30,27 @@ pub struct LoadedPlanner {
 }
 
 impl LoadedPlanner {
-    /// Loads a fine-tuning checkpoint (a step directory or a run directory) on `device` in fp32.
-    pub fn load(dir: &Path, device: Device) -> Result<Self> {
+    /// Loads a fine-tuning checkpoint (a step directory or a run directory) on `device` in fp32;
+    /// `shards` replaces the run's `data.shards` (evaluating on another tokenised world).
+    pub fn load(dir: &Path, device: Device, shards: Option<&Path>) -> Result<Self> {
         let checkpoint = resolve_checkpoint_dir(dir)?;
         let manifest = verify(&checkpoint)?;
         let cfg = Config::from_toml_str(&manifest.config, &checkpoint.join(MANIFEST), &[])?;
         if cfg.run.schedule != "finetune" {
             bail!("{}: a `{}` checkpoint; planning needs a fine-tuning checkpoint (run.schedule = \"finetune\")", checkpoint.display(), cfg.run.schedule);
         }
-        let data: FinetuneData = cfg.section("data")?;
+        let mut data: FinetuneData = cfg.section("data")?;
+        if let Some(s) = shards {
+            data.shards = s.to_path_buf();
+        }
         let sched: FinetuneSchedule = cfg.section("schedule")?;
         let model_cfg: PhiConfig = cfg.section("model")?;
         let dataset = ShardDataset::open(&data.shards, true).with_context(|| format!("{}: data.shards of the run", checkpoint.display()))?;
         let facts = ShardFacts::of(&dataset)?;
-        if facts.layout.total() as i64 > model_cfg.vocab_size {
+        if facts.layout.total() as i64 != model_cfg.vocab_size {
             bail!(
-                "{}: the shards' vocabulary ({} ids) does not fit the checkpoint's model (vocab_size {}): were the shards re-tokenised?",
-                data.shards.display(), facts.layout.total(), model_cfg.vocab_size
+                "{}: the shards' vocabulary ({} ids) does not match the checkpoint's model (vocab_size {} in {}): tokenised with another codec or text tokenizer?",
+                data.shards.display(), facts.layout.total(), model_cfg.vocab_size, checkpoint.display()
             );
         }
         let text = TextTokenizer::load(&data.shards.join("tokenizer.json"))?;
