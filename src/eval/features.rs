@@ -22,24 +22,60 @@ pub const EGO_STATUS_13: usize = crate::data::nuscenes::EGO_STATUS_DIM;
 /// Length of [`navsim_ego_8`].
 pub const NAVSIM_EGO_8: usize = 8;
 
-/// The nuScenes-style ego status of frame `now` (see the module docs). `half_second_ago` is
-/// the truth of the frame 0.5 s earlier (`None` at a scene start, which zeroes `hist_*`, as the
-/// nuScenes reader does for a scene's first keyframe).
-pub fn ego_status_13(now: &FrameTruth, half_second_ago: Option<&FrameTruth>) -> [f32; EGO_STATUS_13] {
-    let [vx, vy] = now.velocity;
-    let [ax, ay] = now.acceleration;
-    let speed = vx.hypot(vy);
-    let pose = |t: &FrameTruth| Pose2::new(t.ego_pose[0], t.ego_pose[1], t.ego_pose[2]);
-    let hist = half_second_ago.map(|p| pose(now).relative(&pose(p))).unwrap_or_default();
-    let onehot = |c: u8| if now.command == c { 1.0 } else { 0.0 };
+/// The ego state a vector is computed from: global pose, ego-frame velocity and acceleration,
+/// yaw rate and speed. The token shards store exactly these per frame
+/// ([`crate::tokenize::EGO_FIELDS`]), so fine-tuning and evaluation compute identical vectors.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EgoRow {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    pub vx: f64,
+    pub vy: f64,
+    pub ax: f64,
+    pub ay: f64,
+    pub yaw_rate: f64,
+    pub speed: f64,
+}
+
+impl EgoRow {
+    /// The row of a frame's truth.
+    pub fn from_truth(t: &FrameTruth) -> Self {
+        let [x, y, yaw] = t.ego_pose;
+        Self { x, y, yaw, vx: t.velocity[0], vy: t.velocity[1], ax: t.acceleration[0], ay: t.acceleration[1], yaw_rate: t.yaw_rate, speed: t.velocity[0].hypot(t.velocity[1]) }
+    }
+
+    /// The values stored in the shards' `ego` field, in its order.
+    pub fn to_field(&self) -> [f32; crate::tokenize::EGO_FIELDS] {
+        [self.x, self.y, self.yaw, self.vx, self.vy, self.ax, self.ay, self.yaw_rate, self.speed].map(|v| v as f32)
+    }
+
+    /// Row `f` of a flat `[T, EGO_FIELDS]` shard field.
+    pub fn from_field(ego: &[f32], f: usize) -> Self {
+        let n = crate::tokenize::EGO_FIELDS;
+        let r: Vec<f64> = ego[f * n..(f + 1) * n].iter().map(|&v| v as f64).collect();
+        Self { x: r[0], y: r[1], yaw: r[2], vx: r[3], vy: r[4], ax: r[5], ay: r[6], yaw_rate: r[7], speed: r[8] }
+    }
+
+    fn pose(&self) -> Pose2 {
+        Pose2::new(self.x, self.y, self.yaw)
+    }
+}
+
+/// The nuScenes-style ego status (see the module docs) of a row with command `command`;
+/// `half_second_ago` is the row 0.5 s earlier (`None` at a scene start, which zeroes `hist_*`,
+/// as the nuScenes reader does for a scene's first keyframe).
+pub fn ego_status_13_of(now: &EgoRow, half_second_ago: Option<&EgoRow>, command: u8) -> [f32; EGO_STATUS_13] {
+    let hist = half_second_ago.map(|p| now.pose().relative(&p.pose())).unwrap_or_default();
+    let onehot = |c: u8| if command == c { 1.0 } else { 0.0 };
     let v = [
-        vx,
-        vy,
-        ax,
-        ay,
+        now.vx,
+        now.vy,
+        now.ax,
+        now.ay,
         now.yaw_rate,
-        speed,
-        now.yaw_rate / speed.max(0.5),
+        now.speed,
+        now.yaw_rate / now.speed.max(0.5),
         hist.x,
         hist.y,
         hist.yaw,
@@ -50,13 +86,21 @@ pub fn ego_status_13(now: &FrameTruth, half_second_ago: Option<&FrameTruth>) -> 
     v.map(|x| x as f32)
 }
 
-/// NAVSIM's 8-value ego status of frame `now`: velocity, acceleration, command one-hot (left,
+/// NAVSIM's 8-value ego status of a row: velocity, acceleration, command one-hot (left,
 /// straight, right, unknown). The synthetic world always knows its command, so `unknown` is 0.
+pub fn navsim_ego_8_of(now: &EgoRow, command: u8) -> [f32; NAVSIM_EGO_8] {
+    let onehot = |c: u8| if command == c { 1.0 } else { 0.0 };
+    [now.vx, now.vy, now.ax, now.ay, onehot(CMD_LEFT), onehot(CMD_STRAIGHT), onehot(CMD_RIGHT), 0.0].map(|x| x as f32)
+}
+
+/// [`ego_status_13_of`] on frame truths.
+pub fn ego_status_13(now: &FrameTruth, half_second_ago: Option<&FrameTruth>) -> [f32; EGO_STATUS_13] {
+    ego_status_13_of(&EgoRow::from_truth(now), half_second_ago.map(EgoRow::from_truth).as_ref(), now.command)
+}
+
+/// [`navsim_ego_8_of`] on a frame truth.
 pub fn navsim_ego_8(now: &FrameTruth) -> [f32; NAVSIM_EGO_8] {
-    let onehot = |c: u8| if now.command == c { 1.0 } else { 0.0 };
-    let [vx, vy] = now.velocity;
-    let [ax, ay] = now.acceleration;
-    [vx, vy, ax, ay, onehot(CMD_LEFT), onehot(CMD_STRAIGHT), onehot(CMD_RIGHT), 0.0].map(|x| x as f32)
+    navsim_ego_8_of(&EgoRow::from_truth(now), now.command)
 }
 
 #[cfg(test)]
@@ -86,5 +130,17 @@ mod tests {
         };
         assert_eq!(n[navsim_slot], 1.0);
         assert_eq!(n[4..].iter().sum::<f32>(), 1.0);
+    }
+
+    #[test]
+    fn shard_rows_give_the_same_vectors_as_the_truth() {
+        let cfg = SynthConfig { scenes: 1, frames_per_scene: 24, ..Default::default() };
+        let sim = SceneSim::new(&cfg, 0).unwrap();
+        let (t0, t6) = (sim.truth(&cfg, 0).unwrap(), sim.truth(&cfg, 6).unwrap());
+        let field: Vec<f32> = [&t0, &t6].iter().flat_map(|t| EgoRow::from_truth(t).to_field()).collect();
+        let (r0, r6) = (EgoRow::from_field(&field, 0), EgoRow::from_field(&field, 1));
+        let (a, b) = (ego_status_13(&t6, Some(&t0)), ego_status_13_of(&r6, Some(&r0), t6.command));
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-3), "{a:?} vs {b:?}");
+        assert_eq!(navsim_ego_8(&t6), navsim_ego_8_of(&r6, t6.command));
     }
 }

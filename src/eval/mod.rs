@@ -29,7 +29,7 @@ pub mod score;
 pub use baselines::{constant_velocity, EgoMlp, EgoMlpConfig};
 pub use bev::{render_bev, save_bev, BevConfig, BevTrajectory};
 pub use cases::{synthetic_case, synthetic_cases, EvalCase};
-pub use features::{ego_status_13, navsim_ego_8, EGO_STATUS_13, NAVSIM_EGO_8};
+pub use features::{ego_status_13, ego_status_13_of, navsim_ego_8, navsim_ego_8_of, EgoRow, EGO_STATUS_13, NAVSIM_EGO_8};
 pub use nuscenes::{find_nuscenes_version, nuscenes_cases};
 pub use pdm_scene::synthetic_pdm_scene;
 pub use report::{EvalReport, REPORT_JSON, REPORT_MD};

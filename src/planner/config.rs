@@ -29,8 +29,8 @@ impl PlanningStyle {
     /// Length of the ego-status vector fed to the ego MLP.
     pub fn ego_dim(self) -> usize {
         match self {
-            PlanningStyle::Nuscenes => super::ego::NUSCENES_EGO_DIM,
-            PlanningStyle::Navsim => super::ego::NAVSIM_EGO_DIM,
+            PlanningStyle::Nuscenes => crate::eval::EGO_STATUS_13,
+            PlanningStyle::Navsim => crate::eval::NAVSIM_EGO_8,
         }
     }
 }
@@ -189,10 +189,23 @@ pub struct HeadsConfig {
     /// freshly initialised head outputs values near 0: a scale of ~10 puts the targets at O(1)
     /// for the optimiser (1.0 = the raw head of the paper's code).
     pub output_scale: f64,
+    /// Typical magnitude of each ego-status value; the ego MLP sees value / scale, so that
+    /// speeds of 10 m/s and yaw rates of 0.1 rad/s reach it at similar sizes. Empty = the
+    /// physical scales of the style ([`default_ego_scale`]).
+    pub ego_input_scale: Vec<f64>,
+}
+
+/// Typical magnitudes of the ego-status values of a style (see
+/// [`crate::eval::features`] for the layouts): m/s, m/s², rad/s, 1/m, m, rad, one-hots 1.
+pub fn default_ego_scale(style: PlanningStyle) -> Vec<f64> {
+    match style {
+        PlanningStyle::Nuscenes => vec![10.0, 1.0, 2.0, 2.0, 0.2, 10.0, 0.05, 5.0, 0.5, 0.1, 1.0, 1.0, 1.0],
+        PlanningStyle::Navsim => vec![10.0, 1.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0],
+    }
 }
 
 impl Default for HeadsConfig {
     fn default() -> Self {
-        Self { ego_hidden: 1024, action_hidden: 1024, output_scale: 1.0 }
+        Self { ego_hidden: 1024, action_hidden: 1024, output_scale: 1.0, ego_input_scale: Vec::new() }
     }
 }

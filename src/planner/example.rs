@@ -5,7 +5,7 @@
 //! Legend: B batch, L tokens, M waypoints, O values per waypoint, E ego values.
 
 use super::config::{FinetuneData, FinetuneSchedule, PlanningStyle, TextTask};
-use super::ego::{navsim_ego_status, nuscenes_ego_status, EgoRow};
+use crate::eval::{ego_status_13_of, navsim_ego_8_of, EgoRow};
 use super::heads::SlotTensors;
 use crate::data::shards::{Record, ShardDataset};
 use crate::sequence::planning::{build_planning_sample, PlanningInput, PlanningSlots};
@@ -115,9 +115,9 @@ impl ExampleBuilder {
             PlanningStyle::Nuscenes => {
                 let back = self.facts.fps / 2;
                 let earlier = (t >= back).then(|| EgoRow::from_field(ego, t - back));
-                nuscenes_ego_status(&now, earlier.as_ref(), command)
+                ego_status_13_of(&now, earlier.as_ref(), command).to_vec()
             }
-            PlanningStyle::Navsim => navsim_ego_status(&now, command),
+            PlanningStyle::Navsim => navsim_ego_8_of(&now, command).to_vec(),
         })
     }
 

@@ -47,14 +47,21 @@ pub struct PlanningHeads {
     head_fc3: Linear,
     waypoint_dim: i64,
     output_scale: f64,
+    /// `[E]`: what the ego vector is divided by before the MLP (a constant, not trained).
+    ego_scale: Tensor,
 }
 
 impl PlanningHeads {
     /// Creates the heads under `root / planner` for a model of width `hidden`.
-    pub fn new(root: &nn::Path, hidden: i64, ego_dim: i64, queries: i64, waypoint_dim: i64, cfg: &HeadsConfig) -> Result<Self> {
+    /// `ego_scale` has one positive entry per ego value (see [`HeadsConfig::ego_input_scale`]).
+    pub fn new(root: &nn::Path, hidden: i64, ego_scale: &[f64], queries: i64, waypoint_dim: i64, cfg: &HeadsConfig) -> Result<Self> {
         if cfg.ego_hidden <= 0 || cfg.action_hidden <= 0 || cfg.output_scale <= 0.0 {
             bail!("schedule.heads: ego_hidden, action_hidden and output_scale must be positive");
         }
+        if ego_scale.is_empty() || ego_scale.iter().any(|&s| s.is_nan() || s <= 0.0) {
+            bail!("schedule.heads.ego_input_scale: every entry must be positive, got {ego_scale:?}");
+        }
+        let ego_dim = ego_scale.len() as i64;
         let p = root / HEADS_PREFIX;
         let std = 0.02;
         Ok(Self {
@@ -67,6 +74,7 @@ impl PlanningHeads {
             head_fc3: Linear::new(&(&p / "action_head" / "fc3"), cfg.action_hidden, waypoint_dim, std)?,
             waypoint_dim,
             output_scale: cfg.output_scale,
+            ego_scale: Tensor::from_slice(&ego_scale.iter().map(|&v| v as f32).collect::<Vec<_>>()).to_device(root.device()),
         })
     }
 
@@ -103,7 +111,10 @@ impl PlanningHeads {
 
     /// The ego MLP: `[B, E]` → `[B, D]`.
     pub fn ego_mlp(&self, ego_BE: &Tensor) -> Result<Tensor> {
-        let x = ego_BE.f_to_kind(self.ego_fc1.weight.kind())?;
+        if ego_BE.size().last() != self.ego_scale.size().last() {
+            bail!("ego vectors of shape {:?}, the ego MLP takes {} values", ego_BE.size(), self.ego_scale.size()[0]);
+        }
+        let x = (ego_BE.f_to_kind(Kind::Float)? / &self.ego_scale).f_to_kind(self.ego_fc1.weight.kind())?;
         self.ego_fc2.forward(&self.ego_fc1.forward(&x)?.f_silu()?)
     }
 

@@ -3,7 +3,6 @@
 //! checkpoint-level evaluation behind `pwm plan` / `pwm eval --checkpoint`.
 
 pub mod config;
-pub mod ego;
 pub mod evaluate;
 pub mod example;
 pub mod heads;
@@ -34,7 +33,12 @@ impl PlannerModel {
     pub fn new(root: &nn::Path, model_cfg: &PhiConfig, builder: &ExampleBuilder) -> Result<Self> {
         let phi = Phi::new(root, model_cfg)?;
         let style = builder.data.style;
-        let heads = PlanningHeads::new(root, model_cfg.hidden_size, style.ego_dim() as i64, builder.data.waypoints as i64, style.waypoint_dim() as i64, &builder.sched.heads)?;
+        let h = &builder.sched.heads;
+        let scale = if h.ego_input_scale.is_empty() { config::default_ego_scale(style) } else { h.ego_input_scale.clone() };
+        if scale.len() != style.ego_dim() {
+            anyhow::bail!("schedule.heads.ego_input_scale has {} entries, the {style:?} ego vector has {}", scale.len(), style.ego_dim());
+        }
+        let heads = PlanningHeads::new(root, model_cfg.hidden_size, &scale, builder.data.waypoints as i64, style.waypoint_dim() as i64, h)?;
         Ok(Self { phi, heads })
     }
 

@@ -39,7 +39,7 @@ fn model(layout: &VocabLayout) -> (VarStore, PlannerModel) {
         ..PhiConfig::paper()
     };
     let phi = Phi::new(&vs.root(), &cfg).unwrap();
-    let heads = PlanningHeads::new(&vs.root(), 32, 4, 3, 2, &HeadsConfig { ego_hidden: 16, action_hidden: 16, output_scale: 1.0 }).unwrap();
+    let heads = PlanningHeads::new(&vs.root(), 32, &[1.0, 2.0, 0.5, 1.0], 3, 2, &HeadsConfig { ego_hidden: 16, action_hidden: 16, output_scale: 1.0, ego_input_scale: vec![] }).unwrap();
     // Non-zero action queries, so that writing them is visible.
     tch::no_grad(|| {
         for (name, mut t) in vs.variables() {

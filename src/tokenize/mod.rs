@@ -114,8 +114,7 @@ fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
     for f in scene.frames {
         let t = &f.truth;
         let truth = clip.truth.as_mut().expect("synthetic clips carry truth");
-        let [x, y, yaw] = t.ego_pose;
-        truth.ego.extend([x, y, yaw, t.velocity[0], t.velocity[1], t.acceleration[0], t.acceleration[1], t.yaw_rate, t.speed].map(|v| v as f32));
+        truth.ego.extend(crate::eval::EgoRow::from_truth(t).to_field());
         truth.waypoints.extend(t.waypoints.iter().flatten().map(|&v| v as f32));
         truth.valid.extend(t.waypoint_valid.iter().map(|&v| v as i64));
         clip.hi.push(f.hi);
