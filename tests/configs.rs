@@ -31,6 +31,18 @@ fn shipped_configs_parse_and_their_sections_type_check() {
                         cfg.section::<pwm::schedule::pretrain::PretrainData>("data")?;
                         cfg.section::<pwm::schedule::pretrain::PretrainSchedule>("schedule")?;
                     }
+                    ("finetune", _) => {
+                        let mut m: pwm::model::PhiConfig = cfg.section("model")?;
+                        m.vocab_size = m.vocab_size.max(1); // 0 = the shards' vocabulary
+                        m.validate()?;
+                        let d: pwm::planner::config::FinetuneData = cfg.section("data")?;
+                        let s: pwm::planner::config::FinetuneSchedule = cfg.section("schedule")?;
+                        // The clip lengths the configs are written for: 20 (debug), 42 (paper).
+                        let frames = if sub == "debug" { 20 } else { 42 };
+                        d.validate(&name, frames, 8)?;
+                        anyhow::ensure!(d.waypoints == if d.style == pwm::planner::config::PlanningStyle::Navsim { 8 } else { 6 });
+                        anyhow::ensure!(s.weight_traj == 1.0 && s.weight_video == 0.3);
+                    }
                     (other, _) => anyhow::bail!("unknown schedule {other}"),
                 }
                 Ok(())
@@ -39,7 +51,7 @@ fn shipped_configs_parse_and_their_sections_type_check() {
             checked += 1;
         }
     }
-    assert!(checked >= 7, "only {checked} configs found");
+    assert!(checked >= 11, "only {checked} configs found");
 }
 
 #[test]
