@@ -6,7 +6,11 @@
 //!    default `--as-needed` would drop it (nothing references its symbols
 //!    directly), leaving a binary that silently has no CUDA. The result still runs
 //!    on machines without a GPU; `tch::Cuda::is_available()` is then false.
-use std::path::PathBuf;
+//! 3. compile `csrc/cuda_stats.cpp` (peak-memory statistics of libtorch's CUDA caching
+//!    allocator for `pwm bench`, which tch does not expose) against the libtorch headers, and
+//!    set `cfg(pwm_cuda_stats)` when that worked. It needs only c10's core headers, so it builds
+//!    with any libtorch; without it, `pwm bench` falls back to `cudaMemGetInfo`.
+use std::path::{Path, PathBuf};
 
 fn main() {
     println!("cargo:rerun-if-changed=build.rs");
@@ -22,11 +26,15 @@ fn main() {
         .unwrap_or_else(|| "unknown".into());
     println!("cargo:rustc-env=PWM_GIT_REV={rev}");
     println!("cargo:rerun-if-env-changed=PWM_NO_CUDA_LINK");
+    println!("cargo:rerun-if-changed=csrc/cuda_stats.cpp");
+    println!("cargo:rerun-if-env-changed=LIBTORCH_CXX11_ABI");
+    println!("cargo:rustc-check-cfg=cfg(pwm_cuda_stats)");
     let Ok(lib_dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
         println!("cargo:warning=torch-sys did not report a libtorch directory; no rpath set");
         return;
     };
     let lib_dir = PathBuf::from(lib_dir);
+    compile_cuda_stats(&lib_dir);
     println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
     println!("cargo:rustc-env=PWM_LIBTORCH_LIB={}", lib_dir.display());
     let has_cuda = lib_dir.join("libtorch_cuda.so").exists();
@@ -37,5 +45,29 @@ fn main() {
         println!("cargo:rustc-env=PWM_LINKED_CUDA=1");
     } else {
         println!("cargo:rustc-env=PWM_LINKED_CUDA=0");
+    }
+}
+
+/// Builds the allocator-statistics shim; a failure is a warning, not an error (the benchmarks
+/// then report device memory through `cudaMemGetInfo`).
+fn compile_cuda_stats(lib_dir: &Path) {
+    let include = lib_dir.join("../include");
+    if !include.join("c10/core/CachingDeviceAllocator.h").exists() {
+        println!("cargo:warning=libtorch headers not found under {}; pwm bench reports CUDA memory through cudaMemGetInfo", include.display());
+        return;
+    }
+    let abi = std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into());
+    let built = cc::Build::new()
+        .cpp(true)
+        .std("c++17")
+        .file("csrc/cuda_stats.cpp")
+        .include(&include)
+        .define("_GLIBCXX_USE_CXX11_ABI", abi.as_str())
+        .flag_if_supported("-Wno-unused-parameter")
+        .warnings(false)
+        .try_compile("pwm_cuda_stats");
+    match built {
+        Ok(()) => println!("cargo:rustc-cfg=pwm_cuda_stats"),
+        Err(e) => println!("cargo:warning=csrc/cuda_stats.cpp did not compile ({e}); pwm bench reports CUDA memory through cudaMemGetInfo"),
     }
 }

@@ -1,4 +1,7 @@
 # Sourced by the GPU-machine scripts: point the loader at that machine's own libtorch 2.11.
-export LD_LIBRARY_PATH="$(python -c 'import torch,os;print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
-export PWM=.device/pwm
+# PYTHON (default `python`, the machine's torch environment) and PWM (default .device/pwm, staged
+# by prepare.sh) can be overridden, e.g. to try a script on the development machine.
+export PYTHON="${PYTHON:-python}"
+export LD_LIBRARY_PATH="$("$PYTHON" -c 'import torch,os;print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
+export PWM="${PWM:-.device/pwm}"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"

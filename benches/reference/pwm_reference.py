@@ -1,167 +1,680 @@
-"""PyTorch reference for pwm's GPU benchmarks: the paper's Python stack on the same shapes.
+"""PyTorch reference for pwm's benchmarks: the paper's Python stack on the same shapes.
 
-Hugging Face `PhiForCausalLM` with qk_layernorm and partial rotary (Show-o's transformer),
-vocabulary 66690, the PWM block mask of the nuScenes fine-tuning sequence, bf16 autocast over
-fp32 parameters with fused AdamW (the Accelerate / DeepSpeed-free baseline), and KV-cached
-frame-at-a-time forecasting. Prints one JSON object per line.
+Hugging Face `PhiForCausalLM` with qk_layernorm and partial rotary (Show-o's transformer), the
+PWM vocabulary (66690 ids at the paper size), the PWM block mask (causal, full inside every
+image frame), bf16 autocast over fp32 parameters with fused AdamW (the Accelerate-style
+baseline), and KV-cached (DynamicCache) frame-at-a-time forecasting. The sequences, losses,
+planning heads, step recipe and FLOP formula are those of `pwm bench` (src/bench/), so each
+line compares with the pwm line of the same `bench` and `size`.
 
-  python benches/reference/pwm_reference.py train    [--size paper|tiny] [--batch 4] [--steps 10]
-  python benches/reference/pwm_reference.py plan     [--size paper|tiny] [--iters 10]
+  python benches/reference/pwm_reference.py pretrain  [--size paper|tiny] [--batch 4] [--frames 24]
+  python benches/reference/pwm_reference.py train     [--size paper|tiny] [--batch 4]
+  python benches/reference/pwm_reference.py forecast  [--size paper|tiny] [--frames 24]
+  python benches/reference/pwm_reference.py plan      [--size paper|tiny]
+  python benches/reference/pwm_reference.py selfcheck            # tiny, CPU: mask and cache checks
+  common: [--device cpu|cuda] [--steps N] [--warmup N] [--commit REV] [--threads N]
+
+Prints one JSON object per line (`impl` = "torch"). Needs only torch, transformers and
+safetensors (no network). Random, seeded weights.
 """
 import argparse
+import inspect
 import json
+import os
+import subprocess
+import sys
 import time
 
 import torch
-from transformers import PhiConfig, PhiForCausalLM
+import torch.nn.functional as F
+import transformers
+from transformers import DynamicCache, PhiConfig, PhiForCausalLM
 
 SIZES = {
     "paper": dict(hidden_size=2048, num_hidden_layers=24, num_attention_heads=32, intermediate_size=8192),
     "tiny": dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=4, intermediate_size=256),
 }
-VOCAB = 66690
-SOI, EOI, SOD, EOD = 50296, 50297, 50298, 50299
+# Vocabulary layouts (src/vocab.rs): text ids, [PAD], 9 specials, context codes, mask, dynamic codes.
+VOCABS = {
+    "paper": dict(text=50295, sot_eot=50256, ctx=8192, dyn=8192),
+    "tiny": dict(text=512, sot_eot=511, ctx=512, dyn=512),
+}
+HEADS_HIDDEN = {"paper": 1024, "tiny": 64}
+# Dense bf16 peak TFLOP/s (src/observe/metrics.rs).
+PEAK_TFLOPS = [("H200", 989.0), ("H100", 989.0), ("A800", 312.0), ("A100", 312.0)]
+IGNORE = -100
+CTX_TOKENS, DYN_TOKENS, CONTEXT_EVERY = 448, 28, 10
+SEED = 0
 
 
-def nuscenes_layout(ctx=448, dyn=28, hist=11, future=11, prompt=28, answer=20, acts=7):
-    """Segments of the nuScenes fine-tuning sequence: (kind, length); kind 'img' is a frame."""
-    seg = [("text", 2 + prompt), ("img", ctx + 2)]
-    seg += [("img", dyn + 2)] * hist
-    seg += [("img", ctx + 2), ("text", 2 + 1 + answer)]
-    first_future = sum(n for _, n in seg)
-    seg += [("img", dyn + 2)] * future
-    seg += [("text", acts)]
-    return seg, first_future
+class Vocab:
+    def __init__(self, text, sot_eot, ctx, dyn):
+        self.text, self.eot, self.ctx, self.dyn = text, sot_eot, ctx, dyn
+        self.pad = text
+        (self.soi, self.eoi, self.sod, self.eod, self.t2i, self.mmu, self.t2d, self.act,
+         self.lvg) = range(text + 1, text + 10)
+        self.ctx_off = text + 10
+        self.dyn_off = self.ctx_off + ctx + 1  # after Show-o's mask token
+        self.total = self.dyn_off + dyn
 
 
-def block_mask(segments, device):
-    """Boolean [L, L], True = may attend: causal, plus full attention inside each frame."""
-    L = sum(n for _, n in segments)
-    m = torch.ones(L, L, dtype=torch.bool, device=device).tril()
-    pos = 0
-    for kind, n in segments:
-        if kind == "img":
-            m[pos:pos + n, pos:pos + n] = True
-        pos += n
+class Seq:
+    """A sequence under construction: ids, labels and image blocks (start, end)."""
+
+    def __init__(self):
+        self.ids, self.text_labels, self.frame_labels, self.blocks = [], [], [], []
+
+    def causal(self, ids, supervised=False):
+        start = len(self.ids)
+        self.ids += list(ids)
+        self.text_labels += list(ids) if supervised else [IGNORE] * len(ids)
+        self.frame_labels += [IGNORE] * len(ids)
+        return start, len(self.ids)
+
+    def block(self, ids):
+        span = self.causal(ids)
+        self.blocks.append(span)
+        return span
+
+    def link(self, a, b):
+        """Outputs of frame a are trained on the tokens of frame b (next-frame labels)."""
+        for i in range(a[1] - a[0]):
+            self.frame_labels[a[0] + i] = self.ids[b[0] + i]
+
+    def unchanged(self):
+        return [l == t and l != IGNORE for l, t in zip(self.frame_labels, self.ids)]
+
+
+def block_mask(blocks, length, device):
+    """Boolean [L, L], True = may attend: causal, plus full attention inside each image block."""
+    m = torch.ones(length, length, dtype=torch.bool, device=device).tril()
+    for s, e in blocks:
+        m[s:e, s:e] = True
     return m
 
 
-def model_and_config(size, device, dtype=torch.float32):
-    cfg = PhiConfig(vocab_size=VOCAB, max_position_embeddings=4096, partial_rotary_factor=0.5,
-                    qk_layernorm=True, resid_pdrop=0.0, embd_pdrop=0.0, attention_dropout=0.0,
-                    **SIZES[size])
+def random_frames(g, v, n):
+    """n dynamic frames; each code kept from the previous frame with probability 0.6."""
+    prev = torch.randint(0, v.dyn, (DYN_TOKENS,), generator=g)
+    out = []
+    for t in range(n):
+        if t > 0:
+            keep = torch.rand(DYN_TOKENS, generator=g) < 0.6
+            prev = torch.where(keep, prev, torch.randint(0, v.dyn, (DYN_TOKENS,), generator=g))
+        out.append(prev.tolist())
+    return out
+
+
+def ctx_codes(g, v):
+    return (torch.randint(0, v.ctx, (CTX_TOKENS,), generator=g) + v.ctx_off).tolist()
+
+
+def dyn_ids(v, codes):
+    return [v.sod] + [c + v.dyn_off for c in codes] + [v.eod]
+
+
+def video_sequence(g, v, frames):
+    """The pretraining video sample (src/sequence/video.rs)."""
+    s = Seq()
+    spans = []
+    for t, codes in enumerate(random_frames(g, v, frames)):
+        if t % CONTEXT_EVERY == 0:
+            s.block([v.soi] + ctx_codes(g, v) + [v.eoi])
+        spans.append(s.block(dyn_ids(v, codes)))
+    for a, b in zip(spans, spans[1:]):
+        s.link(a, b)
+    return s
+
+
+def random_text(g, v, n):
+    out = []
+    while len(out) < n:
+        t = int(torch.randint(0, v.text, (1,), generator=g))
+        if t != v.eot:
+            out.append(t)
+    return out
+
+
+def planning_sequence(g, v, prompt=28, history=11, future=11, answer=20, num_act=7, queries=6):
+    """The nuScenes planning sample (src/sequence/planning.rs) and its slot positions."""
+    s = Seq()
+    s.causal([v.mmu, v.t2d])
+    s.causal(random_text(g, v, prompt))
+    s.block([v.soi] + ctx_codes(g, v) + [v.eoi])
+    frames = random_frames(g, v, history + future)
+    for codes in frames[:history]:
+        s.block(dyn_ids(v, codes))
+    s.block([v.soi] + ctx_codes(g, v) + [v.eoi])
+    cmd = s.causal([v.act])[0]
+    ego = s.causal([v.act])[0]
+    sot = s.causal([v.eot])[0]
+    s.causal(random_text(g, v, answer), supervised=True)
+    s.causal([v.eot], supervised=True)
+    fut = [s.block(dyn_ids(v, codes)) for codes in frames[history:]]
+    for a, b in zip(fut, fut[1:]):
+        s.link(a, b)
+    acts = s.causal([v.act] * num_act)
+    slots = dict(command=cmd, ego=ego, sot=sot, future=fut, queries=list(range(acts[1] - queries, acts[1])))
+    return s, slots
+
+
+class PlanningHeads(torch.nn.Module):
+    """Command embedding, ego MLP, action queries and action head (src/planner/heads.rs)."""
+
+    def __init__(self, hidden, ego_dim=13, queries=6, out=2, width=1024):
+        super().__init__()
+        self.command_embed = torch.nn.Parameter(torch.randn(3, hidden) * 0.02)
+        self.ego_mlp = torch.nn.Sequential(torch.nn.Linear(ego_dim, width), torch.nn.SiLU(), torch.nn.Linear(width, hidden))
+        self.action_queries = torch.nn.Parameter(torch.zeros(queries, hidden))
+        self.action_head = torch.nn.Sequential(torch.nn.Linear(hidden, width), torch.nn.SiLU(), torch.nn.Linear(width, width),
+                                               torch.nn.SiLU(), torch.nn.Linear(width, out))
+
+
+def hf_model(size, v, device, dtype=torch.float32):
+    cfg = PhiConfig(vocab_size=v.total, max_position_embeddings=3000, partial_rotary_factor=0.5, qk_layernorm=True,
+                    resid_pdrop=0.0, embd_pdrop=0.0, attention_dropout=0.0, tie_word_embeddings=False, **SIZES[size])
     cfg._attn_implementation = "sdpa"
-    model = PhiForCausalLM(cfg).to(device=device, dtype=dtype)
-    return model, cfg
+    torch.manual_seed(SEED)
+    with torch.device(device):  # initialise on the device (a 1.49 B CPU init takes long)
+        model = PhiForCausalLM(cfg)
+    return model.to(dtype=dtype), cfg
 
 
-def flops_per_token(cfg, L, n):
-    # 6N for the dense layers (forward + backward) plus attention scores and values:
-    # 12 · layers · hidden · L (dense, unmasked count, as Megatron's formula).
-    return 6 * n + 12 * cfg.num_hidden_layers * cfg.hidden_size * L
+CACHE_KW = "cache" if "cache" in inspect.signature(transformers.PhiModel.forward).parameters else "past_key_values"
 
 
-def sync():
-    if torch.cuda.is_available():
+def new_cache(cfg):
+    try:
+        return DynamicCache(config=cfg)
+    except TypeError:
+        return DynamicCache()
+
+
+def body(model, cache=None, **kw):
+    """Final-LayerNorm hidden states of the Phi body (lm_head applied by the caller)."""
+    if cache is not None:
+        kw[CACHE_KW] = cache
+        kw["use_cache"] = True
+    return model.model(**kw).last_hidden_state
+
+
+def param_counts(modules):
+    n = sum(p.numel() for m in modules for p in m.parameters())
+    embed = modules[0].model.embed_tokens.weight.numel()
+    return n, n - embed
+
+
+def train_flops_per_token(cfg, matmul_params, seq_len):
+    return 6 * matmul_params + 12 * cfg.num_hidden_layers * cfg.hidden_size * seq_len
+
+
+def forward_flops(cfg, matmul_params, tokens, keys):
+    return tokens * (2 * matmul_params + 4 * cfg.num_hidden_layers * cfg.hidden_size * keys)
+
+
+def sync(device):
+    if device == "cuda":
         torch.cuda.synchronize()
 
 
-def device_name():
-    return torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"
+def device_name(device):
+    return torch.cuda.get_device_name(0) if device == "cuda" else "cpu"
+
+
+def peak_tflops(name):
+    return next((v for k, v in PEAK_TFLOPS if k in name), None)
+
+
+def median(xs):
+    return sorted(xs)[len(xs) // 2]
+
+
+def time_steps(device, warmup, steps, f, probe=None):
+    for _ in range(warmup):
+        f()
+    sync(device)
+    if probe is not None:
+        probe.after_warmup()
+    ms = []
+    for _ in range(steps):
+        sync(device)
+        t0 = time.perf_counter()
+        f()
+        sync(device)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return ms
+
+
+def host_peak():
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+class MemProbe:
+    """Peak memory over the whole run (warm-up included) and over the measured steps:
+    torch.cuda.max_memory_allocated, or the peak RSS (VmHWM) on the CPU (src/bench/cuda_mem.rs)."""
+
+    def __init__(self, device):
+        self.device = device
+        self.warmup_peak = None
+        self.reset = self._reset()
+
+    def _reset(self):
+        if self.device == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+            return True
+        try:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+            return True
+        except OSError:
+            return False
+
+    def _read(self):
+        return torch.cuda.max_memory_allocated() if self.device == "cuda" else host_peak()
+
+    def after_warmup(self):
+        self.warmup_peak = self._read()
+        self._reset()
+
+    def finish(self):
+        steady = self._read()
+        seen = [x for x in (self.warmup_peak, steady) if x is not None]
+        whole = max(seen) if seen else None
+        out = dict(peak_mem_bytes=whole, peak_mem_steady_bytes=steady)
+        if self.device == "cuda":
+            out.update(peak_reserved_bytes=torch.cuda.max_memory_reserved(), peak_mem_method="torch.cuda.max_memory_allocated")
+        else:
+            out.update(peak_mem_method="VmHWM (peak RSS of the process, reset before the benchmark)" if self.reset
+                       else "VmHWM (peak RSS since process start)")
+        return out
+
+
+def commit(args):
+    if args.commit:
+        return args.commit
+    if os.environ.get("PWM_COMMIT"):
+        return os.environ["PWM_COMMIT"]
+    try:
+        here = os.path.dirname(os.path.abspath(__file__))
+        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def emit(args, bench, fields):
+    line = dict(bench=bench, impl="torch", device=device_name(args.device), date=time.strftime("%Y-%m-%d", time.gmtime()),
+                commit=commit(args), torch=torch.__version__, transformers=transformers.__version__,
+                threads=torch.get_num_threads())
+    line.update(fields)
+    print(json.dumps(line), flush=True)
+    return line
+
+
+def rounded(x, d):
+    return None if x is None else round(x, d)
+
+
+def amp(args):
+    """bf16 autocast on CUDA (and for the paper size on the CPU); fp32 otherwise."""
+    on = args.dtype == "bf16-autocast"
+    return torch.autocast(device_type=args.device, dtype=torch.bfloat16, enabled=on)
+
+
+def dfl(logits, labels, unchanged, alpha=1.0, beta=0.4):
+    """Dynamic Focal Loss (src/loss/dfl.rs): CE weighted alpha (changed) / beta (unchanged)."""
+    v = logits.shape[-1]
+    ce = F.cross_entropy(logits.float().reshape(-1, v), labels.reshape(-1), ignore_index=IGNORE, reduction="none")
+    sup = (labels.reshape(-1) != IGNORE).float()
+    w = torch.where(unchanged.reshape(-1), beta, alpha) * sup
+    return (ce * w).sum() / sup.sum().clamp_min(1.0)
+
+
+def shifted_ce(logits, labels):
+    v = logits.shape[-1]
+    return F.cross_entropy(logits[:, :-1].float().reshape(-1, v), labels[:, 1:].reshape(-1), ignore_index=IGNORE)
+
+
+def optimizer(modules, lr, device, with_optimizer):
+    if not with_optimizer:
+        return None
+    params = [p for m in modules for p in m.parameters()]
+    groups = [dict(params=[p for p in params if p.dim() >= 2], weight_decay=0.01),
+              dict(params=[p for p in params if p.dim() < 2], weight_decay=0.0)]
+    return torch.optim.AdamW(groups, lr=lr, betas=(0.9, 0.999), eps=1e-8, fused=device == "cuda")
+
+
+def training_bench(args, bench, modules, cfg, batch, seq_len, loss_fn, lr, clip, extra):
+    with_opt = not (args.size == "paper" and args.device == "cpu")
+    opt = optimizer(modules, lr, args.device, with_opt)
+    params = [p for m in modules for p in m.parameters()]
+    probe = MemProbe(args.device)
+    last = [float("nan")]
+
+    def step():
+        for p in params:
+            p.grad = None
+        with amp(args):
+            loss = loss_fn()
+        loss.backward()
+        if opt is not None:
+            torch.nn.utils.clip_grad_norm_(params, clip)
+            opt.step()
+        last[0] = loss.item()
+
+    ms = time_steps(args.device, args.warmup, args.steps, step, probe)
+    n, matmul = param_counts(modules)
+    step_ms = median(ms)
+    tok_s = batch * seq_len / (step_ms / 1e3)
+    tflops = tok_s * train_flops_per_token(cfg, matmul, seq_len) / 1e12
+    peak = peak_tflops(device_name(args.device)) if args.device == "cuda" else None
+    fields = dict(size=args.size, dtype=args.dtype, batch=batch, seq_len=seq_len, params=n, step_ms=round(step_ms, 3),
+                  tokens_per_s=round(tok_s, 1), tflops=round(tflops, 4), mfu=rounded(peak and tflops / peak, 4),
+                  weights="random (seeded)",
+                  optimizer=("torch AdamW (fused)" if args.device == "cuda" else "torch AdamW") if opt else "none",
+                  steps=args.steps, warmup=args.warmup, step_ms_min=round(min(ms), 3), step_ms_max=round(max(ms), 3),
+                  loss=round(last[0], 4))
+    fields.update(extra)
+    fields.update(probe.finish())
+    emit(args, bench, fields)
+
+
+def default_batch(args):
+    return args.batch or (1 if args.size == "paper" and args.device == "cpu" else 4)
+
+
+def bench_pretrain(args):
+    v = Vocab(**VOCABS[args.size])
+    g = torch.Generator().manual_seed(SEED)
+    frames = args.frames or 24
+    B = default_batch(args)
+    seqs = [video_sequence(g, v, frames) for _ in range(B)]
+    L = len(seqs[0].ids)
+    dev = args.device
+    ids = torch.tensor([s.ids for s in seqs], device=dev)
+    labels = torch.tensor([s.frame_labels for s in seqs], device=dev)
+    unchanged = torch.tensor([s.unchanged() for s in seqs], device=dev)
+    mask = block_mask(seqs[0].blocks, L, dev)[None, None].expand(B, 1, L, L)
+    model, cfg = hf_model(args.size, v, dev)
+
+    def loss():
+        h = body(model, input_ids=ids, attention_mask=mask)
+        return dfl(model.lm_head(h), labels, unchanged)
+
+    training_bench(args, "pretrain", [model], cfg, B, L, loss, 1e-4, 1.0,
+                   dict(frames=frames, context_every=CONTEXT_EVERY, task="video (DFL)"))
+
+
+def planning_batch(args, v, B, g):
+    dev = args.device
+    items = [planning_sequence(g, v) for _ in range(B)]
+    s0, slots = items[0]
+    L = len(s0.ids)
+    t = lambda key: torch.tensor([getattr(s, key) for s, _ in items], device=dev)
+    batch = dict(ids=t("ids"), text_labels=t("text_labels"), frame_labels=t("frame_labels"),
+                 unchanged=torch.tensor([s.unchanged() for s, _ in items], device=dev),
+                 mask=block_mask(s0.blocks, L, dev)[None, None].expand(B, 1, L, L),
+                 command=torch.randint(0, 3, (B,), generator=g).to(dev), ego=(torch.rand(B, 13, generator=g) * 2 - 1).to(dev),
+                 target=waypoint_targets(B, g).to(dev))
+    return batch, slots, L, s0
+
+
+def waypoint_targets(B, g, m=6):
+    """x = 2, 4, … 12 m ahead, y small (as pwm's benchmark)."""
+    x = torch.arange(1, m + 1, dtype=torch.float32) * 2.0
+    y = (torch.rand(B, m, generator=g) * 0.4 - 0.2) * torch.arange(1, m + 1)
+    return torch.stack([x.expand(B, m), y], -1)
+
+
+def fill_slots(heads, x, slots, command, ego, queries=True):
+    """Writes the command embedding, ego MLP output and action queries over their slots."""
+    x = x.clone()
+    x[:, slots["command"]] = heads.command_embed[command].to(x.dtype)
+    x[:, slots["ego"]] = heads.ego_mlp(ego.to(x.dtype)).to(x.dtype)
+    if queries:
+        x[:, slots["queries"]] = heads.action_queries.to(x.dtype)
+    return x
 
 
 def bench_train(args):
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    torch.backends.cuda.matmul.allow_tf32 = True
-    torch.backends.cudnn.allow_tf32 = True
-    model, cfg = model_and_config(args.size, device)
-    N_PARAMS = sum(p.numel() for p in model.parameters())
-    seg, _ = nuscenes_layout()
-    L = sum(n for _, n in seg)
-    B = args.batch
-    mask = block_mask(seg, device)[None, None].expand(B, 1, L, L)
-    ids = torch.randint(0, VOCAB, (B, L), device=device)
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-5, betas=(0.9, 0.999), weight_decay=0.01,
-                            fused=device == "cuda")
-    if device == "cuda":
-        torch.cuda.reset_peak_memory_stats()
-    times = []
-    for step in range(args.warmup + args.steps):
-        sync()
-        t0 = time.perf_counter()
-        with torch.autocast(device_type=device, dtype=torch.bfloat16):
-            out = model(input_ids=ids, attention_mask=mask, labels=ids)
-        out.loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 4.0)
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        sync()
-        if step >= args.warmup:
-            times.append(time.perf_counter() - t0)
-    step_s = sorted(times)[len(times) // 2]
-    tok_s = B * L / step_s
-    tflops = tok_s * flops_per_token(cfg, L, N_PARAMS) / 1e12
-    peak_mem = torch.cuda.max_memory_allocated() / 2**30 if device == "cuda" else 0.0
-    print(json.dumps(dict(bench="train", impl="torch", device=device_name(), size=args.size, batch=B,
-                          seq_len=L, dtype="bf16-autocast", params=N_PARAMS, step_time_s=step_s,
-                          tokens_per_s=tok_s, tflops=tflops, peak_mem_gib=peak_mem)), flush=True)
+    v = Vocab(**VOCABS[args.size])
+    g = torch.Generator().manual_seed(SEED)
+    B = default_batch(args)
+    b, slots, L, _ = planning_batch(args, v, B, g)
+    model, cfg = hf_model(args.size, v, args.device)
+    heads = PlanningHeads(cfg.hidden_size, width=HEADS_HIDDEN[args.size]).to(args.device)
+
+    def loss():
+        x = fill_slots(heads, model.model.embed_tokens(b["ids"]), slots, b["command"], b["ego"])
+        h = body(model, inputs_embeds=x, attention_mask=b["mask"])
+        logits = model.lm_head(h)
+        wp = heads.action_head(h[:, slots["queries"]]).float()
+        traj = (wp - b["target"]).abs().mean()
+        return traj + 0.1 * shifted_ce(logits, b["text_labels"]) + 0.3 * dfl(logits, b["frame_labels"], b["unchanged"])
+
+    training_bench(args, "train", [model, heads], cfg, B, L, loss, 3e-5, 4.0,
+                   dict(layout="nuscenes", history_frames=11, future_frames=11, answer_tokens=20, waypoints=6,
+                        losses="0.1 text CE + 0.3 DFL + 1.0 trajectory L1"))
+
+
+def next_frame_ids(v, logits_frame, dyn_lo):
+    """[1, 30, V] logits of a frame -> the next frame's 30 ids (argmax over the dynamic codes)."""
+    codes = logits_frame[:, 1:-1, dyn_lo:dyn_lo + v.dyn].argmax(-1) + dyn_lo
+    sod = torch.full((1, 1), v.sod, device=codes.device)
+    eod = torch.full((1, 1), v.eod, device=codes.device)
+    return torch.cat([sod, codes, eod], 1)
+
+
+FORECAST_FRAMES = 12
 
 
 @torch.no_grad()
-def bench_plan(args):
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    model, cfg = model_and_config(args.size, device, torch.bfloat16 if device == "cuda" else torch.float32)
+def forecast_once(model, cfg, v, ids, mask, n_future):
+    """KV-cached forecast of n_future frames after the prefix `ids` (src/forecast.rs)."""
+    cache = new_cache(cfg)
+    h = body(model, cache, input_ids=ids, attention_mask=mask)
+    logits = model.lm_head(h[:, -(DYN_TOKENS + 2):])
+    frames = []
+    for i in range(n_future):
+        nxt = next_frame_ids(v, logits, v.dyn_off)
+        frames.append(nxt)
+        if i + 1 < n_future:
+            k = cache.get_seq_length() + nxt.shape[1]
+            step_mask = torch.ones(1, 1, nxt.shape[1], k, dtype=torch.bool, device=ids.device)
+            logits = model.lm_head(body(model, cache, input_ids=nxt, attention_mask=step_mask))
+    return frames
+
+
+def inference_dtype(args):
+    return torch.bfloat16 if args.dtype == "bf16-autocast" else torch.float32
+
+
+def bench_forecast(args):
+    v = Vocab(**VOCABS[args.size])
+    g = torch.Generator().manual_seed(SEED)
+    frames = args.frames or 24
+    s = video_sequence(g, v, frames)
+    L = len(s.ids)
+    ids = torch.tensor([s.ids], device=args.device)
+    mask = block_mask(s.blocks, L, args.device)[None, None]
+    model, cfg = hf_model(args.size, v, args.device, inference_dtype(args))
     model.eval()
-    seg, first_future = nuscenes_layout()
-    mask = block_mask(seg, device)
-    L = sum(n for _, n in seg)
-    ids = torch.randint(0, 50295, (1, L), device=device)
-    frame = 30
-    n_future = 11
+    n, matmul = param_counts([model])
+    probe = MemProbe(args.device)
+    short = time_steps(args.device, args.warmup, args.steps, lambda: forecast_once(model, cfg, v, ids, mask, 1), probe)
+    long = time_steps(args.device, args.warmup, args.steps, lambda: forecast_once(model, cfg, v, ids, mask, FORECAST_FRAMES))
+    frame_len = DYN_TOKENS + 2
+    ms_per_frame = max((median(long) - median(short)) / (FORECAST_FRAMES - 1), 1e-6)
+    fps = 1e3 / ms_per_frame
+    tflops = forward_flops(cfg, matmul, frame_len, L + frame_len * FORECAST_FRAMES / 2) / (ms_per_frame / 1e3) / 1e12
+    peak = peak_tflops(device_name(args.device)) if args.device == "cuda" else None
+    fields = dict(size=args.size, dtype=str(inference_dtype(args)).replace("torch.", "").replace("bfloat16", "bf16").replace("float32", "fp32"),
+                  batch=1, seq_len=L + frame_len * (FORECAST_FRAMES - 1), params=n, history_frames=frames, history_tokens=L,
+                  forecast_frames=FORECAST_FRAMES, frame_tokens=frame_len, forward_calls=FORECAST_FRAMES,
+                  step_ms=round(median(long), 3), prefill_ms=round(median(short), 3), ms_per_frame=round(ms_per_frame, 4),
+                  frames_per_s=round(fps, 2), frames_per_s_end_to_end=round(FORECAST_FRAMES / (median(long) / 1e3), 2),
+                  tokens_per_s=round(fps * frame_len, 1), tflops=round(tflops, 4), mfu=rounded(peak and tflops / peak, 5),
+                  steps=args.steps, warmup=args.warmup, sampling="greedy", weights="random (seeded)")
+    fields.update(probe.finish())
+    emit(args, "forecast", fields)
 
-    def run():
-        from transformers import DynamicCache
-        cache = DynamicCache()
-        t0 = time.perf_counter()
-        pre = model(input_ids=ids[:, :first_future], attention_mask=mask[None, None, :first_future, :first_future],
-                    past_key_values=cache, use_cache=True)
-        prev = ids[:, first_future - frame:first_future]
-        logits = pre.logits[:, -frame:]
-        sync()
-        t_prefill = time.perf_counter() - t0
-        pos = first_future
-        for _ in range(n_future):
-            # Each future frame is one forward step of 30 tokens fed with the previous frame's
-            # argmax codes (dynamic-code slice of the vocabulary).
-            nxt = logits[..., 58498:].argmax(-1) + 58498
-            step_mask = mask[None, None, pos:pos + frame, :pos + frame]
-            out = model(input_ids=nxt, attention_mask=step_mask, past_key_values=cache, use_cache=True)
-            logits = out.logits
-            pos += frame
-        sync()
-        t_forecast = time.perf_counter() - t0 - t_prefill
-        model(input_ids=ids[:, -7:], attention_mask=mask[None, None, pos:pos + 7, :pos + 7],
-              past_key_values=cache, use_cache=True)
-        sync()
-        return t_prefill, t_forecast, time.perf_counter() - t0
 
+ANSWER_TOKENS = 20
+
+
+def bench_plan(args):
+    v = Vocab(**VOCABS[args.size])
+    g = torch.Generator().manual_seed(SEED)
+    b, slots, L, s0 = planning_batch(args, v, 1, g)
+    dev = args.device
+    model, cfg = hf_model(args.size, v, dev, inference_dtype(args))
+    heads = PlanningHeads(cfg.hidden_size, width=HEADS_HIDDEN[args.size]).to(device=dev, dtype=inference_dtype(args))
+    model.eval()
+    with torch.no_grad():
+        model.lm_head.bias[v.eot] = -1e4  # fixed-length answer, as in pwm's benchmark
+    n, matmul = param_counts([model, heads])
+    prefill = slots["sot"] + 1
+    ids = b["ids"]
+    full_mask = block_mask(s0.blocks, L, dev)
+    seed_frame = ids[:, slots["future"][0][0]:slots["future"][0][1]]
+    n_act = 7
+
+    @torch.no_grad()
+    def plan_once():
+        cache = new_cache(cfg)
+        times = [time.perf_counter()]
+        # 1. prefill (prompt, history, context frames, command and ego slots, <|sot|>).
+        x = fill_slots(heads, model.model.embed_tokens(ids[:, :prefill]), slots, b["command"], b["ego"], queries=False)
+        h = body(model, cache, inputs_embeds=x, attention_mask=full_mask[None, None, :prefill, :prefill])
+        last = h[:, -1:]
+        # 2. greedy answer (text ids only), then <|eot|>.
+        for _ in range(ANSWER_TOKENS):
+            tok = model.lm_head(last)[:, :, :v.text].argmax(-1)
+            last = body(model, cache, input_ids=tok)
+        body(model, cache, input_ids=torch.full((1, 1), v.eot, device=dev))
+        sync(dev)
+        times.append(time.perf_counter())
+        # 3. the seed frame, then each forecast frame, one forward of 30 tokens each.
+        frame = seed_frame
+        n_frames = len(slots["future"])
+        for k in range(n_frames):
+            kv = cache.get_seq_length() + frame.shape[1]
+            hf = body(model, cache, input_ids=frame, attention_mask=torch.ones(1, 1, frame.shape[1], kv, dtype=torch.bool, device=dev))
+            if k + 1 < n_frames:
+                frame = next_frame_ids(v, model.lm_head(hf), v.dyn_off)
+        sync(dev)
+        times.append(time.perf_counter())
+        # 4. the <|act|> tokens with the action queries; waypoints from the action head.
+        k0 = cache.get_seq_length()
+        act_mask = torch.ones(1, 1, n_act, k0 + n_act, dtype=torch.bool, device=dev)
+        act_mask[..., k0:] = torch.ones(n_act, n_act, dtype=torch.bool, device=dev).tril()
+        xa = model.model.embed_tokens(torch.full((1, n_act), v.act, device=dev)).clone()
+        xa[:, n_act - 6:] = heads.action_queries.to(xa.dtype)
+        ha = body(model, cache, inputs_embeds=xa, attention_mask=act_mask)
+        wp = heads.action_head(ha[:, n_act - 6:]).float().cpu()
+        times.append(time.perf_counter())
+        assert wp.shape == (1, 6, 2)
+        return [(b - a) * 1e3 for a, b in zip(times, times[1:])]
+
+    probe = MemProbe(dev)
     for _ in range(args.warmup):
-        run()
-    res = [run() for _ in range(args.iters)]
-    med = lambda i: sorted(r[i] for r in res)[len(res) // 2]
-    print(json.dumps(dict(bench="plan", impl="torch", device=device_name(), size=args.size, batch=1,
-                          seq_len=L, dtype=str(next(model.parameters()).dtype).replace("torch.", ""),
-                          prefill_s=med(0), forecast_s=med(1), latency_s=med(2),
-                          forecast_frames_per_s=n_future / med(1))), flush=True)
+        plan_once()
+    sync(dev)
+    probe.after_warmup()
+    phases = []
+    for _ in range(args.steps):
+        sync(dev)
+        t0 = time.perf_counter()
+        ph = plan_once()
+        sync(dev)
+        phases.append([(time.perf_counter() - t0) * 1e3] + ph)
+    med = lambda i: median([p[i] for p in phases])
+    latency = med(0)
+    frame_len = DYN_TOKENS + 2
+    processed = prefill + ANSWER_TOKENS + 1 + frame_len * len(slots["future"]) + n_act
+    rest = processed - prefill
+    flops = forward_flops(cfg, matmul, prefill, prefill / 2) + forward_flops(cfg, matmul, rest, prefill + rest / 2)
+    tflops = flops / (latency / 1e3) / 1e12
+    peak = peak_tflops(device_name(dev)) if dev == "cuda" else None
+    fields = dict(size=args.size, dtype="bf16" if inference_dtype(args) == torch.bfloat16 else "fp32", batch=1, seq_len=L, params=n,
+                  prefill_tokens=prefill, answer_tokens=ANSWER_TOKENS, forecast_frames=len(slots["future"]) - 1,
+                  future_frames=len(slots["future"]), waypoints=6, forward_calls=1 + ANSWER_TOKENS + 1 + len(slots["future"]) + 1,
+                  tokens_processed=processed, step_ms=round(latency, 3), latency_ms=round(latency, 3),
+                  latency_ms_min=round(min(p[0] for p in phases), 3), latency_ms_max=round(max(p[0] for p in phases), 3),
+                  prefill_and_answer_ms=round(med(1), 3), frames_ms=round(med(2), 3), actions_ms=round(med(3), 3),
+                  tokens_per_s=round(processed / (latency / 1e3), 1), tflops=round(tflops, 4), mfu=rounded(peak and tflops / peak, 5),
+                  steps=args.steps, warmup=args.warmup, weights="random (seeded); eot suppressed for a fixed-length answer")
+    fields.update(probe.finish())
+    emit(args, "plan", fields)
+
+
+@torch.no_grad()
+def bench_selfcheck(args):
+    """Tiny, CPU: the block mask reaches the attention (outputs change inside a frame), and the
+    KV-cached forecast equals the uncached one (one full forward per frame)."""
+    v = Vocab(**VOCABS["tiny"])
+    g = torch.Generator().manual_seed(SEED)
+    s = video_sequence(g, v, 4)
+    L = len(s.ids)
+    ids = torch.tensor([s.ids])
+    mask = block_mask(s.blocks, L, "cpu")[None, None]
+    model, cfg = hf_model("tiny", v, "cpu")
+    model.eval()
+    blk = model.lm_head(body(model, input_ids=ids, attention_mask=mask))
+    causal = model.lm_head(body(model, input_ids=ids, attention_mask=torch.ones(L, L, dtype=torch.bool).tril()[None, None]))
+    first = s.blocks[0][0]
+    mask_matters = (blk[0, first] - causal[0, first]).abs().max().item() > 1e-6
+    cached = forecast_once(model, cfg, v, ids, mask, 4)
+    seq_ids, blocks, ref = list(s.ids), list(s.blocks), []
+    for _ in range(4):
+        t = torch.tensor([seq_ids])
+        m = block_mask(blocks, len(seq_ids), "cpu")[None, None]
+        logits = model.lm_head(body(model, input_ids=t, attention_mask=m))
+        nxt = next_frame_ids(v, logits[:, -(DYN_TOKENS + 2):], v.dyn_off)
+        ref.append(nxt)
+        blocks.append((len(seq_ids), len(seq_ids) + nxt.shape[1]))
+        seq_ids += nxt[0].tolist()
+    cache_equal = all(torch.equal(a, b) for a, b in zip(cached, ref))
+    ok = mask_matters and cache_equal
+    emit(args, "selfcheck", dict(size="tiny", mask_matters=mask_matters, cache_equal=cache_equal, ok=ok))
+    if not ok:
+        sys.exit(1)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bench", choices=["pretrain", "train", "forecast", "plan", "selfcheck"])
+    ap.add_argument("--size", choices=list(SIZES))
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--batch", type=int)
+    ap.add_argument("--frames", type=int)
+    ap.add_argument("--steps", type=int)
+    ap.add_argument("--warmup", type=int)
+    ap.add_argument("--dtype", choices=["bf16-autocast", "fp32"])
+    ap.add_argument("--threads", type=int)
+    ap.add_argument("--commit")
+    a = ap.parse_args()
+    if a.device == "cuda" and not torch.cuda.is_available():
+        ap.error("--device cuda but torch sees no CUDA device")
+    cuda = a.device == "cuda"
+    a.size = a.size or ("paper" if cuda else "tiny")
+    a.dtype = a.dtype or ("bf16-autocast" if cuda or a.size == "paper" else "fp32")
+    a.steps = max(1, a.steps or (10 if cuda else 3))
+    a.warmup = a.warmup if a.warmup is not None else (3 if cuda else 1)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    if cuda:
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    {"pretrain": bench_pretrain, "train": bench_train, "forecast": bench_forecast, "plan": bench_plan,
+     "selfcheck": bench_selfcheck}[a.bench](a)
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser()
-    ap.add_argument("bench", choices=["train", "plan"])
-    ap.add_argument("--size", default="paper", choices=list(SIZES))
-    ap.add_argument("--batch", type=int, default=4)
-    ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--iters", type=int, default=10)
-    ap.add_argument("--warmup", type=int, default=3)
-    a = ap.parse_args()
-    {"train": bench_train, "plan": bench_plan}[a.bench](a)
+    main()

@@ -1,13 +1,186 @@
 //! `pwm bench …`: benchmarks that print one JSON object per line (never timed tests).
 //!
 //! Every line carries `bench`, `impl` = "pwm", `device`, `date` and `commit`, so results can go
-//! straight into `benches/results.jsonl` next to the PyTorch reference's lines.
+//! straight into `benches/results.jsonl` next to the PyTorch reference's lines
+//! (`benches/reference/pwm_reference.py` prints the same fields with `impl` = "torch").
+//!
+//! | bench | what one measured step is |
+//! |---|---|
+//! | `data` | synthetic frames/s, loader batches/s ([`data`]) |
+//! | `tokenizer` | Q_l encode / decode frames/s ([`models`]) |
+//! | `comm` | all-reduce bandwidth ([`models`]) |
+//! | `pretrain` | forward + DFL + backward + AdamW step on the video pretraining sequence ([`training`]) |
+//! | `train` | the same on the nuScenes planning sequence with the planning heads and losses ([`training`]) |
+//! | `forecast` | KV-cached frame-at-a-time forecasting at batch 1 ([`inference`]) |
+//! | `plan` | KV-cached planning (prefill, answer, frames, action queries) at batch 1 ([`inference`]) |
+//!
+//! The model benchmarks use random, seeded weights and random codes: speed and memory do not
+//! depend on the values. `--size` picks the paper's transformer (1.49 B parameters, vocabulary
+//! 66690) or a tiny one with a small vocabulary and the SAME sequence layouts (for CPU checks).
 
+mod cuda_mem;
 mod data;
+pub mod flops;
+mod inference;
 mod models;
+mod training;
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use serde_json::{json, Value};
+use std::io::Write;
+use std::time::Instant;
+use tch::{Device, Kind};
+
+/// Command-line options of `pwm bench`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BenchArgs {
+    /// data, tokenizer, pretrain, train, forecast, plan, comm
+    pub which: String,
+    /// cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Model size of pretrain / train / forecast / plan: tiny or paper (default: paper on cuda,
+    /// tiny on cpu).
+    #[arg(long)]
+    pub size: Option<String>,
+    /// Measured steps (iterations) after the warm-up (default 10 on cuda, 3 on cpu).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Warm-up steps, not measured (default 3 on cuda, 1 on cpu).
+    #[arg(long)]
+    pub warmup: Option<usize>,
+    /// Batch of pretrain / train (default 4; 1 for the paper size on cpu).
+    #[arg(long)]
+    pub batch: Option<i64>,
+    /// Frames of the pretraining clip / forecasting history (default 24, the paper's).
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Parameter dtype: fp32 or bf16 (default bf16 on cuda and for the paper size on cpu,
+    /// fp32 for tiny on cpu).
+    #[arg(long)]
+    pub dtype: Option<String>,
+    /// libtorch intra-op CPU threads (default: libtorch's choice).
+    #[arg(long)]
+    pub threads: Option<i32>,
+}
+
+impl BenchArgs {
+    /// Arguments for `which` on `device` with every other option at its default.
+    pub fn new(which: &str, device: &str) -> Self {
+        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None }
+    }
+}
+
+/// Model size of the model benchmarks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Size {
+    Tiny,
+    Paper,
+}
+
+impl Size {
+    pub fn name(self) -> &'static str {
+        match self {
+            Size::Tiny => "tiny",
+            Size::Paper => "paper",
+        }
+    }
+}
+
+/// Resolved options shared by the model benchmarks.
+#[derive(Debug, Clone)]
+pub struct Ctx {
+    pub device: Device,
+    /// The name printed in `device`: the CUDA device's name or "cpu".
+    pub device_name: String,
+    pub size: Size,
+    pub kind: Kind,
+    pub steps: usize,
+    pub warmup: usize,
+    pub batch: Option<i64>,
+    pub frames: Option<usize>,
+}
+
+impl Ctx {
+    fn new(a: &BenchArgs) -> Result<Self> {
+        let device = models::device_of(&a.device)?;
+        let cuda = device.is_cuda();
+        let size = match a.size.as_deref() {
+            None if cuda => Size::Paper,
+            None => Size::Tiny,
+            Some("tiny") => Size::Tiny,
+            Some("paper") => Size::Paper,
+            Some(other) => bail!("--size {other:?}: expected tiny or paper"),
+        };
+        let kind = match a.dtype.as_deref() {
+            None if cuda || size == Size::Paper => Kind::BFloat16,
+            None => Kind::Float,
+            Some("bf16") => Kind::BFloat16,
+            Some("fp32") => Kind::Float,
+            Some(other) => bail!("--dtype {other:?}: expected fp32 or bf16"),
+        };
+        let steps = a.steps.unwrap_or(if cuda { 10 } else { 3 }).max(1);
+        let warmup = a.warmup.unwrap_or(if cuda { 3 } else { 1 });
+        if let Some(t) = a.threads {
+            if t < 1 {
+                bail!("--threads must be at least 1");
+            }
+            tch::set_num_threads(t);
+        }
+        if a.batch.is_some_and(|b| b < 1) || a.frames == Some(0) {
+            bail!("--batch and --frames must be at least 1");
+        }
+        Ok(Self { device, device_name: device_name(device), size, kind, steps, warmup, batch: a.batch, frames: a.frames })
+    }
+
+    /// Short dtype name for the JSON lines.
+    pub fn dtype(&self) -> &'static str {
+        dtype_name(self.kind)
+    }
+
+    /// Peak bf16 TFLOP/s of the device (None on the CPU and for devices not in the table).
+    pub fn peak_tflops(&self) -> Option<f64> {
+        if self.device.is_cuda() {
+            crate::observe::peak_tflops(&self.device_name)
+        } else {
+            None
+        }
+    }
+
+    /// Fields every model-benchmark line starts with.
+    pub fn base_fields(&self) -> Value {
+        json!({
+            "size": self.size.name(),
+            "dtype": self.dtype(),
+            "threads": tch::get_num_threads(),
+            "weights": "random (seeded)",
+        })
+    }
+
+    /// Waits for the device's queued work (CUDA); a no-op on the CPU.
+    pub fn sync(&self) {
+        if let Device::Cuda(i) = self.device {
+            tch::Cuda::synchronize(i as i64);
+        }
+    }
+}
+
+pub fn dtype_name(kind: Kind) -> &'static str {
+    match kind {
+        Kind::BFloat16 => "bf16",
+        Kind::Half => "fp16",
+        Kind::Float => "fp32",
+        _ => "other",
+    }
+}
+
+/// "cpu", or the CUDA device's name (as `nvidia-smi` gives it; the MFU table keys on it).
+pub fn device_name(device: Device) -> String {
+    match device {
+        Device::Cuda(_) => crate::cli::env::cuda_device_name().unwrap_or_else(|| "cuda".into()),
+        _ => "cpu".into(),
+    }
+}
 
 /// Fields every result line carries.
 pub fn header(bench: &str, device: &str) -> Value {
@@ -28,25 +201,127 @@ pub fn emit(bench: &str, device: &str, fields: Value) -> Value {
             l.insert(k.clone(), v.clone());
         }
     }
-    println!("{line}");
+    print_line(&line.to_string());
     line
+}
+
+/// Writes one line to stdout and flushes it. A closed pipe (`pwm bench data | head -1`) ends
+/// the process quietly with status 0, as Unix filters do, instead of panicking like `println!`.
+pub fn print_line(line: &str) {
+    let mut out = std::io::stdout().lock();
+    if let Err(e) = writeln!(out, "{line}").and_then(|_| out.flush()) {
+        if e.kind() == std::io::ErrorKind::BrokenPipe {
+            std::process::exit(0);
+        }
+        eprintln!("pwm bench: cannot write to stdout: {e}");
+        std::process::exit(1);
+    }
 }
 
 fn today() -> String {
     std::process::Command::new("date")
-        .arg("+%Y-%m-%d")
+        .args(["-u", "+%Y-%m-%d"])
         .output()
         .ok()
         .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
         .unwrap_or_default()
 }
 
+/// Wall-clock times of the measured steps, in milliseconds.
+#[derive(Debug, Clone)]
+pub struct Timing {
+    pub ms: Vec<f64>,
+}
+
+impl Timing {
+    pub fn median(&self) -> f64 {
+        median(&self.ms)
+    }
+    pub fn min(&self) -> f64 {
+        self.ms.iter().copied().fold(f64::INFINITY, f64::min)
+    }
+    pub fn max(&self) -> f64 {
+        self.ms.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+    }
+}
+
+pub fn median(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[s.len() / 2]
+}
+
+/// Runs `f` `ctx.warmup` times unmeasured, then `ctx.steps` times, each timed from a
+/// synchronised device to a synchronised device. `probe` (if any) is told when the warm-up
+/// ends.
+pub fn time_steps(ctx: &Ctx, probe: Option<&mut cuda_mem::MemProbe>, mut f: impl FnMut() -> Result<()>) -> Result<Timing> {
+    for _ in 0..ctx.warmup {
+        f()?;
+    }
+    ctx.sync();
+    if let Some(p) = probe {
+        p.after_warmup();
+    }
+    let mut ms = Vec::with_capacity(ctx.steps);
+    for _ in 0..ctx.steps {
+        ctx.sync();
+        let t0 = Instant::now();
+        f()?;
+        ctx.sync();
+        ms.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(Timing { ms })
+}
+
+/// `a` with the fields of `b` added (b wins).
+pub fn merge(mut a: Value, b: Value) -> Value {
+    if let (Some(a), Some(b)) = (a.as_object_mut(), b.as_object()) {
+        for (k, v) in b {
+            a.insert(k.clone(), v.clone());
+        }
+    }
+    a
+}
+
+/// Rounds to `digits` decimals for readable JSON.
+pub fn round(x: f64, digits: i32) -> f64 {
+    let p = 10f64.powi(digits);
+    (x * p).round() / p
+}
+
 /// Runs the named benchmark.
-pub fn run(which: &str, device: &str) -> Result<()> {
-    match which {
+pub fn run(args: &BenchArgs) -> Result<()> {
+    let device = args.device.as_str();
+    match args.which.as_str() {
         "data" => data::run(device),
         "tokenizer" => models::tokenizer(device),
         "comm" => models::comm(device),
-        other => anyhow::bail!("benchmark {other:?} is not available in this build (have: data, tokenizer, comm)"),
+        "pretrain" => training::pretrain(&Ctx::new(args)?),
+        "train" => training::train(&Ctx::new(args)?),
+        "forecast" => inference::forecast(&Ctx::new(args)?),
+        "plan" => inference::plan(&Ctx::new(args)?),
+        other => bail!("benchmark {other:?} is not available (have: data, tokenizer, pretrain, train, forecast, plan, comm)"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_follow_the_device_and_size() {
+        let c = Ctx::new(&BenchArgs::new("train", "cpu")).unwrap();
+        assert_eq!((c.size, c.kind, c.steps, c.warmup), (Size::Tiny, Kind::Float, 3, 1));
+        assert_eq!(c.device_name, "cpu");
+        assert!(c.peak_tflops().is_none());
+        let paper = Ctx::new(&BenchArgs { size: Some("paper".into()), ..BenchArgs::new("pretrain", "cpu") }).unwrap();
+        assert_eq!((paper.size, paper.kind), (Size::Paper, Kind::BFloat16), "bf16 so that the paper size fits in RAM");
+        assert!(!training::with_optimizer(&paper), "paper size on the CPU: forward + backward only");
+        assert!(training::with_optimizer(&c));
+        assert!(Ctx::new(&BenchArgs { dtype: Some("fp8".into()), ..BenchArgs::new("train", "cpu") }).is_err());
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
     }
 }

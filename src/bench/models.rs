@@ -6,7 +6,7 @@ use crate::config::{DistConfig, RunConfig};
 use anyhow::Result;
 use serde_json::json;
 
-fn device_of(name: &str) -> Result<tch::Device> {
+pub(super) fn device_of(name: &str) -> Result<tch::Device> {
     crate::engine::runtime::select_device(&RunConfig { device: name.into(), ..Default::default() }, crate::dist::launcher_local_rank())
 }
 

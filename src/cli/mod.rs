@@ -98,12 +98,7 @@ pub enum Command {
         command: CkptCommand,
     },
     /// Benchmarks, printed as JSON lines.
-    Bench {
-        /// data, tokenizer, pretrain, train, forecast, plan, comm
-        which: String,
-        #[arg(long, default_value = "cpu")]
-        device: String,
-    },
+    Bench(crate::bench::BenchArgs),
     /// The whole pipeline on the embedded default (the synthetic world).
     Demo {
         /// Output directory of the demo run.
@@ -199,6 +194,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => eval::run(&args),
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
         Command::Demo { out } => crate::demo::run(&out),
-        Command::Bench { which, device } => crate::bench::run(&which, &device),
+        Command::Bench(args) => crate::bench::run(&args),
     }
 }

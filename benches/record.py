@@ -1,0 +1,192 @@
+#!/usr/bin/env python3
+"""Records benchmark results: merges JSON lines into benches/results.jsonl and regenerates the
+tables of benches/RESULTS.md from it.
+
+  python3 benches/record.py RUN.jsonl [RUN2.jsonl ...] [--card NAME] [--commit REV]
+  python3 benches/record.py --render            # only regenerate RESULTS.md
+
+Each merged line gets `date`, `commit` and `card` when it lacks them (`card` defaults to the
+line's `device`; give --card for CPU runs, e.g. "cpu: 2-core dev machine"). Lines already in
+results.jsonl are not added twice. RESULTS.md keeps its hand-written text; only the part
+between the `results:begin` / `results:end` markers is rewritten: per card, the latest pwm and
+torch line of each (bench, size), their headline figures and the ratio pwm / torch, and the
+commands that produced them. Standard library only.
+"""
+import argparse
+import datetime
+import json
+import os
+import subprocess
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results.jsonl")
+MARKDOWN = os.path.join(HERE, "RESULTS.md")
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+GiB = 2 ** 30
+
+# bench: [(field, label, scale)] — the figures shown, in order.
+METRICS = {
+    "train": [("tokens_per_s", "tokens/s", 1), ("step_ms", "step ms", 1), ("tflops", "TFLOP/s", 1), ("mfu", "MFU", 1),
+              ("peak_mem_bytes", "peak memory GiB", GiB)],
+    "pretrain": [("tokens_per_s", "tokens/s", 1), ("step_ms", "step ms", 1), ("tflops", "TFLOP/s", 1), ("mfu", "MFU", 1),
+                 ("peak_mem_bytes", "peak memory GiB", GiB)],
+    "forecast": [("frames_per_s", "frames/s", 1), ("ms_per_frame", "ms per frame", 1), ("prefill_ms", "prefill + 1st frame ms", 1),
+                 ("peak_mem_bytes", "peak memory GiB", GiB)],
+    "plan": [("latency_ms", "latency ms", 1), ("tokens_per_s", "tokens/s", 1), ("peak_mem_bytes", "peak memory GiB", GiB)],
+    "matmul": [("tflops", "TFLOP/s (8192³ bf16)", 1)],
+}
+ORDER = ["train", "pretrain", "forecast", "plan", "matmul"]
+
+
+def git_commit():
+    try:
+        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=HERE, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def load(path):
+    if not os.path.exists(path):
+        return []
+    out = []
+    for n, line in enumerate(open(path), 1):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            sys.exit(f"{path}:{n}: not JSON: {e}")
+    return out
+
+
+def merge(inputs, card, commit):
+    have = load(RESULTS)
+    seen = {json.dumps(d, sort_keys=True) for d in have}
+    today = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
+    added = 0
+    with open(RESULTS, "a") as f:
+        for path in inputs:
+            for d in load(path):
+                if "bench" not in d or "impl" not in d:
+                    continue
+                d.setdefault("date", today)
+                if not d.get("commit") or d["commit"] == "unknown":
+                    d["commit"] = commit or git_commit()
+                d.setdefault("card", card or d.get("device") or "unknown")
+                key = json.dumps(d, sort_keys=True)
+                if key in seen:
+                    continue
+                seen.add(key)
+                f.write(json.dumps(d) + "\n")
+                added += 1
+    print(f"{added} new line(s) in {os.path.relpath(RESULTS)}")
+
+
+def fmt(v, scale=1):
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return "–"
+    v = v / scale
+    if abs(v) >= 100:
+        return f"{v:,.0f}"
+    if abs(v) >= 10:
+        return f"{v:.1f}"
+    return f"{v:.3g}" if abs(v) >= 0.01 else f"{v:.2e}"
+
+
+def shape(d):
+    bits = []
+    if d.get("batch") is not None:
+        bits.append(f"B{d['batch']}")
+    if d.get("seq_len") is not None:
+        bits.append(f"L{d['seq_len']}")
+    if d.get("dtype"):
+        bits.append(str(d["dtype"]))
+    return " ".join(bits)
+
+
+def render():
+    rows = load(RESULTS)
+    cards = []
+    for d in rows:
+        c = d.get("card") or d.get("device") or "unknown"
+        if c not in cards:
+            cards.append(c)
+    out = []
+    for card in cards:
+        mine = [d for d in rows if (d.get("card") or d.get("device") or "unknown") == card]
+        out.append(f"### {card}\n")
+        out.append("| bench | size | figure | pwm | torch | pwm / torch | shape (pwm) | date | commit |")
+        out.append("|---|---|---|---|---|---|---|---|---|")
+        commands = []
+        keys = []
+        for d in mine:
+            k = (d["bench"], d.get("size", ""))
+            if k not in keys:
+                keys.append(k)
+        keys.sort(key=lambda k: (ORDER.index(k[0]) if k[0] in ORDER else len(ORDER), k[0], k[1]))
+        for bench, size in keys:
+            same = [d for d in mine if d["bench"] == bench and d.get("size", "") == size]
+            latest = lambda impl: next((d for d in reversed(same) if d["impl"] == impl), None)
+            p, t = latest("pwm"), latest("torch")
+            # Prefer the pair from the latest run that has both (one device call, one card).
+            runs = [d.get("run") for d in same if d.get("run")]
+            for run in reversed(runs):
+                pr = next((d for d in reversed(same) if d["impl"] == "pwm" and d.get("run") == run), None)
+                tr = next((d for d in reversed(same) if d["impl"] == "torch" and d.get("run") == run), None)
+                if pr and tr:
+                    p, t = pr, tr
+                    break
+            ref = p or t
+            for field, label, scale in METRICS.get(bench, [("step_ms", "step ms", 1)]):
+                pv = p.get(field) if p else None
+                tv = t.get(field) if t else None
+                if pv is None and tv is None and not (p and p.get("error")) and not (t and t.get("error")):
+                    continue
+                num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
+                ratio = f"{pv / tv:.2f}×" if num(pv) and num(tv) and tv else "–"
+                pcell = f"failed: {p['error']}" if p and p.get("error") else fmt(pv, scale)
+                tcell = f"failed: {t['error']}" if t and t.get("error") else fmt(tv, scale)
+                out.append(f"| {bench} | {size} | {label} | {pcell} | {tcell} | {ratio} | {shape(ref)} | {ref.get('date', '')} | "
+                           f"`{ref.get('commit', '')}` |")
+            for d in (p, t):
+                if d and d.get("command"):
+                    commands.append(f"- {bench} {size} ({d['impl']}): `{d['command']}`")
+        if commands:
+            out.append("\nCommands:\n")
+            out.extend(commands)
+        out.append("")
+    return "\n".join(out)
+
+
+def write_markdown():
+    body = render()
+    text = open(MARKDOWN).read() if os.path.exists(MARKDOWN) else f"# Benchmark results\n\n{BEGIN}\n{END}\n"
+    if BEGIN not in text or END not in text:
+        text = text.rstrip() + f"\n\n{BEGIN}\n{END}\n"
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    text = f"{head}{BEGIN}\n<!-- generated by benches/record.py from benches/results.jsonl; edit outside the markers -->\n\n{body}\n{END}{tail}"
+    with open(MARKDOWN, "w") as f:
+        f.write(text)
+    print(f"wrote {os.path.relpath(MARKDOWN)}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("inputs", nargs="*", help="JSON-lines files to merge (e.g. the fetched $OUT/results.jsonl)")
+    ap.add_argument("--card", help="card name for lines without one (default: the line's device)")
+    ap.add_argument("--commit", help="commit for lines without one (default: git describe here)")
+    ap.add_argument("--render", action="store_true", help="only regenerate RESULTS.md")
+    a = ap.parse_args()
+    if not a.render and not a.inputs:
+        ap.error("give result files to merge, or --render")
+    if a.inputs:
+        merge(a.inputs, a.card, a.commit)
+    write_markdown()
+
+
+if __name__ == "__main__":
+    main()

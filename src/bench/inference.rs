@@ -1,0 +1,161 @@
+//! `pwm bench forecast` and `pwm bench plan`: KV-cached inference at batch 1, timed.
+//!
+//! - `forecast`: [`crate::forecast::forecast`] after a `--frames` (paper 24) frame history,
+//!   greedy. One call with 1 forecast frame (prefill + the first frame, read from the
+//!   prefill's logits) and one with 12 are timed; their difference over 11 is the cost of one
+//!   more frame (one forward of its 30 tokens over the cache + argmax): `ms_per_frame` and
+//!   `frames_per_s`. `step_ms` is the whole 12-frame call.
+//! - `plan`: [`crate::planner::infer::plan`] on the nuScenes planning sequence: prefill (prompt,
+//!   history, context frames, command and ego slots), a greedy answer, the seed frame and 10
+//!   forecast frames (one forward each), then the action queries. For a fixed amount of work
+//!   the answer is always 20 tokens: `<|endoftext|>` (eot) gets a −10⁴ lm_head bias, so greedy
+//!   decoding never stops early, and the budget is 20 (34 forward calls in all).
+
+use super::cuda_mem::MemProbe;
+use super::flops::{forward_flops, layout, model_config, param_counts};
+use super::training::{planner_model, planning_example, random_clip, NuscenesLayout, SEED};
+use super::{emit, merge, round, time_steps, Ctx};
+use crate::forecast::{forecast as run_forecast, Sampling};
+use crate::model::Phi;
+use crate::planner::example::collate_examples;
+use crate::sequence::VideoSeqConfig;
+use anyhow::{bail, Context, Result};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+use tch::{nn, Kind, Tensor};
+
+fn var_store(ctx: &Ctx) -> nn::VarStore {
+    tch::manual_seed(SEED as i64);
+    let mut vs = nn::VarStore::new(ctx.device);
+    if ctx.kind != Kind::Float {
+        vs.set_kind(ctx.kind);
+    }
+    vs
+}
+
+/// Frames forecast by the timed long call (the first comes from the prefill's logits).
+const FORECAST_FRAMES: usize = 12;
+
+pub fn forecast(ctx: &Ctx) -> Result<()> {
+    let layout = layout(ctx.size);
+    let cfg = model_config(ctx.size);
+    let seq = VideoSeqConfig::default();
+    let frames = ctx.frames.unwrap_or(24);
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+    let history = random_clip(&mut rng, &layout, &seq, frames);
+    let vs = var_store(ctx);
+    let model = Phi::new(&vs.root(), &cfg)?;
+    let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    let (params, matmul_params) = param_counts(&named);
+    let prefix_len = seq.sequence_len(frames) as i64;
+    let frame_len = (seq.dynamic_tokens + 2) as i64;
+    let mut probe = MemProbe::start(ctx.device);
+    let mut calls = (0, 0);
+    let short = time_steps(ctx, Some(&mut probe), || {
+        calls.0 = run_forecast(&model, &layout, &seq, &history, 1, Sampling::Greedy)?.forward_calls;
+        Ok(())
+    })?;
+    let long = time_steps(ctx, None, || {
+        calls.1 = run_forecast(&model, &layout, &seq, &history, FORECAST_FRAMES, Sampling::Greedy)?.forward_calls;
+        Ok(())
+    })?;
+    let extra_frames = (FORECAST_FRAMES - 1) as f64;
+    let ms_per_frame = ((long.median() - short.median()) / extra_frames).max(1e-6);
+    let frames_per_s = 1e3 / ms_per_frame;
+    // One more frame: 30 tokens over (on average) the prefix plus half the forecast.
+    let avg_keys = prefix_len as f64 + frame_len as f64 * (FORECAST_FRAMES as f64 / 2.0);
+    let tflops = forward_flops(&cfg, matmul_params, frame_len as f64, avg_keys) / (ms_per_frame / 1e3) / 1e12;
+    let line = json!({
+            "batch": 1,
+            "seq_len": prefix_len + frame_len * (FORECAST_FRAMES as i64 - 1),
+            "params": params,
+            "history_frames": frames,
+            "history_tokens": prefix_len,
+            "forecast_frames": FORECAST_FRAMES,
+            "frame_tokens": frame_len,
+            "forward_calls": calls.1,
+            "step_ms": round(long.median(), 3),
+            "prefill_ms": round(short.median(), 3),
+            "ms_per_frame": round(ms_per_frame, 4),
+            "frames_per_s": round(frames_per_s, 2),
+            "frames_per_s_end_to_end": round(FORECAST_FRAMES as f64 / (long.median() / 1e3), 2),
+            "tokens_per_s": round(frames_per_s * frame_len as f64, 1),
+            "tflops": round(tflops, 4),
+            "mfu": ctx.peak_tflops().map(|p| round(tflops / p, 5)),
+            "steps": ctx.steps,
+            "warmup": ctx.warmup,
+            "sampling": "greedy",
+    });
+    emit("forecast", &ctx.device_name, merge(merge(ctx.base_fields(), line), probe.finish()));
+    if calls.0 != 1 || calls.1 != FORECAST_FRAMES {
+        bail!("forecast made {} and {} forward calls, expected 1 and {FORECAST_FRAMES}", calls.0, calls.1);
+    }
+    Ok(())
+}
+
+/// Greedy answer tokens of the timed plan (MODEL.md §7 allows up to 30; the reference does 20).
+const ANSWER_TOKENS: usize = 20;
+
+pub fn plan(ctx: &Ctx) -> Result<()> {
+    let layout = layout(ctx.size);
+    let cfg = model_config(ctx.size);
+    let nl = NuscenesLayout::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+    let ex = planning_example(&mut rng, &layout, &nl, 0)?;
+    let pb = collate_examples(std::slice::from_ref(&ex), &layout, 2, ctx.device)?;
+    let vs = var_store(ctx);
+    let model = planner_model(&vs, &cfg, ctx.size, &nl, &layout)?;
+    let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    let (params, matmul_params) = param_counts(&named);
+    // Fixed work: greedy decoding never picks eot, so the answer is always ANSWER_TOKENS long.
+    let vars = vs.variables();
+    let bias = vars.get("lm_head.bias").context("the planner has no lm_head.bias")?;
+    tch::no_grad(|| {
+        let _ = bias.narrow(0, layout.eot() as i64, 1).fill_(-1e4);
+    });
+    let mut probe = MemProbe::start(ctx.device);
+    let mut out = None;
+    let timing = time_steps(ctx, Some(&mut probe), || {
+        out = Some(crate::planner::infer::plan(&model, &layout, &ex, &pb, ANSWER_TOKENS)?);
+        Ok(())
+    })?;
+    let out = out.context("no plan was run")?;
+    if out.answer.len() != ANSWER_TOKENS || out.waypoints.len() != nl.waypoints {
+        bail!("plan produced {} answer tokens and {} waypoints, expected {ANSWER_TOKENS} and {}", out.answer.len(), out.waypoints.len(), nl.waypoints);
+    }
+    let slots = &ex.slots;
+    let prefill = slots.answer.as_ref().map_or(0, |a| a.start + 1);
+    let frame_len = slots.future_frames.first().map_or(0, |f| f.len());
+    let processed = prefill + ANSWER_TOKENS + 1 + frame_len * slots.future_frames.len() + nl.num_act;
+    // Keys: the prefill attends over half of itself on average; every later token over about
+    // the prefill plus half of what follows.
+    let (p, rest) = (prefill as f64, (processed - prefill) as f64);
+    let flops = forward_flops(&cfg, matmul_params, p, p / 2.0) + forward_flops(&cfg, matmul_params, rest, p + rest / 2.0);
+    let latency = timing.median();
+    let tflops = flops / (latency / 1e3) / 1e12;
+    let line = json!({
+        "batch": 1,
+        "seq_len": ex.sample.len(),
+        "params": params,
+        "prefill_tokens": prefill,
+        "answer_tokens": out.answer.len(),
+        "forecast_frames": out.frames.len(),
+        "future_frames": slots.future_frames.len(),
+        "waypoints": out.waypoints.len(),
+        "forward_calls": out.forward_calls,
+        "tokens_processed": processed,
+        "step_ms": round(latency, 3),
+        "latency_ms": round(latency, 3),
+        "latency_ms_min": round(timing.min(), 3),
+        "latency_ms_max": round(timing.max(), 3),
+        "tokens_per_s": round(processed as f64 / (latency / 1e3), 1),
+        "tflops": round(tflops, 4),
+        "mfu": ctx.peak_tflops().map(|p| round(tflops / p, 5)),
+        "steps": ctx.steps,
+        "warmup": ctx.warmup,
+        "weights": "random (seeded); eot suppressed for a fixed-length answer",
+    });
+    emit("plan", &ctx.device_name, merge(merge(ctx.base_fields(), line), probe.finish()));
+    Ok(())
+}

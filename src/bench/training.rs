@@ -1,0 +1,328 @@
+//! `pwm bench pretrain` and `pwm bench train`: one training step of the PWM transformer through
+//! the engine's own pieces, timed.
+//!
+//! A step is what the engine's loop does for one micro-batch (src/engine/trainer.rs): zero the
+//! flat gradient buffer → forward → loss → backward → bind gradients into the flat buffer →
+//! global gradient norm (read on the host, the step's one sync point) → clip → AdamW step over
+//! the flat buffer (fp32 master weights and moments when the parameters are bf16). The batch is
+//! collated once and reused (no data loading in the timing).
+//!
+//! - `pretrain`: the video pretraining sequence (src/sequence/video.rs): `--frames` frames
+//!   (paper 24) of 28 codes with a 448-code context frame once every 10 frames, DFL on the
+//!   next-frame labels (the video task, 3 of every 5 pretraining batches and the longest).
+//! - `train`: the nuScenes planning fine-tuning sequence (src/sequence/planning.rs, ≈1620
+//!   tokens) through [`PlannerModel`] (Phi + command / ego / action-query heads) with the
+//!   fine-tuning losses 0.1 · text CE + 0.3 · DFL + 1.0 · trajectory L1.
+//!
+//! On the CPU at the paper size the optimizer is left out (forward + backward only; fp32
+//! master weights and moments alone would take 18 GB), which the line says (`"optimizer":
+//! "none"`).
+
+use super::cuda_mem::MemProbe;
+use super::flops::{layout, model_config, param_counts, train_flops_per_token};
+use super::{emit, merge, round, time_steps, Ctx, Size};
+use crate::loss::{dynamic_focal_loss, shifted_cross_entropy, DflConfig};
+use crate::model::{Phi, PhiConfig};
+use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams};
+use crate::planner::config::{FinetuneData, FinetuneSchedule, HeadsConfig, PlanningStyle};
+use crate::planner::example::{collate_examples, trajectory_l1, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
+use crate::planner::PlannerModel;
+use crate::sequence::planning::{build_planning_sample, PlanningInput};
+use crate::sequence::{build_video_sample, collate, Batch, VideoFrame, VideoSeqConfig};
+use crate::text::TextTokenizer;
+use crate::vocab::VocabLayout;
+use anyhow::Result;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::{json, Value};
+use tch::{nn, Kind, Tensor};
+
+/// Seed of every random draw (weights, codes, targets).
+pub const SEED: u64 = 0;
+
+/// The hyper-parameters of the step (nuScenes fine-tuning: AdamW 3e-5, betas 0.9 / 0.999,
+/// weight decay 0.01, clip 4.0; pretraining uses lr 1e-4 and clip 1.0 — the speed is the same).
+fn adamw_params() -> AdamWParams {
+    AdamWParams { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }
+}
+
+/// The engine's parameter handling: one flat buffer, gradients bound into one flat buffer, the
+/// framework's AdamW (optional).
+pub struct FlatStep {
+    pub flat: FlatParams,
+    pub opt: Option<AdamW>,
+    lr: f64,
+    clip: f64,
+}
+
+impl FlatStep {
+    /// Packs `vars` as the engine does (decayed first, no padding on one rank).
+    pub fn new(vars: Vec<(String, Tensor)>, with_optimizer: bool, lr: f64, clip: f64) -> Result<Self> {
+        let flat = FlatParams::adopt_padded(vars, default_decay_rule, 1)?;
+        let opt = with_optimizer.then(|| AdamW::new(adamw_params(), &flat.data, flat.decay_len, 0..flat.numel(), false));
+        Ok(Self { flat, opt, lr, clip })
+    }
+
+    /// Zeroes the flat gradients (before the forward, as the engine does).
+    pub fn zero(&mut self) {
+        self.flat.zero_grads();
+    }
+
+    /// Backward of `loss`, then clip and step. Returns the loss (host read).
+    pub fn backward_step(&mut self, loss: &Tensor) -> Result<f64> {
+        loss.backward();
+        self.flat.bind_grads();
+        if let Some(opt) = &mut self.opt {
+            let mut grad = self.flat.grad.narrow(0, 0, self.flat.numel());
+            let norm = grad_norm(&grad).double_value(&[]);
+            clip_grad_norm(&mut grad, norm, self.clip);
+            opt.step(self.lr, &grad, &self.flat.data)?;
+        }
+        Ok(loss.double_value(&[]))
+    }
+
+    pub fn optimizer_name(&self) -> &'static str {
+        match (&self.opt, self.flat.kind()) {
+            (None, _) => "none",
+            (Some(_), Kind::Float) => "pwm AdamW (flat buffer, fp32)",
+            (Some(_), _) => "pwm AdamW (flat buffer, fp32 master + moments)",
+        }
+    }
+}
+
+fn random_codes(rng: &mut ChaCha8Rng, n: usize, codebook: u32) -> Vec<u32> {
+    (0..n).map(|_| rng.gen_range(0..codebook)).collect()
+}
+
+/// The next frame: each code kept with probability `keep` (driving video changes little from
+/// frame to frame; DFL weights the kept ones with β), else redrawn.
+fn next_codes(rng: &mut ChaCha8Rng, prev: &[u32], codebook: u32, keep: f64) -> Vec<u32> {
+    prev.iter().map(|&c| if rng.gen_bool(keep) { c } else { rng.gen_range(0..codebook) }).collect()
+}
+
+/// A random clip of `frames` frames with context frames where the video layout puts them.
+pub fn random_clip(rng: &mut ChaCha8Rng, layout: &VocabLayout, seq: &VideoSeqConfig, frames: usize) -> Vec<VideoFrame> {
+    let ctx_at = seq.context_frames(frames);
+    let (nd, nc) = (layout.dynamic_codebook_size(), layout.context_codebook_size());
+    let mut prev = random_codes(rng, seq.dynamic_tokens, nd);
+    (0..frames)
+        .map(|t| {
+            if t > 0 {
+                prev = next_codes(rng, &prev, nd, 0.6);
+            }
+            VideoFrame { dynamic: prev.clone(), context: ctx_at.contains(&t).then(|| random_codes(rng, seq.context_tokens, nc)) }
+        })
+        .collect()
+}
+
+/// The common fields of a training line.
+fn training_line(ctx: &Ctx, cfg: &PhiConfig, named: &[(String, Tensor)], batch: i64, seq_len: i64, step_ms: f64, tokens: i64) -> Value {
+    let (params, matmul_params) = param_counts(named);
+    let tokens_per_s = tokens as f64 / (step_ms / 1e3);
+    let tflops = tokens_per_s * train_flops_per_token(cfg, matmul_params, seq_len) / 1e12;
+    merge(ctx.base_fields(), json!({
+        "batch": batch,
+        "seq_len": seq_len,
+        "params": params,
+        "step_ms": round(step_ms, 3),
+        "tokens_per_s": round(tokens_per_s, 1),
+        "tflops": round(tflops, 4),
+        "mfu": ctx.peak_tflops().map(|p| round(tflops / p, 4)),
+    }))
+}
+
+/// The model's variables in `kind` from the start (no fp32 copy first: at the paper size that
+/// would be 6 GB more at build time).
+fn var_store(ctx: &Ctx) -> nn::VarStore {
+    tch::manual_seed(SEED as i64);
+    let mut vs = nn::VarStore::new(ctx.device);
+    if ctx.kind != Kind::Float {
+        vs.set_kind(ctx.kind);
+    }
+    vs
+}
+
+/// Whether the step includes the optimizer: not at the paper size on the CPU.
+pub(super) fn with_optimizer(ctx: &Ctx) -> bool {
+    ctx.size != Size::Paper || ctx.device.is_cuda()
+}
+
+fn default_batch(ctx: &Ctx) -> i64 {
+    ctx.batch.unwrap_or(if ctx.size == Size::Paper && !ctx.device.is_cuda() { 1 } else { 4 })
+}
+
+pub fn pretrain(ctx: &Ctx) -> Result<()> {
+    let layout = layout(ctx.size);
+    let cfg = model_config(ctx.size);
+    let seq = VideoSeqConfig::default();
+    let frames = ctx.frames.unwrap_or(24);
+    let batch = default_batch(ctx);
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+    let samples = (0..batch).map(|_| build_video_sample(&layout, &seq, &random_clip(&mut rng, &layout, &seq, frames))).collect::<Result<Vec<_>>>()?;
+    let b: Batch = collate(&samples, &layout, None, ctx.device)?;
+    let seq_len = b.ids_BL.size()[1];
+    let vs = var_store(ctx);
+    let model = Phi::new(&vs.root(), &cfg)?;
+    let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 1e-4, 1.0)?;
+    let dfl = DflConfig::default();
+    let mut probe = MemProbe::start(ctx.device);
+    let mut last_loss = f64::NAN;
+    let timing = time_steps(ctx, Some(&mut probe), || {
+        stepper.zero();
+        let logits = model.forward(&b.ids_BL, Some(&b.mask_B1LL))?;
+        let loss = dynamic_focal_loss(&logits, &b.frame_labels_BL, &b.unchanged_BL, &dfl)?;
+        last_loss = stepper.backward_step(&loss)?;
+        Ok(())
+    })?;
+    let line = training_line(ctx, &cfg, &named, batch, seq_len, timing.median(), batch * seq_len);
+    let extra = json!({
+        "frames": frames,
+        "context_every": seq.context_every,
+        "task": "video (DFL)",
+        "optimizer": stepper.optimizer_name(),
+        "steps": ctx.steps,
+        "warmup": ctx.warmup,
+        "step_ms_min": round(timing.min(), 3),
+        "step_ms_max": round(timing.max(), 3),
+        "loss": round(last_loss, 4),
+    });
+    emit("pretrain", &ctx.device_name, merge(merge(line, extra), probe.finish()));
+    Ok(())
+}
+
+/// Geometry of the nuScenes planning sequence (MODEL.md §7, public code).
+pub struct NuscenesLayout {
+    pub prompt: usize,
+    pub history: usize,
+    pub future: usize,
+    pub answer: usize,
+    pub num_act: usize,
+    pub waypoints: usize,
+    pub ego_dim: usize,
+}
+
+impl Default for NuscenesLayout {
+    fn default() -> Self {
+        Self { prompt: 28, history: 11, future: 11, answer: 20, num_act: 7, waypoints: 6, ego_dim: PlanningStyle::Nuscenes.ego_dim() }
+    }
+}
+
+/// Random text ids that are never `<|endoftext|>` (the sot/eot id).
+fn random_text(rng: &mut ChaCha8Rng, layout: &VocabLayout, n: usize) -> Vec<u32> {
+    let eot = layout.eot();
+    (0..n).map(|_| loop {
+        let t = rng.gen_range(0..layout.text_vocab_size());
+        if t != eot {
+            break t;
+        }
+    })
+    .collect()
+}
+
+/// A random nuScenes planning example (the fine-tuning sequence around random codes).
+pub fn planning_example(rng: &mut ChaCha8Rng, layout: &VocabLayout, nl: &NuscenesLayout, index: u64) -> Result<PlanningExample> {
+    let seq = VideoSeqConfig::default();
+    let (nd, nc) = (layout.dynamic_codebook_size(), layout.context_codebook_size());
+    let prompt = random_text(rng, layout, nl.prompt);
+    let answer = random_text(rng, layout, nl.answer);
+    let hist_ctx = random_codes(rng, seq.context_tokens, nc);
+    let cur_ctx = random_codes(rng, seq.context_tokens, nc);
+    let mut prev = random_codes(rng, seq.dynamic_tokens, nd);
+    let mut frames = Vec::with_capacity(nl.history + nl.future);
+    for _ in 0..nl.history + nl.future {
+        frames.push(prev.clone());
+        prev = next_codes(rng, &prev, nd, 0.6);
+    }
+    let (history, future) = frames.split_at(nl.history);
+    let input = PlanningInput {
+        system_prompt: &prompt,
+        history_context: &hist_ctx,
+        history,
+        current_context: &cur_ctx,
+        with_ego: true,
+        answer: Some(&answer),
+        future,
+        num_act: nl.num_act,
+        num_queries: nl.waypoints,
+    };
+    let (sample, slots) = build_planning_sample(layout, &input)?;
+    let target = (0..nl.waypoints * 2).map(|k| (k / 2 + 1) as f32 * if k % 2 == 0 { 2.0 } else { rng.gen_range(-0.2..0.2) }).collect();
+    Ok(PlanningExample {
+        sample,
+        slots,
+        clip: index,
+        current: nl.history,
+        command: rng.gen_range(0..3),
+        ego: (0..nl.ego_dim).map(|_| rng.gen_range(-1.0..1.0)).collect(),
+        target,
+        target_valid: vec![true; nl.waypoints],
+    })
+}
+
+/// The planner through the fine-tuning schedule's own constructor ([`PlannerModel::new`]: Phi
+/// + heads at the paper's widths, or 64 for the tiny model) on `vs`, for the nuScenes style.
+pub fn planner_model(vs: &nn::VarStore, cfg: &PhiConfig, size: Size, nl: &NuscenesLayout, layout: &VocabLayout) -> Result<PlannerModel> {
+    let seq = VideoSeqConfig::default();
+    let facts = ShardFacts { layout: *layout, frames: 40, context_tokens: seq.context_tokens, dynamic_tokens: seq.dynamic_tokens, fps: 12, waypoints: nl.waypoints };
+    let data = FinetuneData { style: PlanningStyle::Nuscenes, waypoints: nl.waypoints, num_act: nl.num_act, history_frames: nl.history, future_frames: nl.future, ..FinetuneData::default() };
+    let heads = match size {
+        Size::Paper => HeadsConfig::default(),
+        Size::Tiny => HeadsConfig { ego_hidden: 64, action_hidden: 64, ..HeadsConfig::default() },
+    };
+    let sched = FinetuneSchedule { heads, ..FinetuneSchedule::default() };
+    // The builder encodes the system prompt; the benchmark builds its own random prompt.
+    let text = TextTokenizer::train_word_level(["the ego vehicle keeps straight"], 16)?;
+    let builder = ExampleBuilder::new(facts, data, sched, &text)?;
+    PlannerModel::new(&vs.root(), cfg, &builder)
+}
+
+/// The fine-tuning loss of src/schedule/finetune.rs (nuScenes weights, DFL on).
+fn planning_loss(model: &PlannerModel, pb: &PlanningBatch, dfl: &DflConfig) -> Result<Tensor> {
+    let (logits, wp) = model.forward(pb)?;
+    let traj = trajectory_l1(&wp, &pb.target_BMO, &pb.valid_BM)?;
+    let text = shifted_cross_entropy(&logits, &pb.batch.text_labels_BL)?;
+    let video = dynamic_focal_loss(&logits, &pb.batch.frame_labels_BL, &pb.batch.unchanged_BL, dfl)?;
+    Ok(traj + text * 0.1 + video * 0.3)
+}
+
+pub fn train(ctx: &Ctx) -> Result<()> {
+    let layout = layout(ctx.size);
+    let cfg = model_config(ctx.size);
+    let nl = NuscenesLayout::default();
+    let batch = default_batch(ctx);
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+    let examples = (0..batch as u64).map(|i| planning_example(&mut rng, &layout, &nl, i)).collect::<Result<Vec<_>>>()?;
+    let pb = collate_examples(&examples, &layout, 2, ctx.device)?;
+    let seq_len = pb.batch.ids_BL.size()[1];
+    let vs = var_store(ctx);
+    let model = planner_model(&vs, &cfg, ctx.size, &nl, &layout)?;
+    let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 3e-5, 4.0)?;
+    let dfl = DflConfig::default();
+    let mut probe = MemProbe::start(ctx.device);
+    let mut last_loss = f64::NAN;
+    let timing = time_steps(ctx, Some(&mut probe), || {
+        stepper.zero();
+        let loss = planning_loss(&model, &pb, &dfl)?;
+        last_loss = stepper.backward_step(&loss)?;
+        Ok(())
+    })?;
+    let line = training_line(ctx, &cfg, &named, batch, seq_len, timing.median(), batch * seq_len);
+    let extra = json!({
+        "layout": "nuscenes",
+        "history_frames": nl.history,
+        "future_frames": nl.future,
+        "answer_tokens": nl.answer,
+        "waypoints": nl.waypoints,
+        "losses": "0.1 text CE + 0.3 DFL + 1.0 trajectory L1",
+        "optimizer": stepper.optimizer_name(),
+        "steps": ctx.steps,
+        "warmup": ctx.warmup,
+        "step_ms_min": round(timing.min(), 3),
+        "step_ms_max": round(timing.max(), 3),
+        "loss": round(last_loss, 4),
+    });
+    emit("train", &ctx.device_name, merge(merge(line, extra), probe.finish()));
+    Ok(())
+}
