@@ -100,7 +100,7 @@ pub fn forecast_uncached(model: &Phi, layout: &VocabLayout, seq: &VideoSeqConfig
 }
 
 fn model_device(model: &Phi) -> Device {
-    model.embed(&Tensor::zeros([1, 1], (Kind::Int64, Device::Cpu))).map(|t| t.device()).unwrap_or(Device::Cpu)
+    model.device()
 }
 
 #[cfg(test)]

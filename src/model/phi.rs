@@ -61,6 +61,11 @@ impl Phi {
         self.embed_tokens.kind()
     }
 
+    /// Device of the parameters.
+    pub fn device(&self) -> tch::Device {
+        self.embed_tokens.device()
+    }
+
     /// Token embeddings: int64 `ids_BL` → `x_BLD`. Out-of-range ids are an error on the CPU (on
     /// CUDA a device-side assert: validate untrusted ids first, as `pwm logits` does).
     pub fn embed(&self, ids_BL: &Tensor) -> Result<Tensor> {

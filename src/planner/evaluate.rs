@@ -43,6 +43,12 @@ pub struct EvalOptions {
     pub mlp: EgoMlpConfig,
     pub scoring: EvalConfig,
     pub bev: BevConfig,
+    /// LPIPS-VGG16 weights (safetensors, the layout of [`crate::tokenizer::perceptual`]): adds
+    /// the forecast frames' LPIPS. Empty = not computed.
+    pub lpips_weights: String,
+    /// A TorchScript I3D (or any video feature network) mapping `[N, 3, T, 224, 224]` clips in
+    /// [−1, 1] to `[N, F]` features: adds the FVD of the forecast clips. Empty = not computed.
+    pub i3d_torchscript: String,
 }
 
 impl Default for EvalOptions {
@@ -59,6 +65,8 @@ impl Default for EvalOptions {
             mlp: EgoMlpConfig::default(),
             scoring: EvalConfig::default(),
             bev: BevConfig::default(),
+            lpips_weights: String::new(),
+            i3d_torchscript: String::new(),
         }
     }
 }
@@ -111,8 +119,9 @@ pub(crate) fn cases_of(world: &SynthConfig, planned: &[PlannedClip], waypoints: 
         .collect()
 }
 
-/// Mean PSNR / SSIM of the forecast frames against the rendered ground-truth frames.
-fn forecast_quality(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainter, planned: &[PlannedClip]) -> Result<Option<(f64, f64)>> {
+/// Forecast frames next to the rendered ground truth, `[N, 3, H, W]` in [0, 1] each, with the
+/// number of frames per clip.
+fn forecast_frames(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainter, planned: &[PlannedClip]) -> Result<Option<(Tensor, Tensor, usize)>> {
     let stride = p.builder.data.future_stride;
     let (mut preds, mut truths) = (Vec::new(), Vec::new());
     for c in planned.iter().filter(|c| !c.output.frames.is_empty()) {
@@ -125,11 +134,40 @@ fn forecast_quality(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePaint
             truths.push(image_tensor(&real)?);
         }
     }
-    if preds.is_empty() {
-        return Ok(None);
+    let per_clip = planned.first().map_or(0, |c| c.output.frames.len());
+    Ok((!preds.is_empty()).then(|| (Tensor::stack(&preds, 0), Tensor::stack(&truths, 0), per_clip)))
+}
+
+/// Video-quality numbers of the forecast frames against the rendered ground truth: PSNR and
+/// SSIM always, LPIPS and FVD when their weights are given.
+fn forecast_quality(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainter, planned: &[PlannedClip], opts: &EvalOptions) -> Result<Vec<(String, f64)>> {
+    let Some((pred, real, per_clip)) = forecast_frames(p, world, painter, planned)? else { return Ok(Vec::new()) };
+    let mut out = vec![
+        ("forecast_psnr_db".to_string(), crate::tokenizer::metrics::psnr(&pred, &real, 1.0)?),
+        ("forecast_ssim".to_string(), crate::tokenizer::metrics::ssim(&pred, &real, 1.0)?),
+    ];
+    if !opts.lpips_weights.is_empty() {
+        let net = crate::tokenizer::perceptual::Lpips::load(Path::new(&opts.lpips_weights), &[64, 128, 256, 512, 512], Device::Cpu)
+            .with_context(|| format!("eval.lpips_weights = {}", opts.lpips_weights))?;
+        let d = tch::no_grad(|| net.forward(&(&pred * 2.0 - 1.0), &(&real * 2.0 - 1.0)))?;
+        out.push(("forecast_lpips".into(), d.mean(Kind::Float).double_value(&[])));
     }
-    let (a, b) = (Tensor::stack(&preds, 0), Tensor::stack(&truths, 0));
-    Ok(Some((crate::tokenizer::metrics::psnr(&a, &b, 1.0)?, crate::tokenizer::metrics::ssim(&a, &b, 1.0)?)))
+    if !opts.i3d_torchscript.is_empty() {
+        let i3d = tch::CModule::load(&opts.i3d_torchscript).with_context(|| format!("eval.i3d_torchscript = {}: not a TorchScript module", opts.i3d_torchscript))?;
+        // [N·T, 3, H, W] → [N, 3, T, 224, 224] in [−1, 1].
+        let clips = |x: &Tensor| -> Result<Tensor> {
+            let x = x.f_upsample_bilinear2d([224, 224], false, None, None)? * 2.0 - 1.0;
+            let n = x.size()[0] / per_clip as i64;
+            Ok(x.f_view([n, per_clip as i64, 3, 224, 224])?.f_permute([0, 2, 1, 3, 4])?.f_contiguous()?)
+        };
+        let feats = |x: &Tensor| -> Result<Tensor> {
+            let input = clips(x)?;
+            let f = tch::no_grad(|| i3d.forward_ts(&[input]))?;
+            Ok(f.f_flatten(1, -1)?.f_to_kind(Kind::Double)?)
+        };
+        out.push(("forecast_fvd".into(), crate::metrics::frechet::frechet_distance_features(&feats(&real)?, &feats(&pred)?)?));
+    }
+    Ok(out)
 }
 
 fn image_tensor(img: &RgbImage) -> Result<Tensor> {
@@ -248,10 +286,7 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     }
     report.methods.push(score(&cases, &cv, &opts.scoring)?.named("constant velocity"));
     let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
-    if let Some((psnr, ssim)) = forecast_quality(&p, &world, &painter, &planned)? {
-        report.extra.insert("forecast_psnr_db".into(), psnr);
-        report.extra.insert("forecast_ssim".into(), ssim);
-    }
+    report.extra.extend(forecast_quality(&p, &world, &painter, &planned, opts)?);
     let secs: Vec<f64> = planned.iter().map(|c| c.seconds).collect();
     report.extra.insert("plan_latency_ms_mean".into(), 1e3 * secs.iter().sum::<f64>() / secs.len().max(1) as f64);
     report.extra.insert("plan_forward_calls".into(), planned.first().map_or(0, |c| c.output.forward_calls) as f64);
