@@ -21,6 +21,11 @@ const TOKENIZE: &str = include_str!("../configs/debug/tokenize.toml");
 const PRETRAIN: &str = include_str!("../configs/debug/pretrain.toml");
 const FINETUNE: &str = include_str!("../configs/debug/finetune_nuscenes.toml");
 
+/// Scenes of the demo's world and fine-tuning steps: sized so that the whole demo stays well
+/// inside ten minutes on two CPU cores.
+const DEMO_SCENES: usize = 600;
+const FINETUNE_STEPS: usize = 600;
+
 fn config(text: &str, name: &str, sets: &[String]) -> Result<Config> {
     Config::from_toml_str(text, Path::new(name), sets)
 }
@@ -47,6 +52,9 @@ pub fn run(out: &Path) -> Result<()> {
         format!("data.codec.checkpoint={}", low.display()),
         "data.context_resolution=[32, 64]".to_string(),
         "data.dynamic_resolution=[16, 32]".to_string(),
+        // More scenes and longer clips than the test config: the planner needs the variety.
+        format!("data.synth.scenes={DEMO_SCENES}"),
+        "data.synth.frames_per_scene=24".to_string(),
     ];
     crate::tokenize::run(&config(TOKENIZE, "configs/debug/tokenize.toml", &tok_sets)?)?;
     let pre_eval = train(PRETRAIN, "configs/debug/pretrain.toml", &pretrain, &[format!("data.shards={}", shards.display())])?;
@@ -54,7 +62,13 @@ pub fn run(out: &Path) -> Result<()> {
     crate::cli::forecast::run(&pretrain, &["forecast.frames=6".into(), "forecast.clips=3".into()])?;
     let (finetune, no_forecast) = (out.join("finetune"), out.join("finetune-no-forecast"));
     let ft_sets = |extra: &[&str]| -> Vec<String> {
-        let mut v = vec![format!("data.shards={}", shards.display()), format!("checkpoint.init_from={}", pretrain.display())];
+        let mut v = vec![
+            format!("data.shards={}", shards.display()),
+            format!("checkpoint.init_from={}", pretrain.display()),
+            format!("train.steps={FINETUNE_STEPS}"),
+            "train.eval_every=200".into(),
+            "data.eval_clips=48".into(),
+        ];
         v.extend(extra.iter().map(|s| s.to_string()));
         v
     };

@@ -119,7 +119,8 @@ pub fn load_weights(vs: &VarStore, src: &ModelDir, vocab: Option<&VocabLayout>) 
         var.f_copy_(&t).with_context(|| format!("{file}: copying tensor {name:?}"))?;
     }
     let used: BTreeSet<&str> = vars.keys().map(String::as_str).collect();
-    let unused: Vec<String> = src.names().into_iter().filter(|n| !used.contains(n.as_str())).collect();
+    // Other modules' tensors (planning heads) are loaded by their owners.
+    let unused: Vec<String> = src.names().into_iter().filter(|n| is_phi_variable(n) && !used.contains(n.as_str())).collect();
     if !unused.is_empty() {
         // e.g. rotary `inv_freq` buffers of old checkpoints, or heads of a wrapper model.
         tracing::warn!(dir = %src.dir.display(), count = unused.len(), first = ?unused.first(), "checkpoint tensors not used by the model");

@@ -95,10 +95,11 @@ impl ExampleBuilder {
         self.data.style.waypoint_dim()
     }
 
-    /// The current frame used for evaluation: the middle of the valid range.
+    /// The current frame used for evaluation: the first frame with a full history. It does
+    /// not depend on the future block, so the forecasting ablations (`data.future_frames`) are
+    /// scored on the same cases.
     pub fn eval_current(&self) -> usize {
-        let r = self.data.current_range(self.facts.frames);
-        (r.start + r.end.saturating_sub(1)) / 2
+        self.data.current_range(self.facts.frames).start
     }
 
     /// The current frame of training draw `draw` (uniform over the valid range).

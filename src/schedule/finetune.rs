@@ -8,7 +8,7 @@
 //!
 //! Data: `video_clips` token shards with planning truth; each draw picks a clip and a current
 //! frame inside it (uniformly over the frames where history and future fit). The last
-//! `data.eval_clips` clips are held out; evaluation uses their middle frame.
+//! `data.eval_clips` clips are held out; evaluation uses their first frame with a full history.
 
 use crate::checkpoint::resolve_checkpoint_dir;
 use crate::config::Config;
