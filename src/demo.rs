@@ -24,7 +24,7 @@ const FINETUNE: &str = include_str!("../configs/debug/finetune_nuscenes.toml");
 /// Scenes of the demo's world and fine-tuning steps: sized so that the whole demo stays well
 /// inside ten minutes on two CPU cores.
 const DEMO_SCENES: usize = 600;
-const FINETUNE_STEPS: usize = 600;
+const FINETUNE_STEPS: usize = 1500;
 
 fn config(text: &str, name: &str, sets: &[String]) -> Result<Config> {
     Config::from_toml_str(text, Path::new(name), sets)

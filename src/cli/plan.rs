@@ -43,7 +43,7 @@ pub fn run(checkpoint: &Path, sets: &[String]) -> Result<()> {
     let cases = cases_of(&world, &planned, p.builder.data.waypoints, false)?;
     let cv: Vec<_> = cases.iter().map(|c| constant_velocity(c, true)).collect();
     let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
-    let pictures = write_pictures(&p, &painter, &planned, &cases, &cv, planned.len(), &opts.bev, &dir)?;
+    let pictures = write_pictures(&p, &painter, &planned, &cases, &cv, &opts.bev, &dir)?;
     let mut rows = Vec::new();
     for ((c, case), (bev, strip)) in planned.iter().zip(&cases).zip(&pictures) {
         let answer = p.text.decode(&c.output.answer).unwrap_or_default();

@@ -201,10 +201,10 @@ pub(crate) fn output_dir(p: &LoadedPlanner, out: &str, default: &str) -> Result<
     Ok(dir)
 }
 
-/// Writes the BEV plot and forecast strip of the first `n` planned clips.
-pub(crate) fn write_pictures(p: &LoadedPlanner, painter: &FramePainter, planned: &[PlannedClip], cases: &[EvalCase], cv: &[Vec<[f64; 3]>], n: usize, bev: &BevConfig, dir: &Path) -> Result<Vec<(PathBuf, Option<PathBuf>)>> {
+/// Writes the BEV plot and forecast strip of each planned clip.
+pub(crate) fn write_pictures(p: &LoadedPlanner, painter: &FramePainter, planned: &[PlannedClip], cases: &[EvalCase], cv: &[Vec<[f64; 3]>], bev: &BevConfig, dir: &Path) -> Result<Vec<(PathBuf, Option<PathBuf>)>> {
     let mut written = Vec::new();
-    for ((c, case), cv) in planned.iter().zip(cases).zip(cv).take(n) {
+    for ((c, case), cv) in planned.iter().zip(cases).zip(cv) {
         let extra = [BevTrajectory { points: cv, color: [150, 150, 150] }];
         let bev_path = dir.join(format!("bev-clip{:05}.png", c.clip));
         save_bev(&bev_path, &render_bev(case, Some(&c.waypoints), &extra, bev))?;
@@ -296,7 +296,8 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
         planned.len(), p.eval_clips(), p.builder.eval_current(), format!("{:?}", data.style).to_lowercase(), data.waypoints,
         data.future_frames.saturating_sub(1), opts.device
     ));
-    let pictures = write_pictures(&p, &painter, &planned, &cases, &cv, opts.pictures, &opts.bev, &dir)?;
+    let n = opts.pictures.min(planned.len());
+    let pictures = write_pictures(&p, &painter, &planned[..n], &cases[..n], &cv[..n], &opts.bev, &dir)?;
     let preds = dir.join("predictions.json");
     crate::io::durable::write_atomic(&preds, &serde_json::to_vec_pretty(&predictions_json(&cases, &ours, data.style))?)?;
     report.write(&dir)?;

@@ -122,12 +122,12 @@ impl FinetuneTask {
         let mut parts = vec![("traj_l1".to_string(), traj.detach())];
         if sched.text_task != TextTask::None {
             let t = shifted_cross_entropy(&logits, &pb.batch.text_labels_BL)?;
-            loss = loss + &t * sched.weight_text;
+            loss += &t * sched.weight_text;
             parts.push(("text".into(), t.detach()));
         }
         if self.builder.data.future_frames > 1 && sched.weight_video > 0.0 {
             let v = dynamic_focal_loss(&logits, &pb.batch.frame_labels_BL, &pb.batch.unchanged_BL, &sched.frame_loss())?;
-            loss = loss + &v * sched.weight_video;
+            loss += &v * sched.weight_video;
             parts.push(("video".into(), v.detach()));
         }
         Ok((loss, parts))
