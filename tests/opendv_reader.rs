@@ -1,4 +1,7 @@
-//! The OpenDV-YouTube layout end to end (export → clips) and the plain video-folder reader.
+//! The OpenDV-YouTube layout end to end (export → clips), the plain video-folder reader, and the
+//! tokenizer schedule training on OpenDV clips.
+
+mod common;
 
 use pwm::data::opendv::{load_opendv_clips, load_video_folder_clips, pwm_command, OpenDvConfig};
 use pwm::world::opendv_export::opendv_command;
@@ -61,3 +64,28 @@ fn export_then_read_clips() {
     assert!(plain.iter().all(|c| c.frames.len() == 8 && c.caption.is_empty()));
     assert!(load_video_folder_clips(&dir.path().join("nope"), 8, 8, 1).unwrap_err().to_string().contains("nope"));
 }
+
+#[test]
+fn tokenizer_schedule_trains_on_opendv_clips() {
+    let dir = tempfile::tempdir().unwrap();
+    write_dataset(dir.path(), &cfg(), Format::OpenDv).unwrap();
+    let run = dir.path().join("tok");
+    let root = dir.path().display().to_string();
+    let mut args: Vec<String> = ["train", "--config", common::repo_file("configs/debug/tokenizer_high.toml").to_str().unwrap(), "--run-dir", run.to_str().unwrap()]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    for s in ["data.source=opendv".to_string(), format!("data.opendv.root={root}"), "data.opendv.clip_frames=10".into(), "data.opendv.clip_stride=10".into(), "data.window=8".into(), "train.steps=3".into(), "optim.warmup_steps=1".into(), "train.eval_every=3".into(), "logging.progress=false".into()] {
+        args.push("--set".into());
+        args.push(s);
+    }
+    let o = common::pwm().args(&args).output().unwrap();
+    assert!(o.status.success(), "{}", common::text(&o));
+    assert!(std::fs::read_to_string(run.join("eval.jsonl")).unwrap().contains("high_psnr"));
+    // A window longer than the clips is refused with the key named.
+    let mut bad = args.clone();
+    bad.extend(["--set".to_string(), "data.window=40".into()]);
+    let o = common::pwm().args(&bad).output().unwrap();
+    assert!(!o.status.success() && common::text(&o).contains("data.window"), "{}", common::text(&o));
+}
+

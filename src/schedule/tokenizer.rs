@@ -18,6 +18,8 @@ use crate::engine::{MicroBatch, Task};
 use crate::observe::MetricsSink;
 use crate::optim::{default_decay_rule, AdamW, AdamWParams, FlatParams};
 use crate::tokenizer::{codebook_stats, psnr, ssim, ContextTokenizer, LossConfig, LfqOutput, PatchDiscriminator, TokenizerConfig, TokenizerLoss};
+use crate::data::frame::load_frame;
+use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
 use crate::world::{generate_scene, SynthConfig};
 use anyhow::{bail, Context, Result};
 use image::RgbImage;
@@ -29,8 +31,13 @@ use tch::{nn, Device, Kind, Tensor};
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TokenizerData {
+    /// Where the clips come from: `synthetic` (the world of `[data.synth]`) or `opendv` (an
+    /// OpenDV-YouTube-layout root, `[data.opendv]`; every clip is one "scene" here).
+    pub source: String,
     /// The synthetic world the clips come from (frame sizes are taken from `[tokenizer]`).
     pub synth: SynthConfig,
+    /// The OpenDV reader's settings (`source = "opendv"`); frames are resized to `[tokenizer]`'s sizes.
+    pub opendv: Option<OpenDvConfig>,
     /// Scenes held out for evaluation (the last ones).
     pub eval_scenes: usize,
     /// Frames of one training window (paper: 30 of the 40-frame clips).
@@ -41,7 +48,7 @@ pub struct TokenizerData {
 
 impl Default for TokenizerData {
     fn default() -> Self {
-        Self { synth: SynthConfig::default(), eval_scenes: 2, window: 30, future_frames: 8 }
+        Self { source: "synthetic".into(), synth: SynthConfig::default(), opendv: None, eval_scenes: 2, window: 30, future_frames: 8 }
     }
 }
 
@@ -100,6 +107,34 @@ pub struct TokenizerTask {
     last: Option<(Tensor, Tensor, u64)>,
 }
 
+/// The clips of `data.source` as frame tensors at both resolutions.
+fn load_scenes(data: &TokenizerData, file: &str) -> Result<Vec<SceneFrames>> {
+    match data.source.as_str() {
+        "synthetic" => (0..data.synth.scenes)
+            .map(|i| -> Result<SceneFrames> {
+                let s = generate_scene(&data.synth, i)?;
+                Ok(SceneFrames { hi: s.frames.iter().map(|f| to_tensor(&f.hi)).collect(), lo: s.frames.iter().map(|f| to_tensor(&f.lo)).collect() })
+            })
+            .collect(),
+        "opendv" => {
+            let Some(o) = &data.opendv else { bail!("config {file}: data.source = \"opendv\" needs a [data.opendv] section") };
+            let clips = load_opendv_clips(o).with_context(|| format!("config {file}: [data.opendv]"))?;
+            if clips.is_empty() {
+                bail!("config {file}: [data.opendv] root {} holds no clip", o.root.display());
+            }
+            let (hi, lo) = (data.synth.hi, data.synth.lo);
+            clips
+                .iter()
+                .map(|c| -> Result<SceneFrames> {
+                    let load = |r| c.frames.iter().map(|p| Ok(to_tensor(&load_frame(p, r)?))).collect::<Result<Vec<_>>>();
+                    Ok(SceneFrames { hi: load(hi)?, lo: load(lo)? })
+                })
+                .collect()
+        }
+        other => bail!("config {file}: key `data.source`: expected \"synthetic\" or \"opendv\", got {other:?}"),
+    }
+}
+
 impl TokenizerTask {
     pub fn new(cfg: &mut Config, device: Device, rank: usize, world: usize) -> Result<Self> {
         let file = cfg.source.display().to_string();
@@ -112,12 +147,14 @@ impl TokenizerTask {
         data.synth.hi = crate::world::Resolution { height: hh as u32, width: hw as u32 };
         data.synth.lo = crate::world::Resolution { height: lh as u32, width: lw as u32 };
         data.synth.validate().with_context(|| format!("config {file}: [data.synth]"))?;
+        let scenes = load_scenes(&data, &file)?;
         let ctx_frames = tcfg.low.context_frames as usize;
-        if data.window < ctx_frames + data.future_frames || data.window > data.synth.frames_per_scene {
-            bail!("config {file}: key `data.window` = {} must hold {} context + {} future frames and fit the {} frames of a scene", data.window, ctx_frames, data.future_frames, data.synth.frames_per_scene);
+        let shortest = scenes.iter().map(|s| s.hi.len()).min().unwrap_or(0);
+        if data.window < ctx_frames + data.future_frames || data.window > shortest {
+            bail!("config {file}: key `data.window` = {} must hold {} context + {} future frames and fit the {shortest} frames of the shortest clip", data.window, ctx_frames, data.future_frames);
         }
-        if data.eval_scenes >= data.synth.scenes {
-            bail!("config {file}: key `data.eval_scenes` = {} leaves no training scene of {}", data.eval_scenes, data.synth.scenes);
+        if data.eval_scenes >= scenes.len() {
+            bail!("config {file}: key `data.eval_scenes` = {} leaves no training clip of {}", data.eval_scenes, scenes.len());
         }
         cfg.resolve_section("tokenizer", &tcfg)?;
         cfg.resolve_section("data", &data)?;
@@ -136,13 +173,7 @@ impl TokenizerTask {
         let disc_opt = AdamW::new(hp, &disc_flat.data, disc_flat.decay_len, 0..disc_flat.numel(), false);
         let loss = TokenizerLoss::new(&sched.loss, device)?;
 
-        let scenes = (0..data.synth.scenes)
-            .map(|i| -> Result<SceneFrames> {
-                let s = generate_scene(&data.synth, i)?;
-                Ok(SceneFrames { hi: s.frames.iter().map(|f| to_tensor(&f.hi)).collect(), lo: s.frames.iter().map(|f| to_tensor(&f.lo)).collect() })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let n_train = data.synth.scenes - data.eval_scenes;
+        let n_train = scenes.len() - data.eval_scenes;
         let sampler = EpochSampler::new(n_train as u64, cfg.run.seed, true);
         Ok(Self {
             tok, disc, disc_flat, disc_opt, disc_lr: sched.disc_lr, loss, data, scenes, n_train, sampler,
@@ -230,7 +261,7 @@ impl Task for TokenizerTask {
         let idx = self.sampler.rank_batch(self.position.cursor, self.rank, self.batch);
         let first = self.position.cursor + (self.rank * self.batch) as u64;
         self.position.cursor += (self.world * self.batch) as u64;
-        let max_start = self.data.synth.frames_per_scene - self.data.window;
+        let max_start = self.scenes.iter().map(|s| s.hi.len()).min().unwrap_or(self.data.window) - self.data.window;
         let picks: Vec<(usize, usize)> = idx.iter().zip(first..).map(|(&s, pos)| (s as usize, (splitmix64(self.seed ^ pos) % (max_start as u64 + 1)) as usize)).collect();
         let data_wait_s = t0.elapsed().as_secs_f64();
         let (recon, target, dist, lfq) = self.reconstruct(&picks, true, false)?;
