@@ -116,6 +116,18 @@ pub fn random_clip(rng: &mut ChaCha8Rng, layout: &VocabLayout, seq: &VideoSeqCon
 }
 
 /// The common fields of a training line.
+/// The fields every training bench reports about its step loop.
+fn step_fields(ctx: &Ctx, stepper: &FlatStep, timing: &super::Timing, last_loss: f64) -> Value {
+    json!({
+        "optimizer": stepper.optimizer_name(),
+        "steps": ctx.steps,
+        "warmup": ctx.warmup,
+        "step_ms_min": round(timing.min(), 3),
+        "step_ms_max": round(timing.max(), 3),
+        "loss": round(last_loss, 4),
+    })
+}
+
 fn training_line(ctx: &Ctx, cfg: &PhiConfig, named: &[(String, Tensor)], batch: i64, seq_len: i64, step_ms: f64, tokens: i64) -> Value {
     let (params, matmul_params) = param_counts(named);
     let tokens_per_s = tokens as f64 / (step_ms / 1e3);
@@ -180,14 +192,8 @@ pub fn pretrain(ctx: &Ctx) -> Result<()> {
         "frames": frames,
         "context_every": seq.context_every,
         "task": "video (DFL)",
-        "optimizer": stepper.optimizer_name(),
-        "steps": ctx.steps,
-        "warmup": ctx.warmup,
-        "step_ms_min": round(timing.min(), 3),
-        "step_ms_max": round(timing.max(), 3),
-        "loss": round(last_loss, 4),
     });
-    emit("pretrain", &ctx.device_name, merge(merge(line, extra), probe.finish()));
+    emit("pretrain", &ctx.device_name, merge(merge(merge(line, extra), step_fields(ctx, &stepper, &timing, last_loss)), probe.finish()));
     Ok(())
 }
 
@@ -316,13 +322,7 @@ pub fn train(ctx: &Ctx) -> Result<()> {
         "answer_tokens": nl.answer,
         "waypoints": nl.waypoints,
         "losses": "0.1 text CE + 0.3 DFL + 1.0 trajectory L1",
-        "optimizer": stepper.optimizer_name(),
-        "steps": ctx.steps,
-        "warmup": ctx.warmup,
-        "step_ms_min": round(timing.min(), 3),
-        "step_ms_max": round(timing.max(), 3),
-        "loss": round(last_loss, 4),
     });
-    emit("train", &ctx.device_name, merge(merge(line, extra), probe.finish()));
+    emit("train", &ctx.device_name, merge(merge(merge(line, extra), step_fields(ctx, &stepper, &timing, last_loss)), probe.finish()));
     Ok(())
 }

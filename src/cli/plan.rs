@@ -6,7 +6,8 @@
 
 use crate::config::command_options;
 use crate::eval::constant_velocity;
-use crate::planner::evaluate::{cases_of, device_of, output_dir, plan_clips, world_of, write_pictures};
+use crate::engine::runtime::device_named;
+use crate::planner::evaluate::{cases_of, output_dir, plan_clips, world_of, write_pictures};
 use crate::planner::LoadedPlanner;
 use crate::tokenize::painter::FramePainter;
 use anyhow::Result;
@@ -36,7 +37,7 @@ impl Default for PlanOptions {
 pub fn run(checkpoint: &Path, sets: &[String]) -> Result<()> {
     let opts: PlanOptions = command_options("plan", "pwm plan", sets)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
-    let p = LoadedPlanner::load(checkpoint, device_of(&opts.device)?, shards)?;
+    let p = LoadedPlanner::load(checkpoint, device_named(&opts.device)?, shards)?;
     let world = world_of(&p)?;
     let dir = output_dir(&p, &opts.out, "plan")?;
     let planned = plan_clips(&p, opts.clips.max(1))?;

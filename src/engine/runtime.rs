@@ -8,6 +8,11 @@ use std::sync::Arc;
 use tch::{Device, Kind};
 
 /// Resolves `run.device` for the process with local rank `local_rank` (one GPU per process).
+/// The device of a command's `device` option (`cpu` or `cuda`, the first GPU).
+pub fn device_named(name: &str) -> Result<Device> {
+    select_device(&RunConfig { device: name.to_string(), ..Default::default() }, 0)
+}
+
 pub fn select_device(run: &RunConfig, local_rank: usize) -> Result<Device> {
     match run.device.as_str() {
         "cpu" => Ok(Device::Cpu),

@@ -186,10 +186,6 @@ fn context_codes(p: &LoadedPlanner, c: &PlannedClip) -> Result<Vec<Vec<i64>>> {
     }).collect())
 }
 
-pub(crate) fn device_of(name: &str) -> Result<Device> {
-    crate::engine::runtime::select_device(&crate::config::RunConfig { device: name.to_string(), ..Default::default() }, 0)
-}
-
 pub(crate) fn output_dir(p: &LoadedPlanner, out: &str, default: &str) -> Result<PathBuf> {
     let dir = if out.is_empty() {
         // <run>/checkpoints/step-N → <run>/<default>
@@ -250,7 +246,7 @@ pub struct Evaluation {
 
 /// Evaluates a fine-tuning checkpoint (see the module docs).
 pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&Path>) -> Result<Evaluation> {
-    let device = device_of(&opts.device)?;
+    let device = crate::engine::runtime::device_named(&opts.device)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
     let p = LoadedPlanner::load(checkpoint, device, shards)?;
     let world = world_of(&p)?;

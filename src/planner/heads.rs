@@ -20,6 +20,30 @@ use tch::{nn, nn::Init, Kind, Tensor};
 /// Prefix of every planning-head variable.
 pub const HEADS_PREFIX: &str = "planner";
 
+/// Copies the `planner.*` variables of `vs` from `src`; returns how many were found. With
+/// `required`, a missing head tensor is an error (a fine-tuning checkpoint must carry them);
+/// otherwise it keeps its fresh initialisation (starting from a pretraining checkpoint).
+pub fn load_heads(vs: &nn::VarStore, src: &crate::model::ModelDir, required: bool) -> Result<usize> {
+    let _guard = tch::no_grad_guard();
+    let mut loaded = 0;
+    for (name, mut var) in vs.variables() {
+        if !name.starts_with(HEADS_PREFIX) {
+            continue;
+        }
+        let t = match src.tensor(&name)? {
+            Some(t) => t,
+            None if required => bail!("{}: the fine-tuning checkpoint lacks its planning head tensor {name:?}", src.dir.display()),
+            None => continue,
+        };
+        if t.size() != var.size() {
+            bail!("{}: tensor {name:?} has shape {:?}, the planner expects {:?}", src.dir.display(), t.size(), var.size());
+        }
+        var.f_copy_(&t.f_to_kind(var.kind())?.f_to_device(var.device())?)?;
+        loaded += 1;
+    }
+    Ok(loaded)
+}
+
 /// Number of navigation commands.
 pub const NUM_COMMANDS: i64 = 3;
 

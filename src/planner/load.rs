@@ -4,7 +4,7 @@
 
 use super::config::{FinetuneData, FinetuneSchedule};
 use super::example::{collate_examples, ExampleBuilder, PlanningExample, ShardFacts};
-use super::heads::HEADS_PREFIX;
+use super::heads::load_heads;
 use super::infer::{plan, PlanOutput};
 use super::PlannerModel;
 use crate::checkpoint::{resolve_checkpoint_dir, verify, MANIFEST};
@@ -59,16 +59,7 @@ impl LoadedPlanner {
         let model = PlannerModel::new(&vs.root(), &model_cfg, &builder)?;
         let src = ModelDir::open(&checkpoint)?;
         load_weights(&vs, &src, None)?;
-        let _guard = tch::no_grad_guard();
-        for (name, mut var) in vs.variables() {
-            if name.starts_with(HEADS_PREFIX) {
-                let t = src.require(&name).with_context(|| format!("{}: the fine-tuning checkpoint lacks its planning heads", checkpoint.display()))?;
-                if t.size() != var.size() {
-                    bail!("{}: tensor {name:?} has shape {:?}, the run config implies {:?}", checkpoint.display(), t.size(), var.size());
-                }
-                var.f_copy_(&t.f_to_kind(var.kind())?.f_to_device(device)?)?;
-            }
-        }
+        load_heads(&vs, &src, true)?;
         Ok(Self { checkpoint, cfg, vs, model, builder, text, dataset, device })
     }
 

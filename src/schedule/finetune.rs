@@ -22,7 +22,7 @@ use crate::model::{load_weights, ModelDir, PhiConfig};
 use crate::observe::MetricsSink;
 use crate::planner::config::{FinetuneData, FinetuneSchedule, TextTask};
 use crate::planner::example::{collate_examples, trajectory_l1, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
-use crate::planner::heads::HEADS_PREFIX;
+use crate::planner::heads::load_heads;
 use crate::planner::PlannerModel;
 use crate::text::TextTokenizer;
 use anyhow::{bail, Context, Result};
@@ -162,21 +162,8 @@ impl Task for FinetuneTask {
     fn init_from(&mut self, path: &Path) -> Result<()> {
         let src = ModelDir::open(&init_source(path)?)?;
         load_weights(&self.vs, &src, Some(&self.builder.facts.layout))?;
-        // A fine-tuning checkpoint also carries the heads: take them when their shapes fit.
-        let _guard = tch::no_grad_guard();
-        let mut loaded = 0;
-        for (name, mut var) in self.vs.variables() {
-            if !name.starts_with(HEADS_PREFIX) {
-                continue;
-            }
-            if let Some(t) = src.tensor(&name)? {
-                if t.size() != var.size() {
-                    bail!("{}: tensor {name:?} has shape {:?}, the planner expects {:?}", src.dir.display(), t.size(), var.size());
-                }
-                var.f_copy_(&t.f_to_kind(var.kind())?.f_to_device(var.device())?)?;
-                loaded += 1;
-            }
-        }
+        // A fine-tuning checkpoint also carries the heads: take them when present.
+        let loaded = load_heads(&self.vs, &src, false)?;
         tracing::info!(from = %src.dir.display(), heads_loaded = loaded, "initial weights");
         Ok(())
     }
