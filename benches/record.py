@@ -34,9 +34,11 @@ METRICS = {
     "forecast": [("frames_per_s", "frames/s", 1), ("ms_per_frame", "ms per frame", 1), ("prefill_ms", "prefill + 1st frame ms", 1),
                  ("peak_mem_bytes", "peak memory GiB", GiB)],
     "plan": [("latency_ms", "latency ms", 1), ("tokens_per_s", "tokens/s", 1), ("peak_mem_bytes", "peak memory GiB", GiB)],
+    "tokenizer": [("encode_ms", "encode ms", 1), ("decode_ms", "decode ms", 1), ("encode_images_per_s", "encode images/s", 1),
+                  ("decode_images_per_s", "decode images/s", 1), ("peak_mem_bytes", "peak memory GiB", GiB)],
     "matmul": [("tflops", "TFLOP/s (8192³ bf16)", 1)],
 }
-ORDER = ["train", "pretrain", "forecast", "plan", "matmul"]
+ORDER = ["train", "pretrain", "forecast", "plan", "tokenizer", "matmul"]
 
 
 def git_commit():
@@ -96,6 +98,12 @@ def fmt(v, scale=1):
     return f"{v:.3g}" if abs(v) >= 0.01 else f"{v:.2e}"
 
 
+def variant(d):
+    """The `size` column: the size, and the resolution where a bench measures several (tokenizer:
+    one line per branch, 128x224 and 256x448 at the paper size)."""
+    return " ".join(str(x) for x in (d.get("size", ""), d.get("res")) if x)
+
+
 def shape(d):
     bits = []
     if d.get("batch") is not None:
@@ -123,12 +131,12 @@ def render():
         commands = []
         keys = []
         for d in mine:
-            k = (d["bench"], d.get("size", ""))
+            k = (d["bench"], variant(d))
             if k not in keys:
                 keys.append(k)
         keys.sort(key=lambda k: (ORDER.index(k[0]) if k[0] in ORDER else len(ORDER), k[0], k[1]))
         for bench, size in keys:
-            same = [d for d in mine if d["bench"] == bench and d.get("size", "") == size]
+            same = [d for d in mine if d["bench"] == bench and variant(d) == size]
             latest = lambda impl: next((d for d in reversed(same) if d["impl"] == impl), None)
             p, t = latest("pwm"), latest("torch")
             # Prefer the pair from the latest run that has both (one device call, one card).
@@ -152,7 +160,8 @@ def render():
                 out.append(f"| {bench} | {size} | {label} | {pcell} | {tcell} | {ratio} | {shape(ref)} | {ref.get('date', '')} | "
                            f"`{ref.get('commit', '')}` |")
             for d in (p, t):
-                if d and d.get("command"):
+                # One command can measure several variants (the tokenizer's two resolutions).
+                if d and d.get("command") and not any(f"({d['impl']}): `{d['command']}`" in c for c in commands):
                     commands.append(f"- {bench} {size} ({d['impl']}): `{d['command']}`")
         if commands:
             out.append("\nCommands:\n")

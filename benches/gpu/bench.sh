@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# pwm vs the PyTorch reference on one card, in one call: for each of train, plan, forecast and
-# pretrain, `pwm bench` then `benches/reference/pwm_reference.py` at the same shapes. Every JSON
+# pwm vs the PyTorch reference on one card, in one call: for each of train, plan, forecast,
+# pretrain and tokenizer, `pwm bench` then its PyTorch reference (benches/reference/
+# pwm_reference.py; tokenizer_reference.py for the tokenizer, whose one call measures both
+# resolutions, 128x224 = Q_l and 256x448 = Q_h) with the same arguments. Every JSON
 # line goes to $OUT/results.jsonl as soon as it exists (tagged with the command that made it),
 # the card's facts to $OUT/nvidia-smi.txt, and a comparison table (pwm / torch) comes last.
 #
@@ -8,9 +10,10 @@
 #   then here:  python3 benches/record.py <fetched>/results.jsonl
 #
 # Knobs (environment): DEVICE (cuda), SIZE (paper), STEPS, BENCHES ("train plan forecast
-# pretrain"), LIMIT_S (seconds per sub-benchmark, 120), BUDGET_S (skip what would start after
+# pretrain tokenizer"), LIMIT_S (seconds per sub-benchmark, 120), BUDGET_S (skip what would start after
 # this many seconds, 480), PWM (.device/pwm), PYTHON (python).
 # CPU check of the script itself: DEVICE=cpu SIZE=tiny PWM=target/release/pwm PYTHON=.venv/bin/python OUT=/tmp/b bash benches/gpu/bench.sh
+# (the tokenizer alone: add BENCHES=tokenizer STEPS=2).
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/env.sh
@@ -18,7 +21,7 @@ DEVICE="${DEVICE:-cuda}"
 SIZE="${SIZE:-paper}"
 LIMIT_S="${LIMIT_S:-120}"
 BUDGET_S="${BUDGET_S:-480}"
-BENCHES="${BENCHES:-train plan forecast pretrain}"
+BENCHES="${BENCHES:-train plan forecast pretrain tokenizer}"
 STEPS_ARG=()
 [ -n "${STEPS:-}" ] && STEPS_ARG=(--steps "$STEPS")
 RESULTS="$OUT/results.jsonl"
@@ -86,9 +89,17 @@ with open(results, "a") as f:
 PY
 }
 
+# The PyTorch reference of a benchmark.
+reference() {
+  case "$1" in
+    tokenizer) echo benches/reference/tokenizer_reference.py ;;
+    *) echo benches/reference/pwm_reference.py ;;
+  esac
+}
+
 for b in $BENCHES; do
   run_one pwm "$b" "$PWM" bench "$b" --device "$DEVICE" --size "$SIZE" "${STEPS_ARG[@]}"
-  run_one torch "$b" "$PYTHON" benches/reference/pwm_reference.py "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" "${STEPS_ARG[@]}"
+  run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" "${STEPS_ARG[@]}"
 done
 
 echo
@@ -96,33 +107,40 @@ echo
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
 rows = [r for r in rows if r.get("run") == sys.argv[2]]
-get = lambda impl, bench: next((r for r in reversed(rows) if r.get("impl") == impl and r.get("bench") == bench), None)
+# The latest line of impl and bench; `res` picks one resolution of a bench that has several
+# (tokenizer); error lines have none and match any.
+get = lambda impl, bench, res=None: next((r for r in reversed(rows) if r.get("impl") == impl and r.get("bench") == bench
+                                          and (res is None or r.get("res") in (res, None))), None)
 GiB = 2**30
 metrics = {  # bench: [(field, label, scale, higher is better)]
     "train": [("tokens_per_s", "tokens/s", 1, True), ("step_ms", "step ms", 1, False), ("mfu", "MFU", 1, True), ("peak_mem_bytes", "peak GiB", GiB, False)],
     "pretrain": [("tokens_per_s", "tokens/s", 1, True), ("step_ms", "step ms", 1, False), ("mfu", "MFU", 1, True), ("peak_mem_bytes", "peak GiB", GiB, False)],
     "forecast": [("frames_per_s", "frames/s", 1, True), ("ms_per_frame", "ms/frame", 1, False), ("prefill_ms", "prefill ms", 1, False)],
     "plan": [("latency_ms", "latency ms", 1, False), ("peak_mem_bytes", "peak GiB", GiB, False)],
+    "tokenizer": [("encode_ms", "encode ms", 1, False), ("decode_ms", "decode ms", 1, False), ("peak_mem_bytes", "peak GiB", GiB, False)],
 }
+resolutions = lambda bench: list(dict.fromkeys(r["res"] for r in rows if r.get("bench") == bench and r.get("res"))) or [None]
 m = get("torch", "matmul")
 dev = next((r["device"] for r in rows if r.get("device")), "?")
 print(f"device: {dev}" + (f"   (8192^3 bf16 matmul: {m['tflops']} TFLOP/s)" if m else ""))
-print(f"{'bench':<9} {'metric':<11} {'pwm':>12} {'torch':>12} {'pwm/torch':>10}")
+print(f"{'bench':<17} {'metric':<11} {'pwm':>12} {'torch':>12} {'pwm/torch':>10}")
 fmt = lambda v: "-" if v is None else (f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}")
 for bench, ms in metrics.items():
-    p, t = get("pwm", bench), get("torch", bench)
-    if p is None and t is None:
-        continue
-    for field, label, scale, _ in ms:
-        pv = p.get(field) if p else None
-        tv = t.get(field) if t else None
-        pv = pv / scale if isinstance(pv, (int, float)) else None
-        tv = tv / scale if isinstance(tv, (int, float)) else None
-        ratio = f"{pv / tv:.2f}x" if pv is not None and tv else "-"
-        print(f"{bench:<9} {label:<11} {fmt(pv):>12} {fmt(tv):>12} {ratio:>10}")
-    for r, name in ((p, "pwm"), (t, "torch")):
-        if r and r.get("error"):
-            print(f"{bench:<9} {name} failed: {r['error']}")
+    for res in resolutions(bench):
+        p, t = get("pwm", bench, res), get("torch", bench, res)
+        if p is None and t is None:
+            continue
+        label_b = f"{bench} {res}" if res else bench
+        for field, label, scale, _ in ms:
+            pv = p.get(field) if p else None
+            tv = t.get(field) if t else None
+            pv = pv / scale if isinstance(pv, (int, float)) else None
+            tv = tv / scale if isinstance(tv, (int, float)) else None
+            ratio = f"{pv / tv:.2f}x" if pv is not None and tv else "-"
+            print(f"{label_b:<17} {label:<11} {fmt(pv):>12} {fmt(tv):>12} {ratio:>10}")
+        for r, name in ((p, "pwm"), (t, "torch")):
+            if r and r.get("error"):
+                print(f"{label_b:<17} {name} failed: {r['error']}")
 # The issue's targets (paper size, one H100/H200), where the numbers are there.
 checks = []
 if sys.argv[3] != "cuda" or sys.argv[4] != "paper":
@@ -142,6 +160,10 @@ if p and p.get("latency_ms"):
 p = get("pwm", "forecast")
 if p and p.get("frames_per_s"):
     checks.append(("forecast >= 200 frames/s", p["frames_per_s"] >= 200))
+for res in resolutions("tokenizer"):
+    p, t = get("pwm", "tokenizer", res), get("torch", "tokenizer", res)
+    if p and t and all(isinstance(r.get(f), (int, float)) for r in (p, t) for f in ("encode_ms", "decode_ms")):
+        checks.append((f"tokenizer {res} encode/decode >= 1.0x torch", p["encode_ms"] <= t["encode_ms"] and p["decode_ms"] <= t["decode_ms"]))
 for name, ok in checks:
     print(f"  {'PASS' if ok else 'MISS'}  {name}")
 PY

@@ -19,9 +19,6 @@ safetensors (no network). Random, seeded weights.
 """
 import argparse
 import inspect
-import json
-import os
-import subprocess
 import sys
 import time
 
@@ -29,6 +26,9 @@ import torch
 import torch.nn.functional as F
 import transformers
 from transformers import DynamicCache, PhiConfig, PhiForCausalLM
+
+import bench_common as common
+from bench_common import MemProbe, device_name, median, rounded, sync, time_steps
 
 SIZES = {
     "paper": dict(hidden_size=2048, num_hidden_layers=24, num_attention_heads=32, intermediate_size=8192),
@@ -212,113 +212,12 @@ def forward_flops(cfg, matmul_params, tokens, keys):
     return tokens * (2 * matmul_params + 4 * cfg.num_hidden_layers * cfg.hidden_size * keys)
 
 
-def sync(device):
-    if device == "cuda":
-        torch.cuda.synchronize()
-
-
-def device_name(device):
-    return torch.cuda.get_device_name(0) if device == "cuda" else "cpu"
-
-
 def peak_tflops(name):
     return next((v for k, v in PEAK_TFLOPS if k in name), None)
 
 
-def median(xs):
-    return sorted(xs)[len(xs) // 2]
-
-
-def time_steps(device, warmup, steps, f, probe=None):
-    for _ in range(warmup):
-        f()
-    sync(device)
-    if probe is not None:
-        probe.after_warmup()
-    ms = []
-    for _ in range(steps):
-        sync(device)
-        t0 = time.perf_counter()
-        f()
-        sync(device)
-        ms.append((time.perf_counter() - t0) * 1e3)
-    return ms
-
-
-def host_peak():
-    try:
-        for line in open("/proc/self/status"):
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
-class MemProbe:
-    """Peak memory over the whole run (warm-up included) and over the measured steps:
-    torch.cuda.max_memory_allocated, or the peak RSS (VmHWM) on the CPU (src/bench/cuda_mem.rs)."""
-
-    def __init__(self, device):
-        self.device = device
-        self.warmup_peak = None
-        self.reset = self._reset()
-
-    def _reset(self):
-        if self.device == "cuda":
-            torch.cuda.reset_peak_memory_stats()
-            return True
-        try:
-            with open("/proc/self/clear_refs", "w") as f:
-                f.write("5")
-            return True
-        except OSError:
-            return False
-
-    def _read(self):
-        return torch.cuda.max_memory_allocated() if self.device == "cuda" else host_peak()
-
-    def after_warmup(self):
-        self.warmup_peak = self._read()
-        self._reset()
-
-    def finish(self):
-        steady = self._read()
-        seen = [x for x in (self.warmup_peak, steady) if x is not None]
-        whole = max(seen) if seen else None
-        out = dict(peak_mem_bytes=whole, peak_mem_steady_bytes=steady)
-        if self.device == "cuda":
-            out.update(peak_reserved_bytes=torch.cuda.max_memory_reserved(), peak_mem_method="torch.cuda.max_memory_allocated")
-        else:
-            out.update(peak_mem_method="VmHWM (peak RSS of the process, reset before the benchmark)" if self.reset
-                       else "VmHWM (peak RSS since process start)")
-        return out
-
-
-def commit(args):
-    if args.commit:
-        return args.commit
-    if os.environ.get("PWM_COMMIT"):
-        return os.environ["PWM_COMMIT"]
-    try:
-        here = os.path.dirname(os.path.abspath(__file__))
-        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here, capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def emit(args, bench, fields):
-    line = dict(bench=bench, impl="torch", device=device_name(args.device), date=time.strftime("%Y-%m-%d", time.gmtime()),
-                commit=commit(args), torch=torch.__version__, transformers=transformers.__version__,
-                threads=torch.get_num_threads())
-    line.update(fields)
-    print(json.dumps(line), flush=True)
-    return line
-
-
-def rounded(x, d):
-    return None if x is None else round(x, d)
+    return common.emit(args, bench, fields, dict(transformers=transformers.__version__))
 
 
 def amp(args):
@@ -650,28 +549,10 @@ def bench_selfcheck(args):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bench", choices=["pretrain", "train", "forecast", "plan", "selfcheck"])
-    ap.add_argument("--size", choices=list(SIZES))
-    ap.add_argument("--device", choices=["cpu", "cuda"], default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--batch", type=int)
+    common.add_common_args(ap)
     ap.add_argument("--frames", type=int)
-    ap.add_argument("--steps", type=int)
-    ap.add_argument("--warmup", type=int)
     ap.add_argument("--dtype", choices=["bf16-autocast", "fp32"])
-    ap.add_argument("--threads", type=int)
-    ap.add_argument("--commit")
-    a = ap.parse_args()
-    if a.device == "cuda" and not torch.cuda.is_available():
-        ap.error("--device cuda but torch sees no CUDA device")
-    cuda = a.device == "cuda"
-    a.size = a.size or ("paper" if cuda else "tiny")
-    a.dtype = a.dtype or ("bf16-autocast" if cuda or a.size == "paper" else "fp32")
-    a.steps = max(1, a.steps or (10 if cuda else 3))
-    a.warmup = a.warmup if a.warmup is not None else (3 if cuda else 1)
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    if cuda:
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
+    a = common.resolve_common(ap, ap.parse_args(), "bf16-autocast")
     {"pretrain": bench_pretrain, "train": bench_train, "forecast": bench_forecast, "plan": bench_plan,
      "selfcheck": bench_selfcheck}[a.bench](a)
 

@@ -7,7 +7,7 @@
 //! | bench | what one measured step is |
 //! |---|---|
 //! | `data` | synthetic frames/s, loader batches/s ([`data`]) |
-//! | `tokenizer` | Q_l encode / decode frames/s ([`models`]) |
+//! | `tokenizer` | encode (image → codes) and decode (codes → image) of Q_l at 128×224 and Q_h at 256×448 ([`models`]) |
 //! | `comm` | all-reduce bandwidth ([`models`]) |
 //! | `pretrain` | forward + DFL + backward + AdamW step on the video pretraining sequence ([`training`]) |
 //! | `train` | the same on the nuScenes planning sequence with the planning heads and losses ([`training`]) |
@@ -39,7 +39,7 @@ pub struct BenchArgs {
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Model size of pretrain / train / forecast / plan: tiny or paper (default: paper on cuda,
+    /// Model size of tokenizer / pretrain / train / forecast / plan: tiny or paper (default: paper on cuda,
     /// tiny on cpu).
     #[arg(long)]
     pub size: Option<String>,
@@ -49,7 +49,8 @@ pub struct BenchArgs {
     /// Warm-up steps, not measured (default 3 on cuda, 1 on cpu).
     #[arg(long)]
     pub warmup: Option<usize>,
-    /// Batch of pretrain / train (default 4; 1 for the paper size on cpu).
+    /// Batch of pretrain / train (default 4; 1 for the paper size on cpu) and tokenizer (default 8;
+    /// 1 for the paper size on cpu).
     #[arg(long)]
     pub batch: Option<i64>,
     /// Frames of the pretraining clip / forecasting history (default 24, the paper's).
@@ -62,12 +63,16 @@ pub struct BenchArgs {
     /// libtorch intra-op CPU threads (default: libtorch's choice).
     #[arg(long)]
     pub threads: Option<i32>,
+    /// tokenizer only: write the config, weights, inputs and outputs to this directory (what
+    /// `benches/reference/tokenizer_reference.py selfcheck` compares the PyTorch network with).
+    #[arg(long)]
+    pub dump: Option<std::path::PathBuf>,
 }
 
 impl BenchArgs {
     /// Arguments for `which` on `device` with every other option at its default.
     pub fn new(which: &str, device: &str) -> Self {
-        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None }
+        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None }
     }
 }
 
@@ -295,9 +300,12 @@ pub fn round(x: f64, digits: i32) -> f64 {
 /// Runs the named benchmark.
 pub fn run(args: &BenchArgs) -> Result<()> {
     let device = args.device.as_str();
+    if args.dump.is_some() && args.which != "tokenizer" {
+        bail!("--dump is an option of `pwm bench tokenizer` only");
+    }
     match args.which.as_str() {
         "data" => data::run(device),
-        "tokenizer" => models::tokenizer(device),
+        "tokenizer" => models::tokenizer(&Ctx::new(args)?, args.dump.as_deref()),
         "comm" => models::comm(device),
         "pretrain" => training::pretrain(&Ctx::new(args)?),
         "train" => training::train(&Ctx::new(args)?),

@@ -7,7 +7,7 @@
 //! - [`context`]: [`ContextTokenizer`], both branches with their own VarStores, and the
 //!   encode/decode API (`encode_context`, `encode_dynamic`, `decode_dynamic`, `decode_context`).
 //! - [`losses`], [`perceptual`], [`discriminator`]: the VQ-GAN schedule's losses.
-//! - [`metrics`]: PSNR, SSIM, codebook usage / perplexity. [`bench`]: throughput.
+//! - [`metrics`]: PSNR, SSIM, codebook usage / perplexity. [`bench`]: the calls `pwm bench tokenizer` times.
 //! - [`weights`]: PyTorch-layout safetensors loading (Show-o and PWM key names).
 //! - [`posemb`]: initial values of the cross-attention position embeddings.
 //!
@@ -29,7 +29,7 @@ pub mod perceptual;
 pub mod posemb;
 pub mod weights;
 
-pub use bench::bench_encode_decode;
+pub use bench::{Branch, TokenizerBench};
 pub use config::{EntropyMode, LfqConfig, LowResConfig, MagvitConfig, PosEmbInit, TokenizerConfig};
 pub use context::{ContextEncoding, ContextTokenizer, DecoderContext, EncoderContext, TrainForward};
 pub use discriminator::{DiscNorm, DiscriminatorConfig, PatchDiscriminator};
