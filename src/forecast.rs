@@ -7,7 +7,7 @@
 //! logits, restricted to the dynamic codes. [`forecast_uncached`] is the reference: one full
 //! forward of the whole sequence per frame, no cache.
 
-use crate::model::{ChunkAttention, KvCache, Phi};
+use crate::model::{ChunkAttention, Decoder, Phi, StepHead};
 use crate::sequence::{build_video_sample, collate, VideoFrame, VideoSeqConfig};
 use crate::vocab::VocabLayout;
 use anyhow::{bail, Result};
@@ -54,37 +54,79 @@ fn frame_ids(layout: &VocabLayout, codes: &[u32]) -> Result<Vec<i64>> {
     Ok(ids)
 }
 
+/// Positions a forecast of `n_future` frames after `history` needs in the cache.
+pub fn forecast_len(layout: &VocabLayout, seq: &VideoSeqConfig, history: &[VideoFrame], n_future: usize) -> Result<i64> {
+    let prefix = build_video_sample(layout, seq, history)?;
+    Ok((prefix.len() + (seq.dynamic_tokens + 2) * n_future.saturating_sub(1)) as i64)
+}
+
 /// Forecasts `n_future` frames after `history` with a preallocated KV cache.
 pub fn forecast(model: &Phi, layout: &VocabLayout, seq: &VideoSeqConfig, history: &[VideoFrame], n_future: usize, sampling: Sampling) -> Result<Forecast> {
+    let mut decoder = Decoder::new(model, forecast_len(layout, seq, history, n_future)?)?;
+    forecast_with(&mut decoder, layout, seq, history, n_future, sampling)
+}
+
+/// [`forecast`] on a reusable decoder (reset here): its captured CUDA graphs carry over from
+/// call to call. Greedy frames are chosen on the device, and each frame's output ids are the
+/// next step's input, so nothing returns to the host until the end; sampling reads each frame.
+pub fn forecast_with(decoder: &mut Decoder, layout: &VocabLayout, seq: &VideoSeqConfig, history: &[VideoFrame], n_future: usize, sampling: Sampling) -> Result<Forecast> {
     if history.is_empty() {
         bail!("forecasting needs at least one history frame");
     }
-    let device = model_device(model);
+    let model = decoder.model();
+    let device = model.device();
     let frame_len = (seq.dynamic_tokens + 2) as i64;
     let prefix = collate(&[build_video_sample(layout, seq, history)?], layout, None, device)?;
     let l = prefix.ids_BL.size()[1];
-    let mut cache = KvCache::new(model.config(), 1, l + frame_len * n_future as i64, model.kind(), device)?;
+    let needed = forecast_len(layout, seq, history, n_future)?;
+    if needed > decoder.cache.max_len() {
+        bail!("forecasting {n_future} frames after {l} tokens needs {needed} cache positions, the decoder has {}", decoder.cache.max_len());
+    }
+    decoder.reset()?;
+    let r = layout.dynamic_range();
+    let (lo, n) = (r.start as i64, (r.end - r.start) as i64);
+    let head = StepHead::NextFrame { sod: layout.sod() as i64, eod: layout.eod() as i64, codes_lo: lo, codes_n: n };
     tch::no_grad(|| {
-        let h = model.forward_embeds(&model.embed(&prefix.ids_BL)?, Some(&prefix.mask_B1LL), None, Some(&mut cache))?;
-        let mut logits = model.lm_head(&h.narrow(1, l - frame_len, frame_len))?;
+        let h = model.forward_embeds(&model.embed(&prefix.ids_BL)?, Some(&prefix.mask_B1LL), None, Some(&mut decoder.cache))?;
+        let logits = model.lm_head(&h.narrow(1, l - frame_len, frame_len))?;
         let mut out = Forecast { frames: Vec::with_capacity(n_future), forward_calls: 1 };
-        for i in 0..n_future {
-            let codes = next_frame(&logits, layout, sampling)?;
-            if i + 1 < n_future {
-                let ids = Tensor::from_slice(&frame_ids(layout, &codes)?).view([1, frame_len]).to_device(device);
-                let h = model.forward_chunk(&model.embed(&ids)?, &mut cache, ChunkAttention::Bidirectional, None)?;
-                logits = model.lm_head(&h)?;
-                out.forward_calls += 1;
-            }
-            out.frames.push(codes);
+        if n_future == 0 {
+            return Ok(out);
         }
+        if let Sampling::Temperature(_) = sampling {
+            // Sampled frames are read on the host and fed back through the ordinary cached step.
+            let mut logits = logits;
+            for i in 0..n_future {
+                let codes = next_frame(&logits, layout, sampling)?;
+                if i + 1 < n_future {
+                    let ids = Tensor::from_slice(&frame_ids(layout, &codes)?).view([1, frame_len]).to_device(device);
+                    let h = model.forward_chunk(&model.embed(&ids)?, &mut decoder.cache, ChunkAttention::Bidirectional, None)?;
+                    logits = model.lm_head(&h)?;
+                    out.forward_calls += 1;
+                }
+                out.frames.push(codes);
+            }
+            return Ok(out);
+        }
+        // Greedy: the first frame from the prefill's logits, then one fixed-shape step per frame.
+        let first = logits.narrow(1, 1, frame_len - 2).narrow(2, lo, n).argmax(2, false) + lo;
+        let mut ids = Tensor::cat(&[Tensor::full([1, 1], layout.sod() as i64, (Kind::Int64, device)), first, Tensor::full([1, 1], layout.eod() as i64, (Kind::Int64, device))], 1);
+        let mut frames_ids = vec![ids.copy()];
+        for _ in 1..n_future {
+            ids = decoder.step(&ids, ChunkAttention::Bidirectional, head)?;
+            frames_ids.push(ids.copy());
+            out.forward_calls += 1;
+        }
+        let all = Tensor::cat(&frames_ids, 0).narrow(1, 1, frame_len - 2).to_device(Device::Cpu) - lo;
+        let flat = Vec::<i64>::try_from(all.view([-1]))?;
+        out.frames = flat.chunks(seq.dynamic_tokens).map(|c| c.iter().map(|&v| v as u32).collect()).collect();
         Ok(out)
     })
 }
 
 /// The same forecast without a cache: the whole sequence is run again for every frame.
 pub fn forecast_uncached(model: &Phi, layout: &VocabLayout, seq: &VideoSeqConfig, history: &[VideoFrame], n_future: usize) -> Result<Vec<Vec<u32>>> {
-    let device = model_device(model);
+    let device = model.device();
     let frame_len = (seq.dynamic_tokens + 2) as i64;
     let mut frames = history.to_vec();
     let mut out = Vec::new();
@@ -99,9 +141,6 @@ pub fn forecast_uncached(model: &Phi, layout: &VocabLayout, seq: &VideoSeqConfig
     Ok(out)
 }
 
-fn model_device(model: &Phi) -> Device {
-    model.device()
-}
 
 #[cfg(test)]
 mod tests {

@@ -1,5 +1,9 @@
 //! `pwm bench forecast` and `pwm bench plan`: KV-cached inference at batch 1, timed.
 //!
+//! Both reuse one [`Decoder`] across the timed calls, so on CUDA its decode steps are captured
+//! as CUDA graphs during the warm-up and replayed in the timed calls (`cuda_graphs` in the JSON;
+//! `PWM_CUDA_GRAPHS=0` runs them eagerly for comparison).
+//!
 //! - `forecast`: [`crate::forecast::forecast`] after a `--frames` (paper 24) frame history,
 //!   greedy. One call with 1 forecast frame (prefill + the first frame, read from the
 //!   prefill's logits) and one with 12 are timed; their difference over 11 is the cost of one
@@ -15,8 +19,9 @@ use super::cuda_mem::MemProbe;
 use super::flops::{forward_flops, layout, model_config, param_counts};
 use super::training::{planner_model, planning_example, random_clip, NuscenesLayout, SEED};
 use super::{emit, merge, round, time_steps, Ctx};
-use crate::forecast::{forecast as run_forecast, Sampling};
-use crate::model::Phi;
+use crate::forecast::{forecast_len, forecast_with, Sampling};
+use crate::planner::infer::{plan_len, plan_with};
+use crate::model::{Decoder, Phi};
 use crate::planner::example::collate_examples;
 use crate::sequence::VideoSeqConfig;
 use anyhow::{bail, Context, Result};
@@ -51,13 +56,15 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
     let prefix_len = seq.sequence_len(frames) as i64;
     let frame_len = (seq.dynamic_tokens + 2) as i64;
     let mut probe = MemProbe::start(ctx.device);
+    // One decoder for every call: its CUDA graph of the frame step is captured in the warm-up.
+    let mut decoder = Decoder::new(&model, forecast_len(&layout, &seq, &history, FORECAST_FRAMES)?)?;
     let mut calls = (0, 0);
     let short = time_steps(ctx, Some(&mut probe), || {
-        calls.0 = run_forecast(&model, &layout, &seq, &history, 1, Sampling::Greedy)?.forward_calls;
+        calls.0 = forecast_with(&mut decoder, &layout, &seq, &history, 1, Sampling::Greedy)?.forward_calls;
         Ok(())
     })?;
     let long = time_steps(ctx, None, || {
-        calls.1 = run_forecast(&model, &layout, &seq, &history, FORECAST_FRAMES, Sampling::Greedy)?.forward_calls;
+        calls.1 = forecast_with(&mut decoder, &layout, &seq, &history, FORECAST_FRAMES, Sampling::Greedy)?.forward_calls;
         Ok(())
     })?;
     let extra_frames = (FORECAST_FRAMES - 1) as f64;
@@ -86,6 +93,7 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
             "steps": ctx.steps,
             "warmup": ctx.warmup,
             "sampling": "greedy",
+            "cuda_graphs": decoder.uses_graphs(),
     });
     emit("forecast", &ctx.device_name, merge(merge(ctx.base_fields(), line), probe.finish()));
     if calls.0 != 1 || calls.1 != FORECAST_FRAMES {
@@ -115,9 +123,11 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         let _ = bias.narrow(0, layout.eot() as i64, 1).fill_(-1e4);
     });
     let mut probe = MemProbe::start(ctx.device);
+    // One decoder for every call: its text-step and frame-step graphs are captured in the warm-up.
+    let mut decoder = Decoder::new(&model.phi, plan_len(&ex, ANSWER_TOKENS) as i64)?;
     let mut out = None;
     let timing = time_steps(ctx, Some(&mut probe), || {
-        out = Some(crate::planner::infer::plan(&model, &layout, &ex, &pb, ANSWER_TOKENS)?);
+        out = Some(plan_with(&mut decoder, &model, &layout, &ex, &pb, ANSWER_TOKENS)?);
         Ok(())
     })?;
     let out = out.context("no plan was run")?;
@@ -155,6 +165,7 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         "steps": ctx.steps,
         "warmup": ctx.warmup,
         "weights": "random (seeded); eot suppressed for a fixed-length answer",
+        "cuda_graphs": decoder.uses_graphs(),
     });
     emit("plan", &ctx.device_name, merge(merge(ctx.base_fields(), line), probe.finish()));
     Ok(())

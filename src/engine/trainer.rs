@@ -135,7 +135,9 @@ impl Engine<'_> {
             // get batch → forward → loss → backward, over the micro-batches.
             flat.zero_grads();
             let mut loss_sum = Tensor::zeros([], (Kind::Float, flat.device()));
-            let mut parts: BTreeMap<String, Tensor> = BTreeMap::new();
+            // Each part is averaged over the micro-batches that carry it (in a task mix, a
+            // task's loss appears in only some of them).
+            let mut parts: BTreeMap<String, (Tensor, u32)> = BTreeMap::new();
             let (mut tokens, mut samples, mut wait) = (0u64, 0u64, 0f64);
             for micro in 0..accum {
                 seed_micro_batch(cfg.run.seed, step, micro, rank);
@@ -144,9 +146,10 @@ impl Engine<'_> {
                 flat.bind_grads();
                 loss_sum += mb.loss.detach().to_kind(Kind::Float);
                 for (k, v) in mb.parts {
-                    let v = v.detach().to_kind(Kind::Float) / accum as f64;
-                    let e = parts.entry(k).or_insert_with(|| Tensor::zeros([], (Kind::Float, v.device())));
-                    *e += v;
+                    let v = v.detach().to_kind(Kind::Float);
+                    let e = parts.entry(k).or_insert_with(|| (Tensor::zeros([], (Kind::Float, v.device())), 0));
+                    e.0 += v;
+                    e.1 += 1;
                 }
                 tokens += mb.tokens;
                 samples += mb.samples;
@@ -160,7 +163,7 @@ impl Engine<'_> {
             let norm = self.global_norm(&grad, zero1)?;
             let mut host = vec![loss_sum.double_value(&[]) / accum as f64, tokens as f64, samples as f64];
             let part_names: Vec<String> = parts.keys().cloned().collect();
-            host.extend(parts.values().map(|v| v.double_value(&[])));
+            host.extend(parts.values().map(|(sum, n)| sum.double_value(&[]) / *n as f64));
             let global = self.comm.all_reduce_f64(&host)?;
             let loss = global[0] / world as f64;
             let (g_tokens, g_samples) = (global[1] as u64, global[2] as u64);

@@ -8,10 +8,15 @@
 //!
 //! Use it under `tch::no_grad`: appending copies into the buffers in place.
 //!
+//! Fixed-shape steps (for CUDA graphs, see [`crate::model::decode`]) use the cache differently:
+//! the filled length is also kept as a device tensor, the chunk is written at device-side
+//! positions, and attention reads the whole capacity with the unfilled columns masked, so the
+//! shapes and buffer addresses of a step never change.
+//!
 //! Legend: B batch, H heads, M max_len, Dh head dim, T chunk length, K = len + T key columns.
 
 use crate::model::config::PhiConfig;
-use crate::sequence::mask::{additive_mask, visibility_mask};
+use crate::sequence::mask::{additive_mask, visibility_mask, visibility_mask_at};
 use anyhow::{bail, Context, Result};
 use tch::{Device, Kind, Tensor};
 
@@ -30,6 +35,10 @@ pub struct KvCache {
     k_BHMDh: Vec<Tensor>,
     v_BHMDh: Vec<Tensor>,
     key_pad_BM: Tensor,
+    /// `len` as an int64 scalar on the device, for fixed-shape steps ([`Self::sync_len_tensor`]).
+    len_t: Tensor,
+    /// Set during a fixed-shape step: the positions `[T]` the chunk is written at.
+    fixed_pos_T: Option<Tensor>,
     len: i64,
     max_len: i64,
     batch: i64,
@@ -54,7 +63,8 @@ impl KvCache {
             v.push(Tensor::f_zeros(shape, (kind, device))?);
         }
         let key_pad_BM = Tensor::f_zeros([batch, max_len], (Kind::Bool, device))?;
-        Ok(Self { k_BHMDh: k, v_BHMDh: v, key_pad_BM, len: 0, max_len, batch, kind })
+        let len_t = Tensor::f_zeros([], (Kind::Int64, device))?;
+        Ok(Self { k_BHMDh: k, v_BHMDh: v, key_pad_BM, len_t, fixed_pos_T: None, len: 0, max_len, batch, kind })
     }
 
     /// Number of cached positions.
@@ -73,9 +83,12 @@ impl KvCache {
     pub fn batch(&self) -> i64 {
         self.batch
     }
-    /// Forgets everything (buffers are reused).
-    pub fn reset(&mut self) {
+    /// Forgets everything (buffers are reused; pad flags are cleared, since a prefill through
+    /// `forward_embeds` with its own mask does not record them).
+    pub fn reset(&mut self) -> Result<()> {
         self.len = 0;
+        let _ = self.key_pad_BM.f_fill_(0)?;
+        Ok(())
     }
     /// Drops cached positions beyond `len` (e.g. to re-run a step).
     pub fn truncate(&mut self, len: i64) -> Result<()> {
@@ -124,7 +137,16 @@ impl KvCache {
 
     /// Writes the chunk's keys/values of `layer` at `len .. len + T` and returns views of all
     /// `len + T` cached keys and values. Called by attention; [`Self::advance`] commits the chunk.
+    /// During a fixed-shape step the chunk goes to the step's device-side positions instead, and
+    /// the whole buffers (all `max_len` columns) come back.
     pub fn append(&mut self, layer: usize, k_BHTDh: &Tensor, v_BHTDh: &Tensor) -> Result<(Tensor, Tensor)> {
+        if let Some(pos_T) = &self.fixed_pos_T {
+            let kb = self.k_BHMDh.get_mut(layer).with_context(|| format!("KvCache has no layer {layer}"))?;
+            let _ = kb.f_index_copy_(2, pos_T, k_BHTDh)?;
+            let vb = &mut self.v_BHMDh[layer];
+            let _ = vb.f_index_copy_(2, pos_T, v_BHTDh)?;
+            return Ok((self.k_BHMDh[layer].shallow_clone(), self.v_BHMDh[layer].shallow_clone()));
+        }
         let t = k_BHTDh.size()[2];
         self.check_room(t)?;
         let kb = self.k_BHMDh.get_mut(layer).with_context(|| format!("KvCache has no layer {layer}"))?;
@@ -141,5 +163,35 @@ impl KvCache {
         self.check_room(t)?;
         self.len += t;
         Ok(())
+    }
+
+    /// Copies the host-side length into the device scalar that fixed-shape steps read (one
+    /// tiny kernel, issued before each step outside any graph).
+    pub fn sync_len_tensor(&mut self) -> Result<()> {
+        let _ = self.len_t.f_fill_(self.len)?;
+        Ok(())
+    }
+
+    /// Starts a fixed-shape step of `t` rows attending as `attn`: the chunk's positions
+    /// `len_t + 0..t` (device), its pad flags cleared, and the additive mask `[B, 1, t, max_len]`
+    /// over the whole capacity. Until [`Self::end_fixed_step`], `append` writes at those positions.
+    /// Issues only device work (capturable); the host length is not read.
+    pub fn begin_fixed_step(&mut self, t: i64, attn: ChunkAttention) -> Result<(Tensor, Tensor)> {
+        let dev = self.key_pad_BM.device();
+        let pos_T = Tensor::f_arange(t, (Kind::Int64, dev))?.f_add(&self.len_t)?;
+        let _ = self.key_pad_BM.f_index_fill_(1, &pos_T, 0)?;
+        let horizon_T = match attn {
+            ChunkAttention::Causal => pos_T.f_add_scalar(1)?,
+            ChunkAttention::Bidirectional => Tensor::f_full([t], t, (Kind::Int64, dev))?.f_add(&self.len_t)?,
+        };
+        let horizon_BT = horizon_T.f_unsqueeze(0)?.f_expand([self.batch, t], false)?;
+        let mask = visibility_mask_at(&horizon_BT, &self.key_pad_BM, &pos_T)?;
+        self.fixed_pos_T = Some(pos_T.shallow_clone());
+        Ok((pos_T, additive_mask(&mask, self.kind)?))
+    }
+
+    /// Ends a fixed-shape step (the caller commits it with [`Self::advance`]).
+    pub fn end_fixed_step(&mut self) {
+        self.fixed_pos_T = None;
     }
 }

@@ -3,7 +3,7 @@
 //!
 //! Files: [`config`] (sizes, HF `config.json`), [`layers`] (linear, LayerNorm), [`rotary`]
 //! (partial RoPE), [`attention`], [`block`] (decoder layer + MLP), [`phi`] (the model),
-//! [`kv_cache`], [`model_dir`] (layout detection), [`resize`] (vocabulary
+//! [`kv_cache`], [`decode`] (fixed-shape greedy steps, CUDA graphs), [`model_dir`] (layout detection), [`resize`] (vocabulary
 //! growth), [`checkpoint`] (load / save), [`logits`] (the `pwm logits` tool).
 //!
 //! The model knows nothing of ranks, optimizers or training checkpoints: callers build it on a
@@ -14,6 +14,7 @@ pub mod attention;
 pub mod block;
 pub mod checkpoint;
 pub mod config;
+pub mod decode;
 pub mod kv_cache;
 pub mod layers;
 pub mod logits;
@@ -24,6 +25,7 @@ pub mod rotary;
 
 pub use checkpoint::{is_phi_variable, load_phi, load_weights, save_hf, LoadOptions, LoadedPhi};
 pub use config::PhiConfig;
+pub use decode::{Decoder, StepHead};
 pub use kv_cache::{ChunkAttention, KvCache};
 pub use logits::{logits_tool, logits_tool_with};
 pub use model_dir::{CheckpointLayout, ModelDir};

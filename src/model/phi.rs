@@ -128,9 +128,37 @@ impl Phi {
         self.forward_embeds(x_BTD, Some(&mask), None, Some(cache))
     }
 
+    /// One fixed-shape step over `cache` (see [`crate::model::decode`]): the chunk `x_BTD` goes
+    /// at the cache's device-side length and attends over the whole capacity as `attn`; the cache
+    /// is not advanced (the caller commits with `cache.advance` once the step ran). Only device
+    /// work is issued, so the step can be captured as a CUDA graph. Call
+    /// `cache.sync_len_tensor()` before each run.
+    pub fn forward_fixed(&self, x_BTD: &Tensor, cache: &mut KvCache, attn: ChunkAttention) -> Result<Tensor> {
+        let (pos_T, mask) = cache.begin_fixed_step(x_BTD.size()[1], attn)?;
+        let blocks = |cache: &mut KvCache| -> Result<Tensor> {
+            let angles = rotary::angles(&pos_T, self.cfg.rotary_dim, self.cfg.rope_theta, self.kind())?;
+            let mut h = x_BTD.f_to_kind(self.kind())?;
+            for layer in &self.layers {
+                h = layer.forward(&h, &angles, Some(&mask), Some(&mut *cache))?;
+            }
+            Ok(h)
+        };
+        let h = blocks(cache);
+        cache.end_fixed_step();
+        self.final_layernorm.forward(&h?)
+    }
+
     /// `h_BLD` → logits `[B, L, V]` (in the parameter dtype).
     pub fn lm_head(&self, h_BLD: &Tensor) -> Result<Tensor> {
         self.lm_head.forward(h_BLD)
+    }
+
+    /// Logits of vocabulary ids `lo .. lo + n` only, `[B, L, n]`: the head's rows are a contiguous
+    /// slice, so decoding reads just the part of the head it samples from.
+    pub fn lm_head_columns(&self, h_BLD: &Tensor, lo: i64, n: i64) -> Result<Tensor> {
+        let w = self.lm_head.weight.f_narrow(0, lo, n)?;
+        let b = self.lm_head.bias.f_narrow(0, lo, n)?;
+        Ok(h_BLD.f_linear(&w, Some(&b))?)
     }
 
     /// ids → logits with an optional mask (see [`Self::forward_embeds`]); no cache.

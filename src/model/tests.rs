@@ -372,3 +372,75 @@ fn backward_reaches_every_parameter_through_the_block_mask() {
         assert!(g.abs().sum(Kind::Float).double_value(&[]) > 0.0, "{name} has a zero gradient");
     }
 }
+
+#[test]
+fn fixed_shape_steps_match_cached_chunks_and_survive_reuse() {
+    let (_vs, m) = tiny_model(11);
+    let prefill = Tensor::from_slice(&[3i64, 9, 14, 2, 7, 7, 30, 41, 5, 12]).view([1, 10]);
+    let chunk = Tensor::from_slice(&[8i64, 1, 44, 19]).view([1, 4]);
+    // Reference: the host-length path (prefill, then chunks appended with their masks).
+    let mut cache = KvCache::new(m.config(), 1, 40, Kind::Float, Device::Cpu).unwrap();
+    let mut fixed = KvCache::new(m.config(), 1, 40, Kind::Float, Device::Cpu).unwrap();
+    tch::no_grad(|| {
+        for c in [&mut cache, &mut fixed] {
+            m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(c)).unwrap();
+        }
+        for attn in [ChunkAttention::Bidirectional, ChunkAttention::Causal, ChunkAttention::Bidirectional] {
+            let want = m.forward_chunk(&m.embed(&chunk).unwrap(), &mut cache, attn, None).unwrap();
+            fixed.sync_len_tensor().unwrap();
+            let got = m.forward_fixed(&m.embed(&chunk).unwrap(), &mut fixed, attn).unwrap();
+            fixed.advance(4).unwrap();
+            assert!(max_rel(&got, &want) < 1e-5, "{attn:?}: {}", max_rel(&got, &want));
+        }
+    });
+
+    // The decoder's greedy steps: the next token of a causal step, and the next frame's ids
+    // (sod, argmax codes of rows 1..T-1, eod) of a bidirectional one; a reset decoder reused
+    // for another prefix gives what a fresh one gives.
+    let token = StepHead::NextToken { lo: 0, n: 20 };
+    let frame = StepHead::NextFrame { sod: 45, eod: 46, codes_lo: 30, codes_n: 10 };
+    let run = |d: &mut Decoder, prefix: &Tensor| -> Vec<i64> {
+        d.reset().unwrap();
+        tch::no_grad(|| m.forward_embeds(&m.embed(prefix).unwrap(), None, None, Some(&mut d.cache))).unwrap();
+        let t = d.step(&Tensor::from_slice(&[4i64]).view([1, 1]), ChunkAttention::Causal, token).unwrap();
+        let f = d.step(&chunk, ChunkAttention::Bidirectional, frame).unwrap();
+        let f2 = d.step(&f, ChunkAttention::Bidirectional, frame).unwrap();
+        [Vec::<i64>::try_from(t.view([-1])).unwrap(), Vec::<i64>::try_from(f.view([-1])).unwrap(), Vec::<i64>::try_from(f2.view([-1])).unwrap()].concat()
+    };
+    let mut d = Decoder::new(&m, 30).unwrap();
+    let first = run(&mut d, &prefill);
+    let other = prefill.flip([1]);
+    let reused = run(&mut d, &other);
+    assert_eq!(d.calls, 6);
+    assert_eq!(reused, run(&mut Decoder::new(&m, 30).unwrap(), &other));
+    assert_ne!(first, reused, "different prefixes should decode differently");
+    // Check the token step against the argmax of the reference path's logits.
+    let mut c = KvCache::new(m.config(), 1, 30, Kind::Float, Device::Cpu).unwrap();
+    let want_token = tch::no_grad(|| {
+        m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(&mut c)).unwrap();
+        let h = m.forward_chunk(&m.embed(&Tensor::from_slice(&[4i64]).view([1, 1])).unwrap(), &mut c, ChunkAttention::Causal, None).unwrap();
+        m.lm_head(&h).unwrap().narrow(2, 0, 20).argmax(2, false).int64_value(&[0, 0])
+    });
+    assert_eq!(first[0], want_token);
+    assert_eq!((first[1], first[4], first[5]), (45, 46, 45), "frame ids are framed by sod / eod");
+    assert!(first[2..4].iter().all(|&c| (30..40).contains(&c)));
+    // A step that does not fit is an error, not a panic.
+    let mut small = Decoder::new(&m, 12).unwrap();
+    tch::no_grad(|| m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(&mut small.cache))).unwrap();
+    assert!(small.step(&chunk, ChunkAttention::Bidirectional, frame).is_err());
+}
+
+#[test]
+fn cuda_graph_capture_without_a_gpu_is_an_error() {
+    if tch::Cuda::is_available() {
+        return;
+    }
+    let mut ran = 0;
+    let r = crate::engine::cuda_graph::CudaGraph::capture(0, 1, &mut || {
+        ran += 1;
+        Ok(())
+    });
+    assert!(r.is_err());
+    assert_eq!(ran, 0, "nothing runs when the capture cannot start");
+    assert!(!crate::model::decode::graphs_enabled(Device::Cpu));
+}

@@ -14,6 +14,7 @@ use crate::config::command_options;
 use crate::eval::{constant_velocity, headings_of, render_bev, save_bev, score, synthetic_case, synthetic_cases, BevConfig, BevTrajectory, EgoMlp, EgoMlpConfig, EvalCase, EvalConfig, EvalReport};
 use crate::tokenize::painter::FramePainter;
 use crate::world::{SceneSim, SynthConfig};
+use crate::model::Decoder;
 use anyhow::{anyhow, bail, Context, Result};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -101,10 +102,18 @@ pub fn plan_clips(p: &LoadedPlanner, n: usize) -> Result<Vec<PlannedClip>> {
     let clips = p.eval_clips();
     let take = if n == 0 { clips.end - clips.start } else { (n as u64).min(clips.end - clips.start) };
     let mut out = Vec::new();
+    let mut decoder = None;
     for clip in clips.start..clips.start + take {
         let ex = p.example(clip)?;
+        // One decoder for all clips (its graphs are captured once); prompts differ in length,
+        // so it is remade with room to spare when a clip does not fit.
+        let needed = p.plan_len(&ex);
+        if decoder.as_ref().map_or(true, |d: &Decoder| d.cache.max_len() < needed) {
+            decoder = Some(p.decoder(needed + 64)?);
+        }
+        let decoder = decoder.as_mut().expect("made above");
         let t0 = Instant::now();
-        let output = p.plan(&ex)?;
+        let output = p.plan(decoder, &ex)?;
         let seconds = t0.elapsed().as_secs_f64();
         out.push(PlannedClip { clip, current: ex.current, waypoints: with_headings(&output), output, seconds });
     }

@@ -5,12 +5,13 @@
 //!    bidirectional chunk of 30 tokens; the outputs of a frame predict the next frame;
 //! 4. feed the `<|act|>` tokens with the action queries and read the waypoints from the head.
 //!
-//! Nothing leaves the device inside the loops except the codes of each frame and each text
-//! token, which the next step needs as input ids.
+//! Text and frame steps are fixed-shape [`Decoder`] steps (CUDA graphs on a GPU). Nothing leaves
+//! the device inside the loops except each text token (to stop at `<|eot|>`); a frame step's
+//! greedy output ids are the next step's input, and the frames are read once at the end.
 
 use super::example::{PlanningExample, PlanningBatch};
 use super::PlannerModel;
-use crate::model::{ChunkAttention, KvCache};
+use crate::model::{ChunkAttention, Decoder, StepHead};
 use crate::sequence::{collate, Sample};
 use crate::vocab::VocabLayout;
 use anyhow::{bail, Result};
@@ -48,75 +49,105 @@ fn ids_tensor(ids: &[i64], device: Device) -> Tensor {
     Tensor::from_slice(ids).view([1, ids.len() as i64]).to_device(device)
 }
 
-fn argmax_in(logits_V: &Tensor, lo: i64, n: i64) -> Result<i64> {
-    Ok(logits_V.f_narrow(0, lo, n)?.f_argmax(0, false)?.int64_value(&[]) + lo)
+/// Cache positions the plan of `ex` needs with an answer budget of `max_answer` tokens.
+pub fn plan_len(ex: &PlanningExample, max_answer: usize) -> usize {
+    let p = Plan::of(ex);
+    p.prefill_end + max_answer + 1 + p.frame_len * ex.slots.future_frames.len() + p.n_act
+}
+
+/// Where the parts of a planning sequence are.
+struct Plan {
+    /// Positions prefilled in one call (up to and including `<|sot|>` of the answer).
+    prefill_end: usize,
+    /// Tokens of one image frame.
+    frame_len: usize,
+    /// `<|act|>` tokens at the end.
+    n_act: usize,
+}
+
+impl Plan {
+    fn of(ex: &PlanningExample) -> Self {
+        let slots = &ex.slots;
+        let n_act = ex.sample.len() - slots.future_frames.last().map_or_else(|| slots.answer.as_ref().map_or(slots.ego.unwrap_or(slots.command) + 1, |a| a.end), |f| f.end);
+        let prefill_end = match &slots.answer {
+            Some(a) => a.start + 1,
+            None => slots.future_frames.first().map_or(ex.sample.len() - n_act, |f| f.start),
+        };
+        let frame_len = slots.future_frames.first().map_or(0, |f| f.len());
+        Self { prefill_end, frame_len, n_act }
+    }
 }
 
 /// Plans one example. `pb` is the example collated alone (for its slot tensors); the ground
 /// truth after the prefix (answer, future frames) is not used, except the seed frame.
 pub fn plan(model: &PlannerModel, layout: &VocabLayout, ex: &PlanningExample, pb: &PlanningBatch, max_answer: usize) -> Result<PlanOutput> {
+    let mut decoder = Decoder::new(&model.phi, plan_len(ex, max_answer) as i64)?;
+    plan_with(&mut decoder, model, layout, ex, pb, max_answer)
+}
+
+/// [`plan`] on a reusable decoder of `model.phi` (reset here), whose captured CUDA graphs of the
+/// text step and the frame step carry over from call to call.
+pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayout, ex: &PlanningExample, pb: &PlanningBatch, max_answer: usize) -> Result<PlanOutput> {
     let device = pb.batch.ids_BL.device();
     let phi = &model.phi;
     let slots = &ex.slots;
-    let n_act = ex.sample.len() - slots.future_frames.last().map_or_else(|| slots.answer.as_ref().map_or(slots.ego.unwrap_or(slots.command) + 1, |a| a.end), |f| f.end);
-    let prefill_end = match &slots.answer {
-        Some(a) => a.start + 1,
-        None => slots.future_frames.first().map_or(ex.sample.len() - n_act, |f| f.start),
-    };
-    let frame_len = slots.future_frames.first().map_or(0, |f| f.len());
-    let budget = prefill_end + max_answer + 1 + frame_len * slots.future_frames.len() + n_act;
-    let mut cache = KvCache::new(phi.config(), 1, budget as i64, phi.kind(), device)?;
+    let Plan { prefill_end, frame_len, n_act } = Plan::of(ex);
+    let budget = plan_len(ex, max_answer) as i64;
+    if budget > decoder.cache.max_len() {
+        bail!("this plan needs {budget} cache positions, the decoder has {}", decoder.cache.max_len());
+    }
+    decoder.reset()?;
     let head = prefix(&ex.sample, prefill_end)?;
     let hb = collate(&[head], layout, None, device)?;
     tch::no_grad(|| {
         let s = &pb.slots;
         let x = model.heads.fill_conditions(&phi.embed(&hb.ids_BL)?, &s.command_pos_B1, &s.command_B, s.ego.as_ref())?;
-        let h = phi.forward_embeds(&x, Some(&hb.mask_B1LL), None, Some(&mut cache))?;
+        let h = phi.forward_embeds(&x, Some(&hb.mask_B1LL), None, Some(&mut decoder.cache))?;
         let mut calls = 1;
-        let mut last_h = h.narrow(1, prefill_end as i64 - 1, 1);
-        // 2. answer text.
+        // 2. answer text: the first token from the prefill, then one step per token; each
+        // token is read on the host only to stop at `<|eot|>`.
         let mut answer = Vec::new();
         if slots.answer.is_some() {
             let text_n = layout.text_vocab_size() as i64;
+            let text_head = StepHead::NextToken { lo: 0, n: text_n };
+            let eot = layout.eot() as i64;
+            let mut tok = phi.lm_head_columns(&h.narrow(1, prefill_end as i64 - 1, 1), 0, text_n)?.argmax(2, false);
             for _ in 0..max_answer {
-                let tok = argmax_in(&phi.lm_head(&last_h)?.view([-1]), 0, text_n)?;
-                answer.push(tok as u32);
-                last_h = phi.forward_chunk(&phi.embed(&ids_tensor(&[tok], device))?, &mut cache, ChunkAttention::Causal, None)?;
+                let id = tok.int64_value(&[0, 0]);
+                answer.push(id as u32);
+                tok = decoder.step(&tok, ChunkAttention::Causal, text_head)?;
                 calls += 1;
-                if tok == layout.eot() as i64 {
+                if id == eot {
                     break;
                 }
             }
             if answer.last() != Some(&layout.eot()) {
-                let eot = layout.eot() as i64;
-                let _ = phi.forward_chunk(&phi.embed(&ids_tensor(&[eot], device))?, &mut cache, ChunkAttention::Causal, None)?;
+                let _ = decoder.step(&ids_tensor(&[eot], device), ChunkAttention::Causal, text_head)?;
                 calls += 1;
             }
         }
-        // 3. future frames: the seed, then each forecast.
-        let mut frames = Vec::new();
+        // 3. future frames: the seed, then each forecast; a frame step's output ids are the
+        // next frame's input, so the frames stay on the device until the end.
+        let mut frame_ids = Vec::new();
         if let Some(seed) = slots.future_frames.first() {
-            let mut ids: Vec<i64> = ex.sample.ids[seed.clone()].to_vec();
             let r = layout.dynamic_range();
-            let (lo, n) = (r.start as i64, (r.end - r.start) as i64);
+            let frame_head = StepHead::NextFrame { sod: layout.sod() as i64, eod: layout.eod() as i64, codes_lo: r.start as i64, codes_n: (r.end - r.start) as i64 };
+            let mut ids = ids_tensor(&ex.sample.ids[seed.clone()], device);
             for k in 0..slots.future_frames.len() {
-                let h = phi.forward_chunk(&phi.embed(&ids_tensor(&ids, device))?, &mut cache, ChunkAttention::Bidirectional, None)?;
+                ids = decoder.step(&ids, ChunkAttention::Bidirectional, frame_head)?;
                 calls += 1;
-                if k + 1 == slots.future_frames.len() {
-                    break;
+                if k + 1 < slots.future_frames.len() {
+                    frame_ids.push(ids.copy());
                 }
-                let codes_logits = phi.lm_head(&h.narrow(1, 1, frame_len as i64 - 2))?.narrow(2, lo, n);
-                let codes: Vec<i64> = Vec::<i64>::try_from(codes_logits.argmax(2, false).view([-1]).to_device(Device::Cpu))?;
-                frames.push(codes.iter().map(|&c| c as u32).collect());
-                ids = std::iter::once(layout.sod() as i64).chain(codes.iter().map(|&c| c + lo)).chain(std::iter::once(layout.eod() as i64)).collect();
             }
         }
+        let frames = codes_of(&frame_ids, layout, frame_len)?;
         // 4. action queries.
         let acts = vec![layout.act() as i64; n_act];
         let m = slots.action_queries.len();
         let q_pos = Tensor::arange_start((n_act - m) as i64, n_act as i64, (Kind::Int64, device)).view([1, m as i64]);
         let x = model.heads.fill_queries(&phi.embed(&ids_tensor(&acts, device))?, &q_pos)?;
-        let h = phi.forward_chunk(&x, &mut cache, ChunkAttention::Causal, None)?;
+        let h = phi.forward_chunk(&x, &mut decoder.cache, ChunkAttention::Causal, None)?;
         calls += 1;
         let wp = model.heads.waypoints(&h, &q_pos)?.squeeze_dim(0).to_device(Device::Cpu);
         let o = wp.size()[1] as usize;
@@ -124,4 +155,15 @@ pub fn plan(model: &PlannerModel, layout: &VocabLayout, ex: &PlanningExample, pb
         let waypoints = flat.chunks(o).map(|c| c.iter().map(|&v| v as f64).collect()).collect();
         Ok(PlanOutput { waypoints, answer, frames, forward_calls: calls })
     })
+}
+
+/// Dynamic codes of frames given as device ids `[1, frame_len]` each (one host read).
+fn codes_of(frame_ids: &[Tensor], layout: &VocabLayout, frame_len: usize) -> Result<Vec<Vec<u32>>> {
+    if frame_ids.is_empty() {
+        return Ok(Vec::new());
+    }
+    let lo = layout.dynamic_range().start as i64;
+    let codes = Tensor::f_cat(frame_ids, 0)?.f_narrow(1, 1, frame_len as i64 - 2)?.f_to_device(Device::Cpu)? - lo;
+    let flat = Vec::<i64>::try_from(codes.view([-1]))?;
+    Ok(flat.chunks(frame_len - 2).map(|c| c.iter().map(|&v| v as u32).collect()).collect())
 }

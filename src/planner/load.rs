@@ -5,12 +5,12 @@
 use super::config::{FinetuneData, FinetuneSchedule};
 use super::example::{collate_examples, ExampleBuilder, PlanningExample, ShardFacts};
 use super::heads::load_heads;
-use super::infer::{plan, PlanOutput};
+use super::infer::{plan_len, plan_with, PlanOutput};
 use super::PlannerModel;
 use crate::checkpoint::{resolve_checkpoint_dir, verify, MANIFEST};
 use crate::config::Config;
 use crate::data::shards::ShardDataset;
-use crate::model::{load_weights, ModelDir, PhiConfig};
+use crate::model::{load_weights, Decoder, ModelDir, PhiConfig};
 use crate::text::TextTokenizer;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -73,9 +73,20 @@ impl LoadedPlanner {
         self.builder.build(&self.dataset.get(clip)?, clip, self.builder.eval_current(), &self.text)
     }
 
-    /// Plans one example with the KV-cached inference loop.
-    pub fn plan(&self, ex: &PlanningExample) -> Result<PlanOutput> {
+    /// Cache positions planning `ex` needs.
+    pub fn plan_len(&self, ex: &PlanningExample) -> i64 {
+        plan_len(ex, self.builder.sched.max_answer_tokens) as i64
+    }
+
+    /// A decoder of `max_len` positions, to pass to [`Self::plan`] for many examples so that its
+    /// CUDA graphs are captured once.
+    pub fn decoder(&self, max_len: i64) -> Result<Decoder<'_>> {
+        Decoder::new(&self.model.phi, max_len)
+    }
+
+    /// Plans one example with the KV-cached inference loop on `decoder` (from [`Self::decoder`]).
+    pub fn plan(&self, decoder: &mut Decoder, ex: &PlanningExample) -> Result<PlanOutput> {
         let pb = collate_examples(std::slice::from_ref(ex), &self.builder.facts.layout, self.builder.waypoint_dim(), self.device)?;
-        plan(&self.model, &self.builder.facts.layout, ex, &pb, self.builder.sched.max_answer_tokens)
+        plan_with(decoder, &self.model, &self.builder.facts.layout, ex, &pb, self.builder.sched.max_answer_tokens)
     }
 }

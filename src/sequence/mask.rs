@@ -94,9 +94,16 @@ pub fn visibility_mask(horizon_BT: &Tensor, key_pad_BK: &Tensor, q_offset: i64) 
     if q_offset < 0 || q_offset + t > k {
         bail!("visibility_mask: rows {q_offset}..{} do not fit in {k} key columns", q_offset + t);
     }
-    let dev = horizon_BT.device();
-    let cols_11K = Tensor::f_arange(k, (Kind::Int64, dev))?.f_view([1, 1, k])?;
-    let rows_1T1 = Tensor::f_arange_start(q_offset, q_offset + t, (Kind::Int64, dev))?.f_view([1, t, 1])?;
+    let rows_T = Tensor::f_arange_start(q_offset, q_offset + t, (Kind::Int64, horizon_BT.device()))?;
+    visibility_mask_at(horizon_BT, key_pad_BK, &rows_T)
+}
+
+/// [`visibility_mask`] with the rows' absolute positions `rows_T` given as a device tensor (no
+/// host value is read: fixed-shape decode steps build their mask inside a CUDA graph).
+pub fn visibility_mask_at(horizon_BT: &Tensor, key_pad_BK: &Tensor, rows_T: &Tensor) -> Result<Tensor> {
+    let (t, k) = (rows_T.size()[0], key_pad_BK.size()[1]);
+    let cols_11K = Tensor::f_arange(k, (Kind::Int64, horizon_BT.device()))?.f_view([1, 1, k])?;
+    let rows_1T1 = rows_T.f_view([1, t, 1])?;
     let within_BTK = cols_11K.f_lt_tensor(&horizon_BT.f_unsqueeze(-1)?)?;
     let key_ok_B1K = key_pad_BK.f_logical_not()?.f_unsqueeze(1)?;
     let diag_1TK = cols_11K.f_eq_tensor(&rows_1T1)?;

@@ -1,0 +1,123 @@
+// CUDA graphs for pwm's decode steps: capture one call of a Rust closure that issues libtorch
+// kernels, then replay it with one launch.
+//
+// tch 0.24 exposes no `at::cuda::CUDAGraph`, so this shim wraps it the way
+// `torch.cuda.graph` does:
+// 1. switch the current stream to a side stream from libtorch's pool (capture is illegal on
+//    the legacy default stream) after it has waited for the current one;
+// 2. run the step a few times there eagerly (warm-up: cuBLAS handles and workspaces for that
+//    stream, lazily initialised kernels), then capture one run into a graph whose memory comes
+//    from the graph's private pool of the caching allocator;
+// 3. restore the previous stream, which waits for the side stream.
+// `replay` launches the graph on the current stream, so it is ordered with the kernels tch
+// issues before and after it.
+//
+// The step is a C callback (the Rust side passes a trampoline over its closure). Every entry
+// point catches all C++ exceptions and reports them as text: nothing unwinds into Rust.
+//
+// Only device-generic c10 guards and events are used (they dispatch through libc10_cuda's
+// registered guard implementation), so the shim references no CUDA runtime symbol itself and
+// links against nothing but libtorch_cuda and libc10_cuda.
+#include <ATen/cuda/CUDAGraph.h>
+#include <c10/core/DeviceGuard.h>
+#include <c10/core/Event.h>
+#include <c10/core/StreamGuard.h>
+#include <c10/cuda/CUDAStream.h>
+
+#include <cstdint>
+#include <cstring>
+#include <exception>
+#include <memory>
+#include <string>
+
+namespace {
+
+void write_error(char* err, size_t err_len, const std::string& what) {
+  if (err == nullptr || err_len == 0) {
+    return;
+  }
+  const size_t n = std::min(what.size(), err_len - 1);
+  std::memcpy(err, what.data(), n);
+  err[n] = '\0';
+}
+
+// Makes `waiter` wait for the work queued so far on `producer` (device-side, no host sync).
+void stream_wait(const c10::Stream& waiter, const c10::Stream& producer) {
+  c10::Event ev(c10::DeviceType::CUDA);
+  ev.record(producer);
+  ev.block(waiter);
+}
+
+}  // namespace
+
+extern "C" {
+
+// The step to capture: returns 0 on success. `ctx` is the Rust closure.
+typedef int (*pwm_graph_step)(void* ctx);
+
+// Warms `step` up `warmup` times on a side stream of CUDA device `device`, captures one more
+// call and returns the graph (free it with pwm_cuda_graph_free), or null with a message in
+// `err` when the step failed or could not be captured (e.g. it synchronised with the host).
+void* pwm_cuda_graph_capture(int device, pwm_graph_step step, void* ctx, int warmup, char* err, size_t err_len) {
+  try {
+    const auto dev = static_cast<c10::DeviceIndex>(device);
+    c10::DeviceGuard device_guard(c10::Device(c10::DeviceType::CUDA, dev));
+    const c10::Stream previous = c10::cuda::getCurrentCUDAStream(dev).unwrap();
+    const c10::Stream side = c10::cuda::getStreamFromPool(false, dev).unwrap();
+    stream_wait(side, previous);
+    auto graph = std::make_unique<at::cuda::CUDAGraph>();
+    {
+      c10::StreamGuard stream_guard(side);
+      for (int i = 0; i < warmup; ++i) {
+        if (step(ctx) != 0) {
+          write_error(err, err_len, "the step failed during warm-up");
+          return nullptr;
+        }
+      }
+      graph->capture_begin();
+      const int rc = step(ctx);
+      // End the capture even after a failed step, so the stream leaves capture mode.
+      try {
+        graph->capture_end();
+      } catch (const std::exception& e) {
+        write_error(err, err_len, rc != 0 ? "the step failed during capture" : e.what());
+        return nullptr;
+      }
+      if (rc != 0) {
+        write_error(err, err_len, "the step failed during capture");
+        return nullptr;
+      }
+    }
+    stream_wait(previous, side);
+    return graph.release();
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+    return nullptr;
+  } catch (...) {
+    write_error(err, err_len, "unknown C++ exception");
+    return nullptr;
+  }
+}
+
+// Replays a captured graph on the current stream. Returns 0, or -1 with a message in `err`.
+int pwm_cuda_graph_replay(void* graph, char* err, size_t err_len) {
+  try {
+    static_cast<at::cuda::CUDAGraph*>(graph)->replay();
+    return 0;
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+    return -1;
+  } catch (...) {
+    write_error(err, err_len, "unknown C++ exception");
+    return -1;
+  }
+}
+
+void pwm_cuda_graph_free(void* graph) {
+  try {
+    delete static_cast<at::cuda::CUDAGraph*>(graph);
+  } catch (...) {
+  }
+}
+
+}  // extern "C"

@@ -1,0 +1,126 @@
+//! CUDA graphs through the C++ shim `csrc/cuda_graph.cpp` (tch 0.24 exposes none).
+//!
+//! A decode step at batch 1 is a few hundred small kernels; launched one by one through tch it
+//! costs milliseconds of host dispatch while the GPU work (reading the weights once) takes well
+//! under one. [`CudaGraph::capture`] records one call of a closure that only issues device work
+//! on tensors that stay alive (static inputs it reads, static outputs it writes), and
+//! [`CudaGraph::replay`] relaunches all of it at once.
+//!
+//! What the closure must not do while captured: move data between host and device, read a value
+//! on the host, or allocate tensors that outlive it except through the graph's own pool (tensors
+//! created inside are fine; keep handles to the ones read after replay).
+//!
+//! Builds without the shim (no CUDA libtorch or headers at build time) report
+//! [`CudaGraph::available`] false, and callers run the same step eagerly.
+
+use anyhow::{bail, Result};
+
+#[cfg(pwm_cuda_graphs)]
+mod shim {
+    use std::ffi::{c_char, c_int, c_void};
+    pub type Step = unsafe extern "C" fn(ctx: *mut c_void) -> c_int;
+    extern "C" {
+        pub fn pwm_cuda_graph_capture(device: c_int, step: Step, ctx: *mut c_void, warmup: c_int, err: *mut c_char, err_len: usize) -> *mut c_void;
+        pub fn pwm_cuda_graph_replay(graph: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        pub fn pwm_cuda_graph_free(graph: *mut c_void);
+    }
+}
+
+/// A captured CUDA graph of one step.
+#[derive(Debug)]
+pub struct CudaGraph {
+    #[cfg(pwm_cuda_graphs)]
+    raw: std::ptr::NonNull<std::ffi::c_void>,
+}
+
+/// Text of a NUL-terminated message the shim wrote into `buf`.
+#[cfg(pwm_cuda_graphs)]
+fn message(buf: &[u8]) -> String {
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+    String::from_utf8_lossy(&buf[..end]).into_owned()
+}
+
+/// What the trampoline hands the shim: the closure and where its error goes.
+#[cfg(pwm_cuda_graphs)]
+struct StepCtx<'a> {
+    step: &'a mut dyn FnMut() -> Result<()>,
+    error: Option<anyhow::Error>,
+}
+
+#[cfg(pwm_cuda_graphs)]
+unsafe extern "C" fn trampoline(ctx: *mut std::ffi::c_void) -> std::ffi::c_int {
+    // SAFETY: `ctx` is the `StepCtx` that `capture` passed for the duration of the call.
+    let ctx = unsafe { &mut *(ctx as *mut StepCtx) };
+    // A panic must not unwind into C++.
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| (ctx.step)())) {
+        Ok(Ok(())) => 0,
+        Ok(Err(e)) => {
+            ctx.error = Some(e);
+            1
+        }
+        Err(_) => {
+            ctx.error = Some(anyhow::anyhow!("the captured step panicked"));
+            1
+        }
+    }
+}
+
+impl CudaGraph {
+    /// True when this build has the shim.
+    pub fn available() -> bool {
+        cfg!(pwm_cuda_graphs)
+    }
+
+    /// Runs `step` `warmup` times eagerly on a side stream of CUDA device `device`, then captures
+    /// one more call. The warm-up calls really execute: the step must be safe to repeat.
+    #[cfg(pwm_cuda_graphs)]
+    pub fn capture(device: usize, warmup: usize, step: &mut dyn FnMut() -> Result<()>) -> Result<Self> {
+        let mut ctx = StepCtx { step, error: None };
+        let mut err = vec![0u8; 1024];
+        // SAFETY: the shim calls `trampoline` with our `ctx` only during this call, catches every
+        // C++ exception, and writes at most `err.len()` bytes (NUL-terminated) into `err`.
+        let raw = unsafe {
+            shim::pwm_cuda_graph_capture(device as i32, trampoline, &mut ctx as *mut StepCtx as *mut _, warmup as i32, err.as_mut_ptr() as *mut _, err.len())
+        };
+        match std::ptr::NonNull::new(raw) {
+            Some(raw) => Ok(Self { raw }),
+            None => {
+                let why = message(&err);
+                match ctx.error {
+                    Some(e) => Err(e.context(format!("CUDA graph capture: {why}"))),
+                    None => bail!("CUDA graph capture failed: {why}"),
+                }
+            }
+        }
+    }
+
+    #[cfg(not(pwm_cuda_graphs))]
+    pub fn capture(_device: usize, _warmup: usize, _step: &mut dyn FnMut() -> Result<()>) -> Result<Self> {
+        bail!("this pwm build has no CUDA graph support (csrc/cuda_graph.cpp was not compiled)")
+    }
+
+    /// Launches the captured work on the current stream.
+    #[cfg(pwm_cuda_graphs)]
+    pub fn replay(&self) -> Result<()> {
+        let mut err = vec![0u8; 512];
+        // SAFETY: `raw` is a live graph from `capture`; the shim catches C++ exceptions.
+        let rc = unsafe { shim::pwm_cuda_graph_replay(self.raw.as_ptr(), err.as_mut_ptr() as *mut _, err.len()) };
+        if rc != 0 {
+            bail!("CUDA graph replay failed: {}", message(&err));
+        }
+        Ok(())
+    }
+
+    #[cfg(not(pwm_cuda_graphs))]
+    pub fn replay(&self) -> Result<()> {
+        bail!("this pwm build has no CUDA graph support")
+    }
+}
+
+#[cfg(pwm_cuda_graphs)]
+impl Drop for CudaGraph {
+    fn drop(&mut self) {
+        // SAFETY: `raw` came from `capture` and is freed once.
+        unsafe { shim::pwm_cuda_graph_free(self.raw.as_ptr()) }
+    }
+}

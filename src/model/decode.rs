@@ -1,0 +1,173 @@
+//! Greedy decode steps of fixed shape over a preallocated KV cache, replayed as CUDA graphs.
+//!
+//! At batch 1 a decode step of the paper-size model is a few hundred small kernels; launched one
+//! by one through tch they cost milliseconds of host dispatch, while the GPU work (reading the
+//! weights once) takes under one. A [`Decoder`] owns a [`KvCache`] and, for each kind of step it
+//! is asked for (chunk length, attention, head), a [`DecodeStep`] whose shapes and buffers never
+//! change: positions and mask come from the cache's device-side length, keys and values are
+//! written at device-side positions, and attention reads the whole capacity with unfilled columns
+//! masked. On CUDA the first run of a step captures it as a graph (after a warm-up run), and
+//! later runs replay it: one launch per step, and no host round trip, since the greedy choice is
+//! made on the device and the next step's input ids come out of the step itself.
+//!
+//! Graphs are bound to the decoder's cache buffers, so keep one decoder for many calls (reset
+//! it in between) to pay the capture once. Elsewhere (CPU, builds without the shim,
+//! `PWM_CUDA_GRAPHS=0`) the identical steps run eagerly, which is what the CPU tests check
+//! against the uncached forward.
+//!
+//! Legend: T chunk length, V vocabulary.
+
+use crate::engine::cuda_graph::CudaGraph;
+use crate::model::{ChunkAttention, KvCache, Phi};
+use anyhow::{bail, Context, Result};
+use tch::{Device, Kind, Tensor};
+use tracing::warn;
+
+/// What a step computes from its hidden states `[1, T, D]`: always a greedy choice, on device.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepHead {
+    /// The next image frame's ids `[1, T]`: `sod`, the argmax over dynamic-code ids
+    /// `codes_lo .. codes_lo + codes_n` at rows `1 .. T − 1`, `eod` (MODEL.md §4: the output at
+    /// a frame position predicts the same position of the next frame).
+    NextFrame { sod: i64, eod: i64, codes_lo: i64, codes_n: i64 },
+    /// The next token `[1, 1]`: the argmax over ids `lo .. lo + n` at the last row.
+    NextToken { lo: i64, n: i64 },
+}
+
+impl StepHead {
+    fn apply(&self, model: &Phi, h_1TD: &Tensor) -> Result<Tensor> {
+        let t = h_1TD.size()[1];
+        match *self {
+            StepHead::NextFrame { sod, eod, codes_lo, codes_n } => {
+                if t < 3 {
+                    bail!("a frame step needs at least 3 tokens (sod, codes, eod), got {t}");
+                }
+                let logits = model.lm_head_columns(&h_1TD.f_narrow(1, 1, t - 2)?, codes_lo, codes_n)?;
+                let ids = logits.f_argmax(2, false)?.f_add_scalar(codes_lo)?;
+                let dev = h_1TD.device();
+                let sod_t = Tensor::f_full([1, 1], sod, (Kind::Int64, dev))?;
+                let eod_t = Tensor::f_full([1, 1], eod, (Kind::Int64, dev))?;
+                Ok(Tensor::f_cat(&[&sod_t, &ids, &eod_t], 1)?)
+            }
+            StepHead::NextToken { lo, n } => {
+                let logits = model.lm_head_columns(&h_1TD.f_narrow(1, t - 1, 1)?, lo, n)?;
+                Ok(logits.f_argmax(2, false)?.f_add_scalar(lo)?)
+            }
+        }
+    }
+}
+
+/// One kind of step: its static input, and its graph once captured.
+struct DecodeStep {
+    t: i64,
+    attn: ChunkAttention,
+    head: StepHead,
+    /// Static input ids `[1, T]` the step reads.
+    ids_1T: Tensor,
+    /// The captured graph and the output tensor it writes.
+    graph: Option<(CudaGraph, Tensor)>,
+    /// Capture failed once: run eagerly from then on.
+    eager_only: bool,
+}
+
+/// Whether decode steps on `device` are captured as CUDA graphs: CUDA, a build with the shim,
+/// and `PWM_CUDA_GRAPHS` not set to `0`.
+pub fn graphs_enabled(device: Device) -> bool {
+    device.is_cuda() && CudaGraph::available() && std::env::var("PWM_CUDA_GRAPHS").map_or(true, |v| v != "0")
+}
+
+/// A KV cache plus the decode steps run on it (module docs).
+pub struct Decoder<'m> {
+    model: &'m Phi,
+    /// The cache; prefill with `model.forward_embeds(.., Some(&mut decoder.cache))`.
+    pub cache: KvCache,
+    steps: Vec<DecodeStep>,
+    use_graphs: bool,
+    /// Steps run (eagerly or replayed) since the decoder was made.
+    pub calls: usize,
+}
+
+impl<'m> Decoder<'m> {
+    /// A decoder for batch 1 and up to `max_len` positions; graphs as [`graphs_enabled`] says.
+    pub fn new(model: &'m Phi, max_len: i64) -> Result<Self> {
+        let cache = KvCache::new(model.config(), 1, max_len, model.kind(), model.device())?;
+        Ok(Self { model, cache, steps: Vec::new(), use_graphs: graphs_enabled(model.device()), calls: 0 })
+    }
+
+    /// The model the steps run.
+    pub fn model(&self) -> &'m Phi {
+        self.model
+    }
+
+    /// Whether steps are replayed as CUDA graphs.
+    pub fn uses_graphs(&self) -> bool {
+        self.use_graphs
+    }
+
+    /// Forgets the cached positions (buffers and captured steps are kept).
+    pub fn reset(&mut self) -> Result<()> {
+        self.cache.reset()
+    }
+
+    /// Feeds `ids_1T` (int64 on the model's device) as one chunk at the end of the cache,
+    /// attending as `attn`, commits it, and returns the head's greedy output (see [`StepHead`]).
+    /// The returned tensor may be the step's static output: use it before the next step of the
+    /// same kind (e.g. as its input ids) or copy it.
+    pub fn step(&mut self, ids_1T: &Tensor, attn: ChunkAttention, head: StepHead) -> Result<Tensor> {
+        let t = ids_1T.size().get(1).copied().unwrap_or(0);
+        if ids_1T.size() != [1, t] {
+            bail!("a decode step takes ids [1, T], got {:?}", ids_1T.size());
+        }
+        self.cache.check_room(t)?;
+        let device = self.model.device();
+        let idx = match self.steps.iter().position(|s| s.t == t && s.attn == attn && s.head == head) {
+            Some(i) => i,
+            None => {
+                let ids = Tensor::f_zeros([1, t], (Kind::Int64, device))?;
+                self.steps.push(DecodeStep { t, attn, head, ids_1T: ids, graph: None, eager_only: !self.use_graphs });
+                self.steps.len() - 1
+            }
+        };
+        tch::no_grad(|| -> Result<Tensor> {
+            let (model, cache) = (self.model, &mut self.cache);
+            let step = &mut self.steps[idx];
+            step.ids_1T.f_copy_(ids_1T)?;
+            cache.sync_len_tensor()?;
+            let run = |cache: &mut KvCache, ids: &Tensor| -> Result<Tensor> {
+                let h = model.forward_fixed(&model.embed(ids)?, cache, attn)?;
+                head.apply(model, &h)
+            };
+            if step.graph.is_none() && !step.eager_only {
+                let static_ids = step.ids_1T.shallow_clone();
+                let mut out = None;
+                let mut body = || -> Result<()> {
+                    out = Some(run(&mut *cache, &static_ids)?);
+                    Ok(())
+                };
+                let ordinal = match device {
+                    Device::Cuda(i) => i,
+                    _ => 0,
+                };
+                // One warm-up run, then the capture; the warm-up computes this very step, and the
+                // capture only records, so the replay below is the step's one real effect.
+                match CudaGraph::capture(ordinal, 1, &mut body) {
+                    Ok(g) => step.graph = Some((g, out.context("the captured step produced no output")?)),
+                    Err(e) => {
+                        warn!("decode step (T = {t}, {attn:?}) runs without a CUDA graph: {e:#}");
+                        step.eager_only = true;
+                    }
+                }
+            }
+            let out = match &step.graph {
+                Some((graph, out)) => {
+                    graph.replay()?;
+                    out.shallow_clone()
+                }
+                None => run(cache, &step.ids_1T)?,
+            };
+            cache.advance(t)?;
+            self.calls += 1;
+            Ok(out)
+        })
+    }
+}
