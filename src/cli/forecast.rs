@@ -4,8 +4,8 @@
 use crate::checkpoint::{resolve_checkpoint_dir, verify, MANIFEST};
 use crate::config::{command_options, Config};
 use crate::data::shards::ShardDataset;
-use crate::forecast::{forecast, Sampling};
-use crate::model::{load_phi, LoadOptions};
+use crate::forecast::{forecast_len, forecast_with, Sampling};
+use crate::model::{load_phi, Decoder, LoadOptions};
 use crate::schedule::pretrain::PretrainData;
 use crate::sequence::{VideoFrame, VideoSeqConfig};
 use crate::tokenize::painter::FramePainter;
@@ -67,6 +67,9 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let sampling = if opts.temperature > 0.0 { Sampling::Temperature(opts.temperature) } else { Sampling::Greedy };
     let mut report = Vec::new();
+    // One decoder for all clips (same history length, so the same cache size): its CUDA graph
+    // is captured once.
+    let mut decoder: Option<Decoder> = None;
     for clip in ds.len().saturating_sub(opts.clips as u64)..ds.len() {
         let rec = ds.get(clip)?;
         let (ctx, dynamic) = (rec["context"].ints()?, rec["dynamic"].ints()?);
@@ -76,7 +79,11 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
             .map(|f| VideoFrame { dynamic: codes(dynamic, f, seq.dynamic_tokens), context: ctx_at.contains(&f).then(|| codes(ctx, f, seq.context_tokens)) })
             .collect();
         let t0 = Instant::now();
-        let fc = forecast(&loaded.model, &layout, &seq, &history, opts.frames, sampling)?;
+        let needed = forecast_len(&layout, &seq, &history, opts.frames)?;
+        if decoder.as_ref().map_or(true, |d| d.cache.max_len() < needed) {
+            decoder = Some(Decoder::new(&loaded.model, needed)?);
+        }
+        let fc = forecast_with(decoder.as_mut().expect("made above"), &layout, &seq, &history, opts.frames, sampling)?;
         let secs = t0.elapsed().as_secs_f64();
         let truth: Vec<Vec<u32>> = (opts.history..opts.history + opts.frames).map(|f| codes(dynamic, f, seq.dynamic_tokens)).collect();
         let correct: usize = fc.frames.iter().flatten().zip(truth.iter().flatten()).filter(|(a, b)| a == b).count();
