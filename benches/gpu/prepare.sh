@@ -8,5 +8,5 @@ cargo build --release --no-default-features
 mkdir -p .device
 cp target/release/pwm .device/pwm
 strip .device/pwm 2>/dev/null || true
-ldd .device/pwm | grep -q libtorch_cuda.so || { echo "the binary does not link libtorch_cuda.so: it would run on the CPU there" >&2; exit 1; }
+ldd .device/pwm | grep libtorch_cuda.so >/dev/null || { echo "the binary does not link libtorch_cuda.so: it would run on the CPU there" >&2; exit 1; }
 ls -la .device
