@@ -7,12 +7,17 @@ baseline), and KV-cached (DynamicCache) frame-at-a-time forecasting. The sequenc
 planning heads, step recipe and FLOP formula are those of `pwm bench` (src/bench/), so each
 line compares with the pwm line of the same `bench` and `size`.
 
-  python benches/reference/pwm_reference.py pretrain  [--size paper|tiny] [--batch 4] [--frames 24]
-  python benches/reference/pwm_reference.py train     [--size paper|tiny] [--batch 4]
+  python benches/reference/pwm_reference.py pretrain  [--size paper|tiny] [--batch 4] [--frames 24] [--sparse-logits]
+  python benches/reference/pwm_reference.py train     [--size paper|tiny] [--batch 4] [--sparse-logits]
   python benches/reference/pwm_reference.py forecast  [--size paper|tiny] [--frames 24]
   python benches/reference/pwm_reference.py plan      [--size paper|tiny]
   python benches/reference/pwm_reference.py selfcheck            # tiny, CPU: mask and cache checks
   common: [--device cpu|cuda] [--steps N] [--warmup N] [--commit REV] [--threads N]
+
+The training benches project every position to the vocabulary by default, as the paper's
+Hugging Face stack does (`logits` = "full" in the line). `--sparse-logits` applies lm_head and
+the CE at the supervised rows only, in chunks, as pwm trains (`logits` = "supervised"), for a
+like-for-like comparison.
 
 Prints one JSON object per line (`impl` = "torch"). Needs only torch, transformers and
 safetensors (no network). Random, seeded weights.
@@ -23,12 +28,12 @@ import sys
 import time
 
 import torch
-import torch.nn.functional as F
 import transformers
 from transformers import DynamicCache, PhiConfig, PhiForCausalLM
 
 import bench_common as common
 from bench_common import MemProbe, device_name, median, rounded, sync, time_steps
+from pwm_losses import IGNORE, vocab_losses
 
 SIZES = {
     "paper": dict(hidden_size=2048, num_hidden_layers=24, num_attention_heads=32, intermediate_size=8192),
@@ -42,7 +47,6 @@ VOCABS = {
 HEADS_HIDDEN = {"paper": 1024, "tiny": 64}
 # Dense bf16 peak TFLOP/s (src/observe/metrics.rs).
 PEAK_TFLOPS = [("H200", 989.0), ("H100", 989.0), ("A800", 312.0), ("A100", 312.0)]
-IGNORE = -100
 CTX_TOKENS, DYN_TOKENS, CONTEXT_EVERY = 448, 28, 10
 SEED = 0
 
@@ -226,20 +230,6 @@ def amp(args):
     return torch.autocast(device_type=args.device, dtype=torch.bfloat16, enabled=on)
 
 
-def dfl(logits, labels, unchanged, alpha=1.0, beta=0.4):
-    """Dynamic Focal Loss (src/loss/dfl.rs): CE weighted alpha (changed) / beta (unchanged)."""
-    v = logits.shape[-1]
-    ce = F.cross_entropy(logits.float().reshape(-1, v), labels.reshape(-1), ignore_index=IGNORE, reduction="none")
-    sup = (labels.reshape(-1) != IGNORE).float()
-    w = torch.where(unchanged.reshape(-1), beta, alpha) * sup
-    return (ce * w).sum() / sup.sum().clamp_min(1.0)
-
-
-def shifted_ce(logits, labels):
-    v = logits.shape[-1]
-    return F.cross_entropy(logits[:, :-1].float().reshape(-1, v), labels[:, 1:].reshape(-1), ignore_index=IGNORE)
-
-
 def optimizer(modules, lr, device, with_optimizer):
     if not with_optimizer:
         return None
@@ -277,6 +267,7 @@ def training_bench(args, bench, modules, cfg, batch, seq_len, loss_fn, lr, clip,
                   tokens_per_s=round(tok_s, 1), tflops=round(tflops, 4), mfu=rounded(peak and tflops / peak, 4),
                   weights="random (seeded)",
                   optimizer=("torch AdamW (fused)" if args.device == "cuda" else "torch AdamW") if opt else "none",
+                  logits="supervised" if args.sparse_logits else "full",
                   steps=args.steps, warmup=args.warmup, step_ms_min=round(min(ms), 3), step_ms_max=round(max(ms), 3),
                   loss=round(last[0], 4))
     fields.update(extra)
@@ -301,10 +292,10 @@ def bench_pretrain(args):
     unchanged = torch.tensor([s.unchanged() for s in seqs], device=dev)
     mask = block_mask(seqs[0].blocks, L, dev)[None, None].expand(B, 1, L, L)
     model, cfg = hf_model(args.size, v, dev)
+    losses = vocab_losses(args.sparse_logits, model, frame_labels=labels, unchanged=unchanged)
 
     def loss():
-        h = body(model, input_ids=ids, attention_mask=mask)
-        return dfl(model.lm_head(h), labels, unchanged)
+        return losses(body(model, input_ids=ids, attention_mask=mask))[1]
 
     training_bench(args, "pretrain", [model], cfg, B, L, loss, 1e-4, 1.0,
                    dict(frames=frames, context_every=CONTEXT_EVERY, task="video (DFL)"))
@@ -348,14 +339,15 @@ def bench_train(args):
     b, slots, L, _ = planning_batch(args, v, B, g)
     model, cfg = hf_model(args.size, v, args.device)
     heads = PlanningHeads(cfg.hidden_size, width=HEADS_HIDDEN[args.size]).to(args.device)
+    losses = vocab_losses(args.sparse_logits, model, b["text_labels"], b["frame_labels"], b["unchanged"])
 
     def loss():
         x = fill_slots(heads, model.model.embed_tokens(b["ids"]), slots, b["command"], b["ego"])
         h = body(model, inputs_embeds=x, attention_mask=b["mask"])
-        logits = model.lm_head(h)
+        text, video = losses(h)
         wp = heads.action_head(h[:, slots["queries"]]).float()
         traj = (wp - b["target"]).abs().mean()
-        return traj + 0.1 * shifted_ce(logits, b["text_labels"]) + 0.3 * dfl(logits, b["frame_labels"], b["unchanged"])
+        return traj + 0.1 * text + 0.3 * video
 
     training_bench(args, "train", [model, heads], cfg, B, L, loss, 3e-5, 4.0,
                    dict(layout="nuscenes", history_frames=11, future_frames=11, answer_tokens=20, waypoints=6,
@@ -515,8 +507,9 @@ def bench_plan(args):
 
 @torch.no_grad()
 def bench_selfcheck(args):
-    """Tiny, CPU: the block mask reaches the attention (outputs change inside a frame), and the
-    KV-cached forecast equals the uncached one (one full forward per frame)."""
+    """Tiny, CPU: the block mask reaches the attention (outputs change inside a frame), the
+    KV-cached forecast equals the uncached one (one full forward per frame), and the losses at
+    the supervised rows equal the full-logits ones."""
     v = Vocab(**VOCABS["tiny"])
     g = torch.Generator().manual_seed(SEED)
     s = video_sequence(g, v, 4)
@@ -540,8 +533,15 @@ def bench_selfcheck(args):
         blocks.append((len(seq_ids), len(seq_ids) + nxt.shape[1]))
         seq_ids += nxt[0].tolist()
     cache_equal = all(torch.equal(a, b) for a, b in zip(cached, ref))
-    ok = mask_matters and cache_equal
-    emit(args, "selfcheck", dict(size="tiny", mask_matters=mask_matters, cache_equal=cache_equal, ok=ok))
+    # --sparse-logits scores the same: text CE and DFL from the supervised rows equal the full logits'.
+    plans = [planning_sequence(g, v)[0] for _ in range(2)]
+    t = lambda key: torch.tensor([getattr(p, key) for p in plans])
+    labels = (t("text_labels"), t("frame_labels"), torch.tensor([p.unchanged() for p in plans]))
+    hp = body(model, input_ids=t("ids"), attention_mask=block_mask(plans[0].blocks, len(plans[0].ids), "cpu")[None, None])
+    dense, sparse = (vocab_losses(on, model, *labels)(hp) for on in (False, True))
+    sparse_equal = all(abs(a.item() - b.item()) <= 1e-5 * max(1.0, abs(a.item())) for a, b in zip(dense, sparse))
+    ok = mask_matters and cache_equal and sparse_equal
+    emit(args, "selfcheck", dict(size="tiny", mask_matters=mask_matters, cache_equal=cache_equal, sparse_equal=sparse_equal, ok=ok))
     if not ok:
         sys.exit(1)
 
@@ -552,6 +552,8 @@ def main():
     common.add_common_args(ap)
     ap.add_argument("--frames", type=int)
     ap.add_argument("--dtype", choices=["bf16-autocast", "fp32"])
+    ap.add_argument("--sparse-logits", action="store_true",
+                    help="train / pretrain: lm_head and the CE at the supervised rows only (as pwm), not at every position")
     a = common.resolve_common(ap, ap.parse_args(), "bf16-autocast")
     {"pretrain": bench_pretrain, "train": bench_train, "forecast": bench_forecast, "plan": bench_plan,
      "selfcheck": bench_selfcheck}[a.bench](a)

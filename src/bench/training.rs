@@ -12,7 +12,12 @@
 //!   next-frame labels (the video task, 3 of every 5 pretraining batches and the longest).
 //! - `train`: the nuScenes planning fine-tuning sequence (src/sequence/planning.rs, ≈1620
 //!   tokens) through [`PlannerModel`] (Phi + command / ego / action-query heads) with the
-//!   fine-tuning losses 0.1 · text CE + 0.3 · DFL + 1.0 · trajectory L1.
+//!   fine-tuning schedule's own loss ([`planning_losses`]: 0.1 · text CE + 0.3 · DFL + 1.0 ·
+//!   trajectory L1).
+//!
+//! As in training, `lm_head` and the CE run at the supervised rows only
+//! ([`crate::loss::sparse`]; `"logits": "supervised"` in the line); the PyTorch reference does
+//! the same with `--sparse-logits` and projects every position by default.
 //!
 //! On the CPU at the paper size the optimizer is left out (forward + backward only; fp32
 //! master weights and moments alone would take 18 GB), which the line says (`"optimizer":
@@ -21,12 +26,13 @@
 use super::cuda_mem::MemProbe;
 use super::flops::{layout, model_config, param_counts, train_flops_per_token};
 use super::{emit, merge, round, time_steps, Ctx, Size};
-use crate::loss::{dynamic_focal_loss, shifted_cross_entropy, DflConfig};
+use crate::loss::{dynamic_focal_loss_at, DflConfig};
 use crate::model::{Phi, PhiConfig};
 use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams};
 use crate::planner::config::{FinetuneData, FinetuneSchedule, HeadsConfig, PlanningStyle};
-use crate::planner::example::{collate_examples, trajectory_l1, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
+use crate::planner::example::{collate_examples, ExampleBuilder, PlanningExample, ShardFacts};
 use crate::planner::PlannerModel;
+use crate::schedule::finetune::planning_losses;
 use crate::sequence::planning::{build_planning_sample, PlanningInput};
 use crate::sequence::{build_video_sample, collate, Batch, VideoFrame, VideoSeqConfig};
 use crate::text::TextTokenizer;
@@ -115,11 +121,11 @@ pub fn random_clip(rng: &mut ChaCha8Rng, layout: &VocabLayout, seq: &VideoSeqCon
         .collect()
 }
 
-/// The common fields of a training line.
 /// The fields every training bench reports about its step loop.
 fn step_fields(ctx: &Ctx, stepper: &FlatStep, timing: &super::Timing, last_loss: f64) -> Value {
     json!({
         "optimizer": stepper.optimizer_name(),
+        "logits": "supervised",
         "steps": ctx.steps,
         "warmup": ctx.warmup,
         "step_ms_min": round(timing.min(), 3),
@@ -182,8 +188,8 @@ pub fn pretrain(ctx: &Ctx) -> Result<()> {
     let mut last_loss = f64::NAN;
     let timing = time_steps(ctx, Some(&mut probe), || {
         stepper.zero();
-        let logits = model.forward(&b.ids_BL, Some(&b.mask_B1LL))?;
-        let loss = dynamic_focal_loss(&logits, &b.frame_labels_BL, &b.unchanged_BL, &dfl)?;
+        let h_BLD = model.forward_embeds(&model.embed(&b.ids_BL)?, Some(&b.mask_B1LL), None, None)?;
+        let loss = dynamic_focal_loss_at(&h_BLD, |h| model.lm_head(h), &b.frame_rows, &dfl)?;
         last_loss = stepper.backward_step(&loss)?;
         Ok(())
     })?;
@@ -283,15 +289,6 @@ pub fn planner_model(vs: &nn::VarStore, cfg: &PhiConfig, size: Size, nl: &Nuscen
     PlannerModel::new(&vs.root(), cfg, &builder)
 }
 
-/// The fine-tuning loss of src/schedule/finetune.rs (nuScenes weights, DFL on).
-fn planning_loss(model: &PlannerModel, pb: &PlanningBatch, dfl: &DflConfig) -> Result<Tensor> {
-    let (logits, wp) = model.forward(pb)?;
-    let traj = trajectory_l1(&wp, &pb.target_BMO, &pb.valid_BM)?;
-    let text = shifted_cross_entropy(&logits, &pb.batch.text_labels_BL)?;
-    let video = dynamic_focal_loss(&logits, &pb.batch.frame_labels_BL, &pb.batch.unchanged_BL, dfl)?;
-    Ok(traj + text * 0.1 + video * 0.3)
-}
-
 pub fn train(ctx: &Ctx) -> Result<()> {
     let layout = layout(ctx.size);
     let cfg = model_config(ctx.size);
@@ -305,12 +302,13 @@ pub fn train(ctx: &Ctx) -> Result<()> {
     let model = planner_model(&vs, &cfg, ctx.size, &nl, &layout)?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 3e-5, 4.0)?;
-    let dfl = DflConfig::default();
+    // The schedule's defaults are the nuScenes weights with DFL on.
+    let sched = FinetuneSchedule::default();
     let mut probe = MemProbe::start(ctx.device);
     let mut last_loss = f64::NAN;
     let timing = time_steps(ctx, Some(&mut probe), || {
         stepper.zero();
-        let loss = planning_loss(&model, &pb, &dfl)?;
+        let loss = planning_losses(&model, &pb, &sched, nl.future)?.total;
         last_loss = stepper.backward_step(&loss)?;
         Ok(())
     })?;
@@ -321,8 +319,38 @@ pub fn train(ctx: &Ctx) -> Result<()> {
         "future_frames": nl.future,
         "answer_tokens": nl.answer,
         "waypoints": nl.waypoints,
-        "losses": "0.1 text CE + 0.3 DFL + 1.0 trajectory L1",
+        "losses": format!("{} text CE + {} DFL + {} trajectory L1", sched.weight_text, sched.weight_video, sched.weight_traj),
     });
     emit("train", &ctx.device_name, merge(merge(merge(line, extra), step_fields(ctx, &stepper, &timing, last_loss)), probe.finish()));
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::loss::sparse::tests::{assert_same, value_and_grads};
+    use crate::loss::{dynamic_focal_loss, shifted_cross_entropy};
+    use crate::planner::example::trajectory_l1;
+    use tch::Device;
+
+    #[test]
+    fn timed_planning_loss_equals_the_dense_formula() {
+        let (layout, cfg, nl) = (layout(Size::Tiny), model_config(Size::Tiny), NuscenesLayout::default());
+        let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+        let examples = (0..2).map(|i| planning_example(&mut rng, &layout, &nl, i)).collect::<Result<Vec<_>>>().unwrap();
+        let pb = collate_examples(&examples, &layout, 2, Device::Cpu).unwrap();
+        tch::manual_seed(SEED as i64);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let model = planner_model(&vs, &cfg, Size::Tiny, &nl, &layout).unwrap();
+        let sched = FinetuneSchedule::default();
+        let dense = value_and_grads(&vs, || {
+            let (logits, wp) = model.forward(&pb).unwrap();
+            let b = &pb.batch;
+            trajectory_l1(&wp, &pb.target_BMO, &pb.valid_BM).unwrap()
+                + shifted_cross_entropy(&logits, &b.text_labels_BL).unwrap() * sched.weight_text
+                + dynamic_focal_loss(&logits, &b.frame_labels_BL, &b.unchanged_BL, &sched.frame_loss()).unwrap() * sched.weight_video
+        });
+        let sparse = value_and_grads(&vs, || planning_losses(&model, &pb, &sched, nl.future).unwrap().total);
+        assert_same("fine-tuning loss", dense, sparse);
+    }
 }

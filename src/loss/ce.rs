@@ -12,10 +12,17 @@ pub fn per_token_ce(logits_BLV: &Tensor, labels_BL: &Tensor) -> Result<Tensor> {
     if ls.len() != 3 || ts.len() != 2 || ls[..2] != ts[..] {
         bail!("cross-entropy: logits must be [B, L, V] and labels [B, L], got {ls:?} and {ts:?}");
     }
-    let logits_NV = logits_BLV.f_to_kind(Kind::Float)?.f_reshape([-1, ls[2]])?;
-    let labels_N = labels_BL.f_to_kind(Kind::Int64)?.f_reshape([-1])?;
-    let ce_N = logits_NV.f_cross_entropy_loss(&labels_N, None::<Tensor>, Reduction::None, IGNORE_INDEX, 0.0)?;
+    let ce_N = per_row_ce(&logits_BLV.f_reshape([-1, ls[2]])?, &labels_BL.f_reshape([-1])?)?;
     Ok(ce_N.f_view([ts[0], ts[1]])?)
+}
+
+/// Per-row cross-entropy in fp32: `logits_NV` vs `labels_N` → `[N]`, 0 where ignored. The
+/// softmax statistics are fp32 whatever the logits' dtype (bf16 log-probabilities near −11, a
+/// typical value over 66690 ids, are rounded to steps of 0.06).
+pub fn per_row_ce(logits_NV: &Tensor, labels_N: &Tensor) -> Result<Tensor> {
+    let logits_NV = logits_NV.f_to_kind(Kind::Float)?;
+    let labels_N = labels_N.f_to_kind(Kind::Int64)?;
+    Ok(logits_NV.f_cross_entropy_loss(&labels_N, None::<Tensor>, Reduction::None, IGNORE_INDEX, 0.0)?)
 }
 
 /// Supervised positions of `labels_BL` as fp32 0/1.

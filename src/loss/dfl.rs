@@ -47,15 +47,22 @@ pub fn dynamic_focal_loss(logits_BLV: &Tensor, labels_BL: &Tensor, unchanged_BL:
     let ce_BL = per_token_ce(logits_BLV, labels_BL)?;
     let sup_BL = supervised(labels_BL)?;
     let dev = ce_BL.device();
-    let beta = Tensor::f_scalar_tensor(cfg.beta_static, (Kind::Float, dev))?;
-    let alpha = Tensor::f_scalar_tensor(cfg.alpha_changed, (Kind::Float, dev))?;
-    let w_BL = beta.f_where_self(&unchanged_BL.f_to_kind(Kind::Bool)?, &alpha)?.f_mul(&sup_BL)?;
+    let w_BL = dfl_weights(unchanged_BL, cfg)?.f_mul(&sup_BL)?;
     let total = ce_BL.f_mul(&w_BL)?.f_sum(Kind::Float)?;
     let count = match cfg.normalization {
         DflNormalization::SupervisedPositions => sup_BL.f_sum(Kind::Float)?.f_clamp_min(1.0)?,
         DflNormalization::AllPositions => Tensor::f_scalar_tensor(labels_BL.numel().max(1) as f64, (Kind::Float, dev))?,
     };
     Ok(total.f_div(&count)?)
+}
+
+/// The per-position weights (fp32, shaped like the bool `unchanged`): β where the label equals
+/// the input token, α elsewhere.
+pub fn dfl_weights(unchanged: &Tensor, cfg: &DflConfig) -> Result<Tensor> {
+    let dev = unchanged.device();
+    let beta = Tensor::f_scalar_tensor(cfg.beta_static, (Kind::Float, dev))?;
+    let alpha = Tensor::f_scalar_tensor(cfg.alpha_changed, (Kind::Float, dev))?;
+    Ok(beta.f_where_self(&unchanged.f_to_kind(Kind::Bool)?, &alpha)?)
 }
 
 #[cfg(test)]

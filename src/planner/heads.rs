@@ -156,11 +156,19 @@ impl PlanningHeads {
         Ok(out)
     }
 
-    /// The whole planner forward: embeddings with filled slots → Phi → (logits, waypoints).
-    pub fn forward(&self, phi: &Phi, ids_BL: &Tensor, mask_B1LL: &Tensor, slots: &SlotTensors) -> Result<(Tensor, Tensor)> {
+    /// The planner forward up to the final LayerNorm: embeddings with filled slots → Phi →
+    /// (hidden states `h_BLD`, waypoints). Training applies `lm_head` at the supervised rows only
+    /// ([`crate::loss::sparse`]).
+    pub fn forward_hidden(&self, phi: &Phi, ids_BL: &Tensor, mask_B1LL: &Tensor, slots: &SlotTensors) -> Result<(Tensor, Tensor)> {
         let x = self.fill_slots(&phi.embed(ids_BL)?, slots)?;
         let h = phi.forward_embeds(&x, Some(mask_B1LL), None, None)?;
         let wp = self.waypoints(&h, &slots.query_pos_BM)?;
+        Ok((h, wp))
+    }
+
+    /// The whole planner forward with full logits: (logits `[B, L, V]`, waypoints).
+    pub fn forward(&self, phi: &Phi, ids_BL: &Tensor, mask_B1LL: &Tensor, slots: &SlotTensors) -> Result<(Tensor, Tensor)> {
+        let (h, wp) = self.forward_hidden(phi, ids_BL, mask_B1LL, slots)?;
         Ok((phi.lm_head(&h)?, wp))
     }
 }

@@ -46,4 +46,9 @@ impl PlannerModel {
     pub fn forward(&self, pb: &PlanningBatch) -> Result<(Tensor, Tensor)> {
         self.heads.forward(&self.phi, &pb.batch.ids_BL, &pb.batch.mask_B1LL, &pb.slots)
     }
+
+    /// The same without `lm_head`: (final-LayerNorm states `[B, L, D]`, waypoints `[B, M, O]`).
+    pub fn forward_hidden(&self, pb: &PlanningBatch) -> Result<(Tensor, Tensor)> {
+        self.heads.forward_hidden(&self.phi, &pb.batch.ids_BL, &pb.batch.mask_B1LL, &pb.slots)
+    }
 }

@@ -17,7 +17,7 @@ use crate::data::sampler::StreamPosition;
 use crate::data::shards::ShardDataset;
 use crate::engine::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
-use crate::loss::{dynamic_focal_loss, shifted_cross_entropy};
+use crate::loss::{dynamic_focal_loss_at, shifted_cross_entropy_at};
 use crate::model::{load_weights, ModelDir, PhiConfig};
 use crate::observe::MetricsSink;
 use crate::planner::config::{FinetuneData, FinetuneSchedule, TextTask};
@@ -71,6 +71,39 @@ fn init_source(path: &Path) -> Result<std::path::PathBuf> {
     }
 }
 
+/// The fine-tuning losses of one batch, with the waypoints they were computed from.
+pub struct PlanningLosses {
+    /// weight_traj · L1 + weight_text · text CE + weight_video · frame loss.
+    pub total: Tensor,
+    /// The unweighted parts, detached (`traj_l1`, `text`, `video`).
+    pub parts: Vec<(String, Tensor)>,
+    /// Predicted waypoints `[B, M, O]` (fp32).
+    pub waypoints_BMO: Tensor,
+}
+
+/// The fine-tuning loss of a collated batch (what the schedule trains and `pwm bench train`
+/// times). The text CE and the frame loss apply `lm_head` at their supervised rows only; the
+/// action head reads the states at the query positions. `future_frames` ≤ 1 means no frame
+/// is supervised (forecasting off).
+pub fn planning_losses(planner: &PlannerModel, pb: &PlanningBatch, sched: &FinetuneSchedule, future_frames: usize) -> Result<PlanningLosses> {
+    let (h_BLD, wp) = planner.forward_hidden(pb)?;
+    let lm_head = |h: &Tensor| planner.phi.lm_head(h);
+    let traj = trajectory_l1(&wp, &pb.target_BMO, &pb.valid_BM)?;
+    let mut total = &traj * sched.weight_traj;
+    let mut parts = vec![("traj_l1".to_string(), traj.detach())];
+    if sched.text_task != TextTask::None {
+        let t = shifted_cross_entropy_at(&h_BLD, lm_head, &pb.batch.text_rows)?;
+        total += &t * sched.weight_text;
+        parts.push(("text".into(), t.detach()));
+    }
+    if future_frames > 1 && sched.weight_video > 0.0 {
+        let v = dynamic_focal_loss_at(&h_BLD, lm_head, &pb.batch.frame_rows, &sched.frame_loss())?;
+        total += &v * sched.weight_video;
+        parts.push(("video".into(), v.detach()));
+    }
+    Ok(PlanningLosses { total, parts, waypoints_BMO: wp })
+}
+
 impl FinetuneTask {
     pub fn new(cfg: &mut Config, device: Device, kind: Kind, rank: usize, world: usize) -> Result<Self> {
         let file = cfg.source.display().to_string();
@@ -113,24 +146,9 @@ impl FinetuneTask {
         Ok(Self { vs, planner, builder, text, dataset, loader, n_train, device })
     }
 
-    /// Weighted loss and its parts on a collated batch.
-    fn losses(&self, pb: &PlanningBatch) -> Result<(Tensor, Vec<(String, Tensor)>)> {
-        let sched = &self.builder.sched;
-        let (logits, wp) = self.planner.forward(pb)?;
-        let traj = trajectory_l1(&wp, &pb.target_BMO, &pb.valid_BM)?;
-        let mut loss = &traj * sched.weight_traj;
-        let mut parts = vec![("traj_l1".to_string(), traj.detach())];
-        if sched.text_task != TextTask::None {
-            let t = shifted_cross_entropy(&logits, &pb.batch.text_labels_BL)?;
-            loss += &t * sched.weight_text;
-            parts.push(("text".into(), t.detach()));
-        }
-        if self.builder.data.future_frames > 1 && sched.weight_video > 0.0 {
-            let v = dynamic_focal_loss(&logits, &pb.batch.frame_labels_BL, &pb.batch.unchanged_BL, &sched.frame_loss())?;
-            loss += &v * sched.weight_video;
-            parts.push(("video".into(), v.detach()));
-        }
-        Ok((loss, parts))
+    /// The losses of a collated batch under this run's schedule.
+    fn losses(&self, pb: &PlanningBatch) -> Result<PlanningLosses> {
+        planning_losses(&self.planner, pb, &self.builder.sched, self.builder.data.future_frames)
     }
 
     /// Held-out examples at their evaluation frame.
@@ -150,7 +168,7 @@ impl Task for FinetuneTask {
         let data_wait_s = self.loader.take_wait();
         let pb = collate_examples(&examples, &self.builder.facts.layout, self.builder.waypoint_dim(), self.device)?;
         let tokens = examples.iter().map(|e| e.sample.len() as u64).sum();
-        let (loss, parts) = self.losses(&pb)?;
+        let PlanningLosses { total: loss, parts, .. } = self.losses(&pb)?;
         Ok(MicroBatch { loss, parts, tokens, samples: examples.len() as u64, data_wait_s })
     }
 
@@ -171,10 +189,7 @@ impl Task for FinetuneTask {
     fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
         let examples = self.eval_examples()?;
         let pb = collate_examples(&examples, &self.builder.facts.layout, self.builder.waypoint_dim(), self.device)?;
-        let (wp, parts) = tch::no_grad(|| -> Result<_> {
-            let (_, wp) = self.planner.forward(&pb)?;
-            Ok((wp, self.losses(&pb)?.1))
-        })?;
+        let PlanningLosses { parts, waypoints_BMO: wp, .. } = tch::no_grad(|| self.losses(&pb))?;
         let mut m: BTreeMap<String, f64> = parts.into_iter().map(|(k, v)| (format!("eval_{k}"), v.double_value(&[]))).collect();
         // Teacher-forced L2 (ground-truth frames and text in the sequence) of x, y.
         let d = (wp.narrow(2, 0, 2) - pb.target_BMO.narrow(2, 0, 2)).square().sum_dim_intlist(2, false, Kind::Float).sqrt();

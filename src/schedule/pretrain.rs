@@ -15,7 +15,7 @@ use crate::data::sampler::StreamPosition;
 use crate::data::shards::{Record, ShardDataset};
 use crate::engine::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
-use crate::loss::{dynamic_focal_loss, shifted_cross_entropy, DflConfig};
+use crate::loss::{dynamic_focal_loss, dynamic_focal_loss_at, shifted_cross_entropy_at, DflConfig};
 use crate::model::{Phi, PhiConfig};
 use crate::observe::MetricsSink;
 use crate::sequence::{build_caption_sample, build_text_sample, build_video_sample, collate, Batch, Sample, VideoFrame, VideoSeqConfig};
@@ -195,13 +195,15 @@ impl PretrainTask {
         }
     }
 
-    /// Loss of a collated batch of `task`.
+    /// Loss of a collated batch of `task`, with `lm_head` applied at the supervised rows only
+    /// (the frame codes of a video batch, the caption / text tokens of a language batch).
     fn loss(&self, task: &str, b: &Batch) -> Result<Tensor> {
-        let logits = self.model.forward(&b.ids_BL, Some(&b.mask_B1LL))?;
+        let h_BLD = self.model.forward_embeds(&self.model.embed(&b.ids_BL)?, Some(&b.mask_B1LL), None, None)?;
+        let lm_head = |h: &Tensor| self.model.lm_head(h);
         if task == "video" {
-            dynamic_focal_loss(&logits, &b.frame_labels_BL, &b.unchanged_BL, &self.sched.dfl)
+            dynamic_focal_loss_at(&h_BLD, lm_head, &b.frame_rows, &self.sched.dfl)
         } else {
-            shifted_cross_entropy(&logits, &b.text_labels_BL)
+            shifted_cross_entropy_at(&h_BLD, lm_head, &b.text_rows)
         }
     }
 

@@ -1,8 +1,10 @@
-//! Batching samples: right-padding with `[PAD]` to a common length and building the block mask.
+//! Batching samples: right-padding with `[PAD]` to a common length, building the block mask and
+//! listing the supervised rows of both label kinds (on the host, where the labels already are).
 //!
 //! Legend: B batch, L padded length.
 
 use crate::sequence::mask::block_mask;
+use crate::sequence::rows::SupervisedRows;
 use crate::sequence::{Sample, IGNORE_INDEX};
 use crate::vocab::VocabLayout;
 use anyhow::{bail, Result};
@@ -21,6 +23,10 @@ pub struct Batch {
     pub unchanged_BL: Tensor,
     /// Block attention mask `[B, 1, L, L]`, bool, true = may attend (see [`crate::sequence::mask`]).
     pub mask_B1LL: Tensor,
+    /// Output rows scored by the shifted text CE (see [`SupervisedRows`]).
+    pub text_rows: SupervisedRows,
+    /// Output rows scored by the frame loss (DFL), with their unchanged flags.
+    pub frame_rows: SupervisedRows,
     /// Unpadded length of each sample.
     pub lengths: Vec<usize>,
 }
@@ -54,6 +60,8 @@ pub fn collate(samples: &[Sample], layout: &VocabLayout, pad_to: Option<usize>, 
         frame_labels_BL: t(&fl)?,
         unchanged_BL: Tensor::from_slice(&un).f_view(shape)?.f_to_device(device)?,
         mask_B1LL: block_mask(&specs, len, device)?,
+        text_rows: SupervisedRows::shifted(&tl, b, len, device)?,
+        frame_rows: SupervisedRows::aligned(&fl, &un, b, len, device)?,
         lengths: samples.iter().map(Sample::len).collect(),
     })
 }

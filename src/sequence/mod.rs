@@ -10,13 +10,15 @@
 //! A planning sample uses both; pretraining batches use one (the task mix is by batch).
 //!
 //! Files: [`mask`] (THE mask rule), [`builder`] (shared pushes), [`video`], [`language`]
-//! (captioning, text-only), [`planning`] (MODEL.md §7), [`collate`](mod@collate) (padding + batch mask).
+//! (captioning, text-only), [`planning`] (MODEL.md §7), [`collate`](mod@collate) (padding + batch mask),
+//! [`rows`] (the supervised output rows the losses score).
 
 pub mod builder;
 pub mod collate;
 pub mod language;
 pub mod mask;
 pub mod planning;
+pub mod rows;
 pub mod video;
 
 pub use builder::SampleBuilder;
@@ -24,6 +26,7 @@ pub use collate::{collate, Batch};
 pub use language::{build_caption_sample, build_text_sample};
 pub use mask::{additive_mask, block_mask, visibility_mask, AttnSpec};
 pub use planning::{build_planning_sample, PlanningInput, PlanningSlots};
+pub use rows::SupervisedRows;
 pub use video::{build_video_sample, VideoFrame, VideoSeqConfig};
 
 use anyhow::{bail, Result};

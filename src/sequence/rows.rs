@@ -1,0 +1,119 @@
+//! The supervised output rows of a collated batch, listed on the host at collate time.
+//!
+//! Only a fraction of the positions carry a label (about 330 of the 1621 of a planning sample;
+//! the frame codes of a video sample), so the losses of [`crate::loss::sparse`] run `lm_head`
+//! on those rows only. Listing them here, from the host-side label vectors collate already
+//! holds, gives the index tensors without a device `nonzero` (which would sync the step).
+//!
+//! A row is a flat index `b·L + i` into the `[B·L]` outputs, paired with the label its output is
+//! scored against: `label[b, i + 1]` for the shifted text labels (Hugging Face convention),
+//! `label[b, i]` for the aligned frame labels.
+//!
+//! Legend: B batch, L padded length, N supervised rows.
+
+use crate::sequence::IGNORE_INDEX;
+use anyhow::{bail, Result};
+use tch::{Device, Tensor};
+
+/// The rows of one label kind that carry a loss, in (b, i) order.
+#[derive(Debug)]
+pub struct SupervisedRows {
+    /// Flat output rows `b·L + i` (int64 `[N]`).
+    pub rows_N: Tensor,
+    /// The label each row is scored against (int64 `[N]`).
+    pub labels_N: Tensor,
+    /// The label equals the input token at the row (bool `[N]`; DFL's β weight).
+    pub unchanged_N: Tensor,
+    /// Positions of the dense label tensor the rows come from, supervised or not: B·L for
+    /// aligned labels, B·(L − 1) for shifted ones (DFL's `all_positions` divisor).
+    pub positions: i64,
+}
+
+impl SupervisedRows {
+    /// Rows of aligned labels `[B·L]` (output i vs label i), with their unchanged flags.
+    pub fn aligned(labels: &[i64], unchanged: &[bool], b: usize, l: usize, device: Device) -> Result<Self> {
+        check_len(labels.len(), b, l)?;
+        check_len(unchanged.len(), b, l)?;
+        let picked = (0..b * l).filter(|&r| labels[r] != IGNORE_INDEX).map(|r| (r, labels[r], unchanged[r]));
+        Self::of(picked, (b * l) as i64, device)
+    }
+
+    /// Rows of shifted labels `[B·L]` (output i vs label i + 1, so i < L − 1: the last output of
+    /// a sample is never scored, and no pair crosses into the next sample).
+    pub fn shifted(labels: &[i64], b: usize, l: usize, device: Device) -> Result<Self> {
+        check_len(labels.len(), b, l)?;
+        let picked = (0..b)
+            .flat_map(|s| (0..l.saturating_sub(1)).map(move |i| s * l + i))
+            .filter(|&r| labels[r + 1] != IGNORE_INDEX)
+            .map(|r| (r, labels[r + 1], false));
+        Self::of(picked, (b * l.saturating_sub(1)) as i64, device)
+    }
+
+    fn of(picked: impl Iterator<Item = (usize, i64, bool)>, positions: i64, device: Device) -> Result<Self> {
+        let (mut rows, mut labels, mut unchanged) = (Vec::new(), Vec::new(), Vec::new());
+        for (r, label, same) in picked {
+            rows.push(r as i64);
+            labels.push(label);
+            unchanged.push(same);
+        }
+        Ok(Self {
+            rows_N: Tensor::from_slice(&rows).f_to_device(device)?,
+            labels_N: Tensor::from_slice(&labels).f_to_device(device)?,
+            unchanged_N: Tensor::from_slice(&unchanged).f_to_device(device)?,
+            positions,
+        })
+    }
+
+    /// Number of supervised rows (known on the host: no sync).
+    pub fn len(&self) -> i64 {
+        self.rows_N.size()[0]
+    }
+
+    /// True when no row carries a loss.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+fn check_len(n: usize, b: usize, l: usize) -> Result<()> {
+    if n != b * l {
+        bail!("supervised rows: {n} label entries for a [{b}, {l}] batch");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const X: i64 = IGNORE_INDEX;
+
+    fn ints(t: &Tensor) -> Vec<i64> {
+        Vec::try_from(t).unwrap()
+    }
+
+    #[test]
+    fn shifted_rows_pair_output_i_with_label_i_plus_1_inside_each_sample() {
+        // Sample 0 supervises positions 1 and 3; sample 1 positions 0 (never scored: nothing
+        // precedes it) and 2. Position 3 of sample 0 must not pair with position 0 of sample 1.
+        let labels = [X, 11, X, 13, 20, X, 22, X];
+        let r = SupervisedRows::shifted(&labels, 2, 4, Device::Cpu).unwrap();
+        assert_eq!(ints(&r.rows_N), vec![0, 2, 5]);
+        assert_eq!(ints(&r.labels_N), vec![11, 13, 22]);
+        assert_eq!((r.len(), r.positions), (3, 6));
+    }
+
+    #[test]
+    fn aligned_rows_keep_position_and_unchanged_flag() {
+        let labels = [5, X, 7, X, X, 9];
+        let unchanged = [true, false, false, false, true, true];
+        let r = SupervisedRows::aligned(&labels, &unchanged, 2, 3, Device::Cpu).unwrap();
+        assert_eq!(ints(&r.rows_N), vec![0, 2, 5]);
+        assert_eq!(ints(&r.labels_N), vec![5, 7, 9]);
+        assert_eq!(Vec::<bool>::try_from(&r.unchanged_N).unwrap(), vec![true, false, true]);
+        assert_eq!(r.positions, 6);
+        let none = SupervisedRows::aligned(&[X; 6], &[false; 6], 2, 3, Device::Cpu).unwrap();
+        assert!(none.is_empty());
+        assert!(SupervisedRows::aligned(&labels, &unchanged, 2, 4, Device::Cpu).is_err());
+    }
+}
