@@ -55,9 +55,14 @@ pub fn run(out: &Path) -> Result<()> {
         // More scenes and longer clips than the test config: the planner needs the variety.
         format!("data.synth.scenes={DEMO_SCENES}"),
         "data.synth.frames_per_scene=24".to_string(),
+        // The cameras' rate (the test config samples at 2 Hz for pretraining's sake): the
+        // fine-tuning strides below are set for 12 Hz.
+        "data.synth.fps=12".to_string(),
     ];
     crate::tokenize::run(&config(TOKENIZE, "configs/debug/tokenize.toml", &tok_sets)?)?;
-    let pre_eval = train(PRETRAIN, "configs/debug/pretrain.toml", &pretrain, &[format!("data.shards={}", shards.display())])?;
+    // 100 steps: the pretraining is only the fine-tuning's starting point here, and the
+    // demo stays within its time budget.
+    let pre_eval = train(PRETRAIN, "configs/debug/pretrain.toml", &pretrain, &[format!("data.shards={}", shards.display()), "train.steps=100".into()])?;
     println!("demo: forecast");
     crate::cli::forecast::run(&pretrain, &["forecast.frames=6".into(), "forecast.clips=3".into()])?;
     let (finetune, no_forecast) = (out.join("finetune"), out.join("finetune-no-forecast"));

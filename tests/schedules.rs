@@ -103,15 +103,18 @@ fn pretraining_on_shards_learns_video_captions_and_text() {
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let run = d.path().join("pretrain");
-    train("configs/debug/pretrain.toml", &run, &[format!("data.shards={}", shards.display()), "train.eval_every=25".into()]);
+    train("configs/debug/pretrain.toml", &run, &[format!("data.shards={}", shards.display())]);
     let e = evals(&run);
     let (first, last) = (&e[0].1, &e.last().unwrap().1);
     for k in ["caption_loss", "text_loss", "video_dfl"] {
         assert!(m(last, k) < m(first, k), "{k} did not fall: {first} -> {last}");
     }
-    // A small model first learns to copy the previous frame: held-out next-frame accuracy
-    // reaches the copy baseline to within a point (beating it needs far longer training).
-    assert!(m(last, "video_token_acc") > m(last, "video_copy_baseline_acc") - 0.01, "{last}");
+    // Held-out next-frame accuracy reaches the copy-previous-frame baseline (within a few
+    // tenths of a point of sampling noise over 64 clips), while the model predicts motion: the
+    // codes that change are predicted far above chance (about 1/40) and better than early on.
+    assert!(m(last, "video_token_acc") >= m(last, "video_copy_baseline_acc") - 0.003, "{last}");
+    assert!(m(last, "video_changed_token_acc") > 0.04, "{last}");
+    assert!(m(last, "video_changed_token_acc") > m(first, "video_changed_token_acc") + 0.02, "changed-token accuracy did not rise: {first} -> {last}");
     // Forecasting from the checkpoint: one forward call per frame, PNG strips and codes.
     let o = pwm().args(["forecast", "--checkpoint", run.to_str().unwrap(), "--set", "forecast.frames=4"]).output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
