@@ -8,8 +8,6 @@ set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/env.sh
 W=/tmp/pwm-decode; rm -rf "$W"; mkdir -p "$W"
-q="--set logging.progress=false"
-step() { echo "== $*"; "$@" >"$W/last.log" 2>&1; rc=$?; tail -2 "$W/last.log"; echo "rc=$rc"; }
 step $PWM tokenize --config configs/debug/tokenize.toml --set data.out=$W/shards $q
 step $PWM train --config configs/debug/pretrain.toml --run-dir $W/pre --set data.shards=$W/shards --set run.device=cuda --set train.steps=40 $q
 step $PWM train --config configs/debug/finetune_nuscenes.toml --run-dir $W/ft --set data.shards=$W/shards --set checkpoint.init_from=$W/pre --set run.device=cuda --set train.steps=30 $q

@@ -5,3 +5,7 @@ export PYTHON="${PYTHON:-python}"
 export LD_LIBRARY_PATH="$("$PYTHON" -c 'import torch,os;print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
 export PWM="${PWM:-.device/pwm}"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
+# For the scripts that run pwm commands in a scratch folder $W: `step CMD...` runs one, keeping
+# its log in $W/last.log and printing its tail and exit status; $q quiets progress bars.
+q="--set logging.progress=false"
+step() { echo "== $*"; "$@" >"$W/last.log" 2>&1; local rc=$?; tail -2 "$W/last.log"; echo "rc=$rc"; }
