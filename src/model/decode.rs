@@ -99,9 +99,10 @@ impl<'m> Decoder<'m> {
         self.model
     }
 
-    /// Whether steps are replayed as CUDA graphs.
+    /// Whether the steps run so far are replayed as CUDA graphs (false once a capture failed
+    /// and a step fell back to eager execution).
     pub fn uses_graphs(&self) -> bool {
-        self.use_graphs
+        self.use_graphs && self.steps.iter().all(|s| !s.eager_only)
     }
 
     /// Forgets the cached positions (buffers and captured steps are kept).
