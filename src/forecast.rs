@@ -88,14 +88,14 @@ pub fn forecast_with(decoder: &mut Decoder, layout: &VocabLayout, seq: &VideoSeq
     let head = StepHead::NextFrame { sod: layout.sod() as i64, eod: layout.eod() as i64, codes_lo: lo, codes_n: n };
     tch::no_grad(|| {
         let h = model.forward_embeds(&model.embed(&prefix.ids_BL)?, Some(&prefix.mask_B1LL), None, Some(&mut decoder.cache))?;
-        let logits = model.lm_head(&h.narrow(1, l - frame_len, frame_len))?;
+        let last_frame = h.narrow(1, l - frame_len, frame_len);
         let mut out = Forecast { frames: Vec::with_capacity(n_future), forward_calls: 1 };
         if n_future == 0 {
             return Ok(out);
         }
         if let Sampling::Temperature(_) = sampling {
             // Sampled frames are read on the host and fed back through the ordinary cached step.
-            let mut logits = logits;
+            let mut logits = model.lm_head(&last_frame)?;
             for i in 0..n_future {
                 let codes = next_frame(&logits, layout, sampling)?;
                 if i + 1 < n_future {
@@ -108,20 +108,30 @@ pub fn forecast_with(decoder: &mut Decoder, layout: &VocabLayout, seq: &VideoSeq
             }
             return Ok(out);
         }
-        // Greedy: the first frame from the prefill's logits, then one fixed-shape step per frame.
-        let first = logits.narrow(1, 1, frame_len - 2).narrow(2, lo, n).argmax(2, false) + lo;
-        let mut ids = Tensor::cat(&[Tensor::full([1, 1], layout.sod() as i64, (Kind::Int64, device)), first, Tensor::full([1, 1], layout.eod() as i64, (Kind::Int64, device))], 1);
+        // Greedy: the first frame from the prefill's last frame, then one fixed-shape step per frame.
+        let mut ids = head.apply(model, &last_frame)?;
         let mut frames_ids = vec![ids.copy()];
         for _ in 1..n_future {
             ids = decoder.step(&ids, ChunkAttention::Bidirectional, head)?;
             frames_ids.push(ids.copy());
             out.forward_calls += 1;
         }
-        let all = Tensor::cat(&frames_ids, 0).narrow(1, 1, frame_len - 2).to_device(Device::Cpu) - lo;
-        let flat = Vec::<i64>::try_from(all.view([-1]))?;
-        out.frames = flat.chunks(seq.dynamic_tokens).map(|c| c.iter().map(|&v| v as u32).collect()).collect();
+        out.frames = codes_of(&frames_ids, layout)?;
         Ok(out)
     })
+}
+
+/// Dynamic codes of frames given as device ids `[1, nd + 2]` each (`sod`, codes, `eod`), in one
+/// host read.
+pub fn codes_of(frame_ids: &[Tensor], layout: &VocabLayout) -> Result<Vec<Vec<u32>>> {
+    let Some(first) = frame_ids.first() else {
+        return Ok(Vec::new());
+    };
+    let nd = first.size()[1] - 2;
+    let lo = layout.dynamic_range().start as i64;
+    let codes = Tensor::f_cat(frame_ids, 0)?.f_narrow(1, 1, nd)?.f_to_device(Device::Cpu)?.f_sub_scalar(lo)?;
+    let flat = Vec::<i64>::try_from(codes.f_view([-1])?)?;
+    Ok(flat.chunks(nd as usize).map(|c| c.iter().map(|&v| v as u32).collect()).collect())
 }
 
 /// The same forecast without a cache: the whole sequence is run again for every frame.

@@ -35,7 +35,8 @@ pub enum StepHead {
 }
 
 impl StepHead {
-    fn apply(&self, model: &Phi, h_1TD: &Tensor) -> Result<Tensor> {
+    /// The head on hidden states `h_1TD` (also used on a prefill's last rows).
+    pub fn apply(&self, model: &Phi, h_1TD: &Tensor) -> Result<Tensor> {
         let t = h_1TD.size()[1];
         match *self {
             StepHead::NextFrame { sod, eod, codes_lo, codes_n } => {

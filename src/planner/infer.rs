@@ -11,6 +11,7 @@
 
 use super::example::{PlanningExample, PlanningBatch};
 use super::PlannerModel;
+use crate::forecast::codes_of;
 use crate::model::{ChunkAttention, Decoder, StepHead};
 use crate::sequence::{collate, Sample};
 use crate::vocab::VocabLayout;
@@ -91,7 +92,7 @@ pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayo
     let device = pb.batch.ids_BL.device();
     let phi = &model.phi;
     let slots = &ex.slots;
-    let Plan { prefill_end, frame_len, n_act } = Plan::of(ex);
+    let Plan { prefill_end, n_act, .. } = Plan::of(ex);
     let budget = plan_len(ex, max_answer) as i64;
     if budget > decoder.cache.max_len() {
         bail!("this plan needs {budget} cache positions, the decoder has {}", decoder.cache.max_len());
@@ -141,7 +142,7 @@ pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayo
                 }
             }
         }
-        let frames = codes_of(&frame_ids, layout, frame_len)?;
+        let frames = codes_of(&frame_ids, layout)?;
         // 4. action queries.
         let acts = vec![layout.act() as i64; n_act];
         let m = slots.action_queries.len();
@@ -155,15 +156,4 @@ pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayo
         let waypoints = flat.chunks(o).map(|c| c.iter().map(|&v| v as f64).collect()).collect();
         Ok(PlanOutput { waypoints, answer, frames, forward_calls: calls })
     })
-}
-
-/// Dynamic codes of frames given as device ids `[1, frame_len]` each (one host read).
-fn codes_of(frame_ids: &[Tensor], layout: &VocabLayout, frame_len: usize) -> Result<Vec<Vec<u32>>> {
-    if frame_ids.is_empty() {
-        return Ok(Vec::new());
-    }
-    let lo = layout.dynamic_range().start as i64;
-    let codes = Tensor::f_cat(frame_ids, 0)?.f_narrow(1, 1, frame_len as i64 - 2)?.f_to_device(Device::Cpu)? - lo;
-    let flat = Vec::<i64>::try_from(codes.view([-1]))?;
-    Ok(flat.chunks(frame_len - 2).map(|c| c.iter().map(|&v| v as u32).collect()).collect())
 }
