@@ -383,7 +383,7 @@ fn fixed_shape_steps_match_cached_chunks_and_survive_reuse() {
     let mut fixed = KvCache::new(m.config(), 1, 40, Kind::Float, Device::Cpu).unwrap();
     tch::no_grad(|| {
         for c in [&mut cache, &mut fixed] {
-            m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(c)).unwrap();
+            let _ = m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(c)).unwrap();
         }
         for attn in [ChunkAttention::Bidirectional, ChunkAttention::Causal, ChunkAttention::Bidirectional] {
             let want = m.forward_chunk(&m.embed(&chunk).unwrap(), &mut cache, attn, None).unwrap();
@@ -396,37 +396,48 @@ fn fixed_shape_steps_match_cached_chunks_and_survive_reuse() {
 
     // The decoder's greedy steps: the next token of a causal step, and the next frame's ids
     // (sod, argmax codes of rows 1..T-1, eod) of a bidirectional one; a reset decoder reused
-    // for another prefix gives what a fresh one gives.
+    // for another prefix gives what a fresh one gives, and both give what the host-length path
+    // gives. (The weights come from the global generator, which parallel tests share, so the
+    // test checks against the reference path rather than against fixed ids.)
     let token = StepHead::NextToken { lo: 0, n: 20 };
     let frame = StepHead::NextFrame { sod: 45, eod: 46, codes_lo: 30, codes_n: 10 };
+    let to_vec = |t: &Tensor| Vec::<i64>::try_from(t.view([-1])).unwrap();
+    let start_token = Tensor::from_slice(&[4i64]).view([1, 1]);
     let run = |d: &mut Decoder, prefix: &Tensor| -> Vec<i64> {
         d.reset().unwrap();
-        tch::no_grad(|| m.forward_embeds(&m.embed(prefix).unwrap(), None, None, Some(&mut d.cache))).unwrap();
-        let t = d.step(&Tensor::from_slice(&[4i64]).view([1, 1]), ChunkAttention::Causal, token).unwrap();
+        let _ = tch::no_grad(|| m.forward_embeds(&m.embed(prefix).unwrap(), None, None, Some(&mut d.cache))).unwrap();
+        let t = d.step(&start_token, ChunkAttention::Causal, token).unwrap();
         let f = d.step(&chunk, ChunkAttention::Bidirectional, frame).unwrap();
         let f2 = d.step(&f, ChunkAttention::Bidirectional, frame).unwrap();
-        [Vec::<i64>::try_from(t.view([-1])).unwrap(), Vec::<i64>::try_from(f.view([-1])).unwrap(), Vec::<i64>::try_from(f2.view([-1])).unwrap()].concat()
+        [to_vec(&t), to_vec(&f), to_vec(&f2)].concat()
+    };
+    let reference = |prefix: &Tensor| -> Vec<i64> {
+        let mut c = KvCache::new(m.config(), 1, 30, Kind::Float, Device::Cpu).unwrap();
+        tch::no_grad(|| {
+            let _ = m.forward_embeds(&m.embed(prefix).unwrap(), None, None, Some(&mut c)).unwrap();
+            let mut chunk_step = |ids: &Tensor, attn, head: StepHead| {
+                let h = m.forward_chunk(&m.embed(ids).unwrap(), &mut c, attn, None).unwrap();
+                head.apply(&m, &h).unwrap()
+            };
+            let t = chunk_step(&start_token, ChunkAttention::Causal, token);
+            let f = chunk_step(&chunk, ChunkAttention::Bidirectional, frame);
+            let f2 = chunk_step(&f, ChunkAttention::Bidirectional, frame);
+            [to_vec(&t), to_vec(&f), to_vec(&f2)].concat()
+        })
     };
     let mut d = Decoder::new(&m, 30).unwrap();
     let first = run(&mut d, &prefill);
     let other = prefill.flip([1]);
     let reused = run(&mut d, &other);
     assert_eq!(d.calls, 6);
+    assert_eq!(first, reference(&prefill));
+    assert_eq!(reused, reference(&other));
     assert_eq!(reused, run(&mut Decoder::new(&m, 30).unwrap(), &other));
-    assert_ne!(first, reused, "different prefixes should decode differently");
-    // Check the token step against the argmax of the reference path's logits.
-    let mut c = KvCache::new(m.config(), 1, 30, Kind::Float, Device::Cpu).unwrap();
-    let want_token = tch::no_grad(|| {
-        m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(&mut c)).unwrap();
-        let h = m.forward_chunk(&m.embed(&Tensor::from_slice(&[4i64]).view([1, 1])).unwrap(), &mut c, ChunkAttention::Causal, None).unwrap();
-        m.lm_head(&h).unwrap().narrow(2, 0, 20).argmax(2, false).int64_value(&[0, 0])
-    });
-    assert_eq!(first[0], want_token);
     assert_eq!((first[1], first[4], first[5]), (45, 46, 45), "frame ids are framed by sod / eod");
     assert!(first[2..4].iter().all(|&c| (30..40).contains(&c)));
     // A step that does not fit is an error, not a panic.
     let mut small = Decoder::new(&m, 12).unwrap();
-    tch::no_grad(|| m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(&mut small.cache))).unwrap();
+    let _ = tch::no_grad(|| m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(&mut small.cache))).unwrap();
     assert!(small.step(&chunk, ChunkAttention::Bidirectional, frame).is_err());
 }
 

@@ -105,7 +105,7 @@ fn action_head_reads_exactly_the_query_positions() {
     let h = Tensor::randn([1, n, 32], (Kind::Float, Device::Cpu));
     let base = m.heads.waypoints(&h, &pb.slots.query_pos_BM).unwrap();
     for p in 0..n {
-        let mut h2 = h.copy();
+        let h2 = h.copy();
         let _ = h2.get(0).get(p).f_add_scalar_(3.0).unwrap();
         let moved = (m.heads.waypoints(&h2, &pb.slots.query_pos_BM).unwrap() - &base).abs().max().double_value(&[]) > 1e-6;
         assert_eq!(moved, ex.slots.action_queries.contains(&(p as usize)), "position {p}");
