@@ -8,7 +8,7 @@ set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/env.sh
 W=/tmp/pwm-decode; rm -rf "$W"; mkdir -p "$W"
-step $PWM tokenize --config configs/debug/tokenize.toml --set data.out=$W/shards $q
+step $PWM tokenize --config configs/debug/tokenize.toml --set data.out=$W/shards --set data.synth.scenes=300 $q
 step $PWM train --config configs/debug/pretrain.toml --run-dir $W/pre --set data.shards=$W/shards --set run.device=cuda --set train.steps=40 $q
 step $PWM train --config configs/debug/finetune_nuscenes.toml --run-dir $W/ft --set data.shards=$W/shards --set checkpoint.init_from=$W/pre --set run.device=cuda --set train.steps=30 $q
 for mode in graphs eager cpu; do

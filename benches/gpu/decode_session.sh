@@ -11,12 +11,12 @@ export OUT=/tmp/decode-session; rm -rf "$OUT"; mkdir -p "$OUT"
 source benches/gpu/env.sh
 keep() { for f in "$@"; do [ -f "$OUT/$f" ] && cp "$OUT/$f" "$KEEP/"; done; true; }
 
-timeout 150 bash benches/gpu/decode_check.sh >"$OUT/decode_check.log" 2>&1
+timeout "${CHECK_S:-90}" bash benches/gpu/decode_check.sh >"$OUT/decode_check.log" 2>&1
 keep decode_check.txt decode_check.log
-BUDGET_S="${BUDGET_S:-200}" LIMIT_S="${LIMIT_S:-80}" BENCHES="forecast plan" bash benches/gpu/bench.sh >"$OUT/bench.log" 2>&1
+BUDGET_S="${BUDGET_S:-150}" LIMIT_S="${LIMIT_S:-60}" BENCHES="forecast plan" bash benches/gpu/bench.sh >"$OUT/bench.log" 2>&1
 keep results.jsonl bench.log nvidia-smi.txt
 for b in forecast plan; do
-  PWM_CUDA_GRAPHS=0 timeout 60 "$PWM" bench "$b" --device cuda --size paper >>"$OUT/eager.jsonl" 2>>"$OUT/eager.err"
+  PWM_CUDA_GRAPHS=0 timeout 45 "$PWM" bench "$b" --device cuda --size paper >>"$OUT/eager.jsonl" 2>>"$OUT/eager.err"
   keep eager.jsonl eager.err
 done
 tail -20 "$OUT/bench.log"; cat "$OUT/decode_check.txt" 2>/dev/null; cat "$OUT/eager.jsonl"
