@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# One short GPU call for the decode work of issue 8: the graph-vs-eager-vs-CPU correctness
-# check, the forecast and plan benchmarks side by side with PyTorch, and pwm eager
-# (PWM_CUDA_GRAPHS=0) on the same shapes. Scratch output goes to /tmp/decode-session; the few
+# One short GPU call for the decode work of issue 8, most important first: the graph-vs-eager-
+# vs-CPU correctness check, the forecast, plan and tokenizer benchmarks side by side with
+# PyTorch, and pwm eager (PWM_CUDA_GRAPHS=0) on the forecast and plan shapes. Scratch output goes to /tmp/decode-session; the few
 # files that matter are copied to $OUT after each stage, so a call cut short still returns them.
 #   benches/gpu/prepare.sh && <device run, carry [".device"]> bash benches/gpu/decode_session.sh
 set -uo pipefail
@@ -11,9 +11,9 @@ export OUT=/tmp/decode-session; rm -rf "$OUT"; mkdir -p "$OUT"
 source benches/gpu/env.sh
 keep() { for f in "$@"; do [ -f "$OUT/$f" ] && cp "$OUT/$f" "$KEEP/"; done; true; }
 
-timeout "${CHECK_S:-90}" bash benches/gpu/decode_check.sh >"$OUT/decode_check.log" 2>&1
+timeout "${CHECK_S:-70}" bash benches/gpu/decode_check.sh >"$OUT/decode_check.log" 2>&1
 keep decode_check.txt decode_check.log
-BUDGET_S="${BUDGET_S:-150}" LIMIT_S="${LIMIT_S:-60}" BENCHES="forecast plan" bash benches/gpu/bench.sh >"$OUT/bench.log" 2>&1
+BUDGET_S="${BUDGET_S:-130}" LIMIT_S="${LIMIT_S:-50}" BENCHES="${BENCHES:-forecast plan tokenizer}" bash benches/gpu/bench.sh >"$OUT/bench.log" 2>&1
 keep results.jsonl bench.log nvidia-smi.txt
 for b in forecast plan; do
   PWM_CUDA_GRAPHS=0 timeout 45 "$PWM" bench "$b" --device cuda --size paper >>"$OUT/eager.jsonl" 2>>"$OUT/eager.err"
