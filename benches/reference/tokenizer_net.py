@@ -13,7 +13,9 @@ through F.scaled_dot_product_attention, as pwm's (`attend` in blocks.rs), and th
 computes its losses on every call, as pwm's `Lfq::forward` does, so both do the same work.
 Configs are the serde JSON form of pwm's `TokenizerConfig` (PAPER and TINY mirror
 `TokenizerConfig::paper()` / `::tiny()`; the selfcheck compares them with pwm's). Initial
-values follow torch's defaults: benchmarks use random weights, the selfcheck loads pwm's.
+values follow torch's defaults: benchmarks use random weights, the selfcheck loads pwm's. The
+Rust parity test (tests/magvit_parity.rs, through tests/python/magvit_parity.py) runs this
+network with random weights at a small config and compares pwm's outputs with it.
 
 Shape legend: B batch, T context frames, C channels, D latent channels (= bits), H/W grid.
 """
