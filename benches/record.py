@@ -98,6 +98,11 @@ def fmt(v, scale=1):
     return f"{v:.3g}" if abs(v) >= 0.01 else f"{v:.2e}"
 
 
+def sparse_reference(d):
+    """A reference line measured with --sparse-logits (lm_head at the supervised rows only)."""
+    return d.get("impl") == "torch" and (d.get("logits") == "supervised" or "--sparse-logits" in d.get("command", ""))
+
+
 def variant(d):
     """The `size` column: the size, and the resolution where a bench measures several (tokenizer:
     one line per branch, 128x224 and 256x448 at the paper size)."""
@@ -137,32 +142,36 @@ def render():
         keys.sort(key=lambda k: (ORDER.index(k[0]) if k[0] in ORDER else len(ORDER), k[0], k[1]))
         for bench, size in keys:
             same = [d for d in mine if d["bench"] == bench and variant(d) == size]
-            latest = lambda impl: next((d for d in reversed(same) if d["impl"] == impl), None)
-            p, t = latest("pwm"), latest("torch")
+            # The reference's --sparse-logits runs (lm_head at the supervised rows, as pwm does)
+            # get rows of their own; the plain torch rows are its Hugging Face default.
+            kind = lambda d: "torch sparse" if sparse_reference(d) else d["impl"]
+            latest = lambda k, run=None: next((d for d in reversed(same) if kind(d) == k and (run is None or d.get("run") == run)), None)
+            p, t, ts = latest("pwm"), latest("torch"), latest("torch sparse")
             # Prefer the pair from the latest run that has both (one device call, one card).
             runs = [d.get("run") for d in same if d.get("run")]
             for run in reversed(runs):
-                pr = next((d for d in reversed(same) if d["impl"] == "pwm" and d.get("run") == run), None)
-                tr = next((d for d in reversed(same) if d["impl"] == "torch" and d.get("run") == run), None)
-                if pr and tr:
-                    p, t = pr, tr
+                if latest("pwm", run) and latest("torch", run):
+                    p, t, ts = latest("pwm", run), latest("torch", run), latest("torch sparse", run)
                     break
             ref = p or t
-            for field, label, scale in METRICS.get(bench, [("step_ms", "step ms", 1)]):
-                pv = p.get(field) if p else None
-                tv = t.get(field) if t else None
-                if pv is None and tv is None and not (p and p.get("error")) and not (t and t.get("error")):
+            for other, note in ((t, ""), (ts, " (torch `--sparse-logits`)")):
+                if other is None and note:
                     continue
-                num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
-                ratio = f"{pv / tv:.2f}×" if num(pv) and num(tv) and tv else "–"
-                pcell = f"failed: {p['error']}" if p and p.get("error") else fmt(pv, scale)
-                tcell = f"failed: {t['error']}" if t and t.get("error") else fmt(tv, scale)
-                out.append(f"| {bench} | {size} | {label} | {pcell} | {tcell} | {ratio} | {shape(ref)} | {ref.get('date', '')} | "
-                           f"`{ref.get('commit', '')}` |")
-            for d in (p, t):
+                for field, label, scale in METRICS.get(bench, [("step_ms", "step ms", 1)]):
+                    pv = p.get(field) if p else None
+                    tv = other.get(field) if other else None
+                    if pv is None and tv is None and not (p and p.get("error")) and not (other and other.get("error")):
+                        continue
+                    num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
+                    ratio = f"{pv / tv:.2f}×" if num(pv) and num(tv) and tv else "–"
+                    pcell = f"failed: {p['error']}" if p and p.get("error") else fmt(pv, scale)
+                    tcell = f"failed: {other['error']}" if other and other.get("error") else fmt(tv, scale)
+                    out.append(f"| {bench} | {size} | {label}{note} | {pcell} | {tcell} | {ratio} | {shape(ref)} | "
+                               f"{ref.get('date', '')} | `{ref.get('commit', '')}` |")
+            for d in (p, t, ts):
                 # One command can measure several variants (the tokenizer's two resolutions).
-                if d and d.get("command") and not any(f"({d['impl']}): `{d['command']}`" in c for c in commands):
-                    commands.append(f"- {bench} {size} ({d['impl']}): `{d['command']}`")
+                if d and d.get("command") and not any(f"({kind(d)}): `{d['command']}`" in c for c in commands):
+                    commands.append(f"- {bench} {size} ({kind(d)}): `{d['command']}`")
         if commands:
             out.append("\nCommands:\n")
             out.extend(commands)

@@ -11,7 +11,8 @@
 #
 # Knobs (environment): DEVICE (cuda), SIZE (paper), STEPS, BENCHES ("train plan forecast
 # pretrain tokenizer"), LIMIT_S (seconds per sub-benchmark, 120), BUDGET_S (skip what would start after
-# this many seconds, 480), PWM (.device/pwm), PYTHON (python).
+# this many seconds, 480), TORCH_SPARSE (1: train and pretrain also run the reference with
+# --sparse-logits, 0: only its Hugging Face default), PWM (.device/pwm), PYTHON (python).
 # CPU check of the script itself: DEVICE=cpu SIZE=tiny PWM=target/release/pwm PYTHON=.venv/bin/python OUT=/tmp/b bash benches/gpu/bench.sh
 # (the tokenizer alone: add BENCHES=tokenizer STEPS=2).
 set -uo pipefail
@@ -22,6 +23,7 @@ SIZE="${SIZE:-paper}"
 LIMIT_S="${LIMIT_S:-120}"
 BUDGET_S="${BUDGET_S:-480}"
 BENCHES="${BENCHES:-train plan forecast pretrain tokenizer}"
+TORCH_SPARSE="${TORCH_SPARSE:-1}"
 STEPS_ARG=()
 [ -n "${STEPS:-}" ] && STEPS_ARG=(--steps "$STEPS")
 RESULTS="$OUT/results.jsonl"
@@ -100,6 +102,11 @@ reference() {
 for b in $BENCHES; do
   run_one pwm "$b" "$PWM" bench "$b" --device "$DEVICE" --size "$SIZE" "${STEPS_ARG[@]}"
   run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" "${STEPS_ARG[@]}"
+  # pwm projects only the supervised rows through lm_head; the reference does that too with
+  # --sparse-logits (its default is what Hugging Face does: every position).
+  if [ "$TORCH_SPARSE" = 1 ] && { [ "$b" = train ] || [ "$b" = pretrain ]; }; then
+    run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" --sparse-logits "${STEPS_ARG[@]}"
+  fi
 done
 
 echo
@@ -109,8 +116,10 @@ rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
 rows = [r for r in rows if r.get("run") == sys.argv[2]]
 # The latest line of impl and bench; `res` picks one resolution of a bench that has several
 # (tokenizer); error lines have none and match any.
-get = lambda impl, bench, res=None: next((r for r in reversed(rows) if r.get("impl") == impl and r.get("bench") == bench
-                                          and (res is None or r.get("res") in (res, None))), None)
+# `sparse` picks the reference run with --sparse-logits (train and pretrain only).
+sparse_ref = lambda r: r.get("impl") == "torch" and (r.get("logits") == "supervised" or "--sparse-logits" in r.get("command", ""))
+get = lambda impl, bench, res=None, sparse=False: next((r for r in reversed(rows) if r.get("impl") == impl and r.get("bench") == bench
+                                                        and (res is None or r.get("res") in (res, None)) and sparse_ref(r) == sparse), None)
 GiB = 2**30
 metrics = {  # bench: [(field, label, scale, higher is better)]
     "train": [("tokens_per_s", "tokens/s", 1, True), ("step_ms", "step ms", 1, False), ("mfu", "MFU", 1, True), ("peak_mem_bytes", "peak GiB", GiB, False)],
@@ -123,24 +132,24 @@ resolutions = lambda bench: list(dict.fromkeys(r["res"] for r in rows if r.get("
 m = get("torch", "matmul")
 dev = next((r["device"] for r in rows if r.get("device")), "?")
 print(f"device: {dev}" + (f"   (8192^3 bf16 matmul: {m['tflops']} TFLOP/s)" if m else ""))
-print(f"{'bench':<17} {'metric':<11} {'pwm':>12} {'torch':>12} {'pwm/torch':>10}")
+print(f"{'bench':<23} {'metric':<11} {'pwm':>12} {'torch':>12} {'pwm/torch':>10}")
 fmt = lambda v: "-" if v is None else (f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}")
 for bench, ms in metrics.items():
-    for res in resolutions(bench):
-        p, t = get("pwm", bench, res), get("torch", bench, res)
-        if p is None and t is None:
+    for res, sparse in [(res, sparse) for res in resolutions(bench) for sparse in (False, True)]:
+        p, t = get("pwm", bench, res), get("torch", bench, res, sparse)
+        if p is None and t is None or sparse and t is None:
             continue
-        label_b = f"{bench} {res}" if res else bench
+        label_b = (f"{bench} {res}" if res else bench) + (" (torch sparse)" if sparse else "")
         for field, label, scale, _ in ms:
             pv = p.get(field) if p else None
             tv = t.get(field) if t else None
             pv = pv / scale if isinstance(pv, (int, float)) else None
             tv = tv / scale if isinstance(tv, (int, float)) else None
             ratio = f"{pv / tv:.2f}x" if pv is not None and tv else "-"
-            print(f"{label_b:<17} {label:<11} {fmt(pv):>12} {fmt(tv):>12} {ratio:>10}")
+            print(f"{label_b:<23} {label:<11} {fmt(pv):>12} {fmt(tv):>12} {ratio:>10}")
         for r, name in ((p, "pwm"), (t, "torch")):
             if r and r.get("error"):
-                print(f"{label_b:<17} {name} failed: {r['error']}")
+                print(f"{label_b:<23} {name} failed: {r['error']}")
 # The issue's targets (paper size, one H100/H200), where the numbers are there.
 checks = []
 if sys.argv[3] != "cuda" or sys.argv[4] != "paper":
