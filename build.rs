@@ -14,6 +14,9 @@
 //!    does not expose) when libtorch is a CUDA build and the CUDA runtime headers are found
 //!    (the torch wheel ships them under `nvidia/cu*/include`), link `libc10_cuda`, and set
 //!    `cfg(pwm_cuda_graphs)`; without it, decoding runs the same steps eagerly.
+//! 5. compile `csrc/profiler.cpp` (libtorch's Kineto profiler for `pwm bench --profile`, which
+//!    tch does not expose) against the libtorch headers, CPU or CUDA build alike, and set
+//!    `cfg(pwm_profiler)`; without it, `--profile` is an error that says so.
 use std::path::{Path, PathBuf};
 
 fn main() {
@@ -36,12 +39,15 @@ fn main() {
     println!("cargo:rerun-if-changed=csrc/cuda_graph.cpp");
     println!("cargo:rerun-if-env-changed=CUDA_HOME");
     println!("cargo:rustc-check-cfg=cfg(pwm_cuda_graphs)");
+    println!("cargo:rerun-if-changed=csrc/profiler.cpp");
+    println!("cargo:rustc-check-cfg=cfg(pwm_profiler)");
     let Ok(lib_dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
         println!("cargo:warning=torch-sys did not report a libtorch directory; no rpath set");
         return;
     };
     let lib_dir = PathBuf::from(lib_dir);
     compile_cuda_stats(&lib_dir);
+    compile_profiler(&lib_dir);
     println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
     println!("cargo:rustc-env=PWM_LIBTORCH_LIB={}", lib_dir.display());
     let has_cuda = lib_dir.join("libtorch_cuda.so").exists();
@@ -56,28 +62,51 @@ fn main() {
     }
 }
 
-/// Builds the allocator-statistics shim; a failure is a warning, not an error (the benchmarks
-/// then report device memory through `cudaMemGetInfo`).
-fn compile_cuda_stats(lib_dir: &Path) {
+/// Compiles `csrc/<name>.cpp` into `libpwm_<name>.a` against the libtorch headers (plus `extra`
+/// include folders), once `needs` (a header below libtorch's include folder) is found. On
+/// success it sets `cfg(<cfg>)`; a missing header or a failed compile is a warning ending in
+/// `fallback` (what pwm does without the shim), never a build error.
+fn compile_shim(lib_dir: &Path, name: &str, needs: &str, extra: &[PathBuf], cfg: &str, fallback: &str) -> bool {
     let include = lib_dir.join("../include");
-    if !include.join("c10/core/CachingDeviceAllocator.h").exists() {
-        println!("cargo:warning=libtorch headers not found under {}; pwm bench reports CUDA memory through cudaMemGetInfo", include.display());
-        return;
+    if !include.join(needs).exists() {
+        println!("cargo:warning={needs} not found under {}; {fallback}", include.display());
+        return false;
     }
     let abi = std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into());
-    let built = cc::Build::new()
-        .cpp(true)
-        .std("c++17")
-        .file("csrc/cuda_stats.cpp")
-        .include(&include)
+    let mut build = cc::Build::new();
+    build.cpp(true).std("c++17").file(format!("csrc/{name}.cpp")).include(&include).include(include.join("torch/csrc/api/include"));
+    for dir in extra {
+        build.include(dir);
+    }
+    let built = build
         .define("_GLIBCXX_USE_CXX11_ABI", abi.as_str())
         .flag_if_supported("-Wno-unused-parameter")
         .warnings(false)
-        .try_compile("pwm_cuda_stats");
+        .try_compile(&format!("pwm_{name}"));
     match built {
-        Ok(()) => println!("cargo:rustc-cfg=pwm_cuda_stats"),
-        Err(e) => println!("cargo:warning=csrc/cuda_stats.cpp did not compile ({e}); pwm bench reports CUDA memory through cudaMemGetInfo"),
+        Ok(()) => {
+            println!("cargo:rustc-cfg={cfg}");
+            true
+        }
+        Err(e) => {
+            println!("cargo:warning=csrc/{name}.cpp did not compile ({e}); {fallback}");
+            false
+        }
     }
+}
+
+/// The allocator-statistics shim; without it the benchmarks report device memory through
+/// `cudaMemGetInfo`. It needs only c10's core headers, so it builds with any libtorch.
+fn compile_cuda_stats(lib_dir: &Path) {
+    let fallback = "pwm bench reports CUDA memory through cudaMemGetInfo";
+    compile_shim(lib_dir, "cuda_stats", "c10/core/CachingDeviceAllocator.h", &[], "pwm_cuda_stats", fallback);
+}
+
+/// The profiler shim (CPU or CUDA libtorch alike); without it `pwm bench --profile` says it is
+/// not available.
+fn compile_profiler(lib_dir: &Path) {
+    let fallback = "pwm bench --profile is not available";
+    compile_shim(lib_dir, "profiler", "torch/csrc/autograd/profiler_kineto.h", &[], "pwm_profiler", fallback);
 }
 
 /// The CUDA runtime headers next to libtorch: the torch wheel's `nvidia/cu*/include` (CUDA 13
@@ -95,33 +124,14 @@ fn cuda_include(lib_dir: &Path) -> Option<PathBuf> {
     candidates.into_iter().find(|p| p.join("cuda_runtime_api.h").exists())
 }
 
-/// Builds the CUDA-graph shim; a failure is a warning (decoding then runs eagerly).
+/// The CUDA-graph shim; without it decoding runs the same steps eagerly.
 fn compile_cuda_graph(lib_dir: &Path) {
-    let include = lib_dir.join("../include");
-    if !include.join("ATen/cuda/CUDAGraph.h").exists() {
-        println!("cargo:warning=ATen/cuda/CUDAGraph.h not found under {}; decoding runs without CUDA graphs", include.display());
-        return;
-    }
+    let fallback = "decoding runs without CUDA graphs";
     let Some(cuda) = cuda_include(lib_dir) else {
-        println!("cargo:warning=CUDA runtime headers (cuda_runtime_api.h) not found; decoding runs without CUDA graphs");
+        println!("cargo:warning=CUDA runtime headers (cuda_runtime_api.h) not found; {fallback}");
         return;
     };
-    let abi = std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into());
-    let built = cc::Build::new()
-        .cpp(true)
-        .std("c++17")
-        .file("csrc/cuda_graph.cpp")
-        .include(&include)
-        .include(include.join("torch/csrc/api/include"))
-        .include(&cuda)
-        .define("_GLIBCXX_USE_CXX11_ABI", abi.as_str())
-        .warnings(false)
-        .try_compile("pwm_cuda_graph");
-    match built {
-        Ok(()) => {
-            println!("cargo:rustc-link-lib=dylib=c10_cuda");
-            println!("cargo:rustc-cfg=pwm_cuda_graphs");
-        }
-        Err(e) => println!("cargo:warning=csrc/cuda_graph.cpp did not compile ({e}); decoding runs without CUDA graphs"),
+    if compile_shim(lib_dir, "cuda_graph", "ATen/cuda/CUDAGraph.h", &[cuda], "pwm_cuda_graphs", fallback) {
+        println!("cargo:rustc-link-lib=dylib=c10_cuda");
     }
 }

@@ -72,7 +72,8 @@ def merge(inputs, card, commit):
     with open(RESULTS, "a") as f:
         for path in inputs:
             for d in load(path):
-                if "bench" not in d or "impl" not in d:
+                # Profile summaries (`pwm bench --profile`) are not results: they stay with their traces.
+                if "bench" not in d or "impl" not in d or "profile" in d:
                     continue
                 d.setdefault("date", today)
                 if not d.get("commit") or d["commit"] == "unknown":

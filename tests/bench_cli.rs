@@ -67,6 +67,29 @@ fn model_benchmarks_print_json_lines_with_the_required_fields() {
 }
 
 #[test]
+fn profile_writes_a_chrome_trace_and_a_summary_line_before_the_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let prof = dir.path().join("prof");
+    let mut args = vec!["bench", "train"];
+    args.extend_from_slice(QUICK);
+    args.extend_from_slice(&["--profile", prof.to_str().unwrap()]);
+    let out = run_pwm(&args);
+    assert!(out.status.success(), "pwm bench train --profile failed:\n{}", text(&out));
+    let lines = json_lines(&String::from_utf8_lossy(&out.stdout));
+    assert_eq!(lines.len(), 2, "a profile line and the result line:\n{}", text(&out));
+    let (summary, result) = (&lines[0], &lines[1]);
+    check_line(result, "train", "pwm");
+    assert_eq!(summary["profile"], "step");
+    assert_eq!(summary["profiled_steps"], 2);
+    let ops = summary["top_cpu_ops_inclusive"].as_array().unwrap();
+    assert!(ops.iter().any(|o| o["name"].as_str().is_some_and(|n| n.starts_with("aten::"))), "{summary}");
+    let trace = prof.join("train-step.trace.json");
+    assert_eq!(summary["trace"], trace.display().to_string());
+    let chrome: Value = serde_json::from_str(&std::fs::read_to_string(&trace).unwrap()).unwrap();
+    assert!(chrome["traceEvents"].as_array().is_some_and(|e| !e.is_empty()));
+}
+
+#[test]
 fn unknown_benchmarks_and_bad_options_are_clear_errors() {
     let out = run_pwm(&["bench", "nope"]);
     assert!(!out.status.success());

@@ -12,7 +12,8 @@
 # Knobs (environment): DEVICE (cuda), SIZE (paper), STEPS, BENCHES ("train plan forecast
 # pretrain tokenizer"), LIMIT_S (seconds per sub-benchmark, 120), BUDGET_S (skip what would start after
 # this many seconds, 480), TORCH_SPARSE (1: train and pretrain also run the reference with
-# --sparse-logits, 0: only its Hugging Face default), PWM (.device/pwm), PYTHON (python).
+# --sparse-logits, 0: only its Hugging Face default), PROFILE (benches whose pwm run ends with
+# `--profile`, "train pretrain"; empty for none), PWM (.device/pwm), PYTHON (python).
 # CPU check of the script itself: DEVICE=cpu SIZE=tiny PWM=target/release/pwm PYTHON=.venv/bin/python OUT=/tmp/b bash benches/gpu/bench.sh
 # (the tokenizer alone: add BENCHES=tokenizer STEPS=2).
 set -uo pipefail
@@ -24,6 +25,7 @@ LIMIT_S="${LIMIT_S:-120}"
 BUDGET_S="${BUDGET_S:-480}"
 BENCHES="${BENCHES:-train plan forecast pretrain tokenizer}"
 TORCH_SPARSE="${TORCH_SPARSE:-1}"
+PROFILE="${PROFILE-train pretrain}"
 STEPS_ARG=()
 [ -n "${STEPS:-}" ] && STEPS_ARG=(--steps "$STEPS")
 RESULTS="$OUT/results.jsonl"
@@ -100,7 +102,11 @@ reference() {
 }
 
 for b in $BENCHES; do
-  run_one pwm "$b" "$PWM" bench "$b" --device "$DEVICE" --size "$SIZE" "${STEPS_ARG[@]}"
+  # Benches in $PROFILE also run 3 profiled steps after the measured ones (timings unaffected):
+  # their summary lines (top kernels, device time per category) land in results.jsonl too.
+  PROFILE_ARG=()
+  case " $PROFILE " in *" $b "*) PROFILE_ARG=(--profile /tmp/pwm-profile) ;; esac
+  run_one pwm "$b" "$PWM" bench "$b" --device "$DEVICE" --size "$SIZE" "${STEPS_ARG[@]}" "${PROFILE_ARG[@]}"
   run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" "${STEPS_ARG[@]}"
   # pwm projects only the supervised rows through lm_head; the reference does that too with
   # --sparse-logits (its default is what Hugging Face does: every position).
@@ -114,12 +120,14 @@ echo
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1]) if l.strip()]
 rows = [r for r in rows if r.get("run") == sys.argv[2]]
+run_rows = list(rows)
 # The latest line of impl and bench; `res` picks one resolution of a bench that has several
 # (tokenizer); error lines have none and match any.
 # `sparse` picks the reference run with --sparse-logits (train and pretrain only).
 sparse_ref = lambda r: r.get("impl") == "torch" and (r.get("logits") == "supervised" or "--sparse-logits" in r.get("command", ""))
 get = lambda impl, bench, res=None, sparse=False: next((r for r in reversed(rows) if r.get("impl") == impl and r.get("bench") == bench
-                                                        and (res is None or r.get("res") in (res, None)) and sparse_ref(r) == sparse), None)
+                                                        and (res is None or r.get("res") in (res, None)) and sparse_ref(r) == sparse
+                                                        and "profile" not in r), None)
 GiB = 2**30
 metrics = {  # bench: [(field, label, scale, higher is better)]
     "train": [("tokens_per_s", "tokens/s", 1, True), ("step_ms", "step ms", 1, False), ("mfu", "MFU", 1, True), ("peak_mem_bytes", "peak GiB", GiB, False)],
@@ -175,4 +183,11 @@ for res in resolutions("tokenizer"):
         checks.append((f"tokenizer {res} encode/decode >= 1.0x torch", p["encode_ms"] <= t["encode_ms"] and p["decode_ms"] <= t["decode_ms"]))
 for name, ok in checks:
     print(f"  {'PASS' if ok else 'MISS'}  {name}")
+# Where pwm's device time goes (`--profile` lines), per profiled step.
+for r in run_rows:
+    if r.get("impl") == "pwm" and "profile" in r:
+        cats = ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["device_categories_ms_per_step"].items(), key=lambda kv: -kv[1]))
+        print(f"profile {r['bench']} {r['profile']}: device {r['device_ms_per_step']:.1f} ms/step ({cats or 'no device events'})")
+        for k in r["top_kernels"][:5]:
+            print(f"    {k['ms_per_step']:8.2f} ms  {k['name'][:100]}")
 PY

@@ -59,11 +59,11 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
     // One decoder for every call: its CUDA graph of the frame step is captured in the warm-up.
     let mut decoder = Decoder::new(&model, forecast_len(&layout, &seq, &history, FORECAST_FRAMES)?)?;
     let mut calls = (0, 0);
-    let short = time_steps(ctx, Some(&mut probe), || {
+    let short = time_steps(ctx, "1-frame", Some(&mut probe), || {
         calls.0 = forecast_with(&mut decoder, &layout, &seq, &history, 1, Sampling::Greedy)?.forward_calls;
         Ok(())
     })?;
-    let long = time_steps(ctx, None, || {
+    let long = time_steps(ctx, "12-frames", None, || {
         calls.1 = forecast_with(&mut decoder, &layout, &seq, &history, FORECAST_FRAMES, Sampling::Greedy)?.forward_calls;
         Ok(())
     })?;
@@ -126,7 +126,7 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
     // One decoder for every call: its text-step and frame-step graphs are captured in the warm-up.
     let mut decoder = Decoder::new(&model.phi, plan_len(&ex, ANSWER_TOKENS) as i64)?;
     let mut out = None;
-    let timing = time_steps(ctx, Some(&mut probe), || {
+    let timing = time_steps(ctx, "plan", Some(&mut probe), || {
         out = Some(plan_with(&mut decoder, &model, &layout, &ex, &pb, ANSWER_TOKENS)?);
         Ok(())
     })?;

@@ -67,12 +67,17 @@ pub struct BenchArgs {
     /// `benches/reference/tokenizer_reference.py selfcheck` compares the PyTorch network with).
     #[arg(long)]
     pub dump: Option<std::path::PathBuf>,
+    /// Model benchmarks: after the measured steps, run up to 3 more under libtorch's profiler,
+    /// write their Chrome trace to DIR/<bench>-<part>.trace.json and print a JSON line with the
+    /// device time per kernel category and the top kernels (the measured steps stay unprofiled).
+    #[arg(long, value_name = "DIR")]
+    pub profile: Option<std::path::PathBuf>,
 }
 
 impl BenchArgs {
     /// Arguments for `which` on `device` with every other option at its default.
     pub fn new(which: &str, device: &str) -> Self {
-        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None }
+        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None }
     }
 }
 
@@ -104,6 +109,10 @@ pub struct Ctx {
     pub warmup: usize,
     pub batch: Option<i64>,
     pub frames: Option<usize>,
+    /// The benchmark's name, for the profile lines and trace files.
+    pub which: String,
+    /// Where `--profile` writes traces (None: no profiling).
+    pub profile: Option<std::path::PathBuf>,
 }
 
 impl Ctx {
@@ -135,7 +144,24 @@ impl Ctx {
         if a.batch.is_some_and(|b| b < 1) || a.frames == Some(0) {
             bail!("--batch and --frames must be at least 1");
         }
-        Ok(Self { device, device_name: device_name(device), size, kind, steps, warmup, batch: a.batch, frames: a.frames })
+        if let Some(dir) = &a.profile {
+            if !crate::observe::profiler::Profiler::available() {
+                bail!("--profile: this build has no profiler (csrc/profiler.cpp did not compile; see the build warnings)");
+            }
+            std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("--profile {}: cannot create the directory: {e}", dir.display()))?;
+        }
+        Ok(Self {
+            device,
+            device_name: device_name(device),
+            size,
+            kind,
+            steps,
+            warmup,
+            batch: a.batch,
+            frames: a.frames,
+            which: a.which.clone(),
+            profile: a.profile.clone(),
+        })
     }
 
     /// Short dtype name for the JSON lines.
@@ -261,8 +287,9 @@ pub fn median(v: &[f64]) -> f64 {
 
 /// Runs `f` `ctx.warmup` times unmeasured, then `ctx.steps` times, each timed from a
 /// synchronised device to a synchronised device. `probe` (if any) is told when the warm-up
-/// ends.
-pub fn time_steps(ctx: &Ctx, probe: Option<&mut cuda_mem::MemProbe>, mut f: impl FnMut() -> Result<()>) -> Result<Timing> {
+/// ends. With `--profile`, up to 3 more runs follow under the profiler ([`profile_steps`]);
+/// `part` names them.
+pub fn time_steps(ctx: &Ctx, part: &str, probe: Option<&mut cuda_mem::MemProbe>, mut f: impl FnMut() -> Result<()>) -> Result<Timing> {
     for _ in 0..ctx.warmup {
         f()?;
     }
@@ -278,7 +305,27 @@ pub fn time_steps(ctx: &Ctx, probe: Option<&mut cuda_mem::MemProbe>, mut f: impl
         ctx.sync();
         ms.push(t0.elapsed().as_secs_f64() * 1e3);
     }
+    if ctx.profile.is_some() {
+        profile_steps(ctx, part, ctx.steps.min(3), f)?;
+    }
     Ok(Timing { ms })
+}
+
+/// Runs `f` `n` times under libtorch's profiler, saves the Chrome trace to
+/// `<profile dir>/<bench>-<part>.trace.json` and prints the summary line (`profile` = part).
+fn profile_steps(ctx: &Ctx, part: &str, n: usize, mut f: impl FnMut() -> Result<()>) -> Result<()> {
+    let Some(dir) = &ctx.profile else { return Ok(()) };
+    let trace = dir.join(format!("{}-{part}.trace.json", ctx.which));
+    ctx.sync();
+    let profiler = crate::observe::profiler::Profiler::start(ctx.device.is_cuda())?;
+    for _ in 0..n {
+        f()?;
+    }
+    ctx.sync();
+    let profile = profiler.stop(Some(&trace))?;
+    let fields = merge(ctx.base_fields(), json!({ "profile": part, "trace": trace.display().to_string() }));
+    emit(&ctx.which, &ctx.device_name, merge(fields, profile.summary(n, 15)));
+    Ok(())
 }
 
 /// `a` with the fields of `b` added (b wins).

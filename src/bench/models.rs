@@ -42,11 +42,11 @@ pub fn tokenizer(ctx: &Ctx, dump: Option<&Path>) -> Result<()> {
         }
         ctx.sync();
         probe.after_warmup();
-        let enc = time_steps(&measured, None, || {
+        let enc = time_steps(&measured, &format!("{}-encode", branch.name()), None, || {
             codes = bench.encode(branch)?;
             Ok(())
         })?;
-        let dec = time_steps(&measured, None, || bench.decode(branch, &codes).map(|_: Tensor| ()))?;
+        let dec = time_steps(&measured, &format!("{}-decode", branch.name()), None, || bench.decode(branch, &codes).map(|_: Tensor| ()))?;
         let [h, w] = bench.image_size(branch);
         let (enc_ms, dec_ms) = (enc.median(), dec.median());
         let per_s = |ms: f64| round(batch as f64 / (ms / 1e3), 2);

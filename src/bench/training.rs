@@ -186,7 +186,7 @@ pub fn pretrain(ctx: &Ctx) -> Result<()> {
     let dfl = DflConfig::default();
     let mut probe = MemProbe::start(ctx.device);
     let mut last_loss = f64::NAN;
-    let timing = time_steps(ctx, Some(&mut probe), || {
+    let timing = time_steps(ctx, "step", Some(&mut probe), || {
         stepper.zero();
         let h_BLD = model.forward_embeds(&model.embed(&b.ids_BL)?, Some(&b.mask_B1LL), None, None)?;
         let loss = dynamic_focal_loss_at(&h_BLD, |h| model.lm_head(h), &b.frame_rows, &dfl)?;
@@ -306,7 +306,7 @@ pub fn train(ctx: &Ctx) -> Result<()> {
     let sched = FinetuneSchedule::default();
     let mut probe = MemProbe::start(ctx.device);
     let mut last_loss = f64::NAN;
-    let timing = time_steps(ctx, Some(&mut probe), || {
+    let timing = time_steps(ctx, "step", Some(&mut probe), || {
         stepper.zero();
         let loss = planning_losses(&model, &pb, &sched, nl.future)?.total;
         last_loss = stepper.backward_step(&loss)?;

@@ -1,9 +1,10 @@
 //! Observability: `tracing` logs (human or JSON), `metrics.jsonl`, TensorBoard event files,
-//! a progress bar with ETA, and the MFU peak table.
+//! a progress bar with ETA, the MFU peak table, and libtorch's profiler (`profiler`).
 
 mod logging;
 mod metrics;
 mod progress;
+pub mod profiler;
 pub mod tensorboard;
 
 pub use logging::init_logging;
