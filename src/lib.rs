@@ -32,6 +32,9 @@ pub mod tokenizer;
 pub mod vocab;
 pub mod world;
 
+#[cfg(test)]
+mod test_support;
+
 /// The code version (`git describe`) recorded in checkpoints.
 pub fn code_version() -> &'static str {
     env!("PWM_GIT_REV")

@@ -121,7 +121,6 @@ pub(crate) mod tests {
     }
 
     fn model(layout: &VocabLayout) -> (VarStore, Phi) {
-        tch::manual_seed(11);
         let vs = VarStore::new(Device::Cpu);
         let cfg = PhiConfig {
             vocab_size: layout.total() as i64,
@@ -135,6 +134,7 @@ pub(crate) mod tests {
             ..PhiConfig::paper()
         };
         let phi = Phi::new(&vs.root(), &cfg).unwrap();
+        crate::test_support::reseed_variables(&vs, 11, 0.5);
         (vs, phi)
     }
 

@@ -14,24 +14,17 @@ fn tiny_cfg() -> PhiConfig {
         intermediate_size: 64,
         rotary_dim: 4,
         max_position_embeddings: 64,
-        // Larger init than 0.02 so that attention patterns matter in the comparisons below.
         initializer_range: 0.2,
         ..PhiConfig::paper()
     }
 }
 
 fn tiny_model(seed: i64) -> (VarStore, Phi) {
-    tch::manual_seed(seed);
     let vs = VarStore::new(Device::Cpu);
     let m = Phi::new(&vs.root(), &tiny_cfg()).unwrap();
-    // Non-trivial LayerNorm/bias values, so a wrongly wired parameter shows up.
-    tch::no_grad(|| {
-        for (name, mut t) in vs.variables() {
-            if name.ends_with("bias") || name.contains("layernorm") {
-                let _ = t.f_add_(&(Tensor::randn_like(&t) * 0.1)).unwrap();
-            }
-        }
-    });
+    // Deterministic whatever the other test threads draw; std 0.2 (not 0.02) so that attention
+    // patterns matter in the comparisons below.
+    crate::test_support::reseed_variables(&vs, seed as u64, 0.2);
     (vs, m)
 }
 

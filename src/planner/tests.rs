@@ -25,7 +25,6 @@ fn layout() -> VocabLayout {
 }
 
 fn model(layout: &VocabLayout) -> (VarStore, PlannerModel) {
-    tch::manual_seed(5);
     let vs = VarStore::new(Device::Cpu);
     let cfg = PhiConfig {
         vocab_size: layout.total() as i64,
@@ -40,14 +39,9 @@ fn model(layout: &VocabLayout) -> (VarStore, PlannerModel) {
     };
     let phi = Phi::new(&vs.root(), &cfg).unwrap();
     let heads = PlanningHeads::new(&vs.root(), 32, &[1.0, 2.0, 0.5, 1.0], 3, 2, &HeadsConfig { ego_hidden: 16, action_hidden: 16, output_scale: 1.0, ego_input_scale: vec![] }).unwrap();
-    // Non-zero action queries, so that writing them is visible.
-    tch::no_grad(|| {
-        for (name, mut t) in vs.variables() {
-            if name.contains("action_queries") {
-                t.copy_(&(Tensor::randn(t.size(), (Kind::Float, Device::Cpu)) * 0.5));
-            }
-        }
-    });
+    // Every weight from a ChaCha stream (the action queries non-zero, so that writing them is
+    // visible), whatever the other test threads draw from libtorch's generator.
+    crate::test_support::reseed_variables(&vs, 5, 0.2);
     (vs, PlannerModel { phi, heads })
 }
 
