@@ -1,5 +1,5 @@
-//! Engine policies through the binary: non-finite steps, bf16 with fp32 master weights, and
-//! checkpoints readable by Python's safetensors package.
+//! Engine policies through the binary: non-finite steps, bf16 with fp32 master weights,
+//! checkpoints readable by Python's safetensors package, and profiling a window of steps.
 
 mod common;
 use common::*;
@@ -64,4 +64,32 @@ fn checkpoint_files_load_in_python_safetensors() {
     let sum = ours.tensor("head.weight").unwrap().to_kind(tch::Kind::Double).sum(tch::Kind::Double).double_value(&[]);
     assert!((v["sum"].as_f64().unwrap() - sum).abs() < 1e-9);
     assert_eq!(v["opt"], serde_json::json!(["optim.exp_avg.rank00000", "optim.exp_avg_sq.rank00000"]));
+}
+
+#[test]
+fn profile_steps_write_a_trace_and_a_summary_of_the_window() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_engine_config(d.path(), 4, 0, "");
+    let run = d.path().join("r");
+    let o = train(&cfg, &run, &["logging.profile_steps=[2, 3]"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("profile-steps-2-3.json")).unwrap()).unwrap();
+    assert_eq!(summary["steps"], serde_json::json!([2, 3]));
+    assert_eq!(summary["profiled_steps"], 2);
+    let ops = summary["top_cpu_ops_inclusive"].as_array().unwrap();
+    assert!(ops.iter().any(|op| op["name"] == "aten::mm" || op["name"] == "aten::addmm"), "{summary}");
+    // One trace, in the run's TensorBoard folder, named as the PyTorch profiler plugin expects.
+    let traces: Vec<_> = std::fs::read_dir(run.join("tb")).unwrap().flatten().map(|e| e.path()).filter(|p| p.to_string_lossy().ends_with(".pt.trace.json")).collect();
+    assert_eq!(traces.len(), 1, "{traces:?}");
+    assert_eq!(summary["trace"], traces[0].display().to_string());
+    let chrome: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&traces[0]).unwrap()).unwrap();
+    assert!(chrome["traceEvents"].as_array().is_some_and(|e| !e.is_empty()));
+    // The run itself is unchanged by profiling: same losses as without it.
+    let plain = d.path().join("p");
+    assert!(train(&cfg, &plain, &[]).status.success());
+    assert_eq!(losses(&run), losses(&plain));
+    // A window that is not [first, last] with 1 <= first <= last is a one-line config error.
+    let o = train(&cfg, &d.path().join("x"), &["logging.profile_steps=[3, 2]"]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(!o.status.success() && err.contains("logging.profile_steps") && err.trim().lines().count() == 1, "{err}");
 }

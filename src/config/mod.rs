@@ -146,6 +146,11 @@ impl Config {
         if self.dist.bucket_mb <= 0.0 {
             return err("dist.bucket_mb", format!("must be positive, got {}", self.dist.bucket_mb));
         }
+        match self.logging.profile_steps.as_slice() {
+            [] => {}
+            [first, last] if *first >= 1 && first <= last => {}
+            other => return err("logging.profile_steps", format!("expected [first, last] with 1 <= first <= last, or [] for off; got {other:?}")),
+        }
         if self.dist.timeout_s <= 0.0 {
             return err("dist.timeout_s", format!("must be positive, got {}", self.dist.timeout_s));
         }

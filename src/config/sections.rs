@@ -174,6 +174,11 @@ pub struct LoggingConfig {
     pub progress: bool,
     /// Every rank logs, not only rank 0.
     pub all_ranks: bool,
+    /// `[first, last]`: run training steps first..=last (1-based) under libtorch's profiler and
+    /// write a Chrome trace per rank to `<run dir>/tb/` (`*.pt.trace.json`, which TensorBoard's
+    /// PyTorch profiler plugin and Perfetto read) plus a summary to
+    /// `<run dir>/profile-steps-<first>-<last>.json`; empty (the default) = off.
+    pub profile_steps: Vec<u64>,
 }
 
 impl Default for LoggingConfig {
@@ -184,6 +189,7 @@ impl Default for LoggingConfig {
             tensorboard: true,
             progress: true,
             all_ranks: false,
+            profile_steps: Vec::new(),
         }
     }
 }

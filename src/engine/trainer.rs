@@ -7,6 +7,7 @@ use super::task::Task;
 use crate::checkpoint::{find_resume_point, CheckpointStore, SaveRequest};
 use crate::config::Config;
 use crate::dist::Communicator;
+use crate::observe::profiler::ProfileWindow;
 use crate::observe::{peak_tflops, MetricsSink, Progress, StepRecord};
 use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrSchedule};
 use anyhow::{bail, Result};
@@ -126,9 +127,11 @@ impl Engine<'_> {
         let peak = peak_tflops(&self.device_name);
         let flops_per_token = task.flops_per_token();
         let (mut window_start, mut window_steps, mut window_tokens, mut window_samples, mut window_wait) = (Instant::now(), 0u64, 0u64, 0u64, 0f64);
+        let mut profile = ProfileWindow::new(&cfg.logging.profile_steps, self.run_dir, rank, flat.device())?;
 
         while ts.step < stop_at {
             let step = ts.step;
+            profile.before_step(step + 1)?;
             let lr = sched.lr(step);
             let scale = ts.scaler.as_ref().map(|s| s.scale()).unwrap_or(1.0);
 
@@ -244,6 +247,7 @@ impl Engine<'_> {
                 info!(step = ts.step, loss, lr, grad_norm = norm, tokens_per_s, "train");
                 (window_start, window_steps, window_tokens, window_samples, window_wait) = (Instant::now(), 0, 0, 0, 0.0);
             }
+            profile.after_step(ts.step)?;
             let eval_due = cfg.train.eval_every > 0 && ts.step % cfg.train.eval_every == 0;
             if eval_due || ts.step == cfg.train.steps {
                 outcome.eval = task.evaluate(ts.step, sink.as_mut())?;

@@ -195,6 +195,74 @@ impl Drop for Profiler {
     }
 }
 
+/// `logging.profile_steps = [first, last]` of a training run: profiles steps first..=last
+/// (1-based; a run resumed inside the window profiles the rest of it), then writes this rank's
+/// Chrome trace to `<tb dir>/<host>_rank<r>.<unix ns>.pt.trace.json` (the layout TensorBoard's
+/// PyTorch profiler plugin reads) and, on every rank, a summary next to it in the run directory.
+pub struct ProfileWindow {
+    steps: Option<(u64, u64)>,
+    run_dir: std::path::PathBuf,
+    rank: usize,
+    device: tch::Device,
+    running: Option<(u64, Profiler)>,
+}
+
+impl ProfileWindow {
+    /// A window over `steps` (`[]` = off; the config validation checks the shape).
+    pub fn new(steps: &[u64], run_dir: &Path, rank: usize, device: tch::Device) -> Result<Self> {
+        let steps = match steps {
+            [] => None,
+            [first, last] if *first >= 1 && first <= last => Some((*first, *last)),
+            other => bail!("logging.profile_steps: expected [first, last] with 1 <= first <= last, got {other:?}"),
+        };
+        if steps.is_some() && !Profiler::available() {
+            bail!("logging.profile_steps: this build has no profiler (csrc/profiler.cpp did not compile; see the build warnings)");
+        }
+        Ok(Self { steps, run_dir: run_dir.to_path_buf(), rank, device, running: None })
+    }
+
+    /// Before step `step` (1-based) runs: starts the profiler when the step is in the window.
+    pub fn before_step(&mut self, step: u64) -> Result<()> {
+        if let (Some((first, last)), None) = (self.steps, &self.running) {
+            if (first..=last).contains(&step) {
+                self.running = Some((step, Profiler::start(self.device.is_cuda())?));
+            }
+        }
+        Ok(())
+    }
+
+    /// After step `step` (1-based) ran: at the window's last step, stops the profiler and writes
+    /// the trace and the summary; returns the trace's path then.
+    pub fn after_step(&mut self, step: u64) -> Result<Option<std::path::PathBuf>> {
+        let Some((_, last)) = self.steps else { return Ok(None) };
+        if step < last || self.running.is_none() {
+            return Ok(None);
+        }
+        let (first, profiler) = self.running.take().expect("checked above");
+        if let tch::Device::Cuda(i) = self.device {
+            // Kernels still queued would be missing from the trace.
+            tch::Cuda::synchronize(i as i64);
+        }
+        let tb = self.run_dir.join("tb");
+        std::fs::create_dir_all(&tb).map_err(|e| anyhow::anyhow!("creating {}: {e}", tb.display()))?;
+        let host = std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "host".into());
+        let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+        let trace = tb.join(format!("{host}_rank{}.{stamp}.pt.trace.json", self.rank));
+        let profile = profiler.stop(Some(&trace))?;
+        let steps = (step - first + 1) as usize;
+        let mut summary = profile.summary(steps, 25);
+        summary["steps"] = json!([first, step]);
+        summary["rank"] = json!(self.rank);
+        summary["trace"] = json!(trace.display().to_string());
+        let name = if self.rank == 0 { format!("profile-steps-{first}-{step}.json") } else { format!("profile-steps-{first}-{step}.rank{}.json", self.rank) };
+        let path = self.run_dir.join(name);
+        let text = serde_json::to_string_pretty(&summary)?;
+        crate::io::durable::write_atomic(&path, text.as_bytes())?;
+        tracing::info!(trace = %trace.display(), summary = %path.display(), device_ms_per_step = summary["device_ms_per_step"].as_f64(), "profiled steps {first}..={step}");
+        Ok(Some(trace))
+    }
+}
+
 #[cfg(pwm_profiler)]
 fn message(buf: &[u8]) -> String {
     let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
