@@ -186,6 +186,9 @@ for name, ok in checks:
 # Where pwm's device time goes (`--profile` lines), per profiled step.
 for r in run_rows:
     if r.get("impl") == "pwm" and "profile" in r:
+        if "profile_error" in r:
+            print(f"profile {r['bench']} {r['profile']}: failed: {r['profile_error']}")
+            continue
         cats = ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["device_categories_ms_per_step"].items(), key=lambda kv: -kv[1]))
         print(f"profile {r['bench']} {r['profile']}: device {r['device_ms_per_step']:.1f} ms/step ({cats or 'no device events'})")
         for k in r["top_kernels"][:5]:

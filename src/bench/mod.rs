@@ -306,7 +306,12 @@ pub fn time_steps(ctx: &Ctx, part: &str, probe: Option<&mut cuda_mem::MemProbe>,
         ms.push(t0.elapsed().as_secs_f64() * 1e3);
     }
     if ctx.profile.is_some() {
-        profile_steps(ctx, part, ctx.steps.min(3), f)?;
+        // A profiler that fails (e.g. CUPTI missing on a GPU machine) costs the profile only,
+        // not the measurement.
+        if let Err(e) = profile_steps(ctx, part, ctx.steps.min(3), f) {
+            tracing::warn!("--profile: {part} was not profiled: {e:#}");
+            emit(&ctx.which, &ctx.device_name, merge(ctx.base_fields(), json!({ "profile": part, "profile_error": format!("{e:#}") })));
+        }
     }
     Ok(Timing { ms })
 }

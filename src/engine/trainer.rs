@@ -131,7 +131,7 @@ impl Engine<'_> {
 
         while ts.step < stop_at {
             let step = ts.step;
-            profile.before_step(step + 1)?;
+            profile.before_step(step + 1);
             let lr = sched.lr(step);
             let scale = ts.scaler.as_ref().map(|s| s.scale()).unwrap_or(1.0);
 
@@ -247,7 +247,7 @@ impl Engine<'_> {
                 info!(step = ts.step, loss, lr, grad_norm = norm, tokens_per_s, "train");
                 (window_start, window_steps, window_tokens, window_samples, window_wait) = (Instant::now(), 0, 0, 0, 0.0);
             }
-            profile.after_step(ts.step)?;
+            profile.after_step(ts.step);
             let eval_due = cfg.train.eval_every > 0 && ts.step % cfg.train.eval_every == 0;
             if eval_due || ts.step == cfg.train.steps {
                 outcome.eval = task.evaluate(ts.step, sink.as_mut())?;

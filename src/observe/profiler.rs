@@ -222,23 +222,39 @@ impl ProfileWindow {
     }
 
     /// Before step `step` (1-based) runs: starts the profiler when the step is in the window.
-    pub fn before_step(&mut self, step: u64) -> Result<()> {
+    /// A profiler that cannot start (e.g. CUPTI missing) is a warning: the run goes on unprofiled.
+    pub fn before_step(&mut self, step: u64) {
         if let (Some((first, last)), None) = (self.steps, &self.running) {
             if (first..=last).contains(&step) {
-                self.running = Some((step, Profiler::start(self.device.is_cuda())?));
+                match Profiler::start(self.device.is_cuda()) {
+                    Ok(p) => self.running = Some((step, p)),
+                    Err(e) => {
+                        tracing::warn!("logging.profile_steps: steps {first}..={last} run unprofiled: {e:#}");
+                        self.steps = None;
+                    }
+                }
             }
         }
-        Ok(())
     }
 
     /// After step `step` (1-based) ran: at the window's last step, stops the profiler and writes
-    /// the trace and the summary; returns the trace's path then.
-    pub fn after_step(&mut self, step: u64) -> Result<Option<std::path::PathBuf>> {
-        let Some((_, last)) = self.steps else { return Ok(None) };
-        if step < last || self.running.is_none() {
-            return Ok(None);
+    /// the trace and the summary; returns the trace's path then. Failures are warnings.
+    pub fn after_step(&mut self, step: u64) -> Option<std::path::PathBuf> {
+        let (_, last) = self.steps?;
+        if step < last {
+            return None;
         }
-        let (first, profiler) = self.running.take().expect("checked above");
+        let (first, profiler) = self.running.take()?;
+        match self.finish(first, step, profiler) {
+            Ok(trace) => Some(trace),
+            Err(e) => {
+                tracing::warn!("logging.profile_steps: the profile of steps {first}..={step} was not written: {e:#}");
+                None
+            }
+        }
+    }
+
+    fn finish(&self, first: u64, step: u64, profiler: Profiler) -> Result<std::path::PathBuf> {
         if let tch::Device::Cuda(i) = self.device {
             // Kernels still queued would be missing from the trace.
             tch::Cuda::synchronize(i as i64);
@@ -259,7 +275,7 @@ impl ProfileWindow {
         let text = serde_json::to_string_pretty(&summary)?;
         crate::io::durable::write_atomic(&path, text.as_bytes())?;
         tracing::info!(trace = %trace.display(), summary = %path.display(), device_ms_per_step = summary["device_ms_per_step"].as_f64(), "profiled steps {first}..={step}");
-        Ok(Some(trace))
+        Ok(trace)
     }
 }
 
