@@ -31,6 +31,8 @@ pub fn report() -> Vec<(String, String)> {
         ("cuda available".into(), cuda.to_string()),
         ("cuda devices".into(), if cuda { tch::Cuda::device_count().to_string() } else { "0".into() }),
         ("cudnn available".into(), tch::Cuda::cudnn_is_available().to_string()),
+        ("cuda graphs (decode)".into(), crate::engine::cuda_graph::CudaGraph::available().to_string()),
+        ("profiler (kineto)".into(), crate::observe::profiler::Profiler::available().to_string()),
         ("mpi".into(), crate::dist::mpi_status()),
         ("nccl".into(), crate::dist::nccl_status()),
         ("threads (intra-op)".into(), tch::get_num_threads().to_string()),
