@@ -4,7 +4,9 @@
 # pwm_reference.py; tokenizer_reference.py for the tokenizer, whose one call measures both
 # resolutions, 128x224 = Q_l and 256x448 = Q_h) with the same arguments. Every JSON
 # line goes to $OUT/results.jsonl as soon as it exists (tagged with the command that made it),
-# the card's facts to $OUT/nvidia-smi.txt, and a comparison table (pwm / torch) comes last.
+# the card's facts to $OUT/nvidia-smi.txt, the tail of each command's stderr to
+# $OUT/bench-logs.txt (at most 5 files in $OUT, within what a device call returns), and a
+# comparison table (pwm / torch) comes last.
 #
 #   benches/gpu/prepare.sh && <device run, carry [".device"]> bash benches/gpu/bench.sh
 #   then here:  python3 benches/record.py <fetched>/results.jsonl
@@ -29,6 +31,10 @@ PROFILE="${PROFILE-train pretrain}"
 STEPS_ARG=()
 [ -n "${STEPS:-}" ] && STEPS_ARG=(--steps "$STEPS")
 RESULTS="$OUT/results.jsonl"
+# Each command's full stdout / stderr stay in $LOGS (the device tool returns only a few files
+# from $OUT); the tail of every stderr is appended to $OUT/bench-logs.txt.
+LOGS="${LOGS:-/tmp/pwm-bench-logs}"; mkdir -p "$LOGS"
+RUNS=0
 : >>"$RESULTS"
 START=$(date +%s)
 
@@ -62,16 +68,19 @@ run_one() {
   local impl="$1" bench="$2"; shift 2
   local now=$(( $(date +%s) - START ))
   local cmd="$*"
+  RUNS=$((RUNS + 1))
+  local log="$LOGS/$RUNS-$impl-$bench"
   if [ "$now" -ge "$BUDGET_S" ]; then
     echo "skipping $impl $bench: ${now}s of the ${BUDGET_S}s budget used"
     rc=skipped
   else
     echo "== $impl $bench: $cmd"
-    timeout --kill-after=10 "$LIMIT_S" "$@" >"$OUT/$impl-$bench.out" 2>"$OUT/$impl-$bench.err"
+    timeout --kill-after=10 "$LIMIT_S" "$@" >"$log.out" 2>"$log.err"
     rc=$?
-    tail -3 "$OUT/$impl-$bench.err"
+    tail -3 "$log.err"
+    { echo "== $cmd (exit $rc)"; tail -15 "$log.err"; } >>"$OUT/bench-logs.txt"
   fi
-  "$PYTHON" - "$RESULTS" "$OUT/$impl-$bench.out" "$impl" "$bench" "$rc" "$RUN_ID" "$cmd" "$COMMIT" <<'PY'
+  "$PYTHON" - "$RESULTS" "$log.out" "$impl" "$bench" "$rc" "$RUN_ID" "$cmd" "$COMMIT" <<'PY'
 import json, sys
 results, out, impl, bench, rc, run, cmd, commit = sys.argv[1:9]
 lines = []
