@@ -151,24 +151,19 @@ pub fn forecast_uncached(model: &Phi, layout: &VocabLayout, seq: &VideoSeqConfig
     Ok(out)
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::PhiConfig;
     use crate::vocab::VocabConfig;
-    use tch::nn;
 
     #[test]
     fn cached_forecast_equals_uncached_and_costs_one_call_per_frame() {
         let layout = VocabLayout::new(&VocabConfig { text_vocab_size: 20, sot_eot_id: 19, num_specials: 9, context_codebook_size: 16, dynamic_codebook_size: 16, showo_compat_ids: false }).unwrap();
         let seq = VideoSeqConfig { dynamic_tokens: 4, context_tokens: 6, context_every: 3 };
-        let cfg = PhiConfig { vocab_size: layout.total() as i64, hidden_size: 32, num_layers: 2, num_heads: 4, intermediate_size: 64, rotary_dim: 4, max_position_embeddings: 256, ..PhiConfig::paper() };
-        let vs = nn::VarStore::new(Device::Cpu);
-        let model = Phi::new(&vs.root(), &cfg).unwrap();
+        let cfg = crate::test_support::tiny_phi_config(layout.total() as i64, 32, 4, 256);
         // Weights of some size (greedy choices are then no near-ties) and independent of the
         // other test threads.
-        crate::test_support::reseed_variables(&vs, 5, 0.2);
+        let (_vs, model) = crate::test_support::seeded_phi(&cfg, 5, 0.2);
         let history: Vec<VideoFrame> = (0..4u32)
             .map(|t| VideoFrame { dynamic: (0..4).map(|k| (t * 3 + k) % 16).collect(), context: (t % 3 == 0).then(|| (0..6).map(|k| (t + k) % 16).collect()) })
             .collect();

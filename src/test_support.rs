@@ -1,5 +1,6 @@
 //! Helpers shared by the unit tests.
 
+use crate::model::{Phi, PhiConfig};
 use rand::Rng;
 use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -36,4 +37,27 @@ pub fn reseed_variables(vs: &VarStore, seed: u64, std: f64) {
             t.copy_(&values);
         }
     });
+}
+
+/// A two-layer Phi of width `hidden` with `heads` heads, an FFN of 2·hidden and a rotary
+/// dimension of 4: the shape the unit tests share (Phi-1.5's structure, qk-LayerNorm included).
+pub fn tiny_phi_config(vocab: i64, hidden: i64, heads: i64, max_positions: i64) -> PhiConfig {
+    PhiConfig {
+        vocab_size: vocab,
+        hidden_size: hidden,
+        num_layers: 2,
+        num_heads: heads,
+        intermediate_size: 2 * hidden,
+        rotary_dim: 4,
+        max_position_embeddings: max_positions,
+        ..PhiConfig::paper()
+    }
+}
+
+/// A Phi of `cfg` on the CPU with weights from [`reseed_variables`] (`seed`, `std`).
+pub fn seeded_phi(cfg: &PhiConfig, seed: u64, std: f64) -> (VarStore, Phi) {
+    let vs = VarStore::new(tch::Device::Cpu);
+    let phi = Phi::new(&vs.root(), cfg).expect("a valid test config");
+    reseed_variables(&vs, seed, std);
+    (vs, phi)
 }

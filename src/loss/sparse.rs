@@ -80,7 +80,7 @@ fn weighted_ce_sum(h_BLD: &Tensor, lm_head: &dyn Fn(&Tensor) -> Result<Tensor>, 
 pub(crate) mod tests {
     use super::*;
     use crate::loss::{dynamic_focal_loss, shifted_cross_entropy};
-    use crate::model::{Phi, PhiConfig};
+    use crate::model::Phi;
     use crate::sequence::{collate, Batch, SampleBuilder};
     use crate::vocab::{VocabConfig, VocabLayout, NUM_NAMED_SPECIALS};
     use rand::{Rng, SeedableRng};
@@ -121,21 +121,7 @@ pub(crate) mod tests {
     }
 
     fn model(layout: &VocabLayout) -> (VarStore, Phi) {
-        let vs = VarStore::new(Device::Cpu);
-        let cfg = PhiConfig {
-            vocab_size: layout.total() as i64,
-            hidden_size: 16,
-            num_layers: 2,
-            num_heads: 2,
-            intermediate_size: 32,
-            rotary_dim: 4,
-            max_position_embeddings: 128,
-            initializer_range: 0.5,
-            ..PhiConfig::paper()
-        };
-        let phi = Phi::new(&vs.root(), &cfg).unwrap();
-        crate::test_support::reseed_variables(&vs, 11, 0.5);
-        (vs, phi)
+        crate::test_support::seeded_phi(&crate::test_support::tiny_phi_config(layout.total() as i64, 16, 2, 128), 11, 0.5)
     }
 
     /// The loss value and every parameter's gradient, by name.

@@ -6,26 +6,13 @@ use crate::sequence::mask::{block_mask, AttnSpec};
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 fn tiny_cfg() -> PhiConfig {
-    PhiConfig {
-        vocab_size: 50,
-        hidden_size: 32,
-        num_layers: 2,
-        num_heads: 4,
-        intermediate_size: 64,
-        rotary_dim: 4,
-        max_position_embeddings: 64,
-        initializer_range: 0.2,
-        ..PhiConfig::paper()
-    }
+    crate::test_support::tiny_phi_config(50, 32, 4, 64)
 }
 
+/// Deterministic whatever the other test threads draw; std 0.2 (not 0.02) so that attention
+/// patterns matter in the comparisons below.
 fn tiny_model(seed: i64) -> (VarStore, Phi) {
-    let vs = VarStore::new(Device::Cpu);
-    let m = Phi::new(&vs.root(), &tiny_cfg()).unwrap();
-    // Deterministic whatever the other test threads draw; std 0.2 (not 0.02) so that attention
-    // patterns matter in the comparisons below.
-    crate::test_support::reseed_variables(&vs, seed as u64, 0.2);
-    (vs, m)
+    crate::test_support::seeded_phi(&tiny_cfg(), seed as u64, 0.2)
 }
 
 fn max_rel(a: &Tensor, b: &Tensor) -> f64 {

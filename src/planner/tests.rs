@@ -7,7 +7,7 @@ use super::example::{collate_examples, PlanningExample};
 use super::heads::PlanningHeads;
 use super::infer::plan;
 use super::PlannerModel;
-use crate::model::{Phi, PhiConfig};
+use crate::model::Phi;
 use crate::sequence::planning::{build_planning_sample, PlanningInput};
 use crate::vocab::{VocabConfig, VocabLayout, NUM_NAMED_SPECIALS};
 use tch::{nn::VarStore, Device, Kind, Tensor};
@@ -26,17 +26,7 @@ fn layout() -> VocabLayout {
 
 fn model(layout: &VocabLayout) -> (VarStore, PlannerModel) {
     let vs = VarStore::new(Device::Cpu);
-    let cfg = PhiConfig {
-        vocab_size: layout.total() as i64,
-        hidden_size: 32,
-        num_layers: 2,
-        num_heads: 4,
-        intermediate_size: 64,
-        rotary_dim: 4,
-        max_position_embeddings: 256,
-        initializer_range: 0.2,
-        ..PhiConfig::paper()
-    };
+    let cfg = crate::test_support::tiny_phi_config(layout.total() as i64, 32, 4, 256);
     let phi = Phi::new(&vs.root(), &cfg).unwrap();
     let heads = PlanningHeads::new(&vs.root(), 32, &[1.0, 2.0, 0.5, 1.0], 3, 2, &HeadsConfig { ego_hidden: 16, action_hidden: 16, output_scale: 1.0, ego_input_scale: vec![] }).unwrap();
     // Every weight from a ChaCha stream (the action queries non-zero, so that writing them is
