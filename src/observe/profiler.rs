@@ -86,14 +86,14 @@ impl Profile {
     /// time, its categories and top kernels (when any ran on a device), and the top CPU
     /// operators (inclusive times).
     pub fn summary(&self, steps: usize, top: usize) -> Value {
-        let per_step = |ns: u64| round_ms(ns as f64 / 1e6 / steps.max(1) as f64);
+        let per_step = |ns: u64| round4(ns as f64 / 1e6 / steps.max(1) as f64);
         let device = self.device_ns();
         let rows = |on_device: bool| -> Vec<Value> {
             self.top(top, on_device)
                 .map(|e| {
                     let mut row = json!({ "name": e.name, "calls_per_step": e.calls as f64 / steps.max(1) as f64, "ms_per_step": per_step(e.total_ns) });
                     if on_device && device > 0 {
-                        row["share"] = json!(round_ms(e.total_ns as f64 / device as f64));
+                        row["share"] = json!(round4(e.total_ns as f64 / device as f64));
                     }
                     row
                 })
@@ -110,7 +110,8 @@ impl Profile {
     }
 }
 
-fn round_ms(x: f64) -> f64 {
+/// Four decimals, for readable JSON (milliseconds and shares alike).
+fn round4(x: f64) -> f64 {
     (x * 1e4).round() / 1e4
 }
 
@@ -370,7 +371,7 @@ mod tests {
         assert_eq!(p.device_ns(), 17);
         assert_eq!(p.device_categories().get("copy / cast"), Some(&1));
         let s = p.summary(2, 1);
-        assert_eq!(s["device_ms_per_step"], json!(round_ms(17e-6 / 2.0)));
+        assert_eq!(s["device_ms_per_step"], json!(round4(17e-6 / 2.0)));
         assert_eq!(s["top_kernels"][0]["name"], "k1");
         assert_eq!(s["top_kernels"].as_array().unwrap().len(), 1);
         assert_eq!(s["top_cpu_ops_inclusive"][0]["calls_per_step"], json!(0.5));
