@@ -99,9 +99,23 @@ def fmt(v, scale=1):
     return f"{v:.3g}" if abs(v) >= 0.01 else f"{v:.2e}"
 
 
-def sparse_reference(d):
-    """A reference line measured with --sparse-logits (lm_head at the supervised rows only)."""
-    return d.get("impl") == "torch" and (d.get("logits") == "supervised" or "--sparse-logits" in d.get("command", ""))
+def kind(d):
+    """Which implementation made a line: "pwm", or the reference and its anchor flags:
+    "torch" (the Hugging Face default), "torch sparse" (--sparse-logits: lm_head at the supervised
+    rows, as pwm does), "torch sparse compile" (+ --compile) and "torch sparse compile flex"
+    (+ --attention flex: FlexAttention with the PWM BlockMask)."""
+    if d.get("impl") != "torch":
+        return d.get("impl", "?")
+    cmd = d.get("command", "")
+    flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),
+             ("compile", bool(d.get("compiled")) or "--compile" in cmd),
+             ("flex", d.get("attention") == "flex" or "--attention flex" in cmd)]
+    return " ".join(["torch"] + [name for name, on in flags if on])
+
+
+# The note after the figure for each reference variant (the plain reference has none).
+KIND_NOTES = {"torch sparse": " (torch `--sparse-logits`)", "torch sparse compile": " (torch sparse + `torch.compile`)",
+              "torch sparse compile flex": " (torch sparse + compile + FlexAttention)"}
 
 
 def variant(d):
@@ -143,20 +157,23 @@ def render():
         keys.sort(key=lambda k: (ORDER.index(k[0]) if k[0] in ORDER else len(ORDER), k[0], k[1]))
         for bench, size in keys:
             same = [d for d in mine if d["bench"] == bench and variant(d) == size]
-            # The reference's --sparse-logits runs (lm_head at the supervised rows, as pwm does)
-            # get rows of their own; the plain torch rows are its Hugging Face default.
-            kind = lambda d: "torch sparse" if sparse_reference(d) else d["impl"]
+            # Every reference variant gets rows of its own; the plain torch rows are the Hugging
+            # Face default, the others the stronger anchors (sparse logits, torch.compile, FlexAttention).
             latest = lambda k, run=None: next((d for d in reversed(same) if kind(d) == k and (run is None or d.get("run") == run)), None)
-            p, t, ts = latest("pwm"), latest("torch"), latest("torch sparse")
-            # Prefer the pair from the latest run that has both (one device call, one card).
+            variants = ["torch"] + [k for k in dict.fromkeys(kind(d) for d in same) if k.startswith("torch ")]
+            p = latest("pwm")
+            refs = {k: latest(k) for k in variants}
+            # Prefer the lines of the latest run that has pwm and the plain reference (one device call, one card).
             runs = [d.get("run") for d in same if d.get("run")]
             for run in reversed(runs):
                 if latest("pwm", run) and latest("torch", run):
-                    p, t, ts = latest("pwm", run), latest("torch", run), latest("torch sparse", run)
+                    p = latest("pwm", run)
+                    refs = {k: latest(k, run) for k in variants}
                     break
-            ref = p or t
-            for other, note in ((t, ""), (ts, " (torch `--sparse-logits`)")):
-                if other is None and note:
+            ref = p or refs["torch"]
+            for k in variants:
+                other, note = refs[k], KIND_NOTES.get(k, f" ({k})" if k != "torch" else "")
+                if other is None and k != "torch":
                     continue
                 for field, label, scale in METRICS.get(bench, [("step_ms", "step ms", 1)]):
                     pv = p.get(field) if p else None
@@ -169,7 +186,7 @@ def render():
                     tcell = f"failed: {other['error']}" if other and other.get("error") else fmt(tv, scale)
                     out.append(f"| {bench} | {size} | {label}{note} | {pcell} | {tcell} | {ratio} | {shape(ref)} | "
                                f"{ref.get('date', '')} | `{ref.get('commit', '')}` |")
-            for d in (p, t, ts):
+            for d in [p] + [refs[k] for k in variants]:
                 # One command can measure several variants (the tokenizer's two resolutions).
                 if d and d.get("command") and not any(f"({kind(d)}): `{d['command']}`" in c for c in commands):
                     commands.append(f"- {bench} {size} ({kind(d)}): `{d['command']}`")

@@ -13,8 +13,9 @@
 #
 # Knobs (environment): DEVICE (cuda), SIZE (paper), STEPS, BENCHES ("train plan forecast
 # pretrain tokenizer"), LIMIT_S (seconds per sub-benchmark, 120), BUDGET_S (skip what would start after
-# this many seconds, 480), TORCH_SPARSE (1: train and pretrain also run the reference with
-# --sparse-logits, 0: only its Hugging Face default), PROFILE (benches whose pwm run ends with
+# this many seconds, 480), ANCHORS (the stronger reference variants train and pretrain also run,
+# "sparse compile flex": --sparse-logits; + --compile; + --attention flex; empty for only the
+# Hugging Face default), COMPILE_LIMIT_S (per compiled run, 300: compilation is in the warm-up), PROFILE (benches whose pwm run ends with
 # `--profile`, "train pretrain"; empty for none), PWM (.device/pwm), PYTHON (python).
 # CPU check of the script itself: DEVICE=cpu SIZE=tiny PWM=target/release/pwm PYTHON=.venv/bin/python OUT=/tmp/b bash benches/gpu/bench.sh
 # (the tokenizer alone: add BENCHES=tokenizer STEPS=2).
@@ -26,7 +27,8 @@ SIZE="${SIZE:-paper}"
 LIMIT_S="${LIMIT_S:-120}"
 BUDGET_S="${BUDGET_S:-480}"
 BENCHES="${BENCHES:-train plan forecast pretrain tokenizer}"
-TORCH_SPARSE="${TORCH_SPARSE:-1}"
+ANCHORS="${ANCHORS-sparse compile flex}"
+COMPILE_LIMIT_S="${COMPILE_LIMIT_S:-300}"
 PROFILE="${PROFILE-train pretrain}"
 STEPS_ARG=()
 [ -n "${STEPS:-}" ] && STEPS_ARG=(--steps "$STEPS")
@@ -75,7 +77,9 @@ run_one() {
     rc=skipped
   else
     echo "== $impl $bench: $cmd"
-    timeout --kill-after=10 "$LIMIT_S" "$@" >"$log.out" 2>"$log.err"
+    local limit="$LIMIT_S"
+    case " $cmd " in *" --compile "*) limit="$COMPILE_LIMIT_S" ;; esac
+    timeout --kill-after=10 "$limit" "$@" >"$log.out" 2>"$log.err"
     rc=$?
     tail -3 "$log.err"
     { echo "== $cmd (exit $rc)"; tail -15 "$log.err"; } >>"$OUT/bench-logs.txt"
@@ -117,10 +121,18 @@ for b in $BENCHES; do
   case " $PROFILE " in *" $b "*) PROFILE_ARG=(--profile /tmp/pwm-profile) ;; esac
   run_one pwm "$b" "$PWM" bench "$b" --device "$DEVICE" --size "$SIZE" "${STEPS_ARG[@]}" "${PROFILE_ARG[@]}"
   run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" "${STEPS_ARG[@]}"
-  # pwm projects only the supervised rows through lm_head; the reference does that too with
-  # --sparse-logits (its default is what Hugging Face does: every position).
-  if [ "$TORCH_SPARSE" = 1 ] && { [ "$b" = train ] || [ "$b" = pretrain ]; }; then
-    run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" --sparse-logits "${STEPS_ARG[@]}"
+  # The stronger anchors (train and pretrain): lm_head at the supervised rows only, as pwm
+  # trains (--sparse-logits); that under torch.compile; and with FlexAttention for the PWM mask.
+  if [ "$b" = train ] || [ "$b" = pretrain ]; then
+    for a in $ANCHORS; do
+      case "$a" in
+        sparse) extra=(--sparse-logits) ;;
+        compile) extra=(--sparse-logits --compile) ;;
+        flex) extra=(--sparse-logits --compile --attention flex) ;;
+        *) echo "unknown anchor $a (expected sparse, compile or flex)"; continue ;;
+      esac
+      run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" "${extra[@]}" "${STEPS_ARG[@]}"
+    done
   fi
 done
 
@@ -132,11 +144,12 @@ rows = [r for r in rows if r.get("run") == sys.argv[2]]
 run_rows = list(rows)
 # The latest line of impl and bench; `res` picks one resolution of a bench that has several
 # (tokenizer); error lines have none and match any.
-# `sparse` picks the reference run with --sparse-logits (train and pretrain only).
-sparse_ref = lambda r: r.get("impl") == "torch" and (r.get("logits") == "supervised" or "--sparse-logits" in r.get("command", ""))
-get = lambda impl, bench, res=None, sparse=False: next((r for r in reversed(rows) if r.get("impl") == impl and r.get("bench") == bench
-                                                        and (res is None or r.get("res") in (res, None)) and sparse_ref(r) == sparse
-                                                        and "profile" not in r), None)
+# `kind` names the reference variant (benches/record.py: torch, torch sparse, torch sparse compile, ...).
+sys.path.insert(0, "benches")
+from record import kind
+get = lambda impl, bench, res=None, k=None: next((r for r in reversed(rows) if r.get("impl") == impl and r.get("bench") == bench
+                                                   and (res is None or r.get("res") in (res, None)) and (k is None or kind(r) == k)
+                                                   and "profile" not in r), None)
 GiB = 2**30
 metrics = {  # bench: [(field, label, scale, higher is better)]
     "train": [("tokens_per_s", "tokens/s", 1, True), ("step_ms", "step ms", 1, False), ("mfu", "MFU", 1, True), ("peak_mem_bytes", "peak GiB", GiB, False)],
@@ -149,43 +162,49 @@ resolutions = lambda bench: list(dict.fromkeys(r["res"] for r in rows if r.get("
 m = get("torch", "matmul")
 dev = next((r["device"] for r in rows if r.get("device")), "?")
 print(f"device: {dev}" + (f"   (8192^3 bf16 matmul: {m['tflops']} TFLOP/s)" if m else ""))
-print(f"{'bench':<23} {'metric':<11} {'pwm':>12} {'torch':>12} {'pwm/torch':>10}")
+print(f"{'bench':<40} {'metric':<11} {'pwm':>12} {'torch':>12} {'pwm/torch':>10}")
 fmt = lambda v: "-" if v is None else (f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}")
 for bench, ms in metrics.items():
-    for res, sparse in [(res, sparse) for res in resolutions(bench) for sparse in (False, True)]:
-        p, t = get("pwm", bench, res), get("torch", bench, res, sparse)
-        if p is None and t is None or sparse and t is None:
+    kinds = ["torch"] + [k for k in dict.fromkeys(kind(r) for r in rows if r.get("bench") == bench) if k.startswith("torch ")]
+    for res, k in [(res, k) for res in resolutions(bench) for k in kinds]:
+        p, t = get("pwm", bench, res), get("torch", bench, res, k)
+        if p is None and t is None or k != "torch" and t is None:
             continue
-        label_b = (f"{bench} {res}" if res else bench) + (" (torch sparse)" if sparse else "")
+        label_b = (f"{bench} {res}" if res else bench) + (f" ({k})" if k != "torch" else "")
         for field, label, scale, _ in ms:
             pv = p.get(field) if p else None
             tv = t.get(field) if t else None
             pv = pv / scale if isinstance(pv, (int, float)) else None
             tv = tv / scale if isinstance(tv, (int, float)) else None
             ratio = f"{pv / tv:.2f}x" if pv is not None and tv else "-"
-            print(f"{label_b:<23} {label:<11} {fmt(pv):>12} {fmt(tv):>12} {ratio:>10}")
+            print(f"{label_b:<40} {label:<11} {fmt(pv):>12} {fmt(tv):>12} {ratio:>10}")
         for r, name in ((p, "pwm"), (t, "torch")):
             if r and r.get("error"):
-                print(f"{label_b:<23} {name} failed: {r['error']}")
+                print(f"{label_b:<40} {name} failed: {r['error']}")
 # The issue's targets (paper size, one H100/H200), where the numbers are there.
 checks = []
 if sys.argv[3] != "cuda" or sys.argv[4] != "paper":
     print("(targets are for the paper size on CUDA; not checked here)")
     rows = []
-p, t = get("pwm", "train"), get("torch", "train")
-if p and t and p.get("tokens_per_s") and t.get("tokens_per_s"):
-    checks.append(("train tokens/s >= 1.0x torch", p["tokens_per_s"] >= t["tokens_per_s"]))
-    checks.append(("train peak memory <= torch", (p.get("peak_mem_bytes") or 0) <= (t.get("peak_mem_bytes") or 0)))
+# Training targets (issue 19) are against the best reference variant of the run.
+best = lambda bench: max((r for r in rows if r.get("impl") == "torch" and r.get("bench") == bench and r.get("tokens_per_s")),
+                         key=lambda r: r["tokens_per_s"], default=None)
+for bench in ("train", "pretrain"):
+    p, t = get("pwm", bench), best(bench)
+    if p and t and p.get("tokens_per_s"):
+        checks.append((f"{bench} tokens/s >= 1.3x the best torch anchor ({kind(t)}: {p['tokens_per_s'] / t['tokens_per_s']:.2f}x)",
+                       p["tokens_per_s"] >= 1.3 * t["tokens_per_s"]))
+p = get("pwm", "train")
 if p and p.get("mfu") is not None:
     checks.append(("train MFU >= 40%", p["mfu"] >= 0.40))
 p, t = get("pwm", "plan"), get("torch", "plan")
 if p and p.get("latency_ms"):
-    checks.append(("plan latency <= 100 ms", p["latency_ms"] <= 100))
+    checks.append(("plan latency <= 60 ms", p["latency_ms"] <= 60))
     if t and t.get("latency_ms"):
         checks.append(("plan >= 2x faster than torch", t["latency_ms"] >= 2 * p["latency_ms"]))
 p = get("pwm", "forecast")
 if p and p.get("frames_per_s"):
-    checks.append(("forecast >= 200 frames/s", p["frames_per_s"] >= 200))
+    checks.append(("forecast >= 300 frames/s", p["frames_per_s"] >= 300))
 for res in resolutions("tokenizer"):
     p, t = get("pwm", "tokenizer", res), get("torch", "tokenizer", res)
     if p and t and all(isinstance(r.get(f), (int, float)) for r in (p, t) for f in ("encode_ms", "decode_ms")):

@@ -7,8 +7,8 @@ baseline), and KV-cached (DynamicCache) frame-at-a-time forecasting. The sequenc
 planning heads, step recipe and FLOP formula are those of `pwm bench` (src/bench/), so each
 line compares with the pwm line of the same `bench` and `size`.
 
-  python benches/reference/pwm_reference.py pretrain  [--size paper|tiny] [--batch 4] [--frames 24] [--sparse-logits]
-  python benches/reference/pwm_reference.py train     [--size paper|tiny] [--batch 4] [--sparse-logits]
+  python benches/reference/pwm_reference.py pretrain  [--size paper|tiny] [--batch 4] [--frames 24] [--sparse-logits] [--compile] [--attention sdpa|flex]
+  python benches/reference/pwm_reference.py train     [--size paper|tiny] [--batch 4] [--sparse-logits] [--compile] [--attention sdpa|flex]
   python benches/reference/pwm_reference.py forecast  [--size paper|tiny] [--frames 24]
   python benches/reference/pwm_reference.py plan      [--size paper|tiny]
   python benches/reference/pwm_reference.py selfcheck            # tiny, CPU: mask and cache checks
@@ -18,6 +18,12 @@ The training benches project every position to the vocabulary by default, as the
 Hugging Face stack does (`logits` = "full" in the line). `--sparse-logits` applies lm_head and
 the CE at the supervised rows only, in chunks, as pwm trains (`logits` = "supervised"), for a
 like-for-like comparison.
+
+The strongest anchor a PyTorch user could run instead: `--compile` wraps the forward + losses in
+`torch.compile` (Inductor; backward through AOTAutograd), and `--attention flex` replaces the
+boolean-mask SDPA by FlexAttention with a BlockMask of the PWM rule (each row sees a prefix of
+the keys: up to the end of its frame for frame tokens, up to itself otherwise), so tiles above
+every row's bound are skipped. The line records both (`compiled`, `attention`).
 
 Prints one JSON object per line (`impl` = "torch"). Needs only torch, transformers and
 safetensors (no network). Random, seeded weights.
@@ -97,6 +103,25 @@ def block_mask(blocks, length, device):
     return m
 
 
+def key_bounds(blocks, length):
+    """The PWM mask as a per-row bound: row q may attend to keys 0..=bound[q]."""
+    bound = torch.arange(length)
+    for s, e in blocks:
+        bound[s:e] = e - 1
+    return bound
+
+
+def attention_mask(args, blocks, length, batch):
+    """What the model is given as its mask: a boolean [B, 1, L, L] for SDPA, or a FlexAttention
+    BlockMask of the same rule (one for the whole batch: every row has the same layout)."""
+    dev = args.device
+    if args.attention == "flex":
+        from torch.nn.attention.flex_attention import create_block_mask
+        bound = key_bounds(blocks, length).to(dev)
+        return create_block_mask(lambda b, h, q, kv: kv <= bound[q], None, None, length, length, device=dev)
+    return block_mask(blocks, length, dev)[None, None].expand(batch, 1, length, length)
+
+
 def random_frames(g, v, n):
     """n dynamic frames; each code kept from the previous frame with probability 0.6."""
     prev = torch.randint(0, v.dyn, (DYN_TOKENS,), generator=g)
@@ -174,10 +199,10 @@ class PlanningHeads(torch.nn.Module):
                                                torch.nn.SiLU(), torch.nn.Linear(width, out))
 
 
-def hf_model(size, v, device, dtype=torch.float32):
+def hf_model(size, v, device, dtype=torch.float32, attention="sdpa"):
     cfg = PhiConfig(vocab_size=v.total, max_position_embeddings=3000, partial_rotary_factor=0.5, qk_layernorm=True,
                     resid_pdrop=0.0, embd_pdrop=0.0, attention_dropout=0.0, tie_word_embeddings=False, **SIZES[size])
-    cfg._attn_implementation = "sdpa"
+    cfg._attn_implementation = {"sdpa": "sdpa", "flex": "flex_attention"}[attention]
     torch.manual_seed(SEED)
     with torch.device(device):  # initialise on the device (a 1.49 B CPU init takes long)
         model = PhiForCausalLM(cfg)
@@ -243,6 +268,8 @@ def training_bench(args, bench, modules, cfg, batch, seq_len, loss_fn, lr, clip,
     with_opt = not (args.size == "paper" and args.device == "cpu")
     opt = optimizer(modules, lr, args.device, with_opt)
     params = [p for m in modules for p in m.parameters()]
+    if args.compile:
+        loss_fn = torch.compile(loss_fn)
     probe = MemProbe(args.device)
     last = [float("nan")]
 
@@ -268,6 +295,7 @@ def training_bench(args, bench, modules, cfg, batch, seq_len, loss_fn, lr, clip,
                   weights="random (seeded)",
                   optimizer=("torch AdamW (fused)" if args.device == "cuda" else "torch AdamW") if opt else "none",
                   logits="supervised" if args.sparse_logits else "full",
+                  compiled=bool(args.compile), attention=args.attention,
                   steps=args.steps, warmup=args.warmup, step_ms_min=round(min(ms), 3), step_ms_max=round(max(ms), 3),
                   loss=round(last[0], 4))
     fields.update(extra)
@@ -290,8 +318,8 @@ def bench_pretrain(args):
     ids = torch.tensor([s.ids for s in seqs], device=dev)
     labels = torch.tensor([s.frame_labels for s in seqs], device=dev)
     unchanged = torch.tensor([s.unchanged() for s in seqs], device=dev)
-    mask = block_mask(seqs[0].blocks, L, dev)[None, None].expand(B, 1, L, L)
-    model, cfg = hf_model(args.size, v, dev)
+    mask = attention_mask(args, seqs[0].blocks, L, B)
+    model, cfg = hf_model(args.size, v, dev, attention=args.attention)
     losses = vocab_losses(args.sparse_logits, model, frame_labels=labels, unchanged=unchanged)
 
     def loss():
@@ -309,7 +337,7 @@ def planning_batch(args, v, B, g):
     t = lambda key: torch.tensor([getattr(s, key) for s, _ in items], device=dev)
     batch = dict(ids=t("ids"), text_labels=t("text_labels"), frame_labels=t("frame_labels"),
                  unchanged=torch.tensor([s.unchanged() for s, _ in items], device=dev),
-                 mask=block_mask(s0.blocks, L, dev)[None, None].expand(B, 1, L, L),
+                 mask=attention_mask(args, s0.blocks, L, B),
                  command=torch.randint(0, 3, (B,), generator=g).to(dev), ego=(torch.rand(B, 13, generator=g) * 2 - 1).to(dev),
                  target=waypoint_targets(B, g).to(dev))
     return batch, slots, L, s0
@@ -337,7 +365,7 @@ def bench_train(args):
     g = torch.Generator().manual_seed(SEED)
     B = default_batch(args)
     b, slots, L, _ = planning_batch(args, v, B, g)
-    model, cfg = hf_model(args.size, v, args.device)
+    model, cfg = hf_model(args.size, v, args.device, attention=args.attention)
     heads = PlanningHeads(cfg.hidden_size, width=HEADS_HIDDEN[args.size]).to(args.device)
     losses = vocab_losses(args.sparse_logits, model, b["text_labels"], b["frame_labels"], b["unchanged"])
 
@@ -365,6 +393,86 @@ def next_frame_ids(v, logits_frame, dyn_lo):
 FORECAST_FRAMES = 12
 
 
+class DynamicDecoder:
+    """The Hugging Face default decode loop: a DynamicCache, one eager forward per step."""
+
+    def __init__(self, model, cfg, device):
+        self.model, self.cfg, self.device = model, cfg, device
+        self.reset()
+
+    def reset(self):
+        self.cache = new_cache(cfg=self.cfg)
+
+    def append(self, mask, ids=None, embeds=None):
+        n = (ids if embeds is None else embeds).shape[1]
+        k = self.cache.get_seq_length() + n
+        full = torch.ones(1, 1, n, k, dtype=torch.bool, device=self.device)
+        full[..., k - n:] = mask
+        kw = dict(input_ids=ids) if embeds is None else dict(inputs_embeds=embeds)
+        return body(self.model, self.cache, attention_mask=full, **kw)
+
+    def step(self, ids=None, embeds=None):
+        n = (ids if embeds is None else embeds).shape[1]
+        if n == 1:  # one token sees every key: no mask needed
+            return body(self.model, self.cache, **(dict(input_ids=ids) if embeds is None else dict(inputs_embeds=embeds)))
+        return self.append(torch.ones(n, n, dtype=torch.bool, device=self.device), ids, embeds)
+
+
+class StaticDecoder:
+    """The strongest PyTorch decode loop (`--compile` for forecast / plan): a StaticCache of
+    fixed capacity, full-capacity masks computed on the device from the cache positions, and
+    the fixed-shape steps (a 30-token frame, a 1-token text step) under
+    torch.compile(mode="reduce-overhead"), i.e. Inductor kernels replayed as CUDA graphs (the
+    analogue of pwm's captured decode steps, src/model/decode.rs). The prefill runs eagerly.
+    `compiled=False` runs the same static-cache steps eagerly (the CPU selfcheck)."""
+
+    def __init__(self, model, cfg, capacity, device, compiled):
+        from transformers import StaticCache
+        self.model, self.capacity, self.device = model, capacity, device
+        self.cache = StaticCache(config=cfg, max_cache_len=capacity)
+        self.keys = torch.arange(capacity, device=device)
+        self.length = 0
+        self.compiled = compiled
+        self._step = torch.compile(self._forward, mode="reduce-overhead") if compiled else self._forward
+
+    def _forward(self, ids, embeds, positions):
+        # Every new row sees the keys up to the last new position: a whole frame sees itself.
+        mask = (self.keys[None, :] <= positions[-1]).expand(positions.shape[0], self.capacity)[None, None]
+        kw = dict(cache_position=positions, attention_mask=mask, use_cache=True)
+        kw[CACHE_KW] = self.cache
+        if embeds is None:
+            kw["input_ids"] = ids
+        else:
+            kw["inputs_embeds"] = embeds
+        return self.model.model(**kw).last_hidden_state
+
+    def reset(self):
+        self.cache.reset()
+        self.length = 0
+
+    def append(self, mask, ids=None, embeds=None):
+        """n new tokens under their own [n, n] mask, seeing every cached key (eager: the prefill
+        and the action chunk run once per plan, each of its own shape)."""
+        n = (ids if embeds is None else embeds).shape[1]
+        full = torch.zeros(1, 1, n, self.capacity, dtype=torch.bool, device=self.device)
+        full[..., :self.length] = True
+        full[..., self.length:self.length + n] = mask
+        kw = dict(cache_position=torch.arange(self.length, self.length + n, device=self.device), attention_mask=full, use_cache=True)
+        kw[CACHE_KW] = self.cache
+        kw.update(dict(input_ids=ids) if embeds is None else dict(inputs_embeds=embeds))
+        self.length += n
+        return self.model.model(**kw).last_hidden_state
+
+    def step(self, ids=None, embeds=None):
+        """n new tokens (a frame, or one text token), all visible to each other."""
+        n = (ids if embeds is None else embeds).shape[1]
+        positions = torch.arange(self.length, self.length + n, device=self.device)
+        self.length += n
+        if self.compiled:
+            torch.compiler.cudagraph_mark_step_begin()
+        return self._step(ids, embeds, positions).clone()
+
+
 @torch.no_grad()
 def forecast_once(model, cfg, v, ids, mask, n_future):
     """KV-cached forecast of n_future frames after the prefix `ids` (src/forecast.rs)."""
@@ -379,6 +487,19 @@ def forecast_once(model, cfg, v, ids, mask, n_future):
             k = cache.get_seq_length() + nxt.shape[1]
             step_mask = torch.ones(1, 1, nxt.shape[1], k, dtype=torch.bool, device=ids.device)
             logits = model.lm_head(body(model, cache, input_ids=nxt, attention_mask=step_mask))
+    return frames
+
+
+def static_forecast_once(dec, model, v, ids, mask, n_future):
+    """forecast_once over a StaticDecoder: the same frames."""
+    dec.reset()
+    logits = model.lm_head(dec.append(mask[0, 0], ids=ids)[:, -(DYN_TOKENS + 2):])
+    frames = []
+    for i in range(n_future):
+        nxt = next_frame_ids(v, logits, v.dyn_off)
+        frames.append(nxt)
+        if i + 1 < n_future:
+            logits = model.lm_head(dec.step(ids=nxt))
     return frames
 
 
@@ -398,8 +519,13 @@ def bench_forecast(args):
     model.eval()
     n, matmul = param_counts([model])
     probe = MemProbe(args.device)
-    short = time_steps(args.device, args.warmup, args.steps, lambda: forecast_once(model, cfg, v, ids, mask, 1), probe)
-    long = time_steps(args.device, args.warmup, args.steps, lambda: forecast_once(model, cfg, v, ids, mask, FORECAST_FRAMES))
+    if args.compile:
+        dec = StaticDecoder(model, cfg, L + (DYN_TOKENS + 2) * FORECAST_FRAMES, args.device, compiled=True)
+        run = torch.no_grad()(lambda k: static_forecast_once(dec, model, v, ids, mask, k))
+    else:
+        run = lambda k: forecast_once(model, cfg, v, ids, mask, k)
+    short = time_steps(args.device, args.warmup, args.steps, lambda: run(1), probe)
+    long = time_steps(args.device, args.warmup, args.steps, lambda: run(FORECAST_FRAMES))
     frame_len = DYN_TOKENS + 2
     ms_per_frame = max((median(long) - median(short)) / (FORECAST_FRAMES - 1), 1e-6)
     fps = 1e3 / ms_per_frame
@@ -411,7 +537,8 @@ def bench_forecast(args):
                   step_ms=round(median(long), 3), prefill_ms=round(median(short), 3), ms_per_frame=round(ms_per_frame, 4),
                   frames_per_s=round(fps, 2), frames_per_s_end_to_end=round(FORECAST_FRAMES / (median(long) / 1e3), 2),
                   tokens_per_s=round(fps * frame_len, 1), tflops=round(tflops, 4), mfu=rounded(peak and tflops / peak, 5),
-                  steps=args.steps, warmup=args.warmup, sampling="greedy", weights="random (seeded)")
+                  steps=args.steps, warmup=args.warmup, sampling="greedy", weights="random (seeded)",
+                  compiled=bool(args.compile), cache="static, CUDA graphs (torch.compile reduce-overhead)" if args.compile else "dynamic")
     fields.update(probe.finish())
     emit(args, "forecast", fields)
 
@@ -436,38 +563,37 @@ def bench_plan(args):
     seed_frame = ids[:, slots["future"][0][0]:slots["future"][0][1]]
     n_act = 7
 
+    capacity = prefill + ANSWER_TOKENS + 1 + (DYN_TOKENS + 2) * len(slots["future"]) + n_act
+    dec = StaticDecoder(model, cfg, capacity, dev, compiled=True) if args.compile else DynamicDecoder(model, cfg, dev)
+
     @torch.no_grad()
     def plan_once():
-        cache = new_cache(cfg)
+        dec.reset()
         times = [time.perf_counter()]
         # 1. prefill (prompt, history, context frames, command and ego slots, <|sot|>).
         x = fill_slots(heads, model.model.embed_tokens(ids[:, :prefill]), slots, b["command"], b["ego"], queries=False)
-        h = body(model, cache, inputs_embeds=x, attention_mask=full_mask[None, None, :prefill, :prefill])
+        h = dec.append(full_mask[:prefill, :prefill], embeds=x)
         last = h[:, -1:]
         # 2. greedy answer (text ids only), then <|eot|>.
         for _ in range(ANSWER_TOKENS):
             tok = model.lm_head(last)[:, :, :v.text].argmax(-1)
-            last = body(model, cache, input_ids=tok)
-        body(model, cache, input_ids=torch.full((1, 1), v.eot, device=dev))
+            last = dec.step(ids=tok)
+        dec.step(ids=torch.full((1, 1), v.eot, device=dev))
         sync(dev)
         times.append(time.perf_counter())
         # 3. the seed frame, then each forecast frame, one forward of 30 tokens each.
         frame = seed_frame
         n_frames = len(slots["future"])
         for k in range(n_frames):
-            kv = cache.get_seq_length() + frame.shape[1]
-            hf = body(model, cache, input_ids=frame, attention_mask=torch.ones(1, 1, frame.shape[1], kv, dtype=torch.bool, device=dev))
+            hf = dec.step(ids=frame)
             if k + 1 < n_frames:
                 frame = next_frame_ids(v, model.lm_head(hf), v.dyn_off)
         sync(dev)
         times.append(time.perf_counter())
-        # 4. the <|act|> tokens with the action queries; waypoints from the action head.
-        k0 = cache.get_seq_length()
-        act_mask = torch.ones(1, 1, n_act, k0 + n_act, dtype=torch.bool, device=dev)
-        act_mask[..., k0:] = torch.ones(n_act, n_act, dtype=torch.bool, device=dev).tril()
+        # 4. the <|act|> tokens (causal among themselves) with the action queries; waypoints from the action head.
         xa = model.model.embed_tokens(torch.full((1, n_act), v.act, device=dev)).clone()
         xa[:, n_act - 6:] = heads.action_queries.to(xa.dtype)
-        ha = body(model, cache, inputs_embeds=xa, attention_mask=act_mask)
+        ha = dec.append(torch.ones(n_act, n_act, dtype=torch.bool, device=dev).tril(), embeds=xa)
         wp = heads.action_head(ha[:, n_act - 6:]).float().cpu()
         times.append(time.perf_counter())
         assert wp.shape == (1, 6, 2)
@@ -500,7 +626,8 @@ def bench_plan(args):
                   latency_ms_min=round(min(p[0] for p in phases), 3), latency_ms_max=round(max(p[0] for p in phases), 3),
                   prefill_and_answer_ms=round(med(1), 3), frames_ms=round(med(2), 3), actions_ms=round(med(3), 3),
                   tokens_per_s=round(processed / (latency / 1e3), 1), tflops=round(tflops, 4), mfu=rounded(peak and tflops / peak, 5),
-                  steps=args.steps, warmup=args.warmup, weights="random (seeded); eot suppressed for a fixed-length answer")
+                  steps=args.steps, warmup=args.warmup, weights="random (seeded); eot suppressed for a fixed-length answer",
+                  compiled=bool(args.compile), cache="static, CUDA graphs (torch.compile reduce-overhead)" if args.compile else "dynamic")
     fields.update(probe.finish())
     emit(args, "plan", fields)
 
@@ -533,6 +660,9 @@ def bench_selfcheck(args):
         blocks.append((len(seq_ids), len(seq_ids) + nxt.shape[1]))
         seq_ids += nxt[0].tolist()
     cache_equal = all(torch.equal(a, b) for a, b in zip(cached, ref))
+    # The static-cache decoder (`--compile` for forecast / plan, here eager) forecasts the same frames.
+    dec = StaticDecoder(model, cfg, L + (DYN_TOKENS + 2) * 4, "cpu", compiled=False)
+    static_equal = all(torch.equal(a, b) for a, b in zip(static_forecast_once(dec, model, v, ids, mask, 4), ref))
     # --sparse-logits scores the same: text CE and DFL from the supervised rows equal the full logits'.
     plans = [planning_sequence(g, v)[0] for _ in range(2)]
     t = lambda key: torch.tensor([getattr(p, key) for p in plans])
@@ -540,8 +670,12 @@ def bench_selfcheck(args):
     hp = body(model, input_ids=t("ids"), attention_mask=block_mask(plans[0].blocks, len(plans[0].ids), "cpu")[None, None])
     dense, sparse = (vocab_losses(on, model, *labels)(hp) for on in (False, True))
     sparse_equal = all(abs(a.item() - b.item()) <= 1e-5 * max(1.0, abs(a.item())) for a, b in zip(dense, sparse))
-    ok = mask_matters and cache_equal and sparse_equal
-    emit(args, "selfcheck", dict(size="tiny", mask_matters=mask_matters, cache_equal=cache_equal, sparse_equal=sparse_equal, ok=ok))
+    # --attention flex states the same rule: the per-row key bound gives the boolean mask.
+    bound = key_bounds(plans[0].blocks, len(plans[0].ids))
+    bounds_equal = torch.equal(torch.arange(len(bound))[None, :] <= bound[:, None], block_mask(plans[0].blocks, len(bound), "cpu"))
+    ok = mask_matters and cache_equal and static_equal and sparse_equal and bounds_equal
+    emit(args, "selfcheck", dict(size="tiny", mask_matters=mask_matters, cache_equal=cache_equal, static_equal=static_equal,
+                                 sparse_equal=sparse_equal, bounds_equal=bounds_equal, ok=ok))
     if not ok:
         sys.exit(1)
 
@@ -554,7 +688,13 @@ def main():
     ap.add_argument("--dtype", choices=["bf16-autocast", "fp32"])
     ap.add_argument("--sparse-logits", action="store_true",
                     help="train / pretrain: lm_head and the CE at the supervised rows only (as pwm), not at every position")
+    ap.add_argument("--compile", action="store_true", help="train / pretrain: torch.compile the forward and losses; "
+                    "forecast / plan: a StaticCache with the decode steps under torch.compile(mode='reduce-overhead'), i.e. CUDA graphs")
+    ap.add_argument("--attention", choices=["sdpa", "flex"], default="sdpa",
+                    help="train / pretrain: SDPA with a boolean mask (Hugging Face default) or FlexAttention with the PWM BlockMask")
     a = common.resolve_common(ap, ap.parse_args(), "bf16-autocast")
+    if a.attention == "flex" and a.bench not in ("train", "pretrain", "selfcheck"):
+        ap.error("--attention flex applies to train and pretrain")
     {"pretrain": bench_pretrain, "train": bench_train, "forecast": bench_forecast, "plan": bench_plan,
      "selfcheck": bench_selfcheck}[a.bench](a)
 
