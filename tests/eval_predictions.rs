@@ -93,6 +93,14 @@ fn ground_truth_predictions_score_zero_and_bad_input_is_named() {
     assert!(!o.status.success());
     assert!(text(&o).contains(&format!("entry 2 (sample_token {}): 4 waypoints, expected 6", gt[2].0)), "{}", text(&o));
 
+    // a finite but absurd waypoint (1e300) is an error naming the entry, not a dash in the table
+    let mut far = entries.clone();
+    far[5].1[1][0] = 1e300;
+    let p = tmp.path().join("far.json");
+    write_predictions(&p, &far);
+    let o = run_pwm(&["eval", "--dataset", d, "--predictions", p.to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("entry 5") && text(&o).contains("waypoint 2"), "{}", text(&o));
+
     // malformed JSON names the field
     let p = tmp.path().join("malformed.json");
     std::fs::write(&p, r#"[{"sample_token": "x", "waypoints": [[1.0, "two"]]}]"#).unwrap();

@@ -20,7 +20,9 @@ pub struct ResumePoint {
 
 /// Applies the resume rule to `store`; `Ok(None)` means a fresh start.
 pub fn find_resume_point(store: &CheckpointStore, cfg: &CheckpointConfig) -> Result<Option<ResumePoint>> {
-    let list = store.list()?;
+    // Every step directory, the damaged ones included: a checkpoint whose manifest went missing
+    // is reported (or refused), never silently passed over.
+    let list = store.candidates()?;
     if list.is_empty() {
         if cfg.resume_step != 0 {
             bail!("checkpoint.resume_step = {} was asked for, but {} holds no checkpoint", cfg.resume_step, store.root.display());

@@ -63,8 +63,18 @@ impl CheckpointStore {
         Self { root: run_dir.join("checkpoints"), keep: keep.max(2) }
     }
 
-    /// Writes and commits a checkpoint collectively; returns its directory.
+    /// Writes and commits a checkpoint collectively; returns its directory. A save that fails
+    /// on this rank (a full disk) removes what it wrote before the error is returned.
     pub fn save(&self, comm: &dyn Communicator, req: SaveRequest) -> Result<PathBuf> {
+        let tmp = self.root.join(format!(".tmp-{}", step_dir_name(req.step)));
+        let saved = self.save_unguarded(comm, req);
+        if saved.is_err() {
+            let _ = fs::remove_dir_all(&tmp);
+        }
+        saved
+    }
+
+    fn save_unguarded(&self, comm: &dyn Communicator, req: SaveRequest) -> Result<PathBuf> {
         let name = step_dir_name(req.step);
         let tmp = self.root.join(format!(".tmp-{name}"));
         let final_dir = self.root.join(&name);
@@ -111,6 +121,7 @@ impl CheckpointStore {
                 files: BTreeMap::new(),
                 tensors: BTreeMap::new(),
                 ranks: Vec::new(),
+                manifest_crc32c: None,
             };
             for bytes in gathered {
                 let r: RankRecord = serde_json::from_slice(&bytes).context("decoding a rank's checkpoint record")?;
@@ -127,6 +138,7 @@ impl CheckpointStore {
                 manifest.ranks.push(r.state);
             }
             durable::sync_dir(&tmp)?;
+            manifest.seal();
             durable::write_atomic(&tmp.join(MANIFEST), &serde_json::to_vec_pretty(&manifest)?)?;
             failpoint("checkpoint.before_rename");
             if final_dir.exists() {
@@ -142,29 +154,75 @@ impl CheckpointStore {
         Ok(final_dir)
     }
 
-    /// Committed checkpoints (directories with a manifest), newest first.
+    /// Committed checkpoints (directories with a manifest), newest first by the step their
+    /// manifest records.
     pub fn list(&self) -> Result<Vec<(u64, PathBuf)>> {
+        Ok(self.candidates()?.into_iter().filter(|(_, d)| d.join(MANIFEST).exists()).collect())
+    }
+
+    /// Every `step-*` directory, a committed one or one whose manifest is missing or unreadable
+    /// (which verification then reports), newest first. The step is the manifest's; the
+    /// directory name only stands in when the manifest cannot be read.
+    pub fn candidates(&self) -> Result<Vec<(u64, PathBuf)>> {
         let mut out = Vec::new();
         let Ok(entries) = fs::read_dir(&self.root) else { return Ok(out) };
         for e in entries {
             let e = e.with_context(|| format!("cannot list {}", self.root.display()))?;
             let name = e.file_name().to_string_lossy().to_string();
-            let Some(step) = name.strip_prefix("step-").and_then(|s| s.parse::<u64>().ok()) else { continue };
-            if e.path().join(MANIFEST).exists() {
-                out.push((step, e.path()));
+            let Some(named) = name.strip_prefix("step-").and_then(|s| s.parse::<u64>().ok()) else { continue };
+            if !e.path().is_dir() {
+                continue;
             }
+            out.push((recorded_step(&e.path()).unwrap_or(named), e.path()));
         }
-        out.sort_by(|a, b| b.0.cmp(&a.0));
+        out.sort_by(|a, b| b.cmp(a));
         Ok(out)
     }
 
-    /// Removes all but the newest `keep` committed checkpoints and any stale temp directory.
+    /// Removes all but the newest `keep` committed checkpoints. Each is first renamed to
+    /// `.prune-<name>`, so a kill in the middle of the removal never leaves a `step-*` directory
+    /// without its manifest (the next start removes the rest).
     pub fn prune(&self) -> Result<()> {
         for (_, dir) in self.list()?.into_iter().skip(self.keep) {
-            fs::remove_dir_all(&dir).with_context(|| format!("cannot prune {}", dir.display()))?;
+            let name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+            let doomed = self.root.join(format!(".prune-{name}"));
+            fs::rename(&dir, &doomed).with_context(|| format!("cannot prune {}", dir.display()))?;
+            fs::remove_dir_all(&doomed).with_context(|| format!("cannot prune {}", dir.display()))?;
         }
         Ok(())
     }
+}
+
+impl CheckpointStore {
+    /// Moves every `step-*` directory newer than `step` into `checkpoints/set-aside-<unix time>/`:
+    /// after a rewind (`checkpoint.resume_step`) or a fallback past damaged checkpoints, the
+    /// branch being trained is then the newest, the one the next plain start resumes, and pruning
+    /// never removes the checkpoint it started from. Returns the folder and the steps moved.
+    pub fn set_aside_newer_than(&self, step: u64) -> Result<Option<(PathBuf, Vec<u64>)>> {
+        let newer: Vec<(u64, PathBuf)> = self.candidates()?.into_iter().filter(|(s, _)| *s > step).collect();
+        if newer.is_empty() {
+            return Ok(None);
+        }
+        let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+        let aside = self.root.join(format!("set-aside-{stamp}"));
+        fs::create_dir_all(&aside).with_context(|| format!("cannot create {}", aside.display()))?;
+        for (_, dir) in &newer {
+            let to = aside.join(dir.file_name().expect("a step directory has a name"));
+            fs::rename(dir, &to).with_context(|| format!("cannot move {} to {}", dir.display(), to.display()))?;
+        }
+        durable::sync_dir(&self.root)?;
+        Ok(Some((aside, newer.into_iter().map(|(s, _)| s).collect())))
+    }
+}
+
+/// The step a checkpoint's manifest records, without verifying anything else.
+fn recorded_step(dir: &Path) -> Option<u64> {
+    #[derive(serde::Deserialize)]
+    struct StepOnly {
+        step: u64,
+    }
+    let text = fs::read(dir.join(MANIFEST)).ok()?;
+    serde_json::from_slice::<StepOnly>(&text).ok().map(|m| m.step)
 }
 
 /// A checkpoint step directory from what a user passes: the step directory itself, or a run
@@ -192,6 +250,9 @@ pub fn verify(dir: &Path) -> Result<Manifest> {
     let m: Manifest = serde_json::from_slice(&text).map_err(|e| anyhow!("{}: corrupt manifest: {e}", mpath.display()))?;
     if m.format != FORMAT || m.version != VERSION {
         bail!("{}: format {} v{} is not {FORMAT} v{VERSION}", mpath.display(), m.format, m.version);
+    }
+    if !m.check_seal().map_err(|e| anyhow!("{}: corrupt manifest: {e}", mpath.display()))? {
+        tracing::warn!("{} has no checksum of its own (written by an older pwm); its files are verified, the manifest itself cannot be", mpath.display());
     }
     for (name, entry) in &m.files {
         let path = dir.join(name);

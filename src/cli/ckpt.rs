@@ -17,29 +17,35 @@ pub fn inspect(dir: &Path, json: bool) -> Result<()> {
         }
     };
     let m = verify(&dir)?;
+    super::emit(&render(&dir, &m, json)?)
+}
+
+/// The report of a verified checkpoint: pretty JSON, or the human listing.
+fn render(dir: &Path, m: &crate::checkpoint::Manifest, json: bool) -> Result<String> {
+    use std::fmt::Write;
     if json {
-        let mut v = serde_json::to_value(&m)?;
+        let mut v = serde_json::to_value(m)?;
         v["dir"] = dir.display().to_string().into();
-        println!("{}", serde_json::to_string_pretty(&v)?);
-        return Ok(());
+        return Ok(serde_json::to_string_pretty(&v)? + "\n");
     }
-    println!("checkpoint   {}", dir.display());
-    println!("step         {}", m.step);
-    println!("world size   {}", m.world_size);
-    println!("code         {}", m.code_version);
-    println!("trainer      {}", m.trainer);
+    let mut o = String::new();
+    writeln!(o, "checkpoint   {}", dir.display())?;
+    writeln!(o, "step         {}", m.step)?;
+    writeln!(o, "world size   {}", m.world_size)?;
+    writeln!(o, "code         {}", m.code_version)?;
+    writeln!(o, "trainer      {}", m.trainer)?;
     for (i, r) in m.ranks.iter().enumerate() {
-        println!("rank {i:<7} {r}");
+        writeln!(o, "rank {i:<7} {r}")?;
     }
-    println!("files (all checksums verified):");
+    writeln!(o, "files (all checksums verified):")?;
     for (name, f) in &m.files {
-        println!("  {name:<32} {:>12} bytes  crc32c {:08x}  rank {}", f.bytes, f.crc32c, f.rank);
+        writeln!(o, "  {name:<32} {:>12} bytes  crc32c {:08x}  rank {}", f.bytes, f.crc32c, f.rank)?;
     }
     let total: i64 = m.tensors.values().map(|t| t.shape.iter().product::<i64>()).sum();
-    println!("tensors ({}, {total} elements):", m.tensors.len());
+    writeln!(o, "tensors ({}, {total} elements):", m.tensors.len())?;
     for (name, t) in &m.tensors {
         let range = t.flat_range.map(|r| format!("  flat [{}, {})", r[0], r[1])).unwrap_or_default();
-        println!("  {name:<48} {:<9} {:?} in {}{range}", t.dtype, t.shape, t.file);
+        writeln!(o, "  {name:<48} {:<9} {:?} in {}{range}", t.dtype, t.shape, t.file)?;
     }
-    Ok(())
+    Ok(o)
 }

@@ -55,6 +55,9 @@ pub struct EvalArgs {
     pub require_full: bool,
 }
 
+/// Largest coordinate (metres) or heading (radians) a predicted waypoint may have.
+const MAX_WAYPOINT_M: f64 = 1.0e4;
+
 /// One entry of a predictions file.
 #[derive(Debug, Deserialize)]
 struct PredictionEntry {
@@ -119,6 +122,11 @@ fn read_predictions(path: &Path) -> Result<Vec<(String, Vec<[f64; 3]>)>> {
         };
         if let Some(k) = traj.iter().position(|w| !w.iter().all(|v| v.is_finite())) {
             bail!("{who}: waypoint {} is not finite", k + 1);
+        }
+        // A finite but absurd waypoint (1e300) would overflow the distances to inf and show as
+        // a dash in the table; no planner's 0.5 s waypoint is this far from the ego vehicle.
+        if let Some(k) = traj.iter().position(|w| w.iter().any(|v| v.abs() > MAX_WAYPOINT_M)) {
+            bail!("{who}: waypoint {} = {:?} lies beyond ±{MAX_WAYPOINT_M} (metres, radians) of the ego frame", k + 1, traj[k]);
         }
         out.push((e.sample_token, traj));
     }

@@ -159,6 +159,17 @@ pub fn load_config(args: &TrainArgs) -> Result<(Config, PathBuf)> {
     Ok((cfg, run_dir))
 }
 
+/// Writes `text` to stdout; a reader that closed the pipe early (`pwm ckpt inspect | head`)
+/// ends the output quietly instead of panicking as `println!` does.
+pub fn emit(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
+}
+
 /// Executes a parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
@@ -174,7 +185,9 @@ pub fn run(cli: Cli) -> Result<()> {
                 Err(e) if comm.world_size() > 1 => crate::dist::fail_job(comm.as_ref(), &e),
                 Err(e) => return Err(e),
             };
-            if comm.rank() == 0 {
+            if comm.rank() == 0 && outcome.already_complete {
+                println!("nothing to train: {} already finished at step {} (train.steps); raise train.steps to train on", run_dir.display(), outcome.step);
+            } else if comm.rank() == 0 {
                 println!("finished at step {} (loss {:.4}){}", outcome.step, outcome.last_loss, if outcome.stopped_early { ", stopped early with a checkpoint" } else { "" });
             }
             Ok(())

@@ -5,6 +5,8 @@
 //! schedule (`[model]`, `[tokenizer]`, `[data]`, `[schedule]`) stay raw here and are typed with
 //! [`Config::section`], which reports errors with the same precision.
 
+pub mod diff;
+pub mod limits;
 mod overrides;
 mod sections;
 
@@ -52,6 +54,10 @@ impl Config {
         let name = source.display().to_string();
         let mut table: toml::Table = toml::from_str(text)
             .map_err(|e| anyhow!("config {name}: {}", one_line(&e.to_string())))?;
+        if table.is_empty() {
+            // An empty file (or one of comments only) would train every default silently.
+            bail!("config {name}: the file is empty; a config needs at least a [run] section (see configs/debug/)");
+        }
         for item in overrides {
             apply_override(&mut table, item).with_context(|| format!("config {name}: --set {item}"))?;
         }
@@ -154,7 +160,7 @@ impl Config {
         if self.dist.timeout_s <= 0.0 {
             return err("dist.timeout_s", format!("must be positive, got {}", self.dist.timeout_s));
         }
-        Ok(())
+        limits::check_shared_limits(self)
     }
 }
 
@@ -218,6 +224,14 @@ mod tests {
         let e = parse("[train]\nsteps = 10\n[optim]\nwarmup_steps = 20\n", &[]).unwrap_err().to_string();
         assert!(e.contains("optim.warmup_steps"), "{e}");
         assert!(parse("[run]\ndevice = \"tpu\"\n", &[]).unwrap_err().to_string().contains("run.device"));
+    }
+
+    #[test]
+    fn an_empty_config_file_is_refused() {
+        for text in ["", "  \n# only a comment\n"] {
+            let e = parse(text, &[]).unwrap_err().to_string();
+            assert!(e.contains("test.toml") && e.contains("empty"), "{e}");
+        }
     }
 
     #[test]

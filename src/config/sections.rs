@@ -145,6 +145,10 @@ pub struct CheckpointConfig {
     /// Initial weights for a fresh run (a checkpoint directory or a model directory); ignored
     /// when the run resumes.
     pub init_from: String,
+    /// Config keys that may change on resume although they make it meaningless (a model size,
+    /// `run.precision`, …), and `"global_batch"` for a global-batch change when resharding.
+    /// Every change is logged either way.
+    pub allow_changes: Vec<String>,
 }
 
 impl Default for CheckpointConfig {
@@ -156,6 +160,7 @@ impl Default for CheckpointConfig {
             resume_step: 0,
             on_corrupt: "fallback".into(),
             init_from: String::new(),
+            allow_changes: Vec::new(),
         }
     }
 }

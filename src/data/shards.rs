@@ -210,7 +210,24 @@ impl ShardDataset {
             starts.push(starts.last().unwrap() + s.records);
         }
         let files = index.shards.iter().map(|_| OnceLock::new()).collect();
-        Ok(Self { dir: dir.to_path_buf(), index, starts, files, verify })
+        let me = Self { dir: dir.to_path_buf(), index, starts, files, verify };
+        me.check_files()?;
+        Ok(me)
+    }
+
+    /// Checks at open, before any record is read, that every shard of the index is there with
+    /// its recorded size and holds each field with the declared dtype and shape (the checksum
+    /// itself is verified when a shard is first read).
+    fn check_files(&self) -> Result<()> {
+        for entry in &self.index.shards {
+            let path = self.dir.join(&entry.file);
+            let meta = std::fs::metadata(&path).with_context(|| format!("shard {} listed in {} is missing", path.display(), self.dir.join(INDEX).display()))?;
+            if meta.len() != entry.bytes {
+                bail!("shard {} is {} bytes, {INDEX} says {} (truncated or replaced)", path.display(), meta.len(), entry.bytes);
+            }
+            check_layout(&SafetensorsFile::open(&path)?, &path, entry.records, &self.index.fields)?;
+        }
+        Ok(())
     }
 
     pub fn len(&self) -> u64 {
@@ -232,11 +249,22 @@ impl ShardDataset {
                         bail!("shard {} fails its checksum ({bytes} bytes, crc32c {crc:08x}; index says {} bytes, {:08x})", path.display(), entry.bytes, entry.crc32c);
                     }
                 }
-                SafetensorsFile::open(&path)
+                let file = SafetensorsFile::open(&path)?;
+                check_layout(&file, &path, entry.records, &self.index.fields)?;
+                Ok(file)
             };
             check().map_err(|e| format!("{e:#}"))
         });
         cell.as_ref().map_err(|e| anyhow!("{e}"))
+    }
+
+    /// Where record `i` lives, for messages: `<shard file> record <local index> (record <i> of <dir>)`.
+    pub fn describe_record(&self, i: u64) -> String {
+        if i >= self.len() {
+            return format!("{}: record {i} (out of range)", self.dir.display());
+        }
+        let s = self.starts.partition_point(|&st| st <= i) - 1;
+        format!("shard {} record {} (record {i} of {})", self.dir.join(&self.index.shards[s].file).display(), i - self.starts[s], self.dir.display())
     }
 
     /// Record `i` (global index over all shards).
@@ -282,6 +310,50 @@ impl ShardDataset {
     }
 }
 
+/// The tensors a shard of `records` records must hold for `fields`: name, kind and shape.
+fn expected_tensors(fields: &[FieldSpec], records: u64) -> Vec<(String, Kind, Vec<i64>)> {
+    let n = records as i64;
+    let mut out = Vec::new();
+    for f in fields {
+        match f.dtype {
+            FieldType::Text => {
+                out.push((format!("{}.offsets", f.name), Kind::Int64, vec![n + 1]));
+            }
+            t => {
+                let kind = match t {
+                    FieldType::I16 => Kind::Int16,
+                    FieldType::I32 => Kind::Int,
+                    FieldType::I64 => Kind::Int64,
+                    _ => Kind::Float,
+                };
+                out.push((f.name.clone(), kind, [vec![n], f.shape.clone()].concat()));
+            }
+        }
+    }
+    out
+}
+
+/// Refuses a shard whose tensors do not have the kinds and shapes `index.json` declares (a
+/// shard of another dataset, with other code counts, would otherwise be read as this one).
+fn check_layout(file: &SafetensorsFile, path: &Path, records: u64, fields: &[FieldSpec]) -> Result<()> {
+    for (name, kind, shape) in expected_tensors(fields, records) {
+        let (have_shape, have_kind) = file.info(&name)?;
+        if have_kind != kind || have_shape != shape {
+            bail!(
+                "shard {}: tensor `{name}` is {have_kind:?} {have_shape:?}, but {INDEX} declares {kind:?} {shape:?} ({records} records); the shard belongs to another dataset or the index is stale",
+                path.display()
+            );
+        }
+    }
+    for f in fields.iter().filter(|f| f.dtype == FieldType::Text) {
+        let (shape, kind) = file.info(&format!("{}.bytes", f.name))?;
+        if kind != Kind::Uint8 || shape.len() != 1 {
+            bail!("shard {}: tensor `{}.bytes` is {kind:?} {shape:?}, expected a 1-D Uint8 tensor", path.display(), f.name);
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -317,6 +389,48 @@ mod tests {
             assert_eq!(ds.get(i).unwrap(), record(i as i64));
         }
         assert!(ds.get(10).is_err());
+    }
+
+    #[test]
+    fn shards_of_another_layout_or_size_are_refused_at_open() {
+        let write = |dir: &Path, fields: Vec<FieldSpec>, rec: &dyn Fn(i64) -> Record| {
+            let mut w = ShardWriter::create(dir, "test", fields, serde_json::json!({}), 2).unwrap();
+            for i in 0..4 {
+                w.push(rec(i)).unwrap();
+            }
+            w.finish().unwrap()
+        };
+        let d = tempfile::tempdir().unwrap();
+        write(d.path(), fields(), &record);
+        // Another dataset with twice the codes per frame; its shard replaces ours, checksum and
+        // size fixed up in the index as a careless copy would: the layout check still refuses.
+        let other = tempfile::tempdir().unwrap();
+        let mut wide = fields();
+        wide[0].shape = vec![2, 6];
+        write(other.path(), wide, &|i| {
+            let mut r = record(i);
+            r.insert("codes".into(), Value::Int((0..12).collect()));
+            r
+        });
+        let shard = "shard-00001.safetensors";
+        std::fs::copy(other.path().join(shard), d.path().join(shard)).unwrap();
+        let mut index: ShardIndex = serde_json::from_slice(&std::fs::read(d.path().join(INDEX)).unwrap()).unwrap();
+        let (crc32c, bytes) = durable::crc32c_file(&d.path().join(shard)).unwrap();
+        (index.shards[1].crc32c, index.shards[1].bytes) = (crc32c, bytes);
+        std::fs::write(d.path().join(INDEX), serde_json::to_vec(&index).unwrap()).unwrap();
+        let e = ShardDataset::open(d.path(), true).err().unwrap().to_string();
+        assert!(e.contains(shard) && e.contains("`codes`") && e.contains("[2, 2, 6]") && e.contains("[2, 2, 3]"), "{e}");
+
+        // A truncated or missing shard is named at open, before the first record.
+        let d = tempfile::tempdir().unwrap();
+        write(d.path(), fields(), &record);
+        let f = std::fs::OpenOptions::new().write(true).open(d.path().join(shard)).unwrap();
+        f.set_len(100).unwrap();
+        let e = ShardDataset::open(d.path(), true).err().unwrap().to_string();
+        assert!(e.contains(shard) && e.contains("100 bytes"), "{e}");
+        std::fs::remove_file(d.path().join(shard)).unwrap();
+        let e = ShardDataset::open(d.path(), true).err().unwrap().to_string();
+        assert!(e.contains(shard) && e.contains("missing"), "{e}");
     }
 
     #[test]

@@ -1,7 +1,10 @@
 //! The training engine: the step loop shared by every schedule, with its optimizer,
 //! precision, checkpoint and logging plumbing. Schedules plug in through [`Task`].
 
+pub mod agreement;
 pub mod cuda_graph;
+pub mod run_dir;
+pub mod run_lock;
 pub mod runtime;
 pub mod state;
 mod task;

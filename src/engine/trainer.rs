@@ -30,6 +30,8 @@ pub struct RunOutcome {
     pub last_checkpoint: Option<PathBuf>,
     /// The last evaluation's metrics.
     pub eval: BTreeMap<String, f64>,
+    /// The run directory's checkpoint was already at `train.steps`: nothing was trained.
+    pub already_complete: bool,
 }
 
 /// Everything the loop needs besides the task.
@@ -60,6 +62,8 @@ impl Engine<'_> {
         // ZeRO-1: each rank keeps the optimizer state of one equal slice of the (padded) buffer.
         let zero1 = cfg.dist.zero1 && world > 1;
         let mut flat = FlatParams::adopt_padded(task.named_parameters(), default_decay_rule, world as i64)?;
+        // Before the first collective whose size depends on the config.
+        super::agreement::check_ranks_agree(self.comm, cfg, &flat, &state::layout_digest(&flat))?;
         if resume.is_none() {
             // Every rank starts from rank 0's initial weights.
             self.comm.broadcast(&mut flat.data, 0)?;
@@ -85,6 +89,8 @@ impl Engine<'_> {
             for (dir, why) in &rp.skipped {
                 warn!("skipping damaged checkpoint {}: {why}", dir.display());
             }
+            crate::checkpoint::check_resume_changes(&rp.manifest.config, rp.manifest.world_size, cfg, world)
+                .map_err(|e| anyhow::anyhow!("{}: {e:#}", rp.dir.display()))?;
             let saved: TrainerState = serde_json::from_value(rp.manifest.trainer.clone())
                 .map_err(|e| anyhow::anyhow!("{}: trainer state: {e}", rp.dir.display()))?;
             if saved.layout_digest != ts.layout_digest {
@@ -112,18 +118,32 @@ impl Engine<'_> {
                 task.load_extra_tensors(&extra)?;
             }
             ts = TrainerState { layout_digest: ts.layout_digest, param_dtype: ts.param_dtype, ..saved };
+            if ts.step > cfg.train.steps {
+                bail!(
+                    "{} is at step {}, past train.steps = {}: raise train.steps to train on, or rewind with checkpoint.resume_step",
+                    rp.dir.display(),
+                    ts.step,
+                    cfg.train.steps
+                );
+            }
             info!("resumed from {} (step {})", rp.dir.display(), ts.step);
+            if rank == 0 {
+                if let Some((aside, steps)) = store.set_aside_newer_than(rp.manifest.step)? {
+                    warn!("moved the newer checkpoints (steps {steps:?}) to {}: this run continues from step {} and the next start resumes its branch", aside.display(), rp.manifest.step);
+                }
+            }
         } else {
             info!("fresh run in {}", self.run_dir.display());
         }
 
         let sched = LrSchedule::from_config(&cfg.optim, cfg.train.steps);
-        let mut sink = if rank == 0 { Some(MetricsSink::open(self.run_dir, cfg.logging.tensorboard)?) } else { None };
+        let mut sink = if rank == 0 { Some(MetricsSink::open(self.run_dir, cfg.logging.tensorboard, ts.step)?) } else { None };
         let progress = Progress::new(&cfg.run.name, cfg.train.steps, cfg.logging.progress && rank == 0);
         progress.set_position(ts.step);
         let accum = cfg.train.grad_accum;
         let stop_at = if cfg.train.stop_at > 0 { cfg.train.stop_at.min(cfg.train.steps) } else { cfg.train.steps };
-        let mut outcome = RunOutcome { step: ts.step, stopped_early: false, last_loss: f64::NAN, last_checkpoint: None, eval: BTreeMap::new() };
+        let already_complete = resume.is_some() && ts.step == cfg.train.steps;
+        let mut outcome = RunOutcome { step: ts.step, stopped_early: false, last_loss: f64::NAN, last_checkpoint: None, eval: BTreeMap::new(), already_complete };
         let peak = peak_tflops(&self.device_name);
         let flops_per_token = task.flops_per_token();
         let (mut window_start, mut window_steps, mut window_tokens, mut window_samples, mut window_wait) = (Instant::now(), 0u64, 0u64, 0u64, 0f64);

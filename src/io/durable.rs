@@ -29,13 +29,30 @@ pub fn sync_dir(path: &Path) -> Result<()> {
         .with_context(|| format!("cannot fsync directory {}", path.display()))
 }
 
-/// Replaces `path` atomically: temp file in the same directory, fsync, rename, fsync directory.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+/// The temporary name [`write_atomic`] writes `path` under before renaming it into place.
+pub fn atomic_temp_path(path: &Path) -> std::path::PathBuf {
     let dir = path.parent().unwrap_or(Path::new("."));
     let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    write_synced(&tmp, bytes)?;
-    fs::rename(&tmp, path).with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display()))?;
+    dir.join(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Whether a file name is one of [`atomic_temp_path`]'s (`.<name>.tmp-<pid>`): what a process
+/// killed inside [`write_atomic`] leaves behind.
+pub fn is_atomic_temp_name(name: &str) -> bool {
+    name.starts_with('.')
+        && name.rsplit_once(".tmp-").is_some_and(|(head, pid)| head.len() > 1 && !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// Replaces `path` atomically: temp file in the same directory, fsync, rename, fsync directory.
+/// A failed write (a full disk) removes its temporary file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let tmp = atomic_temp_path(path);
+    let placed = write_synced(&tmp, bytes).and_then(|()| fs::rename(&tmp, path).with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display())));
+    if placed.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    placed?;
     sync_dir(dir)
 }
 
@@ -70,5 +87,14 @@ mod tests {
         assert_eq!((l1, l2), (3, 4));
         assert_ne!(c1, c2);
         assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 1, "no temp file left behind");
+    }
+
+    #[test]
+    fn temp_names_are_recognised() {
+        let name = atomic_temp_path(Path::new("/x/config.toml")).file_name().unwrap().to_string_lossy().to_string();
+        assert!(is_atomic_temp_name(&name), "{name}");
+        for other in ["config.toml", ".tmp-step-00000001", ".hidden", "a.tmp-12", ".x.tmp-", ".x.tmp-12a"] {
+            assert!(!is_atomic_temp_name(other), "{other}");
+        }
     }
 }

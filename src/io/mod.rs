@@ -4,3 +4,4 @@
 
 pub mod durable;
 pub mod safetensors;
+pub mod sigbus;

@@ -52,7 +52,9 @@ pub fn tensor_bytes(t: &Tensor) -> Result<Vec<u8>> {
     Ok(data)
 }
 
-/// Writes `tensors` (any device) to `path` with optional string metadata, and fsyncs it.
+/// Writes `tensors` (any device) to `path` with optional string metadata: to a temporary name,
+/// fsynced, then renamed into place, so a reader that has `path` memory-mapped keeps its
+/// (unchanged) old file and never sees a half-written one.
 pub fn save(path: &Path, tensors: &[(String, Tensor)], metadata: Option<HashMap<String, String>>) -> Result<()> {
     let mut owned = Vec::with_capacity(tensors.len());
     for (name, t) in tensors {
@@ -64,13 +66,23 @@ pub fn save(path: &Path, tensors: &[(String, Tensor)], metadata: Option<HashMap<
         .map(|(n, d, s, b)| Ok((n.as_str(), TensorView::new(*d, s.clone(), b).map_err(|e| anyhow!("tensor {n}: {e}"))?)))
         .collect::<Result<Vec<_>>>()?;
     let bytes = safetensors::serialize(views, &metadata).with_context(|| format!("serialising {}", path.display()))?;
-    super::durable::write_synced(path, &bytes)
+    super::durable::write_atomic(path, &bytes)
 }
 
 /// A memory-mapped safetensors file.
 pub struct SafetensorsFile {
     path: std::path::PathBuf,
     mmap: memmap2::Mmap,
+    /// Its entry in the SIGBUS handler's list of mappings (see [`super::sigbus`]).
+    sigbus_slot: Option<usize>,
+}
+
+impl Drop for SafetensorsFile {
+    fn drop(&mut self) {
+        if let Some(slot) = self.sigbus_slot {
+            super::sigbus::unregister(slot);
+        }
+    }
 }
 
 impl SafetensorsFile {
@@ -78,11 +90,13 @@ impl SafetensorsFile {
         let file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
         // SAFETY: the file is opened read-only; pwm never writes a file in place (checkpoints and
         // shards are written to temporary names and renamed), so the mapping cannot change
-        // under us through pwm itself.
+        // under us through pwm itself. Another program truncating it raises SIGBUS, which
+        // `sigbus` turns into a message naming the file.
         let mmap = unsafe { memmap2::Mmap::map(&file) }.with_context(|| format!("cannot map {}", path.display()))?;
         safetensors::SafeTensors::deserialize(&mmap)
             .map_err(|e| anyhow!("{} is not a valid safetensors file: {e}", path.display()))?;
-        Ok(Self { path: path.to_path_buf(), mmap })
+        let sigbus_slot = super::sigbus::register(mmap.as_ptr(), mmap.len(), path);
+        Ok(Self { path: path.to_path_buf(), mmap, sigbus_slot })
     }
 
     fn parsed(&self) -> safetensors::SafeTensors<'_> {

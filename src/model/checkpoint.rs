@@ -136,11 +136,11 @@ pub fn save_hf(dir: &Path, config: &PhiConfig, vs: &VarStore) -> Result<()> {
     let vars = phi_variables(vs);
     let mut tensors: Vec<(String, tch::Tensor)> = vars.iter().map(|(k, v)| (k.clone(), v.detach())).collect();
     tensors.sort_by(|a, b| a.0.cmp(&b.0));
-    // Temp file + rename so a crash never leaves a half-written model.safetensors; the "format"
-    // metadata is what transformers' save_pretrained writes (older versions insist on it).
-    let (tmp, path) = (dir.join(".model.safetensors.tmp"), dir.join("model.safetensors"));
-    st::save(&tmp, &tensors, Some(std::collections::HashMap::from([("format".to_string(), "pt".to_string())])))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    // st::save writes a temp file and renames it, so a crash never leaves a half-written
+    // model.safetensors; the "format" metadata is what transformers' save_pretrained writes
+    // (older versions insist on it).
+    let path = dir.join("model.safetensors");
+    st::save(&path, &tensors, Some(std::collections::HashMap::from([("format".to_string(), "pt".to_string())])))?;
     let cfg_path = dir.join("config.json");
     let mut json = config.to_hf_json();
     let kind = vars.get("model.embed_tokens.weight").map_or(Kind::Float, |t| t.kind());

@@ -60,6 +60,12 @@ impl ModelDir {
             bail!("model directory {} does not exist or is not a directory", dir.display());
         }
         let is_pwm = dir.join("manifest.json").is_file();
+        if is_pwm {
+            // Every read of a pwm checkpoint goes through its checksums (`checkpoint.init_from`,
+            // forecasting, planning): a changed weight is refused here as `pwm ckpt inspect`
+            // would call it corrupt.
+            crate::checkpoint::verify(dir)?;
+        }
         let (paths, showo_file) = weight_files(dir)?;
         let files = paths.iter().map(|p| SafetensorsFile::open(p)).collect::<Result<Vec<_>>>()?;
         let names: Vec<Vec<String>> = files.iter().map(SafetensorsFile::names).collect();

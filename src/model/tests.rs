@@ -296,6 +296,28 @@ fn cuda_matches_cpu_when_available() {
     assert!(err < 5e-2);
 }
 
+/// A sealed pwm manifest for the `model.safetensors` of `dir`, holding `run_toml` as the config.
+fn write_manifest(dir: &std::path::Path, run_toml: &str) {
+    use crate::checkpoint::{FileEntry, Manifest};
+    let (crc32c, bytes) = crate::io::durable::crc32c_file(&dir.join("model.safetensors")).unwrap();
+    let mut m = Manifest {
+        format: "pwm-checkpoint".into(),
+        version: 1,
+        step: 1,
+        world_size: 1,
+        code_version: "test".into(),
+        created_unix: 0.0,
+        trainer: serde_json::Value::Null,
+        config: run_toml.into(),
+        files: [("model.safetensors".to_string(), FileEntry { bytes, crc32c, rank: 0 })].into(),
+        tensors: Default::default(),
+        ranks: vec![],
+        manifest_crc32c: None,
+    };
+    m.seal();
+    std::fs::write(dir.join("manifest.json"), serde_json::to_vec(&m).unwrap()).unwrap();
+}
+
 #[test]
 fn pwm_checkpoint_config_from_manifest_and_bad_dtype() {
     let (vs, m) = tiny_model(9);
@@ -304,16 +326,26 @@ fn pwm_checkpoint_config_from_manifest_and_bad_dtype() {
     std::fs::remove_file(dir.path().join("config.json")).unwrap();
     // The engine's manifest stores the resolved run config as TOML text.
     let run_toml = format!("[run]\nseed = 1\n\n[model]\n{}", toml::to_string(m.config()).unwrap());
-    let manifest = serde_json::json!({"format": "pwm-checkpoint", "config": run_toml});
-    std::fs::write(dir.path().join("manifest.json"), manifest.to_string()).unwrap();
+    write_manifest(dir.path(), &run_toml);
     let d = ModelDir::open(dir.path()).unwrap();
     assert_eq!((d.layout, &d.config), (CheckpointLayout::Pwm, m.config()));
     let nested = format!("[model]\nkind = \"world\"\n\n[model.transformer]\n{}", toml::to_string(m.config()).unwrap());
-    std::fs::write(dir.path().join("manifest.json"), serde_json::json!({"config": nested}).to_string()).unwrap();
+    write_manifest(dir.path(), &nested);
     assert_eq!(&ModelDir::open(dir.path()).unwrap().config, m.config());
-    std::fs::write(dir.path().join("manifest.json"), serde_json::json!({"config": "[model]\nwidth = 3\n"}).to_string()).unwrap();
+    write_manifest(dir.path(), "[model]\nwidth = 3\n");
     let e = format!("{:#}", ModelDir::open(dir.path()).err().unwrap());
     assert!(e.contains("manifest.json") && e.contains("width"), "{e}");
+    // A pwm checkpoint is read through its checksums: one changed weight byte is refused.
+    write_manifest(dir.path(), &run_toml);
+    let weights = dir.path().join("model.safetensors");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x40;
+    std::fs::write(&weights, &bytes).unwrap();
+    let e = format!("{:#}", ModelDir::open(dir.path()).err().unwrap());
+    assert!(e.contains("model.safetensors") && e.contains("corrupt"), "{e}");
+    bytes[last] ^= 0x40;
+    std::fs::write(&weights, &bytes).unwrap();
 
     // A tensor of a dtype pwm does not read (U16): the error names the file and the tensor.
     let odd = tempfile::tempdir().unwrap();

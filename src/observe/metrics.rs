@@ -40,6 +40,22 @@ pub struct StepRecord {
     pub extra: BTreeMap<String, f64>,
 }
 
+/// Rewrites a JSON-lines file (atomically) without the records whose `step` is after `step`
+/// and without lines that do not parse; leaves it alone when there is nothing to drop.
+fn keep_records_through(path: &Path, step: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let keep = |line: &&str| serde_json::from_str::<serde_json::Value>(line).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step);
+    let kept: Vec<&str> = text.lines().filter(keep).collect();
+    if kept.len() == text.lines().count() && (text.is_empty() || text.ends_with('\n')) {
+        return Ok(());
+    }
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    crate::io::durable::write_atomic(path, out.as_bytes())
+}
+
 /// Where step records go: `metrics.jsonl` always, TensorBoard when enabled.
 pub struct MetricsSink {
     jsonl: File,
@@ -48,12 +64,26 @@ pub struct MetricsSink {
 }
 
 impl MetricsSink {
-    pub fn open(run_dir: &Path, tensorboard: bool) -> Result<Self> {
+    /// Opens the sinks of a run that starts (fresh or resumed) after step `start_step`. Records
+    /// of later steps, written by an earlier process that went further before it died or was
+    /// rewound, are dropped first (as is a line torn by a crash or a full disk), so replayed
+    /// steps are not logged twice; TensorBoard gets a purge marker to the same effect.
+    pub fn open(run_dir: &Path, tensorboard: bool, start_step: u64) -> Result<Self> {
+        for name in ["metrics.jsonl", "eval.jsonl"] {
+            keep_records_through(&run_dir.join(name), start_step)?;
+        }
         let path = run_dir.join("metrics.jsonl");
         let jsonl = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
         let epath = run_dir.join("eval.jsonl");
         let eval_jsonl = OpenOptions::new().create(true).append(true).open(&epath).with_context(|| format!("cannot open {}", epath.display()))?;
-        let tb = if tensorboard { Some(EventWriter::create(&run_dir.join("tb"))?) } else { None };
+        let tb = match tensorboard {
+            true => {
+                let mut w = EventWriter::create(&run_dir.join("tb"))?;
+                w.purge_from(start_step + 1)?;
+                Some(w)
+            }
+            false => None,
+        };
         Ok(Self { jsonl, eval_jsonl, tb })
     }
 

@@ -22,6 +22,17 @@ struct Event {
     file_version: Option<String>,
     #[prost(message, optional, tag = "5")]
     summary: Option<Summary>,
+    #[prost(message, optional, tag = "6")]
+    session_log: Option<SessionLog>,
+}
+
+/// `SessionLog` of `event.proto`; status 1 = START. TensorBoard's reader drops every point of
+/// step >= the event's step that came before a START (how a resumed run hides its replayed
+/// steps; what PyTorch's `SummaryWriter(purge_step=…)` writes).
+#[derive(Clone, PartialEq, Message)]
+struct SessionLog {
+    #[prost(int32, tag = "1")]
+    status: i32,
 }
 
 #[derive(Clone, PartialEq, Message)]
@@ -69,10 +80,13 @@ impl EventWriter {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
         let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "localhost".into());
-        let path = dir.join(format!("events.out.tfevents.{}.{host}.{}", now.as_secs(), std::process::id()));
+        // TensorBoard reads a folder's files in name order; the zero-padded sub-second part keeps
+        // two runs started within one second (a resume right after a stop) in start order, which
+        // a purge marker needs.
+        let path = dir.join(format!("events.out.tfevents.{:010}.{host}.{:09}.{}", now.as_secs(), now.subsec_nanos(), std::process::id()));
         let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
         let mut w = Self { path, out: BufWriter::new(file) };
-        w.write_event(Event { wall_time: now.as_secs_f64(), step: 0, file_version: Some("brain.Event:2".into()), summary: None })?;
+        w.write_event(Event { wall_time: now.as_secs_f64(), step: 0, file_version: Some("brain.Event:2".into()), summary: None, session_log: None })?;
         Ok(w)
     }
 
@@ -92,7 +106,15 @@ impl EventWriter {
 
     fn summary(&mut self, step: u64, value: SummaryValue) -> Result<()> {
         let wall_time = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs_f64();
-        self.write_event(Event { wall_time, step: step as i64, file_version: None, summary: Some(Summary { value: vec![value] }) })
+        self.write_event(Event { wall_time, step: step as i64, file_version: None, summary: Some(Summary { value: vec![value] }), session_log: None })
+            .with_context(|| format!("cannot write {}", self.path.display()))
+    }
+
+    /// Marks a (re)start at `step`: TensorBoard forgets the points of step >= `step` written
+    /// before it (by a run that went further and was then resumed from an earlier checkpoint).
+    pub fn purge_from(&mut self, step: u64) -> Result<()> {
+        let wall_time = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs_f64();
+        self.write_event(Event { wall_time, step: step as i64, file_version: None, summary: None, session_log: Some(SessionLog { status: 1 }) })
             .with_context(|| format!("cannot write {}", self.path.display()))
     }
 

@@ -167,6 +167,20 @@ impl Default for FinetuneSchedule {
 }
 
 impl FinetuneSchedule {
+    /// Loss and DFL weights finite and not negative.
+    pub fn validate(&self, file: &str) -> Result<()> {
+        for (key, w) in [
+            ("schedule.weight_text", self.weight_text),
+            ("schedule.weight_video", self.weight_video),
+            ("schedule.weight_traj", self.weight_traj),
+            ("schedule.dfl_weights.alpha_changed", self.dfl_cfg.alpha_changed),
+            ("schedule.dfl_weights.beta_static", self.dfl_cfg.beta_static),
+        ] {
+            crate::config::limits::check_weight(file, key, w)?;
+        }
+        Ok(())
+    }
+
     /// The frame-loss weights in force: DFL's, or α = β = 1 (plain CE) with DFL off.
     pub fn frame_loss(&self) -> DflConfig {
         if self.dfl {

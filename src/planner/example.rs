@@ -75,6 +75,29 @@ impl ShardFacts {
     }
 }
 
+/// Checks the planning truth of every record before training or evaluation reads any: `ego`
+/// finite, valid `waypoints` finite, each frame's `command` one the heads know. A bad value
+/// would otherwise train on NaN or index past the command embedding; the error names the shard
+/// file, the record and the frame.
+pub fn validate_planning_records(ds: &ShardDataset) -> Result<()> {
+    let commands = 0..super::heads::NUM_COMMANDS;
+    for i in 0..ds.len() {
+        let rec = ds.get(i)?;
+        let at = || ds.describe_record(i);
+        if let Some(k) = rec["ego"].floats()?.iter().position(|v| !v.is_finite()) {
+            bail!("{}: field `ego` holds a non-finite value at frame {}", at(), k / crate::tokenize::EGO_FIELDS);
+        }
+        let (wps, valid) = (rec["waypoints"].floats()?, rec["waypoint_valid"].ints()?);
+        if let Some(k) = (0..valid.len()).find(|&k| valid[k] != 0 && wps[k * 3..k * 3 + 3].iter().any(|v| !v.is_finite())) {
+            bail!("{}: field `waypoints` holds a non-finite valid waypoint (entry {k})", at());
+        }
+        if let Some((t, c)) = rec["command"].ints()?.iter().enumerate().find(|(_, c)| !commands.contains(*c)) {
+            bail!("{}: field `command` is {c} at frame {t}, expected 0..{} (left, straight, right)", at(), commands.end);
+        }
+    }
+    Ok(())
+}
+
 /// Builds examples from clip records.
 #[derive(Debug, Clone)]
 pub struct ExampleBuilder {
@@ -221,6 +244,50 @@ mod tests {
         assert_eq!(answer_text(c, TextTask::Scene).unwrap(), "A two-lane road running straight under a clear sky; a car ahead brakes");
         assert_eq!(answer_text(c, TextTask::Action).unwrap(), "the ego vehicle slows down and keeps straight");
         assert!(answer_text(c, TextTask::None).is_none());
+    }
+
+    #[test]
+    fn bad_planning_truth_is_named_with_shard_and_record() {
+        use crate::data::shards::{FieldSpec, FieldType, Record, ShardWriter, Value};
+        let (t, w) = (2i64, 2i64);
+        let fields = vec![
+            FieldSpec { name: "ego".into(), dtype: FieldType::F32, shape: vec![t, crate::tokenize::EGO_FIELDS as i64] },
+            FieldSpec { name: "waypoints".into(), dtype: FieldType::F32, shape: vec![t, w, 3] },
+            FieldSpec { name: "waypoint_valid".into(), dtype: FieldType::I16, shape: vec![t, w] },
+            FieldSpec { name: "command".into(), dtype: FieldType::I16, shape: vec![t] },
+        ];
+        let write = |bad_ego: f32, bad_wp: f32, bad_cmd: i64| {
+            let d = tempfile::tempdir().unwrap();
+            let mut sw = ShardWriter::create(d.path(), "video_clips", fields.clone(), serde_json::json!({}), 2).unwrap();
+            for i in 0..3 {
+                let last = i == 2;
+                let mut ego = vec![0.5f32; (t as usize) * crate::tokenize::EGO_FIELDS];
+                let mut wps = vec![1.0f32; (t * w * 3) as usize];
+                if last {
+                    ego[crate::tokenize::EGO_FIELDS + 1] = bad_ego;
+                    wps[4] = bad_wp;
+                }
+                sw.push(Record::from([
+                    ("ego".into(), Value::Float(ego)),
+                    ("waypoints".into(), Value::Float(wps)),
+                    ("waypoint_valid".into(), Value::Int(vec![1; (t * w) as usize])),
+                    ("command".into(), Value::Int(vec![0, if last { bad_cmd } else { 2 }])),
+                ]))
+                .unwrap();
+            }
+            sw.finish().unwrap();
+            let ds = ShardDataset::open(d.path(), true).unwrap();
+            (validate_planning_records(&ds).err().map(|e| e.to_string()), d)
+        };
+        assert!(write(0.5, 1.0, 1).0.is_none());
+        // Record 2 is the first record of the second shard.
+        let (e, _d) = write(f32::NAN, 1.0, 1);
+        let e = e.unwrap();
+        assert!(e.contains("shard-00001.safetensors record 0") && e.contains("`ego`") && e.contains("frame 1"), "{e}");
+        let e = write(0.5, f32::INFINITY, 1).0.unwrap();
+        assert!(e.contains("`waypoints`"), "{e}");
+        let e = write(0.5, 1.0, 7).0.unwrap();
+        assert!(e.contains("`command` is 7 at frame 1"), "{e}");
     }
 
     #[test]

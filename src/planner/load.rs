@@ -47,6 +47,7 @@ impl LoadedPlanner {
         let model_cfg: PhiConfig = cfg.section("model")?;
         let dataset = ShardDataset::open(&data.shards, true).with_context(|| format!("{}: data.shards of the run", checkpoint.display()))?;
         let facts = ShardFacts::of(&dataset)?;
+        crate::planner::example::validate_planning_records(&dataset)?;
         if facts.layout.total() as i64 != model_cfg.vocab_size {
             bail!(
                 "{}: the shards' vocabulary ({} ids) does not match the checkpoint's model (vocab_size {} in {}): tokenised with another codec or text tokenizer?",

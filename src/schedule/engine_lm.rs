@@ -39,6 +39,20 @@ impl Default for TestLmConfig {
     }
 }
 
+impl TestLmConfig {
+    /// Sizes at least 1, a width the head count divides, dropout in [0, 1).
+    pub fn validate(&self, file: &str) -> Result<()> {
+        use crate::config::limits::{check_dropout, check_positive};
+        for (key, v) in [("model.hidden_size", self.hidden_size), ("model.num_layers", self.num_layers), ("model.num_heads", self.num_heads), ("model.seq_len", self.seq_len)] {
+            check_positive(file, key, v)?;
+        }
+        if self.hidden_size % self.num_heads != 0 {
+            anyhow::bail!("config {file}: key `model.hidden_size` ({}) must be divisible by `model.num_heads` ({})", self.hidden_size, self.num_heads);
+        }
+        check_dropout(file, "model.dropout", self.dropout)
+    }
+}
+
 /// `[data]` of the engine schedule.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -179,9 +193,7 @@ impl EngineLmTask {
     pub fn new(cfg: &mut Config, device: Device, kind: Kind, rank: usize, world: usize) -> Result<Self> {
         let model_cfg: TestLmConfig = cfg.section("model")?;
         let data_cfg: TestTextConfig = cfg.section("data")?;
-        if model_cfg.hidden_size % model_cfg.num_heads != 0 {
-            anyhow::bail!("config {}: key `model.hidden_size` ({}) must be divisible by `model.num_heads` ({})", cfg.source.display(), model_cfg.hidden_size, model_cfg.num_heads);
-        }
+        model_cfg.validate(&cfg.source.display().to_string())?;
         cfg.resolve_section("model", &model_cfg)?;
         cfg.resolve_section("data", &data_cfg)?;
         tch::manual_seed(cfg.run.seed as i64);

@@ -58,7 +58,7 @@ pub fn finetune_model_config(cfg: &Config, vocab_total: i64) -> Result<PhiConfig
     } else if model_cfg.vocab_size < vocab_total {
         bail!("config {file}: key `model.vocab_size` = {} is smaller than the shards' vocabulary ({vocab_total} ids)", model_cfg.vocab_size);
     }
-    model_cfg.validate()?;
+    model_cfg.validate().with_context(|| format!("config {file}"))?;
     Ok(model_cfg)
 }
 
@@ -111,7 +111,9 @@ impl FinetuneTask {
         let sched: FinetuneSchedule = cfg.section("schedule")?;
         let dataset = Arc::new(ShardDataset::open(&data.shards, true).with_context(|| format!("config {file}: data.shards"))?);
         let facts = ShardFacts::of(&dataset).with_context(|| format!("config {file}: data.shards"))?;
+        crate::planner::example::validate_planning_records(&dataset).with_context(|| format!("config {file}: data.shards"))?;
         data.validate(&file, facts.frames, facts.waypoints)?;
+        sched.validate(&file)?;
         if sched.text_task != TextTask::None && sched.weight_text <= 0.0 {
             bail!("config {file}: schedule.text_task = {:?} needs schedule.weight_text > 0 (or text_task = \"none\")", sched.text_task);
         }

@@ -17,6 +17,8 @@ use tracing::info;
 /// Runs `cfg`'s schedule in `run_dir` on this process's rank of `comm`.
 pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result<RunOutcome> {
     let device = select_device(&cfg.run, comm.local_rank())?;
+    // Rank 0 owns the run directory for the whole run (the lock goes when `_owner` drops).
+    let _owner = if comm.rank() == 0 { Some(crate::engine::run_dir::claim_run_dir(run_dir)?) } else { None };
     configure_backend(&cfg.run, device);
     let kind = param_kind(&cfg.run, device);
     let mut task: Box<dyn Task> = match cfg.run.schedule.as_str() {

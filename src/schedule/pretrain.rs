@@ -71,6 +71,26 @@ impl Default for PretrainSchedule {
     }
 }
 
+impl PretrainSchedule {
+    /// Loss and DFL weights finite and not negative; a mix cycle with at least one batch.
+    pub fn validate(&self, file: &str) -> Result<()> {
+        use crate::config::limits::check_weight;
+        for (key, w) in [
+            ("schedule.weight_video", self.weight_video),
+            ("schedule.weight_caption", self.weight_caption),
+            ("schedule.weight_text", self.weight_text),
+            ("schedule.dfl.alpha_changed", self.dfl.alpha_changed),
+            ("schedule.dfl.beta_static", self.dfl.beta_static),
+        ] {
+            check_weight(file, key, w)?;
+        }
+        if self.mix_video + self.mix_caption + self.mix_text == 0 {
+            bail!("config {file}: keys `schedule.mix_*`: the task mix needs at least one batch per cycle, got 0:0:0");
+        }
+        Ok(())
+    }
+}
+
 const TASKS: [&str; 3] = ["video", "caption", "text"];
 
 /// What the shards say about their tokens.
@@ -157,7 +177,8 @@ impl PretrainTask {
         if needed > model_cfg.max_position_embeddings {
             bail!("config {file}: video samples are {needed} tokens, more than model.max_position_embeddings = {}", model_cfg.max_position_embeddings);
         }
-        model_cfg.validate()?;
+        model_cfg.validate().with_context(|| format!("config {file}"))?;
+        sched.validate(&file)?;
         let text = Arc::new(TextTokenizer::load(&data.shards.join("tokenizer.json"))?);
         crate::text::check_fits(&text, info.layout.text_vocab_size(), info.layout.sot(), &data.shards.join("tokenizer.json"))?;
         let n_train = dataset.len().saturating_sub(data.eval_clips as u64);

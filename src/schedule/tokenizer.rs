@@ -71,6 +71,28 @@ impl Default for TokenizerSchedule {
     }
 }
 
+impl TokenizerSchedule {
+    /// Loss weights finite and not negative, a positive discriminator learning rate.
+    pub fn validate(&self, file: &str) -> Result<()> {
+        let l = &self.loss;
+        for (key, w) in [
+            ("schedule.loss.l1_weight", l.l1_weight),
+            ("schedule.loss.l1_distance_gamma", l.l1_distance_gamma),
+            ("schedule.loss.perceptual_weight", l.perceptual_weight),
+            ("schedule.loss.adversarial_weight", l.adversarial_weight),
+        ] {
+            crate::config::limits::check_weight(file, key, w)?;
+        }
+        if !(l.l1_distance_horizon > 0.0 && l.l1_distance_horizon.is_finite()) {
+            bail!("config {file}: key `schedule.loss.l1_distance_horizon`: must be a positive number, got {}", l.l1_distance_horizon);
+        }
+        if !(self.disc_lr > 0.0 && self.disc_lr.is_finite()) {
+            bail!("config {file}: key `schedule.disc_lr`: must be a positive number, got {}", self.disc_lr);
+        }
+        Ok(())
+    }
+}
+
 /// Frames of one scene as tensors in [−1, 1], [3, H, W].
 struct SceneFrames {
     hi: Vec<Tensor>,
@@ -142,6 +164,7 @@ impl TokenizerTask {
         let mut data: TokenizerData = cfg.section("data")?;
         let sched: TokenizerSchedule = cfg.section("schedule")?;
         tcfg.validate().with_context(|| format!("config {file}: [tokenizer]"))?;
+        sched.validate(&file)?;
         let [hh, hw] = tcfg.high.image_size;
         let [lh, lw] = tcfg.low.arch.image_size;
         data.synth.hi = crate::world::Resolution { height: hh as u32, width: hw as u32 };

@@ -14,6 +14,7 @@
 //! - the shard index's `meta` records the vocabulary layout the codes and text ids belong to.
 
 pub mod learned;
+pub mod out_dir;
 pub mod painter;
 pub mod patch;
 
@@ -69,6 +70,8 @@ pub struct TokenizeConfig {
     pub codec: CodecConfig,
     pub synth: SynthConfig,
     pub opendv: Option<OpenDvConfig>,
+    /// Replace the shards of another dataset found in `out` (otherwise that is refused).
+    pub replace: bool,
 }
 
 impl Default for TokenizeConfig {
@@ -84,6 +87,7 @@ impl Default for TokenizeConfig {
             codec: CodecConfig::default(),
             synth: SynthConfig::default(),
             opendv: None,
+            replace: false,
         }
     }
 }
@@ -276,6 +280,7 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         meta["synth"] = serde_json::to_value(&synth_used)?;
         meta["future_waypoints"] = serde_json::json!(w);
     }
+    out_dir::check_out_dir(&tc.out, "video_clips", &fields, &meta, tc.replace, &file)?;
     let record = |c: &RawClip, ctx: Vec<i64>, dynamic: Vec<i64>| -> Result<Record> {
         let mut r = Record::from([
             ("context".into(), Value::Int(ctx)),
@@ -306,6 +311,7 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         writer.push(r)?;
     }
     let index = writer.finish()?;
+    out_dir::remove_unlisted_shards(&tc.out, &index)?;
     text.save(&tc.out.join("tokenizer.json"))?;
     info!("tokenized {} clips of {frames} frames into {} shard(s) in {}", clips.len(), index.shards.len(), tc.out.display());
     Ok(tc.out)
