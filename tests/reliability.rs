@@ -228,7 +228,7 @@ fn mpirun_two(cfg: &Path, run: &Path, rank0: &str, rank1: &str) -> Output {
         if i == 1 {
             cmd.arg(":");
         }
-        cmd.args(["-np", "1", env!("CARGO_BIN_EXE_pwm")]).args(train_args(cfg, run, &[set, "dist.timeout_s=60"]));
+        cmd.args(["-np", "1", env!("CARGO_BIN_EXE_pwm")]).args(train_args(cfg, run, &[*set, "dist.timeout_s=60"]));
     }
     cmd.env("RUST_LOG", "info").output().unwrap()
 }

@@ -98,7 +98,7 @@ pub fn check_writable(run_dir: &Path) -> Result<()> {
     fs::create_dir_all(&ckpts).with_context(|| format!("run directory {} is not writable: cannot create {}", run_dir.display(), ckpts.display()))?;
     for dir in [run_dir, ckpts.as_path()] {
         let probe = dir.join(".pwm-write-probe");
-        let written = durable::write_synced(&probe, &vec![0u8; PROBE_BYTES]);
+        let written = durable::write_synced(&probe, &[0u8; PROBE_BYTES]);
         let _ = fs::remove_file(&probe);
         written.with_context(|| format!("run directory {} is not writable (checked before the first step)", run_dir.display()))?;
     }

@@ -29,9 +29,14 @@ pub fn sync_dir(path: &Path) -> Result<()> {
         .with_context(|| format!("cannot fsync directory {}", path.display()))
 }
 
+/// The directory holding `path` (`.` for a bare file name, whose parent is "").
+fn parent_dir(path: &Path) -> &Path {
+    path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."))
+}
+
 /// The temporary name [`write_atomic`] writes `path` under before renaming it into place.
 pub fn atomic_temp_path(path: &Path) -> std::path::PathBuf {
-    let dir = path.parent().unwrap_or(Path::new("."));
+    let dir = parent_dir(path);
     let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     dir.join(format!(".{name}.tmp-{}", std::process::id()))
 }
@@ -46,7 +51,7 @@ pub fn is_atomic_temp_name(name: &str) -> bool {
 /// Replaces `path` atomically: temp file in the same directory, fsync, rename, fsync directory.
 /// A failed write (a full disk) removes its temporary file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
+    let dir = parent_dir(path);
     let tmp = atomic_temp_path(path);
     let placed = write_synced(&tmp, bytes).and_then(|()| fs::rename(&tmp, path).with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display())));
     if placed.is_err() {

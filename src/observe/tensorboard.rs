@@ -22,7 +22,8 @@ struct Event {
     file_version: Option<String>,
     #[prost(message, optional, tag = "5")]
     summary: Option<Summary>,
-    #[prost(message, optional, tag = "6")]
+    /// Field 7 (6 is the deprecated `log_message`).
+    #[prost(message, optional, tag = "7")]
     session_log: Option<SessionLog>,
 }
 

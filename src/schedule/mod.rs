@@ -17,8 +17,6 @@ use tracing::info;
 /// Runs `cfg`'s schedule in `run_dir` on this process's rank of `comm`.
 pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result<RunOutcome> {
     let device = select_device(&cfg.run, comm.local_rank())?;
-    // Rank 0 owns the run directory for the whole run (the lock goes when `_owner` drops).
-    let _owner = if comm.rank() == 0 { Some(crate::engine::run_dir::claim_run_dir(run_dir)?) } else { None };
     configure_backend(&cfg.run, device);
     let kind = param_kind(&cfg.run, device);
     let mut task: Box<dyn Task> = match cfg.run.schedule.as_str() {
@@ -28,6 +26,9 @@ pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result
         "finetune" => Box::new(finetune::FinetuneTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
         other => bail!("config {}: key `run.schedule`: schedule {other:?} is not available in this build", cfg.source.display()),
     };
+    // Rank 0 owns the run directory for the whole run (the lock goes when `_owner` drops); the
+    // task is built first so that a config error leaves no directory behind.
+    let _owner = if comm.rank() == 0 { Some(crate::engine::run_dir::claim_run_dir(run_dir)?) } else { None };
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;
     let resolved = cfg.to_toml()?;
     if comm.rank() == 0 {
