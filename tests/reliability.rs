@@ -194,7 +194,8 @@ fn replayed_steps_are_logged_once_and_small_edges_are_clear() {
     let steps: Vec<u64> = losses(&run).into_iter().map(|(s, _)| s).collect();
     assert_eq!(steps, (1..=8).collect::<Vec<_>>());
     let out = run_python("tensorboard_read.py", &[run.join("tb").to_str().unwrap()]);
-    let v: serde_json::Value = serde_json::from_str(out.trim().lines().last().unwrap()).unwrap();
+    // TensorBoard's reader warns on stderr when it purges; the JSON is the line on stdout.
+    let v: serde_json::Value = serde_json::from_str(out.lines().find(|l| l.starts_with('{')).unwrap()).unwrap();
     let tb_steps: Vec<u64> = v["scalars"]["train/loss"].as_array().unwrap().iter().map(|e| e[0].as_u64().unwrap()).collect();
     assert_eq!(tb_steps, (1..=8).collect::<Vec<_>>());
 

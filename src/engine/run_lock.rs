@@ -88,7 +88,8 @@ impl RunLock {
             Err(std::fs::TryLockError::Error(e)) => return Err(e).with_context(|| format!("cannot lock {}", path.display())),
         }
         let stale = read_holder(&mut file);
-        write_holder(&mut file, Some(&LockHolder::me())).with_context(|| format!("cannot write the run lock {}", path.display()))?;
+        write_holder(&mut file, Some(&LockHolder::me()))
+            .with_context(|| format!("run directory {} is not writable (checked before the first step): cannot write the run lock {}", run_dir.display(), path.display()))?;
         Ok(Self { file, path, stale })
     }
 
