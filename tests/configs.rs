@@ -61,3 +61,28 @@ fn paper_pretrain_config_is_the_paper_model() {
     let p = pwm::model::PhiConfig::paper();
     assert_eq!((m.vocab_size, m.hidden_size, m.num_layers, m.num_heads, m.intermediate_size), (p.vocab_size, p.hidden_size, p.num_layers, p.num_heads, p.intermediate_size));
 }
+
+#[test]
+fn negative_loss_weights_and_bad_model_sizes_are_config_errors() {
+    let debug = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/debug");
+    let load = |name: &str, set: &str| Config::load(&debug.join(name), &[set.to_string()]).unwrap();
+    let err = |r: anyhow::Result<()>| r.unwrap_err().to_string();
+
+    let c = load("pretrain.toml", "schedule.weight_video=-1.0");
+    let e = err(c.section::<pwm::schedule::pretrain::PretrainSchedule>("schedule").unwrap().validate("pretrain.toml"));
+    assert!(e.contains("pretrain.toml") && e.contains("schedule.weight_video") && e.contains("-1"), "{e}");
+    let c = load("pretrain.toml", "schedule.dfl.beta_static=-0.4");
+    assert!(err(c.section::<pwm::schedule::pretrain::PretrainSchedule>("schedule").unwrap().validate("p")).contains("schedule.dfl.beta_static"));
+
+    let c = load("finetune_nuscenes.toml", "schedule.dfl_weights.alpha_changed=nan");
+    let e = err(c.section::<pwm::planner::config::FinetuneSchedule>("schedule").unwrap().validate("f"));
+    assert!(e.contains("schedule.dfl_weights.alpha_changed"), "{e}");
+
+    let c = load("tokenizer.toml", "schedule.loss.perceptual_weight=-2.0");
+    let e = err(c.section::<pwm::schedule::tokenizer::TokenizerSchedule>("schedule").unwrap().validate("t"));
+    assert!(e.contains("schedule.loss.perceptual_weight"), "{e}");
+
+    let c = load("engine.toml", "model.num_heads=0");
+    let e = err(c.section::<pwm::schedule::engine_lm::TestLmConfig>("model").unwrap().validate("engine.toml"));
+    assert!(e.contains("model.num_heads") && e.contains("at least 1"), "{e}");
+}
