@@ -93,15 +93,21 @@ finish() {
 ref="$work/ref"
 train "$ref" >"$work/ref.log" 2>&1 || { echo "the reference run failed:"; cat "$work/ref.log"; exit 1; }
 
-# 1. SIGKILL at a random moment, then the same command until done: bit-identical.
+# Blocks until run $1 has logged step $2 (at most a minute).
+wait_step() { for _ in $(seq 3000); do grep -q "\"step\":$2," "$1/metrics.jsonl" 2>/dev/null && return; sleep 0.02; done; }
+
+# 1. SIGKILL at a random step (steps take ~25 ms here, so the kill lands a step or two later,
+#    sometimes inside a save), then the same command until done: bit-identical.
 for i in $(seq 1 "$kills"); do
-  run="$work/kill-$i"
+  run="$work/kill-$i" at=$((1 + RANDOM % 20))
   train_bg "$run" "$run.first.log"
   pid=$!
-  sleep "$(awk -v s="$RANDOM" 'BEGIN { srand(s); printf "%.2f", 0.5 + rand() * 3 }')"
+  wait_step "$run" "$at"
   kill -9 "$pid" 2>/dev/null
   wait "$pid" 2>/dev/null
-  if finish "$run" && same_as_ref "$run"; then pass "kill -9 at a random time ($i)"; else fail "kill -9 at a random time ($i)" "see $run.log"; fi
+  status=$?
+  if [ "$status" != 137 ]; then fail "kill -9 after step $at" "the run was not killed (exit $status)"; continue; fi
+  if finish "$run" && same_as_ref "$run"; then pass "kill -9 after step $at"; else fail "kill -9 after step $at" "see $run.log"; fi
 done
 
 # 2. SIGKILL inside a save, at each failpoint.
@@ -122,7 +128,7 @@ done
 run="$work/preempt"
 train_bg "$run" "$run.first.log"
 pid=$!
-for _ in $(seq 600); do grep -q '"step":2,' "$run/metrics.jsonl" 2>/dev/null && break; sleep 0.1; done
+wait_step "$run" 2
 kill -TERM "$pid"
 if wait "$pid" && grep -q "preemption signal" "$run.first.log" && finish "$run" && same_as_ref "$run"; then pass "SIGTERM preemption"; else fail "SIGTERM preemption" "see $run.first.log and $run.log"; fi
 
