@@ -103,7 +103,8 @@ def kind(d):
     """Which implementation made a line: "pwm", or the reference and its anchor flags:
     "torch" (the Hugging Face default), "torch sparse" (--sparse-logits: lm_head at the supervised
     rows, as pwm does), "torch sparse compile" (+ --compile) and "torch sparse compile flex"
-    (+ --attention flex: FlexAttention with the PWM BlockMask)."""
+    (+ --attention flex: FlexAttention with the PWM BlockMask); for forecast / plan, "torch compile"
+    (a StaticCache with the decode steps as CUDA graphs)."""
     if d.get("impl") != "torch":
         return d.get("impl", "?")
     cmd = d.get("command", "")
@@ -114,7 +115,7 @@ def kind(d):
 
 
 # The note after the figure for each reference variant (the plain reference has none).
-KIND_NOTES = {"torch sparse": " (torch `--sparse-logits`)", "torch sparse compile": " (torch sparse + `torch.compile`)",
+KIND_NOTES = {"torch compile": " (torch StaticCache + CUDA graphs)", "torch sparse": " (torch `--sparse-logits`)", "torch sparse compile": " (torch sparse + `torch.compile`)",
               "torch sparse compile flex": " (torch sparse + compile + FlexAttention)"}
 
 

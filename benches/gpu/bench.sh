@@ -14,8 +14,8 @@
 # Knobs (environment): DEVICE (cuda), SIZE (paper), STEPS, BENCHES ("train plan forecast
 # pretrain tokenizer"), LIMIT_S (seconds per sub-benchmark, 120), BUDGET_S (skip what would start after
 # this many seconds, 480), ANCHORS (the stronger reference variants train and pretrain also run,
-# "sparse compile flex": --sparse-logits; + --compile; + --attention flex; empty for only the
-# Hugging Face default), COMPILE_LIMIT_S (per compiled run, 300: compilation is in the warm-up), PROFILE (benches whose pwm run ends with
+# "sparse compile flex": train / pretrain --sparse-logits; + --compile; + --attention flex;
+# forecast / plan --compile (static cache, CUDA graphs); empty for only the Hugging Face default), COMPILE_LIMIT_S (per compiled run, 300: compilation is in the warm-up), PROFILE (benches whose pwm run ends with
 # `--profile`, "train pretrain"; empty for none), PWM (.device/pwm), PYTHON (python).
 # CPU check of the script itself: DEVICE=cpu SIZE=tiny PWM=target/release/pwm PYTHON=.venv/bin/python OUT=/tmp/b bash benches/gpu/bench.sh
 # (the tokenizer alone: add BENCHES=tokenizer STEPS=2).
@@ -121,19 +121,19 @@ for b in $BENCHES; do
   case " $PROFILE " in *" $b "*) PROFILE_ARG=(--profile /tmp/pwm-profile) ;; esac
   run_one pwm "$b" "$PWM" bench "$b" --device "$DEVICE" --size "$SIZE" "${STEPS_ARG[@]}" "${PROFILE_ARG[@]}"
   run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" "${STEPS_ARG[@]}"
-  # The stronger anchors (train and pretrain): lm_head at the supervised rows only, as pwm
-  # trains (--sparse-logits); that under torch.compile; and with FlexAttention for the PWM mask.
-  if [ "$b" = train ] || [ "$b" = pretrain ]; then
-    for a in $ANCHORS; do
-      case "$a" in
-        sparse) extra=(--sparse-logits) ;;
-        compile) extra=(--sparse-logits --compile) ;;
-        flex) extra=(--sparse-logits --compile --attention flex) ;;
-        *) echo "unknown anchor $a (expected sparse, compile or flex)"; continue ;;
-      esac
-      run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" "${extra[@]}" "${STEPS_ARG[@]}"
-    done
-  fi
+  # The stronger anchors. train / pretrain: lm_head at the supervised rows only, as pwm trains
+  # (sparse); that under torch.compile (compile); and with FlexAttention for the PWM mask (flex).
+  # forecast / plan: a StaticCache with the decode steps replayed as CUDA graphs (compile).
+  for a in $ANCHORS; do
+    case "$b:$a" in
+      train:sparse | pretrain:sparse) extra=(--sparse-logits) ;;
+      train:compile | pretrain:compile) extra=(--sparse-logits --compile) ;;
+      train:flex | pretrain:flex) extra=(--sparse-logits --compile --attention flex) ;;
+      forecast:compile | plan:compile) extra=(--compile) ;;
+      *) continue ;;
+    esac
+    run_one torch "$b" "$PYTHON" "$(reference "$b")" "$b" --device "$DEVICE" --size "$SIZE" --commit "$COMMIT" "${extra[@]}" "${STEPS_ARG[@]}"
+  done
 done
 
 echo
@@ -197,14 +197,18 @@ for bench in ("train", "pretrain"):
 p = get("pwm", "train")
 if p and p.get("mfu") is not None:
     checks.append(("train MFU >= 40%", p["mfu"] >= 0.40))
-p, t = get("pwm", "plan"), get("torch", "plan")
+fastest = lambda bench, field: min((r for r in rows if r.get("impl") == "torch" and r.get("bench") == bench and r.get(field)),
+                                  key=lambda r: r[field], default=None)
+p, t = get("pwm", "plan"), fastest("plan", "latency_ms")
 if p and p.get("latency_ms"):
     checks.append(("plan latency <= 60 ms", p["latency_ms"] <= 60))
-    if t and t.get("latency_ms"):
-        checks.append(("plan >= 2x faster than torch", t["latency_ms"] >= 2 * p["latency_ms"]))
-p = get("pwm", "forecast")
+    if t:
+        checks.append((f"plan faster than the best torch anchor ({kind(t)}: {t['latency_ms'] / p['latency_ms']:.2f}x)", t["latency_ms"] >= p["latency_ms"]))
+p, t = get("pwm", "forecast"), fastest("forecast", "ms_per_frame")
 if p and p.get("frames_per_s"):
     checks.append(("forecast >= 300 frames/s", p["frames_per_s"] >= 300))
+    if t:
+        checks.append((f"forecast faster than the best torch anchor ({kind(t)}: {t['ms_per_frame'] / p['ms_per_frame']:.2f}x)", t["ms_per_frame"] >= p["ms_per_frame"]))
 for res in resolutions("tokenizer"):
     p, t = get("pwm", "tokenizer", res), get("torch", "tokenizer", res)
     if p and t and all(isinstance(r.get(f), (int, float)) for r in (p, t) for f in ("encode_ms", "decode_ms")):

@@ -16,9 +16,12 @@ COPIER=$!
 
 timeout "${CHECK_S:-70}" bash benches/gpu/decode_check.sh >"$OUT/decode_check.log" 2>&1
 keep decode_check.txt decode_check.log
-BUDGET_S="${BUDGET_S:-130}" LIMIT_S="${LIMIT_S:-50}" BENCHES="${BENCHES:-forecast plan tokenizer}" bash benches/gpu/bench.sh >"$OUT/bench.log" 2>&1
+# The torch anchors for decoding (ANCHORS=compile: StaticCache + CUDA graphs) compile in their warm-up.
+BUDGET_S="${BUDGET_S:-380}" LIMIT_S="${LIMIT_S:-50}" COMPILE_LIMIT_S="${COMPILE_LIMIT_S:-170}" ANCHORS="${ANCHORS-compile}" \
+  BENCHES="${BENCHES:-forecast plan tokenizer}" bash benches/gpu/bench.sh >"$OUT/bench.log" 2>&1
 keep results.jsonl bench.log bench-logs.txt nvidia-smi.txt
 for b in forecast plan; do
+  [ "$SECONDS" -lt "${EAGER_BEFORE_S:-480}" ] || { echo "no time left for the eager $b run" >>"$OUT/eager.err"; continue; }
   PWM_CUDA_GRAPHS=0 timeout 45 "$PWM" bench "$b" --device cuda --size paper >>"$OUT/eager.jsonl" 2>>"$OUT/eager.err"
   keep eager.jsonl eager.err
 done
