@@ -13,11 +13,13 @@
 //! | `train` | the same on the nuScenes planning sequence with the planning heads and losses ([`training`]) |
 //! | `forecast` | KV-cached frame-at-a-time forecasting at batch 1 ([`inference`]) |
 //! | `plan` | KV-cached planning (prefill, answer, frames, action queries) at batch 1 ([`inference`]) |
+//! | `checkpoint` | the training stall of one save, synchronous vs asynchronous, of the engine's state for the model of `--size` ([`checkpoint`]) |
 //!
 //! The model benchmarks use random, seeded weights and random codes: speed and memory do not
 //! depend on the values. `--size` picks the paper's transformer (1.49 B parameters, vocabulary
 //! 66690) or a tiny one with a small vocabulary and the SAME sequence layouts (for CPU checks).
 
+mod checkpoint;
 mod cuda_mem;
 mod data;
 pub mod flops;
@@ -34,7 +36,7 @@ use tch::{Device, Kind};
 /// Command-line options of `pwm bench`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// data, tokenizer, pretrain, train, forecast, plan, comm
+    /// data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint
     pub which: String,
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
@@ -363,7 +365,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "train" => training::train(&Ctx::new(args)?),
         "forecast" => inference::forecast(&Ctx::new(args)?),
         "plan" => inference::plan(&Ctx::new(args)?),
-        other => bail!("benchmark {other:?} is not available (have: data, tokenizer, pretrain, train, forecast, plan, comm)"),
+        "checkpoint" => checkpoint::run(&Ctx::new(args)?),
+        other => bail!("benchmark {other:?} is not available (have: data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint)"),
     }
 }
 

@@ -4,7 +4,8 @@
 //! `.tmp-step-<8 digits>/`; after a barrier rank 0 writes `manifest.json` (temp + fsync +
 //! rename), renames the directory to `step-<8 digits>` and fsyncs the parent. A directory
 //! without a manifest is not a checkpoint, so a crash at any point leaves the previous
-//! checkpoints intact. Pruning runs only after a commit.
+//! checkpoints intact. Pruning runs only after a commit. The writing (phase 2 of [`CheckpointStore::save`])
+//! may run on a writer thread (see `background.rs`): the protocol is the same.
 
 use super::manifest::*;
 use crate::dist::Communicator;
@@ -33,6 +34,34 @@ pub struct SaveRequest<'a> {
     pub files: Vec<FilePayload>,
     /// This rank's own state.
     pub rank_state: serde_json::Value,
+}
+
+/// What the commit of a save records besides the ranks' files: shared by all ranks.
+#[derive(Debug, Clone)]
+pub struct Commit {
+    pub step: u64,
+    pub trainer: serde_json::Value,
+    pub config_toml: String,
+}
+
+/// Phase 2 of a save (local to a rank, any thread): writes and fsyncs this rank's files in the
+/// temporary directory and describes them (size, CRC32C, every tensor's dtype and shape).
+pub fn write_rank_files(tmp: &Path, rank: usize, files: &[FilePayload], rank_state: serde_json::Value) -> Result<RankRecord> {
+    let mut record = RankRecord { rank, files: BTreeMap::new(), tensors: BTreeMap::new(), state: rank_state };
+    for file in files {
+        let path = tmp.join(&file.name);
+        st::save(&path, &file.tensors, None)?;
+        let (crc32c, bytes) = durable::crc32c_file(&path)?;
+        record.files.insert(file.name.clone(), FileEntry { bytes, crc32c, rank });
+        for (tname, t) in &file.tensors {
+            record.tensors.insert(
+                tname.clone(),
+                TensorEntry { file: file.name.clone(), dtype: format!("{:?}", t.kind()), shape: t.size(), flat_range: file.flat_ranges.get(tname).copied() },
+            );
+        }
+    }
+    failpoint("checkpoint.after_shards");
+    Ok(record)
 }
 
 /// The checkpoints of one run.
@@ -65,19 +94,27 @@ impl CheckpointStore {
 
     /// Writes and commits a checkpoint collectively; returns its directory. A save that fails
     /// on this rank (a full disk) removes what it wrote before the error is returned.
+    ///
+    /// The three phases are public so that the middle one, the writing, can run on a writer
+    /// thread while training goes on ([`super::AsyncSaver`]).
     pub fn save(&self, comm: &dyn Communicator, req: SaveRequest) -> Result<PathBuf> {
-        let tmp = self.root.join(format!(".tmp-{}", step_dir_name(req.step)));
-        let saved = self.save_unguarded(comm, req);
+        let tmp = self.begin(comm, req.step)?;
+        let record = write_rank_files(&tmp, comm.rank(), &req.files, req.rank_state).map_err(|e| format!("{e:#}"));
+        let saved = self.commit(comm, &Commit { step: req.step, trainer: req.trainer, config_toml: req.config_toml.to_string() }, record);
         if saved.is_err() {
             let _ = fs::remove_dir_all(&tmp);
         }
         saved
     }
 
-    fn save_unguarded(&self, comm: &dyn Communicator, req: SaveRequest) -> Result<PathBuf> {
-        let name = step_dir_name(req.step);
-        let tmp = self.root.join(format!(".tmp-{name}"));
-        let final_dir = self.root.join(&name);
+    /// The temporary directory a save of `step` writes into.
+    pub fn temp_dir(&self, step: u64) -> PathBuf {
+        self.root.join(format!(".tmp-{}", step_dir_name(step)))
+    }
+
+    /// Phase 1 (collective): rank 0 makes a fresh, empty temporary directory for `step`.
+    pub fn begin(&self, comm: &dyn Communicator, step: u64) -> Result<PathBuf> {
+        let tmp = self.temp_dir(step);
         if comm.rank() == 0 {
             fs::create_dir_all(&self.root).with_context(|| format!("cannot create {}", self.root.display()))?;
             if tmp.exists() {
@@ -86,45 +123,39 @@ impl CheckpointStore {
             fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
         }
         comm.barrier()?;
+        Ok(tmp)
+    }
 
-        let mut record = RankRecord { rank: comm.rank(), files: BTreeMap::new(), tensors: BTreeMap::new(), state: req.rank_state };
-        for file in &req.files {
-            let path = tmp.join(&file.name);
-            st::save(&path, &file.tensors, None)?;
-            let (crc32c, bytes) = durable::crc32c_file(&path)?;
-            record.files.insert(file.name.clone(), FileEntry { bytes, crc32c, rank: comm.rank() });
-            for (tname, t) in &file.tensors {
-                record.tensors.insert(
-                    tname.clone(),
-                    TensorEntry {
-                        file: file.name.clone(),
-                        dtype: format!("{:?}", t.kind()),
-                        shape: t.size(),
-                        flat_range: file.flat_ranges.get(tname).copied(),
-                    },
-                );
-            }
-        }
-        failpoint("checkpoint.after_shards");
+    /// Phase 3 (collective): gathers every rank's record of phase 2 (or its error, so that all
+    /// ranks fail alike rather than some waiting for a rank that gave up), then rank 0 writes the
+    /// sealed manifest, renames the directory into place and prunes.
+    pub fn commit(&self, comm: &dyn Communicator, c: &Commit, record: std::result::Result<RankRecord, String>) -> Result<PathBuf> {
+        let tmp = self.temp_dir(c.step);
+        let final_dir = self.root.join(step_dir_name(c.step));
         let gathered = comm.all_gather_bytes(&serde_json::to_vec(&record)?)?;
+        let mut records = Vec::with_capacity(gathered.len());
+        for (rank, bytes) in gathered.iter().enumerate() {
+            let r: std::result::Result<RankRecord, String> =
+                serde_json::from_slice(bytes).with_context(|| format!("decoding rank {rank}'s checkpoint record"))?;
+            records.push(r.map_err(|e| anyhow!("checkpoint of step {}: rank {rank} could not write its files: {e}", c.step))?);
+        }
 
         if comm.rank() == 0 {
             let mut manifest = Manifest {
                 format: FORMAT.into(),
                 version: VERSION,
-                step: req.step,
+                step: c.step,
                 world_size: comm.world_size(),
                 code_version: crate::code_version().into(),
                 created_unix: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0),
-                trainer: req.trainer,
-                config: req.config_toml.to_string(),
+                trainer: c.trainer.clone(),
+                config: c.config_toml.clone(),
                 files: BTreeMap::new(),
                 tensors: BTreeMap::new(),
                 ranks: Vec::new(),
                 manifest_crc32c: None,
             };
-            for bytes in gathered {
-                let r: RankRecord = serde_json::from_slice(&bytes).context("decoding a rank's checkpoint record")?;
+            for r in records {
                 for (k, v) in r.files {
                     if manifest.files.insert(k.clone(), v).is_some() {
                         bail!("checkpoint file {k} written by two ranks");

@@ -149,6 +149,11 @@ pub struct CheckpointConfig {
     /// `run.precision`, …), and `"global_batch"` for a global-batch change when resharding.
     /// Every change is logged either way.
     pub allow_changes: Vec<String>,
+    /// Write checkpoints on a background thread: the step loop pauses only to copy the state
+    /// into host memory (pinned on CUDA); the commit follows once the files are written, and
+    /// the next save, the end of the run or a preemption waits for it. `false` writes each
+    /// save before the next step.
+    pub async_save: bool,
 }
 
 impl Default for CheckpointConfig {
@@ -161,6 +166,7 @@ impl Default for CheckpointConfig {
             on_corrupt: "fallback".into(),
             init_from: String::new(),
             allow_changes: Vec::new(),
+            async_save: true,
         }
     }
 }

@@ -1,7 +1,6 @@
 //! What the engine itself puts into a checkpoint and takes back out: model weights, optimizer
 //! state (sharded by flat-buffer range), counters, scaler, and the task's own state.
 
-use super::task::Task;
 use crate::checkpoint::{load_tensor, FilePayload, Manifest};
 use crate::optim::{AdamW, FlatParams, LossScaler};
 use anyhow::{anyhow, bail, Context, Result};
@@ -41,14 +40,13 @@ pub fn layout_digest(flat: &FlatParams) -> String {
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// The files this rank writes: the model and extras (rank 0), and the optimizer state: its own
-/// shard under ZeRO-1, else (replicated state) rank 0 alone.
-pub fn payload(rank: usize, flat: &FlatParams, opt: &AdamW, task: &dyn Task, zero1: bool) -> Vec<FilePayload> {
+/// The files this rank writes: the model and the task's extra tensors (rank 0), and the
+/// optimizer state: its own shard under ZeRO-1, else (replicated state) rank 0 alone.
+pub fn payload(rank: usize, flat: &FlatParams, opt: &AdamW, extra: Vec<(String, Tensor)>, zero1: bool) -> Vec<FilePayload> {
     let mut files = Vec::new();
     if rank == 0 {
         let tensors = flat.named().map(|(n, t)| (n.to_string(), t.detach())).collect();
         files.push(FilePayload { name: MODEL_FILE.into(), tensors, flat_ranges: BTreeMap::new() });
-        let extra = task.extra_tensors();
         if !extra.is_empty() {
             files.push(FilePayload { name: EXTRA_FILE.into(), tensors: extra, flat_ranges: BTreeMap::new() });
         }

@@ -4,7 +4,7 @@
 use super::runtime::{is_set, peak_host_mem_gib, seed_micro_batch};
 use super::state::{self, TrainerState};
 use super::task::Task;
-use crate::checkpoint::{find_resume_point, CheckpointStore, SaveRequest};
+use crate::checkpoint::{AsyncSaver, find_resume_point, CheckpointStore, SaveRequest};
 use crate::config::Config;
 use crate::dist::Communicator;
 use crate::observe::profiler::ProfileWindow;
@@ -148,6 +148,7 @@ impl Engine<'_> {
         let flops_per_token = task.flops_per_token();
         let (mut window_start, mut window_steps, mut window_tokens, mut window_samples, mut window_wait) = (Instant::now(), 0u64, 0u64, 0u64, 0f64);
         let mut profile = ProfileWindow::new(&cfg.logging.profile_steps, self.run_dir, rank, flat.device())?;
+        let mut saver = AsyncSaver::new(flat.device());
 
         while ts.step < stop_at {
             let step = ts.step;
@@ -279,11 +280,17 @@ impl Engine<'_> {
                 }
             }
 
-            // maybe checkpoint: on cadence, at the end, at stop_at, or when preempted.
+            // maybe checkpoint: on cadence, at the end, at stop_at, or when preempted. A save
+            // written in the background commits at the first step boundary after its writers finish.
+            if let Some(dir) = saver.poll(&store, self.comm)? {
+                outcome.last_checkpoint = Some(dir);
+            }
             let preempted = self.preempted()?;
             let due = cfg.checkpoint.every > 0 && ts.step % cfg.checkpoint.every == 0;
             if due || last || preempted {
-                outcome.last_checkpoint = Some(self.save(&store, &ts, &flat, &opt, task)?);
+                if let Some(dir) = self.save(&store, &mut saver, &ts, &flat, &opt, task, last || preempted)? {
+                    outcome.last_checkpoint = Some(dir);
+                }
             }
             if preempted {
                 warn!("preemption signal: checkpoint committed at step {}, exiting", ts.step);
@@ -340,18 +347,31 @@ impl Engine<'_> {
         Ok(self.comm.all_reduce_f64(&[local])?[0] > 0.0)
     }
 
-    fn save(&self, store: &CheckpointStore, ts: &TrainerState, flat: &FlatParams, opt: &AdamW, task: &dyn Task) -> Result<PathBuf> {
+    /// Saves the state of step `ts.step`: written before the next step, or (with
+    /// `checkpoint.async_save`) snapshotted now and written in the background; `wait` (the last
+    /// step, a preemption) commits it before returning. Returns the directory committed now.
+    #[allow(clippy::too_many_arguments)]
+    fn save(&self, store: &CheckpointStore, saver: &mut AsyncSaver, ts: &TrainerState, flat: &FlatParams, opt: &AdamW, task: &dyn Task, wait: bool) -> Result<Option<PathBuf>> {
         let t0 = Instant::now();
         let rank = self.comm.rank();
+        let config_toml = self.cfg.to_toml()?;
         let req = SaveRequest {
             step: ts.step,
             trainer: serde_json::to_value(ts)?,
-            config_toml: &self.cfg.to_toml()?,
-            files: state::payload(rank, flat, opt, task, self.cfg.dist.zero1 && self.comm.world_size() > 1),
+            config_toml: &config_toml,
+            files: state::payload(rank, flat, opt, if rank == 0 { task.extra_tensors() } else { Vec::new() }, self.cfg.dist.zero1 && self.comm.world_size() > 1),
             rank_state: task.state(),
         };
-        let dir = store.save(self.comm, req)?;
-        info!("checkpoint {} saved in {:.2}s", dir.display(), t0.elapsed().as_secs_f64());
-        Ok(dir)
+        if !self.cfg.checkpoint.async_save {
+            let dir = store.save(self.comm, req)?;
+            info!("checkpoint {} saved in {:.2}s", dir.display(), t0.elapsed().as_secs_f64());
+            return Ok(Some(dir));
+        }
+        let (previous, timing) = saver.start(store, self.comm, req)?;
+        info!("checkpoint of step {}: training paused {:.2}s for the snapshot; writing in the background", ts.step, timing.stall_s);
+        if wait {
+            return saver.finish(store, self.comm);
+        }
+        Ok(previous)
     }
 }

@@ -51,9 +51,17 @@ pub fn is_atomic_temp_name(name: &str) -> bool {
 /// Replaces `path` atomically: temp file in the same directory, fsync, rename, fsync directory.
 /// A failed write (a full disk) removes its temporary file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    replace_atomic_with(path, |tmp| write_synced(tmp, bytes))
+}
+
+/// As [`write_atomic`], with the content written by `write` into the temporary file (for
+/// content streamed to disk rather than held in memory whole); this fsyncs it afterwards.
+pub fn replace_atomic_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let dir = parent_dir(path);
     let tmp = atomic_temp_path(path);
-    let placed = write_synced(&tmp, bytes).and_then(|()| fs::rename(&tmp, path).with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display())));
+    let placed = write(&tmp)
+        .and_then(|()| sync_file(&tmp))
+        .and_then(|()| fs::rename(&tmp, path).with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display())));
     if placed.is_err() {
         let _ = fs::remove_file(&tmp);
     }

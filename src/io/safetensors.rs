@@ -52,21 +52,51 @@ pub fn tensor_bytes(t: &Tensor) -> Result<Vec<u8>> {
     Ok(data)
 }
 
+/// A host-resident, contiguous tensor seen as a safetensors view: its bytes are borrowed, not
+/// copied, so a file is streamed to disk straight from the tensors' memory.
+struct HostView<'a> {
+    tensor: &'a Tensor,
+    dtype: Dtype,
+    shape: Vec<usize>,
+}
+
+impl safetensors::View for HostView<'_> {
+    fn dtype(&self) -> Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        if self.data_len() == 0 {
+            return std::borrow::Cow::Borrowed(&[]); // an empty tensor may have no storage at all
+        }
+        // SAFETY: the tensor is on the host and contiguous (`save` makes it so) and borrowed for
+        // the view's lifetime, so its `data_len` bytes at `data_ptr` stay valid and unchanged.
+        std::borrow::Cow::Borrowed(unsafe { std::slice::from_raw_parts(self.tensor.data_ptr() as *const u8, self.data_len()) })
+    }
+    fn data_len(&self) -> usize {
+        self.tensor.numel() * self.tensor.kind().elt_size_in_bytes()
+    }
+}
+
 /// Writes `tensors` (any device) to `path` with optional string metadata: to a temporary name,
 /// fsynced, then renamed into place, so a reader that has `path` memory-mapped keeps its
-/// (unchanged) old file and never sees a half-written one.
+/// (unchanged) old file and never sees a half-written one. Host tensors are streamed from their
+/// own memory (no second copy of a multi-GB checkpoint); device tensors are copied to the host
+/// first.
 pub fn save(path: &Path, tensors: &[(String, Tensor)], metadata: Option<HashMap<String, String>>) -> Result<()> {
-    let mut owned = Vec::with_capacity(tensors.len());
-    for (name, t) in tensors {
-        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-        owned.push((name.clone(), dtype_of(t.kind()).with_context(|| format!("tensor {name}"))?, shape, tensor_bytes(t)?));
-    }
-    let views = owned
+    let host: Vec<(&str, Tensor)> = tensors.iter().map(|(n, t)| (n.as_str(), t.to_device(Device::Cpu).contiguous())).collect();
+    let views = host
         .iter()
-        .map(|(n, d, s, b)| Ok((n.as_str(), TensorView::new(*d, s.clone(), b).map_err(|e| anyhow!("tensor {n}: {e}"))?)))
+        .map(|(n, t)| {
+            let dtype = dtype_of(t.kind()).with_context(|| format!("tensor {n}"))?;
+            Ok((*n, HostView { tensor: t, dtype, shape: t.size().iter().map(|&d| d as usize).collect() }))
+        })
         .collect::<Result<Vec<_>>>()?;
-    let bytes = safetensors::serialize(views, &metadata).with_context(|| format!("serialising {}", path.display()))?;
-    super::durable::write_atomic(path, &bytes)
+    super::durable::replace_atomic_with(path, |tmp| {
+        safetensors::serialize_to_file(views, &metadata, tmp).map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
+    })
 }
 
 /// A memory-mapped safetensors file.
