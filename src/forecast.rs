@@ -1,4 +1,4 @@
-//! Forecasting future frames with the world model (MODEL.md §4, §7): KV-cached generation in
+//! Forecasting future frames with the world model (docs/MODEL.md §4, §7): KV-cached generation in
 //! which each future frame is ONE forward step of its `dynamic_tokens + 2` tokens, because the
 //! output at position p of frame t predicts position p of frame t + 1.
 //!

@@ -1,4 +1,4 @@
-//! The unified token vocabulary of PWM (MODEL.md §2): text ids, `[PAD]`, the special tokens, the
+//! The unified token vocabulary of PWM (docs/MODEL.md §2): text ids, `[PAD]`, the special tokens, the
 //! high-resolution (context) image codes, Show-o's mask token and the low-resolution (dynamic)
 //! image codes, all in one id space shared by the embedding and lm_head.
 //!

@@ -102,7 +102,7 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
     Ok(())
 }
 
-/// Greedy answer tokens of the timed plan (MODEL.md §7 allows up to 30; the reference does 20).
+/// Greedy answer tokens of the timed plan (docs/MODEL.md §7 allows up to 30; the reference does 20).
 const ANSWER_TOKENS: usize = 20;
 
 pub fn plan(ctx: &Ctx) -> Result<()> {

@@ -203,7 +203,7 @@ pub fn pretrain(ctx: &Ctx) -> Result<()> {
     Ok(())
 }
 
-/// Geometry of the nuScenes planning sequence (MODEL.md §7, public code).
+/// Geometry of the nuScenes planning sequence (docs/MODEL.md §7, public code).
 pub struct NuscenesLayout {
     pub prompt: usize,
     pub history: usize,

@@ -1,6 +1,6 @@
 //! Saving, finding, verifying and pruning checkpoints in `<run dir>/checkpoints/`.
 //!
-//! Commit protocol (ENGINE.md, "Checkpoints"): every rank writes and fsyncs its files in
+//! Commit protocol (docs/ENGINE.md, "Checkpoints"): every rank writes and fsyncs its files in
 //! `.tmp-step-<8 digits>/`; after a barrier rank 0 writes `manifest.json` (temp + fsync +
 //! rename), renames the directory to `step-<8 digits>` and fsyncs the parent. A directory
 //! without a manifest is not a checkpoint, so a crash at any point leaves the previous

@@ -1,6 +1,6 @@
 //! `pwm eval`: the metric report (Markdown + JSON) of a planner.
 //!
-//! Two forms (ENGINE.md, "Command-line and layout contract"):
+//! Two forms (docs/ENGINE.md, "Command-line and layout contract"):
 //! - `pwm eval --checkpoint DIR [--set k=v]...` evaluates a fine-tuned checkpoint (implemented by
 //!   [`crate::planner::eval_checkpoint`]);
 //! - `pwm eval --dataset DIR --predictions FILE.json [--protocol NAME] [--out DIR]` scores

@@ -1,4 +1,4 @@
-//! The command line: one binary, a subcommand per job (ENGINE.md, "Command-line and layout
+//! The command line: one binary, a subcommand per job (docs/ENGINE.md, "Command-line and layout
 //! contract").
 
 pub mod ckpt;

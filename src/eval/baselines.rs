@@ -1,4 +1,4 @@
-//! The two baselines every planning report compares against (METRICS.md §2 lists NAVSIM's
+//! The two baselines every planning report compares against (docs/METRICS.md §2 lists NAVSIM's
 //! numbers for both): constant velocity and the ego-status MLP. Both read only
 //! [`EvalCase::ego_status`], so they run on any source.
 //!

@@ -2,7 +2,7 @@
 //! against, the scoring itself (L2 and collision under both published protocols, the NAVSIM PDM
 //! score where a scene carries one), the report (`metrics.json` + Markdown) and BEV plots.
 //!
-//! Layering (STYLE.md): evaluation uses `data`, `world` and `metrics` and never the engine, so a
+//! Layering (docs/ARCHITECTURE.md): evaluation uses `data`, `world` and `metrics` and never the engine, so a
 //! planner's outputs can be scored without a training run (`pwm eval --predictions`), and the
 //! fine-tuning schedule can score its own forecasts with the very same code.
 //!

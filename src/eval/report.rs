@@ -1,7 +1,7 @@
 //! The evaluation report: every method's scores plus free-form numbers and notes, written as
 //! `metrics.json` (machine-readable, field names stable: scripts and the project's checks read
 //! them) and `report.md` (one table per metric family, a row per method, the protocol named in
-//! each table's title, as METRICS.md asks).
+//! each table's title, as docs/METRICS.md asks).
 
 use super::score::{Horizons, MethodScores};
 use crate::io::durable::write_atomic;

@@ -1,6 +1,6 @@
 //! Scoring one method's predictions on a set of [`EvalCase`]s: L2 and collision at 1/2/3 s under
-//! both published protocols (METRICS.md §1) and, where every case carries a PDM scene and the
-//! predictions are NAVSIM's 8 poses, the PDM score with all its sub-scores (METRICS.md §2).
+//! both published protocols (docs/METRICS.md §1) and, where every case carries a PDM scene and the
+//! predictions are NAVSIM's 8 poses, the PDM score with all its sub-scores (docs/METRICS.md §2).
 //!
 //! Both protocols are always computed, because papers disagree on them and a reader must be
 //! able to compare with either; `--protocol` only picks the headline.

@@ -1,4 +1,4 @@
-//! Dynamic Focal Loss (MODEL.md §4): per-token cross-entropy of the next-frame predictions,
+//! Dynamic Focal Loss (docs/MODEL.md §4): per-token cross-entropy of the next-frame predictions,
 //! weighted by `beta_static` where the label equals the input token at that position (the code
 //! did not change since the previous frame) and by `alpha_changed` otherwise. Down-weighting the
 //! static background makes the model spend its capacity on what moves.

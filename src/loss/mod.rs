@@ -1,5 +1,5 @@
 //! Training losses of the world model, computed in fp32 whatever the logits' dtype:
-//! - [`dfl`]: the Dynamic Focal Loss over next-frame predictions (MODEL.md §4);
+//! - [`dfl`]: the Dynamic Focal Loss over next-frame predictions (docs/MODEL.md §4);
 //! - [`ce`]: per-token cross-entropy and the shifted next-token CE of the text tasks;
 //! - [`sparse`]: the same two losses from hidden states, with `lm_head` applied only at the
 //!   supervised rows (what training uses; the dense forms serve evaluation and the tests).

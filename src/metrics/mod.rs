@@ -1,4 +1,4 @@
-//! Evaluation metrics, defined exactly as METRICS.md, each protocol a switch named in reports.
+//! Evaluation metrics, defined exactly as docs/METRICS.md, each protocol a switch named in reports.
 
 pub mod frechet;
 pub mod pdms;

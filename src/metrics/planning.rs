@@ -1,4 +1,4 @@
-//! nuScenes open-loop planning metrics (METRICS.md §1): L2 and box collision, with every
+//! nuScenes open-loop planning metrics (docs/METRICS.md §1): L2 and box collision, with every
 //! protocol switch, all named in the report.
 //!
 //! Frame: the ego frame of the sample, x forward, y left, metres; waypoints at 0.5 s, so the

@@ -1,4 +1,4 @@
-//! Self-attention of a Phi block with Show-o's qk-layernorm (MODEL.md §1):
+//! Self-attention of a Phi block with Show-o's qk-layernorm (docs/MODEL.md §1):
 //! q/k/v projections with bias → split heads → LayerNorm(head dim) on q and k (optional) →
 //! partial RoPE → scaled dot-product attention with an additive mask → dense with bias.
 //!

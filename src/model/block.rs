@@ -1,5 +1,5 @@
 //! One Phi decoder block: a single shared pre-LayerNorm feeding attention and the MLP in
-//! parallel, `x = x + attn(ln(x)) + mlp(ln(x))` (MODEL.md §1).
+//! parallel, `x = x + attn(ln(x)) + mlp(ln(x))` (docs/MODEL.md §1).
 //!
 //! Legend: B batch, L tokens, D hidden, F MLP width.
 

@@ -5,7 +5,7 @@
 //! variable (cast to the variable's dtype, moved to its device), one tensor at a time. Every
 //! variable must be found with the right shape; the only accepted mismatch is a checkpoint with
 //! fewer vocabulary rows than the model when a [`VocabLayout`] is given, in which case the missing
-//! rows are filled per MODEL.md §2 ([`extend_vocab_rows`]).
+//! rows are filled per docs/MODEL.md §2 ([`extend_vocab_rows`]).
 
 use crate::model::config::PhiConfig;
 use crate::model::model_dir::{CheckpointLayout, ModelDir};

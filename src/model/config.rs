@@ -1,4 +1,4 @@
-//! Configuration of the Phi-1.5 / Show-o transformer (MODEL.md §1) and its conversion to and from
+//! Configuration of the Phi-1.5 / Show-o transformer (docs/MODEL.md §1) and its conversion to and from
 //! the Hugging Face `config.json` of `PhiForCausalLM`.
 
 use anyhow::{bail, Context, Result};

@@ -27,7 +27,7 @@ use tracing::warn;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StepHead {
     /// The next image frame's ids `[1, T]`: `sod`, the argmax over dynamic-code ids
-    /// `codes_lo .. codes_lo + codes_n` at rows `1 .. T − 1`, `eod` (MODEL.md §4: the output at
+    /// `codes_lo .. codes_lo + codes_n` at rows `1 .. T − 1`, `eod` (docs/MODEL.md §4: the output at
     /// a frame position predicts the same position of the next frame).
     NextFrame { sod: i64, eod: i64, codes_lo: i64, codes_n: i64 },
     /// The next token `[1, 1]`: the argmax over ids `lo .. lo + n` at the last row.

@@ -1,4 +1,4 @@
-//! Preallocated key/value cache for incremental decoding (MODEL.md §7: text token by token, then
+//! Preallocated key/value cache for incremental decoding (docs/MODEL.md §7: text token by token, then
 //! each future frame of 30 tokens in ONE step).
 //!
 //! Keys and values of every layer live in buffers of `max_len` positions allocated once; a forward

@@ -1,4 +1,4 @@
-//! The PWM transformer: Phi-1.5 with Show-o's qk-layernorm (MODEL.md §1), its KV cache, and
+//! The PWM transformer: Phi-1.5 with Show-o's qk-layernorm (docs/MODEL.md §1), its KV cache, and
 //! loading / saving of Hugging Face, Show-o and pwm model directories.
 //!
 //! Files: [`config`] (sizes, HF `config.json`), [`layers`] (linear, LayerNorm), [`rotary`]

@@ -4,7 +4,7 @@
 //! built at the root path loads and saves HF / Show-o checkpoints by name.
 //!
 //! The forward is split so that schedules can (a) replace embeddings at chosen positions (command,
-//! ego and action-query slots, MODEL.md §7) between [`Phi::embed`] and [`Phi::forward_embeds`], and
+//! ego and action-query slots, docs/MODEL.md §7) between [`Phi::embed`] and [`Phi::forward_embeds`], and
 //! (b) read final-LayerNorm hidden states at chosen positions (the action head) before
 //! [`Phi::lm_head`].
 //!

@@ -1,4 +1,4 @@
-//! Growing the vocabulary of a pretrained checkpoint to the PWM layout (MODEL.md §2).
+//! Growing the vocabulary of a pretrained checkpoint to the PWM layout (docs/MODEL.md §2).
 //!
 //! PWM appends the dynamic-code rows to Show-o's embedding and lm_head (weight and bias) and
 //! initialises them by copying Show-o's image-code rows 50305..58496 — in general, the context-code

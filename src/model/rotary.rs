@@ -1,4 +1,4 @@
-//! Partial rotary position embedding of Phi (MODEL.md §1): the first `rotary_dim` dims of every
+//! Partial rotary position embedding of Phi (docs/MODEL.md §1): the first `rotary_dim` dims of every
 //! head are rotated with the rotate-half convention (`emb = cat(freqs, freqs)`,
 //! `rotate_half(x) = cat(-x2, x1)`), the remaining head dims pass through unchanged.
 //!

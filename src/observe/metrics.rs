@@ -8,7 +8,7 @@ use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::Path;
 
-/// Dense bf16 peak TFLOP/s per GPU, matched by substring of the device name (ENGINE.md).
+/// Dense bf16 peak TFLOP/s per GPU, matched by substring of the device name (docs/ENGINE.md).
 /// The one place this fact lives.
 const PEAK_TFLOPS_BF16: &[(&str, f64)] = &[("H200", 989.0), ("H100", 989.0), ("A800", 312.0), ("A100", 312.0)];
 

@@ -3,7 +3,7 @@
 //! Every trainable parameter of a model becomes a view into ONE contiguous buffer, and every
 //! gradient a view into one flat gradient buffer. The optimizer step is then a handful of large
 //! kernels over the buffer, the gradient all-reduce one call per bucket, clipping one norm, and
-//! ZeRO sharding a slice (ENGINE.md, "Parameters, optimizer, precision").
+//! ZeRO sharding a slice (docs/ENGINE.md, "Parameters, optimizer, precision").
 //!
 //! How (tch 0.24): `set_data` makes each existing VarStore variable share the buffer's storage,
 //! so the model's own tensors are re-pointed in place and keep their autograd identity. After the

@@ -1,4 +1,4 @@
-//! Config sections of the planning fine-tuning schedule (MODEL.md §7): `[data]` says which
+//! Config sections of the planning fine-tuning schedule (docs/MODEL.md §7): `[data]` says which
 //! frames and targets a sample holds, `[schedule]` the losses and the ablation switches,
 //! `[schedule.heads]` the sizes of the planning heads around the transformer.
 
@@ -177,7 +177,7 @@ impl FinetuneSchedule {
     }
 }
 
-/// `[schedule.heads]`: widths of the planning heads (MODEL.md §7: 1024).
+/// `[schedule.heads]`: widths of the planning heads (docs/MODEL.md §7: 1024).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct HeadsConfig {

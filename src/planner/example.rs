@@ -1,4 +1,4 @@
-//! One fine-tuning example from a token-shard clip: the planning sequence of MODEL.md §7 built
+//! One fine-tuning example from a token-shard clip: the planning sequence of docs/MODEL.md §7 built
 //! by [`build_planning_sample`] around a current frame, with its command, ego vector and
 //! waypoint targets; and the batch tensors the heads and the losses need.
 //!

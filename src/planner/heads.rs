@@ -1,4 +1,4 @@
-//! The planning heads around the transformer (MODEL.md §7):
+//! The planning heads around the transformer (docs/MODEL.md §7):
 //! - a learned command embedding (3 rows: 0 left, 1 right, 2 straight) written over the
 //!   command slot's token embedding;
 //! - an ego MLP (n → hidden SiLU → D) written over the ego slot;

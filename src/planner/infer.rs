@@ -1,4 +1,4 @@
-//! KV-cached planning inference (MODEL.md §7), batch 1:
+//! KV-cached planning inference (docs/MODEL.md §7), batch 1:
 //! 1. prefill the prompt, history, context frames and the command / ego slots in one call;
 //! 2. generate the answer greedily, one token per call, up to `<|eot|>` or the token budget;
 //! 3. feed the seed frame (the current frame) and then each forecast frame as ONE

@@ -1,4 +1,4 @@
-//! Planning with the world model (MODEL.md §7): the fine-tuning sequence's examples and
+//! Planning with the world model (docs/MODEL.md §7): the fine-tuning sequence's examples and
 //! targets, the heads around the transformer, KV-cached planning inference and the
 //! checkpoint-level evaluation behind `pwm plan` / `pwm eval --checkpoint`.
 

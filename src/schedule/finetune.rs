@@ -1,4 +1,4 @@
-//! Schedule 3: planning fine-tuning (MODEL.md §7). The PWM transformer reads history frames,
+//! Schedule 3: planning fine-tuning (docs/MODEL.md §7). The PWM transformer reads history frames,
 //! the command and the ego status, answers in text, forecasts the future frames and plans the
 //! trajectory through its action queries.
 //!

@@ -1,4 +1,4 @@
-//! Schedule 2: PWM pretraining on token shards (MODEL.md §6). Next-frame video generation with
+//! Schedule 2: PWM pretraining on token shards (docs/MODEL.md §6). Next-frame video generation with
 //! the Dynamic Focal Loss, mixed 3:1:1 by batch with image captioning and text language
 //! modelling (loss weights 1.0 / 0.5 / 0.5).
 //!

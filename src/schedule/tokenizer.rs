@@ -1,4 +1,4 @@
-//! Schedule 1: the context-guided image tokenizer as a VQ-GAN (MODEL.md §5).
+//! Schedule 1: the context-guided image tokenizer as a VQ-GAN (docs/MODEL.md §5).
 //!
 //! Two stages, chosen by `tokenizer.train_high`:
 //! - `true`: train Q_h (MAGVIT-v2) alone on context-resolution frames. The paper starts from

@@ -87,7 +87,7 @@ impl SampleBuilder {
         Ok(ids)
     }
 
-    /// Next-frame labels (MODEL.md §4): the output at position p of frame `from` is trained on the
+    /// Next-frame labels (docs/MODEL.md §4): the output at position p of frame `from` is trained on the
     /// token at position p of frame `to` (start/end slots included), and marked unchanged where
     /// that token equals the input token.
     pub fn link_frames(&mut self, from: Range<usize>, to: Range<usize>) -> Result<()> {

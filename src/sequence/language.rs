@@ -1,4 +1,4 @@
-//! Sequences of the two language tasks of pretraining (MODEL.md §3, §6), Show-o style:
+//! Sequences of the two language tasks of pretraining (docs/MODEL.md §3, §6), Show-o style:
 //!
 //! - captioning: `<|mmu|> <|soi|> codes <|eoi|> <|sot|> caption <|eot|>`; everything up to
 //!   `<|eoi|>` is one bidirectional prefix (visible to every row), the text is causal, and the

@@ -1,4 +1,4 @@
-//! The attention-mask rule of MODEL.md §3, in ONE place.
+//! The attention-mask rule of docs/MODEL.md §3, in ONE place.
 //!
 //! Every sequence describes its attention with an [`AttnSpec`]: for each position, the exclusive
 //! end of the columns it may see (its *horizon*) and whether it is `[PAD]`. The three kinds of

@@ -10,7 +10,7 @@
 //! A planning sample uses both; pretraining batches use one (the task mix is by batch).
 //!
 //! Files: [`mask`] (THE mask rule), [`builder`] (shared pushes), [`video`], [`language`]
-//! (captioning, text-only), [`planning`] (MODEL.md §7), [`collate`](mod@collate) (padding + batch mask),
+//! (captioning, text-only), [`planning`] (docs/MODEL.md §7), [`collate`](mod@collate) (padding + batch mask),
 //! [`rows`] (the supervised output rows the losses score).
 
 pub mod builder;

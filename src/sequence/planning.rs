@@ -1,4 +1,4 @@
-//! The planning fine-tuning sequence of MODEL.md §7:
+//! The planning fine-tuning sequence of docs/MODEL.md §7:
 //!
 //! ```text
 //! <|mmu|> <|t2d|> [system prompt] [<|soi|> history context <|eoi|>] [history × (<|sod|> 28 <|eod|>)]

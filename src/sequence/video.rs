@@ -1,4 +1,4 @@
-//! Video pretraining sequences (MODEL.md §4, §6): low-resolution frames `<|sod|> 28 codes <|eod|>`
+//! Video pretraining sequences (docs/MODEL.md §4, §6): low-resolution frames `<|sod|> 28 codes <|eod|>`
 //! in time order, with a high-resolution context frame `<|soi|> 448 codes <|eoi|>` entering before
 //! the low-resolution frame it belongs to (once per second: every `context_every`-th frame).
 //!

@@ -1,5 +1,5 @@
 //! `pwm tokenize`: a dataset (the synthetic world, or an OpenDV-layout root) → token shards
-//! that pretraining reads by memory mapping (DATA.md, "Pre-tokenised shards").
+//! that pretraining reads by memory mapping (docs/FORMATS.md, "Token shards").
 //!
 //! Output directory:
 //! - `index.json` + `shard-*.safetensors`: one `video_clips` record per clip with the context

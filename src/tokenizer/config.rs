@@ -1,4 +1,4 @@
-//! Configuration of the two-branch context-guided tokenizer (MODEL.md §5).
+//! Configuration of the two-branch context-guided tokenizer (docs/MODEL.md §5).
 //!
 //! `TokenizerConfig::paper()` (= `Default`) gives the paper-scale sizes: Show-o's MAGVIT-v2 for the
 //! high-resolution context branch Q_h and the same structure, plus cross-attention and a 2×2
@@ -255,7 +255,7 @@ impl LowResConfig {
 }
 
 impl TokenizerConfig {
-    /// Paper scale (MODEL.md §5): Q_h 256×448 → 16×28 = 448 codes, Q_l 128×224 → 4×7 = 28 codes.
+    /// Paper scale (docs/MODEL.md §5): Q_h 256×448 → 16×28 = 448 codes, Q_l 128×224 → 4×7 = 28 codes.
     pub fn paper() -> Self {
         Self { high: MagvitConfig::default(), low: LowResConfig::default(), train_high: false }
     }

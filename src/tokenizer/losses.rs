@@ -1,4 +1,4 @@
-//! Losses of the tokenizer's VQ-GAN schedule (MODEL.md §5, "Training"), as plain functions.
+//! Losses of the tokenizer's VQ-GAN schedule (docs/MODEL.md §5, "Training"), as plain functions.
 //!
 //! Generator (Q_l) loss = `l1_weight · L1_w + perceptual_weight · LPIPS + adversarial_weight ·
 //! a(step) · (−mean D(x̂)) + commit + entropy`, where

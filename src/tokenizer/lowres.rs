@@ -1,4 +1,4 @@
-//! The low-resolution dynamic branch Q_l of PWM's context-guided tokenizer (MODEL.md §5).
+//! The low-resolution dynamic branch Q_l of PWM's context-guided tokenizer (docs/MODEL.md §5).
 //!
 //! Encoder: the MAGVIT-v2 encoder with self → cross → self attention to the Q_h encoder
 //! features of the context frames inserted twice: after the downsample that reaches the latent

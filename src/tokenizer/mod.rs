@@ -1,4 +1,4 @@
-//! PWM's two-branch context-guided VQ tokenizer (MODEL.md §5).
+//! PWM's two-branch context-guided VQ tokenizer (docs/MODEL.md §5).
 //!
 //! - [`magvit`]: Show-o's MAGVIT-v2 (encoder, decoder, LFQ), the frozen high-resolution context
 //!   branch Q_h: 256×448 → 16×28 = 448 codes of an 8192-entry implicit codebook.

@@ -1,4 +1,4 @@
-//! Perceptual loss of the VQ-GAN recipe: LPIPS v0.1 on a VGG16 trunk (METRICS.md §3).
+//! Perceptual loss of the VQ-GAN recipe: LPIPS v0.1 on a VGG16 trunk (docs/METRICS.md §3).
 //!
 //! `d(x, y) = Σ_layers mean_hw( w_l · (n(f_l(x)) − n(f_l(y)))² )`, where f_l are the VGG16 features
 //! after relu1_2, relu2_2, relu3_3, relu4_3, relu5_3 of the inputs scaled by the fixed LPIPS layer

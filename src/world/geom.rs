@@ -2,7 +2,7 @@
 //! planar poses, frame transforms, yaw ⇄ quaternion (w, x, y, z) conversions, interpolation and
 //! deterministic per-purpose random streams.
 //!
-//! Conventions (METRICS.md §1): the ego frame has x forward, y left, z up (metres); yaw is
+//! Conventions (docs/METRICS.md §1): the ego frame has x forward, y left, z up (metres); yaw is
 //! counter-clockwise from the global x axis (radians).
 
 use rand_chacha::rand_core::SeedableRng;

@@ -1,4 +1,4 @@
-//! The synthetic driving world, pwm's embedded default data source (DATA.md): a procedural road
+//! The synthetic driving world, pwm's embedded default data source (docs/DATA.md): a procedural road
 //! graph, IDM traffic, a kinematic-bicycle ego, a pinhole front camera with nuScenes CAM_FRONT
 //! intrinsics, ground truth for planning, and exporters to a native layout, the nuScenes layout
 //! and the OpenDV-YouTube layout.

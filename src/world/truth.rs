@@ -3,7 +3,7 @@
 //! native writer stores it as JSON.
 //!
 //! Frames: global coordinates are the map's (x east-like, y north-like, metres); ego-frame values
-//! have x forward, y left, origin at the rear axle on the ground (METRICS.md §1).
+//! have x forward, y left, origin at the rear axle on the ground (docs/METRICS.md §1).
 
 use super::agents::ObjectClass;
 use super::caption::caption;
@@ -19,7 +19,7 @@ pub const CMD_LEFT: u8 = 0;
 pub const CMD_RIGHT: u8 = 1;
 /// PWM command encoding: go straight.
 pub const CMD_STRAIGHT: u8 = 2;
-/// Lateral offset (m) of the last waypoint beyond which the command is a turn (METRICS.md §1).
+/// Lateral offset (m) of the last waypoint beyond which the command is a turn (docs/METRICS.md §1).
 pub const COMMAND_THRESHOLD_M: f64 = 2.0;
 /// The waypoint (1-based, 0.5 s apart) whose lateral offset defines the command: 6 = 3 s.
 pub const COMMAND_WAYPOINT: usize = 6;

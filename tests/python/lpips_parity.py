@@ -9,7 +9,7 @@ file in that layout, and the per-sample LPIPS distance of two random image batch
   OUT/lpips.safetensors     weights (`features.{i}.{weight,bias}`, `lin{k}.model.1.weight`)
   OUT/lpips_io.safetensors  x, y, d (per-sample distance)
 
-Written from the LPIPS definition (METRICS.md §3): fixed scaling layer, features after relu1_2,
+Written from the LPIPS definition (docs/METRICS.md §3): fixed scaling layer, features after relu1_2,
 relu2_2, relu3_3, relu4_3, relu5_3, unit-normalised over channels (eps 1e-10), squared
 difference, non-negative 1x1 weights, spatial mean, sum over layers.
 

@@ -13,7 +13,7 @@ saves inputs and outputs:
   OUT/io.safetensors       inputs, pre-quant latents, codes, LFQ losses, reconstructions
 
 The network is the project's one PyTorch implementation, benches/reference/tokenizer_net.py
-(plain torch.nn modules written from MODEL.md §5, whose attribute names give the state-dict
+(plain torch.nn modules written from docs/MODEL.md §5, whose attribute names give the state-dict
 keys), which the tokenizer benchmark also runs. Every weight is randomised, norm affines and
 position embeddings included, and the seed is advanced until every latent value is at least
 1e-4 away from 0, so the code indices are a fair exact comparison.

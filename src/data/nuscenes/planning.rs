@@ -1,4 +1,4 @@
-//! Planning samples from a nuScenes database (MODEL.md §7): per keyframe, the history and future
+//! Planning samples from a nuScenes database (docs/MODEL.md §7): per keyframe, the history and future
 //! camera frames of the full-rate chain, 6 future waypoints at the next keyframes (0.5 s apart)
 //! in the current ego frame with a mask, the command, a 13-value ego status, and the boxes of
 //! other objects in the current ego frame at the current and every future keyframe (for the

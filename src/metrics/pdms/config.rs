@@ -1,4 +1,4 @@
-//! Every constant of the NAVSIM v1.1 PDM score (METRICS.md §2), grouped by the stage that uses
+//! Every constant of the NAVSIM v1.1 PDM score (docs/METRICS.md §2), grouped by the stage that uses
 //! it. The defaults are the published values; tests and ablations may vary them.
 
 use anyhow::{bail, Result};
@@ -111,7 +111,7 @@ pub struct ScoringConfig {
     /// the rear axle, is "behind" (rear-end hits are not at fault; TTC's wide check skips it).
     pub behind_angle_deg: f64,
     /// TTC: an object within this angle (degrees) of the ego heading is "ahead". NAVSIM calls
-    /// nuPlan's `is_agent_ahead` with its default, 20°; METRICS.md says 30°.
+    /// nuPlan's `is_agent_ahead` with its default, 20°; docs/METRICS.md §2 gives the benchmark's description, 30°.
     pub ahead_angle_deg: f64,
     /// TTC look-ahead times in seconds (the ego moves on at its current velocity).
     pub ttc_horizons_s: Vec<f64>,

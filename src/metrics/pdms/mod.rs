@@ -1,4 +1,4 @@
-//! NAVSIM v1.1 PDM score (METRICS.md §2) on scenes given as plain data.
+//! NAVSIM v1.1 PDM score (docs/METRICS.md §2) on scenes given as plain data.
 //!
 //! `PDMS = NC · DAC · (5·EP + 5·TTC + 2·C) / 12`, averaged over scenes.
 //!
@@ -11,7 +11,7 @@
 //! 4. EP divides the agent's progress by the larger of it and PDM-Closed's ([`mod@reference`]).
 //!
 //! All constants live in [`PdmConfig`]; the defaults follow NAVSIM v1.1's code where it is more
-//! specific than (or differs from) METRICS.md:
+//! specific than (or differs from) docs/METRICS.md:
 //! - TTC "ahead" cone 20° (nuPlan's `is_agent_ahead` default, which NAVSIM uses), not 30°;
 //!   TTC takes the objects' real states at the look-ahead time (not a constant-velocity
 //!   projection) and skips steps with ego speed < 0.005 m/s;

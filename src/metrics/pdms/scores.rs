@@ -2,7 +2,7 @@
 //! area compliance), TTC (time to collision within bound) and raw progress, following NAVSIM
 //! v1.1's `PDMScorer`.
 //!
-//! - Objects overlapping the ego at t = 0 are ignored by NC and TTC at every step (METRICS.md;
+//! - Objects overlapping the ego at t = 0 are ignored by NC and TTC at every step (docs/METRICS.md;
 //!   NAVSIM's planner does this, its scorer starts from an empty list).
 //! - NC, per step and object: collision type in NAVSIM's order — ego stopped (≤
 //!   `ego_stopped_speed`) → not at fault; object stopped (static objects always; agents by the

@@ -132,7 +132,7 @@ fn intersections_widen_the_ttc_check() {
     scene.intersections.push(rect(-10.0, 30.0, -10.0, 10.0));
     let r = score(&scene, &traj);
     assert_eq!((r.nc, r.ttc), (1.0, 0.0), "{}", brief(&r));
-    // the projected overlap is real: with METRICS.md's 30° "ahead" cone the van counts anywhere
+    // the projected overlap is real: with docs/METRICS.md's 30° "ahead" cone the van counts anywhere
     scene.intersections.clear();
     let mut cfg = PdmConfig::default();
     cfg.scoring.ahead_angle_deg = 30.0;

@@ -1,5 +1,5 @@
 //! Turning the planner's poses into the simulated states the PDM score judges: interpolation,
-//! an LQR tracker and a kinematic bicycle model at the rear axle (METRICS.md §2), as NAVSIM's
+//! an LQR tracker and a kinematic bicycle model at the rear axle (docs/METRICS.md §2), as NAVSIM's
 //! `PDMSimulator` (`BatchLQRTracker` + `BatchKinematicBicycleModel`) does it.
 //!
 //! - Interpolation: the current pose (origin, heading 0) is prepended at t = 0 and x, y and the
