@@ -5,6 +5,7 @@ pub mod cuda_graph;
 pub mod runtime;
 pub mod state;
 mod task;
+mod throughput;
 mod trainer;
 
 pub use task::{MicroBatch, Task};

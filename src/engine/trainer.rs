@@ -1,10 +1,13 @@
-//! The step loop. It reads as the recipe:
-//! get batch → forward → loss → backward → reduce → check → clip → step → log → maybe checkpoint.
+//! The step loop. [`Engine::run`] reads as the recipe: restore (resume or start fresh), then per
+//! step: get batch → forward → loss → backward ([`Engine::forward_backward`]) → reduce → check →
+//! clip → step ([`Engine::step`]) → log ([`Engine::log_step`]) → evaluate → maybe checkpoint
+//! ([`Engine::maybe_checkpoint`]).
 
 use super::runtime::{is_set, peak_host_mem_gib, seed_micro_batch};
 use super::state::{self, TrainerState};
 use super::task::Task;
-use crate::checkpoint::{find_resume_point, CheckpointStore, SaveRequest};
+use super::throughput::ThroughputWindow;
+use crate::checkpoint::{find_resume_point, CheckpointStore, ResumePoint, SaveRequest};
 use crate::config::Config;
 use crate::dist::Communicator;
 use crate::observe::profiler::ProfileWindow;
@@ -43,37 +46,113 @@ pub struct Engine<'a> {
     pub device_name: String,
 }
 
+/// What the optimizer trains: the flat parameter buffer, AdamW over this rank's shard of it,
+/// and the counters that go into a checkpoint.
+struct Training {
+    flat: FlatParams,
+    opt: AdamW,
+    ts: TrainerState,
+    /// ZeRO-1: each rank keeps the optimizer state of one equal slice of the (padded) buffer.
+    zero1: bool,
+}
+
+/// This rank's sums over the micro-batches of one step, still on the device.
+struct LocalSums {
+    loss: Tensor,
+    /// Each part is averaged over the micro-batches that carry it (in a task mix, a task's loss
+    /// appears in only some of them): (sum, count).
+    parts: BTreeMap<String, (Tensor, u32)>,
+    tokens: u64,
+    samples: u64,
+    data_wait_s: f64,
+}
+
+/// One finished step, with values averaged (losses) or summed (tokens, samples) over ranks.
+struct StepOutput {
+    loss: f64,
+    losses: BTreeMap<String, f64>,
+    grad_norm: f64,
+    lr: f64,
+    tokens: u64,
+    samples: u64,
+    /// This rank's data wait.
+    data_wait_s: f64,
+}
+
 impl Engine<'_> {
     /// Trains `task` to `train.steps` (or `train.stop_at`), resuming when the run directory
     /// holds a checkpoint.
     pub fn run(&self, task: &mut dyn Task) -> Result<RunOutcome> {
         let cfg = self.cfg;
         let rank = self.comm.rank();
-        let world = self.comm.world_size();
         let store = CheckpointStore::new(self.run_dir, cfg.checkpoint.keep);
-        let resume = find_resume_point(&store, &cfg.checkpoint)?;
+        let mut t = self.restore(&store, task)?;
+
+        let lr_curve = LrSchedule::from_config(&cfg.optim, cfg.train.steps);
+        let mut sink = if rank == 0 { Some(MetricsSink::open(self.run_dir, cfg.logging.tensorboard)?) } else { None };
+        let progress = Progress::new(&cfg.run.name, cfg.train.steps, cfg.logging.progress && rank == 0);
+        progress.set_position(t.ts.step);
+        let stop_at = if cfg.train.stop_at > 0 { cfg.train.stop_at.min(cfg.train.steps) } else { cfg.train.steps };
+        let mut outcome = RunOutcome { step: t.ts.step, stopped_early: false, last_loss: f64::NAN, last_checkpoint: None, eval: BTreeMap::new() };
+        let mut window = ThroughputWindow::new(peak_tflops(&self.device_name), task.flops_per_token(), self.comm.world_size());
+        let mut profile = ProfileWindow::new(&cfg.logging.profile_steps, self.run_dir, rank, t.flat.device())?;
+
+        while t.ts.step < stop_at {
+            profile.before_step(t.ts.step + 1);
+            let out = self.step(&mut t, task, &lr_curve)?;
+            outcome.step = t.ts.step;
+            outcome.last_loss = out.loss;
+            progress.set_position(t.ts.step);
+            progress.set_message(format!("loss {:.4}", out.loss));
+            window.add(out.tokens, out.samples, out.data_wait_s);
+
+            let step = t.ts.step;
+            if step % cfg.train.log_every.max(1) == 0 || step == stop_at || step == 1 {
+                self.log_step(&out, &t.ts, &mut window, sink.as_mut(), &progress)?;
+            }
+            profile.after_step(step);
+            if (cfg.train.eval_every > 0 && step % cfg.train.eval_every == 0) || step == cfg.train.steps {
+                outcome.eval = self.evaluate(step, task, sink.as_mut())?;
+            }
+            if self.maybe_checkpoint(&store, &t, task, step == stop_at, &mut outcome)? {
+                break;
+            }
+        }
+        progress.finish();
+        if t.ts.step < cfg.train.steps && !outcome.stopped_early {
+            outcome.stopped_early = true;
+            info!("stopped at step {} (train.stop_at); the same command resumes", t.ts.step);
+        }
+        Ok(outcome)
+    }
+
+    /// Packs the task's parameters into the flat buffer and builds the optimizer, then restores
+    /// both (and the task) from the newest valid checkpoint, or starts fresh: from
+    /// `checkpoint.init_from` when set, with every rank on rank 0's initial weights.
+    fn restore(&self, store: &CheckpointStore, task: &mut dyn Task) -> Result<Training> {
+        let cfg = self.cfg;
+        let world = self.comm.world_size();
+        let resume = find_resume_point(store, &cfg.checkpoint)?;
         if resume.is_none() && !cfg.checkpoint.init_from.is_empty() {
             info!("fresh run: initial weights from {}", cfg.checkpoint.init_from);
             task.init_from(Path::new(&cfg.checkpoint.init_from))?;
         }
 
-        // ZeRO-1: each rank keeps the optimizer state of one equal slice of the (padded) buffer.
         let zero1 = cfg.dist.zero1 && world > 1;
         let mut flat = FlatParams::adopt_padded(task.named_parameters(), default_decay_rule, world as i64)?;
         if resume.is_none() {
-            // Every rank starts from rank 0's initial weights.
             self.comm.broadcast(&mut flat.data, 0)?;
         }
         let shard = if zero1 {
-            let r = crate::dist::shard_range(flat.padded_len() as usize, world, rank);
+            let r = crate::dist::shard_range(flat.padded_len() as usize, world, self.comm.rank());
             r.start as i64..r.end as i64
         } else {
             0..flat.numel()
         };
-        let mut opt = AdamW::new(AdamWParams::from(&cfg.optim), &flat.data, flat.decay_len, shard, zero1);
-        let fp16 = flat.kind() == Kind::Half;
+        let opt = AdamW::new(AdamWParams::from(&cfg.optim), &flat.data, flat.decay_len, shard, zero1);
         let o = &cfg.optim;
-        let mut ts = TrainerState {
+        let fp16 = flat.kind() == Kind::Half;
+        let ts = TrainerState {
             scaler: Some(LossScaler::new(fp16, o.loss_scale_init, o.loss_scale_growth_interval, o.loss_scale_backoff)),
             layout_digest: state::layout_digest(&flat),
             param_dtype: format!("{:?}", flat.kind()),
@@ -81,202 +160,209 @@ impl Engine<'_> {
         };
         info!("{} trainable parameters ({:?}), world size {world}", flat.numel(), flat.kind());
 
-        if let Some(rp) = &resume {
-            for (dir, why) in &rp.skipped {
-                warn!("skipping damaged checkpoint {}: {why}", dir.display());
-            }
-            let saved: TrainerState = serde_json::from_value(rp.manifest.trainer.clone())
-                .map_err(|e| anyhow::anyhow!("{}: trainer state: {e}", rp.dir.display()))?;
-            if saved.layout_digest != ts.layout_digest {
-                bail!("{}: parameter layout differs from this model (was the config changed?)", rp.dir.display());
-            }
-            state::load_model(&rp.dir, &rp.manifest, &flat)?;
-            state::load_optimizer(&rp.dir, &rp.manifest, &flat, &mut opt, saved.adam_step)?;
-            // Task states hold global stream positions (identical on every rank), which is what
-            // lets a run saved on N ranks resume on M; anything rank-specific cannot convert.
-            let rank_state = if rp.manifest.world_size == world {
-                &rp.manifest.ranks[rank]
-            } else if rp.manifest.ranks.windows(2).all(|w| w[0] == w[1]) {
-                info!("resharding: checkpoint saved with {} ranks, resuming with {world}", rp.manifest.world_size);
-                &rp.manifest.ranks[0]
-            } else {
-                bail!(
-                    "{} was saved with {} ranks whose data positions differ; they cannot be converted to {world} ranks",
-                    rp.dir.display(),
-                    rp.manifest.world_size
-                );
-            };
-            task.load_state(rank_state)?;
-            if rp.manifest.tensors.contains_key(state::EXTRA_FILE) || rp.manifest.files.contains_key(state::EXTRA_FILE) {
-                let extra = crate::io::safetensors::load_all(&rp.dir.join(state::EXTRA_FILE))?;
-                task.load_extra_tensors(&extra)?;
-            }
-            ts = TrainerState { layout_digest: ts.layout_digest, param_dtype: ts.param_dtype, ..saved };
-            info!("resumed from {} (step {})", rp.dir.display(), ts.step);
-        } else {
-            info!("fresh run in {}", self.run_dir.display());
+        let mut t = Training { flat, opt, ts, zero1 };
+        match &resume {
+            Some(rp) => self.resume(rp, &mut t, task)?,
+            None => info!("fresh run in {}", self.run_dir.display()),
         }
+        Ok(t)
+    }
 
-        let sched = LrSchedule::from_config(&cfg.optim, cfg.train.steps);
-        let mut sink = if rank == 0 { Some(MetricsSink::open(self.run_dir, cfg.logging.tensorboard)?) } else { None };
-        let progress = Progress::new(&cfg.run.name, cfg.train.steps, cfg.logging.progress && rank == 0);
-        progress.set_position(ts.step);
-        let accum = cfg.train.grad_accum;
-        let stop_at = if cfg.train.stop_at > 0 { cfg.train.stop_at.min(cfg.train.steps) } else { cfg.train.steps };
-        let mut outcome = RunOutcome { step: ts.step, stopped_early: false, last_loss: f64::NAN, last_checkpoint: None, eval: BTreeMap::new() };
-        let peak = peak_tflops(&self.device_name);
-        let flops_per_token = task.flops_per_token();
-        let (mut window_start, mut window_steps, mut window_tokens, mut window_samples, mut window_wait) = (Instant::now(), 0u64, 0u64, 0u64, 0f64);
-        let mut profile = ProfileWindow::new(&cfg.logging.profile_steps, self.run_dir, rank, flat.device())?;
+    /// Loads weights, optimizer state, counters and the task's state from `rp`.
+    fn resume(&self, rp: &ResumePoint, t: &mut Training, task: &mut dyn Task) -> Result<()> {
+        for (dir, why) in &rp.skipped {
+            warn!("skipping damaged checkpoint {}: {why}", dir.display());
+        }
+        let saved: TrainerState = serde_json::from_value(rp.manifest.trainer.clone())
+            .map_err(|e| anyhow::anyhow!("{}: trainer state: {e}", rp.dir.display()))?;
+        if saved.layout_digest != t.ts.layout_digest {
+            bail!("{}: parameter layout differs from this model (was the config changed?)", rp.dir.display());
+        }
+        state::load_model(&rp.dir, &rp.manifest, &t.flat)?;
+        state::load_optimizer(&rp.dir, &rp.manifest, &t.flat, &mut t.opt, saved.adam_step)?;
+        task.load_state(self.rank_state(rp)?)?;
+        if rp.manifest.tensors.contains_key(state::EXTRA_FILE) || rp.manifest.files.contains_key(state::EXTRA_FILE) {
+            let extra = crate::io::safetensors::load_all(&rp.dir.join(state::EXTRA_FILE))?;
+            task.load_extra_tensors(&extra)?;
+        }
+        let fresh = std::mem::take(&mut t.ts);
+        t.ts = TrainerState { layout_digest: fresh.layout_digest, param_dtype: fresh.param_dtype, ..saved };
+        info!("resumed from {} (step {})", rp.dir.display(), t.ts.step);
+        Ok(())
+    }
 
-        while ts.step < stop_at {
-            let step = ts.step;
-            profile.before_step(step + 1);
-            let lr = sched.lr(step);
-            let scale = ts.scaler.as_ref().map(|s| s.scale()).unwrap_or(1.0);
+    /// This rank's task state in `rp`, resharded when the world size changed. Task states hold
+    /// global stream positions (identical on every rank), which is what lets a run saved on N
+    /// ranks resume on M; anything rank-specific cannot convert.
+    fn rank_state<'m>(&self, rp: &'m ResumePoint) -> Result<&'m serde_json::Value> {
+        let (rank, world) = (self.comm.rank(), self.comm.world_size());
+        let m = &rp.manifest;
+        if m.world_size == world {
+            return Ok(&m.ranks[rank]);
+        }
+        if m.ranks.windows(2).all(|w| w[0] == w[1]) {
+            info!("resharding: checkpoint saved with {} ranks, resuming with {world}", m.world_size);
+            return Ok(&m.ranks[0]);
+        }
+        bail!("{} was saved with {} ranks whose data positions differ; they cannot be converted to {world} ranks", rp.dir.display(), m.world_size)
+    }
 
-            // get batch → forward → loss → backward, over the micro-batches.
-            flat.zero_grads();
-            let mut loss_sum = Tensor::zeros([], (Kind::Float, flat.device()));
-            // Each part is averaged over the micro-batches that carry it (in a task mix, a
-            // task's loss appears in only some of them).
-            let mut parts: BTreeMap<String, (Tensor, u32)> = BTreeMap::new();
-            let (mut tokens, mut samples, mut wait) = (0u64, 0u64, 0f64);
-            for micro in 0..accum {
-                seed_micro_batch(cfg.run.seed, step, micro, rank);
-                let mb = task.micro_batch(step, micro)?;
-                (&mb.loss * (scale / accum as f64)).backward();
-                flat.bind_grads();
-                loss_sum += mb.loss.detach().to_kind(Kind::Float);
-                for (k, v) in mb.parts {
-                    let v = v.detach().to_kind(Kind::Float);
-                    let e = parts.entry(k).or_insert_with(|| (Tensor::zeros([], (Kind::Float, v.device())), 0));
-                    e.0 += v;
-                    e.1 += 1;
-                }
-                tokens += mb.tokens;
-                samples += mb.samples;
-                wait += mb.data_wait_s;
+    /// One optimizer step: the micro-batches, the reduction over ranks, the non-finite check,
+    /// then clip and step (unless refused); advances the counters either way.
+    fn step(&self, t: &mut Training, task: &mut dyn Task, lr_curve: &LrSchedule) -> Result<StepOutput> {
+        let step = t.ts.step;
+        let lr = lr_curve.lr(step);
+        let scale = t.ts.scaler.as_ref().map(|s| s.scale()).unwrap_or(1.0);
+        let local = self.forward_backward(&mut t.flat, task, step, scale)?;
+
+        // reduce: average gradients (and take the loss scale out) over ranks.
+        let mut grad = self.reduce_gradients(&mut t.flat, &t.opt.shard, t.zero1, scale)?;
+        // This host read of the norm and the loss is the step's one sync point: the non-finite
+        // decision needs it.
+        let norm = self.global_norm(&grad, t.zero1)?;
+        let out = self.reduce_sums(local, norm, lr)?;
+
+        if self.accept(&mut t.ts, step, out.loss, norm)? {
+            clip_grad_norm(&mut grad, norm, self.cfg.optim.clip_norm);
+            t.opt.step(lr, &grad, &t.flat.data)?;
+            if t.zero1 {
+                // Every rank stepped its slice; gather the updated parameters everywhere.
+                crate::dist::all_gather_flat(self.comm, &mut t.flat.data)?;
             }
+            task.after_step(step)?;
+        }
+        t.ts.adam_step = t.opt.step;
+        t.ts.step += 1;
+        t.ts.tokens_seen += out.tokens;
+        t.ts.samples_seen += out.samples;
+        Ok(out)
+    }
 
-            // reduce: average gradients (and take the loss scale out) over ranks.
-            let mut grad = self.reduce_gradients(&mut flat, &opt.shard, zero1, scale)?;
-            // This host read of the norm and the loss is the step's one sync point: the
-            // non-finite decision needs it.
-            let norm = self.global_norm(&grad, zero1)?;
-            let mut host = vec![loss_sum.double_value(&[]) / accum as f64, tokens as f64, samples as f64];
-            let part_names: Vec<String> = parts.keys().cloned().collect();
-            host.extend(parts.values().map(|(sum, n)| sum.double_value(&[]) / *n as f64));
-            let global = self.comm.all_reduce_f64(&host)?;
-            let loss = global[0] / world as f64;
-            let (g_tokens, g_samples) = (global[1] as u64, global[2] as u64);
-
-            // check: a non-finite loss or gradient norm refuses the step on every rank alike.
-            let finite = loss.is_finite() && norm.is_finite();
-            let overflow = ts.scaler.as_mut().is_some_and(|s| s.update(finite));
-            let refused = if overflow {
-                warn!("step {}: fp16 overflow, loss scale now {}", step + 1, ts.scaler.as_ref().map(|s| s.scale()).unwrap_or(1.0));
-                true
-            } else if !finite {
-                if cfg.optim.nonfinite == "stop" {
-                    bail!("step {}: non-finite loss ({loss}) or gradient norm ({norm}); stopping (optim.nonfinite = \"stop\"; \"skip\" skips up to optim.max_skips steps)", step + 1);
-                }
-                ts.skipped_steps += 1;
-                if ts.skipped_steps > cfg.optim.max_skips {
-                    bail!("step {}: {} non-finite steps skipped, more than optim.max_skips = {}", step + 1, ts.skipped_steps, cfg.optim.max_skips);
-                }
-                warn!("step {}: non-finite loss ({loss}) or gradient norm ({norm}); step skipped ({} so far)", step + 1, ts.skipped_steps);
-                true
-            } else {
-                false
-            };
-
-            // clip → step.
-            if !refused {
-                clip_grad_norm(&mut grad, norm, cfg.optim.clip_norm);
-                opt.step(lr, &grad, &flat.data)?;
-                if zero1 {
-                    // Every rank stepped its slice; gather the updated parameters everywhere.
-                    crate::dist::all_gather_flat(self.comm, &mut flat.data)?;
-                }
-                task.after_step(step)?;
+    /// get batch → forward → loss → backward, over the micro-batches of optimizer step `step`;
+    /// gradients accumulate in the flat gradient buffer.
+    fn forward_backward(&self, flat: &mut FlatParams, task: &mut dyn Task, step: u64, scale: f64) -> Result<LocalSums> {
+        let (accum, rank) = (self.cfg.train.grad_accum, self.comm.rank());
+        flat.zero_grads();
+        let mut sums = LocalSums { loss: Tensor::zeros([], (Kind::Float, flat.device())), parts: BTreeMap::new(), tokens: 0, samples: 0, data_wait_s: 0.0 };
+        for micro in 0..accum {
+            seed_micro_batch(self.cfg.run.seed, step, micro, rank);
+            let mb = task.micro_batch(step, micro)?;
+            (&mb.loss * (scale / accum as f64)).backward();
+            flat.bind_grads();
+            sums.loss += mb.loss.detach().to_kind(Kind::Float);
+            for (k, v) in mb.parts {
+                let v = v.detach().to_kind(Kind::Float);
+                let e = sums.parts.entry(k).or_insert_with(|| (Tensor::zeros([], (Kind::Float, v.device())), 0));
+                e.0 += v;
+                e.1 += 1;
             }
-            ts.adam_step = opt.step;
-            ts.step += 1;
-            ts.tokens_seen += g_tokens;
-            ts.samples_seen += g_samples;
-            outcome.step = ts.step;
-            outcome.last_loss = loss;
-            progress.set_position(ts.step);
-            progress.set_message(format!("loss {loss:.4}"));
-            window_steps += 1;
-            window_tokens += g_tokens;
-            window_samples += g_samples;
-            window_wait += wait;
+            sums.tokens += mb.tokens;
+            sums.samples += mb.samples;
+            sums.data_wait_s += mb.data_wait_s;
+        }
+        Ok(sums)
+    }
 
-            // log.
-            let last = ts.step == stop_at;
-            if ts.step % cfg.train.log_every.max(1) == 0 || last || ts.step == 1 {
-                let dt = window_start.elapsed().as_secs_f64().max(1e-9);
-                let tokens_per_s = window_tokens as f64 / dt;
-                let mfu = peak.filter(|_| flops_per_token > 0.0).map(|p| tokens_per_s * flops_per_token / (p * 1e12 * world as f64));
-                let record = StepRecord {
-                    step: ts.step,
-                    loss,
-                    losses: part_names.iter().cloned().zip(global[3..].iter().map(|v| v / world as f64)).collect(),
-                    grad_norm: norm,
-                    lr,
-                    tokens_per_s,
-                    samples_per_s: window_samples as f64 / dt,
-                    step_time_s: dt / window_steps.max(1) as f64,
-                    data_wait_s: window_wait,
-                    peak_mem_gib: peak_host_mem_gib(),
-                    mfu,
-                    tokens_seen: ts.tokens_seen,
-                    samples_seen: ts.samples_seen,
-                    skipped_steps: ts.skipped_steps,
-                    extra: BTreeMap::new(),
-                };
-                if let Some(s) = &mut sink {
-                    s.record(&record)?;
-                }
-                let line = format!("step {:>6}/{} loss {loss:.4} lr {lr:.3e} gnorm {norm:.3} tok/s {tokens_per_s:.0}", ts.step, cfg.train.steps);
-                if cfg.logging.progress && rank == 0 {
-                    progress.println(&line);
-                }
-                info!(step = ts.step, loss, lr, grad_norm = norm, tokens_per_s, "train");
-                (window_start, window_steps, window_tokens, window_samples, window_wait) = (Instant::now(), 0, 0, 0, 0.0);
-            }
-            profile.after_step(ts.step);
-            let eval_due = cfg.train.eval_every > 0 && ts.step % cfg.train.eval_every == 0;
-            if eval_due || ts.step == cfg.train.steps {
-                outcome.eval = task.evaluate(ts.step, sink.as_mut())?;
-                if !outcome.eval.is_empty() {
-                    info!(step = ts.step, metrics = ?outcome.eval, "eval");
-                    if let Some(s) = &mut sink {
-                        s.record_eval(ts.step, &outcome.eval)?;
-                    }
-                }
-            }
+    /// Averages the loss and its parts, and sums tokens and samples, over ranks (one small
+    /// all-reduce of host values).
+    fn reduce_sums(&self, local: LocalSums, grad_norm: f64, lr: f64) -> Result<StepOutput> {
+        let (accum, world) = (self.cfg.train.grad_accum as f64, self.comm.world_size() as f64);
+        let mut host = vec![local.loss.double_value(&[]) / accum, local.tokens as f64, local.samples as f64];
+        host.extend(local.parts.values().map(|(sum, n)| sum.double_value(&[]) / *n as f64));
+        let global = self.comm.all_reduce_f64(&host)?;
+        let losses = local.parts.into_keys().zip(global[3..].iter().map(|v| v / world)).collect();
+        Ok(StepOutput {
+            loss: global[0] / world,
+            losses,
+            grad_norm,
+            lr,
+            tokens: global[1] as u64,
+            samples: global[2] as u64,
+            data_wait_s: local.data_wait_s,
+        })
+    }
 
-            // maybe checkpoint: on cadence, at the end, at stop_at, or when preempted.
-            let preempted = self.preempted()?;
-            let due = cfg.checkpoint.every > 0 && ts.step % cfg.checkpoint.every == 0;
-            if due || last || preempted {
-                outcome.last_checkpoint = Some(self.save(&store, &ts, &flat, &opt, task)?);
-            }
-            if preempted {
-                warn!("preemption signal: checkpoint committed at step {}, exiting", ts.step);
-                outcome.stopped_early = true;
-                break;
+    /// check: a non-finite loss or gradient norm refuses the step on every rank alike (fp16:
+    /// the loss scaler backs off; otherwise `optim.nonfinite` stops the run or skips the step).
+    /// Returns whether the step is taken.
+    fn accept(&self, ts: &mut TrainerState, step: u64, loss: f64, norm: f64) -> Result<bool> {
+        let o = &self.cfg.optim;
+        let finite = loss.is_finite() && norm.is_finite();
+        if ts.scaler.as_mut().is_some_and(|s| s.update(finite)) {
+            warn!("step {}: fp16 overflow, loss scale now {}", step + 1, ts.scaler.as_ref().map(|s| s.scale()).unwrap_or(1.0));
+            return Ok(false);
+        }
+        if finite {
+            return Ok(true);
+        }
+        if o.nonfinite == "stop" {
+            bail!("step {}: non-finite loss ({loss}) or gradient norm ({norm}); stopping (optim.nonfinite = \"stop\"; \"skip\" skips up to optim.max_skips steps)", step + 1);
+        }
+        ts.skipped_steps += 1;
+        if ts.skipped_steps > o.max_skips {
+            bail!("step {}: {} non-finite steps skipped, more than optim.max_skips = {}", step + 1, ts.skipped_steps, o.max_skips);
+        }
+        warn!("step {}: non-finite loss ({loss}) or gradient norm ({norm}); step skipped ({} so far)", step + 1, ts.skipped_steps);
+        Ok(false)
+    }
+
+    /// log: one record (metrics.jsonl, TensorBoard) with the throughput of the window since the
+    /// last logged step, and one log line.
+    fn log_step(&self, out: &StepOutput, ts: &TrainerState, window: &mut ThroughputWindow, sink: Option<&mut MetricsSink>, progress: &Progress) -> Result<()> {
+        let rates = window.take();
+        let record = StepRecord {
+            step: ts.step,
+            loss: out.loss,
+            losses: out.losses.clone(),
+            grad_norm: out.grad_norm,
+            lr: out.lr,
+            tokens_per_s: rates.tokens_per_s,
+            samples_per_s: rates.samples_per_s,
+            step_time_s: rates.step_time_s,
+            data_wait_s: rates.data_wait_s,
+            peak_mem_gib: peak_host_mem_gib(),
+            mfu: rates.mfu,
+            tokens_seen: ts.tokens_seen,
+            samples_seen: ts.samples_seen,
+            skipped_steps: ts.skipped_steps,
+            extra: BTreeMap::new(),
+        };
+        if let Some(s) = sink {
+            s.record(&record)?;
+        }
+        let (loss, lr, grad_norm, tokens_per_s) = (out.loss, out.lr, out.grad_norm, rates.tokens_per_s);
+        if self.cfg.logging.progress && self.comm.rank() == 0 {
+            progress.println(&format!("step {:>6}/{} loss {loss:.4} lr {lr:.3e} gnorm {grad_norm:.3} tok/s {tokens_per_s:.0}", ts.step, self.cfg.train.steps));
+        }
+        info!(step = ts.step, loss, lr, grad_norm, tokens_per_s, "train");
+        Ok(())
+    }
+
+    /// The task's evaluation after step `step`, logged and recorded.
+    fn evaluate(&self, step: u64, task: &mut dyn Task, mut sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
+        let metrics = task.evaluate(step, sink.as_deref_mut())?;
+        if !metrics.is_empty() {
+            info!(step, metrics = ?metrics, "eval");
+            if let Some(s) = sink {
+                s.record_eval(step, &metrics)?;
             }
         }
-        progress.finish();
-        if ts.step < cfg.train.steps && !outcome.stopped_early {
+        Ok(metrics)
+    }
+
+    /// maybe checkpoint: on cadence, at the last step of this run (`last`), or when preempted.
+    /// Returns true when a preemption signal ends the run here.
+    fn maybe_checkpoint(&self, store: &CheckpointStore, t: &Training, task: &dyn Task, last: bool, outcome: &mut RunOutcome) -> Result<bool> {
+        let every = self.cfg.checkpoint.every;
+        let preempted = self.preempted()?;
+        if (every > 0 && t.ts.step % every == 0) || last || preempted {
+            outcome.last_checkpoint = Some(self.save(store, t, task)?);
+        }
+        if preempted {
+            warn!("preemption signal: checkpoint committed at step {}, exiting", t.ts.step);
             outcome.stopped_early = true;
-            info!("stopped at step {} (train.stop_at); the same command resumes", ts.step);
         }
-        Ok(outcome)
+        Ok(preempted)
     }
 
     /// The averaged gradient of the optimizer's shard: all-reduced in buckets (or, under ZeRO-1,
@@ -320,14 +406,14 @@ impl Engine<'_> {
         Ok(self.comm.all_reduce_f64(&[local])?[0] > 0.0)
     }
 
-    fn save(&self, store: &CheckpointStore, ts: &TrainerState, flat: &FlatParams, opt: &AdamW, task: &dyn Task) -> Result<PathBuf> {
+    fn save(&self, store: &CheckpointStore, t: &Training, task: &dyn Task) -> Result<PathBuf> {
         let t0 = Instant::now();
         let rank = self.comm.rank();
         let req = SaveRequest {
-            step: ts.step,
-            trainer: serde_json::to_value(ts)?,
+            step: t.ts.step,
+            trainer: serde_json::to_value(&t.ts)?,
             config_toml: &self.cfg.to_toml()?,
-            files: state::payload(rank, flat, opt, task, self.cfg.dist.zero1 && self.comm.world_size() > 1),
+            files: state::payload(rank, &t.flat, &t.opt, task, t.zero1),
             rank_state: task.state(),
         };
         let dir = store.save(self.comm, req)?;
