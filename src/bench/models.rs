@@ -4,15 +4,16 @@
 
 use super::cuda_mem::MemProbe;
 use super::{emit, merge, round, time_steps, Ctx, Size};
-use crate::config::{DistConfig, RunConfig};
+use crate::config::{DeviceSetting, DistConfig};
 use crate::tokenizer::{Branch, TokenizerBench, TokenizerConfig};
-use anyhow::Result;
+use anyhow::{anyhow, Result};
 use serde_json::json;
 use std::path::Path;
 use tch::Tensor;
 
 pub(super) fn device_of(name: &str) -> Result<tch::Device> {
-    crate::engine::runtime::select_device(&RunConfig { device: name.into(), ..Default::default() }, crate::dist::launcher_local_rank())
+    let setting = DeviceSetting::parse(name).map_err(|e| anyhow!("--device {name:?}: {e}"))?;
+    crate::engine::runtime::resolve_device(setting, crate::dist::launcher_local_rank())
 }
 
 /// One JSON line per branch (Q_l at the low resolution, then Q_h at the high one): median

@@ -5,7 +5,7 @@
 
 use super::store::{verify, CheckpointStore};
 use super::Manifest;
-use crate::config::CheckpointConfig;
+use crate::config::{CheckpointConfig, OnCorrupt, ResumePolicy};
 use anyhow::{bail, Result};
 use std::path::PathBuf;
 
@@ -27,7 +27,7 @@ pub fn find_resume_point(store: &CheckpointStore, cfg: &CheckpointConfig) -> Res
         }
         return Ok(None);
     }
-    if cfg.resume == "never" {
+    if cfg.resume == ResumePolicy::Never {
         bail!(
             "{} already holds checkpoints (newest: step {}) and checkpoint.resume = \"never\"; choose another run directory",
             store.root.display(),
@@ -46,7 +46,7 @@ pub fn find_resume_point(store: &CheckpointStore, cfg: &CheckpointConfig) -> Res
     for (_, dir) in &list {
         match verify(dir) {
             Ok(manifest) => return Ok(Some(ResumePoint { dir: dir.clone(), manifest, skipped })),
-            Err(e) if cfg.on_corrupt == "fallback" => skipped.push((dir.clone(), format!("{e:#}"))),
+            Err(e) if cfg.on_corrupt == OnCorrupt::Fallback => skipped.push((dir.clone(), format!("{e:#}"))),
             Err(e) => bail!("{e:#} (checkpoint.on_corrupt = \"refuse\"; set it to \"fallback\" to resume from an older one)"),
         }
     }

@@ -29,12 +29,12 @@ struct ForecastOptions {
     temperature: f64,
     /// Output directory (default `<run dir>/forecast`).
     out: String,
-    device: String,
+    device: crate::config::DeviceSetting,
 }
 
 impl Default for ForecastOptions {
     fn default() -> Self {
-        Self { history: 4, frames: 6, clips: 2, temperature: 0.0, out: String::new(), device: "cpu".into() }
+        Self { history: 4, frames: 6, clips: 2, temperature: 0.0, out: String::new(), device: crate::config::DeviceSetting::Cpu }
     }
 }
 
@@ -42,7 +42,7 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
     let ckpt = resolve_checkpoint_dir(dir)?;
     let manifest = verify(&ckpt)?;
     let cfg = Config::from_toml_str(&manifest.config, &ckpt.join(MANIFEST), &[])?;
-    if cfg.run.schedule != "pretrain" {
+    if cfg.run.schedule != crate::config::Schedule::Pretrain {
         bail!("{}: a `{}` checkpoint; forecasting needs a pretraining checkpoint", ckpt.display(), cfg.run.schedule);
     }
     let opts: ForecastOptions = command_options("forecast", "pwm forecast", sets)?;
@@ -61,7 +61,7 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
     if opts.history == 0 || opts.history + opts.frames > frames_per_clip {
         bail!("forecast.history + forecast.frames = {} must be at most the {frames_per_clip} frames of a clip", opts.history + opts.frames);
     }
-    let device = crate::engine::runtime::device_named(&opts.device)?;
+    let device = crate::engine::runtime::resolve_device(opts.device, 0)?;
     let loaded = load_phi(&ckpt, &LoadOptions { device, ..Default::default() })?;
     let out = if opts.out.is_empty() { dir.join("forecast") } else { PathBuf::from(&opts.out) };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;

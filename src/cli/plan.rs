@@ -4,9 +4,9 @@
 //! forecast) and a BEV plot of the predicted (red) and ground-truth (green) trajectories with
 //! the other objects' boxes (constant velocity in grey).
 
-use crate::config::command_options;
+use crate::config::{command_options, DeviceSetting};
 use crate::eval::constant_velocity;
-use crate::engine::runtime::device_named;
+use crate::engine::runtime::resolve_device;
 use crate::planner::evaluate::{cases_of, output_dir, plan_clips, world_of, write_pictures};
 use crate::planner::LoadedPlanner;
 use crate::tokenize::painter::FramePainter;
@@ -20,7 +20,7 @@ use std::path::Path;
 struct PlanOptions {
     /// Held-out clips to plan (the first ones of `data.eval_clips`).
     clips: usize,
-    device: String,
+    device: DeviceSetting,
     /// Output directory (default `<run dir>/plan`).
     out: String,
     /// Token shards to plan on instead of the run's `data.shards`.
@@ -30,14 +30,14 @@ struct PlanOptions {
 
 impl Default for PlanOptions {
     fn default() -> Self {
-        Self { clips: 2, device: "cpu".into(), out: String::new(), shards: String::new(), bev: Default::default() }
+        Self { clips: 2, device: DeviceSetting::Cpu, out: String::new(), shards: String::new(), bev: Default::default() }
     }
 }
 
 pub fn run(checkpoint: &Path, sets: &[String]) -> Result<()> {
     let opts: PlanOptions = command_options("plan", "pwm plan", sets)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
-    let p = LoadedPlanner::load(checkpoint, device_named(&opts.device)?, shards)?;
+    let p = LoadedPlanner::load(checkpoint, resolve_device(opts.device, 0)?, shards)?;
     let world = world_of(&p)?;
     let dir = output_dir(&p, &opts.out, "plan")?;
     let planned = plan_clips(&p, opts.clips.max(1))?;

@@ -5,9 +5,11 @@
 //! schedule (`[model]`, `[tokenizer]`, `[data]`, `[schedule]`) stay raw here and are typed with
 //! [`Config::section`], which reports errors with the same precision.
 
+mod choices;
 mod overrides;
 mod sections;
 
+pub use choices::*;
 pub use overrides::{apply_override, command_options};
 pub use sections::*;
 
@@ -98,15 +100,6 @@ impl Config {
         let f = self.source.display();
         let o = &self.optim;
         let err = |key: &str, msg: String| -> Result<()> { bail!("config {f}: key `{key}`: {msg}") };
-        one_of(&f, "run.schedule", &self.run.schedule, &["engine", "tokenizer", "pretrain", "finetune"])?;
-        one_of(&f, "run.device", &self.run.device, &["cpu", "cuda"])?;
-        one_of(&f, "run.precision", &self.run.precision, &["auto", "fp32", "bf16", "fp16"])?;
-        one_of(&f, "optim.decay", &o.decay, &["constant", "cosine", "linear"])?;
-        one_of(&f, "optim.nonfinite", &o.nonfinite, &["stop", "skip"])?;
-        one_of(&f, "checkpoint.resume", &self.checkpoint.resume, &["auto", "never"])?;
-        one_of(&f, "checkpoint.on_corrupt", &self.checkpoint.on_corrupt, &["fallback", "refuse"])?;
-        one_of(&f, "logging.format", &self.logging.format, &["human", "json"])?;
-        one_of(&f, "dist.backend", &self.dist.backend, &["auto", "none", "mpi", "nccl"])?;
         if !(o.lr > 0.0 && o.lr.is_finite()) {
             return err("optim.lr", format!("must be a positive number, got {}", o.lr));
         }
@@ -156,13 +149,6 @@ impl Config {
         }
         Ok(())
     }
-}
-
-fn one_of(file: &std::path::Display, key: &str, value: &str, allowed: &[&str]) -> Result<()> {
-    if allowed.contains(&value) {
-        return Ok(());
-    }
-    bail!("config {file}: key `{key}`: expected one of {allowed:?}, got {value:?}")
 }
 
 /// Deserialises `table` into `T`, reporting the failing key as a dotted path under `prefix`.
@@ -218,6 +204,26 @@ mod tests {
         let e = parse("[train]\nsteps = 10\n[optim]\nwarmup_steps = 20\n", &[]).unwrap_err().to_string();
         assert!(e.contains("optim.warmup_steps"), "{e}");
         assert!(parse("[run]\ndevice = \"tpu\"\n", &[]).unwrap_err().to_string().contains("run.device"));
+    }
+
+    #[test]
+    fn a_bad_choice_names_the_key_and_lists_the_allowed_values() {
+        // Before the settings were typed, an unknown decay name ran as `constant`.
+        let e = parse("[optim]\ndecay = \"cosin\"\n", &[]).unwrap_err().to_string();
+        assert!(e.contains("test.toml") && e.contains("optim.decay") && e.contains("`cosin`"), "{e}");
+        assert!(["constant", "cosine", "linear"].iter().all(|v| e.contains(&format!("`{v}`"))), "{e}");
+        let e = parse("", &["dist.backend=gloo"]).unwrap_err().to_string();
+        assert!(e.contains("dist.backend") && e.contains("`none`") && e.contains("`nccl`"), "{e}");
+        let e = parse("", &["run.device=cuda:one"]).unwrap_err().to_string();
+        assert!(e.contains("run.device") && e.contains("`cuda:N`"), "{e}");
+    }
+
+    #[test]
+    fn choices_keep_their_toml_spelling() {
+        let c = parse("[run]\nschedule = \"engine\"\ndevice = \"cuda:1\"\n[dist]\nbackend = \"none\"\n", &["optim.nonfinite=skip"]).unwrap();
+        assert_eq!((c.run.schedule, c.run.device, c.dist.backend, c.optim.nonfinite), (Schedule::TestLm, DeviceSetting::CudaOrdinal(1), Backend::Single, NonFinite::Skip));
+        let text = c.to_toml().unwrap();
+        assert!(text.contains("schedule = \"engine\"") && text.contains("device = \"cuda:1\"") && text.contains("backend = \"none\""), "{text}");
     }
 
     #[test]

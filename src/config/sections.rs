@@ -6,6 +6,7 @@
 //! handed exactly its own sub-config (the torchtitan habit) and a tiny CPU config and a paper-scale
 //! config share one schema.
 
+use super::choices::{Backend, Decay, DeviceSetting, LogFormat, NonFinite, OnCorrupt, Precision, ResumePolicy, Schedule};
 use serde::{Deserialize, Serialize};
 
 /// `[run]`: what to run, where, and how reproducibly.
@@ -16,14 +17,15 @@ pub struct RunConfig {
     pub name: String,
     /// Which schedule trains: `engine` (the engine's test language model), `tokenizer`,
     /// `pretrain`, `finetune`.
-    pub schedule: String,
-    /// `cpu` (the debug mode) or `cuda` (one GPU per process, chosen by local rank).
-    pub device: String,
+    pub schedule: Schedule,
+    /// `cpu` (the debug mode), `cuda` (one GPU per process, chosen by local rank) or `cuda:N`
+    /// (GPU N, one process per node).
+    pub device: DeviceSetting,
     /// Seed of everything random: initial weights, data order, dropout.
     pub seed: u64,
     /// `fp32`, `bf16` (bf16 parameters, fp32 master weights and moments), `fp16` (with a dynamic
     /// loss scaler) or `auto` (bf16 on CUDA, fp32 on CPU).
-    pub precision: String,
+    pub precision: Precision,
     /// Deterministic kernels (always true in effect on CPU); on CUDA it trades speed for
     /// bit-identical resume.
     pub deterministic: bool,
@@ -35,10 +37,10 @@ impl Default for RunConfig {
     fn default() -> Self {
         Self {
             name: "run".into(),
-            schedule: "engine".into(),
-            device: "cpu".into(),
+            schedule: Schedule::TestLm,
+            device: DeviceSetting::Cpu,
             seed: 0,
-            precision: "auto".into(),
+            precision: Precision::Auto,
             deterministic: true,
             threads: 0,
         }
@@ -81,7 +83,7 @@ pub struct OptimConfig {
     /// Steps of linear warm-up from 0 to `lr`.
     pub warmup_steps: u64,
     /// After warm-up: `constant`, `cosine` or `linear` decay to `min_lr` at `train.steps`.
-    pub decay: String,
+    pub decay: Decay,
     /// Adam β1.
     pub beta1: f64,
     /// Adam β2.
@@ -94,7 +96,7 @@ pub struct OptimConfig {
     pub clip_norm: f64,
     /// What a non-finite loss or gradient norm does: `stop` with a clear message, or `skip` the
     /// step (at most `max_skips` times in a run).
-    pub nonfinite: String,
+    pub nonfinite: NonFinite,
     /// Upper bound on skipped steps before the run stops anyway.
     pub max_skips: u64,
     /// fp16 dynamic loss scaler: initial scale.
@@ -111,13 +113,13 @@ impl Default for OptimConfig {
             lr: 1e-3,
             min_lr: 0.0,
             warmup_steps: 0,
-            decay: "constant".into(),
+            decay: Decay::Constant,
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
             weight_decay: 0.01,
             clip_norm: 1.0,
-            nonfinite: "stop".into(),
+            nonfinite: NonFinite::Stop,
             max_skips: 10,
             loss_scale_init: 65536.0,
             loss_scale_growth_interval: 1000,
@@ -136,12 +138,12 @@ pub struct CheckpointConfig {
     pub keep: usize,
     /// `auto`: resume from the newest valid checkpoint of the run directory when there is one;
     /// `never`: refuse to start when the run directory already holds checkpoints.
-    pub resume: String,
+    pub resume: ResumePolicy,
     /// Resume from exactly this step; the run refuses to start when it is not there. 0 = newest.
     pub resume_step: u64,
     /// A damaged checkpoint (bad checksum, missing file): `fallback` to the previous valid one
     /// with a warning, or `refuse` to start.
-    pub on_corrupt: String,
+    pub on_corrupt: OnCorrupt,
     /// Initial weights for a fresh run (a checkpoint directory or a model directory); ignored
     /// when the run resumes.
     pub init_from: String,
@@ -152,9 +154,9 @@ impl Default for CheckpointConfig {
         Self {
             every: 0,
             keep: 2,
-            resume: "auto".into(),
+            resume: ResumePolicy::Auto,
             resume_step: 0,
-            on_corrupt: "fallback".into(),
+            on_corrupt: OnCorrupt::Fallback,
             init_from: String::new(),
         }
     }
@@ -165,7 +167,7 @@ impl Default for CheckpointConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct LoggingConfig {
     /// `human` or `json` log lines on stderr.
-    pub format: String,
+    pub format: LogFormat,
     /// Log level (`error`, `warn`, `info`, `debug`, `trace`); `RUST_LOG` overrides it.
     pub level: String,
     /// Write TensorBoard event files under `<run dir>/tb/`.
@@ -184,7 +186,7 @@ pub struct LoggingConfig {
 impl Default for LoggingConfig {
     fn default() -> Self {
         Self {
-            format: "human".into(),
+            format: LogFormat::Human,
             level: "info".into(),
             tensorboard: true,
             progress: true,
@@ -199,7 +201,7 @@ impl Default for LoggingConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct DistConfig {
     /// `auto` (MPI when launched by mpirun, NCCL for CUDA tensors), `none`, `mpi`, `nccl`.
-    pub backend: String,
+    pub backend: Backend,
     /// Gradient all-reduce bucket size in MiB.
     pub bucket_mb: f64,
     /// ZeRO stage 1: shard the fp32 master weights and Adam moments across ranks.
@@ -210,6 +212,6 @@ pub struct DistConfig {
 
 impl Default for DistConfig {
     fn default() -> Self {
-        Self { backend: "auto".into(), bucket_mb: 64.0, zero1: false, timeout_s: 300.0 }
+        Self { backend: Backend::Auto, bucket_mb: 64.0, zero1: false, timeout_s: 300.0 }
     }
 }

@@ -9,17 +9,17 @@
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
-/// A weighted cycle of task names.
+/// A weighted cycle of tasks (`T` names them: an enum of the schedule's tasks).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TaskMix {
-    pub cycle: Vec<String>,
+pub struct TaskMix<T> {
+    pub cycle: Vec<T>,
     /// Micro-batches consumed so far.
     pub cursor: u64,
 }
 
-impl TaskMix {
-    /// Builds the cycle from integer weights, e.g. `[("video", 3), ("caption", 1), ("text", 1)]`.
-    pub fn new(weights: &[(String, u32)]) -> Result<Self> {
+impl<T: Copy> TaskMix<T> {
+    /// Builds the cycle from integer weights, e.g. `[(Video, 3), (Caption, 1), (Text, 1)]`.
+    pub fn new(weights: &[(T, u32)]) -> Result<Self> {
         let total: u32 = weights.iter().map(|(_, w)| w).sum();
         if total == 0 {
             bail!("task mix has no task with a positive weight");
@@ -33,16 +33,16 @@ impl TaskMix {
             }
             let best = (0..weights.len()).max_by_key(|&i| (current[i], std::cmp::Reverse(i))).expect("non-empty");
             current[best] -= total as i64;
-            cycle.push(weights[best].0.clone());
+            cycle.push(weights[best].0);
         }
         Ok(Self { cycle, cursor: 0 })
     }
 
     /// The task of the next micro-batch; advances the cursor.
-    pub fn next_task(&mut self) -> &str {
+    pub fn next_task(&mut self) -> T {
         let i = (self.cursor % self.cycle.len() as u64) as usize;
         self.cursor += 1;
-        &self.cycle[i]
+        self.cycle[i]
     }
 }
 
@@ -52,11 +52,11 @@ mod tests {
 
     #[test]
     fn three_one_one_interleaves_and_keeps_ratio() {
-        let mut m = TaskMix::new(&[("video".into(), 3), ("caption".into(), 1), ("text".into(), 1)]).unwrap();
+        let mut m = TaskMix::new(&[("video", 3), ("caption", 1), ("text", 1)]).unwrap();
         assert_eq!(m.cycle, ["video", "caption", "video", "text", "video"]);
-        let got: Vec<String> = (0..500).map(|_| m.next_task().to_string()).collect();
-        assert_eq!(got.iter().filter(|t| *t == "video").count(), 300);
-        assert_eq!(got.iter().filter(|t| *t == "text").count(), 100);
-        assert!(TaskMix::new(&[("a".into(), 0)]).is_err());
+        let got: Vec<&str> = (0..500).map(|_| m.next_task()).collect();
+        assert_eq!(got.iter().filter(|t| **t == "video").count(), 300);
+        assert_eq!(got.iter().filter(|t| **t == "text").count(), 100);
+        assert!(TaskMix::new(&[("a", 0)]).is_err());
     }
 }

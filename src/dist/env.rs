@@ -18,7 +18,7 @@
 #[cfg(feature = "mpi")]
 use super::MpiComm;
 use super::{nccl_lib, Communicator, NcclComm, SingleProcess, TcpBootstrap};
-use crate::config::DistConfig;
+use crate::config::{Backend, DistConfig};
 use anyhow::{bail, Result};
 use tch::Device;
 
@@ -82,28 +82,25 @@ pub fn from_environment(cfg: &DistConfig) -> Result<Box<dyn Communicator>> {
 /// binds to GPU `i`, which should be `cuda:<launcher_local_rank()>`, the GPU the engine then
 /// selects from `comm.local_rank()`. Collectives wait at most `cfg.timeout_s` seconds.
 pub fn from_environment_on(cfg: &DistConfig, device: Device) -> Result<Box<dyn Communicator>> {
-    let backend = cfg.backend.as_str();
-    if !matches!(backend, "auto" | "none" | "mpi" | "nccl") {
-        bail!("dist.backend = {backend:?}: expected one of auto, none, mpi, nccl");
-    }
+    let backend = cfg.backend;
     let gpu = match device {
         Device::Cuda(i) => Some(i),
         _ => None,
     };
     let world_hint = launcher_world_size().unwrap_or(1);
-    if backend == "none" {
+    if backend == Backend::Single {
         if world_hint > 1 {
             bail!("dist.backend = \"none\" but the launcher started {world_hint} ranks; use dist.backend = \"auto\" (or launch one process)");
         }
         return Ok(Box::new(SingleProcess));
     }
-    if backend == "nccl" && gpu.is_none() {
+    if backend == Backend::Nccl && gpu.is_none() {
         bail!("dist.backend = \"nccl\" needs run.device = \"cuda\" (NCCL moves CUDA tensors); use \"mpi\" or \"auto\" on the CPU");
     }
 
     if !mpi_launched() {
         if let Some(boot) = TcpBootstrap::from_env()? {
-            if backend == "mpi" {
+            if backend == Backend::Mpi {
                 bail!("dist.backend = \"mpi\" needs a launch by mpirun/srun, not PWM_RANK/PWM_WORLD_SIZE");
             }
             let Some(gpu) = gpu else {
@@ -112,9 +109,9 @@ pub fn from_environment_on(cfg: &DistConfig, device: Device) -> Result<Box<dyn C
             return Ok(Box::new(NcclComm::over_tcp(&boot, gpu, cfg.timeout_s)?));
         }
         match (backend, gpu) {
-            ("auto", _) => return Ok(Box::new(SingleProcess)),
-            ("nccl", Some(gpu)) => return Ok(Box::new(NcclComm::single(gpu, cfg.timeout_s)?)),
-            _ => bail!("dist.backend = \"mpi\" needs a launch by mpirun or srun (for one rank: mpirun -np 1)"),
+            (Backend::Auto, _) => return Ok(Box::new(SingleProcess)),
+            (Backend::Nccl, Some(gpu)) => return Ok(Box::new(NcclComm::single(gpu, cfg.timeout_s)?)),
+            (Backend::Mpi | Backend::Nccl | Backend::Single, _) => bail!("dist.backend = \"mpi\" needs a launch by mpirun or srun (for one rank: mpirun -np 1)"),
         }
     }
     with_mpi(cfg, gpu, world_hint)
@@ -130,20 +127,20 @@ fn with_mpi(cfg: &DistConfig, gpu: Option<usize>, world_hint: usize) -> Result<B
             mpi.world_size()
         );
     }
-    match (cfg.backend.as_str(), gpu) {
-        ("auto" | "nccl", Some(gpu)) => Ok(Box::new(NcclComm::over(Box::new(mpi), gpu, cfg.timeout_s)?)),
+    match (cfg.backend, gpu) {
+        (Backend::Auto | Backend::Nccl, Some(gpu)) => Ok(Box::new(NcclComm::over(Box::new(mpi), gpu, cfg.timeout_s)?)),
         _ => Ok(Box::new(mpi)),
     }
 }
 
 #[cfg(not(feature = "mpi"))]
 fn with_mpi(cfg: &DistConfig, _gpu: Option<usize>, world_hint: usize) -> Result<Box<dyn Communicator>> {
-    if world_hint == 1 && cfg.backend == "auto" {
+    if world_hint == 1 && cfg.backend == Backend::Auto {
         // mpirun -np 1 of a binary without MPI: one process is what it is.
         return Ok(Box::new(SingleProcess));
     }
     bail!(
-        "dist.backend = {:?} with a launcher world size of {world_hint}: this binary was built without MPI; rebuild with `cargo build --release --features mpi` (or launch with PWM_RANK/PWM_WORLD_SIZE on CUDA)",
+        "dist.backend = \"{}\" with a launcher world size of {world_hint}: this binary was built without MPI; rebuild with `cargo build --release --features mpi` (or launch with PWM_RANK/PWM_WORLD_SIZE on CUDA)",
         cfg.backend
     )
 }
@@ -152,8 +149,8 @@ fn with_mpi(cfg: &DistConfig, _gpu: Option<usize>, world_hint: usize) -> Result<
 mod tests {
     use super::*;
 
-    fn cfg(backend: &str) -> DistConfig {
-        DistConfig { backend: backend.into(), timeout_s: 5.0, ..Default::default() }
+    fn cfg(backend: Backend) -> DistConfig {
+        DistConfig { backend, timeout_s: 5.0, ..Default::default() }
     }
 
     /// These cases need no launcher variables; the test process has none (cargo does not
@@ -164,13 +161,11 @@ mod tests {
             eprintln!("skipped: launched under a launcher");
             return;
         }
-        assert_eq!(from_environment_on(&cfg("auto"), Device::Cpu).unwrap().backend(), "single");
-        assert_eq!(from_environment_on(&cfg("none"), Device::Cpu).unwrap().backend(), "single");
-        assert_eq!(from_environment_on(&cfg("auto"), Device::Cuda(0)).unwrap().backend(), "single");
-        let e = from_environment_on(&cfg("nccl"), Device::Cpu).err().unwrap().to_string();
+        assert_eq!(from_environment_on(&cfg(Backend::Auto), Device::Cpu).unwrap().backend(), "single");
+        assert_eq!(from_environment_on(&cfg(Backend::Single), Device::Cpu).unwrap().backend(), "single");
+        assert_eq!(from_environment_on(&cfg(Backend::Auto), Device::Cuda(0)).unwrap().backend(), "single");
+        let e = from_environment_on(&cfg(Backend::Nccl), Device::Cpu).err().unwrap().to_string();
         assert!(e.contains("needs run.device"), "{e}");
-        let e = from_environment_on(&cfg("gloo"), Device::Cpu).err().unwrap().to_string();
-        assert!(e.contains("expected one of"), "{e}");
     }
 
     #[test]

@@ -1,46 +1,45 @@
 //! Process-level set-up shared by every schedule: device, precision, threads, determinism,
 //! per-step seeding and the preemption signal flag.
 
-use crate::config::RunConfig;
+use crate::config::{DeviceSetting, Precision, RunConfig};
 use anyhow::{bail, Result};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use tch::{Device, Kind};
 
 /// Resolves `run.device` for the process with local rank `local_rank` (one GPU per process).
-/// The device of a command's `device` option (`cpu` or `cuda`, the first GPU).
-pub fn device_named(name: &str) -> Result<Device> {
-    select_device(&RunConfig { device: name.to_string(), ..Default::default() }, 0)
+pub fn select_device(run: &RunConfig, local_rank: usize) -> Result<Device> {
+    resolve_device(run.device, local_rank)
 }
 
-pub fn select_device(run: &RunConfig, local_rank: usize) -> Result<Device> {
-    match run.device.as_str() {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => {
-            if !tch::Cuda::is_available() {
-                let linked = env!("PWM_LINKED_CUDA") == "1";
-                bail!(
-                    "run.device = \"cuda\" but CUDA is not usable here ({}); run `pwm env` for details, or use --set run.device=cpu",
-                    if linked { "libtorch_cuda is linked but no GPU/driver was found" } else { "this binary was built against a libtorch without CUDA" }
-                );
-            }
-            let n = tch::Cuda::device_count() as usize;
-            if local_rank >= n {
-                bail!("local rank {local_rank} needs GPU {local_rank}, but only {n} are visible");
-            }
-            Ok(Device::Cuda(local_rank))
-        }
-        other => bail!("unknown device {other:?}"),
+/// The device of `setting` for the process with local rank `local_rank`.
+pub fn resolve_device(setting: DeviceSetting, local_rank: usize) -> Result<Device> {
+    let ordinal = match setting {
+        DeviceSetting::Cpu => return Ok(Device::Cpu),
+        DeviceSetting::Cuda => local_rank,
+        DeviceSetting::CudaOrdinal(n) if local_rank == 0 => n,
+        DeviceSetting::CudaOrdinal(n) => bail!("run.device = \"cuda:{n}\" pins one GPU, but this is local rank {local_rank}; use run.device = \"cuda\" (one GPU per local rank) with several processes per node"),
+    };
+    if !tch::Cuda::is_available() {
+        let linked = env!("PWM_LINKED_CUDA") == "1";
+        bail!(
+            "run.device = \"{setting}\" but CUDA is not usable here ({}); run `pwm env` for details, or use --set run.device=cpu",
+            if linked { "libtorch_cuda is linked but no GPU/driver was found" } else { "this binary was built against a libtorch without CUDA" }
+        );
     }
+    let n = tch::Cuda::device_count() as usize;
+    if ordinal >= n {
+        bail!("{} needs GPU {ordinal}, but only {n} are visible", if setting == DeviceSetting::Cuda { format!("local rank {local_rank}") } else { format!("run.device = \"{setting}\"") });
+    }
+    Ok(Device::Cuda(ordinal))
 }
 
 /// Parameter dtype for `run.precision` on `device` (`auto`: bf16 on CUDA, fp32 on CPU).
 pub fn param_kind(run: &RunConfig, device: Device) -> Kind {
-    match (run.precision.as_str(), device) {
-        ("bf16", _) => Kind::BFloat16,
-        ("fp16", _) => Kind::Half,
-        ("auto", Device::Cuda(_)) => Kind::BFloat16,
-        _ => Kind::Float,
+    match (run.precision, device) {
+        (Precision::Bf16, _) | (Precision::Auto, Device::Cuda(_)) => Kind::BFloat16,
+        (Precision::Fp16, _) => Kind::Half,
+        (Precision::Fp32 | Precision::Auto, _) => Kind::Float,
     }
 }
 

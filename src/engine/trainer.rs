@@ -8,7 +8,7 @@ use super::state::{self, TrainerState};
 use super::task::Task;
 use super::throughput::ThroughputWindow;
 use crate::checkpoint::{find_resume_point, CheckpointStore, ResumePoint, SaveRequest};
-use crate::config::Config;
+use crate::config::{Config, NonFinite};
 use crate::dist::Communicator;
 use crate::observe::profiler::ProfileWindow;
 use crate::observe::{peak_tflops, MetricsSink, Progress, StepRecord};
@@ -295,7 +295,7 @@ impl Engine<'_> {
         if finite {
             return Ok(true);
         }
-        if o.nonfinite == "stop" {
+        if o.nonfinite == NonFinite::Stop {
             bail!("step {}: non-finite loss ({loss}) or gradient norm ({norm}); stopping (optim.nonfinite = \"stop\"; \"skip\" skips up to optim.max_skips steps)", step + 1);
         }
         ts.skipped_steps += 1;

@@ -1,15 +1,8 @@
 //! Learning rate as a pure function of the step: linear warm-up, then constant, cosine or linear
 //! decay to a floor. The schedule's whole state is the step, so resuming needs nothing else.
 
+pub use crate::config::Decay;
 use crate::config::OptimConfig;
-
-/// The shape after warm-up.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Decay {
-    Constant,
-    Cosine,
-    Linear,
-}
 
 /// `lr(step)` for `step` in `0..total_steps` (the step being taken, counted from 0).
 #[derive(Debug, Clone, PartialEq)]
@@ -23,12 +16,7 @@ pub struct LrSchedule {
 
 impl LrSchedule {
     pub fn from_config(cfg: &OptimConfig, total_steps: u64) -> Self {
-        let decay = match cfg.decay.as_str() {
-            "cosine" => Decay::Cosine,
-            "linear" => Decay::Linear,
-            _ => Decay::Constant,
-        };
-        Self { peak: cfg.lr, floor: cfg.min_lr, warmup_steps: cfg.warmup_steps, total_steps, decay }
+        Self { peak: cfg.lr, floor: cfg.min_lr, warmup_steps: cfg.warmup_steps, total_steps, decay: cfg.decay }
     }
 
     /// Learning rate used by optimizer step `step` (0-based). Warm-up is linear from

@@ -28,7 +28,7 @@ use tch::{Device, Kind, Tensor};
 pub struct EvalOptions {
     /// Held-out clips to evaluate (0 = all of `data.eval_clips`).
     pub clips: usize,
-    pub device: String,
+    pub device: crate::config::DeviceSetting,
     /// Output directory (default `<run dir>/eval`).
     pub out: String,
     /// Token shards to evaluate on instead of the run's `data.shards`.
@@ -56,7 +56,7 @@ impl Default for EvalOptions {
     fn default() -> Self {
         Self {
             clips: 0,
-            device: "cpu".into(),
+            device: crate::config::DeviceSetting::Cpu,
             out: String::new(),
             shards: String::new(),
             pictures: 3,
@@ -255,7 +255,7 @@ pub struct Evaluation {
 
 /// Evaluates a fine-tuning checkpoint (see the module docs).
 pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&Path>) -> Result<Evaluation> {
-    let device = crate::engine::runtime::device_named(&opts.device)?;
+    let device = crate::engine::runtime::resolve_device(opts.device, 0)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
     let p = LoadedPlanner::load(checkpoint, device, shards)?;
     let world = world_of(&p)?;

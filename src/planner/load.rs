@@ -36,7 +36,7 @@ impl LoadedPlanner {
         let checkpoint = resolve_checkpoint_dir(dir)?;
         let manifest = verify(&checkpoint)?;
         let cfg = Config::from_toml_str(&manifest.config, &checkpoint.join(MANIFEST), &[])?;
-        if cfg.run.schedule != "finetune" {
+        if cfg.run.schedule != crate::config::Schedule::Finetune {
             bail!("{}: a `{}` checkpoint; planning needs a fine-tuning checkpoint (run.schedule = \"finetune\")", checkpoint.display(), cfg.run.schedule);
         }
         let mut data: FinetuneData = cfg.section("data")?;

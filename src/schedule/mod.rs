@@ -6,11 +6,11 @@ pub mod finetune;
 pub mod pretrain;
 pub mod tokenizer;
 
-use crate::config::Config;
+use crate::config::{Config, Schedule};
 use crate::dist::Communicator;
 use crate::engine::runtime::{configure_backend, param_kind, preemption_flag, select_device};
 use crate::engine::{Engine, RunOutcome, Task};
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use std::path::Path;
 use tracing::info;
 
@@ -19,12 +19,11 @@ pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result
     let device = select_device(&cfg.run, comm.local_rank())?;
     configure_backend(&cfg.run, device);
     let kind = param_kind(&cfg.run, device);
-    let mut task: Box<dyn Task> = match cfg.run.schedule.as_str() {
-        "engine" => Box::new(engine_lm::EngineLmTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
-        "tokenizer" => Box::new(tokenizer::TokenizerTask::new(&mut cfg, device, comm.rank(), comm.world_size())?),
-        "pretrain" => Box::new(pretrain::PretrainTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
-        "finetune" => Box::new(finetune::FinetuneTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
-        other => bail!("config {}: key `run.schedule`: schedule {other:?} is not available in this build", cfg.source.display()),
+    let mut task: Box<dyn Task> = match cfg.run.schedule {
+        Schedule::TestLm => Box::new(engine_lm::EngineLmTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
+        Schedule::Tokenizer => Box::new(tokenizer::TokenizerTask::new(&mut cfg, device, comm.rank(), comm.world_size())?),
+        Schedule::Pretrain => Box::new(pretrain::PretrainTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
+        Schedule::Finetune => Box::new(finetune::FinetuneTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
     };
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;
     let resolved = cfg.to_toml()?;

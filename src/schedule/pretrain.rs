@@ -71,7 +71,30 @@ impl Default for PretrainSchedule {
     }
 }
 
-const TASKS: [&str; 3] = ["video", "caption", "text"];
+/// The tasks of the pretraining mix. Their names label the losses (`metrics.jsonl`), the
+/// evaluation metrics and the data streams in the checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Objective {
+    /// Next-frame video generation (the Dynamic Focal Loss).
+    Video,
+    /// Image captioning from a frame's context codes.
+    Caption,
+    /// Text-only language modelling.
+    Text,
+}
+
+impl Objective {
+    /// In the order of their data streams' seeds.
+    pub const ALL: [Objective; 3] = [Objective::Video, Objective::Caption, Objective::Text];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Objective::Video => "video",
+            Objective::Caption => "caption",
+            Objective::Text => "text",
+        }
+    }
+}
 
 /// What the shards say about their tokens.
 struct ShardInfo {
@@ -87,7 +110,7 @@ fn shard_info(ds: &ShardDataset) -> Result<ShardInfo> {
 }
 
 /// Builds the sample of `task` from clip record `rec`; `draw` seeds the random window/frame.
-fn make_sample(task: &str, rec: &Record, layout: &VocabLayout, seq: &VideoSeqConfig, clip_frames: usize, text: &TextTokenizer, draw: u64) -> Result<Sample> {
+fn make_sample(task: Objective, rec: &Record, layout: &VocabLayout, seq: &VideoSeqConfig, clip_frames: usize, text: &TextTokenizer, draw: u64) -> Result<Sample> {
     let ctx = rec["context"].ints()?;
     let dynamic = rec["dynamic"].ints()?;
     let captions: Vec<&str> = rec["captions"].text()?.lines().collect();
@@ -96,7 +119,7 @@ fn make_sample(task: &str, rec: &Record, layout: &VocabLayout, seq: &VideoSeqCon
     let (nc, nd) = (seq.context_tokens, seq.dynamic_tokens);
     let codes = |v: &[i64], f: usize, n: usize| v[f * n..(f + 1) * n].iter().map(|&c| c as u32).collect::<Vec<u32>>();
     match task {
-        "video" => {
+        Objective::Video => {
             let start = pick(frames - clip_frames + 1);
             let ctx_at = seq.context_frames(clip_frames);
             let fr: Vec<VideoFrame> = (0..clip_frames)
@@ -104,11 +127,11 @@ fn make_sample(task: &str, rec: &Record, layout: &VocabLayout, seq: &VideoSeqCon
                 .collect();
             build_video_sample(layout, seq, &fr)
         }
-        "caption" => {
+        Objective::Caption => {
             let f = pick(frames);
             build_caption_sample(layout, &codes(ctx, f, nc), &text.encode(captions[f])?)
         }
-        _ => build_text_sample(layout, &text.encode(captions[pick(frames)])?),
+        Objective::Text => build_text_sample(layout, &text.encode(captions[pick(frames)])?),
     }
 }
 
@@ -122,8 +145,8 @@ pub struct PretrainTask {
     data: PretrainData,
     dataset: Arc<ShardDataset>,
     text: Arc<TextTokenizer>,
-    mix: TaskMix,
-    loaders: BTreeMap<String, Loader<Sample>>,
+    mix: TaskMix<Objective>,
+    loaders: BTreeMap<Objective, Loader<Sample>>,
     n_train: u64,
     device: Device,
 }
@@ -174,36 +197,34 @@ impl PretrainTask {
         if kind != Kind::Float {
             vs.set_kind(kind);
         }
-        let mix = TaskMix::new(&[("video".into(), sched.mix_video), ("caption".into(), sched.mix_caption), ("text".into(), sched.mix_text)])?;
+        let mix = TaskMix::new(&[(Objective::Video, sched.mix_video), (Objective::Caption, sched.mix_caption), (Objective::Text, sched.mix_text)])?;
         let mut loaders = BTreeMap::new();
-        for (t, task) in TASKS.iter().enumerate() {
+        for (t, task) in Objective::ALL.into_iter().enumerate() {
             let (ds, layout, seq, text, frames) = (Arc::clone(&dataset), info.layout.clone(), seq.clone(), Arc::clone(&text), data.clip_frames);
-            let task_name = task.to_string();
             let seed = cfg.run.seed ^ ((t as u64 + 1) << 32);
-            let sample = Arc::new(move |i: u64, pos: u64| make_sample(&task_name, &ds.get(i)?, &layout, &seq, frames, &text, splitmix64(seed ^ pos)));
+            let sample = Arc::new(move |i: u64, pos: u64| make_sample(task, &ds.get(i)?, &layout, &seq, frames, &text, splitmix64(seed ^ pos)));
             let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank, world, prefetch: data.prefetch };
-            loaders.insert(task.to_string(), Loader::new(spec, sample)?);
+            loaders.insert(task, Loader::new(spec, sample)?);
         }
         Ok(Self { vs, model, layout: info.layout, seq, sched, data, dataset, text, mix, loaders, n_train, device })
     }
 
-    fn weight(&self, task: &str) -> f64 {
+    fn weight(&self, task: Objective) -> f64 {
         match task {
-            "video" => self.sched.weight_video,
-            "caption" => self.sched.weight_caption,
-            _ => self.sched.weight_text,
+            Objective::Video => self.sched.weight_video,
+            Objective::Caption => self.sched.weight_caption,
+            Objective::Text => self.sched.weight_text,
         }
     }
 
     /// Loss of a collated batch of `task`, with `lm_head` applied at the supervised rows only
     /// (the frame codes of a video batch, the caption / text tokens of a language batch).
-    fn loss(&self, task: &str, b: &Batch) -> Result<Tensor> {
+    fn loss(&self, task: Objective, b: &Batch) -> Result<Tensor> {
         let h_BLD = self.model.forward_embeds(&self.model.embed(&b.ids_BL)?, Some(&b.mask_B1LL), None, None)?;
         let lm_head = |h: &Tensor| self.model.lm_head(h);
-        if task == "video" {
-            dynamic_focal_loss_at(&h_BLD, lm_head, &b.frame_rows, &self.sched.dfl)
-        } else {
-            shifted_cross_entropy_at(&h_BLD, lm_head, &b.text_rows)
+        match task {
+            Objective::Video => dynamic_focal_loss_at(&h_BLD, lm_head, &b.frame_rows, &self.sched.dfl),
+            Objective::Caption | Objective::Text => shifted_cross_entropy_at(&h_BLD, lm_head, &b.text_rows),
         }
     }
 
@@ -212,7 +233,7 @@ impl PretrainTask {
     fn video_eval(&self) -> Result<BTreeMap<String, f64>> {
         let mut samples = Vec::new();
         for i in self.n_train..self.dataset.len() {
-            samples.push(make_sample("video", &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, 0)?);
+            samples.push(make_sample(Objective::Video, &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, 0)?);
         }
         let b = collate(&samples, &self.layout, None, self.device)?;
         let logits = tch::no_grad(|| self.model.forward(&b.ids_BL, Some(&b.mask_B1LL)))?;
@@ -236,7 +257,7 @@ impl PretrainTask {
         ]))
     }
 
-    fn text_eval(&self, task: &str) -> Result<f64> {
+    fn text_eval(&self, task: Objective) -> Result<f64> {
         let mut samples = Vec::new();
         for i in self.n_train..self.dataset.len() {
             samples.push(make_sample(task, &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, i)?);
@@ -252,15 +273,15 @@ impl Task for PretrainTask {
     }
 
     fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
-        let task = self.mix.next_task().to_string();
+        let task = self.mix.next_task();
         let loader = self.loaders.get_mut(&task).expect("a loader per task");
         let samples = loader.next_batch()?;
         let data_wait_s = loader.take_wait();
         let b = collate(&samples, &self.layout, None, self.device)?;
         let tokens = samples.iter().map(|s| s.len() as u64).sum();
-        let loss = self.loss(&task, &b)?;
-        let weighted = &loss * self.weight(&task);
-        Ok(MicroBatch { parts: vec![(task, loss.detach())], loss: weighted, tokens, samples: samples.len() as u64, data_wait_s })
+        let loss = self.loss(task, &b)?;
+        let weighted = &loss * self.weight(task);
+        Ok(MicroBatch { parts: vec![(task.name().to_string(), loss.detach())], loss: weighted, tokens, samples: samples.len() as u64, data_wait_s })
     }
 
     fn flops_per_token(&self) -> f64 {
@@ -270,8 +291,8 @@ impl Task for PretrainTask {
 
     fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
         let mut m = self.video_eval()?;
-        m.insert("caption_loss".into(), self.text_eval("caption")?);
-        m.insert("text_loss".into(), self.text_eval("text")?);
+        m.insert("caption_loss".into(), self.text_eval(Objective::Caption)?);
+        m.insert("text_loss".into(), self.text_eval(Objective::Text)?);
         if let Some(s) = sink {
             for (k, v) in &m {
                 s.scalar(&format!("eval/{k}"), step, *v)?;
@@ -281,13 +302,14 @@ impl Task for PretrainTask {
     }
 
     fn state(&self) -> serde_json::Value {
-        let pos: BTreeMap<&String, StreamPosition> = self.loaders.iter().map(|(k, l)| (k, l.position())).collect();
+        let pos: BTreeMap<&str, StreamPosition> = self.loaders.iter().map(|(k, l)| (k.name(), l.position())).collect();
         serde_json::json!({ "mix_cursor": self.mix.cursor, "streams": pos })
     }
 
     fn load_state(&mut self, state: &serde_json::Value) -> Result<()> {
         self.mix.cursor = state["mix_cursor"].as_u64().context("pretraining state has no `mix_cursor`")?;
-        for (k, l) in self.loaders.iter_mut() {
+        for (task, l) in self.loaders.iter_mut() {
+            let k = task.name();
             let pos: StreamPosition = serde_json::from_value(state["streams"][k].clone()).with_context(|| format!("pretraining state: stream `{k}`"))?;
             l.restore(pos);
         }

@@ -45,7 +45,7 @@ impl LearnedCodec {
         let ckpt = newest_checkpoint(dir)?;
         let m = verify(&ckpt)?;
         let cfg = Config::from_toml_str(&m.config, &ckpt.join(MANIFEST), &[])?;
-        if cfg.run.schedule != "tokenizer" {
+        if cfg.run.schedule != crate::config::Schedule::Tokenizer {
             bail!("{}: a `{}` checkpoint, not a tokenizer", ckpt.display(), cfg.run.schedule);
         }
         let tcfg: TokenizerConfig = cfg.section("tokenizer")?;
