@@ -1,6 +1,7 @@
 //! Data: the synthetic driving world's readers, real dataset readers, pre-tokenised shards, and
 //! the resumable, rank-sliced, prefetching loaders that feed the step loop.
 
+pub mod clips;
 pub mod frame;
 pub mod loader;
 pub mod mix;

@@ -7,11 +7,12 @@
 use super::config::{FinetuneData, FinetuneSchedule, PlanningStyle, TextTask};
 use crate::eval::{ego_status_13_of, navsim_ego_8_of, EgoRow};
 use super::heads::SlotTensors;
+use crate::data::clips::{meta_count, ClipTokens};
 use crate::data::shards::{Record, ShardDataset};
 use crate::sequence::planning::{build_planning_sample, PlanningInput, PlanningSlots};
 use crate::sequence::{collate, Batch, Sample};
 use crate::text::TextTokenizer;
-use crate::vocab::{VocabConfig, VocabLayout};
+use crate::vocab::VocabLayout;
 use anyhow::{anyhow, bail, Context, Result};
 use tch::{Device, Kind, Tensor};
 
@@ -57,20 +58,17 @@ pub struct ShardFacts {
 
 impl ShardFacts {
     pub fn of(ds: &ShardDataset) -> Result<Self> {
-        let meta = &ds.index.meta;
-        let dir = ds.dir.display();
-        let vocab: VocabConfig = serde_json::from_value(meta["vocab"].clone()).map_err(|e| anyhow!("{dir}: shard meta `vocab`: {e}"))?;
-        let num = |k: &str| meta[k].as_u64().map(|v| v as usize).ok_or_else(|| anyhow!("{dir}: shard meta has no `{k}`"));
+        let tokens = ClipTokens::of(ds)?;
         if !ds.index.fields.iter().any(|f| f.name == "waypoints") {
-            bail!("{dir}: these shards hold no planning truth (`ego`, `waypoints`): fine-tuning needs shards tokenised from the synthetic world (pwm tokenize with data.source = \"synthetic\")");
+            bail!("{}: these shards hold no planning truth (`ego`, `waypoints`): fine-tuning needs shards tokenised from the synthetic world (pwm tokenize with data.source = \"synthetic\")", ds.dir.display());
         }
         Ok(Self {
-            layout: VocabLayout::new(&vocab)?,
-            frames: num("frames")?,
-            context_tokens: num("context_tokens")?,
-            dynamic_tokens: num("dynamic_tokens")?,
-            fps: num("fps")?,
-            waypoints: num("future_waypoints")?,
+            layout: tokens.layout,
+            frames: tokens.frames,
+            context_tokens: tokens.context_tokens,
+            dynamic_tokens: tokens.dynamic_tokens,
+            fps: meta_count(ds, "fps")?,
+            waypoints: meta_count(ds, "future_waypoints")?,
         })
     }
 }

@@ -7,6 +7,7 @@
 //! index from the run seed, so any sample can be produced on any rank without coordination.
 //! Shapes: B batch, L sequence length, D model width, H heads, K head dim, V vocabulary.
 
+use super::setup::{self, Placement};
 use crate::config::Config;
 use crate::engine::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
@@ -176,7 +177,7 @@ pub struct EngineLmTask {
 }
 
 impl EngineLmTask {
-    pub fn new(cfg: &mut Config, device: Device, kind: Kind, rank: usize, world: usize) -> Result<Self> {
+    pub fn new(cfg: &mut Config, at: Placement) -> Result<Self> {
         let model_cfg: TestLmConfig = cfg.section("model")?;
         let data_cfg: TestTextConfig = cfg.section("data")?;
         if model_cfg.hidden_size % model_cfg.num_heads != 0 {
@@ -184,12 +185,8 @@ impl EngineLmTask {
         }
         cfg.resolve_section("model", &model_cfg)?;
         cfg.resolve_section("data", &data_cfg)?;
-        tch::manual_seed(cfg.run.seed as i64);
-        let mut vs = nn::VarStore::new(device);
-        let model = TestLm::new(&vs.root(), &model_cfg);
-        if kind != Kind::Float {
-            vs.set_kind(kind);
-        }
+        let (vs, model) = setup::seeded_var_store(cfg.run.seed, at, |root| Ok(TestLm::new(root, &model_cfg)))?;
+        let Placement { rank, world, device, .. } = at;
         Ok(Self { vs, model, model_cfg, data_cfg, seed: cfg.run.seed, batch_size: cfg.train.batch_size, rank, world, device, cursor: 0 })
     }
 
@@ -211,7 +208,7 @@ impl EngineLmTask {
 
 impl Task for EngineLmTask {
     fn named_parameters(&self) -> Vec<(String, Tensor)> {
-        self.vs.variables().into_iter().collect()
+        setup::parameters_of(&self.vs)
     }
 
     fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
@@ -226,8 +223,7 @@ impl Task for EngineLmTask {
     }
 
     fn flops_per_token(&self) -> f64 {
-        let n: i64 = self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
-        6.0 * n as f64
+        setup::dense_flops_per_token(&self.vs)
     }
 
     fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {

@@ -10,6 +10,7 @@
 //! frame inside it (uniformly over the frames where history and future fit). The last
 //! `data.eval_clips` clips are held out; evaluation uses their first frame with a full history.
 
+use super::setup::{self, ClipShards, Placement};
 use crate::checkpoint::resolve_checkpoint_dir;
 use crate::config::Config;
 use crate::data::loader::{Loader, LoaderSpec};
@@ -45,7 +46,7 @@ pub struct FinetuneTask {
 
 /// The transformer config of a fine-tuning run: `[model]`, or (when `[model]` is absent and
 /// `checkpoint.init_from` is set) the config of the model it starts from.
-pub fn finetune_model_config(cfg: &Config, vocab_total: i64) -> Result<PhiConfig> {
+pub fn finetune_model_config(cfg: &Config, vocab_total: u32) -> Result<PhiConfig> {
     let file = cfg.source.display();
     let mut model_cfg: PhiConfig = if cfg.model.is_empty() && !cfg.checkpoint.init_from.is_empty() {
         let src = init_source(Path::new(&cfg.checkpoint.init_from))?;
@@ -53,11 +54,7 @@ pub fn finetune_model_config(cfg: &Config, vocab_total: i64) -> Result<PhiConfig
     } else {
         cfg.section("model")?
     };
-    if model_cfg.vocab_size == 0 {
-        model_cfg.vocab_size = vocab_total;
-    } else if model_cfg.vocab_size < vocab_total {
-        bail!("config {file}: key `model.vocab_size` = {} is smaller than the shards' vocabulary ({vocab_total} ids)", model_cfg.vocab_size);
-    }
+    setup::fit_vocab(&file.to_string(), &mut model_cfg, vocab_total)?;
     model_cfg.validate()?;
     Ok(model_cfg)
 }
@@ -105,45 +102,31 @@ pub fn planning_losses(planner: &PlannerModel, pb: &PlanningBatch, sched: &Finet
 }
 
 impl FinetuneTask {
-    pub fn new(cfg: &mut Config, device: Device, kind: Kind, rank: usize, world: usize) -> Result<Self> {
+    pub fn new(cfg: &mut Config, at: Placement) -> Result<Self> {
         let file = cfg.source.display().to_string();
         let data: FinetuneData = cfg.section("data")?;
         let sched: FinetuneSchedule = cfg.section("schedule")?;
-        let dataset = Arc::new(ShardDataset::open(&data.shards, true).with_context(|| format!("config {file}: data.shards"))?);
+        let ClipShards { dataset, text, n_train, .. } = ClipShards::open(&file, &data.shards, data.eval_clips)?;
         let facts = ShardFacts::of(&dataset).with_context(|| format!("config {file}: data.shards"))?;
         data.validate(&file, facts.frames, facts.waypoints)?;
         if sched.text_task != TextTask::None && sched.weight_text <= 0.0 {
             bail!("config {file}: schedule.text_task = {:?} needs schedule.weight_text > 0 (or text_task = \"none\")", sched.text_task);
         }
-        let model_cfg = finetune_model_config(cfg, facts.layout.total() as i64)?;
-        let text_path = data.shards.join("tokenizer.json");
-        let text = Arc::new(TextTokenizer::load(&text_path)?);
-        crate::text::check_fits(&text, facts.layout.text_vocab_size(), facts.layout.sot(), &text_path)?;
-        let n_train = dataset.len().saturating_sub(data.eval_clips as u64);
-        if n_train == 0 {
-            bail!("config {file}: data.eval_clips = {} leaves no training clip of {}", data.eval_clips, dataset.len());
-        }
+        let model_cfg = finetune_model_config(cfg, facts.layout.total())?;
         let builder = Arc::new(ExampleBuilder::new(facts, data.clone(), sched.clone(), &text)?);
         let probe = builder.build(&dataset.get(0)?, 0, builder.eval_current(), &text)?;
-        if probe.sample.len() as i64 > model_cfg.max_position_embeddings {
-            bail!("config {file}: planning samples are {} tokens, more than model.max_position_embeddings = {}", probe.sample.len(), model_cfg.max_position_embeddings);
-        }
+        setup::check_positions(&file, "planning", probe.sample.len(), &model_cfg)?;
         cfg.resolve_section("model", &model_cfg)?;
         cfg.resolve_section("data", &data)?;
         cfg.resolve_section("schedule", &sched)?;
 
-        tch::manual_seed(cfg.run.seed as i64);
-        let mut vs = nn::VarStore::new(device);
-        let planner = PlannerModel::new(&vs.root(), &model_cfg, &builder)?;
-        if kind != Kind::Float {
-            vs.set_kind(kind);
-        }
+        let (vs, planner) = setup::seeded_var_store(cfg.run.seed, at, |root| PlannerModel::new(root, &model_cfg, &builder))?;
         let (ds, b, t) = (Arc::clone(&dataset), Arc::clone(&builder), Arc::clone(&text));
         let seed = cfg.run.seed;
         let sample = Arc::new(move |i: u64, pos: u64| b.build(&ds.get(i)?, i, b.train_current(splitmix64(seed ^ pos)), &t));
-        let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank, world, prefetch: data.prefetch };
+        let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank: at.rank, world: at.world, prefetch: data.prefetch };
         let loader = Loader::new(spec, sample)?;
-        Ok(Self { vs, planner, builder, text, dataset, loader, n_train, device })
+        Ok(Self { vs, planner, builder, text, dataset, loader, n_train, device: at.device })
     }
 
     /// The losses of a collated batch under this run's schedule.
@@ -160,7 +143,7 @@ impl FinetuneTask {
 
 impl Task for FinetuneTask {
     fn named_parameters(&self) -> Vec<(String, Tensor)> {
-        self.vs.variables().into_iter().collect()
+        setup::parameters_of(&self.vs)
     }
 
     fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
@@ -173,8 +156,7 @@ impl Task for FinetuneTask {
     }
 
     fn flops_per_token(&self) -> f64 {
-        let n: i64 = self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
-        6.0 * n as f64
+        setup::dense_flops_per_token(&self.vs)
     }
 
     fn init_from(&mut self, path: &Path) -> Result<()> {

@@ -4,12 +4,14 @@
 pub mod engine_lm;
 pub mod finetune;
 pub mod pretrain;
+pub mod setup;
 pub mod tokenizer;
 
 use crate::config::{Config, Schedule};
 use crate::dist::Communicator;
 use crate::engine::runtime::{configure_backend, param_kind, preemption_flag, select_device};
 use crate::engine::{Engine, RunOutcome, Task};
+use setup::Placement;
 use anyhow::{Context, Result};
 use std::path::Path;
 use tracing::info;
@@ -18,12 +20,12 @@ use tracing::info;
 pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result<RunOutcome> {
     let device = select_device(&cfg.run, comm.local_rank())?;
     configure_backend(&cfg.run, device);
-    let kind = param_kind(&cfg.run, device);
+    let at = Placement { device, kind: param_kind(&cfg.run, device), rank: comm.rank(), world: comm.world_size() };
     let mut task: Box<dyn Task> = match cfg.run.schedule {
-        Schedule::TestLm => Box::new(engine_lm::EngineLmTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
-        Schedule::Tokenizer => Box::new(tokenizer::TokenizerTask::new(&mut cfg, device, comm.rank(), comm.world_size())?),
-        Schedule::Pretrain => Box::new(pretrain::PretrainTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
-        Schedule::Finetune => Box::new(finetune::FinetuneTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
+        Schedule::TestLm => Box::new(engine_lm::EngineLmTask::new(&mut cfg, at)?),
+        Schedule::Tokenizer => Box::new(tokenizer::TokenizerTask::new(&mut cfg, at)?),
+        Schedule::Pretrain => Box::new(pretrain::PretrainTask::new(&mut cfg, at)?),
+        Schedule::Finetune => Box::new(finetune::FinetuneTask::new(&mut cfg, at)?),
     };
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;
     let resolved = cfg.to_toml()?;

@@ -8,6 +8,7 @@
 //! caption. The last `eval_clips` clips are held out for evaluation.
 //! Shapes: B batch, L sequence, V vocabulary.
 
+use super::setup::{self, ClipShards, Placement};
 use crate::config::Config;
 use crate::data::loader::{Loader, LoaderSpec};
 use crate::data::mix::TaskMix;
@@ -20,8 +21,8 @@ use crate::model::{Phi, PhiConfig};
 use crate::observe::MetricsSink;
 use crate::sequence::{build_caption_sample, build_text_sample, build_video_sample, collate, Batch, Sample, VideoFrame, VideoSeqConfig};
 use crate::text::TextTokenizer;
-use crate::vocab::{VocabConfig, VocabLayout};
-use anyhow::{anyhow, bail, Context, Result};
+use crate::vocab::VocabLayout;
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -96,19 +97,6 @@ impl Objective {
     }
 }
 
-/// What the shards say about their tokens.
-struct ShardInfo {
-    layout: VocabLayout,
-    frames: usize,
-}
-
-fn shard_info(ds: &ShardDataset) -> Result<ShardInfo> {
-    let meta = &ds.index.meta;
-    let vocab: VocabConfig = serde_json::from_value(meta["vocab"].clone()).map_err(|e| anyhow!("{}: shard meta `vocab`: {e}", ds.dir.display()))?;
-    let frames = meta["frames"].as_u64().ok_or_else(|| anyhow!("{}: shard meta has no `frames`", ds.dir.display()))? as usize;
-    Ok(ShardInfo { layout: VocabLayout::new(&vocab)?, frames })
-}
-
 /// Builds the sample of `task` from clip record `rec`; `draw` seeds the random window/frame.
 fn make_sample(task: Objective, rec: &Record, layout: &VocabLayout, seq: &VideoSeqConfig, clip_frames: usize, text: &TextTokenizer, draw: u64) -> Result<Sample> {
     let ctx = rec["context"].ints()?;
@@ -152,61 +140,35 @@ pub struct PretrainTask {
 }
 
 impl PretrainTask {
-    pub fn new(cfg: &mut Config, device: Device, kind: Kind, rank: usize, world: usize) -> Result<Self> {
+    pub fn new(cfg: &mut Config, at: Placement) -> Result<Self> {
         let file = cfg.source.display().to_string();
         let data: PretrainData = cfg.section("data")?;
         let sched: PretrainSchedule = cfg.section("schedule")?;
         let mut model_cfg: PhiConfig = cfg.section("model")?;
-        let dataset = Arc::new(ShardDataset::open(&data.shards, true).with_context(|| format!("config {file}: data.shards"))?);
-        if dataset.index.kind != "video_clips" {
-            bail!("config {file}: data.shards = {}: holds `{}` records, pretraining needs `video_clips`", data.shards.display(), dataset.index.kind);
+        let ClipShards { dataset, tokens, text, n_train } = ClipShards::open(&file, &data.shards, data.eval_clips)?;
+        setup::fit_vocab(&file, &mut model_cfg, tokens.layout.total())?;
+        if data.clip_frames == 0 || data.clip_frames > tokens.frames {
+            bail!("config {file}: key `data.clip_frames` = {} must be in 1..={} (frames per clip in the shards)", data.clip_frames, tokens.frames);
         }
-        let info = shard_info(&dataset)?;
-        if model_cfg.vocab_size == 0 {
-            model_cfg.vocab_size = info.layout.total() as i64;
-        } else if model_cfg.vocab_size < info.layout.total() as i64 {
-            bail!("config {file}: key `model.vocab_size` = {} is smaller than the shards' vocabulary ({} ids)", model_cfg.vocab_size, info.layout.total());
-        }
-        if data.clip_frames == 0 || data.clip_frames > info.frames {
-            bail!("config {file}: key `data.clip_frames` = {} must be in 1..={} (frames per clip in the shards)", data.clip_frames, info.frames);
-        }
-        let meta = &dataset.index.meta;
-        let seq = VideoSeqConfig {
-            context_tokens: meta["context_tokens"].as_u64().unwrap_or(0) as usize,
-            dynamic_tokens: meta["dynamic_tokens"].as_u64().unwrap_or(0) as usize,
-            context_every: data.context_every,
-        };
-        let needed = seq.sequence_len(data.clip_frames) as i64;
-        if needed > model_cfg.max_position_embeddings {
-            bail!("config {file}: video samples are {needed} tokens, more than model.max_position_embeddings = {}", model_cfg.max_position_embeddings);
-        }
+        let seq = VideoSeqConfig { context_tokens: tokens.context_tokens, dynamic_tokens: tokens.dynamic_tokens, context_every: data.context_every };
+        setup::check_positions(&file, "video", seq.sequence_len(data.clip_frames), &model_cfg)?;
         model_cfg.validate()?;
-        let text = Arc::new(TextTokenizer::load(&data.shards.join("tokenizer.json"))?);
-        crate::text::check_fits(&text, info.layout.text_vocab_size(), info.layout.sot(), &data.shards.join("tokenizer.json"))?;
-        let n_train = dataset.len().saturating_sub(data.eval_clips as u64);
-        if n_train == 0 {
-            bail!("config {file}: data.eval_clips = {} leaves no training clip of {}", data.eval_clips, dataset.len());
-        }
         cfg.resolve_section("model", &model_cfg)?;
         cfg.resolve_section("data", &data)?;
         cfg.resolve_section("schedule", &sched)?;
 
-        tch::manual_seed(cfg.run.seed as i64);
-        let mut vs = nn::VarStore::new(device);
-        let model = Phi::new(&vs.root(), &model_cfg)?;
-        if kind != Kind::Float {
-            vs.set_kind(kind);
-        }
+        let (vs, model) = setup::seeded_var_store(cfg.run.seed, at, |root| Phi::new(root, &model_cfg))?;
+        let layout = tokens.layout;
         let mix = TaskMix::new(&[(Objective::Video, sched.mix_video), (Objective::Caption, sched.mix_caption), (Objective::Text, sched.mix_text)])?;
         let mut loaders = BTreeMap::new();
         for (t, task) in Objective::ALL.into_iter().enumerate() {
-            let (ds, layout, seq, text, frames) = (Arc::clone(&dataset), info.layout.clone(), seq.clone(), Arc::clone(&text), data.clip_frames);
+            let (ds, layout, seq, text, frames) = (Arc::clone(&dataset), layout.clone(), seq.clone(), Arc::clone(&text), data.clip_frames);
             let seed = cfg.run.seed ^ ((t as u64 + 1) << 32);
             let sample = Arc::new(move |i: u64, pos: u64| make_sample(task, &ds.get(i)?, &layout, &seq, frames, &text, splitmix64(seed ^ pos)));
-            let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank, world, prefetch: data.prefetch };
+            let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank: at.rank, world: at.world, prefetch: data.prefetch };
             loaders.insert(task, Loader::new(spec, sample)?);
         }
-        Ok(Self { vs, model, layout: info.layout, seq, sched, data, dataset, text, mix, loaders, n_train, device })
+        Ok(Self { vs, model, layout, seq, sched, data, dataset, text, mix, loaders, n_train, device: at.device })
     }
 
     fn weight(&self, task: Objective) -> f64 {
@@ -269,7 +231,7 @@ impl PretrainTask {
 
 impl Task for PretrainTask {
     fn named_parameters(&self) -> Vec<(String, Tensor)> {
-        self.vs.variables().into_iter().collect()
+        setup::parameters_of(&self.vs)
     }
 
     fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
@@ -285,8 +247,7 @@ impl Task for PretrainTask {
     }
 
     fn flops_per_token(&self) -> f64 {
-        let n: i64 = self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
-        6.0 * n as f64
+        setup::dense_flops_per_token(&self.vs)
     }
 
     fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {

@@ -11,6 +11,7 @@
 //! Both stages add the LFQ losses, a perceptual loss when configured, and a patch discriminator
 //! with hinge loss after `loss.disc_start_step`, with its own AdamW whose state is checkpointed.
 
+use super::setup::{self, Placement};
 use crate::config::Config;
 use crate::data::sampler::{EpochSampler, StreamPosition};
 use crate::engine::runtime::splitmix64;
@@ -136,7 +137,9 @@ fn load_scenes(data: &TokenizerData, file: &str) -> Result<Vec<SceneFrames>> {
 }
 
 impl TokenizerTask {
-    pub fn new(cfg: &mut Config, device: Device, rank: usize, world: usize) -> Result<Self> {
+    /// The tokenizer trains in fp32 whatever `run.precision` says (`at.kind` is not used).
+    pub fn new(cfg: &mut Config, at: Placement) -> Result<Self> {
+        let Placement { device, rank, world, .. } = at;
         let file = cfg.source.display().to_string();
         let tcfg: TokenizerConfig = cfg.section("tokenizer")?;
         let mut data: TokenizerData = cfg.section("data")?;
@@ -160,7 +163,7 @@ impl TokenizerTask {
         cfg.resolve_section("data", &data)?;
         cfg.resolve_section("schedule", &sched)?;
 
-        tch::manual_seed(cfg.run.seed as i64);
+        setup::seed_initial_weights(cfg.run.seed);
         let mut tok = ContextTokenizer::new(&tcfg, device)?;
         if !tcfg.train_high && !sched.high_from.is_empty() {
             let (path, prefix) = resolve_high_weights(&sched.high_from)?;

@@ -1,0 +1,46 @@
+//! What `video_clips` token shards (written by `pwm tokenize`, docs/FORMATS.md) say about their
+//! tokens: the vocabulary layout their ids belong to, frames per clip and codes per frame.
+//! Every reader of clip shards (the pretraining and fine-tuning schedules, planning,
+//! forecasting) takes these facts from here.
+
+use super::shards::ShardDataset;
+use crate::vocab::{VocabConfig, VocabLayout};
+use anyhow::{anyhow, bail, Result};
+
+/// The record kind of clip shards.
+pub const VIDEO_CLIPS: &str = "video_clips";
+
+/// The token facts of a clip shard dataset (from its index `meta`).
+#[derive(Debug, Clone)]
+pub struct ClipTokens {
+    pub layout: VocabLayout,
+    /// Frames per clip.
+    pub frames: usize,
+    /// Codes of one high-resolution context frame.
+    pub context_tokens: usize,
+    /// Codes of one low-resolution dynamic frame.
+    pub dynamic_tokens: usize,
+}
+
+impl ClipTokens {
+    /// Reads the facts of `ds`, which must hold `video_clips` records.
+    pub fn of(ds: &ShardDataset) -> Result<Self> {
+        let dir = ds.dir.display();
+        if ds.index.kind != VIDEO_CLIPS {
+            bail!("{dir}: holds `{}` records, not `{VIDEO_CLIPS}`", ds.index.kind);
+        }
+        let meta = &ds.index.meta;
+        let vocab: VocabConfig = serde_json::from_value(meta["vocab"].clone()).map_err(|e| anyhow!("{dir}: shard meta `vocab`: {e}"))?;
+        Ok(Self {
+            layout: VocabLayout::new(&vocab)?,
+            frames: meta_count(ds, "frames")?,
+            context_tokens: meta_count(ds, "context_tokens")?,
+            dynamic_tokens: meta_count(ds, "dynamic_tokens")?,
+        })
+    }
+}
+
+/// The count `key` of the shard meta of `ds`.
+pub fn meta_count(ds: &ShardDataset, key: &str) -> Result<usize> {
+    ds.index.meta[key].as_u64().map(|v| v as usize).ok_or_else(|| anyhow!("{}: shard meta has no `{key}`", ds.dir.display()))
+}
