@@ -1,8 +1,8 @@
 //! pwm: a distributed training framework for the Policy World Model (PWM, NeurIPS 2025) on
 //! libtorch.
 //!
-//! Layering (each arrow points down): `cli` → `schedule` → `engine` → `optim`, `checkpoint`,
-//! `dist`, `observe`, `io`; schedules also use the models and data. `config` is plain data.
+//! The modules form layers, each using only its own and lower ones: docs/ARCHITECTURE.md lists
+//! them, and tests/layering.rs holds the code to that order.
 
 // Tensor names carry shape suffixes (`x_BLD`), the torchtitan convention.
 #![allow(non_snake_case)]
@@ -24,6 +24,7 @@ pub mod model;
 pub mod observe;
 pub mod optim;
 pub mod planner;
+pub mod runtime;
 pub mod schedule;
 pub mod sequence;
 pub mod text;

@@ -324,7 +324,6 @@ fn imports_follow_the_layer_order_of_the_architecture_document() {
 /// message); emptied as the plumbing, the ego row and the demo move.
 const TRANSITIONAL: &[&str] = &[
     "imports `engine` (layer 9",
-    "imports `cli` (layer 11",
     "`eval` and `tokenize` (layer 7) import each other",
     "`cli` and `demo` (layer 11) import each other",
 ];

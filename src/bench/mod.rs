@@ -208,7 +208,7 @@ pub fn dtype_name(kind: Kind) -> &'static str {
 /// "cpu", or the CUDA device's name (as `nvidia-smi` gives it; the MFU table keys on it).
 pub fn device_name(device: Device) -> String {
     match device {
-        Device::Cuda(_) => crate::cli::env::cuda_device_name().unwrap_or_else(|| "cuda".into()),
+        Device::Cuda(_) => crate::runtime::cuda_device_name().unwrap_or_else(|| "cuda".into()),
         _ => "cpu".into(),
     }
 }

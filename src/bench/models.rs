@@ -13,7 +13,7 @@ use tch::Tensor;
 
 pub(super) fn device_of(name: &str) -> Result<tch::Device> {
     let setting = DeviceSetting::parse(name).map_err(|e| anyhow!("--device {name:?}: {e}"))?;
-    crate::engine::runtime::resolve_device(setting, crate::dist::launcher_local_rank())
+    crate::runtime::resolve_device(setting, crate::dist::launcher_local_rank())
 }
 
 /// One JSON line per branch (Q_l at the low resolution, then Q_h at the high one): median
@@ -28,7 +28,7 @@ pub fn tokenizer(ctx: &Ctx, dump: Option<&Path>) -> Result<()> {
     };
     if ctx.device.is_cuda() {
         // cuDNN picks its convolution algorithms by timing them (warm-up), as training does
-        // (engine/runtime.rs); the PyTorch reference sets the same.
+        // (runtime/mod.rs); the PyTorch reference sets the same.
         tch::Cuda::cudnn_set_benchmark(true);
     }
     let batch = ctx.batch.unwrap_or(if ctx.size == Size::Paper && !ctx.device.is_cuda() { 1 } else { 8 });

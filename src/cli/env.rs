@@ -2,14 +2,6 @@
 
 use anyhow::Result;
 
-/// Name of the first CUDA device. tch exposes no device-property call, and the NVIDIA driver
-/// tool is present wherever a GPU is, so ask it (used only for logs and the MFU peak table).
-pub fn cuda_device_name() -> Option<String> {
-    let out = std::process::Command::new("nvidia-smi").args(["--query-gpu=name", "--format=csv,noheader"]).output().ok()?;
-    let name = String::from_utf8_lossy(&out.stdout).lines().next()?.trim().to_string();
-    (!name.is_empty()).then_some(name)
-}
-
 fn libtorch_version() -> String {
     let lib = env!("PWM_LIBTORCH_LIB");
     // The torch wheel records its version next to the library directory.
@@ -31,7 +23,7 @@ pub fn report() -> Vec<(String, String)> {
         ("cuda available".into(), cuda.to_string()),
         ("cuda devices".into(), if cuda { tch::Cuda::device_count().to_string() } else { "0".into() }),
         ("cudnn available".into(), tch::Cuda::cudnn_is_available().to_string()),
-        ("cuda graphs (decode)".into(), crate::engine::cuda_graph::CudaGraph::available().to_string()),
+        ("cuda graphs (decode)".into(), crate::runtime::cuda_graph::CudaGraph::available().to_string()),
         ("profiler (kineto)".into(), crate::observe::profiler::Profiler::available().to_string()),
         ("mpi".into(), crate::dist::mpi_status()),
         ("nccl".into(), crate::dist::nccl_status()),
@@ -39,7 +31,7 @@ pub fn report() -> Vec<(String, String)> {
         ("cpu cores".into(), std::thread::available_parallelism().map(|n| n.get().to_string()).unwrap_or_default()),
     ];
     if cuda {
-        rows.push(("device 0".into(), cuda_device_name().unwrap_or_else(|| "unknown".into())));
+        rows.push(("device 0".into(), crate::runtime::cuda_device_name().unwrap_or_else(|| "unknown".into())));
     }
     rows
 }

@@ -61,7 +61,7 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
     if opts.history == 0 || opts.history + opts.frames > frames_per_clip {
         bail!("forecast.history + forecast.frames = {} must be at most the {frames_per_clip} frames of a clip", opts.history + opts.frames);
     }
-    let device = crate::engine::runtime::resolve_device(opts.device, 0)?;
+    let device = crate::runtime::resolve_device(opts.device, 0)?;
     let loaded = load_phi(&ckpt, &LoadOptions { device, ..Default::default() })?;
     let out = if opts.out.is_empty() { dir.join("forecast") } else { PathBuf::from(&opts.out) };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;

@@ -165,7 +165,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Env { json } => env::run(json),
         Command::Train(args) => {
             let (cfg, run_dir) = load_config(&args)?;
-            let device = crate::engine::runtime::select_device(&cfg.run, crate::dist::launcher_local_rank())?;
+            let device = crate::runtime::select_device(&cfg.run, crate::dist::launcher_local_rank())?;
             let comm = crate::dist::from_environment_on(&cfg.dist, device)?;
             crate::observe::init_logging(&cfg.logging, comm.rank());
             let outcome = match crate::schedule::train(cfg, &run_dir, comm.as_ref()) {

@@ -6,7 +6,7 @@
 
 use crate::config::{command_options, DeviceSetting};
 use crate::eval::constant_velocity;
-use crate::engine::runtime::resolve_device;
+use crate::runtime::resolve_device;
 use crate::planner::evaluate::{cases_of, output_dir, plan_clips, world_of, write_pictures};
 use crate::planner::LoadedPlanner;
 use crate::tokenize::painter::FramePainter;

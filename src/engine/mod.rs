@@ -1,8 +1,6 @@
 //! The training engine: the step loop shared by every schedule, with its optimizer,
 //! precision, checkpoint and logging plumbing. Schedules plug in through [`Task`].
 
-pub mod cuda_graph;
-pub mod runtime;
 pub mod state;
 mod task;
 mod throughput;

@@ -3,7 +3,7 @@
 //! clip → step ([`Engine::step`]) → log ([`Engine::log_step`]) → evaluate → maybe checkpoint
 //! ([`Engine::maybe_checkpoint`]).
 
-use super::runtime::{is_set, peak_host_mem_gib, seed_micro_batch};
+use crate::runtime::{is_set, peak_host_mem_gib, seed_micro_batch};
 use super::state::{self, TrainerState};
 use super::task::Task;
 use super::throughput::ThroughputWindow;

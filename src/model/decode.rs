@@ -17,7 +17,7 @@
 //!
 //! Legend: T chunk length, V vocabulary.
 
-use crate::engine::cuda_graph::CudaGraph;
+use crate::runtime::cuda_graph::CudaGraph;
 use crate::model::{ChunkAttention, KvCache, Phi};
 use anyhow::{bail, Context, Result};
 use tch::{Device, Kind, Tensor};

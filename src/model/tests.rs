@@ -427,7 +427,7 @@ fn cuda_graph_capture_without_a_gpu_is_an_error() {
         return;
     }
     let mut ran = 0;
-    let r = crate::engine::cuda_graph::CudaGraph::capture(0, 1, &mut || {
+    let r = crate::runtime::cuda_graph::CudaGraph::capture(0, 1, &mut || {
         ran += 1;
         Ok(())
     });

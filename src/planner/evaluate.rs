@@ -255,7 +255,7 @@ pub struct Evaluation {
 
 /// Evaluates a fine-tuning checkpoint (see the module docs).
 pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&Path>) -> Result<Evaluation> {
-    let device = crate::engine::runtime::resolve_device(opts.device, 0)?;
+    let device = crate::runtime::resolve_device(opts.device, 0)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
     let p = LoadedPlanner::load(checkpoint, device, shards)?;
     let world = world_of(&p)?;

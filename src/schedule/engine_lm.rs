@@ -9,7 +9,7 @@
 
 use super::setup::{self, Placement};
 use crate::config::Config;
-use crate::engine::runtime::splitmix64;
+use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::observe::MetricsSink;
 use anyhow::{Context, Result};

@@ -16,7 +16,7 @@ use crate::config::Config;
 use crate::data::loader::{Loader, LoaderSpec};
 use crate::data::sampler::StreamPosition;
 use crate::data::shards::ShardDataset;
-use crate::engine::runtime::splitmix64;
+use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::loss::{dynamic_focal_loss_at, shifted_cross_entropy_at};
 use crate::model::{load_weights, ModelDir, PhiConfig};

@@ -9,7 +9,7 @@ pub mod tokenizer;
 
 use crate::config::{Config, Schedule};
 use crate::dist::Communicator;
-use crate::engine::runtime::{configure_backend, param_kind, preemption_flag, select_device};
+use crate::runtime::{configure_backend, param_kind, preemption_flag, select_device};
 use crate::engine::{Engine, RunOutcome, Task};
 use setup::Placement;
 use anyhow::{Context, Result};
@@ -35,7 +35,7 @@ pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result
     }
     let preempt = preemption_flag()?;
     let device_name = match device {
-        tch::Device::Cuda(_) => crate::cli::env::cuda_device_name().unwrap_or_else(|| "cuda".into()),
+        tch::Device::Cuda(_) => crate::runtime::cuda_device_name().unwrap_or_else(|| "cuda".into()),
         _ => "cpu".into(),
     };
     let engine = Engine { cfg: &cfg, run_dir, comm, preempt: &preempt, device_name };

@@ -14,7 +14,7 @@ use crate::data::loader::{Loader, LoaderSpec};
 use crate::data::mix::TaskMix;
 use crate::data::sampler::StreamPosition;
 use crate::data::shards::{Record, ShardDataset};
-use crate::engine::runtime::splitmix64;
+use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::loss::{dynamic_focal_loss, dynamic_focal_loss_at, shifted_cross_entropy_at, DflConfig};
 use crate::model::{Phi, PhiConfig};

@@ -14,7 +14,7 @@
 use super::setup::{self, Placement};
 use crate::config::Config;
 use crate::data::sampler::{EpochSampler, StreamPosition};
-use crate::engine::runtime::splitmix64;
+use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::observe::MetricsSink;
 use crate::optim::{default_decay_rule, AdamW, AdamWParams, FlatParams};

@@ -1,5 +1,8 @@
-//! Process-level set-up shared by every schedule: device, precision, threads, determinism,
-//! per-step seeding and the preemption signal flag.
+//! Process plumbing, a leaf every layer may use: the device (`run.device`, the CUDA device's
+//! name), the parameter dtype, threads and determinism, per-step seeding and a well-mixed hash,
+//! the preemption signal flag, peak host memory, and CUDA graphs ([`cuda_graph`]).
+
+pub mod cuda_graph;
 
 use crate::config::{DeviceSetting, Precision, RunConfig};
 use anyhow::{bail, Result};
@@ -95,4 +98,12 @@ pub fn peak_host_mem_gib() -> f64 {
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
         .map(|kb| kb / (1024.0 * 1024.0))
         .unwrap_or(0.0)
+}
+
+/// Name of the first CUDA device. tch exposes no device-property call, and the NVIDIA driver
+/// tool is present wherever a GPU is, so ask it (used only for logs and the MFU peak table).
+pub fn cuda_device_name() -> Option<String> {
+    let out = std::process::Command::new("nvidia-smi").args(["--query-gpu=name", "--format=csv,noheader"]).output().ok()?;
+    let name = String::from_utf8_lossy(&out.stdout).lines().next()?.trim().to_string();
+    (!name.is_empty()).then_some(name)
 }
