@@ -119,7 +119,7 @@ pub fn run(out: &Path) -> Result<()> {
         }
         md.push_str("\n\n");
     }
-    let report = out.join("report.md");
+    let report = out.join(crate::file_names::REPORT_MD);
     std::fs::write(&report, md).with_context(|| format!("cannot write {}", report.display()))?;
     println!("demo: done in {:.0} s; report {}", start.elapsed().as_secs_f64(), report.display());
     Ok(())

@@ -16,6 +16,7 @@ pub mod demo;
 pub mod dist;
 pub mod engine;
 pub mod eval;
+pub mod file_names;
 pub mod forecast;
 pub mod io;
 pub mod loss;

@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 
 pub const FORMAT: &str = "pwm-checkpoint";
 pub const VERSION: u32 = 1;
-pub const MANIFEST: &str = "manifest.json";
+pub use crate::file_names::MANIFEST;
 
 /// One file of the checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

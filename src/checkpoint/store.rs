@@ -60,7 +60,7 @@ pub fn failpoint(point: &str) {
 
 impl CheckpointStore {
     pub fn new(run_dir: &Path, keep: usize) -> Self {
-        Self { root: run_dir.join("checkpoints"), keep: keep.max(2) }
+        Self { root: run_dir.join(crate::file_names::CHECKPOINTS_DIR), keep: keep.max(2) }
     }
 
     /// Writes and commits a checkpoint collectively; returns its directory.

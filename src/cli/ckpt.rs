@@ -6,13 +6,13 @@ use std::path::Path;
 
 /// Inspects a checkpoint directory, or the newest checkpoint of a run directory.
 pub fn inspect(dir: &Path, json: bool) -> Result<()> {
-    let dir = if dir.join(crate::checkpoint::MANIFEST).exists() {
+    let dir = if dir.join(crate::file_names::MANIFEST).exists() {
         dir.to_path_buf()
     } else {
         let store = CheckpointStore::new(dir, 2);
         match store.list()?.first() {
             Some((_, d)) => d.clone(),
-            None if dir.join("checkpoints").exists() || dir.exists() => bail!("{} holds no committed checkpoint (no manifest.json)", dir.display()),
+            None if dir.join(crate::file_names::CHECKPOINTS_DIR).exists() || dir.exists() => bail!("{} holds no committed checkpoint (no manifest.json)", dir.display()),
             None => bail!("{} does not exist", dir.display()),
         }
     };

@@ -1,7 +1,8 @@
 //! `pwm forecast --checkpoint DIR`: future frames of held-out clips from a pretraining
 //! checkpoint, as codes (JSON) and PNG strips (ground truth above, forecast below).
 
-use crate::checkpoint::{resolve_checkpoint_dir, verify, MANIFEST};
+use crate::checkpoint::{resolve_checkpoint_dir, verify};
+use crate::file_names::MANIFEST;
 use crate::config::{command_options, Config};
 use crate::data::shards::ShardDataset;
 use crate::forecast::{forecast_len, forecast_with, Sampling};

@@ -155,7 +155,7 @@ pub enum CkptCommand {
 /// Loads the config of `pwm train`-like commands and picks the run directory.
 pub fn load_config(args: &TrainArgs) -> Result<(Config, PathBuf)> {
     let cfg = Config::load(&args.config, &args.set)?;
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from("checkpoints").join(&cfg.run.name));
+    let run_dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from(crate::file_names::RUNS_HOME).join(&cfg.run.name));
     Ok((cfg, run_dir))
 }
 

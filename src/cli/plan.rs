@@ -56,7 +56,7 @@ pub fn run(checkpoint: &Path, sets: &[String]) -> Result<()> {
         }));
         println!("clip {}: {} waypoints in {:.1} ms ({} forward calls); answer: {answer:?}", c.clip, c.waypoints.len(), 1e3 * c.seconds, c.output.forward_calls);
     }
-    let json = dir.join("plan.json");
+    let json = dir.join(crate::file_names::PLANS);
     crate::io::durable::write_atomic(&json, &serde_json::to_vec_pretty(&rows)?)?;
     println!("plans, BEV plots and forecast strips in {}", dir.display());
     Ok(())

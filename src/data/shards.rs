@@ -23,7 +23,7 @@ use tch::{Kind, Tensor};
 
 pub const FORMAT: &str = "pwm-shards";
 pub const VERSION: u32 = 1;
-pub const INDEX: &str = "index.json";
+pub use crate::file_names::SHARD_INDEX as INDEX;
 
 /// Storage type of a field.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -3,6 +3,7 @@
 
 use super::task::Task;
 use crate::checkpoint::{load_tensor, FilePayload, Manifest};
+use crate::file_names::{optimizer_shard, EXTRA_FILE, MODEL_FILE};
 use crate::optim::{AdamW, FlatParams, LossScaler};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -11,8 +12,6 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use tch::{Kind, Tensor};
 
-pub const MODEL_FILE: &str = "model.safetensors";
-pub const EXTRA_FILE: &str = "extra.safetensors";
 const MOMENTS: [&str; 3] = ["master", "exp_avg", "exp_avg_sq"];
 
 /// Counters and scaler shared by all ranks.
@@ -69,7 +68,7 @@ pub fn payload(rank: usize, flat: &FlatParams, opt: &AdamW, task: &dyn Task, zer
     }
     add("exp_avg", &opt.exp_avg);
     add("exp_avg_sq", &opt.exp_avg_sq);
-    files.push(FilePayload { name: format!("optim-rank{rank:05}.safetensors"), tensors, flat_ranges });
+    files.push(FilePayload { name: optimizer_shard(rank), tensors, flat_ranges });
     files
 }
 

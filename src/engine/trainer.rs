@@ -10,6 +10,7 @@ use super::throughput::ThroughputWindow;
 use crate::checkpoint::{find_resume_point, CheckpointStore, ResumePoint, SaveRequest};
 use crate::config::{Config, NonFinite};
 use crate::dist::Communicator;
+use crate::file_names::EXTRA_FILE;
 use crate::observe::profiler::ProfileWindow;
 use crate::observe::{peak_tflops, MetricsSink, Progress, StepRecord};
 use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrSchedule};
@@ -181,8 +182,8 @@ impl Engine<'_> {
         state::load_model(&rp.dir, &rp.manifest, &t.flat)?;
         state::load_optimizer(&rp.dir, &rp.manifest, &t.flat, &mut t.opt, saved.adam_step)?;
         task.load_state(self.rank_state(rp)?)?;
-        if rp.manifest.tensors.contains_key(state::EXTRA_FILE) || rp.manifest.files.contains_key(state::EXTRA_FILE) {
-            let extra = crate::io::safetensors::load_all(&rp.dir.join(state::EXTRA_FILE))?;
+        if rp.manifest.tensors.contains_key(EXTRA_FILE) || rp.manifest.files.contains_key(EXTRA_FILE) {
+            let extra = crate::io::safetensors::load_all(&rp.dir.join(EXTRA_FILE))?;
             task.load_extra_tensors(&extra)?;
         }
         let fresh = std::mem::take(&mut t.ts);

@@ -32,6 +32,6 @@ pub use cases::{synthetic_case, synthetic_cases, EvalCase};
 pub use features::{ego_status_13, ego_status_13_of, navsim_ego_8, navsim_ego_8_of, EgoRow, EGO_STATUS_13, NAVSIM_EGO_8};
 pub use nuscenes::{find_nuscenes_version, nuscenes_cases};
 pub use pdm_scene::synthetic_pdm_scene;
-pub use report::{EvalReport, REPORT_JSON, REPORT_MD};
+pub use report::EvalReport;
 pub use cases::headings_of;
 pub use score::{score, EvalConfig, Horizons, MethodScores, PdmsScores, ProtocolPair};

@@ -11,10 +11,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-/// File name of the JSON report.
-pub const REPORT_JSON: &str = "metrics.json";
-/// File name of the Markdown report.
-pub const REPORT_MD: &str = "report.md";
+use crate::file_names::{EVAL_REPORT_JSON, REPORT_MD};
 
 /// An evaluation report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -118,7 +115,7 @@ impl EvalReport {
     /// returns both paths.
     pub fn write(&self, dir: &Path) -> Result<(PathBuf, PathBuf)> {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create the report folder {}", dir.display()))?;
-        let json = dir.join(REPORT_JSON);
+        let json = dir.join(EVAL_REPORT_JSON);
         let md = dir.join(REPORT_MD);
         write_atomic(&json, serde_json::to_string_pretty(self)?.as_bytes())?;
         write_atomic(&md, self.markdown().as_bytes())?;

@@ -59,7 +59,7 @@ impl ModelDir {
         if !dir.is_dir() {
             bail!("model directory {} does not exist or is not a directory", dir.display());
         }
-        let is_pwm = dir.join("manifest.json").is_file();
+        let is_pwm = dir.join(crate::file_names::MANIFEST).is_file();
         let (paths, showo_file) = weight_files(dir)?;
         let files = paths.iter().map(|p| SafetensorsFile::open(p)).collect::<Result<Vec<_>>>()?;
         let names: Vec<Vec<String>> = files.iter().map(SafetensorsFile::names).collect();
@@ -128,7 +128,7 @@ impl ModelDir {
         }
         let hf_cfg = self.dir.join("config.json");
         if self.layout == CheckpointLayout::Pwm && !hf_cfg.is_file() {
-            return config_from_manifest(&self.dir.join("manifest.json"));
+            return config_from_manifest(&self.dir.join(crate::file_names::MANIFEST));
         }
         let json: Option<Value> = if hf_cfg.is_file() {
             let text = std::fs::read_to_string(&hf_cfg).with_context(|| format!("reading {}", hf_cfg.display()))?;

@@ -1,6 +1,7 @@
 //! Per-step metrics to `metrics.jsonl` and TensorBoard, and the MFU peak table.
 
 use super::tensorboard::EventWriter;
+use crate::file_names::{EVAL_LOG, METRICS_LOG, TENSORBOARD_DIR};
 use anyhow::{Context, Result};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -49,11 +50,11 @@ pub struct MetricsSink {
 
 impl MetricsSink {
     pub fn open(run_dir: &Path, tensorboard: bool) -> Result<Self> {
-        let path = run_dir.join("metrics.jsonl");
+        let path = run_dir.join(METRICS_LOG);
         let jsonl = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
-        let epath = run_dir.join("eval.jsonl");
+        let epath = run_dir.join(EVAL_LOG);
         let eval_jsonl = OpenOptions::new().create(true).append(true).open(&epath).with_context(|| format!("cannot open {}", epath.display()))?;
-        let tb = if tensorboard { Some(EventWriter::create(&run_dir.join("tb"))?) } else { None };
+        let tb = if tensorboard { Some(EventWriter::create(&run_dir.join(TENSORBOARD_DIR))?) } else { None };
         Ok(Self { jsonl, eval_jsonl, tb })
     }
 

@@ -260,7 +260,7 @@ impl ProfileWindow {
             // Kernels still queued would be missing from the trace.
             tch::Cuda::synchronize(i as i64);
         }
-        let tb = self.run_dir.join("tb");
+        let tb = self.run_dir.join(crate::file_names::TENSORBOARD_DIR);
         std::fs::create_dir_all(&tb).map_err(|e| anyhow::anyhow!("creating {}: {e}", tb.display()))?;
         let host = std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "host".into());
         let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);

@@ -303,7 +303,7 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     ));
     let n = opts.pictures.min(planned.len());
     let pictures = write_pictures(&p, &painter, &planned[..n], &cases[..n], &cv[..n], &opts.bev, &dir)?;
-    let preds = dir.join("predictions.json");
+    let preds = dir.join(crate::file_names::PREDICTIONS);
     crate::io::durable::write_atomic(&preds, &serde_json::to_vec_pretty(&predictions_json(&cases, &ours, data.style))?)?;
     report.write(&dir)?;
     Ok(Evaluation { report, dir, pictures })

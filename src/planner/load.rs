@@ -7,7 +7,8 @@ use super::example::{collate_examples, ExampleBuilder, PlanningExample, ShardFac
 use super::heads::load_heads;
 use super::infer::{plan_len, plan_with, PlanOutput};
 use super::PlannerModel;
-use crate::checkpoint::{resolve_checkpoint_dir, verify, MANIFEST};
+use crate::checkpoint::{resolve_checkpoint_dir, verify};
+use crate::file_names::{MANIFEST, TEXT_TOKENIZER};
 use crate::config::Config;
 use crate::data::shards::ShardDataset;
 use crate::model::{load_weights, Decoder, ModelDir, PhiConfig};
@@ -53,7 +54,7 @@ impl LoadedPlanner {
                 data.shards.display(), facts.layout.total(), model_cfg.vocab_size, checkpoint.display()
             );
         }
-        let text = TextTokenizer::load(&data.shards.join("tokenizer.json"))?;
+        let text = TextTokenizer::load(&data.shards.join(TEXT_TOKENIZER))?;
         let builder = ExampleBuilder::new(facts, data, sched, &text)?;
         let vs = nn::VarStore::new(device);
         let model = PlannerModel::new(&vs.root(), &model_cfg, &builder)?;

@@ -61,7 +61,7 @@ pub fn finetune_model_config(cfg: &Config, vocab_total: u32) -> Result<PhiConfig
 
 /// A run or step directory (pwm) or a HF / Show-o model directory.
 fn init_source(path: &Path) -> Result<std::path::PathBuf> {
-    if path.join("checkpoints").is_dir() || path.join(crate::checkpoint::MANIFEST).is_file() {
+    if path.join(crate::file_names::CHECKPOINTS_DIR).is_dir() || path.join(crate::file_names::MANIFEST).is_file() {
         resolve_checkpoint_dir(path)
     } else {
         Ok(path.to_path_buf())

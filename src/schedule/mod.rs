@@ -30,7 +30,7 @@ pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;
     let resolved = cfg.to_toml()?;
     if comm.rank() == 0 {
-        crate::io::durable::write_atomic(&run_dir.join("config.toml"), resolved.as_bytes())?;
+        crate::io::durable::write_atomic(&run_dir.join(crate::file_names::RUN_CONFIG), resolved.as_bytes())?;
         info!("resolved config:\n{resolved}");
     }
     let preempt = preemption_flag()?;

@@ -39,7 +39,7 @@ impl ClipShards {
     pub fn open(file: &str, shards: &Path, eval_clips: usize) -> Result<Self> {
         let dataset = Arc::new(ShardDataset::open(shards, true).with_context(|| format!("config {file}: data.shards"))?);
         let tokens = ClipTokens::of(&dataset).with_context(|| format!("config {file}: data.shards"))?;
-        let text_path = shards.join("tokenizer.json");
+        let text_path = shards.join(crate::file_names::TEXT_TOKENIZER);
         let text = Arc::new(TextTokenizer::load(&text_path)?);
         crate::text::check_fits(&text, tokens.layout.text_vocab_size(), tokens.layout.sot(), &text_path)?;
         let n_train = dataset.len().saturating_sub(eval_clips as u64);

@@ -240,18 +240,18 @@ fn resolve_high_weights(from: &str) -> Result<(std::path::PathBuf, String)> {
     if p.is_file() {
         return Ok((p.to_path_buf(), String::new()));
     }
-    let dir = if p.join(crate::checkpoint::MANIFEST).exists() {
+    let dir = if p.join(crate::file_names::MANIFEST).exists() {
         p.to_path_buf()
     } else {
         let store = crate::checkpoint::CheckpointStore::new(p, 2);
         store.list()?.first().map(|(_, d)| d.clone()).with_context(|| format!("schedule.high_from = {from}: no checkpoint there"))?
     };
     crate::checkpoint::verify(&dir)?;
-    let extra = dir.join(crate::engine::state::EXTRA_FILE);
+    let extra = dir.join(crate::file_names::EXTRA_FILE);
     if extra.exists() && crate::io::safetensors::SafetensorsFile::open(&extra)?.names().iter().any(|n| n.starts_with(HIGH_PREFIX)) {
         return Ok((extra, HIGH_PREFIX.into()));
     }
-    Ok((dir.join(crate::engine::state::MODEL_FILE), String::new()))
+    Ok((dir.join(crate::file_names::MODEL_FILE), String::new()))
 }
 
 impl Task for TokenizerTask {

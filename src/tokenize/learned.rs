@@ -5,7 +5,8 @@
 //! A clip is tokenised with the first `context_frames` frames of the clip as the context of
 //! every frame (PWM conditions each frame on two high-resolution frames of its clip).
 
-use crate::checkpoint::{verify, CheckpointStore, MANIFEST};
+use crate::checkpoint::{verify, CheckpointStore};
+use crate::file_names::MANIFEST;
 use crate::config::Config;
 use crate::tokenizer::{ContextTokenizer, DecoderContext, EncoderContext, TokenizerConfig};
 use anyhow::{anyhow, bail, Context, Result};
@@ -53,8 +54,8 @@ impl LearnedCodec {
             bail!("{}: a stage-1 (Q_h only) tokenizer checkpoint; use the stage-2 run (tokenizer.train_high = false)", ckpt.display());
         }
         let mut tok = ContextTokenizer::new(&tcfg, device)?;
-        tok.load_high(&ckpt.join(crate::engine::state::EXTRA_FILE), "context_vq_model.").context("loading Q_h")?;
-        tok.load_low(&ckpt.join(crate::engine::state::MODEL_FILE), "").context("loading Q_l")?;
+        tok.load_high(&ckpt.join(crate::file_names::EXTRA_FILE), "context_vq_model.").context("loading Q_h")?;
+        tok.load_low(&ckpt.join(crate::file_names::MODEL_FILE), "").context("loading Q_l")?;
         Ok(Self { tok, source: ckpt })
     }
 

@@ -306,7 +306,7 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         writer.push(r)?;
     }
     let index = writer.finish()?;
-    text.save(&tc.out.join("tokenizer.json"))?;
+    text.save(&tc.out.join(crate::file_names::TEXT_TOKENIZER))?;
     info!("tokenized {} clips of {frames} frames into {} shard(s) in {}", clips.len(), index.shards.len(), tc.out.display());
     Ok(tc.out)
 }
