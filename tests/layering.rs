@@ -323,7 +323,6 @@ fn imports_follow_the_layer_order_of_the_architecture_document() {
 /// Imports against the order that the moves of issue 17 remove (each entry a substring of the
 /// message); emptied as the plumbing, the ego row and the demo move.
 const TRANSITIONAL: &[&str] = &[
-    "`eval` and `tokenize` (layer 7) import each other",
     "`cli` and `demo` (layer 11) import each other",
 ];
 

@@ -2,6 +2,7 @@
 //! the resumable, rank-sliced, prefetching loaders that feed the step loop.
 
 pub mod clips;
+pub mod ego;
 pub mod frame;
 pub mod loader;
 pub mod mix;

@@ -12,7 +12,7 @@
 //!   the fit is deterministic even while other threads use libtorch.
 
 use super::cases::EvalCase;
-use super::features::EGO_STATUS_13;
+use crate::data::ego::EGO_STATUS_13;
 use anyhow::{bail, Result};
 use rand::Rng;
 use rand_chacha::rand_core::SeedableRng;

@@ -6,7 +6,7 @@
 //! Frame of everything in a case: the ego's rear axle at the sample's time, x forward, y left,
 //! metres, heading counter-clockwise (docs/METRICS.md §1). Waypoint k (1-based) lies k·0.5 s ahead.
 
-use super::features::{ego_status_13, EGO_STATUS_13};
+use crate::data::ego::{ego_status_13, EGO_STATUS_13};
 use super::pdm_scene::synthetic_pdm_scene;
 use crate::metrics::pdms::PdmScene;
 use crate::metrics::planning::Box2;

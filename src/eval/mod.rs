@@ -6,11 +6,10 @@
 //! planner's outputs can be scored without a training run (`pwm eval --predictions`), and the
 //! fine-tuning schedule can score its own forecasts with the very same code.
 //!
-//! - [`cases`]: [`EvalCase`] = one sample (ground truth, mask, future boxes, ego status, optional
+//! - [`cases`]: [`EvalCase`] = one sample (ground truth, mask, future boxes, ego status of
+//!   [`crate::data::ego`], optional
 //!   [`PdmScene`](crate::metrics::pdms::PdmScene)), built from the synthetic world
 //!   ([`synthetic_case`]) or from a nuScenes-layout dataroot ([`nuscenes_cases`]);
-//! - [`features`]: the ego-status vectors planners condition on ([`ego_status_13`],
-//!   [`navsim_ego_8`]);
 //! - [`pdm_scene`]: the synthetic world's map and traffic as a PDM scene;
 //! - [`baselines`]: constant velocity and the ego-status MLP;
 //! - [`score`]: predictions → [`MethodScores`];
@@ -20,7 +19,6 @@
 pub mod baselines;
 pub mod bev;
 pub mod cases;
-pub mod features;
 pub mod nuscenes;
 pub mod pdm_scene;
 pub mod report;
@@ -29,7 +27,6 @@ pub mod score;
 pub use baselines::{constant_velocity, EgoMlp, EgoMlpConfig};
 pub use bev::{render_bev, save_bev, BevConfig, BevTrajectory};
 pub use cases::{synthetic_case, synthetic_cases, EvalCase};
-pub use features::{ego_status_13, ego_status_13_of, navsim_ego_8, navsim_ego_8_of, EgoRow, EGO_STATUS_13, NAVSIM_EGO_8};
 pub use nuscenes::{find_nuscenes_version, nuscenes_cases};
 pub use pdm_scene::synthetic_pdm_scene;
 pub use report::EvalReport;

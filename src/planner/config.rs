@@ -29,8 +29,8 @@ impl PlanningStyle {
     /// Length of the ego-status vector fed to the ego MLP.
     pub fn ego_dim(self) -> usize {
         match self {
-            PlanningStyle::Nuscenes => crate::eval::EGO_STATUS_13,
-            PlanningStyle::Navsim => crate::eval::NAVSIM_EGO_8,
+            PlanningStyle::Nuscenes => crate::data::ego::EGO_STATUS_13,
+            PlanningStyle::Navsim => crate::data::ego::NAVSIM_EGO_8,
         }
     }
 }
@@ -196,7 +196,7 @@ pub struct HeadsConfig {
 }
 
 /// Typical magnitudes of the ego-status values of a style (see
-/// [`crate::eval::features`] for the layouts): m/s, m/s², rad/s, 1/m, m, rad, one-hots 1.
+/// [`crate::data::ego`] for the layouts): m/s, m/s², rad/s, 1/m, m, rad, one-hots 1.
 pub fn default_ego_scale(style: PlanningStyle) -> Vec<f64> {
     match style {
         PlanningStyle::Nuscenes => vec![10.0, 1.0, 2.0, 2.0, 0.2, 10.0, 0.05, 5.0, 0.5, 0.1, 1.0, 1.0, 1.0],

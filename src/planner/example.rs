@@ -5,7 +5,7 @@
 //! Legend: B batch, L tokens, M waypoints, O values per waypoint, E ego values.
 
 use super::config::{FinetuneData, FinetuneSchedule, PlanningStyle, TextTask};
-use crate::eval::{ego_status_13_of, navsim_ego_8_of, EgoRow};
+use crate::data::ego::{ego_status_13_of, navsim_ego_8_of, EgoRow};
 use super::heads::SlotTensors;
 use crate::data::clips::{meta_count, ClipTokens};
 use crate::data::shards::{Record, ShardDataset};

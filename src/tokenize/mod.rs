@@ -18,6 +18,7 @@ pub mod painter;
 pub mod patch;
 
 use crate::config::Config;
+use crate::data::ego::{EgoRow, EGO_FIELDS};
 use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
 use crate::data::shards::{FieldSpec, FieldType, Record, ShardWriter, Value};
 use crate::observe::Progress;
@@ -88,8 +89,6 @@ impl Default for TokenizeConfig {
     }
 }
 
-/// Per-frame ego state stored in the `ego` field (see the module docs).
-pub const EGO_FIELDS: usize = 9;
 
 /// Planning truth of a clip, one entry per frame.
 #[derive(Default)]
@@ -114,7 +113,7 @@ fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
     for f in scene.frames {
         let t = &f.truth;
         let truth = clip.truth.as_mut().expect("synthetic clips carry truth");
-        truth.ego.extend(crate::eval::EgoRow::from_truth(t).to_field());
+        truth.ego.extend(EgoRow::from_truth(t).to_field());
         truth.waypoints.extend(t.waypoints.iter().flatten().map(|&v| v as f32));
         truth.valid.extend(t.waypoint_valid.iter().map(|&v| v as i64));
         clip.hi.push(f.hi);

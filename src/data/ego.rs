@@ -1,6 +1,7 @@
-//! The ego-status vectors a planner conditions on, computed from the synthetic world's truth in
-//! exactly the layout the dataset readers produce, so that a planner fine-tuned on the synthetic
-//! world, the ego-status MLP baseline and the evaluation all see the same numbers.
+//! The ego row of token shards (the `ego` field, [`EgoRow`]) and the ego-status vectors a
+//! planner conditions on, computed from it or from the synthetic world's truth in exactly the
+//! layout the dataset readers produce, so that a planner fine-tuned on the synthetic world, the
+//! ego-status MLP baseline and the evaluation all see the same numbers.
 //!
 //! - [`ego_status_13`]: the nuScenes-style 13-vector of [`crate::data::nuscenes::planning`]:
 //!   `[vx, vy, ax, ay, yaw_rate, speed, curvature = yaw_rate / max(speed, 0.5), hist_dx,
@@ -18,13 +19,16 @@ use crate::world::geom::Pose2;
 use crate::world::truth::{FrameTruth, CMD_LEFT, CMD_RIGHT, CMD_STRAIGHT};
 
 /// Length of [`ego_status_13`] (equals `data::nuscenes::EGO_STATUS_DIM`).
-pub const EGO_STATUS_13: usize = crate::data::nuscenes::EGO_STATUS_DIM;
+pub const EGO_STATUS_13: usize = super::nuscenes::EGO_STATUS_DIM;
 /// Length of [`navsim_ego_8`].
 pub const NAVSIM_EGO_8: usize = 8;
 
+/// Values per frame of the shards' `ego` field: the fields of [`EgoRow`], in its order.
+pub const EGO_FIELDS: usize = 9;
+
 /// The ego state a vector is computed from: global pose, ego-frame velocity and acceleration,
-/// yaw rate and speed. The token shards store exactly these per frame
-/// ([`crate::tokenize::EGO_FIELDS`]), so fine-tuning and evaluation compute identical vectors.
+/// yaw rate and speed. The token shards store exactly these per frame ([`EGO_FIELDS`] values),
+/// so fine-tuning and evaluation compute identical vectors.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EgoRow {
     pub x: f64,
@@ -46,13 +50,13 @@ impl EgoRow {
     }
 
     /// The values stored in the shards' `ego` field, in its order.
-    pub fn to_field(&self) -> [f32; crate::tokenize::EGO_FIELDS] {
+    pub fn to_field(&self) -> [f32; EGO_FIELDS] {
         [self.x, self.y, self.yaw, self.vx, self.vy, self.ax, self.ay, self.yaw_rate, self.speed].map(|v| v as f32)
     }
 
     /// Row `f` of a flat `[T, EGO_FIELDS]` shard field.
     pub fn from_field(ego: &[f32], f: usize) -> Self {
-        let n = crate::tokenize::EGO_FIELDS;
+        let n = EGO_FIELDS;
         let r: Vec<f64> = ego[f * n..(f + 1) * n].iter().map(|&v| v as f64).collect();
         Self { x: r[0], y: r[1], yaw: r[2], vx: r[3], vy: r[4], ax: r[5], ay: r[6], yaw_rate: r[7], speed: r[8] }
     }
