@@ -12,7 +12,6 @@ pub mod checkpoint;
 pub mod cli;
 pub mod config;
 pub mod data;
-pub mod demo;
 pub mod dist;
 pub mod engine;
 pub mod eval;

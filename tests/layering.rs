@@ -313,18 +313,9 @@ fn imports_follow_the_layer_order_of_the_architecture_document() {
     let mut paths = Vec::new();
     rust_files(&src, &mut paths);
     let files: BTreeMap<PathBuf, String> = paths.into_iter().map(|p| (p.clone(), std::fs::read_to_string(&p).unwrap())).collect();
-    let (known, bad): (Vec<String>, Vec<String>) = violations(&src, &files, &rules).into_iter().partition(|v| TRANSITIONAL.iter().any(|t| v.contains(t)));
-    for v in &known {
-        eprintln!("known, to be moved: {v}");
-    }
+    let bad = violations(&src, &files, &rules);
     assert!(bad.is_empty(), "{} import(s) against docs/ARCHITECTURE.md:\n{}", bad.len(), bad.join("\n"));
 }
-
-/// Imports against the order that the moves of issue 17 remove (each entry a substring of the
-/// message); emptied as the plumbing, the ego row and the demo move.
-const TRANSITIONAL: &[&str] = &[
-    "`cli` and `demo` (layer 11) import each other",
-];
 
 /// The checker itself, on made-up files: it must see upward imports in every spelling, and
 /// nothing in comments, strings or test code.

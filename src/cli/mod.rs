@@ -4,6 +4,7 @@
 pub mod ckpt;
 pub mod data;
 pub mod decode;
+pub mod demo;
 pub mod env;
 pub mod eval;
 pub mod forecast;
@@ -193,7 +194,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Plan { checkpoint, set } => plan::run(&checkpoint, &set),
         Command::Eval(args) => eval::run(&args),
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
-        Command::Demo { out } => crate::demo::run(&out),
+        Command::Demo { out } => demo::run(&out),
         Command::Bench(args) => crate::bench::run(&args),
     }
 }

@@ -15,11 +15,11 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
-const TOKENIZER_HIGH: &str = include_str!("../configs/debug/tokenizer_high.toml");
-const TOKENIZER_LOW: &str = include_str!("../configs/debug/tokenizer.toml");
-const TOKENIZE: &str = include_str!("../configs/debug/tokenize.toml");
-const PRETRAIN: &str = include_str!("../configs/debug/pretrain.toml");
-const FINETUNE: &str = include_str!("../configs/debug/finetune_nuscenes.toml");
+const TOKENIZER_HIGH: &str = include_str!("../../configs/debug/tokenizer_high.toml");
+const TOKENIZER_LOW: &str = include_str!("../../configs/debug/tokenizer.toml");
+const TOKENIZE: &str = include_str!("../../configs/debug/tokenize.toml");
+const PRETRAIN: &str = include_str!("../../configs/debug/pretrain.toml");
+const FINETUNE: &str = include_str!("../../configs/debug/finetune_nuscenes.toml");
 
 /// Scenes of the demo's world and fine-tuning steps: sized so that the whole demo stays well
 /// inside ten minutes on two CPU cores.
@@ -64,7 +64,7 @@ pub fn run(out: &Path) -> Result<()> {
     // demo stays within its time budget.
     let pre_eval = train(PRETRAIN, "configs/debug/pretrain.toml", &pretrain, &[format!("data.shards={}", shards.display()), "train.steps=100".into()])?;
     println!("demo: forecast");
-    crate::cli::forecast::run(&pretrain, &["forecast.frames=6".into(), "forecast.clips=3".into()])?;
+    super::forecast::run(&pretrain, &["forecast.frames=6".into(), "forecast.clips=3".into()])?;
     let (finetune, no_forecast) = (out.join("finetune"), out.join("finetune-no-forecast"));
     let ft_sets = |extra: &[&str]| -> Vec<String> {
         let mut v = vec![
