@@ -17,6 +17,7 @@ pub mod engine;
 pub mod eval;
 pub mod file_names;
 pub mod forecast;
+pub mod image_tokenizer;
 pub mod io;
 pub mod loss;
 pub mod metrics;
@@ -29,7 +30,6 @@ pub mod schedule;
 pub mod sequence;
 pub mod text;
 pub mod tokenize;
-pub mod tokenizer;
 pub mod vocab;
 pub mod world;
 

@@ -21,7 +21,7 @@ fn shipped_configs_parse_and_their_sections_type_check() {
                     (_, "tokenize.toml") => drop(cfg.section::<pwm::tokenize::TokenizeConfig>("data")?),
                     ("engine", _) => drop(cfg.section::<pwm::schedule::engine_lm::TestLmConfig>("model")?),
                     ("tokenizer", _) => {
-                        let t: pwm::tokenizer::TokenizerConfig = cfg.section("tokenizer")?;
+                        let t: pwm::image_tokenizer::TokenizerConfig = cfg.section("tokenizer")?;
                         t.validate()?;
                         cfg.section::<pwm::schedule::tokenizer::TokenizerData>("data")?;
                         cfg.section::<pwm::schedule::tokenizer::TokenizerSchedule>("schedule")?;

@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use pwm::tokenizer::{ContextTokenizer, DecoderContext, EncoderContext, LfqConfig, LowResConfig, MagvitConfig, TokenizerConfig};
+use pwm::image_tokenizer::{ContextTokenizer, DecoderContext, EncoderContext, LfqConfig, LowResConfig, MagvitConfig, TokenizerConfig};
 use tch::{Device, Kind, Tensor};
 
 fn python() -> PathBuf {

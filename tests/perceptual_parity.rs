@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use pwm::tokenizer::perceptual::Lpips;
+use pwm::image_tokenizer::perceptual::Lpips;
 use tch::{Device, Kind, Tensor};
 
 fn python() -> PathBuf {

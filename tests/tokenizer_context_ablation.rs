@@ -9,7 +9,7 @@
 //! tiny config's `"sincos"` init gave +1.07 dB (15.35 vs 14.28) after 1000 steps. Takes about
 //! 2.5 minutes on two busy cores, hence `#[ignore]`:
 //! `cargo test --release --test tokenizer_context_ablation -- --ignored`.
-use pwm::tokenizer::{psnr, ContextTokenizer, TokenizerConfig};
+use pwm::image_tokenizer::{psnr, ContextTokenizer, TokenizerConfig};
 use tch::nn::OptimizerConfig;
 use tch::{nn, Device, Kind, Tensor};
 

@@ -1,5 +1,5 @@
 """PWM's two-branch context-guided tokenizer in PyTorch, module for module as pwm defines it
-(src/tokenizer/: magvit.rs, blocks.rs, layers.rs, lfq.rs, lowres.rs, context.rs, config.rs).
+(src/image_tokenizer/: magvit.rs, blocks.rs, layers.rs, lfq.rs, lowres.rs, context.rs, config.rs).
 
 - Q_h (`context_vq_model`): Show-o's MAGVIT-v2, the frozen high-resolution branch
   (256x448 -> 16x28 = 448 codes of 2^13).

@@ -1,6 +1,6 @@
 """PyTorch reference for `pwm bench tokenizer` (issue 8): pwm's context-guided tokenizer
-(tokenizer_net.py, module for module as src/tokenizer/ defines it) timed the way pwm times it
-(src/bench/models.rs, src/tokenizer/bench.rs), so each line compares with the pwm line of the
+(tokenizer_net.py, module for module as src/image_tokenizer/ defines it) timed the way pwm times it
+(src/bench/models.rs, src/image_tokenizer/bench.rs), so each line compares with the pwm line of the
 same `size` and `res`:
 
 - `res` 128x224 (`branch` "low", Q_l): encode = image -> 28 codes, decode = 28 codes -> image,
@@ -45,14 +45,14 @@ import bench_common as common
 from bench_common import MemProbe, median, sync, time_steps
 from tokenizer_net import CONFIGS, ContextTokenizer, code_grid, group, latent_grid, load_pwm_weights
 
-SEED = 0  # src/tokenizer/bench.rs SEED
+SEED = 0  # src/image_tokenizer/bench.rs SEED
 BRANCHES = ("low", "high")  # pwm's order: Q_l, then Q_h
 DTYPES = dict(bf16=torch.bfloat16, fp32=torch.float32)
 REPO = os.path.abspath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
 
 
 class TokenizerBench:
-    """The tokenizer and its inputs (src/tokenizer/bench.rs `TokenizerBench`)."""
+    """The tokenizer and its inputs (src/image_tokenizer/bench.rs `TokenizerBench`)."""
 
     def __init__(self, model, high_img, low_img, context_img):
         self.model, self.high_img, self.low_img = model, high_img, low_img

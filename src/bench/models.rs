@@ -5,7 +5,7 @@
 use super::cuda_mem::MemProbe;
 use super::{emit, merge, round, time_steps, Ctx, Size};
 use crate::config::{DeviceSetting, DistConfig};
-use crate::tokenizer::{Branch, TokenizerBench, TokenizerConfig};
+use crate::image_tokenizer::{Branch, TokenizerBench, TokenizerConfig};
 use anyhow::{anyhow, Result};
 use serde_json::json;
 use std::path::Path;

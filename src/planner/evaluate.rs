@@ -44,7 +44,7 @@ pub struct EvalOptions {
     pub mlp: EgoMlpConfig,
     pub scoring: EvalConfig,
     pub bev: BevConfig,
-    /// LPIPS-VGG16 weights (safetensors, the layout of [`crate::tokenizer::perceptual`]): adds
+    /// LPIPS-VGG16 weights (safetensors, the layout of [`crate::image_tokenizer::perceptual`]): adds
     /// the forecast frames' LPIPS. Empty = not computed.
     pub lpips_weights: String,
     /// A TorchScript I3D (or any video feature network) mapping `[N, 3, T, 224, 224]` clips in
@@ -152,11 +152,11 @@ fn forecast_frames(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainte
 fn forecast_quality(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainter, planned: &[PlannedClip], opts: &EvalOptions) -> Result<Vec<(String, f64)>> {
     let Some((pred, real, per_clip)) = forecast_frames(p, world, painter, planned)? else { return Ok(Vec::new()) };
     let mut out = vec![
-        ("forecast_psnr_db".to_string(), crate::tokenizer::metrics::psnr(&pred, &real, 1.0)?),
-        ("forecast_ssim".to_string(), crate::tokenizer::metrics::ssim(&pred, &real, 1.0)?),
+        ("forecast_psnr_db".to_string(), crate::image_tokenizer::metrics::psnr(&pred, &real, 1.0)?),
+        ("forecast_ssim".to_string(), crate::image_tokenizer::metrics::ssim(&pred, &real, 1.0)?),
     ];
     if !opts.lpips_weights.is_empty() {
-        let net = crate::tokenizer::perceptual::Lpips::load(Path::new(&opts.lpips_weights), &[64, 128, 256, 512, 512], Device::Cpu)
+        let net = crate::image_tokenizer::perceptual::Lpips::load(Path::new(&opts.lpips_weights), &[64, 128, 256, 512, 512], Device::Cpu)
             .with_context(|| format!("eval.lpips_weights = {}", opts.lpips_weights))?;
         let d = tch::no_grad(|| net.forward(&(&pred * 2.0 - 1.0), &(&real * 2.0 - 1.0)))?;
         out.push(("forecast_lpips".into(), d.mean(Kind::Float).double_value(&[])));

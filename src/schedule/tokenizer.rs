@@ -18,7 +18,7 @@ use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::observe::MetricsSink;
 use crate::optim::{default_decay_rule, AdamW, AdamWParams, FlatParams};
-use crate::tokenizer::{codebook_stats, psnr, ssim, ContextTokenizer, LossConfig, LfqOutput, PatchDiscriminator, TokenizerConfig, TokenizerLoss};
+use crate::image_tokenizer::{codebook_stats, psnr, ssim, ContextTokenizer, LossConfig, LfqOutput, PatchDiscriminator, TokenizerConfig, TokenizerLoss};
 use crate::data::frame::load_frame;
 use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
 use crate::world::{generate_scene, SynthConfig};

@@ -8,7 +8,7 @@
 use crate::checkpoint::{verify, CheckpointStore};
 use crate::file_names::MANIFEST;
 use crate::config::Config;
-use crate::tokenizer::{ContextTokenizer, DecoderContext, EncoderContext, TokenizerConfig};
+use crate::image_tokenizer::{ContextTokenizer, DecoderContext, EncoderContext, TokenizerConfig};
 use anyhow::{anyhow, bail, Context, Result};
 use image::RgbImage;
 use std::path::{Path, PathBuf};

@@ -315,7 +315,7 @@ impl MagvitV2 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tokenizer::config::TokenizerConfig;
+    use crate::image_tokenizer::config::TokenizerConfig;
     use tch::{Device, Kind};
 
     #[test]

@@ -231,8 +231,8 @@ impl TokenizerLoss {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tokenizer::config::LfqConfig;
-    use crate::tokenizer::lfq::Lfq;
+    use crate::image_tokenizer::config::LfqConfig;
+    use crate::image_tokenizer::lfq::Lfq;
 
     fn no_perceptual() -> LossConfig {
         LossConfig { perceptual: PerceptualKind::None, disc_start_step: 10, ..Default::default() }
