@@ -35,7 +35,7 @@ use crate::planner::PlannerModel;
 use crate::schedule::finetune::planning_losses;
 use crate::sequence::planning::{build_planning_sample, PlanningInput};
 use crate::sequence::{build_video_sample, collate, Batch, VideoFrame, VideoSeqConfig};
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use crate::vocab::VocabLayout;
 use anyhow::Result;
 use rand::{Rng, SeedableRng};

@@ -11,7 +11,7 @@ use crate::data::clips::{meta_count, ClipTokens};
 use crate::data::shards::{Record, ShardDataset};
 use crate::sequence::planning::{build_planning_sample, PlanningInput, PlanningSlots};
 use crate::sequence::{collate, Batch, Sample};
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use crate::vocab::VocabLayout;
 use anyhow::{anyhow, bail, Context, Result};
 use tch::{Device, Kind, Tensor};

@@ -12,7 +12,7 @@ use crate::file_names::{MANIFEST, TEXT_TOKENIZER};
 use crate::config::Config;
 use crate::data::shards::ShardDataset;
 use crate::model::{load_weights, Decoder, ModelDir, PhiConfig};
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use tch::{nn, Device};

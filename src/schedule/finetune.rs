@@ -25,7 +25,7 @@ use crate::planner::config::{FinetuneData, FinetuneSchedule, TextTask};
 use crate::planner::example::{collate_examples, trajectory_l1, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
 use crate::planner::heads::load_heads;
 use crate::planner::PlannerModel;
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::path::Path;

@@ -20,7 +20,7 @@ use crate::loss::{dynamic_focal_loss, dynamic_focal_loss_at, shifted_cross_entro
 use crate::model::{Phi, PhiConfig};
 use crate::observe::MetricsSink;
 use crate::sequence::{build_caption_sample, build_text_sample, build_video_sample, collate, Batch, Sample, VideoFrame, VideoSeqConfig};
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use crate::vocab::VocabLayout;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};

@@ -7,7 +7,7 @@
 use crate::data::clips::ClipTokens;
 use crate::data::shards::ShardDataset;
 use crate::model::PhiConfig;
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use anyhow::{bail, Context, Result};
 use std::path::Path;
 use std::sync::Arc;
@@ -41,7 +41,7 @@ impl ClipShards {
         let tokens = ClipTokens::of(&dataset).with_context(|| format!("config {file}: data.shards"))?;
         let text_path = shards.join(crate::file_names::TEXT_TOKENIZER);
         let text = Arc::new(TextTokenizer::load(&text_path)?);
-        crate::text::check_fits(&text, tokens.layout.text_vocab_size(), tokens.layout.sot(), &text_path)?;
+        crate::text_tokenizer::check_fits(&text, tokens.layout.text_vocab_size(), tokens.layout.sot(), &text_path)?;
         let n_train = dataset.len().saturating_sub(eval_clips as u64);
         if n_train == 0 {
             bail!("config {file}: data.eval_clips = {eval_clips} leaves no training clip of {}", dataset.len());

@@ -22,7 +22,7 @@ use crate::data::ego::{EgoRow, EGO_FIELDS};
 use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
 use crate::data::shards::{FieldSpec, FieldType, Record, ShardWriter, Value};
 use crate::observe::Progress;
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use crate::vocab::{VocabConfig, VocabLayout, NUM_NAMED_SPECIALS};
 use crate::world::{generate_scene, Resolution, SynthConfig};
 use anyhow::{bail, Context, Result};
