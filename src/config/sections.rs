@@ -51,14 +51,14 @@ impl Default for RunConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
-    /// Total optimizer steps of the schedule (the LR schedule is laid out over these).
+    /// Total optimizer steps of the run (the learning-rate curve is laid out over these).
     pub steps: u64,
     /// Samples per rank per micro-batch.
     pub batch_size: usize,
     /// Micro-batches accumulated into one optimizer step.
     pub grad_accum: usize,
     /// End the run after this step with a committed checkpoint, as a preemption would; the
-    /// schedule still follows `steps`. 0 = run to the end.
+    /// learning-rate curve still follows `steps`. 0 = run to the end.
     pub stop_at: u64,
     /// Log metrics every this many steps.
     pub log_every: u64,
@@ -72,7 +72,7 @@ impl Default for TrainConfig {
     }
 }
 
-/// `[optim]`: AdamW and the learning-rate schedule.
+/// `[optim]`: AdamW and the learning-rate curve.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct OptimConfig {

@@ -13,7 +13,7 @@ use crate::dist::Communicator;
 use crate::file_names::EXTRA_FILE;
 use crate::observe::profiler::ProfileWindow;
 use crate::observe::{peak_tflops, MetricsSink, Progress, StepRecord};
-use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrSchedule};
+use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrCurve};
 use anyhow::{bail, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -89,7 +89,7 @@ impl Engine<'_> {
         let store = CheckpointStore::new(self.run_dir, cfg.checkpoint.keep);
         let mut t = self.restore(&store, task)?;
 
-        let lr_curve = LrSchedule::from_config(&cfg.optim, cfg.train.steps);
+        let lr_curve = LrCurve::from_config(&cfg.optim, cfg.train.steps);
         let mut sink = if rank == 0 { Some(MetricsSink::open(self.run_dir, cfg.logging.tensorboard)?) } else { None };
         let progress = Progress::new(&cfg.run.name, cfg.train.steps, cfg.logging.progress && rank == 0);
         progress.set_position(t.ts.step);
@@ -210,7 +210,7 @@ impl Engine<'_> {
 
     /// One optimizer step: the micro-batches, the reduction over ranks, the non-finite check,
     /// then clip and step (unless refused); advances the counters either way.
-    fn step(&self, t: &mut Training, task: &mut dyn Task, lr_curve: &LrSchedule) -> Result<StepOutput> {
+    fn step(&self, t: &mut Training, task: &mut dyn Task, lr_curve: &LrCurve) -> Result<StepOutput> {
         let step = t.ts.step;
         let lr = lr_curve.lr(step);
         let scale = t.ts.scaler.as_ref().map(|s| s.scale()).unwrap_or(1.0);

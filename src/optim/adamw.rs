@@ -15,7 +15,7 @@ use anyhow::Result;
 use std::ops::Range;
 use tch::{Kind, Tensor};
 
-/// AdamW hyper-parameters (the learning rate comes from the schedule at each step).
+/// AdamW hyper-parameters (the learning rate comes from the learning-rate curve at each step).
 #[derive(Debug, Clone, PartialEq)]
 pub struct AdamWParams {
     pub beta1: f64,

@@ -1,15 +1,15 @@
-//! The framework-owned optimizer: flat parameter buffers, AdamW, the learning-rate schedule,
+//! The framework-owned optimizer: flat parameter buffers, AdamW, the learning-rate curve,
 //! gradient clipping and the fp16 loss scaler.
 
 mod adamw;
 mod flat;
 mod scaler;
-mod schedule;
+mod lr_curve;
 
 pub use adamw::{AdamW, AdamWParams};
 pub use flat::{default_decay_rule, FlatParams, ParamSlot};
 pub use scaler::LossScaler;
-pub use schedule::{Decay, LrSchedule};
+pub use lr_curve::{Decay, LrCurve};
 
 use tch::{Kind, Tensor};
 

@@ -1,12 +1,14 @@
-//! Learning rate as a pure function of the step: linear warm-up, then constant, cosine or linear
-//! decay to a floor. The schedule's whole state is the step, so resuming needs nothing else.
+//! The learning-rate curve: the learning rate as a pure function of the step, linear warm-up
+//! then constant, cosine or linear decay to a floor. Its whole state is the step, so resuming
+//! needs nothing else. (Called a curve, not a schedule: in pwm a schedule is what `pwm train`
+//! trains.)
 
 pub use crate::config::Decay;
 use crate::config::OptimConfig;
 
 /// `lr(step)` for `step` in `0..total_steps` (the step being taken, counted from 0).
 #[derive(Debug, Clone, PartialEq)]
-pub struct LrSchedule {
+pub struct LrCurve {
     pub peak: f64,
     pub floor: f64,
     pub warmup_steps: u64,
@@ -14,7 +16,7 @@ pub struct LrSchedule {
     pub decay: Decay,
 }
 
-impl LrSchedule {
+impl LrCurve {
     pub fn from_config(cfg: &OptimConfig, total_steps: u64) -> Self {
         Self { peak: cfg.lr, floor: cfg.min_lr, warmup_steps: cfg.warmup_steps, total_steps, decay: cfg.decay }
     }
@@ -41,13 +43,13 @@ impl LrSchedule {
 mod tests {
     use super::*;
 
-    fn sched(decay: Decay) -> LrSchedule {
-        LrSchedule { peak: 1e-3, floor: 1e-5, warmup_steps: 10, total_steps: 110, decay }
+    fn curve(decay: Decay) -> LrCurve {
+        LrCurve { peak: 1e-3, floor: 1e-5, warmup_steps: 10, total_steps: 110, decay }
     }
 
     #[test]
     fn warmup_is_linear() {
-        let s = sched(Decay::Cosine);
+        let s = curve(Decay::Cosine);
         assert!((s.lr(0) - 1e-4).abs() < 1e-15);
         assert!((s.lr(4) - 5e-4).abs() < 1e-15);
         assert!((s.lr(9) - 1e-3).abs() < 1e-15);
@@ -55,7 +57,7 @@ mod tests {
 
     #[test]
     fn cosine_matches_closed_form() {
-        let s = sched(Decay::Cosine);
+        let s = curve(Decay::Cosine);
         assert!((s.lr(10) - 1e-3).abs() < 1e-15);
         // Half way through the decay: floor + (peak - floor) / 2.
         assert!((s.lr(60) - (1e-5 + (1e-3 - 1e-5) * 0.5)).abs() < 1e-15);
@@ -67,9 +69,9 @@ mod tests {
 
     #[test]
     fn linear_and_constant() {
-        let s = sched(Decay::Linear);
+        let s = curve(Decay::Linear);
         assert!((s.lr(60) - (1e-5 + (1e-3 - 1e-5) * 0.5)).abs() < 1e-15);
-        let c = sched(Decay::Constant);
+        let c = curve(Decay::Constant);
         assert_eq!(c.lr(100), 1e-3);
     }
 }
