@@ -19,7 +19,7 @@ fn shipped_configs_parse_and_their_sections_type_check() {
             let r: anyhow::Result<()> = (|| {
                 match (cfg.run.schedule.as_str(), name.as_str()) {
                     (_, "tokenize.toml") => drop(cfg.section::<pwm::tokenize::TokenizeConfig>("data")?),
-                    ("engine", _) => drop(cfg.section::<pwm::schedule::engine_lm::TestLmConfig>("model")?),
+                    ("engine", _) => drop(cfg.section::<pwm::schedule::test_lm::TestLmConfig>("model")?),
                     ("tokenizer", _) => {
                         let t: pwm::image_tokenizer::TokenizerConfig = cfg.section("tokenizer")?;
                         t.validate()?;
@@ -35,8 +35,8 @@ fn shipped_configs_parse_and_their_sections_type_check() {
                         let mut m: pwm::model::PhiConfig = cfg.section("model")?;
                         m.vocab_size = m.vocab_size.max(1); // 0 = the shards' vocabulary
                         m.validate()?;
-                        let d: pwm::planner::config::FinetuneData = cfg.section("data")?;
-                        let s: pwm::planner::config::FinetuneSchedule = cfg.section("schedule")?;
+                        let d: pwm::schedule::finetune::FinetuneData = cfg.section("data")?;
+                        let s: pwm::schedule::finetune::FinetuneSchedule = cfg.section("schedule")?;
                         // The clip lengths the configs are written for: 20 (debug), 42 (paper).
                         let frames = if sub == "debug" { 20 } else { 42 };
                         d.validate(&name, frames, 8)?;

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 pub struct RunConfig {
     /// Name of the run; the default run directory is `checkpoints/<name>`.
     pub name: String,
-    /// Which schedule trains: `engine` (the engine's test language model), `tokenizer`,
+    /// Which schedule trains: `engine` (the test language model that exercises the engine), `tokenizer`,
     /// `pretrain`, `finetune`.
     pub schedule: Schedule,
     /// `cpu` (the debug mode), `cuda` (one GPU per process, chosen by local rank) or `cuda:N`

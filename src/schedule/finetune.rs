@@ -21,7 +21,10 @@ use crate::engine::{MicroBatch, Task};
 use crate::loss::{dynamic_focal_loss_at, shifted_cross_entropy_at};
 use crate::model::{load_weights, ModelDir, PhiConfig};
 use crate::observe::MetricsSink;
-use crate::planner::config::{FinetuneData, FinetuneSchedule, TextTask};
+use crate::planner::config::TextTask;
+/// The fine-tuning sections (`[data]`, `[schedule]`): defined by the planner, which reads them
+/// back from a checkpoint for planning and evaluation.
+pub use crate::planner::config::{FinetuneData, FinetuneSchedule};
 use crate::planner::example::{collate_examples, trajectory_l1, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
 use crate::planner::heads::load_heads;
 use crate::planner::PlannerModel;

@@ -1,10 +1,10 @@
 //! Schedules: what `pwm train` trains, chosen by `run.schedule`. Each builds its task from its
 //! own typed config sections and hands it to the engine.
 
-pub mod engine_lm;
 pub mod finetune;
 pub mod pretrain;
 pub mod setup;
+pub mod test_lm;
 pub mod tokenizer;
 
 use crate::config::{Config, Schedule};
@@ -22,7 +22,7 @@ pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result
     configure_backend(&cfg.run, device);
     let at = Placement { device, kind: param_kind(&cfg.run, device), rank: comm.rank(), world: comm.world_size() };
     let mut task: Box<dyn Task> = match cfg.run.schedule {
-        Schedule::TestLm => Box::new(engine_lm::EngineLmTask::new(&mut cfg, at)?),
+        Schedule::TestLm => Box::new(test_lm::TestLmTask::new(&mut cfg, at)?),
         Schedule::Tokenizer => Box::new(tokenizer::TokenizerTask::new(&mut cfg, at)?),
         Schedule::Pretrain => Box::new(pretrain::PretrainTask::new(&mut cfg, at)?),
         Schedule::Finetune => Box::new(finetune::FinetuneTask::new(&mut cfg, at)?),

@@ -1,7 +1,7 @@
-//! The engine's own test schedule: a small causal transformer language model on generated
-//! text. It exercises everything the engine does (flat buffers, AdamW, accumulation, clipping,
-//! checkpoints, exact resume, data-parallel slicing) in seconds on a CPU, and stays as the
-//! engine's fixture when the real PWM schedules exist.
+//! The test-LM schedule (`run.schedule = "engine"`, the spelling configs keep): a small causal
+//! transformer language model on generated text. It exercises everything the engine does (flat
+//! buffers, AdamW, accumulation, clipping, checkpoints, exact resume, data-parallel slicing) in
+//! seconds on a CPU, and stays as the engine's fixture beside the real PWM schedules.
 //!
 //! The text comes from a small stochastic grammar of driving sentences, generated per sample
 //! index from the run seed, so any sample can be produced on any rank without coordination.
@@ -18,7 +18,7 @@ use std::collections::BTreeMap;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-/// `[model]` of the engine schedule.
+/// `[model]` of the test-LM schedule.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TestLmConfig {
@@ -40,7 +40,7 @@ impl Default for TestLmConfig {
     }
 }
 
-/// `[data]` of the engine schedule.
+/// `[data]` of the test-LM schedule.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TestTextConfig {
@@ -161,8 +161,8 @@ impl TestLm {
     }
 }
 
-/// The engine schedule: model, data cursor and evaluation.
-pub struct EngineLmTask {
+/// The test-LM schedule: model, data cursor and evaluation.
+pub struct TestLmTask {
     vs: nn::VarStore,
     model: TestLm,
     model_cfg: TestLmConfig,
@@ -176,7 +176,7 @@ pub struct EngineLmTask {
     cursor: u64,
 }
 
-impl EngineLmTask {
+impl TestLmTask {
     pub fn new(cfg: &mut Config, at: Placement) -> Result<Self> {
         let model_cfg: TestLmConfig = cfg.section("model")?;
         let data_cfg: TestTextConfig = cfg.section("data")?;
@@ -206,7 +206,7 @@ impl EngineLmTask {
     }
 }
 
-impl Task for EngineLmTask {
+impl Task for TestLmTask {
     fn named_parameters(&self) -> Vec<(String, Tensor)> {
         setup::parameters_of(&self.vs)
     }
