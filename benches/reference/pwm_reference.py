@@ -51,7 +51,7 @@ VOCABS = {
     "tiny": dict(text=512, sot_eot=511, ctx=512, dyn=512),
 }
 HEADS_HIDDEN = {"paper": 1024, "tiny": 64}
-# Dense bf16 peak TFLOP/s (src/observe/metrics.rs).
+# Dense bf16 peak TFLOP/s (src/observe/sink.rs).
 PEAK_TFLOPS = [("H200", 989.0), ("H100", 989.0), ("A800", 312.0), ("A100", 312.0)]
 CTX_TOKENS, DYN_TOKENS, CONTEXT_EVERY = 448, 28, 10
 SEED = 0

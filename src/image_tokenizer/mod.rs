@@ -7,7 +7,7 @@
 //! - [`context`]: [`ContextTokenizer`], both branches with their own VarStores, and the
 //!   encode/decode API (`encode_context`, `encode_dynamic`, `decode_dynamic`, `decode_context`).
 //! - [`losses`], [`perceptual`], [`discriminator`]: the VQ-GAN schedule's losses.
-//! - [`metrics`]: PSNR, SSIM, codebook usage / perplexity. [`bench`]: the calls `pwm bench tokenizer` times.
+//! - [`quality`]: reconstruction quality: PSNR, SSIM, codebook usage / perplexity. [`bench`]: the calls `pwm bench tokenizer` times.
 //! - [`weights`]: PyTorch-layout safetensors loading (Show-o and PWM key names).
 //! - [`posemb`]: initial values of the cross-attention position embeddings.
 //!
@@ -24,9 +24,9 @@ pub mod lfq;
 pub mod losses;
 pub mod lowres;
 pub mod magvit;
-pub mod metrics;
 pub mod perceptual;
 pub mod posemb;
+pub mod quality;
 pub mod weights;
 
 pub use bench::{Branch, TokenizerBench};
@@ -37,5 +37,5 @@ pub use lfq::{Lfq, LfqOutput};
 pub use losses::{DiscLossTerms, LossConfig, LossTerms, PerceptualKind, TokenizerLoss};
 pub use lowres::{LowEncoding, LowResBranch};
 pub use magvit::{DecoderFeatures, EncoderFeatures, HighEncoding, MagvitV2};
-pub use metrics::{codebook_stats, psnr, ssim, CodebookStats};
+pub use quality::{codebook_stats, psnr, ssim, CodebookStats};
 pub use weights::{load_safetensors, LoadReport};

@@ -2,11 +2,11 @@
 //! a progress bar with ETA, the MFU peak table, and libtorch's profiler (`profiler`).
 
 mod logging;
-mod metrics;
 mod progress;
 pub mod profiler;
+mod sink;
 pub mod tensorboard;
 
 pub use logging::init_logging;
-pub use metrics::{peak_tflops, MetricsSink, StepRecord};
 pub use progress::Progress;
+pub use sink::{peak_tflops, MetricsSink, StepRecord};

@@ -152,8 +152,8 @@ fn forecast_frames(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainte
 fn forecast_quality(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainter, planned: &[PlannedClip], opts: &EvalOptions) -> Result<Vec<(String, f64)>> {
     let Some((pred, real, per_clip)) = forecast_frames(p, world, painter, planned)? else { return Ok(Vec::new()) };
     let mut out = vec![
-        ("forecast_psnr_db".to_string(), crate::image_tokenizer::metrics::psnr(&pred, &real, 1.0)?),
-        ("forecast_ssim".to_string(), crate::image_tokenizer::metrics::ssim(&pred, &real, 1.0)?),
+        ("forecast_psnr_db".to_string(), crate::image_tokenizer::quality::psnr(&pred, &real, 1.0)?),
+        ("forecast_ssim".to_string(), crate::image_tokenizer::quality::ssim(&pred, &real, 1.0)?),
     ];
     if !opts.lpips_weights.is_empty() {
         let net = crate::image_tokenizer::perceptual::Lpips::load(Path::new(&opts.lpips_weights), &[64, 128, 256, 512, 512], Device::Cpu)

@@ -1,4 +1,5 @@
-//! Per-step metrics to `metrics.jsonl` and TensorBoard, and the MFU peak table.
+//! Where step records go: `metrics.jsonl` and TensorBoard (the run's log of training values),
+//! and the MFU peak table.
 
 use super::tensorboard::EventWriter;
 use crate::file_names::{EVAL_LOG, METRICS_LOG, TENSORBOARD_DIR};

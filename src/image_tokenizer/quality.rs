@@ -1,4 +1,5 @@
-//! Image and codebook metrics of the tokenizer (docs/METRICS.md §3).
+//! Reconstruction quality of the image tokenizer: image metrics and codebook statistics
+//! (docs/METRICS.md §3).
 //!
 //! - PSNR = 10·log10(R² / MSE) with an explicit data range R, computed per frame (mean over
 //!   channels and pixels) and then averaged over frames. A frame with MSE 0 has PSNR +∞, and so
