@@ -1,8 +1,8 @@
 //! pwm: a distributed training framework for the Policy World Model (PWM, NeurIPS 2025) on
 //! libtorch.
 //!
-//! Layering (each arrow points down): `cli` → `schedule` → `engine` → `optim`, `checkpoint`,
-//! `dist`, `observe`, `io`; schedules also use the models and data. `config` is plain data.
+//! The modules form layers, each using only its own and lower ones: docs/ARCHITECTURE.md lists
+//! them, and tests/layering.rs holds the code to that order.
 
 // Tensor names carry shape suffixes (`x_BLD`), the torchtitan convention.
 #![allow(non_snake_case)]
@@ -12,11 +12,12 @@ pub mod checkpoint;
 pub mod cli;
 pub mod config;
 pub mod data;
-pub mod demo;
 pub mod dist;
 pub mod engine;
 pub mod eval;
+pub mod file_names;
 pub mod forecast;
+pub mod image_tokenizer;
 pub mod io;
 pub mod loss;
 pub mod metrics;
@@ -24,11 +25,11 @@ pub mod model;
 pub mod observe;
 pub mod optim;
 pub mod planner;
+pub mod runtime;
 pub mod schedule;
 pub mod sequence;
-pub mod text;
+pub mod text_tokenizer;
 pub mod tokenize;
-pub mod tokenizer;
 pub mod vocab;
 pub mod world;
 

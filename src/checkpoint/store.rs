@@ -1,6 +1,6 @@
 //! Saving, finding, verifying and pruning checkpoints in `<run dir>/checkpoints/`.
 //!
-//! Commit protocol (ENGINE.md, "Checkpoints"): every rank writes and fsyncs its files in
+//! Commit protocol (docs/ENGINE.md, "Checkpoints"): every rank writes and fsyncs its files in
 //! `.tmp-step-<8 digits>/`; after a barrier rank 0 writes `manifest.json` (temp + fsync +
 //! rename), renames the directory to `step-<8 digits>` and fsyncs the parent. A directory
 //! without a manifest is not a checkpoint, so a crash at any point leaves the previous
@@ -89,7 +89,7 @@ pub fn failpoint(point: &str) {
 
 impl CheckpointStore {
     pub fn new(run_dir: &Path, keep: usize) -> Self {
-        Self { root: run_dir.join("checkpoints"), keep: keep.max(2) }
+        Self { root: run_dir.join(crate::file_names::CHECKPOINTS_DIR), keep: keep.max(2) }
     }
 
     /// Writes and commits a checkpoint collectively; returns its directory. A save that fails

@@ -1,9 +1,10 @@
-//! The command line: one binary, a subcommand per job (ENGINE.md, "Command-line and layout
+//! The command line: one binary, a subcommand per job (docs/ENGINE.md, "Command-line and layout
 //! contract").
 
 pub mod ckpt;
 pub mod data;
 pub mod decode;
+pub mod demo;
 pub mod env;
 pub mod eval;
 pub mod forecast;
@@ -155,7 +156,7 @@ pub enum CkptCommand {
 /// Loads the config of `pwm train`-like commands and picks the run directory.
 pub fn load_config(args: &TrainArgs) -> Result<(Config, PathBuf)> {
     let cfg = Config::load(&args.config, &args.set)?;
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from("checkpoints").join(&cfg.run.name));
+    let run_dir = args.run_dir.clone().unwrap_or_else(|| PathBuf::from(crate::file_names::RUNS_HOME).join(&cfg.run.name));
     Ok((cfg, run_dir))
 }
 
@@ -176,7 +177,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Env { json } => env::run(json),
         Command::Train(args) => {
             let (cfg, run_dir) = load_config(&args)?;
-            let device = crate::engine::runtime::select_device(&cfg.run, crate::dist::launcher_local_rank())?;
+            let device = crate::runtime::select_device(&cfg.run, crate::dist::launcher_local_rank())?;
             let comm = crate::dist::from_environment_on(&cfg.dist, device)?;
             crate::observe::init_logging(&cfg.logging, comm.rank());
             let outcome = match crate::schedule::train(cfg, &run_dir, comm.as_ref()) {
@@ -206,7 +207,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Plan { checkpoint, set } => plan::run(&checkpoint, &set),
         Command::Eval(args) => eval::run(&args),
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
-        Command::Demo { out } => crate::demo::run(&out),
+        Command::Demo { out } => demo::run(&out),
         Command::Bench(args) => crate::bench::run(&args),
     }
 }

@@ -2,12 +2,11 @@
 //! precision, checkpoint and logging plumbing. Schedules plug in through [`Task`].
 
 pub mod agreement;
-pub mod cuda_graph;
 pub mod run_dir;
 pub mod run_lock;
-pub mod runtime;
 pub mod state;
 mod task;
+mod throughput;
 mod trainer;
 
 pub use task::{MicroBatch, Task};

@@ -1,4 +1,4 @@
-//! The two baselines every planning report compares against (METRICS.md §2 lists NAVSIM's
+//! The two baselines every planning report compares against (docs/METRICS.md §2 lists NAVSIM's
 //! numbers for both): constant velocity and the ego-status MLP. Both read only
 //! [`EvalCase::ego_status`], so they run on any source.
 //!
@@ -12,7 +12,7 @@
 //!   the fit is deterministic even while other threads use libtorch.
 
 use super::cases::EvalCase;
-use super::features::EGO_STATUS_13;
+use crate::data::ego::EGO_STATUS_13;
 use anyhow::{bail, Result};
 use rand::Rng;
 use rand_chacha::rand_core::SeedableRng;

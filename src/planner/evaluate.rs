@@ -28,7 +28,7 @@ use tch::{Device, Kind, Tensor};
 pub struct EvalOptions {
     /// Held-out clips to evaluate (0 = all of `data.eval_clips`).
     pub clips: usize,
-    pub device: String,
+    pub device: crate::config::DeviceSetting,
     /// Output directory (default `<run dir>/eval`).
     pub out: String,
     /// Token shards to evaluate on instead of the run's `data.shards`.
@@ -44,7 +44,7 @@ pub struct EvalOptions {
     pub mlp: EgoMlpConfig,
     pub scoring: EvalConfig,
     pub bev: BevConfig,
-    /// LPIPS-VGG16 weights (safetensors, the layout of [`crate::tokenizer::perceptual`]): adds
+    /// LPIPS-VGG16 weights (safetensors, the layout of [`crate::image_tokenizer::perceptual`]): adds
     /// the forecast frames' LPIPS. Empty = not computed.
     pub lpips_weights: String,
     /// A TorchScript I3D (or any video feature network) mapping `[N, 3, T, 224, 224]` clips in
@@ -56,7 +56,7 @@ impl Default for EvalOptions {
     fn default() -> Self {
         Self {
             clips: 0,
-            device: "cpu".into(),
+            device: crate::config::DeviceSetting::Cpu,
             out: String::new(),
             shards: String::new(),
             pictures: 3,
@@ -152,11 +152,11 @@ fn forecast_frames(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainte
 fn forecast_quality(p: &LoadedPlanner, world: &SynthConfig, painter: &FramePainter, planned: &[PlannedClip], opts: &EvalOptions) -> Result<Vec<(String, f64)>> {
     let Some((pred, real, per_clip)) = forecast_frames(p, world, painter, planned)? else { return Ok(Vec::new()) };
     let mut out = vec![
-        ("forecast_psnr_db".to_string(), crate::tokenizer::metrics::psnr(&pred, &real, 1.0)?),
-        ("forecast_ssim".to_string(), crate::tokenizer::metrics::ssim(&pred, &real, 1.0)?),
+        ("forecast_psnr_db".to_string(), crate::image_tokenizer::quality::psnr(&pred, &real, 1.0)?),
+        ("forecast_ssim".to_string(), crate::image_tokenizer::quality::ssim(&pred, &real, 1.0)?),
     ];
     if !opts.lpips_weights.is_empty() {
-        let net = crate::tokenizer::perceptual::Lpips::load(Path::new(&opts.lpips_weights), &[64, 128, 256, 512, 512], Device::Cpu)
+        let net = crate::image_tokenizer::perceptual::Lpips::load(Path::new(&opts.lpips_weights), &[64, 128, 256, 512, 512], Device::Cpu)
             .with_context(|| format!("eval.lpips_weights = {}", opts.lpips_weights))?;
         let d = tch::no_grad(|| net.forward(&(&pred * 2.0 - 1.0), &(&real * 2.0 - 1.0)))?;
         out.push(("forecast_lpips".into(), d.mean(Kind::Float).double_value(&[])));
@@ -255,7 +255,7 @@ pub struct Evaluation {
 
 /// Evaluates a fine-tuning checkpoint (see the module docs).
 pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&Path>) -> Result<Evaluation> {
-    let device = crate::engine::runtime::device_named(&opts.device)?;
+    let device = crate::runtime::resolve_device(opts.device, 0)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
     let p = LoadedPlanner::load(checkpoint, device, shards)?;
     let world = world_of(&p)?;
@@ -303,7 +303,7 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     ));
     let n = opts.pictures.min(planned.len());
     let pictures = write_pictures(&p, &painter, &planned[..n], &cases[..n], &cv[..n], &opts.bev, &dir)?;
-    let preds = dir.join("predictions.json");
+    let preds = dir.join(crate::file_names::PREDICTIONS);
     crate::io::durable::write_atomic(&preds, &serde_json::to_vec_pretty(&predictions_json(&cases, &ours, data.style))?)?;
     report.write(&dir)?;
     Ok(Evaluation { report, dir, pictures })

@@ -1,4 +1,4 @@
-//! Schedule 2: PWM pretraining on token shards (MODEL.md §6). Next-frame video generation with
+//! Schedule 2: PWM pretraining on token shards (docs/MODEL.md §6). Next-frame video generation with
 //! the Dynamic Focal Loss, mixed 3:1:1 by batch with image captioning and text language
 //! modelling (loss weights 1.0 / 0.5 / 0.5).
 //!
@@ -8,20 +8,21 @@
 //! caption. The last `eval_clips` clips are held out for evaluation.
 //! Shapes: B batch, L sequence, V vocabulary.
 
+use super::setup::{self, ClipShards, Placement};
 use crate::config::Config;
 use crate::data::loader::{Loader, LoaderSpec};
 use crate::data::mix::TaskMix;
 use crate::data::sampler::StreamPosition;
 use crate::data::shards::{Record, ShardDataset};
-use crate::engine::runtime::splitmix64;
+use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::loss::{dynamic_focal_loss, dynamic_focal_loss_at, shifted_cross_entropy_at, DflConfig};
 use crate::model::{Phi, PhiConfig};
 use crate::observe::MetricsSink;
 use crate::sequence::{build_caption_sample, build_text_sample, build_video_sample, collate, Batch, Sample, VideoFrame, VideoSeqConfig};
-use crate::text::TextTokenizer;
-use crate::vocab::{VocabConfig, VocabLayout};
-use anyhow::{anyhow, bail, Context, Result};
+use crate::text_tokenizer::TextTokenizer;
+use crate::vocab::VocabLayout;
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -91,23 +92,33 @@ impl PretrainSchedule {
     }
 }
 
-const TASKS: [&str; 3] = ["video", "caption", "text"];
-
-/// What the shards say about their tokens.
-struct ShardInfo {
-    layout: VocabLayout,
-    frames: usize,
+/// The tasks of the pretraining mix. Their names label the losses (`metrics.jsonl`), the
+/// evaluation metrics and the data streams in the checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Objective {
+    /// Next-frame video generation (the Dynamic Focal Loss).
+    Video,
+    /// Image captioning from a frame's context codes.
+    Caption,
+    /// Text-only language modelling.
+    Text,
 }
 
-fn shard_info(ds: &ShardDataset) -> Result<ShardInfo> {
-    let meta = &ds.index.meta;
-    let vocab: VocabConfig = serde_json::from_value(meta["vocab"].clone()).map_err(|e| anyhow!("{}: shard meta `vocab`: {e}", ds.dir.display()))?;
-    let frames = meta["frames"].as_u64().ok_or_else(|| anyhow!("{}: shard meta has no `frames`", ds.dir.display()))? as usize;
-    Ok(ShardInfo { layout: VocabLayout::new(&vocab)?, frames })
+impl Objective {
+    /// In the order of their data streams' seeds.
+    pub const ALL: [Objective; 3] = [Objective::Video, Objective::Caption, Objective::Text];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Objective::Video => "video",
+            Objective::Caption => "caption",
+            Objective::Text => "text",
+        }
+    }
 }
 
 /// Builds the sample of `task` from clip record `rec`; `draw` seeds the random window/frame.
-fn make_sample(task: &str, rec: &Record, layout: &VocabLayout, seq: &VideoSeqConfig, clip_frames: usize, text: &TextTokenizer, draw: u64) -> Result<Sample> {
+fn make_sample(task: Objective, rec: &Record, layout: &VocabLayout, seq: &VideoSeqConfig, clip_frames: usize, text: &TextTokenizer, draw: u64) -> Result<Sample> {
     let ctx = rec["context"].ints()?;
     let dynamic = rec["dynamic"].ints()?;
     let captions: Vec<&str> = rec["captions"].text()?.lines().collect();
@@ -116,7 +127,7 @@ fn make_sample(task: &str, rec: &Record, layout: &VocabLayout, seq: &VideoSeqCon
     let (nc, nd) = (seq.context_tokens, seq.dynamic_tokens);
     let codes = |v: &[i64], f: usize, n: usize| v[f * n..(f + 1) * n].iter().map(|&c| c as u32).collect::<Vec<u32>>();
     match task {
-        "video" => {
+        Objective::Video => {
             let start = pick(frames - clip_frames + 1);
             let ctx_at = seq.context_frames(clip_frames);
             let fr: Vec<VideoFrame> = (0..clip_frames)
@@ -124,11 +135,11 @@ fn make_sample(task: &str, rec: &Record, layout: &VocabLayout, seq: &VideoSeqCon
                 .collect();
             build_video_sample(layout, seq, &fr)
         }
-        "caption" => {
+        Objective::Caption => {
             let f = pick(frames);
             build_caption_sample(layout, &codes(ctx, f, nc), &text.encode(captions[f])?)
         }
-        _ => build_text_sample(layout, &text.encode(captions[pick(frames)])?),
+        Objective::Text => build_text_sample(layout, &text.encode(captions[pick(frames)])?),
     }
 }
 
@@ -142,89 +153,61 @@ pub struct PretrainTask {
     data: PretrainData,
     dataset: Arc<ShardDataset>,
     text: Arc<TextTokenizer>,
-    mix: TaskMix,
-    loaders: BTreeMap<String, Loader<Sample>>,
+    mix: TaskMix<Objective>,
+    loaders: BTreeMap<Objective, Loader<Sample>>,
     n_train: u64,
     device: Device,
 }
 
 impl PretrainTask {
-    pub fn new(cfg: &mut Config, device: Device, kind: Kind, rank: usize, world: usize) -> Result<Self> {
+    pub fn new(cfg: &mut Config, at: Placement) -> Result<Self> {
         let file = cfg.source.display().to_string();
         let data: PretrainData = cfg.section("data")?;
         let sched: PretrainSchedule = cfg.section("schedule")?;
         let mut model_cfg: PhiConfig = cfg.section("model")?;
-        let dataset = Arc::new(ShardDataset::open(&data.shards, true).with_context(|| format!("config {file}: data.shards"))?);
-        if dataset.index.kind != "video_clips" {
-            bail!("config {file}: data.shards = {}: holds `{}` records, pretraining needs `video_clips`", data.shards.display(), dataset.index.kind);
+        let ClipShards { dataset, tokens, text, n_train } = ClipShards::open(&file, &data.shards, data.eval_clips)?;
+        setup::fit_vocab(&file, &mut model_cfg, tokens.layout.total())?;
+        if data.clip_frames == 0 || data.clip_frames > tokens.frames {
+            bail!("config {file}: key `data.clip_frames` = {} must be in 1..={} (frames per clip in the shards)", data.clip_frames, tokens.frames);
         }
-        let info = shard_info(&dataset)?;
-        if model_cfg.vocab_size == 0 {
-            model_cfg.vocab_size = info.layout.total() as i64;
-        } else if model_cfg.vocab_size < info.layout.total() as i64 {
-            bail!("config {file}: key `model.vocab_size` = {} is smaller than the shards' vocabulary ({} ids)", model_cfg.vocab_size, info.layout.total());
-        }
-        if data.clip_frames == 0 || data.clip_frames > info.frames {
-            bail!("config {file}: key `data.clip_frames` = {} must be in 1..={} (frames per clip in the shards)", data.clip_frames, info.frames);
-        }
-        let meta = &dataset.index.meta;
-        let seq = VideoSeqConfig {
-            context_tokens: meta["context_tokens"].as_u64().unwrap_or(0) as usize,
-            dynamic_tokens: meta["dynamic_tokens"].as_u64().unwrap_or(0) as usize,
-            context_every: data.context_every,
-        };
-        let needed = seq.sequence_len(data.clip_frames) as i64;
-        if needed > model_cfg.max_position_embeddings {
-            bail!("config {file}: video samples are {needed} tokens, more than model.max_position_embeddings = {}", model_cfg.max_position_embeddings);
-        }
+        let seq = VideoSeqConfig { context_tokens: tokens.context_tokens, dynamic_tokens: tokens.dynamic_tokens, context_every: data.context_every };
+        setup::check_positions(&file, "video", seq.sequence_len(data.clip_frames), &model_cfg)?;
         model_cfg.validate().with_context(|| format!("config {file}"))?;
         sched.validate(&file)?;
-        let text = Arc::new(TextTokenizer::load(&data.shards.join("tokenizer.json"))?);
-        crate::text::check_fits(&text, info.layout.text_vocab_size(), info.layout.sot(), &data.shards.join("tokenizer.json"))?;
-        let n_train = dataset.len().saturating_sub(data.eval_clips as u64);
-        if n_train == 0 {
-            bail!("config {file}: data.eval_clips = {} leaves no training clip of {}", data.eval_clips, dataset.len());
-        }
         cfg.resolve_section("model", &model_cfg)?;
         cfg.resolve_section("data", &data)?;
         cfg.resolve_section("schedule", &sched)?;
 
-        tch::manual_seed(cfg.run.seed as i64);
-        let mut vs = nn::VarStore::new(device);
-        let model = Phi::new(&vs.root(), &model_cfg)?;
-        if kind != Kind::Float {
-            vs.set_kind(kind);
-        }
-        let mix = TaskMix::new(&[("video".into(), sched.mix_video), ("caption".into(), sched.mix_caption), ("text".into(), sched.mix_text)])?;
+        let (vs, model) = setup::seeded_var_store(cfg.run.seed, at, |root| Phi::new(root, &model_cfg))?;
+        let layout = tokens.layout;
+        let mix = TaskMix::new(&[(Objective::Video, sched.mix_video), (Objective::Caption, sched.mix_caption), (Objective::Text, sched.mix_text)])?;
         let mut loaders = BTreeMap::new();
-        for (t, task) in TASKS.iter().enumerate() {
-            let (ds, layout, seq, text, frames) = (Arc::clone(&dataset), info.layout.clone(), seq.clone(), Arc::clone(&text), data.clip_frames);
-            let task_name = task.to_string();
+        for (t, task) in Objective::ALL.into_iter().enumerate() {
+            let (ds, layout, seq, text, frames) = (Arc::clone(&dataset), layout.clone(), seq.clone(), Arc::clone(&text), data.clip_frames);
             let seed = cfg.run.seed ^ ((t as u64 + 1) << 32);
-            let sample = Arc::new(move |i: u64, pos: u64| make_sample(&task_name, &ds.get(i)?, &layout, &seq, frames, &text, splitmix64(seed ^ pos)));
-            let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank, world, prefetch: data.prefetch };
-            loaders.insert(task.to_string(), Loader::new(spec, sample)?);
+            let sample = Arc::new(move |i: u64, pos: u64| make_sample(task, &ds.get(i)?, &layout, &seq, frames, &text, splitmix64(seed ^ pos)));
+            let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank: at.rank, world: at.world, prefetch: data.prefetch };
+            loaders.insert(task, Loader::new(spec, sample)?);
         }
-        Ok(Self { vs, model, layout: info.layout, seq, sched, data, dataset, text, mix, loaders, n_train, device })
+        Ok(Self { vs, model, layout, seq, sched, data, dataset, text, mix, loaders, n_train, device: at.device })
     }
 
-    fn weight(&self, task: &str) -> f64 {
+    fn weight(&self, task: Objective) -> f64 {
         match task {
-            "video" => self.sched.weight_video,
-            "caption" => self.sched.weight_caption,
-            _ => self.sched.weight_text,
+            Objective::Video => self.sched.weight_video,
+            Objective::Caption => self.sched.weight_caption,
+            Objective::Text => self.sched.weight_text,
         }
     }
 
     /// Loss of a collated batch of `task`, with `lm_head` applied at the supervised rows only
     /// (the frame codes of a video batch, the caption / text tokens of a language batch).
-    fn loss(&self, task: &str, b: &Batch) -> Result<Tensor> {
+    fn loss(&self, task: Objective, b: &Batch) -> Result<Tensor> {
         let h_BLD = self.model.forward_embeds(&self.model.embed(&b.ids_BL)?, Some(&b.mask_B1LL), None, None)?;
         let lm_head = |h: &Tensor| self.model.lm_head(h);
-        if task == "video" {
-            dynamic_focal_loss_at(&h_BLD, lm_head, &b.frame_rows, &self.sched.dfl)
-        } else {
-            shifted_cross_entropy_at(&h_BLD, lm_head, &b.text_rows)
+        match task {
+            Objective::Video => dynamic_focal_loss_at(&h_BLD, lm_head, &b.frame_rows, &self.sched.dfl),
+            Objective::Caption | Objective::Text => shifted_cross_entropy_at(&h_BLD, lm_head, &b.text_rows),
         }
     }
 
@@ -233,7 +216,7 @@ impl PretrainTask {
     fn video_eval(&self) -> Result<BTreeMap<String, f64>> {
         let mut samples = Vec::new();
         for i in self.n_train..self.dataset.len() {
-            samples.push(make_sample("video", &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, 0)?);
+            samples.push(make_sample(Objective::Video, &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, 0)?);
         }
         let b = collate(&samples, &self.layout, None, self.device)?;
         let logits = tch::no_grad(|| self.model.forward(&b.ids_BL, Some(&b.mask_B1LL)))?;
@@ -257,7 +240,7 @@ impl PretrainTask {
         ]))
     }
 
-    fn text_eval(&self, task: &str) -> Result<f64> {
+    fn text_eval(&self, task: Objective) -> Result<f64> {
         let mut samples = Vec::new();
         for i in self.n_train..self.dataset.len() {
             samples.push(make_sample(task, &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, i)?);
@@ -269,30 +252,29 @@ impl PretrainTask {
 
 impl Task for PretrainTask {
     fn named_parameters(&self) -> Vec<(String, Tensor)> {
-        self.vs.variables().into_iter().collect()
+        setup::parameters_of(&self.vs)
     }
 
     fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
-        let task = self.mix.next_task().to_string();
+        let task = self.mix.next_task();
         let loader = self.loaders.get_mut(&task).expect("a loader per task");
         let samples = loader.next_batch()?;
         let data_wait_s = loader.take_wait();
         let b = collate(&samples, &self.layout, None, self.device)?;
         let tokens = samples.iter().map(|s| s.len() as u64).sum();
-        let loss = self.loss(&task, &b)?;
-        let weighted = &loss * self.weight(&task);
-        Ok(MicroBatch { parts: vec![(task, loss.detach())], loss: weighted, tokens, samples: samples.len() as u64, data_wait_s })
+        let loss = self.loss(task, &b)?;
+        let weighted = &loss * self.weight(task);
+        Ok(MicroBatch { parts: vec![(task.name().to_string(), loss.detach())], loss: weighted, tokens, samples: samples.len() as u64, data_wait_s })
     }
 
     fn flops_per_token(&self) -> f64 {
-        let n: i64 = self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
-        6.0 * n as f64
+        setup::dense_flops_per_token(&self.vs)
     }
 
     fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
         let mut m = self.video_eval()?;
-        m.insert("caption_loss".into(), self.text_eval("caption")?);
-        m.insert("text_loss".into(), self.text_eval("text")?);
+        m.insert("caption_loss".into(), self.text_eval(Objective::Caption)?);
+        m.insert("text_loss".into(), self.text_eval(Objective::Text)?);
         if let Some(s) = sink {
             for (k, v) in &m {
                 s.scalar(&format!("eval/{k}"), step, *v)?;
@@ -302,13 +284,14 @@ impl Task for PretrainTask {
     }
 
     fn state(&self) -> serde_json::Value {
-        let pos: BTreeMap<&String, StreamPosition> = self.loaders.iter().map(|(k, l)| (k, l.position())).collect();
+        let pos: BTreeMap<&str, StreamPosition> = self.loaders.iter().map(|(k, l)| (k.name(), l.position())).collect();
         serde_json::json!({ "mix_cursor": self.mix.cursor, "streams": pos })
     }
 
     fn load_state(&mut self, state: &serde_json::Value) -> Result<()> {
         self.mix.cursor = state["mix_cursor"].as_u64().context("pretraining state has no `mix_cursor`")?;
-        for (k, l) in self.loaders.iter_mut() {
+        for (task, l) in self.loaders.iter_mut() {
+            let k = task.name();
             let pos: StreamPosition = serde_json::from_value(state["streams"][k].clone()).with_context(|| format!("pretraining state: stream `{k}`"))?;
             l.restore(pos);
         }

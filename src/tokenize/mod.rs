@@ -1,5 +1,5 @@
 //! `pwm tokenize`: a dataset (the synthetic world, or an OpenDV-layout root) → token shards
-//! that pretraining reads by memory mapping (DATA.md, "Pre-tokenised shards").
+//! that pretraining reads by memory mapping (docs/FORMATS.md, "Token shards").
 //!
 //! Output directory:
 //! - `index.json` + `shard-*.safetensors`: one `video_clips` record per clip with the context
@@ -19,10 +19,11 @@ pub mod painter;
 pub mod patch;
 
 use crate::config::Config;
+use crate::data::ego::{EgoRow, EGO_FIELDS};
 use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
 use crate::data::shards::{FieldSpec, FieldType, Record, ShardWriter, Value};
 use crate::observe::Progress;
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use crate::vocab::{VocabConfig, VocabLayout, NUM_NAMED_SPECIALS};
 use crate::world::{generate_scene, Resolution, SynthConfig};
 use anyhow::{bail, Context, Result};
@@ -92,8 +93,6 @@ impl Default for TokenizeConfig {
     }
 }
 
-/// Per-frame ego state stored in the `ego` field (see the module docs).
-pub const EGO_FIELDS: usize = 9;
 
 /// Planning truth of a clip, one entry per frame.
 #[derive(Default)]
@@ -118,7 +117,7 @@ fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
     for f in scene.frames {
         let t = &f.truth;
         let truth = clip.truth.as_mut().expect("synthetic clips carry truth");
-        truth.ego.extend(crate::eval::EgoRow::from_truth(t).to_field());
+        truth.ego.extend(EgoRow::from_truth(t).to_field());
         truth.waypoints.extend(t.waypoints.iter().flatten().map(|&v| v as f32));
         truth.valid.extend(t.waypoint_valid.iter().map(|&v| v as i64));
         clip.hi.push(f.hi);
@@ -312,7 +311,7 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
     }
     let index = writer.finish()?;
     out_dir::remove_unlisted_shards(&tc.out, &index)?;
-    text.save(&tc.out.join("tokenizer.json"))?;
+    text.save(&tc.out.join(crate::file_names::TEXT_TOKENIZER))?;
     info!("tokenized {} clips of {frames} frames into {} shard(s) in {}", clips.len(), index.shards.len(), tc.out.display());
     Ok(tc.out)
 }

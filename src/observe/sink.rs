@@ -1,6 +1,8 @@
-//! Per-step metrics to `metrics.jsonl` and TensorBoard, and the MFU peak table.
+//! Where step records go: `metrics.jsonl` and TensorBoard (the run's log of training values),
+//! and the MFU peak table.
 
 use super::tensorboard::EventWriter;
+use crate::file_names::{EVAL_LOG, METRICS_LOG, TENSORBOARD_DIR};
 use anyhow::{Context, Result};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -8,7 +10,7 @@ use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::Path;
 
-/// Dense bf16 peak TFLOP/s per GPU, matched by substring of the device name (ENGINE.md).
+/// Dense bf16 peak TFLOP/s per GPU, matched by substring of the device name (docs/ENGINE.md).
 /// The one place this fact lives.
 const PEAK_TFLOPS_BF16: &[(&str, f64)] = &[("H200", 989.0), ("H100", 989.0), ("A800", 312.0), ("A100", 312.0)];
 
@@ -69,16 +71,16 @@ impl MetricsSink {
     /// rewound, are dropped first (as is a line torn by a crash or a full disk), so replayed
     /// steps are not logged twice; TensorBoard gets a purge marker to the same effect.
     pub fn open(run_dir: &Path, tensorboard: bool, start_step: u64) -> Result<Self> {
-        for name in ["metrics.jsonl", "eval.jsonl"] {
+        for name in [METRICS_LOG, EVAL_LOG] {
             keep_records_through(&run_dir.join(name), start_step)?;
         }
-        let path = run_dir.join("metrics.jsonl");
+        let path = run_dir.join(METRICS_LOG);
         let jsonl = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
-        let epath = run_dir.join("eval.jsonl");
+        let epath = run_dir.join(EVAL_LOG);
         let eval_jsonl = OpenOptions::new().create(true).append(true).open(&epath).with_context(|| format!("cannot open {}", epath.display()))?;
         let tb = match tensorboard {
             true => {
-                let mut w = EventWriter::create(&run_dir.join("tb"))?;
+                let mut w = EventWriter::create(&run_dir.join(TENSORBOARD_DIR))?;
                 w.purge_from(start_step + 1)?;
                 Some(w)
             }

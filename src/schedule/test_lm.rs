@@ -1,14 +1,15 @@
-//! The engine's own test schedule: a small causal transformer language model on generated
-//! text. It exercises everything the engine does (flat buffers, AdamW, accumulation, clipping,
-//! checkpoints, exact resume, data-parallel slicing) in seconds on a CPU, and stays as the
-//! engine's fixture when the real PWM schedules exist.
+//! The test-LM schedule (`run.schedule = "engine"`, the spelling configs keep): a small causal
+//! transformer language model on generated text. It exercises everything the engine does (flat
+//! buffers, AdamW, accumulation, clipping, checkpoints, exact resume, data-parallel slicing) in
+//! seconds on a CPU, and stays as the engine's fixture beside the real PWM schedules.
 //!
 //! The text comes from a small stochastic grammar of driving sentences, generated per sample
 //! index from the run seed, so any sample can be produced on any rank without coordination.
 //! Shapes: B batch, L sequence length, D model width, H heads, K head dim, V vocabulary.
 
+use super::setup::{self, Placement};
 use crate::config::Config;
-use crate::engine::runtime::splitmix64;
+use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::observe::MetricsSink;
 use anyhow::{Context, Result};
@@ -17,7 +18,7 @@ use std::collections::BTreeMap;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-/// `[model]` of the engine schedule.
+/// `[model]` of the test-LM schedule.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TestLmConfig {
@@ -53,7 +54,7 @@ impl TestLmConfig {
     }
 }
 
-/// `[data]` of the engine schedule.
+/// `[data]` of the test-LM schedule.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TestTextConfig {
@@ -174,8 +175,8 @@ impl TestLm {
     }
 }
 
-/// The engine schedule: model, data cursor and evaluation.
-pub struct EngineLmTask {
+/// The test-LM schedule: model, data cursor and evaluation.
+pub struct TestLmTask {
     vs: nn::VarStore,
     model: TestLm,
     model_cfg: TestLmConfig,
@@ -189,19 +190,15 @@ pub struct EngineLmTask {
     cursor: u64,
 }
 
-impl EngineLmTask {
-    pub fn new(cfg: &mut Config, device: Device, kind: Kind, rank: usize, world: usize) -> Result<Self> {
+impl TestLmTask {
+    pub fn new(cfg: &mut Config, at: Placement) -> Result<Self> {
         let model_cfg: TestLmConfig = cfg.section("model")?;
         let data_cfg: TestTextConfig = cfg.section("data")?;
         model_cfg.validate(&cfg.source.display().to_string())?;
         cfg.resolve_section("model", &model_cfg)?;
         cfg.resolve_section("data", &data_cfg)?;
-        tch::manual_seed(cfg.run.seed as i64);
-        let mut vs = nn::VarStore::new(device);
-        let model = TestLm::new(&vs.root(), &model_cfg);
-        if kind != Kind::Float {
-            vs.set_kind(kind);
-        }
+        let (vs, model) = setup::seeded_var_store(cfg.run.seed, at, |root| Ok(TestLm::new(root, &model_cfg)))?;
+        let Placement { rank, world, device, .. } = at;
         Ok(Self { vs, model, model_cfg, data_cfg, seed: cfg.run.seed, batch_size: cfg.train.batch_size, rank, world, device, cursor: 0 })
     }
 
@@ -221,9 +218,9 @@ impl EngineLmTask {
     }
 }
 
-impl Task for EngineLmTask {
+impl Task for TestLmTask {
     fn named_parameters(&self) -> Vec<(String, Tensor)> {
-        self.vs.variables().into_iter().collect()
+        setup::parameters_of(&self.vs)
     }
 
     fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
@@ -238,8 +235,7 @@ impl Task for EngineLmTask {
     }
 
     fn flops_per_token(&self) -> f64 {
-        let n: i64 = self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum();
-        6.0 * n as f64
+        setup::dense_flops_per_token(&self.vs)
     }
 
     fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
