@@ -1,4 +1,5 @@
 //! `pwm data synth`: the synthetic driving world written to disk in one of its layouts.
+//! `pwm data scenes`: the planning scenes a dataset reader builds, as JSON lines.
 
 use crate::world::{write_dataset, Format, SynthConfig};
 use anyhow::{anyhow, Context, Result};
@@ -24,5 +25,28 @@ pub fn synth(out: &Path, scenes: usize, seed: u64, format: &str, config: Option<
         .map_err(|e| anyhow!("synthetic-world config {name}: key `{}`: {}", e.path(), e.inner()))?;
     let summary = write_dataset(out, &cfg, format)?;
     println!("{}", serde_json::to_string(&summary).unwrap_or_else(|_| format!("{summary:?}")));
+    Ok(())
+}
+
+/// Prints every scene of a dataset split as one JSON line on stdout, and a summary on stderr.
+pub fn scenes(format: &str, root: &Path, split: &str, filter: Option<&Path>) -> Result<()> {
+    use std::io::Write;
+    if format != "navsim" {
+        anyhow::bail!("`pwm data scenes --format {format}`: unknown format (expected navsim)");
+    }
+    let cfg = crate::data::navsim::NavsimConfig {
+        root: root.to_path_buf(),
+        split: split.to_string(),
+        scene_filter: filter.map(Path::to_path_buf).unwrap_or_default(),
+        ..Default::default()
+    };
+    let ds = crate::data::navsim::NavsimDataset::load(&cfg)?;
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    for s in &ds.scenes {
+        serde_json::to_writer(&mut out, s)?;
+        out.write_all(b"\n")?;
+    }
+    out.flush()?;
+    eprintln!("{} scenes from {} logs ({} skipped for missing CAM_F0 images)", ds.scenes.len(), ds.logs, ds.missing_images);
     Ok(())
 }

@@ -130,7 +130,8 @@ pub enum DataCommand {
         scenes: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// native (PNG + JSON ground truth), nuscenes (v1.0 tables + JPEG) or opendv.
+        /// native (PNG + JSON ground truth), nuscenes (v1.0 tables + JPEG), opendv or navsim
+        /// (log pickles + CAM_F0 JPEG + scene filter).
         #[arg(long, default_value = "native")]
         format: String,
         /// Optional TOML file with a `SynthConfig` (sizes, rates, densities) for everything else.
@@ -139,6 +140,22 @@ pub enum DataCommand {
         /// Override a SynthConfig value: `--set fps=12` (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
+    },
+    /// Print the planning scenes a dataset reader builds, one JSON object per line (NAVSIM:
+    /// token, waypoints, command, ego vector, agents, CAM_F0 paths).
+    Scenes {
+        /// Dataset layout (navsim).
+        #[arg(long, default_value = "navsim")]
+        format: String,
+        /// Dataset root (NAVSIM: holds navsim_logs/ and sensor_blobs/).
+        #[arg(long)]
+        root: PathBuf,
+        /// Split folder (NAVSIM: under navsim_logs/ and sensor_blobs/).
+        #[arg(long)]
+        split: String,
+        /// Scene filter YAML (NAVSIM's navtrain.yaml, navtest.yaml, …).
+        #[arg(long)]
+        filter: Option<PathBuf>,
     },
 }
 
@@ -181,6 +198,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Ckpt { command: CkptCommand::Inspect { dir, json } } => ckpt::inspect(&dir, json),
         Command::Data { command: DataCommand::Synth { out, scenes, seed, format, config, set } } => data::synth(&out, scenes, seed, &format, config.as_deref(), &set),
+        Command::Data { command: DataCommand::Scenes { format, root, split, filter } } => data::scenes(&format, &root, &split, filter.as_deref()),
         Command::Tokenize { config, set } => {
             let cfg = Config::load(&config, &set)?;
             crate::observe::init_logging(&cfg.logging, 0);

@@ -4,7 +4,9 @@
 pub mod frame;
 pub mod loader;
 pub mod mix;
+pub mod navsim;
 pub mod nuscenes;
 pub mod opendv;
+pub mod pickle;
 pub mod sampler;
 pub mod shards;

@@ -121,6 +121,8 @@ pub struct SynthConfig {
     pub nuscenes: NuScenesExportConfig,
     /// OpenDV exporter options.
     pub opendv: OpenDvExportConfig,
+    /// NAVSIM exporter options.
+    pub navsim: super::navsim_export::NavsimExportConfig,
 }
 
 impl Default for SynthConfig {
@@ -150,6 +152,7 @@ impl Default for SynthConfig {
             scenery: true,
             nuscenes: NuScenesExportConfig::default(),
             opendv: OpenDvExportConfig::default(),
+            navsim: Default::default(),
         }
     }
 }
@@ -218,7 +221,7 @@ impl SynthConfig {
         if self.opendv.annotation_frames == 0 {
             bail!("synth.opendv.annotation_frames must be at least 1");
         }
-        Ok(())
+        self.navsim.validate()
     }
 
     /// Frames between two waypoints (0.5 s).

@@ -1,7 +1,7 @@
 //! The synthetic driving world, pwm's embedded default data source (DATA.md): a procedural road
 //! graph, IDM traffic, a kinematic-bicycle ego, a pinhole front camera with nuScenes CAM_FRONT
-//! intrinsics, ground truth for planning, and exporters to a native layout, the nuScenes layout
-//! and the OpenDV-YouTube layout.
+//! intrinsics, ground truth for planning, and exporters to a native layout, the nuScenes layout,
+//! the OpenDV-YouTube layout and the NAVSIM / OpenScene layout.
 //!
 //! Entry points: [`SynthConfig`], [`generate_scene`] (one scene in memory), [`write_dataset`]
 //! (many scenes on disk, in parallel), [`bench_frames_per_second`].
@@ -14,6 +14,7 @@ pub mod ego;
 pub mod geom;
 pub mod ground;
 pub mod map;
+pub mod navsim_export;
 pub mod nuscenes_export;
 pub mod opendv_export;
 pub mod populate;
