@@ -5,6 +5,7 @@
 //! (see [`planning`]).
 
 pub mod planning;
+pub mod splits;
 pub mod tables;
 
 use crate::world::geom::{quat_to_yaw, Pose2};
