@@ -233,7 +233,8 @@ fn write_log(out: &Path, cfg: &SynthConfig, i: usize) -> Result<Vec<String>> {
         let names: Vec<&str> = near.iter().map(|b| nuplan_name(b.class)).collect();
         let anns = Value::dict([
             ("gt_boxes", f64s(&[near.len(), 7], &boxes)),
-            ("gt_names", Value::Array(NdArray::from_strings(&names))),
+            // `numpy.array([])` is float64, as in real logs without boxes.
+            ("gt_names", if names.is_empty() { f64s(&[0], &[]) } else { Value::Array(NdArray::from_strings(&names)) }),
             ("gt_velocity_3d", f64s(&[near.len(), 3], &velocity)),
             ("instance_tokens", Value::List(near.iter().map(|b| text(token(seed, &format!("instance {i} {k} {}", b.id)))).collect())),
             ("track_tokens", Value::List(near.iter().map(|b| text(token(seed, &format!("track {i} {}", b.id)))).collect())),

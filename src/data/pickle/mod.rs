@@ -11,9 +11,10 @@
 //! (`numpy.core.multiarray._reconstruct` + `BUILD` state for protocols 2–4, and
 //! `numpy.core.numeric._frombuffer` over an in-band buffer for protocol 5; `numpy._core.*` as
 //! numpy 2 names them), numpy dtypes and numpy scalars (which become plain bool / int / float /
-//! str values). Anything else (another global, sets, persistent ids, out-of-band buffers,
-//! object arrays) is refused with a one-line error naming the file, the opcode or global and
-//! the byte offset. See `docs/data/navsim.md`.
+//! str values), and `_codecs.encode` / `builtins.bytes()`, how protocol 2 writes `bytes`.
+//! Anything else (another global, sets, persistent ids, out-of-band buffers, object arrays) is
+//! refused with a one-line error naming the file, the opcode or global and the byte offset.
+//! See `docs/data/navsim.md`.
 
 pub mod numpy;
 mod opcodes;

@@ -207,9 +207,10 @@ impl NdArray {
         }
     }
 
-    /// Every element as f64 in C order (booleans as 0/1; strings are an error).
+    /// Every element as f64 in C order (booleans as 0/1; strings are an error, except in an
+    /// empty array).
     pub fn to_f64(&self) -> Result<Vec<f64>, String> {
-        if self.dtype.is_string() {
+        if self.dtype.is_string() && !self.is_empty() {
             return Err(format!("a {} array holds strings, not numbers", self.dtype));
         }
         Ok((0..self.len())
@@ -238,7 +239,8 @@ impl NdArray {
             .collect()
     }
 
-    /// Every element of a `U` or `S` array as a string (trailing zero padding removed).
+    /// Every element of a `U` or `S` array as a string (trailing zero padding removed). An
+    /// empty array of any dtype is an empty list: `numpy.array([])` is float64.
     pub fn to_strings(&self) -> Result<Vec<String>, String> {
         (0..self.len()).map(|i| self.string_at(i)).collect()
     }
@@ -343,6 +345,8 @@ mod tests {
         assert_eq!(a.dtype.code(), "U10");
         assert_eq!(a.to_strings().unwrap(), vec!["car", "pedestrian", ""]);
         assert!(a.to_f64().is_err());
+        // `numpy.array([])` (no names) is float64: still an empty list of strings.
+        assert_eq!(NdArray::from_f64(vec![0], &[]).unwrap().to_strings().unwrap(), Vec::<String>::new());
     }
 
     #[test]

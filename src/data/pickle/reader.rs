@@ -28,6 +28,8 @@ enum Global {
     FromBuffer,
     /// `_codecs.encode`: how protocol 2 spells `bytes`.
     CodecsEncode,
+    /// `builtins.bytes`: how protocol 2 spells an empty `bytes` (`bytes()`).
+    Bytes,
 }
 
 impl Global {
@@ -40,6 +42,7 @@ impl Global {
             "ndarray" if module == "numpy" => Some(Global::NdarrayClass),
             "dtype" if module == "numpy" => Some(Global::Dtype),
             "encode" if module == "_codecs" => Some(Global::CodecsEncode),
+            "bytes" if module == "builtins" || module == "__builtin__" => Some(Global::Bytes),
             _ => None,
         }
     }
@@ -529,6 +532,11 @@ impl Machine<'_> {
                 }
                 Ok(Node::Leaf(Value::Bytes(latin1(&text)?)))
             }
+            Global::Bytes => match a.as_slice() {
+                [] => Ok(Node::Leaf(Value::Bytes(Vec::new()))),
+                [b] => Ok(Node::Leaf(Value::Bytes(self.bytes_at(*b, "the bytes argument")?))),
+                _ => Err(format!("bytes takes at most 1 argument, the pickle passes {}", a.len())),
+            },
             Global::NdarrayClass => Err("numpy.ndarray cannot be called directly".into()),
         }
     }

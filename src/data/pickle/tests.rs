@@ -139,7 +139,7 @@ fn unknown_globals_name_the_global_and_offset() {
 
 #[test]
 fn unsupported_constructs_are_refused() {
-    assert_one_line_error(b"hello", &["byte 0", "not a pickle opcode"]);
+    assert_one_line_error(b"<html>", &["byte 0", "not a pickle opcode"]);
     assert_one_line_error(&[PROTO, 5, NEXT_BUFFER, STOP], &["byte 2", "NEXT_BUFFER", "out-of-band"]);
     assert_one_line_error(&[PROTO, 4, EMPTY_SET, STOP], &["EMPTY_SET", "sets"]);
     assert_one_line_error(&[PROTO, 6, NONE, STOP], &["protocol 6"]);
