@@ -16,6 +16,7 @@ use std::process::Command;
 
 const SPLIT: &str = "synthetic";
 /// 6 s of frames + the 4 s tail at 10 Hz: 20 log frames at 2 Hz, 7 NAVSIM windows per log.
+/// Seed 7's two scenes hold left, forward and right commands.
 const SYNTH: &str = "fps = 10\nframes_per_scene = 60\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n";
 
 fn export() -> (tempfile::TempDir, SynthConfig) {
@@ -23,11 +24,11 @@ fn export() -> (tempfile::TempDir, SynthConfig) {
     let config = dir.path().join("synth.toml");
     std::fs::write(&config, SYNTH).unwrap();
     let out = dir.path().join("navsim");
-    let o = run_pwm(&["data", "synth", "--format", "navsim", "--scenes", "2", "--seed", "5", "--out", out.to_str().unwrap(), "--config", config.to_str().unwrap()]);
+    let o = run_pwm(&["data", "synth", "--format", "navsim", "--scenes", "2", "--seed", "7", "--out", out.to_str().unwrap(), "--config", config.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o));
     let mut cfg: SynthConfig = toml::from_str(SYNTH).unwrap();
     cfg.scenes = 2;
-    cfg.seed = 5;
+    cfg.seed = 7;
     (dir, cfg)
 }
 
@@ -142,6 +143,9 @@ fn an_independent_python_reading_agrees() {
     }
     let ours = pwm_scenes(&root, &filter);
     assert_eq!(ours.len(), 7);
+    // Seed 7 drives left, forward and right, so the command comparison means something.
+    let commands: std::collections::BTreeSet<u64> = ours.iter().map(|s| s["command"].as_u64().unwrap()).collect();
+    assert_eq!(commands.into_iter().collect::<Vec<_>>(), [0, 1, 2]);
     let out = dir.path().join("python.json");
     let script = repo_file("tests/python/navsim_check.py");
     let o = Command::new(&py).arg(&script).arg(&root).arg(SPLIT).arg(&filter).arg(&out).output().unwrap();
