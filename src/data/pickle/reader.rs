@@ -8,10 +8,11 @@ use super::numpy::{Dtype, DtypeKind, NdArray};
 use super::opcodes::{self, *};
 use super::Value;
 use anyhow::{anyhow, Result};
-use std::collections::HashMap;
 
 /// Deepest nesting turned into a [`Value`] (guards against self-referencing containers).
 const MAX_DEPTH: usize = 200;
+/// Largest memo key accepted (the memo is a dense array, as in CPython).
+const MAX_MEMO: usize = 1 << 28;
 
 /// The globals a log pickle may name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -81,12 +82,14 @@ struct Machine<'a> {
     arena: Vec<Node>,
     stack: Vec<usize>,
     marks: Vec<usize>,
-    memo: HashMap<u64, usize>,
+    /// Memo slots by key; CPython's unpickler also keeps a dense array.
+    memo: Vec<Option<usize>>,
+    memo_len: usize,
 }
 
 /// Rebuilds the pickle `data`; `name` (the file) starts every error message.
 pub fn from_bytes(data: &[u8], name: &str) -> Result<Value> {
-    let mut m = Machine { data, pos: 0, arena: Vec::new(), stack: Vec::new(), marks: Vec::new(), memo: HashMap::new() };
+    let mut m = Machine { data, pos: 0, arena: Vec::new(), stack: Vec::new(), marks: Vec::new(), memo: Vec::new(), memo_len: 0 };
     loop {
         let at = m.pos;
         let Some(&op) = data.get(at) else {
@@ -179,12 +182,21 @@ impl Machine<'_> {
 
     fn memo_put(&mut self, key: u64) -> Result<(), String> {
         let top = self.top()?;
-        self.memo.insert(key, top);
+        let key = usize::try_from(key).ok().filter(|&k| k < MAX_MEMO).ok_or_else(|| format!("memo key {key} is too large"))?;
+        if key >= self.memo.len() {
+            self.memo.resize(key + 1, None);
+        }
+        if self.memo[key].replace(top).is_none() {
+            self.memo_len += 1;
+        }
         Ok(())
     }
 
     fn memo_get(&mut self, key: u64) -> Result<(), String> {
-        let id = *self.memo.get(&key).ok_or_else(|| format!("memo entry {key} was never stored"))?;
+        let id = usize::try_from(key)
+            .ok()
+            .and_then(|k| self.memo.get(k).copied().flatten())
+            .ok_or_else(|| format!("memo entry {key} was never stored"))?;
         self.stack.push(id);
         Ok(())
     }
@@ -335,7 +347,7 @@ impl Machine<'_> {
                 self.memo_put(k)?;
             }
             MEMOIZE => {
-                let k = self.memo.len() as u64;
+                let k = self.memo_len as u64;
                 self.memo_put(k)?;
             }
             BINGET => {
