@@ -171,7 +171,9 @@ def render():
                     p = latest("pwm", run)
                     refs = {k: latest(k, run) for k in variants}
                     break
-            ref = p or refs["torch"]
+            ref = p or next((d for d in refs.values() if d), None)
+            if ref is None:
+                continue
             for k in variants:
                 other, note = refs[k], KIND_NOTES.get(k, f" ({k})" if k != "torch" else "")
                 if other is None and k != "torch":
