@@ -6,7 +6,7 @@ mod common;
 #[test]
 fn fault_trials_pass() {
     let script = common::repo_file("tests/faults/run.sh");
-    let o = std::process::Command::new("bash").arg(&script).arg("--quick").env("PWM", env!("CARGO_BIN_EXE_pwm")).env_remove("PWM_FAILPOINT").output().unwrap();
+    let o = std::process::Command::new("bash").arg(&script).arg("--quick").env("PWM", common::pwm_binary()).env_remove("PWM_FAILPOINT").output().unwrap();
     let t = common::text(&o);
     let summary = t.lines().last().unwrap_or_default().to_string();
     assert!(o.status.success() && summary.contains(" passed, 0 failed"), "fault trials failed:\n{t}");

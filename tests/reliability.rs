@@ -229,7 +229,7 @@ fn mpirun_two(cfg: &Path, run: &Path, rank0: &str, rank1: &str) -> Output {
         if i == 1 {
             cmd.arg(":");
         }
-        cmd.args(["-np", "1", env!("CARGO_BIN_EXE_pwm")]).args(train_args(cfg, run, &[*set, "dist.timeout_s=60"]));
+        cmd.args(["-np", "1"]).arg(pwm_binary()).args(train_args(cfg, run, &[*set, "dist.timeout_s=60"]));
     }
     cmd.env("RUST_LOG", "info").output().unwrap()
 }
@@ -262,7 +262,7 @@ fn a_failed_save_on_a_full_disk_cleans_up_and_the_next_start_works() {
     let disk = d.path().join("disk");
     std::fs::create_dir_all(&disk).unwrap();
     let script = repo_file("tests/faults/disk_full.sh");
-    let o = std::process::Command::new("unshare").args(["-m", "bash"]).arg(&script).arg(&disk).arg(env!("CARGO_BIN_EXE_pwm")).arg(&cfg).output().unwrap();
+    let o = std::process::Command::new("unshare").args(["-m", "bash"]).arg(&script).arg(&disk).arg(pwm_binary()).arg(&cfg).output().unwrap();
     let t = text(&o);
     if o.status.code() == Some(77) {
         eprintln!("skipped: {t}");

@@ -4,9 +4,15 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-/// The `pwm` binary cargo built for these tests.
+/// The `pwm` binary under test: the one cargo built, or `PWM_TEST_BINARY` (to run a test
+/// against another build, e.g. to see a guarantee fail on a build without its fix).
+pub fn pwm_binary() -> PathBuf {
+    std::env::var_os("PWM_TEST_BINARY").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_pwm")))
+}
+
+/// The `pwm` binary under test, as a command.
 pub fn pwm() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_pwm"));
+    let mut c = Command::new(pwm_binary());
     c.env("RUST_LOG", "info").env_remove("PWM_FAILPOINT");
     c
 }
