@@ -16,6 +16,7 @@
 //! refused with a one-line error naming the file, the opcode or global and the byte offset.
 //! See `docs/data/navsim.md`.
 
+mod globals;
 pub mod numpy;
 mod opcodes;
 mod reader;
