@@ -8,7 +8,7 @@ mod common;
 
 use common::{python, repo_file, run_pwm, text};
 use pwm::data::navsim::{NavsimConfig, NavsimDataset};
-use pwm::data::pickle::{self, Value};
+use pwm::io::pickle::{self, Value};
 use pwm::world::{SceneSim, SynthConfig};
 use serde_json::Value as Json;
 use std::path::{Path, PathBuf};

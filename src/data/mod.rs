@@ -9,6 +9,5 @@ pub mod mix;
 pub mod navsim;
 pub mod nuscenes;
 pub mod opendv;
-pub mod pickle;
 pub mod sampler;
 pub mod shards;

@@ -15,6 +15,7 @@ pub mod geom;
 pub mod ground;
 pub mod map;
 pub mod navsim_export;
+pub mod navsim_filter;
 pub mod nuscenes_export;
 pub mod opendv_export;
 pub mod populate;

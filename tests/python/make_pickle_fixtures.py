@@ -1,4 +1,4 @@
-"""Writes the pickle fixtures of pwm's pickle-reader unit tests (src/data/pickle/tests.rs):
+"""Writes the pickle fixtures of pwm's pickle-reader unit tests (src/io/pickle/tests.rs):
 one object of every supported kind, pickled with protocols 2, 3, 4 and 5 by CPython + numpy,
 and the object as JSON (the convention of `expected_json` in the tests) for comparison.
 

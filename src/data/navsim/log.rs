@@ -3,7 +3,7 @@
 //! the public files they were learned from). Bad or missing fields are one-line errors naming
 //! the file, the frame and the key.
 
-use crate::data::pickle::{self, Value};
+use crate::io::pickle::{self, Value};
 use anyhow::{bail, Result};
 use std::path::Path;
 

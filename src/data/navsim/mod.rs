@@ -6,15 +6,15 @@
 //! a scene filter YAML (navtrain.yaml, navtest.yaml, … from the NAVSIM devkit)
 //! ```
 //!
-//! Logs are read with pwm's own pickle reader ([`crate::data::pickle`]), typed frame by frame
-//! ([`log`]), cut into scenes the way NAVSIM's `filter_scenes` does ([`filter`]) and turned into
-//! what a planner needs ([`scene`]). The schema and the facts behind it: docs/data/navsim.md.
+//! Logs are read with pwm's own pickle reader ([`crate::io::pickle`]), typed frame by frame
+//! ([`log`]), cut into scenes the way NAVSIM's `filter_scenes` does ([`SceneFilter`], which
+//! lives in [`crate::world::navsim_filter`] because the synthetic world's NAVSIM export writes
+//! one too) and turned into what a planner needs ([`scene`]). The schema and the facts behind it: docs/data/navsim.md.
 
-pub mod filter;
 pub mod log;
 pub mod scene;
 
-pub use filter::SceneFilter;
+pub use crate::world::navsim_filter::SceneFilter;
 pub use log::{load_log, Annotations, LogFrame};
 pub use scene::{build_scene, AgentBox, NavsimScene, COMMANDS, EGO_VECTOR_DIM};
 
