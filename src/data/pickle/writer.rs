@@ -1,8 +1,10 @@
 //! Protocol-5 pickles of [`Value`]s, written the way CPython and numpy write them, so that
 //! Python's `pickle.load` (with numpy installed) rebuilds the same objects: arrays go through
 //! `numpy.core.numeric._frombuffer` over an in-band `BYTEARRAY8` buffer with a `numpy.dtype`
-//! rebuilt by `REDUCE` + `BUILD`, exactly as `pickle.dumps(array, protocol=5)` does. The
-//! `numpy.core` spelling is read by numpy 1.x and numpy 2.x alike.
+//! rebuilt by `REDUCE` + `BUILD`, exactly as `pickle.dumps(array, protocol=5)` does with
+//! numpy 1.x. numpy 2 renamed `numpy.core` to `numpy._core` but keeps `numpy.core` importable
+//! (with a DeprecationWarning) so that such pickles still load; numpy 1.x before 1.26 knows only
+//! `numpy.core`, so that is the spelling written.
 //!
 //! No memo and no framing: both are optional for the unpickler.
 
