@@ -1,6 +1,8 @@
 //! Data: the synthetic driving world's readers, real dataset readers, pre-tokenised shards, and
 //! the resumable, rank-sliced, prefetching loaders that feed the step loop.
 
+pub mod clips;
+pub mod ego;
 pub mod frame;
 pub mod loader;
 pub mod mix;

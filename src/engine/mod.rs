@@ -1,10 +1,12 @@
 //! The training engine: the step loop shared by every schedule, with its optimizer,
 //! precision, checkpoint and logging plumbing. Schedules plug in through [`Task`].
 
-pub mod cuda_graph;
-pub mod runtime;
+pub mod agreement;
+pub mod run_dir;
+pub mod run_lock;
 pub mod state;
 mod task;
+mod throughput;
 mod trainer;
 
 pub use task::{MicroBatch, Task};

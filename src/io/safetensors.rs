@@ -52,25 +52,67 @@ pub fn tensor_bytes(t: &Tensor) -> Result<Vec<u8>> {
     Ok(data)
 }
 
-/// Writes `tensors` (any device) to `path` with optional string metadata, and fsyncs it.
-pub fn save(path: &Path, tensors: &[(String, Tensor)], metadata: Option<HashMap<String, String>>) -> Result<()> {
-    let mut owned = Vec::with_capacity(tensors.len());
-    for (name, t) in tensors {
-        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-        owned.push((name.clone(), dtype_of(t.kind()).with_context(|| format!("tensor {name}"))?, shape, tensor_bytes(t)?));
+/// A host-resident, contiguous tensor seen as a safetensors view: its bytes are borrowed, not
+/// copied, so a file is streamed to disk straight from the tensors' memory.
+struct HostView<'a> {
+    tensor: &'a Tensor,
+    dtype: Dtype,
+    shape: Vec<usize>,
+}
+
+impl safetensors::View for HostView<'_> {
+    fn dtype(&self) -> Dtype {
+        self.dtype
     }
-    let views = owned
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        if self.data_len() == 0 {
+            return std::borrow::Cow::Borrowed(&[]); // an empty tensor may have no storage at all
+        }
+        // SAFETY: the tensor is on the host and contiguous (`save` makes it so) and borrowed for
+        // the view's lifetime, so its `data_len` bytes at `data_ptr` stay valid and unchanged.
+        std::borrow::Cow::Borrowed(unsafe { std::slice::from_raw_parts(self.tensor.data_ptr() as *const u8, self.data_len()) })
+    }
+    fn data_len(&self) -> usize {
+        self.tensor.numel() * self.tensor.kind().elt_size_in_bytes()
+    }
+}
+
+/// Writes `tensors` (any device) to `path` with optional string metadata: to a temporary name,
+/// fsynced, then renamed into place, so a reader that has `path` memory-mapped keeps its
+/// (unchanged) old file and never sees a half-written one. Host tensors are streamed from their
+/// own memory (no second copy of a multi-GB checkpoint); device tensors are copied to the host
+/// first.
+pub fn save(path: &Path, tensors: &[(String, Tensor)], metadata: Option<HashMap<String, String>>) -> Result<()> {
+    let host: Vec<(&str, Tensor)> = tensors.iter().map(|(n, t)| (n.as_str(), t.to_device(Device::Cpu).contiguous())).collect();
+    let views = host
         .iter()
-        .map(|(n, d, s, b)| Ok((n.as_str(), TensorView::new(*d, s.clone(), b).map_err(|e| anyhow!("tensor {n}: {e}"))?)))
+        .map(|(n, t)| {
+            let dtype = dtype_of(t.kind()).with_context(|| format!("tensor {n}"))?;
+            Ok((*n, HostView { tensor: t, dtype, shape: t.size().iter().map(|&d| d as usize).collect() }))
+        })
         .collect::<Result<Vec<_>>>()?;
-    let bytes = safetensors::serialize(views, &metadata).with_context(|| format!("serialising {}", path.display()))?;
-    super::durable::write_synced(path, &bytes)
+    super::durable::replace_atomic_with(path, |tmp| {
+        safetensors::serialize_to_file(views, &metadata, tmp).map_err(|e| anyhow!("cannot write {}: {e}", path.display()))
+    })
 }
 
 /// A memory-mapped safetensors file.
 pub struct SafetensorsFile {
     path: std::path::PathBuf,
     mmap: memmap2::Mmap,
+    /// Its entry in the SIGBUS handler's list of mappings (see [`super::sigbus`]).
+    sigbus_slot: Option<usize>,
+}
+
+impl Drop for SafetensorsFile {
+    fn drop(&mut self) {
+        if let Some(slot) = self.sigbus_slot {
+            super::sigbus::unregister(slot);
+        }
+    }
 }
 
 impl SafetensorsFile {
@@ -78,11 +120,13 @@ impl SafetensorsFile {
         let file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
         // SAFETY: the file is opened read-only; pwm never writes a file in place (checkpoints and
         // shards are written to temporary names and renamed), so the mapping cannot change
-        // under us through pwm itself.
+        // under us through pwm itself. Another program truncating it raises SIGBUS, which
+        // `sigbus` turns into a message naming the file.
         let mmap = unsafe { memmap2::Mmap::map(&file) }.with_context(|| format!("cannot map {}", path.display()))?;
         safetensors::SafeTensors::deserialize(&mmap)
             .map_err(|e| anyhow!("{} is not a valid safetensors file: {e}", path.display()))?;
-        Ok(Self { path: path.to_path_buf(), mmap })
+        let sigbus_slot = super::sigbus::register(mmap.as_ptr(), mmap.len(), path);
+        Ok(Self { path: path.to_path_buf(), mmap, sigbus_slot })
     }
 
     fn parsed(&self) -> safetensors::SafeTensors<'_> {

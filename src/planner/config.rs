@@ -1,4 +1,4 @@
-//! Config sections of the planning fine-tuning schedule (MODEL.md §7): `[data]` says which
+//! Config sections of the planning fine-tuning schedule (docs/MODEL.md §7): `[data]` says which
 //! frames and targets a sample holds, `[schedule]` the losses and the ablation switches,
 //! `[schedule.heads]` the sizes of the planning heads around the transformer.
 
@@ -29,8 +29,8 @@ impl PlanningStyle {
     /// Length of the ego-status vector fed to the ego MLP.
     pub fn ego_dim(self) -> usize {
         match self {
-            PlanningStyle::Nuscenes => crate::eval::EGO_STATUS_13,
-            PlanningStyle::Navsim => crate::eval::NAVSIM_EGO_8,
+            PlanningStyle::Nuscenes => crate::data::ego::EGO_STATUS_13,
+            PlanningStyle::Navsim => crate::data::ego::NAVSIM_EGO_8,
         }
     }
 }
@@ -167,6 +167,20 @@ impl Default for FinetuneSchedule {
 }
 
 impl FinetuneSchedule {
+    /// Loss and DFL weights finite and not negative.
+    pub fn validate(&self, file: &str) -> Result<()> {
+        for (key, w) in [
+            ("schedule.weight_text", self.weight_text),
+            ("schedule.weight_video", self.weight_video),
+            ("schedule.weight_traj", self.weight_traj),
+            ("schedule.dfl_weights.alpha_changed", self.dfl_cfg.alpha_changed),
+            ("schedule.dfl_weights.beta_static", self.dfl_cfg.beta_static),
+        ] {
+            crate::config::limits::check_weight(file, key, w)?;
+        }
+        Ok(())
+    }
+
     /// The frame-loss weights in force: DFL's, or α = β = 1 (plain CE) with DFL off.
     pub fn frame_loss(&self) -> DflConfig {
         if self.dfl {
@@ -177,7 +191,7 @@ impl FinetuneSchedule {
     }
 }
 
-/// `[schedule.heads]`: widths of the planning heads (MODEL.md §7: 1024).
+/// `[schedule.heads]`: widths of the planning heads (docs/MODEL.md §7: 1024).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct HeadsConfig {
@@ -196,7 +210,7 @@ pub struct HeadsConfig {
 }
 
 /// Typical magnitudes of the ego-status values of a style (see
-/// [`crate::eval::features`] for the layouts): m/s, m/s², rad/s, 1/m, m, rad, one-hots 1.
+/// [`crate::data::ego`] for the layouts): m/s, m/s², rad/s, 1/m, m, rad, one-hots 1.
 pub fn default_ego_scale(style: PlanningStyle) -> Vec<f64> {
     match style {
         PlanningStyle::Nuscenes => vec![10.0, 1.0, 2.0, 2.0, 0.2, 10.0, 0.05, 5.0, 0.5, 0.1, 1.0, 1.0, 1.0],

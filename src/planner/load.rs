@@ -7,11 +7,12 @@ use super::example::{collate_examples, ExampleBuilder, PlanningExample, ShardFac
 use super::heads::load_heads;
 use super::infer::{plan_len, plan_with, PlanOutput};
 use super::PlannerModel;
-use crate::checkpoint::{resolve_checkpoint_dir, verify, MANIFEST};
+use crate::checkpoint::{resolve_checkpoint_dir, verify};
+use crate::file_names::{MANIFEST, TEXT_TOKENIZER};
 use crate::config::Config;
 use crate::data::shards::ShardDataset;
 use crate::model::{load_weights, Decoder, ModelDir, PhiConfig};
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use tch::{nn, Device};
@@ -36,7 +37,7 @@ impl LoadedPlanner {
         let checkpoint = resolve_checkpoint_dir(dir)?;
         let manifest = verify(&checkpoint)?;
         let cfg = Config::from_toml_str(&manifest.config, &checkpoint.join(MANIFEST), &[])?;
-        if cfg.run.schedule != "finetune" {
+        if cfg.run.schedule != crate::config::Schedule::Finetune {
             bail!("{}: a `{}` checkpoint; planning needs a fine-tuning checkpoint (run.schedule = \"finetune\")", checkpoint.display(), cfg.run.schedule);
         }
         let mut data: FinetuneData = cfg.section("data")?;
@@ -47,13 +48,14 @@ impl LoadedPlanner {
         let model_cfg: PhiConfig = cfg.section("model")?;
         let dataset = ShardDataset::open(&data.shards, true).with_context(|| format!("{}: data.shards of the run", checkpoint.display()))?;
         let facts = ShardFacts::of(&dataset)?;
+        crate::planner::example::validate_planning_records(&dataset)?;
         if facts.layout.total() as i64 != model_cfg.vocab_size {
             bail!(
                 "{}: the shards' vocabulary ({} ids) does not match the checkpoint's model (vocab_size {} in {}): tokenised with another codec or text tokenizer?",
                 data.shards.display(), facts.layout.total(), model_cfg.vocab_size, checkpoint.display()
             );
         }
-        let text = TextTokenizer::load(&data.shards.join("tokenizer.json"))?;
+        let text = TextTokenizer::load(&data.shards.join(TEXT_TOKENIZER))?;
         let builder = ExampleBuilder::new(facts, data, sched, &text)?;
         let vs = nn::VarStore::new(device);
         let model = PlannerModel::new(&vs.root(), &model_cfg, &builder)?;

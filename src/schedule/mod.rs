@@ -1,16 +1,18 @@
 //! Schedules: what `pwm train` trains, chosen by `run.schedule`. Each builds its task from its
 //! own typed config sections and hands it to the engine.
 
-pub mod engine_lm;
 pub mod finetune;
 pub mod pretrain;
+pub mod setup;
+pub mod test_lm;
 pub mod tokenizer;
 
-use crate::config::Config;
+use crate::config::{Config, Schedule};
 use crate::dist::Communicator;
-use crate::engine::runtime::{configure_backend, param_kind, preemption_flag, select_device};
+use crate::runtime::{configure_backend, param_kind, preemption_flag, select_device};
 use crate::engine::{Engine, RunOutcome, Task};
-use anyhow::{bail, Context, Result};
+use setup::Placement;
+use anyhow::{Context, Result};
 use std::path::Path;
 use tracing::info;
 
@@ -18,23 +20,25 @@ use tracing::info;
 pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result<RunOutcome> {
     let device = select_device(&cfg.run, comm.local_rank())?;
     configure_backend(&cfg.run, device);
-    let kind = param_kind(&cfg.run, device);
-    let mut task: Box<dyn Task> = match cfg.run.schedule.as_str() {
-        "engine" => Box::new(engine_lm::EngineLmTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
-        "tokenizer" => Box::new(tokenizer::TokenizerTask::new(&mut cfg, device, comm.rank(), comm.world_size())?),
-        "pretrain" => Box::new(pretrain::PretrainTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
-        "finetune" => Box::new(finetune::FinetuneTask::new(&mut cfg, device, kind, comm.rank(), comm.world_size())?),
-        other => bail!("config {}: key `run.schedule`: schedule {other:?} is not available in this build", cfg.source.display()),
+    let at = Placement { device, kind: param_kind(&cfg.run, device), rank: comm.rank(), world: comm.world_size() };
+    let mut task: Box<dyn Task> = match cfg.run.schedule {
+        Schedule::TestLm => Box::new(test_lm::TestLmTask::new(&mut cfg, at)?),
+        Schedule::Tokenizer => Box::new(tokenizer::TokenizerTask::new(&mut cfg, at)?),
+        Schedule::Pretrain => Box::new(pretrain::PretrainTask::new(&mut cfg, at)?),
+        Schedule::Finetune => Box::new(finetune::FinetuneTask::new(&mut cfg, at)?),
     };
+    // Rank 0 owns the run directory for the whole run (the lock goes when `_owner` drops); the
+    // task is built first so that a config error leaves no directory behind.
+    let _owner = if comm.rank() == 0 { Some(crate::engine::run_dir::claim_run_dir(run_dir)?) } else { None };
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create run directory {}", run_dir.display()))?;
     let resolved = cfg.to_toml()?;
     if comm.rank() == 0 {
-        crate::io::durable::write_atomic(&run_dir.join("config.toml"), resolved.as_bytes())?;
+        crate::io::durable::write_atomic(&run_dir.join(crate::file_names::RUN_CONFIG), resolved.as_bytes())?;
         info!("resolved config:\n{resolved}");
     }
     let preempt = preemption_flag()?;
     let device_name = match device {
-        tch::Device::Cuda(_) => crate::cli::env::cuda_device_name().unwrap_or_else(|| "cuda".into()),
+        tch::Device::Cuda(_) => crate::runtime::cuda_device_name().unwrap_or_else(|| "cuda".into()),
         _ => "cpu".into(),
     };
     let engine = Engine { cfg: &cfg, run_dir, comm, preempt: &preempt, device_name };

@@ -1,4 +1,4 @@
-//! Schedule 1: the context-guided image tokenizer as a VQ-GAN (MODEL.md §5).
+//! Schedule 1: the context-guided image tokenizer as a VQ-GAN (docs/MODEL.md §5).
 //!
 //! Two stages, chosen by `tokenizer.train_high`:
 //! - `true`: train Q_h (MAGVIT-v2) alone on context-resolution frames. The paper starts from
@@ -11,13 +11,14 @@
 //! Both stages add the LFQ losses, a perceptual loss when configured, and a patch discriminator
 //! with hinge loss after `loss.disc_start_step`, with its own AdamW whose state is checkpointed.
 
+use super::setup::{self, Placement};
 use crate::config::Config;
 use crate::data::sampler::{EpochSampler, StreamPosition};
-use crate::engine::runtime::splitmix64;
+use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::observe::MetricsSink;
 use crate::optim::{default_decay_rule, AdamW, AdamWParams, FlatParams};
-use crate::tokenizer::{codebook_stats, psnr, ssim, ContextTokenizer, LossConfig, LfqOutput, PatchDiscriminator, TokenizerConfig, TokenizerLoss};
+use crate::image_tokenizer::{codebook_stats, psnr, ssim, ContextTokenizer, LossConfig, LfqOutput, PatchDiscriminator, TokenizerConfig, TokenizerLoss};
 use crate::data::frame::load_frame;
 use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
 use crate::world::{generate_scene, SynthConfig};
@@ -68,6 +69,28 @@ pub struct TokenizerSchedule {
 impl Default for TokenizerSchedule {
     fn default() -> Self {
         Self { high_from: String::new(), loss: LossConfig::default(), disc_lr: 2e-4 }
+    }
+}
+
+impl TokenizerSchedule {
+    /// Loss weights finite and not negative, a positive discriminator learning rate.
+    pub fn validate(&self, file: &str) -> Result<()> {
+        let l = &self.loss;
+        for (key, w) in [
+            ("schedule.loss.l1_weight", l.l1_weight),
+            ("schedule.loss.l1_distance_gamma", l.l1_distance_gamma),
+            ("schedule.loss.perceptual_weight", l.perceptual_weight),
+            ("schedule.loss.adversarial_weight", l.adversarial_weight),
+        ] {
+            crate::config::limits::check_weight(file, key, w)?;
+        }
+        if !(l.l1_distance_horizon > 0.0 && l.l1_distance_horizon.is_finite()) {
+            bail!("config {file}: key `schedule.loss.l1_distance_horizon`: must be a positive number, got {}", l.l1_distance_horizon);
+        }
+        if !(self.disc_lr > 0.0 && self.disc_lr.is_finite()) {
+            bail!("config {file}: key `schedule.disc_lr`: must be a positive number, got {}", self.disc_lr);
+        }
+        Ok(())
     }
 }
 
@@ -136,12 +159,15 @@ fn load_scenes(data: &TokenizerData, file: &str) -> Result<Vec<SceneFrames>> {
 }
 
 impl TokenizerTask {
-    pub fn new(cfg: &mut Config, device: Device, rank: usize, world: usize) -> Result<Self> {
+    /// The tokenizer trains in fp32 whatever `run.precision` says (`at.kind` is not used).
+    pub fn new(cfg: &mut Config, at: Placement) -> Result<Self> {
+        let Placement { device, rank, world, .. } = at;
         let file = cfg.source.display().to_string();
         let tcfg: TokenizerConfig = cfg.section("tokenizer")?;
         let mut data: TokenizerData = cfg.section("data")?;
         let sched: TokenizerSchedule = cfg.section("schedule")?;
         tcfg.validate().with_context(|| format!("config {file}: [tokenizer]"))?;
+        sched.validate(&file)?;
         let [hh, hw] = tcfg.high.image_size;
         let [lh, lw] = tcfg.low.arch.image_size;
         data.synth.hi = crate::world::Resolution { height: hh as u32, width: hw as u32 };
@@ -160,7 +186,7 @@ impl TokenizerTask {
         cfg.resolve_section("data", &data)?;
         cfg.resolve_section("schedule", &sched)?;
 
-        tch::manual_seed(cfg.run.seed as i64);
+        setup::seed_initial_weights(cfg.run.seed);
         let mut tok = ContextTokenizer::new(&tcfg, device)?;
         if !tcfg.train_high && !sched.high_from.is_empty() {
             let (path, prefix) = resolve_high_weights(&sched.high_from)?;
@@ -237,18 +263,18 @@ fn resolve_high_weights(from: &str) -> Result<(std::path::PathBuf, String)> {
     if p.is_file() {
         return Ok((p.to_path_buf(), String::new()));
     }
-    let dir = if p.join(crate::checkpoint::MANIFEST).exists() {
+    let dir = if p.join(crate::file_names::MANIFEST).exists() {
         p.to_path_buf()
     } else {
         let store = crate::checkpoint::CheckpointStore::new(p, 2);
         store.list()?.first().map(|(_, d)| d.clone()).with_context(|| format!("schedule.high_from = {from}: no checkpoint there"))?
     };
     crate::checkpoint::verify(&dir)?;
-    let extra = dir.join(crate::engine::state::EXTRA_FILE);
+    let extra = dir.join(crate::file_names::EXTRA_FILE);
     if extra.exists() && crate::io::safetensors::SafetensorsFile::open(&extra)?.names().iter().any(|n| n.starts_with(HIGH_PREFIX)) {
         return Ok((extra, HIGH_PREFIX.into()));
     }
-    Ok((dir.join(crate::engine::state::MODEL_FILE), String::new()))
+    Ok((dir.join(crate::file_names::MODEL_FILE), String::new()))
 }
 
 impl Task for TokenizerTask {

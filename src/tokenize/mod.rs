@@ -1,5 +1,5 @@
 //! `pwm tokenize`: a dataset (the synthetic world, or an OpenDV-layout root) → token shards
-//! that pretraining reads by memory mapping (DATA.md, "Pre-tokenised shards").
+//! that pretraining reads by memory mapping (docs/FORMATS.md, "Token shards").
 //!
 //! Output directory:
 //! - `index.json` + `shard-*.safetensors`: one `video_clips` record per clip with the context
@@ -14,14 +14,16 @@
 //! - the shard index's `meta` records the vocabulary layout the codes and text ids belong to.
 
 pub mod learned;
+pub mod out_dir;
 pub mod painter;
 pub mod patch;
 
 use crate::config::Config;
+use crate::data::ego::{EgoRow, EGO_FIELDS};
 use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
 use crate::data::shards::{FieldSpec, FieldType, Record, ShardWriter, Value};
 use crate::observe::Progress;
-use crate::text::TextTokenizer;
+use crate::text_tokenizer::TextTokenizer;
 use crate::vocab::{VocabConfig, VocabLayout, NUM_NAMED_SPECIALS};
 use crate::world::{generate_scene, Resolution, SynthConfig};
 use anyhow::{bail, Context, Result};
@@ -69,6 +71,8 @@ pub struct TokenizeConfig {
     pub codec: CodecConfig,
     pub synth: SynthConfig,
     pub opendv: Option<OpenDvConfig>,
+    /// Replace the shards of another dataset found in `out` (otherwise that is refused).
+    pub replace: bool,
 }
 
 impl Default for TokenizeConfig {
@@ -84,12 +88,11 @@ impl Default for TokenizeConfig {
             codec: CodecConfig::default(),
             synth: SynthConfig::default(),
             opendv: None,
+            replace: false,
         }
     }
 }
 
-/// Per-frame ego state stored in the `ego` field (see the module docs).
-pub const EGO_FIELDS: usize = 9;
 
 /// Planning truth of a clip, one entry per frame.
 #[derive(Default)]
@@ -114,7 +117,7 @@ fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
     for f in scene.frames {
         let t = &f.truth;
         let truth = clip.truth.as_mut().expect("synthetic clips carry truth");
-        truth.ego.extend(crate::eval::EgoRow::from_truth(t).to_field());
+        truth.ego.extend(EgoRow::from_truth(t).to_field());
         truth.waypoints.extend(t.waypoints.iter().flatten().map(|&v| v as f32));
         truth.valid.extend(t.waypoint_valid.iter().map(|&v| v as i64));
         clip.hi.push(f.hi);
@@ -276,6 +279,7 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         meta["synth"] = serde_json::to_value(&synth_used)?;
         meta["future_waypoints"] = serde_json::json!(w);
     }
+    out_dir::check_out_dir(&tc.out, "video_clips", &fields, &meta, tc.replace, &file)?;
     let record = |c: &RawClip, ctx: Vec<i64>, dynamic: Vec<i64>| -> Result<Record> {
         let mut r = Record::from([
             ("context".into(), Value::Int(ctx)),
@@ -306,7 +310,8 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         writer.push(r)?;
     }
     let index = writer.finish()?;
-    text.save(&tc.out.join("tokenizer.json"))?;
+    out_dir::remove_unlisted_shards(&tc.out, &index)?;
+    text.save(&tc.out.join(crate::file_names::TEXT_TOKENIZER))?;
     info!("tokenized {} clips of {frames} frames into {} shard(s) in {}", clips.len(), index.shards.len(), tc.out.display());
     Ok(tc.out)
 }

@@ -1,6 +1,8 @@
-//! Per-step metrics to `metrics.jsonl` and TensorBoard, and the MFU peak table.
+//! Where step records go: `metrics.jsonl` and TensorBoard (the run's log of training values),
+//! and the MFU peak table.
 
 use super::tensorboard::EventWriter;
+use crate::file_names::{EVAL_LOG, METRICS_LOG, TENSORBOARD_DIR};
 use anyhow::{Context, Result};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -8,7 +10,7 @@ use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::Path;
 
-/// Dense bf16 peak TFLOP/s per GPU, matched by substring of the device name (ENGINE.md).
+/// Dense bf16 peak TFLOP/s per GPU, matched by substring of the device name (docs/ENGINE.md).
 /// The one place this fact lives.
 const PEAK_TFLOPS_BF16: &[(&str, f64)] = &[("H200", 989.0), ("H100", 989.0), ("A800", 312.0), ("A100", 312.0)];
 
@@ -40,6 +42,22 @@ pub struct StepRecord {
     pub extra: BTreeMap<String, f64>,
 }
 
+/// Rewrites a JSON-lines file (atomically) without the records whose `step` is after `step`
+/// and without lines that do not parse; leaves it alone when there is nothing to drop.
+fn keep_records_through(path: &Path, step: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let keep = |line: &&str| serde_json::from_str::<serde_json::Value>(line).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step);
+    let kept: Vec<&str> = text.lines().filter(keep).collect();
+    if kept.len() == text.lines().count() && (text.is_empty() || text.ends_with('\n')) {
+        return Ok(());
+    }
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    crate::io::durable::write_atomic(path, out.as_bytes())
+}
+
 /// Where step records go: `metrics.jsonl` always, TensorBoard when enabled.
 pub struct MetricsSink {
     jsonl: File,
@@ -48,12 +66,26 @@ pub struct MetricsSink {
 }
 
 impl MetricsSink {
-    pub fn open(run_dir: &Path, tensorboard: bool) -> Result<Self> {
-        let path = run_dir.join("metrics.jsonl");
+    /// Opens the sinks of a run that starts (fresh or resumed) after step `start_step`. Records
+    /// of later steps, written by an earlier process that went further before it died or was
+    /// rewound, are dropped first (as is a line torn by a crash or a full disk), so replayed
+    /// steps are not logged twice; TensorBoard gets a purge marker to the same effect.
+    pub fn open(run_dir: &Path, tensorboard: bool, start_step: u64) -> Result<Self> {
+        for name in [METRICS_LOG, EVAL_LOG] {
+            keep_records_through(&run_dir.join(name), start_step)?;
+        }
+        let path = run_dir.join(METRICS_LOG);
         let jsonl = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
-        let epath = run_dir.join("eval.jsonl");
+        let epath = run_dir.join(EVAL_LOG);
         let eval_jsonl = OpenOptions::new().create(true).append(true).open(&epath).with_context(|| format!("cannot open {}", epath.display()))?;
-        let tb = if tensorboard { Some(EventWriter::create(&run_dir.join("tb"))?) } else { None };
+        let tb = match tensorboard {
+            true => {
+                let mut w = EventWriter::create(&run_dir.join(TENSORBOARD_DIR))?;
+                w.purge_from(start_step + 1)?;
+                Some(w)
+            }
+            false => None,
+        };
         Ok(Self { jsonl, eval_jsonl, tb })
     }
 

@@ -1,4 +1,4 @@
-//! Losses of the tokenizer's VQ-GAN schedule (MODEL.md §5, "Training"), as plain functions.
+//! Losses of the tokenizer's VQ-GAN schedule (docs/MODEL.md §5, "Training"), as plain functions.
 //!
 //! Generator (Q_l) loss = `l1_weight · L1_w + perceptual_weight · LPIPS + adversarial_weight ·
 //! a(step) · (−mean D(x̂)) + commit + entropy`, where
@@ -231,8 +231,8 @@ impl TokenizerLoss {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tokenizer::config::LfqConfig;
-    use crate::tokenizer::lfq::Lfq;
+    use crate::image_tokenizer::config::LfqConfig;
+    use crate::image_tokenizer::lfq::Lfq;
 
     fn no_perceptual() -> LossConfig {
         LossConfig { perceptual: PerceptualKind::None, disc_start_step: 10, ..Default::default() }
