@@ -83,7 +83,7 @@ pub fn validate_planning_records(ds: &ShardDataset) -> Result<()> {
         let rec = ds.get(i)?;
         let at = || ds.describe_record(i);
         if let Some(k) = rec["ego"].floats()?.iter().position(|v| !v.is_finite()) {
-            bail!("{}: field `ego` holds a non-finite value at frame {}", at(), k / crate::tokenize::EGO_FIELDS);
+            bail!("{}: field `ego` holds a non-finite value at frame {}", at(), k / crate::data::ego::EGO_FIELDS);
         }
         let (wps, valid) = (rec["waypoints"].floats()?, rec["waypoint_valid"].ints()?);
         if let Some(k) = (0..valid.len()).find(|&k| valid[k] != 0 && wps[k * 3..k * 3 + 3].iter().any(|v| !v.is_finite())) {
@@ -249,7 +249,7 @@ mod tests {
         use crate::data::shards::{FieldSpec, FieldType, Record, ShardWriter, Value};
         let (t, w) = (2i64, 2i64);
         let fields = vec![
-            FieldSpec { name: "ego".into(), dtype: FieldType::F32, shape: vec![t, crate::tokenize::EGO_FIELDS as i64] },
+            FieldSpec { name: "ego".into(), dtype: FieldType::F32, shape: vec![t, crate::data::ego::EGO_FIELDS as i64] },
             FieldSpec { name: "waypoints".into(), dtype: FieldType::F32, shape: vec![t, w, 3] },
             FieldSpec { name: "waypoint_valid".into(), dtype: FieldType::I16, shape: vec![t, w] },
             FieldSpec { name: "command".into(), dtype: FieldType::I16, shape: vec![t] },
@@ -259,10 +259,10 @@ mod tests {
             let mut sw = ShardWriter::create(d.path(), "video_clips", fields.clone(), serde_json::json!({}), 2).unwrap();
             for i in 0..3 {
                 let last = i == 2;
-                let mut ego = vec![0.5f32; (t as usize) * crate::tokenize::EGO_FIELDS];
+                let mut ego = vec![0.5f32; (t as usize) * crate::data::ego::EGO_FIELDS];
                 let mut wps = vec![1.0f32; (t * w * 3) as usize];
                 if last {
-                    ego[crate::tokenize::EGO_FIELDS + 1] = bad_ego;
+                    ego[crate::data::ego::EGO_FIELDS + 1] = bad_ego;
                     wps[4] = bad_wp;
                 }
                 sw.push(Record::from([
