@@ -70,9 +70,14 @@ impl MetricsSink {
     /// of later steps, written by an earlier process that went further before it died or was
     /// rewound, are dropped first (as is a line torn by a crash or a full disk), so replayed
     /// steps are not logged twice; TensorBoard gets a purge marker to the same effect.
-    pub fn open(run_dir: &Path, tensorboard: bool, start_step: u64) -> Result<Self> {
-        for name in [METRICS_LOG, EVAL_LOG] {
-            keep_records_through(&run_dir.join(name), start_step)?;
+    ///
+    /// `resumed_at` is the step of the checkpoint a resumed run continues from; a fresh run
+    /// (`None`) replays nothing and keeps every record already there.
+    pub fn open(run_dir: &Path, tensorboard: bool, resumed_at: Option<u64>) -> Result<Self> {
+        if let Some(step) = resumed_at {
+            for name in [METRICS_LOG, EVAL_LOG] {
+                keep_records_through(&run_dir.join(name), step)?;
+            }
         }
         let path = run_dir.join(METRICS_LOG);
         let jsonl = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
@@ -81,7 +86,9 @@ impl MetricsSink {
         let tb = match tensorboard {
             true => {
                 let mut w = EventWriter::create(&run_dir.join(TENSORBOARD_DIR))?;
-                w.purge_from(start_step + 1)?;
+                if let Some(step) = resumed_at {
+                    w.purge_from(step + 1)?;
+                }
                 Some(w)
             }
             false => None,
