@@ -11,7 +11,7 @@
 
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
-use pwm::config::DistConfig;
+use pwm::config::{Backend, DistConfig};
 use pwm::dist;
 use tch::Device;
 
@@ -28,7 +28,7 @@ enum Cmd {
         #[arg(long, default_value = "cpu")]
         device: String,
         #[arg(long, default_value = "auto")]
-        backend: String,
+        backend: Backend,
         #[arg(long, default_value_t = 60.0)]
         timeout_s: f64,
     },
@@ -39,7 +39,7 @@ enum Cmd {
         #[arg(long, default_value = "cpu")]
         device: String,
         #[arg(long, default_value = "auto")]
-        backend: String,
+        backend: Backend,
         #[arg(long, default_value_t = 10)]
         iters: usize,
         /// Sizes in MiB, comma-separated.

@@ -174,7 +174,7 @@ fn sigterm_on_one_rank_checkpoints_every_rank_and_exits_zero() {
         let run = d.path().join(format!("np{np}"));
         let mut args: Vec<String> = vec!["train".into(), "--config".into(), cfg.display().to_string(), "--run-dir".into(), run.display().to_string()];
         args.extend(["--set".into(), "train.batch_size=2".into()]);
-        let mut child = if np == 1 {
+        let child = if np == 1 {
             pwm().args(&args).stderr(std::process::Stdio::piped()).spawn().unwrap()
         } else {
             Command::new("mpirun")

@@ -47,6 +47,17 @@ macro_rules! choice {
                 f.write_str(self.as_str())
             }
         }
+
+        /// Parses the TOML spelling (for command-line flags that take the same values).
+        impl std::str::FromStr for $name {
+            type Err = anyhow::Error;
+            fn from_str(text: &str) -> anyhow::Result<Self> {
+                $name::ALL.iter().copied().find(|v| v.as_str() == text).ok_or_else(|| {
+                    let allowed: Vec<String> = $name::ALL.iter().map(|v| format!("`{v}`")).collect();
+                    anyhow::anyhow!("unknown value `{text}`, expected one of {}", allowed.join(", "))
+                })
+            }
+        }
     };
 }
 
