@@ -17,6 +17,9 @@
 //! 5. compile `csrc/profiler.cpp` (libtorch's Kineto profiler for `pwm bench --profile`, which
 //!    tch does not expose) against the libtorch headers, CPU or CUDA build alike, and set
 //!    `cfg(pwm_profiler)`; without it, `--profile` is an error that says so.
+//! 6. compile `csrc/grad_hooks.cpp` (post-accumulate-grad hooks, which tch does not expose, so
+//!    the trainer can reduce gradient buckets during backward) against the libtorch headers and
+//!    set `cfg(pwm_grad_hooks)`; without it, `dist.overlap_grad_reduce` reduces after backward.
 use std::path::{Path, PathBuf};
 
 fn main() {
@@ -41,6 +44,8 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_cuda_graphs)");
     println!("cargo:rerun-if-changed=csrc/profiler.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_profiler)");
+    println!("cargo:rerun-if-changed=csrc/grad_hooks.cpp");
+    println!("cargo:rustc-check-cfg=cfg(pwm_grad_hooks)");
     let Ok(lib_dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
         println!("cargo:warning=torch-sys did not report a libtorch directory; no rpath set");
         return;
@@ -48,6 +53,7 @@ fn main() {
     let lib_dir = PathBuf::from(lib_dir);
     compile_cuda_stats(&lib_dir);
     compile_profiler(&lib_dir);
+    compile_grad_hooks(&lib_dir);
     println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
     println!("cargo:rustc-env=PWM_LIBTORCH_LIB={}", lib_dir.display());
     let has_cuda = lib_dir.join("libtorch_cuda.so").exists();
@@ -107,6 +113,13 @@ fn compile_cuda_stats(lib_dir: &Path) {
 fn compile_profiler(lib_dir: &Path) {
     let fallback = "pwm bench --profile is not available";
     compile_shim(lib_dir, "profiler", "torch/csrc/autograd/profiler_kineto.h", &[], "pwm_profiler", fallback);
+}
+
+/// The gradient-hook shim (CPU or CUDA libtorch alike); without it gradient buckets are reduced
+/// after backward.
+fn compile_grad_hooks(lib_dir: &Path) {
+    let fallback = "dist.overlap_grad_reduce reduces gradients after backward";
+    compile_shim(lib_dir, "grad_hooks", "torch/csrc/autograd/function_hook.h", &[], "pwm_grad_hooks", fallback);
 }
 
 /// The CUDA runtime headers next to libtorch: the torch wheel's `nvidia/cu*/include` (CUDA 13

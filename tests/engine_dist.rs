@@ -51,12 +51,17 @@ fn sets(batch: usize, extra: &[&str]) -> Vec<String> {
 /// sign into ±lr steps. Those few elements legitimately differ between any two summation orders;
 /// every other element agrees to ~1e-7.
 fn fraction_differing(a: &Path, b: &Path) -> f64 {
+    fraction_differing_at(a, b, 1e-5)
+}
+
+/// As [`fraction_differing`], with relative tolerance `rel` (0: any difference counts).
+fn fraction_differing_at(a: &Path, b: &Path, rel: f64) -> f64 {
     let fa = pwm::io::safetensors::SafetensorsFile::open(&a.join("model.safetensors")).unwrap();
     let fb = pwm::io::safetensors::SafetensorsFile::open(&b.join("model.safetensors")).unwrap();
     let (mut bad, mut all) = (0i64, 0i64);
     for n in fa.names() {
         let (x, y) = (fa.tensor(&n).unwrap(), fb.tensor(&n).unwrap());
-        let tol = 1e-5 * x.abs().max().double_value(&[]).max(1e-6);
+        let tol = rel * x.abs().max().double_value(&[]).max(1e-6);
         bad += (&x - &y).abs().gt(tol).sum(tch::Kind::Int64).int64_value(&[]);
         all += x.numel() as i64;
     }
@@ -95,6 +100,33 @@ fn two_ranks_equal_one_rank_with_twice_the_batch() {
             assert!((la - lb).abs() < 1e-5 * la.abs() && (ga - gb).abs() < 1e-5 * ga.abs(), "{name}: loss {la} vs {lb}, grad norm {ga} vs {gb}");
         }
     }
+}
+
+#[test]
+fn reducing_buckets_during_backward_changes_no_bit() {
+    if !have_mpirun() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let cfg = tiny_engine_config(d.path(), 4, 0, "");
+    // Small buckets (many of them) and accumulation: only the last backward of a step reduces.
+    let base = ["dist.bucket_mb=0.004", "train.grad_accum=2"];
+    let after = d.path().join("after");
+    train(2, &cfg, &after, &sets(2, &base));
+    let during = d.path().join("during");
+    let out = train(2, &cfg, &during, &sets(2, &[base[0], base[1], "dist.overlap_grad_reduce=true"]));
+    let t = text(&out);
+    assert!(t.contains("gradient buckets are reduced during backward"), "{t}");
+    // "… N of M gradient buckets were reduced during backward", once per rank.
+    let overlapped: Vec<usize> = t
+        .lines()
+        .filter_map(|l| l.find(" gradient buckets were reduced during backward").map(|end| l[..end].split_whitespace().rev().nth(2).unwrap().parse().unwrap()))
+        .collect();
+    assert_eq!(overlapped.len(), 2, "one report per rank:\n{t}");
+    assert!(overlapped.iter().all(|&n| n > 0), "no bucket was reduced during backward:\n{t}");
+    assert_eq!(losses(&after), losses(&during), "same losses, bit for bit");
+    let frac = fraction_differing_at(&after.join("checkpoints/step-00000004"), &during.join("checkpoints/step-00000004"), 0.0);
+    assert_eq!(frac, 0.0, "weights must be bit-identical");
 }
 
 #[test]

@@ -88,9 +88,9 @@ fn phi_matches_transformers() {
     let loaded = load_phi(&showo, &LoadOptions::default()).unwrap();
     let ckpt = work.join("step-00000001");
     std::fs::create_dir_all(&ckpt).unwrap();
-    std::fs::write(ckpt.join("manifest.json"), "{}").unwrap();
     std::fs::write(ckpt.join("model_config.json"), serde_json::to_string(&loaded.config).unwrap()).unwrap();
     std::fs::copy(hf.join("model.safetensors"), ckpt.join("model.safetensors")).unwrap();
+    write_sealed_manifest(&ckpt, &["model.safetensors", "model_config.json"]);
     assert_eq!(ModelDir::open(&ckpt).unwrap().layout, CheckpointLayout::Pwm);
     check(work, &ckpt, Some("mask_bool.safetensors"), masked, "pwm checkpoint bool mask");
 
@@ -103,4 +103,33 @@ fn phi_matches_transformers() {
     let err = max_rel(&back, causal);
     eprintln!("{:<32} max rel err {err:.3e}", "transformers on pwm save_hf");
     assert!(err < 1e-6, "transformers on pwm-saved weights: {err:e}");
+}
+
+/// A manifest as pwm's store writes it, listing `files` with their sizes and checksums: the
+/// model loader verifies every file it reads against it.
+fn write_sealed_manifest(dir: &Path, files: &[&str]) {
+    use pwm::checkpoint::{FileEntry, Manifest};
+    let files = files
+        .iter()
+        .map(|name| {
+            let bytes = std::fs::read(dir.join(name)).unwrap();
+            (name.to_string(), FileEntry { bytes: bytes.len() as u64, crc32c: crc32c::crc32c(&bytes), rank: 0 })
+        })
+        .collect();
+    let mut m = Manifest {
+        format: "pwm-checkpoint".into(),
+        version: 1,
+        step: 1,
+        world_size: 1,
+        code_version: "test".into(),
+        created_unix: 0.0,
+        trainer: serde_json::Value::Null,
+        config: String::new(),
+        files,
+        tensors: Default::default(),
+        ranks: vec![],
+        manifest_crc32c: None,
+    };
+    m.seal();
+    std::fs::write(dir.join("manifest.json"), serde_json::to_vec(&m).unwrap()).unwrap();
 }

@@ -226,9 +226,9 @@ mod tests {
         let e = parse("[optim]\ndecay = \"cosin\"\n", &[]).unwrap_err().to_string();
         assert!(e.contains("test.toml") && e.contains("optim.decay") && e.contains("`cosin`"), "{e}");
         assert!(["constant", "cosine", "linear"].iter().all(|v| e.contains(&format!("`{v}`"))), "{e}");
-        let e = parse("", &["dist.backend=gloo"]).unwrap_err().to_string();
+        let e = parse("[run]\n", &["dist.backend=gloo"]).unwrap_err().to_string();
         assert!(e.contains("dist.backend") && e.contains("`none`") && e.contains("`nccl`"), "{e}");
-        let e = parse("", &["run.device=cuda:one"]).unwrap_err().to_string();
+        let e = parse("[run]\n", &["run.device=cuda:one"]).unwrap_err().to_string();
         assert!(e.contains("run.device") && e.contains("`cuda:N`"), "{e}");
     }
 

@@ -219,10 +219,15 @@ pub struct DistConfig {
     pub zero1: bool,
     /// Seconds a collective may wait before every rank fails with a clear error.
     pub timeout_s: f64,
+    /// All-reduce each gradient bucket during backward, as soon as its parameters have their
+    /// gradients (`dist::overlap`), instead of after it. Bit-identical results; not with
+    /// `zero1` (which reduce-scatters the whole buffer after backward). Off by default until it
+    /// has been measured on GPUs (docs/ENGINE.md).
+    pub overlap_grad_reduce: bool,
 }
 
 impl Default for DistConfig {
     fn default() -> Self {
-        Self { backend: Backend::Auto, bucket_mb: 64.0, zero1: false, timeout_s: 300.0 }
+        Self { backend: Backend::Auto, bucket_mb: 64.0, zero1: false, timeout_s: 300.0, overlap_grad_reduce: false }
     }
 }

@@ -5,7 +5,7 @@
 //! in one call. This bounds the scratch memory a back-end needs (MPI's receive buffer, the f32
 //! copy of a bf16 bucket, host staging of CUDA tensors under MPI) to one bucket, keeps each
 //! MPI count far below its C-int limit, and puts the watchdog's `bucket i of n` label on a
-//! hang. (Overlapping buckets with the backward pass is the next step this layout allows.)
+//! hang. [`super::overlap`] reduces the same buckets during backward.
 //!
 //! ZeRO-1 padding rule: a flat buffer of `N` elements over `W` ranks is padded to `W·S`
 //! elements with `S = ceil(N / W)`; rank `r` owns shard `[r·S, (r+1)·S)`. The padding
@@ -25,9 +25,26 @@ pub fn bucket_bytes(cfg: &DistConfig) -> Result<usize> {
 }
 
 /// `flat` seen as one dimension, sharing its memory.
-fn flat_view(op: &str, flat: &Tensor) -> Result<Tensor> {
+pub(super) fn flat_view(op: &str, flat: &Tensor) -> Result<Tensor> {
     ensure!(flat.is_contiguous(), "{op}: the flat buffer must be contiguous");
     flat.f_view([-1]).with_context(|| format!("{op}: cannot view the flat buffer as 1-D"))
+}
+
+/// The buckets of a flat buffer of `len` elements of `elt_size` bytes: consecutive slices of
+/// `bucket_bytes` (the last one shorter). Every rank derives the same list from the same inputs.
+pub fn bucket_ranges(len: usize, elt_size: usize, bucket_bytes: usize) -> Vec<Range<usize>> {
+    let per = (bucket_bytes / elt_size.max(1)).max(1);
+    (0..len).step_by(per).map(|start| start..(start + per).min(len)).collect()
+}
+
+/// Sums bucket `index` (`range`) of the 1-D `flat1` over ranks in place; `count` buckets in all
+/// (for the watchdog's label and the error message).
+pub fn reduce_bucket(comm: &dyn Communicator, flat1: &Tensor, index: usize, range: &Range<usize>, count: usize) -> Result<()> {
+    // A narrow slice of a contiguous 1-D tensor is itself contiguous: the back-end reduces
+    // straight into the flat buffer's memory.
+    let mut bucket = flat1.f_narrow(0, range.start as i64, range.len() as i64)?;
+    let _ctx = watchdog::context(format!("bucket {} of {count}", index + 1));
+    comm.all_reduce_sum(&mut bucket).with_context(|| format!("gradient bucket {} of {count}", index + 1))
 }
 
 /// Sums `flat` over ranks in place, `bucket_bytes` at a time (the caller divides by the world
@@ -36,18 +53,10 @@ pub fn all_reduce_buckets(comm: &dyn Communicator, flat: &mut Tensor, bucket_byt
     if comm.world_size() == 1 {
         return Ok(());
     }
-    let op = "all_reduce";
-    let flat1 = flat_view(op, flat)?;
-    let n = flat1.numel();
-    let per = (bucket_bytes / flat1.kind().elt_size_in_bytes()).max(1);
-    let buckets = n.div_ceil(per);
-    for (i, start) in (0..n).step_by(per).enumerate() {
-        let len = per.min(n - start);
-        // A narrow slice of a contiguous 1-D tensor is itself contiguous: the back-end reduces
-        // straight into `flat`'s memory.
-        let mut bucket = flat1.f_narrow(0, start as i64, len as i64)?;
-        let _ctx = watchdog::context(format!("bucket {} of {buckets}", i + 1));
-        comm.all_reduce_sum(&mut bucket).with_context(|| format!("gradient bucket {} of {buckets}", i + 1))?;
+    let flat1 = flat_view("all_reduce", flat)?;
+    let buckets = bucket_ranges(flat1.numel(), flat1.kind().elt_size_in_bytes(), bucket_bytes);
+    for (i, range) in buckets.iter().enumerate() {
+        reduce_bucket(comm, &flat1, i, range, buckets.len())?;
     }
     Ok(())
 }
@@ -123,6 +132,8 @@ mod tests {
         assert!(reduce_scatter_flat(&c, &bad, &mut shard).is_err());
         assert!(bucket_bytes(&DistConfig { bucket_mb: 0.0, ..Default::default() }).is_err());
         assert_eq!(bucket_bytes(&DistConfig { bucket_mb: 1.0, ..Default::default() })?, 1 << 20);
+        assert_eq!(bucket_ranges(10, 4, 16), vec![0..4, 4..8, 8..10]);
+        assert_eq!(bucket_ranges(3, 2, 1), vec![0..1, 1..2, 2..3]);
         Ok(())
     }
 }

@@ -23,6 +23,7 @@ mod env;
 mod mpi_comm;
 mod nccl_comm;
 mod nccl_lib;
+pub mod overlap;
 pub mod selftest;
 mod single;
 mod tcp;

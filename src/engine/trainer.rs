@@ -9,6 +9,7 @@ use super::task::Task;
 use super::throughput::ThroughputWindow;
 use crate::checkpoint::{find_resume_point, AsyncSaver, CheckpointStore, ResumePoint, SaveRequest};
 use crate::config::{Config, NonFinite};
+use crate::dist::overlap::OverlapReducer;
 use crate::dist::Communicator;
 use crate::file_names::EXTRA_FILE;
 use crate::observe::profiler::ProfileWindow;
@@ -57,6 +58,8 @@ struct Training {
     ts: TrainerState,
     /// ZeRO-1: each rank keeps the optimizer state of one equal slice of the (padded) buffer.
     zero1: bool,
+    /// `dist.overlap_grad_reduce`: reduces gradient buckets during the last backward of a step.
+    overlap: Option<OverlapReducer>,
 }
 
 /// This rank's sums over the micro-batches of one step, still on the device.
@@ -168,7 +171,8 @@ impl Engine<'_> {
         };
         info!("{} trainable parameters ({:?}), world size {world}", flat.numel(), flat.kind());
 
-        let mut t = Training { flat, opt, ts, zero1 };
+        let overlap = super::grad_overlap::reducer_for(cfg, self.comm, &mut flat, zero1)?;
+        let mut t = Training { flat, opt, ts, zero1, overlap };
         match &resume {
             Some(rp) => self.resume(store, rp, &mut t, task)?,
             None => info!("fresh run in {}", self.run_dir.display()),
@@ -240,10 +244,12 @@ impl Engine<'_> {
         let step = t.ts.step;
         let lr = lr_curve.lr(step);
         let scale = t.ts.scaler.as_ref().map(|s| s.scale()).unwrap_or(1.0);
-        let local = self.forward_backward(&mut t.flat, task, step, scale)?;
+        let local = self.forward_backward(&mut t.flat, t.overlap.as_mut(), task, step, scale)?;
 
-        // reduce: average gradients (and take the loss scale out) over ranks.
-        let mut grad = self.reduce_gradients(&mut t.flat, &t.opt.shard, t.zero1, scale)?;
+        // reduce: average gradients (and take the loss scale out) over ranks (the sum over ranks
+        // is already done when it overlapped backward).
+        let summed = t.overlap.is_some();
+        let mut grad = self.reduce_gradients(&mut t.flat, &t.opt.shard, t.zero1, summed, scale)?;
         // This host read of the norm and the loss is the step's one sync point: the non-finite
         // decision needs it.
         let norm = self.global_norm(&grad, t.zero1)?;
@@ -266,15 +272,20 @@ impl Engine<'_> {
     }
 
     /// get batch → forward → loss → backward, over the micro-batches of optimizer step `step`;
-    /// gradients accumulate in the flat gradient buffer.
-    fn forward_backward(&self, flat: &mut FlatParams, task: &mut dyn Task, step: u64, scale: f64) -> Result<LocalSums> {
+    /// gradients accumulate in the flat gradient buffer. With `overlap`, the last backward also
+    /// sums them over ranks, bucket by bucket.
+    fn forward_backward(&self, flat: &mut FlatParams, mut overlap: Option<&mut OverlapReducer>, task: &mut dyn Task, step: u64, scale: f64) -> Result<LocalSums> {
         let (accum, rank) = (self.cfg.train.grad_accum, self.comm.rank());
         flat.zero_grads();
         let mut sums = LocalSums { loss: Tensor::zeros([], (Kind::Float, flat.device())), parts: BTreeMap::new(), tokens: 0, samples: 0, data_wait_s: 0.0 };
         for micro in 0..accum {
             seed_micro_batch(self.cfg.run.seed, step, micro, rank);
             let mb = task.micro_batch(step, micro)?;
-            (&mb.loss * (scale / accum as f64)).backward();
+            let scaled = &mb.loss * (scale / accum as f64);
+            match overlap.as_deref_mut().filter(|_| micro + 1 == accum) {
+                Some(reducer) => super::grad_overlap::backward_reducing(self.comm, reducer, flat, &scaled)?,
+                None => scaled.backward(),
+            }
             flat.bind_grads();
             sums.loss += mb.loss.detach().to_kind(Kind::Float);
             for (k, v) in mb.parts {
@@ -399,15 +410,16 @@ impl Engine<'_> {
     }
 
     /// The averaged gradient of the optimizer's shard: all-reduced in buckets (or, under ZeRO-1,
-    /// reduce-scattered to the shard), divided by world size and loss scale.
-    fn reduce_gradients(&self, flat: &mut FlatParams, shard: &std::ops::Range<i64>, zero1: bool, scale: f64) -> Result<Tensor> {
+    /// reduce-scattered to the shard), divided by world size and loss scale. `summed`: the sum
+    /// over ranks was already taken during backward.
+    fn reduce_gradients(&self, flat: &mut FlatParams, shard: &std::ops::Range<i64>, zero1: bool, summed: bool, scale: f64) -> Result<Tensor> {
         let world = self.comm.world_size();
         let mut g = if zero1 {
             let mut s = Tensor::zeros([shard.end - shard.start], (flat.kind(), flat.device()));
             crate::dist::reduce_scatter_flat(self.comm, &flat.grad, &mut s)?;
             s
         } else {
-            if world > 1 {
+            if world > 1 && !summed {
                 crate::dist::all_reduce_buckets(self.comm, &mut flat.grad, crate::dist::bucket_bytes(&self.cfg.dist)?)?;
             }
             flat.grad.narrow(0, shard.start, shard.end - shard.start)

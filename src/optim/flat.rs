@@ -145,6 +145,29 @@ impl FlatParams {
         self.grads_bound = all;
     }
 
+    /// Points every parameter's `.grad` into [`Self::grad`] now, before any backward, so the
+    /// first backward already accumulates into the flat buffer (what overlapped reduction needs:
+    /// a bucket is reduced while backward runs, so no gradient may land elsewhere). Needs the
+    /// gradient-hook shim.
+    pub fn preset_grads(&mut self) -> Result<()> {
+        for slot in &self.slots {
+            let view = self.grad.narrow(0, slot.offset, slot.numel).view(slot.shape.as_slice());
+            crate::runtime::grad_hooks::set_grad(&slot.var, &view).map_err(|e| e.context(format!("parameter {}", slot.name)))?;
+        }
+        self.grads_bound = true;
+        Ok(())
+    }
+
+    /// Whether every parameter's `.grad` is a view into [`Self::grad`].
+    pub fn grads_bound(&self) -> bool {
+        self.grads_bound
+    }
+
+    /// The element range of every parameter in the flat buffers, in slot order.
+    pub fn spans(&self) -> Vec<std::ops::Range<usize>> {
+        self.slots.iter().map(|s| s.offset as usize..(s.offset + s.numel) as usize).collect()
+    }
+
     /// Zeroes every gradient at once (one kernel over the flat buffer).
     pub fn zero_grads(&mut self) {
         tch::no_grad(|| {
