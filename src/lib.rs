@@ -28,6 +28,7 @@ pub mod planner;
 pub mod runtime;
 pub mod schedule;
 pub mod sequence;
+pub mod study;
 pub mod text_tokenizer;
 pub mod tokenize;
 pub mod vocab;

@@ -37,8 +37,9 @@ fn shipped_configs_parse_and_their_sections_type_check() {
                         m.validate()?;
                         let d: pwm::schedule::finetune::FinetuneData = cfg.section("data")?;
                         let s: pwm::schedule::finetune::FinetuneSchedule = cfg.section("schedule")?;
-                        // The clip lengths the configs are written for: 20 (debug), 42 (paper).
-                        let frames = if sub == "debug" { 20 } else { 42 };
+                        // The clip lengths the configs are written for: 20 (debug), 60 (paper:
+                        // NAVSIM's 19 + 1 + 40 frames).
+                        let frames = if sub == "debug" { 20 } else { 60 };
                         d.validate(&name, frames, 8)?;
                         anyhow::ensure!(d.waypoints == if d.style == pwm::planner::config::PlanningStyle::Navsim { 8 } else { 6 });
                         anyhow::ensure!(s.weight_traj == 1.0 && s.weight_video == 0.3);
@@ -51,7 +52,42 @@ fn shipped_configs_parse_and_their_sections_type_check() {
             checked += 1;
         }
     }
-    assert!(checked >= 11, "only {checked} configs found");
+    assert!(checked >= 13, "only {checked} configs found");
+}
+
+/// The paper's headline rows (docs/PAPER-READINGS.md): nuScenes without and with ego status
+/// (the action text task), NAVSIM with it; 11 / 10 forecast frames after the seed frame, over
+/// the paper's horizon; global batch 8 / 14; 16 / 20 epochs; the DFL of Eq. 3.
+#[test]
+fn paper_finetune_configs_are_the_papers_headline_rows() {
+    use pwm::loss::DflNormalization;
+    use pwm::planner::config::TextTask;
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/paper");
+    // (file, ego status, text task, forecast frames, fps, horizon s, global batch, epochs)
+    let rows = [
+        ("finetune_nuscenes.toml", false, TextTask::Action, 11, 12, 2.75, 8, 16.0),
+        ("finetune_nuscenes_ego.toml", true, TextTask::Action, 11, 12, 2.75, 8, 16.0),
+        ("finetune_navsim.toml", true, TextTask::None, 10, 10, 4.0, 14, 20.0),
+        ("finetune_navsim_no_ego.toml", false, TextTask::None, 10, 10, 4.0, 14, 20.0),
+    ];
+    for (file, ego, text, frames, fps, horizon, global, epochs) in rows {
+        let cfg = Config::load(&dir.join(file), &[]).unwrap();
+        let d: pwm::schedule::finetune::FinetuneData = cfg.section("data").unwrap();
+        let s: pwm::schedule::finetune::FinetuneSchedule = cfg.section("schedule").unwrap();
+        assert_eq!((s.ego_status, s.text_task, d.future_frames), (ego, text, frames), "{file}");
+        assert!((d.forecast_horizon_s(fps) - horizon).abs() < 1e-9, "{file}: horizon {}", d.forecast_horizon_s(fps));
+        // The block holds the seed frame and the forecast frames; the last waypoint is 0.5 s × M away.
+        assert_eq!(d.future_offsets().len(), frames + 1, "{file}");
+        assert!(d.forecast_horizon_s(fps) <= 0.5 * d.waypoints as f64 + 1e-9, "{file}: forecasts past the planning horizon");
+        assert_eq!((cfg.train.global_batch, cfg.train.epochs), (global, epochs), "{file}");
+        let mut t = cfg.train.clone();
+        t.resolve_global_batch(file, 2).unwrap();
+        assert_eq!(t.samples_per_step(2), global, "{file}: global over 2 GPUs");
+        assert_eq!(s.frame_loss().normalization, DflNormalization::PerFrame, "{file}: Eq. 3");
+    }
+    let p = Config::load(&dir.join("pretrain.toml"), &[]).unwrap();
+    let ps: pwm::schedule::pretrain::PretrainSchedule = p.section("schedule").unwrap();
+    assert_eq!(ps.dfl.normalization, DflNormalization::PerFrame);
 }
 
 #[test]

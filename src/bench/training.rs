@@ -207,6 +207,7 @@ pub fn pretrain(ctx: &Ctx) -> Result<()> {
 pub struct NuscenesLayout {
     pub prompt: usize,
     pub history: usize,
+    /// Forecast frames (the future block holds one more: the input-only seed frame).
     pub future: usize,
     pub answer: usize,
     pub num_act: usize,
@@ -241,8 +242,8 @@ pub fn planning_example(rng: &mut ChaCha8Rng, layout: &VocabLayout, nl: &Nuscene
     let hist_ctx = random_codes(rng, seq.context_tokens, nc);
     let cur_ctx = random_codes(rng, seq.context_tokens, nc);
     let mut prev = random_codes(rng, seq.dynamic_tokens, nd);
-    let mut frames = Vec::with_capacity(nl.history + nl.future);
-    for _ in 0..nl.history + nl.future {
+    let mut frames = Vec::with_capacity(nl.history + nl.future + 1);
+    for _ in 0..nl.history + nl.future + 1 {
         frames.push(prev.clone());
         prev = next_codes(rng, &prev, nd, 0.6);
     }
@@ -348,7 +349,7 @@ mod tests {
             let b = &pb.batch;
             trajectory_l1(&wp, &pb.target_BMO, &pb.valid_BM).unwrap()
                 + shifted_cross_entropy(&logits, &b.text_labels_BL).unwrap() * sched.weight_text
-                + dynamic_focal_loss(&logits, &b.frame_labels_BL, &b.unchanged_BL, &sched.frame_loss()).unwrap() * sched.weight_video
+                + dynamic_focal_loss(&logits, &b.frame_labels_BL, &b.unchanged_BL, &b.frame_code_BL, &sched.frame_loss()).unwrap() * sched.weight_video
         });
         let sparse = value_and_grads(&vs, || planning_losses(&model, &pb, &sched, nl.future).unwrap().total);
         assert_same("fine-tuning loss", dense, sparse);

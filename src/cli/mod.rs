@@ -100,6 +100,18 @@ pub enum Command {
     },
     /// Benchmarks, printed as JSON lines.
     Bench(crate::bench::BenchArgs),
+    /// A grid of fine-tuning runs (the paper's ablations) from a study file, resumable, with a
+    /// table of bootstrap intervals and plots (src/study/).
+    Study {
+        /// Study TOML file (`[study]`, `[grid]`).
+        config: PathBuf,
+        /// Output directory; running again into it resumes the study.
+        #[arg(long, default_value = "checkpoints/study")]
+        out: PathBuf,
+        /// Override a study value: `--set study.seeds=3`, `--set grid.horizon=[0, 2]`.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
     /// The whole pipeline on the embedded default (the synthetic world).
     Demo {
         /// Output directory of the demo run.
@@ -226,6 +238,15 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => eval::run(&args),
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
         Command::Demo { out } => demo::run(&out),
+        Command::Study { config, out, set } => {
+            crate::observe::init_logging(&crate::config::LoggingConfig { level: "warn".into(), ..Default::default() }, 0);
+            let o = crate::study::run(&config, &set, &out)?;
+            match o.table {
+                Some(t) => println!("study: {} run(s) trained, {} reused; table {}", o.ran, o.reused, t.display()),
+                None => println!("study: {} run(s) trained, {} reused; stopped before the end", o.ran, o.reused),
+            }
+            Ok(())
+        }
         Command::Bench(args) => crate::bench::run(&args),
     }
 }

@@ -101,6 +101,16 @@ impl Config {
         toml::to_string_pretty(self).context("serialising the resolved config")
     }
 
+    /// The warm-up fits in the run (`train.steps`).
+    pub fn check_warmup(&self) -> Result<()> {
+        let (w, steps) = (self.optim.warmup_steps, self.train.steps);
+        if w > steps {
+            let how = if self.train.epochs > 0.0 { format!(", from train.epochs = {}", self.train.epochs) } else { String::new() };
+            bail!("config {}: key `optim.warmup_steps`: warm-up of {w} steps is longer than the run (train.steps = {steps}{how})", self.source.display());
+        }
+        Ok(())
+    }
+
     /// Checks values that parse but make no sense, naming the key.
     pub fn validate(&self) -> Result<()> {
         let f = self.source.display();
@@ -115,11 +125,12 @@ impl Config {
         if self.train.steps == 0 {
             return err("train.steps", "must be at least 1".into());
         }
-        if o.warmup_steps > self.train.steps {
-            return err(
-                "optim.warmup_steps",
-                format!("warm-up of {} steps is longer than the run (train.steps = {})", o.warmup_steps, self.train.steps),
-            );
+        if !(self.train.epochs >= 0.0 && self.train.epochs.is_finite()) {
+            return err("train.epochs", format!("must be a non-negative number (0 = use train.steps), got {}", self.train.epochs));
+        }
+        // With `train.epochs`, the schedule derives `train.steps` and checks the warm-up then.
+        if self.train.epochs == 0.0 {
+            self.check_warmup()?;
         }
         if !(0.0..1.0).contains(&o.beta1) || !(0.0..1.0).contains(&o.beta2) {
             return err("optim.beta1", format!("betas must lie in [0, 1), got ({}, {})", o.beta1, o.beta2));
@@ -202,6 +213,27 @@ mod tests {
         assert_eq!(c.optim.lr, 0.5);
         assert_eq!(c.train.steps, 7);
         assert_eq!(c.run.name, "abc");
+    }
+
+    #[test]
+    fn global_batch_sets_the_per_rank_batch_and_epochs_the_steps() {
+        let mut c = parse("[train]\nglobal_batch = 8\ngrad_accum = 1\nepochs = 16.0\n[optim]\nwarmup_steps = 1000\n", &[]).unwrap();
+        c.train.resolve_global_batch("t.toml", 2).unwrap();
+        assert_eq!((c.train.batch_size, c.train.samples_per_step(2)), (4, 8), "the paper's batch 8 on 2 GPUs");
+        // 1000 samples × 16 epochs / 8 per step.
+        assert_eq!(c.train.steps_for_epochs(1000, 2), Some(2000));
+        assert_eq!(c.train.steps_for_epochs(1001, 2), Some(2002), "a partial last step counts");
+        c.train.steps = 2000;
+        assert!(c.check_warmup().is_ok());
+        c.train.steps = 500;
+        let e = c.check_warmup().unwrap_err().to_string();
+        assert!(e.contains("optim.warmup_steps") && e.contains("train.epochs = 16"), "{e}");
+        let e = c.train.resolve_global_batch("t.toml", 3).unwrap_err().to_string();
+        assert!(e.contains("train.global_batch") && e.contains("multiple of 3"), "{e}");
+        let mut plain = parse("[train]\nbatch_size = 5\n", &[]).unwrap();
+        plain.train.resolve_global_batch("t.toml", 4).unwrap();
+        assert_eq!((plain.train.batch_size, plain.train.steps_for_epochs(10, 4)), (5, None), "unset: nothing derived");
+        assert!(parse("[train]\nepochs = -1.0\n", &[]).unwrap_err().to_string().contains("train.epochs"));
     }
 
     #[test]

@@ -53,10 +53,17 @@ impl Default for RunConfig {
 pub struct TrainConfig {
     /// Total optimizer steps of the run (the learning-rate curve is laid out over these).
     pub steps: u64,
-    /// Samples per rank per micro-batch.
+    /// Samples per rank per micro-batch (derived from `global_batch` when that is set).
     pub batch_size: usize,
     /// Micro-batches accumulated into one optimizer step.
     pub grad_accum: usize,
+    /// Samples per optimizer step over all ranks (batch_size × grad_accum × ranks), as papers
+    /// state batch sizes. 0 = not set; when set, `batch_size` is derived from it at start
+    /// ([`TrainConfig::resolve_global_batch`]), so one config holds on any number of GPUs.
+    pub global_batch: usize,
+    /// Passes over the schedule's training samples; when set (> 0), `steps` is derived from it
+    /// at start ([`TrainConfig::steps_for_epochs`]). 0 = `steps` as written.
+    pub epochs: f64,
     /// End the run after this step with a committed checkpoint, as a preemption would; the
     /// learning-rate curve still follows `steps`. 0 = run to the end.
     pub stop_at: u64,
@@ -68,7 +75,37 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { steps: 100, batch_size: 8, grad_accum: 1, stop_at: 0, log_every: 10, eval_every: 0 }
+        Self { steps: 100, batch_size: 8, grad_accum: 1, global_batch: 0, epochs: 0.0, stop_at: 0, log_every: 10, eval_every: 0 }
+    }
+}
+
+impl TrainConfig {
+    /// Samples per optimizer step over `world` ranks.
+    pub fn samples_per_step(&self, world: usize) -> usize {
+        self.batch_size * self.grad_accum * world.max(1)
+    }
+
+    /// With `global_batch` set, derives the per-rank `batch_size` for `world` ranks; the global
+    /// batch must split evenly over ranks and accumulation steps.
+    pub fn resolve_global_batch(&mut self, file: &str, world: usize) -> anyhow::Result<()> {
+        if self.global_batch == 0 {
+            return Ok(());
+        }
+        let per = self.grad_accum.max(1) * world.max(1);
+        if self.global_batch % per != 0 {
+            anyhow::bail!(
+                "config {file}: key `train.global_batch` = {} does not split over {} rank(s) × train.grad_accum = {}: expected a multiple of {per}",
+                self.global_batch, world, self.grad_accum
+            );
+        }
+        self.batch_size = self.global_batch / per;
+        Ok(())
+    }
+
+    /// Optimizer steps of `epochs` passes over `samples_per_epoch` samples at the global batch
+    /// of `world` ranks (rounded up: the last partial step counts). None with `epochs` unset.
+    pub fn steps_for_epochs(&self, samples_per_epoch: u64, world: usize) -> Option<u64> {
+        (self.epochs > 0.0).then(|| ((self.epochs * samples_per_epoch as f64) / self.samples_per_step(world) as f64).ceil().max(1.0) as u64)
     }
 }
 

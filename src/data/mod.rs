@@ -11,3 +11,4 @@ pub mod nuscenes;
 pub mod opendv;
 pub mod sampler;
 pub mod shards;
+pub mod window;

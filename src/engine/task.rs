@@ -32,6 +32,12 @@ pub trait Task {
     /// Forward and loss of micro-batch `micro` (0-based) of optimizer step `step` (0-based).
     fn micro_batch(&mut self, step: u64, micro: usize) -> Result<MicroBatch>;
 
+    /// Training samples one epoch holds (what `train.epochs` counts); None = the schedule has
+    /// no epochs (its data is a stream).
+    fn samples_per_epoch(&self) -> Option<u64> {
+        None
+    }
+
     /// Training FLOPs per supervised token (forward + backward), for MFU; 0 when unknown.
     fn flops_per_token(&self) -> f64 {
         0.0

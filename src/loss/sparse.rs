@@ -38,9 +38,14 @@ pub fn shifted_cross_entropy_at(h_BLD: &Tensor, lm_head: impl Fn(&Tensor) -> Res
 /// The Dynamic Focal Loss ([`crate::loss::dynamic_focal_loss`]) from hidden states `h_BLD` and
 /// the batch's frame rows, divided as `cfg.normalization` says.
 pub fn dynamic_focal_loss_at(h_BLD: &Tensor, lm_head: impl Fn(&Tensor) -> Result<Tensor>, rows: &SupervisedRows, cfg: &DflConfig) -> Result<Tensor> {
-    let w_N = dfl_weights(&rows.unchanged_N, cfg)?;
+    let mut w_N = dfl_weights(&rows.unchanged_N, cfg)?;
+    if cfg.normalization == DflNormalization::PerFrame {
+        // Eq. 3 scores a frame's codes only: its start / end rows get weight 0.
+        w_N = w_N.f_mul(&rows.code_N.f_to_kind(Kind::Float)?)?;
+    }
     let total = weighted_ce_sum(h_BLD, &lm_head, rows, Some(&w_N), CHUNK_ROWS)?;
     let count = match cfg.normalization {
+        DflNormalization::PerFrame => rows.frames,
         DflNormalization::SupervisedPositions => rows.len(),
         // The dense loss divides by every position of the label tensor, ignored ones included.
         DflNormalization::AllPositions => rows.positions,
@@ -162,9 +167,10 @@ pub(crate) mod tests {
         let sparse = value_and_grads(&vs, || shifted_cross_entropy_at(&h(), head, &b.text_rows).unwrap());
         assert_same("shifted CE", dense, sparse);
 
-        for normalization in [DflNormalization::SupervisedPositions, DflNormalization::AllPositions] {
+        assert_eq!(b.frame_rows.frames, (3 - 1) + (4 - 1) + (5 - 1), "linked frames of the three samples");
+        for normalization in [DflNormalization::PerFrame, DflNormalization::SupervisedPositions, DflNormalization::AllPositions] {
             let cfg = DflConfig { alpha_changed: 1.3, beta_static: 0.4, normalization };
-            let dense = value_and_grads(&vs, || dynamic_focal_loss(&logits(), &b.frame_labels_BL, &b.unchanged_BL, &cfg).unwrap());
+            let dense = value_and_grads(&vs, || dynamic_focal_loss(&logits(), &b.frame_labels_BL, &b.unchanged_BL, &b.frame_code_BL, &cfg).unwrap());
             let sparse = value_and_grads(&vs, || dynamic_focal_loss_at(&h(), head, &b.frame_rows, &cfg).unwrap());
             assert_same(&format!("DFL {normalization:?}"), dense, sparse);
         }

@@ -39,8 +39,8 @@ impl PlanningStyle {
 ///
 /// A sample is anchored at a "current" frame t of a clip: history frames t − k·history_stride
 /// (k = history_frames … 1), the high-resolution context frames of the oldest history frame and
-/// of t, the future block t, t + future_stride, … (t itself is the input-only seed frame, see
-/// [`crate::sequence::planning`]), and the waypoints of frame t.
+/// of t, the future block t, t + future_stride, …, t + future_frames·future_stride (t itself is
+/// the input-only seed frame, see [`crate::sequence::planning`]), and the waypoints of frame t.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct FinetuneData {
@@ -49,8 +49,10 @@ pub struct FinetuneData {
     pub style: PlanningStyle,
     pub history_frames: usize,
     pub history_stride: usize,
-    /// Frames of the future block including the seed frame (paper: 11 nuScenes, 10 NAVSIM);
-    /// 0 switches forecasting off (no future block at all).
+    /// Frames forecast after the current one (paper: 11 nuScenes, 10 NAVSIM), not counting the
+    /// input-only seed frame that opens the future block; 0 switches forecasting off (no future
+    /// block at all). They reach `future_frames · future_stride` frames ahead
+    /// ([`FinetuneData::forecast_horizon_s`]).
     pub future_frames: usize,
     pub future_stride: usize,
     /// Waypoints planned (0.5 s apart): 6 nuScenes, 8 NAVSIM.
@@ -86,7 +88,21 @@ impl Default for FinetuneData {
 impl FinetuneData {
     /// Frames after the current one that a sample reaches forward to.
     pub fn frames_after(&self) -> usize {
-        self.future_frames.saturating_sub(1) * self.future_stride
+        self.future_frames * self.future_stride
+    }
+
+    /// Seconds from the current frame to the last forecast frame at `fps` frames per second.
+    pub fn forecast_horizon_s(&self, fps: usize) -> f64 {
+        self.frames_after() as f64 / fps.max(1) as f64
+    }
+
+    /// Frame offsets (from the current frame) of the future block, seed frame first; empty with
+    /// forecasting off.
+    pub fn future_offsets(&self) -> Vec<usize> {
+        if self.future_frames == 0 {
+            return Vec::new();
+        }
+        (0..=self.future_frames).map(|k| k * self.future_stride).collect()
     }
 
     /// Valid current frames of a clip of `frames` frames: every history and future frame must
@@ -98,7 +114,7 @@ impl FinetuneData {
     }
 
     pub fn validate(&self, file: &str, frames: usize, waypoints_in_shards: usize) -> Result<()> {
-        if self.history_stride == 0 || (self.future_frames > 1 && self.future_stride == 0) {
+        if self.history_stride == 0 || (self.future_frames > 0 && self.future_stride == 0) {
             bail!("config {file}: data.history_stride and data.future_stride must be ≥ 1");
         }
         if self.current_range(frames).is_empty() {
@@ -221,5 +237,27 @@ pub fn default_ego_scale(style: PlanningStyle) -> Vec<f64> {
 impl Default for HeadsConfig {
     fn default() -> Self {
         Self { ego_hidden: 1024, action_hidden: 1024, output_scale: 1.0, ego_input_scale: Vec::new() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn future_frames_count_forecasts_after_the_seed_frame() {
+        let d = FinetuneData { history_frames: 2, history_stride: 3, future_frames: 2, future_stride: 3, ..FinetuneData::default() };
+        assert_eq!(d.future_offsets(), vec![0, 3, 6], "seed frame, then 2 forecast frames");
+        assert_eq!(d.frames_after(), 6);
+        // 20-frame clips: the history needs 6 frames before t, the future 6 after.
+        assert_eq!(d.current_range(20), 6..14);
+        let off = FinetuneData { future_frames: 0, ..d.clone() };
+        assert!(off.future_offsets().is_empty() && off.frames_after() == 0);
+        assert_eq!(off.current_range(20), 6..20);
+        // The paper's nuScenes block: 11 forecasts 3 frames apart at 12 Hz end 2.75 s ahead.
+        let paper = FinetuneData::default();
+        assert_eq!((paper.future_offsets().len(), paper.forecast_horizon_s(12)), (12, 2.75));
+        let e = FinetuneData { future_stride: 0, ..d }.validate("f.toml", 20, 8).unwrap_err().to_string();
+        assert!(e.contains("future_stride"), "{e}");
     }
 }

@@ -246,6 +246,48 @@ fn predictions_json(cases: &[EvalCase], preds: &[Vec<[f64; 3]>], style: Planning
     serde_json::Value::Array(rows)
 }
 
+/// One held-out clip's numbers, for studies that bootstrap over scenes: L2 (m) and collision
+/// (%) averaged over 1/2/3 s under both protocols, and the PSNR of its forecast frames.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClipScore {
+    pub clip: u64,
+    pub l2_default: f64,
+    pub l2_uniad: f64,
+    pub collision_default: f64,
+    pub collision_uniad: f64,
+    /// None with forecasting off.
+    pub forecast_psnr_db: Option<f64>,
+}
+
+/// Per-clip scores of a checkpoint and of constant velocity on the same clips (the first
+/// `opts.clips` held-out ones, all with 0). A clip's score is [`score`] of that clip alone, so
+/// the mean over clips is the pooled collision rate, and the pooled L2 where every waypoint is
+/// present.
+pub fn clip_scores(checkpoint: &Path, opts: &EvalOptions) -> Result<(Vec<ClipScore>, Vec<ClipScore>)> {
+    let device = crate::runtime::resolve_device(opts.device, 0)?;
+    let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
+    let p = LoadedPlanner::load(checkpoint, device, shards)?;
+    let world = world_of(&p)?;
+    let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
+    let planned = plan_clips(&p, opts.clips)?;
+    let cases = cases_of(&world, &planned, p.builder.data.waypoints, false)?;
+    let one = |case: &EvalCase, pred: &[[f64; 3]], clip: u64, psnr: Option<f64>| -> Result<ClipScore> {
+        let m = score(std::slice::from_ref(case), &[pred.to_vec()], &opts.scoring)?;
+        let v = |h: &crate::eval::Horizons| h.avg.unwrap_or(f64::NAN);
+        Ok(ClipScore { clip, l2_default: v(&m.l2_m.default), l2_uniad: v(&m.l2_m.uniad), collision_default: v(&m.collision_pct.default), collision_uniad: v(&m.collision_pct.uniad), forecast_psnr_db: psnr })
+    };
+    let (mut ours, mut cv) = (Vec::new(), Vec::new());
+    for (c, case) in planned.iter().zip(&cases) {
+        let psnr = match forecast_frames(&p, &world, &painter, std::slice::from_ref(c))? {
+            Some((pred, real, _)) => Some(crate::image_tokenizer::quality::psnr(&pred, &real, 1.0)?),
+            None => None,
+        };
+        ours.push(one(case, &c.waypoints, c.clip, psnr)?);
+        cv.push(one(case, &constant_velocity(case, true), c.clip, None)?);
+    }
+    Ok((ours, cv))
+}
+
 /// Everything `pwm eval --checkpoint` measured, for callers that render their own report (the demo).
 pub struct Evaluation {
     pub report: EvalReport,
@@ -299,7 +341,7 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     report.notes.push(format!(
         "{} held-out synthetic clips (scenes {:?}), current frame {} of each; {} style, {} waypoints at 0.5 s; forecasting {} frame(s); device {}.",
         planned.len(), p.eval_clips(), p.builder.eval_current(), format!("{:?}", data.style).to_lowercase(), data.waypoints,
-        data.future_frames.saturating_sub(1), opts.device
+        data.future_frames, opts.device
     ));
     let n = opts.pictures.min(planned.len());
     let pictures = write_pictures(&p, &painter, &planned[..n], &cases[..n], &cv[..n], &opts.bev, &dir)?;

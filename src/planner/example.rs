@@ -155,7 +155,7 @@ impl ExampleBuilder {
         }
         let first = t - d.history_frames * d.history_stride;
         let history: Vec<Vec<u32>> = (0..d.history_frames).map(|k| codes(dynamic, first + k * d.history_stride, nd)).collect();
-        let future: Vec<Vec<u32>> = (0..d.future_frames).map(|k| codes(dynamic, t + k * d.future_stride, nd)).collect();
+        let future: Vec<Vec<u32>> = d.future_offsets().into_iter().map(|k| codes(dynamic, t + k, nd)).collect();
         let command = rec["command"].ints()?[t] as u8;
         let captions: Vec<&str> = rec["captions"].text()?.lines().collect();
         let answer = match answer_text(captions.get(t).copied().unwrap_or(""), self.sched.text_task) {

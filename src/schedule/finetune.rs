@@ -83,7 +83,7 @@ pub struct PlanningLosses {
 
 /// The fine-tuning loss of a collated batch (what the schedule trains and `pwm bench train`
 /// times). The text CE and the frame loss apply `lm_head` at their supervised rows only; the
-/// action head reads the states at the query positions. `future_frames` ≤ 1 means no frame
+/// action head reads the states at the query positions. `future_frames` = 0 means no frame
 /// is supervised (forecasting off).
 pub fn planning_losses(planner: &PlannerModel, pb: &PlanningBatch, sched: &FinetuneSchedule, future_frames: usize) -> Result<PlanningLosses> {
     let (h_BLD, wp) = planner.forward_hidden(pb)?;
@@ -96,7 +96,7 @@ pub fn planning_losses(planner: &PlannerModel, pb: &PlanningBatch, sched: &Finet
         total += &t * sched.weight_text;
         parts.push(("text".into(), t.detach()));
     }
-    if future_frames > 1 && sched.weight_video > 0.0 {
+    if future_frames > 0 && sched.weight_video > 0.0 {
         let v = dynamic_focal_loss_at(&h_BLD, lm_head, &pb.batch.frame_rows, &sched.frame_loss())?;
         total += &v * sched.weight_video;
         parts.push(("video".into(), v.detach()));
@@ -162,6 +162,12 @@ impl Task for FinetuneTask {
 
     fn flops_per_token(&self) -> f64 {
         setup::dense_flops_per_token(&self.vs)
+    }
+
+    /// Every (training clip, valid current frame) pair once: the analogue of the paper's
+    /// samples, one per annotated frame of a scene.
+    fn samples_per_epoch(&self) -> Option<u64> {
+        Some(self.n_train * self.builder.data.current_range(self.builder.facts.frames).len() as u64)
     }
 
     fn init_from(&mut self, path: &Path) -> Result<()> {

@@ -21,12 +21,20 @@ pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result
     let device = select_device(&cfg.run, comm.local_rank())?;
     configure_backend(&cfg.run, device);
     let at = Placement { device, kind: param_kind(&cfg.run, device), rank: comm.rank(), world: comm.world_size() };
+    let file = cfg.source.display().to_string();
+    cfg.train.resolve_global_batch(&file, comm.world_size())?;
     let mut task: Box<dyn Task> = match cfg.run.schedule {
         Schedule::TestLm => Box::new(test_lm::TestLmTask::new(&mut cfg, at)?),
         Schedule::Tokenizer => Box::new(tokenizer::TokenizerTask::new(&mut cfg, at)?),
         Schedule::Pretrain => Box::new(pretrain::PretrainTask::new(&mut cfg, at)?),
         Schedule::Finetune => Box::new(finetune::FinetuneTask::new(&mut cfg, at)?),
     };
+    if cfg.train.epochs > 0.0 {
+        let n = task.samples_per_epoch().with_context(|| format!("config {file}: key `train.epochs`: schedule {:?} has no epochs; set train.steps", cfg.run.schedule))?;
+        cfg.train.steps = cfg.train.steps_for_epochs(n, comm.world_size()).unwrap_or(cfg.train.steps);
+        info!(epochs = cfg.train.epochs, samples_per_epoch = n, steps = cfg.train.steps, "train.steps from train.epochs");
+        cfg.check_warmup()?;
+    }
     // Rank 0 owns the run directory for the whole run (the lock goes when `_owner` drops); the
     // task is built first so that a config error leaves no directory behind.
     let _owner = if comm.rank() == 0 { Some(crate::engine::run_dir::claim_run_dir(run_dir)?) } else { None };

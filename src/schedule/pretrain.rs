@@ -231,7 +231,7 @@ impl PretrainTask {
         let count = |t: &Tensor| t.to_kind(Kind::Float).sum(Kind::Float).double_value(&[]);
         let (codes, changed_n) = (count(&is_code).max(1.0), count(&changed).max(1.0));
         let copy = count(&b.unchanged_BL.logical_and(&is_code));
-        let loss = tch::no_grad(|| dynamic_focal_loss(&logits, labels, &b.unchanged_BL, &self.sched.dfl))?.double_value(&[]);
+        let loss = tch::no_grad(|| dynamic_focal_loss(&logits, labels, &b.unchanged_BL, &b.frame_code_BL, &self.sched.dfl))?.double_value(&[]);
         Ok(BTreeMap::from([
             ("video_token_acc".to_string(), count(&correct) / codes),
             ("video_copy_baseline_acc".to_string(), copy / codes),

@@ -5,9 +5,10 @@
 //!   Show-o's frozen Q_h; without those weights (the synthetic world) this stage makes one.
 //! - `false` (the paper's schedule): Q_h frozen (from `schedule.high_from`, a stage-1 run or a
 //!   Show-o `pytorch_model.safetensors`), Q_l trained. Each sample is a random window of
-//!   `window` frames: the first `context_frames` are the high-resolution context, `future_frames`
-//!   evenly spaced later ones are the low-resolution inputs; the L1 weight grows with a frame's
-//!   distance from the context.
+//!   `window` frames, in which `context_frames` consecutive frames at a random place are the
+//!   high-resolution context and `future_frames` random later ones the low-resolution inputs
+//!   ([`WindowPick::random`]; evaluation uses the fixed [`WindowPick::evenly_spaced`]); the L1
+//!   weight grows with a frame's distance from the context.
 //! Both stages add the LFQ losses, a perceptual loss when configured, and a patch discriminator
 //! with hinge loss after `loss.disc_start_step`, with its own AdamW whose state is checkpointed.
 
@@ -21,12 +22,16 @@ use crate::optim::{default_decay_rule, AdamW, AdamWParams, FlatParams};
 use crate::image_tokenizer::{codebook_stats, psnr, ssim, ContextTokenizer, LossConfig, LfqOutput, PatchDiscriminator, TokenizerConfig, TokenizerLoss};
 use crate::data::frame::load_frame;
 use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
+use crate::data::window::WindowPick;
 use crate::world::{generate_scene, SynthConfig};
 use anyhow::{bail, Context, Result};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use tch::{nn, Device, Kind, Tensor};
+
+/// A training or evaluation sample: scene, window start, the frames picked in the window.
+type Pick = (usize, usize, WindowPick);
 
 /// `[data]` of the tokenizer schedule.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -212,28 +217,26 @@ impl TokenizerTask {
     }
 
     /// Context images [S·T, 3, H, W], future frames [S·F, 3, h, w] and each future frame's
-    /// distance (in frames) from the last context frame, for scenes and window starts.
-    fn window_batch(&self, picks: &[(usize, usize)]) -> (Tensor, Tensor, Tensor) {
-        let t = self.tok.config().low.context_frames as usize;
-        let f = self.data.future_frames;
+    /// distance (in frames) from the last context frame, for (scene, window start, frames).
+    fn window_batch(&self, picks: &[Pick]) -> (Tensor, Tensor, Tensor) {
         let (mut ctx, mut fut, mut dist) = (Vec::new(), Vec::new(), Vec::new());
-        for &(scene, start) in picks {
-            let s = &self.scenes[scene];
-            for k in 0..t {
-                ctx.push(s.hi[start + k].shallow_clone());
-            }
-            let span = self.data.window - t;
-            for j in 0..f {
-                let off = t + (j * span) / f.max(1) + span / (2 * f.max(1));
-                fut.push(s.lo[start + off.min(self.data.window - 1)].shallow_clone());
-                dist.push((off + 1 - t) as f64);
-            }
+        for (scene, start, pick) in picks {
+            let s = &self.scenes[*scene];
+            ctx.extend(pick.context.iter().map(|&k| s.hi[start + k].shallow_clone()));
+            fut.extend(pick.future.iter().map(|&k| s.lo[start + k].shallow_clone()));
+            dist.extend(pick.distances());
         }
         (Tensor::stack(&ctx, 0).to_device(self.device), Tensor::stack(&fut, 0).to_device(self.device), Tensor::from_slice(&dist).to_kind(Kind::Float))
     }
 
+    /// The evaluation picks: each held-out scene's first window in the fixed layout.
+    fn eval_picks(&self) -> Vec<Pick> {
+        let pick = WindowPick::evenly_spaced(self.data.window, self.tok.config().low.context_frames as usize, self.data.future_frames);
+        (self.n_train..self.scenes.len()).map(|s| (s, 0, pick.clone())).collect()
+    }
+
     /// Reconstruction of a batch: (recon, target, distance, LFQ output).
-    fn reconstruct(&self, picks: &[(usize, usize)], train: bool, zero_context: bool) -> Result<(Tensor, Tensor, Tensor, LfqOutput)> {
+    fn reconstruct(&self, picks: &[Pick], train: bool, zero_context: bool) -> Result<(Tensor, Tensor, Tensor, LfqOutput)> {
         let (ctx, fut, dist) = self.window_batch(picks);
         if self.train_high() {
             let enc = self.tok.high.encode(&ctx, train)?;
@@ -254,6 +257,21 @@ impl TokenizerTask {
     fn trainable_vs(&self) -> &nn::VarStore {
         if self.train_high() { &self.tok.high_vs } else { &self.tok.low_vs }
     }
+}
+
+/// The training picks of one rank's batch: scenes `idx` at global stream positions `first..`,
+/// each with a window start in `0..=max_start` and its frames (`shape`: window, context,
+/// future frames), all drawn from the run seed and the position (so a resumed run repeats them).
+fn train_picks(seed: u64, idx: &[u64], first: u64, max_start: usize, shape: (usize, usize, usize)) -> Vec<Pick> {
+    let (window, ctx, fut) = shape;
+    idx.iter()
+        .zip(first..)
+        .map(|(&s, pos)| {
+            let draw = splitmix64(seed ^ pos);
+            let start = (draw % (max_start as u64 + 1)) as usize;
+            (s as usize, start, WindowPick::random(window, ctx, fut, splitmix64(draw)))
+        })
+        .collect()
 }
 
 /// Finds Q_h weights: a safetensors file (Show-o layout, no prefix), or a pwm run/checkpoint
@@ -288,7 +306,8 @@ impl Task for TokenizerTask {
         let first = self.position.cursor + (self.rank * self.batch) as u64;
         self.position.cursor += (self.world * self.batch) as u64;
         let max_start = self.scenes.iter().map(|s| s.hi.len()).min().unwrap_or(self.data.window) - self.data.window;
-        let picks: Vec<(usize, usize)> = idx.iter().zip(first..).map(|(&s, pos)| (s as usize, (splitmix64(self.seed ^ pos) % (max_start as u64 + 1)) as usize)).collect();
+        let shape = (self.data.window, self.tok.config().low.context_frames as usize, self.data.future_frames);
+        let picks = train_picks(self.seed, &idx, first, max_start, shape);
         let data_wait_s = t0.elapsed().as_secs_f64();
         let (recon, target, dist, lfq) = self.reconstruct(&picks, true, false)?;
         // The generator's adversarial term must not leave gradients in the discriminator.
@@ -318,7 +337,7 @@ impl Task for TokenizerTask {
     }
 
     fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
-        let picks: Vec<(usize, usize)> = (self.n_train..self.scenes.len()).map(|s| (s, 0)).collect();
+        let picks = self.eval_picks();
         let (recon, target, _, lfq) = tch::no_grad(|| self.reconstruct(&picks, false, false))?;
         let (r01, t01) = ((&recon.clamp(-1.0, 1.0) + 1.0) / 2.0, (&target + 1.0) / 2.0);
         let branch = if self.train_high() { "high" } else { "low" };
@@ -386,4 +405,23 @@ fn side_by_side(a: &Tensor, b: &Tensor) -> RgbImage {
     let (h, w) = (both.size()[1] as u32, both.size()[2] as u32);
     let bytes: Vec<u8> = Vec::try_from(both.permute([1, 2, 0]).to_kind(Kind::Uint8).contiguous().view([-1])).unwrap_or_default();
     RgbImage::from_raw(w, h, bytes).unwrap_or_else(|| RgbImage::new(w, h))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn training_picks_move_from_step_to_step_and_repeat_on_resume() {
+        // One scene, batch 1: consecutive steps (stream positions) must see different frames.
+        let shape = (30, 2, 8);
+        let steps: Vec<Vec<Pick>> = (0..20).map(|pos| train_picks(5, &[0], pos, 10, shape)).collect();
+        let contexts: std::collections::BTreeSet<Vec<usize>> = steps.iter().map(|p| p[0].2.context.clone()).collect();
+        let futures: std::collections::BTreeSet<Vec<usize>> = steps.iter().map(|p| p[0].2.future.clone()).collect();
+        let starts: std::collections::BTreeSet<usize> = steps.iter().map(|p| p[0].1).collect();
+        assert!(contexts.len() > 5 && futures.len() > 15 && starts.len() > 3, "{contexts:?} {starts:?}");
+        assert_eq!(train_picks(5, &[0], 7, 10, shape), steps[7], "a resumed run repeats the draw");
+        assert_ne!(train_picks(6, &[0], 7, 10, shape), steps[7], "the seed matters");
+        assert!(steps.iter().all(|p| p[0].1 <= 10 && p[0].2.future.iter().all(|&f| f < 30)));
+    }
 }

@@ -21,6 +21,9 @@ pub struct Batch {
     pub frame_labels_BL: Tensor,
     /// `[B, L]` bool: frame label equals the input token (DFL β weight).
     pub unchanged_BL: Tensor,
+    /// `[B, L]` bool: the frame label is a code, not a frame's start / end token (Eq. 3 of the
+    /// paper weights codes only).
+    pub frame_code_BL: Tensor,
     /// Block attention mask `[B, 1, L, L]`, bool, true = may attend (see [`crate::sequence::mask`]).
     pub mask_B1LL: Tensor,
     /// Output rows scored by the shifted text CE (see [`SupervisedRows`]).
@@ -59,11 +62,18 @@ pub fn collate(samples: &[Sample], layout: &VocabLayout, pad_to: Option<usize>, 
         text_labels_BL: t(&tl)?,
         frame_labels_BL: t(&fl)?,
         unchanged_BL: Tensor::from_slice(&un).f_view(shape)?.f_to_device(device)?,
+        frame_code_BL: Tensor::from_slice(&frame_codes(&fl, layout)).f_view(shape)?.f_to_device(device)?,
         mask_B1LL: block_mask(&specs, len, device)?,
         text_rows: SupervisedRows::shifted(&tl, b, len, device)?,
-        frame_rows: SupervisedRows::aligned(&fl, &un, b, len, device)?,
+        frame_rows: SupervisedRows::aligned(&fl, &un, layout, b, len, device)?,
         lengths: samples.iter().map(Sample::len).collect(),
     })
+}
+
+/// Per position: the frame label is a code (supervised, and neither a start nor an end token).
+fn frame_codes(labels: &[i64], layout: &VocabLayout) -> Vec<bool> {
+    let delimiters = [layout.sod(), layout.eod(), layout.soi(), layout.eoi()].map(|t| t as i64);
+    labels.iter().map(|l| *l != IGNORE_INDEX && !delimiters.contains(l)).collect()
 }
 
 #[cfg(test)]

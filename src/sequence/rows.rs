@@ -12,6 +12,7 @@
 //! Legend: B batch, L padded length, N supervised rows.
 
 use crate::sequence::IGNORE_INDEX;
+use crate::vocab::VocabLayout;
 use anyhow::{bail, Result};
 use tch::{Device, Tensor};
 
@@ -24,18 +25,31 @@ pub struct SupervisedRows {
     pub labels_N: Tensor,
     /// The label equals the input token at the row (bool `[N]`; DFL's β weight).
     pub unchanged_N: Tensor,
+    /// The label is a frame code, not a frame's start / end token (bool `[N]`; all false for
+    /// text rows). Eq. 3 of the paper sums over a frame's codes only.
+    pub code_N: Tensor,
+    /// Frames whose next-frame labels the rows hold: the rows labelled with a frame's start
+    /// token (host count; 0 for text rows). DFL's `per_frame` divisor.
+    pub frames: i64,
     /// Positions of the dense label tensor the rows come from, supervised or not: B·L for
     /// aligned labels, B·(L − 1) for shifted ones (DFL's `all_positions` divisor).
     pub positions: i64,
 }
 
 impl SupervisedRows {
-    /// Rows of aligned labels `[B·L]` (output i vs label i), with their unchanged flags.
-    pub fn aligned(labels: &[i64], unchanged: &[bool], b: usize, l: usize, device: Device) -> Result<Self> {
+    /// Rows of aligned labels `[B·L]` (output i vs label i), with their unchanged flags; `layout`
+    /// tells a frame's start / end tokens from its codes.
+    pub fn aligned(labels: &[i64], unchanged: &[bool], layout: &VocabLayout, b: usize, l: usize, device: Device) -> Result<Self> {
         check_len(labels.len(), b, l)?;
         check_len(unchanged.len(), b, l)?;
         let picked = (0..b * l).filter(|&r| labels[r] != IGNORE_INDEX).map(|r| (r, labels[r], unchanged[r]));
-        Self::of(picked, (b * l) as i64, device)
+        let mut rows = Self::of(picked, (b * l) as i64, device)?;
+        let (starts, ends) = ([layout.sod() as i64, layout.soi() as i64], [layout.eod() as i64, layout.eoi() as i64]);
+        let sup = labels.iter().filter(|&&x| x != IGNORE_INDEX);
+        let code: Vec<bool> = sup.clone().map(|x| !starts.contains(x) && !ends.contains(x)).collect();
+        rows.frames = sup.filter(|x| starts.contains(x)).count() as i64;
+        rows.code_N = Tensor::from_slice(&code).f_to_device(device)?;
+        Ok(rows)
     }
 
     /// Rows of shifted labels `[B·L]` (output i vs label i + 1, so i < L − 1: the last output of
@@ -59,7 +73,9 @@ impl SupervisedRows {
         Ok(Self {
             rows_N: Tensor::from_slice(&rows).f_to_device(device)?,
             labels_N: Tensor::from_slice(&labels).f_to_device(device)?,
+            code_N: Tensor::from_slice(&vec![false; rows.len()]).f_to_device(device)?,
             unchanged_N: Tensor::from_slice(&unchanged).f_to_device(device)?,
+            frames: 0,
             positions,
         })
     }
@@ -105,15 +121,30 @@ mod tests {
 
     #[test]
     fn aligned_rows_keep_position_and_unchanged_flag() {
+        let v = VocabLayout::paper();
         let labels = [5, X, 7, X, X, 9];
         let unchanged = [true, false, false, false, true, true];
-        let r = SupervisedRows::aligned(&labels, &unchanged, 2, 3, Device::Cpu).unwrap();
+        let r = SupervisedRows::aligned(&labels, &unchanged, &v, 2, 3, Device::Cpu).unwrap();
         assert_eq!(ints(&r.rows_N), vec![0, 2, 5]);
         assert_eq!(ints(&r.labels_N), vec![5, 7, 9]);
         assert_eq!(Vec::<bool>::try_from(&r.unchanged_N).unwrap(), vec![true, false, true]);
         assert_eq!(r.positions, 6);
-        let none = SupervisedRows::aligned(&[X; 6], &[false; 6], 2, 3, Device::Cpu).unwrap();
+        let none = SupervisedRows::aligned(&[X; 6], &[false; 6], &v, 2, 3, Device::Cpu).unwrap();
         assert!(none.is_empty());
-        assert!(SupervisedRows::aligned(&labels, &unchanged, 2, 4, Device::Cpu).is_err());
+        assert!(SupervisedRows::aligned(&labels, &unchanged, &v, 2, 4, Device::Cpu).is_err());
+    }
+
+    #[test]
+    fn aligned_rows_tell_codes_from_frame_delimiters_and_count_frames() {
+        let v = VocabLayout::paper();
+        let (s, e, c) = (v.sod() as i64, v.eod() as i64, v.dynamic_code(3).unwrap() as i64);
+        // Two linked frames in sample 0, one in sample 1 (each: start, 2 codes, end).
+        let labels = [s, c, c, e, s, c, c, e, X, s, c, c, e, X, X, X];
+        let r = SupervisedRows::aligned(&labels, &[false; 16], &v, 2, 8, Device::Cpu).unwrap();
+        assert_eq!(r.frames, 3);
+        let code = Vec::<bool>::try_from(&r.code_N).unwrap();
+        assert_eq!(code.iter().filter(|&&x| x).count(), 6);
+        assert_eq!(code[..4], [false, true, true, false]);
+        assert_eq!(SupervisedRows::shifted(&labels, 2, 8, Device::Cpu).unwrap().frames, 0);
     }
 }

@@ -1,0 +1,84 @@
+//! `pwm study` end to end at a tiny scale: a two-cell, one-seed grid (forecasting on / off)
+//! through the binary, interrupted after its first cell and resumed; the resumed run reuses the
+//! finished cell untouched and writes the table (Markdown + JSON) and both plots.
+
+mod common;
+use common::*;
+
+#[test]
+fn a_two_cell_study_is_interrupted_resumed_and_writes_its_table_and_plots() {
+    let d = tempfile::tempdir().unwrap();
+    let (out, shards) = (d.path().join("study"), d.path().join("shards"));
+    let file = d.path().join("study.toml");
+    let text = format!(
+        r#"[study]
+shards = "{shards}"
+tokenize_config = "{tokenize}"
+tokenize_set = ["data.synth.scenes=40", "logging.progress=false"]
+pretrain_config = "{pretrain}"
+pretrain_set = ["data.eval_clips=4", "logging.progress=false", "train.eval_every=0", "checkpoint.every=5"]
+finetune_config = "{finetune}"
+finetune_set = ["logging.progress=false", "train.eval_every=0", "checkpoint.every=6", "train.batch_size=4"]
+finetune_steps = 6
+seeds = 1
+eval_clips = 6
+bootstrap = 200
+
+[study.pretrain_steps]
+short = 5
+
+[grid]
+horizon = [2, 0]
+pretrain = ["short"]
+"#,
+        shards = shards.display(),
+        tokenize = repo_file("configs/debug/tokenize.toml").display(),
+        pretrain = repo_file("configs/debug/pretrain.toml").display(),
+        finetune = repo_file("configs/debug/finetune_nuscenes.toml").display(),
+    );
+    std::fs::write(&file, text).unwrap();
+    let study = |extra: &[&str]| {
+        let mut args = vec!["study".to_string(), file.display().to_string(), "--out".into(), out.display().to_string()];
+        for s in extra {
+            args.extend(["--set".to_string(), s.to_string()]);
+        }
+        let o = pwm().args(&args).output().unwrap();
+        let t = text(&o);
+        assert!(o.status.success(), "pwm study failed:\n{t}");
+        t
+    };
+    let first = study(&["study.stop_after_cells=1"]);
+    assert!(first.contains("stopped before the end"), "{first}");
+    let cells = out.join("cells");
+    let base = cells.join("h2-dfl0.4-pre_short-text_scene-ego_on/seed0/result.json");
+    let off = cells.join("h0-dfl0.4-pre_short-text_scene-ego_on/seed0/result.json");
+    assert!(base.is_file() && !off.exists(), "only the first cell ran");
+    assert!(!out.join("table.md").exists());
+    let before = std::fs::read(&base).unwrap();
+
+    let second = study(&[]);
+    assert!(second.contains("1 run(s) trained, 1 reused"), "{second}");
+    assert_eq!(std::fs::read(&base).unwrap(), before, "the finished cell is not run again");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&off).unwrap()).unwrap();
+    let clips = r["clips"].as_array().unwrap();
+    assert_eq!(clips.len(), 6, "every cell on the same 6 held-out scenes");
+    assert!(clips.iter().all(|c| c["forecast_psnr_db"].is_null()), "forecasting off: no PSNR");
+    let b: serde_json::Value = serde_json::from_slice(&before).unwrap();
+    let ids = |v: &serde_json::Value| v["clips"].as_array().unwrap().iter().map(|c| c["clip"].as_u64().unwrap()).collect::<Vec<_>>();
+    assert_eq!(ids(&b), ids(&r));
+    assert!(b["clips"][0]["forecast_psnr_db"].as_f64().unwrap() > 0.0);
+
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(table.contains("h2-dfl0.4") && table.contains("h0-dfl0.4") && table.contains("constant velocity"), "{table}");
+    assert!(table.contains("forecasting helps"), "{table}");
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("table.json")).unwrap()).unwrap();
+    assert_eq!(json["rows"].as_array().unwrap().len(), 3);
+    let claim = &json["claims"][0];
+    assert!(["held", "reversed", "not resolved"].contains(&claim["verdict"].as_str().unwrap()), "{claim}");
+    let l2 = &json["rows"][0]["metrics"][0][1];
+    assert!(l2["lo"].as_f64().unwrap() <= l2["mean"].as_f64().unwrap() && l2["mean"].as_f64().unwrap() <= l2["hi"].as_f64().unwrap(), "{l2}");
+    for png in ["l2_vs_horizon.png", "l2_vs_beta.png"] {
+        let img = image::open(out.join(png)).unwrap();
+        assert!(img.width() > 100 && img.height() > 100, "{png}");
+    }
+}
