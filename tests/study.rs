@@ -10,7 +10,7 @@ fn a_two_cell_study_is_interrupted_resumed_and_writes_its_table_and_plots() {
     let d = tempfile::tempdir().unwrap();
     let (out, shards) = (d.path().join("study"), d.path().join("shards"));
     let file = d.path().join("study.toml");
-    let text = format!(
+    let spec = format!(
         r#"[study]
 shards = "{shards}"
 tokenize_config = "{tokenize}"
@@ -36,7 +36,7 @@ pretrain = ["short"]
         pretrain = repo_file("configs/debug/pretrain.toml").display(),
         finetune = repo_file("configs/debug/finetune_nuscenes.toml").display(),
     );
-    std::fs::write(&file, text).unwrap();
+    std::fs::write(&file, spec).unwrap();
     let study = |extra: &[&str]| {
         let mut args = vec!["study".to_string(), file.display().to_string(), "--out".into(), out.display().to_string()];
         for s in extra {
