@@ -16,9 +16,9 @@ shards = "{shards}"
 tokenize_config = "{tokenize}"
 tokenize_set = ["data.synth.scenes=40", "logging.progress=false"]
 pretrain_config = "{pretrain}"
-pretrain_set = ["data.eval_clips=4", "logging.progress=false", "train.eval_every=0", "checkpoint.every=5"]
+pretrain_set = ["data.eval_clips=4", "optim.warmup_steps=1", "logging.progress=false", "train.eval_every=0", "checkpoint.every=5"]
 finetune_config = "{finetune}"
-finetune_set = ["logging.progress=false", "train.eval_every=0", "checkpoint.every=6", "train.batch_size=4"]
+finetune_set = ["logging.progress=false", "optim.warmup_steps=1", "train.eval_every=0", "checkpoint.every=6", "train.batch_size=4"]
 finetune_steps = 6
 seeds = 1
 eval_clips = 6
