@@ -18,7 +18,7 @@ fn shipped_configs_parse_and_their_sections_type_check() {
             let name = path.file_name().unwrap().to_string_lossy().to_string();
             let r: anyhow::Result<()> = (|| {
                 match (cfg.run.schedule.as_str(), name.as_str()) {
-                    (_, "tokenize.toml") => drop(cfg.section::<pwm::tokenize::TokenizeConfig>("data")?),
+                    (_, n) if n == "tokenize.toml" || n.starts_with("tokenize_") => drop(cfg.section::<pwm::tokenize::TokenizeConfig>("data")?),
                     ("engine", _) => drop(cfg.section::<pwm::schedule::test_lm::TestLmConfig>("model")?),
                     ("tokenizer", _) => {
                         let t: pwm::image_tokenizer::TokenizerConfig = cfg.section("tokenizer")?;

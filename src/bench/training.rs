@@ -276,7 +276,7 @@ pub fn planning_example(rng: &mut ChaCha8Rng, layout: &VocabLayout, nl: &Nuscene
 /// + heads at the paper's widths, or 64 for the tiny model) on `vs`, for the nuScenes style.
 pub fn planner_model(vs: &nn::VarStore, cfg: &PhiConfig, size: Size, nl: &NuscenesLayout, layout: &VocabLayout) -> Result<PlannerModel> {
     let seq = VideoSeqConfig::default();
-    let facts = ShardFacts { layout: *layout, frames: 40, context_tokens: seq.context_tokens, dynamic_tokens: seq.dynamic_tokens, fps: 12, waypoints: nl.waypoints };
+    let facts = ShardFacts { layout: *layout, frames: 40, context_tokens: seq.context_tokens, dynamic_tokens: seq.dynamic_tokens, fps: 12, waypoints: nl.waypoints, real: None };
     let data = FinetuneData { style: PlanningStyle::Nuscenes, waypoints: nl.waypoints, num_act: nl.num_act, history_frames: nl.history, future_frames: nl.future, ..FinetuneData::default() };
     let heads = match size {
         Size::Paper => HeadsConfig::default(),

@@ -41,7 +41,7 @@ pub fn run(checkpoint: &Path, sets: &[String]) -> Result<()> {
     let world = world_of(&p)?;
     let dir = output_dir(&p, &opts.out, "plan")?;
     let planned = plan_clips(&p, opts.clips.max(1))?;
-    let cases = cases_of(&world, &planned, p.builder.data.waypoints, false)?;
+    let cases = cases_of(&p, world.as_ref(), &planned, p.builder.data.waypoints, false)?;
     let cv: Vec<_> = cases.iter().map(|c| constant_velocity(c, true)).collect();
     let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
     let pictures = write_pictures(&p, &painter, &planned, &cases, &cv, &opts.bev, &dir)?;

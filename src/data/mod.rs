@@ -9,5 +9,6 @@ pub mod mix;
 pub mod navsim;
 pub mod nuscenes;
 pub mod opendv;
+pub mod planning_truth;
 pub mod sampler;
 pub mod shards;

@@ -21,6 +21,7 @@ pub mod bev;
 pub mod cases;
 pub mod nuscenes;
 pub mod pdm_scene;
+pub mod real_cases;
 pub mod report;
 pub mod score;
 
@@ -29,6 +30,7 @@ pub use bev::{render_bev, save_bev, BevConfig, BevTrajectory};
 pub use cases::{synthetic_case, synthetic_cases, EvalCase};
 pub use nuscenes::{find_nuscenes_version, nuscenes_cases};
 pub use pdm_scene::synthetic_pdm_scene;
+pub use real_cases::{truth_case, APPROXIMATE_PDMS};
 pub use report::EvalReport;
 pub use cases::headings_of;
 pub use score::{score, EvalConfig, Horizons, MethodScores, PdmsScores, ProtocolPair};

@@ -22,6 +22,10 @@ pub struct EvalReport {
     pub extra: BTreeMap<String, f64>,
     /// Sentences for the reader: dataset, protocol details, anything skipped and why.
     pub notes: Vec<String>,
+    /// PDMS sub-scores (`nc`, `dac`, `ep`, `ttc`, `comfort`, `score`) computed from stand-ins
+    /// rather than the dataset's own map (marked "≈" in the Markdown table).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub approximate: Vec<String>,
 }
 
 fn cell(v: Option<f64>, digits: usize) -> String {
@@ -60,7 +64,12 @@ impl EvalReport {
         if self.methods.iter().any(|m| m.pdms.is_some()) {
             let _ = writeln!(md, "\n## NAVSIM PDM score (v1.1)\n");
             md.push_str("PDMS = NC · DAC · (5·EP + 5·TTC + 2·C) / 12, averaged over scenes.\n\n");
-            md.push_str("| method | scenes | NC | DAC | EP | TTC | Comfort | PDMS |\n|---|---|---|---|---|---|---|---|\n");
+            let col = |key: &str, name: &str| if self.approximate.iter().any(|a| a == key) { format!("{name} ≈") } else { name.to_string() };
+            let _ = writeln!(
+                md,
+                "| method | scenes | {} | {} | {} | {} | {} | {} |\n|---|---|---|---|---|---|---|---|",
+                col("nc", "NC"), col("dac", "DAC"), col("ep", "EP"), col("ttc", "TTC"), col("comfort", "Comfort"), col("score", "PDMS")
+            );
             for m in &self.methods {
                 match &m.pdms {
                     Some(p) => {
@@ -81,6 +90,9 @@ impl EvalReport {
             for (k, v) in &self.extra {
                 let _ = writeln!(md, "| {k} | {v} |");
             }
+        }
+        if !self.approximate.is_empty() {
+            let _ = writeln!(md, "\n≈: approximate (computed from stand-ins for the map; see the notes).");
         }
         if !self.notes.is_empty() {
             md.push_str("\n## Notes\n\n");

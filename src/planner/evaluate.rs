@@ -4,14 +4,18 @@
 //! checkpoint such as the same model fine-tuned with forecasting off), and write the report:
 //! `metrics.json`, `report.md`, BEV plots and forecast strips (PNG), `predictions.json`.
 //!
-//! The synthetic world is regenerated from the `synth` config in the shard meta, so every clip
-//! gets its map, traffic and future boxes for collision and PDMS.
+//! On synthetic shards the world is regenerated from the `synth` config in the shard meta, so
+//! every clip gets its map, traffic and future boxes for collision and PDMS. Real planning
+//! shards (nuScenes, NAVSIM) carry each sample's scoring truth in their `truth` field
+//! ([`crate::eval::real_cases`]); NAVSIM's PDM score then uses map stand-ins and is marked
+//! approximate.
 
 use super::load::LoadedPlanner;
 use super::config::PlanningStyle;
 use super::infer::PlanOutput;
 use crate::config::command_options;
-use crate::eval::{constant_velocity, headings_of, render_bev, save_bev, score, synthetic_case, synthetic_cases, BevConfig, BevTrajectory, EgoMlp, EgoMlpConfig, EvalCase, EvalConfig, EvalReport};
+use crate::data::planning_truth::PlanningTruth;
+use crate::eval::{constant_velocity, headings_of, render_bev, save_bev, score, synthetic_case, synthetic_cases, truth_case, BevConfig, BevTrajectory, EgoMlp, EgoMlpConfig, EvalCase, EvalConfig, EvalReport, APPROXIMATE_PDMS};
 use crate::tokenize::painter::FramePainter;
 use crate::world::{SceneSim, SynthConfig};
 use crate::model::Decoder;
@@ -72,11 +76,15 @@ impl Default for EvalOptions {
     }
 }
 
-/// The synthetic world the planner's shards were made from.
-pub(crate) fn world_of(p: &LoadedPlanner) -> Result<SynthConfig> {
+/// The synthetic world the planner's shards were made from, or `None` for real planning shards.
+pub(crate) fn world_of(p: &LoadedPlanner) -> Result<Option<SynthConfig>> {
+    if p.builder.facts.real.is_some() {
+        return Ok(None);
+    }
     let meta = &p.dataset.index.meta;
     serde_json::from_value(meta["synth"].clone())
-        .map_err(|e| anyhow!("{}: the shard meta has no usable `synth` config ({e}): evaluation needs shards tokenised from the synthetic world", p.dataset.dir.display()))
+        .map(Some)
+        .map_err(|e| anyhow!("{}: the shard meta has no usable `synth` config ({e}): evaluation needs shards tokenised from the synthetic world, nuScenes or NAVSIM", p.dataset.dir.display()))
 }
 
 /// Waypoints of a plan as (x, y, heading), deriving headings from the path when the style has none.
@@ -120,12 +128,30 @@ pub fn plan_clips(p: &LoadedPlanner, n: usize) -> Result<Vec<PlannedClip>> {
     Ok(out)
 }
 
-/// The evaluation cases of planned clips (clip index = scene index of the synthetic world).
-pub(crate) fn cases_of(world: &SynthConfig, planned: &[PlannedClip], waypoints: usize, with_pdm: bool) -> Result<Vec<EvalCase>> {
-    planned
-        .iter()
-        .map(|c| synthetic_case(world, &SceneSim::new(world, c.clip as usize)?, c.clip as usize, c.current, waypoints, with_pdm))
-        .collect()
+/// The evaluation case of record `clip` at frame `current`: from the synthetic world (clip
+/// index = scene index), or from the record's stored truth.
+fn case_of(p: &LoadedPlanner, world: Option<&SynthConfig>, clip: u64, current: usize, waypoints: usize, with_pdm: bool) -> Result<EvalCase> {
+    match world {
+        Some(w) => synthetic_case(w, &SceneSim::new(w, clip as usize)?, clip as usize, current, waypoints, with_pdm),
+        None => {
+            let at = p.dataset.describe_record(clip);
+            let truth = PlanningTruth::from_json(p.dataset.get(clip)?["truth"].text()?, &at)?;
+            let mut case = truth_case(&truth, clip as usize, with_pdm).with_context(|| at.clone())?;
+            if case.gt.len() < waypoints {
+                bail!("{at}: {} waypoints stored, the planner plans {waypoints}", case.gt.len());
+            }
+            // Scored on the planner's horizon.
+            case.gt.truncate(waypoints);
+            case.mask.truncate(waypoints);
+            case.objects.truncate(waypoints);
+            Ok(case)
+        }
+    }
+}
+
+/// The evaluation cases of planned clips.
+pub(crate) fn cases_of(p: &LoadedPlanner, world: Option<&SynthConfig>, planned: &[PlannedClip], waypoints: usize, with_pdm: bool) -> Result<Vec<EvalCase>> {
+    planned.iter().map(|c| case_of(p, world, c.clip, c.current, waypoints, with_pdm)).collect()
 }
 
 /// Forecast frames next to the rendered ground truth, `[N, 3, H, W]` in [0, 1] each, with the
@@ -260,13 +286,14 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     let p = LoadedPlanner::load(checkpoint, device, shards)?;
     let world = world_of(&p)?;
     let data = &p.builder.data;
-    let with_pdm = data.style == PlanningStyle::Navsim && data.waypoints == 8;
+    let real_style = p.builder.facts.real.as_ref().map(|r| r.style.clone());
+    let with_pdm = data.style == PlanningStyle::Navsim && data.waypoints == 8 && real_style.as_deref().is_none_or(|s| s == "navsim");
     let dir = match out {
         Some(d) => { std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?; d.to_path_buf() }
         None => output_dir(&p, &opts.out, "eval")?,
     };
     let planned = plan_clips(&p, opts.clips)?;
-    let cases = cases_of(&world, &planned, data.waypoints, with_pdm)?;
+    let cases = cases_of(&p, world.as_ref(), &planned, data.waypoints, with_pdm)?;
     let ours: Vec<Vec<[f64; 3]>> = planned.iter().map(|c| c.waypoints.clone()).collect();
     let cv: Vec<Vec<[f64; 3]>> = cases.iter().map(|c| constant_velocity(c, true)).collect();
     let mut report = EvalReport::default();
@@ -282,7 +309,10 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     if opts.mlp_scenes > 0 {
         let first_eval = p.eval_clips().start as usize;
         let scenes = first_eval.saturating_sub(opts.mlp_scenes)..first_eval;
-        let train = synthetic_cases(&world, scenes, data.current_range(p.builder.facts.frames).start, 2, data.waypoints, false)?;
+        let train = match &world {
+            Some(w) => synthetic_cases(w, scenes, data.current_range(p.builder.facts.frames).start, 2, data.waypoints, false)?,
+            None => scenes.map(|i| case_of(&p, None, i as u64, p.builder.eval_current(), data.waypoints, false)).collect::<Result<_>>()?,
+        };
         if !train.is_empty() {
             let mlp = EgoMlp::fit(&train, &opts.mlp)?;
             report.methods.push(score(&cases, &mlp.predict(&cases)?, &opts.scoring)?.named("ego-status MLP"));
@@ -291,16 +321,31 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     }
     report.methods.push(score(&cases, &cv, &opts.scoring)?.named("constant velocity"));
     let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
-    report.extra.extend(forecast_quality(&p, &world, &painter, &planned, opts)?);
+    if let Some(w) = &world {
+        report.extra.extend(forecast_quality(&p, w, &painter, &planned, opts)?);
+    }
     let secs: Vec<f64> = planned.iter().map(|c| c.seconds).collect();
     report.extra.insert("plan_latency_ms_mean".into(), 1e3 * secs.iter().sum::<f64>() / secs.len().max(1) as f64);
     report.extra.insert("plan_forward_calls".into(), planned.first().map_or(0, |c| c.output.forward_calls) as f64);
     report.extra.insert("clips".into(), planned.len() as f64);
+    let what = match &real_style {
+        Some(s) => format!("{s} samples (shard records {:?}, {})", p.eval_clips(), p.dataset.dir.display()),
+        None => format!("synthetic clips (scenes {:?}), current frame {} of each", p.eval_clips(), p.builder.eval_current()),
+    };
     report.notes.push(format!(
-        "{} held-out synthetic clips (scenes {:?}), current frame {} of each; {} style, {} waypoints at 0.5 s; forecasting {} frame(s); device {}.",
-        planned.len(), p.eval_clips(), p.builder.eval_current(), format!("{:?}", data.style).to_lowercase(), data.waypoints,
-        data.future_frames.saturating_sub(1), opts.device
+        "{} held-out {what}; {} style, {} waypoints at 0.5 s; forecasting {} frame(s); device {}.",
+        planned.len(), format!("{:?}", data.style).to_lowercase(), data.waypoints, data.future_frames.saturating_sub(1), opts.device
     ));
+    if real_style.is_some() {
+        report.notes.push("Forecast PSNR / SSIM / LPIPS / FVD are computed on synthetic shards only (they compare with the rendered ground truth).".into());
+    }
+    if with_pdm && world.is_none() {
+        report.approximate = APPROXIMATE_PDMS.iter().map(|s| s.to_string()).collect();
+        report.notes.push(format!(
+            "PDMS without map files: the drivable area is a {} m-half-width corridor around the logged ego path (extended {} m straight at both ends), the route centre line is that path, there are no lanes or intersections (the multi-lane and intersection rules are off) and the speed limit is max({} m/s, 1.2 × the fastest logged speed); DAC, EP and hence PDMS are approximate. NC, TTC and comfort use the logged agents and the planner's trajectory only.",
+            crate::eval::real_cases::CORRIDOR_HALF_WIDTH_M, crate::eval::real_cases::EXTENSION_M, crate::eval::real_cases::MIN_SPEED_LIMIT_MPS
+        ));
+    }
     let n = opts.pictures.min(planned.len());
     let pictures = write_pictures(&p, &painter, &planned[..n], &cases[..n], &cv[..n], &opts.bev, &dir)?;
     let preds = dir.join(crate::file_names::PREDICTIONS);

@@ -54,14 +54,34 @@ pub struct ShardFacts {
     pub dynamic_tokens: usize,
     pub fps: usize,
     pub waypoints: usize,
+    /// Real planning shards (nuScenes, NAVSIM): each record is one packed sample whose only
+    /// current frame is this one, with its ego vector (`ego_status`) and scoring truth (`truth`)
+    /// stored (src/tokenize/planning.rs). `None` for synthetic clips.
+    pub real: Option<RealSampleFacts>,
+}
+
+/// What real planning shards say about their samples (shard meta `planning_sample`).
+#[derive(Debug, Clone)]
+pub struct RealSampleFacts {
+    pub current_frame: usize,
+    /// `nuscenes` or `navsim`.
+    pub style: String,
+    pub ego_status_dim: usize,
 }
 
 impl ShardFacts {
     pub fn of(ds: &ShardDataset) -> Result<Self> {
         let tokens = ClipTokens::of(ds)?;
         if !ds.index.fields.iter().any(|f| f.name == "waypoints") {
-            bail!("{}: these shards hold no planning truth (`ego`, `waypoints`): fine-tuning needs shards tokenised from the synthetic world (pwm tokenize with data.source = \"synthetic\")", ds.dir.display());
+            bail!("{}: these shards hold no planning truth (`waypoints`): fine-tuning needs shards tokenised from the synthetic world, nuScenes or NAVSIM (pwm tokenize with data.source = \"synthetic\", \"nuscenes\" or \"navsim\")", ds.dir.display());
         }
+        let ps = &ds.index.meta["planning_sample"];
+        let real = if ps.is_null() {
+            None
+        } else {
+            let count = |k: &str| ps[k].as_u64().map(|v| v as usize).ok_or_else(|| anyhow!("{}: shard meta `planning_sample` has no `{k}`", ds.dir.display()));
+            Some(RealSampleFacts { current_frame: count("current_frame")?, style: ps["style"].as_str().unwrap_or_default().to_string(), ego_status_dim: count("ego_status_dim")? })
+        };
         Ok(Self {
             layout: tokens.layout,
             frames: tokens.frames,
@@ -69,7 +89,28 @@ impl ShardFacts {
             dynamic_tokens: tokens.dynamic_tokens,
             fps: meta_count(ds, "fps")?,
             waypoints: meta_count(ds, "future_waypoints")?,
+            real,
         })
+    }
+
+    /// Checks that a fine-tuning `[data]` fits real planning shards: the ego vector of its style,
+    /// and history / future frames inside the packed sample around its one current frame.
+    pub fn check_data(&self, data: &FinetuneData, file: &str) -> Result<()> {
+        let Some(r) = &self.real else { return Ok(()) };
+        if data.style.ego_dim() != r.ego_status_dim {
+            bail!(
+                "config {file}: data.style = {:?} needs a {}-value ego vector, the shards ({} samples) hold {}-value ones; set data.style = {:?}",
+                data.style, data.style.ego_dim(), r.style, r.ego_status_dim, r.style
+            );
+        }
+        let after = self.frames - 1 - r.current_frame;
+        if data.history_frames * data.history_stride > r.current_frame || data.frames_after() > after {
+            bail!(
+                "config {file}: {} history frames × stride {} and {} future frames × stride {} do not fit the shards' packed samples ({} frames before the current one, {after} after; strides count packed frames)",
+                data.history_frames, data.history_stride, data.future_frames, data.future_stride, r.current_frame
+            );
+        }
+        Ok(())
     }
 }
 
@@ -82,7 +123,11 @@ pub fn validate_planning_records(ds: &ShardDataset) -> Result<()> {
     for i in 0..ds.len() {
         let rec = ds.get(i)?;
         let at = || ds.describe_record(i);
-        if let Some(k) = rec["ego"].floats()?.iter().position(|v| !v.is_finite()) {
+        if let Some(e) = rec.get("ego_status") {
+            if let Some(k) = e.floats()?.iter().position(|v| !v.is_finite()) {
+                bail!("{}: field `ego_status` holds a non-finite value at entry {k}", at());
+            }
+        } else if let Some(k) = rec.get("ego").ok_or_else(|| anyhow!("{}: no field `ego` or `ego_status`", at()))?.floats()?.iter().position(|v| !v.is_finite()) {
             bail!("{}: field `ego` holds a non-finite value at frame {}", at(), k / crate::data::ego::EGO_FIELDS);
         }
         let (wps, valid) = (rec["waypoints"].floats()?, rec["waypoint_valid"].ints()?);
@@ -120,17 +165,28 @@ impl ExampleBuilder {
     /// not depend on the future block, so the forecasting ablations (`data.future_frames`) are
     /// scored on the same cases.
     pub fn eval_current(&self) -> usize {
-        self.data.current_range(self.facts.frames).start
+        match &self.facts.real {
+            Some(r) => r.current_frame,
+            None => self.data.current_range(self.facts.frames).start,
+        }
     }
 
-    /// The current frame of training draw `draw` (uniform over the valid range).
+    /// The current frame of training draw `draw` (uniform over the valid range; a real
+    /// planning sample has one).
     pub fn train_current(&self, draw: u64) -> usize {
+        if let Some(r) = &self.facts.real {
+            return r.current_frame;
+        }
         let r = self.data.current_range(self.facts.frames);
         r.start + (draw % (r.end - r.start).max(1) as u64) as usize
     }
 
     /// The ego vector of frame `t` of a record.
     pub fn ego_vector(&self, rec: &Record, t: usize, command: u8) -> Result<Vec<f32>> {
+        if let Some(e) = rec.get("ego_status") {
+            // Real samples store the dataset's own vector of the style (checked at set-up).
+            return Ok(e.floats()?.to_vec());
+        }
         let ego = rec["ego"].floats()?;
         let now = EgoRow::from_field(ego, t);
         Ok(match self.data.style {
@@ -150,7 +206,7 @@ impl ExampleBuilder {
         let codes = |v: &[i64], f: usize, n: usize| -> Vec<u32> { v[f * n..(f + 1) * n].iter().map(|&c| c as u32).collect() };
         let (ctx, dynamic) = (rec["context"].ints()?, rec["dynamic"].ints()?);
         let d = &self.data;
-        if !d.current_range(self.facts.frames).contains(&t) {
+        if self.facts.real.is_none() && !d.current_range(self.facts.frames).contains(&t) {
             bail!("clip {clip}: current frame {t} is outside the valid range {:?}", d.current_range(self.facts.frames));
         }
         let first = t - d.history_frames * d.history_stride;

@@ -48,6 +48,7 @@ impl LoadedPlanner {
         let model_cfg: PhiConfig = cfg.section("model")?;
         let dataset = ShardDataset::open(&data.shards, true).with_context(|| format!("{}: data.shards of the run", checkpoint.display()))?;
         let facts = ShardFacts::of(&dataset)?;
+        facts.check_data(&data, &checkpoint.join(MANIFEST).display().to_string())?;
         crate::planner::example::validate_planning_records(&dataset)?;
         if facts.layout.total() as i64 != model_cfg.vocab_size {
             bail!(

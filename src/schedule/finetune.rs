@@ -113,6 +113,7 @@ impl FinetuneTask {
         let facts = ShardFacts::of(&dataset).with_context(|| format!("config {file}: data.shards"))?;
         crate::planner::example::validate_planning_records(&dataset).with_context(|| format!("config {file}: data.shards"))?;
         data.validate(&file, facts.frames, facts.waypoints)?;
+        facts.check_data(&data, &file)?;
         sched.validate(&file)?;
         if sched.text_task != TextTask::None && sched.weight_text <= 0.0 {
             bail!("config {file}: schedule.text_task = {:?} needs schedule.weight_text > 0 (or text_task = \"none\")", sched.text_task);

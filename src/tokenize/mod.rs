@@ -17,6 +17,7 @@ pub mod learned;
 pub mod out_dir;
 pub mod painter;
 pub mod patch;
+pub mod planning;
 
 use crate::config::Config;
 use crate::data::ego::{EgoRow, EGO_FIELDS};
@@ -71,6 +72,12 @@ pub struct TokenizeConfig {
     pub codec: CodecConfig,
     pub synth: SynthConfig,
     pub opendv: Option<OpenDvConfig>,
+    /// `data.source = "nuscenes"`: the dataroot, version and split.
+    pub nuscenes: Option<planning::NuscenesSource>,
+    /// `data.source = "navsim"`: the root, split and scene filter.
+    pub navsim: Option<crate::data::navsim::NavsimConfig>,
+    /// Frames and waypoints of a real planning sample (default: the paper's, per source).
+    pub planning: Option<planning::SampleFrames>,
     /// Replace the shards of another dataset found in `out` (otherwise that is refused).
     pub replace: bool,
 }
@@ -88,6 +95,9 @@ impl Default for TokenizeConfig {
             codec: CodecConfig::default(),
             synth: SynthConfig::default(),
             opendv: None,
+            nuscenes: None,
+            navsim: None,
+            planning: None,
             replace: false,
         }
     }
@@ -109,11 +119,56 @@ struct RawClip {
     captions: Vec<String>,
     commands: Vec<i64>,
     truth: Option<ClipTruth>,
+    /// A real planning sample's ego vector and scoring truth (JSON).
+    real: Option<(Vec<f32>, String)>,
+}
+
+/// Where a real planning sample's frames and truth come from, and how they were cut.
+struct RealSource {
+    style: &'static str,
+    ego_status_source: &'static str,
+    fps: usize,
+    frames: planning::SampleFrames,
+    ego_dim: usize,
+    incomplete: usize,
+    missing_images: usize,
+}
+
+/// Loads the frames of real planning samples (in parallel) as clips whose current frame is
+/// `frames.history_frames` (see [`planning`]).
+fn real_clips(samples: planning::RealSamples, frames: &planning::SampleFrames, hi: Resolution, lo: Resolution, progress: bool) -> Result<(Vec<RawClip>, RealSource)> {
+    let (t, h, w) = (frames.packed(), frames.history_frames, frames.waypoints);
+    let bar = Progress::new("load frames", samples.samples.len() as u64, progress);
+    let clips = samples
+        .samples
+        .par_iter()
+        .map(|s| -> Result<RawClip> {
+            let mut clip = RawClip { hi: vec![], lo: vec![], captions: vec![s.caption.clone(); t], commands: vec![s.command as i64; t], truth: None, real: None };
+            for p in &s.frames {
+                clip.hi.push(crate::data::frame::load_frame(p, hi)?);
+                clip.lo.push(crate::data::frame::load_frame(p, lo)?);
+            }
+            // Waypoints per frame as the synthetic shards hold them; only the current frame's exist.
+            let mut truth = ClipTruth { ego: vec![], waypoints: vec![0.0; t * w * 3], valid: vec![0; t * w] };
+            for (k, (g, &m)) in s.truth.gt.iter().zip(&s.truth.mask).enumerate().take(w) {
+                truth.waypoints[(h * w + k) * 3..(h * w + k) * 3 + 3].copy_from_slice(&g.map(|v| v as f32));
+                truth.valid[h * w + k] = m as i64;
+            }
+            clip.truth = Some(truth);
+            clip.real = Some((s.ego_status.clone(), serde_json::to_string(&s.truth)?));
+            bar.inc(1);
+            Ok(clip)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    bar.finish();
+    let ego_dim = samples.samples.first().map_or(0, |s| s.ego_status.len());
+    let src = RealSource { style: samples.style, ego_status_source: samples.ego_status_source, fps: samples.fps, frames: frames.clone(), ego_dim, incomplete: samples.incomplete, missing_images: samples.missing_images };
+    Ok((clips, src))
 }
 
 fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
     let scene = generate_scene(cfg, index)?;
-    let mut clip = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![], truth: Some(ClipTruth::default()) };
+    let mut clip = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![], truth: Some(ClipTruth::default()), real: None };
     for f in scene.frames {
         let t = &f.truth;
         let truth = clip.truth.as_mut().expect("synthetic clips carry truth");
@@ -129,7 +184,7 @@ fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
 }
 
 fn opendv_clip(clip: &crate::data::opendv::Clip, hi: Resolution, lo: Resolution) -> Result<RawClip> {
-    let mut out = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![], truth: None };
+    let mut out = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![], truth: None, real: None };
     for p in &clip.frames {
         out.hi.push(crate::data::frame::load_frame(p, hi)?);
         out.lo.push(crate::data::frame::load_frame(p, lo)?);
@@ -210,6 +265,8 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
     let (hi, lo) = (res(tc.context_resolution), res(tc.dynamic_resolution));
 
     // 1. Clips (in parallel; each is independent).
+    let mut real: Option<RealSource> = None;
+    let frames_of = |source: &str| tc.planning.clone().unwrap_or_else(|| planning::SampleFrames::default_for(source));
     let clips: Vec<RawClip> = match tc.source.as_str() {
         "synthetic" => {
             let mut synth = tc.synth.clone();
@@ -225,8 +282,25 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
             let Some(o) = &tc.opendv else { bail!("config {file}: data.source = \"opendv\" needs a [data.opendv] section") };
             load_opendv_clips(o)?.par_iter().map(|c| opendv_clip(c, hi, lo)).collect::<Result<Vec<_>>>()?
         }
-        other => bail!("config {file}: key `data.source`: expected \"synthetic\" or \"opendv\", got {other:?}"),
+        "nuscenes" => {
+            let Some(n) = &tc.nuscenes else { bail!("config {file}: data.source = \"nuscenes\" needs a [data.nuscenes] section (dataroot, version, split)") };
+            let frames = frames_of("nuscenes");
+            let (clips, src) = real_clips(planning::nuscenes_samples(n, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
+            real = Some(src);
+            clips
+        }
+        "navsim" => {
+            let Some(n) = &tc.navsim else { bail!("config {file}: data.source = \"navsim\" needs a [data.navsim] section (root, split, scene_filter)") };
+            let frames = frames_of("navsim");
+            let (clips, src) = real_clips(planning::navsim_samples(n, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
+            real = Some(src);
+            clips
+        }
+        other => bail!("config {file}: key `data.source`: expected \"synthetic\", \"opendv\", \"nuscenes\" or \"navsim\", got {other:?}"),
     };
+    if clips.is_empty() && real.is_some() {
+        bail!("config {file}: data.source = {:?} gave no planning sample with a full history, future and every image", tc.source);
+    }
     let frames = clips.first().map(|c| c.hi.len()).unwrap_or(0);
     if frames == 0 || clips.iter().any(|c| c.hi.len() != frames) {
         bail!("every clip must have the same, non-zero number of frames");
@@ -258,11 +332,20 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         FieldSpec { name: "captions".into(), dtype: FieldType::Text, shape: vec![] },
     ];
     let with_truth = clips.iter().all(|c| c.truth.is_some());
-    let w = tc.synth.future_waypoints as i64;
-    if with_truth {
+    let w = match &real {
+        Some(r) => r.frames.waypoints as i64,
+        None => tc.synth.future_waypoints as i64,
+    };
+    if with_truth && real.is_none() {
         fields.push(FieldSpec { name: "ego".into(), dtype: FieldType::F32, shape: vec![t, EGO_FIELDS as i64] });
+    }
+    if with_truth {
         fields.push(FieldSpec { name: "waypoints".into(), dtype: FieldType::F32, shape: vec![t, w, 3] });
         fields.push(FieldSpec { name: "waypoint_valid".into(), dtype: FieldType::I16, shape: vec![t, w] });
+    }
+    if let Some(r) = &real {
+        fields.push(FieldSpec { name: "ego_status".into(), dtype: FieldType::F32, shape: vec![r.ego_dim as i64] });
+        fields.push(FieldSpec { name: "truth".into(), dtype: FieldType::Text, shape: vec![] });
     }
     let mut synth_used = tc.synth.clone();
     synth_used.hi = hi;
@@ -275,9 +358,22 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         "codec": tc.codec, "source": tc.source, "fps": tc.synth.fps,
         "code_version": crate::code_version(),
     });
-    if with_truth {
-        meta["synth"] = serde_json::to_value(&synth_used)?;
-        meta["future_waypoints"] = serde_json::json!(w);
+    match &real {
+        Some(r) => {
+            meta["fps"] = serde_json::json!(r.fps);
+            meta["future_waypoints"] = serde_json::json!(w);
+            meta["planning_sample"] = serde_json::json!({
+                "style": r.style, "current_frame": r.frames.history_frames, "frames": r.frames,
+                "ego_status_source": r.ego_status_source, "ego_status_dim": r.ego_dim,
+                "incomplete_samples": r.incomplete, "missing_image_samples": r.missing_images,
+                "source_config": match tc.source.as_str() { "nuscenes" => serde_json::to_value(&tc.nuscenes)?, _ => serde_json::to_value(&tc.navsim)? },
+            });
+        }
+        None if with_truth => {
+            meta["synth"] = serde_json::to_value(&synth_used)?;
+            meta["future_waypoints"] = serde_json::json!(w);
+        }
+        None => {}
     }
     out_dir::check_out_dir(&tc.out, "video_clips", &fields, &meta, tc.replace, &file)?;
     let record = |c: &RawClip, ctx: Vec<i64>, dynamic: Vec<i64>| -> Result<Record> {
@@ -288,9 +384,15 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
             ("captions".into(), Value::Text(c.captions.join("\n"))),
         ]);
         if let (true, Some(truth)) = (with_truth, &c.truth) {
-            r.insert("ego".into(), Value::Float(truth.ego.clone()));
+            if c.real.is_none() {
+                r.insert("ego".into(), Value::Float(truth.ego.clone()));
+            }
             r.insert("waypoints".into(), Value::Float(truth.waypoints.clone()));
             r.insert("waypoint_valid".into(), Value::Int(truth.valid.clone()));
+        }
+        if let Some((ego, truth)) = &c.real {
+            r.insert("ego_status".into(), Value::Float(ego.clone()));
+            r.insert("truth".into(), Value::Text(truth.clone()));
         }
         Ok(r)
     };

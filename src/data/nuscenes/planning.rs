@@ -93,6 +93,8 @@ pub struct PlanningSample {
     pub future_valid: Vec<bool>,
     /// Future waypoints (x, y) in the current ego frame (0 where masked).
     pub waypoints: Vec<[f64; 2]>,
+    /// Heading of each waypoint's ego pose relative to the current one (rad; 0 where masked).
+    pub waypoint_yaw: Vec<f64>,
     /// Waypoint mask (false past the end of the scene).
     pub waypoint_mask: Vec<bool>,
     /// PWM command: 0 left, 1 right, 2 straight.
@@ -207,6 +209,7 @@ impl NuScenes {
                 future,
                 future_valid,
                 waypoints: waypoints.iter().map(|w| [w[0], w[1]]).collect(),
+                waypoint_yaw: waypoints.iter().map(|w| w[2]).collect(),
                 waypoint_mask: mask,
                 command,
                 ego_status: ego_status(&poses, pos, hist, command),

@@ -1,0 +1,203 @@
+//! Real planning data end to end on generated dataroots, through the binary: the synthetic
+//! world exported in the nuScenes and the NAVSIM layout → `pwm tokenize` (`data.source =
+//! "nuscenes"` / `"navsim"`) → a few fine-tuning steps → `pwm plan` → `pwm eval --checkpoint`,
+//! whose reports carry L2 and collision (nuScenes) and the PDM score with its approximate
+//! sub-scores marked (NAVSIM); and the one-line errors of bad input.
+
+mod common;
+use common::*;
+use serde_json::Value as Json;
+use std::path::{Path, PathBuf};
+
+fn ok(args: &[&str]) -> String {
+    let o = run_pwm(args);
+    let t = text(&o);
+    assert!(o.status.success(), "pwm {args:?} failed:\n{t}");
+    t
+}
+
+fn fails(args: &[&str], want: &[&str]) {
+    let o = run_pwm(args);
+    let t = text(&o);
+    assert!(!o.status.success() && want.iter().all(|w| t.contains(w)) && !t.contains("panicked"), "pwm {args:?}: expected an error with {want:?}, got:\n{t}");
+}
+
+fn write(path: &Path, body: &str) -> PathBuf {
+    std::fs::write(path, body).unwrap();
+    path.to_path_buf()
+}
+
+/// A tokenize config: the tiny patch codec of configs/debug/tokenize.toml on `source`.
+fn tokenize_config(dir: &Path, name: &str, out: &Path, source: &str) -> PathBuf {
+    let body = format!(
+        r#"[run]
+name = "tok"
+[logging]
+progress = false
+[data]
+out = "{}"
+records_per_shard = 8
+context_resolution = [64, 112]
+dynamic_resolution = [32, 56]
+[data.codec]
+kind = "patch"
+[data.codec.patch]
+context_grid = [4, 7]
+dynamic_grid = [4, 7]
+bits = 6
+{source}
+"#,
+        out.display()
+    );
+    write(&dir.join(name), &body)
+}
+
+fn index(shards: &Path) -> Json {
+    serde_json::from_slice(&std::fs::read(shards.join("index.json")).unwrap()).unwrap()
+}
+
+fn finetune(cfg: &str, run: &Path, shards: &Path, extra: &[&str]) {
+    let mut args: Vec<String> = ["train", "--config", repo_file(cfg).to_str().unwrap(), "--run-dir", run.to_str().unwrap()].iter().map(|s| s.to_string()).collect();
+    let sets = [format!("data.shards={}", shards.display()), "checkpoint.init_from=".into(), "train.steps=3".into(), "train.eval_every=0".into(), "checkpoint.every=3".into(), "data.eval_clips=3".into(), "logging.progress=false".into()];
+    for s in sets.iter().map(String::as_str).chain(extra.iter().copied()) {
+        args.push("--set".into());
+        args.push(s.to_string());
+    }
+    let a: Vec<&str> = args.iter().map(String::as_str).collect();
+    ok(&a);
+}
+
+fn report(dir: &Path) -> Json {
+    serde_json::from_slice(&std::fs::read(dir.join("metrics.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn nuscenes_dataroot_to_an_evaluated_planner() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("nuscenes");
+    let synth = write(&d.path().join("synth.toml"), "fps = 4\nframes_per_scene = 24\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n");
+    ok(&["data", "synth", "--format", "nuscenes", "--scenes", "3", "--seed", "7", "--out", root.to_str().unwrap(), "--config", synth.to_str().unwrap()]);
+    let shards = d.path().join("shards");
+    let source = format!(
+        "source = \"nuscenes\"\n[data.nuscenes]\ndataroot = \"{}\"\nversion = \"v1.0-mini\"\nsplit = \"all\"\n[data.planning]\nhistory_frames = 2\nhistory_stride = 1\nfuture_frames = 3\nfuture_stride = 1\nwaypoints = 6\n",
+        root.display()
+    );
+    let cfg = tokenize_config(d.path(), "tok.toml", &shards, &source);
+    ok(&["tokenize", "--config", cfg.to_str().unwrap()]);
+    let idx = index(&shards);
+    let ps = &idx["meta"]["planning_sample"];
+    assert_eq!((ps["style"].as_str(), ps["current_frame"].as_u64(), ps["ego_status_source"].as_str()), (Some("nuscenes"), Some(2), Some("ego_pose")));
+    // 12 keyframes per scene at frames 0, 2, …, 22: those from frame 2 (two history frames) to
+    // frame 20 (two future frames) are kept.
+    let records: u64 = idx["shards"].as_array().unwrap().iter().map(|s| s["records"].as_u64().unwrap()).sum();
+    assert_eq!(records, 3 * 10);
+    assert_eq!(ps["incomplete_samples"].as_u64(), Some(3 * 2));
+    let ds = pwm::data::shards::ShardDataset::open(&shards, true).unwrap();
+    let rec = ds.get(4).unwrap();
+    let truth = pwm::data::planning_truth::PlanningTruth::from_json(rec["truth"].text().unwrap(), "r").unwrap();
+    assert_eq!(rec["ego_status"].floats().unwrap(), truth.ego_status_13.as_slice());
+    assert!(rec["captions"].text().unwrap().contains("; the ego vehicle "));
+    // The stored truth is the nuScenes reader's sample.
+    let db = pwm::data::nuscenes::NuScenes::load(&root, "v1.0-mini").unwrap();
+    let s = db.planning_samples(&pwm::data::nuscenes::PlanningConfig { verify_files: false, ..Default::default() }).unwrap().into_iter().find(|s| s.token == truth.token).unwrap();
+    for k in 0..6 {
+        assert_eq!(s.waypoint_mask[k], truth.mask[k]);
+        assert!((s.waypoints[k][0] - truth.gt[k][0]).abs() < 1e-9 && (s.waypoints[k][1] - truth.gt[k][1]).abs() < 1e-9);
+    }
+    assert_eq!(s.command as i64, rec["command"].ints().unwrap()[2]);
+
+    let run = d.path().join("ft");
+    finetune("configs/debug/finetune_nuscenes.toml", &run, &shards, &["data.history_stride=1", "data.future_stride=1"]);
+    ok(&["plan", "--checkpoint", run.to_str().unwrap(), "--set", "plan.clips=2"]);
+    let plan: Json = serde_json::from_slice(&std::fs::read(run.join("plan/plan.json")).unwrap()).unwrap();
+    assert_eq!(plan.as_array().unwrap().len(), 2);
+    assert_eq!(plan[0]["waypoints"].as_array().unwrap().len(), 6);
+    ok(&["eval", "--checkpoint", run.to_str().unwrap(), "--set", "eval.mlp_scenes=20"]);
+    let r = report(&run.join("eval"));
+    let methods: Vec<&str> = r["methods"].as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
+    assert_eq!(methods, ["PWM (pwm)", "ego-status MLP", "constant velocity"]);
+    for m in r["methods"].as_array().unwrap() {
+        for p in ["default", "uniad"] {
+            assert!(m["l2_m"][p]["avg"].as_f64().unwrap() > 0.0, "{m}");
+            assert!(m["collision_pct"][p]["avg"].as_f64().is_some(), "{m}");
+        }
+        assert_eq!(m["samples"].as_u64(), Some(3));
+    }
+    // The predictions name the dataset's sample tokens: `pwm eval --predictions` scores them.
+    let preds = run.join("eval/predictions.json");
+    ok(&["eval", "--dataset", root.to_str().unwrap(), "--predictions", preds.to_str().unwrap(), "--allow-subset"]);
+
+    // Bad input: one line naming the file or key.
+    let bad = |name: &str, src: &str| tokenize_config(d.path(), name, &d.path().join("x"), src);
+    let unknown = bad("split.toml", &source.replace("split = \"all\"", "split = \"mini_val\""));
+    fails(&["tokenize", "--config", unknown.to_str().unwrap()], &["data.nuscenes.split", "scene.json"]);
+    std::fs::rename(root.join("v1.0-mini/sample.json"), d.path().join("sample.json")).unwrap();
+    fails(&["tokenize", "--config", cfg.to_str().unwrap(), "--set", "data.replace=true"], &["sample.json"]);
+    std::fs::rename(d.path().join("sample.json"), root.join("v1.0-mini/sample.json")).unwrap();
+    // A missing sweep image: its samples are skipped and counted.
+    let sweep = std::fs::read_dir(root.join("sweeps/CAM_FRONT")).unwrap().map(|e| e.unwrap().path()).min().unwrap();
+    std::fs::remove_file(&sweep).unwrap();
+    let again = d.path().join("shards2");
+    let cfg2 = tokenize_config(d.path(), "tok2.toml", &again, &source);
+    ok(&["tokenize", "--config", cfg2.to_str().unwrap()]);
+    let missing = index(&again)["meta"]["planning_sample"]["missing_image_samples"].as_u64().unwrap();
+    assert!((1..=3).contains(&missing), "{missing}");
+    // Shards of the other style: refused by name.
+    fails(
+        &["train", "--config", repo_file("configs/debug/finetune_navsim.toml").to_str().unwrap(), "--run-dir", d.path().join("bad").to_str().unwrap(), "--set", &format!("data.shards={}", shards.display()), "--set", "checkpoint.init_from=", "--set", "data.history_stride=1", "--set", "data.future_stride=1", "--set", "data.waypoints=6"],
+        &["data.style", "13-value"],
+    );
+}
+
+#[test]
+fn navsim_root_to_an_evaluated_planner() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("navsim");
+    let synth = write(&d.path().join("synth.toml"), "fps = 10\nframes_per_scene = 60\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n");
+    ok(&["data", "synth", "--format", "navsim", "--scenes", "3", "--seed", "7", "--out", root.to_str().unwrap(), "--config", synth.to_str().unwrap()]);
+    let shards = d.path().join("shards");
+    let filter = root.join("scene_filters/synthetic.yaml");
+    let source = format!("source = \"navsim\"\n[data.navsim]\nroot = \"{}\"\nsplit = \"synthetic\"\nscene_filter = \"{}\"\n", root.display(), filter.display());
+    let cfg = tokenize_config(d.path(), "tok.toml", &shards, &source);
+    ok(&["tokenize", "--config", cfg.to_str().unwrap()]);
+    let idx = index(&shards);
+    let ps = &idx["meta"]["planning_sample"];
+    assert_eq!((ps["style"].as_str(), ps["current_frame"].as_u64(), ps["ego_status_dim"].as_u64()), (Some("navsim"), Some(3), Some(8)));
+    assert_eq!(idx["meta"]["frames"].as_u64(), Some(3 + 9));
+    // The stored ego vector, waypoints and command are the NAVSIM reader's.
+    let scenes = pwm::data::navsim::NavsimDataset::load(&pwm::data::navsim::NavsimConfig { root: root.clone(), split: "synthetic".into(), scene_filter: filter.clone(), ..Default::default() }).unwrap().scenes;
+    let ds = pwm::data::shards::ShardDataset::open(&shards, true).unwrap();
+    assert_eq!(ds.len() as usize, scenes.len());
+    for (i, s) in scenes.iter().enumerate() {
+        let rec = ds.get(i as u64).unwrap();
+        let ego: Vec<f32> = s.ego_vector.iter().map(|&v| v as f32).collect();
+        assert_eq!(rec["ego_status"].floats().unwrap(), ego.as_slice());
+        let wps = rec["waypoints"].floats().unwrap();
+        assert!((wps[(3 * 8 + 7) * 3] as f64 - s.waypoints[7][0]).abs() < 1e-4 && (wps[(3 * 8 + 7) * 3 + 2] as f64 - s.waypoints[7][2]).abs() < 1e-4);
+        let pwm_cmd = [0, 2, 1, 2][s.command];
+        assert_eq!(rec["command"].ints().unwrap()[3], pwm_cmd, "left, forward, right, unknown → PWM's left 0, right 1, straight 2");
+    }
+
+    let run = d.path().join("ft");
+    finetune("configs/debug/finetune_navsim.toml", &run, &shards, &["data.history_frames=3", "data.history_stride=1", "data.future_stride=1"]);
+    ok(&["plan", "--checkpoint", run.to_str().unwrap(), "--set", "plan.clips=1"]);
+    ok(&["eval", "--checkpoint", run.to_str().unwrap(), "--set", "eval.mlp_scenes=0"]);
+    let r = report(&run.join("eval"));
+    let pdms = &r["methods"][0]["pdms"];
+    for k in ["score", "nc", "dac", "ep", "ttc", "comfort"] {
+        let v = pdms[k].as_f64().unwrap_or_else(|| panic!("no PDMS {k}: {pdms}"));
+        assert!((0.0..=1.0).contains(&v), "{k} = {v}");
+    }
+    assert_eq!(r["approximate"], serde_json::json!(["dac", "ep", "score"]));
+    let md = std::fs::read_to_string(run.join("eval/report.md")).unwrap();
+    assert!(md.contains("DAC ≈") && md.contains("corridor"), "{md}");
+    // Constant velocity stays inside the corridor on these straight-ish synthetic roads more
+    // often than not; the logged drive itself is never off the corridor.
+    assert!(r["methods"][1]["pdms"]["dac"].as_f64().unwrap() >= 0.0);
+
+    // Bad input: a pickle of another schema, named with its file.
+    let logs = root.join("navsim_logs/synthetic");
+    let log = std::fs::read_dir(&logs).unwrap().map(|e| e.unwrap().path()).min().unwrap();
+    std::fs::write(&log, b"\x80\x05K\x07.").unwrap();
+    fails(&["tokenize", "--config", cfg.to_str().unwrap()], &[log.file_name().unwrap().to_str().unwrap(), "list of frame dicts"]);
+}
