@@ -29,12 +29,15 @@ fn write(path: &Path, body: &str) -> PathBuf {
 
 /// A tokenize config: the tiny patch codec of configs/debug/tokenize.toml on `source`.
 fn tokenize_config(dir: &Path, name: &str, out: &Path, source: &str) -> PathBuf {
+    // `source` opens with the `data.source = …` line, then its own sections.
+    let (line, sections) = source.split_once('\n').unwrap();
     let body = format!(
         r#"[run]
 name = "tok"
 [logging]
 progress = false
 [data]
+{line}
 out = "{}"
 records_per_shard = 8
 context_resolution = [64, 112]
@@ -45,7 +48,7 @@ kind = "patch"
 context_grid = [4, 7]
 dynamic_grid = [4, 7]
 bits = 6
-{source}
+{sections}
 "#,
         out.display()
     );
@@ -58,7 +61,7 @@ fn index(shards: &Path) -> Json {
 
 fn finetune(cfg: &str, run: &Path, shards: &Path, extra: &[&str]) {
     let mut args: Vec<String> = ["train", "--config", repo_file(cfg).to_str().unwrap(), "--run-dir", run.to_str().unwrap()].iter().map(|s| s.to_string()).collect();
-    let sets = [format!("data.shards={}", shards.display()), "checkpoint.init_from=".into(), "train.steps=3".into(), "train.eval_every=0".into(), "checkpoint.every=3".into(), "data.eval_clips=3".into(), "logging.progress=false".into()];
+    let sets = [format!("data.shards={}", shards.display()), "checkpoint.init_from=".into(), "train.steps=3".into(), "optim.warmup_steps=1".into(), "train.eval_every=0".into(), "checkpoint.every=3".into(), "data.eval_clips=3".into(), "logging.progress=false".into()];
     for s in sets.iter().map(String::as_str).chain(extra.iter().copied()) {
         args.push("--set".into());
         args.push(s.to_string());
@@ -123,6 +126,10 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
         }
         assert_eq!(m["samples"].as_u64(), Some(3));
     }
+    // Every record of given shards (a val split).
+    let all = d.path().join("eval-all");
+    ok(&["eval", "--checkpoint", run.to_str().unwrap(), "--set", &format!("eval.shards={}", shards.display()), "--set", "eval.all_records=true", "--set", &format!("eval.out={}", all.display())]);
+    assert_eq!(report(&all)["methods"][0]["samples"].as_u64(), Some(30));
     // The predictions name the dataset's sample tokens: `pwm eval --predictions` scores them.
     let preds = run.join("eval/predictions.json");
     ok(&["eval", "--dataset", root.to_str().unwrap(), "--predictions", preds.to_str().unwrap(), "--allow-subset"]);

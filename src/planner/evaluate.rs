@@ -37,6 +37,10 @@ pub struct EvalOptions {
     pub out: String,
     /// Token shards to evaluate on instead of the run's `data.shards`.
     pub shards: String,
+    /// Score every record of the shards (a held-out split such as nuScenes val or NAVSIM
+    /// navtest given with `eval.shards`), not only the last `data.eval_clips`; the ego-status
+    /// MLP then has no training records before them and is left out.
+    pub all_records: bool,
     /// BEV plots and forecast strips written (the first clips).
     pub pictures: usize,
     /// Another fine-tuning checkpoint scored on the same clips (e.g. forecasting off).
@@ -63,6 +67,7 @@ impl Default for EvalOptions {
             device: crate::config::DeviceSetting::Cpu,
             out: String::new(),
             shards: String::new(),
+            all_records: false,
             pictures: 3,
             compare: String::new(),
             compare_name: "PWM, forecasting off".into(),
@@ -283,7 +288,8 @@ pub struct Evaluation {
 pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&Path>) -> Result<Evaluation> {
     let device = crate::runtime::resolve_device(opts.device, 0)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
-    let p = LoadedPlanner::load(checkpoint, device, shards)?;
+    let mut p = LoadedPlanner::load(checkpoint, device, shards)?;
+    p.all_records = opts.all_records;
     let world = world_of(&p)?;
     let data = &p.builder.data;
     let real_style = p.builder.facts.real.as_ref().map(|r| r.style.clone());
@@ -299,7 +305,8 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     let mut report = EvalReport::default();
     report.methods.push(score(&cases, &ours, &opts.scoring)?.named("PWM (pwm)"));
     if !opts.compare.is_empty() {
-        let other = LoadedPlanner::load(Path::new(&opts.compare), device, shards)?;
+        let mut other = LoadedPlanner::load(Path::new(&opts.compare), device, shards)?;
+        other.all_records = opts.all_records;
         if other.eval_clips() != p.eval_clips() || other.builder.eval_current() != p.builder.eval_current() {
             bail!("eval.compare = {}: its held-out clips or evaluation frame differ from {}'s", opts.compare, checkpoint.display());
         }

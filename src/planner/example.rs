@@ -99,8 +99,8 @@ impl ShardFacts {
         let Some(r) = &self.real else { return Ok(()) };
         if data.style.ego_dim() != r.ego_status_dim {
             bail!(
-                "config {file}: data.style = {:?} needs a {}-value ego vector, the shards ({} samples) hold {}-value ones; set data.style = {:?}",
-                data.style, data.style.ego_dim(), r.style, r.ego_status_dim, r.style
+                "config {file}: data.style = \"{}\" needs a {}-value ego vector, the shards ({} samples) hold {}-value ones; set data.style = {:?}",
+                format!("{:?}", data.style).to_lowercase(), data.style.ego_dim(), r.style, r.ego_status_dim, r.style
             );
         }
         let after = self.frames - 1 - r.current_frame;

@@ -28,6 +28,9 @@ pub struct LoadedPlanner {
     pub text: TextTokenizer,
     pub dataset: ShardDataset,
     pub device: Device,
+    /// Plan every record of the shards, not only the held-out ones (a separate split given
+    /// with `eval.shards`, e.g. nuScenes val).
+    pub all_records: bool,
 }
 
 impl LoadedPlanner {
@@ -63,11 +66,14 @@ impl LoadedPlanner {
         let src = ModelDir::open(&checkpoint)?;
         load_weights(&vs, &src, None)?;
         load_heads(&vs, &src, true)?;
-        Ok(Self { checkpoint, cfg, vs, model, builder, text, dataset, device })
+        Ok(Self { checkpoint, cfg, vs, model, builder, text, dataset, device, all_records: false })
     }
 
-    /// Held-out clips (the last `data.eval_clips`).
+    /// Held-out clips (the last `data.eval_clips`, or all with [`Self::all_records`]).
     pub fn eval_clips(&self) -> std::ops::Range<u64> {
+        if self.all_records {
+            return 0..self.dataset.len();
+        }
         self.dataset.len().saturating_sub(self.builder.data.eval_clips as u64)..self.dataset.len()
     }
 

@@ -1,5 +1,6 @@
-//! `pwm tokenize`: a dataset (the synthetic world, or an OpenDV-layout root) → token shards
-//! that pretraining reads by memory mapping (docs/FORMATS.md, "Token shards").
+//! `pwm tokenize`: a dataset (the synthetic world, an OpenDV-layout root, a nuScenes dataroot or
+//! a NAVSIM root) → token shards that pretraining and fine-tuning read by memory mapping
+//! (docs/FORMATS.md, "Token shards"; the real planning records: docs/data/planning.md).
 //!
 //! Output directory:
 //! - `index.json` + `shard-*.safetensors`: one `video_clips` record per clip with the context
@@ -10,6 +11,10 @@
 //!   `[T, W, 3]` (x, y, heading at 0.5 s steps in that frame's ego frame) and `waypoint_valid`
 //!   `[T, W]`; the shard meta then holds the `synth` config, so evaluation can regenerate each
 //!   scene's objects and map;
+//! - for nuScenes and NAVSIM ([`planning`]), one packed planning sample per record: no `ego`
+//!   rows but the dataset's own ego vector `ego_status` `[E]`, the waypoints of the one current
+//!   frame, and the scoring truth as JSON text (`truth`); the shard meta `planning_sample` says
+//!   where the current frame is and where the ego status came from;
 //! - `tokenizer.json`: the text tokenizer (trained on the captions unless one is given);
 //! - the shard index's `meta` records the vocabulary layout the codes and text ids belong to.
 
