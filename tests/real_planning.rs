@@ -110,7 +110,7 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
     assert_eq!(s.command as i64, rec["command"].ints().unwrap()[2]);
 
     let run = d.path().join("ft");
-    finetune("configs/debug/finetune_nuscenes.toml", &run, &shards, &["data.history_stride=1", "data.future_stride=1"]);
+    finetune("configs/debug/finetune_nuscenes.toml", &run, &shards, &["data.history_stride=1", "data.future_stride=1", "schedule.max_answer_tokens=4"]);
     ok(&["plan", "--checkpoint", run.to_str().unwrap(), "--set", "plan.clips=2"]);
     let plan: Json = serde_json::from_slice(&std::fs::read(run.join("plan/plan.json")).unwrap()).unwrap();
     assert_eq!(plan.as_array().unwrap().len(), 2);
@@ -120,10 +120,10 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
     let methods: Vec<&str> = r["methods"].as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
     assert_eq!(methods, ["PWM (pwm)", "ego-status MLP", "constant velocity"]);
     for m in r["methods"].as_array().unwrap() {
-        for p in ["default", "uniad"] {
-            assert!(m["l2_m"][p]["avg"].as_f64().unwrap() > 0.0, "{m}");
-            assert!(m["collision_pct"][p]["avg"].as_f64().is_some(), "{m}");
-        }
+        // The held-out records end the last scene: waypoints past 1 s are masked there, so
+        // UniAD's horizon-T values are empty and the 1 s ones are not.
+        assert!(m["l2_m"]["default"]["avg"].as_f64().unwrap() > 0.0 && m["l2_m"]["uniad"]["1s"].as_f64().unwrap() > 0.0, "{m}");
+        assert!(m["collision_pct"]["default"]["avg"].as_f64().is_some() && m["collision_pct"]["uniad"]["1s"].as_f64().is_some(), "{m}");
         assert_eq!(m["samples"].as_u64(), Some(3));
     }
     // Every record of given shards (a val split).
