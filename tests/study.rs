@@ -74,7 +74,7 @@ pretrain = ["short"]
     let json: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("table.json")).unwrap()).unwrap();
     assert_eq!(json["rows"].as_array().unwrap().len(), 3);
     let claim = &json["claims"][0];
-    assert!(["held", "reversed", "not resolved"].contains(&claim["verdict"].as_str().unwrap()), "{claim}");
+    assert!(["held", "not_held", "inconclusive"].contains(&claim["verdict"].as_str().unwrap()), "{claim}");
     let l2 = &json["rows"][0]["metrics"][0][1];
     assert!(l2["lo"].as_f64().unwrap() <= l2["mean"].as_f64().unwrap() && l2["mean"].as_f64().unwrap() <= l2["hi"].as_f64().unwrap(), "{l2}");
     for png in ["l2_vs_horizon.png", "l2_vs_beta.png"] {

@@ -9,7 +9,9 @@
 use crate::config::Config;
 use crate::dist::SingleProcess;
 use crate::eval::EvalReport;
+use crate::planner::evaluate::{clip_scores, ClipScore};
 use crate::planner::{evaluate_checkpoint, EvalOptions};
+use crate::study::claim::{check, untested, Claim};
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -82,10 +84,12 @@ pub fn run(out: &Path) -> Result<()> {
     println!("demo: evaluate");
     let opts = EvalOptions { compare: no_forecast.display().to_string(), ..Default::default() };
     let ev = evaluate_checkpoint(&finetune, &opts, Some(&out.join("eval")))?;
+    let claims = paper_claims(&finetune, &no_forecast)?;
 
     let mut md = String::from("# pwm demo: the synthetic driving world\n\n");
     let _ = writeln!(md, "Ran in {:.0} s on the CPU (`pwm demo`). Each stage's run directory holds its resolved config, `metrics.jsonl`, `eval.jsonl`, TensorBoard logs (`tb/`) and checkpoints.\n", start.elapsed().as_secs_f64());
     let _ = writeln!(md, "{}\n", planning_verdict(&ev.report));
+    md.push_str(&claims);
     for (title, dir, eval) in [
         ("Tokenizer stage 1 (Q_h, context frames)", &high, &high_eval),
         ("Tokenizer stage 2 (Q_l, dynamic frames, with context)", &low, &low_eval),
@@ -125,6 +129,50 @@ pub fn run(out: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Bootstrap resamples of the claims' intervals.
+const RESAMPLES: usize = 2000;
+
+/// The "claims" section of the report: the paper's three claims, each with its verdict in this
+/// run. Forecasting is tested on the two fine-tuning runs (paired over the held-out scenes);
+/// CE against DFL and pretraining against none would each need another fine-tuning run as long
+/// as the two the demo already makes, which would add half again to its time, so the demo says
+/// they were not tested and points to `pwm study`, which runs them.
+fn paper_claims(with: &Path, without: &Path) -> Result<String> {
+    let opts = EvalOptions { pictures: 0, mlp_scenes: 0, ..Default::default() };
+    let (ours, cv) = clip_scores(with, &opts)?;
+    let (theirs, _) = clip_scores(without, &opts)?;
+    let mut md = String::from("## The paper's claims in this run
+
+");
+    for line in claim_lines(&ours, &theirs, &cv)? {
+        let _ = writeln!(md, "- {line}");
+    }
+    md.push_str("
+Δ = first minus second, mean [95 % paired bootstrap interval over the held-out scenes] (one seed); L2 and collision averaged over 1/2/3 s (ST-P3 protocol). A claim holds when the whole interval of ΔL2 is below 0.\n\n");
+    Ok(md)
+}
+
+/// The claim lines on per-scene scores of the runs with and without forecasting and of
+/// constant velocity on the same scenes.
+fn claim_lines(with: &[ClipScore], without: &[ClipScore], cv: &[ClipScore]) -> Result<Vec<String>> {
+    let ids = |v: &[ClipScore]| v.iter().map(|c| c.clip).collect::<Vec<_>>();
+    if ids(with) != ids(without) || ids(with) != ids(cv) {
+        anyhow::bail!("demo: the runs with and without forecasting were scored on different held-out clips ({:?} vs {:?})", ids(with), ids(without));
+    }
+    let table = |v: &[ClipScore], f: fn(&ClipScore) -> f64| vec![v.iter().map(f).collect::<Vec<f64>>()];
+    let pair = |name: &str, a: (&str, &[ClipScore]), b: (&str, &[ClipScore])| -> Claim {
+        let (l2a, l2b) = (table(a.1, |c| c.l2_default), table(b.1, |c| c.l2_default));
+        let (ca, cb) = (table(a.1, |c| c.collision_default), table(b.1, |c| c.collision_default));
+        check(name, a.0, b.0, (&l2a, &l2b), (&ca, &cb), RESAMPLES)
+    };
+    Ok(vec![
+        pair("forecasting helps planning", ("with forecasting", with), ("forecasting off", without)).sentence(),
+        untested("DFL beats CE", "the demo fine-tunes with the Dynamic Focal Loss only."),
+        untested("pretraining beats none", "the demo fine-tunes from its pretraining run only."),
+        pair("(for reference) PWM beats constant velocity", ("with forecasting", with), ("constant velocity", cv)).sentence(),
+    ])
+}
+
 /// One sentence comparing PWM with constant velocity on L2 (default protocol, average).
 fn planning_verdict(report: &EvalReport) -> String {
     let avg = |name: &str| report.methods.iter().find(|m| m.method == name).and_then(|m| m.l2_m.default.avg);
@@ -132,5 +180,33 @@ fn planning_verdict(report: &EvalReport) -> String {
         (Some(p), Some(c)) if p < c => format!("**Planning: the fine-tuned model beats constant velocity on held-out scenes: L2 (ST-P3 avg) {p:.3} m vs {c:.3} m ({:.0} % lower).**", 100.0 * (c - p) / c),
         (Some(p), Some(c)) => format!("**Planning: the fine-tuned model does NOT beat constant velocity on held-out scenes: L2 (ST-P3 avg) {p:.3} m vs {c:.3} m.**"),
         _ => "**Planning: no L2 to compare.**".into(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scores(l2: impl Fn(u64) -> f64) -> Vec<ClipScore> {
+        (0..30).map(|clip| ClipScore { clip, l2_default: l2(clip), l2_uniad: 0.0, collision_default: 0.0, collision_uniad: 0.0, forecast_psnr_db: None }).collect()
+    }
+
+    #[test]
+    fn the_report_gives_each_claim_a_verdict_or_says_it_was_not_tested() {
+        let base = |k: u64| 0.6 + (k % 5) as f64 * 0.1;
+        // Forecasting 0.1 m worse on every scene; constant velocity 0.3 m worse than PWM.
+        let (with, without, cv) = (scores(|k| base(k) + 0.1), scores(base), scores(|k| base(k) + 0.4));
+        let lines = claim_lines(&with, &without, &cv).unwrap();
+        assert_eq!(lines.len(), 4, "{lines:#?}");
+        assert!(lines[0].starts_with("**forecasting helps planning: not held**") && lines[0].contains("with forecasting − forecasting off"), "{}", lines[0]);
+        assert!(lines[0].contains("0.100 [0.100, 0.100]"), "{}", lines[0]);
+        assert!(lines[1].starts_with("**DFL beats CE: not tested in the demo** (see `pwm study`)"), "{}", lines[1]);
+        assert!(lines[2].starts_with("**pretraining beats none: not tested in the demo**"), "{}", lines[2]);
+        assert!(lines[3].contains("PWM beats constant velocity: held"), "{}", lines[3]);
+        // Scores of different clips are not paired.
+        let mut other = without.clone();
+        other[3].clip = 99;
+        let e = claim_lines(&with, &other, &cv).unwrap_err().to_string();
+        assert!(e.contains("different held-out clips"), "{e}");
     }
 }

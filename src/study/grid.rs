@@ -21,6 +21,12 @@ pub struct StudySection {
     /// A `pwm tokenize` config that makes `shards` when they are missing (empty = must exist).
     pub tokenize_config: String,
     pub tokenize_set: Vec<String>,
+    /// Token shards of a held-out split every cell is evaluated on instead of the last clips of
+    /// `shards` (the anticipation split, say; tokenised with the same codec). Empty = none.
+    pub eval_shards: PathBuf,
+    /// A `pwm tokenize` config that makes `eval_shards` when they are missing.
+    pub eval_tokenize_config: String,
+    pub eval_tokenize_set: Vec<String>,
     /// The pretraining config (its steps come from `pretrain_steps`).
     pub pretrain_config: PathBuf,
     pub pretrain_set: Vec<String>,
@@ -49,6 +55,9 @@ impl Default for StudySection {
             shards: PathBuf::from("checkpoints/shards/study"),
             tokenize_config: String::new(),
             tokenize_set: Vec::new(),
+            eval_shards: PathBuf::new(),
+            eval_tokenize_config: String::new(),
+            eval_tokenize_set: Vec::new(),
             pretrain_config: PathBuf::from("configs/debug/pretrain.toml"),
             pretrain_set: Vec::new(),
             pretrain_steps: BTreeMap::from([("short".into(), 50), ("full".into(), 200)]),

@@ -14,6 +14,7 @@
 //! resumes its run directory where its newest checkpoint stands (the engine's own resume), then
 //! is evaluated. So a study killed at any moment continues where it stopped when run again.
 
+pub mod claim;
 pub mod grid;
 pub mod plot;
 pub mod stats;
@@ -48,7 +49,11 @@ pub fn run(file: &Path, sets: &[String], out: &Path) -> Result<StudyOutcome> {
     let cfg = StudyConfig::load(file, sets)?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     crate::io::durable::write_atomic(&out.join("study.toml"), toml::to_string_pretty(&cfg)?.as_bytes())?;
-    ensure_shards(&cfg)?;
+    let s = &cfg.study;
+    ensure_shards(&s.shards, &s.tokenize_config, &s.tokenize_set, "study.shards")?;
+    if !s.eval_shards.as_os_str().is_empty() {
+        ensure_shards(&s.eval_shards, &s.eval_tokenize_config, &s.eval_tokenize_set, "study.eval_shards")?;
+    }
     let cells = cfg.cells();
     let (mut ran, mut reused, mut results) = (0, 0, Vec::new());
     for cell in &cells {
@@ -75,19 +80,20 @@ pub fn run(file: &Path, sets: &[String], out: &Path) -> Result<StudyOutcome> {
     Ok(StudyOutcome { ran, reused, complete: true, table: Some(table) })
 }
 
-/// Tokenises the world into `study.shards` when they are missing and a tokenize config is given.
-fn ensure_shards(cfg: &StudyConfig) -> Result<()> {
-    let s = &cfg.study;
-    if crate::data::shards::ShardDataset::open(&s.shards, false).is_ok() {
+/// Tokenises the world into `shards` (the study key `key`) when they are missing and a tokenize
+/// config is given.
+fn ensure_shards(shards: &Path, tokenize_config: &str, tokenize_set: &[String], key: &str) -> Result<()> {
+    if crate::data::shards::ShardDataset::open(shards, false).is_ok() {
         return Ok(());
     }
-    if s.tokenize_config.is_empty() {
-        anyhow::bail!("study.shards = {}: no token shards there, and no study.tokenize_config to make them", s.shards.display());
+    if tokenize_config.is_empty() {
+        let cfg_key = key.replace("shards", "tokenize_config");
+        anyhow::bail!("{key} = {}: no token shards there, and no {cfg_key} to make them", shards.display());
     }
-    let mut sets = s.tokenize_set.clone();
-    sets.push(format!("data.out={}", s.shards.display()));
-    println!("study: tokenize -> {}", s.shards.display());
-    crate::tokenize::run(&Config::load(Path::new(&s.tokenize_config), &sets)?)?;
+    let mut sets = tokenize_set.to_vec();
+    sets.push(format!("data.out={}", shards.display()));
+    println!("study: tokenize -> {}", shards.display());
+    crate::tokenize::run(&Config::load(Path::new(tokenize_config), &sets)?)?;
     Ok(())
 }
 
@@ -124,9 +130,20 @@ fn run_cell(cfg: &StudyConfig, cell: &CellSpec, seed: u64, out: &Path, dir: &Pat
     let run_dir = dir.join("run");
     println!("study: cell {} seed {seed} -> {}", cell.id(), run_dir.display());
     crate::schedule::train(Config::load(&s.finetune_config, &sets)?, &run_dir, &SingleProcess)?;
-    let opts = EvalOptions { pictures: 0, mlp_scenes: 0, ..Default::default() };
+    let opts = EvalOptions { pictures: 0, mlp_scenes: 0, shards: s.eval_shards.display().to_string(), ..Default::default() };
     let (clips, constant_velocity) = clip_scores(&run_dir, &opts)?;
     Ok(CellResult { spec: cell.clone(), seed, clips, constant_velocity, seconds: t0.elapsed().as_secs_f64() })
+}
+
+/// The synthetic world of `study.eval_shards` (None without a held-out split).
+fn held_out_split(cfg: &StudyConfig) -> Result<Option<crate::world::SynthConfig>> {
+    let dir = &cfg.study.eval_shards;
+    if dir.as_os_str().is_empty() {
+        return Ok(None);
+    }
+    let ds = crate::data::shards::ShardDataset::open(dir, false).with_context(|| format!("study.eval_shards = {}", dir.display()))?;
+    let world = serde_json::from_value(ds.index.meta["synth"].clone()).map_err(|e| anyhow::anyhow!("study.eval_shards = {}: the shard meta has no usable `synth` config ({e}): expected shards of the synthetic world", dir.display()))?;
+    Ok(Some(world))
 }
 
 /// Writes the table, the claims and the plots; returns the Markdown table's path.
@@ -135,7 +152,16 @@ fn write_outputs(cfg: &StudyConfig, results: &[CellResult], out: &Path) -> Resul
     let claims = table::claims(cfg, results);
     let scenes = results.first().map_or(0, |r| r.clips.len());
     let mut md = format!("# pwm study\n\n{} cell(s) × {} seed(s), each evaluated on the same {scenes} held-out scenes.\n\n", cfg.cells().len(), cfg.study.seeds);
+    let split = held_out_split(cfg)?;
+    if let Some(world) = &split {
+        let ids: Vec<u64> = results.first().map(|r| r.clips.iter().map(|c| c.clip).collect()).unwrap_or_default();
+        let mix = crate::world::scenario::mix(world, ids.iter().map(|&c| c as usize));
+        md.push_str(&table::split_line(&cfg.study.eval_shards, world, &mix));
+    }
     md.push_str(&table::markdown(&rows, &claims));
+    if let Some(world) = split.filter(|w| w.scenario == crate::world::ScenarioMode::Anticipation) {
+        md.push_str(&table::by_scenario(cfg, results, |clip| crate::world::scenario::Scenario::of_scene(&world, clip as usize)));
+    }
     let base = cfg.base();
     let l2 = |c: &CellSpec| rows.iter().find(|r| r.cell == c.id()).and_then(|r| r.metrics[0].1);
     let cv = rows.iter().find(|r| r.spec.is_none()).and_then(|r| r.metrics[0].1);

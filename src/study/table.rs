@@ -1,8 +1,10 @@
 //! The study's table (Markdown + JSON) and the three claims of the paper checked on it.
 
 use super::grid::{CellSpec, FrameLoss, StudyConfig};
-use super::stats::{difference, estimate, Estimate};
+use super::claim::{check, Claim};
+use super::stats::{estimate, Estimate};
 use crate::planner::evaluate::ClipScore;
+use crate::world::scenario::{mix_text, Scenario};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 
@@ -34,19 +36,6 @@ pub struct Row {
     pub seeds: usize,
     pub scenes: usize,
     pub metrics: Vec<(String, Option<Estimate>)>,
-}
-
-/// A claim of the paper and whether this study supports it (L2, default protocol).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Claim {
-    pub claim: String,
-    pub better: String,
-    pub worse: String,
-    /// L2 and collision of `better` minus `worse` (negative = the claim's direction).
-    pub l2_diff: Option<Estimate>,
-    pub collision_diff: Option<Estimate>,
-    /// `held`, `reversed` or `not resolved` (the L2 interval contains 0).
-    pub verdict: String,
 }
 
 /// Seeds × scenes table of `metric` for `cell`'s runs.
@@ -82,11 +71,9 @@ pub fn rows(cfg: &StudyConfig, results: &[CellResult]) -> Vec<Row> {
 pub fn compare(cfg: &StudyConfig, results: &[CellResult], claim: &str, better: &CellSpec, worse: &CellSpec) -> Option<Claim> {
     let (a, b) = (better.id(), worse.id());
     let get = |id: &str, m: usize| values(results, id, METRICS[m].1);
-    let l2 = difference(&get(&a, 0), &get(&b, 0), cfg.study.bootstrap, 1);
-    let col = difference(&get(&a, 2), &get(&b, 2), cfg.study.bootstrap, 1);
-    let l2 = l2?;
-    let verdict = if l2.hi < 0.0 { "held" } else if l2.lo > 0.0 { "reversed" } else { "not resolved" };
-    Some(Claim { claim: claim.into(), better: a, worse: b, l2_diff: Some(l2), collision_diff: col, verdict: verdict.into() })
+    let (l2a, l2b, ca, cb) = (get(&a, 0), get(&b, 0), get(&a, 2), get(&b, 2));
+    let c = check(claim, &a, &b, (&l2a, &l2b), (&ca, &cb), cfg.study.bootstrap);
+    c.verdict.is_some().then_some(c)
 }
 
 /// The paper's three claims, each where the grid has both cells: forecasting (the base horizon,
@@ -130,8 +117,65 @@ pub fn claims_markdown(claims: &[Claim]) -> String {
     let mut md = String::from("| claim | cells compared | ΔL2 (m) | Δcollision (%) | verdict |\n|---|---|---|---|---|\n");
     for c in claims {
         let show = |e: &Option<Estimate>| e.map_or("–".into(), |e| e.show(3));
-        let _ = writeln!(md, "| {} | {} − {} | {} | {} | **{}** |", c.claim, c.better, c.worse, show(&c.l2_diff), show(&c.collision_diff), c.verdict);
+        let verdict = c.verdict.map_or("not measured", |v| v.word());
+        let _ = writeln!(md, "| {} | {} − {} | {} | {} | **{verdict}** |", c.claim, c.better, c.worse, show(&c.l2_diff), show(&c.collision_diff));
     }
-    md.push_str("\nΔ = first cell minus second, paired over the same seeds and scenes; a claim holds when the whole 95 % interval of ΔL2 is below 0.\n");
+    md.push_str("\nΔ = first cell minus second, paired over the same seeds and scenes; a claim holds when the whole 95 % interval of ΔL2 is below 0, is not held when it is above 0, and is inconclusive when it contains 0.\n");
     md
+}
+
+/// The line that names the held-out split and, for an anticipation split, its scenario mix.
+pub fn split_line(dir: &std::path::Path, world: &crate::world::SynthConfig, mix: &[(Scenario, usize)]) -> String {
+    let what = if mix.is_empty() { "random traffic".to_string() } else { format!("anticipation scenarios: {}", mix_text(mix)) };
+    format!("Held-out split: `{}` (synthetic world seed {}, {} scenes; {what}).\n\n", dir.display(), world.seed, world.scenes)
+}
+
+/// L2 (default protocol) of every cell on the scenes of each scenario, with 95 % intervals.
+pub fn by_scenario(cfg: &StudyConfig, results: &[CellResult], scenario_of: impl Fn(u64) -> Option<Scenario>) -> String {
+    let mut md = String::from("\nL2 (m, ST-P3 avg) by scenario of the held-out split:\n\n| cell |");
+    for k in Scenario::ALL {
+        let _ = write!(md, " {} |", k.name());
+    }
+    md.push_str("\n|---|");
+    md.push_str(&"---|".repeat(Scenario::ALL.len()));
+    md.push('\n');
+    for c in cfg.cells() {
+        let id = c.id();
+        let mut runs: Vec<&CellResult> = results.iter().filter(|r| r.spec.id() == id).collect();
+        if runs.is_empty() {
+            continue;
+        }
+        runs.sort_by_key(|r| r.seed);
+        let _ = write!(md, "| {id} |");
+        for k in Scenario::ALL {
+            let table: Vec<Vec<f64>> = runs.iter().map(|r| r.clips.iter().filter(|s| scenario_of(s.clip) == Some(k)).map(|s| s.l2_default).collect()).collect();
+            let _ = write!(md, " {} |", estimate(&table, cfg.study.bootstrap, 0).map_or("–".into(), |e| e.show(3)));
+        }
+        md.push('\n');
+    }
+    md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::{ScenarioMode, SynthConfig};
+
+    #[test]
+    fn the_held_out_split_reports_its_scenario_mix_and_l2_per_scenario() {
+        let world = SynthConfig { scenario: ScenarioMode::Anticipation, scenes: 9, seed: 5, ..Default::default() };
+        let mix = crate::world::scenario::mix(&world, 0..9);
+        let line = split_line(std::path::Path::new("shards/anticipation"), &world, &mix);
+        assert!(line.contains("`shards/anticipation`") && line.contains("9 scenes") && line.contains("3 lead vehicle brakes, 3 cut-in, 3 crossing pedestrian"), "{line}");
+        assert!(split_line(std::path::Path::new("x"), &SynthConfig::default(), &[]).contains("random traffic"));
+        // Scene k has L2 = its scenario's number (0, 1, 2): each column shows exactly it.
+        let cfg = StudyConfig::default();
+        let clip = |k: u64| ClipScore { clip: k, l2_default: (k % 3) as f64, l2_uniad: 0.0, collision_default: 0.0, collision_uniad: 0.0, forecast_psnr_db: None };
+        let clips: Vec<ClipScore> = (0..9).map(clip).collect();
+        let results = vec![CellResult { spec: cfg.base(), seed: 0, clips: clips.clone(), constant_velocity: clips, seconds: 0.0 }];
+        let md = by_scenario(&cfg, &results, |c| Scenario::of_scene(&world, c as usize));
+        assert!(md.contains("| lead vehicle brakes | cut-in | crossing pedestrian |"), "{md}");
+        let row = format!("| {} | 0.000 [0.000, 0.000] | 1.000 [1.000, 1.000] | 2.000 [2.000, 2.000] |", cfg.base().id());
+        assert!(md.contains(&row), "{md}");
+    }
 }

@@ -64,6 +64,17 @@ impl Default for OpenDvExportConfig {
     }
 }
 
+/// What the scenes of a world are made of.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ScenarioMode {
+    /// Cut-ins and hard brakes at their probabilities, pedestrians wherever crossings are.
+    #[default]
+    Random,
+    /// Every scene carries one forced event the ego must react to (`world::scenario`).
+    Anticipation,
+}
+
 /// The synthetic driving world. Every scene is a pure function of `(seed, scene index)` and of
 /// this config, so scenes can be generated in parallel and regenerated on demand.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -111,6 +122,12 @@ pub struct SynthConfig {
     pub cut_in_prob: f64,
     /// Probability per scene that the vehicle ahead of the ego brakes hard.
     pub hard_brake_prob: f64,
+    /// `random` or `anticipation` (a held-out split where each scene forces a lead vehicle's
+    /// braking, a cut-in or a crossing pedestrian; the probabilities above are then unused).
+    pub scenario: ScenarioMode,
+    /// Scene seconds [from, to] in which an anticipation scene's forced event starts: set it
+    /// around the planner's current frame, so that the onset is seen and the reaction planned.
+    pub event_window_s: [f64; 2],
     /// Lowest ego cruise target (m/s).
     pub ego_speed_min: f64,
     /// Highest ego cruise target (m/s).
@@ -147,6 +164,8 @@ impl Default for SynthConfig {
             ego_lane_change_rate: 0.05,
             cut_in_prob: 0.4,
             hard_brake_prob: 0.35,
+            scenario: ScenarioMode::Random,
+            event_window_s: [0.25, 0.75],
             ego_speed_min: 5.0,
             ego_speed_max: 14.0,
             scenery: true,
@@ -205,6 +224,11 @@ impl SynthConfig {
             if !(0.0..=100.0).contains(&v) {
                 bail!("synth.{name} = {v} must lie in [0, 100]");
             }
+        }
+        let [w0, w1] = self.event_window_s;
+        let render_end = self.frames_per_scene as f64 / self.fps as f64;
+        if !(w0.is_finite() && w1.is_finite() && 0.0 <= w0 && w0 <= w1 && w1 <= render_end) {
+            bail!("synth.event_window_s = [{w0}, {w1}]: expected 0 <= from <= to <= the rendered length ({render_end} s)");
         }
         let k = self.nuscenes.keyframe_hz;
         if k == 0 || !self.fps.is_multiple_of(k) {

@@ -22,13 +22,14 @@ pub mod populate;
 pub mod raster;
 pub mod render;
 pub mod road;
+pub mod scenario;
 pub mod scene;
 pub mod sim;
 pub mod style;
 pub mod truth;
 pub mod writer;
 
-pub use config::{NuScenesExportConfig, OpenDvExportConfig, Resolution, SynthConfig};
+pub use config::{NuScenesExportConfig, OpenDvExportConfig, Resolution, ScenarioMode, SynthConfig};
 pub use scene::{generate_scene, Frame, Scene, SceneSim};
 pub use truth::{BoxTruth, FrameTruth, MapTruth, CMD_LEFT, CMD_RIGHT, CMD_STRAIGHT};
 pub use writer::{bench_frames_per_second, write_dataset, Format, Summary};

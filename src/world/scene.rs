@@ -62,6 +62,9 @@ impl SceneSim {
     pub fn new(cfg: &SynthConfig, index: usize) -> Result<Self> {
         cfg.validate().context("invalid synthetic-world config")?;
         let sim = simulate(cfg, index);
+        if let Some(sc) = sim.scenario.filter(|s| s.t_event.is_none()) {
+            bail!("synthetic scene {index}: its `{}` scenario did not happen inside synth.event_window_s = {:?} with the ego braking in {} attempts; widen the window or move it later in the scene", sc.kind.name(), cfg.event_window_s, sc.attempts);
+        }
         let renderer = Renderer::new(&sim, Style::for_scene(cfg.seed, index, sim.weather));
         Ok(SceneSim { index, sim, renderer, camera_hi: Camera::for_resolution(cfg.hi), camera_lo: Camera::for_resolution(cfg.lo) })
     }

@@ -10,6 +10,7 @@ use super::geom::{rng_for, Pose2};
 use super::map::{generate_map, MapParams, RoadMap};
 use super::populate::{spawn_pedestrians, spawn_scenery, spawn_statics, spawn_vehicles, Clearance};
 use super::caption::Weather;
+use super::scenario::{force, occurrence, Scenario, ScenarioOutcome, Setup, MAX_ATTEMPTS, REACTION_DECEL};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -67,6 +68,8 @@ pub enum Event {
     HardBrake { t: f64, id: usize },
     /// Vehicle `id` cuts in front of the ego from time `t`.
     CutIn { t: f64, id: usize },
+    /// Pedestrian `id` steps onto a crossing ahead of the ego (within 80 m) at time `t`.
+    PedestrianCrossing { t: f64, id: usize },
 }
 
 /// All frames of a simulated scene.
@@ -84,6 +87,8 @@ pub struct Simulation {
     pub events: Vec<Event>,
     /// Light and weather (render style and captions).
     pub weather: Weather,
+    /// The forced event of an anticipation scene (`synth.scenario`), None otherwise.
+    pub scenario: Option<ScenarioOutcome>,
 }
 
 struct World {
@@ -102,9 +107,31 @@ struct World {
     ego_lane_change_rate: f64,
 }
 
-/// Simulates scene `index` of the dataset described by `cfg`.
+/// Simulates scene `index` of the dataset described by `cfg`. An anticipation scene
+/// (`synth.scenario`) is simulated again with fresh streams until its forced event happened in
+/// the window and the ego reacted (see `world::scenario`); `scenario.t_event` is None when no
+/// attempt managed it.
 pub fn simulate(cfg: &SynthConfig, index: usize) -> Simulation {
-    let mut rng = rng_for(cfg.seed, index, "map");
+    let Some(kind) = Scenario::of_scene(cfg, index) else { return simulate_attempt(cfg, index, None) };
+    let mut attempt = 0;
+    loop {
+        let mut sim = simulate_attempt(cfg, index, Some((kind, attempt)));
+        attempt += 1;
+        let seen = occurrence(cfg, kind, &sim).filter(|&(_, decel)| decel >= REACTION_DECEL);
+        if seen.is_some() || attempt == MAX_ATTEMPTS {
+            sim.scenario = Some(ScenarioOutcome { kind, t_event: seen.map(|s| s.0), ego_decel: seen.map_or(0.0, |s| s.1), attempts: attempt });
+            return sim;
+        }
+    }
+}
+
+fn simulate_attempt(cfg: &SynthConfig, index: usize, forced: Option<(Scenario, usize)>) -> Simulation {
+    // Random streams per purpose; an anticipation scene's attempts draw fresh ones.
+    let stream = |purpose: &str| match forced {
+        None => rng_for(cfg.seed, index, purpose),
+        Some((_, a)) => rng_for(cfg.seed, index, &format!("{purpose}#{a}")),
+    };
+    let mut rng = stream("map");
     let frames = cfg.simulated_frames();
     let total_t = frames as f64 / cfg.fps as f64 + WARMUP_S;
     let params = MapParams {
@@ -113,24 +140,31 @@ pub fn simulate(cfg: &SynthConfig, index: usize) -> Simulation {
         crossing_prob: cfg.crossing_prob,
     };
     let yaw0 = rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI);
-    let map = generate_map(&mut rng, &params, yaw0);
+    let mut map = generate_map(&mut rng, &params, yaw0);
     let clear = Clearance::new(&map);
     let scenery = if cfg.scenery { spawn_scenery(&mut rng, &map, &clear) } else { Vec::new() };
 
-    let mut arng = rng_for(cfg.seed, index, "agents");
+    let mut arng = stream("agents");
     let fwd = map.layout.forward_lanes();
     let ego_lane = arng.gen_range(fwd.clone());
     let ego_s = arng.gen_range(15.0..30.0);
     let speed_limit = arng.gen_range(9.0..14.0);
     let mut next_id = 0;
-    let vehicles = spawn_vehicles(&mut arng, cfg, &map, ego_s, ego_lane, speed_limit, &mut next_id);
-    let peds = spawn_pedestrians(&mut arng, cfg, &map, &mut next_id);
+    let mut vehicles = spawn_vehicles(&mut arng, cfg, &map, ego_s, ego_lane, speed_limit, &mut next_id);
+    let mut peds = spawn_pedestrians(&mut arng, cfg, &map, &mut next_id);
     let statics = spawn_statics(&mut arng, cfg, &map, &clear, &mut next_id);
     let render_end = cfg.frames_per_scene as f64 / cfg.fps as f64;
-    let cut_in_at = arng.gen_bool(cfg.cut_in_prob).then(|| arng.gen_range(0.0..(render_end - 1.0).max(0.1)));
-    let brake_at = arng.gen_bool(cfg.hard_brake_prob).then(|| arng.gen_range(0.0..(render_end - 0.5).max(0.1)));
-    let mut erng = rng_for(cfg.seed, index, "ego");
+    let mut cut_in_at = arng.gen_bool(cfg.cut_in_prob).then(|| arng.gen_range(0.0..(render_end - 1.0).max(0.1)));
+    let mut brake_at = arng.gen_bool(cfg.hard_brake_prob).then(|| arng.gen_range(0.0..(render_end - 0.5).max(0.1)));
+    let mut erng = stream("ego");
     let v_init = erng.gen_range(cfg.ego_speed_min..=cfg.ego_speed_max);
+    let mut ego_lane_change_rate = cfg.ego_lane_change_rate;
+    if let Some((kind, _)) = forced {
+        // Only the forced event, and an ego that keeps its lane (it must react, not swerve).
+        let setup = Setup { map: &mut map, vehicles: &mut vehicles, peds: &mut peds, next_id: &mut next_id, ego_s, ego_lane, ego_v: v_init, warmup_s: WARMUP_S };
+        let script = force(&mut arng, cfg, kind, setup).unwrap_or_default();
+        (cut_in_at, brake_at, ego_lane_change_rate) = (script.cut_in_at, script.brake_at, 0.0);
+    }
     let ego = Ego::new(&mut erng, &map, ego_s, ego_lane, v_init, (cfg.ego_speed_min, cfg.ego_speed_max), (-WARMUP_S, total_t));
 
     let mut w = World {
@@ -146,7 +180,7 @@ pub fn simulate(cfg: &SynthConfig, index: usize) -> Simulation {
         render_end,
         events: Vec::new(),
         lane_change_rate: cfg.agent_lane_change_rate,
-        ego_lane_change_rate: cfg.ego_lane_change_rate,
+        ego_lane_change_rate,
     };
     let dt = 1.0 / (cfg.fps as f64 * cfg.substeps as f64);
     let warm_steps = (WARMUP_S / dt).round() as usize;
@@ -166,12 +200,12 @@ pub fn simulate(cfg: &SynthConfig, index: usize) -> Simulation {
         ego_states.push(w.ego_state());
         objects.push(w.object_states());
     }
-    let weather = match rng_for(cfg.seed, index, "weather").gen_range(0..10) {
+    let weather = match stream("weather").gen_range(0..10) {
         0..=4 => Weather::Clear,
         5..=7 => Weather::Overcast,
         _ => Weather::Dusk,
     };
-    Simulation { map: w.map, ego: ego_states, objects, scenery, events: w.events, weather }
+    Simulation { map: w.map, ego: ego_states, objects, scenery, events: w.events, weather, scenario: None }
 }
 
 /// Whether two lateral positions overlap for vehicles of widths `wa`, `wb`.
@@ -384,6 +418,10 @@ impl World {
                         && self.vehicles.iter().all(|v| v.parked || safe_for(v.front(), v.dir, v.v, v.s - v.dir * v.size[0] / 2.0));
                     if all_ok {
                         self.peds[pi].phase = PedPhase::Crossing;
+                        let ahead = c.s - self.ego.front();
+                        if (0.0..80.0).contains(&ahead) {
+                            self.events.push(Event::PedestrianCrossing { t: self.t, id: self.peds[pi].id });
+                        }
                     }
                 }
                 PedPhase::Crossing => {
