@@ -8,7 +8,7 @@ use std::path::Path;
 fn shipped_configs_parse_and_their_sections_type_check() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
     let mut checked = 0;
-    for sub in ["debug", "paper"] {
+    for sub in ["debug", "paper", "study"] {
         for entry in std::fs::read_dir(root.join(sub)).unwrap() {
             let path = entry.unwrap().path();
             if path.extension().and_then(|e| e.to_str()) != Some("toml") {
@@ -18,7 +18,7 @@ fn shipped_configs_parse_and_their_sections_type_check() {
             let name = path.file_name().unwrap().to_string_lossy().to_string();
             let r: anyhow::Result<()> = (|| {
                 match (cfg.run.schedule.as_str(), name.as_str()) {
-                    (_, "tokenize.toml") => drop(cfg.section::<pwm::tokenize::TokenizeConfig>("data")?),
+                    (_, n) if n == "tokenize.toml" || n.starts_with("tokenize_") => drop(cfg.section::<pwm::tokenize::TokenizeConfig>("data")?),
                     ("engine", _) => drop(cfg.section::<pwm::schedule::test_lm::TestLmConfig>("model")?),
                     ("tokenizer", _) => {
                         let t: pwm::image_tokenizer::TokenizerConfig = cfg.section("tokenizer")?;
@@ -52,7 +52,13 @@ fn shipped_configs_parse_and_their_sections_type_check() {
             checked += 1;
         }
     }
-    assert!(checked >= 13, "only {checked} configs found");
+    assert!(checked >= 15, "only {checked} configs found");
+    // The study grid parses, and its held-out split is the anticipation world.
+    let grid = pwm::study::grid::StudyConfig::load(&root.join("study/grids/cpu.toml"), &[]).unwrap();
+    assert!(grid.cells().len() >= 8);
+    let held_out = Config::load(&root.join(&grid.study.eval_tokenize_config["configs/".len()..]), &[]).unwrap();
+    let data: pwm::tokenize::TokenizeConfig = held_out.section("data").unwrap();
+    assert_eq!(data.synth.scenario, pwm::world::ScenarioMode::Anticipation);
 }
 
 /// The paper's headline rows (docs/PAPER-READINGS.md): nuScenes without and with ego status
