@@ -301,7 +301,7 @@ pub fn clip_scores(checkpoint: &Path, opts: &EvalOptions) -> Result<(Vec<ClipSco
     let world = world_of(&p)?;
     let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
     let planned = plan_clips(&p, opts.clips)?;
-    let cases = cases_of(&world, &planned, p.builder.data.waypoints, false)?;
+    let cases = cases_of(&p, world.as_ref(), &planned, p.builder.data.waypoints, false)?;
     let one = |case: &EvalCase, pred: &[[f64; 3]], clip: u64, psnr: Option<f64>| -> Result<ClipScore> {
         let m = score(std::slice::from_ref(case), &[pred.to_vec()], &opts.scoring)?;
         let v = |h: &crate::eval::Horizons| h.avg.unwrap_or(f64::NAN);
@@ -309,7 +309,12 @@ pub fn clip_scores(checkpoint: &Path, opts: &EvalOptions) -> Result<(Vec<ClipSco
     };
     let (mut ours, mut cv) = (Vec::new(), Vec::new());
     for (c, case) in planned.iter().zip(&cases) {
-        let psnr = match forecast_frames(&p, &world, &painter, std::slice::from_ref(c))? {
+        // Forecast PSNR needs the rendered ground truth: synthetic shards only.
+        let forecast = match &world {
+            Some(w) => forecast_frames(&p, w, &painter, std::slice::from_ref(c))?,
+            None => None,
+        };
+        let psnr = match forecast {
             Some((pred, real, _)) => Some(crate::image_tokenizer::quality::psnr(&pred, &real, 1.0)?),
             None => None,
         };
