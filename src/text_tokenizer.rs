@@ -76,6 +76,11 @@ impl TextTokenizer {
         Ok(self.inner.encode(text, false).map_err(|e| anyhow!("tokenizing {text:?}: {e}"))?.get_ids().to_vec())
     }
 
+    /// Whether `other` maps every token to the same id (shards tokenised by the two agree).
+    pub fn same_ids(&self, other: &TextTokenizer) -> bool {
+        self.eot_id == other.eot_id && self.inner.get_vocab(true) == other.inner.get_vocab(true)
+    }
+
     pub fn decode(&self, ids: &[u32]) -> Result<String> {
         self.inner.decode(ids, true).map_err(|e| anyhow!("decoding {} ids: {e}", ids.len()))
     }
@@ -134,5 +139,7 @@ mod tests {
         assert_eq!(back.encode("the ego vehicle").unwrap(), t.encode("the ego vehicle").unwrap());
         assert_eq!(back.vocab_size(), t.vocab_size());
         assert_eq!(back.eot_id(), 1);
+        assert!(back.same_ids(&t));
+        assert!(!TextTokenizer::train_word_level(["The ego vehicle stops."], 100).unwrap().same_ids(&t));
     }
 }

@@ -1,5 +1,6 @@
 //! `pwm data synth`: the synthetic driving world written to disk in one of its layouts.
 //! `pwm data scenes`: the planning scenes a dataset reader builds, as JSON lines.
+//! `pwm data text` / `pwm data captions`: the language corpora of pretraining → token shards.
 
 use crate::world::{write_dataset, Format, SynthConfig};
 use anyhow::{anyhow, Context, Result};
@@ -49,4 +50,77 @@ pub fn scenes(format: &str, root: &Path, split: &str, filter: Option<&Path>) -> 
     out.flush()?;
     eprintln!("{} scenes from {} logs ({} skipped for missing CAM_F0 images)", ds.scenes.len(), ds.logs, ds.missing_images);
     Ok(())
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TextArgs {
+    /// A corpus file (.parquet, .jsonl, .jsonl.zst) or a directory searched for them.
+    #[arg(long)]
+    pub input: std::path::PathBuf,
+    /// The text tokenizer (`tokenizer.json`; Phi-1.5's for real runs, the one of the video
+    /// shards pretraining pairs these with).
+    #[arg(long)]
+    pub tokenizer: std::path::PathBuf,
+    #[arg(long)]
+    pub out: std::path::PathBuf,
+    /// Tokens per packed sequence.
+    #[arg(long, default_value_t = 2048)]
+    pub seq_len: usize,
+    /// Parquet column / JSON key holding the documents.
+    #[arg(long, default_value = "text")]
+    pub field: String,
+    #[arg(long, default_value_t = 4096)]
+    pub records_per_shard: usize,
+    /// Replace the shards of another dataset found in --out.
+    #[arg(long)]
+    pub replace: bool,
+}
+
+/// `pwm data text`: prints the counts as one JSON line.
+pub fn text(a: &TextArgs) -> Result<()> {
+    let job = crate::tokenize::text_corpus::TextShardsJob {
+        input: a.input.clone(),
+        field: a.field.clone(),
+        tokenizer: a.tokenizer.clone(),
+        out: a.out.clone(),
+        seq_len: a.seq_len,
+        records_per_shard: a.records_per_shard,
+        replace: a.replace,
+    };
+    let stats = crate::tokenize::text_corpus::build_text_shards(&job)?;
+    super::emit(&format!("{}\n", serde_json::to_string(&stats)?))
+}
+
+#[derive(clap::Args, Debug)]
+pub struct CaptionArgs {
+    /// A webdataset .tar, a directory of them, or a folder with captions.jsonl / metadata.jsonl.
+    #[arg(long)]
+    pub input: std::path::PathBuf,
+    /// The video shards (from `pwm tokenize`) whose image codec, context resolution and text
+    /// tokenizer the captions shards must share.
+    #[arg(long)]
+    pub like: std::path::PathBuf,
+    #[arg(long)]
+    pub out: std::path::PathBuf,
+    /// Caption tokens kept per image (longer captions are cut, and counted).
+    #[arg(long, default_value_t = 128)]
+    pub max_caption_tokens: usize,
+    #[arg(long, default_value_t = 4096)]
+    pub records_per_shard: usize,
+    #[arg(long)]
+    pub replace: bool,
+}
+
+/// `pwm data captions`: prints the counts as one JSON line.
+pub fn captions(a: &CaptionArgs) -> Result<()> {
+    let job = crate::tokenize::caption_corpus::CaptionShardsJob {
+        input: a.input.clone(),
+        like: a.like.clone(),
+        out: a.out.clone(),
+        max_caption_tokens: a.max_caption_tokens,
+        records_per_shard: a.records_per_shard,
+        replace: a.replace,
+    };
+    let stats = crate::tokenize::caption_corpus::build_caption_shards(&job)?;
+    super::emit(&format!("{}\n", serde_json::to_string(&stats)?))
 }

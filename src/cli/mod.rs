@@ -142,6 +142,12 @@ pub enum DataCommand {
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
     },
+    /// A text corpus (FineWeb-style Parquet, JSONL, .jsonl.zst) → packed `text` token shards
+    /// for pretraining's text task (docs/data/text.md).
+    Text(data::TextArgs),
+    /// An image-caption corpus (img2dataset webdataset tars, or a folder with captions.jsonl)
+    /// → `captions` token shards for pretraining's captioning task (docs/data/captions.md).
+    Captions(data::CaptionArgs),
     /// Print the planning scenes a dataset reader builds, one JSON object per line (NAVSIM:
     /// token, waypoints, command, ego vector, agents, CAM_F0 paths).
     Scenes {
@@ -213,6 +219,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Ckpt { command: CkptCommand::Inspect { dir, json } } => ckpt::inspect(&dir, json),
         Command::Data { command: DataCommand::Synth { out, scenes, seed, format, config, set } } => data::synth(&out, scenes, seed, &format, config.as_deref(), &set),
         Command::Data { command: DataCommand::Scenes { format, root, split, filter } } => data::scenes(&format, &root, &split, filter.as_deref()),
+        Command::Data { command: DataCommand::Text(args) } => data::text(&args),
+        Command::Data { command: DataCommand::Captions(args) } => data::captions(&args),
         Command::Tokenize { config, set } => {
             let cfg = Config::load(&config, &set)?;
             crate::observe::init_logging(&cfg.logging, 0);

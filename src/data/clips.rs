@@ -14,6 +14,8 @@ pub const VIDEO_CLIPS: &str = "video_clips";
 #[derive(Debug, Clone)]
 pub struct ClipTokens {
     pub layout: VocabLayout,
+    /// The sizes the layout is made from (what shards that go with these record).
+    pub vocab: VocabConfig,
     /// Frames per clip.
     pub frames: usize,
     /// Codes of one high-resolution context frame.
@@ -33,6 +35,7 @@ impl ClipTokens {
         let vocab: VocabConfig = serde_json::from_value(meta["vocab"].clone()).map_err(|e| anyhow!("{dir}: shard meta `vocab`: {e}"))?;
         Ok(Self {
             layout: VocabLayout::new(&vocab)?,
+            vocab: vocab.clone(),
             frames: meta_count(ds, "frames")?,
             context_tokens: meta_count(ds, "context_tokens")?,
             dynamic_tokens: meta_count(ds, "dynamic_tokens")?,

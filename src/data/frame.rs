@@ -12,12 +12,17 @@ use std::path::Path;
 /// Decodes `path` and returns it resized + centre-cropped to `res`.
 pub fn load_frame(path: &Path, res: Resolution) -> Result<RgbImage> {
     let bytes = std::fs::read(path).with_context(|| format!("reading image {}", path.display()))?;
+    decode_frame(&bytes, &format!("image {}", path.display()), res)
+}
+
+/// Decodes the encoded image `bytes` (`what` names it in errors) resized + centre-cropped to `res`.
+pub fn decode_frame(bytes: &[u8], what: &str, res: Resolution) -> Result<RgbImage> {
     let is_jpeg = bytes.starts_with(&[0xFF, 0xD8]);
     // JPEG decoders are lenient with missing data; a complete file ends with the EOI marker.
     if is_jpeg && !bytes.ends_with(&[0xFF, 0xD9]) {
-        bail!("image {} is a truncated JPEG (no end-of-image marker, {} bytes)", path.display(), bytes.len());
+        bail!("{what} is a truncated JPEG (no end-of-image marker, {} bytes)", bytes.len());
     }
-    let img = image::load_from_memory(&bytes).with_context(|| format!("decoding image {}", path.display()))?.to_rgb8();
+    let img = image::load_from_memory(bytes).with_context(|| format!("decoding {what}"))?.to_rgb8();
     Ok(resize_center_crop(&img, res))
 }
 

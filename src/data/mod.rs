@@ -4,6 +4,8 @@
 pub mod clips;
 pub mod ego;
 pub mod frame;
+pub mod image_captions;
+pub mod language_shards;
 pub mod loader;
 pub mod mix;
 pub mod navsim;
@@ -11,3 +13,4 @@ pub mod nuscenes;
 pub mod opendv;
 pub mod sampler;
 pub mod shards;
+pub mod text_corpus;

@@ -178,6 +178,11 @@ impl ShardWriter {
         Ok(())
     }
 
+    /// The index `meta`, for what is known only once every record is in (counts, skips).
+    pub fn meta_mut(&mut self) -> &mut serde_json::Value {
+        &mut self.index.meta
+    }
+
     /// Writes the last shard and the index (atomically); returns the index.
     pub fn finish(mut self) -> Result<ShardIndex> {
         self.flush()?;

@@ -3,6 +3,7 @@
 
 pub mod finetune;
 pub mod pretrain;
+pub mod pretrain_streams;
 pub mod setup;
 pub mod test_lm;
 pub mod tokenizer;

@@ -2,25 +2,27 @@
 //! the Dynamic Focal Loss, mixed 3:1:1 by batch with image captioning and text language
 //! modelling (loss weights 1.0 / 0.5 / 0.5).
 //!
-//! Data: one `video_clips` shard dataset (from `pwm tokenize`). Every task draws clips from it
-//! with its own stream: video takes a random window of `clip_frames` frames (context frames once
-//! every `context_every`), captioning a random frame's context codes and caption, text a random
-//! caption. The last `eval_clips` clips are held out for evaluation.
+//! Data: three streams, each with its own shards, cursor and epoch
+//! ([`super::pretrain_streams`]): video takes a random window of `clip_frames` frames of the
+//! `video_clips` shards (context frames once every `context_every`); captioning reads
+//! `captions` shards and text `text` shards, or, when those are not given, a random frame's
+//! context codes and caption of a clip and a random caption. The last `eval_clips` clips and
+//! the last `eval_records` records of each language shard set are held out for evaluation.
 //! Shapes: B batch, L sequence, V vocabulary.
 
+use super::pretrain_streams::{open_language, SampleShape, Source, Stream};
 use super::setup::{self, ClipShards, Placement};
 use crate::config::Config;
 use crate::data::loader::{Loader, LoaderSpec};
 use crate::data::mix::TaskMix;
+use crate::data::language_shards::{CAPTIONS, TEXT};
 use crate::data::sampler::StreamPosition;
-use crate::data::shards::{Record, ShardDataset};
 use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::loss::{dynamic_focal_loss, dynamic_focal_loss_at, shifted_cross_entropy_at, DflConfig};
 use crate::model::{Phi, PhiConfig};
 use crate::observe::MetricsSink;
-use crate::sequence::{build_caption_sample, build_text_sample, build_video_sample, collate, Batch, Sample, VideoFrame, VideoSeqConfig};
-use crate::text_tokenizer::TextTokenizer;
+use crate::sequence::{collate, Batch, Sample, VideoSeqConfig};
 use crate::vocab::VocabLayout;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -28,6 +30,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 use tch::{nn, Device, Kind, Tensor};
+use tracing::info;
 
 /// `[data]` of the pretraining schedule.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -35,19 +38,36 @@ use tch::{nn, Device, Kind, Tensor};
 pub struct PretrainData {
     /// Token shards of `video_clips` (from `pwm tokenize`).
     pub shards: PathBuf,
+    /// Token shards of `captions` (from `pwm data captions --like <shards>`) for the captioning
+    /// task; empty = the clips' own frames and captions.
+    pub caption_shards: PathBuf,
+    /// Token shards of `text` (from `pwm data text`) for the text task; empty = the clips'
+    /// captions.
+    pub text_shards: PathBuf,
     /// Frames per video sample (paper: 24 of the 40-frame clips).
     pub clip_frames: usize,
     /// A high-resolution context frame enters every this many frames (10 = once per second).
     pub context_every: usize,
     /// Clips held out (the last ones) for evaluation.
     pub eval_clips: usize,
+    /// Records held out (the last ones) of each of `caption_shards` and `text_shards`.
+    pub eval_records: usize,
     /// Batches prefetched per task stream.
     pub prefetch: usize,
 }
 
 impl Default for PretrainData {
     fn default() -> Self {
-        Self { shards: PathBuf::from("checkpoints/shards/synthetic"), clip_frames: 24, context_every: 10, eval_clips: 8, prefetch: 2 }
+        Self {
+            shards: PathBuf::from("checkpoints/shards/synthetic"),
+            caption_shards: PathBuf::new(),
+            text_shards: PathBuf::new(),
+            clip_frames: 24,
+            context_every: 10,
+            eval_clips: 8,
+            eval_records: 8,
+            prefetch: 2,
+        }
     }
 }
 
@@ -117,30 +137,21 @@ impl Objective {
     }
 }
 
-/// Builds the sample of `task` from clip record `rec`; `draw` seeds the random window/frame.
-fn make_sample(task: Objective, rec: &Record, layout: &VocabLayout, seq: &VideoSeqConfig, clip_frames: usize, text: &TextTokenizer, draw: u64) -> Result<Sample> {
-    let ctx = rec["context"].ints()?;
-    let dynamic = rec["dynamic"].ints()?;
-    let captions: Vec<&str> = rec["captions"].text()?.lines().collect();
-    let frames = captions.len();
-    let pick = |n: usize| (splitmix64(draw) % n.max(1) as u64) as usize;
-    let (nc, nd) = (seq.context_tokens, seq.dynamic_tokens);
-    let codes = |v: &[i64], f: usize, n: usize| v[f * n..(f + 1) * n].iter().map(|&c| c as u32).collect::<Vec<u32>>();
-    match task {
-        Objective::Video => {
-            let start = pick(frames - clip_frames + 1);
-            let ctx_at = seq.context_frames(clip_frames);
-            let fr: Vec<VideoFrame> = (0..clip_frames)
-                .map(|i| VideoFrame { dynamic: codes(dynamic, start + i, nd), context: ctx_at.contains(&i).then(|| codes(ctx, start + i, nc)) })
-                .collect();
-            build_video_sample(layout, seq, &fr)
-        }
-        Objective::Caption => {
-            let f = pick(frames);
-            build_caption_sample(layout, &codes(ctx, f, nc), &text.encode(captions[f])?)
-        }
-        Objective::Text => build_text_sample(layout, &text.encode(captions[pick(frames)])?),
+/// Each task's stream: video from the clips; captioning and text from their own shards when
+/// `data.caption_shards` / `data.text_shards` are set, else from the clips (and the log says so).
+fn open_streams(file: &str, data: &PretrainData, clips: &ClipShards, model: &PhiConfig) -> Result<BTreeMap<Objective, Stream>> {
+    let from_clips = Stream { source: Source::Clips(Arc::clone(&clips.dataset)), n_train: clips.n_train };
+    let mut streams = BTreeMap::from([(Objective::Video, from_clips.clone())]);
+    for (task, key, dir, kind) in [(Objective::Caption, "caption_shards", &data.caption_shards, CAPTIONS), (Objective::Text, "text_shards", &data.text_shards, TEXT)] {
+        let stream = if dir.as_os_str().is_empty() {
+            info!("data.{key} is not set: the `{}` task reads the video clips' own captions", task.name());
+            from_clips.clone()
+        } else {
+            open_language(file, key, dir, kind, clips, data.eval_records, model)?
+        };
+        streams.insert(task, stream);
     }
+    Ok(streams)
 }
 
 /// PWM pretraining.
@@ -148,14 +159,12 @@ pub struct PretrainTask {
     vs: nn::VarStore,
     model: Phi,
     layout: VocabLayout,
-    seq: VideoSeqConfig,
+    shape: SampleShape,
     sched: PretrainSchedule,
-    data: PretrainData,
-    dataset: Arc<ShardDataset>,
-    text: Arc<TextTokenizer>,
+    /// Each task's stream.
+    streams: BTreeMap<Objective, Stream>,
     mix: TaskMix<Objective>,
     loaders: BTreeMap<Objective, Loader<Sample>>,
-    n_train: u64,
     device: Device,
 }
 
@@ -165,13 +174,15 @@ impl PretrainTask {
         let data: PretrainData = cfg.section("data")?;
         let sched: PretrainSchedule = cfg.section("schedule")?;
         let mut model_cfg: PhiConfig = cfg.section("model")?;
-        let ClipShards { dataset, tokens, text, n_train } = ClipShards::open(&file, &data.shards, data.eval_clips)?;
+        let clips = ClipShards::open(&file, &data.shards, data.eval_clips)?;
+        let tokens = clips.tokens.clone();
         setup::fit_vocab(&file, &mut model_cfg, tokens.layout.total())?;
         if data.clip_frames == 0 || data.clip_frames > tokens.frames {
             bail!("config {file}: key `data.clip_frames` = {} must be in 1..={} (frames per clip in the shards)", data.clip_frames, tokens.frames);
         }
         let seq = VideoSeqConfig { context_tokens: tokens.context_tokens, dynamic_tokens: tokens.dynamic_tokens, context_every: data.context_every };
         setup::check_positions(&file, "video", seq.sequence_len(data.clip_frames), &model_cfg)?;
+        let streams = open_streams(&file, &data, &clips, &model_cfg)?;
         model_cfg.validate().with_context(|| format!("config {file}"))?;
         sched.validate(&file)?;
         cfg.resolve_section("model", &model_cfg)?;
@@ -180,16 +191,19 @@ impl PretrainTask {
 
         let (vs, model) = setup::seeded_var_store(cfg.run.seed, at, |root| Phi::new(root, &model_cfg))?;
         let layout = tokens.layout;
+        let shape = SampleShape { layout: layout.clone(), seq, clip_frames: data.clip_frames, text: Arc::clone(&clips.text) };
         let mix = TaskMix::new(&[(Objective::Video, sched.mix_video), (Objective::Caption, sched.mix_caption), (Objective::Text, sched.mix_text)])?;
+        let ratio = format!("{}:{}:{}", sched.mix_video, sched.mix_caption, sched.mix_text);
         let mut loaders = BTreeMap::new();
         for (t, task) in Objective::ALL.into_iter().enumerate() {
-            let (ds, layout, seq, text, frames) = (Arc::clone(&dataset), layout.clone(), seq.clone(), Arc::clone(&text), data.clip_frames);
+            let (stream, shape) = (streams[&task].clone(), shape.clone());
+            info!("pretraining stream `{}` ({ratio} video:caption:text): {}", task.name(), stream.describe());
             let seed = cfg.run.seed ^ ((t as u64 + 1) << 32);
-            let sample = Arc::new(move |i: u64, pos: u64| make_sample(task, &ds.get(i)?, &layout, &seq, frames, &text, splitmix64(seed ^ pos)));
-            let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank: at.rank, world: at.world, prefetch: data.prefetch };
+            let sample = Arc::new(move |i: u64, pos: u64| stream.sample(task, i, &shape, splitmix64(seed ^ pos)));
+            let spec = LoaderSpec { len: streams[&task].n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank: at.rank, world: at.world, prefetch: data.prefetch };
             loaders.insert(task, Loader::new(spec, sample)?);
         }
-        Ok(Self { vs, model, layout, seq, sched, data, dataset, text, mix, loaders, n_train, device: at.device })
+        Ok(Self { vs, model, layout, shape, sched, streams, mix, loaders, device: at.device })
     }
 
     fn weight(&self, task: Objective) -> f64 {
@@ -214,10 +228,8 @@ impl PretrainTask {
     /// Held-out next-frame metrics: token accuracy vs the copy-previous-frame baseline, and
     /// accuracy on the tokens that changed.
     fn video_eval(&self) -> Result<BTreeMap<String, f64>> {
-        let mut samples = Vec::new();
-        for i in self.n_train..self.dataset.len() {
-            samples.push(make_sample(Objective::Video, &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, 0)?);
-        }
+        let stream = &self.streams[&Objective::Video];
+        let samples = stream.eval_range().map(|i| stream.sample(Objective::Video, i, &self.shape, 0)).collect::<Result<Vec<_>>>()?;
         let b = collate(&samples, &self.layout, None, self.device)?;
         let logits = tch::no_grad(|| self.model.forward(&b.ids_BL, Some(&b.mask_B1LL)))?;
         let dyn_range = self.layout.dynamic_range();
@@ -241,10 +253,8 @@ impl PretrainTask {
     }
 
     fn text_eval(&self, task: Objective) -> Result<f64> {
-        let mut samples = Vec::new();
-        for i in self.n_train..self.dataset.len() {
-            samples.push(make_sample(task, &self.dataset.get(i)?, &self.layout, &self.seq, self.data.clip_frames, &self.text, i)?);
-        }
+        let stream = &self.streams[&task];
+        let samples = stream.eval_range().map(|i| stream.sample(task, i, &self.shape, i)).collect::<Result<Vec<_>>>()?;
         let b = collate(&samples, &self.layout, None, self.device)?;
         Ok(tch::no_grad(|| self.loss(task, &b))?.double_value(&[]))
     }
@@ -283,8 +293,17 @@ impl Task for PretrainTask {
         Ok(m)
     }
 
+    /// Per stream: the cursor (samples consumed by all ranks together, so a run resumes on any
+    /// world size), the epoch it is in, and the training records it cycles over.
     fn state(&self) -> serde_json::Value {
-        let pos: BTreeMap<&str, StreamPosition> = self.loaders.iter().map(|(k, l)| (k.name(), l.position())).collect();
+        let pos: BTreeMap<&str, serde_json::Value> = self
+            .loaders
+            .iter()
+            .map(|(k, l)| {
+                let (p, records) = (l.position(), self.streams[k].n_train);
+                (k.name(), serde_json::json!({ "cursor": p.cursor, "epoch": p.epoch(records), "records": records }))
+            })
+            .collect();
         serde_json::json!({ "mix_cursor": self.mix.cursor, "streams": pos })
     }
 
@@ -292,7 +311,13 @@ impl Task for PretrainTask {
         self.mix.cursor = state["mix_cursor"].as_u64().context("pretraining state has no `mix_cursor`")?;
         for (task, l) in self.loaders.iter_mut() {
             let k = task.name();
-            let pos: StreamPosition = serde_json::from_value(state["streams"][k].clone()).with_context(|| format!("pretraining state: stream `{k}`"))?;
+            let saved = &state["streams"][k];
+            let pos: StreamPosition = serde_json::from_value(saved.clone()).with_context(|| format!("pretraining state: stream `{k}`"))?;
+            // Checkpoints before the streams had their own shards do not record their size.
+            let records = self.streams[task].n_train;
+            if let Some(was) = saved["records"].as_u64().filter(|&was| was != records) {
+                bail!("pretraining state: stream `{k}` cycled over {was} training records, its shards now give {records} ({}); resuming would read other data", self.streams[task].describe());
+            }
             l.restore(pos);
         }
         Ok(())

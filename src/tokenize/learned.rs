@@ -81,6 +81,16 @@ impl LearnedCodec {
         })
     }
 
+    /// Context codes of high-resolution images, `[N · Nc]` (the captioning corpus's images go
+    /// through Q_h alone, as Show-o's captioning layout takes them).
+    pub fn encode_images(&self, hi: &[RgbImage]) -> Result<Vec<i64>> {
+        let device = self.tok.high_vs.device();
+        tch::no_grad(|| {
+            let t = Tensor::stack(&hi.iter().map(to_tensor).collect::<Vec<_>>(), 0).to_device(device);
+            Ok(Vec::<i64>::try_from(self.tok.encode_context(&t)?.codes_BN.reshape([-1]))?)
+        })
+    }
+
     /// Low-resolution frames of dynamic codes [F, Nd] given the clip's context codes [T, Nc].
     pub fn decode_dynamic(&self, context_codes: &[Vec<i64>], dynamic: &[Vec<i64>]) -> Result<Vec<RgbImage>> {
         let t = self.context_frames();

@@ -13,10 +13,12 @@
 //! - `tokenizer.json`: the text tokenizer (trained on the captions unless one is given);
 //! - the shard index's `meta` records the vocabulary layout the codes and text ids belong to.
 
+pub mod caption_corpus;
 pub mod learned;
 pub mod out_dir;
 pub mod painter;
 pub mod patch;
+pub mod text_corpus;
 
 use crate::config::Config;
 use crate::data::ego::{EgoRow, EGO_FIELDS};

@@ -9,8 +9,8 @@ use anyhow::{bail, Result};
 use std::path::Path;
 use tracing::info;
 
-/// Meta keys that do not make a dataset another one.
-const INCIDENTAL_META: [&str; 1] = ["code_version"];
+/// Meta keys that do not make a dataset another one (`stats`: what reading a corpus counted).
+const INCIDENTAL_META: [&str; 2] = ["code_version", "stats"];
 
 fn is_shard_file(name: &str) -> bool {
     name.starts_with("shard-") && name.ends_with(".safetensors")
