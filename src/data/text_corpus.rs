@@ -125,7 +125,7 @@ fn jsonl_documents(file: &Path, reader: impl BufRead, field: &str, take: &mut dy
         let v: serde_json::Value = serde_json::from_str(&line).map_err(|e| anyhow!("{}: not a JSON object ({e})", at()))?;
         match v.get(field) {
             None | Some(serde_json::Value::Null) => take(None)?,
-            Some(serde_json::Value::String(s)) => take(Some(s))?,
+            Some(serde_json::Value::String(s)) => take(Some(s.as_str()))?,
             Some(other) => bail!("{}: field `{field}` is {}, expected a string", at(), json_kind(other)),
         }
     }
@@ -161,7 +161,7 @@ fn parquet_documents(file: &Path, field: &str, take: &mut dyn FnMut(Option<&str>
         let value = row.get_column_iter().next().map(|(_, v)| v);
         match value {
             None | Some(Field::Null) => take(None)?,
-            Some(Field::Str(s)) => take(Some(s))?,
+            Some(Field::Str(s)) => take(Some(s.as_str()))?,
             Some(Field::Bytes(b)) => take(Some(std::str::from_utf8(b.data()).map_err(|_| anyhow!("{} row {n}: column `{field}` is not UTF-8 text", file.display()))?))?,
             Some(other) => bail!("{} row {n}: column `{field}` holds {other:?}, expected a string", file.display()),
         }

@@ -109,7 +109,7 @@ pub fn build_caption_shards(job: &CaptionShardsJob) -> Result<CaptionShardsStats
     let mut writer = ShardWriter::create(&job.out, CAPTIONS, fields, meta, job.records_per_shard)?;
     let mut stats = CaptionShardsStats::default();
     let mut batch: Vec<CaptionPair> = Vec::with_capacity(BATCH_IMAGES);
-    let mut flush = |batch: &mut Vec<CaptionPair>, writer: &mut ShardWriter, stats: &mut CaptionShardsStats| -> Result<()> {
+    let flush = |batch: &mut Vec<CaptionPair>, writer: &mut ShardWriter, stats: &mut CaptionShardsStats| -> Result<()> {
         let decoded: Vec<Result<RgbImage>> = batch.par_iter().map(|p| decode_frame(&p.image, &p.origin, like.resolution)).collect();
         let mut kept = Vec::new();
         for (pair, img) in batch.drain(..).zip(decoded) {
