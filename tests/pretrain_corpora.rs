@@ -66,6 +66,7 @@ fn pretrain_sets(dir: &Path, extra: &[&str]) -> Vec<String> {
         "train.steps=10".into(),
         "train.batch_size=2".into(),
         "train.log_every=1".into(),
+        "optim.warmup_steps=2".into(),
         "train.eval_every=5".into(),
         "checkpoint.every=5".into(),
         "checkpoint.keep=5".into(),
@@ -96,7 +97,7 @@ fn train(run: &Path, sets: &[String]) -> String {
 /// The pretraining task's state in a checkpoint (rank 0's).
 fn task_state(run: &Path, step: u64) -> serde_json::Value {
     let m: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join(format!("checkpoints/step-{step:08}/manifest.json"))).unwrap()).unwrap();
-    m["ranks"][0]["state"].clone()
+    m["ranks"][0].clone()
 }
 
 /// Per logged step, the losses of the three tasks.
@@ -186,7 +187,9 @@ fn three_sources_tokenize_pretrain_at_three_one_one_and_resume() {
     let e = fails(&["data", "text", "--input", bad.join("x.parquet").to_str().unwrap(), "--tokenizer", tokenizer.to_str().unwrap(), "--out", dir.join("o").to_str().unwrap()], "no `text` column");
     assert!(e.contains("x.parquet"), "{e}");
     let mut tar = std::fs::read(&tars[0]).unwrap();
-    tar[1024 + 150] ^= 0x55;
+    let mut archive = tar::Archive::new(std::fs::File::open(&tars[0]).unwrap());
+    let second = archive.entries().unwrap().nth(1).unwrap().unwrap().raw_header_position() as usize;
+    tar[second + 150] ^= 0x55; // inside the second member's header checksum
     std::fs::write(bad.join("00000.tar"), tar).unwrap();
     fails(&["data", "captions", "--input", bad.to_str().unwrap(), "--like", video.to_str().unwrap(), "--out", dir.join("o").to_str().unwrap()], "is corrupt");
 
@@ -240,7 +243,7 @@ fn three_sources_tokenize_pretrain_at_three_one_one_and_resume() {
     }
 
     // Only video shards: the language tasks read the clips' captions, and the log says so.
-    let log = train(&dir.join("video-only"), &pretrain_sets(dir, &["train.steps=1"]));
+    let log = train(&dir.join("video-only"), &pretrain_sets(dir, &["train.steps=2"]));
     assert!(log.contains("data.caption_shards is not set") && log.contains("data.text_shards is not set"), "{log}");
     // Shards of another tokenizer are refused at start, naming the key.
     let other_tok = dir.join("other-tok.json");

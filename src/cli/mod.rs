@@ -219,8 +219,14 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Ckpt { command: CkptCommand::Inspect { dir, json } } => ckpt::inspect(&dir, json),
         Command::Data { command: DataCommand::Synth { out, scenes, seed, format, config, set } } => data::synth(&out, scenes, seed, &format, config.as_deref(), &set),
         Command::Data { command: DataCommand::Scenes { format, root, split, filter } } => data::scenes(&format, &root, &split, filter.as_deref()),
-        Command::Data { command: DataCommand::Text(args) } => data::text(&args),
-        Command::Data { command: DataCommand::Captions(args) } => data::captions(&args),
+        Command::Data { command: DataCommand::Text(args) } => {
+            crate::observe::init_logging(&Default::default(), 0);
+            data::text(&args)
+        }
+        Command::Data { command: DataCommand::Captions(args) } => {
+            crate::observe::init_logging(&Default::default(), 0);
+            data::captions(&args)
+        }
         Command::Tokenize { config, set } => {
             let cfg = Config::load(&config, &set)?;
             crate::observe::init_logging(&cfg.logging, 0);
