@@ -1,5 +1,5 @@
 //! `pwm bench data`: synthetic frames per second and loader batches per second from
-//! memory-mapped token shards.
+//! memory-mapped token shards; then the language corpora ([`super::corpora`]).
 
 use super::emit;
 use crate::data::loader::{Loader, LoaderSpec};
@@ -16,7 +16,8 @@ const DYN: i64 = 28;
 
 pub fn run(device: &str) -> Result<()> {
     world_frames(device)?;
-    loader_batches(device)
+    loader_batches(device)?;
+    super::corpora::run(device)
 }
 
 /// Synthetic frames per second, both resolutions, rendering only (no disk).

@@ -20,6 +20,7 @@
 //! 66690) or a tiny one with a small vocabulary and the SAME sequence layouts (for CPU checks).
 
 mod checkpoint;
+mod corpora;
 mod cuda_mem;
 mod data;
 pub mod flops;
