@@ -4,6 +4,8 @@
 pub mod clips;
 pub mod ego;
 pub mod frame;
+pub mod image_captions;
+pub mod language_shards;
 pub mod loader;
 pub mod mix;
 pub mod navsim;
@@ -13,3 +15,4 @@ pub mod planning_truth;
 pub mod sampler;
 pub mod shards;
 pub mod window;
+pub mod text_corpus;
