@@ -42,7 +42,8 @@ fn check_line(line: &Value, bench: &str, implementation: &str) {
     assert!(line["params"].as_i64().unwrap() > 0 && line["seq_len"].as_i64().unwrap() > 0, "{line}");
     if bench == "plan" {
         assert_eq!(line["answer_tokens"], 20, "{line}");
-        assert_eq!(line["forward_calls"], 34, "{line}");
+        // prefill + 20 answer tokens + the end of text + seed and 11 forecast frames + the queries.
+        assert_eq!(line["forward_calls"], 35, "{line}");
     }
 }
 

@@ -165,12 +165,13 @@ def random_text(g, v, n):
 
 
 def planning_sequence(g, v, prompt=28, history=11, future=11, answer=20, num_act=7, queries=6):
-    """The nuScenes planning sample (src/sequence/planning.rs) and its slot positions."""
+    """The nuScenes planning sample (src/sequence/planning.rs) and its slot positions. `future`
+    counts the forecast frames; the future block holds one more, the input-only seed frame."""
     s = Seq()
     s.causal([v.mmu, v.t2d])
     s.causal(random_text(g, v, prompt))
     s.block([v.soi] + ctx_codes(g, v) + [v.eoi])
-    frames = random_frames(g, v, history + future)
+    frames = random_frames(g, v, history + future + 1)
     for codes in frames[:history]:
         s.block(dyn_ids(v, codes))
     s.block([v.soi] + ctx_codes(g, v) + [v.eoi])

@@ -95,7 +95,7 @@ impl Engine<'_> {
         let (mut t, resumed) = self.restore(&store, task)?;
 
         let lr_curve = LrCurve::from_config(&cfg.optim, cfg.train.steps);
-        let mut sink = if rank == 0 { Some(MetricsSink::open(self.run_dir, cfg.logging.tensorboard, resumed.then_some(t.ts.step))?) } else { None };
+        let mut sink = if rank == 0 { Some(MetricsSink::open(self.run_dir, cfg.logging.tensorboard, t.ts.step)?) } else { None };
         let progress = Progress::new(&cfg.run.name, cfg.train.steps, cfg.logging.progress && rank == 0);
         progress.set_position(t.ts.step);
         let stop_at = if cfg.train.stop_at > 0 { cfg.train.stop_at.min(cfg.train.steps) } else { cfg.train.steps };

@@ -44,18 +44,21 @@ pub struct StepRecord {
 
 /// Rewrites a JSON-lines file (atomically) without the records whose `step` is after `step`
 /// and without lines that do not parse; leaves it alone when there is nothing to drop.
-fn keep_records_through(path: &Path, step: u64) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+/// Keeps the records of `path` up to `step` (and drops a torn last line); returns how many went.
+fn keep_records_through(path: &Path, step: u64) -> Result<usize> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(0) };
     let keep = |line: &&str| serde_json::from_str::<serde_json::Value>(line).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step);
     let kept: Vec<&str> = text.lines().filter(keep).collect();
-    if kept.len() == text.lines().count() && (text.is_empty() || text.ends_with('\n')) {
-        return Ok(());
+    let dropped = text.lines().count() - kept.len();
+    if dropped == 0 && (text.is_empty() || text.ends_with('\n')) {
+        return Ok(0);
     }
     let mut out = kept.join("\n");
     if !out.is_empty() {
         out.push('\n');
     }
-    crate::io::durable::write_atomic(path, out.as_bytes())
+    crate::io::durable::write_atomic(path, out.as_bytes())?;
+    Ok(dropped.max(1))
 }
 
 /// Where step records go: `metrics.jsonl` always, TensorBoard when enabled.
@@ -66,18 +69,16 @@ pub struct MetricsSink {
 }
 
 impl MetricsSink {
-    /// Opens the sinks of a run that starts (fresh or resumed) after step `start_step`. Records
-    /// of later steps, written by an earlier process that went further before it died or was
-    /// rewound, are dropped first (as is a line torn by a crash or a full disk), so replayed
-    /// steps are not logged twice; TensorBoard gets a purge marker to the same effect.
-    ///
-    /// `resumed_at` is the step of the checkpoint a resumed run continues from; a fresh run
-    /// (`None`) replays nothing and keeps every record already there.
-    pub fn open(run_dir: &Path, tensorboard: bool, resumed_at: Option<u64>) -> Result<Self> {
-        if let Some(step) = resumed_at {
-            for name in [METRICS_LOG, EVAL_LOG] {
-                keep_records_through(&run_dir.join(name), step)?;
-            }
+    /// Opens the sinks of a run that starts (fresh or resumed) after step `start_step` (0 for a
+    /// fresh start). Records of later steps, written by an earlier process that went further
+    /// before it died or was rewound, are dropped first (as is a line torn by a crash or a full
+    /// disk), so replayed steps are not logged twice. That includes a fresh start over a run
+    /// that was killed before its first checkpoint: it trains those steps again. TensorBoard gets
+    /// a purge marker to the same effect whenever there can be something to purge.
+    pub fn open(run_dir: &Path, tensorboard: bool, start_step: u64) -> Result<Self> {
+        let mut dropped = 0;
+        for name in [METRICS_LOG, EVAL_LOG] {
+            dropped += keep_records_through(&run_dir.join(name), start_step)?;
         }
         let path = run_dir.join(METRICS_LOG);
         let jsonl = OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
@@ -86,8 +87,8 @@ impl MetricsSink {
         let tb = match tensorboard {
             true => {
                 let mut w = EventWriter::create(&run_dir.join(TENSORBOARD_DIR))?;
-                if let Some(step) = resumed_at {
-                    w.purge_from(step + 1)?;
+                if start_step > 0 || dropped > 0 {
+                    w.purge_from(start_step + 1)?;
                 }
                 Some(w)
             }
