@@ -26,11 +26,13 @@ struct PlanOptions {
     /// Token shards to plan on instead of the run's `data.shards`.
     shards: String,
     bev: crate::eval::BevConfig,
+    /// Clips planned at once (1 = the batch-1 loop with CUDA graphs).
+    batch_size: usize,
 }
 
 impl Default for PlanOptions {
     fn default() -> Self {
-        Self { clips: 2, device: DeviceSetting::Cpu, out: String::new(), shards: String::new(), bev: Default::default() }
+        Self { clips: 2, device: DeviceSetting::Cpu, out: String::new(), shards: String::new(), bev: Default::default(), batch_size: 1 }
     }
 }
 
@@ -40,7 +42,7 @@ pub fn run(checkpoint: &Path, sets: &[String]) -> Result<()> {
     let p = LoadedPlanner::load(checkpoint, resolve_device(opts.device, 0)?, shards)?;
     let world = world_of(&p)?;
     let dir = output_dir(&p, &opts.out, "plan")?;
-    let planned = plan_clips(&p, opts.clips.max(1))?;
+    let planned = plan_clips(&p, opts.clips.max(1), opts.batch_size)?;
     let cases = cases_of(&p, world.as_ref(), &planned, p.builder.data.waypoints, false)?;
     let cv: Vec<_> = cases.iter().map(|c| constant_velocity(c, true)).collect();
     let painter = FramePainter::from_meta(&p.dataset.index.meta)?;

@@ -23,7 +23,8 @@ use anyhow::{bail, Context, Result};
 use tch::{Device, Kind, Tensor};
 use tracing::warn;
 
-/// What a step computes from its hidden states `[1, T, D]`: always a greedy choice, on device.
+/// What a step computes from its hidden states `[1, T, D]` (`[B, T, D]` in the batched planner):
+/// always a greedy choice, on device.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StepHead {
     /// The next image frame's ids `[1, T]`: `sod`, the argmax over dynamic-code ids
@@ -45,9 +46,10 @@ impl StepHead {
                 }
                 let logits = model.lm_head_columns(&h_1TD.f_narrow(1, 1, t - 2)?, codes_lo, codes_n)?;
                 let ids = logits.f_argmax(2, false)?.f_add_scalar(codes_lo)?;
-                let dev = h_1TD.device();
-                let sod_t = Tensor::f_full([1, 1], sod, (Kind::Int64, dev))?;
-                let eod_t = Tensor::f_full([1, 1], eod, (Kind::Int64, dev))?;
+                // Rows of a batch each get their sod / eod (the batched planner runs B > 1).
+                let (dev, b) = (h_1TD.device(), h_1TD.size()[0]);
+                let sod_t = Tensor::f_full([b, 1], sod, (Kind::Int64, dev))?;
+                let eod_t = Tensor::f_full([b, 1], eod, (Kind::Int64, dev))?;
                 Ok(Tensor::f_cat(&[&sod_t, &ids, &eod_t], 1)?)
             }
             StepHead::NextToken { lo, n } => {

@@ -58,6 +58,8 @@ pub struct EvalOptions {
     /// A TorchScript I3D (or any video feature network) mapping `[N, 3, T, 224, 224]` clips in
     /// [−1, 1] to `[N, F]` features: adds the FVD of the forecast clips. Empty = not computed.
     pub i3d_torchscript: String,
+    /// Clips planned at once (1 = the batch-1 loop with CUDA graphs; see [`super::batched`]).
+    pub batch_size: usize,
 }
 
 impl Default for EvalOptions {
@@ -77,6 +79,7 @@ impl Default for EvalOptions {
             bev: BevConfig::default(),
             lpips_weights: String::new(),
             i3d_torchscript: String::new(),
+            batch_size: 1,
         }
     }
 }
@@ -110,11 +113,25 @@ pub struct PlannedClip {
     pub seconds: f64,
 }
 
-/// Plans the first `n` held-out clips (all with n = 0).
-pub fn plan_clips(p: &LoadedPlanner, n: usize) -> Result<Vec<PlannedClip>> {
+/// Plans the first `n` held-out clips (all with n = 0), `batch_size` at a time (each clip's
+/// `seconds` is then its batch's time over the batch size).
+pub fn plan_clips(p: &LoadedPlanner, n: usize, batch_size: usize) -> Result<Vec<PlannedClip>> {
     let clips = p.eval_clips();
     let take = if n == 0 { clips.end - clips.start } else { (n as u64).min(clips.end - clips.start) };
     let mut out = Vec::new();
+    if batch_size > 1 {
+        let all: Vec<u64> = (clips.start..clips.start + take).collect();
+        for chunk in all.chunks(batch_size) {
+            let exs = chunk.iter().map(|&c| p.example(c)).collect::<Result<Vec<_>>>()?;
+            let t0 = Instant::now();
+            let outputs = p.plan_batch(&exs)?;
+            let seconds = t0.elapsed().as_secs_f64() / chunk.len() as f64;
+            for ((&clip, ex), output) in chunk.iter().zip(&exs).zip(outputs) {
+                out.push(PlannedClip { clip, current: ex.current, waypoints: with_headings(&output), output, seconds });
+            }
+        }
+        return Ok(out);
+    }
     let mut decoder = None;
     for clip in clips.start..clips.start + take {
         let ex = p.example(clip)?;
@@ -298,10 +315,10 @@ pub fn clip_scores(checkpoint: &Path, opts: &EvalOptions) -> Result<(Vec<ClipSco
     let device = crate::runtime::resolve_device(opts.device, 0)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
     let p = LoadedPlanner::load(checkpoint, device, shards)?;
-    let world = world_of(&p)?;
+    let world = world_of(&p)?.ok_or_else(|| anyhow!("{}: per-clip scores need a checkpoint fine-tuned on the synthetic world, this one was fine-tuned on real data", checkpoint.display()))?;
     let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
-    let planned = plan_clips(&p, opts.clips)?;
-    let cases = cases_of(&world, &planned, p.builder.data.waypoints, false)?;
+    let planned = plan_clips(&p, opts.clips, opts.batch_size)?;
+    let cases = cases_of(&p, Some(&world), &planned, p.builder.data.waypoints, false)?;
     let one = |case: &EvalCase, pred: &[[f64; 3]], clip: u64, psnr: Option<f64>| -> Result<ClipScore> {
         let m = score(std::slice::from_ref(case), &[pred.to_vec()], &opts.scoring)?;
         let v = |h: &crate::eval::Horizons| h.avg.unwrap_or(f64::NAN);
@@ -340,7 +357,7 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
         Some(d) => { std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?; d.to_path_buf() }
         None => output_dir(&p, &opts.out, "eval")?,
     };
-    let planned = plan_clips(&p, opts.clips)?;
+    let planned = plan_clips(&p, opts.clips, opts.batch_size)?;
     let cases = cases_of(&p, world.as_ref(), &planned, data.waypoints, with_pdm)?;
     let ours: Vec<Vec<[f64; 3]>> = planned.iter().map(|c| c.waypoints.clone()).collect();
     let cv: Vec<Vec<[f64; 3]>> = cases.iter().map(|c| constant_velocity(c, true)).collect();
@@ -352,7 +369,7 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
         if other.eval_clips() != p.eval_clips() || other.builder.eval_current() != p.builder.eval_current() {
             bail!("eval.compare = {}: its held-out clips or evaluation frame differ from {}'s", opts.compare, checkpoint.display());
         }
-        let theirs: Vec<Vec<[f64; 3]>> = plan_clips(&other, opts.clips)?.into_iter().map(|c| c.waypoints).collect();
+        let theirs: Vec<Vec<[f64; 3]>> = plan_clips(&other, opts.clips, opts.batch_size)?.into_iter().map(|c| c.waypoints).collect();
         report.methods.push(score(&cases, &theirs, &opts.scoring)?.named(opts.compare_name.clone()));
     }
     if opts.mlp_scenes > 0 {

@@ -32,7 +32,7 @@ pub struct PlanOutput {
 }
 
 /// The first `n` positions of a sample (its attention spec must not reach past `n`).
-fn prefix(s: &Sample, n: usize) -> Result<Sample> {
+pub(super) fn prefix(s: &Sample, n: usize) -> Result<Sample> {
     if s.attn.horizon[..n].iter().any(|&h| h as usize > n) {
         bail!("planning prefix of {n} tokens cuts through an image block");
     }
@@ -57,17 +57,17 @@ pub fn plan_len(ex: &PlanningExample, max_answer: usize) -> usize {
 }
 
 /// Where the parts of a planning sequence are.
-struct Plan {
+pub(super) struct Plan {
     /// Positions prefilled in one call (up to and including `<|sot|>` of the answer).
-    prefill_end: usize,
+    pub(super) prefill_end: usize,
     /// Tokens of one image frame.
-    frame_len: usize,
+    pub(super) frame_len: usize,
     /// `<|act|>` tokens at the end.
-    n_act: usize,
+    pub(super) n_act: usize,
 }
 
 impl Plan {
-    fn of(ex: &PlanningExample) -> Self {
+    pub(super) fn of(ex: &PlanningExample) -> Self {
         let slots = &ex.slots;
         let n_act = ex.sample.len() - slots.future_frames.last().map_or_else(|| slots.answer.as_ref().map_or(slots.ego.unwrap_or(slots.command) + 1, |a| a.end), |f| f.end);
         let prefill_end = match &slots.answer {

@@ -98,4 +98,12 @@ impl LoadedPlanner {
         let pb = collate_examples(std::slice::from_ref(ex), &self.builder.facts.layout, self.builder.waypoint_dim(), self.device)?;
         plan_with(decoder, &self.model, &self.builder.facts.layout, ex, &pb, self.builder.sched.max_answer_tokens)
     }
+
+    /// Plans `exs` in one batch ([`super::batched::plan_batch`]); output `i` is `exs[i]`'s plan.
+    pub fn plan_batch(&self, exs: &[PlanningExample]) -> Result<Vec<PlanOutput>> {
+        let layout = &self.builder.facts.layout;
+        let pbs = exs.iter().map(|ex| collate_examples(std::slice::from_ref(ex), layout, self.builder.waypoint_dim(), self.device)).collect::<Result<Vec<_>>>()?;
+        let items: Vec<_> = exs.iter().zip(&pbs).collect();
+        super::batched::plan_batch(&self.model, layout, &items, self.builder.sched.max_answer_tokens)
+    }
 }

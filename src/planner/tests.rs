@@ -5,6 +5,7 @@
 use super::config::HeadsConfig;
 use super::example::{collate_examples, PlanningExample};
 use super::heads::PlanningHeads;
+use super::batched::plan_batch;
 use super::infer::plan;
 use super::PlannerModel;
 use crate::model::Phi;
@@ -36,14 +37,19 @@ fn model(layout: &VocabLayout) -> (VarStore, PlannerModel) {
 }
 
 fn example(layout: &VocabLayout, answer: &[u32], future: &[Vec<u32>]) -> PlanningExample {
-    let history = vec![vec![1u32, 2, 3], vec![2, 3, 4]];
+    example_with(layout, &[3, 4, 5], 2, Some(answer), future)
+}
+
+/// An example with its own system prompt, `history_frames` history frames and optional answer.
+fn example_with(layout: &VocabLayout, system_prompt: &[u32], history_frames: usize, answer: Option<&[u32]>, future: &[Vec<u32>]) -> PlanningExample {
+    let history: Vec<Vec<u32>> = (0..history_frames as u32).map(|k| vec![1 + k % 3, 2, 3 + k % 4]).collect();
     let input = PlanningInput {
-        system_prompt: &[3, 4, 5],
+        system_prompt,
         history_context: &[1, 2],
         history: &history,
         current_context: &[3, 4],
         with_ego: true,
-        answer: Some(answer),
+        answer,
         future,
         num_act: 4,
         num_queries: 3,
@@ -118,4 +124,43 @@ fn cached_plan_equals_the_full_forward_of_its_own_output() {
     // prefill + answer tokens (+ eot) + 3 frames + the action chunk.
     let text_calls = out.answer.len() + usize::from(out.answer.last() != Some(&l.eot()));
     assert_eq!(out.forward_calls, 1 + text_calls + 3 + 1);
+}
+
+#[test]
+fn batched_plan_equals_each_batch_1_plan() {
+    let l = layout();
+    let (_vs, m) = model(&l);
+    let future = |k: u32| vec![vec![1u32, 2, 3], vec![4, 5, k % 8], vec![0, k % 8, 2]];
+    // Prompts of three lengths (system prompt and history differ); one example has no answer,
+    // so its row feeds dead columns while the others generate text.
+    let exs = vec![
+        example_with(&l, &[3, 4, 5], 2, Some(&[7, 8]), &future(1)),
+        example_with(&l, &[3, 4, 5, 6, 7, 8, 9], 3, Some(&[7]), &future(2)),
+        example_with(&l, &[5], 1, None, &future(3)),
+    ];
+    let lens: std::collections::BTreeSet<usize> = exs.iter().map(|e| e.sample.len()).collect();
+    assert_eq!(lens.len(), 3, "the prompts differ in length");
+    let pbs: Vec<_> = exs.iter().map(|e| collate_examples(std::slice::from_ref(e), &l, 2, Device::Cpu).unwrap()).collect();
+    let items: Vec<_> = exs.iter().zip(&pbs).collect();
+    let max_answer = 4;
+    let batched = plan_batch(&m, &l, &items, max_answer).unwrap();
+    assert_eq!(batched.len(), 3);
+    for (i, ((ex, pb), got)) in items.iter().zip(&batched).enumerate() {
+        let want = plan(&m, &l, ex, pb, max_answer).unwrap();
+        assert_eq!(got.answer, want.answer, "example {i}: answer");
+        assert_eq!(got.frames, want.frames, "example {i}: forecast frames");
+        assert_eq!(got.forward_calls, want.forward_calls, "example {i}: forward calls");
+        assert_eq!(got.frames.len(), 2, "example {i}: two forecast frames");
+        // fp32 rounding only: the batched kernels sum in another order (planner::batched docs).
+        let diff = got.waypoints.iter().flatten().zip(want.waypoints.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(diff < 1e-5, "example {i}: waypoints differ by {diff}");
+        assert_eq!(got.waypoints.len(), want.waypoints.len());
+    }
+    assert!(batched[2].answer.is_empty() && !batched[0].answer.is_empty(), "the answerless row generated no text");
+    // The order of the batch does not matter.
+    let reversed: Vec<_> = items.iter().rev().copied().collect();
+    let rev = plan_batch(&m, &l, &reversed, max_answer).unwrap();
+    for (a, b) in rev.iter().rev().zip(&batched) {
+        assert_eq!((&a.answer, &a.frames), (&b.answer, &b.frames));
+    }
 }
