@@ -158,4 +158,18 @@ mod tests {
         assert_eq!(super::peak_tflops("NVIDIA A800-SXM4-80GB"), Some(312.0));
         assert_eq!(super::peak_tflops("cpu"), None);
     }
+
+    #[test]
+    fn records_after_the_start_step_are_dropped_on_every_start() {
+        let d = tempfile::tempdir().unwrap();
+        let log = d.path().join(super::METRICS_LOG);
+        let lines = |n: u64| (1..=n).map(|s| format!("{{\"step\":{s}}}\n")).collect::<String>();
+        // Resumed from step 2: step 3 was logged by the process that died, and is replayed.
+        std::fs::write(&log, lines(3)).unwrap();
+        drop(super::MetricsSink::open(d.path(), false, 2).unwrap());
+        assert_eq!(std::fs::read_to_string(&log).unwrap(), lines(2));
+        // A fresh start over a run killed before its first checkpoint trains every step again.
+        drop(super::MetricsSink::open(d.path(), false, 0).unwrap());
+        assert_eq!(std::fs::read_to_string(&log).unwrap(), "");
+    }
 }

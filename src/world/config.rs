@@ -225,9 +225,11 @@ impl SynthConfig {
                 bail!("synth.{name} = {v} must lie in [0, 100]");
             }
         }
+        // The window only matters to anticipation scenes; random scenes (short test scenes
+        // included) never read it.
         let [w0, w1] = self.event_window_s;
         let render_end = self.frames_per_scene as f64 / self.fps as f64;
-        if !(w0.is_finite() && w1.is_finite() && 0.0 <= w0 && w0 <= w1 && w1 <= render_end) {
+        if self.scenario == ScenarioMode::Anticipation && !(w0.is_finite() && w1.is_finite() && 0.0 <= w0 && w0 <= w1 && w1 <= render_end) {
             bail!("synth.event_window_s = [{w0}, {w1}]: expected 0 <= from <= to <= the rendered length ({render_end} s)");
         }
         let k = self.nuscenes.keyframe_hz;
