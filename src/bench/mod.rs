@@ -75,12 +75,19 @@ pub struct BenchArgs {
     /// device time per kernel category and the top kernels (the measured steps stay unprofiled).
     #[arg(long, value_name = "DIR")]
     pub profile: Option<std::path::PathBuf>,
+    /// pretrain / train: the gradient reduction of a data-parallel step, over a one-rank
+    /// communicator (NCCL on CUDA): `none` (default), `after` (all-reduce the flat gradient in
+    /// 25 MiB buckets after backward, as the engine does by default) or `overlap` (buckets
+    /// all-reduced from the gradient hooks during backward, `dist.overlap_grad_reduce`), to
+    /// measure what each costs on one card.
+    #[arg(long, default_value = "none")]
+    pub grad_reduce: String,
 }
 
 impl BenchArgs {
     /// Arguments for `which` on `device` with every other option at its default.
     pub fn new(which: &str, device: &str) -> Self {
-        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None }
+        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None, grad_reduce: "none".into() }
     }
 }
 
@@ -116,6 +123,8 @@ pub struct Ctx {
     pub which: String,
     /// Where `--profile` writes traces (None: no profiling).
     pub profile: Option<std::path::PathBuf>,
+    /// `--grad-reduce`.
+    pub grad_reduce: training::GradReduce,
 }
 
 impl Ctx {
@@ -164,6 +173,7 @@ impl Ctx {
             frames: a.frames,
             which: a.which.clone(),
             profile: a.profile.clone(),
+            grad_reduce: a.grad_reduce.parse()?,
         })
     }
 

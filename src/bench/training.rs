@@ -37,11 +37,15 @@ use crate::sequence::planning::{build_planning_sample, PlanningInput};
 use crate::sequence::{build_video_sample, collate, Batch, VideoFrame, VideoSeqConfig};
 use crate::text_tokenizer::TextTokenizer;
 use crate::vocab::VocabLayout;
+use crate::dist::overlap::OverlapReducer;
+use crate::dist::{all_reduce_buckets, Communicator, NcclComm, SingleProcess};
+use crate::engine::grad_overlap::{backward_reducing, reducer_over};
+use crate::runtime::grad_hooks::GradReadyHooks;
 use anyhow::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{json, Value};
-use tch::{nn, Kind, Tensor};
+use tch::{nn, Device, Kind, Tensor};
 
 /// Seed of every random draw (weights, codes, targets).
 pub const SEED: u64 = 0;
@@ -52,13 +56,58 @@ fn adamw_params() -> AdamWParams {
     AdamWParams { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }
 }
 
+/// `--grad-reduce`: which data-parallel gradient reduction the step carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GradReduce {
+    None,
+    After,
+    Overlap,
+}
+
+impl std::str::FromStr for GradReduce {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "none" => Ok(Self::None),
+            "after" => Ok(Self::After),
+            "overlap" => Ok(Self::Overlap),
+            other => anyhow::bail!("--grad-reduce {other:?}: expected none, after or overlap"),
+        }
+    }
+}
+
+impl GradReduce {
+    fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::After => "after backward",
+            Self::Overlap => "during backward",
+        }
+    }
+}
+
+/// The engine's default bucket size (`dist.bucket_mb = 25`).
+const BUCKET_BYTES: usize = 25 << 20;
+
+/// A one-rank communicator for `--grad-reduce`: NCCL on CUDA (real all-reduce kernels on the
+/// compute stream, as on several cards), the host no-op otherwise.
+fn one_rank_comm(device: Device) -> Result<Box<dyn Communicator>> {
+    Ok(match device {
+        Device::Cuda(gpu) => Box::new(NcclComm::single(gpu, 600.0)?),
+        _ => Box::new(SingleProcess),
+    })
+}
+
 /// The engine's parameter handling: one flat buffer, gradients bound into one flat buffer, the
-/// framework's AdamW (optional).
+/// framework's AdamW (optional), and the gradient reduction of `--grad-reduce`.
 pub struct FlatStep {
     pub flat: FlatParams,
     pub opt: Option<AdamW>,
     lr: f64,
     clip: f64,
+    reduce: GradReduce,
+    comm: Option<Box<dyn Communicator>>,
+    overlap: Option<OverlapReducer>,
 }
 
 impl FlatStep {
@@ -66,7 +115,22 @@ impl FlatStep {
     pub fn new(vars: Vec<(String, Tensor)>, with_optimizer: bool, lr: f64, clip: f64) -> Result<Self> {
         let flat = FlatParams::adopt_padded(vars, default_decay_rule, 1)?;
         let opt = with_optimizer.then(|| AdamW::new(adamw_params(), &flat.data, flat.decay_len, 0..flat.numel(), false));
-        Ok(Self { flat, opt, lr, clip })
+        Ok(Self { flat, opt, lr, clip, reduce: GradReduce::None, comm: None, overlap: None })
+    }
+
+    /// Adds `reduce` to every step, over a one-rank communicator on `device`.
+    pub fn reducing(mut self, reduce: GradReduce, device: Device) -> Result<Self> {
+        if reduce != GradReduce::None {
+            self.comm = Some(one_rank_comm(device)?);
+        }
+        if reduce == GradReduce::Overlap {
+            if !GradReadyHooks::available() {
+                anyhow::bail!("--grad-reduce overlap: this build has no gradient-hook shim (csrc/grad_hooks.cpp did not compile)");
+            }
+            self.overlap = Some(reducer_over(&mut self.flat, BUCKET_BYTES)?);
+        }
+        self.reduce = reduce;
+        Ok(self)
     }
 
     /// Zeroes the flat gradients (before the forward, as the engine does).
@@ -76,8 +140,18 @@ impl FlatStep {
 
     /// Backward of `loss`, then clip and step. Returns the loss (host read).
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<f64> {
-        loss.backward();
-        self.flat.bind_grads();
+        match (&self.comm, &mut self.overlap) {
+            (Some(comm), Some(reducer)) => backward_reducing(comm.as_ref(), reducer, &self.flat, loss)?,
+            (Some(comm), None) => {
+                loss.backward();
+                self.flat.bind_grads();
+                all_reduce_buckets(comm.as_ref(), &mut self.flat.grad, BUCKET_BYTES)?;
+            }
+            _ => {
+                loss.backward();
+                self.flat.bind_grads();
+            }
+        }
         if let Some(opt) = &mut self.opt {
             let mut grad = self.flat.grad.narrow(0, 0, self.flat.numel());
             let norm = grad_norm(&grad).double_value(&[]);
@@ -125,6 +199,7 @@ pub fn random_clip(rng: &mut ChaCha8Rng, layout: &VocabLayout, seq: &VideoSeqCon
 fn step_fields(ctx: &Ctx, stepper: &FlatStep, timing: &super::Timing, last_loss: f64) -> Value {
     json!({
         "optimizer": stepper.optimizer_name(),
+        "grad_reduce": stepper.reduce.name(),
         "logits": "supervised",
         "steps": ctx.steps,
         "warmup": ctx.warmup,
@@ -182,7 +257,7 @@ pub fn pretrain(ctx: &Ctx) -> Result<()> {
     let vs = var_store(ctx);
     let model = Phi::new(&vs.root(), &cfg)?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 1e-4, 1.0)?;
+    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 1e-4, 1.0)?.reducing(ctx.grad_reduce, ctx.device)?;
     let dfl = DflConfig::default();
     let mut probe = MemProbe::start(ctx.device);
     let mut last_loss = f64::NAN;
@@ -302,7 +377,7 @@ pub fn train(ctx: &Ctx) -> Result<()> {
     let vs = var_store(ctx);
     let model = planner_model(&vs, &cfg, ctx.size, &nl, &layout)?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 3e-5, 4.0)?;
+    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 3e-5, 4.0)?.reducing(ctx.grad_reduce, ctx.device)?;
     // The schedule's defaults are the nuScenes weights with DFL on.
     let sched = FinetuneSchedule::default();
     let mut probe = MemProbe::start(ctx.device);

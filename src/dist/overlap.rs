@@ -111,6 +111,11 @@ impl OverlapReducer {
         Ok(())
     }
 
+    /// Buckets of the plan.
+    pub fn buckets(&self) -> usize {
+        self.plan.buckets()
+    }
+
     /// Passes finished so far.
     pub fn passes(&self) -> u64 {
         self.passes

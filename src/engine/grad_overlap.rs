@@ -26,11 +26,18 @@ pub fn reducer_for(cfg: &Config, comm: &dyn Communicator, flat: &mut FlatParams,
         warn!("dist.overlap_grad_reduce: this build has no gradient-hook shim (csrc/grad_hooks.cpp); gradients are reduced after backward");
         return Ok(None);
     }
+    let reducer = reducer_over(flat, crate::dist::bucket_bytes(&cfg.dist)?)?;
+    info!(buckets = reducer.buckets(), "gradient buckets are reduced during backward (dist.overlap_grad_reduce)");
+    Ok(Some(reducer))
+}
+
+/// The reducer over `flat`'s gradient in buckets of `bucket_bytes`, with every gradient pointed
+/// into the flat buffer (shared by the engine and `pwm bench --grad-reduce overlap`).
+pub fn reducer_over(flat: &mut FlatParams, bucket_bytes: usize) -> Result<OverlapReducer> {
     flat.preset_grads()?;
     let elt = flat.kind().elt_size_in_bytes();
-    let plan = BucketPlan::new(flat.padded_len() as usize, elt, crate::dist::bucket_bytes(&cfg.dist)?, &flat.spans())?;
-    info!(buckets = plan.buckets(), "gradient buckets are reduced during backward (dist.overlap_grad_reduce)");
-    Ok(Some(OverlapReducer::new(plan)))
+    let plan = BucketPlan::new(flat.padded_len() as usize, elt, bucket_bytes, &flat.spans())?;
+    Ok(OverlapReducer::new(plan))
 }
 
 /// `loss.backward()` with each gradient bucket all-reduced (summed over ranks) as soon as all

@@ -2,7 +2,7 @@
 //! precision, checkpoint and logging plumbing. Schedules plug in through [`Task`].
 
 pub mod agreement;
-mod grad_overlap;
+pub mod grad_overlap;
 pub mod run_dir;
 pub mod run_lock;
 pub mod state;

@@ -47,6 +47,9 @@ pub struct StudySection {
     /// Stop after this many cells were run in this invocation (0 = run them all): what an
     /// interrupted study looks like, for tests.
     pub stop_after_cells: usize,
+    /// Where every pretraining, fine-tuning and evaluation runs (`cpu`, `cuda`, `cuda:N`): set
+    /// as `run.device` of the runs and as the evaluation's device.
+    pub device: crate::config::DeviceSetting,
 }
 
 impl Default for StudySection {
@@ -69,6 +72,7 @@ impl Default for StudySection {
             bootstrap: 1000,
             design: Design::OneAtATime,
             stop_after_cells: 0,
+            device: crate::config::DeviceSetting::Cpu,
         }
     }
 }

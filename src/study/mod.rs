@@ -104,7 +104,7 @@ fn pretraining(cfg: &StudyConfig, level: &str, seed: u64, out: &Path) -> Result<
     let done = out.join("pretrain").join(format!("{level}-seed{seed}.done"));
     if !done.is_file() {
         let mut sets = cfg.study.pretrain_set.clone();
-        sets.extend([format!("data.shards={}", cfg.study.shards.display()), format!("train.steps={steps}"), format!("run.seed={seed}"), format!("run.name=study-pretrain-{level}-seed{seed}")]);
+        sets.extend([format!("data.shards={}", cfg.study.shards.display()), format!("train.steps={steps}"), format!("run.seed={seed}"), format!("run.name=study-pretrain-{level}-seed{seed}"), format!("run.device={}", cfg.study.device)]);
         println!("study: pretrain {level} (seed {seed}, {steps} steps) -> {}", dir.display());
         crate::schedule::train(Config::load(&cfg.study.pretrain_config, &sets)?, &dir, &SingleProcess)?;
         crate::io::durable::write_atomic(&done, b"done\n")?;
@@ -125,12 +125,13 @@ fn run_cell(cfg: &StudyConfig, cell: &CellSpec, seed: u64, out: &Path, dir: &Pat
         format!("data.eval_clips={}", s.eval_clips),
         format!("run.seed={seed}"),
         format!("run.name=study-{}-seed{seed}", cell.id()),
+        format!("run.device={}", s.device),
     ]);
     sets.extend(cell.finetune_sets());
     let run_dir = dir.join("run");
     println!("study: cell {} seed {seed} -> {}", cell.id(), run_dir.display());
     crate::schedule::train(Config::load(&s.finetune_config, &sets)?, &run_dir, &SingleProcess)?;
-    let opts = EvalOptions { pictures: 0, mlp_scenes: 0, shards: s.eval_shards.display().to_string(), ..Default::default() };
+    let opts = EvalOptions { pictures: 0, mlp_scenes: 0, shards: s.eval_shards.display().to_string(), device: s.device, ..Default::default() };
     let (clips, constant_velocity) = clip_scores(&run_dir, &opts)?;
     Ok(CellResult { spec: cell.clone(), seed, clips, constant_velocity, seconds: t0.elapsed().as_secs_f64() })
 }
