@@ -52,7 +52,14 @@ pub fn run(file: &Path, sets: &[String], out: &Path) -> Result<StudyOutcome> {
     let s = &cfg.study;
     ensure_shards(&s.shards, &s.tokenize_config, &s.tokenize_set, "study.shards")?;
     if !s.eval_shards.as_os_str().is_empty() {
-        ensure_shards(&s.eval_shards, &s.eval_tokenize_config, &s.eval_tokenize_set, "study.eval_shards")?;
+        // The held-out split must share the training shards' text ids (the synthetic world's
+        // word-level tokenizer is fitted to the captions it tokenises, and another split's
+        // captions may lack a word), so it is tokenised with the training shards' tokenizer.
+        let mut eval_set = s.eval_tokenize_set.clone();
+        if !eval_set.iter().any(|kv| kv.trim_start().starts_with("data.text_tokenizer")) {
+            eval_set.push(format!("data.text_tokenizer={}", s.shards.join(crate::file_names::TEXT_TOKENIZER).display()));
+        }
+        ensure_shards(&s.eval_shards, &s.eval_tokenize_config, &eval_set, "study.eval_shards")?;
     }
     let cells = cfg.cells();
     let (mut ran, mut reused, mut results) = (0, 0, Vec::new());
