@@ -298,10 +298,11 @@ pub fn clip_scores(checkpoint: &Path, opts: &EvalOptions) -> Result<(Vec<ClipSco
     let device = crate::runtime::resolve_device(opts.device, 0)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
     let p = LoadedPlanner::load(checkpoint, device, shards)?;
-    let world = world_of(&p)?;
+    // Per-clip scores carry the forecast PSNR against the rendered truth: synthetic shards only.
+    let world = world_of(&p)?.ok_or_else(|| anyhow!("{}: per-clip scores need shards of the synthetic world (real planning shards have no rendered truth)", p.dataset.dir.display()))?;
     let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
     let planned = plan_clips(&p, opts.clips)?;
-    let cases = cases_of(&world, &planned, p.builder.data.waypoints, false)?;
+    let cases = cases_of(&p, Some(&world), &planned, p.builder.data.waypoints, false)?;
     let one = |case: &EvalCase, pred: &[[f64; 3]], clip: u64, psnr: Option<f64>| -> Result<ClipScore> {
         let m = score(std::slice::from_ref(case), &[pred.to_vec()], &opts.scoring)?;
         let v = |h: &crate::eval::Horizons| h.avg.unwrap_or(f64::NAN);
