@@ -208,3 +208,123 @@ fn navsim_root_to_an_evaluated_planner() {
     std::fs::write(&log, b"\x80\x05K\x07.").unwrap();
     fails(&["tokenize", "--config", cfg.to_str().unwrap()], &[log.file_name().unwrap().to_str().unwrap(), "list of frame dicts"]);
 }
+
+/// The PWM release's nuScenes layout: the synthetic world written as its frame lists and
+/// planning JSON → `pwm tokenize` (`data.source = "pwm-nuscenes"`), every record checked against
+/// the JSON; the command numbering settled from the data both ways; and bad input.
+#[test]
+fn pwm_release_nuscenes_layout_to_planning_shards() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("pwm");
+    let synth_toml = "fps = 4\nframes_per_scene = 24\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n";
+    let synth = write(&d.path().join("synth.toml"), synth_toml);
+    ok(&["data", "synth", "--format", "pwm-nuscenes", "--scenes", "3", "--seed", "7", "--out", root.to_str().unwrap(), "--config", synth.to_str().unwrap()]);
+    let plan_path = root.join("ominidrive/plan_val_filter_w_ego_w_cmd_1s_to_19s.json");
+    let plans: Vec<Json> = serde_json::from_slice(&std::fs::read(&plan_path).unwrap()).unwrap();
+    assert_eq!(plans.len(), 3 * 12);
+    // The exported ego status is data::ego's 13-vector of the same world.
+    let mut table: toml::Table = toml::from_str(synth_toml).unwrap();
+    table.insert("scenes".into(), toml::Value::Integer(3));
+    table.insert("seed".into(), toml::Value::Integer(7));
+    let cfg: pwm::world::SynthConfig = toml::Value::Table(table).try_into().unwrap();
+    let scene = pwm::world::generate_scene(&cfg, 1).unwrap();
+    let tok = pwm::world::pwm_nuscenes_export::sample_token(7, 1, 6);
+    let rec = plans.iter().find(|p| p["token"] == tok.as_str()).unwrap();
+    let want = pwm::data::ego::ego_status_13(&scene.frames[6].truth, Some(&scene.frames[4].truth));
+    let got: Vec<f32> = rec["ego_status"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+    assert_eq!(got, want);
+
+    let shards = d.path().join("shards");
+    let source = format!(
+        "source = \"pwm-nuscenes\"\n[data.pwm_nuscenes]\nroot = \"{}\"\nsplit = \"val\"\n[data.planning]\nhistory_frames = 2\nhistory_stride = 1\nfuture_frames = 2\nfuture_stride = 1\nwaypoints = 6\n",
+        root.display()
+    );
+    let cfg = tokenize_config(d.path(), "tok.toml", &shards, &source);
+    let log = ok(&["tokenize", "--config", cfg.to_str().unwrap()]);
+    assert!(log.contains("numbering Uniad"), "{log}");
+    let idx = index(&shards);
+    let ps = &idx["meta"]["planning_sample"];
+    assert_eq!((ps["style"].as_str(), ps["current_frame"].as_u64(), ps["ego_status_source"].as_str()), (Some("nuscenes"), Some(2), Some("pwm_release")));
+    // Keyframes at frames 0, 2, …, 22: those from frame 2 to frame 20 have two history and two future frames.
+    assert_eq!(ps["incomplete_samples"].as_u64(), Some(3 * 2));
+    let by_token: std::collections::HashMap<&str, &Json> = plans.iter().map(|p| (p["token"].as_str().unwrap(), p)).collect();
+    let check = |shards: &Path| -> Vec<i64> {
+        let ds = pwm::data::shards::ShardDataset::open(shards, true).unwrap();
+        assert_eq!(ds.len(), 30);
+        (0..ds.len())
+            .map(|i| {
+                let rec = ds.get(i).unwrap();
+                let truth = pwm::data::planning_truth::PlanningTruth::from_json(rec["truth"].text().unwrap(), "r").unwrap();
+                let src = by_token[truth.token.as_str()];
+                let want_ego: Vec<f32> = src["ego_status"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+                assert_eq!(rec["ego_status"].floats().unwrap(), want_ego.as_slice());
+                let wps = rec["waypoints"].floats().unwrap();
+                let valid = rec["waypoint_valid"].ints().unwrap();
+                for k in 0..6 {
+                    let (p, m) = (&src["plan"][k], src["plan_mask"][k][0].as_i64().unwrap());
+                    assert_eq!(valid[2 * 6 + k], m);
+                    if m == 1 {
+                        // x forward = the plan's y; y left = minus the plan's x (right).
+                        assert!((wps[(2 * 6 + k) * 3] as f64 - p[1].as_f64().unwrap()).abs() < 1e-4);
+                        assert!((wps[(2 * 6 + k) * 3 + 1] as f64 + p[0].as_f64().unwrap()).abs() < 1e-4);
+                    }
+                }
+                let cmd = rec["command"].ints().unwrap()[2];
+                assert_eq!(cmd, [1, 0, 2][src["plan_command"].as_u64().unwrap() as usize], "uniad's 0 right, 1 left → PWM's 1, 0");
+                cmd
+            })
+            .collect()
+    };
+    let commands = check(&shards);
+    assert!(commands.contains(&0) || commands.contains(&1), "the synthetic drive must turn for the numbering to be settled: {commands:?}");
+
+    // The same release numbered as PWM's text map reads it: settled the other way, same commands.
+    let renumbered: Vec<Json> = plans
+        .iter()
+        .map(|p| {
+            let mut p = p.clone();
+            p["plan_command"] = serde_json::json!([1, 0, 2][p["plan_command"].as_u64().unwrap() as usize]);
+            p
+        })
+        .collect();
+    let pwm_root = d.path().join("pwm-renumbered");
+    std::fs::create_dir_all(pwm_root.join("ominidrive")).unwrap();
+    std::fs::write(pwm_root.join("ominidrive/plan_val_filter_w_ego_w_cmd_1s_to_19s.json"), serde_json::to_vec(&renumbered).unwrap()).unwrap();
+    std::fs::copy(root.join("CAM_FRONT_val_imgs_path.json"), pwm_root.join("CAM_FRONT_val_imgs_path.json")).unwrap();
+    let shards_pwm = d.path().join("shards-pwm");
+    let src2 = source.replace(&format!("root = \"{}\"", root.display()), &format!("root = \"{}\"\nimage_root = \"{}\"", pwm_root.display(), root.display()));
+    let cfg2 = tokenize_config(d.path(), "tok2.toml", &shards_pwm, &src2);
+    let log = ok(&["tokenize", "--config", cfg2.to_str().unwrap()]);
+    assert!(log.contains("numbering Pwm"), "{log}");
+    let ds = pwm::data::shards::ShardDataset::open(&shards_pwm, true).unwrap();
+    let again: Vec<i64> = (0..ds.len()).map(|i| ds.get(i).unwrap()["command"].ints().unwrap()[2]).collect();
+    assert_eq!(again, commands);
+
+    // Bad input. A missing planning JSON: one line naming it.
+    std::fs::rename(&plan_path, d.path().join("plan.json")).unwrap();
+    fails(&["tokenize", "--config", cfg.to_str().unwrap(), "--set", "data.replace=true"], &["plan_val_filter_w_ego_w_cmd_1s_to_19s.json"]);
+    // A token without a plan (its record dropped) and a listed frame that does not exist:
+    // skipped and counted, not fatal.
+    let mut fewer = plans.clone();
+    let dropped = fewer.iter().position(|p| p["token"] == tok.as_str()).unwrap();
+    fewer.remove(dropped);
+    std::fs::write(&plan_path, serde_json::to_vec(&fewer).unwrap()).unwrap();
+    let loaded = pwm::data::pwm_nuscenes::PwmNuscenes::load(&pwm::data::pwm_nuscenes::PwmNuscenesSource { root: root.clone(), ..Default::default() }).unwrap();
+    assert_eq!((loaded.without_plan, loaded.without_frames, loaded.samples.len()), (1, 0, 35));
+    std::fs::remove_file(root.join("samples/CAM_FRONT/scene-0000__0003.jpg")).unwrap();
+    let shards3 = d.path().join("shards3");
+    let cfg3 = tokenize_config(d.path(), "tok3.toml", &shards3, &source);
+    ok(&["tokenize", "--config", cfg3.to_str().unwrap()]);
+    let ps = index(&shards3)["meta"]["planning_sample"].clone();
+    // Frame 3 is in the windows of keyframes 2 and 4.
+    assert_eq!(ps["missing_image_samples"].as_u64(), Some(2));
+    assert_eq!(ds_len(&shards3), 30 - 1 - 2);
+    // A plan_command out of range: one line naming the record.
+    fewer[0]["plan_command"] = serde_json::json!(7);
+    std::fs::write(&plan_path, serde_json::to_vec(&fewer).unwrap()).unwrap();
+    fails(&["tokenize", "--config", cfg3.to_str().unwrap(), "--set", "data.replace=true"], &["record 0", "plan_command"]);
+}
+
+fn ds_len(shards: &Path) -> u64 {
+    pwm::data::shards::ShardDataset::open(shards, true).unwrap().len()
+}

@@ -144,7 +144,8 @@ pub enum DataCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// native (PNG + JSON ground truth), nuscenes (v1.0 tables + JPEG), opendv or navsim
-        /// (log pickles + CAM_F0 JPEG + scene filter).
+        /// (log pickles + CAM_F0 JPEG + scene filter), pwm-nuscenes (the PWM release's
+        /// CAM_FRONT frame lists + planning JSON).
         #[arg(long, default_value = "native")]
         format: String,
         /// Optional TOML file with a `SynthConfig` (sizes, rates, densities) for everything else.

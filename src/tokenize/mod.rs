@@ -81,6 +81,8 @@ pub struct TokenizeConfig {
     pub nuscenes: Option<planning::NuscenesSource>,
     /// `data.source = "navsim"`: the root, split and scene filter.
     pub navsim: Option<crate::data::navsim::NavsimConfig>,
+    /// `data.source = "pwm-nuscenes"`: the PWM release's nuScenes files.
+    pub pwm_nuscenes: Option<crate::data::pwm_nuscenes::PwmNuscenesSource>,
     /// Frames and waypoints of a real planning sample (default: the paper's, per source).
     pub planning: Option<planning::SampleFrames>,
     /// Replace the shards of another dataset found in `out` (otherwise that is refused).
@@ -102,6 +104,7 @@ impl Default for TokenizeConfig {
             opendv: None,
             nuscenes: None,
             navsim: None,
+            pwm_nuscenes: None,
             planning: None,
             replace: false,
         }
@@ -301,7 +304,14 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
             real = Some(src);
             clips
         }
-        other => bail!("config {file}: key `data.source`: expected \"synthetic\", \"opendv\", \"nuscenes\" or \"navsim\", got {other:?}"),
+        "pwm-nuscenes" => {
+            let Some(n) = &tc.pwm_nuscenes else { bail!("config {file}: data.source = \"pwm-nuscenes\" needs a [data.pwm_nuscenes] section (root, split)") };
+            let frames = frames_of("pwm-nuscenes");
+            let (clips, src) = real_clips(planning::pwm_nuscenes_samples(n, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
+            real = Some(src);
+            clips
+        }
+        other => bail!("config {file}: key `data.source`: expected \"synthetic\", \"opendv\", \"nuscenes\", \"navsim\" or \"pwm-nuscenes\", got {other:?}"),
     };
     if clips.is_empty() && real.is_some() {
         bail!("config {file}: data.source = {:?} gave no planning sample with a full history, future and every image", tc.source);
@@ -371,7 +381,11 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
                 "style": r.style, "current_frame": r.frames.history_frames, "frames": r.frames,
                 "ego_status_source": r.ego_status_source, "ego_status_dim": r.ego_dim,
                 "incomplete_samples": r.incomplete, "missing_image_samples": r.missing_images,
-                "source_config": match tc.source.as_str() { "nuscenes" => serde_json::to_value(&tc.nuscenes)?, _ => serde_json::to_value(&tc.navsim)? },
+                "source_config": match tc.source.as_str() {
+                    "nuscenes" => serde_json::to_value(&tc.nuscenes)?,
+                    "pwm-nuscenes" => serde_json::to_value(&tc.pwm_nuscenes)?,
+                    _ => serde_json::to_value(&tc.navsim)?,
+                },
             });
         }
         None if with_truth => {

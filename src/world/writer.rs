@@ -1,5 +1,5 @@
 //! Writing synthetic datasets to disk (in parallel over scenes, with a progress bar) in one of
-//! four layouts, plus the data-generation benchmark used by `pwm bench data`.
+//! five layouts, plus the data-generation benchmark used by `pwm bench data`.
 //!
 //! Native layout: `<out>/dataset.json` (config + scene list) and per scene
 //! `<out>/scene-NNNN/{hi,lo}/NNNNNN.png` and `<out>/scene-NNNN/truth.json` ([`SceneTruthFile`]).
@@ -7,7 +7,7 @@
 use super::config::SynthConfig;
 use super::scene::{generate_scene, Scene, SceneSim};
 use super::truth::{FrameTruth, MapTruth};
-use super::{navsim_export, nuscenes_export, opendv_export};
+use super::{navsim_export, nuscenes_export, opendv_export, pwm_nuscenes_export};
 use anyhow::{Context, Result};
 use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -31,6 +31,8 @@ pub enum Format {
     OpenDv,
     /// NAVSIM / OpenScene layout (log pickles, CAM_F0 sensor blobs, a scene filter).
     Navsim,
+    /// The PWM release's preprocessed nuScenes layout (CAM_FRONT frame lists + planning JSON).
+    PwmNuscenes,
 }
 
 impl std::str::FromStr for Format {
@@ -41,7 +43,8 @@ impl std::str::FromStr for Format {
             "nuscenes" => Ok(Format::NuScenes),
             "opendv" => Ok(Format::OpenDv),
             "navsim" => Ok(Format::Navsim),
-            other => anyhow::bail!("unknown dataset format `{other}` (expected native, nuscenes, opendv or navsim)"),
+            "pwm-nuscenes" => Ok(Format::PwmNuscenes),
+            other => anyhow::bail!("unknown dataset format `{other}` (expected native, nuscenes, opendv, navsim or pwm-nuscenes)"),
         }
     }
 }
@@ -115,6 +118,7 @@ pub fn write_dataset(out: &Path, cfg: &SynthConfig, format: Format) -> Result<Su
         Format::NuScenes => nuscenes_export::write(out, cfg, &bar)?,
         Format::OpenDv => opendv_export::write(out, cfg, &bar)?,
         Format::Navsim => navsim_export::write(out, cfg, &bar)?,
+        Format::PwmNuscenes => pwm_nuscenes_export::write(out, cfg, &bar)?,
     };
     bar.finish_and_clear();
     Ok(Summary { format, scenes: cfg.scenes, frames, seconds: start.elapsed().as_secs_f64() })
