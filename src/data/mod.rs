@@ -4,6 +4,8 @@
 pub mod clips;
 pub mod ego;
 pub mod frame;
+pub mod image_captions;
+pub mod language_shards;
 pub mod loader;
 pub mod mix;
 pub mod navsim;
@@ -14,3 +16,4 @@ pub mod pwm_nuscenes;
 pub mod sampler;
 pub mod shards;
 pub mod window;
+pub mod text_corpus;
