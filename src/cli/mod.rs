@@ -145,7 +145,8 @@ pub enum DataCommand {
         seed: u64,
         /// native (PNG + JSON ground truth), nuscenes (v1.0 tables + JPEG), opendv or navsim
         /// (log pickles + CAM_F0 JPEG + scene filter), pwm-nuscenes (the PWM release's
-        /// CAM_FRONT frame lists + planning JSON).
+        /// CAM_FRONT frame lists + planning JSON), pwm-navsim (the navsim export + the release's
+        /// 10 Hz frame lists and blobs).
         #[arg(long, default_value = "native")]
         format: String,
         /// Optional TOML file with a `SynthConfig` (sizes, rates, densities) for everything else.

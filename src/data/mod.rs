@@ -12,6 +12,7 @@ pub mod navsim;
 pub mod nuscenes;
 pub mod opendv;
 pub mod planning_truth;
+pub mod pwm_navsim;
 pub mod pwm_nuscenes;
 pub mod sampler;
 pub mod shards;

@@ -24,6 +24,7 @@ pub mod out_dir;
 pub mod painter;
 pub mod patch;
 pub mod planning;
+pub mod pwm_release;
 pub mod text_corpus;
 
 use crate::config::Config;
@@ -85,6 +86,8 @@ pub struct TokenizeConfig {
     pub navsim: Option<crate::data::navsim::NavsimConfig>,
     /// `data.source = "pwm-nuscenes"`: the PWM release's nuScenes files.
     pub pwm_nuscenes: Option<crate::data::pwm_nuscenes::PwmNuscenesSource>,
+    /// `data.source = "pwm-navsim"`: the PWM release's 10 Hz frame lists (with `[data.navsim]`).
+    pub pwm_navsim: Option<crate::data::pwm_navsim::PwmNavsimSource>,
     /// Frames and waypoints of a real planning sample (default: the paper's, per source).
     pub planning: Option<planning::SampleFrames>,
     /// Replace the shards of another dataset found in `out` (otherwise that is refused).
@@ -107,6 +110,7 @@ impl Default for TokenizeConfig {
             nuscenes: None,
             navsim: None,
             pwm_nuscenes: None,
+            pwm_navsim: None,
             planning: None,
             replace: false,
         }
@@ -309,11 +313,20 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         "pwm-nuscenes" => {
             let Some(n) = &tc.pwm_nuscenes else { bail!("config {file}: data.source = \"pwm-nuscenes\" needs a [data.pwm_nuscenes] section (root, split)") };
             let frames = frames_of("pwm-nuscenes");
-            let (clips, src) = real_clips(planning::pwm_nuscenes_samples(n, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
+            let (clips, src) = real_clips(pwm_release::pwm_nuscenes_samples(n, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
             real = Some(src);
             clips
         }
-        other => bail!("config {file}: key `data.source`: expected \"synthetic\", \"opendv\", \"nuscenes\", \"navsim\" or \"pwm-nuscenes\", got {other:?}"),
+        "pwm-navsim" => {
+            let (Some(n), Some(p)) = (&tc.navsim, &tc.pwm_navsim) else {
+                bail!("config {file}: data.source = \"pwm-navsim\" needs a [data.navsim] section (root, split, scene_filter: the logs) and a [data.pwm_navsim] section (frame_logs, blobs: the 10 Hz frame lists)")
+            };
+            let frames = frames_of("pwm-navsim");
+            let (clips, src) = real_clips(pwm_release::pwm_navsim_samples(n, p, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
+            real = Some(src);
+            clips
+        }
+        other => bail!("config {file}: key `data.source`: expected \"synthetic\", \"opendv\", \"nuscenes\", \"navsim\", \"pwm-nuscenes\" or \"pwm-navsim\", got {other:?}"),
     };
     if clips.is_empty() && real.is_some() {
         bail!("config {file}: data.source = {:?} gave no planning sample with a full history, future and every image", tc.source);
@@ -386,6 +399,7 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
                 "source_config": match tc.source.as_str() {
                     "nuscenes" => serde_json::to_value(&tc.nuscenes)?,
                     "pwm-nuscenes" => serde_json::to_value(&tc.pwm_nuscenes)?,
+                    "pwm-navsim" => serde_json::json!({ "navsim": tc.navsim, "pwm_navsim": tc.pwm_navsim }),
                     _ => serde_json::to_value(&tc.navsim)?,
                 },
             });

@@ -1,6 +1,5 @@
-//! Real driving data for `pwm tokenize` (`data.source = "nuscenes"`, `"navsim"` or the PWM
-//! release's `"pwm-nuscenes"`): one
-//! planning sample per nuScenes keyframe or NAVSIM scene, as the frames its sequence needs
+//! Real driving data for `pwm tokenize` (`data.source = "nuscenes"` or `"navsim"`; the PWM
+//! release's layouts are in `pwm_release.rs`): one planning sample per nuScenes keyframe or NAVSIM scene, as the frames its sequence needs
 //! (history, current, future, packed one after another), its command, ego status, waypoints
 //! and the scoring truth (docs/data/planning.md).
 //!
@@ -12,9 +11,7 @@
 
 use crate::data::navsim::{NavsimConfig, NavsimDataset, NavsimScene};
 use crate::data::nuscenes::{splits, NuScenes, PlanningConfig};
-use crate::data::ego::EGO_STATUS_13;
 use crate::data::planning_truth::{motion_caption, PlanningTruth, TruthBox};
-use crate::data::pwm_nuscenes::{self, PwmNuscenes, PwmNuscenesSource};
 use crate::world::geom::Pose2;
 use crate::world::truth::{CMD_LEFT, CMD_RIGHT, CMD_STRAIGHT};
 use anyhow::{bail, Context, Result};
@@ -66,6 +63,8 @@ impl SampleFrames {
             "navsim" => Self { history_frames: 3, history_stride: 1, future_frames: 8, future_stride: 1, waypoints: 8 },
             // The release lists 12 frames up to now and 12 after it.
             "pwm-nuscenes" => Self { history_frames: 11, history_stride: 1, future_frames: 11, future_stride: 1, waypoints: 6 },
+            // The paper's loader reads 20 frames up to now and 10 after it, at 10 Hz.
+            "pwm-navsim" => Self { history_frames: 19, history_stride: 1, future_frames: 10, future_stride: 1, waypoints: 8 },
             _ => Self { history_frames: 11, history_stride: 1, future_frames: 11, future_stride: 3, waypoints: 6 },
         }
     }
@@ -75,7 +74,7 @@ impl SampleFrames {
         self.history_frames + 1 + self.future_frames
     }
 
-    fn validate(&self, file: &str) -> Result<()> {
+    pub(super) fn validate(&self, file: &str) -> Result<()> {
         if self.history_frames == 0 || self.history_stride == 0 || self.future_stride == 0 || self.waypoints == 0 {
             bail!("config {file}: [data.planning] history_frames, history_stride, future_stride and waypoints must be ≥ 1, got {self:?}");
         }
@@ -172,53 +171,11 @@ pub fn nuscenes_samples(src: &NuscenesSource, win: &SampleFrames, file: &str) ->
     Ok(RealSamples { samples, style: "nuscenes", ego_status_source: "ego_pose", fps: 12, incomplete, missing_images })
 }
 
-fn report(source: &str, kept: usize, incomplete: usize, missing: usize) {
+pub(super) fn report(source: &str, kept: usize, incomplete: usize, missing: usize) {
     info!("{source}: {kept} planning samples ({incomplete} without a full history and future left out)");
     if missing > 0 {
         warn!("{source}: skipped {missing} samples whose image files are missing");
     }
-}
-
-/// The samples of a split of the PWM release's nuScenes layout (`data.source = "pwm-nuscenes"`):
-/// the packed frames picked from its `prev` / `next` lists, its waypoints, mask, 13-value ego
-/// status and command. The release carries no boxes, so the collision truth is empty.
-pub fn pwm_nuscenes_samples(src: &PwmNuscenesSource, win: &SampleFrames, file: &str) -> Result<RealSamples> {
-    win.validate(file)?;
-    let ds = PwmNuscenes::load(src)?;
-    let (mut samples, mut incomplete, mut missing_images) = (Vec::new(), 0, 0);
-    for s in &ds.samples {
-        let at = |list: &str| format!("config {file}: [data.planning] reaches past the {list} frames of token {}", s.token);
-        if win.history_frames * win.history_stride >= s.prev.len() {
-            bail!("{} ({} listed)", at("prev"), s.prev.len());
-        }
-        if win.future_frames * win.future_stride > s.next.len() {
-            bail!("{} ({} listed)", at("next"), s.next.len());
-        }
-        if s.ego_status.len() != EGO_STATUS_13 || s.waypoints.len() < win.waypoints {
-            bail!("{}: token {}: {} ego_status values and {} waypoints (expected {EGO_STATUS_13} and at least {})", src.root.display(), s.token, s.ego_status.len(), s.waypoints.len(), win.waypoints);
-        }
-        let now = s.prev.len() - 1;
-        let hist = (0..=win.history_frames).rev().map(|k| pwm_nuscenes::pick(&s.prev, Some(now - k * win.history_stride)));
-        let fut = (1..=win.future_frames).map(|k| pwm_nuscenes::pick(&s.next, Some(k * win.future_stride - 1)));
-        let Some(frames) = hist.chain(fut).collect::<Option<Vec<PathBuf>>>() else {
-            incomplete += 1;
-            continue;
-        };
-        if frames.iter().any(|p| !p.is_file()) {
-            missing_images += 1;
-            continue;
-        }
-        let gt = s.waypoints[..win.waypoints].to_vec();
-        let mask = s.mask[..win.waypoints].to_vec();
-        let ego13: Vec<f32> = s.ego_status.iter().map(|&v| v as f32).collect();
-        let speed = s.ego_status[5];
-        let caption = motion_caption("", speed, &gt, &mask, s.command);
-        let boxes = vec![Vec::new(); gt.len() + 1];
-        let truth = PlanningTruth { token: s.token.clone(), scene: String::new(), gt, mask, boxes, ego_status_13: ego13.clone(), command: s.command, speed, history_poses: vec![] };
-        samples.push(RealSample { frames, command: s.command, ego_status: ego13, caption, truth });
-    }
-    report("pwm-nuscenes", samples.len(), incomplete, missing_images);
-    Ok(RealSamples { samples, style: "nuscenes", ego_status_source: "pwm_release", fps: 12, incomplete, missing_images })
 }
 
 /// PWM's command of a NAVSIM one-hot slot (left, forward, right, unknown → straight).
@@ -257,7 +214,7 @@ pub fn navsim_samples(cfg: &NavsimConfig, win: &SampleFrames, file: &str) -> Res
     Ok(RealSamples { samples, style: "navsim", ego_status_source: "navsim_log", fps: 2, incomplete: 0, missing_images })
 }
 
-fn navsim_sample(s: &NavsimScene, frames: Vec<PathBuf>) -> RealSample {
+pub(super) fn navsim_sample(s: &NavsimScene, frames: Vec<PathBuf>) -> RealSample {
     let command = pwm_command(s.command);
     let [vx, vy, ax, ay, ..] = s.ego_vector;
     let speed = vx.hypot(vy);

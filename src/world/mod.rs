@@ -19,6 +19,7 @@ pub mod navsim_filter;
 pub mod nuscenes_export;
 pub mod opendv_export;
 pub mod populate;
+pub mod pwm_navsim_export;
 pub mod pwm_nuscenes_export;
 pub mod raster;
 pub mod render;

@@ -86,6 +86,11 @@ pub fn token(seed: u64, what: &str) -> String {
     h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect()
 }
 
+/// Token of log frame `k` of scene `index`.
+pub fn frame_token(seed: u64, index: usize, k: usize) -> String {
+    token(seed, &format!("frame {index} {k}"))
+}
+
 /// Log name of scene `index`.
 pub fn log_name(seed: u64, index: usize) -> String {
     format!("pwm-synth-{seed}-{index:04}")
@@ -210,7 +215,7 @@ fn write_log(out: &Path, cfg: &SynthConfig, i: usize) -> Result<Vec<String>> {
     let img_dir = out.join("sensor_blobs").join(&n.split).join(&log).join("CAM_F0");
     std::fs::create_dir_all(&img_dir).with_context(|| format!("creating {}", img_dir.display()))?;
     let sim_frames: Vec<usize> = (0..ss.len()).step_by(cfg.frames_per_waypoint()).collect();
-    let tokens: Vec<String> = (0..sim_frames.len()).map(|k| token(seed, &format!("frame {i} {k}"))).collect();
+    let tokens: Vec<String> = (0..sim_frames.len()).map(|k| frame_token(seed, i, k)).collect();
     let scene_token = token(seed, &format!("scene {i}"));
     let roadblocks = Value::List((0..ss.sim.map.pieces.len()).map(|p| text(format!("{}", 1000 * (i + 1) + p))).collect());
     let lidar2ego = matrix4(quat_to_matrix([1.0, 0.0, 0.0, 0.0]), LIDAR_MOUNT);

@@ -2,16 +2,19 @@
 //! paper's code reads; docs/data/planning.md, "PWM release layouts"):
 //!
 //! ```text
-//! <out>/CAM_FRONT_<split>_imgs_path.json     sample token → {"prev": [12 paths], "next": [12 paths]}
-//! <out>/ominidrive/plan_<split>_filter_w_ego_w_cmd_1s_to_19s.json   [{token, id, plan, plan_mask, ego_status, plan_command}]
+//! <out>/CAM_FRONT_<split>_imgs_path.json     sample token → {"prev": [12 entries], "next": [≤ 12 paths]}
+//! <out>/ominidrive/plan_<split>_filter_w_ego_w_cmd_1s_to_19s.json
+//!                                            [[[turn, turn, turn, {plan, plan_mask, ego_status, plan_command, scene_name, id}, {token}]], …]
 //! <out>/samples/CAM_FRONT/<scene>__<frame>.jpg
 //! ```
 //!
 //! One sample per keyframe (every `fps / nuscenes.keyframe_hz` frames). `prev` holds the 12
-//! frames up to and including the current one (oldest first), `next` the 12 frames after it,
-//! both at the full frame rate, with `-100` where the scene has no such frame (the release's
-//! padding). `plan` is the first 6 waypoints (0.5 s apart) in the LiDAR-style frame the
-//! published planners use (x right, y forward), `plan_mask` a `[m, m]` pair per waypoint,
+//! frames up to and including the current one (oldest first), with `-100` where the scene has
+//! no such frame; `next` the frames after it, at most 12, cut short at the scene end (both
+//! kinds of gap, so the reader meets both). Each record is nested as the paper's loader reads
+//! it: `record[0][1]["a"]` the scene description, `[-3]["a"]` the action, `[-2]` the planning
+//! fields, `[-1]["token"]`. `plan` is `(1, 6, 2)`: the first 6 waypoints (0.5 s apart) in the
+//! LiDAR-style frame the published planners use (x right, y forward), `plan_mask` `(1, 6, 2)`,
 //! `ego_status` the 13-value vector of `data::ego::ego_status_13` and `plan_command` in the
 //! UniAD / VAD numbering (0 right, 1 left, 2 forward).
 
@@ -72,7 +75,7 @@ pub fn write(out: &Path, cfg: &SynthConfig, bar: &ProgressBar) -> Result<usize> 
         plans.push(plan);
     }
     for (id, p) in plans.iter_mut().enumerate() {
-        p["id"] = json!(id);
+        p[0][3]["id"] = json!(id);
     }
     write_json(&out.join(images_file(SPLIT)), &images)?;
     write_json(&out.join(plan_file(SPLIT)), &plans)?;
@@ -96,7 +99,7 @@ fn scene_samples(out: &Path, cfg: &SynthConfig, scene: &Scene) -> Result<Vec<(St
         let fi = f as i64;
         let frames = json!({
             "prev": (fi - l + 1..=fi).map(listed).collect::<Vec<_>>(),
-            "next": (fi + 1..=fi + l).map(listed).collect::<Vec<_>>(),
+            "next": (fi + 1..=(fi + l).min(n - 1)).map(listed).collect::<Vec<_>>(),
         });
         let take = PLAN_WAYPOINTS.min(t.waypoints.len());
         let valid = |k: usize| t.waypoint_valid[k] && k < take;
@@ -109,8 +112,15 @@ fn scene_samples(out: &Path, cfg: &SynthConfig, scene: &Scene) -> Result<Vec<(St
             _ => 2,
         };
         let token = sample_token(cfg.seed, scene.index, f);
-        let plan = json!({"token": token, "id": 0, "plan": plan, "plan_mask": mask, "ego_status": ego, "plan_command": command});
-        samples.push((token, frames, plan));
+        let fields = json!({"plan": [plan], "plan_mask": [mask], "ego_status": ego, "plan_command": command, "scene_name": scene.name, "id": 0});
+        let turns = json!([
+            {"q": "What is in front of the vehicle?", "a": "A road."},
+            {"q": "Summarize what the image shows.", "a": format!("Synthetic {} scene.", scene.name)},
+            {"q": "What should be the next move?", "a": "Keep driving."},
+            fields,
+            {"token": token},
+        ]);
+        samples.push((token, frames, json!([turns])));
     }
     Ok(samples)
 }

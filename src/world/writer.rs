@@ -1,5 +1,5 @@
 //! Writing synthetic datasets to disk (in parallel over scenes, with a progress bar) in one of
-//! five layouts, plus the data-generation benchmark used by `pwm bench data`.
+//! six layouts, plus the data-generation benchmark used by `pwm bench data`.
 //!
 //! Native layout: `<out>/dataset.json` (config + scene list) and per scene
 //! `<out>/scene-NNNN/{hi,lo}/NNNNNN.png` and `<out>/scene-NNNN/truth.json` ([`SceneTruthFile`]).
@@ -7,7 +7,7 @@
 use super::config::SynthConfig;
 use super::scene::{generate_scene, Scene, SceneSim};
 use super::truth::{FrameTruth, MapTruth};
-use super::{navsim_export, nuscenes_export, opendv_export, pwm_nuscenes_export};
+use super::{navsim_export, nuscenes_export, opendv_export, pwm_navsim_export, pwm_nuscenes_export};
 use anyhow::{Context, Result};
 use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -33,6 +33,8 @@ pub enum Format {
     Navsim,
     /// The PWM release's preprocessed nuScenes layout (CAM_FRONT frame lists + planning JSON).
     PwmNuscenes,
+    /// The PWM release's NAVSIM layout: the NAVSIM export plus 10 Hz frame lists and blobs.
+    PwmNavsim,
 }
 
 impl std::str::FromStr for Format {
@@ -44,7 +46,8 @@ impl std::str::FromStr for Format {
             "opendv" => Ok(Format::OpenDv),
             "navsim" => Ok(Format::Navsim),
             "pwm-nuscenes" => Ok(Format::PwmNuscenes),
-            other => anyhow::bail!("unknown dataset format `{other}` (expected native, nuscenes, opendv, navsim or pwm-nuscenes)"),
+            "pwm-navsim" => Ok(Format::PwmNavsim),
+            other => anyhow::bail!("unknown dataset format `{other}` (expected native, nuscenes, opendv, navsim, pwm-nuscenes or pwm-navsim)"),
         }
     }
 }
@@ -119,6 +122,7 @@ pub fn write_dataset(out: &Path, cfg: &SynthConfig, format: Format) -> Result<Su
         Format::OpenDv => opendv_export::write(out, cfg, &bar)?,
         Format::Navsim => navsim_export::write(out, cfg, &bar)?,
         Format::PwmNuscenes => pwm_nuscenes_export::write(out, cfg, &bar)?,
+        Format::PwmNavsim => pwm_navsim_export::write(out, cfg, &bar)?,
     };
     bar.finish_and_clear();
     Ok(Summary { format, scenes: cfg.scenes, frames, seconds: start.elapsed().as_secs_f64() })
