@@ -1,8 +1,10 @@
 //! Real planning data end to end on generated dataroots, through the binary: the synthetic
-//! world exported in the nuScenes and the NAVSIM layout → `pwm tokenize` (`data.source =
-//! "nuscenes"` / `"navsim"`) → a few fine-tuning steps → `pwm plan` → `pwm eval --checkpoint`,
-//! whose reports carry L2 and collision (nuScenes) and the PDM score with its approximate
-//! sub-scores marked (NAVSIM); and the one-line errors of bad input.
+//! world exported in the nuScenes and the NAVSIM layout and in the PWM release's layouts of
+//! both → `pwm tokenize` (`data.source = "nuscenes"` / `"navsim"` / `"pwm-nuscenes"` /
+//! `"pwm-navsim"`) → a few fine-tuning steps → `pwm plan` → `pwm eval --checkpoint`, whose
+//! reports carry L2 and collision (nuScenes) and the PDM score with its approximate sub-scores
+//! marked (NAVSIM), plus NAVSIM's submission pickle read back by Python; and the one-line
+//! errors of bad input.
 
 mod common;
 use common::*;
@@ -110,22 +112,7 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
     assert_eq!(s.command as i64, rec["command"].ints().unwrap()[2]);
 
     let run = d.path().join("ft");
-    finetune("configs/debug/finetune_nuscenes.toml", &run, &shards, &["data.history_stride=1", "data.future_stride=1", "schedule.max_answer_tokens=4"]);
-    ok(&["plan", "--checkpoint", run.to_str().unwrap(), "--set", "plan.clips=2"]);
-    let plan: Json = serde_json::from_slice(&std::fs::read(run.join("plan/plan.json")).unwrap()).unwrap();
-    assert_eq!(plan.as_array().unwrap().len(), 2);
-    assert_eq!(plan[0]["waypoints"].as_array().unwrap().len(), 6);
-    ok(&["eval", "--checkpoint", run.to_str().unwrap(), "--set", "eval.mlp_scenes=20"]);
-    let r = report(&run.join("eval"));
-    let methods: Vec<&str> = r["methods"].as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
-    assert_eq!(methods, ["PWM (pwm)", "ego-status MLP", "constant velocity"]);
-    for m in r["methods"].as_array().unwrap() {
-        // The held-out records end the last scene: waypoints past 1 s are masked there, so
-        // UniAD's horizon-T values are empty and the 1 s ones are not.
-        assert!(m["l2_m"]["default"]["avg"].as_f64().unwrap() > 0.0 && m["l2_m"]["uniad"]["1s"].as_f64().unwrap() > 0.0, "{m}");
-        assert!(m["collision_pct"]["default"]["avg"].as_f64().is_some() && m["collision_pct"]["uniad"]["1s"].as_f64().is_some(), "{m}");
-        assert_eq!(m["samples"].as_u64(), Some(3));
-    }
+    tune_plan_eval_nuscenes(&run, &shards);
     // Every record of given shards (a val split).
     let all = d.path().join("eval-all");
     ok(&["eval", "--checkpoint", run.to_str().unwrap(), "--set", &format!("eval.shards={}", shards.display()), "--set", "eval.all_records=true", "--set", &format!("eval.out={}", all.display())]);
@@ -186,16 +173,8 @@ fn navsim_root_to_an_evaluated_planner() {
     }
 
     let run = d.path().join("ft");
-    finetune("configs/debug/finetune_navsim.toml", &run, &shards, &["data.history_frames=3", "data.history_stride=1", "data.future_stride=1"]);
-    ok(&["plan", "--checkpoint", run.to_str().unwrap(), "--set", "plan.clips=1"]);
-    ok(&["eval", "--checkpoint", run.to_str().unwrap(), "--set", "eval.mlp_scenes=0"]);
-    let r = report(&run.join("eval"));
-    let pdms = &r["methods"][0]["pdms"];
-    for k in ["score", "nc", "dac", "ep", "ttc", "comfort"] {
-        let v = pdms[k].as_f64().unwrap_or_else(|| panic!("no PDMS {k}: {pdms}"));
-        assert!((0.0..=1.0).contains(&v), "{k} = {v}");
-    }
-    assert_eq!(r["approximate"], serde_json::json!(["dac", "ep", "score"]));
+    let r = tune_plan_eval_navsim(&run, &shards);
+    check_submission(&run.join("eval"));
     let md = std::fs::read_to_string(run.join("eval/report.md")).unwrap();
     assert!(md.contains("DAC ≈") && md.contains("corridor"), "{md}");
     // Constant velocity stays inside the corridor on these straight-ish synthetic roads more
@@ -209,11 +188,91 @@ fn navsim_root_to_an_evaluated_planner() {
     fails(&["tokenize", "--config", cfg.to_str().unwrap()], &[log.file_name().unwrap().to_str().unwrap(), "list of frame dicts"]);
 }
 
+/// Fine-tunes a few steps on nuScenes-style shards, plans 2 clips and evaluates: the report has
+/// PWM, the ego-status MLP and constant velocity with L2 and collision under both protocols.
+fn tune_plan_eval_nuscenes(run: &Path, shards: &Path) -> Json {
+    finetune("configs/debug/finetune_nuscenes.toml", run, shards, &["data.history_stride=1", "data.future_stride=1", "schedule.max_answer_tokens=4"]);
+    ok(&["plan", "--checkpoint", run.to_str().unwrap(), "--set", "plan.clips=2"]);
+    let plan: Json = serde_json::from_slice(&std::fs::read(run.join("plan/plan.json")).unwrap()).unwrap();
+    assert_eq!(plan.as_array().unwrap().len(), 2);
+    assert_eq!(plan[0]["waypoints"].as_array().unwrap().len(), 6);
+    ok(&["eval", "--checkpoint", run.to_str().unwrap(), "--set", "eval.mlp_scenes=20"]);
+    let r = report(&run.join("eval"));
+    let methods: Vec<&str> = r["methods"].as_array().unwrap().iter().map(|m| m["method"].as_str().unwrap()).collect();
+    assert_eq!(methods, ["PWM (pwm)", "ego-status MLP", "constant velocity"]);
+    for m in r["methods"].as_array().unwrap() {
+        // The held-out records end the last scene: waypoints past 1 s are masked there, so
+        // UniAD's horizon-T values are empty and the 1 s ones are not.
+        assert!(m["l2_m"]["default"]["avg"].as_f64().unwrap() > 0.0 && m["l2_m"]["uniad"]["1s"].as_f64().unwrap() > 0.0, "{m}");
+        assert!(m["collision_pct"]["default"]["avg"].as_f64().is_some() && m["collision_pct"]["uniad"]["1s"].as_f64().is_some(), "{m}");
+        assert_eq!(m["samples"].as_u64(), Some(3));
+    }
+    r
+}
+
+/// Fine-tunes a few steps on NAVSIM-style shards (3 history frames, 8 future frames, strides 1),
+/// plans a clip and evaluates: the PDM score and its sub-scores, the map-free ones marked.
+fn tune_plan_eval_navsim(run: &Path, shards: &Path) -> Json {
+    finetune("configs/debug/finetune_navsim.toml", run, shards, &["data.history_frames=3", "data.history_stride=1", "data.future_stride=1"]);
+    ok(&["plan", "--checkpoint", run.to_str().unwrap(), "--set", "plan.clips=1"]);
+    ok(&["eval", "--checkpoint", run.to_str().unwrap(), "--set", "eval.mlp_scenes=0", "--set", "eval.submission.team_name=pwm-ci", "--set", "eval.submission.country=Synthetic"]);
+    let r = report(&run.join("eval"));
+    let pdms = &r["methods"][0]["pdms"];
+    for k in ["score", "nc", "dac", "ep", "ttc", "comfort"] {
+        let v = pdms[k].as_f64().unwrap_or_else(|| panic!("no PDMS {k}: {pdms}"));
+        assert!((0.0..=1.0).contains(&v), "{k} = {v}");
+    }
+    assert_eq!(r["approximate"], serde_json::json!(["dac", "ep", "score"]));
+    r
+}
+
+/// The submission pickle read by plain Python (pickle + numpy, no NAVSIM): its team fields, one
+/// prediction dict, and per token float32 (8, 3) poses equal to `predictions.json`.
+fn check_submission(eval_dir: &Path) {
+    let script = r#"
+import json, pickle, sys
+import numpy as np
+sub = pickle.load(open(sys.argv[1], "rb"))
+assert set(sub) == {"team_name", "authors", "email", "institution", "country / region", "predictions"}, sorted(sub)
+assert sub["team_name"] == "pwm-ci" and sub["country / region"] == "Synthetic", sub
+assert isinstance(sub["predictions"], list) and len(sub["predictions"]) == 1
+preds = sub["predictions"][0]
+rows = json.load(open(sys.argv[2]))
+assert set(preds) == {r["sample_token"] for r in rows}, (sorted(preds), rows)
+for r in rows:
+    t = preds[r["sample_token"]]
+    assert t["poses"].dtype == np.float32 and t["poses"].shape == (8, 3), t["poses"]
+    assert np.allclose(t["poses"], np.array(r["waypoints"], dtype=np.float32), atol=1e-5)
+    s = t["trajectory_sampling"]
+    assert (s["num_poses"], s["time_horizon"], s["interval_length"]) == (8, 4.0, 0.5), s
+print("submission ok", len(preds))
+"#;
+    let o = std::process::Command::new(python())
+        .args(["-c", script, eval_dir.join("submission.pkl").to_str().unwrap(), eval_dir.join("predictions.json").to_str().unwrap()])
+        .output()
+        .expect("cannot start the venv python (run launcher/setup)");
+    assert!(o.status.success() && String::from_utf8_lossy(&o.stdout).contains("submission ok"), "{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+}
+
+fn ds_len(shards: &Path) -> u64 {
+    pwm::data::shards::ShardDataset::open(shards, true).unwrap().len()
+}
+
+/// The planning fields of a release record (nested as the paper's loader reads them).
+fn fields(rec: &Json) -> &Json {
+    &rec[0][3]
+}
+
+fn token_of(rec: &Json) -> &str {
+    rec[0][4]["token"].as_str().unwrap()
+}
+
 /// The PWM release's nuScenes layout: the synthetic world written as its frame lists and
 /// planning JSON → `pwm tokenize` (`data.source = "pwm-nuscenes"`), every record checked against
-/// the JSON; the command numbering settled from the data both ways; and bad input.
+/// the JSON → fine-tune, plan, eval; the command numbering settled from the data both ways, a
+/// mixed file refused; and bad input.
 #[test]
-fn pwm_release_nuscenes_layout_to_planning_shards() {
+fn pwm_release_nuscenes_layout_to_an_evaluated_planner() {
     let d = tempfile::tempdir().unwrap();
     let root = d.path().join("pwm");
     let synth_toml = "fps = 4\nframes_per_scene = 24\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n";
@@ -229,9 +288,9 @@ fn pwm_release_nuscenes_layout_to_planning_shards() {
     let cfg: pwm::world::SynthConfig = toml::Value::Table(table).try_into().unwrap();
     let scene = pwm::world::generate_scene(&cfg, 1).unwrap();
     let tok = pwm::world::pwm_nuscenes_export::sample_token(7, 1, 6);
-    let rec = plans.iter().find(|p| p["token"] == tok.as_str()).unwrap();
+    let rec = plans.iter().find(|p| token_of(p) == tok).unwrap();
     let want = pwm::data::ego::ego_status_13(&scene.frames[6].truth, Some(&scene.frames[4].truth));
-    let got: Vec<f32> = rec["ego_status"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+    let got: Vec<f32> = fields(rec)["ego_status"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
     assert_eq!(got, want);
 
     let shards = d.path().join("shards");
@@ -245,9 +304,9 @@ fn pwm_release_nuscenes_layout_to_planning_shards() {
     let idx = index(&shards);
     let ps = &idx["meta"]["planning_sample"];
     assert_eq!((ps["style"].as_str(), ps["current_frame"].as_u64(), ps["ego_status_source"].as_str()), (Some("nuscenes"), Some(2), Some("pwm_release")));
-    // Keyframes at frames 0, 2, …, 22: those from frame 2 to frame 20 have two history and two future frames.
+    // Keyframes at frames 0, 2, …, 22: frame 0's `prev` is padded, frame 22's `next` too short.
     assert_eq!(ps["incomplete_samples"].as_u64(), Some(3 * 2));
-    let by_token: std::collections::HashMap<&str, &Json> = plans.iter().map(|p| (p["token"].as_str().unwrap(), p)).collect();
+    let by_token: std::collections::HashMap<&str, &Json> = plans.iter().map(|p| (token_of(p), fields(p))).collect();
     let check = |shards: &Path| -> Vec<i64> {
         let ds = pwm::data::shards::ShardDataset::open(shards, true).unwrap();
         assert_eq!(ds.len(), 30);
@@ -261,7 +320,7 @@ fn pwm_release_nuscenes_layout_to_planning_shards() {
                 let wps = rec["waypoints"].floats().unwrap();
                 let valid = rec["waypoint_valid"].ints().unwrap();
                 for k in 0..6 {
-                    let (p, m) = (&src["plan"][k], src["plan_mask"][k][0].as_i64().unwrap());
+                    let (p, m) = (&src["plan"][0][k], src["plan_mask"][0][k][0].as_i64().unwrap());
                     assert_eq!(valid[2 * 6 + k], m);
                     if m == 1 {
                         // x forward = the plan's y; y left = minus the plan's x (right).
@@ -278,18 +337,26 @@ fn pwm_release_nuscenes_layout_to_planning_shards() {
     let commands = check(&shards);
     assert!(commands.contains(&0) || commands.contains(&1), "the synthetic drive must turn for the numbering to be settled: {commands:?}");
 
+    tune_plan_eval_nuscenes(&d.path().join("ft"), &shards);
+
     // The same release numbered as PWM's text map reads it: settled the other way, same commands.
-    let renumbered: Vec<Json> = plans
-        .iter()
-        .map(|p| {
-            let mut p = p.clone();
-            p["plan_command"] = serde_json::json!([1, 0, 2][p["plan_command"].as_u64().unwrap() as usize]);
-            p
-        })
-        .collect();
+    let renumbered = |every: usize| -> Vec<Json> {
+        plans
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let mut p = p.clone();
+                if i % every == 0 {
+                    p[0][3]["plan_command"] = serde_json::json!([1, 0, 2][p[0][3]["plan_command"].as_u64().unwrap() as usize]);
+                }
+                p
+            })
+            .collect()
+    };
     let pwm_root = d.path().join("pwm-renumbered");
     std::fs::create_dir_all(pwm_root.join("ominidrive")).unwrap();
-    std::fs::write(pwm_root.join("ominidrive/plan_val_filter_w_ego_w_cmd_1s_to_19s.json"), serde_json::to_vec(&renumbered).unwrap()).unwrap();
+    let pwm_plan = pwm_root.join("ominidrive/plan_val_filter_w_ego_w_cmd_1s_to_19s.json");
+    std::fs::write(&pwm_plan, serde_json::to_vec(&renumbered(1)).unwrap()).unwrap();
     std::fs::copy(root.join("CAM_FRONT_val_imgs_path.json"), pwm_root.join("CAM_FRONT_val_imgs_path.json")).unwrap();
     let shards_pwm = d.path().join("shards-pwm");
     let src2 = source.replace(&format!("root = \"{}\"", root.display()), &format!("root = \"{}\"\nimage_root = \"{}\"", pwm_root.display(), root.display()));
@@ -299,18 +366,22 @@ fn pwm_release_nuscenes_layout_to_planning_shards() {
     let ds = pwm::data::shards::ShardDataset::open(&shards_pwm, true).unwrap();
     let again: Vec<i64> = (0..ds.len()).map(|i| ds.get(i).unwrap()["command"].ints().unwrap()[2]).collect();
     assert_eq!(again, commands);
+    // Every other record renumbered: neither numbering reaches 80 %, refused in one line.
+    std::fs::write(&pwm_plan, serde_json::to_vec(&renumbered(2)).unwrap()).unwrap();
+    fails(&["tokenize", "--config", cfg2.to_str().unwrap(), "--set", "data.replace=true"], &["plan_val_filter_w_ego_w_cmd_1s_to_19s.json", "ambiguous", "command_numbering"]);
+    // Forcing the numbering reads it anyway.
+    ok(&["tokenize", "--config", cfg2.to_str().unwrap(), "--set", "data.replace=true", "--set", "data.pwm_nuscenes.command_numbering=pwm"]);
 
     // Bad input. A missing planning JSON: one line naming it.
     std::fs::rename(&plan_path, d.path().join("plan.json")).unwrap();
     fails(&["tokenize", "--config", cfg.to_str().unwrap(), "--set", "data.replace=true"], &["plan_val_filter_w_ego_w_cmd_1s_to_19s.json"]);
-    // A token without a plan (its record dropped) and a listed frame that does not exist:
-    // skipped and counted, not fatal.
+    // A frame-list token without a plan (its record dropped) is skipped and counted.
     let mut fewer = plans.clone();
-    let dropped = fewer.iter().position(|p| p["token"] == tok.as_str()).unwrap();
-    fewer.remove(dropped);
+    fewer.retain(|p| token_of(p) != tok);
     std::fs::write(&plan_path, serde_json::to_vec(&fewer).unwrap()).unwrap();
     let loaded = pwm::data::pwm_nuscenes::PwmNuscenes::load(&pwm::data::pwm_nuscenes::PwmNuscenesSource { root: root.clone(), ..Default::default() }).unwrap();
-    assert_eq!((loaded.without_plan, loaded.without_frames, loaded.samples.len()), (1, 0, 35));
+    assert_eq!((loaded.without_plan, loaded.samples.len()), (1, 35));
+    // A listed frame that does not exist: its samples are skipped and counted, not fatal.
     std::fs::remove_file(root.join("samples/CAM_FRONT/scene-0000__0003.jpg")).unwrap();
     let shards3 = d.path().join("shards3");
     let cfg3 = tokenize_config(d.path(), "tok3.toml", &shards3, &source);
@@ -319,12 +390,97 @@ fn pwm_release_nuscenes_layout_to_planning_shards() {
     // Frame 3 is in the windows of keyframes 2 and 4.
     assert_eq!(ps["missing_image_samples"].as_u64(), Some(2));
     assert_eq!(ds_len(&shards3), 30 - 1 - 2);
-    // A plan_command out of range: one line naming the record.
-    fewer[0]["plan_command"] = serde_json::json!(7);
-    std::fs::write(&plan_path, serde_json::to_vec(&fewer).unwrap()).unwrap();
-    fails(&["tokenize", "--config", cfg3.to_str().unwrap(), "--set", "data.replace=true"], &["record 0", "plan_command"]);
+    let retry = ["tokenize", "--config", cfg3.to_str().unwrap(), "--set", "data.replace=true"];
+    // A plan whose token has no frame lists: one line naming both files' roles and the token.
+    let images_path = root.join("CAM_FRONT_val_imgs_path.json");
+    let images: serde_json::Map<String, Json> = serde_json::from_slice(&std::fs::read(&images_path).unwrap()).unwrap();
+    let mut without = images.clone();
+    let lost = token_of(&fewer[5]).to_string();
+    without.remove(&lost);
+    std::fs::write(&images_path, serde_json::to_vec(&without).unwrap()).unwrap();
+    fails(&retry, &["CAM_FRONT_val_imgs_path.json", &lost, "no frame lists"]);
+    // A frame list of the wrong type.
+    let mut bad = images.clone();
+    bad[&lost]["prev"] = serde_json::json!("samples/CAM_FRONT/x.jpg");
+    std::fs::write(&images_path, serde_json::to_vec(&bad).unwrap()).unwrap();
+    fails(&retry, &["CAM_FRONT_val_imgs_path.json", "`prev`", "a string"]);
+    std::fs::write(&images_path, serde_json::to_vec(&images).unwrap()).unwrap();
+    // Wrong field types in a plan record: one line naming the record and the field.
+    for (field, value, want) in [("plan_command", serde_json::json!(7), "`plan_command`"), ("ego_status", serde_json::json!("fast"), "`ego_status`"), ("plan", serde_json::json!([[[1.0]]]), "`plan[0]`")] {
+        let mut broken = fewer.clone();
+        broken[0][0][3][field] = value;
+        std::fs::write(&plan_path, serde_json::to_vec(&broken).unwrap()).unwrap();
+        fails(&retry, &["record 0", want]);
+    }
 }
 
-fn ds_len(shards: &Path) -> u64 {
-    pwm::data::shards::ShardDataset::open(shards, true).unwrap().len()
+/// The PWM release's NAVSIM layout: the NAVSIM export plus 10 Hz frame lists over their own blobs
+/// → `pwm tokenize` (`data.source = "pwm-navsim"`): the NAVSIM logs' truth with the 10 Hz frames
+/// → fine-tune, plan, eval with the NAVSIM submission read back by Python; and bad input.
+#[test]
+fn pwm_release_navsim_layout_to_an_evaluated_planner() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("navsim");
+    let synth = write(&d.path().join("synth.toml"), "fps = 10\nframes_per_scene = 60\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n");
+    ok(&["data", "synth", "--format", "pwm-navsim", "--scenes", "3", "--seed", "7", "--out", root.to_str().unwrap(), "--config", synth.to_str().unwrap()]);
+    let shards = d.path().join("shards");
+    let filter = root.join("scene_filters/synthetic.yaml");
+    let source = format!(
+        "source = \"pwm-navsim\"\n[data.navsim]\nroot = \"{r}\"\nsplit = \"synthetic\"\nscene_filter = \"{f}\"\n[data.pwm_navsim]\nframe_logs = \"{r}/nuplan_img_logs\"\nframe_splits = [\"train\", \"synthetic\"]\nblobs = \"{r}/nuplan_scene_blobs\"\nblob_splits = [\"10hz_synthetic\"]\n[data.planning]\nhistory_frames = 3\nhistory_stride = 1\nfuture_frames = 8\nfuture_stride = 1\nwaypoints = 8\n",
+        r = root.display(),
+        f = filter.display()
+    );
+    let cfg = tokenize_config(d.path(), "tok.toml", &shards, &source);
+    ok(&["tokenize", "--config", cfg.to_str().unwrap()]);
+    let idx = index(&shards);
+    let ps = &idx["meta"]["planning_sample"];
+    assert_eq!((ps["style"].as_str(), ps["current_frame"].as_u64(), ps["ego_status_dim"].as_u64(), idx["meta"]["fps"].as_u64()), (Some("navsim"), Some(3), Some(8), Some(10)), "{ps}");
+    assert_eq!(idx["meta"]["frames"].as_u64(), Some(3 + 1 + 8));
+    // The truth is the NAVSIM reader's, the frames the 10 Hz lists'.
+    let navsim = pwm::data::navsim::NavsimConfig { root: root.clone(), split: "synthetic".into(), scene_filter: filter.clone(), ..Default::default() };
+    let scenes = pwm::data::navsim::NavsimDataset::load(&navsim).unwrap().scenes;
+    let ds = pwm::data::shards::ShardDataset::open(&shards, true).unwrap();
+    assert_eq!(ds.len() as usize, scenes.len());
+    let lists = pwm::data::pwm_navsim::PwmNavsimSource {
+        frame_logs: root.join("nuplan_img_logs"),
+        frame_splits: vec!["synthetic".into()],
+        blobs: root.join("nuplan_scene_blobs"),
+        blob_splits: vec!["10hz_synthetic".into()],
+        camera: "CAM_F0".into(),
+    };
+    for (i, s) in scenes.iter().enumerate() {
+        let rec = ds.get(i as u64).unwrap();
+        let ego: Vec<f32> = s.ego_vector.iter().map(|&v| v as f32).collect();
+        assert_eq!(rec["ego_status"].floats().unwrap(), ego.as_slice());
+        let wps = rec["waypoints"].floats().unwrap();
+        assert!((wps[(3 * 8 + 7) * 3] as f64 - s.waypoints[7][0]).abs() < 1e-4 && (wps[(3 * 8 + 7) * 3 + 2] as f64 - s.waypoints[7][2]).abs() < 1e-4);
+        assert_eq!(rec["command"].ints().unwrap()[3], [0, 2, 1, 2][s.command]);
+        // The current frame is the last past entry: the 10 Hz blob of the 2 Hz log frame.
+        let f = lists.load(&s.token).unwrap();
+        let now = f.past.last().unwrap().clone().unwrap();
+        let stem = now.file_stem().unwrap().to_str().unwrap().parse::<usize>().unwrap();
+        assert_eq!(stem % 5, 0, "log frames are every 5th simulated frame: {}", now.display());
+        assert_eq!((f.past.len(), f.future.len()), ((stem + 1).min(20), 10), "up to 20 frames to now, 10 after it");
+    }
+
+    let run = d.path().join("ft");
+    tune_plan_eval_navsim(&run, &shards);
+    check_submission(&run.join("eval"));
+
+    // Bad input: a scene token without a frame list names the token's pickle and the folders.
+    let first = lists.frame_list_path(&scenes[0].token).unwrap();
+    std::fs::rename(&first, d.path().join("moved.pkl")).unwrap();
+    let retry = ["tokenize", "--config", cfg.to_str().unwrap(), "--set", "data.replace=true"];
+    fails(&retry, &[&format!("{}.pkl", scenes[0].token), "nuplan_img_logs"]);
+    // A frame list of the wrong schema names the field.
+    std::fs::write(&first, b"\x80\x05K\x07.").unwrap();
+    fails(&retry, &[first.file_name().unwrap().to_str().unwrap(), "past_frame_info"]);
+    std::fs::rename(d.path().join("moved.pkl"), &first).unwrap();
+    // A missing 10 Hz image: that scene is skipped and counted, not fatal.
+    let f = lists.load(&scenes[1].token).unwrap();
+    std::fs::remove_file(f.past[f.past.len() - 2].as_ref().unwrap()).unwrap();
+    let shards2 = d.path().join("shards2");
+    ok(&["tokenize", "--config", tokenize_config(d.path(), "tok2.toml", &shards2, &source).to_str().unwrap()]);
+    let missing = index(&shards2)["meta"]["planning_sample"]["missing_image_samples"].as_u64().unwrap();
+    assert!(missing >= 1 && ds_len(&shards2) == scenes.len() as u64 - missing, "{missing}");
 }

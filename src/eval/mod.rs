@@ -14,11 +14,13 @@
 //! - [`baselines`]: constant velocity and the ego-status MLP;
 //! - [`score`]: predictions → [`MethodScores`];
 //! - [`report`]: [`EvalReport`] → `metrics.json` and `report.md`;
-//! - [`bev`]: bird's-eye-view PNGs of a case with its trajectories.
+//! - [`bev`]: bird's-eye-view PNGs of a case with its trajectories;
+//! - [`navsim_submission`]: the predictions as NAVSIM's official evaluation consumes them.
 
 pub mod baselines;
 pub mod bev;
 pub mod cases;
+pub mod navsim_submission;
 pub mod nuscenes;
 pub mod pdm_scene;
 pub mod real_cases;

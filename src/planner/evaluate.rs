@@ -60,6 +60,8 @@ pub struct EvalOptions {
     pub i3d_torchscript: String,
     /// Clips planned at once (1 = the batch-1 loop with CUDA graphs; see [`super::batched`]).
     pub batch_size: usize,
+    /// Team fields of the NAVSIM submission written on real NAVSIM shards.
+    pub submission: crate::eval::navsim_submission::SubmissionInfo,
 }
 
 impl Default for EvalOptions {
@@ -80,6 +82,7 @@ impl Default for EvalOptions {
             lpips_weights: String::new(),
             i3d_torchscript: String::new(),
             batch_size: 1,
+            submission: Default::default(),
         }
     }
 }
@@ -421,6 +424,13 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     let pictures = write_pictures(&p, &painter, &planned[..n], &cases[..n], &cv[..n], &opts.bev, &dir)?;
     let preds = dir.join(crate::file_names::PREDICTIONS);
     crate::io::durable::write_atomic(&preds, &serde_json::to_vec_pretty(&predictions_json(&cases, &ours, data.style))?)?;
+    if with_pdm && real_style.is_some() {
+        // Real NAVSIM scenes: also the file the official NAVSIM scorer reads.
+        let rows: Vec<(String, Vec<[f64; 3]>)> = cases.iter().zip(&ours).map(|(c, p)| (c.token.clone(), p.clone())).collect();
+        let path = dir.join(crate::eval::navsim_submission::FILE);
+        crate::eval::navsim_submission::write(&path, &opts.submission, &rows)?;
+        report.notes.push(format!("NAVSIM submission ({} scenes) for the official scorer: {} (docs/data/pwm_release.md).", rows.len(), path.display()));
+    }
     report.write(&dir)?;
     Ok(Evaluation { report, dir, pictures })
 }

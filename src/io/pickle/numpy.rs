@@ -36,6 +36,8 @@ pub struct Dtype {
 impl Dtype {
     /// 64-bit little-endian float (`<f8`).
     pub const F64: Dtype = Dtype { kind: DtypeKind::Float, itemsize: 8, big_endian: false };
+    /// 32-bit little-endian float (`<f4`), NAVSIM's trajectory poses.
+    pub const F32: Dtype = Dtype { kind: DtypeKind::Float, itemsize: 4, big_endian: false };
     /// 64-bit little-endian signed integer (`<i8`).
     pub const I64: Dtype = Dtype { kind: DtypeKind::Int, itemsize: 8, big_endian: false };
 
@@ -127,6 +129,11 @@ impl NdArray {
     /// A little-endian float64 array.
     pub fn from_f64(shape: Vec<usize>, values: &[f64]) -> Result<NdArray, String> {
         Self::from_raw(Dtype::F64, shape, values.iter().flat_map(|v| v.to_le_bytes()).collect(), false)
+    }
+
+    /// A little-endian float32 array.
+    pub fn from_f32(shape: Vec<usize>, values: &[f32]) -> Result<NdArray, String> {
+        Self::from_raw(Dtype::F32, shape, values.iter().flat_map(|v| v.to_le_bytes()).collect(), false)
     }
 
     /// A little-endian int64 array.
