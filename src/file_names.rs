@@ -49,5 +49,7 @@ pub const EVAL_REPORT_JSON: &str = "metrics.json";
 pub const REPORT_MD: &str = "report.md";
 /// `pwm eval`: the trajectories each method predicted.
 pub const PREDICTIONS: &str = "predictions.json";
+/// `pwm eval` on real NAVSIM shards: the predictions for NAVSIM's official scorer.
+pub const NAVSIM_SUBMISSION: &str = "submission.pkl";
 /// `pwm plan`: waypoints, answers and forecasts per clip.
 pub const PLANS: &str = "plan.json";

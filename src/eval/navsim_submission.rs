@@ -21,8 +21,6 @@ use std::path::Path;
 
 /// NAVSIM's pose interval (s).
 pub const INTERVAL_S: f64 = 0.5;
-/// The submission's file name.
-pub const FILE: &str = "submission.pkl";
 
 /// `--set eval.submission.*`: the team fields of the submission.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]

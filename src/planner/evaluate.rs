@@ -427,7 +427,7 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     if with_pdm && real_style.is_some() {
         // Real NAVSIM scenes: also the file the official NAVSIM scorer reads.
         let rows: Vec<(String, Vec<[f64; 3]>)> = cases.iter().zip(&ours).map(|(c, p)| (c.token.clone(), p.clone())).collect();
-        let path = dir.join(crate::eval::navsim_submission::FILE);
+        let path = dir.join(crate::file_names::NAVSIM_SUBMISSION);
         crate::eval::navsim_submission::write(&path, &opts.submission, &rows)?;
         report.notes.push(format!("NAVSIM submission ({} scenes) for the official scorer: {} (docs/data/pwm_release.md).", rows.len(), path.display()));
     }
