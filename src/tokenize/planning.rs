@@ -1,5 +1,5 @@
-//! Real driving data for `pwm tokenize` (`data.source = "nuscenes"` or `"navsim"`): one
-//! planning sample per nuScenes keyframe or NAVSIM scene, as the frames its sequence needs
+//! Real driving data for `pwm tokenize` (`data.source = "nuscenes"` or `"navsim"`; the PWM
+//! release's layouts are in `pwm_release.rs`): one planning sample per nuScenes keyframe or NAVSIM scene, as the frames its sequence needs
 //! (history, current, future, packed one after another), its command, ego status, waypoints
 //! and the scoring truth (docs/data/planning.md).
 //!
@@ -61,6 +61,10 @@ impl SampleFrames {
     pub fn default_for(source: &str) -> Self {
         match source {
             "navsim" => Self { history_frames: 3, history_stride: 1, future_frames: 8, future_stride: 1, waypoints: 8 },
+            // The release lists 12 frames up to now and 12 after it.
+            "pwm-nuscenes" => Self { history_frames: 11, history_stride: 1, future_frames: 11, future_stride: 1, waypoints: 6 },
+            // The paper's loader reads 20 frames up to now and 10 after it, at 10 Hz.
+            "pwm-navsim" => Self { history_frames: 19, history_stride: 1, future_frames: 10, future_stride: 1, waypoints: 8 },
             _ => Self { history_frames: 11, history_stride: 1, future_frames: 11, future_stride: 3, waypoints: 6 },
         }
     }
@@ -70,7 +74,7 @@ impl SampleFrames {
         self.history_frames + 1 + self.future_frames
     }
 
-    fn validate(&self, file: &str) -> Result<()> {
+    pub(super) fn validate(&self, file: &str) -> Result<()> {
         if self.history_frames == 0 || self.history_stride == 0 || self.future_stride == 0 || self.waypoints == 0 {
             bail!("config {file}: [data.planning] history_frames, history_stride, future_stride and waypoints must be ≥ 1, got {self:?}");
         }
@@ -167,7 +171,7 @@ pub fn nuscenes_samples(src: &NuscenesSource, win: &SampleFrames, file: &str) ->
     Ok(RealSamples { samples, style: "nuscenes", ego_status_source: "ego_pose", fps: 12, incomplete, missing_images })
 }
 
-fn report(source: &str, kept: usize, incomplete: usize, missing: usize) {
+pub(super) fn report(source: &str, kept: usize, incomplete: usize, missing: usize) {
     info!("{source}: {kept} planning samples ({incomplete} without a full history and future left out)");
     if missing > 0 {
         warn!("{source}: skipped {missing} samples whose image files are missing");
@@ -210,7 +214,7 @@ pub fn navsim_samples(cfg: &NavsimConfig, win: &SampleFrames, file: &str) -> Res
     Ok(RealSamples { samples, style: "navsim", ego_status_source: "navsim_log", fps: 2, incomplete: 0, missing_images })
 }
 
-fn navsim_sample(s: &NavsimScene, frames: Vec<PathBuf>) -> RealSample {
+pub(super) fn navsim_sample(s: &NavsimScene, frames: Vec<PathBuf>) -> RealSample {
     let command = pwm_command(s.command);
     let [vx, vy, ax, ay, ..] = s.ego_vector;
     let speed = vx.hypot(vy);
