@@ -50,6 +50,9 @@ pub struct StudySection {
     /// Where every pretraining, fine-tuning and evaluation runs (`cpu`, `cuda`, `cuda:N`): set
     /// as `run.device` of the runs and as the evaluation's device.
     pub device: crate::config::DeviceSetting,
+    /// Held-out clips planned at once in the evaluation (`eval.batch_size`; 1 = the batch-1
+    /// loop, with CUDA graphs on a GPU).
+    pub eval_batch_size: usize,
 }
 
 impl Default for StudySection {
@@ -73,6 +76,7 @@ impl Default for StudySection {
             design: Design::OneAtATime,
             stop_after_cells: 0,
             device: crate::config::DeviceSetting::Cpu,
+            eval_batch_size: 1,
         }
     }
 }

@@ -138,7 +138,7 @@ fn run_cell(cfg: &StudyConfig, cell: &CellSpec, seed: u64, out: &Path, dir: &Pat
     let run_dir = dir.join("run");
     println!("study: cell {} seed {seed} -> {}", cell.id(), run_dir.display());
     crate::schedule::train(Config::load(&s.finetune_config, &sets)?, &run_dir, &SingleProcess)?;
-    let opts = EvalOptions { pictures: 0, mlp_scenes: 0, shards: s.eval_shards.display().to_string(), device: s.device, ..Default::default() };
+    let opts = EvalOptions { pictures: 0, mlp_scenes: 0, shards: s.eval_shards.display().to_string(), device: s.device, batch_size: s.eval_batch_size, ..Default::default() };
     let (clips, constant_velocity) = clip_scores(&run_dir, &opts)?;
     Ok(CellResult { spec: cell.clone(), seed, clips, constant_velocity, seconds: t0.elapsed().as_secs_f64() })
 }
