@@ -4,6 +4,7 @@
 //! full-rate camera chain through `sample_data.prev/next`, and builds planning samples
 //! (see [`planning`]).
 
+pub mod camera_clips;
 pub mod planning;
 pub mod splits;
 pub mod tables;

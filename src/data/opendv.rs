@@ -5,6 +5,15 @@
 //!
 //! A clip is `clip_frames` frame paths `frame_step` apart; clips start every `clip_stride`
 //! frames inside each annotation's frame range (minus the metadata's start/end discard).
+//!
+//! The defaults are the paper's pretraining sampling: frames extracted at 10 Hz, 24-frame clips,
+//! one high-resolution context frame per second ([`OpenDvConfig::context_frames`]: clip frames
+//! 0, 10, 20, what `sequence::video` carries with `context_every = 10`).
+//!
+//! Video files are not decoded: no well-kept pure-Rust crate decodes H.264 `.mp4` (the
+//! maintained decoders bind a system FFmpeg or libopenh264), so the frames are extracted once
+//! with ffmpeg as docs/data/opendv.md shows, and a video file where frames are expected is a
+//! one-line error pointing there.
 
 use crate::world::opendv_export::OPENDV_COMMANDS;
 use crate::world::truth::{CMD_LEFT, CMD_RIGHT, CMD_STRAIGHT};
@@ -36,6 +45,8 @@ pub struct OpenDvConfig {
     pub frame_step: usize,
     /// Check that the first and last frame of every clip exist.
     pub verify_files: bool,
+    /// Seconds between the clip frames that enter at high resolution (paper: 1).
+    pub context_every_s: f64,
 }
 
 impl Default for OpenDvConfig {
@@ -46,12 +57,47 @@ impl Default for OpenDvConfig {
             meta_file: "OpenDV-YouTube.json".into(),
             language_file: "OpenDV-YouTube-Language/10hz_YouTube_train.json".into(),
             fps: 10.0,
-            clip_frames: 12,
-            clip_stride: 12,
+            clip_frames: 24,
+            clip_stride: 24,
             frame_step: 1,
             verify_files: true,
+            context_every_s: 1.0,
         }
     }
+}
+
+impl OpenDvConfig {
+    /// Clip frames between two high-resolution context frames: `context_every_s` seconds of
+    /// clip frames (`fps / frame_step` per second), at least 1.
+    pub fn context_every(&self) -> usize {
+        ((self.context_every_s * self.fps / self.frame_step.max(1) as f64).round() as usize).max(1)
+    }
+
+    /// Indices of the clip frames that carry a high-resolution context frame (0, 10, 20 for
+    /// the defaults).
+    pub fn context_frames(&self) -> Vec<usize> {
+        (0..self.clip_frames).step_by(self.context_every()).collect()
+    }
+}
+
+/// File extensions of video containers (frames must be extracted from them first).
+const VIDEO_EXTENSIONS: [&str; 6] = ["mp4", "mkv", "webm", "mov", "avi", "m4v"];
+
+fn is_video_file(p: &Path) -> bool {
+    p.extension().and_then(|e| e.to_str()).is_some_and(|e| VIDEO_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+/// The error for a video file found where frame folders are expected.
+fn video_file_error(video: &Path) -> anyhow::Error {
+    anyhow::anyhow!(
+        "{} is a video file; pwm reads frame folders, extract its frames first (ffmpeg -i <video> -vf fps=10 -q:v 2 <folder>/%09d.jpg, see docs/data/opendv.md)",
+        video.display()
+    )
+}
+
+/// A video file standing in for the frame folder `dir` (`<dir>.mp4`, …), if there is one.
+fn video_instead_of(dir: &Path) -> Option<PathBuf> {
+    VIDEO_EXTENSIONS.iter().map(|e| dir.with_extension(e)).find(|p| p.is_file())
 }
 
 /// A pretraining clip.
@@ -159,6 +205,9 @@ pub fn load_opendv_clips(cfg: &OpenDvConfig) -> Result<Vec<Clip>> {
             let frames: Vec<PathBuf> = (0..cfg.clip_frames).map(|j| dir.join(format!("{:09}.jpg", start + j * cfg.frame_step))).collect();
             if cfg.verify_files {
                 for p in [&frames[0], &frames[frames.len() - 1]] {
+                    if let (false, Some(v)) = (dir.is_dir(), video_instead_of(&dir)) {
+                        return Err(video_file_error(&v));
+                    }
                     if !p.is_file() {
                         bail!("frame {} of annotation {i} in {} is missing", p.display(), path.display());
                     }
@@ -177,17 +226,23 @@ pub fn load_video_folder_clips(root: &Path, clip_frames: usize, clip_stride: usi
     if clip_frames == 0 || clip_stride == 0 || frame_step == 0 {
         bail!("clip_frames, clip_stride and frame_step must all be at least 1");
     }
-    let mut videos: Vec<PathBuf> = std::fs::read_dir(root)
+    let entries: Vec<PathBuf> = std::fs::read_dir(root)
         .with_context(|| format!("listing video folders in {}", root.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir())
         .collect();
+    if let Some(v) = entries.iter().find(|p| is_video_file(p)) {
+        return Err(video_file_error(v));
+    }
+    let mut videos: Vec<PathBuf> = entries.into_iter().filter(|p| p.is_dir()).collect();
     videos.sort();
     let mut clips = Vec::new();
     for v in videos {
-        let mut frames: Vec<PathBuf> = std::fs::read_dir(&v)
-            .with_context(|| format!("listing frames in {}", v.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
+        let files: Vec<PathBuf> = std::fs::read_dir(&v).with_context(|| format!("listing frames in {}", v.display()))?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+        if let Some(f) = files.iter().find(|p| is_video_file(p)) {
+            return Err(video_file_error(f));
+        }
+        let mut frames: Vec<PathBuf> = files
+            .into_iter()
             .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png")))
             .collect();
         frames.sort();
@@ -218,5 +273,35 @@ mod tests {
         assert_eq!(pwm_command(2), CMD_LEFT);
         assert_eq!(pwm_command(7), CMD_RIGHT);
         assert_eq!(pwm_command(0), CMD_STRAIGHT);
+    }
+
+    #[test]
+    fn defaults_are_the_papers_pretraining_sampling() {
+        let c = OpenDvConfig::default();
+        assert_eq!((c.fps, c.clip_frames, c.frame_step), (10.0, 24, 1), "10 Hz, 24-frame clips");
+        assert_eq!(c.context_frames(), vec![0, 10, 20], "one context frame per second");
+        // Frames taken every 2nd at 10 Hz are 5 per second: context every 5th clip frame.
+        assert_eq!(OpenDvConfig { frame_step: 2, ..c.clone() }.context_frames(), vec![0, 5, 10, 15, 20]);
+        assert_eq!(OpenDvConfig { fps: 30.0, clip_frames: 61, ..c }.context_frames(), vec![0, 30, 60]);
+    }
+
+    #[test]
+    fn a_video_file_where_frames_belong_names_the_extraction_doc() {
+        let dir = tempfile::tempdir().unwrap();
+        let video = dir.path().join("drive").join("clip.mp4");
+        std::fs::create_dir_all(video.parent().unwrap()).unwrap();
+        std::fs::write(&video, b"not decoded").unwrap();
+        let e = load_video_folder_clips(dir.path(), 4, 4, 1).unwrap_err().to_string();
+        assert!(e.contains("clip.mp4") && e.contains("docs/data/opendv.md") && e.contains("ffmpeg"), "{e}");
+        // In the OpenDV layout: `<channel>/<video id>.mp4` instead of its frame folder.
+        let root = dir.path().join("opendv");
+        std::fs::create_dir_all(root.join("full_images/ch")).unwrap();
+        std::fs::write(root.join("full_images/ch/vid.mp4"), b"x").unwrap();
+        std::fs::create_dir_all(root.join("OpenDV-YouTube-Language")).unwrap();
+        let ann = serde_json::json!([{"cmd": 0, "blip": "", "folder": "ch/vid", "first_frame": "000000000.jpg", "last_frame": "000000099.jpg"}]);
+        std::fs::write(root.join("OpenDV-YouTube-Language/10hz_YouTube_train.json"), ann.to_string()).unwrap();
+        let cfg = OpenDvConfig { root: root.clone(), meta_file: String::new(), ..Default::default() };
+        let e = load_opendv_clips(&cfg).unwrap_err().to_string();
+        assert!(e.contains("vid.mp4") && e.contains("docs/data/opendv.md"), "{e}");
     }
 }

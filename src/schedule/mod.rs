@@ -7,6 +7,7 @@ pub mod pretrain_streams;
 pub mod setup;
 pub mod test_lm;
 pub mod tokenizer;
+pub mod tokenizer_sources;
 
 use crate::config::{Config, Schedule};
 use crate::dist::Communicator;

@@ -9,21 +9,24 @@
 //!   high-resolution context and `future_frames` random later ones the low-resolution inputs
 //!   ([`WindowPick::random`]; evaluation uses the fixed [`WindowPick::evenly_spaced`]); the L1
 //!   weight grows with a frame's distance from the context.
+//! The frames come from one or more sources mixed by weight ([`super::tokenizer_sources`]:
+//! OpenDV-YouTube, nuScenes CAM_FRONT, frame folders, the synthetic world); each source holds
+//! out its last clips as a fixed evaluation set, reported per source.
 //! Both stages add the LFQ losses, a perceptual loss when configured, and a patch discriminator
 //! with hinge loss after `loss.disc_start_step`, with its own AdamW whose state is checkpointed.
 
 use super::setup::{self, Placement};
+use super::tokenizer_sources::{self as sources, LoadedSource, SceneFrames, SourceMix, TokenizerSource};
 use crate::config::Config;
-use crate::data::sampler::{EpochSampler, StreamPosition};
+use crate::data::sampler::StreamPosition;
 use crate::runtime::splitmix64;
 use crate::engine::{MicroBatch, Task};
 use crate::observe::MetricsSink;
 use crate::optim::{default_decay_rule, AdamW, AdamWParams, FlatParams};
 use crate::image_tokenizer::{codebook_stats, psnr, ssim, ContextTokenizer, LossConfig, LfqOutput, PatchDiscriminator, TokenizerConfig, TokenizerLoss};
-use crate::data::frame::load_frame;
-use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
+use crate::data::opendv::OpenDvConfig;
 use crate::data::window::WindowPick;
-use crate::world::{generate_scene, SynthConfig};
+use crate::world::SynthConfig;
 use anyhow::{bail, Context, Result};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -37,14 +40,16 @@ type Pick = (usize, usize, WindowPick);
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TokenizerData {
-    /// Where the clips come from: `synthetic` (the world of `[data.synth]`) or `opendv` (an
-    /// OpenDV-YouTube-layout root, `[data.opendv]`; every clip is one "scene" here).
+    /// The sources mixed by weight (docs/data/opendv.md); empty = the one `source` below.
+    pub sources: Vec<TokenizerSource>,
+    /// The one-source form of older configs: `synthetic` (the world of `[data.synth]`) or
+    /// `opendv` (an OpenDV-YouTube-layout root, `[data.opendv]`; every clip is one "scene").
     pub source: String,
     /// The synthetic world the clips come from (frame sizes are taken from `[tokenizer]`).
     pub synth: SynthConfig,
     /// The OpenDV reader's settings (`source = "opendv"`); frames are resized to `[tokenizer]`'s sizes.
     pub opendv: Option<OpenDvConfig>,
-    /// Scenes held out for evaluation (the last ones).
+    /// Scenes held out for evaluation (the last ones) with the one-source `source`.
     pub eval_scenes: usize,
     /// Frames of one training window (paper: 30 of the 40-frame clips).
     pub window: usize,
@@ -54,7 +59,7 @@ pub struct TokenizerData {
 
 impl Default for TokenizerData {
     fn default() -> Self {
-        Self { source: "synthetic".into(), synth: SynthConfig::default(), opendv: None, eval_scenes: 2, window: 30, future_frames: 8 }
+        Self { sources: Vec::new(), source: "synthetic".into(), synth: SynthConfig::default(), opendv: None, eval_scenes: 2, window: 30, future_frames: 8 }
     }
 }
 
@@ -99,17 +104,6 @@ impl TokenizerSchedule {
     }
 }
 
-/// Frames of one scene as tensors in [−1, 1], [3, H, W].
-struct SceneFrames {
-    hi: Vec<Tensor>,
-    lo: Vec<Tensor>,
-}
-
-fn to_tensor(img: &RgbImage) -> Tensor {
-    let (w, h) = img.dimensions();
-    Tensor::from_slice(img.as_raw()).view([h as i64, w as i64, 3]).permute([2, 0, 1]).to_kind(Kind::Float) / 127.5 - 1.0
-}
-
 /// Key prefix of Q_h inside a full tokenizer checkpoint (the public PWM layout).
 const HIGH_PREFIX: &str = "context_vq_model.";
 
@@ -123,9 +117,11 @@ pub struct TokenizerTask {
     loss: TokenizerLoss,
     data: TokenizerData,
     scenes: Vec<SceneFrames>,
-    n_train: usize,
-    sampler: EpochSampler,
+    sources: Vec<LoadedSource>,
+    mix: SourceMix,
     position: StreamPosition,
+    /// Draws of each source so far (all ranks together): its cursor into its epoch stream.
+    source_cursors: Vec<u64>,
     batch: usize,
     rank: usize,
     world: usize,
@@ -133,34 +129,6 @@ pub struct TokenizerTask {
     device: Device,
     /// The last micro-batch's targets and reconstructions (detached) for the discriminator.
     last: Option<(Tensor, Tensor, u64)>,
-}
-
-/// The clips of `data.source` as frame tensors at both resolutions.
-fn load_scenes(data: &TokenizerData, file: &str) -> Result<Vec<SceneFrames>> {
-    match data.source.as_str() {
-        "synthetic" => (0..data.synth.scenes)
-            .map(|i| -> Result<SceneFrames> {
-                let s = generate_scene(&data.synth, i)?;
-                Ok(SceneFrames { hi: s.frames.iter().map(|f| to_tensor(&f.hi)).collect(), lo: s.frames.iter().map(|f| to_tensor(&f.lo)).collect() })
-            })
-            .collect(),
-        "opendv" => {
-            let Some(o) = &data.opendv else { bail!("config {file}: data.source = \"opendv\" needs a [data.opendv] section") };
-            let clips = load_opendv_clips(o).with_context(|| format!("config {file}: [data.opendv]"))?;
-            if clips.is_empty() {
-                bail!("config {file}: [data.opendv] root {} holds no clip", o.root.display());
-            }
-            let (hi, lo) = (data.synth.hi, data.synth.lo);
-            clips
-                .iter()
-                .map(|c| -> Result<SceneFrames> {
-                    let load = |r| c.frames.iter().map(|p| Ok(to_tensor(&load_frame(p, r)?))).collect::<Result<Vec<_>>>();
-                    Ok(SceneFrames { hi: load(hi)?, lo: load(lo)? })
-                })
-                .collect()
-        }
-        other => bail!("config {file}: key `data.source`: expected \"synthetic\" or \"opendv\", got {other:?}"),
-    }
 }
 
 impl TokenizerTask {
@@ -178,14 +146,15 @@ impl TokenizerTask {
         data.synth.hi = crate::world::Resolution { height: hh as u32, width: hw as u32 };
         data.synth.lo = crate::world::Resolution { height: lh as u32, width: lw as u32 };
         data.synth.validate().with_context(|| format!("config {file}: [data.synth]"))?;
-        let scenes = load_scenes(&data, &file)?;
         let ctx_frames = tcfg.low.context_frames as usize;
-        let shortest = scenes.iter().map(|s| s.hi.len()).min().unwrap_or(0);
-        if data.window < ctx_frames + data.future_frames || data.window > shortest {
-            bail!("config {file}: key `data.window` = {} must hold {} context + {} future frames and fit the {shortest} frames of the shortest clip", data.window, ctx_frames, data.future_frames);
+        if data.window < ctx_frames + data.future_frames {
+            bail!("config {file}: key `data.window` = {} must hold {} context + {} future frames", data.window, ctx_frames, data.future_frames);
         }
-        if data.eval_scenes >= scenes.len() {
-            bail!("config {file}: key `data.eval_scenes` = {} leaves no training clip of {}", data.eval_scenes, scenes.len());
+        let list = sources::resolve(&data.sources, &data.source, &data.opendv, data.eval_scenes, &file)?;
+        let (scenes, loaded) = sources::load(&list, &data.synth, data.window, &file)?;
+        if loaded.len() > 1 {
+            let parts: Vec<String> = loaded.iter().map(|s| format!("{} (weight {}, {} + {} clips)", s.name, s.weight, s.train.len(), s.eval.len())).collect();
+            tracing::info!("tokenizer sources: {}", parts.join(", "));
         }
         cfg.resolve_section("tokenizer", &tcfg)?;
         cfg.resolve_section("data", &data)?;
@@ -204,10 +173,9 @@ impl TokenizerTask {
         let disc_opt = AdamW::new(hp, &disc_flat.data, disc_flat.decay_len, 0..disc_flat.numel(), false);
         let loss = TokenizerLoss::new(&sched.loss, device)?;
 
-        let n_train = scenes.len() - data.eval_scenes;
-        let sampler = EpochSampler::new(n_train as u64, cfg.run.seed, true);
+        let mix = SourceMix::new(&loaded, cfg.run.seed);
         Ok(Self {
-            tok, disc, disc_flat, disc_opt, disc_lr: sched.disc_lr, loss, data, scenes, n_train, sampler,
+            tok, disc, disc_flat, disc_opt, disc_lr: sched.disc_lr, loss, data, scenes, source_cursors: vec![0; loaded.len()], sources: loaded, mix,
             position: StreamPosition::default(), batch: cfg.train.batch_size, rank, world, seed: cfg.run.seed, device, last: None,
         })
     }
@@ -229,10 +197,10 @@ impl TokenizerTask {
         (Tensor::stack(&ctx, 0).to_device(self.device), Tensor::stack(&fut, 0).to_device(self.device), Tensor::from_slice(&dist).to_kind(Kind::Float))
     }
 
-    /// The evaluation picks: each held-out scene's first window in the fixed layout.
-    fn eval_picks(&self) -> Vec<Pick> {
+    /// The evaluation picks of `source`: each held-out clip's first window in the fixed layout.
+    fn eval_picks(&self, source: &LoadedSource) -> Vec<Pick> {
         let pick = WindowPick::evenly_spaced(self.data.window, self.tok.config().low.context_frames as usize, self.data.future_frames);
-        (self.n_train..self.scenes.len()).map(|s| (s, 0, pick.clone())).collect()
+        source.eval.clone().map(|s| (s, 0, pick.clone())).collect()
     }
 
     /// Reconstruction of a batch: (recon, target, distance, LFQ output).
@@ -248,6 +216,27 @@ impl TokenizerTask {
         Ok((out.recon_BCHW, fut, dist, out.low))
     }
 
+    /// Reconstruction metrics of the evaluation `picks`, with the targets and reconstructions
+    /// in [0, 1].
+    fn eval_metrics(&self, picks: &[Pick]) -> Result<(BTreeMap<String, f64>, Tensor, Tensor)> {
+        let (recon, target, _, lfq) = tch::no_grad(|| self.reconstruct(picks, false, false))?;
+        let (r01, t01) = ((&recon.clamp(-1.0, 1.0) + 1.0) / 2.0, (&target + 1.0) / 2.0);
+        let branch = if self.train_high() { "high" } else { "low" };
+        let size = 1i64 << self.tok.config().high.latent_channels;
+        let stats = codebook_stats(&lfq.codes_BN, if self.train_high() { size } else { 1i64 << self.tok.config().low.arch.latent_channels })?;
+        let mut m = BTreeMap::from([
+            (format!("{branch}_psnr"), psnr(&r01, &t01, 1.0)?),
+            (format!("{branch}_ssim"), ssim(&r01, &t01, 1.0)?),
+            (format!("{branch}_codebook_usage"), stats.usage),
+            (format!("{branch}_perplexity"), stats.perplexity),
+        ]);
+        if !self.train_high() {
+            let (zr, _, _, _) = tch::no_grad(|| self.reconstruct(picks, false, true))?;
+            m.insert("low_psnr_context_zeroed".into(), psnr(&((zr.clamp(-1.0, 1.0) + 1.0) / 2.0), &t01, 1.0)?);
+        }
+        Ok((m, t01, r01))
+    }
+
     fn set_disc_trainable(&self, on: bool) {
         for v in self.disc.vs.trainable_variables() {
             let _ = v.set_requires_grad(on);
@@ -259,17 +248,18 @@ impl TokenizerTask {
     }
 }
 
-/// The training picks of one rank's batch: scenes `idx` at global stream positions `first..`,
-/// each with a window start in `0..=max_start` and its frames (`shape`: window, context,
-/// future frames), all drawn from the run seed and the position (so a resumed run repeats them).
-fn train_picks(seed: u64, idx: &[u64], first: u64, max_start: usize, shape: (usize, usize, usize)) -> Vec<Pick> {
+/// The training picks of one rank's batch: (scene, its last possible window start) at global
+/// stream positions `first..`, each with a window start in `0..=max_start` and its frames
+/// (`shape`: window, context, future frames), all drawn from the run seed and the position (so
+/// a resumed run repeats them).
+fn train_picks(seed: u64, idx: &[(usize, usize)], first: u64, shape: (usize, usize, usize)) -> Vec<Pick> {
     let (window, ctx, fut) = shape;
     idx.iter()
         .zip(first..)
-        .map(|(&s, pos)| {
+        .map(|(&(s, max_start), pos)| {
             let draw = splitmix64(seed ^ pos);
             let start = (draw % (max_start as u64 + 1)) as usize;
-            (s as usize, start, WindowPick::random(window, ctx, fut, splitmix64(draw)))
+            (s, start, WindowPick::random(window, ctx, fut, splitmix64(draw)))
         })
         .collect()
 }
@@ -302,12 +292,13 @@ impl Task for TokenizerTask {
 
     fn micro_batch(&mut self, step: u64, _micro: usize) -> Result<MicroBatch> {
         let t0 = std::time::Instant::now();
-        let idx = self.sampler.rank_batch(self.position.cursor, self.rank, self.batch);
         let first = self.position.cursor + (self.rank * self.batch) as u64;
+        let idx = self.mix.step(&mut self.source_cursors, self.position.cursor, self.world * self.batch, first, self.batch);
         self.position.cursor += (self.world * self.batch) as u64;
-        let max_start = self.scenes.iter().map(|s| s.hi.len()).min().unwrap_or(self.data.window) - self.data.window;
+        // Clips of a source may differ in length (video folders); `load` checked each fits a window.
+        let idx: Vec<(usize, usize)> = idx.into_iter().map(|s| (s, self.scenes[s].hi.len() - self.data.window)).collect();
         let shape = (self.data.window, self.tok.config().low.context_frames as usize, self.data.future_frames);
-        let picks = train_picks(self.seed, &idx, first, max_start, shape);
+        let picks = train_picks(self.seed, &idx, first, shape);
         let data_wait_s = t0.elapsed().as_secs_f64();
         let (recon, target, dist, lfq) = self.reconstruct(&picks, true, false)?;
         // The generator's adversarial term must not leave gradients in the discriminator.
@@ -337,22 +328,16 @@ impl Task for TokenizerTask {
     }
 
     fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
-        let picks = self.eval_picks();
-        let (recon, target, _, lfq) = tch::no_grad(|| self.reconstruct(&picks, false, false))?;
-        let (r01, t01) = ((&recon.clamp(-1.0, 1.0) + 1.0) / 2.0, (&target + 1.0) / 2.0);
-        let branch = if self.train_high() { "high" } else { "low" };
-        let size = 1i64 << self.tok.config().high.latent_channels;
-        let stats = codebook_stats(&lfq.codes_BN, if self.train_high() { size } else { 1i64 << self.tok.config().low.arch.latent_channels })?;
-        let mut m = BTreeMap::from([
-            (format!("{branch}_psnr"), psnr(&r01, &t01, 1.0)?),
-            (format!("{branch}_ssim"), ssim(&r01, &t01, 1.0)?),
-            (format!("{branch}_codebook_usage"), stats.usage),
-            (format!("{branch}_perplexity"), stats.perplexity),
-        ]);
-        if !self.train_high() {
-            let (zr, _, _, _) = tch::no_grad(|| self.reconstruct(&picks, false, true))?;
-            m.insert("low_psnr_context_zeroed".into(), psnr(&((zr.clamp(-1.0, 1.0) + 1.0) / 2.0), &t01, 1.0)?);
+        let picks: Vec<Pick> = self.sources.iter().flat_map(|s| self.eval_picks(s)).collect();
+        let (mut m, t01, r01) = self.eval_metrics(&picks)?;
+        if self.sources.len() > 1 {
+            for (s, &drawn) in self.sources.iter().zip(&self.source_cursors) {
+                let (per, _, _) = self.eval_metrics(&self.eval_picks(s))?;
+                m.extend(per.into_iter().map(|(k, v)| (format!("{}/{k}", s.name), v)));
+                m.insert(format!("draws/{}", s.name), drawn as f64);
+            }
         }
+        let branch = if self.train_high() { "high" } else { "low" };
         if let Some(s) = sink {
             for (k, v) in &m {
                 s.scalar(&format!("eval/{k}"), step, *v)?;
@@ -363,11 +348,20 @@ impl Task for TokenizerTask {
     }
 
     fn state(&self) -> serde_json::Value {
-        serde_json::json!({ "stream": self.position })
+        serde_json::json!({ "stream": self.position, "source_cursors": self.source_cursors })
     }
 
     fn load_state(&mut self, state: &serde_json::Value) -> Result<()> {
         self.position = serde_json::from_value(state["stream"].clone()).context("tokenizer state has no `stream`")?;
+        self.source_cursors = match state.get("source_cursors") {
+            Some(c) => serde_json::from_value(c.clone()).context("tokenizer state: `source_cursors` is not a list of counts")?,
+            // Checkpoints from before the source mix had one source, which took every draw.
+            None if self.sources.len() == 1 => vec![self.position.cursor],
+            None => bail!("tokenizer state has no `source_cursors` for the {} sources of [[data.sources]]", self.sources.len()),
+        };
+        if self.source_cursors.len() != self.sources.len() {
+            bail!("the checkpoint drew from {} tokenizer sources, the config lists {}: resume with the run's own [[data.sources]]", self.source_cursors.len(), self.sources.len());
+        }
         Ok(())
     }
 
@@ -415,13 +409,13 @@ mod tests {
     fn training_picks_move_from_step_to_step_and_repeat_on_resume() {
         // One scene, batch 1: consecutive steps (stream positions) must see different frames.
         let shape = (30, 2, 8);
-        let steps: Vec<Vec<Pick>> = (0..20).map(|pos| train_picks(5, &[0], pos, 10, shape)).collect();
+        let steps: Vec<Vec<Pick>> = (0..20).map(|pos| train_picks(5, &[(0, 10)], pos, shape)).collect();
         let contexts: std::collections::BTreeSet<Vec<usize>> = steps.iter().map(|p| p[0].2.context.clone()).collect();
         let futures: std::collections::BTreeSet<Vec<usize>> = steps.iter().map(|p| p[0].2.future.clone()).collect();
         let starts: std::collections::BTreeSet<usize> = steps.iter().map(|p| p[0].1).collect();
         assert!(contexts.len() > 5 && futures.len() > 15 && starts.len() > 3, "{contexts:?} {starts:?}");
-        assert_eq!(train_picks(5, &[0], 7, 10, shape), steps[7], "a resumed run repeats the draw");
-        assert_ne!(train_picks(6, &[0], 7, 10, shape), steps[7], "the seed matters");
+        assert_eq!(train_picks(5, &[(0, 10)], 7, shape), steps[7], "a resumed run repeats the draw");
+        assert_ne!(train_picks(6, &[(0, 10)], 7, shape), steps[7], "the seed matters");
         assert!(steps.iter().all(|p| p[0].1 <= 10 && p[0].2.future.iter().all(|&f| f < 30)));
     }
 }
