@@ -9,6 +9,10 @@ use anyhow::{anyhow, bail, Result};
 
 /// The record kind of clip shards.
 pub const VIDEO_CLIPS: &str = "video_clips";
+/// Meta `dynamic_context` of clips whose dynamic codes follow the video sequence's context rule.
+pub const CARRIED_VIDEO: &str = "carried_video";
+/// Meta `dynamic_context` of packed planning records coded with the planning sequence's rule.
+pub const CARRIED_PLANNING: &str = "carried_planning";
 
 /// The token facts of a clip shard dataset (from its index `meta`).
 #[derive(Debug, Clone)]
@@ -22,6 +26,12 @@ pub struct ClipTokens {
     pub context_tokens: usize,
     /// Codes of one low-resolution dynamic frame.
     pub dynamic_tokens: usize,
+    /// Set when the dynamic codes were made with the context a video sequence carries, a
+    /// context frame every this many clip frames from frame 0 (`pwm tokenize`'s
+    /// `data.context_every`, meta `dynamic_context = "carried_video"`): a video sample must then
+    /// start on one of those frames. `None`: codes that do not depend on a context (the patch
+    /// codec), planning records, or shards from before the rule.
+    pub carried_context_every: Option<usize>,
 }
 
 impl ClipTokens {
@@ -39,6 +49,7 @@ impl ClipTokens {
             frames: meta_count(ds, "frames")?,
             context_tokens: meta_count(ds, "context_tokens")?,
             dynamic_tokens: meta_count(ds, "dynamic_tokens")?,
+            carried_context_every: (meta["dynamic_context"] == CARRIED_VIDEO).then(|| meta_count(ds, "context_every")).transpose()?,
         })
     }
 }

@@ -181,6 +181,10 @@ impl PretrainTask {
             bail!("config {file}: key `data.clip_frames` = {} must be in 1..={} (frames per clip in the shards)", data.clip_frames, tokens.frames);
         }
         let seq = VideoSeqConfig { context_tokens: tokens.context_tokens, dynamic_tokens: tokens.dynamic_tokens, context_every: data.context_every };
+        // Codes made with the context the sequence carries agree with it only on the same grid.
+        if let Some(every) = tokens.carried_context_every.filter(|&e| e != data.context_every) {
+            bail!("config {file}: key `data.context_every` = {} differs from the {every} the shards in {} were tokenized with (their dynamic codes use that context); set it to {every}", data.context_every, data.shards.display());
+        }
         setup::check_positions(&file, "video", seq.sequence_len(data.clip_frames), &model_cfg)?;
         let streams = open_streams(&file, &data, &clips, &model_cfg)?;
         model_cfg.validate().with_context(|| format!("config {file}"))?;
@@ -191,7 +195,7 @@ impl PretrainTask {
 
         let (vs, model) = setup::seeded_var_store(cfg.run.seed, at, |root| Phi::new(root, &model_cfg))?;
         let layout = tokens.layout;
-        let shape = SampleShape { layout: layout.clone(), seq, clip_frames: data.clip_frames, text: Arc::clone(&clips.text) };
+        let shape = SampleShape { layout: layout.clone(), seq, clip_frames: data.clip_frames, start_every: tokens.carried_context_every.unwrap_or(1), text: Arc::clone(&clips.text) };
         let mix = TaskMix::new(&[(Objective::Video, sched.mix_video), (Objective::Caption, sched.mix_caption), (Objective::Text, sched.mix_text)])?;
         let ratio = format!("{}:{}:{}", sched.mix_video, sched.mix_caption, sched.mix_text);
         let mut loaders = BTreeMap::new();

@@ -32,6 +32,9 @@ pub struct SampleShape {
     pub seq: VideoSeqConfig,
     /// Frames per video sample.
     pub clip_frames: usize,
+    /// A video sample starts on a clip frame that is a multiple of this (the shards' context
+    /// frames when their codes follow the carried-context rule; else 1, any frame).
+    pub start_every: usize,
     pub text: Arc<TextTokenizer>,
 }
 
@@ -103,7 +106,8 @@ fn clip_sample(task: Objective, rec: &Record, shape: &SampleShape, draw: u64) ->
     let codes = |v: &[i64], f: usize, n: usize| v[f * n..(f + 1) * n].iter().map(|&c| c as u32).collect::<Vec<u32>>();
     match task {
         Objective::Video => {
-            let start = pick(frames - clip_frames + 1);
+            let every = shape.start_every.max(1);
+            let start = every * pick((frames - clip_frames) / every + 1);
             let ctx_at = seq.context_frames(clip_frames);
             let fr: Vec<VideoFrame> = (0..clip_frames)
                 .map(|i| VideoFrame { dynamic: codes(dynamic, start + i, nd), context: ctx_at.contains(&i).then(|| codes(ctx, start + i, nc)) })

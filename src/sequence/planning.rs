@@ -25,6 +25,15 @@ use crate::vocab::VocabLayout;
 use anyhow::{bail, Context, Result};
 use std::ops::Range;
 
+/// The high-resolution frames a planning sequence carries for its dynamic frame `i` (record
+/// frame indices), as the image tokenizer's `t` context frames: history frames (before
+/// `current`) come after the history context frame `first` alone, the future block after it and
+/// the current context frame (see [`crate::sequence::video::most_recent`]).
+pub fn carried_context(first: usize, current: usize, i: usize, t: usize) -> Vec<usize> {
+    let entered: &[usize] = if i < current { &[first] } else { &[first, current] };
+    crate::sequence::video::most_recent(entered, t)
+}
+
 /// Inputs of one planning sample (codes are codebook indices, text are text ids).
 #[derive(Debug, Clone)]
 pub struct PlanningInput<'a> {
@@ -106,6 +115,15 @@ pub fn build_planning_sample(layout: &VocabLayout, input: &PlanningInput) -> Res
 mod tests {
     use super::*;
     use crate::sequence::IGNORE_INDEX;
+
+    #[test]
+    fn carried_context_of_history_and_future_frames() {
+        // A packed nuScenes record: history frames 0..11, current frame 11, futures after it.
+        assert_eq!(carried_context(0, 11, 0, 2), vec![0, 0], "history frames see the history context alone");
+        assert_eq!(carried_context(0, 11, 10, 2), vec![0, 0]);
+        assert_eq!(carried_context(0, 11, 11, 2), vec![0, 11], "the future block follows both context frames");
+        assert_eq!(carried_context(0, 11, 22, 1), vec![11]);
+    }
 
     #[test]
     fn slots_and_labels() {

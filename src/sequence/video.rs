@@ -37,10 +37,27 @@ impl VideoSeqConfig {
         (0..num_frames).step_by(self.context_every.max(1)).collect()
     }
 
+    /// The high-resolution frames this sequence carries for its frame `i`, as the image
+    /// tokenizer's `t` context frames (docs/PAPER-READINGS.md, "Context of the dynamic codes"):
+    /// the `t` most recent context frames at or before `i` ([`Self::context_frames`]).
+    pub fn carried_context(&self, i: usize, t: usize) -> Vec<usize> {
+        let every = self.context_every.max(1);
+        let entered: Vec<usize> = (0..=i / every).map(|k| k * every).collect();
+        most_recent(&entered, t)
+    }
+
     /// Sequence length of a clip of `num_frames` with context at [`Self::context_frames`].
     pub fn sequence_len(&self, num_frames: usize) -> usize {
         num_frames * (self.dynamic_tokens + 2) + self.context_frames(num_frames).len() * (self.context_tokens + 2)
     }
+}
+
+/// The last `t` of the context frames `entered` (in time order), oldest first; while fewer than
+/// `t` have entered, the oldest stands in for the missing ones (the tokenizer takes exactly `t`).
+pub fn most_recent(entered: &[usize], t: usize) -> Vec<usize> {
+    let Some(&oldest) = entered.first() else { return Vec::new() };
+    let have = &entered[entered.len().saturating_sub(t)..];
+    std::iter::repeat_n(oldest, t - have.len()).chain(have.iter().copied()).collect()
 }
 
 /// One frame of a clip: its low-resolution codes and, optionally, its high-resolution codes.
@@ -116,6 +133,21 @@ mod tests {
         assert!(s.text_labels.iter().all(|&l| l == IGNORE_INDEX));
         // Each span is a block; horizons equal span ends.
         assert_eq!(&s.attn.horizon[..9], &[5, 5, 5, 5, 5, 9, 9, 9, 9]);
+    }
+
+    #[test]
+    fn carried_context_is_the_latest_context_frames_entered() {
+        let cfg = VideoSeqConfig { context_every: 10, ..Default::default() };
+        assert_eq!(cfg.carried_context(0, 2), vec![0, 0], "one frame entered: it stands in twice");
+        assert_eq!(cfg.carried_context(9, 2), vec![0, 0]);
+        assert_eq!(cfg.carried_context(10, 2), vec![0, 10]);
+        assert_eq!(cfg.carried_context(23, 2), vec![10, 20]);
+        assert_eq!(cfg.carried_context(23, 1), vec![20]);
+        assert_eq!(cfg.carried_context(23, 4), vec![0, 0, 10, 20]);
+        // Every carried frame is one the sequence holds at high resolution, at or before i.
+        for i in 0..24 {
+            assert!(cfg.carried_context(i, 2).iter().all(|c| cfg.context_frames(24).contains(c) && *c <= i));
+        }
     }
 
     #[test]

@@ -15,6 +15,11 @@
 //!   rows but the dataset's own ego vector `ego_status` `[E]`, the waypoints of the one current
 //!   frame, and the scoring truth as JSON text (`truth`); the shard meta `planning_sample` says
 //!   where the current frame is and where the ego status came from;
+//! - with the learned codec, each frame's dynamic codes are made with the context frames its
+//!   training sequence carries (meta `dynamic_context`): for clips, the video sequence's context
+//!   frames every `context_every` frames ([`crate::sequence::VideoSeqConfig::carried_context`]),
+//!   for packed planning records the history and current context frames
+//!   ([`crate::sequence::planning::carried_context`]);
 //! - `tokenizer.json`: the text tokenizer (trained on the captions unless one is given);
 //! - the shard index's `meta` records the vocabulary layout the codes and text ids belong to.
 
@@ -73,6 +78,10 @@ pub struct TokenizeConfig {
     pub text_tokenizer: String,
     /// Words kept by the trained word-level tokenizer.
     pub max_text_words: usize,
+    /// A high-resolution context frame every this many clip frames, as pretraining's
+    /// `data.context_every` must then be (10 = once per second at 10 Hz); the learned codec
+    /// encodes each frame with the context that the video sequence carries for it.
+    pub context_every: usize,
     /// Resolutions the frames are tokenised at (context, dynamic).
     pub context_resolution: [u32; 2],
     pub dynamic_resolution: [u32; 2],
@@ -97,6 +106,7 @@ impl Default for TokenizeConfig {
             records_per_shard: 256,
             text_tokenizer: String::new(),
             max_text_words: 512,
+            context_every: 10,
             context_resolution: [256, 448],
             dynamic_resolution: [128, 224],
             codec: CodecConfig::default(),
@@ -261,6 +271,9 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
     let tc: TokenizeConfig = cfg.section("data")?;
     let file = cfg.source.display().to_string();
     let codec = Codec::new(&tc.codec, &file)?;
+    if tc.context_every == 0 {
+        bail!("config {file}: key `data.context_every` must be at least 1, got 0");
+    }
     if let Codec::Learned(l) = &codec {
         let c = l.tok.config();
         let want = [c.high.image_size, c.low.arch.image_size].map(|[h, w]| [h as u32, w as u32]);
@@ -287,6 +300,9 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         }
         "opendv" => {
             let Some(o) = &tc.opendv else { bail!("config {file}: data.source = \"opendv\" needs a [data.opendv] section") };
+            if o.context_every() != tc.context_every {
+                bail!("config {file}: key `data.context_every` = {} differs from the {} frames of [data.opendv]'s context_every_s = {} s at {} Hz / frame_step {}", tc.context_every, o.context_every(), o.context_every_s, o.fps, o.frame_step);
+            }
             load_opendv_clips(o)?.par_iter().map(|c| opendv_clip(c, hi, lo)).collect::<Result<Vec<_>>>()?
         }
         "nuscenes" => {
@@ -362,7 +378,7 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         "vocab_total": layout.total(),
         "context_tokens": nc, "dynamic_tokens": nd, "frames": t,
         "context_resolution": tc.context_resolution, "dynamic_resolution": tc.dynamic_resolution,
-        "codec": tc.codec, "source": tc.source, "fps": tc.synth.fps,
+        "codec": tc.codec, "source": tc.source, "fps": tc.synth.fps, "context_every": tc.context_every,
         "code_version": crate::code_version(),
     });
     match &real {
@@ -381,6 +397,18 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
             meta["future_waypoints"] = serde_json::json!(w);
         }
         None => {}
+    }
+    // The context frames each dynamic frame is encoded with: those its sequence carries.
+    let t_ctx = match &codec { Codec::Learned(l) => l.context_frames(), Codec::Patch(_) => 0 };
+    let carried: Vec<Vec<usize>> = match &real {
+        Some(r) => (0..frames).map(|j| crate::sequence::planning::carried_context(0, r.frames.history_frames, j, t_ctx)).collect(),
+        None => {
+            let seq = crate::sequence::VideoSeqConfig { context_every: tc.context_every, ..Default::default() };
+            (0..frames).map(|j| seq.carried_context(j, t_ctx)).collect()
+        }
+    };
+    if let Codec::Learned(_) = codec {
+        meta["dynamic_context"] = serde_json::json!(if real.is_some() { crate::data::clips::CARRIED_PLANNING } else { crate::data::clips::CARRIED_VIDEO });
     }
     out_dir::check_out_dir(&tc.out, "video_clips", &fields, &meta, tc.replace, &file)?;
     let record = |c: &RawClip, ctx: Vec<i64>, dynamic: Vec<i64>| -> Result<Record> {
@@ -412,7 +440,13 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
                 record(c, ctx, dynamic)
             })
             .collect::<Result<_>>()?,
-        Codec::Learned(l) => clips.iter().map(|c| { let (ctx, dynamic) = l.encode_clip(&c.hi, &c.lo)?; record(c, ctx, dynamic) }).collect::<Result<_>>()?,
+        Codec::Learned(l) => clips
+            .iter()
+            .map(|c| {
+                let (ctx, dynamic) = l.encode_clip_carried(&c.hi, &c.lo, &carried)?;
+                record(c, ctx, dynamic)
+            })
+            .collect::<Result<_>>()?,
     };
     let mut writer = ShardWriter::create(&tc.out, "video_clips", fields, meta, tc.records_per_shard)?;
     for r in encoded {
