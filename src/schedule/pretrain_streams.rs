@@ -94,6 +94,13 @@ impl Stream {
     }
 }
 
+/// The first frame of a `clip_frames` video window in a clip of `frames`, drawn by `draw`: any
+/// frame when `every` is 1, else a multiple of `every` (the context grid the codes were made on).
+fn window_start(draw: u64, frames: usize, clip_frames: usize, every: usize) -> usize {
+    let every = every.max(1);
+    every * (splitmix64(draw) % ((frames - clip_frames) / every + 1) as u64) as usize
+}
+
 /// Builds the sample of `task` from clip record `rec`; `draw` seeds the random window/frame.
 fn clip_sample(task: Objective, rec: &Record, shape: &SampleShape, draw: u64) -> Result<Sample> {
     let (layout, seq, clip_frames) = (&shape.layout, &shape.seq, shape.clip_frames);
@@ -106,8 +113,7 @@ fn clip_sample(task: Objective, rec: &Record, shape: &SampleShape, draw: u64) ->
     let codes = |v: &[i64], f: usize, n: usize| v[f * n..(f + 1) * n].iter().map(|&c| c as u32).collect::<Vec<u32>>();
     match task {
         Objective::Video => {
-            let every = shape.start_every.max(1);
-            let start = every * pick((frames - clip_frames) / every + 1);
+            let start = window_start(draw, frames, clip_frames, shape.start_every);
             let ctx_at = seq.context_frames(clip_frames);
             let fr: Vec<VideoFrame> = (0..clip_frames)
                 .map(|i| VideoFrame { dynamic: codes(dynamic, start + i, nd), context: ctx_at.contains(&i).then(|| codes(ctx, start + i, nc)) })
@@ -176,4 +182,19 @@ pub fn open_language(file: &str, key: &str, dir: &Path, kind: &str, clips: &Clip
 /// Caption ids per record of caption shards.
 fn max_caption(ds: &ShardDataset) -> Result<usize> {
     crate::data::clips::meta_count(ds, "max_caption_tokens")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn windows_start_on_the_context_grid_of_carried_shards() {
+        let starts = |every| (0..200u64).map(|d| window_start(d, 40, 24, every)).collect::<std::collections::BTreeSet<_>>();
+        assert_eq!(starts(10), [0, 10].into(), "40-frame clips, 24-frame windows: starts 0 and 10 only");
+        assert_eq!(starts(1), (0..=16).collect(), "any start without a grid");
+        assert_eq!(window_start(7, 24, 24, 10), 0);
+        // Without a grid the start is the draw's, as before the grid existed.
+        assert_eq!(window_start(9, 40, 24, 1), (splitmix64(9) % 17) as usize);
+    }
 }
