@@ -82,6 +82,9 @@ pub fn resolve(sources: &[TokenizerSource], legacy_kind: &str, legacy_opendv: &O
         if !matches!(legacy_kind, "synthetic" | "opendv") {
             bail!("config {file}: key `data.source`: expected \"synthetic\" or \"opendv\" (other kinds go in [[data.sources]]), got {legacy_kind:?}");
         }
+        if legacy_kind == "opendv" && legacy_opendv.is_none() {
+            bail!("config {file}: data.source = \"opendv\" needs a [data.opendv] section");
+        }
         vec![TokenizerSource { kind: legacy_kind.into(), eval_clips: legacy_eval, opendv: legacy_opendv.clone(), ..Default::default() }]
     } else {
         if legacy_kind != "synthetic" || legacy_opendv.is_some() {
