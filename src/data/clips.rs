@@ -58,3 +58,33 @@ impl ClipTokens {
 pub fn meta_count(ds: &ShardDataset, key: &str) -> Result<usize> {
     ds.index.meta[key].as_u64().map(|v| v as usize).ok_or_else(|| anyhow!("{}: shard meta has no `{key}`", ds.dir.display()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::shards::{FieldSpec, FieldType, Record, ShardWriter, Value};
+
+    /// Opens a one-record clip shard set whose meta has `extra` merged in.
+    fn tokens_with(extra: serde_json::Value) -> Result<ClipTokens> {
+        let d = tempfile::tempdir().unwrap();
+        let vocab = VocabConfig { text_vocab_size: 10, sot_eot_id: 9, num_specials: 9, context_codebook_size: 8, dynamic_codebook_size: 8, showo_compat_ids: false };
+        let mut meta = serde_json::json!({"vocab": vocab, "frames": 2, "context_tokens": 1, "dynamic_tokens": 1});
+        meta.as_object_mut().unwrap().extend(extra.as_object().unwrap().clone());
+        let fields = vec![FieldSpec { name: "dynamic".into(), dtype: FieldType::I16, shape: vec![2, 1] }];
+        let mut w = ShardWriter::create(d.path(), VIDEO_CLIPS, fields, meta, 4).unwrap();
+        w.push(Record::from([("dynamic".into(), Value::Int(vec![1, 2]))])).unwrap();
+        w.finish().unwrap();
+        ClipTokens::of(&ShardDataset::open(d.path(), true).unwrap())
+    }
+
+    #[test]
+    fn carried_context_grid_is_read_only_from_carried_video_shards() {
+        let carried = tokens_with(serde_json::json!({"dynamic_context": CARRIED_VIDEO, "context_every": 10})).unwrap();
+        assert_eq!(carried.carried_context_every, Some(10));
+        let planning = tokens_with(serde_json::json!({"dynamic_context": CARRIED_PLANNING, "context_every": 10})).unwrap();
+        assert_eq!(planning.carried_context_every, None);
+        assert_eq!(tokens_with(serde_json::json!({"context_every": 10})).unwrap().carried_context_every, None, "patch-codec shards");
+        let e = tokens_with(serde_json::json!({"dynamic_context": CARRIED_VIDEO})).unwrap_err().to_string();
+        assert!(e.contains("context_every"), "{e}");
+    }
+}
