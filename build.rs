@@ -20,6 +20,11 @@
 //! 6. compile `csrc/grad_hooks.cpp` (post-accumulate-grad hooks, which tch does not expose, so
 //!    the trainer can reduce gradient buckets during backward) against the libtorch headers and
 //!    set `cfg(pwm_grad_hooks)`; without it, `dist.overlap_grad_reduce` reduces after backward.
+//! 7. compile the fused CUDA kernels `csrc/fused_qk.cu` with nvcc (the venv's `nvidia-cuda-nvcc`
+//!    package, or `$CUDA_HOME/bin/nvcc`) for sm_80 and sm_90 (+ PTX), and their autograd wrapper
+//!    `csrc/fused_ops.cpp`, when libtorch is a CUDA build; link the CUDA runtime libtorch itself
+//!    loads and set `cfg(pwm_fused_kernels)`. Without nvcc, or with `PWM_NO_FUSED_KERNELS` set,
+//!    a warning, and the model runs the unfused composition of the same ops.
 use std::path::{Path, PathBuf};
 
 fn main() {
@@ -46,6 +51,11 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_profiler)");
     println!("cargo:rerun-if-changed=csrc/grad_hooks.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_grad_hooks)");
+    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_ops.cpp"] {
+        println!("cargo:rerun-if-changed={f}");
+    }
+    println!("cargo:rerun-if-env-changed=PWM_NO_FUSED_KERNELS");
+    println!("cargo:rustc-check-cfg=cfg(pwm_fused_kernels)");
     let Ok(lib_dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
         println!("cargo:warning=torch-sys did not report a libtorch directory; no rpath set");
         return;
@@ -59,6 +69,7 @@ fn main() {
     let has_cuda = lib_dir.join("libtorch_cuda.so").exists();
     if has_cuda && std::env::var_os("PWM_NO_CUDA_LINK").is_none() {
         compile_cuda_graph(&lib_dir);
+        compile_fused_kernels(&lib_dir);
         println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
         println!("cargo:rustc-link-arg=-ltorch_cuda");
         println!("cargo:rustc-link-arg=-Wl,--as-needed");
@@ -147,4 +158,101 @@ fn compile_cuda_graph(lib_dir: &Path) {
     if compile_shim(lib_dir, "cuda_graph", "ATen/cuda/CUDAGraph.h", &[cuda], "pwm_cuda_graphs", fallback) {
         println!("cargo:rustc-link-lib=dylib=c10_cuda");
     }
+}
+
+/// nvcc: the venv's `nvidia/cu*/bin/nvcc` (pip package `nvidia-cuda-nvcc`), else `$CUDA_HOME`'s,
+/// else /usr/local/cuda's.
+fn find_nvcc(lib_dir: &Path) -> Option<PathBuf> {
+    let site = lib_dir.join("../..");
+    let mut candidates: Vec<PathBuf> = std::fs::read_dir(site.join("nvidia"))
+        .map(|d| d.flatten().map(|e| e.path().join("bin/nvcc")).collect())
+        .unwrap_or_default();
+    candidates.sort();
+    if let Some(home) = std::env::var_os("CUDA_HOME") {
+        candidates.push(PathBuf::from(home).join("bin/nvcc"));
+    }
+    candidates.push(PathBuf::from("/usr/local/cuda/bin/nvcc"));
+    candidates.into_iter().find(|p| p.is_file())
+}
+
+/// The folder holding the shared CUDA runtime next to the headers `cuda_include` found, and the
+/// file name with its major version (`libcudart.so.13`): the one libtorch_cuda loads, so the
+/// process keeps a single CUDA runtime.
+fn cudart(cuda_include: &Path) -> Option<(PathBuf, String)> {
+    for sub in ["../lib", "../lib64"] {
+        let dir = cuda_include.join(sub);
+        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        let mut names: Vec<String> = entries
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.strip_prefix("libcudart.so.").is_some_and(|v| !v.is_empty() && v.chars().all(|c| c.is_ascii_digit())))
+            .collect();
+        names.sort();
+        if let Some(name) = names.pop() {
+            return Some((dir, name));
+        }
+    }
+    None
+}
+
+/// The fused kernels (CUDA libtorch only). nvcc runs directly rather than through `cc`'s CUDA
+/// mode, which links the static CUDA runtime by default: a second runtime next to the one
+/// libtorch loads. Failures are warnings; the model then runs the unfused composition.
+fn compile_fused_kernels(lib_dir: &Path) {
+    let fallback = "attention runs the unfused qk-LayerNorm and rotary ops";
+    if std::env::var_os("PWM_NO_FUSED_KERNELS").is_some() {
+        println!("cargo:warning=PWM_NO_FUSED_KERNELS is set; {fallback}");
+        return;
+    }
+    let Some(nvcc) = find_nvcc(lib_dir) else {
+        println!("cargo:warning=nvcc not found (pip package nvidia-cuda-nvcc, or $CUDA_HOME/bin/nvcc); {fallback}");
+        return;
+    };
+    let Some(cuda) = cuda_include(lib_dir) else {
+        println!("cargo:warning=CUDA runtime headers (cuda_runtime_api.h) not found; {fallback}");
+        return;
+    };
+    let Some((cudart_dir, cudart_name)) = cudart(&cuda) else {
+        println!("cargo:warning=the shared CUDA runtime (libcudart.so.N) was not found next to {}; {fallback}", cuda.display());
+        return;
+    };
+    let out_dir = PathBuf::from(std::env::var("OUT_DIR").expect("cargo sets OUT_DIR"));
+    let archive = out_dir.join("libpwm_fused_qk.a");
+    let mut cmd = std::process::Command::new(&nvcc);
+    cmd.args(["--lib", "-O3", "-std=c++17", "--expt-relaxed-constexpr", "-Xcompiler", "-fPIC"])
+        .args(["-gencode", "arch=compute_80,code=sm_80", "-gencode", "arch=compute_90,code=sm_90"])
+        .args(["-gencode", "arch=compute_90,code=compute_90"])
+        .arg(format!("-D_GLIBCXX_USE_CXX11_ABI={}", std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into())))
+        .arg("-I")
+        .arg(&cuda)
+        .arg("-o")
+        .arg(&archive)
+        .arg("csrc/fused_qk.cu");
+    // nvcc's host compiler is `g++` from PATH unless the build names another.
+    if let Some(cxx) = std::env::var_os("CXX") {
+        cmd.arg("-ccbin").arg(cxx);
+    }
+    match cmd.output() {
+        Ok(o) if o.status.success() => {}
+        Ok(o) => {
+            let msg = String::from_utf8_lossy(&o.stderr);
+            let first = msg.lines().find(|l| !l.trim().is_empty()).unwrap_or("no message");
+            println!("cargo:warning=nvcc failed on csrc/fused_qk.cu ({first}); {fallback}");
+            return;
+        }
+        Err(e) => {
+            println!("cargo:warning=cannot run {} ({e}); {fallback}", nvcc.display());
+            return;
+        }
+    }
+    if !compile_shim(lib_dir, "fused_ops", "torch/csrc/autograd/custom_function.h", &[cuda], "pwm_fused_kernels", fallback) {
+        return;
+    }
+    // After the shim's archive, so the linker resolves the shim's calls into the kernels.
+    println!("cargo:rustc-link-search=native={}", out_dir.display());
+    println!("cargo:rustc-link-lib=static=pwm_fused_qk");
+    println!("cargo:rustc-link-lib=dylib=c10_cuda");
+    println!("cargo:rustc-link-search=native={}", cudart_dir.display());
+    println!("cargo:rustc-link-lib=dylib:+verbatim={cudart_name}");
+    println!("cargo:rustc-link-arg=-Wl,-rpath,{}", cudart_dir.display());
 }

@@ -1,6 +1,8 @@
 //! Self-attention of a Phi block with Show-o's qk-layernorm (docs/MODEL.md §1):
 //! q/k/v projections with bias → split heads → LayerNorm(head dim) on q and k (optional) →
 //! partial RoPE → scaled dot-product attention with an additive mask → dense with bias.
+//! With qk-LayerNorm, the norm and the rotary of q and k go through `qk_norm` (one fused kernel
+//! on CUDA where `model.fused_kernels` is on).
 //!
 //! Scores go through `Tensor::scaled_dot_product_attention`; its CPU and CUDA kernels keep the
 //! softmax statistics in fp32 for bf16/fp16 inputs (the `fp32 softmax` of the spec).
@@ -10,6 +12,7 @@
 use crate::model::config::PhiConfig;
 use crate::model::kv_cache::KvCache;
 use crate::model::layers::{LayerNorm, Linear};
+use crate::model::qk_norm;
 use crate::model::rotary::{self, RotaryAngles};
 use anyhow::{bail, Result};
 use tch::{nn, Tensor};
@@ -26,6 +29,7 @@ pub struct Attention {
     heads: i64,
     head_dim: i64,
     rotary_dim: i64,
+    fused: bool,
 }
 
 impl Attention {
@@ -51,6 +55,7 @@ impl Attention {
             heads: cfg.num_heads,
             head_dim: hd,
             rotary_dim: cfg.rotary_dim,
+            fused: cfg.fused_kernels,
         })
     }
 
@@ -66,15 +71,15 @@ impl Attention {
     /// attention (only valid without a cache). With a cache, K = cached + L and the chunk's keys
     /// and values are appended to it.
     pub fn forward(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, cache: Option<&mut KvCache>) -> Result<Tensor> {
-        let mut q = self.split(&self.q_proj.forward(h_BLD)?)?;
-        let mut k = self.split(&self.k_proj.forward(h_BLD)?)?;
+        let (q_BLD, k_BLD) = (self.q_proj.forward(h_BLD)?, self.k_proj.forward(h_BLD)?);
         let v = self.split(&self.v_proj.forward(h_BLD)?)?;
-        if let Some((qn, kn)) = &self.qk_norm {
-            q = qn.forward(&q)?;
-            k = kn.forward(&k)?;
-        }
-        let q_BHLDh = rotary::apply(&q, angles, self.rotary_dim)?;
-        let k_BHLDh = rotary::apply(&k, angles, self.rotary_dim)?;
+        let (q_BHLDh, k_BHLDh) = match &self.qk_norm {
+            Some((qn, kn)) => (
+                qk_norm::apply(&q_BLD, qn, angles, self.heads, self.rotary_dim, self.fused)?,
+                qk_norm::apply(&k_BLD, kn, angles, self.heads, self.rotary_dim, self.fused)?,
+            ),
+            None => (rotary::apply(&self.split(&q_BLD)?, angles, self.rotary_dim)?, rotary::apply(&self.split(&k_BLD)?, angles, self.rotary_dim)?),
+        };
         let (keys, values) = match cache {
             Some(c) => c.append(self.layer, &k_BHLDh, &v)?,
             None => (k_BHLDh, v),

@@ -32,6 +32,10 @@ pub struct PhiConfig {
     pub qk_layernorm: bool,
     /// Std of the normal init of linear and embedding weights for fresh models (0.02).
     pub initializer_range: f64,
+    /// Use the fused CUDA kernels (qk-LayerNorm + rotary in one kernel) where they exist: on a
+    /// CUDA device, in a build that compiled them. The CPU always runs the unfused ops. Not a
+    /// model property: never written to, and defaulted when read from, a `config.json`.
+    pub fused_kernels: bool,
 }
 
 impl Default for PhiConfig {
@@ -56,6 +60,7 @@ impl PhiConfig {
             max_position_embeddings: 3000,
             qk_layernorm: true,
             initializer_range: 0.02,
+            fused_kernels: true,
         }
     }
 
@@ -146,6 +151,7 @@ impl PhiConfig {
             max_position_embeddings: v.get("max_position_embeddings").and_then(Value::as_i64).unwrap_or(2048),
             qk_layernorm: v.get("qk_layernorm").and_then(Value::as_bool).unwrap_or(false),
             initializer_range: v.get("initializer_range").and_then(Value::as_f64).unwrap_or(0.02),
+            fused_kernels: true,
         };
         cfg.validate().with_context(|| format!("invalid model config in {}", file.display()))?;
         Ok(cfg)

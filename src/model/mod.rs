@@ -20,6 +20,7 @@ pub mod layers;
 pub mod logits;
 pub mod model_dir;
 pub mod phi;
+pub mod qk_norm;
 pub mod resize;
 pub mod rotary;
 

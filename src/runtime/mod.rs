@@ -1,9 +1,10 @@
 //! Process plumbing, a leaf every layer may use: the device (`run.device`, the CUDA device's
 //! name), the parameter dtype, threads and determinism, per-step seeding and a well-mixed hash,
-//! the preemption signal flag, peak host memory, CUDA graphs ([`cuda_graph`]) and gradient-ready
-//! hooks ([`grad_hooks`]).
+//! the preemption signal flag, peak host memory, CUDA graphs ([`cuda_graph`]), gradient-ready
+//! hooks ([`grad_hooks`]) and the fused CUDA kernels compiled into the binary ([`fused_ops`]).
 
 pub mod cuda_graph;
+pub mod fused_ops;
 pub mod grad_hooks;
 
 use crate::config::{DeviceSetting, Precision, RunConfig};

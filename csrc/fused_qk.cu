@@ -1,0 +1,278 @@
+// Fused qk-LayerNorm + partial rotary of attention heads, forward and backward (docs/MODEL.md §1).
+//
+// Unfused, pwm runs split heads → LayerNorm(Dh) → narrow / rotate-half / cat / mul / add, about ten
+// kernels per q or k, and libtorch's LayerNorm takes its slow row-moments path for 64-wide rows.
+// Here one warp owns one (b, l, h) row: it reads the row once, keeps the statistics in fp32 and
+// writes the rotated row straight into the [B, H, L, Dh] layout SDPA wants. The backward recomputes
+// the normalised row from x and the saved mean / rstd (cheaper than storing it), undoes the
+// rotation, and emits dx plus per-block fp32 partial sums of dweight and dbias (reduced by the
+// caller), so no atomics and a deterministic result.
+//
+// Lane j of a warp holds the row's elements j, j+32, j+64, … (coalesced loads for any Dh ≤ 256).
+// The rotation pairs element d with d ± R/2, which another lane holds, so each warp exchanges its
+// row through a Dh-wide slice of shared memory.
+#include "fused_qk.h"
+
+#include <cuda_bf16.h>
+#include <cuda_fp16.h>
+#include <cuda_runtime.h>
+
+#include <atomic>
+
+namespace pwm_fused {
+namespace {
+
+constexpr int kWarp = 32;
+constexpr int kPerLane = kMaxHeadDim / kWarp;
+// Warps per block: 8 keeps 256 threads a block and, at Dh = 256, 16 KiB of shared memory.
+constexpr int kWarps = 8;
+
+__device__ __forceinline__ float to_f(float v) { return v; }
+__device__ __forceinline__ float to_f(__nv_bfloat16 v) { return __bfloat162float(v); }
+__device__ __forceinline__ float to_f(__half v) { return __half2float(v); }
+template <typename T> __device__ __forceinline__ T from_f(float v);
+template <> __device__ __forceinline__ float from_f<float>(float v) { return v; }
+template <> __device__ __forceinline__ __nv_bfloat16 from_f<__nv_bfloat16>(float v) { return __float2bfloat16(v); }
+template <> __device__ __forceinline__ __half from_f<__half>(float v) { return __float2half(v); }
+
+__device__ __forceinline__ float warp_sum(float v) {
+#pragma unroll
+  for (int o = kWarp / 2; o > 0; o /= 2) v += __shfl_xor_sync(0xffffffffu, v, o);
+  return v;
+}
+
+// Where row `row` of x goes in the [B, H, L, Dh] output, and where its angles are.
+struct RowPlace {
+  int64_t out_offset;
+  int64_t angle_offset;
+};
+
+__device__ __forceinline__ RowPlace place(const QkShape& s, int64_t row) {
+  const int64_t h = row % s.heads;
+  const int64_t bl = row / s.heads;
+  const int64_t l = bl % s.seq;
+  const int64_t b = bl / s.seq;
+  return {((b * s.heads + h) * s.seq + l) * s.head_dim, b * s.cos_batch_stride + l * s.rotary_dim};
+}
+
+template <typename T>
+__global__ void __launch_bounds__(kWarps * kWarp) qk_forward_kernel(QkShape s, const T* __restrict__ x,
+    const T* __restrict__ w, const T* __restrict__ bias, const T* __restrict__ cos, const T* __restrict__ sin, float eps,
+    T* __restrict__ out, float* __restrict__ mean_out, float* __restrict__ rstd_out) {
+  extern __shared__ float smem[];
+  const int warp = threadIdx.x / kWarp, lane = threadIdx.x % kWarp;
+  const int dh = s.head_dim, half = s.rotary_dim / 2;
+  float* y = smem + warp * dh;
+  for (int64_t row = int64_t(blockIdx.x) * kWarps + warp; row < s.rows; row += int64_t(gridDim.x) * kWarps) {
+    const T* xr = x + row * dh;
+    float v[kPerLane];
+    float sum = 0.f;
+#pragma unroll
+    for (int i = 0; i < kPerLane; ++i) {
+      const int d = lane + i * kWarp;
+      v[i] = d < dh ? to_f(xr[d]) : 0.f;
+      sum += v[i];
+    }
+    const float mean = warp_sum(sum) / dh;
+    float sq = 0.f;
+#pragma unroll
+    for (int i = 0; i < kPerLane; ++i) {
+      const int d = lane + i * kWarp;
+      const float c = d < dh ? v[i] - mean : 0.f;
+      sq += c * c;
+    }
+    // Biased variance, two-pass in registers (as accurate as libtorch's Welford).
+    const float rstd = rsqrtf(warp_sum(sq) / dh + eps);
+    if (lane == 0) {
+      mean_out[row] = mean;
+      rstd_out[row] = rstd;
+    }
+#pragma unroll
+    for (int i = 0; i < kPerLane; ++i) {
+      const int d = lane + i * kWarp;
+      if (d < dh) y[d] = (v[i] - mean) * rstd * to_f(w[d]) + to_f(bias[d]);
+    }
+    __syncwarp();
+    const RowPlace p = place(s, row);
+    const T* c = cos + p.angle_offset;
+    const T* sn = sin + p.angle_offset;
+    T* o = out + p.out_offset;
+#pragma unroll
+    for (int i = 0; i < kPerLane; ++i) {
+      const int d = lane + i * kWarp;
+      if (d >= dh) continue;
+      float r = y[d];
+      if (d < s.rotary_dim) {
+        // rotate_half: (x1, x2) → (-x2, x1) over the first R dims.
+        const float partner = d < half ? -y[d + half] : y[d - half];
+        r = r * to_f(c[d]) + partner * to_f(sn[d]);
+      }
+      o[d] = from_f<T>(r);
+    }
+    __syncwarp();  // the next row overwrites y
+  }
+}
+
+template <typename T>
+__global__ void __launch_bounds__(kWarps * kWarp) qk_backward_kernel(QkShape s, const T* __restrict__ grad,
+    const T* __restrict__ x, const T* __restrict__ w, const T* __restrict__ cos, const T* __restrict__ sin,
+    const float* __restrict__ mean_in, const float* __restrict__ rstd_in, T* __restrict__ dx,
+    float* __restrict__ dw_part, float* __restrict__ db_part) {
+  extern __shared__ float smem[];  // 2 * kWarps * Dh floats
+  const int warp = threadIdx.x / kWarp, lane = threadIdx.x % kWarp;
+  const int dh = s.head_dim, half = s.rotary_dim / 2;
+  float* g = smem + warp * dh;
+  float acc_w[kPerLane], acc_b[kPerLane];
+#pragma unroll
+  for (int i = 0; i < kPerLane; ++i) acc_w[i] = acc_b[i] = 0.f;
+  for (int64_t row = int64_t(blockIdx.x) * kWarps + warp; row < s.rows; row += int64_t(gridDim.x) * kWarps) {
+    const RowPlace p = place(s, row);
+    const T* gr = grad + p.out_offset;
+#pragma unroll
+    for (int i = 0; i < kPerLane; ++i) {
+      const int d = lane + i * kWarp;
+      if (d < dh) g[d] = to_f(gr[d]);
+    }
+    __syncwarp();
+    const T* c = cos + p.angle_offset;
+    const T* sn = sin + p.angle_offset;
+    const T* xr = x + row * dh;
+    const float mean = mean_in[row], rstd = rstd_in[row];
+    float xhat[kPerLane], dxhat[kPerLane];
+    float sum1 = 0.f, sum2 = 0.f;
+#pragma unroll
+    for (int i = 0; i < kPerLane; ++i) {
+      const int d = lane + i * kWarp;
+      xhat[i] = dxhat[i] = 0.f;
+      if (d >= dh) continue;
+      float dy = g[d];
+      if (d < s.rotary_dim) {
+        // The transpose of the rotation: out[d] = y[d]c[d] - y[d+R/2]s[d] (d < R/2),
+        // out[d] = y[d]c[d] + y[d-R/2]s[d] (R/2 <= d < R).
+        dy = d < half ? dy * to_f(c[d]) + g[d + half] * to_f(sn[d + half])
+                      : dy * to_f(c[d]) - g[d - half] * to_f(sn[d - half]);
+      }
+      xhat[i] = (to_f(xr[d]) - mean) * rstd;
+      acc_w[i] += dy * xhat[i];
+      acc_b[i] += dy;
+      dxhat[i] = dy * to_f(w[d]);
+      sum1 += dxhat[i];
+      sum2 += dxhat[i] * xhat[i];
+    }
+    const float m1 = warp_sum(sum1) / dh, m2 = warp_sum(sum2) / dh;
+    T* dxr = dx + row * dh;
+#pragma unroll
+    for (int i = 0; i < kPerLane; ++i) {
+      const int d = lane + i * kWarp;
+      if (d < dh) dxr[d] = from_f<T>(rstd * (dxhat[i] - m1 - xhat[i] * m2));
+    }
+    __syncwarp();  // the next row overwrites g
+  }
+  // The block's partial sums of dweight and dbias: the warps' registers through shared memory.
+  __syncthreads();
+  float* rw = smem;
+  float* rb = smem + kWarps * dh;
+#pragma unroll
+  for (int i = 0; i < kPerLane; ++i) {
+    const int d = lane + i * kWarp;
+    if (d < dh) {
+      rw[warp * dh + d] = acc_w[i];
+      rb[warp * dh + d] = acc_b[i];
+    }
+  }
+  __syncthreads();
+  for (int d = threadIdx.x; d < dh; d += blockDim.x) {
+    float sw = 0.f, sb = 0.f;
+    for (int k = 0; k < kWarps; ++k) {
+      sw += rw[k * dh + d];
+      sb += rb[k * dh + d];
+    }
+    dw_part[int64_t(blockIdx.x) * dh + d] = sw;
+    db_part[int64_t(blockIdx.x) * dh + d] = sb;
+  }
+}
+
+const char* check(const QkShape& s) {
+  if (s.head_dim < 1 || s.head_dim > kMaxHeadDim) return "the head dim must be within 1..=256";
+  if (s.rotary_dim < 0 || s.rotary_dim > s.head_dim || s.rotary_dim % 2 != 0) return "the rotary dim must be even and at most the head dim";
+  if (s.rows < 0 || s.seq < 1 || s.heads < 1) return "the row count, sequence length and head count must be positive";
+  return nullptr;
+}
+
+const char* launched() {
+  const cudaError_t e = cudaGetLastError();
+  return e == cudaSuccess ? nullptr : cudaGetErrorString(e);
+}
+
+int64_t forward_blocks(const QkShape& s) { return (s.rows + kWarps - 1) / kWarps; }
+
+template <typename T>
+const char* forward_as(const QkShape& s, const void* x, const void* w, const void* b, const void* cos, const void* sin,
+                       float eps, void* out, float* mean, float* rstd, cudaStream_t st) {
+  const size_t shared = size_t(kWarps) * s.head_dim * sizeof(float);
+  qk_forward_kernel<T><<<unsigned(forward_blocks(s)), kWarps * kWarp, shared, st>>>(s, static_cast<const T*>(x),
+      static_cast<const T*>(w), static_cast<const T*>(b), static_cast<const T*>(cos), static_cast<const T*>(sin), eps,
+      static_cast<T*>(out), mean, rstd);
+  return launched();
+}
+
+template <typename T>
+const char* backward_as(const QkShape& s, int blocks, const void* grad, const void* x, const void* w, const void* cos,
+                        const void* sin, const float* mean, const float* rstd, void* dx, float* dw, float* db,
+                        cudaStream_t st) {
+  const size_t shared = 2 * size_t(kWarps) * s.head_dim * sizeof(float);
+  qk_backward_kernel<T><<<unsigned(blocks), kWarps * kWarp, shared, st>>>(s, static_cast<const T*>(grad),
+      static_cast<const T*>(x), static_cast<const T*>(w), static_cast<const T*>(cos), static_cast<const T*>(sin), mean,
+      rstd, static_cast<T*>(dx), dw, db);
+  return launched();
+}
+
+}  // namespace
+
+const char* qk_norm_rotary_forward(int dtype, const QkShape& s, const void* x, const void* weight, const void* bias,
+                                   const void* cos, const void* sin, float eps, void* out, float* mean, float* rstd,
+                                   void* stream) {
+  if (const char* e = check(s)) return e;
+  if (s.rows == 0) return nullptr;
+  if (forward_blocks(s) > 0x7fffffff) return "too many rows for one launch";
+  auto st = static_cast<cudaStream_t>(stream);
+  switch (dtype) {
+    case 0: return forward_as<float>(s, x, weight, bias, cos, sin, eps, out, mean, rstd, st);
+    case 1: return forward_as<__nv_bfloat16>(s, x, weight, bias, cos, sin, eps, out, mean, rstd, st);
+    case 2: return forward_as<__half>(s, x, weight, bias, cos, sin, eps, out, mean, rstd, st);
+    default: return "unsupported dtype (expected fp32, bf16 or fp16)";
+  }
+}
+
+int qk_backward_blocks(const QkShape& s, int device) {
+  // A few blocks per SM: enough to fill the card, few enough that the partial sums stay small.
+  // The SM count is cached per device (the attribute query is a driver call).
+  static std::atomic<int> sms[64];
+  int n = device >= 0 && device < 64 ? sms[device].load(std::memory_order_relaxed) : 0;
+  if (n == 0) {
+    if (cudaDeviceGetAttribute(&n, cudaDevAttrMultiProcessorCount, device) != cudaSuccess || n < 1) {
+      cudaGetLastError();  // clear the error: the fallback count below works on any card
+      n = 108;
+    }
+    if (device >= 0 && device < 64) sms[device].store(n, std::memory_order_relaxed);
+  }
+  const int64_t needed = forward_blocks(s);
+  const int64_t cap = int64_t(n) * 4;
+  return int(needed < cap ? (needed > 0 ? needed : 1) : cap);
+}
+
+const char* qk_norm_rotary_backward(int dtype, const QkShape& s, int blocks, const void* grad, const void* x,
+                                    const void* weight, const void* cos, const void* sin, const float* mean,
+                                    const float* rstd, void* dx, float* dweight_part, float* dbias_part, void* stream) {
+  if (const char* e = check(s)) return e;
+  if (blocks < 1) return "the backward needs at least one block";
+  auto st = static_cast<cudaStream_t>(stream);
+  switch (dtype) {
+    case 0: return backward_as<float>(s, blocks, grad, x, weight, cos, sin, mean, rstd, dx, dweight_part, dbias_part, st);
+    case 1: return backward_as<__nv_bfloat16>(s, blocks, grad, x, weight, cos, sin, mean, rstd, dx, dweight_part, dbias_part, st);
+    case 2: return backward_as<__half>(s, blocks, grad, x, weight, cos, sin, mean, rstd, dx, dweight_part, dbias_part, st);
+    default: return "unsupported dtype (expected fp32, bf16 or fp16)";
+  }
+}
+
+}  // namespace pwm_fused

@@ -1,0 +1,43 @@
+// Launchers of the fused per-head LayerNorm + partial rotary kernels (csrc/fused_qk.cu), called by
+// the autograd function in csrc/fused_ops.cpp. Plain pointers and a `cudaStream_t` passed as
+// `void*` keep this header free of CUDA and torch headers, so the .cu file compiles without
+// libtorch's headers (fast nvcc builds) and the .cpp without the CUDA compiler.
+//
+// Layout: `x` is a q or k projection `[B, L, H*Dh]`, i.e. `rows = B*L*H` rows of `Dh` values with
+// row index ((b*L + l)*H + h); the output is `[B, H, L, Dh]`. `cos`/`sin` are `[Bc, 1, L, R]`
+// with Bc = 1 (`cos_batch_stride` 0) or B (`cos_batch_stride` L*R). Every pointer is contiguous.
+// `dtype`: 0 fp32, 1 bf16, 2 fp16, for x, weight, bias, cos, sin, out, grad and dx alike.
+// Each launcher returns nullptr, or a static message (invalid argument or a CUDA launch error).
+#pragma once
+
+#include <cstdint>
+
+namespace pwm_fused {
+
+// The largest head dim the kernels take (8 values per lane of a 32-lane warp).
+constexpr int kMaxHeadDim = 256;
+
+struct QkShape {
+  int64_t rows;
+  int64_t seq;    // L
+  int64_t heads;  // H
+  int head_dim;   // Dh
+  int rotary_dim; // R, even, <= Dh
+  int64_t cos_batch_stride;
+};
+
+// out = rotary(LayerNorm(x)); mean and rstd: fp32 [rows], saved for the backward.
+const char* qk_norm_rotary_forward(int dtype, const QkShape& s, const void* x, const void* weight, const void* bias,
+                                   const void* cos, const void* sin, float eps, void* out, float* mean, float* rstd,
+                                   void* stream);
+
+// The number of blocks `qk_norm_rotary_backward` uses (rows of its dweight/dbias partials).
+int qk_backward_blocks(const QkShape& s, int device);
+
+// dx ([B, L, H*Dh] like x), and fp32 partial sums of dweight and dbias, [blocks, Dh] each,
+// from the output gradient `grad` ([B, H, L, Dh]) and the saved mean and rstd.
+const char* qk_norm_rotary_backward(int dtype, const QkShape& s, int blocks, const void* grad, const void* x,
+                                    const void* weight, const void* cos, const void* sin, const float* mean,
+                                    const float* rstd, void* dx, float* dweight_part, float* dbias_part, void* stream);
+
+}  // namespace pwm_fused

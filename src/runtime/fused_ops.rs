@@ -1,0 +1,103 @@
+//! Fused CUDA kernels compiled into the binary (`csrc/fused_qk.cu`, wrapped as libtorch autograd
+//! functions by `csrc/fused_ops.cpp`; tch can launch neither custom kernels nor custom backward
+//! passes).
+//!
+//! [`qk_norm_rotary`] is the per-head LayerNorm + partial rotary of attention's q and k in one
+//! kernel each way. The caller keeps the unfused composition of the same ops (the reference,
+//! and what the CPU and builds without nvcc run); [`fused_available`] says which one a device
+//! gets.
+
+use anyhow::{bail, Result};
+use tch::{Device, Kind, Tensor};
+
+#[cfg(pwm_fused_kernels)]
+mod shim {
+    use std::ffi::{c_char, c_int, c_void};
+    extern "C" {
+        #[allow(clippy::too_many_arguments)]
+        pub fn pwm_qk_norm_rotary(
+            x: *mut c_void,
+            weight: *mut c_void,
+            bias: *mut c_void,
+            cos: *mut c_void,
+            sin: *mut c_void,
+            eps: f64,
+            heads: i64,
+            rotary_dim: i64,
+            out: *mut *mut c_void,
+            err: *mut c_char,
+            err_len: usize,
+        ) -> c_int;
+    }
+}
+
+/// The largest head dim the kernels take.
+pub const MAX_HEAD_DIM: i64 = 256;
+
+/// Whether this build has the fused kernels (nvcc was found when it was compiled).
+pub fn compiled() -> bool {
+    cfg!(pwm_fused_kernels)
+}
+
+/// Whether tensors on `device` can use the fused kernels: a CUDA device and a build with them.
+pub fn fused_available(device: Device) -> bool {
+    compiled() && device.is_cuda()
+}
+
+/// Whether [`qk_norm_rotary`] takes these inputs: the device has the kernels, `x` and the
+/// LayerNorm weight share an fp32/bf16/fp16 dtype, and the head dim is at most [`MAX_HEAD_DIM`].
+pub fn qk_norm_rotary_supported(x: &Tensor, weight: &Tensor, head_dim: i64) -> bool {
+    let kind = x.kind();
+    fused_available(x.device()) && matches!(kind, Kind::Float | Kind::BFloat16 | Kind::Half) && weight.kind() == kind && head_dim <= MAX_HEAD_DIM
+}
+
+/// `rotary(LayerNorm(split_heads(x)))` in one fused kernel, differentiable in `x`, `weight` and
+/// `bias`: `x_BLD` is a q or k projection `[B, L, H*Dh]`, `weight`/`bias` the LayerNorm's `[Dh]`,
+/// `cos`/`sin` `[B|1, 1, L, R]` (as `model::rotary::angles` makes them). Returns `[B, H, L, Dh]`
+/// contiguous. Errors (never panics) on shapes, dtypes or devices the kernels do not take.
+#[allow(clippy::too_many_arguments)]
+pub fn qk_norm_rotary(x_BLD: &Tensor, weight: &Tensor, bias: &Tensor, cos: &Tensor, sin: &Tensor, eps: f64, heads: i64, rotary_dim: i64) -> Result<Tensor> {
+    if !fused_available(x_BLD.device()) {
+        bail!("fused qk-norm rotary: no fused kernels for {:?} (compiled in: {})", x_BLD.device(), compiled());
+    }
+    call(x_BLD, weight, bias, cos, sin, eps, heads, rotary_dim)
+}
+
+#[cfg(pwm_fused_kernels)]
+#[allow(clippy::too_many_arguments)]
+fn call(x: &Tensor, weight: &Tensor, bias: &Tensor, cos: &Tensor, sin: &Tensor, eps: f64, heads: i64, rotary_dim: i64) -> Result<Tensor> {
+    let mut err = [0u8; 512];
+    let mut out: *mut std::ffi::c_void = std::ptr::null_mut();
+    let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
+    // SAFETY: all five are live tensor handles the shim only reads; on success `out` is a new
+    // `at::Tensor*` whose ownership passes to the returned `Tensor` (freed by its drop).
+    let rc = unsafe { shim::pwm_qk_norm_rotary(p(x), p(weight), p(bias), p(cos), p(sin), eps, heads, rotary_dim, &mut out, err.as_mut_ptr() as *mut _, err.len()) };
+    if rc != 0 || out.is_null() {
+        let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
+        bail!("fused qk-norm rotary (x {:?} {:?}, heads {heads}, rotary dim {rotary_dim}): {}", x.size(), x.kind(), String::from_utf8_lossy(&err[..end]));
+    }
+    // SAFETY: see above.
+    Ok(unsafe { Tensor::from_ptr(out as *mut _) })
+}
+
+#[cfg(not(pwm_fused_kernels))]
+#[allow(clippy::too_many_arguments)]
+fn call(_x: &Tensor, _weight: &Tensor, _bias: &Tensor, _cos: &Tensor, _sin: &Tensor, _eps: f64, _heads: i64, _rotary_dim: i64) -> Result<Tensor> {
+    bail!("this build has no fused kernels (nvcc was not found or csrc/fused_qk.cu did not compile; see the build warnings)")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_cpu_never_gets_the_fused_kernels_and_asking_is_an_error() {
+        assert!(!fused_available(Device::Cpu));
+        let x = Tensor::zeros([1, 2, 8], (Kind::Float, Device::Cpu));
+        let w = Tensor::ones([4], (Kind::Float, Device::Cpu));
+        assert!(!qk_norm_rotary_supported(&x, &w, 4));
+        let cs = Tensor::ones([1, 1, 2, 2], (Kind::Float, Device::Cpu));
+        let e = qk_norm_rotary(&x, &w, &w, &cs, &cs, 1e-5, 2, 2).unwrap_err().to_string();
+        assert!(e.contains("no fused kernels for Cpu"), "{e}");
+    }
+}
