@@ -179,8 +179,8 @@ fn find_nvcc(lib_dir: &Path) -> Option<PathBuf> {
 /// file name with its major version (`libcudart.so.13`): the one libtorch_cuda loads, so the
 /// process keeps a single CUDA runtime.
 fn cudart(cuda_include: &Path) -> Option<(PathBuf, String)> {
-    for sub in ["../lib", "../lib64"] {
-        let dir = cuda_include.join(sub);
+    for sub in ["lib", "lib64"] {
+        let dir = cuda_include.parent()?.join(sub);
         let Ok(entries) = std::fs::read_dir(&dir) else { continue };
         let mut names: Vec<String> = entries
             .flatten()

@@ -103,8 +103,11 @@ struct QkNormRotary : public torch::autograd::Function<QkNormRotary> {
     const int64_t rotary_dim = ctx->saved_data["rotary_dim"].toInt();
     const pwm_fused::QkShape s = shape_of(x, w, w, cos, sin, heads, rotary_dim);
     const c10::cuda::CUDAGuard guard(x.device());
-    // The incoming gradient may be a broadcast or a strided view; the kernel reads [B, H, L, Dh].
-    const at::Tensor g = grads[0].to(x.scalar_type()).contiguous();
+    // The incoming gradient may be a broadcast or a strided view (the kernel reads [B, H, L, Dh]),
+    // or undefined where autograd knows it is zero.
+    const int64_t B = x.size(0), L = x.size(1);
+    const at::Tensor g = grads[0].defined() ? grads[0].to(x.scalar_type()).contiguous()
+                                            : at::zeros({B, heads, L, s.head_dim}, x.options());
     const int device = x.device().index();
     const int blocks = pwm_fused::qk_backward_blocks(s, device);
     at::Tensor dx = at::empty_like(x);

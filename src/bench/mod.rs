@@ -13,6 +13,7 @@
 //! | `train` | the same on the nuScenes planning sequence with the planning heads and losses ([`training`]) |
 //! | `forecast` | KV-cached frame-at-a-time forecasting at batch 1 ([`inference`]) |
 //! | `plan` | KV-cached planning (prefill, answer, frames, action queries) at batch 1 ([`inference`]) |
+//! | `fused` | each fused CUDA kernel against the composition it replaces: differences and fwd+bwd time ([`fused`]) |
 //! | `checkpoint` | the training stall of one save, synchronous vs asynchronous, of the engine's state for the model of `--size` ([`checkpoint`]) |
 //!
 //! The model benchmarks use random, seeded weights and random codes: speed and memory do not
@@ -24,6 +25,7 @@ mod corpora;
 mod cuda_mem;
 mod data;
 pub mod flops;
+pub mod fused;
 mod inference;
 mod models;
 mod training;
@@ -37,7 +39,7 @@ use tch::{Device, Kind};
 /// Command-line options of `pwm bench`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint
+    /// data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint, fused
     pub which: String,
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
@@ -367,7 +369,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "forecast" => inference::forecast(&Ctx::new(args)?),
         "plan" => inference::plan(&Ctx::new(args)?),
         "checkpoint" => checkpoint::run(&Ctx::new(args)?),
-        other => bail!("benchmark {other:?} is not available (have: data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint)"),
+        "fused" => fused::run(&Ctx::new(args)?),
+        other => bail!("benchmark {other:?} is not available (have: data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint, fused)"),
     }
 }
 

@@ -1,0 +1,208 @@
+//! `pwm bench fused`: each fused CUDA kernel against the unfused composition it replaces, on a
+//! GPU: the largest difference of the output and of every gradient (relative to the largest
+//! value of the composition's), and the time of forward + backward of both at the paper's
+//! shapes. Exits non-zero when a difference exceeds [`tolerance`]; `tests/fused_ops.rs` runs the
+//! same comparison on the accuracy cases.
+//!
+//! Op: qk-LayerNorm + rotary (`model::qk_norm`), paper shape B4, L1621, H32, Dh64, R32.
+
+use super::{emit, print_line, Ctx};
+use crate::model::qk_norm;
+use crate::model::rotary::{self, RotaryAngles};
+use crate::runtime::fused_ops;
+use anyhow::{bail, Result};
+use serde_json::json;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+/// One input shape of the qk-norm rotary op.
+#[derive(Debug, Clone, Copy)]
+pub struct QkCase {
+    pub batch: i64,
+    pub seq: i64,
+    pub heads: i64,
+    pub head_dim: i64,
+    pub rotary_dim: i64,
+    /// cos / sin `[B, 1, L, R]` (per-sample positions) instead of `[1, 1, L, R]`.
+    pub per_sample_angles: bool,
+    pub kind: Kind,
+}
+
+impl QkCase {
+    /// The paper's attention: batch 4 of the 1621-token fine-tuning sequence, 32 heads of 64.
+    pub fn paper(kind: Kind) -> Self {
+        Self { batch: 4, seq: 1621, heads: 32, head_dim: 64, rotary_dim: 32, per_sample_angles: false, kind }
+    }
+
+    fn label(&self) -> String {
+        let angles = if self.per_sample_angles { "B" } else { "1" };
+        format!("B{} L{} H{} Dh{} R{} cos[{angles}] {}", self.batch, self.seq, self.heads, self.head_dim, self.rotary_dim, super::dtype_name(self.kind))
+    }
+}
+
+/// The accuracy cases: the tiny test heads (Dh 16, R 8), the paper's (Dh 64, R 32), the
+/// largest head dim, a head dim that is no multiple of 32 and no rotary at all, with shared and
+/// per-sample angles, in fp32 and bf16, plus the paper shape in bf16.
+pub fn accuracy_cases() -> Vec<QkCase> {
+    let shapes = [(2, 7, 4, 16, 8, true), (1, 9, 2, 16, 8, false), (2, 33, 3, 64, 32, true), (3, 5, 2, 256, 64, false), (2, 6, 2, 40, 0, true), (1, 4, 1, 24, 24, false)];
+    let mut cases = Vec::new();
+    for kind in [Kind::Float, Kind::BFloat16] {
+        for (batch, seq, heads, head_dim, rotary_dim, per_sample_angles) in shapes {
+            cases.push(QkCase { batch, seq, heads, head_dim, rotary_dim, per_sample_angles, kind });
+        }
+    }
+    cases.push(QkCase::paper(Kind::BFloat16));
+    cases
+}
+
+/// Largest allowed difference, relative to the composition's largest magnitude: fp32 differs
+/// only in summation order; bf16/fp16 round once in the kernel but after every op in the
+/// composition, a few units of the last place.
+pub fn tolerance(kind: Kind) -> f64 {
+    match kind {
+        Kind::Float => 1e-4,
+        Kind::Half => 1e-2,
+        _ => 3e-2,
+    }
+}
+
+/// Differences of the fused op from the composition, each relative to the composition's max |value|.
+#[derive(Debug, Clone, Copy)]
+pub struct QkDiffs {
+    pub out: f64,
+    pub dx: f64,
+    pub dweight: f64,
+    pub dbias: f64,
+}
+
+impl QkDiffs {
+    pub fn worst(&self) -> f64 {
+        self.out.max(self.dx).max(self.dweight).max(self.dbias)
+    }
+}
+
+/// Seeded inputs of one case on `device`: x, weight, bias (leaves requiring grad), the angles
+/// and an upstream gradient.
+struct QkInputs {
+    x: Tensor,
+    weight: Tensor,
+    bias: Tensor,
+    angles: RotaryAngles,
+    grad: Tensor,
+}
+
+fn inputs(c: &QkCase, device: Device) -> Result<QkInputs> {
+    tch::manual_seed(7);
+    let opts = (Kind::Float, device);
+    let d = c.heads * c.head_dim;
+    // Non-zero means and non-unit scales, so a wrong statistic cannot hide.
+    let x = (Tensor::f_randn([c.batch, c.seq, d], opts)? * 1.5 + 0.3).f_to_kind(c.kind)?.set_requires_grad(true);
+    let weight = (Tensor::f_randn([c.head_dim], opts)? * 0.5 + 1.0).f_to_kind(c.kind)?.set_requires_grad(true);
+    let bias = (Tensor::f_randn([c.head_dim], opts)? * 0.2).f_to_kind(c.kind)?.set_requires_grad(true);
+    // Positions past the sequence start, different per sample when the angles are per sample.
+    let base = Tensor::f_arange(c.seq, (Kind::Int64, device))?;
+    let positions = if c.per_sample_angles { base.f_unsqueeze(0)?.f_add(&(Tensor::f_arange(c.batch, (Kind::Int64, device))?.f_unsqueeze(1)? * 37))? } else { base + 11 };
+    let angles = rotary::angles(&positions, c.rotary_dim, 10000.0, c.kind)?;
+    let grad = Tensor::f_randn([c.batch, c.heads, c.seq, c.head_dim], opts)?.f_to_kind(c.kind)?;
+    Ok(QkInputs { x, weight, bias, angles, grad })
+}
+
+const EPS: f64 = 1e-5;
+
+fn run_op(c: &QkCase, i: &QkInputs, fused: bool) -> Result<Tensor> {
+    if fused {
+        fused_ops::qk_norm_rotary(&i.x, &i.weight, &i.bias, &i.angles.cos, &i.angles.sin, EPS, c.heads, c.rotary_dim)
+    } else {
+        qk_norm::composed(&i.x, &i.weight, &i.bias, EPS, &i.angles, c.heads, c.rotary_dim)
+    }
+}
+
+/// Output and the gradients of x, weight and bias under the upstream gradient.
+fn forward_backward(c: &QkCase, i: &QkInputs, fused: bool) -> Result<Vec<Tensor>> {
+    let out = run_op(c, i, fused)?;
+    if out.size() != [c.batch, c.heads, c.seq, c.head_dim] {
+        bail!("{}: output shape {:?}", c.label(), out.size());
+    }
+    let loss = out.f_mul(&i.grad)?.f_sum(Kind::Float)?;
+    let mut grads = Tensor::f_run_backward(&[&loss], &[&i.x, &i.weight, &i.bias], false, false)?;
+    grads.insert(0, out.detach());
+    Ok(grads)
+}
+
+fn rel_diff(a: &Tensor, reference: &Tensor) -> Result<f64> {
+    let r = reference.f_to_kind(Kind::Double)?;
+    let diff = a.f_to_kind(Kind::Double)?.f_sub(&r)?.f_abs()?.f_max()?.f_double_value(&[])?;
+    let scale = r.f_abs()?.f_max()?.f_double_value(&[])?.max(1e-12);
+    Ok(diff / scale)
+}
+
+/// The fused op against the composition on `device` (which must have the fused kernels).
+pub fn compare(c: &QkCase, device: Device) -> Result<QkDiffs> {
+    let i = inputs(c, device)?;
+    let f = forward_backward(c, &i, true)?;
+    let r = forward_backward(c, &i, false)?;
+    Ok(QkDiffs { out: rel_diff(&f[0], &r[0])?, dx: rel_diff(&f[1], &r[1])?, dweight: rel_diff(&f[2], &r[2])?, dbias: rel_diff(&f[3], &r[3])? })
+}
+
+/// Mean milliseconds of `reps` forward + backward passes (after `warmup`), synchronised.
+fn time_ms(c: &QkCase, i: &QkInputs, fused: bool, warmup: usize, reps: usize, ctx: &Ctx) -> Result<f64> {
+    for _ in 0..warmup {
+        forward_backward(c, i, fused)?;
+    }
+    ctx.sync();
+    let t = Instant::now();
+    for _ in 0..reps {
+        forward_backward(c, i, fused)?;
+    }
+    ctx.sync();
+    Ok(t.elapsed().as_secs_f64() * 1e3 / reps as f64)
+}
+
+/// `pwm bench fused`.
+pub fn run(ctx: &Ctx) -> Result<()> {
+    if !fused_ops::fused_available(ctx.device) {
+        bail!("pwm bench fused needs a CUDA device and a build with the fused kernels (device {:?}, compiled in: {})", ctx.device, fused_ops::compiled());
+    }
+    let mut failed = Vec::new();
+    let mut table = vec![format!("{:<36} {:>10} {:>10} {:>10} {:>10} {:>8} {:>11} {:>11} {:>8}", "qk_norm_rotary case", "out", "dx", "dweight", "dbias", "tol", "fused ms", "unfused ms", "speedup")];
+    for c in accuracy_cases() {
+        let d = compare(&c, ctx.device)?;
+        let ok = d.worst() <= tolerance(c.kind);
+        if !ok {
+            failed.push(c.label());
+        }
+        let paper = c.label() == QkCase::paper(Kind::BFloat16).label();
+        // fwd+bwd time at the paper shape only; the small cases are launch-bound.
+        let (fused_ms, unfused_ms) = if paper {
+            let i = inputs(&c, ctx.device)?;
+            let (warm, reps) = (ctx.warmup.max(1) * 5, ctx.steps * 10);
+            (Some(time_ms(&c, &i, true, warm, reps, ctx)?), Some(time_ms(&c, &i, false, warm, reps, ctx)?))
+        } else {
+            (None, None)
+        };
+        let ms = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+        let speedup = match (fused_ms, unfused_ms) {
+            (Some(f), Some(u)) => format!("{:.2}x", u / f),
+            _ => "-".into(),
+        };
+        table.push(format!(
+            "{:<36} {:>10.2e} {:>10.2e} {:>10.2e} {:>10.2e} {:>8.0e} {:>11} {:>11} {:>8}{}",
+            c.label(), d.out, d.dx, d.dweight, d.dbias, tolerance(c.kind), ms(fused_ms), ms(unfused_ms), speedup, if ok { "" } else { "  FAIL" }
+        ));
+        emit(
+            "fused",
+            &ctx.device_name,
+            json!({"op": "qk_norm_rotary", "case": c.label(), "dtype": super::dtype_name(c.kind), "rel_diff": {"out": d.out, "dx": d.dx, "dweight": d.dweight, "dbias": d.dbias},
+                   "tolerance": tolerance(c.kind), "ok": ok, "fwd_bwd_ms": {"fused": fused_ms, "unfused": unfused_ms}}),
+        );
+    }
+    // The table after the JSON lines, for reading; differences relative to max |composition|.
+    print_line("");
+    for line in table {
+        print_line(&line);
+    }
+    if !failed.is_empty() {
+        bail!("fused kernels differ from the composition beyond tolerance in {} case(s): {}", failed.len(), failed.join("; "));
+    }
+    Ok(())
+}

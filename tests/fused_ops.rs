@@ -1,0 +1,91 @@
+//! The fused CUDA kernels against the unfused composition they replace: output and the
+//! gradients of x, weight and bias, fp32 and bf16, tiny and paper head sizes, B > 1, shared and
+//! per-sample rotary angles (`pwm::bench::fused::accuracy_cases`). Also that a model with
+//! `model.fused_kernels` on gives the same logits and gradients as with it off.
+//!
+//! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
+//! skipped and passes.
+
+use pwm::bench::fused::{accuracy_cases, compare, tolerance};
+use pwm::runtime::fused_ops;
+use tch::{Device, Kind, Tensor};
+
+fn gpu() -> Option<Device> {
+    if !tch::Cuda::is_available() {
+        eprintln!("skipped: no CUDA device");
+        return None;
+    }
+    if !fused_ops::compiled() {
+        eprintln!("skipped: this build has no fused kernels (nvcc was not found at build time; see the build warnings)");
+        return None;
+    }
+    Some(Device::Cuda(0))
+}
+
+#[test]
+fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
+    let Some(device) = gpu() else { return };
+    let mut bad = Vec::new();
+    for c in accuracy_cases() {
+        let d = compare(&c, device).unwrap();
+        eprintln!("{c:?}: {d:?}");
+        if d.worst() > tolerance(c.kind) {
+            bad.push(format!("{c:?}: {d:?}"));
+        }
+    }
+    assert!(bad.is_empty(), "beyond tolerance:\n{}", bad.join("\n"));
+}
+
+#[test]
+fn qk_norm_rotary_rejects_bad_inputs_with_a_message() {
+    let Some(device) = gpu() else { return };
+    let x = Tensor::zeros([1, 3, 32], (Kind::Float, device));
+    let w = Tensor::ones([8], (Kind::Float, device));
+    let cs = Tensor::ones([1, 1, 3, 4], (Kind::Float, device));
+    // 4 heads of 8, but a weight of the wrong length.
+    let e = fused_ops::qk_norm_rotary(&x, &Tensor::ones([16], (Kind::Float, device)), &w, &cs, &cs, 1e-5, 4, 4).unwrap_err().to_string();
+    assert!(e.contains("weight and bias must be [Dh]"), "{e}");
+    // Mixed dtypes.
+    let e = fused_ops::qk_norm_rotary(&x, &w.to_kind(Kind::BFloat16), &w, &cs, &cs, 1e-5, 4, 4).unwrap_err().to_string();
+    assert!(e.contains("dtype"), "{e}");
+    // Angles of another length.
+    let e = fused_ops::qk_norm_rotary(&x, &w, &w, &cs.narrow(2, 0, 2), &cs.narrow(2, 0, 2), 1e-5, 4, 4).unwrap_err().to_string();
+    assert!(e.contains("cos and sin must be"), "{e}");
+    assert!(fused_ops::qk_norm_rotary(&x, &w, &w, &cs, &cs, 1e-5, 4, 4).is_ok());
+}
+
+#[test]
+fn a_model_with_fused_kernels_matches_one_without() {
+    let Some(device) = gpu() else { return };
+    let cfg = pwm::model::PhiConfig { vocab_size: 50, hidden_size: 64, num_layers: 2, num_heads: 4, intermediate_size: 128, rotary_dim: 8, max_position_embeddings: 32, ..pwm::model::PhiConfig::paper() };
+    let names = ["model.layers.0.self_attn.q_layernorm.weight", "model.layers.1.self_attn.k_layernorm.bias"];
+    let run = |fused: bool| {
+        let cfg = pwm::model::PhiConfig { fused_kernels: fused, ..cfg.clone() };
+        tch::manual_seed(5);
+        let vs = tch::nn::VarStore::new(device);
+        let phi = pwm::model::phi::Phi::new(&vs.root(), &cfg).unwrap();
+        let vars = vs.variables();
+        // Move the LayerNorms off their identity init (weight 1, bias 0), the same way both times.
+        tch::no_grad(|| {
+            for (name, t) in &vars {
+                if name.contains("layernorm") {
+                    let mut t = t.shallow_clone();
+                    let noise = Tensor::randn(t.size(), (Kind::Float, device)) * 0.3;
+                    let _ = t.f_add_(&noise).unwrap();
+                }
+            }
+        });
+        let ids = Tensor::from_slice(&[1i64, 4, 9, 2, 7, 3, 8, 5, 6, 11]).view([2, 5]).to(device);
+        let logits = phi.forward(&ids, None).unwrap();
+        let loss = logits.square().mean(Kind::Float);
+        let params: Vec<&Tensor> = names.iter().map(|n| vars.get(*n).unwrap_or_else(|| panic!("no {n}"))).collect();
+        let grads = Tensor::run_backward(&[&loss], &params, false, false);
+        (logits.detach(), grads)
+    };
+    let (fl, fg) = run(true);
+    let (ul, ug) = run(false);
+    assert!(fl.allclose(&ul, 1e-4, 1e-4, false), "logits differ by {}", (&fl - &ul).abs().max().double_value(&[]));
+    for ((f, u), n) in fg.iter().zip(&ug).zip(names) {
+        assert!(f.allclose(u, 1e-4, 1e-4, false), "the gradient of {n} differs by {}", (f - u).abs().max().double_value(&[]));
+    }
+}
