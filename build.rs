@@ -20,7 +20,7 @@
 //! 6. compile `csrc/grad_hooks.cpp` (post-accumulate-grad hooks, which tch does not expose, so
 //!    the trainer can reduce gradient buckets during backward) against the libtorch headers and
 //!    set `cfg(pwm_grad_hooks)`; without it, `dist.overlap_grad_reduce` reduces after backward.
-//! 7. compile the fused CUDA kernels `csrc/fused_qk.cu` with nvcc (the venv's `nvidia-cuda-nvcc`
+//! 7. compile the fused CUDA kernels `csrc/fused_qk.cu`, `csrc/fused_add.cu` with nvcc (the venv's `nvidia-cuda-nvcc`
 //!    package, or `$CUDA_HOME/bin/nvcc`) for sm_80 and sm_90 (+ PTX), and their autograd wrapper
 //!    `csrc/fused_ops.cpp`, when libtorch is a CUDA build; link the CUDA runtime libtorch itself
 //!    loads and set `cfg(pwm_fused_kernels)`. Without nvcc, or with `PWM_NO_FUSED_KERNELS` set,
@@ -51,7 +51,7 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_profiler)");
     println!("cargo:rerun-if-changed=csrc/grad_hooks.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_grad_hooks)");
-    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_ops.cpp"] {
+    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_ops.cpp"] {
         println!("cargo:rerun-if-changed={f}");
     }
     println!("cargo:rerun-if-env-changed=PWM_NO_FUSED_KERNELS");
@@ -199,7 +199,7 @@ fn cudart(cuda_include: &Path) -> Option<(PathBuf, String)> {
 /// mode, which links the static CUDA runtime by default: a second runtime next to the one
 /// libtorch loads. Failures are warnings; the model then runs the unfused composition.
 fn compile_fused_kernels(lib_dir: &Path) {
-    let fallback = "attention runs the unfused qk-LayerNorm and rotary ops";
+    let fallback = "the model runs the unfused ops (qk-LayerNorm, rotary, residual adds)";
     if std::env::var_os("PWM_NO_FUSED_KERNELS").is_some() {
         println!("cargo:warning=PWM_NO_FUSED_KERNELS is set; {fallback}");
         return;
@@ -227,7 +227,7 @@ fn compile_fused_kernels(lib_dir: &Path) {
         .arg(&cuda)
         .arg("-o")
         .arg(&archive)
-        .arg("csrc/fused_qk.cu");
+        .args(["csrc/fused_qk.cu", "csrc/fused_add.cu"]);
     // nvcc's host compiler is `g++` from PATH unless the build names another.
     if let Some(cxx) = std::env::var_os("CXX") {
         cmd.arg("-ccbin").arg(cxx);
@@ -237,7 +237,7 @@ fn compile_fused_kernels(lib_dir: &Path) {
         Ok(o) => {
             let msg = String::from_utf8_lossy(&o.stderr);
             let first = msg.lines().find(|l| !l.trim().is_empty()).unwrap_or("no message");
-            println!("cargo:warning=nvcc failed on csrc/fused_qk.cu ({first}); {fallback}");
+            println!("cargo:warning=nvcc failed on csrc/fused_*.cu ({first}); {fallback}");
             return;
         }
         Err(e) => {

@@ -1,10 +1,12 @@
-// Autograd functions around the fused CUDA kernels of csrc/fused_qk.cu, for src/runtime/fused_ops.rs.
+// Autograd functions around the fused CUDA kernels of csrc/fused_qk.cu and csrc/fused_add.cu, for
+// src/runtime/fused_ops.rs.
 //
 // tch can neither define autograd functions nor launch custom kernels, so this file wraps the
 // kernel launchers in a `torch::autograd::Function`: libtorch's autograd then calls the fused
 // backward like any built-in op's, and the result is an ordinary tensor to tch.
 //
 // Every entry point catches all C++ exceptions and reports them as a message and status -1.
+#include "fused_add.h"
 #include "fused_qk.h"
 
 #include <c10/cuda/CUDAGuard.h>
@@ -126,9 +128,47 @@ struct QkNormRotary : public torch::autograd::Function<QkNormRotary> {
   }
 };
 
+// attn + mlp + x in one kernel; the backward of a sum hands the gradient to all three.
+struct Add3 : public torch::autograd::Function<Add3> {
+  static at::Tensor forward(AutogradContext* /*ctx*/, const at::Tensor& a_in, const at::Tensor& b_in,
+                            const at::Tensor& c_in) {
+    require(a_in.is_cuda(), "the summands must be CUDA tensors");
+    for (const at::Tensor* t : {&b_in, &c_in}) {
+      require(t->sizes() == a_in.sizes(), "the summands must have one shape");
+      require(t->device() == a_in.device() && t->scalar_type() == a_in.scalar_type(), "the summands must share a device and a dtype");
+    }
+    const c10::cuda::CUDAGuard guard(a_in.device());
+    const at::Tensor a = a_in.contiguous(), b = b_in.contiguous(), c = c_in.contiguous();
+    at::Tensor out = at::empty_like(a);
+    void* stream = c10::cuda::getCurrentCUDAStream(a.device().index()).stream();
+    raise_if(pwm_fused::add3_forward(dtype_code(a), a.numel(), a.data_ptr(), b.data_ptr(), c.data_ptr(), out.data_ptr(), stream),
+             "fused residual sum");
+    return out;
+  }
+
+  static variable_list backward(AutogradContext* /*ctx*/, variable_list grads) {
+    return {grads[0], grads[0], grads[0]};
+  }
+};
+
 }  // namespace
 
 extern "C" {
+
+// a + b + c with autograd (three `at::Tensor*` of one shape, dtype and CUDA device); on success
+// `*out` is a new `at::Tensor*` the caller owns. Returns 0, or -1 with a message in `err`.
+int pwm_add3(void* a, void* b, void* c, void** out, char* err, size_t err_len) {
+  try {
+    at::Tensor y = Add3::apply(*static_cast<at::Tensor*>(a), *static_cast<at::Tensor*>(b), *static_cast<at::Tensor*>(c));
+    *out = new at::Tensor(std::move(y));
+    return 0;
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+  } catch (...) {
+    write_error(err, err_len, "unknown C++ exception in the fused residual sum");
+  }
+  return -1;
+}
 
 // rotary(LayerNorm(split_heads(x))) with autograd: `x`, `weight`, `bias`, `cos`, `sin` are
 // `at::Tensor*` as tch hands them out; on success `*out` is a new `at::Tensor*` [B, H, L, Dh]

@@ -1,12 +1,13 @@
 //! The fused CUDA kernels against the unfused composition they replace: output and the
 //! gradients of x, weight and bias, fp32 and bf16, tiny and paper head sizes, B > 1, shared and
-//! per-sample rotary angles (`pwm::bench::fused::accuracy_cases`). Also that a model with
+//! per-sample rotary angles (`pwm::bench::fused::accuracy_cases`); the fused residual sum
+//! against two adds. Also that a model with
 //! `model.fused_kernels` on gives the same logits and gradients as with it off.
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
 
-use pwm::bench::fused::{accuracy_cases, compare, tolerance};
+use pwm::bench::fused::{accuracy_cases, add3_cases, compare, compare_add3, tolerance};
 use pwm::runtime::fused_ops;
 use tch::{Device, Kind, Tensor};
 
@@ -34,6 +35,21 @@ fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
         }
     }
     assert!(bad.is_empty(), "beyond tolerance:\n{}", bad.join("\n"));
+}
+
+#[test]
+fn the_fused_residual_sum_matches_two_adds() {
+    let Some(device) = gpu() else { return };
+    for c in add3_cases() {
+        let (out, grads) = compare_add3(&c, device).unwrap();
+        eprintln!("{c:?}: out {out:e}, grads {grads:e}");
+        assert!(out <= tolerance(c.kind), "{c:?}: the sum differs by {out:e}");
+        // The backward of a sum passes the gradient on unchanged.
+        assert_eq!(grads, 0.0, "{c:?}");
+    }
+    let a = Tensor::ones([2, 3], (Kind::Float, device));
+    let e = fused_ops::add3(&a, &a, &Tensor::ones([3, 2], (Kind::Float, device))).unwrap_err().to_string();
+    assert!(e.contains("one shape"), "{e}");
 }
 
 #[test]

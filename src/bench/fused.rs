@@ -4,7 +4,8 @@
 //! shapes. Exits non-zero when a difference exceeds [`tolerance`]; `tests/fused_ops.rs` runs the
 //! same comparison on the accuracy cases.
 //!
-//! Op: qk-LayerNorm + rotary (`model::qk_norm`), paper shape B4, L1621, H32, Dh64, R32.
+//! Ops: qk-LayerNorm + rotary (`model::qk_norm`), paper shape B4, L1621, H32, Dh64, R32; the
+//! blocks' residual sum `attn + mlp + x`, paper shape B4, L1621, D2048.
 
 use super::{emit, print_line, Ctx};
 use crate::model::qk_norm;
@@ -144,18 +145,95 @@ pub fn compare(c: &QkCase, device: Device) -> Result<QkDiffs> {
     Ok(QkDiffs { out: rel_diff(&f[0], &r[0])?, dx: rel_diff(&f[1], &r[1])?, dweight: rel_diff(&f[2], &r[2])?, dbias: rel_diff(&f[3], &r[3])? })
 }
 
-/// Mean milliseconds of `reps` forward + backward passes (after `warmup`), synchronised.
-fn time_ms(c: &QkCase, i: &QkInputs, fused: bool, warmup: usize, reps: usize, ctx: &Ctx) -> Result<f64> {
+/// The residual sum `attn + mlp + x` of shape `[B, L, D]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Add3Case {
+    pub shape: [i64; 3],
+    pub kind: Kind,
+}
+
+impl Add3Case {
+    fn label(&self) -> String {
+        format!("add3 {:?} {}", self.shape, super::dtype_name(self.kind))
+    }
+}
+
+/// A small shape in fp32 and bf16, and the paper's residual stream (B4, L1621, D2048) in bf16.
+pub fn add3_cases() -> Vec<Add3Case> {
+    vec![Add3Case { shape: [2, 7, 64], kind: Kind::Float }, Add3Case { shape: [2, 7, 64], kind: Kind::BFloat16 }, Add3Case { shape: [4, 1621, 2048], kind: Kind::BFloat16 }]
+}
+
+/// Three seeded summands (leaves requiring grad) and an upstream gradient.
+fn add3_inputs(c: &Add3Case, device: Device) -> Result<[Tensor; 4]> {
+    tch::manual_seed(9);
+    let t = || -> Result<Tensor> { Ok(Tensor::f_randn(c.shape, (Kind::Float, device))?.f_to_kind(c.kind)?) };
+    Ok([t()?.set_requires_grad(true), t()?.set_requires_grad(true), t()?.set_requires_grad(true), t()?])
+}
+
+/// The sum and the gradients of the three summands.
+fn add3_forward_backward(i: &[Tensor; 4], fused: bool) -> Result<Vec<Tensor>> {
+    let out = if fused { fused_ops::add3(&i[0], &i[1], &i[2])? } else { i[0].f_add(&i[1])?.f_add(&i[2])? };
+    let loss = out.f_mul(&i[3])?.f_sum(Kind::Float)?;
+    let mut grads = Tensor::f_run_backward(&[&loss], &[&i[0], &i[1], &i[2]], false, false)?;
+    grads.insert(0, out.detach());
+    Ok(grads)
+}
+
+/// (out, largest gradient difference) of the fused sum against two adds, relative as in [`compare`].
+pub fn compare_add3(c: &Add3Case, device: Device) -> Result<(f64, f64)> {
+    let i = add3_inputs(c, device)?;
+    let f = add3_forward_backward(&i, true)?;
+    let r = add3_forward_backward(&i, false)?;
+    let mut grads = 0f64;
+    for k in 1..4 {
+        grads = grads.max(rel_diff(&f[k], &r[k])?);
+    }
+    Ok((rel_diff(&f[0], &r[0])?, grads))
+}
+
+/// Mean milliseconds of `reps` calls of `step` (after `warmup`), synchronised.
+fn time_ms(mut step: impl FnMut() -> Result<()>, warmup: usize, reps: usize, ctx: &Ctx) -> Result<f64> {
     for _ in 0..warmup {
-        forward_backward(c, i, fused)?;
+        step()?;
     }
     ctx.sync();
     let t = Instant::now();
     for _ in 0..reps {
-        forward_backward(c, i, fused)?;
+        step()?;
     }
     ctx.sync();
     Ok(t.elapsed().as_secs_f64() * 1e3 / reps as f64)
+}
+
+/// One line of the table; `None` prints `-`.
+struct Row {
+    label: String,
+    diffs: [Option<f64>; 4],
+    tol: f64,
+    ms: Option<(f64, f64)>,
+}
+
+impl Row {
+    fn ok(&self) -> bool {
+        self.diffs.iter().flatten().all(|d| *d <= self.tol)
+    }
+
+    fn render(&self) -> String {
+        let d = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2e}"));
+        let (f, u, x) = match self.ms {
+            Some((f, u)) => (format!("{f:.3}"), format!("{u:.3}"), format!("{:.2}x", u / f)),
+            None => ("-".into(), "-".into(), "-".into()),
+        };
+        format!(
+            "{:<40} {:>9} {:>9} {:>9} {:>9} {:>7.0e} {:>9} {:>10} {:>7}{}",
+            self.label, d(self.diffs[0]), d(self.diffs[1]), d(self.diffs[2]), d(self.diffs[3]), self.tol, f, u, x, if self.ok() { "" } else { "  FAIL" }
+        )
+    }
+
+    fn json(&self, op: &str) -> serde_json::Value {
+        json!({"op": op, "case": self.label, "rel_diff": {"out": self.diffs[0], "grad_in": self.diffs[1], "dweight": self.diffs[2], "dbias": self.diffs[3]},
+               "tolerance": self.tol, "ok": self.ok(), "fwd_bwd_ms": self.ms.map(|(f, u)| json!({"fused": f, "unfused": u}))})
+    }
 }
 
 /// `pwm bench fused`.
@@ -163,44 +241,44 @@ pub fn run(ctx: &Ctx) -> Result<()> {
     if !fused_ops::fused_available(ctx.device) {
         bail!("pwm bench fused needs a CUDA device and a build with the fused kernels (device {:?}, compiled in: {})", ctx.device, fused_ops::compiled());
     }
-    let mut failed = Vec::new();
-    let mut table = vec![format!("{:<36} {:>10} {:>10} {:>10} {:>10} {:>8} {:>11} {:>11} {:>8}", "qk_norm_rotary case", "out", "dx", "dweight", "dbias", "tol", "fused ms", "unfused ms", "speedup")];
+    // fwd+bwd time at the paper shapes only; the small cases are launch-bound.
+    let (warm, reps) = (ctx.warmup.max(1) * 5, ctx.steps * 10);
+    let paper = QkCase::paper(Kind::BFloat16).label();
+    let mut rows = Vec::new();
     for c in accuracy_cases() {
         let d = compare(&c, ctx.device)?;
-        let ok = d.worst() <= tolerance(c.kind);
-        if !ok {
-            failed.push(c.label());
-        }
-        let paper = c.label() == QkCase::paper(Kind::BFloat16).label();
-        // fwd+bwd time at the paper shape only; the small cases are launch-bound.
-        let (fused_ms, unfused_ms) = if paper {
+        let ms = if c.label() == paper {
             let i = inputs(&c, ctx.device)?;
-            let (warm, reps) = (ctx.warmup.max(1) * 5, ctx.steps * 10);
-            (Some(time_ms(&c, &i, true, warm, reps, ctx)?), Some(time_ms(&c, &i, false, warm, reps, ctx)?))
+            let f = time_ms(|| forward_backward(&c, &i, true).map(drop), warm, reps, ctx)?;
+            let u = time_ms(|| forward_backward(&c, &i, false).map(drop), warm, reps, ctx)?;
+            Some((f, u))
         } else {
-            (None, None)
+            None
         };
-        let ms = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
-        let speedup = match (fused_ms, unfused_ms) {
-            (Some(f), Some(u)) => format!("{:.2}x", u / f),
-            _ => "-".into(),
-        };
-        table.push(format!(
-            "{:<36} {:>10.2e} {:>10.2e} {:>10.2e} {:>10.2e} {:>8.0e} {:>11} {:>11} {:>8}{}",
-            c.label(), d.out, d.dx, d.dweight, d.dbias, tolerance(c.kind), ms(fused_ms), ms(unfused_ms), speedup, if ok { "" } else { "  FAIL" }
-        ));
-        emit(
-            "fused",
-            &ctx.device_name,
-            json!({"op": "qk_norm_rotary", "case": c.label(), "dtype": super::dtype_name(c.kind), "rel_diff": {"out": d.out, "dx": d.dx, "dweight": d.dweight, "dbias": d.dbias},
-                   "tolerance": tolerance(c.kind), "ok": ok, "fwd_bwd_ms": {"fused": fused_ms, "unfused": unfused_ms}}),
-        );
+        let row = Row { label: format!("qk_norm_rotary {}", c.label()), diffs: [Some(d.out), Some(d.dx), Some(d.dweight), Some(d.dbias)], tol: tolerance(c.kind), ms };
+        emit("fused", &ctx.device_name, row.json("qk_norm_rotary"));
+        rows.push(row);
     }
-    // The table after the JSON lines, for reading; differences relative to max |composition|.
+    for c in add3_cases() {
+        let (out, grads) = compare_add3(&c, ctx.device)?;
+        let ms = if c.shape[1] == QkCase::paper(c.kind).seq {
+            let i = add3_inputs(&c, ctx.device)?;
+            Some((time_ms(|| add3_forward_backward(&i, true).map(drop), warm, reps, ctx)?, time_ms(|| add3_forward_backward(&i, false).map(drop), warm, reps, ctx)?))
+        } else {
+            None
+        };
+        let row = Row { label: c.label(), diffs: [Some(out), Some(grads), None, None], tol: tolerance(c.kind), ms };
+        emit("fused", &ctx.device_name, row.json("add3"));
+        rows.push(row);
+    }
+    // The table after the JSON lines, for reading. Differences: max |fused - unfused| / max
+    // |unfused|; "d in": the input gradient (dx, or the largest of the three summands').
     print_line("");
-    for line in table {
-        print_line(&line);
+    print_line(&format!("{:<40} {:>9} {:>9} {:>9} {:>9} {:>7} {:>9} {:>10} {:>7}", "case", "out", "d in", "dweight", "dbias", "tol", "fused ms", "unfused ms", "speedup"));
+    for r in &rows {
+        print_line(&r.render());
     }
+    let failed: Vec<&str> = rows.iter().filter(|r| !r.ok()).map(|r| r.label.as_str()).collect();
     if !failed.is_empty() {
         bail!("fused kernels differ from the composition beyond tolerance in {} case(s): {}", failed.len(), failed.join("; "));
     }

@@ -1,5 +1,6 @@
 //! One Phi decoder block: a single shared pre-LayerNorm feeding attention and the MLP in
-//! parallel, `x = x + attn(ln(x)) + mlp(ln(x))` (docs/MODEL.md §1).
+//! parallel, `x = x + attn(ln(x)) + mlp(ln(x))` (docs/MODEL.md §1). On CUDA with
+//! `model.fused_kernels`, the three-way sum is one kernel (`runtime::fused_ops::add3`).
 //!
 //! Legend: B batch, L tokens, D hidden, F MLP width.
 
@@ -8,6 +9,7 @@ use crate::model::config::PhiConfig;
 use crate::model::kv_cache::KvCache;
 use crate::model::layers::{LayerNorm, Linear};
 use crate::model::rotary::RotaryAngles;
+use crate::runtime::fused_ops;
 use anyhow::{Context, Result};
 use tch::{nn, Tensor};
 
@@ -41,6 +43,8 @@ pub struct DecoderLayer {
     self_attn: Attention,
     mlp: Mlp,
     index: usize,
+    /// `model.fused_kernels`: the residual sum in one kernel where the device has it.
+    fused: bool,
 }
 
 impl DecoderLayer {
@@ -51,6 +55,7 @@ impl DecoderLayer {
             self_attn: Attention::new(&(p / "self_attn"), cfg, index)?,
             mlp: Mlp::new(&(p / "mlp"), cfg)?,
             index,
+            fused: cfg.fused_kernels,
         })
     }
 
@@ -60,6 +65,10 @@ impl DecoderLayer {
             let h_BLD = self.input_layernorm.forward(x_BLD)?;
             let attn_BLD = self.self_attn.forward(&h_BLD, angles, mask, cache)?;
             let mlp_BLD = self.mlp.forward(&h_BLD)?;
+            if self.fused && fused_ops::add3_supported(&attn_BLD, &mlp_BLD, x_BLD) {
+                // One kernel, summed in fp32 and rounded once (the same result in fp32).
+                return fused_ops::add3(&attn_BLD, &mlp_BLD, x_BLD);
+            }
             // Same summation order as transformers: attn + mlp + residual.
             Ok(attn_BLD.f_add(&mlp_BLD)?.f_add(x_BLD)?)
         };

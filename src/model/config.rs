@@ -32,7 +32,7 @@ pub struct PhiConfig {
     pub qk_layernorm: bool,
     /// Std of the normal init of linear and embedding weights for fresh models (0.02).
     pub initializer_range: f64,
-    /// Use the fused CUDA kernels (qk-LayerNorm + rotary in one kernel) where they exist: on a
+    /// Use the fused CUDA kernels (qk-LayerNorm + rotary, the blocks' residual sum) where they exist: on a
     /// CUDA device, in a build that compiled them. The CPU always runs the unfused ops. Not a
     /// model property: never written to, and defaulted when read from, a `config.json`.
     pub fused_kernels: bool,

@@ -3,7 +3,7 @@
 //! passes).
 //!
 //! [`qk_norm_rotary`] is the per-head LayerNorm + partial rotary of attention's q and k in one
-//! kernel each way. The caller keeps the unfused composition of the same ops (the reference,
+//! kernel each way; [`add3`] the residual sum `attn + mlp + x` of a block in one kernel. The caller keeps the unfused composition of the same ops (the reference,
 //! and what the CPU and builds without nvcc run); [`fused_available`] says which one a device
 //! gets.
 
@@ -28,6 +28,7 @@ mod shim {
             err: *mut c_char,
             err_len: usize,
         ) -> c_int;
+        pub fn pwm_add3(a: *mut c_void, b: *mut c_void, c: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
     }
 }
 
@@ -63,21 +64,54 @@ pub fn qk_norm_rotary(x_BLD: &Tensor, weight: &Tensor, bias: &Tensor, cos: &Tens
     call(x_BLD, weight, bias, cos, sin, eps, heads, rotary_dim)
 }
 
+/// Whether [`add3`] takes these summands: the device has the kernels, one shape and one
+/// fp32/bf16/fp16 dtype.
+pub fn add3_supported(a: &Tensor, b: &Tensor, c: &Tensor) -> bool {
+    let kind = a.kind();
+    fused_available(a.device()) && matches!(kind, Kind::Float | Kind::BFloat16 | Kind::Half) && [b, c].iter().all(|t| t.kind() == kind && t.size() == a.size())
+}
+
+/// `a + b + c` in one kernel, summed in fp32 and rounded once, differentiable in all three.
+pub fn add3(a: &Tensor, b: &Tensor, c: &Tensor) -> Result<Tensor> {
+    if !fused_available(a.device()) {
+        bail!("fused residual sum: no fused kernels for {:?} (compiled in: {})", a.device(), compiled());
+    }
+    #[cfg(pwm_fused_kernels)]
+    {
+        let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
+        // SAFETY: as in `call`.
+        owned_result("fused residual sum", a, |out, err, len| unsafe { shim::pwm_add3(p(a), p(b), p(c), out, err, len) })
+    }
+    #[cfg(not(pwm_fused_kernels))]
+    {
+        let _ = (b, c);
+        unreachable!("fused_available is false without the kernels")
+    }
+}
+
+/// Runs a shim entry point that returns a new `at::Tensor*` through its `out` argument and
+/// turns a failure into an error naming `what` and `x`'s shape and dtype.
+#[cfg(pwm_fused_kernels)]
+fn owned_result(what: &str, x: &Tensor, f: impl FnOnce(*mut *mut std::ffi::c_void, *mut std::ffi::c_char, usize) -> std::ffi::c_int) -> Result<Tensor> {
+    let mut err = [0u8; 512];
+    let mut out: *mut std::ffi::c_void = std::ptr::null_mut();
+    let rc = f(&mut out, err.as_mut_ptr() as *mut _, err.len());
+    if rc != 0 || out.is_null() {
+        let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
+        bail!("{what} ({:?} {:?}): {}", x.size(), x.kind(), String::from_utf8_lossy(&err[..end]));
+    }
+    // SAFETY: on success the shim hands over a new `at::Tensor*`; the returned `Tensor` owns it
+    // (freed by its drop).
+    Ok(unsafe { Tensor::from_ptr(out as *mut _) })
+}
+
 #[cfg(pwm_fused_kernels)]
 #[allow(clippy::too_many_arguments)]
 fn call(x: &Tensor, weight: &Tensor, bias: &Tensor, cos: &Tensor, sin: &Tensor, eps: f64, heads: i64, rotary_dim: i64) -> Result<Tensor> {
-    let mut err = [0u8; 512];
-    let mut out: *mut std::ffi::c_void = std::ptr::null_mut();
     let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
-    // SAFETY: all five are live tensor handles the shim only reads; on success `out` is a new
-    // `at::Tensor*` whose ownership passes to the returned `Tensor` (freed by its drop).
-    let rc = unsafe { shim::pwm_qk_norm_rotary(p(x), p(weight), p(bias), p(cos), p(sin), eps, heads, rotary_dim, &mut out, err.as_mut_ptr() as *mut _, err.len()) };
-    if rc != 0 || out.is_null() {
-        let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
-        bail!("fused qk-norm rotary (x {:?} {:?}, heads {heads}, rotary dim {rotary_dim}): {}", x.size(), x.kind(), String::from_utf8_lossy(&err[..end]));
-    }
-    // SAFETY: see above.
-    Ok(unsafe { Tensor::from_ptr(out as *mut _) })
+    let what = format!("fused qk-norm rotary (heads {heads}, rotary dim {rotary_dim})");
+    // SAFETY: all five are live tensor handles the shim only reads.
+    owned_result(&what, x, |out, err, len| unsafe { shim::pwm_qk_norm_rotary(p(x), p(weight), p(bias), p(cos), p(sin), eps, heads, rotary_dim, out, err, len) })
 }
 
 #[cfg(not(pwm_fused_kernels))]
@@ -99,5 +133,7 @@ mod tests {
         let cs = Tensor::ones([1, 1, 2, 2], (Kind::Float, Device::Cpu));
         let e = qk_norm_rotary(&x, &w, &w, &cs, &cs, 1e-5, 2, 2).unwrap_err().to_string();
         assert!(e.contains("no fused kernels for Cpu"), "{e}");
+        assert!(!add3_supported(&x, &x, &x));
+        assert!(add3(&x, &x, &x).unwrap_err().to_string().contains("no fused kernels for Cpu"));
     }
 }
