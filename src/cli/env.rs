@@ -24,7 +24,7 @@ pub fn report() -> Vec<(String, String)> {
         ("cuda devices".into(), if cuda { tch::Cuda::device_count().to_string() } else { "0".into() }),
         ("cudnn available".into(), tch::Cuda::cudnn_is_available().to_string()),
         ("cuda graphs (decode)".into(), crate::runtime::cuda_graph::CudaGraph::available().to_string()),
-        ("fused kernels (qk-norm rotary)".into(), crate::runtime::fused_ops::compiled().to_string()),
+        ("fused CUDA kernels".into(), crate::runtime::fused_ops::compiled().to_string()),
         ("profiler (kineto)".into(), crate::observe::profiler::Profiler::available().to_string()),
         ("mpi".into(), crate::dist::mpi_status()),
         ("nccl".into(), crate::dist::nccl_status()),
