@@ -18,12 +18,14 @@
 #include <cuda_runtime.h>
 
 #include <atomic>
+#include <type_traits>
 
 namespace pwm_fused {
 namespace {
 
 constexpr int kWarp = 32;
-constexpr int kPerLane = kMaxHeadDim / kWarp;
+// Values per lane: a template parameter (1, 2, 4 or 8, the smallest that covers Dh), so a 64-wide
+// head keeps 2 registers per array instead of 8 and more warps fit an SM.
 // Warps per block: 8 keeps 256 threads a block and, at Dh = 256, 16 KiB of shared memory.
 constexpr int kWarps = 8;
 
@@ -55,7 +57,7 @@ __device__ __forceinline__ RowPlace place(const QkShape& s, int64_t row) {
   return {((b * s.heads + h) * s.seq + l) * s.head_dim, b * s.cos_batch_stride + l * s.rotary_dim};
 }
 
-template <typename T>
+template <typename T, int kPerLane>
 __global__ void __launch_bounds__(kWarps * kWarp) qk_forward_kernel(QkShape s, const T* __restrict__ x,
     const T* __restrict__ w, const T* __restrict__ bias, const T* __restrict__ cos, const T* __restrict__ sin, float eps,
     T* __restrict__ out, float* __restrict__ mean_out, float* __restrict__ rstd_out) {
@@ -113,7 +115,7 @@ __global__ void __launch_bounds__(kWarps * kWarp) qk_forward_kernel(QkShape s, c
   }
 }
 
-template <typename T>
+template <typename T, int kPerLane>
 __global__ void __launch_bounds__(kWarps * kWarp) qk_backward_kernel(QkShape s, const T* __restrict__ grad,
     const T* __restrict__ x, const T* __restrict__ w, const T* __restrict__ cos, const T* __restrict__ sin,
     const float* __restrict__ mean_in, const float* __restrict__ rstd_in, T* __restrict__ dx,
@@ -206,14 +208,25 @@ const char* launched() {
 
 int64_t forward_blocks(const QkShape& s) { return (s.rows + kWarps - 1) / kWarps; }
 
+// Calls `f(std::integral_constant<int, N>{})` with the values per lane N for the head dim.
+template <typename F>
+const char* per_lane(int head_dim, F f) {
+  if (head_dim <= 32) return f(std::integral_constant<int, 1>{});
+  if (head_dim <= 64) return f(std::integral_constant<int, 2>{});
+  if (head_dim <= 128) return f(std::integral_constant<int, 4>{});
+  return f(std::integral_constant<int, 8>{});
+}
+
 template <typename T>
 const char* forward_as(const QkShape& s, const void* x, const void* w, const void* b, const void* cos, const void* sin,
                        float eps, void* out, float* mean, float* rstd, cudaStream_t st) {
   const size_t shared = size_t(kWarps) * s.head_dim * sizeof(float);
-  qk_forward_kernel<T><<<unsigned(forward_blocks(s)), kWarps * kWarp, shared, st>>>(s, static_cast<const T*>(x),
-      static_cast<const T*>(w), static_cast<const T*>(b), static_cast<const T*>(cos), static_cast<const T*>(sin), eps,
-      static_cast<T*>(out), mean, rstd);
-  return launched();
+  return per_lane(s.head_dim, [&](auto n) {
+    qk_forward_kernel<T, decltype(n)::value><<<unsigned(forward_blocks(s)), kWarps * kWarp, shared, st>>>(s,
+        static_cast<const T*>(x), static_cast<const T*>(w), static_cast<const T*>(b), static_cast<const T*>(cos),
+        static_cast<const T*>(sin), eps, static_cast<T*>(out), mean, rstd);
+    return launched();
+  });
 }
 
 template <typename T>
@@ -221,10 +234,12 @@ const char* backward_as(const QkShape& s, int blocks, const void* grad, const vo
                         const void* sin, const float* mean, const float* rstd, void* dx, float* dw, float* db,
                         cudaStream_t st) {
   const size_t shared = 2 * size_t(kWarps) * s.head_dim * sizeof(float);
-  qk_backward_kernel<T><<<unsigned(blocks), kWarps * kWarp, shared, st>>>(s, static_cast<const T*>(grad),
-      static_cast<const T*>(x), static_cast<const T*>(w), static_cast<const T*>(cos), static_cast<const T*>(sin), mean,
-      rstd, static_cast<T*>(dx), dw, db);
-  return launched();
+  return per_lane(s.head_dim, [&](auto n) {
+    qk_backward_kernel<T, decltype(n)::value><<<unsigned(blocks), kWarps * kWarp, shared, st>>>(s,
+        static_cast<const T*>(grad), static_cast<const T*>(x), static_cast<const T*>(w), static_cast<const T*>(cos),
+        static_cast<const T*>(sin), mean, rstd, static_cast<T*>(dx), dw, db);
+    return launched();
+  });
 }
 
 }  // namespace
@@ -245,7 +260,7 @@ const char* qk_norm_rotary_forward(int dtype, const QkShape& s, const void* x, c
 }
 
 int qk_backward_blocks(const QkShape& s, int device) {
-  // A few blocks per SM: enough to fill the card, few enough that the partial sums stay small.
+  // 8 blocks (64 warps) per SM: enough to fill the card, few enough that the partial sums stay small.
   // The SM count is cached per device (the attribute query is a driver call).
   static std::atomic<int> sms[64];
   int n = device >= 0 && device < 64 ? sms[device].load(std::memory_order_relaxed) : 0;
@@ -257,7 +272,7 @@ int qk_backward_blocks(const QkShape& s, int device) {
     if (device >= 0 && device < 64) sms[device].store(n, std::memory_order_relaxed);
   }
   const int64_t needed = forward_blocks(s);
-  const int64_t cap = int64_t(n) * 4;
+  const int64_t cap = int64_t(n) * 8;
   return int(needed < cap ? (needed > 0 ? needed : 1) : cap);
 }
 
