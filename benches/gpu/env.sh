@@ -2,7 +2,10 @@
 # PYTHON (default `python`, the machine's torch environment) and PWM (default .device/pwm, staged
 # by prepare.sh) can be overridden, e.g. to try a script on the development machine.
 export PYTHON="${PYTHON:-python}"
-export LD_LIBRARY_PATH="$("$PYTHON" -c 'import torch,os;print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
+TORCH_DIR="$("$PYTHON" -c 'import torch,os;print(os.path.dirname(torch.__file__))')"
+# The fused kernels link libcudart.so.13 directly: take the one libtorch loads (the wheel's
+# nvidia/cu13/lib), never a second copy.
+export LD_LIBRARY_PATH="$TORCH_DIR/lib:$(ls -d "$TORCH_DIR"/../nvidia/cu*/lib 2>/dev/null | head -1):${LD_LIBRARY_PATH:-}"
 export PWM="${PWM:-.device/pwm}"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 # For the scripts that run pwm commands in a scratch folder $W: `step CMD...` runs one, keeping

@@ -20,7 +20,12 @@ import json, sys
 cmd, commit = sys.argv[1], sys.argv[2]
 for l in sys.stdin:
     d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R"; { echo "== $* (exit ${PIPESTATUS[0]})"; tail -8 /tmp/err.txt; } >>"$OUT/logs.txt"; }
+# The fused kernels first: the GPU test (fused vs unfused, forward and every gradient) and the
+# bench's A/B at the paper shapes.
+[ -x .device/fused_ops ] && { timeout 120 .device/fused_ops --nocapture 2>&1 | tail -25 | tee "$OUT/fused_test.txt"; }
+LIMIT=120 run "$PWM" bench fused --device cuda
 LIMIT=200 run "$PWM" bench checkpoint --device cuda --size paper --steps 2
+run "$PWM" bench train --device cuda --size paper --steps 10 --unfused
 for g in none after overlap; do run "$PWM" bench train --device cuda --size paper --steps 10 --grad-reduce $g; done
 run "$PWM" bench plan --device cuda --size paper
 run "$PYTHON" benches/reference/pwm_reference.py plan --device cuda --size paper --commit "$COMMIT"
@@ -28,6 +33,6 @@ echo; "$PYTHON" - "$R" <<'PY'
 import json, sys
 for l in open(sys.argv[1]):
     d = json.loads(l)
-    keep = {k: d[k] for k in ("bench", "impl", "mode", "stall_s", "stall_s_first", "write_s", "grad_reduce", "tokens_per_s", "step_ms", "mfu", "latency_ms", "error") if k in d}
+    keep = {k: d[k] for k in ("bench", "impl", "mode", "stall_s", "stall_s_first", "write_s", "grad_reduce", "fused_kernels", "tokens_per_s", "step_ms", "mfu", "latency_ms", "error") if k in d}
     print(keep)
 PY

@@ -16,7 +16,7 @@
 //!   decoding never stops early, and the budget is 20 (34 forward calls in all).
 
 use super::cuda_mem::MemProbe;
-use super::flops::{forward_flops, layout, model_config, param_counts};
+use super::flops::{forward_flops, layout, param_counts};
 use super::training::{planner_model, planning_example, random_clip, NuscenesLayout, SEED};
 use super::{emit, merge, round, time_steps, Ctx};
 use crate::forecast::{forecast_len, forecast_with, Sampling};
@@ -44,7 +44,7 @@ const FORECAST_FRAMES: usize = 12;
 
 pub fn forecast(ctx: &Ctx) -> Result<()> {
     let layout = layout(ctx.size);
-    let cfg = model_config(ctx.size);
+    let cfg = ctx.model_config();
     let seq = VideoSeqConfig::default();
     let frames = ctx.frames.unwrap_or(24);
     let mut rng = ChaCha8Rng::seed_from_u64(SEED);
@@ -107,7 +107,7 @@ const ANSWER_TOKENS: usize = 20;
 
 pub fn plan(ctx: &Ctx) -> Result<()> {
     let layout = layout(ctx.size);
-    let cfg = model_config(ctx.size);
+    let cfg = ctx.model_config();
     let nl = NuscenesLayout::default();
     let mut rng = ChaCha8Rng::seed_from_u64(SEED);
     let ex = planning_example(&mut rng, &layout, &nl, 0)?;

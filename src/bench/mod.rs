@@ -84,12 +84,16 @@ pub struct BenchArgs {
     /// measure what each costs on one card.
     #[arg(long, default_value = "none")]
     pub grad_reduce: String,
+    /// Model benchmarks: run the unfused qk-LayerNorm + rotary and residual ops even where the
+    /// fused CUDA kernels are compiled in (`model.fused_kernels = false`), for an A/B.
+    #[arg(long)]
+    pub unfused: bool,
 }
 
 impl BenchArgs {
     /// Arguments for `which` on `device` with every other option at its default.
     pub fn new(which: &str, device: &str) -> Self {
-        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None, grad_reduce: "none".into() }
+        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None, grad_reduce: "none".into(), unfused: false }
     }
 }
 
@@ -127,6 +131,8 @@ pub struct Ctx {
     pub profile: Option<std::path::PathBuf>,
     /// `--grad-reduce`.
     pub grad_reduce: training::GradReduce,
+    /// `--unfused`.
+    pub unfused: bool,
 }
 
 impl Ctx {
@@ -176,7 +182,13 @@ impl Ctx {
             which: a.which.clone(),
             profile: a.profile.clone(),
             grad_reduce: a.grad_reduce.parse()?,
+            unfused: a.unfused,
         })
+    }
+
+    /// The model of `--size`, with the fused kernels off under `--unfused`.
+    pub fn model_config(&self) -> crate::model::PhiConfig {
+        crate::model::PhiConfig { fused_kernels: !self.unfused, ..flops::model_config(self.size) }
     }
 
     /// Short dtype name for the JSON lines.
@@ -200,6 +212,7 @@ impl Ctx {
             "dtype": self.dtype(),
             "threads": tch::get_num_threads(),
             "weights": "random (seeded)",
+            "fused_kernels": crate::runtime::fused_ops::fused_available(self.device) && !self.unfused,
         })
     }
 

@@ -24,7 +24,7 @@
 //! "none"`).
 
 use super::cuda_mem::MemProbe;
-use super::flops::{layout, model_config, param_counts, train_flops_per_token};
+use super::flops::{layout, param_counts, train_flops_per_token};
 use super::{emit, merge, round, time_steps, Ctx, Size};
 use crate::loss::{dynamic_focal_loss_at, DflConfig};
 use crate::model::{Phi, PhiConfig};
@@ -246,7 +246,7 @@ fn default_batch(ctx: &Ctx) -> i64 {
 
 pub fn pretrain(ctx: &Ctx) -> Result<()> {
     let layout = layout(ctx.size);
-    let cfg = model_config(ctx.size);
+    let cfg = ctx.model_config();
     let seq = VideoSeqConfig::default();
     let frames = ctx.frames.unwrap_or(24);
     let batch = default_batch(ctx);
@@ -367,7 +367,7 @@ pub fn planner_model(vs: &nn::VarStore, cfg: &PhiConfig, size: Size, nl: &Nuscen
 
 pub fn train(ctx: &Ctx) -> Result<()> {
     let layout = layout(ctx.size);
-    let cfg = model_config(ctx.size);
+    let cfg = ctx.model_config();
     let nl = NuscenesLayout::default();
     let batch = default_batch(ctx);
     let mut rng = ChaCha8Rng::seed_from_u64(SEED);
@@ -411,7 +411,7 @@ mod tests {
 
     #[test]
     fn timed_planning_loss_equals_the_dense_formula() {
-        let (layout, cfg, nl) = (layout(Size::Tiny), model_config(Size::Tiny), NuscenesLayout::default());
+        let (layout, cfg, nl) = (layout(Size::Tiny), super::super::flops::model_config(Size::Tiny), NuscenesLayout::default());
         let mut rng = ChaCha8Rng::seed_from_u64(SEED);
         let examples = (0..2).map(|i| planning_example(&mut rng, &layout, &nl, i)).collect::<Result<Vec<_>>>().unwrap();
         let pb = collate_examples(&examples, &layout, 2, Device::Cpu).unwrap();
