@@ -143,14 +143,20 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
     );
 }
 
+/// Three synthetic scenes at 10 Hz exported as `format` (`navsim` or `pwm-navsim`) under `dir`:
+/// (dataset root, where the shards go, the scene filter).
+fn navsim_export(dir: &Path, format: &str) -> (PathBuf, PathBuf, PathBuf) {
+    let root = dir.join("navsim");
+    let synth = write(&dir.join("synth.toml"), "fps = 10\nframes_per_scene = 60\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n");
+    ok(&["data", "synth", "--format", format, "--scenes", "3", "--seed", "7", "--out", root.to_str().unwrap(), "--config", synth.to_str().unwrap()]);
+    let filter = root.join("scene_filters/synthetic.yaml");
+    (root, dir.join("shards"), filter)
+}
+
 #[test]
 fn navsim_root_to_an_evaluated_planner() {
     let d = tempfile::tempdir().unwrap();
-    let root = d.path().join("navsim");
-    let synth = write(&d.path().join("synth.toml"), "fps = 10\nframes_per_scene = 60\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n");
-    ok(&["data", "synth", "--format", "navsim", "--scenes", "3", "--seed", "7", "--out", root.to_str().unwrap(), "--config", synth.to_str().unwrap()]);
-    let shards = d.path().join("shards");
-    let filter = root.join("scene_filters/synthetic.yaml");
+    let (root, shards, filter) = navsim_export(d.path(), "navsim");
     let source = format!("source = \"navsim\"\n[data.navsim]\nroot = \"{}\"\nsplit = \"synthetic\"\nscene_filter = \"{}\"\n", root.display(), filter.display());
     let cfg = tokenize_config(d.path(), "tok.toml", &shards, &source);
     ok(&["tokenize", "--config", cfg.to_str().unwrap()]);
@@ -420,11 +426,7 @@ fn pwm_release_nuscenes_layout_to_an_evaluated_planner() {
 #[test]
 fn pwm_release_navsim_layout_to_an_evaluated_planner() {
     let d = tempfile::tempdir().unwrap();
-    let root = d.path().join("navsim");
-    let synth = write(&d.path().join("synth.toml"), "fps = 10\nframes_per_scene = 60\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n");
-    ok(&["data", "synth", "--format", "pwm-navsim", "--scenes", "3", "--seed", "7", "--out", root.to_str().unwrap(), "--config", synth.to_str().unwrap()]);
-    let shards = d.path().join("shards");
-    let filter = root.join("scene_filters/synthetic.yaml");
+    let (root, shards, filter) = navsim_export(d.path(), "pwm-navsim");
     let source = format!(
         "source = \"pwm-navsim\"\n[data.navsim]\nroot = \"{r}\"\nsplit = \"synthetic\"\nscene_filter = \"{f}\"\n[data.pwm_navsim]\nframe_logs = \"{r}/nuplan_img_logs\"\nframe_splits = [\"train\", \"synthetic\"]\nblobs = \"{r}/nuplan_scene_blobs\"\nblob_splits = [\"10hz_synthetic\"]\n[data.planning]\nhistory_frames = 3\nhistory_stride = 1\nfuture_frames = 8\nfuture_stride = 1\nwaypoints = 8\n",
         r = root.display(),

@@ -95,7 +95,7 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
             "sampling": "greedy",
             "cuda_graphs": decoder.uses_graphs(),
     });
-    emit("forecast", &ctx.device_name, merge(merge(ctx.base_fields(), line), probe.finish()));
+    emit("forecast", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
     if calls.0 != 1 || calls.1 != FORECAST_FRAMES {
         bail!("forecast made {} and {} forward calls, expected 1 and {FORECAST_FRAMES}", calls.0, calls.1);
     }
@@ -167,6 +167,6 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         "weights": "random (seeded); eot suppressed for a fixed-length answer",
         "cuda_graphs": decoder.uses_graphs(),
     });
-    emit("plan", &ctx.device_name, merge(merge(ctx.base_fields(), line), probe.finish()));
+    emit("plan", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
     Ok(())
 }

@@ -212,8 +212,14 @@ impl Ctx {
             "dtype": self.dtype(),
             "threads": tch::get_num_threads(),
             "weights": "random (seeded)",
-            "fused_kernels": crate::runtime::fused_ops::fused_available(self.device) && !self.unfused,
         })
+    }
+
+    /// [`Self::base_fields`] of the transformer benches, which also say whether the fused
+    /// kernels ran (the tokenizer bench has no such kernels, and its line must keep the
+    /// PyTorch reference's fields).
+    pub fn transformer_fields(&self) -> Value {
+        merge(self.base_fields(), json!({ "fused_kernels": crate::runtime::fused_ops::fused_available(self.device) && !self.unfused }))
     }
 
     /// Waits for the device's queued work (CUDA); a no-op on the CPU.

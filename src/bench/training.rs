@@ -213,7 +213,7 @@ fn training_line(ctx: &Ctx, cfg: &PhiConfig, named: &[(String, Tensor)], batch: 
     let (params, matmul_params) = param_counts(named);
     let tokens_per_s = tokens as f64 / (step_ms / 1e3);
     let tflops = tokens_per_s * train_flops_per_token(cfg, matmul_params, seq_len) / 1e12;
-    merge(ctx.base_fields(), json!({
+    merge(ctx.transformer_fields(), json!({
         "batch": batch,
         "seq_len": seq_len,
         "params": params,
