@@ -5,7 +5,7 @@
 # (the default engine path) and during backward (`dist.overlap_grad_reduce`, gradient hooks).
 # On one card the reduction itself is a copy; what the three lines show is what the hooks and
 # the bucket launches cost. Then planning at batch 1 with the current layout (seed frame + 11
-# forecast frames), pwm and the eager PyTorch reference.
+# forecast frames), pwm and the eager PyTorch reference, with WITH_PLAN=1.
 #   benches/gpu/prepare.sh && <device run, carry [".device"]> bash benches/gpu/round3.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
@@ -27,8 +27,10 @@ LIMIT=120 run "$PWM" bench fused --device cuda
 LIMIT=200 run "$PWM" bench checkpoint --device cuda --size paper --steps 2
 run "$PWM" bench train --device cuda --size paper --steps 10 --unfused
 for g in none after overlap; do run "$PWM" bench train --device cuda --size paper --steps 10 --grad-reduce $g; done
-run "$PWM" bench plan --device cuda --size paper
-run "$PYTHON" benches/reference/pwm_reference.py plan --device cuda --size paper --commit "$COMMIT"
+if [ -n "${WITH_PLAN:-}" ]; then
+  run "$PWM" bench plan --device cuda --size paper
+  run "$PYTHON" benches/reference/pwm_reference.py plan --device cuda --size paper --commit "$COMMIT"
+fi
 echo; "$PYTHON" - "$R" <<'PY'
 import json, sys
 for l in open(sys.argv[1]):

@@ -38,6 +38,12 @@ pub struct PhiConfig {
     pub fused_kernels: bool,
 }
 
+/// Default of `model.fused_kernels`: off until the kernels' GPU test (`tests/fused_ops.rs`,
+/// `pwm bench fused`) has passed on a GPU. They were written and built without one, and
+/// a training run should not be the first place a wrong gradient shows up. `pwm bench`
+/// runs them (unless `--unfused`), so that it can measure them.
+pub const FUSED_KERNELS_DEFAULT: bool = false;
+
 impl Default for PhiConfig {
     fn default() -> Self {
         Self::paper()
@@ -60,7 +66,7 @@ impl PhiConfig {
             max_position_embeddings: 3000,
             qk_layernorm: true,
             initializer_range: 0.02,
-            fused_kernels: true,
+            fused_kernels: FUSED_KERNELS_DEFAULT,
         }
     }
 
@@ -151,7 +157,7 @@ impl PhiConfig {
             max_position_embeddings: v.get("max_position_embeddings").and_then(Value::as_i64).unwrap_or(2048),
             qk_layernorm: v.get("qk_layernorm").and_then(Value::as_bool).unwrap_or(false),
             initializer_range: v.get("initializer_range").and_then(Value::as_f64).unwrap_or(0.02),
-            fused_kernels: true,
+            fused_kernels: FUSED_KERNELS_DEFAULT,
         };
         cfg.validate().with_context(|| format!("invalid model config in {}", file.display()))?;
         Ok(cfg)

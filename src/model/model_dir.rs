@@ -175,7 +175,7 @@ impl ModelDir {
             max_position_embeddings: 2048,
             qk_layernorm: true,
             initializer_range: 0.02,
-            fused_kernels: true,
+            fused_kernels: crate::model::config::FUSED_KERNELS_DEFAULT,
         };
         tracing::info!(dir = %self.dir.display(), ?cfg, "Show-o directory without a Phi config.json: config inferred from the weights");
         cfg.validate().with_context(|| format!("config inferred from the weights of {}", self.dir.display()))?;
