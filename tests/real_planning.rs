@@ -143,6 +143,17 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
     );
 }
 
+/// A packed record (current frame 3, 8 waypoints) stores the NAVSIM reader's ego vector, last
+/// waypoint and command of `scene`.
+fn assert_record_has_navsim_truth(rec: &pwm::data::shards::Record, scene: &pwm::data::navsim::NavsimScene) {
+    let ego: Vec<f32> = scene.ego_vector.iter().map(|&v| v as f32).collect();
+    assert_eq!(rec["ego_status"].floats().unwrap(), ego.as_slice());
+    let wps = rec["waypoints"].floats().unwrap();
+    assert!((wps[(3 * 8 + 7) * 3] as f64 - scene.waypoints[7][0]).abs() < 1e-4 && (wps[(3 * 8 + 7) * 3 + 2] as f64 - scene.waypoints[7][2]).abs() < 1e-4);
+    let pwm_cmd = [0, 2, 1, 2][scene.command];
+    assert_eq!(rec["command"].ints().unwrap()[3], pwm_cmd, "left, forward, right, unknown → PWM's left 0, right 1, straight 2");
+}
+
 /// Three synthetic scenes at 10 Hz exported as `format` (`navsim` or `pwm-navsim`) under `dir`:
 /// (dataset root, where the shards go, the scene filter).
 fn navsim_export(dir: &Path, format: &str) -> (PathBuf, PathBuf, PathBuf) {
@@ -170,12 +181,7 @@ fn navsim_root_to_an_evaluated_planner() {
     assert_eq!(ds.len() as usize, scenes.len());
     for (i, s) in scenes.iter().enumerate() {
         let rec = ds.get(i as u64).unwrap();
-        let ego: Vec<f32> = s.ego_vector.iter().map(|&v| v as f32).collect();
-        assert_eq!(rec["ego_status"].floats().unwrap(), ego.as_slice());
-        let wps = rec["waypoints"].floats().unwrap();
-        assert!((wps[(3 * 8 + 7) * 3] as f64 - s.waypoints[7][0]).abs() < 1e-4 && (wps[(3 * 8 + 7) * 3 + 2] as f64 - s.waypoints[7][2]).abs() < 1e-4);
-        let pwm_cmd = [0, 2, 1, 2][s.command];
-        assert_eq!(rec["command"].ints().unwrap()[3], pwm_cmd, "left, forward, right, unknown → PWM's left 0, right 1, straight 2");
+        assert_record_has_navsim_truth(&rec, s);
     }
 
     let run = d.path().join("ft");
@@ -452,11 +458,7 @@ fn pwm_release_navsim_layout_to_an_evaluated_planner() {
     };
     for (i, s) in scenes.iter().enumerate() {
         let rec = ds.get(i as u64).unwrap();
-        let ego: Vec<f32> = s.ego_vector.iter().map(|&v| v as f32).collect();
-        assert_eq!(rec["ego_status"].floats().unwrap(), ego.as_slice());
-        let wps = rec["waypoints"].floats().unwrap();
-        assert!((wps[(3 * 8 + 7) * 3] as f64 - s.waypoints[7][0]).abs() < 1e-4 && (wps[(3 * 8 + 7) * 3 + 2] as f64 - s.waypoints[7][2]).abs() < 1e-4);
-        assert_eq!(rec["command"].ints().unwrap()[3], [0, 2, 1, 2][s.command]);
+        assert_record_has_navsim_truth(&rec, s);
         // The current frame is the last past entry: the 10 Hz blob of the 2 Hz log frame.
         let f = lists.load(&s.token).unwrap();
         let now = f.past.last().unwrap().clone().unwrap();
