@@ -25,6 +25,10 @@
 //!    `csrc/fused_ops.cpp`, when libtorch is a CUDA build; link the CUDA runtime libtorch itself
 //!    loads and set `cfg(pwm_fused_kernels)`. Without nvcc, or with `PWM_NO_FUSED_KERNELS` set,
 //!    a warning, and the model runs the unfused composition of the same ops.
+//! 8. compile `csrc/prefix_attention.cpp` (attention for the PWM mask as two causal flash calls
+//!    merged by logsumexp, an autograd function tch cannot define; docs/ATTENTION.md) against the
+//!    libtorch headers, CPU or CUDA build alike, and set `cfg(pwm_prefix_attention)`; without
+//!    it, `model.attention = "prefix"` runs the masked SDPA.
 use std::path::{Path, PathBuf};
 
 fn main() {
@@ -51,6 +55,8 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_profiler)");
     println!("cargo:rerun-if-changed=csrc/grad_hooks.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_grad_hooks)");
+    println!("cargo:rerun-if-changed=csrc/prefix_attention.cpp");
+    println!("cargo:rustc-check-cfg=cfg(pwm_prefix_attention)");
     for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_ops.cpp"] {
         println!("cargo:rerun-if-changed={f}");
     }
@@ -64,6 +70,7 @@ fn main() {
     compile_cuda_stats(&lib_dir);
     compile_profiler(&lib_dir);
     compile_grad_hooks(&lib_dir);
+    compile_prefix_attention(&lib_dir);
     println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
     println!("cargo:rustc-env=PWM_LIBTORCH_LIB={}", lib_dir.display());
     let has_cuda = lib_dir.join("libtorch_cuda.so").exists();
@@ -131,6 +138,13 @@ fn compile_profiler(lib_dir: &Path) {
 fn compile_grad_hooks(lib_dir: &Path) {
     let fallback = "dist.overlap_grad_reduce reduces gradients after backward";
     compile_shim(lib_dir, "grad_hooks", "torch/csrc/autograd/function_hook.h", &[], "pwm_grad_hooks", fallback);
+}
+
+/// The prefix-attention shim (CPU or CUDA libtorch alike: it calls only ATen ops); without it
+/// the model runs the masked SDPA whatever `model.attention` says.
+fn compile_prefix_attention(lib_dir: &Path) {
+    let fallback = "model.attention = \"prefix\" runs the masked SDPA";
+    compile_shim(lib_dir, "prefix_attention", "torch/csrc/autograd/custom_function.h", &[], "pwm_prefix_attention", fallback);
 }
 
 /// The CUDA runtime headers next to libtorch: the torch wheel's `nvidia/cu*/include` (CUDA 13

@@ -1,11 +1,13 @@
 //! Process plumbing, a leaf every layer may use: the device (`run.device`, the CUDA device's
 //! name), the parameter dtype, threads and determinism, per-step seeding and a well-mixed hash,
 //! the preemption signal flag, peak host memory, CUDA graphs ([`cuda_graph`]), gradient-ready
-//! hooks ([`grad_hooks`]) and the fused CUDA kernels compiled into the binary ([`fused_ops`]).
+//! hooks ([`grad_hooks`]), the fused CUDA kernels compiled into the binary ([`fused_ops`]) and
+//! attention for prefix-shaped layouts without a mask ([`prefix_attention`]).
 
 pub mod cuda_graph;
 pub mod fused_ops;
 pub mod grad_hooks;
+pub mod prefix_attention;
 
 use crate::config::{DeviceSetting, Precision, RunConfig};
 use anyhow::{bail, Result};
