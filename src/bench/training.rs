@@ -263,7 +263,7 @@ pub fn pretrain(ctx: &Ctx) -> Result<()> {
     let mut last_loss = f64::NAN;
     let timing = time_steps(ctx, "step", Some(&mut probe), || {
         stepper.zero();
-        let h_BLD = model.forward_embeds(&model.embed(&b.ids_BL)?, Some(&b.mask_B1LL), None, None)?;
+        let h_BLD = model.forward_batch(&model.embed(&b.ids_BL)?, &b.mask_B1LL, b.prefix.as_ref())?;
         let loss = dynamic_focal_loss_at(&h_BLD, |h| model.lm_head(h), &b.frame_rows, &dfl)?;
         last_loss = stepper.backward_step(&loss)?;
         Ok(())

@@ -1,8 +1,8 @@
 //! What a resume changes: the resolved config of the checkpoint against this run's, key by key.
 //! Every change is logged (key, old, new); the changes that make the resume meaningless are
 //! refused unless `checkpoint.allow_changes` lists them:
-//! - any model or tokenizer size (`model.*`, `tokenizer.*`, dropout and `model.fused_kernels`,
-//!   which picks kernels for the same maths, excepted): the weights and
+//! - any model or tokenizer size (`model.*`, `tokenizer.*`, dropout, `model.fused_kernels` and
+//!   `model.attention`, which pick kernels for the same maths, excepted): the weights and
 //!   optimizer state belong to another network, even where the shapes happen to match (a head
 //!   count);
 //! - `run.precision` and `run.schedule`;
@@ -20,7 +20,7 @@ pub const GLOBAL_BATCH: &str = "global_batch";
 /// Whether changing `key` on resume makes the resume meaningless.
 fn is_meaningless(key: &str) -> bool {
     let shape = (key.starts_with("model.") || key.starts_with("tokenizer.")) && !key.rsplit('.').next().is_some_and(|leaf| leaf.contains("dropout"));
-    let shape = shape && key != "model.fused_kernels";
+    let shape = shape && key != "model.fused_kernels" && key != "model.attention";
     shape || key == "run.precision" || key == "run.schedule"
 }
 
@@ -83,7 +83,8 @@ mod tests {
         lr.optim.lr = 0.5;
         lr.model.insert("dropout".into(), 0.2.into());
         lr.model.insert("fused_kernels".into(), false.into());
-        assert_eq!(check_resume_changes(&saved, 1, &lr, 1).unwrap().len(), 3, "lr, dropout and fused_kernels pass");
+        lr.model.insert("attention".into(), "prefix".into());
+        assert_eq!(check_resume_changes(&saved, 1, &lr, 1).unwrap().len(), 4, "lr, dropout, fused_kernels and attention pass");
         // Resharding 1 -> 2 ranks at batch 4 doubles the global batch; batch 2 keeps it.
         let e = check_resume_changes(&saved, 1, &cfg(""), 2).unwrap_err().to_string();
         assert!(e.contains("global batch from 4 to 8"), "{e}");

@@ -130,6 +130,18 @@ choice! {
 }
 
 choice! {
+    /// `model.attention`: how attention applies the PWM mask (docs/ATTENTION.md). The same
+    /// maths either way, so it may change on resume.
+    AttentionKernel, default Mask {
+        /// SDPA with the additive block mask (every backend, every layout).
+        Mask = "mask",
+        /// Causal flash attention plus each frame span's lookahead, merged by logsumexp, where
+        /// the batch is prefix-shaped and the build has the shim; the mask elsewhere (decoding).
+        Prefix = "prefix",
+    }
+}
+
+choice! {
     /// `logging.format`: the form of log lines on stderr.
     LogFormat, default Human {
         Human = "human",

@@ -5,12 +5,16 @@
 //! on CUDA where `model.fused_kernels` is on).
 //!
 //! Scores go through `Tensor::scaled_dot_product_attention`; its CPU and CUDA kernels keep the
-//! softmax statistics in fp32 for bf16/fp16 inputs (the `fp32 softmax` of the spec).
+//! softmax statistics in fp32 for bf16/fp16 inputs (the `fp32 softmax` of the spec). With a
+//! [`PrefixIndex`] (`model.attention = "prefix"`, a prefix-shaped batch, no cache) the same
+//! attention runs without the mask: causal flash plus the frame spans' lookahead
+//! (docs/ATTENTION.md).
 //!
 //! Legend: B batch, L query tokens, K key tokens, D hidden, H heads, Dh head dim.
 
 use crate::model::config::PhiConfig;
 use crate::model::kv_cache::KvCache;
+use crate::model::prefix::PrefixIndex;
 use crate::model::layers::{LayerNorm, Linear};
 use crate::model::qk_norm;
 use crate::model::rotary::{self, RotaryAngles};
@@ -69,8 +73,9 @@ impl Attention {
     ///
     /// `mask`: additive `[B|1, 1, L, K]` in the activation dtype, or `None` for plain causal
     /// attention (only valid without a cache). With a cache, K = cached + L and the chunk's keys
-    /// and values are appended to it.
-    pub fn forward(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, cache: Option<&mut KvCache>) -> Result<Tensor> {
+    /// and values are appended to it. `prefix`: the batch's spans, used instead of the mask
+    /// when there is no cache (a cached step always takes the mask).
+    pub fn forward(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         let (q_BLD, k_BLD) = (self.q_proj.forward(h_BLD)?, self.k_proj.forward(h_BLD)?);
         let v = self.split(&self.v_proj.forward(h_BLD)?)?;
         let (q_BHLDh, k_BHLDh) = match &self.qk_norm {
@@ -80,16 +85,22 @@ impl Attention {
             ),
             None => (rotary::apply(&self.split(&q_BLD)?, angles, self.rotary_dim)?, rotary::apply(&self.split(&k_BLD)?, angles, self.rotary_dim)?),
         };
-        let (keys, values) = match cache {
-            Some(c) => c.append(self.layer, &k_BHLDh, &v)?,
-            None => (k_BHLDh, v),
+        let (keys, values, prefix) = match cache {
+            Some(c) => {
+                let (k, v) = c.append(self.layer, &k_BHLDh, &v)?;
+                (k, v, None)
+            }
+            None => (k_BHLDh, v, prefix),
         };
         let is_causal = mask.is_none();
         if is_causal && keys.size()[2] != q_BHLDh.size()[2] {
             bail!("attention layer {}: a KV-cache step needs an explicit mask", self.layer);
         }
         // scale None = 1/sqrt(Dh); dropout 0 (Phi-1.5 and PWM train without attention dropout).
-        let o_BHLDh = Tensor::f_scaled_dot_product_attention(&q_BHLDh, &keys, &values, mask, 0.0, is_causal, None, false)?;
+        let o_BHLDh = match prefix {
+            Some(p) => p.attend(&q_BHLDh, &keys, &values)?,
+            None => Tensor::f_scaled_dot_product_attention(&q_BHLDh, &keys, &values, mask, 0.0, is_causal, None, false)?,
+        };
         let s = h_BLD.size();
         let o_BLD = o_BHLDh.f_transpose(1, 2)?.f_reshape([s[0], s[1], s[2]])?;
         self.dense.forward(&o_BLD)

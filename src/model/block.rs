@@ -8,6 +8,7 @@ use crate::model::attention::Attention;
 use crate::model::config::PhiConfig;
 use crate::model::kv_cache::KvCache;
 use crate::model::layers::{LayerNorm, Linear};
+use crate::model::prefix::PrefixIndex;
 use crate::model::rotary::RotaryAngles;
 use crate::runtime::fused_ops;
 use anyhow::{Context, Result};
@@ -60,10 +61,10 @@ impl DecoderLayer {
     }
 
     /// Applies the block to the residual stream `x_BLD`.
-    pub fn forward(&self, x_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, cache: Option<&mut KvCache>) -> Result<Tensor> {
+    pub fn forward(&self, x_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         let run = || -> Result<Tensor> {
             let h_BLD = self.input_layernorm.forward(x_BLD)?;
-            let attn_BLD = self.self_attn.forward(&h_BLD, angles, mask, cache)?;
+            let attn_BLD = self.self_attn.forward(&h_BLD, angles, mask, prefix, cache)?;
             let mlp_BLD = self.mlp.forward(&h_BLD)?;
             if self.fused && fused_ops::add3_supported(&attn_BLD, &mlp_BLD, x_BLD) {
                 // One kernel, summed in fp32 and rounded once (the same result in fp32).

@@ -1,6 +1,7 @@
 //! Configuration of the Phi-1.5 / Show-o transformer (docs/MODEL.md §1) and its conversion to and from
 //! the Hugging Face `config.json` of `PhiForCausalLM`.
 
+use crate::config::AttentionKernel;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
@@ -36,6 +37,10 @@ pub struct PhiConfig {
     /// CUDA device, in a build that compiled them. The CPU always runs the unfused ops. Not a
     /// model property: never written to, and defaulted when read from, a `config.json`.
     pub fused_kernels: bool,
+    /// How attention applies the PWM mask: `"mask"` (SDPA with the block mask) or `"prefix"`
+    /// (causal flash + span lookahead, docs/ATTENTION.md). Not a model property, like
+    /// `fused_kernels`. Default `"mask"` until prefix has been measured faster on a GPU.
+    pub attention: AttentionKernel,
 }
 
 /// Default of `model.fused_kernels`: off until the kernels' GPU test (`tests/fused_ops.rs`,
@@ -67,6 +72,7 @@ impl PhiConfig {
             qk_layernorm: true,
             initializer_range: 0.02,
             fused_kernels: FUSED_KERNELS_DEFAULT,
+            attention: AttentionKernel::Mask,
         }
     }
 
@@ -158,6 +164,7 @@ impl PhiConfig {
             qk_layernorm: v.get("qk_layernorm").and_then(Value::as_bool).unwrap_or(false),
             initializer_range: v.get("initializer_range").and_then(Value::as_f64).unwrap_or(0.02),
             fused_kernels: FUSED_KERNELS_DEFAULT,
+            attention: AttentionKernel::Mask,
         };
         cfg.validate().with_context(|| format!("invalid model config in {}", file.display()))?;
         Ok(cfg)

@@ -2,7 +2,7 @@
 //! loading / saving of Hugging Face, Show-o and pwm model directories.
 //!
 //! Files: [`config`] (sizes, HF `config.json`), [`layers`] (linear, LayerNorm), [`rotary`]
-//! (partial RoPE), [`attention`], [`block`] (decoder layer + MLP), [`phi`] (the model),
+//! (partial RoPE), [`attention`], [`prefix`] (spans for mask-free attention), [`block`] (decoder layer + MLP), [`phi`] (the model),
 //! [`kv_cache`], [`decode`] (fixed-shape greedy steps, CUDA graphs), [`model_dir`] (layout detection), [`resize`] (vocabulary
 //! growth), [`checkpoint`] (load / save), [`logits`] (the `pwm logits` tool).
 //!
@@ -20,6 +20,7 @@ pub mod layers;
 pub mod logits;
 pub mod model_dir;
 pub mod phi;
+pub mod prefix;
 pub mod qk_norm;
 pub mod resize;
 pub mod rotary;

@@ -14,8 +14,9 @@ use crate::model::block::DecoderLayer;
 use crate::model::config::PhiConfig;
 use crate::model::kv_cache::{ChunkAttention, KvCache};
 use crate::model::layers::{LayerNorm, Linear};
+use crate::model::prefix::PrefixIndex;
 use crate::model::rotary;
-use crate::sequence::mask::{additive_mask, masked_value};
+use crate::sequence::mask::{additive_mask, masked_value, PrefixLayout};
 use anyhow::{bail, Context, Result};
 use tch::{nn, nn::Init, Kind, Tensor};
 
@@ -81,7 +82,19 @@ impl Phi {
     /// - `cache`: appends this chunk's keys/values and advances it. An explicit mask then covers
     ///   the cached columns too; pad flags of the chunk are only recorded by [`Self::forward_chunk`]
     ///   / [`KvCache::prepare_chunk`], so prefer those when the chunk holds `[PAD]`.
-    pub fn forward_embeds(&self, x_BLD: &Tensor, mask: Option<&Tensor>, positions: Option<&Tensor>, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
+    pub fn forward_embeds(&self, x_BLD: &Tensor, mask: Option<&Tensor>, positions: Option<&Tensor>, cache: Option<&mut KvCache>) -> Result<Tensor> {
+        self.run(x_BLD, mask, None, positions, cache)
+    }
+
+    /// [`Self::forward_embeds`] of a collated batch without a cache (training): `mask` is the
+    /// batch's block mask and `prefix` its spans, when collation found them. With
+    /// `model.attention = "prefix"` and a build that has the shim, attention then runs from the
+    /// spans (docs/ATTENTION.md) and the mask is not read; otherwise it runs the mask.
+    pub fn forward_batch(&self, x_BLD: &Tensor, mask: &Tensor, prefix: Option<&PrefixLayout>) -> Result<Tensor> {
+        self.run(x_BLD, Some(mask), prefix, None, None)
+    }
+
+    fn run(&self, x_BLD: &Tensor, mask: Option<&Tensor>, prefix: Option<&PrefixLayout>, positions: Option<&Tensor>, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
         let s = x_BLD.size();
         if s.len() != 3 || s[2] != self.cfg.hidden_size {
             bail!("forward_embeds: expected [B, L, {}] embeddings, got {s:?}", self.cfg.hidden_size);
@@ -99,7 +112,13 @@ impl Phi {
         }
         let lk = offset + l;
         let x = x_BLD.f_to_kind(self.kind())?;
+        let prefix = match cache {
+            Some(_) => None,
+            None => PrefixIndex::for_model(&self.cfg, prefix, b, l, self.kind(), x.device())?,
+        };
         let mask = match (mask, cache.as_deref_mut()) {
+            // The prefix path never reads the mask: skip its [B, 1, L, L] float copy.
+            (Some(_), None) if prefix.is_some() => None,
             (Some(m), _) => Some(self.normalise_mask(m, b, l, lk)?),
             // A cached step without a mask is a causal chunk; SDPA's is_causal cannot express it
             // (it aligns the triangle top-left), so the mask is built explicitly.
@@ -113,7 +132,7 @@ impl Phi {
         let angles = rotary::angles(&positions, self.cfg.rotary_dim, self.cfg.rope_theta, x.kind())?;
         let mut h = x;
         for layer in &self.layers {
-            h = layer.forward(&h, &angles, mask.as_ref(), cache.as_deref_mut())?;
+            h = layer.forward(&h, &angles, mask.as_ref(), prefix.as_ref(), cache.as_deref_mut())?;
         }
         if let Some(c) = cache {
             c.advance(l)?;
@@ -139,7 +158,7 @@ impl Phi {
             let angles = rotary::angles(&pos_T, self.cfg.rotary_dim, self.cfg.rope_theta, self.kind())?;
             let mut h = x_BTD.f_to_kind(self.kind())?;
             for layer in &self.layers {
-                h = layer.forward(&h, &angles, Some(&mask), Some(&mut *cache))?;
+                h = layer.forward(&h, &angles, Some(&mask), None, Some(&mut *cache))?;
             }
             Ok(h)
         };

@@ -14,6 +14,7 @@
 use super::config::HeadsConfig;
 use crate::model::layers::Linear;
 use crate::model::{gather_positions, replace_positions, Phi};
+use crate::sequence::Batch;
 use anyhow::{bail, Result};
 use tch::{nn, nn::Init, Kind, Tensor};
 
@@ -159,16 +160,16 @@ impl PlanningHeads {
     /// The planner forward up to the final LayerNorm: embeddings with filled slots → Phi →
     /// (hidden states `h_BLD`, waypoints). Training applies `lm_head` at the supervised rows only
     /// ([`crate::loss::sparse`]).
-    pub fn forward_hidden(&self, phi: &Phi, ids_BL: &Tensor, mask_B1LL: &Tensor, slots: &SlotTensors) -> Result<(Tensor, Tensor)> {
-        let x = self.fill_slots(&phi.embed(ids_BL)?, slots)?;
-        let h = phi.forward_embeds(&x, Some(mask_B1LL), None, None)?;
+    pub fn forward_hidden(&self, phi: &Phi, batch: &Batch, slots: &SlotTensors) -> Result<(Tensor, Tensor)> {
+        let x = self.fill_slots(&phi.embed(&batch.ids_BL)?, slots)?;
+        let h = phi.forward_batch(&x, &batch.mask_B1LL, batch.prefix.as_ref())?;
         let wp = self.waypoints(&h, &slots.query_pos_BM)?;
         Ok((h, wp))
     }
 
     /// The whole planner forward with full logits: (logits `[B, L, V]`, waypoints).
-    pub fn forward(&self, phi: &Phi, ids_BL: &Tensor, mask_B1LL: &Tensor, slots: &SlotTensors) -> Result<(Tensor, Tensor)> {
-        let (h, wp) = self.forward_hidden(phi, ids_BL, mask_B1LL, slots)?;
+    pub fn forward(&self, phi: &Phi, batch: &Batch, slots: &SlotTensors) -> Result<(Tensor, Tensor)> {
+        let (h, wp) = self.forward_hidden(phi, batch, slots)?;
         Ok((phi.lm_head(&h)?, wp))
     }
 }

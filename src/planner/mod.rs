@@ -45,11 +45,11 @@ impl PlannerModel {
 
     /// Teacher-forced forward of a batch: (logits `[B, L, V]`, waypoints `[B, M, O]`).
     pub fn forward(&self, pb: &PlanningBatch) -> Result<(Tensor, Tensor)> {
-        self.heads.forward(&self.phi, &pb.batch.ids_BL, &pb.batch.mask_B1LL, &pb.slots)
+        self.heads.forward(&self.phi, &pb.batch, &pb.slots)
     }
 
     /// The same without `lm_head`: (final-LayerNorm states `[B, L, D]`, waypoints `[B, M, O]`).
     pub fn forward_hidden(&self, pb: &PlanningBatch) -> Result<(Tensor, Tensor)> {
-        self.heads.forward_hidden(&self.phi, &pb.batch.ids_BL, &pb.batch.mask_B1LL, &pb.slots)
+        self.heads.forward_hidden(&self.phi, &pb.batch, &pb.slots)
     }
 }

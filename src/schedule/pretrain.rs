@@ -221,7 +221,7 @@ impl PretrainTask {
     /// Loss of a collated batch of `task`, with `lm_head` applied at the supervised rows only
     /// (the frame codes of a video batch, the caption / text tokens of a language batch).
     fn loss(&self, task: Objective, b: &Batch) -> Result<Tensor> {
-        let h_BLD = self.model.forward_embeds(&self.model.embed(&b.ids_BL)?, Some(&b.mask_B1LL), None, None)?;
+        let h_BLD = self.model.forward_batch(&self.model.embed(&b.ids_BL)?, &b.mask_B1LL, b.prefix.as_ref())?;
         let lm_head = |h: &Tensor| self.model.lm_head(h);
         match task {
             Objective::Video => dynamic_focal_loss_at(&h_BLD, lm_head, &b.frame_rows, &self.sched.dfl),

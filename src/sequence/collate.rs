@@ -3,7 +3,7 @@
 //!
 //! Legend: B batch, L padded length.
 
-use crate::sequence::mask::block_mask;
+use crate::sequence::mask::{block_mask, prefix_layout, PrefixLayout};
 use crate::sequence::rows::SupervisedRows;
 use crate::sequence::{Sample, IGNORE_INDEX};
 use crate::vocab::VocabLayout;
@@ -26,6 +26,9 @@ pub struct Batch {
     pub frame_code_BL: Tensor,
     /// Block attention mask `[B, 1, L, L]`, bool, true = may attend (see [`crate::sequence::mask`]).
     pub mask_B1LL: Tensor,
+    /// The same attention as frame spans, when every sample is prefix-shaped (for
+    /// `model.attention = "prefix"`; see [`crate::sequence::mask::prefix_spans`]).
+    pub prefix: Option<PrefixLayout>,
     /// Output rows scored by the shifted text CE (see [`SupervisedRows`]).
     pub text_rows: SupervisedRows,
     /// Output rows scored by the frame loss (DFL), with their unchanged flags.
@@ -64,6 +67,7 @@ pub fn collate(samples: &[Sample], layout: &VocabLayout, pad_to: Option<usize>, 
         unchanged_BL: Tensor::from_slice(&un).f_view(shape)?.f_to_device(device)?,
         frame_code_BL: Tensor::from_slice(&frame_codes(&fl, layout)).f_view(shape)?.f_to_device(device)?,
         mask_B1LL: block_mask(&specs, len, device)?,
+        prefix: prefix_layout(&specs, len),
         text_rows: SupervisedRows::shifted(&tl, b, len, device)?,
         frame_rows: SupervisedRows::aligned(&fl, &un, layout, b, len, device)?,
         lengths: samples.iter().map(Sample::len).collect(),
@@ -97,6 +101,8 @@ mod tests {
         let m = batch.mask_B1LL.get(1).get(0);
         let row2: Vec<bool> = Vec::try_from(m.get(2)).unwrap();
         assert_eq!(row2, vec![true, true, true, false, false]);
+        // Text samples are causal with trailing pads: prefix-shaped, without spans.
+        assert_eq!(batch.prefix, Some(PrefixLayout { len: 5, spans: vec![vec![], vec![]] }));
         assert!(collate(&[build_text_sample(&v, &[1]).unwrap()], &v, Some(1), Device::Cpu).is_err());
     }
 }

@@ -132,6 +132,61 @@ pub fn block_mask(specs: &[&AttnSpec], len: usize, device: Device) -> Result<Ten
     visibility_mask(&h, &p, 0)
 }
 
+/// The frame spans of a sample whose rows all see a *prefix* of the keys, as `(start, len)` runs,
+/// or `None` when the spec is not prefix-shaped. Prefix attention (docs/ATTENTION.md) computes
+/// exactly [`visibility_mask`]'s attention from these runs alone, without a mask.
+///
+/// Prefix-shaped means: every row's horizon is its own position + 1 (causal) or the end of a run
+/// of rows that all share that horizon (a span, `len` ≥ 2); no [`HORIZON_ALL`] row; no `[PAD]`
+/// column before a non-pad row's horizon (a pad in the middle would be a hole in the prefix).
+/// `len` ≥ the spec's length right-pads with `[PAD]` as [`block_mask`] does. Pad rows stay
+/// causal, but unlike the mask they then also see the pad columns before them: their outputs,
+/// which no loss reads and whose keys no real row sees, are the only ones that differ.
+pub fn prefix_spans(spec: &AttnSpec, len: usize) -> Option<Vec<(usize, usize)>> {
+    let n = spec.len();
+    if n > len || spec.is_pad.len() != n {
+        return None;
+    }
+    let first_pad = spec.is_pad.iter().position(|&p| p).unwrap_or(len) as i64;
+    let mut spans = Vec::new();
+    let mut i = 0;
+    while i < n {
+        let h = spec.horizon[i];
+        let row = i as i64;
+        if h == HORIZON_ALL || h <= row || (spec.is_pad[i] && h != row + 1) || (!spec.is_pad[i] && h > first_pad) {
+            return None;
+        }
+        if h == row + 1 {
+            i += 1;
+            continue;
+        }
+        let end = h as usize;
+        if end > n || spec.horizon[i..end].iter().any(|&x| x != h) {
+            return None;
+        }
+        spans.push((i, end - i));
+        i = end;
+    }
+    Some(spans)
+}
+
+/// The spans of a batch of prefix-shaped samples (each right-padded to `len`), one list per
+/// sample: what `model.attention = "prefix"` needs besides q, k and v.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PrefixLayout {
+    /// Padded sequence length L of the batch.
+    pub len: usize,
+    /// Per sample, the `(start, len)` of each span (see [`prefix_spans`]).
+    pub spans: Vec<Vec<(usize, usize)>>,
+}
+
+/// [`prefix_spans`] of every sample, or `None` when any sample is not prefix-shaped (the batch
+/// then runs the mask).
+pub fn prefix_layout(specs: &[&AttnSpec], len: usize) -> Option<PrefixLayout> {
+    let spans = specs.iter().map(|s| prefix_spans(s, len)).collect::<Option<Vec<_>>>()?;
+    Some(PrefixLayout { len, spans })
+}
+
 /// Most negative finite value of a float kind: the additive value of a masked entry. A finite value
 /// (as transformers uses) rather than -inf keeps user-supplied fully masked rows from producing NaN.
 pub fn masked_value(kind: Kind) -> Result<f64> {
@@ -215,6 +270,40 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn prefix_spans_are_the_frame_runs_and_only_prefix_layouts_have_them() {
+        let mut s = AttnSpec::new();
+        s.push_causal(2);
+        s.push_block(4);
+        s.push_causal(1);
+        s.push_block(1); // a one-token block is causal
+        s.push_block(3);
+        assert_eq!(prefix_spans(&s, s.len()), Some(vec![(2, 4), (8, 3)]));
+        // Trailing pads (collation) keep the layout; the spans are those of the mask's rows.
+        assert_eq!(prefix_spans(&s, s.len() + 5), Some(vec![(2, 4), (8, 3)]));
+        let m = block_mask(&[&s], s.len(), Device::Cpu).unwrap();
+        let row3: Vec<bool> = Vec::try_from(m.get(0).get(0).get(3)).unwrap();
+        assert_eq!(row3.iter().filter(|&&b| b).count(), 6, "a span row sees its whole span and the past");
+        assert_eq!(prefix_spans(&s, s.len() - 1), None, "shorter than the spec");
+        // A pad in the middle is a hole in the prefix of the rows after it.
+        let mut hole = AttnSpec::new();
+        hole.push_causal(2);
+        hole.push_pad(1);
+        hole.push_block(3);
+        assert_eq!(prefix_spans(&hole, hole.len()), None);
+        // Rows that see everything (Show-o text-to-image) are not a prefix either.
+        let mut all = AttnSpec::new();
+        all.push_causal(1);
+        all.push_all(2);
+        assert_eq!(prefix_spans(&all, all.len()), None);
+        // A horizon inside its own run that is not the run's end.
+        let odd = AttnSpec { horizon: vec![1, 4, 3, 4], is_pad: vec![false; 4] };
+        assert_eq!(prefix_spans(&odd, 4), None);
+        // One sample that is not prefix-shaped sends the whole batch to the mask.
+        assert_eq!(prefix_layout(&[&s, &s], 20).map(|l| l.spans.len()), Some(2));
+        assert_eq!(prefix_layout(&[&s, &hole], 20), None);
     }
 
     #[test]

@@ -24,7 +24,7 @@ pub mod video;
 pub use builder::SampleBuilder;
 pub use collate::{collate, Batch};
 pub use language::{build_caption_sample, build_text_sample};
-pub use mask::{additive_mask, block_mask, visibility_mask, AttnSpec};
+pub use mask::{additive_mask, block_mask, prefix_layout, prefix_spans, visibility_mask, AttnSpec, PrefixLayout};
 pub use planning::{build_planning_sample, PlanningInput, PlanningSlots};
 pub use rows::SupervisedRows;
 pub use video::{build_video_sample, VideoFrame, VideoSeqConfig};
