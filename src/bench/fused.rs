@@ -130,7 +130,8 @@ fn forward_backward(c: &QkCase, i: &QkInputs, fused: bool) -> Result<Vec<Tensor>
     Ok(grads)
 }
 
-fn rel_diff(a: &Tensor, reference: &Tensor) -> Result<f64> {
+/// max |a - reference| / max |reference|.
+pub(super) fn rel_diff(a: &Tensor, reference: &Tensor) -> Result<f64> {
     let r = reference.f_to_kind(Kind::Double)?;
     let diff = a.f_to_kind(Kind::Double)?.f_sub(&r)?.f_abs()?.f_max()?.f_double_value(&[])?;
     let scale = r.f_abs()?.f_max()?.f_double_value(&[])?.max(1e-12);
@@ -192,7 +193,7 @@ pub fn compare_add3(c: &Add3Case, device: Device) -> Result<(f64, f64)> {
 }
 
 /// Mean milliseconds of `reps` calls of `step` (after `warmup`), synchronised.
-fn time_ms(mut step: impl FnMut() -> Result<()>, warmup: usize, reps: usize, ctx: &Ctx) -> Result<f64> {
+pub(super) fn time_ms(mut step: impl FnMut() -> Result<()>, warmup: usize, reps: usize, ctx: &Ctx) -> Result<f64> {
     for _ in 0..warmup {
         step()?;
     }

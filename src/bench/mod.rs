@@ -13,6 +13,7 @@
 //! | `train` | the same on the nuScenes planning sequence with the planning heads and losses ([`training`]) |
 //! | `forecast` | KV-cached frame-at-a-time forecasting at batch 1 ([`inference`]) |
 //! | `plan` | KV-cached planning (prefill, answer, frames, action queries) at batch 1 ([`inference`]) |
+//! | `attention` | attention for the PWM mask, masked SDPA against prefix attention, on the `train` batch: differences and fwd+bwd time ([`attention`]) |
 //! | `fused` | each fused CUDA kernel against the composition it replaces: differences and fwd+bwd time ([`fused`]) |
 //! | `checkpoint` | the training stall of one save, synchronous vs asynchronous, of the engine's state for the model of `--size` ([`checkpoint`]) |
 //!
@@ -20,6 +21,7 @@
 //! depend on the values. `--size` picks the paper's transformer (1.49 B parameters, vocabulary
 //! 66690) or a tiny one with a small vocabulary and the SAME sequence layouts (for CPU checks).
 
+mod attention;
 mod checkpoint;
 mod corpora;
 mod cuda_mem;
@@ -39,7 +41,7 @@ use tch::{Device, Kind};
 /// Command-line options of `pwm bench`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint, fused
+    /// data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint, fused, attention
     pub which: String,
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
@@ -88,12 +90,16 @@ pub struct BenchArgs {
     /// fused CUDA kernels are compiled in (`model.fused_kernels = false`), for an A/B.
     #[arg(long)]
     pub unfused: bool,
+    /// pretrain / train: `model.attention` of the model, `mask` (default) or `prefix`
+    /// (docs/ATTENTION.md), for an A/B of the whole step.
+    #[arg(long, default_value = "mask")]
+    pub attention: String,
 }
 
 impl BenchArgs {
     /// Arguments for `which` on `device` with every other option at its default.
     pub fn new(which: &str, device: &str) -> Self {
-        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None, grad_reduce: "none".into(), unfused: false }
+        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None, grad_reduce: "none".into(), unfused: false, attention: "mask".into() }
     }
 }
 
@@ -133,6 +139,8 @@ pub struct Ctx {
     pub grad_reduce: training::GradReduce,
     /// `--unfused`.
     pub unfused: bool,
+    /// `--attention`.
+    pub attention: crate::config::AttentionKernel,
 }
 
 impl Ctx {
@@ -183,12 +191,13 @@ impl Ctx {
             profile: a.profile.clone(),
             grad_reduce: a.grad_reduce.parse()?,
             unfused: a.unfused,
+            attention: a.attention.parse().map_err(|e| anyhow::anyhow!("--attention: {e}"))?,
         })
     }
 
-    /// The model of `--size`, with the fused kernels off under `--unfused`.
+    /// The model of `--size`, with the fused kernels off under `--unfused` and `--attention`.
     pub fn model_config(&self) -> crate::model::PhiConfig {
-        crate::model::PhiConfig { fused_kernels: !self.unfused, ..flops::model_config(self.size) }
+        crate::model::PhiConfig { fused_kernels: !self.unfused, attention: self.attention, ..flops::model_config(self.size) }
     }
 
     /// Short dtype name for the JSON lines.
@@ -219,7 +228,7 @@ impl Ctx {
     /// kernels ran (the tokenizer bench has no such kernels, and its line must keep the
     /// PyTorch reference's fields).
     pub fn transformer_fields(&self) -> Value {
-        merge(self.base_fields(), json!({ "fused_kernels": crate::runtime::fused_ops::fused_available(self.device) && !self.unfused }))
+        merge(self.base_fields(), json!({ "fused_kernels": crate::runtime::fused_ops::fused_available(self.device) && !self.unfused, "attention": self.attention.as_str() }))
     }
 
     /// Waits for the device's queued work (CUDA); a no-op on the CPU.
@@ -399,7 +408,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "plan" => inference::plan(&Ctx::new(args)?),
         "checkpoint" => checkpoint::run(&Ctx::new(args)?),
         "fused" => fused::run(&Ctx::new(args)?),
-        other => bail!("benchmark {other:?} is not available (have: data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint, fused)"),
+        "attention" => attention::run(&Ctx::new(args)?),
+        other => bail!("benchmark {other:?} is not available (have: data, tokenizer, pretrain, train, forecast, plan, comm, checkpoint, fused, attention)"),
     }
 }
 
@@ -418,6 +428,8 @@ mod tests {
         assert!(!training::with_optimizer(&paper), "paper size on the CPU: forward + backward only");
         assert!(training::with_optimizer(&c));
         assert!(Ctx::new(&BenchArgs { dtype: Some("fp8".into()), ..BenchArgs::new("train", "cpu") }).is_err());
+        let e = Ctx::new(&BenchArgs { attention: "flex".into(), ..BenchArgs::new("train", "cpu") }).unwrap_err().to_string();
+        assert!(e.contains("--attention") && e.contains("`prefix`"), "{e}");
         assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
     }
 }

@@ -30,7 +30,7 @@ use crate::loss::{dynamic_focal_loss_at, DflConfig};
 use crate::model::{Phi, PhiConfig};
 use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams};
 use crate::planner::config::{FinetuneData, FinetuneSchedule, HeadsConfig, PlanningStyle};
-use crate::planner::example::{collate_examples, ExampleBuilder, PlanningExample, ShardFacts};
+use crate::planner::example::{collate_examples, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
 use crate::planner::PlannerModel;
 use crate::schedule::finetune::planning_losses;
 use crate::sequence::planning::{build_planning_sample, PlanningInput};
@@ -365,14 +365,21 @@ pub fn planner_model(vs: &nn::VarStore, cfg: &PhiConfig, size: Size, nl: &Nuscen
     PlannerModel::new(&vs.root(), cfg, &builder)
 }
 
+/// The collated batch of `pwm bench train` (seeded): also what `pwm bench attention` attends over.
+pub(super) fn train_batch(ctx: &Ctx) -> Result<PlanningBatch> {
+    let layout = layout(ctx.size);
+    let nl = NuscenesLayout::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+    let examples = (0..default_batch(ctx) as u64).map(|i| planning_example(&mut rng, &layout, &nl, i)).collect::<Result<Vec<_>>>()?;
+    collate_examples(&examples, &layout, 2, ctx.device)
+}
+
 pub fn train(ctx: &Ctx) -> Result<()> {
     let layout = layout(ctx.size);
     let cfg = ctx.model_config();
     let nl = NuscenesLayout::default();
     let batch = default_batch(ctx);
-    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
-    let examples = (0..batch as u64).map(|i| planning_example(&mut rng, &layout, &nl, i)).collect::<Result<Vec<_>>>()?;
-    let pb = collate_examples(&examples, &layout, 2, ctx.device)?;
+    let pb = train_batch(ctx)?;
     let seq_len = pb.batch.ids_BL.size()[1];
     let vs = var_store(ctx);
     let model = planner_model(&vs, &cfg, ctx.size, &nl, &layout)?;

@@ -467,3 +467,47 @@ fn cuda_graph_capture_without_a_gpu_is_an_error() {
     assert_eq!(ran, 0, "nothing runs when the capture cannot start");
     assert!(!crate::model::decode::graphs_enabled(Device::Cpu));
 }
+
+#[test]
+fn prefix_attention_gives_the_mask_paths_loss_and_gradients() {
+    // Two samples of different lengths (trailing [PAD]s from collation) with frame spans.
+    let mut a = AttnSpec::new();
+    a.push_causal(3);
+    a.push_block(7);
+    a.push_causal(2);
+    a.push_block(7);
+    let mut b = AttnSpec::new();
+    b.push_block(5);
+    b.push_causal(4);
+    let l = a.len();
+    let mask = block_mask(&[&a, &b], l, Device::Cpu).unwrap();
+    let layout = crate::sequence::prefix_layout(&[&a, &b], l).expect("prefix-shaped");
+    let ids = Tensor::randint(50, [2, l as i64], (Kind::Int64, Device::Cpu));
+    // A loss over the real rows only, as every pwm loss is (pad rows' outputs differ by design).
+    let real = Tensor::from_slice(&[vec![1f32; l], [vec![1f32; b.len()], vec![0f32; l - b.len()]].concat()].concat()).view([2, l as i64, 1]);
+    let weights = Tensor::randn([2, l as i64, 50], (Kind::Float, Device::Cpu)) * &real;
+    let run = |attention| {
+        let cfg = PhiConfig { attention, ..tiny_cfg() };
+        let (vs, m) = crate::test_support::seeded_phi(&cfg, 12, 0.2);
+        let h = m.forward_batch(&m.embed(&ids).unwrap(), &mask, Some(&layout)).unwrap();
+        let loss = (m.lm_head(&h).unwrap() * &weights).sum(Kind::Float);
+        loss.backward();
+        let mut grads: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(n, t)| (n, t.grad())).collect();
+        grads.sort_by(|x, y| x.0.cmp(&y.0));
+        (loss.double_value(&[]), grads)
+    };
+    let (loss_mask, g_mask) = run(crate::config::AttentionKernel::Mask);
+    let (loss_prefix, g_prefix) = run(crate::config::AttentionKernel::Prefix);
+    assert!(crate::runtime::prefix_attention::compiled(), "this test needs the prefix-attention shim");
+    assert!((loss_mask - loss_prefix).abs() <= 1e-5 * loss_mask.abs().max(1.0), "loss {loss_mask} vs {loss_prefix}");
+    for ((name, gm), (_, gp)) in g_mask.iter().zip(&g_prefix) {
+        assert!(max_rel(gp, gm) < 1e-5, "{name}: relative gradient difference {:e}", max_rel(gp, gm));
+    }
+    // The comparison can fail: plain causal attention (the spans ignored) changes the loss.
+    let causal = crate::sequence::PrefixLayout { len: l, spans: vec![vec![], vec![]] };
+    let cfg = PhiConfig { attention: crate::config::AttentionKernel::Prefix, ..tiny_cfg() };
+    let (_vs, m) = crate::test_support::seeded_phi(&cfg, 12, 0.2);
+    let h = tch::no_grad(|| m.forward_batch(&m.embed(&ids).unwrap(), &mask, Some(&causal))).unwrap();
+    let loss_causal = (m.lm_head(&h).unwrap() * &weights).sum(Kind::Float).double_value(&[]);
+    assert!((loss_causal - loss_mask).abs() > 1e-3 * loss_mask.abs().max(1.0), "causal {loss_causal} vs mask {loss_mask}");
+}
