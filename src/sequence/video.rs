@@ -133,6 +133,9 @@ mod tests {
         assert!(s.text_labels.iter().all(|&l| l == IGNORE_INDEX));
         // Each span is a block; horizons equal span ends.
         assert_eq!(&s.attn.horizon[..9], &[5, 5, 5, 5, 5, 9, 9, 9, 9]);
+        // Every frame is one span, so pretraining can run prefix attention (docs/ATTENTION.md).
+        let spans = crate::sequence::prefix_spans(&s.attn, s.len()).expect("prefix-shaped");
+        assert_eq!(spans, vec![(0, 5), (5, 4), (9, 4), (13, 5), (18, 4)]);
     }
 
     #[test]
