@@ -102,9 +102,47 @@ fn the_export_reads_back_as_the_simulator_drove() {
 }
 
 fn pwm_scenes(root: &Path, filter: &Path) -> Vec<Json> {
-    let o = run_pwm(&["data", "scenes", "--format", "navsim", "--root", root.to_str().unwrap(), "--split", SPLIT, "--filter", filter.to_str().unwrap()]);
+    pwm_scenes_with(root, filter, &[])
+}
+
+fn pwm_scenes_with(root: &Path, filter: &Path, extra: &[&str]) -> Vec<Json> {
+    let mut args = vec!["data", "scenes", "--format", "navsim", "--root", root.to_str().unwrap(), "--split", SPLIT, "--filter", filter.to_str().unwrap()];
+    args.extend(extra);
+    let o = run_pwm(&args);
     assert!(o.status.success(), "{}", text(&o));
     String::from_utf8(o.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+/// The PWM release picks its NAVSIM samples from a metric cache: the cache's tokens narrow the
+/// scene filter's, whether the cache is indexed by its metadata CSV or only by its folders.
+#[test]
+fn a_metric_cache_selects_the_scenes() {
+    let (dir, _) = export();
+    let (root, filter) = (root(&dir), filter_file(&dir));
+    let token = |s: &Json| s["token"].as_str().unwrap().to_string();
+    let all: Vec<Json> = pwm_scenes(&root, &filter);
+    assert!(all.len() >= 4, "{}", all.len());
+    // Every second filtered scene, plus a token the filter does not keep.
+    let kept: Vec<&Json> = all.iter().step_by(2).collect();
+    let cache = dir.path().join("metric_cache");
+    let mut csv = String::from("file_name\n");
+    for s in &kept {
+        let t = cache.join(s["log_name"].as_str().unwrap()).join("unknown").join(token(s));
+        std::fs::create_dir_all(&t).unwrap();
+        std::fs::write(t.join("metric_cache.pkl"), b"not read").unwrap();
+        csv += &format!("/elsewhere/metric_cache/{}/unknown/{}/metric_cache.pkl\n", s["log_name"].as_str().unwrap(), token(s));
+    }
+    std::fs::create_dir_all(cache.join("log-x/unknown/not-a-scene")).unwrap();
+    std::fs::write(cache.join("log-x/unknown/not-a-scene/metric_cache.pkl"), b"").unwrap();
+    let picked = |extra: &[&str]| pwm_scenes_with(&root, &filter, extra).iter().map(token).collect::<Vec<_>>();
+    let want: Vec<String> = kept.iter().map(|s| token(s)).collect();
+    let arg = ["--metric-cache", cache.to_str().unwrap()];
+    assert_eq!(picked(&arg), want, "folders");
+    std::fs::create_dir_all(cache.join("metadata")).unwrap();
+    std::fs::write(cache.join("metadata/metric_cache_metadata_node_0.csv"), csv).unwrap();
+    std::fs::remove_dir_all(cache.join("log-x")).unwrap();
+    std::fs::remove_dir_all(cache.join(kept[0]["log_name"].as_str().unwrap())).unwrap();
+    assert_eq!(picked(&arg), want, "metadata CSV");
 }
 
 /// Scenes without their image paths (which name the dataset root).

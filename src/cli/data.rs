@@ -30,7 +30,7 @@ pub fn synth(out: &Path, scenes: usize, seed: u64, format: &str, config: Option<
 }
 
 /// Prints every scene of a dataset split as one JSON line on stdout, and a summary on stderr.
-pub fn scenes(format: &str, root: &Path, split: &str, filter: Option<&Path>) -> Result<()> {
+pub fn scenes(format: &str, root: &Path, split: &str, filter: Option<&Path>, metric_cache: Option<&Path>) -> Result<()> {
     use std::io::Write;
     if format != "navsim" {
         anyhow::bail!("`pwm data scenes --format {format}`: unknown format (expected navsim)");
@@ -39,6 +39,7 @@ pub fn scenes(format: &str, root: &Path, split: &str, filter: Option<&Path>) -> 
         root: root.to_path_buf(),
         split: split.to_string(),
         scene_filter: filter.map(Path::to_path_buf).unwrap_or_default(),
+        metric_cache: metric_cache.map(Path::to_path_buf).unwrap_or_default(),
         ..Default::default()
     };
     let ds = crate::data::navsim::NavsimDataset::load(&cfg)?;

@@ -177,6 +177,9 @@ pub enum DataCommand {
         /// Scene filter YAML (NAVSIM's navtrain.yaml, navtest.yaml, …).
         #[arg(long)]
         filter: Option<PathBuf>,
+        /// A NAVSIM metric cache whose tokens select the scenes (as the PWM release selects them).
+        #[arg(long)]
+        metric_cache: Option<PathBuf>,
     },
 }
 
@@ -232,7 +235,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Ckpt { command: CkptCommand::Inspect { dir, json } } => ckpt::inspect(&dir, json),
         Command::Data { command: DataCommand::Synth { out, scenes, seed, format, config, set } } => data::synth(&out, scenes, seed, &format, config.as_deref(), &set),
-        Command::Data { command: DataCommand::Scenes { format, root, split, filter } } => data::scenes(&format, &root, &split, filter.as_deref()),
+        Command::Data { command: DataCommand::Scenes { format, root, split, filter, metric_cache } } => data::scenes(&format, &root, &split, filter.as_deref(), metric_cache.as_deref()),
         Command::Data { command: DataCommand::Text(args) } => {
             crate::observe::init_logging(&Default::default(), 0);
             data::text(&args)

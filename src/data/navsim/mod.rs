@@ -12,10 +12,12 @@
 //! one too) and turned into what a planner needs ([`scene`]). The schema and the facts behind it: docs/data/navsim.md.
 
 pub mod log;
+pub mod metric_cache;
 pub mod scene;
 
 pub use crate::world::navsim_filter::SceneFilter;
 pub use log::{load_log, Annotations, LogFrame};
+pub use metric_cache::MetricCacheIndex;
 pub use scene::{build_scene, AgentBox, NavsimScene, COMMANDS, EGO_VECTOR_DIM};
 
 use anyhow::{bail, Context, Result};
@@ -40,6 +42,9 @@ pub struct NavsimConfig {
     pub future_waypoints: usize,
     /// Skip (and count) scenes whose history or current CAM_F0 image is missing.
     pub verify_images: bool,
+    /// A NAVSIM metric cache whose tokens select the scenes (empty: the scene filter alone), as
+    /// the PWM release selects its samples; combined with the filter's own lists when it has them.
+    pub metric_cache: PathBuf,
 }
 
 impl Default for NavsimConfig {
@@ -51,6 +56,7 @@ impl Default for NavsimConfig {
             scene_filter: PathBuf::new(),
             future_waypoints: 8,
             verify_images: true,
+            metric_cache: PathBuf::new(),
         }
     }
 }
@@ -78,13 +84,16 @@ impl NavsimConfig {
         self.root.join("sensor_blobs").join(split)
     }
 
-    /// The scene filter (NAVSIM's defaults when none is configured).
+    /// The scene filter (NAVSIM's defaults when none is configured), narrowed to the metric
+    /// cache's logs and tokens when one is configured.
     pub fn filter(&self) -> Result<SceneFilter> {
-        if self.scene_filter.as_os_str().is_empty() {
-            Ok(SceneFilter::default())
-        } else {
-            SceneFilter::from_yaml_file(&self.scene_filter)
+        let mut filter = if self.scene_filter.as_os_str().is_empty() { SceneFilter::default() } else { SceneFilter::from_yaml_file(&self.scene_filter)? };
+        if !self.metric_cache.as_os_str().is_empty() {
+            let cache = MetricCacheIndex::load(&self.metric_cache)?;
+            filter.log_names = Some(narrowed(filter.log_names.take(), cache.logs));
+            filter.tokens = Some(narrowed(filter.tokens.take(), cache.tokens));
         }
+        Ok(filter)
     }
 }
 
@@ -115,6 +124,9 @@ impl NavsimDataset {
             scenes.extend(s);
             missing_images += missing;
         }
+        if let Some(wanted) = filter.tokens.as_ref().filter(|_| !cfg.metric_cache.as_os_str().is_empty()) {
+            tracing::info!("navsim: {} of the {} tokens of the metric cache {} (and scene filter) are scenes of {}", scenes.len(), wanted.len(), cfg.metric_cache.display(), cfg.logs_dir().display());
+        }
         if let Some(max) = filter.max_scenes {
             scenes.truncate(max);
         }
@@ -122,6 +134,14 @@ impl NavsimDataset {
             tracing::warn!("navsim: skipped {missing_images} scenes whose CAM_F0 history images are missing under {}", blobs.display());
         }
         Ok(NavsimDataset { scenes, logs: logs.len(), missing_images })
+    }
+}
+
+/// The names of `cache` that `listed` also has (all of them when nothing is listed).
+fn narrowed(listed: Option<Vec<String>>, cache: std::collections::BTreeSet<String>) -> Vec<String> {
+    match listed {
+        Some(l) => l.into_iter().filter(|n| cache.contains(n)).collect(),
+        None => cache.into_iter().collect(),
     }
 }
 
