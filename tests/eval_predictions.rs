@@ -156,7 +156,7 @@ fn nuscenes_cases_agree_with_the_synthetic_world() {
                 }
             }
         }
-        // finite differences of the 12 Hz poses against the simulator's own state
+        // the export's CAN bus speed (the reader's ego status) against the simulator's own state
         assert!((c.ego_status[5] - s.ego_status[5]).abs() < 0.3, "speed {} vs {}", c.ego_status[5], s.ego_status[5]);
         if k > 0 {
             assert!((c.ego_status[7] - s.ego_status[7]).abs() < 1e-3, "hist_dx {} vs {}", c.ego_status[7], s.ego_status[7]);

@@ -58,8 +58,10 @@ fn reader_matches_the_simulator_truth() {
             if s.waypoint_mask[5] {
                 assert_eq!(s.command, t.command);
             }
-            // Finite differences of 12 Hz poses recover the simulated speed.
-            assert!((s.ego_status[5] - t.speed).abs() < 0.3, "speed {} vs {}", s.ego_status[5], t.speed);
+            // The export's CAN bus pose messages carry the simulated motion itself.
+            assert_eq!(s.ego_status_source, pwm::data::nuscenes::EgoStatusSource::CanBus);
+            let want = [t.velocity[0], t.velocity[1], t.acceleration[0], t.acceleration[1], t.yaw_rate, t.speed];
+            assert!(want.iter().zip(&s.ego_status).all(|(w, v)| (w - v).abs() < 1e-9), "{:?} vs {want:?}", &s.ego_status[..6]);
             assert_eq!(s.ego_status[10..13].iter().sum::<f64>(), 1.0);
             // Every annotated box matches the truth in the ego frame.
             for b in &s.boxes {

@@ -80,7 +80,9 @@ fn report(dir: &Path) -> Json {
 fn nuscenes_dataroot_to_an_evaluated_planner() {
     let d = tempfile::tempdir().unwrap();
     let root = d.path().join("nuscenes");
-    let synth = write(&d.path().join("synth.toml"), "fps = 4\nframes_per_scene = 24\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n");
+    // The last scene has no CAN bus file: its status falls back to the ego poses.
+    let synth_toml = "fps = 4\nframes_per_scene = 24\nhi = { height = 64, width = 112 }\nlo = { height = 32, width = 56 }\n[nuscenes]\ncan_bus_missing_scenes = [2]\n";
+    let synth = write(&d.path().join("synth.toml"), synth_toml);
     ok(&["data", "synth", "--format", "nuscenes", "--scenes", "3", "--seed", "7", "--out", root.to_str().unwrap(), "--config", synth.to_str().unwrap()]);
     let shards = d.path().join("shards");
     let source = format!(
@@ -91,7 +93,8 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
     ok(&["tokenize", "--config", cfg.to_str().unwrap()]);
     let idx = index(&shards);
     let ps = &idx["meta"]["planning_sample"];
-    assert_eq!((ps["style"].as_str(), ps["current_frame"].as_u64(), ps["ego_status_source"].as_str()), (Some("nuscenes"), Some(2), Some("ego_pose")));
+    assert_eq!((ps["style"].as_str(), ps["current_frame"].as_u64(), ps["ego_status_source"].as_str()), (Some("nuscenes"), Some(2), Some("mixed")));
+    assert_eq!(ps["ego_status_counts"], serde_json::json!({"can_bus": 20, "ego_pose": 10, "ego_pose_scenes": ["scene-0002"]}));
     // 12 keyframes per scene at frames 0, 2, …, 22: those from frame 2 (two history frames) to
     // frame 20 (two future frames) are kept.
     let records: u64 = idx["shards"].as_array().unwrap().iter().map(|s| s["records"].as_u64().unwrap()).sum();
@@ -110,6 +113,9 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
         assert!((s.waypoints[k][0] - truth.gt[k][0]).abs() < 1e-9 && (s.waypoints[k][1] - truth.gt[k][1]).abs() < 1e-9);
     }
     assert_eq!(s.command as i64, rec["command"].ints().unwrap()[2]);
+    let mut world: pwm::world::SynthConfig = toml::from_str(synth_toml).unwrap();
+    (world.scenes, world.seed) = (3, 7);
+    assert_can_status_is_the_truth(&db, &ds, &world, 2);
 
     let run = d.path().join("ft");
     tune_plan_eval_nuscenes(&run, &shards);
@@ -128,6 +134,14 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
     std::fs::rename(root.join("v1.0-mini/sample.json"), d.path().join("sample.json")).unwrap();
     fails(&["tokenize", "--config", cfg.to_str().unwrap(), "--set", "data.replace=true"], &["sample.json"]);
     std::fs::rename(d.path().join("sample.json"), root.join("v1.0-mini/sample.json")).unwrap();
+    // A CAN bus message of the wrong shape: named with its file, message and field.
+    let can = root.join("can_bus/scene-0000_pose.json");
+    let good = std::fs::read(&can).unwrap();
+    let mut msgs: Json = serde_json::from_slice(&good).unwrap();
+    msgs[3]["vel"] = serde_json::json!([1.0]);
+    std::fs::write(&can, msgs.to_string()).unwrap();
+    fails(&["tokenize", "--config", cfg.to_str().unwrap(), "--set", "data.replace=true"], &["scene-0000_pose.json", "message 3", "field `vel`"]);
+    std::fs::write(&can, good).unwrap();
     // A missing sweep image: its samples are skipped and counted.
     let sweep = std::fs::read_dir(root.join("sweeps/CAM_FRONT")).unwrap().map(|e| e.unwrap().path()).min().unwrap();
     std::fs::remove_file(&sweep).unwrap();
@@ -141,6 +155,39 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
         &["train", "--config", repo_file("configs/debug/finetune_navsim.toml").to_str().unwrap(), "--run-dir", d.path().join("bad").to_str().unwrap(), "--set", &format!("data.shards={}", shards.display()), "--set", "checkpoint.init_from=", "--set", "data.history_stride=1", "--set", "data.future_stride=1", "--set", "data.waypoints=6"],
         &["data.style", "13-value"],
     );
+}
+
+/// The ego status of every record of `ds` (exported from `world`; scene `no_can` without a CAN
+/// bus file): where CAN data exists, its dynamic values (vx, vy, ax, ay, yaw rate) are the
+/// world's truth, much closer than the pose-derived values of the same keyframe, and its history
+/// and command values are the pose-derived status's; scene `no_can` stores the pose-derived
+/// status itself.
+fn assert_can_status_is_the_truth(db: &pwm::data::nuscenes::NuScenes, ds: &pwm::data::shards::ShardDataset, world: &pwm::world::SynthConfig, no_can: usize) {
+    let by_pose = db.planning_samples(&pwm::data::nuscenes::PlanningConfig { verify_files: false, can_bus: false, ..Default::default() }).unwrap();
+    let sims: Vec<_> = (0..world.scenes).map(|i| pwm::world::SceneSim::new(world, i).unwrap()).collect();
+    let (mut can_err, mut pose_err, mut fallbacks) = (0.0f64, 0.0f64, 0);
+    for r in 0..ds.len() {
+        let rec = ds.get(r).unwrap();
+        let got: Vec<f64> = rec["ego_status"].floats().unwrap().iter().map(|&v| v as f64).collect();
+        let truth = pwm::data::planning_truth::PlanningTruth::from_json(rec["truth"].text().unwrap(), "r").unwrap();
+        let s = by_pose.iter().find(|s| s.token == truth.token).unwrap();
+        if truth.scene == format!("scene-{no_can:04}") {
+            assert!(got.iter().zip(&s.ego_status).all(|(g, p)| (g - p).abs() < 1e-4), "record {r}: {got:?} vs {:?}", s.ego_status);
+            fallbacks += 1;
+            continue;
+        }
+        let scene: usize = truth.scene["scene-".len()..].parse().unwrap();
+        let since_start = s.timestamp_us - pwm::world::nuscenes_export::timestamp_us(world, scene, 0);
+        let t = sims[scene].truth(world, (since_start as f64 * world.fps as f64 * 1e-6).round() as usize).unwrap();
+        let want = [t.velocity[0], t.velocity[1], t.acceleration[0], t.acceleration[1], t.yaw_rate];
+        let off = |v: &[f64]| want.iter().zip(v).map(|(w, v)| (w - v).abs()).fold(0.0, f64::max);
+        can_err = can_err.max(off(&got[..5]));
+        pose_err = pose_err.max(off(&s.ego_status[..5]));
+        assert!((got[5] - t.speed).abs() < 1e-4, "record {r}: speed {} vs {}", got[5], t.speed);
+        assert!(got[7..].iter().zip(&s.ego_status[7..]).all(|(g, p)| (g - p).abs() < 1e-4), "record {r}: history and command {got:?} vs {:?}", s.ego_status);
+    }
+    assert_eq!(fallbacks, 10);
+    assert!(can_err < 1e-4 && pose_err > 100.0 * can_err.max(1e-6), "largest error of the CAN status {can_err}, of the pose-derived one {pose_err}");
 }
 
 /// A packed record (current frame 3, 8 waypoints) stores the NAVSIM reader's ego vector, last

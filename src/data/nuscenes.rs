@@ -2,9 +2,11 @@
 //! loads the 13 tables, derives the fields the devkit adds at load time (`sample.data[channel]`,
 //! `sample.anns`, `sample_annotation.category_name`, `sample_data.channel`), follows the
 //! full-rate camera chain through `sample_data.prev/next`, and builds planning samples
-//! (see [`planning`]).
+//! (see [`planning`]), with the ego status from the CAN bus expansion where the dataroot has it
+//! ([`can_bus`]).
 
 pub mod camera_clips;
+pub mod can_bus;
 pub mod planning;
 pub mod splits;
 pub mod tables;
@@ -15,7 +17,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tables::*;
 
-pub use planning::{EgoBox, PlanningConfig, PlanningSample, EGO_STATUS_DIM};
+pub use planning::{EgoBox, EgoStatusSource, PlanningConfig, PlanningSample, EGO_STATUS_DIM};
 
 /// A loaded nuScenes database.
 #[derive(Debug, Clone)]

@@ -151,6 +151,7 @@ struct RawClip {
 struct RealSource {
     style: &'static str,
     ego_status_source: &'static str,
+    ego_status_counts: Option<planning::EgoStatusCounts>,
     fps: usize,
     frames: planning::SampleFrames,
     ego_dim: usize,
@@ -186,7 +187,7 @@ fn real_clips(samples: planning::RealSamples, frames: &planning::SampleFrames, h
         .collect::<Result<Vec<_>>>()?;
     bar.finish();
     let ego_dim = samples.samples.first().map_or(0, |s| s.ego_status.len());
-    let src = RealSource { style: samples.style, ego_status_source: samples.ego_status_source, fps: samples.fps, frames: frames.clone(), ego_dim, incomplete: samples.incomplete, missing_images: samples.missing_images };
+    let src = RealSource { style: samples.style, ego_status_source: samples.ego_status_source, ego_status_counts: samples.ego_status_counts.clone(), fps: samples.fps, frames: frames.clone(), ego_dim, incomplete: samples.incomplete, missing_images: samples.missing_images };
     Ok((clips, src))
 }
 
@@ -412,6 +413,7 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
                 "style": r.style, "current_frame": r.frames.history_frames, "frames": r.frames,
                 "ego_status_source": r.ego_status_source, "ego_status_dim": r.ego_dim,
                 "incomplete_samples": r.incomplete, "missing_image_samples": r.missing_images,
+                "ego_status_counts": r.ego_status_counts,
                 "source_config": match tc.source.as_str() {
                     "nuscenes" => serde_json::to_value(&tc.nuscenes)?,
                     "pwm-nuscenes" => serde_json::to_value(&tc.pwm_nuscenes)?,

@@ -10,7 +10,7 @@
 //! files are missing are skipped and counted, not fatal.
 
 use crate::data::navsim::{NavsimConfig, NavsimDataset, NavsimScene};
-use crate::data::nuscenes::{splits, NuScenes, PlanningConfig};
+use crate::data::nuscenes::{splits, EgoStatusSource, NuScenes, PlanningConfig};
 use crate::data::planning_truth::{motion_caption, PlanningTruth, TruthBox};
 use crate::world::geom::Pose2;
 use crate::world::truth::{CMD_LEFT, CMD_RIGHT, CMD_STRAIGHT};
@@ -33,11 +33,14 @@ pub struct NuscenesSource {
     pub split: String,
     /// Camera channel.
     pub channel: String,
+    /// Take the ego status from the CAN bus expansion (`<dataroot>/can_bus/`) for the scenes
+    /// that have it; `false` derives it from the ego poses everywhere.
+    pub can_bus: bool,
 }
 
 impl Default for NuscenesSource {
     fn default() -> Self {
-        Self { dataroot: PathBuf::from("data/nuscenes"), version: "v1.0-trainval".into(), split: "val".into(), channel: "CAM_FRONT".into() }
+        Self { dataroot: PathBuf::from("data/nuscenes"), version: "v1.0-trainval".into(), split: "val".into(), channel: "CAM_FRONT".into(), can_bus: true }
     }
 }
 
@@ -98,14 +101,52 @@ pub struct RealSamples {
     pub samples: Vec<RealSample>,
     /// `nuscenes` or `navsim` (the planning style).
     pub style: &'static str,
-    /// Where the ego status came from (written to the shard meta).
+    /// Where the ego status came from (written to the shard meta): one source for all samples,
+    /// or `mixed` (nuScenes, some scenes with CAN bus data and some without).
     pub ego_status_source: &'static str,
+    /// nuScenes: how many kept samples took each source (written to the shard meta).
+    pub ego_status_counts: Option<EgoStatusCounts>,
     /// Source frame rate (Hz).
     pub fps: usize,
     /// Samples without a full history or future.
     pub incomplete: usize,
     /// Samples skipped because an image file is missing.
     pub missing_images: usize,
+}
+
+/// How many kept nuScenes samples took their ego status from each source.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct EgoStatusCounts {
+    /// Samples whose status came from the CAN bus.
+    pub can_bus: usize,
+    /// Samples derived from the ego poses.
+    pub ego_pose: usize,
+    /// The scenes of those samples (no CAN pose file, a blacklisted scene, or no message
+    /// within the tolerance), in scene order.
+    pub ego_pose_scenes: Vec<String>,
+}
+
+impl EgoStatusCounts {
+    fn add(&mut self, scene: &str, source: EgoStatusSource) {
+        match source {
+            EgoStatusSource::CanBus => self.can_bus += 1,
+            EgoStatusSource::EgoPose => {
+                self.ego_pose += 1;
+                if self.ego_pose_scenes.last().is_none_or(|s| s != scene) {
+                    self.ego_pose_scenes.push(scene.to_string());
+                }
+            }
+        }
+    }
+
+    /// `can_bus`, `ego_pose` or `mixed`.
+    pub fn source(&self) -> &'static str {
+        match (self.can_bus, self.ego_pose) {
+            (_, 0) if self.can_bus > 0 => EgoStatusSource::CanBus.name(),
+            (0, _) => EgoStatusSource::EgoPose.name(),
+            _ => "mixed",
+        }
+    }
 }
 
 fn onehot_pwm(command: u8) -> [f32; 3] {
@@ -139,8 +180,10 @@ pub fn nuscenes_samples(src: &NuscenesSource, win: &SampleFrames, file: &str) ->
         future_stride: win.future_stride,
         future_waypoints: win.waypoints,
         verify_files: false,
+        can_bus: src.can_bus,
     };
     let (mut samples, mut incomplete, mut missing_images) = (Vec::new(), 0, 0);
+    let mut counts = EgoStatusCounts::default();
     for s in db.planning_samples(&cfg)? {
         if wanted.as_ref().is_some_and(|w| !w.contains(s.scene.as_str())) {
             continue;
@@ -163,12 +206,18 @@ pub fn nuscenes_samples(src: &NuscenesSource, win: &SampleFrames, file: &str) ->
         let caption = motion_caption(&s.description, speed, &gt, &s.waypoint_mask, s.command);
         let boxes = std::iter::once(&s.boxes).chain(&s.future_boxes).map(|v| v.iter().map(to_box).collect()).collect();
         let truth = PlanningTruth { token: s.token.clone(), scene: s.scene.clone(), gt, mask: s.waypoint_mask.clone(), boxes, ego_status_13: ego13.clone(), command: s.command, speed, history_poses: vec![] };
+        counts.add(&s.scene, s.ego_status_source);
         samples.push(RealSample { frames, command: s.command, ego_status: ego13, caption, truth });
     }
     report("nuscenes", samples.len(), incomplete, missing_images);
-    // The 13 tables carry no CAN bus; its expansion is not read (yet), so the status is always
-    // derived from the ego poses of the camera chain.
-    Ok(RealSamples { samples, style: "nuscenes", ego_status_source: "ego_pose", fps: 12, incomplete, missing_images })
+    let source = counts.source();
+    info!("nuscenes: ego status source {source}: {} samples from the CAN bus, {} from the ego poses", counts.can_bus, counts.ego_pose);
+    if source == "mixed" {
+        let names = &counts.ego_pose_scenes;
+        let shown = names.iter().take(8).cloned().collect::<Vec<_>>().join(", ");
+        warn!("nuscenes: {} scenes without CAN bus pose data use the pose-derived ego status: {shown}{}", names.len(), if names.len() > 8 { ", …" } else { "" });
+    }
+    Ok(RealSamples { samples, style: "nuscenes", ego_status_source: source, ego_status_counts: Some(counts), fps: 12, incomplete, missing_images })
 }
 
 pub(super) fn report(source: &str, kept: usize, incomplete: usize, missing: usize) {
@@ -211,7 +260,7 @@ pub fn navsim_samples(cfg: &NavsimConfig, win: &SampleFrames, file: &str) -> Res
         }
     }
     report("navsim", samples.len(), 0, missing_images);
-    Ok(RealSamples { samples, style: "navsim", ego_status_source: "navsim_log", fps: 2, incomplete: 0, missing_images })
+    Ok(RealSamples { samples, style: "navsim", ego_status_source: "navsim_log", ego_status_counts: None, fps: 2, incomplete: 0, missing_images })
 }
 
 pub(super) fn navsim_sample(s: &NavsimScene, frames: Vec<PathBuf>) -> RealSample {

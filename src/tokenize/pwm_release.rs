@@ -62,7 +62,7 @@ pub fn pwm_nuscenes_samples(src: &PwmNuscenesSource, win: &SampleFrames, file: &
         samples.push(RealSample { frames, command: s.command, ego_status: ego13, caption, truth });
     }
     report("pwm-nuscenes", samples.len(), incomplete, missing_images);
-    Ok(RealSamples { samples, style: "nuscenes", ego_status_source: "pwm_release", fps: 12, incomplete, missing_images })
+    Ok(RealSamples { samples, style: "nuscenes", ego_status_source: "pwm_release", ego_status_counts: None, fps: 12, incomplete, missing_images })
 }
 
 /// The NAVSIM scenes of `navsim` (logs and scene filter) with the frames of the release's 10 Hz
@@ -83,7 +83,7 @@ pub fn pwm_navsim_samples(navsim: &NavsimConfig, src: &PwmNavsimSource, win: &Sa
         }
     }
     report("pwm-navsim", samples.len(), incomplete, missing_images);
-    Ok(RealSamples { samples, style: "navsim", ego_status_source: "navsim_log", fps: 10, incomplete, missing_images })
+    Ok(RealSamples { samples, style: "navsim", ego_status_source: "navsim_log", ego_status_counts: None, fps: 10, incomplete, missing_images })
 }
 
 #[cfg(test)]

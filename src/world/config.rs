@@ -30,6 +30,11 @@ pub struct NuScenesExportConfig {
     pub jpeg_quality: u8,
     /// Objects within this distance (metres) of the ego are annotated at a keyframe.
     pub annotation_radius_m: f64,
+    /// Write the CAN bus expansion's pose messages (`can_bus/scene-NNNN_pose.json`, 50 Hz).
+    pub can_bus: bool,
+    /// Scene indices written without a CAN bus file (as the real dataset's scenes without CAN
+    /// data), so that readers' fallback to the ego poses is exercised.
+    pub can_bus_missing_scenes: Vec<usize>,
 }
 
 impl Default for NuScenesExportConfig {
@@ -40,6 +45,8 @@ impl Default for NuScenesExportConfig {
             map_resolution_m: 0.1,
             jpeg_quality: 90,
             annotation_radius_m: 60.0,
+            can_bus: true,
+            can_bus_missing_scenes: Vec::new(),
         }
     }
 }

@@ -1,7 +1,9 @@
 //! Export of synthetic scenes in the nuScenes v1.0 layout: the 13 JSON tables under
 //! `<out>/<version>/`, CAM_FRONT keyframes (at `keyframe_hz`, nuScenes: 2 Hz) as
 //! `samples/CAM_FRONT/*.jpg`, the other frames as `sweeps/CAM_FRONT/*.jpg`, and one drivable-area
-//! mask PNG per log under `maps/` (the devkit's `semantic_prior`, origin at global (0, 0)).
+//! mask PNG per log under `maps/` (the devkit's `semantic_prior`, origin at global (0, 0)), and
+//! the CAN bus expansion's `pose` messages (`can_bus/scene-NNNN_pose.json`, see [`can_pose_messages`];
+//! scenes listed in `nuscenes.can_bus_missing_scenes` get none).
 //!
 //! Conventions written (as the devkit expects): tokens are 32 hex digits; timestamps in µs;
 //! quaternions (w, x, y, z); `size = [width, length, height]`; translations global; ego poses
@@ -11,7 +13,7 @@
 use super::agents::ObjectClass;
 use super::camera::{Camera, CAMERA_MOUNT};
 use super::config::SynthConfig;
-use super::geom::{yaw_to_quat, Pose2};
+use super::geom::{wrap_angle, yaw_to_quat, Pose2};
 use super::raster::fill_polygon;
 use super::scene::{generate_scene, Scene};
 use super::writer::{write_jpeg, write_json};
@@ -63,7 +65,8 @@ pub fn timestamp_us(cfg: &SynthConfig, index: usize, f: usize) -> u64 {
 /// Writes the whole export; returns the number of camera frames.
 pub fn write(out: &Path, cfg: &SynthConfig, bar: &ProgressBar) -> Result<usize> {
     let version = &cfg.nuscenes.version;
-    for sub in ["samples/CAM_FRONT", "sweeps/CAM_FRONT", "maps", version.as_str()] {
+    let can = if cfg.nuscenes.can_bus { Some(CAN_BUS_DIR) } else { None };
+    for sub in ["samples/CAM_FRONT", "sweeps/CAM_FRONT", "maps", version.as_str()].into_iter().chain(can) {
         let d = out.join(sub);
         std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
     }
@@ -72,6 +75,10 @@ pub fn write(out: &Path, cfg: &SynthConfig, bar: &ProgressBar) -> Result<usize> 
         .map(|i| -> Result<_> {
             let scene = generate_scene(cfg, i)?;
             let t = scene_tables(out, cfg, &scene)?;
+            if cfg.nuscenes.can_bus && !cfg.nuscenes.can_bus_missing_scenes.contains(&i) {
+                let path = out.join(CAN_BUS_DIR).join(format!("{}_pose.json", scene.name));
+                write_json(&path, &can_pose_messages(cfg, &scene))?;
+            }
             bar.inc(1);
             Ok(t)
         })
@@ -98,6 +105,39 @@ pub fn write(out: &Path, cfg: &SynthConfig, bar: &ProgressBar) -> Result<usize> 
         write_json(&out.join(version).join(format!("{name}.json")), rows)?;
     }
     Ok(cfg.scenes * cfg.frames_per_scene)
+}
+
+/// The CAN bus folder (the reader's `data::nuscenes::can_bus::CAN_BUS_DIR`, a layer above).
+const CAN_BUS_DIR: &str = "can_bus";
+/// Rate of the CAN bus pose messages (Hz), the real expansion's.
+const CAN_POSE_HZ: u64 = 50;
+
+/// A scene's CAN bus `pose` messages: every 1/50 s from the first frame's timestamp to the last
+/// rendered frame's, from the world's truth (`pos` = the ego pose at z = 0, `orientation` its
+/// yaw quaternion, `vel` / `accel` the ego-frame velocity and acceleration, `rotation_rate`
+/// (0, 0, yaw rate); z components 0). Between two frames the truth is interpolated linearly
+/// (the heading along the shorter arc); keyframes at 2 Hz fall on the 50 Hz grid, so the message
+/// at a keyframe is that frame's truth itself.
+pub fn can_pose_messages(cfg: &SynthConfig, scene: &Scene) -> Vec<Value> {
+    let times: Vec<u64> = (0..scene.frames.len()).map(|f| timestamp_us(cfg, scene.index, f)).collect();
+    let (Some(&first), Some(&last)) = (times.first(), times.last()) else { return Vec::new() };
+    let step = 1_000_000 / CAN_POSE_HZ;
+    (0..=(last - first) / step)
+        .map(|k| {
+            let utime = first + k * step;
+            let f = times.partition_point(|&t| t <= utime) - 1;
+            let a = &scene.frames[f].truth;
+            let b = &scene.frames[(f + 1).min(times.len() - 1)].truth;
+            let w = if f + 1 < times.len() { (utime - times[f]) as f64 / (times[f + 1] - times[f]) as f64 } else { 0.0 };
+            let lerp = |x: f64, y: f64| x + w * (y - x);
+            let yaw = a.ego_pose[2] + w * wrap_angle(b.ego_pose[2] - a.ego_pose[2]);
+            json!({"utime": utime, "pos": [lerp(a.ego_pose[0], b.ego_pose[0]), lerp(a.ego_pose[1], b.ego_pose[1]), 0.0],
+                "orientation": yaw_to_quat(yaw),
+                "vel": [lerp(a.velocity[0], b.velocity[0]), lerp(a.velocity[1], b.velocity[1]), 0.0],
+                "accel": [lerp(a.acceleration[0], b.acceleration[0]), lerp(a.acceleration[1], b.acceleration[1]), 0.0],
+                "rotation_rate": [0.0, 0.0, lerp(a.yaw_rate, b.yaw_rate)]})
+        })
+        .collect()
 }
 
 /// Visibility token: in view and near ⇒ "4", in view ⇒ "3", out of the camera view ⇒ "1".

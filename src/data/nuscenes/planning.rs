@@ -4,13 +4,21 @@
 //! other objects in the current ego frame at the current and every future keyframe (for the
 //! collision metric).
 //!
-//! Ego status (`EGO_STATUS_DIM = 13`, all in the current ego frame, derived from the ego poses
-//! of the full-rate camera chain by central differences, since the CAN bus is not part of the
-//! 13 tables): `[vx, vy, ax, ay, yaw_rate, speed, curvature = yaw_rate / max(speed, 0.5),
+//! Ego status (`EGO_STATUS_DIM = 13`, all in the current ego frame, x forward, y left):
+//! `[vx, vy, ax, ay, yaw_rate, speed = |(vx, vy)|, curvature = yaw_rate / max(speed, 0.5),
 //! hist_dx, hist_dy, hist_dyaw (pose of the previous keyframe, 0.5 s earlier; 0 at a scene
-//! start), cmd_left, cmd_right, cmd_straight]`.
-
-use super::NuScenes;
+//! start), cmd_left, cmd_right, cmd_straight]`. The first five come from one of two sources
+//! ([`EgoStatusSource`], per sample):
+//!
+//! - `can_bus` (when `PlanningConfig::can_bus` is on and the scene has a CAN bus pose file, see
+//!   [`super::can_bus`]): the pose message the rule takes for the keyframe's ego-pose time,
+//!   `vx, vy = vel[0..2]`, `ax, ay = accel[0..2]`, `yaw_rate = rotation_rate[2]`, turned into
+//!   the keyframe's ego frame (the z components are dropped);
+//! - `ego_pose` (otherwise, or when no message lies within the tolerance): derived from the ego
+//!   poses of the full-rate camera chain by central differences (one-sided at the chain's ends).
+//!
+//! The history and command values are the same for both.
+use super::{can_bus, NuScenes};
 use crate::world::geom::{quat_to_yaw, wrap_angle, Pose2};
 use crate::world::truth::{command_from_waypoints, CMD_LEFT, CMD_RIGHT, CMD_STRAIGHT};
 use anyhow::{bail, Context, Result};
@@ -39,6 +47,40 @@ pub struct PlanningConfig {
     pub future_waypoints: usize,
     /// Check that every referenced image file exists.
     pub verify_files: bool,
+    /// Take the dynamic ego-status values from the CAN bus expansion where the scene has it.
+    pub can_bus: bool,
+}
+
+/// Where a sample's `vx … yaw_rate` come from (see the module docs).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[serde(rename_all = "snake_case")]
+pub enum EgoStatusSource {
+    /// The CAN bus pose messages.
+    CanBus,
+    /// Differences of the camera chain's ego poses.
+    #[default]
+    EgoPose,
+}
+
+impl EgoStatusSource {
+    /// The spelling in shard metas and logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            EgoStatusSource::CanBus => "can_bus",
+            EgoStatusSource::EgoPose => "ego_pose",
+        }
+    }
+}
+
+/// The ego's motion at an instant, in its own frame then (x forward, y left).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EgoMotion {
+    /// Velocity (m/s).
+    pub velocity: [f64; 2],
+    /// Acceleration (m/s²).
+    pub acceleration: [f64; 2],
+    /// Yaw rate (rad/s, counter-clockwise positive).
+    pub yaw_rate: f64,
 }
 
 impl Default for PlanningConfig {
@@ -51,6 +93,7 @@ impl Default for PlanningConfig {
             future_stride: 3,
             future_waypoints: 6,
             verify_files: true,
+            can_bus: true,
         }
     }
 }
@@ -101,6 +144,9 @@ pub struct PlanningSample {
     pub command: u8,
     /// Ego status, see the module docs.
     pub ego_status: [f64; EGO_STATUS_DIM],
+    /// Where its dynamic values come from.
+    #[serde(default)]
+    pub ego_status_source: EgoStatusSource,
     /// Global ego pose (x, y, yaw).
     pub ego_pose: [f64; 3],
     /// Boxes of other objects now.
@@ -150,6 +196,7 @@ impl NuScenes {
             }
         }
         let pos_of = |sd: usize| chain.iter().position(|&c| c == sd);
+        let can = if cfg.can_bus { can_bus::load_pose(&self.dataroot, &scene.name)? } else { None };
         for (k, &s) in samples.iter().enumerate() {
             let sample = &self.sample[s];
             let key = *self.sample_keyframes[s]
@@ -198,6 +245,11 @@ impl NuScenes {
                 Some(pk) => Some(ego.relative(&self.ego_pose_of(pk)?.0)),
                 None => None,
             };
+            // The keyframe's instant is its ego pose's, the frame the whole sample is expressed in.
+            let (motion, source) = match can.as_deref().and_then(|ms| can_bus::motion_at(ms, poses[pos].1)) {
+                Some(m) => (m, EgoStatusSource::CanBus),
+                None => (pose_motion(&poses, pos), EgoStatusSource::EgoPose),
+            };
             out.push(PlanningSample {
                 token: sample.token.clone(),
                 scene: scene.name.clone(),
@@ -212,7 +264,8 @@ impl NuScenes {
                 waypoint_yaw: waypoints.iter().map(|w| w[2]).collect(),
                 waypoint_mask: mask,
                 command,
-                ego_status: ego_status(&poses, pos, hist, command),
+                ego_status: ego_status(&motion, hist, command),
+                ego_status_source: source,
                 ego_pose: [ego.x, ego.y, ego.yaw],
                 boxes: self.boxes_in_frame(s, &ego),
                 future_boxes,
@@ -236,8 +289,8 @@ fn velocity(poses: &[(Pose2, u64)], p: usize) -> ([f64; 2], f64) {
     (v, wrap_angle(poses[b].0.yaw - poses[a].0.yaw) / dt)
 }
 
-/// The 13-value ego status (see the module docs).
-fn ego_status(poses: &[(Pose2, u64)], p: usize, hist: Option<Pose2>, command: u8) -> [f64; EGO_STATUS_DIM] {
+/// The ego motion at chain position `p` from the poses alone (see the module docs).
+fn pose_motion(poses: &[(Pose2, u64)], p: usize) -> EgoMotion {
     let ego = poses[p].0;
     let to_ego = |v: [f64; 2]| {
         let (c, s) = (ego.yaw.cos(), ego.yaw.sin());
@@ -253,8 +306,12 @@ fn ego_status(poses: &[(Pose2, u64)], p: usize, hist: Option<Pose2>, command: u8
     } else {
         [0.0; 2]
     };
-    let [vx, vy] = to_ego(v);
-    let [ax, ay] = to_ego(acc);
+    EgoMotion { velocity: to_ego(v), acceleration: to_ego(acc), yaw_rate }
+}
+
+/// The 13-value ego status (see the module docs).
+fn ego_status(m: &EgoMotion, hist: Option<Pose2>, command: u8) -> [f64; EGO_STATUS_DIM] {
+    let ([vx, vy], [ax, ay], yaw_rate) = (m.velocity, m.acceleration, m.yaw_rate);
     let speed = vx.hypot(vy);
     let h = hist.unwrap_or_default();
     let onehot = |c: u8| if command == c { 1.0 } else { 0.0 };
