@@ -33,8 +33,6 @@ pub const CAN_BUS_DIR: &str = "can_bus";
 pub const CAN_BLACKLIST: [u32; 21] = [161, 162, 163, 164, 165, 166, 167, 168, 170, 171, 172, 173, 174, 175, 176, 309, 310, 311, 312, 313, 314];
 /// Largest age (µs) of the message taken for a keyframe (see the module docs).
 pub const MAX_LAG_US: u64 = 50_000;
-/// Rate (Hz) of the `pose` messages in the real expansion.
-pub const POSE_HZ: u32 = 50;
 
 /// One `pose` message. Other keys of a message are ignored.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
