@@ -90,8 +90,26 @@ fn nuscenes_dataroot_to_an_evaluated_planner() {
         root.display()
     );
     let cfg = tokenize_config(d.path(), "tok.toml", &shards, &source);
-    ok(&["tokenize", "--config", cfg.to_str().unwrap()]);
+    // Decoded 4 records at a time: the frames of a real dataset are never all in memory.
+    let chunked = ["--set", "data.decode_chunk=4"];
+    ok(&["tokenize", "--config", cfg.to_str().unwrap(), chunked[0], chunked[1]]);
     let idx = index(&shards);
+    // A run that meets a bad image in a late chunk fails in one line and leaves the shards
+    // already there as they were (the new ones are staged in data.out/.incoming).
+    let mut keyframes: Vec<PathBuf> = std::fs::read_dir(root.join("samples/CAM_FRONT")).unwrap().map(|e| e.unwrap().path()).collect();
+    keyframes.sort();
+    let last = keyframes.last().unwrap().clone();
+    let image = std::fs::read(&last).unwrap();
+    std::fs::write(&last, &image[..image.len() / 2]).unwrap();
+    let before: Vec<Vec<u8>> = idx["shards"].as_array().unwrap().iter().map(|s| std::fs::read(shards.join(s["file"].as_str().unwrap())).unwrap()).collect();
+    fails(&["tokenize", "--config", cfg.to_str().unwrap(), chunked[0], chunked[1]], &[last.to_str().unwrap(), "truncated JPEG"]);
+    assert_eq!(index(&shards), idx);
+    let after: Vec<Vec<u8>> = idx["shards"].as_array().unwrap().iter().map(|s| std::fs::read(shards.join(s["file"].as_str().unwrap())).unwrap()).collect();
+    assert!(before == after, "a failed tokenize changed the shards");
+    // It failed after writing had begun (8 records per shard, 4 per chunk): the staged shards
+    // prove the bad image sat in a late chunk.
+    assert!(shards.join(".incoming/shard-00000.safetensors").exists(), "the failure came before any shard was written");
+    std::fs::write(&last, &image).unwrap();
     let ps = &idx["meta"]["planning_sample"];
     assert_eq!((ps["style"].as_str(), ps["current_frame"].as_u64(), ps["ego_status_source"].as_str()), (Some("nuscenes"), Some(2), Some("mixed")));
     assert_eq!(ps["ego_status_counts"], serde_json::json!({"can_bus": 20, "ego_pose": 10, "ego_pose_scenes": ["scene-0002"]}));

@@ -17,13 +17,17 @@ pub fn load_frame(path: &Path, res: Resolution) -> Result<RgbImage> {
 
 /// Decodes the encoded image `bytes` (`what` names it in errors) resized + centre-cropped to `res`.
 pub fn decode_frame(bytes: &[u8], what: &str, res: Resolution) -> Result<RgbImage> {
+    Ok(resize_center_crop(&decode_rgb(bytes, what)?, res))
+}
+
+/// Decodes the encoded image `bytes` (`what` names it in errors) at its own size.
+pub fn decode_rgb(bytes: &[u8], what: &str) -> Result<RgbImage> {
     let is_jpeg = bytes.starts_with(&[0xFF, 0xD8]);
     // JPEG decoders are lenient with missing data; a complete file ends with the EOI marker.
     if is_jpeg && !bytes.ends_with(&[0xFF, 0xD9]) {
         bail!("{what} is a truncated JPEG (no end-of-image marker, {} bytes)", bytes.len());
     }
-    let img = image::load_from_memory(bytes).with_context(|| format!("decoding {what}"))?.to_rgb8();
-    Ok(resize_center_crop(&img, res))
+    Ok(image::load_from_memory(bytes).with_context(|| format!("decoding {what}"))?.to_rgb8())
 }
 
 /// Resizes `img` so that it covers `res`, then crops the centre.

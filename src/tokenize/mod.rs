@@ -24,6 +24,7 @@
 //! - the shard index's `meta` records the vocabulary layout the codes and text ids belong to.
 
 pub mod caption_corpus;
+pub mod clip_source;
 pub mod learned;
 pub mod out_dir;
 pub mod painter;
@@ -33,13 +34,14 @@ pub mod pwm_release;
 pub mod text_corpus;
 
 use crate::config::Config;
-use crate::data::ego::{EgoRow, EGO_FIELDS};
+use crate::data::ego::EGO_FIELDS;
 use crate::data::opendv::{load_opendv_clips, OpenDvConfig};
+use clip_source::{ClipSource, RawClip, RealSource};
 use crate::data::shards::{FieldSpec, FieldType, Record, ShardWriter, Value};
 use crate::observe::Progress;
 use crate::text_tokenizer::TextTokenizer;
 use crate::vocab::{VocabConfig, VocabLayout, NUM_NAMED_SPECIALS};
-use crate::world::{generate_scene, Resolution, SynthConfig};
+use crate::world::{Resolution, SynthConfig};
 use anyhow::{bail, Context, Result};
 use image::RgbImage;
 use patch::{PatchCodec, PatchCodecConfig};
@@ -75,6 +77,8 @@ pub struct TokenizeConfig {
     pub out: PathBuf,
     /// Clips per shard file.
     pub records_per_shard: usize,
+    /// Clips of a real source decoded at a time (memory against parallelism: src/tokenize/clip_source.rs).
+    pub decode_chunk: usize,
     /// Text tokenizer to use (`tokenizer.json`); empty = train a word-level one on the captions.
     pub text_tokenizer: String,
     /// Words kept by the trained word-level tokenizer.
@@ -109,6 +113,7 @@ impl Default for TokenizeConfig {
             source: "synthetic".into(),
             out: PathBuf::from("checkpoints/shards/synthetic"),
             records_per_shard: 256,
+            decode_chunk: clip_source::CHUNK_CLIPS,
             text_tokenizer: String::new(),
             max_text_words: 512,
             context_every: 10,
@@ -127,97 +132,6 @@ impl Default for TokenizeConfig {
     }
 }
 
-
-/// Planning truth of a clip, one entry per frame.
-#[derive(Default)]
-struct ClipTruth {
-    ego: Vec<f32>,
-    waypoints: Vec<f32>,
-    valid: Vec<i64>,
-}
-
-/// A clip ready to be tokenised.
-struct RawClip {
-    hi: Vec<RgbImage>,
-    lo: Vec<RgbImage>,
-    captions: Vec<String>,
-    commands: Vec<i64>,
-    truth: Option<ClipTruth>,
-    /// A real planning sample's ego vector and scoring truth (JSON).
-    real: Option<(Vec<f32>, String)>,
-}
-
-/// Where a real planning sample's frames and truth come from, and how they were cut.
-struct RealSource {
-    style: &'static str,
-    ego_status_source: &'static str,
-    ego_status_counts: Option<planning::EgoStatusCounts>,
-    fps: usize,
-    frames: planning::SampleFrames,
-    ego_dim: usize,
-    incomplete: usize,
-    missing_images: usize,
-}
-
-/// Loads the frames of real planning samples (in parallel) as clips whose current frame is
-/// `frames.history_frames` (see [`planning`]).
-fn real_clips(samples: planning::RealSamples, frames: &planning::SampleFrames, hi: Resolution, lo: Resolution, progress: bool) -> Result<(Vec<RawClip>, RealSource)> {
-    let (t, h, w) = (frames.packed(), frames.history_frames, frames.waypoints);
-    let bar = Progress::new("load frames", samples.samples.len() as u64, progress);
-    let clips = samples
-        .samples
-        .par_iter()
-        .map(|s| -> Result<RawClip> {
-            let mut clip = RawClip { hi: vec![], lo: vec![], captions: vec![s.caption.clone(); t], commands: vec![s.command as i64; t], truth: None, real: None };
-            for p in &s.frames {
-                clip.hi.push(crate::data::frame::load_frame(p, hi)?);
-                clip.lo.push(crate::data::frame::load_frame(p, lo)?);
-            }
-            // Waypoints per frame as the synthetic shards hold them; only the current frame's exist.
-            let mut truth = ClipTruth { ego: vec![], waypoints: vec![0.0; t * w * 3], valid: vec![0; t * w] };
-            for (k, (g, &m)) in s.truth.gt.iter().zip(&s.truth.mask).enumerate().take(w) {
-                truth.waypoints[(h * w + k) * 3..(h * w + k) * 3 + 3].copy_from_slice(&g.map(|v| v as f32));
-                truth.valid[h * w + k] = m as i64;
-            }
-            clip.truth = Some(truth);
-            clip.real = Some((s.ego_status.clone(), serde_json::to_string(&s.truth)?));
-            bar.inc(1);
-            Ok(clip)
-        })
-        .collect::<Result<Vec<_>>>()?;
-    bar.finish();
-    let ego_dim = samples.samples.first().map_or(0, |s| s.ego_status.len());
-    let src = RealSource { style: samples.style, ego_status_source: samples.ego_status_source, ego_status_counts: samples.ego_status_counts.clone(), fps: samples.fps, frames: frames.clone(), ego_dim, incomplete: samples.incomplete, missing_images: samples.missing_images };
-    Ok((clips, src))
-}
-
-fn synthetic_clip(cfg: &SynthConfig, index: usize) -> Result<RawClip> {
-    let scene = generate_scene(cfg, index)?;
-    let mut clip = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![], truth: Some(ClipTruth::default()), real: None };
-    for f in scene.frames {
-        let t = &f.truth;
-        let truth = clip.truth.as_mut().expect("synthetic clips carry truth");
-        truth.ego.extend(EgoRow::from_truth(t).to_field());
-        truth.waypoints.extend(t.waypoints.iter().flatten().map(|&v| v as f32));
-        truth.valid.extend(t.waypoint_valid.iter().map(|&v| v as i64));
-        clip.hi.push(f.hi);
-        clip.lo.push(f.lo);
-        clip.captions.push(f.truth.caption);
-        clip.commands.push(f.truth.command as i64);
-    }
-    Ok(clip)
-}
-
-fn opendv_clip(clip: &crate::data::opendv::Clip, hi: Resolution, lo: Resolution) -> Result<RawClip> {
-    let mut out = RawClip { hi: vec![], lo: vec![], captions: vec![], commands: vec![], truth: None, real: None };
-    for p in &clip.frames {
-        out.hi.push(crate::data::frame::load_frame(p, hi)?);
-        out.lo.push(crate::data::frame::load_frame(p, lo)?);
-        out.captions.push(clip.caption.clone());
-        out.commands.push(clip.command as i64);
-    }
-    Ok(out)
-}
 
 /// The image codec of a tokenize job.
 pub enum Codec {
@@ -282,6 +196,9 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
     if tc.context_every == 0 {
         bail!("config {file}: key `data.context_every` must be at least 1, got 0");
     }
+    if tc.decode_chunk == 0 {
+        bail!("config {file}: key `data.decode_chunk` must be at least 1, got 0");
+    }
     if let Codec::Learned(l) = &codec {
         let c = l.tok.config();
         let want = [c.high.image_size, c.low.arch.image_size].map(|[h, w]| [h as u32, w as u32]);
@@ -292,70 +209,62 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
     let res = |r: [u32; 2]| Resolution { height: r[0], width: r[1] };
     let (hi, lo) = (res(tc.context_resolution), res(tc.dynamic_resolution));
 
-    // 1. Clips (in parallel; each is independent).
+    // 1. Clips: the synthetic world in memory, real sources as lists whose frames are decoded
+    //    chunk by chunk in step 3 (clip_source.rs says why).
     let mut real: Option<RealSource> = None;
     let frames_of = |source: &str| tc.planning.clone().unwrap_or_else(|| planning::SampleFrames::default_for(source));
-    let clips: Vec<RawClip> = match tc.source.as_str() {
+    let mut real_source = |samples: planning::RealSamples, frames: &planning::SampleFrames| {
+        let (clips, src) = ClipSource::real(samples, frames);
+        real = Some(src);
+        clips
+    };
+    let clips: ClipSource = match tc.source.as_str() {
         "synthetic" => {
             let mut synth = tc.synth.clone();
             synth.hi = hi;
             synth.lo = lo;
             synth.validate().with_context(|| format!("config {file}: [data.synth]"))?;
-            let bar = Progress::new("tokenize", synth.scenes as u64, cfg.logging.progress);
-            let clips = (0..synth.scenes).into_par_iter().map(|i| { let c = synthetic_clip(&synth, i); bar.inc(1); c }).collect::<Result<Vec<_>>>()?;
-            bar.finish();
-            clips
+            ClipSource::synthetic(&synth, cfg.logging.progress)?
         }
         "opendv" => {
             let Some(o) = &tc.opendv else { bail!("config {file}: data.source = \"opendv\" needs a [data.opendv] section") };
             if o.context_every() != tc.context_every {
                 bail!("config {file}: key `data.context_every` = {} differs from the {} frames of [data.opendv]'s context_every_s = {} s at {} Hz / frame_step {}", tc.context_every, o.context_every(), o.context_every_s, o.fps, o.frame_step);
             }
-            load_opendv_clips(o)?.par_iter().map(|c| opendv_clip(c, hi, lo)).collect::<Result<Vec<_>>>()?
+            ClipSource::OpenDv(load_opendv_clips(o)?)
         }
         "nuscenes" => {
             let Some(n) = &tc.nuscenes else { bail!("config {file}: data.source = \"nuscenes\" needs a [data.nuscenes] section (dataroot, version, split)") };
             let frames = frames_of("nuscenes");
-            let (clips, src) = real_clips(planning::nuscenes_samples(n, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
-            real = Some(src);
-            clips
+            real_source(planning::nuscenes_samples(n, &frames, &file)?, &frames)
         }
         "navsim" => {
             let Some(n) = &tc.navsim else { bail!("config {file}: data.source = \"navsim\" needs a [data.navsim] section (root, split, scene_filter)") };
             let frames = frames_of("navsim");
-            let (clips, src) = real_clips(planning::navsim_samples(n, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
-            real = Some(src);
-            clips
+            real_source(planning::navsim_samples(n, &frames, &file)?, &frames)
         }
         "pwm-nuscenes" => {
             let Some(n) = &tc.pwm_nuscenes else { bail!("config {file}: data.source = \"pwm-nuscenes\" needs a [data.pwm_nuscenes] section (root, split)") };
             let frames = frames_of("pwm-nuscenes");
-            let (clips, src) = real_clips(pwm_release::pwm_nuscenes_samples(n, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
-            real = Some(src);
-            clips
+            real_source(pwm_release::pwm_nuscenes_samples(n, &frames, &file)?, &frames)
         }
         "pwm-navsim" => {
             let (Some(n), Some(p)) = (&tc.navsim, &tc.pwm_navsim) else {
                 bail!("config {file}: data.source = \"pwm-navsim\" needs a [data.navsim] section (root, split, scene_filter: the logs) and a [data.pwm_navsim] section (frame_logs, blobs: the 10 Hz frame lists)")
             };
             let frames = frames_of("pwm-navsim");
-            let (clips, src) = real_clips(pwm_release::pwm_navsim_samples(n, p, &frames, &file)?, &frames, hi, lo, cfg.logging.progress)?;
-            real = Some(src);
-            clips
+            real_source(pwm_release::pwm_navsim_samples(n, p, &frames, &file)?, &frames)
         }
         other => bail!("config {file}: key `data.source`: expected \"synthetic\", \"opendv\", \"nuscenes\", \"navsim\", \"pwm-nuscenes\" or \"pwm-navsim\", got {other:?}"),
     };
-    if clips.is_empty() && real.is_some() {
+    if clips.len() == 0 && real.is_some() {
         bail!("config {file}: data.source = {:?} gave no planning sample with a full history, future and every image", tc.source);
     }
-    let frames = clips.first().map(|c| c.hi.len()).unwrap_or(0);
-    if frames == 0 || clips.iter().any(|c| c.hi.len() != frames) {
-        bail!("every clip must have the same, non-zero number of frames");
-    }
+    let frames = clips.frames()?;
 
     // 2. Text tokenizer and the vocabulary layout the ids belong to.
     let text = if tc.text_tokenizer.is_empty() {
-        TextTokenizer::train_word_level(clips.iter().flat_map(|c| c.captions.iter().map(String::as_str)), tc.max_text_words)?
+        TextTokenizer::train_word_level(clips.captions(), tc.max_text_words)?
     } else {
         TextTokenizer::load(Path::new(&tc.text_tokenizer))?
     };
@@ -378,7 +287,7 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         FieldSpec { name: "command".into(), dtype: FieldType::I16, shape: vec![t] },
         FieldSpec { name: "captions".into(), dtype: FieldType::Text, shape: vec![] },
     ];
-    let with_truth = clips.iter().all(|c| c.truth.is_some());
+    let with_truth = clips.with_truth();
     let w = match &real {
         Some(r) => r.frames.waypoints as i64,
         None => tc.synth.future_waypoints as i64,
@@ -461,30 +370,40 @@ pub fn run(cfg: &Config) -> Result<PathBuf> {
         }
         Ok(r)
     };
-    // The learned codec runs libtorch's own intra-op threads; the patch codec is plain Rust.
-    let encoded: Vec<Record> = match &codec {
-        Codec::Patch(p) => clips
-            .par_iter()
-            .map(|c| -> Result<Record> {
-                let (ctx, dynamic) = Codec::patch_clip(p, &c.hi, &c.lo)?;
-                record(c, ctx, dynamic)
-            })
-            .collect::<Result<_>>()?,
-        Codec::Learned(l) => clips
-            .iter()
-            .map(|c| {
-                let (ctx, dynamic) = l.encode_clip_carried(&c.hi, &c.lo, &carried)?;
-                record(c, ctx, dynamic)
-            })
-            .collect::<Result<_>>()?,
-    };
-    let mut writer = ShardWriter::create(&tc.out, "video_clips", fields, meta, tc.records_per_shard)?;
-    for r in encoded {
-        writer.push(r)?;
+    // Shards go to a staging folder and move into `data.out` only once every clip is encoded,
+    // so a bad image met halfway leaves the dataset already there intact.
+    let staging = tc.out.join(out_dir::STAGING);
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).with_context(|| format!("cannot remove the unfinished {}", staging.display()))?;
     }
+    let mut writer = ShardWriter::create(&staging, "video_clips", fields, meta, tc.records_per_shard)?;
+    let n_clips = clips.len();
+    let bar = Progress::new("tokenize", n_clips as u64, cfg.logging.progress);
+    clips.for_each_chunk(tc.decode_chunk, hi, lo, |chunk: Vec<RawClip>| {
+        // The learned codec runs libtorch's own intra-op threads; the patch codec is plain Rust.
+        let encoded: Vec<Record> = match &codec {
+            Codec::Patch(p) => chunk
+                .par_iter()
+                .map(|c| -> Result<Record> {
+                    let (ctx, dynamic) = Codec::patch_clip(p, &c.hi, &c.lo)?;
+                    record(c, ctx, dynamic)
+                })
+                .collect::<Result<_>>()?,
+            Codec::Learned(l) => chunk
+                .iter()
+                .map(|c| {
+                    let (ctx, dynamic) = l.encode_clip_carried(&c.hi, &c.lo, &carried)?;
+                    record(c, ctx, dynamic)
+                })
+                .collect::<Result<_>>()?,
+        };
+        bar.inc(encoded.len() as u64);
+        encoded.into_iter().try_for_each(|r| writer.push(r))
+    })?;
+    bar.finish();
     let index = writer.finish()?;
-    out_dir::remove_unlisted_shards(&tc.out, &index)?;
+    out_dir::commit_staged(&staging, &tc.out, &index)?;
     text.save(&tc.out.join(crate::file_names::TEXT_TOKENIZER))?;
-    info!("tokenized {} clips of {frames} frames into {} shard(s) in {}", clips.len(), index.shards.len(), tc.out.display());
+    info!("tokenized {n_clips} clips of {frames} frames into {} shard(s) in {}", index.shards.len(), tc.out.display());
     Ok(tc.out)
 }

@@ -60,6 +60,27 @@ pub fn check_out_dir(out: &Path, kind: &str, fields: &[FieldSpec], meta: &serde_
     }
 }
 
+/// The folder inside `data.out` that a tokenize job writes its shards to before they replace
+/// the dataset there ([`commit_staged`]).
+pub const STAGING: &str = ".incoming";
+
+/// Moves the finished shards and index of `staging` into `out` (shards first, the index last, so
+/// the old index never lists a shard of the new dataset before the new index does), removes the
+/// shards the new index does not list, then the staging folder.
+pub fn commit_staged(staging: &Path, out: &Path, index: &ShardIndex) -> Result<()> {
+    let mv = |name: &str| -> Result<()> {
+        let (from, to) = (staging.join(name), out.join(name));
+        std::fs::rename(&from, &to).map_err(|e| anyhow::anyhow!("cannot move {} to {}: {e}", from.display(), to.display()))
+    };
+    for s in &index.shards {
+        mv(&s.file)?;
+    }
+    mv(INDEX)?;
+    crate::io::durable::sync_dir(out)?;
+    remove_unlisted_shards(out, index)?;
+    std::fs::remove_dir_all(staging).map_err(|e| anyhow::anyhow!("cannot remove {}: {e}", staging.display()))
+}
+
 /// Removes the `shard-*.safetensors` files of `out` that `index` does not list (left by an
 /// earlier, larger dataset).
 pub fn remove_unlisted_shards(out: &Path, index: &ShardIndex) -> Result<()> {
