@@ -117,6 +117,18 @@ pub enum Command {
         /// Output directory of the demo run.
         #[arg(long, default_value = "checkpoints/demo")]
         out: PathBuf,
+        /// `cpu`: the debug configs on a CPU (minutes on two cores). `gpu`: configs/small on
+        /// one GPU within one 10-minute call, with all three of the paper's claims tested on a
+        /// 510-scene held-out split.
+        #[arg(long, value_enum, default_value = "cpu")]
+        scale: demo::scale::Scale,
+        /// Where every stage runs (`cpu`, `cuda`, `cuda:N`; default: `cpu` at the CPU scale,
+        /// `cuda` at the GPU scale).
+        #[arg(long, value_parser = crate::config::DeviceSetting::parse)]
+        device: Option<crate::config::DeviceSetting>,
+        /// `STAGE:KEY=VALUE`: override one stage's config (timing a few steps, say).
+        #[arg(long = "set", value_name = "STAGE:KEY=VALUE", hide = true)]
+        set: Vec<String>,
     },
 }
 
@@ -253,7 +265,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Plan { checkpoint, set } => plan::run(&checkpoint, &set),
         Command::Eval(args) => eval::run(&args),
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
-        Command::Demo { out } => demo::run(&out),
+        Command::Demo { out, scale, device, set } => demo::run(&out, scale, device, &set),
         Command::Study { config, out, set } => {
             crate::observe::init_logging(&crate::config::LoggingConfig { level: "warn".into(), ..Default::default() }, 0);
             let o = crate::study::run(&config, &set, &out)?;

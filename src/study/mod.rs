@@ -52,14 +52,7 @@ pub fn run(file: &Path, sets: &[String], out: &Path) -> Result<StudyOutcome> {
     let s = &cfg.study;
     ensure_shards(&s.shards, &s.tokenize_config, &s.tokenize_set, "study.shards")?;
     if !s.eval_shards.as_os_str().is_empty() {
-        // The held-out split must share the training shards' text ids (the synthetic world's
-        // word-level tokenizer is fitted to the captions it tokenises, and another split's
-        // captions may lack a word), so it is tokenised with the training shards' tokenizer.
-        let mut eval_set = s.eval_tokenize_set.clone();
-        if !eval_set.iter().any(|kv| kv.trim_start().starts_with("data.text_tokenizer")) {
-            eval_set.push(format!("data.text_tokenizer={}", s.shards.join(crate::file_names::TEXT_TOKENIZER).display()));
-        }
-        ensure_shards(&s.eval_shards, &s.eval_tokenize_config, &eval_set, "study.eval_shards")?;
+        ensure_shards(&s.eval_shards, &s.eval_tokenize_config, &held_out_tokenize_sets(&s.shards, &s.eval_tokenize_set), "study.eval_shards")?;
     }
     let cells = cfg.cells();
     let (mut ran, mut reused, mut results) = (0, 0, Vec::new());
@@ -85,6 +78,18 @@ pub fn run(file: &Path, sets: &[String], out: &Path) -> Result<StudyOutcome> {
     }
     let table = write_outputs(&cfg, &results, out)?;
     Ok(StudyOutcome { ran, reused, complete: true, table: Some(table) })
+}
+
+/// The overrides that tokenise a held-out split for models trained on `train_shards`: `sets`,
+/// plus the training shards' text tokenizer unless `sets` name one. The split must share the
+/// training shards' text ids (the synthetic world's word-level tokenizer is fitted to the
+/// captions it tokenises, and another split's captions may lack a word).
+pub fn held_out_tokenize_sets(train_shards: &Path, sets: &[String]) -> Vec<String> {
+    let mut out = sets.to_vec();
+    if !out.iter().any(|kv| kv.trim_start().starts_with("data.text_tokenizer")) {
+        out.push(format!("data.text_tokenizer={}", train_shards.join(crate::file_names::TEXT_TOKENIZER).display()));
+    }
+    out
 }
 
 /// Tokenises the world into `shards` (the study key `key`) when they are missing and a tokenize
@@ -143,15 +148,22 @@ fn run_cell(cfg: &StudyConfig, cell: &CellSpec, seed: u64, out: &Path, dir: &Pat
     Ok(CellResult { spec: cell.clone(), seed, clips, constant_velocity, seconds: t0.elapsed().as_secs_f64() })
 }
 
-/// The synthetic world of `study.eval_shards` (None without a held-out split).
-fn held_out_split(cfg: &StudyConfig) -> Result<Option<crate::world::SynthConfig>> {
-    let dir = &cfg.study.eval_shards;
+/// The synthetic world of the held-out shards in `dir` (None for an empty path); `key` names
+/// the setting that gave `dir` in errors.
+pub fn held_out_world(dir: &Path, key: &str) -> Result<Option<crate::world::SynthConfig>> {
     if dir.as_os_str().is_empty() {
         return Ok(None);
     }
-    let ds = crate::data::shards::ShardDataset::open(dir, false).with_context(|| format!("study.eval_shards = {}", dir.display()))?;
-    let world = serde_json::from_value(ds.index.meta["synth"].clone()).map_err(|e| anyhow::anyhow!("study.eval_shards = {}: the shard meta has no usable `synth` config ({e}): expected shards of the synthetic world", dir.display()))?;
+    let ds = crate::data::shards::ShardDataset::open(dir, false).with_context(|| format!("{key} = {}", dir.display()))?;
+    let world = serde_json::from_value(ds.index.meta["synth"].clone()).map_err(|e| anyhow::anyhow!("{key} = {}: the shard meta has no usable `synth` config ({e}): expected shards of the synthetic world", dir.display()))?;
     Ok(Some(world))
+}
+
+/// The "Held-out split: …" line of the scored scenes `clips` of the split `dir` of `world`,
+/// with their scenario mix.
+pub fn split_summary(dir: &Path, world: &crate::world::SynthConfig, clips: &[u64]) -> String {
+    let mix = crate::world::scenario::mix(world, clips.iter().map(|&c| c as usize));
+    table::split_line(dir, world, &mix)
 }
 
 /// Writes the table, the claims and the plots; returns the Markdown table's path.
@@ -160,11 +172,10 @@ fn write_outputs(cfg: &StudyConfig, results: &[CellResult], out: &Path) -> Resul
     let claims = table::claims(cfg, results);
     let scenes = results.first().map_or(0, |r| r.clips.len());
     let mut md = format!("# pwm study\n\n{} cell(s) × {} seed(s), each evaluated on the same {scenes} held-out scenes.\n\n", cfg.cells().len(), cfg.study.seeds);
-    let split = held_out_split(cfg)?;
+    let split = held_out_world(&cfg.study.eval_shards, "study.eval_shards")?;
     if let Some(world) = &split {
         let ids: Vec<u64> = results.first().map(|r| r.clips.iter().map(|c| c.clip).collect()).unwrap_or_default();
-        let mix = crate::world::scenario::mix(world, ids.iter().map(|&c| c as usize));
-        md.push_str(&table::split_line(&cfg.study.eval_shards, world, &mix));
+        md.push_str(&split_summary(&cfg.study.eval_shards, world, &ids));
     }
     md.push_str(&table::markdown(&rows, &claims));
     if let Some(world) = split.filter(|w| w.scenario == crate::world::ScenarioMode::Anticipation) {

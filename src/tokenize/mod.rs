@@ -56,12 +56,15 @@ pub struct CodecConfig {
     pub kind: String,
     /// Checkpoint of the learned tokenizer (`kind = "learned"`).
     pub checkpoint: String,
+    /// Where the learned tokenizer encodes (`cpu`, `cuda`, `cuda:N`): the GPU demo's 2000
+    /// scenes would spend minutes of its one GPU call encoding on the host's cores.
+    pub device: crate::config::DeviceSetting,
     pub patch: PatchCodecConfig,
 }
 
 impl Default for CodecConfig {
     fn default() -> Self {
-        Self { kind: "patch".into(), checkpoint: String::new(), patch: PatchCodecConfig::default() }
+        Self { kind: "patch".into(), checkpoint: String::new(), device: crate::config::DeviceSetting::Cpu, patch: PatchCodecConfig::default() }
     }
 }
 
@@ -229,7 +232,7 @@ impl Codec {
         match cfg.kind.as_str() {
             "patch" => Ok(Codec::Patch(PatchCodec::new(&cfg.patch)?)),
             "learned" if cfg.checkpoint.is_empty() => bail!("config {file}: data.codec.kind = \"learned\" needs data.codec.checkpoint (a stage-2 tokenizer run)"),
-            "learned" => Ok(Codec::Learned(learned::LearnedCodec::load(Path::new(&cfg.checkpoint), tch::Device::Cpu)?)),
+            "learned" => Ok(Codec::Learned(learned::LearnedCodec::load(Path::new(&cfg.checkpoint), crate::runtime::resolve_device(cfg.device, 0)?)?)),
             other => bail!("config {file}: key `data.codec.kind`: expected \"patch\" or \"learned\", got {other:?}"),
         }
     }
