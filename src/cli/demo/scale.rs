@@ -157,3 +157,103 @@ fn split_stage_set(text: &str) -> Result<(String, String)> {
         _ => bail!("pwm demo --set {text:?}: expected STAGE:KEY=VALUE with STAGE one of {}", STAGES.join(", ")),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::image_tokenizer::TokenizerConfig;
+    use crate::planner::config::FinetuneData;
+    use crate::schedule::pretrain::{PretrainData, PretrainSchedule};
+    use crate::tokenize::TokenizeConfig;
+    use std::path::Path;
+
+    fn parsed(plan: &Plan, e: Embedded, stage: &str) -> Config {
+        Config::from_toml_str(e.text, Path::new(e.path), &plan.sets(stage, &[])).unwrap_or_else(|err| panic!("{}: {err:#}", e.path))
+    }
+
+    fn model_key(cfg: &Config, key: &str) -> toml::Value {
+        cfg.model.get(key).cloned().unwrap_or_else(|| panic!("[model] has no `{key}`"))
+    }
+
+    #[test]
+    fn the_gpu_scale_configs_parse_and_fit_together() {
+        let plan = Plan::new(Scale::Gpu, None, &[]).unwrap();
+        assert_eq!(plan.device, DeviceSetting::Cuda);
+        let (high_cfg, low_cfg) = (parsed(&plan, plan.tokenizer_high, "tokenizer-high"), parsed(&plan, plan.tokenizer_low, "tokenizer"));
+        let (high, low): (TokenizerConfig, TokenizerConfig) = (high_cfg.section("tokenizer").unwrap(), low_cfg.section("tokenizer").unwrap());
+        high.validate().unwrap();
+        low.validate().unwrap();
+        // Stage 2 loads stage 1's Q_h: the same network in both files.
+        assert_eq!((high.high.clone(), high.low.clone()), (low.high.clone(), low.low.clone()));
+        assert!(high.train_high && !low.train_high);
+
+        // The shards are made at the tokenizer's frame sizes, with the study codec's grid and
+        // codebook (configs/study/tokenize.toml), so pedestrians survive as the study says.
+        let tok: TokenizeConfig = parsed(&plan, plan.tokenize, "tokenize").section("data").unwrap();
+        let size = |s: [i64; 2]| [s[0] as u32, s[1] as u32];
+        assert_eq!([tok.context_resolution, tok.dynamic_resolution], [size(low.high.image_size), size(low.low.arch.image_size)]);
+        assert_eq!((tok.codec.kind.as_str(), tok.codec.device), ("learned", DeviceSetting::Cuda));
+        let study: TokenizeConfig = Config::from_toml_str(include_str!("../../../configs/study/tokenize.toml"), Path::new("configs/study/tokenize.toml"), &[]).unwrap().section("data").unwrap();
+        let grid = study.codec.patch.dynamic_grid;
+        assert_eq!(low.low.code_grid(), [grid[0] as i64, grid[1] as i64]);
+        assert_eq!(low.high.latent_grid(), low.low.code_grid(), "context and dynamic frames: the same code grid");
+        assert_eq!(low.low.arch.codebook_size(), 1 << study.codec.patch.bits);
+        assert_eq!(low.high.codebook_size(), 1 << study.codec.patch.bits);
+        assert_eq!((tok.synth.fps, tok.synth.frames_per_scene, tok.synth.scenes), (study.synth.fps, study.synth.frames_per_scene, study.synth.scenes));
+
+        // The held-out split: the study's anticipation scenes, the training world's rate and
+        // scene length, another seed, >= 500 scenes, all of them scored.
+        let held_out = plan.held_out.expect("the GPU scale has a held-out split");
+        let split: TokenizeConfig = parsed(&plan, held_out, "held-out").section("data").unwrap();
+        assert_eq!(split.synth.scenario, crate::world::ScenarioMode::Anticipation);
+        assert_eq!((split.synth.fps, split.synth.frames_per_scene), (tok.synth.fps, tok.synth.frames_per_scene));
+        assert!(split.synth.seed != tok.synth.seed && split.synth.scenes >= 500, "{:?}", split.synth);
+        assert_eq!(split.codec.device, DeviceSetting::Cuda);
+
+        // Pretraining and fine-tuning: the small GPU study grid's model (its overrides of the
+        // debug configs), the same in both, and sequences within the positions.
+        let (pre, ft) = (parsed(&plan, plan.pretrain, "pretrain"), parsed(&plan, plan.finetune, "finetune"));
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let grid = crate::study::grid::StudyConfig::load(&root.join("configs/study/grids/gpu.toml"), &[]).unwrap();
+        let grid_pre = Config::load(&root.join(&grid.study.pretrain_config), &grid.study.pretrain_set).unwrap();
+        for key in ["hidden_size", "num_layers", "num_heads", "intermediate_size", "rotary_dim", "max_position_embeddings", "qk_layernorm"] {
+            assert_eq!(model_key(&pre, key), model_key(&ft, key), "model.{key}: pretraining and fine-tuning differ");
+            assert_eq!(model_key(&pre, key), model_key(&grid_pre, key), "model.{key}: not the GPU study grid's");
+        }
+        assert_eq!((pre.train.batch_size, ft.train.steps), (grid_pre.train.batch_size, grid.study.finetune_steps));
+        assert_eq!((pre.run.device, ft.run.device), (DeviceSetting::Cuda, DeviceSetting::Cuda));
+        let max_pos = model_key(&pre, "max_position_embeddings").as_integer().unwrap() as usize;
+        // A frame is its codes between a start and an end token.
+        let (ctx, dynamic) = (low.high.latent_grid().iter().product::<i64>() as usize + 2, low.low.codes_per_frame() as usize + 2);
+        let pd: PretrainData = pre.section("data").unwrap();
+        pre.section::<PretrainSchedule>("schedule").unwrap().validate(plan.pretrain.path).unwrap();
+        assert!(pd.clip_frames <= tok.synth.frames_per_scene && pd.context_every == tok.context_every, "{pd:?}");
+        let video = pd.clip_frames * dynamic + pd.clip_frames.div_ceil(pd.context_every) * ctx;
+        assert!(video <= max_pos, "pretraining clips of {video} tokens exceed {max_pos} positions");
+        let fd: FinetuneData = ft.section("data").unwrap();
+        fd.validate(plan.finetune.path, tok.synth.frames_per_scene, fd.waypoints).unwrap();
+        assert_eq!(fd.eval_clips, split.synth.scenes, "data.eval_clips must score every held-out scene");
+        // Two context frames, the history, the seed and forecast frames, and 100 tokens for
+        // the prompt, command, ego status, answer and actions.
+        let planning = 2 * ctx + (fd.history_frames + 1 + fd.future_frames) * dynamic + 100;
+        assert!(planning <= max_pos, "planning sequences of about {planning} tokens exceed {max_pos} positions");
+        assert!(fd.future_frames > 0 && plan.all_claims);
+    }
+
+    #[test]
+    fn the_cpu_scale_is_the_demo_of_before_and_stage_sets_are_checked() {
+        let plan = Plan::new(Scale::Cpu, None, &["pretrain:train.steps=3".into()]).unwrap();
+        assert_eq!((plan.device, plan.held_out.is_none(), plan.all_claims), (DeviceSetting::Cpu, true, false));
+        let pre = parsed(&plan, plan.pretrain, "pretrain");
+        // The command line's override comes after the scale's 100 steps.
+        assert_eq!(pre.train.steps, 3);
+        assert_eq!(parsed(&plan, plan.finetune, "finetune").train.steps, CPU_FINETUNE_STEPS as u64);
+        let tok: TokenizeConfig = parsed(&plan, plan.tokenize, "tokenize").section("data").unwrap();
+        assert_eq!((tok.synth.scenes, tok.synth.fps, tok.dynamic_resolution), (CPU_SCENES, 12, [16, 32]));
+        for bad in ["pretrain-train.steps=3", "pretraining:train.steps=3", "pretrain:train.steps"] {
+            let e = Plan::new(Scale::Cpu, None, &[bad.into()]).unwrap_err().to_string();
+            assert!(e.contains(bad) && e.contains("STAGE:KEY=VALUE") && e.contains("held-out"), "{e}");
+        }
+    }
+}
