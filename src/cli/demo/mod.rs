@@ -95,9 +95,11 @@ pub fn run(out: &Path, scale: Scale, device: Option<DeviceSetting>, sets: &[Stri
         println!("demo: forecast");
         super::forecast::run(&pretrain, &plan.sets("forecast", &[]))
     })?;
-    let ft_sets = |init: &Path, extra: &[&str]| -> Vec<String> {
+    // `name` is the run's name without the scale's suffix.
+    let ft_sets = |init: &Path, name: Option<&str>, extra: &[&str]| -> Vec<String> {
         let mut v = vec![format!("data.shards={}", shards.display()), format!("checkpoint.init_from={}", init.display())];
         v.extend(extra.iter().map(|s| s.to_string()));
+        v.extend(name.map(|n| format!("run.name={n}-{}", plan.run_suffix)));
         plan.sets("finetune", &v)
     };
     let runs = Finetunings {
@@ -106,14 +108,14 @@ pub fn run(out: &Path, scale: Scale, device: Option<DeviceSetting>, sets: &[Stri
         ce: plan.all_claims.then(|| out.join("finetune-ce")),
         scratch: plan.all_claims.then(|| out.join("finetune-scratch")),
     };
-    let ft_eval = clock.time("fine-tuning", || train(plan.finetune, &runs.with, &ft_sets(&pretrain, &[])))?;
-    clock.time("fine-tuning, forecasting off", || train(plan.finetune, &runs.without, &ft_sets(&pretrain, &["data.future_frames=0", "run.name=finetune-no-forecast"])))?;
+    let ft_eval = clock.time("fine-tuning", || train(plan.finetune, &runs.with, &ft_sets(&pretrain, None, &[])))?;
+    clock.time("fine-tuning, forecasting off", || train(plan.finetune, &runs.without, &ft_sets(&pretrain, Some("finetune-no-forecast"), &["data.future_frames=0"])))?;
     if let Some(dir) = &runs.ce {
-        clock.time("fine-tuning, cross-entropy", || train(plan.finetune, dir, &ft_sets(&pretrain, &["schedule.dfl=false", "run.name=finetune-ce"])))?;
+        clock.time("fine-tuning, cross-entropy", || train(plan.finetune, dir, &ft_sets(&pretrain, Some("finetune-ce"), &["schedule.dfl=false"])))?;
     }
     if let Some(dir) = &runs.scratch {
         // An empty `checkpoint.init_from`: seeded initial weights instead of the pretraining run.
-        clock.time("fine-tuning, from scratch", || train(plan.finetune, dir, &ft_sets(Path::new(""), &["run.name=finetune-scratch"])))?;
+        clock.time("fine-tuning, from scratch", || train(plan.finetune, dir, &ft_sets(Path::new(""), Some("finetune-scratch"), &[])))?;
     }
     let eval_opts = EvalOptions {
         device: plan.device,

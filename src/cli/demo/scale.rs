@@ -63,6 +63,8 @@ pub struct Plan {
     pub all_claims: bool,
     /// Held-out clips planned at once in the evaluation.
     pub eval_batch_size: usize,
+    /// The configs' run-name suffix (`debug`, `small`), kept by the ablation runs' names.
+    pub run_suffix: &'static str,
     /// The scale's overrides of each stage (before the command line's).
     scale_sets: Vec<(&'static str, Vec<String>)>,
     /// The command line's `--set STAGE:KEY=VALUE`, split.
@@ -92,6 +94,7 @@ impl Plan {
                 held_out: None,
                 all_claims: false,
                 eval_batch_size: 1,
+                run_suffix: "debug",
                 scale_sets: vec![
                     (
                         "tokenize",
@@ -128,6 +131,7 @@ impl Plan {
                 all_claims: true,
                 // As the small GPU study grid (configs/study/grids/gpu.toml).
                 eval_batch_size: 64,
+                run_suffix: "small",
                 scale_sets: vec![("forecast", s(&["forecast.frames=6", "forecast.clips=3"]))],
                 user_sets,
             },
