@@ -247,11 +247,11 @@ mod tests {
 
     #[test]
     fn the_cpu_scale_is_the_demo_of_before_and_stage_sets_are_checked() {
-        let plan = Plan::new(Scale::Cpu, None, &["pretrain:train.steps=3".into()]).unwrap();
+        let plan = Plan::new(Scale::Cpu, None, &["pretrain:train.steps=30".into()]).unwrap();
         assert_eq!((plan.device, plan.held_out.is_none(), plan.all_claims), (DeviceSetting::Cpu, true, false));
         let pre = parsed(&plan, plan.pretrain, "pretrain");
         // The command line's override comes after the scale's 100 steps.
-        assert_eq!(pre.train.steps, 3);
+        assert_eq!(pre.train.steps, 30);
         assert_eq!(parsed(&plan, plan.finetune, "finetune").train.steps, CPU_FINETUNE_STEPS as u64);
         let tok: TokenizeConfig = parsed(&plan, plan.tokenize, "tokenize").section("data").unwrap();
         assert_eq!((tok.synth.scenes, tok.synth.fps, tok.dynamic_resolution), (CPU_SCENES, 12, [16, 32]));
