@@ -5,8 +5,9 @@
 //!   Show-o's frozen Q_h; without those weights (the synthetic world) this stage makes one.
 //! - `false` (the paper's schedule): Q_h frozen (from `schedule.high_from`, a stage-1 run or a
 //!   Show-o `pytorch_model.safetensors`), Q_l trained. Each sample is a random window of
-//!   `window` frames, in which `context_frames` consecutive frames at a random place are the
-//!   high-resolution context and `future_frames` random later ones the low-resolution inputs
+//!   `window` frames, in which `context_frames` random frames (in time order, not necessarily
+//!   consecutive) are the high-resolution context and `future_frames` random frames after the
+//!   last of them the low-resolution inputs
 //!   ([`WindowPick::random`]; evaluation uses the fixed [`WindowPick::evenly_spaced`]); the L1
 //!   weight grows with a frame's distance from the context.
 //! The frames come from one or more sources mixed by weight ([`super::tokenizer_sources`]:
