@@ -256,3 +256,72 @@ fn three_sources_tokenize_pretrain_at_three_one_one_and_resume() {
     }
     fails(&args.iter().map(String::as_str).collect::<Vec<_>>(), "data.text_shards");
 }
+
+/// A Hugging Face `save_to_disk` corpus (written by pyarrow as `datasets` writes it): pwm reads
+/// the rows of the chosen `DatasetDict` split, takes the first "gpt" turn as the caption, and
+/// `pwm data captions` makes shards of it; bad folders are refused in one line naming the file.
+#[test]
+fn hf_save_to_disk_corpus_reads_the_chosen_split_into_caption_shards() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path();
+    let video = dir.join("video");
+    ok(&["tokenize", "--config", repo_file("configs/debug/tokenize.toml").to_str().unwrap(), "--set", &format!("data.out={}", video.display()), "--set", "data.synth.scenes=16", "--set", "logging.progress=false"]);
+    std::fs::create_dir_all(dir.join("img")).unwrap();
+    let image_file = |i: usize| {
+        let p = dir.join(format!("img/{i}.jpg"));
+        std::fs::write(&p, jpeg([(i * 30) as u8, 60, 120], i as u32 + 2)).unwrap();
+        p.display().to_string()
+    };
+    let turns = |c: &str| serde_json::json!([["human", "<image>\nDescribe the image."], ["gpt", c], ["human", "More?"], ["gpt", "not this one"]]);
+    // Train: 5 embedded images, one stored by path only, one row without a "gpt" turn and one
+    // without an image (both counted skips).
+    let mut train: Vec<serde_json::Value> = (0..6).map(|i| serde_json::json!({"id": format!("cc-{i}"), "image_file": image_file(i), "image_path_only": i == 5, "conversations": turns(&caption(i))})).collect();
+    train.push(serde_json::json!({"id": "cc-6", "image_file": image_file(6), "conversations": [["human", "<image>\nDescribe."]]}));
+    train.push(serde_json::json!({"id": "cc-7", "image_file": null, "conversations": turns("a car with no image")}));
+    let test_rows: Vec<serde_json::Value> = (10..12).map(|i| serde_json::json!({"id": format!("cc-{i}"), "image_file": image_file(i), "conversations": turns(&caption(i))})).collect();
+    let write = |name: &str, spec: serde_json::Value| {
+        let spec_path = dir.join(format!("{name}.json"));
+        std::fs::write(&spec_path, spec.to_string()).unwrap();
+        let out = dir.join(name);
+        run_python("corpus_check.py", &["write-hf-saved", out.to_str().unwrap(), spec_path.to_str().unwrap()]);
+        out
+    };
+    let hf = write("hf", serde_json::json!({"splits": {"train": train, "test": test_rows}, "shards": 2}));
+    assert!(hf.join("train/data-00001-of-00002.arrow").is_file() && hf.join("dataset_dict.json").is_file());
+
+    let read = |input: &Path, split: &str| {
+        let mut got = Vec::new();
+        let stats = pwm::data::image_captions::for_each_pair_of_split(input, split, |p| {
+            got.push((p.key, p.caption, p.image.len()));
+            Ok(())
+        })?;
+        anyhow::Ok((got, stats))
+    };
+    let (got, stats) = read(&hf, "train").unwrap();
+    let size = |i: usize| std::fs::metadata(dir.join(format!("img/{i}.jpg"))).unwrap().len() as usize;
+    let want: Vec<(String, String, usize)> = (0..6).map(|i| (format!("cc-{i}"), caption(i), size(i))).collect();
+    assert_eq!(got, want);
+    assert_eq!((stats.files, stats.pairs, stats.skipped_no_caption, stats.skipped_no_image), (2, 6, 1, 1), "{stats:?}");
+    let (got, _) = read(&hf, "test").unwrap();
+    assert_eq!(got.iter().map(|g| g.0.as_str()).collect::<Vec<_>>(), ["cc-10", "cc-11"], "the test split");
+    let e = read(&hf, "validation").unwrap_err().to_string();
+    assert!(e.contains("dataset_dict.json") && e.contains("`validation`") && e.contains("train") && e.contains("test"), "{e}");
+
+    // Through the binary: the train split becomes caption shards holding the gpt captions.
+    let caps = dir.join("caption-shards");
+    let out = ok(&["data", "captions", "--input", hf.to_str().unwrap(), "--split", "train", "--like", video.to_str().unwrap(), "--out", caps.to_str().unwrap(), "--max-caption-tokens", "8"]);
+    let stats: serde_json::Value = serde_json::from_str(out.lines().find(|l| l.starts_with('{')).unwrap()).unwrap();
+    assert_eq!((stats["records"].as_u64(), stats["read"]["files"].as_u64(), stats["read"]["skipped_no_caption"].as_u64()), (Some(6), Some(2), Some(1)), "{stats}");
+    assert!(out.contains("row 2") && out.contains("no caption"), "the skipped row is named: {out}");
+    let ds = pwm::data::shards::ShardDataset::open(&caps, true).unwrap();
+    let texts: Vec<String> = (0..ds.len()).map(|i| ds.get(i).unwrap()["caption_text"].text().unwrap().to_string()).collect();
+    assert_eq!(texts, (0..6).map(caption).collect::<Vec<_>>());
+
+    // Bad folders: one line naming the file.
+    let bad_type = write("bad-type", serde_json::json!({"rows": test_rows, "shards": 1, "image_type": "string"}));
+    let e = read(&bad_type, "train").unwrap_err().to_string();
+    assert!(e.contains("data-00000-of-00001.arrow") && e.contains("column `image`") && e.contains("expected struct<bytes: binary, path: string>") && !e.contains('\n'), "{e}");
+    std::fs::remove_file(hf.join("train/state.json")).unwrap();
+    let e = fails(&["data", "captions", "--input", hf.to_str().unwrap(), "--like", video.to_str().unwrap(), "--out", dir.join("o").to_str().unwrap()], "no state.json");
+    assert!(e.contains(&hf.join("train").display().to_string()), "{e}");
+}

@@ -96,7 +96,7 @@ fn captions(dir: &Path, tok: &TextTokenizer, device: &str) -> Result<()> {
         let samples: Vec<(&str, Option<&str>, &[u8])> = keys.iter().enumerate().map(|(i, k)| (k.as_str(), Some("a truck ahead turns left"), jpegs[i % 8].as_slice())).collect();
         crate::data::image_captions::write_webdataset_tar(&cc.join(format!("{t:05}.tar")), &samples)?;
     }
-    let job = CaptionShardsJob { input: cc, like, out: dir.join("captions"), max_caption_tokens: 64, records_per_shard: 4096, replace: true };
+    let job = CaptionShardsJob { input: cc, split: crate::data::image_captions::DEFAULT_SPLIT.into(), like, out: dir.join("captions"), max_caption_tokens: 64, records_per_shard: 4096, replace: true };
     let t0 = Instant::now();
     let stats = build_caption_shards(&job)?;
     let dt = t0.elapsed().as_secs_f64();

@@ -93,9 +93,13 @@ pub fn text(a: &TextArgs) -> Result<()> {
 
 #[derive(clap::Args, Debug)]
 pub struct CaptionArgs {
-    /// A webdataset .tar, a directory of them, or a folder with captions.jsonl / metadata.jsonl.
+    /// A webdataset .tar, a directory of them, a folder with captions.jsonl / metadata.jsonl, or
+    /// a Hugging Face `save_to_disk` folder (Dataset or DatasetDict).
     #[arg(long)]
     pub input: std::path::PathBuf,
+    /// The split of a Hugging Face DatasetDict to read (other layouts have no splits).
+    #[arg(long, default_value = crate::data::image_captions::DEFAULT_SPLIT)]
+    pub split: String,
     /// The video shards (from `pwm tokenize`) whose image codec, context resolution and text
     /// tokenizer the captions shards must share.
     #[arg(long)]
@@ -115,6 +119,7 @@ pub struct CaptionArgs {
 pub fn captions(a: &CaptionArgs) -> Result<()> {
     let job = crate::tokenize::caption_corpus::CaptionShardsJob {
         input: a.input.clone(),
+        split: a.split.clone(),
         like: a.like.clone(),
         out: a.out.clone(),
         max_caption_tokens: a.max_caption_tokens,

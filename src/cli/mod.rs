@@ -159,8 +159,8 @@ pub enum DataCommand {
     /// A text corpus (FineWeb-style Parquet, JSONL, .jsonl.zst) → packed `text` token shards
     /// for pretraining's text task (docs/data/text.md).
     Text(data::TextArgs),
-    /// An image-caption corpus (img2dataset webdataset tars, or a folder with captions.jsonl)
-    /// → `captions` token shards for pretraining's captioning task (docs/data/captions.md).
+    /// An image-caption corpus (img2dataset webdataset tars, a folder with captions.jsonl, or a
+    /// Hugging Face save_to_disk folder) → `captions` token shards for pretraining's captioning task (docs/data/captions.md).
     Captions(data::CaptionArgs),
     /// Print the planning scenes a dataset reader builds, one JSON object per line (NAVSIM:
     /// token, waypoints, command, ego vector, agents, CAM_F0 paths).

@@ -1,4 +1,4 @@
-//! Image–caption pairs for the captioning task of pretraining (CC12M in the paper), from two
+//! Image–caption pairs for the captioning task of pretraining (CC12M in the paper), from three
 //! layouts:
 //!
 //! - **webdataset** (what img2dataset writes): `*.tar` shards whose members are grouped by key,
@@ -9,12 +9,16 @@
 //! - **folder**: images under a directory and a `captions.jsonl` (or Hugging Face imagefolder's
 //!   `metadata.jsonl`) with one `{"image" | "file_name": <path relative to the folder>,
 //!   "caption" | "text": <caption>}` per line.
+//! - **Hugging Face `save_to_disk`** (what the paper's code loads): Arrow stream files listed by
+//!   `state.json`, fields `image`, `conversations` (the first "gpt" turn is the caption), `id`;
+//!   a `DatasetDict` folder is read at one split ([`super::hf_saved`]).
 //!
 //! A sample without an image or without a caption, or with an empty caption, is counted and
 //! skipped (crawled corpora have many); a tar whose member headers are corrupt or whose data is
 //! cut short, or a captions line that is not JSON, is a one-line error naming the file. Images
 //! are handed over as their encoded bytes: decoding is the caller's (parallel) work.
 
+use super::hf_saved;
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -22,6 +26,8 @@ use std::path::{Path, PathBuf};
 
 /// Image suffixes of a webdataset sample.
 const IMAGE_EXTENSIONS: [&str; 4] = ["jpg", "jpeg", "png", "webp"];
+/// Samples skipped for their caption that are named in the log before only counting them.
+const NAMED_SKIPS: u64 = 5;
 /// Caption files of the folder layout, in the order they are looked for.
 pub const FOLDER_CAPTION_FILES: [&str; 2] = ["captions.jsonl", "metadata.jsonl"];
 
@@ -52,7 +58,11 @@ pub struct CaptionStats {
 pub enum CaptionLayout {
     WebDataset,
     Folder,
+    HfSaved,
 }
+
+/// The split read from a Hugging Face `DatasetDict` unless another is asked for.
+pub const DEFAULT_SPLIT: &str = "train";
 
 /// The tar shards of `input` (a `.tar` file or a directory holding them), sorted.
 fn tar_files(input: &Path) -> Result<Vec<PathBuf>> {
@@ -69,10 +79,14 @@ fn tar_files(input: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// Which layout `input` is in: `.tar` shards → webdataset, a captions JSONL → folder.
+/// Which layout `input` is in: `.tar` shards → webdataset, a captions JSONL → folder,
+/// `state.json` / `dataset_info.json` / `dataset_dict.json` → Hugging Face `save_to_disk`.
 pub fn detect_layout(input: &Path) -> Result<CaptionLayout> {
     if !input.exists() {
         bail!("image-caption corpus {} does not exist", input.display());
+    }
+    if input.is_dir() && hf_saved::is_saved_dataset(input) {
+        return Ok(CaptionLayout::HfSaved);
     }
     if !tar_files(input)?.is_empty() {
         return Ok(CaptionLayout::WebDataset);
@@ -80,11 +94,23 @@ pub fn detect_layout(input: &Path) -> Result<CaptionLayout> {
     if FOLDER_CAPTION_FILES.iter().any(|f| input.join(f).is_file()) {
         return Ok(CaptionLayout::Folder);
     }
-    bail!("image-caption corpus {}: neither webdataset .tar shards nor a {} in it", input.display(), FOLDER_CAPTION_FILES.join(" / "))
+    bail!(
+        "image-caption corpus {}: neither webdataset .tar shards, a {} nor a Hugging Face save_to_disk folder ({}) in it",
+        input.display(),
+        FOLDER_CAPTION_FILES.join(" / "),
+        hf_saved::STATE
+    )
 }
 
 /// Calls `each` with every complete pair of the corpus at `input`, in order; returns the counts.
-pub fn for_each_pair(input: &Path, mut each: impl FnMut(CaptionPair) -> Result<()>) -> Result<CaptionStats> {
+/// A Hugging Face `DatasetDict` is read at [`DEFAULT_SPLIT`].
+pub fn for_each_pair(input: &Path, each: impl FnMut(CaptionPair) -> Result<()>) -> Result<CaptionStats> {
+    for_each_pair_of_split(input, DEFAULT_SPLIT, each)
+}
+
+/// [`for_each_pair`], reading split `split` of a Hugging Face `DatasetDict` (other layouts have
+/// no splits and ignore it).
+pub fn for_each_pair_of_split(input: &Path, split: &str, mut each: impl FnMut(CaptionPair) -> Result<()>) -> Result<CaptionStats> {
     let mut stats = CaptionStats::default();
     match detect_layout(input)? {
         CaptionLayout::WebDataset => {
@@ -96,6 +122,21 @@ pub fn for_each_pair(input: &Path, mut each: impl FnMut(CaptionPair) -> Result<(
         CaptionLayout::Folder => {
             stats.files += 1;
             read_folder(input, &mut stats, &mut each)?;
+        }
+        CaptionLayout::HfSaved => {
+            let files = hf_saved::for_each_row(input, split, |row| {
+                let image = match row.image {
+                    Some(hf_saved::ImageCell::Bytes(b)) => Some(b),
+                    Some(hf_saved::ImageCell::File(p)) => std::fs::read(&p).ok(),
+                    None => None,
+                };
+                let Some(image) = image else {
+                    stats.skipped_no_image += 1;
+                    return Ok(());
+                };
+                deliver(row.key, image, row.caption, row.origin, &mut stats, &mut each)
+            })?;
+            stats.files = files;
         }
     }
     Ok(stats)
@@ -162,15 +203,19 @@ fn emit_sample(tar: &Path, s: Sample, stats: &mut CaptionStats, each: &mut dyn F
 }
 
 fn deliver(key: String, image: Vec<u8>, caption: Option<String>, origin: String, stats: &mut CaptionStats, each: &mut dyn FnMut(CaptionPair) -> Result<()>) -> Result<()> {
-    let Some(caption) = caption else {
-        stats.skipped_no_caption += 1;
+    let caption = caption.map(|c| c.trim().to_string());
+    match &caption {
+        None => stats.skipped_no_caption += 1,
+        Some(c) if c.is_empty() => stats.skipped_empty_caption += 1,
+        Some(_) => {}
+    }
+    let Some(caption) = caption.filter(|c| !c.is_empty()) else {
+        // Crawled corpora skip many; the first few are named so that a wrong layout shows.
+        if stats.skipped_no_caption + stats.skipped_empty_caption <= NAMED_SKIPS {
+            tracing::warn!("skipped {origin}: no caption (or an empty one)");
+        }
         return Ok(());
     };
-    let caption = caption.trim().to_string();
-    if caption.is_empty() {
-        stats.skipped_empty_caption += 1;
-        return Ok(());
-    }
     stats.pairs += 1;
     each(CaptionPair { key, image, caption, origin })
 }

@@ -4,6 +4,7 @@
 pub mod clips;
 pub mod ego;
 pub mod frame;
+pub mod hf_saved;
 pub mod image_captions;
 pub mod language_shards;
 pub mod loader;

@@ -1,5 +1,5 @@
-//! `pwm data captions`: an image–caption corpus (img2dataset webdataset tars, or a folder with a
-//! captions JSONL; [`crate::data::image_captions`]) → `captions` token shards
+//! `pwm data captions`: an image–caption corpus (img2dataset webdataset tars, a folder with a
+//! captions JSONL, or a Hugging Face `save_to_disk` folder; [`crate::data::image_captions`]) → `captions` token shards
 //! ([`crate::data::language_shards`]) for the captioning task of pretraining.
 //!
 //! The shards are made to go with one set of video shards (`--like`): each image is resized and
@@ -11,7 +11,7 @@
 
 use super::{out_dir, Codec, CodecConfig};
 use crate::data::frame::decode_frame;
-use crate::data::image_captions::{for_each_pair, CaptionPair, CaptionStats};
+use crate::data::image_captions::{for_each_pair_of_split, CaptionPair, CaptionStats};
 use crate::data::language_shards::{caption_fields, pad_caption, CAPTIONS};
 use crate::data::shards::{Record, ShardDataset, ShardWriter, Value};
 use crate::text_tokenizer::TextTokenizer;
@@ -31,8 +31,11 @@ const NAMED_FAILURES: u64 = 5;
 /// What `pwm data captions` builds.
 #[derive(Debug, Clone)]
 pub struct CaptionShardsJob {
-    /// A webdataset tar, a directory of them, or a folder with a captions JSONL.
+    /// A webdataset tar, a directory of them, a folder with a captions JSONL, or a Hugging Face
+    /// `save_to_disk` folder.
     pub input: PathBuf,
+    /// The split read from a Hugging Face `DatasetDict` (other layouts have none).
+    pub split: String,
     /// The video shards (from `pwm tokenize`) whose codec, resolution and tokenizer to use.
     pub like: PathBuf,
     pub out: PathBuf,
@@ -140,7 +143,7 @@ pub fn build_caption_shards(job: &CaptionShardsJob) -> Result<CaptionShardsStats
         }
         Ok(())
     };
-    let read = for_each_pair(&job.input, |p| {
+    let read = for_each_pair_of_split(&job.input, &job.split, |p| {
         batch.push(p);
         if batch.len() == BATCH_IMAGES {
             flush(&mut batch, &mut writer, &mut stats)?;
