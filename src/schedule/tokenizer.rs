@@ -36,6 +36,8 @@ use tch::{nn, Device, Kind, Tensor};
 
 /// A training or evaluation sample: scene, window start, the frames picked in the window.
 type Pick = (usize, usize, WindowPick);
+/// The tensors of a batch of picks: context images, future frames, future frames' distances.
+type Batch = (Tensor, Tensor, Tensor);
 
 /// `[data]` of the tokenizer schedule.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -187,15 +189,20 @@ impl TokenizerTask {
 
     /// Context images [S·T, 3, H, W], future frames [S·F, 3, h, w] and each future frame's
     /// distance (in frames) from the last context frame, for (scene, window start, frames).
-    fn window_batch(&self, picks: &[Pick]) -> (Tensor, Tensor, Tensor) {
+    /// Frames of folder sources are decoded here, only those picked.
+    fn window_batch(&self, picks: &[Pick]) -> Result<Batch> {
         let (mut ctx, mut fut, mut dist) = (Vec::new(), Vec::new(), Vec::new());
         for (scene, start, pick) in picks {
             let s = &self.scenes[*scene];
-            ctx.extend(pick.context.iter().map(|&k| s.hi[start + k].shallow_clone()));
-            fut.extend(pick.future.iter().map(|&k| s.lo[start + k].shallow_clone()));
+            for &k in &pick.context {
+                ctx.push(s.hi(start + k)?);
+            }
+            for &k in &pick.future {
+                fut.push(s.lo(start + k)?);
+            }
             dist.extend(pick.distances());
         }
-        (Tensor::stack(&ctx, 0).to_device(self.device), Tensor::stack(&fut, 0).to_device(self.device), Tensor::from_slice(&dist).to_kind(Kind::Float))
+        Ok((Tensor::stack(&ctx, 0).to_device(self.device), Tensor::stack(&fut, 0).to_device(self.device), Tensor::from_slice(&dist).to_kind(Kind::Float)))
     }
 
     /// The evaluation picks of `source`: each held-out clip's first window in the fixed layout.
@@ -205,8 +212,8 @@ impl TokenizerTask {
     }
 
     /// Reconstruction of a batch: (recon, target, distance, LFQ output).
-    fn reconstruct(&self, picks: &[Pick], train: bool, zero_context: bool) -> Result<(Tensor, Tensor, Tensor, LfqOutput)> {
-        let (ctx, fut, dist) = self.window_batch(picks);
+    fn reconstruct(&self, batch: &Batch, train: bool, zero_context: bool) -> Result<(Tensor, Tensor, Tensor, LfqOutput)> {
+        let (ctx, fut, dist) = (batch.0.shallow_clone(), batch.1.shallow_clone(), batch.2.shallow_clone());
         if self.train_high() {
             let enc = self.tok.high.encode(&ctx, train)?;
             let (recon, _) = self.tok.high.decode_latent(&enc.quant.zq_BDHW, train)?;
@@ -220,7 +227,8 @@ impl TokenizerTask {
     /// Reconstruction metrics of the evaluation `picks`, with the targets and reconstructions
     /// in [0, 1].
     fn eval_metrics(&self, picks: &[Pick]) -> Result<(BTreeMap<String, f64>, Tensor, Tensor)> {
-        let (recon, target, _, lfq) = tch::no_grad(|| self.reconstruct(picks, false, false))?;
+        let batch = self.window_batch(picks)?;
+        let (recon, target, _, lfq) = tch::no_grad(|| self.reconstruct(&batch, false, false))?;
         let (r01, t01) = ((&recon.clamp(-1.0, 1.0) + 1.0) / 2.0, (&target + 1.0) / 2.0);
         let branch = if self.train_high() { "high" } else { "low" };
         let size = 1i64 << self.tok.config().high.latent_channels;
@@ -232,7 +240,7 @@ impl TokenizerTask {
             (format!("{branch}_perplexity"), stats.perplexity),
         ]);
         if !self.train_high() {
-            let (zr, _, _, _) = tch::no_grad(|| self.reconstruct(picks, false, true))?;
+            let (zr, _, _, _) = tch::no_grad(|| self.reconstruct(&batch, false, true))?;
             m.insert("low_psnr_context_zeroed".into(), psnr(&((zr.clamp(-1.0, 1.0) + 1.0) / 2.0), &t01, 1.0)?);
         }
         Ok((m, t01, r01))
@@ -297,11 +305,12 @@ impl Task for TokenizerTask {
         let idx = self.mix.step(&mut self.source_cursors, self.position.cursor, self.world * self.batch, first, self.batch);
         self.position.cursor += (self.world * self.batch) as u64;
         // Clips of a source may differ in length (video folders); `load` checked each fits a window.
-        let idx: Vec<(usize, usize)> = idx.into_iter().map(|s| (s, self.scenes[s].hi.len() - self.data.window)).collect();
+        let idx: Vec<(usize, usize)> = idx.into_iter().map(|s| (s, self.scenes[s].len() - self.data.window)).collect();
         let shape = (self.data.window, self.tok.config().low.context_frames as usize, self.data.future_frames);
         let picks = train_picks(self.seed, &idx, first, shape);
+        let batch = self.window_batch(&picks)?;
         let data_wait_s = t0.elapsed().as_secs_f64();
-        let (recon, target, dist, lfq) = self.reconstruct(&picks, true, false)?;
+        let (recon, target, dist, lfq) = self.reconstruct(&batch, true, false)?;
         // The generator's adversarial term must not leave gradients in the discriminator.
         self.set_disc_trainable(false);
         let terms = self.loss.generator_losses(&recon, &target, &dist, &lfq, Some(&self.disc), step);

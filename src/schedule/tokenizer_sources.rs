@@ -8,6 +8,11 @@
 //! number of ranks, draws what the uninterrupted one would have. With one source every position
 //! goes to it and its cursor equals the global one: the draws of a one-source run are those of
 //! the single `data.source` it replaces.
+//!
+//! Real footage is listed, not loaded: at start a clip of a folder source (OpenDV, nuScenes,
+//! frame folders) is its frame paths, and only the frames a draw picks are decoded, when it is
+//! drawn ([`SceneFrames::hi`] / [`SceneFrames::lo`]), so a full-scale OpenDV folder needs no
+//! memory for its frames. The synthetic world renders its scenes at start (it has no files).
 
 use crate::data::frame::load_frame;
 use crate::data::nuscenes::camera_clips::{nuscenes_camera_clips, NuscenesClipConfig};
@@ -20,6 +25,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
 use std::path::PathBuf;
+use crate::world::Resolution;
 use tch::{Kind, Tensor};
 
 /// Source kinds, as `kind` spells them.
@@ -120,10 +126,42 @@ pub fn resolve(sources: &[TokenizerSource], legacy_kind: &str, legacy_opendv: &O
     Ok(list)
 }
 
-/// Frames of one clip as tensors in [−1, 1], [3, H, W], at both resolutions.
-pub struct SceneFrames {
-    pub hi: Vec<Tensor>,
-    pub lo: Vec<Tensor>,
+/// Frames of one clip, handed over as tensors in [−1, 1], [3, H, W], at either resolution.
+pub enum SceneFrames {
+    /// Rendered at start (the synthetic world).
+    Decoded { hi: Vec<Tensor>, lo: Vec<Tensor> },
+    /// Frame files, decoded (resized and centre-cropped) when a frame is asked for.
+    Files { paths: Vec<PathBuf>, hi: Resolution, lo: Resolution },
+}
+
+impl SceneFrames {
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Decoded { hi, .. } => hi.len(),
+            Self::Files { paths, .. } => paths.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Frame `i` at the context (high) resolution.
+    pub fn hi(&self, i: usize) -> Result<Tensor> {
+        self.frame(i, true)
+    }
+
+    /// Frame `i` at the dynamic (low) resolution.
+    pub fn lo(&self, i: usize) -> Result<Tensor> {
+        self.frame(i, false)
+    }
+
+    fn frame(&self, i: usize, high: bool) -> Result<Tensor> {
+        match self {
+            Self::Decoded { hi, lo } => Ok((if high { hi } else { lo })[i].shallow_clone()),
+            Self::Files { paths, hi, lo } => Ok(to_tensor(&load_frame(&paths[i], if high { *hi } else { *lo })?)),
+        }
+    }
 }
 
 pub fn to_tensor(img: &RgbImage) -> Tensor {
@@ -140,14 +178,8 @@ pub struct LoadedSource {
     pub eval: Range<usize>,
 }
 
-fn clip_frames(clips: &[Clip], synth: &SynthConfig) -> Result<Vec<SceneFrames>> {
-    clips
-        .iter()
-        .map(|c| -> Result<SceneFrames> {
-            let load = |r| c.frames.iter().map(|p| Ok(to_tensor(&load_frame(p, r)?))).collect::<Result<Vec<_>>>();
-            Ok(SceneFrames { hi: load(synth.hi)?, lo: load(synth.lo)? })
-        })
-        .collect()
+fn clip_frames(clips: Vec<Clip>, synth: &SynthConfig) -> Vec<SceneFrames> {
+    clips.into_iter().map(|c| SceneFrames::Files { paths: c.frames, hi: synth.hi, lo: synth.lo }).collect()
 }
 
 /// The clips of one source (`synth` gives the frame sizes and the synthetic world).
@@ -157,7 +189,7 @@ fn load_one(s: &TokenizerSource, synth: &SynthConfig, at: &str) -> Result<Vec<Sc
             return (0..synth.scenes)
                 .map(|i| -> Result<SceneFrames> {
                     let sc = generate_scene(synth, i)?;
-                    Ok(SceneFrames { hi: sc.frames.iter().map(|f| to_tensor(&f.hi)).collect(), lo: sc.frames.iter().map(|f| to_tensor(&f.lo)).collect() })
+                    Ok(SceneFrames::Decoded { hi: sc.frames.iter().map(|f| to_tensor(&f.hi)).collect(), lo: sc.frames.iter().map(|f| to_tensor(&f.lo)).collect() })
                 })
                 .collect()
         }
@@ -168,7 +200,7 @@ fn load_one(s: &TokenizerSource, synth: &SynthConfig, at: &str) -> Result<Vec<Sc
             load_video_folder_clips(&f.root, f.clip_frames, f.clip_stride, f.frame_step).with_context(|| format!("{at}.frames"))?
         }
     };
-    clip_frames(&clips, synth)
+    Ok(clip_frames(clips, synth))
 }
 
 /// Loads every source into one clip list; each source must leave a training clip after its
@@ -178,7 +210,7 @@ pub fn load(sources: &[TokenizerSource], synth: &SynthConfig, window: usize, fil
     for (i, s) in sources.iter().enumerate() {
         let at = format!("config {file}: data.sources[{i}] ({})", s.label());
         let clips = load_one(s, synth, &at)?;
-        let shortest = clips.iter().map(|c| c.hi.len()).min().unwrap_or(0);
+        let shortest = clips.iter().map(SceneFrames::len).min().unwrap_or(0);
         if clips.is_empty() {
             bail!("{at}: no clip (check its root and clip_frames)");
         }
@@ -261,6 +293,35 @@ mod tests {
 
     fn src(name: &str, weight: f64, n: usize) -> LoadedSource {
         LoadedSource { name: name.into(), weight, train: 0..n, eval: n..n }
+    }
+
+    #[test]
+    fn folder_frames_are_decoded_only_when_drawn() {
+        let d = tempfile::tempdir().unwrap();
+        let res = |height, width| Resolution { height, width };
+        for (video, bad) in [("a", None), ("b", Some(2))] {
+            std::fs::create_dir_all(d.path().join(video)).unwrap();
+            for i in 0..4 {
+                let p = d.path().join(format!("{video}/{i:09}.png"));
+                if Some(i) == bad {
+                    std::fs::write(&p, b"not a png").unwrap();
+                } else {
+                    image::RgbImage::from_pixel(16, 12, image::Rgb([i as u8 * 60, 0, 0])).save(&p).unwrap();
+                }
+            }
+        }
+        let source = TokenizerSource { kind: "frames".into(), eval_clips: 1, frames: Some(FrameFolderConfig { root: d.path().into(), clip_frames: 4, clip_stride: 4, frame_step: 1 }), ..Default::default() };
+        let synth = SynthConfig { hi: res(8, 12), lo: res(4, 6), ..SynthConfig::default() };
+        // The undecodable frame does not stop loading: nothing is decoded yet.
+        let (clips, _) = load(&[source], &synth, 4, "t.toml").unwrap();
+        assert_eq!(clips.iter().map(SceneFrames::len).collect::<Vec<_>>(), [4, 4]);
+        assert!(matches!(clips[0], SceneFrames::Files { .. }), "folder clips are listed, not decoded");
+        assert_eq!(clips[0].hi(3).unwrap().size(), [3, 8, 12]);
+        assert_eq!(clips[1].lo(1).unwrap().size(), [3, 4, 6]);
+        // Red channel of frame 3 (180) in [-1, 1].
+        assert!((clips[0].lo(3).unwrap().double_value(&[0, 0, 0]) - (180.0 / 127.5 - 1.0)).abs() < 1e-4);
+        let e = clips[1].hi(2).unwrap_err().to_string();
+        assert!(e.contains("000000002.png"), "drawing the bad frame names it: {e}");
     }
 
     #[test]
