@@ -30,7 +30,7 @@ pub fn synth(out: &Path, scenes: usize, seed: u64, format: &str, config: Option<
 }
 
 /// Prints every scene of a dataset split as one JSON line on stdout, and a summary on stderr.
-pub fn scenes(format: &str, root: &Path, split: &str, filter: Option<&Path>) -> Result<()> {
+pub fn scenes(format: &str, root: &Path, split: &str, filter: Option<&Path>, metric_cache: Option<&Path>) -> Result<()> {
     use std::io::Write;
     if format != "navsim" {
         anyhow::bail!("`pwm data scenes --format {format}`: unknown format (expected navsim)");
@@ -39,6 +39,7 @@ pub fn scenes(format: &str, root: &Path, split: &str, filter: Option<&Path>) -> 
         root: root.to_path_buf(),
         split: split.to_string(),
         scene_filter: filter.map(Path::to_path_buf).unwrap_or_default(),
+        metric_cache: metric_cache.map(Path::to_path_buf).unwrap_or_default(),
         ..Default::default()
     };
     let ds = crate::data::navsim::NavsimDataset::load(&cfg)?;
@@ -93,9 +94,13 @@ pub fn text(a: &TextArgs) -> Result<()> {
 
 #[derive(clap::Args, Debug)]
 pub struct CaptionArgs {
-    /// A webdataset .tar, a directory of them, or a folder with captions.jsonl / metadata.jsonl.
+    /// A webdataset .tar, a directory of them, a folder with captions.jsonl / metadata.jsonl, or
+    /// a Hugging Face `save_to_disk` folder (Dataset or DatasetDict).
     #[arg(long)]
     pub input: std::path::PathBuf,
+    /// The split of a Hugging Face DatasetDict to read (other layouts have no splits).
+    #[arg(long, default_value = crate::data::image_captions::DEFAULT_SPLIT)]
+    pub split: String,
     /// The video shards (from `pwm tokenize`) whose image codec, context resolution and text
     /// tokenizer the captions shards must share.
     #[arg(long)]
@@ -115,6 +120,7 @@ pub struct CaptionArgs {
 pub fn captions(a: &CaptionArgs) -> Result<()> {
     let job = crate::tokenize::caption_corpus::CaptionShardsJob {
         input: a.input.clone(),
+        split: a.split.clone(),
         like: a.like.clone(),
         out: a.out.clone(),
         max_caption_tokens: a.max_caption_tokens,

@@ -117,6 +117,18 @@ pub enum Command {
         /// Output directory of the demo run.
         #[arg(long, default_value = "checkpoints/demo")]
         out: PathBuf,
+        /// `cpu`: the debug configs on a CPU (minutes on two cores). `gpu`: configs/small on
+        /// one GPU within one 10-minute call, with all three of the paper's claims tested on a
+        /// 510-scene held-out split.
+        #[arg(long, value_enum, default_value = "cpu")]
+        scale: demo::scale::Scale,
+        /// Where every stage runs (`cpu`, `cuda`, `cuda:N`; default: `cpu` at the CPU scale,
+        /// `cuda` at the GPU scale).
+        #[arg(long, value_parser = crate::config::DeviceSetting::parse)]
+        device: Option<crate::config::DeviceSetting>,
+        /// `STAGE:KEY=VALUE`: override one stage's config (timing a few steps, say).
+        #[arg(long = "set", value_name = "STAGE:KEY=VALUE", hide = true)]
+        set: Vec<String>,
     },
 }
 
@@ -159,8 +171,8 @@ pub enum DataCommand {
     /// A text corpus (FineWeb-style Parquet, JSONL, .jsonl.zst) → packed `text` token shards
     /// for pretraining's text task (docs/data/text.md).
     Text(data::TextArgs),
-    /// An image-caption corpus (img2dataset webdataset tars, or a folder with captions.jsonl)
-    /// → `captions` token shards for pretraining's captioning task (docs/data/captions.md).
+    /// An image-caption corpus (img2dataset webdataset tars, a folder with captions.jsonl, or a
+    /// Hugging Face save_to_disk folder) → `captions` token shards for pretraining's captioning task (docs/data/captions.md).
     Captions(data::CaptionArgs),
     /// Print the planning scenes a dataset reader builds, one JSON object per line (NAVSIM:
     /// token, waypoints, command, ego vector, agents, CAM_F0 paths).
@@ -177,6 +189,9 @@ pub enum DataCommand {
         /// Scene filter YAML (NAVSIM's navtrain.yaml, navtest.yaml, …).
         #[arg(long)]
         filter: Option<PathBuf>,
+        /// A NAVSIM metric cache whose tokens select the scenes (as the PWM release selects them).
+        #[arg(long)]
+        metric_cache: Option<PathBuf>,
     },
 }
 
@@ -232,7 +247,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Ckpt { command: CkptCommand::Inspect { dir, json } } => ckpt::inspect(&dir, json),
         Command::Data { command: DataCommand::Synth { out, scenes, seed, format, config, set } } => data::synth(&out, scenes, seed, &format, config.as_deref(), &set),
-        Command::Data { command: DataCommand::Scenes { format, root, split, filter } } => data::scenes(&format, &root, &split, filter.as_deref()),
+        Command::Data { command: DataCommand::Scenes { format, root, split, filter, metric_cache } } => data::scenes(&format, &root, &split, filter.as_deref(), metric_cache.as_deref()),
         Command::Data { command: DataCommand::Text(args) } => {
             crate::observe::init_logging(&Default::default(), 0);
             data::text(&args)
@@ -253,7 +268,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Plan { checkpoint, set } => plan::run(&checkpoint, &set),
         Command::Eval(args) => eval::run(&args),
         Command::Logits { model, ids, out, mask } => crate::model::logits_tool(&model, &ids, &out, mask.as_deref()),
-        Command::Demo { out } => demo::run(&out),
+        Command::Demo { out, scale, device, set } => demo::run(&out, scale, device, &set),
         Command::Study { config, out, set } => {
             crate::observe::init_logging(&crate::config::LoggingConfig { level: "warn".into(), ..Default::default() }, 0);
             let o = crate::study::run(&config, &set, &out)?;
