@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# One device call for what no lease has measured yet (issue 19 items 2-5, issue 16 item 5), in
+# order of what must not be lost if the call is cut short:
+#   A. the fused kernels' GPU test and A/B, the prefix-attention agreement check and timing, the
+#      checkpoint stall (sync vs async), and the fine-tuning step: fused / unfused, prefix
+#      attention, gradient reduction during backward;
+#   B. the small GPU study grid with the rest of the call (resumable: every finished cell's
+#      result.json comes back in study.tgz).
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/fused_ops", ".device/shards"]> bash benches/gpu/round4.sh
+set -uo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+START=$SECONDS
+TOTAL="${TOTAL_S:-570}"
+source benches/gpu/env.sh
+R="$OUT/results.jsonl"; : >>"$R"
+COMMIT="$("$PWM" env --json | "$PYTHON" -c 'import json,sys; print(json.load(sys.stdin)["pwm"])')"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/nvidia-smi.txt"
+# json lines of a command go to $R tagged with the command; its stderr tail to logs.txt.
+run() { local lim="$1"; shift; echo "== $*"; timeout --kill-after=5 "$lim" "$@" 2>"/tmp/err.txt" | grep '^{' | "$PYTHON" -c '
+import json, sys
+cmd, commit = sys.argv[1], sys.argv[2]
+for l in sys.stdin:
+    d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R"; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; tail -6 /tmp/err.txt; } >>"$OUT/logs.txt"; }
+[ -x .device/fused_ops ] && { timeout 60 .device/fused_ops --nocapture 2>&1 | tail -25 | tee "$OUT/fused_test.txt"; }
+run 60 "$PWM" bench fused --device cuda
+run 60 "$PWM" bench attention --device cuda
+run 120 "$PWM" bench checkpoint --device cuda --size paper --steps 2
+run 60 "$PWM" bench train --device cuda --size paper --steps 10
+run 60 "$PWM" bench train --device cuda --size paper --steps 10 --unfused
+run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention prefix
+run 60 "$PWM" bench train --device cuda --size paper --steps 10 --grad-reduce overlap
+LEFT=$((TOTAL - (SECONDS - START) - 25))
+echo "== study with ${LEFT} s left" | tee -a "$OUT/logs.txt"
+if [ "$LEFT" -gt 60 ]; then
+  S=/tmp/pwm-study
+  timeout --kill-after=5 "$LEFT" "$PWM" study configs/study/grids/gpu.toml --out "$S" \
+    --set study.shards=.device/shards/study --set study.eval_shards=.device/shards/study-anticipation >"$OUT/study-log.txt" 2>&1
+  echo "study exit $?" >>"$OUT/study-log.txt"
+  tar czf "$OUT/study.tgz" -C "$S" $(cd "$S" && find . -name result.json -o -name study.toml -o -name "table.*" -o -name "*.png" | grep -v checkpoints) 2>/dev/null
+  for f in table.md table.json; do [ -f "$S/$f" ] && cp "$S/$f" "$OUT/"; done
+fi
+ls -la "$OUT"
