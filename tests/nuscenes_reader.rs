@@ -109,8 +109,20 @@ fn devkit_agrees_with_the_reader() {
     assert_eq!(dk["n_sample_data"].as_u64().unwrap() as usize, db.sample_data.len());
     let cam = pwm::world::camera::Camera::for_resolution(c.hi);
     let mut boxes_checked = 0;
+    let mut can_checked = 0;
     for (d, s) in dk_samples.iter().zip(&samples) {
         assert_eq!(d["token"].as_str().unwrap(), s.token);
+        // The ego status's motion values come from the same CAN message as the devkit reads.
+        match d["can_motion"].as_array() {
+            Some(m) => {
+                assert_eq!(s.ego_status_source, pwm::data::nuscenes::EgoStatusSource::CanBus, "{}", s.token);
+                for (i, v) in m.iter().enumerate() {
+                    assert!((v.as_f64().unwrap() - s.ego_status[i]).abs() < 1e-9, "{}: ego status {i}: devkit CAN {v} vs pwm {}", s.token, s.ego_status[i]);
+                }
+                can_checked += 1;
+            }
+            None => assert_eq!(s.ego_status_source, pwm::data::nuscenes::EgoStatusSource::EgoPose, "{}", s.token),
+        }
         let tr = d["ego_translation"].as_array().unwrap();
         assert!((tr[0].as_f64().unwrap() - s.ego_pose[0]).abs() < 1e-9);
         assert!((tr[1].as_f64().unwrap() - s.ego_pose[1]).abs() < 1e-9);
@@ -143,6 +155,8 @@ fn devkit_agrees_with_the_reader() {
         }
     }
     assert!(boxes_checked > 10, "only {boxes_checked} boxes compared");
+    // The export writes CAN files for every scene: every keyframe is compared.
+    assert_eq!(can_checked, samples.len(), "CAN ego motions compared");
 }
 
 /// Error text of loading a modified copy of the export.

@@ -1,5 +1,8 @@
 """Open a nuScenes-layout dataroot with the official nuscenes-devkit and dump, per CAM_FRONT
-keyframe, the ego pose and every annotation box (global and in the ego frame) to JSON.
+keyframe, the ego pose, every annotation box (global and in the ego frame) and, where the
+dataroot has the CAN bus expansion, the ego motion its `pose` messages give at the keyframe (read
+with the devkit's `NuScenesCanBus`; the latest message at or before the keyframe's ego-pose
+timestamp within 50 ms, turned into the keyframe's frame by rotation_rate.z times the lag) to JSON.
 
 Used by pwm's Rust integration test `nuscenes_devkit` to cross-check pwm's reader against the
 devkit. Usage: nuscenes_devkit_check.py DATAROOT VERSION OUT.json
@@ -18,9 +21,41 @@ except ImportError as e:  # pragma: no cover - environment dependent
     sys.exit(3)
 
 
+MAX_LAG_US = 50_000
+
+
+def can_bus(dataroot):
+    """The devkit's CAN bus API on `dataroot`, or None without the expansion."""
+    try:
+        from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+        return NuScenesCanBus(dataroot=dataroot)
+    except Exception:  # no can_bus/ folder (or an older devkit)
+        return None
+
+
+def can_motion(can, scene_name, t_us):
+    """[vx, vy, ax, ay, yaw_rate] in the ego frame at `t_us`, or None."""
+    if can is None:
+        return None
+    try:
+        msgs = sorted(can.get_messages(scene_name, "pose", print_warnings=False), key=lambda m: m["utime"])
+    except Exception:  # blacklisted scene or no file
+        return None
+    before = [m for m in msgs if m["utime"] <= t_us]
+    if not before or t_us - before[-1]["utime"] > MAX_LAG_US:
+        return None
+    m = before[-1]
+    w = m["rotation_rate"][2]
+    a = w * (t_us - m["utime"]) * 1e-6
+    c, s = np.cos(a), np.sin(a)
+    turn = lambda v: [c * v[0] + s * v[1], -s * v[0] + c * v[1]]
+    return turn(m["vel"]) + turn(m["accel"]) + [w]
+
+
 def main() -> None:
     dataroot, version, out_path = sys.argv[1], sys.argv[2], sys.argv[3]
     nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
+    can = can_bus(dataroot)
     samples = []
     for scene in nusc.scene:
         token = scene["first_sample_token"]
@@ -59,6 +94,7 @@ def main() -> None:
                 "ego_translation": pose["translation"],
                 "ego_yaw": q_ego.yaw_pitch_roll[0],
                 "boxes": boxes,
+                "can_motion": can_motion(can, scene["name"], pose["timestamp"]),
             })
             token = sample["next"]
     with open(out_path, "w") as f:
