@@ -6,7 +6,7 @@
 #      attention, gradient reduction during backward;
 #   B. the small GPU study grid with the rest of the call (resumable: every finished cell's
 #      result.json comes back in study.tgz).
-#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/fused_ops", ".device/shards"]> bash benches/gpu/round4.sh
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/fused_ops", ".device/dist_selftest", ".device/shards"]> bash benches/gpu/round4.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 START=$SECONDS
@@ -21,6 +21,9 @@ import json, sys
 cmd, commit = sys.argv[1], sys.argv[2]
 for l in sys.stdin:
     d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R"; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; tail -6 /tmp/err.txt; } >>"$OUT/logs.txt"; }
+# NCCL on one GPU, with the stream-ordering proofs (default stream and the communication stream
+# of the deferred bucket reductions).
+[ -x .device/dist_selftest ] && { timeout 90 .device/dist_selftest nccl 2>&1 | tail -12 | tee "$OUT/nccl_selftest.txt"; }
 [ -x .device/fused_ops ] && { timeout 60 .device/fused_ops --nocapture 2>&1 | tail -25 | tee "$OUT/fused_test.txt"; }
 run 60 "$PWM" bench fused --device cuda
 run 60 "$PWM" bench attention --device cuda

@@ -38,13 +38,15 @@ pub fn bucket_ranges(len: usize, elt_size: usize, bucket_bytes: usize) -> Vec<Ra
 }
 
 /// Sums bucket `index` (`range`) of the 1-D `flat1` over ranks in place; `count` buckets in all
-/// (for the watchdog's label and the error message).
-pub fn reduce_bucket(comm: &dyn Communicator, flat1: &Tensor, index: usize, range: &Range<usize>, count: usize) -> Result<()> {
+/// (for the watchdog's label and the error message). `deferred`: through
+/// [`Communicator::all_reduce_sum_deferred`] (the caller then waits with `wait_deferred`).
+pub fn reduce_bucket(comm: &dyn Communicator, flat1: &Tensor, index: usize, range: &Range<usize>, count: usize, deferred: bool) -> Result<()> {
     // A narrow slice of a contiguous 1-D tensor is itself contiguous: the back-end reduces
     // straight into the flat buffer's memory.
     let mut bucket = flat1.f_narrow(0, range.start as i64, range.len() as i64)?;
     let _ctx = watchdog::context(format!("bucket {} of {count}", index + 1));
-    comm.all_reduce_sum(&mut bucket).with_context(|| format!("gradient bucket {} of {count}", index + 1))
+    let reduced = if deferred { comm.all_reduce_sum_deferred(&mut bucket) } else { comm.all_reduce_sum(&mut bucket) };
+    reduced.with_context(|| format!("gradient bucket {} of {count}", index + 1))
 }
 
 /// Sums `flat` over ranks in place, `bucket_bytes` at a time (the caller divides by the world
@@ -56,7 +58,7 @@ pub fn all_reduce_buckets(comm: &dyn Communicator, flat: &mut Tensor, bucket_byt
     let flat1 = flat_view("all_reduce", flat)?;
     let buckets = bucket_ranges(flat1.numel(), flat1.kind().elt_size_in_bytes(), bucket_bytes);
     for (i, range) in buckets.iter().enumerate() {
-        reduce_bucket(comm, &flat1, i, range, buckets.len())?;
+        reduce_bucket(comm, &flat1, i, range, buckets.len(), false)?;
     }
     Ok(())
 }

@@ -35,6 +35,7 @@ pub(crate) struct CudaRt {
     stream_create: unsafe extern "C" fn(*mut Stream, c_uint) -> c_int,
     stream_destroy: unsafe extern "C" fn(Stream) -> c_int,
     stream_synchronize: unsafe extern "C" fn(Stream) -> c_int,
+    stream_wait_event: unsafe extern "C" fn(Stream, Event, c_uint) -> c_int,
     error_string: unsafe extern "C" fn(c_int) -> *const c_char,
 }
 
@@ -75,6 +76,7 @@ impl CudaRt {
                 stream_create: *lib.get(b"cudaStreamCreateWithFlags\0")?,
                 stream_destroy: *lib.get(b"cudaStreamDestroy\0")?,
                 stream_synchronize: *lib.get(b"cudaStreamSynchronize\0")?,
+                stream_wait_event: *lib.get(b"cudaStreamWaitEvent\0")?,
                 error_string: *lib.get(b"cudaGetErrorString\0")?,
                 _lib: lib,
             })
@@ -125,7 +127,18 @@ impl CudaRt {
         unsafe { (self.event_destroy)(ev) };
     }
 
-    /// A stream that does not synchronise with the legacy default stream (self-test control).
+    /// Makes work queued on `waiter` after this call wait until everything queued on `source`
+    /// so far has finished, without blocking the host (an event recorded on `source`, waited on
+    /// by `waiter`; the event can go at once, CUDA keeps what the wait needs).
+    pub fn order_after(&self, waiter: Stream, source: Stream) -> Result<()> {
+        let ev = self.record_event(source)?;
+        let waited = self.check("cudaStreamWaitEvent", unsafe { (self.stream_wait_event)(waiter, ev, 0) });
+        self.destroy_event(ev);
+        waited
+    }
+
+    /// A stream that does not synchronise with the legacy default stream (the communication
+    /// stream; the self-test's control).
     pub fn create_non_blocking_stream(&self) -> Result<Stream> {
         let mut s: Stream = std::ptr::null_mut();
         self.check("cudaStreamCreateWithFlags", unsafe { (self.stream_create)(&mut s, STREAM_NON_BLOCKING) })?;

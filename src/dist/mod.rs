@@ -54,6 +54,18 @@ pub trait Communicator {
     fn barrier(&self) -> Result<()>;
     /// In-place sum over ranks.
     fn all_reduce_sum(&self, t: &mut Tensor) -> Result<()>;
+    /// In-place sum over ranks that may run alongside later compute (NCCL: on a communication
+    /// stream of its own): `t` holds the sum, and may be written again, only after the next
+    /// [`Communicator::wait_deferred`]. `t`'s memory must stay alive until then. Default: the
+    /// blocking [`Communicator::all_reduce_sum`].
+    fn all_reduce_sum_deferred(&self, t: &mut Tensor) -> Result<()> {
+        self.all_reduce_sum(t)
+    }
+    /// Orders every later kernel after the deferred reductions queued so far (without
+    /// blocking the host where the back-end can).
+    fn wait_deferred(&self) -> Result<()> {
+        Ok(())
+    }
     /// `output` (n elements) = sum over ranks of chunk `rank` of `input` (`world_size · n`
     /// elements). `input` and `output` must not overlap and must have the same kind.
     fn reduce_scatter_sum(&self, input: &Tensor, output: &mut Tensor) -> Result<()>;

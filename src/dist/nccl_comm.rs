@@ -8,6 +8,14 @@
 //! safe: libtorch's caching allocator hands freed memory only to later work on that stream.
 //! [`crate::dist::nccl_self_test`] checks this ordering on a GPU.
 //!
+//! The one exception is the deferred all-reduce of gradient buckets during backward
+//! (`all_reduce_sum_deferred`): on the default stream a bucket's reduction would wait behind the
+//! backward kernels queued before it and delay the ones queued after it, so it runs on a
+//! communication stream of its own, ordered by events: the stream waits for the compute queued
+//! before the call, and `wait_deferred` makes the compute queued after it wait for the
+//! reductions. The buffers are views of the flat gradient, which lives for the whole run, so the
+//! caching allocator's per-stream reuse cannot hand their memory out while NCCL reads it.
+//!
 //! Tensors not on the communicator's GPU (CPU tensors) go to the host communicator when there is
 //! one (MPI under `mpirun`); otherwise they are staged through the GPU, and so are host payloads
 //! (`all_reduce_f64`, `all_gather_bytes`), which is what a launch without MPI (`PWM_*`) relies on.
@@ -23,7 +31,7 @@ use super::tensor_io::{check_chunked, Staged};
 use super::watchdog::{self, Probe};
 use super::Communicator;
 use anyhow::{bail, ensure, Context, Result};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 use tch::{Device, Kind, Tensor};
 
@@ -44,6 +52,11 @@ pub struct NcclComm {
     owner: u64,
     /// MPI for CPU tensors and host payloads, when launched by mpirun.
     host: Option<Box<dyn Communicator>>,
+    /// The communication stream of the deferred all-reduces (non-blocking: not implicitly
+    /// ordered with the default stream; see the module doc).
+    side: Stream,
+    /// A deferred reduction was queued since the last `wait_deferred`.
+    deferred: AtomicBool,
 }
 
 /// A CUDA event the watchdog polls from its own thread.
@@ -91,9 +104,10 @@ impl NcclComm {
             let _g = watchdog::begin("nccl_init");
             lib.init_rank(world, id, rank)?
         };
+        let side = cuda.create_non_blocking_stream()?;
         static OWNERS: AtomicU64 = AtomicU64::new(1);
         let owner = OWNERS.fetch_add(1, Ordering::Relaxed);
-        Ok(NcclComm { lib, cuda, comm, rank, world, local_rank, gpu, owner, host })
+        Ok(NcclComm { lib, cuda, comm, rank, world, local_rank, gpu, owner, host, side, deferred: AtomicBool::new(false) })
     }
 
     /// A communicator of one rank on GPU `gpu` (self-tests, benchmarks).
@@ -170,6 +184,16 @@ impl NcclComm {
         // the caller synchronises `stream` (or, on the default stream, see the module doc).
         self.launch("all_gather", stream, |c, st| unsafe { self.lib.all_gather(s, r, n, dtype, c, st) })
     }
+
+    /// All-gather on the communication stream with the deferred reductions' ordering (the
+    /// self-test's proof of that ordering: out of place, so a read too early would show).
+    pub(crate) fn all_gather_deferred(&self, input: &Tensor, output: &mut Tensor) -> Result<()> {
+        self.cuda.set_device(self.gpu)?;
+        self.cuda.order_after(self.side, DEFAULT_STREAM)?;
+        self.all_gather_on(input, output, self.side)?;
+        self.deferred.store(true, Ordering::Release);
+        Ok(())
+    }
 }
 
 impl Drop for NcclComm {
@@ -177,9 +201,11 @@ impl Drop for NcclComm {
         let _g = watchdog::begin("nccl_destroy");
         // Wait for queued collectives before the communicator goes; failures here can only be
         // reported, not handled.
-        if let Err(e) = self.cuda.set_device(self.gpu).and_then(|_| self.cuda.synchronize(DEFAULT_STREAM)) {
+        let synced = self.cuda.set_device(self.gpu).and_then(|_| self.cuda.synchronize(DEFAULT_STREAM)).and_then(|_| self.cuda.synchronize(self.side));
+        if let Err(e) = synced {
             eprintln!("rank {}: {e:#}", self.rank);
         }
+        self.cuda.destroy_stream(self.side);
         if let Some(w) = watchdog::global() {
             w.forget(self.owner);
         }
@@ -224,6 +250,32 @@ impl Communicator for NcclComm {
         // SAFETY: `s.buf` is contiguous on this GPU; stream order keeps it valid (module doc).
         self.launch(op, DEFAULT_STREAM, |c, st| unsafe { self.lib.all_reduce(p, p, n, dtype, c, st) })?;
         s.finish(op, t)
+    }
+
+    fn all_reduce_sum_deferred(&self, t: &mut Tensor) -> Result<()> {
+        let op = "all_reduce";
+        // Only a buffer NCCL can use in place goes to the side stream: a staged copy would be
+        // freed (and its result copied back) on the default stream while NCCL still works on it.
+        let in_place = t.device() == self.device() && t.is_contiguous() && nccl_dtype(t.kind()).is_some();
+        if !in_place || t.numel() == 0 {
+            return self.all_reduce_sum(t);
+        }
+        let (p, n, dtype) = (t.data_ptr(), t.numel(), nccl_dtype(t.kind()).unwrap_or_default());
+        self.cuda.set_device(self.gpu)?;
+        self.cuda.order_after(self.side, DEFAULT_STREAM)?;
+        // SAFETY: `t` is contiguous on this GPU; the side stream starts after the kernels that
+        // wrote it, and the caller keeps its memory alive until `wait_deferred` (trait doc).
+        self.launch(op, self.side, |c, st| unsafe { self.lib.all_reduce(p, p, n, dtype, c, st) })?;
+        self.deferred.store(true, Ordering::Release);
+        Ok(())
+    }
+
+    fn wait_deferred(&self) -> Result<()> {
+        if self.deferred.swap(false, Ordering::AcqRel) {
+            self.cuda.set_device(self.gpu)?;
+            self.cuda.order_after(DEFAULT_STREAM, self.side)?;
+        }
+        Ok(())
     }
 
     fn reduce_scatter_sum(&self, input: &Tensor, output: &mut Tensor) -> Result<()> {

@@ -13,6 +13,10 @@
 //! and is then set, once, to the order in which the buckets became ready on rank 0 in that
 //! pass, so from the second pass on the launches follow backward (the flat layout sorts
 //! parameters by name, which backward does not follow).
+//!
+//! The launches are deferred ([`Communicator::all_reduce_sum_deferred`]): with NCCL they run on
+//! a communication stream beside backward's kernels instead of queueing between them, and
+//! [`Pass::finish`] orders the optimizer after them.
 
 use super::buckets::{bucket_ranges, flat_view, reduce_bucket};
 use super::Communicator;
@@ -183,7 +187,7 @@ impl Pass<'_> {
         let (plan, order) = (&self.reducer.plan, &self.reducer.order);
         while self.next < order.len() && (all || self.ready[order[self.next]]) {
             let b = order[self.next];
-            reduce_bucket(self.comm, &self.flat1, b, &plan.ranges[b], plan.buckets())?;
+            reduce_bucket(self.comm, &self.flat1, b, &plan.ranges[b], plan.buckets(), true)?;
             if !all {
                 self.during_backward += 1;
             }
@@ -199,6 +203,8 @@ impl Pass<'_> {
             return Err(e.context("reducing gradients during backward"));
         }
         self.launch(true)?;
+        // The optimizer's kernels read the sums: order them after the communication stream.
+        self.comm.wait_deferred()?;
         let report = PassReport { during_backward: self.during_backward, buckets: self.reducer.plan.buckets() };
         Ok((self.completion, report))
     }

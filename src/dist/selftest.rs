@@ -37,6 +37,13 @@ pub fn check_collectives(comm: &dyn Communicator, device: Device) -> Result<Stri
         comm.all_reduce_sum(&mut t)?;
         expect_equal(&format!("all_reduce {kind:?}"), &t, &(&base * w + scale * tri))?;
     }
+    // The deferred all-reduce (gradient buckets during backward) gives the same sums once
+    // waited for; a strided view takes its blocking fallback.
+    let base = Tensor::f_arange(1000, opt(Kind::Float))?;
+    let mut t = &base + 1000 * r;
+    comm.all_reduce_sum_deferred(&mut t)?;
+    comm.wait_deferred()?;
+    expect_equal("all_reduce_sum_deferred", &t, &(&base * w + 1000 * tri))?;
     // A non-contiguous view is reduced through a staged copy and written back into place.
     let grid = Tensor::f_zeros([4, 3], opt(Kind::Float))?.f_add_scalar(r + 1)?;
     let mut col = grid.f_narrow(1, 1, 1)?;
@@ -157,6 +164,20 @@ pub fn nccl_self_test() -> Result<String> {
     report.push(format!(
         "stream ordering: correct ({n} f32 all-gathered behind a {chain_ms:.0} ms kernel chain; host queued everything in {queued_ms:.1} ms)"
     ));
+
+    // The same through the communication stream of the deferred reductions: it must wait for
+    // the producer, and the kernel after `wait_deferred` for it.
+    let src3 = Tensor::f_full([n], -1.0, (Kind::Float, gpu))?;
+    let mut dst3 = Tensor::f_full([n], -2.0, (Kind::Float, gpu))?;
+    tch::Cuda::synchronize(0);
+    src3.shallow_clone().f_copy_(&slow_producer(chain)?)?;
+    comm.all_gather_deferred(&src3, &mut dst3)?;
+    comm.wait_deferred()?;
+    let doubled3 = dst3.f_mul_scalar(2.0)?;
+    tch::Cuda::synchronize(0);
+    expect_equal("side-stream ordering: NCCL read the producer's output", &dst3, &src3)?;
+    expect_equal("side-stream ordering: the kernel after wait_deferred read NCCL's output", &doubled3, &src3.f_mul_scalar(2.0)?)?;
+    report.push("communication stream (deferred reductions): ordered after the producer and before the next kernel".into());
 
     // Negative control on a non-blocking stream.
     let side = rt.create_non_blocking_stream()?;
