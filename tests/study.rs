@@ -1,6 +1,7 @@
 //! `pwm study` end to end at a tiny scale: a two-cell, one-seed grid (forecasting on / off)
 //! through the binary, interrupted after its first cell and resumed; the resumed run reuses the
-//! finished cell untouched and writes the table (Markdown + JSON) and both plots.
+//! finished cell untouched and writes the table (Markdown + JSON) and both plots. A grid with
+//! a cell that cannot run fails before training anything.
 
 mod common;
 use common::*;
@@ -37,16 +38,24 @@ pretrain = ["short"]
         finetune = repo_file("configs/debug/finetune_nuscenes.toml").display(),
     );
     std::fs::write(&file, spec).unwrap();
-    let study = |extra: &[&str]| {
+    let run = |extra: &[&str]| {
         let mut args = vec!["study".to_string(), file.display().to_string(), "--out".into(), out.display().to_string()];
         for s in extra {
             args.extend(["--set".to_string(), s.to_string()]);
         }
         let o = pwm().args(&args).output().unwrap();
-        let t = text(&o);
-        assert!(o.status.success(), "pwm study failed:\n{t}");
+        (o.status.success(), text(&o))
+    };
+    let study = |extra: &[&str]| {
+        let (ok, t) = run(extra);
+        assert!(ok, "pwm study failed:\n{t}");
         t
     };
+    // A cell that cannot run (its forecast horizon needs frames the clips do not have) stops
+    // the study before anything is trained, naming the cell.
+    let (ok, bad) = run(&["grid.horizon=[2, 0, 40]"]);
+    assert!(!ok && bad.contains("study cell h40-"), "{bad}");
+    assert!(!out.join("cells").exists() && !out.join("pretrain").exists(), "nothing trained before the check");
     let first = study(&["study.stop_after_cells=1"]);
     assert!(first.contains("stopped before the end"), "{first}");
     let cells = out.join("cells");

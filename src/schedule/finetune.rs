@@ -104,8 +104,35 @@ pub fn planning_losses(planner: &PlannerModel, pb: &PlanningBatch, sched: &Finet
     Ok(PlanningLosses { total, parts, waypoints_BMO: wp })
 }
 
+/// A fine-tuning config checked against its shards, before any model is built.
+struct Resolved {
+    dataset: Arc<ShardDataset>,
+    text: Arc<TextTokenizer>,
+    n_train: u64,
+    data: FinetuneData,
+    model_cfg: PhiConfig,
+    builder: Arc<ExampleBuilder>,
+}
+
 impl FinetuneTask {
     pub fn new(cfg: &mut Config, at: Placement) -> Result<Self> {
+        let Resolved { dataset, text, n_train, data, model_cfg, builder } = Self::resolve(cfg)?;
+        let (vs, planner) = setup::seeded_var_store(cfg.run.seed, at, |root| PlannerModel::new(root, &model_cfg, &builder))?;
+        let (ds, b, t) = (Arc::clone(&dataset), Arc::clone(&builder), Arc::clone(&text));
+        let seed = cfg.run.seed;
+        let sample = Arc::new(move |i: u64, pos: u64| b.build(&ds.get(i)?, i, b.train_current(splitmix64(seed ^ pos)), &t));
+        let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank: at.rank, world: at.world, prefetch: data.prefetch };
+        let loader = Loader::new(spec, sample)?;
+        Ok(Self { vs, planner, builder, text, dataset, loader, n_train, device: at.device })
+    }
+
+    /// Every check `new` makes of `cfg` against its shards (keys, data, sequence length), without
+    /// building the model: `pwm study` checks all its cells before it trains the first.
+    pub fn check(cfg: &mut Config) -> Result<()> {
+        Self::resolve(cfg).map(drop)
+    }
+
+    fn resolve(cfg: &mut Config) -> Result<Resolved> {
         let file = cfg.source.display().to_string();
         let data: FinetuneData = cfg.section("data")?;
         let sched: FinetuneSchedule = cfg.section("schedule")?;
@@ -125,14 +152,7 @@ impl FinetuneTask {
         cfg.resolve_section("model", &model_cfg)?;
         cfg.resolve_section("data", &data)?;
         cfg.resolve_section("schedule", &sched)?;
-
-        let (vs, planner) = setup::seeded_var_store(cfg.run.seed, at, |root| PlannerModel::new(root, &model_cfg, &builder))?;
-        let (ds, b, t) = (Arc::clone(&dataset), Arc::clone(&builder), Arc::clone(&text));
-        let seed = cfg.run.seed;
-        let sample = Arc::new(move |i: u64, pos: u64| b.build(&ds.get(i)?, i, b.train_current(splitmix64(seed ^ pos)), &t));
-        let spec = LoaderSpec { len: n_train, seed, shuffle: true, batch: cfg.train.batch_size, rank: at.rank, world: at.world, prefetch: data.prefetch };
-        let loader = Loader::new(spec, sample)?;
-        Ok(Self { vs, planner, builder, text, dataset, loader, n_train, device: at.device })
+        Ok(Resolved { dataset, text, n_train, data, model_cfg, builder })
     }
 
     /// The losses of a collated batch under this run's schedule.

@@ -55,6 +55,7 @@ pub fn run(file: &Path, sets: &[String], out: &Path) -> Result<StudyOutcome> {
         ensure_shards(&s.eval_shards, &s.eval_tokenize_config, &held_out_tokenize_sets(&s.shards, &s.eval_tokenize_set), "study.eval_shards")?;
     }
     let cells = cfg.cells();
+    check_cells(&cfg, &cells, out)?;
     let (mut ran, mut reused, mut results) = (0, 0, Vec::new());
     for cell in &cells {
         for seed in 0..cfg.study.seeds {
@@ -124,10 +125,19 @@ fn pretraining(cfg: &StudyConfig, level: &str, seed: u64, out: &Path) -> Result<
     Ok(Some(dir))
 }
 
-/// Trains (or resumes) and evaluates one (cell, seed).
-fn run_cell(cfg: &StudyConfig, cell: &CellSpec, seed: u64, out: &Path, dir: &Path) -> Result<CellResult> {
-    let t0 = std::time::Instant::now();
-    let init = pretraining(cfg, &cell.pretrain, seed, out)?;
+/// Checks every cell's fine-tuning config against the shards (sequence lengths, keys, data)
+/// before any is trained, so a bad cell of a long grid fails in the first second, not hours in.
+fn check_cells(cfg: &StudyConfig, cells: &[CellSpec], out: &Path) -> Result<()> {
+    for cell in cells {
+        let init = (cell.pretrain != "none" && cfg.study.pretrain_steps.contains_key(&cell.pretrain)).then(|| out.join("pretrain").join(format!("{}-seed0", cell.pretrain)));
+        let mut ft = finetune_config(cfg, cell, 0, init.as_deref())?;
+        crate::schedule::finetune::FinetuneTask::check(&mut ft).with_context(|| format!("study cell {}", cell.id()))?;
+    }
+    Ok(())
+}
+
+/// The fine-tuning config of one (cell, seed), starting from the pretraining run `init`.
+fn finetune_config(cfg: &StudyConfig, cell: &CellSpec, seed: u64, init: Option<&Path>) -> Result<Config> {
     let s = &cfg.study;
     let mut sets = s.finetune_set.clone();
     sets.extend([
@@ -140,9 +150,17 @@ fn run_cell(cfg: &StudyConfig, cell: &CellSpec, seed: u64, out: &Path, dir: &Pat
         format!("run.device={}", s.device),
     ]);
     sets.extend(cell.finetune_sets());
+    Config::load(&s.finetune_config, &sets)
+}
+
+/// Trains (or resumes) and evaluates one (cell, seed).
+fn run_cell(cfg: &StudyConfig, cell: &CellSpec, seed: u64, out: &Path, dir: &Path) -> Result<CellResult> {
+    let t0 = std::time::Instant::now();
+    let init = pretraining(cfg, &cell.pretrain, seed, out)?;
+    let s = &cfg.study;
     let run_dir = dir.join("run");
     println!("study: cell {} seed {seed} -> {}", cell.id(), run_dir.display());
-    crate::schedule::train(Config::load(&s.finetune_config, &sets)?, &run_dir, &SingleProcess)?;
+    crate::schedule::train(finetune_config(cfg, cell, seed, init.as_deref())?, &run_dir, &SingleProcess)?;
     let opts = EvalOptions { pictures: 0, mlp_scenes: 0, shards: s.eval_shards.display().to_string(), device: s.device, batch_size: s.eval_batch_size, ..Default::default() };
     let (clips, constant_velocity) = clip_scores(&run_dir, &opts)?;
     Ok(CellResult { spec: cell.clone(), seed, clips, constant_velocity, seconds: t0.elapsed().as_secs_f64() })
