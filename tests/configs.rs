@@ -59,6 +59,17 @@ fn shipped_configs_parse_and_their_sections_type_check() {
     let held_out = Config::load(&root.join(&grid.study.eval_tokenize_config["configs/".len()..]), &[]).unwrap();
     let data: pwm::tokenize::TokenizeConfig = held_out.section("data").unwrap();
     assert_eq!(data.synth.scenario, pwm::world::ScenarioMode::Anticipation);
+    // The smallest grid (the three claims) is a subset of the CPU grid with the same settings,
+    // so that one output folder serves both (a cell is found again by its id alone).
+    let claims = pwm::study::grid::StudyConfig::load(&root.join("study/grids/cpu-claims.toml"), &[]).unwrap();
+    let (a, b) = (&claims.study, &grid.study);
+    assert_eq!((&a.shards, &a.eval_shards, &a.pretrain_config, &a.pretrain_set), (&b.shards, &b.eval_shards, &b.pretrain_config, &b.pretrain_set));
+    assert_eq!((&a.finetune_config, &a.finetune_set, a.finetune_steps, a.eval_clips), (&b.finetune_config, &b.finetune_set, b.finetune_steps, b.eval_clips));
+    assert_eq!(a.pretrain_steps.get("full"), b.pretrain_steps.get("full"));
+    let ids = |g: &pwm::study::grid::StudyConfig| g.cells().iter().map(|c| c.id()).collect::<Vec<_>>();
+    let all = ids(&grid);
+    assert_eq!(claims.cells().len(), 4);
+    assert!(ids(&claims).iter().all(|id| all.contains(id)), "{:?} not all in {all:?}", ids(&claims));
 }
 
 /// The paper's headline rows (docs/PAPER-READINGS.md): nuScenes without and with ego status
