@@ -4,9 +4,11 @@
 #   benches/gpu/prepare.sh && <device run with carry [".device"]> bash benches/gpu/<script>.sh
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
-cargo build --release --no-default-features
+cargo build --release --no-default-features --bin pwm --example dist_selftest
 mkdir -p .device
 cp target/release/pwm .device/pwm
-strip .device/pwm 2>/dev/null || true
+# The NCCL self-test on one GPU (stream-ordering proofs), which round4.sh runs first.
+cp target/release/examples/dist_selftest .device/dist_selftest
+strip .device/pwm .device/dist_selftest 2>/dev/null || true
 ldd .device/pwm | grep libtorch_cuda.so >/dev/null || { echo "the binary does not link libtorch_cuda.so: it would run on the CPU there" >&2; exit 1; }
 ls -la .device
