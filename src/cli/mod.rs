@@ -117,9 +117,9 @@ pub enum Command {
         /// Output directory of the demo run.
         #[arg(long, default_value = "checkpoints/demo")]
         out: PathBuf,
-        /// `cpu`: the debug configs on a CPU (minutes on two cores). `gpu`: configs/small on
-        /// one GPU within one 10-minute call, with all three of the paper's claims tested on a
-        /// 510-scene held-out split.
+        /// `cpu`: the debug configs on a CPU (minutes on two cores), the claims tested on 48
+        /// held-out scenes. `gpu`: configs/small on one GPU within one 10-minute call, the
+        /// claims tested on a 510-scene held-out split.
         #[arg(long, value_enum, default_value = "cpu")]
         scale: demo::scale::Scale,
         /// Where every stage runs (`cpu`, `cuda`, `cuda:N`; default: `cpu` at the CPU scale,

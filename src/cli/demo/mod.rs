@@ -56,8 +56,8 @@ fn train(e: Embedded, run_dir: &Path, sets: &[String]) -> Result<BTreeMap<String
 struct Finetunings {
     with: PathBuf,
     without: PathBuf,
-    /// Cross-entropy instead of the DFL, and from scratch instead of from pretraining (the GPU
-    /// scale only).
+    /// Cross-entropy instead of the DFL, and from scratch instead of from pretraining (when the
+    /// scale's plan has `all_claims`).
     ce: Option<PathBuf>,
     scratch: Option<PathBuf>,
 }
@@ -212,9 +212,8 @@ struct RunScores {
 
 /// The paper's three claims, each with its verdict in this run, paired over the held-out
 /// scenes: forecasting on the runs with and without it; DFL against CE and pretraining against
-/// none on the CE and from-scratch runs when the scale makes them (the GPU scale). The CPU scale
-/// does not: each would be another fine-tuning as long as the two it makes, half again its
-/// time, so its report says they were not tested and points to `pwm study`, which runs them.
+/// none on the CE and from-scratch runs (both scales make them; a plan without them reports
+/// those claims as not tested and points to `pwm study`).
 fn paper_claims(runs: &Finetunings, opts: &EvalOptions) -> Result<Claims> {
     let (with, constant_velocity) = clip_scores(&runs.with, opts)?;
     let scores = |dir: &Option<PathBuf>| -> Result<Option<Vec<ClipScore>>> { dir.as_ref().map(|d| clip_scores(d, opts).map(|s| s.0)).transpose() };

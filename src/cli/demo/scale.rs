@@ -2,12 +2,12 @@
 //! and the command line put on it.
 //!
 //! - `cpu` (`pwm demo`): the debug configs with the overrides the demo has always used, sized
-//!   for two CPU cores within ten minutes; forecasting is its one ablation, scored on the last
-//!   48 clips of the training shards.
+//!   for two CPU cores (about 16 minutes there); it fine-tunes with forecasting, with it off, with
+//!   cross-entropy and from scratch, so that all three of the paper's claims are tested, every
+//!   run scored on the last 48 clips of the training shards.
 //! - `gpu` (`pwm demo --scale gpu`): configs/small (the small GPU study grid's model on the study
-//!   world's 64 × 112 frames at 4 Hz), sized for one 10-minute call on one H100; it also
-//!   fine-tunes with cross-entropy and from scratch, so that all three of the paper's claims are
-//!   tested, every run scored on the study's held-out anticipation split (510 scenes).
+//!   world's 64 × 112 frames at 4 Hz), sized for one 10-minute call on one H100; the same four
+//!   fine-tunings, every run scored on the study's held-out anticipation split (510 scenes).
 //!
 //! `--set STAGE:KEY=VALUE` (hidden) overrides one stage's config after the scale's overrides:
 //! `--set pretrain:train.steps=5` times a few steps of a stage on the CPU.
@@ -71,8 +71,10 @@ pub struct Plan {
     user_sets: Vec<(String, String)>,
 }
 
-/// Scenes of the CPU demo's world and fine-tuning steps: sized so that the whole demo stays well
-/// inside ten minutes on two CPU cores.
+/// Scenes of the CPU demo's world and fine-tuning steps. Each fine-tuning step takes about
+/// 0.14 s on two CPU cores, so the four fine-tunings make the demo about 16 minutes there
+/// (measured 2026-12-17). 750 steps would fit in ten minutes, but then the planner fell behind
+/// constant velocity (L2 1.12 against 0.99 m on the 48 held-out scenes), so the steps stay.
 const CPU_SCENES: usize = 600;
 const CPU_FINETUNE_STEPS: usize = 1500;
 
@@ -92,7 +94,8 @@ impl Plan {
                 pretrain: embedded!("configs/debug/pretrain.toml"),
                 finetune: embedded!("configs/debug/finetune_nuscenes.toml"),
                 held_out: None,
-                all_claims: false,
+                // The CE and from-scratch fine-tunings make the report test all three claims.
+                all_claims: true,
                 eval_batch_size: 1,
                 run_suffix: "debug",
                 scale_sets: vec![
@@ -248,7 +251,7 @@ mod tests {
     #[test]
     fn the_cpu_scale_is_the_demo_of_before_and_stage_sets_are_checked() {
         let plan = Plan::new(Scale::Cpu, None, &["pretrain:train.steps=30".into()]).unwrap();
-        assert_eq!((plan.device, plan.held_out.is_none(), plan.all_claims), (DeviceSetting::Cpu, true, false));
+        assert_eq!((plan.device, plan.held_out.is_none(), plan.all_claims), (DeviceSetting::Cpu, true, true));
         let pre = parsed(&plan, plan.pretrain, "pretrain");
         // The command line's override comes after the scale's 100 steps.
         assert_eq!(pre.train.steps, 30);
