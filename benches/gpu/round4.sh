@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # One device call for what no lease has measured yet (issue 19 items 2-5, issue 16 item 5), in
 # order of what must not be lost if the call is cut short:
-#   A. the fused kernels' GPU test and A/B, the prefix-attention agreement check and timing, the
-#      checkpoint stall (sync vs async), and the fine-tuning step: fused / unfused, prefix
-#      attention, gradient reduction during backward;
+#   A. the NCCL and fused-kernel GPU tests; the fine-tuning step fused / unfused / prefix
+#      attention (what decides the defaults); the kernel and attention A/Bs; gradient reduction
+#      during backward; the eager PyTorch step for the same shapes; the checkpoint stall. Every
+#      step is capped to the time the call has left (TOTAL_S), so a short lease keeps the first;
 #   B. the small GPU study grid with the rest of the call (resumable: every finished cell's
 #      result.json comes back in study.tgz).
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/fused_ops", ".device/dist_selftest", ".device/shards"]> bash benches/gpu/round4.sh
@@ -16,22 +17,28 @@ R="$OUT/results.jsonl"; : >>"$R"
 COMMIT="$("$PWM" env --json | "$PYTHON" -c 'import json,sys; print(json.load(sys.stdin)["pwm"])')"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/nvidia-smi.txt"
 # json lines of a command go to $R tagged with the command; its stderr tail to logs.txt.
-run() { local lim="$1"; shift; echo "== $*"; timeout --kill-after=5 "$lim" "$@" 2>"/tmp/err.txt" | grep '^{' | "$PYTHON" -c '
+# `run LIMIT CMD...`: each step gets at most LIMIT seconds and never more than the call has left
+# (TOTAL minus a 20 s margin for packing up), and is skipped when under 15 s remain.
+left() { echo $((TOTAL - (SECONDS - START) - 20)); }
+run() { local lim="$1"; shift; local l; l="$(left)"; [ "$l" -lt "$lim" ] && lim="$l"
+  [ "$lim" -lt 15 ] && { echo "== skipped (time): $*" | tee -a "$OUT/logs.txt"; return; }
+  echo "== $*"; timeout --kill-after=5 "$lim" "$@" 2>"/tmp/err.txt" | grep '^{' | "$PYTHON" -c '
 import json, sys
 cmd, commit = sys.argv[1], sys.argv[2]
 for l in sys.stdin:
     d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R"; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; tail -6 /tmp/err.txt; } >>"$OUT/logs.txt"; }
 # NCCL on one GPU, with the stream-ordering proofs (default stream and the communication stream
 # of the deferred bucket reductions).
-[ -x .device/dist_selftest ] && { timeout 90 .device/dist_selftest nccl 2>&1 | tail -12 | tee "$OUT/nccl_selftest.txt"; }
+[ -x .device/dist_selftest ] && { timeout 60 .device/dist_selftest nccl 2>&1 | tail -12 | tee "$OUT/nccl_selftest.txt"; }
 [ -x .device/fused_ops ] && { timeout 60 .device/fused_ops --nocapture 2>&1 | tail -25 | tee "$OUT/fused_test.txt"; }
-run 60 "$PWM" bench fused --device cuda
-run 60 "$PWM" bench attention --device cuda
-run 120 "$PWM" bench checkpoint --device cuda --size paper --steps 2
 run 60 "$PWM" bench train --device cuda --size paper --steps 10
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --unfused
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention prefix
+run 60 "$PWM" bench fused --device cuda
+run 60 "$PWM" bench attention --device cuda
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --grad-reduce overlap
+run 90 "$PYTHON" benches/reference/pwm_reference.py train --device cuda --size paper --commit "$COMMIT"
+run 120 "$PWM" bench checkpoint --device cuda --size paper --steps 2
 LEFT=$((TOTAL - (SECONDS - START) - 25))
 echo "== study with ${LEFT} s left" | tee -a "$OUT/logs.txt"
 if [ "$LEFT" -gt 60 ]; then
