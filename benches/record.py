@@ -106,7 +106,13 @@ def kind(d):
     (+ --attention flex: FlexAttention with the PWM BlockMask); for forecast / plan, "torch compile"
     (a StaticCache with the decode steps as CUDA graphs)."""
     if d.get("impl") != "torch":
-        return d.get("impl", "?")
+        # pwm's A/B switches make variants of their own, so that the headline row is the default
+        # configuration (fused kernels, masked SDPA, no gradient reduction).
+        cmd = d.get("command", "")
+        flags = [("unfused", "--unfused" in cmd),
+                 ("prefix", d.get("attention") == "prefix"),
+                 ("reduce " + str(d.get("grad_reduce")), d.get("grad_reduce") not in (None, "none"))]
+        return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
     flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),
              ("compile", bool(d.get("compiled")) or "--compile" in cmd),
@@ -169,13 +175,17 @@ def render():
             for run in reversed(runs):
                 if latest("pwm", run) and latest("torch", run):
                     p = latest("pwm", run)
-                    refs = {k: latest(k, run) for k in variants}
+                    # An anchor this run did not measure keeps its latest line from an earlier
+                    # run, dated in its label.
+                    refs = {k: latest(k, run) or latest(k) for k in variants}
                     break
             ref = p or next((d for d in refs.values() if d), None)
             if ref is None:
                 continue
             for k in variants:
                 other, note = refs[k], KIND_NOTES.get(k, f" ({k})" if k != "torch" else "")
+                if other is not None and p is not None and other.get("date") != p.get("date"):
+                    note = (note[:-1] + f", {other.get('date')})") if note else f" ({other.get('date')})"
                 if other is None and k != "torch":
                     continue
                 for field, label, scale in METRICS.get(bench, [("step_ms", "step ms", 1)]):

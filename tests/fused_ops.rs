@@ -70,38 +70,54 @@ fn qk_norm_rotary_rejects_bad_inputs_with_a_message() {
     assert!(fused_ops::qk_norm_rotary(&x, &w, &w, &cs, &cs, 1e-5, 4, 4).is_ok());
 }
 
+/// Logits of a tiny seeded model on a fixed batch, and the gradients of two LayerNorm
+/// parameters, with `model.fused_kernels` set to `fused`.
+fn tiny_model_outputs(device: Device, fused: bool) -> (Tensor, Vec<Tensor>) {
+    let cfg = pwm::model::PhiConfig { vocab_size: 50, hidden_size: 64, num_layers: 2, num_heads: 4, intermediate_size: 128, rotary_dim: 8, max_position_embeddings: 32, fused_kernels: fused, ..pwm::model::PhiConfig::paper() };
+    let names = ["model.layers.0.self_attn.q_layernorm.weight", "model.layers.1.self_attn.k_layernorm.bias"];
+    tch::manual_seed(5);
+    let vs = tch::nn::VarStore::new(device);
+    let phi = pwm::model::phi::Phi::new(&vs.root(), &cfg).unwrap();
+    let vars = vs.variables();
+    // Move the LayerNorms off their identity init (weight 1, bias 0), the same way both times:
+    // in name order, because `variables()` is a HashMap whose iteration order differs from one
+    // map to the next (walking it directly gave the two models different noise, a 0.79 logit
+    // gap on the first H100 run that was the test's, not the kernels').
+    let mut norms: Vec<&String> = vars.keys().filter(|n| n.contains("layernorm")).collect();
+    norms.sort();
+    tch::no_grad(|| {
+        for name in norms {
+            let mut t = vars[name].shallow_clone();
+            let noise = Tensor::randn(t.size(), (Kind::Float, device)) * 0.3;
+            let _ = t.f_add_(&noise).unwrap();
+        }
+    });
+    let ids = Tensor::from_slice(&[1i64, 4, 9, 2, 7, 3, 8, 5, 6, 11]).view([2, 5]).to(device);
+    let logits = phi.forward(&ids, None).unwrap();
+    let loss = logits.square().mean(Kind::Float);
+    let params: Vec<&Tensor> = names.iter().map(|n| vars.get(*n).unwrap_or_else(|| panic!("no {n}"))).collect();
+    let grads = Tensor::run_backward(&[&loss], &params, false, false);
+    (logits.detach(), grads)
+}
+
+fn assert_same_outputs(a: &(Tensor, Vec<Tensor>), b: &(Tensor, Vec<Tensor>), what: &str) {
+    assert!(a.0.allclose(&b.0, 1e-4, 1e-4, false), "{what}: logits differ by {}", (&a.0 - &b.0).abs().max().double_value(&[]));
+    for (i, (f, u)) in a.1.iter().zip(&b.1).enumerate() {
+        assert!(f.allclose(u, 1e-4, 1e-4, false), "{what}: gradient {i} differs by {}", (f - u).abs().max().double_value(&[]));
+    }
+}
+
+/// Runs everywhere: the comparison below is only meaningful if building the model twice gives
+/// the same model, which is what this checks (on the CPU, where runs are deterministic).
+#[test]
+fn the_tiny_model_is_rebuilt_identically() {
+    let first = tiny_model_outputs(Device::Cpu, false);
+    let second = tiny_model_outputs(Device::Cpu, false);
+    assert_same_outputs(&first, &second, "two unfused builds on the CPU");
+}
+
 #[test]
 fn a_model_with_fused_kernels_matches_one_without() {
     let Some(device) = gpu() else { return };
-    let cfg = pwm::model::PhiConfig { vocab_size: 50, hidden_size: 64, num_layers: 2, num_heads: 4, intermediate_size: 128, rotary_dim: 8, max_position_embeddings: 32, ..pwm::model::PhiConfig::paper() };
-    let names = ["model.layers.0.self_attn.q_layernorm.weight", "model.layers.1.self_attn.k_layernorm.bias"];
-    let run = |fused: bool| {
-        let cfg = pwm::model::PhiConfig { fused_kernels: fused, ..cfg.clone() };
-        tch::manual_seed(5);
-        let vs = tch::nn::VarStore::new(device);
-        let phi = pwm::model::phi::Phi::new(&vs.root(), &cfg).unwrap();
-        let vars = vs.variables();
-        // Move the LayerNorms off their identity init (weight 1, bias 0), the same way both times.
-        tch::no_grad(|| {
-            for (name, t) in &vars {
-                if name.contains("layernorm") {
-                    let mut t = t.shallow_clone();
-                    let noise = Tensor::randn(t.size(), (Kind::Float, device)) * 0.3;
-                    let _ = t.f_add_(&noise).unwrap();
-                }
-            }
-        });
-        let ids = Tensor::from_slice(&[1i64, 4, 9, 2, 7, 3, 8, 5, 6, 11]).view([2, 5]).to(device);
-        let logits = phi.forward(&ids, None).unwrap();
-        let loss = logits.square().mean(Kind::Float);
-        let params: Vec<&Tensor> = names.iter().map(|n| vars.get(*n).unwrap_or_else(|| panic!("no {n}"))).collect();
-        let grads = Tensor::run_backward(&[&loss], &params, false, false);
-        (logits.detach(), grads)
-    };
-    let (fl, fg) = run(true);
-    let (ul, ug) = run(false);
-    assert!(fl.allclose(&ul, 1e-4, 1e-4, false), "logits differ by {}", (&fl - &ul).abs().max().double_value(&[]));
-    for ((f, u), n) in fg.iter().zip(&ug).zip(names) {
-        assert!(f.allclose(u, 1e-4, 1e-4, false), "the gradient of {n} differs by {}", (f - u).abs().max().double_value(&[]));
-    }
+    assert_same_outputs(&tiny_model_outputs(device, true), &tiny_model_outputs(device, false), "fused vs unfused");
 }

@@ -144,7 +144,10 @@ impl AsyncSaver {
     fn host_buffer(&self, like: &Tensor) -> Result<Tensor> {
         let host = Tensor::f_empty(like.size(), (like.kind(), Device::Cpu))?;
         Ok(match self.pin_for {
-            Some(dev) => host.f_pin_memory(dev)?,
+            // `_pin_memory`, not `pin_memory`: tch always passes the device argument, which
+            // libtorch 2.11's `pin_memory` / `is_pinned` warn about once per tensor (hundreds of
+            // lines per save); the buffer is freshly allocated, so its is-pinned check is moot.
+            Some(dev) => host.f_internal_pin_memory(dev)?,
             None => host,
         })
     }

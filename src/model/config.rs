@@ -39,15 +39,16 @@ pub struct PhiConfig {
     pub fused_kernels: bool,
     /// How attention applies the PWM mask: `"mask"` (SDPA with the block mask) or `"prefix"`
     /// (causal flash + span lookahead, docs/ATTENTION.md). Not a model property, like
-    /// `fused_kernels`. Default `"mask"` until prefix has been measured faster on a GPU.
+    /// `fused_kernels`. Default `"mask"`: prefix is correct but slower on an H100 (docs/ATTENTION.md).
     pub attention: AttentionKernel,
 }
 
-/// Default of `model.fused_kernels`: off until the kernels' GPU test (`tests/fused_ops.rs`,
-/// `pwm bench fused`) has passed on a GPU. They were written and built without one, and
-/// a training run should not be the first place a wrong gradient shows up. `pwm bench`
-/// runs them (unless `--unfused`), so that it can measure them.
-pub const FUSED_KERNELS_DEFAULT: bool = false;
+/// Default of `model.fused_kernels`: on. On one H100 (2026-12-23, benches/RESULTS.md) the
+/// kernels matched the composition they replace, output and gradients, fp32 and bf16, up to
+/// the paper's shapes (`tests/fused_ops.rs`, `pwm bench fused`), and made the paper-size
+/// fine-tuning step 1.28× faster (334 → 262 ms). Where they are not compiled in (no nvcc at
+/// build time) or on the CPU, the model runs the composition whatever this says.
+pub const FUSED_KERNELS_DEFAULT: bool = true;
 
 impl Default for PhiConfig {
     fn default() -> Self {
