@@ -12,3 +12,11 @@ OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 # its log in $W/last.log and printing its tail and exit status; $q quiets progress bars.
 q="--set logging.progress=false"
 step() { echo "== $*"; "$@" >"$W/last.log" 2>&1; local rc=$?; tail -2 "$W/last.log"; echo "rc=$rc"; }
+# `pack_study DIR`: a study folder's results into $OUT/study.tgz (every finished cell's
+# result.json, the runs' and the pretraining runs' jsonl logs, the table and plots; no
+# checkpoints), and table.md / table.json into $OUT when the grid completed.
+pack_study() {
+  local S="$1"
+  tar czf "$OUT/study.tgz" -C "$S" $(cd "$S" && find . \( -name result.json -o -name study.toml -o -name "table.*" -o -name "*.png" -o -name "*.jsonl" \) | grep -v checkpoints) 2>/dev/null
+  for f in table.md table.json; do [ -f "$S/$f" ] && cp "$S/$f" "$OUT/"; done
+}

@@ -46,7 +46,6 @@ if [ "$LEFT" -gt 60 ]; then
   timeout --kill-after=5 "$LEFT" "$PWM" study configs/study/grids/gpu.toml --out "$S" \
     --set study.shards=.device/shards/study --set study.eval_shards=.device/shards/study-anticipation >"$OUT/study-log.txt" 2>&1
   echo "study exit $?" >>"$OUT/study-log.txt"
-  tar czf "$OUT/study.tgz" -C "$S" $(cd "$S" && find . -name result.json -o -name study.toml -o -name "table.*" -o -name "*.png" | grep -v checkpoints) 2>/dev/null
-  for f in table.md table.json; do [ -f "$S/$f" ] && cp "$S/$f" "$OUT/"; done
+  pack_study "$S"
 fi
 ls -la "$OUT"

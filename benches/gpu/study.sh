@@ -15,6 +15,5 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/study
 timeout --kill-after=10 "${LIMIT_S:-540}" "$PWM" study configs/study/grids/gpu.toml --out "$S" \
   --set study.shards=.device/shards/study --set study.eval_shards=.device/shards/study-anticipation "$@" 2>&1 | tee -a "$OUT/study-log.txt" | grep -v "^\s*$" | tail -30
 echo "exit ${PIPESTATUS[0]}" | tee -a "$OUT/study-log.txt"
-tar czf "$OUT/study.tgz" -C "$S" $(cd "$S" && find . -name result.json -o -name study.toml -o -name "table.*" -o -name "*.png" -o -name "*.jsonl" -path "*run/*" | grep -v checkpoints) 2>/dev/null
-for f in table.md table.json; do [ -f "$S/$f" ] && cp "$S/$f" "$OUT/"; done
+pack_study "$S"
 ls -la "$OUT"
