@@ -38,7 +38,9 @@ run 60 "$PWM" bench fused --device cuda
 run 60 "$PWM" bench attention --device cuda
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --grad-reduce overlap
 run 90 "$PYTHON" benches/reference/pwm_reference.py train --device cuda --size paper --commit "$COMMIT"
-run 120 "$PWM" bench checkpoint --device cuda --size paper --steps 2
+run 60 "$PWM" bench train --device cuda --size paper --steps 3 --profile /tmp/pwm-profile
+# Two async saves (the first pins its buffers) and one sync save, about 38 s each on a lease's disk.
+run 150 "$PWM" bench checkpoint --device cuda --size paper --steps 1
 LEFT=$((TOTAL - (SECONDS - START) - 25))
 echo "== study with ${LEFT} s left" | tee -a "$OUT/logs.txt"
 if [ "$LEFT" -gt 60 ]; then

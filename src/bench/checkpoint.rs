@@ -5,8 +5,8 @@
 //! parameters, bf16 weights plus the fp32 master weights and both fp32 AdamW moments, about
 //! 21 GB): the model's variables adopted into a flat buffer, an AdamW over it, and
 //! [`crate::engine::state::payload`]'s files, saved through the run's [`CheckpointStore`].
-//! One line per mode: `sync` (the step loop waits for the whole save) and `async` (it waits for
-//! the snapshot into host memory only; `write_s` is when the background commit landed). The
+//! One line per mode, `async` first (it waits for the snapshot into host memory only; `write_s`
+//! is when the background commit landed), then `sync` (the step loop waits for the whole save). The
 //! first async save also pins its host buffers; `stall_s_first` and `stall_s` (the median
 //! of the later ones, which reuse them) report both. Each committed checkpoint is removed
 //! before the next save, so the disk holds at most two. The files go under `$TMPDIR`.
@@ -44,18 +44,6 @@ pub fn run(ctx: &Ctx) -> Result<()> {
     let fields = merge(ctx.base_fields(), json!({ "params": flat.numel(), "state_bytes": bytes, "saves": saves, "dir": scratch.path().display().to_string() }));
     let remove = |dir: &std::path::Path| std::fs::remove_dir_all(dir).with_context(|| format!("cannot remove {}", dir.display()));
 
-    // Synchronous: the step loop waits for the whole save.
-    let mut sync_s = Vec::new();
-    for step in 1..=saves {
-        ctx.sync();
-        let t0 = Instant::now();
-        let dir = store.save(&comm, request(step)?)?;
-        sync_s.push(t0.elapsed().as_secs_f64());
-        remove(&dir)?;
-    }
-    let s = median(&sync_s);
-    emit("checkpoint", &ctx.device_name, merge(fields.clone(), json!({ "mode": "sync", "stall_s": round(s, 3), "write_s": round(s, 3), "gb_per_s": round(bytes as f64 / s / 1e9, 3) })));
-
     // Asynchronous: the stall is the snapshot; the write goes on while "training" (here:
     // waiting) continues, and `finish` says when the commit landed.
     let mut saver = AsyncSaver::new(ctx.device);
@@ -70,7 +58,7 @@ pub fn run(ctx: &Ctx) -> Result<()> {
         remove(&dir)?;
     }
     let steady = median(&stalls[1..]);
-    emit("checkpoint", &ctx.device_name, merge(fields, json!({
+    emit("checkpoint", &ctx.device_name, merge(fields.clone(), json!({
         "mode": "async",
         "stall_s": round(steady, 3),
         "stall_s_first": round(stalls[0], 3),
@@ -78,5 +66,17 @@ pub fn run(ctx: &Ctx) -> Result<()> {
         "snapshot_gb_per_s": round(bytes as f64 / steady.max(1e-9) / 1e9, 3),
         "pinned": ctx.device.is_cuda(),
     })));
+    // Synchronous: the step loop waits for the whole save. Second, so that a call cut short
+    // (a paper-size save writes about 38 s to a lease's disk) has the asynchronous line.
+    let mut sync_s = Vec::new();
+    for step in 1..=saves {
+        ctx.sync();
+        let t0 = Instant::now();
+        let dir = store.save(&comm, request(step)?)?;
+        sync_s.push(t0.elapsed().as_secs_f64());
+        remove(&dir)?;
+    }
+    let s = median(&sync_s);
+    emit("checkpoint", &ctx.device_name, merge(fields, json!({ "mode": "sync", "stall_s": round(s, 3), "write_s": round(s, 3), "gb_per_s": round(bytes as f64 / s / 1e9, 3) })));
     Ok(())
 }

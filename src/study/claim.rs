@@ -49,8 +49,13 @@ pub struct Claim {
     /// L2 (m) and collision (%) of `better` minus `worse`.
     pub l2_diff: Option<Estimate>,
     pub collision_diff: Option<Estimate>,
-    /// Read off `l2_diff` (None: no finite paired values).
+    /// Read off `l2_diff` (None: no finite paired values): the claim's verdict.
     pub verdict: Option<Verdict>,
+    /// The same rule on `collision_diff`, reported beside it: the paper's own evidence for
+    /// forecasting is mostly collisions (its horizon-5 row has a worse L2 and fewer collisions
+    /// than horizon 0), so a study shows both rather than L2 alone.
+    #[serde(default)]
+    pub collision_verdict: Option<Verdict>,
 }
 
 /// Seeds × scenes tables of one metric for the two sides of a claim.
@@ -60,7 +65,15 @@ pub type Paired<'a> = (&'a [Vec<f64>], &'a [Vec<f64>]);
 pub fn check(claim: &str, better: &str, worse: &str, l2: Paired, collision: Paired, resamples: usize) -> Claim {
     let l2_diff = difference(l2.0, l2.1, resamples, 1);
     let collision_diff = difference(collision.0, collision.1, resamples, 1);
-    Claim { claim: claim.into(), better: better.into(), worse: worse.into(), verdict: l2_diff.as_ref().map(Verdict::of), l2_diff, collision_diff }
+    Claim {
+        claim: claim.into(),
+        better: better.into(),
+        worse: worse.into(),
+        verdict: l2_diff.as_ref().map(Verdict::of),
+        collision_verdict: collision_diff.as_ref().map(Verdict::of),
+        l2_diff,
+        collision_diff,
+    }
 }
 
 impl Claim {
@@ -76,8 +89,8 @@ impl Claim {
             Verdict::Inconclusive => "the interval contains 0",
         };
         let mut s = format!("**{}: {}** — ΔL2 ({} − {}) = {} m ({why})", self.claim, v.word(), self.better, self.worse, l2.show(3));
-        if let Some(c) = self.collision_diff {
-            let _ = write!(s, "; Δcollision = {} %", c.show(3));
+        if let (Some(c), Some(cv)) = (self.collision_diff, self.collision_verdict) {
+            let _ = write!(s, "; Δcollision = {} % (on collisions: {})", c.show(3), cv.word());
         }
         let _ = write!(s, "; {} paired values.", l2.n);
         s
@@ -103,7 +116,9 @@ mod tests {
 
     #[test]
     fn verdicts_follow_the_interval_of_the_paired_difference() {
-        let collision = (vec![vec![0.0; 40]], vec![vec![0.0; 40]]);
+        // Collisions: better has fewer on every scene, so that verdict is "held" throughout,
+        // independently of L2's.
+        let collision = (vec![vec![0.0; 40]], vec![vec![4.0; 40]]);
         let cases = [
             // better is 0.2 m lower on every scene: held.
             (sides(0.2, 0.05), Verdict::Held, "held"),
@@ -123,6 +138,8 @@ mod tests {
             let s = c.sentence();
             assert!(s.starts_with(&format!("**forecasting helps planning: {word}**")), "{s}");
             assert!(s.contains(&l2.show(3)) && s.contains("with − without") && s.contains("40 paired values"), "{s}");
+            assert_eq!(c.collision_verdict, Some(Verdict::Held));
+            assert!(s.contains("(on collisions: held)"), "{s}");
         }
         // Ragged or empty sides: no verdict, said so.
         let c = check("x", "a", "b", (&[vec![1.0, 2.0]], &[vec![1.0]]), (&[], &[]), 200);

@@ -114,13 +114,14 @@ pub fn markdown(rows: &[Row], claims: &[Claim]) -> String {
 
 /// One line per claim.
 pub fn claims_markdown(claims: &[Claim]) -> String {
-    let mut md = String::from("| claim | cells compared | ΔL2 (m) | Δcollision (%) | verdict |\n|---|---|---|---|---|\n");
+    let mut md = String::from("| claim | cells compared | ΔL2 (m) | Δcollision (%) | verdict | on collisions |\n|---|---|---|---|---|---|\n");
     for c in claims {
         let show = |e: &Option<Estimate>| e.map_or("–".into(), |e| e.show(3));
         let verdict = c.verdict.map_or("not measured", |v| v.word());
-        let _ = writeln!(md, "| {} | {} − {} | {} | {} | **{verdict}** |", c.claim, c.better, c.worse, show(&c.l2_diff), show(&c.collision_diff));
+        let on_collisions = c.collision_verdict.map_or("not measured", |v| v.word());
+        let _ = writeln!(md, "| {} | {} − {} | {} | {} | **{verdict}** | {on_collisions} |", c.claim, c.better, c.worse, show(&c.l2_diff), show(&c.collision_diff));
     }
-    md.push_str("\nΔ = first cell minus second, paired over the same seeds and scenes; a claim holds when the whole 95 % interval of ΔL2 is below 0, is not held when it is above 0, and is inconclusive when it contains 0.\n");
+    md.push_str("\nΔ = first cell minus second, paired over the same seeds and scenes; a claim holds when the whole 95 % interval of ΔL2 is below 0, is not held when it is above 0, and is inconclusive when it contains 0; the last column reads Δcollision by the same rule.\n");
     md
 }
 
