@@ -76,10 +76,22 @@ pretrain = ["short"]
     let ids = |v: &serde_json::Value| v["clips"].as_array().unwrap().iter().map(|c| c["clip"].as_u64().unwrap()).collect::<Vec<_>>();
     assert_eq!(ids(&b), ids(&r));
     assert!(b["clips"][0]["forecast_psnr_db"].as_f64().unwrap() > 0.0);
+    // Where the action queries attend: shares over the sequence's parts that sum to 1, with
+    // weight on the forecast frames only where there are forecast frames.
+    let share = |v: &serde_json::Value, reading: &str| -> Vec<f64> { v["attention"][reading]["mean"].as_array().unwrap_or_else(|| panic!("no attention.{reading} in {}", v["attention"])).iter().map(|x| x.as_f64().unwrap()).collect() };
+    for (v, reading) in [(&b, "planned"), (&b, "teacher_forced"), (&r, "planned")] {
+        let s = share(v, reading);
+        assert_eq!(s.len(), 7, "{s:?}");
+        assert!((s.iter().sum::<f64>() - 1.0).abs() < 1e-3, "{reading}: {s:?}");
+    }
+    const FORECAST: usize = 5;
+    assert!(share(&b, "planned")[FORECAST] > 0.0 && share(&r, "planned")[FORECAST] == 0.0, "{:?} / {:?}", share(&b, "planned"), share(&r, "planned"));
+    assert_eq!(b["attention"]["clips"].as_u64(), Some(6));
 
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     assert!(table.contains("h2-dfl0.4") && table.contains("h0-dfl0.4") && table.contains("constant velocity"), "{table}");
     assert!(table.contains("forecasting helps"), "{table}");
+    assert!(table.contains("Where the action queries attend") && table.contains("| teacher-forced |"), "{table}");
     let json: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("table.json")).unwrap()).unwrap();
     assert_eq!(json["rows"].as_array().unwrap().len(), 3);
     let claim = &json["claims"][0];

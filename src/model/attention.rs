@@ -12,6 +12,7 @@
 //!
 //! Legend: B batch, L query tokens, K key tokens, D hidden, H heads, Dh head dim.
 
+use crate::model::attention_probe;
 use crate::model::config::PhiConfig;
 use crate::model::kv_cache::KvCache;
 use crate::model::prefix::PrefixIndex;
@@ -85,6 +86,7 @@ impl Attention {
             ),
             None => (rotary::apply(&self.split(&q_BLD)?, angles, self.rotary_dim)?, rotary::apply(&self.split(&k_BLD)?, angles, self.rotary_dim)?),
         };
+        let cached = cache.is_some();
         let (keys, values, prefix) = match cache {
             Some(c) => {
                 let (k, v) = c.append(self.layer, &k_BHLDh, &v)?;
@@ -92,6 +94,12 @@ impl Attention {
             }
             None => (k_BHLDh, v, prefix),
         };
+        if !cached && attention_probe::active() {
+            if prefix.is_some() {
+                bail!("attention layer {}: the attention probe reads the mask path; set model.attention = \"mask\"", self.layer);
+            }
+            attention_probe::observe(&q_BHLDh, &keys, mask)?;
+        }
         let is_causal = mask.is_none();
         if is_causal && keys.size()[2] != q_BHLDh.size()[2] {
             bail!("attention layer {}: a KV-cache step needs an explicit mask", self.layer);

@@ -2,7 +2,7 @@
 //! loading / saving of Hugging Face, Show-o and pwm model directories.
 //!
 //! Files: [`config`] (sizes, HF `config.json`), [`layers`] (linear, LayerNorm), [`rotary`]
-//! (partial RoPE), [`attention`], [`prefix`] (spans for mask-free attention), [`block`] (decoder layer + MLP), [`phi`] (the model),
+//! (partial RoPE), [`attention`], [`attention_probe`] (diagnostic attention weights), [`prefix`] (spans for mask-free attention), [`block`] (decoder layer + MLP), [`phi`] (the model),
 //! [`kv_cache`], [`decode`] (fixed-shape greedy steps, CUDA graphs), [`model_dir`] (layout detection), [`resize`] (vocabulary
 //! growth), [`checkpoint`] (load / save), [`logits`] (the `pwm logits` tool).
 //!
@@ -11,6 +11,7 @@
 //! through [`crate::io::safetensors`].
 
 pub mod attention;
+pub mod attention_probe;
 pub mod block;
 pub mod checkpoint;
 pub mod config;

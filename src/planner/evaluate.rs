@@ -10,6 +10,7 @@
 //! ([`crate::eval::real_cases`]); NAVSIM's PDM score then uses map stand-ins and is marked
 //! approximate.
 
+use super::attention_share;
 use super::load::LoadedPlanner;
 use super::config::PlanningStyle;
 use super::infer::PlanOutput;
@@ -62,6 +63,9 @@ pub struct EvalOptions {
     pub batch_size: usize,
     /// Team fields of the NAVSIM submission written on real NAVSIM shards.
     pub submission: crate::eval::navsim_submission::SubmissionInfo,
+    /// Clips (the first ones) on which [`clip_scores`] also measures where the action queries
+    /// attend ([`super::attention_share`]); 0 = not measured.
+    pub attention_clips: usize,
 }
 
 impl Default for EvalOptions {
@@ -83,6 +87,7 @@ impl Default for EvalOptions {
             i3d_torchscript: String::new(),
             batch_size: 1,
             submission: Default::default(),
+            attention_clips: 0,
         }
     }
 }
@@ -314,7 +319,7 @@ pub struct ClipScore {
 /// `opts.clips` held-out ones, all with 0). A clip's score is [`score`] of that clip alone, so
 /// the mean over clips is the pooled collision rate, and the pooled L2 where every waypoint is
 /// present.
-pub fn clip_scores(checkpoint: &Path, opts: &EvalOptions) -> Result<(Vec<ClipScore>, Vec<ClipScore>)> {
+pub fn clip_scores(checkpoint: &Path, opts: &EvalOptions) -> Result<ClipScores> {
     let device = crate::runtime::resolve_device(opts.device, 0)?;
     let shards = (!opts.shards.is_empty()).then(|| Path::new(&opts.shards));
     let p = LoadedPlanner::load(checkpoint, device, shards)?;
@@ -341,7 +346,23 @@ pub fn clip_scores(checkpoint: &Path, opts: &EvalOptions) -> Result<(Vec<ClipSco
         ours.push(one(case, &c.waypoints, c.clip, psnr)?);
         cv.push(one(case, &constant_velocity(case, true), c.clip, None)?);
     }
-    Ok((ours, cv))
+    let attention = (opts.attention_clips > 0)
+        .then(|| -> Result<_> {
+            let per_clip = planned.iter().take(opts.attention_clips).map(|c| attention_share::clip_report(&p, c.clip, &c.output)).collect::<Result<Vec<_>>>()?;
+            Ok(attention_share::summarise(&per_clip))
+        })
+        .transpose()?;
+    Ok(ClipScores { ours, constant_velocity: cv, attention })
+}
+
+/// What [`clip_scores`] measured.
+pub struct ClipScores {
+    /// The planner's scores, one per clip.
+    pub ours: Vec<ClipScore>,
+    /// Constant velocity on the same clips.
+    pub constant_velocity: Vec<ClipScore>,
+    /// Where the action queries attend, on the first `eval.attention_clips` clips.
+    pub attention: Option<attention_share::AttentionReport>,
 }
 
 /// Everything `pwm eval --checkpoint` measured, for callers that render their own report (the demo).

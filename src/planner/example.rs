@@ -200,8 +200,14 @@ impl ExampleBuilder {
     }
 
     /// Builds the example of clip `clip` at current frame `t`; `text` encodes the answer.
-    /// `future` replaces the ground-truth future frames (inference feeds its own forecast).
     pub fn build(&self, rec: &Record, clip: u64, t: usize, text: &TextTokenizer) -> Result<PlanningExample> {
+        self.build_with(rec, clip, t, text, None)
+    }
+
+    /// [`Self::build`] with the planner's own output in place of the ground truth: its answer
+    /// text and its forecast frames (the seed frame stays the recorded one), i.e. the sequence
+    /// the KV-cached planning loop attended over.
+    pub fn build_with(&self, rec: &Record, clip: u64, t: usize, text: &TextTokenizer, generated: Option<&Generated>) -> Result<PlanningExample> {
         let (nc, nd) = (self.facts.context_tokens, self.facts.dynamic_tokens);
         let codes = |v: &[i64], f: usize, n: usize| -> Vec<u32> { v[f * n..(f + 1) * n].iter().map(|&c| c as u32).collect() };
         let (ctx, dynamic) = (rec["context"].ints()?, rec["dynamic"].ints()?);
@@ -211,13 +217,25 @@ impl ExampleBuilder {
         }
         let first = t - d.history_frames * d.history_stride;
         let history: Vec<Vec<u32>> = (0..d.history_frames).map(|k| codes(dynamic, first + k * d.history_stride, nd)).collect();
-        let future: Vec<Vec<u32>> = d.future_offsets().into_iter().map(|k| codes(dynamic, t + k, nd)).collect();
+        let mut future: Vec<Vec<u32>> = d.future_offsets().into_iter().map(|k| codes(dynamic, t + k, nd)).collect();
         let command = rec["command"].ints()?[t] as u8;
         let captions: Vec<&str> = rec["captions"].text()?.lines().collect();
-        let answer = match answer_text(captions.get(t).copied().unwrap_or(""), self.sched.text_task) {
+        let mut answer = match answer_text(captions.get(t).copied().unwrap_or(""), self.sched.text_task) {
             Some(s) => Some(text.encode(&s)?),
             None => None,
         };
+        if let Some(g) = generated {
+            // The block is the seed frame and the forecasts, or nothing at horizon 0.
+            if g.forecasts.len() != future.len().saturating_sub(1) {
+                bail!("clip {clip}: {} generated forecast frames for a future block of {} (seed + forecasts)", g.forecasts.len(), future.len());
+            }
+            if !future.is_empty() {
+                future.splice(1.., g.forecasts.iter().cloned());
+            }
+            if answer.is_some() {
+                answer = Some(g.answer.clone());
+            }
+        }
         let input = PlanningInput {
             system_prompt: &self.prompt,
             history_context: &codes(ctx, first, nc),
@@ -240,6 +258,15 @@ impl ExampleBuilder {
         let target_valid = (0..d.waypoints).map(|k| valid[t * w + k] != 0).collect();
         Ok(PlanningExample { sample, slots, clip, current: t, command, ego: self.ego_vector(rec, t, command)?, target, target_valid })
     }
+}
+
+/// What the planning loop generated, to rebuild the sequence it attended over.
+#[derive(Debug, Clone)]
+pub struct Generated {
+    /// Answer text ids without `<|sot|>` / `<|eot|>`.
+    pub answer: Vec<u32>,
+    /// Forecast frames' dynamic codes, after the seed frame.
+    pub forecasts: Vec<Vec<u32>>,
 }
 
 /// A collated planning batch.

@@ -3,7 +3,7 @@
 //! text tokenizer.
 
 use super::config::{FinetuneData, FinetuneSchedule};
-use super::example::{collate_examples, ExampleBuilder, PlanningExample, ShardFacts};
+use super::example::{collate_examples, ExampleBuilder, Generated, PlanningExample, ShardFacts};
 use super::heads::load_heads;
 use super::infer::{plan_len, plan_with, PlanOutput};
 use super::PlannerModel;
@@ -80,6 +80,12 @@ impl LoadedPlanner {
     /// The example of `clip` at its evaluation frame.
     pub fn example(&self, clip: u64) -> Result<PlanningExample> {
         self.builder.build(&self.dataset.get(clip)?, clip, self.builder.eval_current(), &self.text)
+    }
+
+    /// The example of `clip` at its evaluation frame with the planner's `generated` answer and
+    /// forecasts in place of the recorded ones.
+    pub fn example_with(&self, clip: u64, generated: &Generated) -> Result<PlanningExample> {
+        self.builder.build_with(&self.dataset.get(clip)?, clip, self.builder.eval_current(), &self.text, Some(generated))
     }
 
     /// Cache positions planning `ex` needs.

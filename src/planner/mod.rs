@@ -2,6 +2,7 @@
 //! targets, the heads around the transformer, KV-cached planning inference and the
 //! checkpoint-level evaluation behind `pwm plan` / `pwm eval --checkpoint`.
 
+pub mod attention_share;
 pub mod batched;
 pub mod config;
 pub mod evaluate;

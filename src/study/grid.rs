@@ -53,6 +53,9 @@ pub struct StudySection {
     /// Held-out clips planned at once in the evaluation (`eval.batch_size`; 1 = the batch-1
     /// loop, with CUDA graphs on a GPU).
     pub eval_batch_size: usize,
+    /// Held-out clips on which each cell also measures where its action queries attend
+    /// (`eval.attention_clips`, `planner::attention_share`); 0 = not measured.
+    pub attention_clips: usize,
 }
 
 impl Default for StudySection {
@@ -77,6 +80,7 @@ impl Default for StudySection {
             stop_after_cells: 0,
             device: crate::config::DeviceSetting::Cpu,
             eval_batch_size: 1,
+            attention_clips: 32,
         }
     }
 }

@@ -161,9 +161,9 @@ fn run_cell(cfg: &StudyConfig, cell: &CellSpec, seed: u64, out: &Path, dir: &Pat
     let run_dir = dir.join("run");
     println!("study: cell {} seed {seed} -> {}", cell.id(), run_dir.display());
     crate::schedule::train(finetune_config(cfg, cell, seed, init.as_deref())?, &run_dir, &SingleProcess)?;
-    let opts = EvalOptions { pictures: 0, mlp_scenes: 0, shards: s.eval_shards.display().to_string(), device: s.device, batch_size: s.eval_batch_size, ..Default::default() };
-    let (clips, constant_velocity) = clip_scores(&run_dir, &opts)?;
-    Ok(CellResult { spec: cell.clone(), seed, clips, constant_velocity, seconds: t0.elapsed().as_secs_f64() })
+    let opts = EvalOptions { pictures: 0, mlp_scenes: 0, shards: s.eval_shards.display().to_string(), device: s.device, batch_size: s.eval_batch_size, attention_clips: s.attention_clips, ..Default::default() };
+    let scores = clip_scores(&run_dir, &opts)?;
+    Ok(CellResult { spec: cell.clone(), seed, clips: scores.ours, constant_velocity: scores.constant_velocity, attention: scores.attention, seconds: t0.elapsed().as_secs_f64() })
 }
 
 /// The synthetic world of the held-out shards in `dir` (None for an empty path); `key` names
@@ -199,6 +199,7 @@ fn write_outputs(cfg: &StudyConfig, results: &[CellResult], out: &Path) -> Resul
     if let Some(world) = split.filter(|w| w.scenario == crate::world::ScenarioMode::Anticipation) {
         md.push_str(&table::by_scenario(cfg, results, |clip| crate::world::scenario::Scenario::of_scene(&world, clip as usize)));
     }
+    md.push_str(&table::attention_markdown(cfg, results));
     let base = cfg.base();
     let l2 = |c: &CellSpec| rows.iter().find(|r| r.cell == c.id()).and_then(|r| r.metrics[0].1);
     let cv = rows.iter().find(|r| r.spec.is_none()).and_then(|r| r.metrics[0].1);

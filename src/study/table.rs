@@ -3,6 +3,7 @@
 use super::grid::{CellSpec, FrameLoss, StudyConfig};
 use super::claim::{check, Claim};
 use super::stats::{estimate, Estimate};
+use crate::planner::attention_share::{AttentionReport, SEGMENTS};
 use crate::planner::evaluate::ClipScore;
 use crate::world::scenario::{mix_text, Scenario};
 use serde::{Deserialize, Serialize};
@@ -16,6 +17,9 @@ pub struct CellResult {
     pub clips: Vec<ClipScore>,
     /// Constant velocity on the same clips (the same for every cell).
     pub constant_velocity: Vec<ClipScore>,
+    /// Where the action queries attend (`study.attention_clips`; absent in older results).
+    #[serde(default)]
+    pub attention: Option<AttentionReport>,
     pub seconds: f64,
 }
 
@@ -157,6 +161,40 @@ pub fn by_scenario(cfg: &StudyConfig, results: &[CellResult], scenario_of: impl 
     md
 }
 
+/// Where each cell's action queries attend (percent of their attention per part of the
+/// sequence, over queries, heads, layers, the measured clips and the seeds), planned and
+/// teacher-forced; empty when no result has the measurement.
+pub fn attention_markdown(cfg: &StudyConfig, results: &[CellResult]) -> String {
+    let mut rows = String::new();
+    for c in cfg.cells() {
+        let id = c.id();
+        let reports: Vec<&AttentionReport> = results.iter().filter(|r| r.spec.id() == id).filter_map(|r| r.attention.as_ref()).collect();
+        if reports.is_empty() {
+            continue;
+        }
+        let clips: usize = reports.iter().map(|r| r.clips).sum();
+        for (reading, pick) in [("planned", (|r: &AttentionReport| r.planned.mean.clone()) as fn(&AttentionReport) -> Vec<f64>), ("teacher-forced", |r| r.teacher_forced.mean.clone())] {
+            let _ = write!(rows, "| {id} | {reading} | {clips} |");
+            for j in 0..SEGMENTS.len() {
+                let v = reports.iter().map(|r| pick(r).get(j).copied().unwrap_or(0.0)).sum::<f64>() / reports.len() as f64;
+                let _ = write!(rows, " {:.1} |", 100.0 * v);
+            }
+            rows.push('\n');
+        }
+    }
+    if rows.is_empty() {
+        return rows;
+    }
+    let mut md = String::from("\nWhere the action queries attend (% of their attention, averaged over queries, heads and layers; *planned*: on the planner's own answer and forecasts, *teacher-forced*: on the recorded ones):\n\n| cell | reading | clips |");
+    for name in SEGMENTS {
+        let _ = write!(md, " {name} |");
+    }
+    md.push_str("\n|---|---|---|");
+    md.push_str(&"---|".repeat(SEGMENTS.len()));
+    md.push('\n');
+    md + &rows
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -173,7 +211,7 @@ mod tests {
         let cfg = StudyConfig::default();
         let clip = |k: u64| ClipScore { clip: k, l2_default: (k % 3) as f64, l2_uniad: 0.0, collision_default: 0.0, collision_uniad: 0.0, forecast_psnr_db: None };
         let clips: Vec<ClipScore> = (0..9).map(clip).collect();
-        let results = vec![CellResult { spec: cfg.base(), seed: 0, clips: clips.clone(), constant_velocity: clips, seconds: 0.0 }];
+        let results = vec![CellResult { spec: cfg.base(), seed: 0, clips: clips.clone(), constant_velocity: clips, attention: None, seconds: 0.0 }];
         let md = by_scenario(&cfg, &results, |c| Scenario::of_scene(&world, c as usize));
         assert!(md.contains("| lead vehicle brakes | cut-in | crossing pedestrian |"), "{md}");
         let row = format!("| {} | 0.000 [0.000, 0.000] | 1.000 [1.000, 1.000] | 2.000 [2.000, 2.000] |", cfg.base().id());

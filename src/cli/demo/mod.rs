@@ -215,9 +215,9 @@ struct RunScores {
 /// none on the CE and from-scratch runs (both scales make them; a plan without them reports
 /// those claims as not tested and points to `pwm study`).
 fn paper_claims(runs: &Finetunings, opts: &EvalOptions) -> Result<Claims> {
-    let (with, constant_velocity) = clip_scores(&runs.with, opts)?;
-    let scores = |dir: &Option<PathBuf>| -> Result<Option<Vec<ClipScore>>> { dir.as_ref().map(|d| clip_scores(d, opts).map(|s| s.0)).transpose() };
-    let s = RunScores { without: clip_scores(&runs.without, opts)?.0, ce: scores(&runs.ce)?, scratch: scores(&runs.scratch)?, with, constant_velocity };
+    let with = clip_scores(&runs.with, opts)?;
+    let scores = |dir: &Option<PathBuf>| -> Result<Option<Vec<ClipScore>>> { dir.as_ref().map(|d| clip_scores(d, opts).map(|s| s.ours)).transpose() };
+    let s = RunScores { without: clip_scores(&runs.without, opts)?.ours, ce: scores(&runs.ce)?, scratch: scores(&runs.scratch)?, with: with.ours, constant_velocity: with.constant_velocity };
     let mut md = String::from("## The paper's claims in this run\n\n");
     for line in claim_lines(&s)? {
         let _ = writeln!(md, "- {line}");
