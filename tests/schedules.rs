@@ -155,7 +155,7 @@ fn finetuning_from_the_pretraining_run(dir: &Path, shards: &Path, pretrain: &Pat
     }
     // pwm eval --checkpoint: the report with the baselines, and predictions that the other
     // form of pwm eval could score.
-    let o = pwm().args(["eval", "--checkpoint", ft.to_str().unwrap(), "--set", "eval.mlp_scenes=16"]).output().unwrap();
+    let o = pwm().args(["eval", "--checkpoint", ft.to_str().unwrap(), "--set", "eval.mlp_scenes=16", "--set", "eval.attention_clips=2"]).output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(ft.join("eval/metrics.json")).unwrap()).unwrap();
     let methods: Vec<&str> = report["methods"].as_array().unwrap().iter().map(|r| r["method"].as_str().unwrap()).collect();
@@ -164,6 +164,13 @@ fn finetuning_from_the_pretraining_run(dir: &Path, shards: &Path, pretrain: &Pat
         assert!(r["l2_m"]["default"]["avg"].as_f64().unwrap() > 0.0 && r["l2_m"]["uniad"]["avg"].as_f64().is_some(), "{r}");
     }
     assert!(report["extra"]["forecast_psnr_db"].as_f64().unwrap() > 5.0);
+    // Where the action queries attend, both readings, shares summing to 1.
+    let extra = report["extra"].as_object().unwrap();
+    assert_eq!(extra["action_attention_clips"].as_f64(), Some(2.0));
+    for reading in ["planned", "teacher_forced"] {
+        let total: f64 = extra.iter().filter(|(k, _)| k.starts_with(&format!("action_attention_{reading}_"))).map(|(_, v)| v.as_f64().unwrap()).sum();
+        assert!((total - 1.0).abs() < 1e-3, "{reading}: {total} ({extra:?})");
+    }
     assert!(ft.join("eval/report.md").exists() && ft.join("eval/predictions.json").exists());
 
     // NAVSIM style: 8 waypoints with heading, no text, PDMS with its sub-scores.

@@ -40,6 +40,20 @@ pub struct AttentionReport {
     pub teacher_forced: Shares,
 }
 
+impl AttentionReport {
+    /// Flat metrics for an evaluation report: `action_attention_<reading>_<part>` (share of
+    /// the queries' attention, 0–1) for both readings and every part.
+    pub fn metrics(&self) -> Vec<(String, f64)> {
+        let mut out = vec![("action_attention_clips".to_string(), self.clips as f64)];
+        for (reading, shares) in [("planned", &self.planned), ("teacher_forced", &self.teacher_forced)] {
+            for (name, v) in SEGMENTS.iter().zip(&shares.mean) {
+                out.push((format!("action_attention_{reading}_{}", name.replace(" + ", "_").replace(' ', "_")), *v));
+            }
+        }
+        out
+    }
+}
+
 /// The segment of every position of `ex`'s sequence (an index into [`SEGMENTS`]).
 pub fn segment_of_positions(ex: &PlanningExample, layout: &VocabLayout) -> Vec<usize> {
     let s = &ex.slots;
@@ -156,5 +170,9 @@ mod tests {
         assert_eq!(r.clips, 2);
         assert_eq!(r.planned.per_layer, vec![vec![0.75, 0.25], vec![0.25, 0.75]]);
         assert_eq!(r.planned.mean, vec![0.5, 0.5]);
+        let m = r.metrics();
+        assert_eq!(m[0], ("action_attention_clips".to_string(), 2.0));
+        assert_eq!(m[1], ("action_attention_planned_prompt".to_string(), 0.5));
+        assert_eq!(m[3].0, "action_attention_teacher_forced_prompt");
     }
 }

@@ -346,13 +346,17 @@ pub fn clip_scores(checkpoint: &Path, opts: &EvalOptions) -> Result<ClipScores> 
         ours.push(one(case, &c.waypoints, c.clip, psnr)?);
         cv.push(one(case, &constant_velocity(case, true), c.clip, None)?);
     }
-    let attention = (opts.attention_clips > 0)
-        .then(|| -> Result<_> {
-            let per_clip = planned.iter().take(opts.attention_clips).map(|c| attention_share::clip_report(&p, c.clip, &c.output)).collect::<Result<Vec<_>>>()?;
-            Ok(attention_share::summarise(&per_clip))
-        })
-        .transpose()?;
+    let attention = attention_report(&p, &planned, opts.attention_clips)?;
     Ok(ClipScores { ours, constant_velocity: cv, attention })
+}
+
+/// Where the action queries attend on the first `clips` planned clips (None for 0).
+fn attention_report(p: &LoadedPlanner, planned: &[PlannedClip], clips: usize) -> Result<Option<attention_share::AttentionReport>> {
+    if clips == 0 {
+        return Ok(None);
+    }
+    let per_clip = planned.iter().take(clips).map(|c| attention_share::clip_report(p, c.clip, &c.output)).collect::<Result<Vec<_>>>()?;
+    Ok(Some(attention_share::summarise(&per_clip)))
 }
 
 /// What [`clip_scores`] measured.
@@ -418,6 +422,9 @@ pub fn evaluate_checkpoint(checkpoint: &Path, opts: &EvalOptions, out: Option<&P
     let painter = FramePainter::from_meta(&p.dataset.index.meta)?;
     if let Some(w) = &world {
         report.extra.extend(forecast_quality(&p, w, &painter, &planned, opts)?);
+    }
+    if let Some(a) = attention_report(&p, &planned, opts.attention_clips)? {
+        report.extra.extend(a.metrics());
     }
     let secs: Vec<f64> = planned.iter().map(|c| c.seconds).collect();
     report.extra.insert("plan_latency_ms_mean".into(), 1e3 * secs.iter().sum::<f64>() / secs.len().max(1) as f64);
