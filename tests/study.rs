@@ -84,7 +84,7 @@ pretrain = ["short"]
         assert_eq!(s.len(), 7, "{s:?}");
         assert!((s.iter().sum::<f64>() - 1.0).abs() < 1e-3, "{reading}: {s:?}");
     }
-    const FORECAST: usize = 5;
+    const FORECAST: usize = pwm::planner::attention_share::FORECAST_FRAMES;
     assert!(share(&b, "planned")[FORECAST] > 0.0 && share(&r, "planned")[FORECAST] == 0.0, "{:?} / {:?}", share(&b, "planned"), share(&r, "planned"));
     assert_eq!(b["attention"]["clips"].as_u64(), Some(6));
 

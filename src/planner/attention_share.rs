@@ -20,8 +20,15 @@ use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 use tch::Kind;
 
-/// The parts of a planning sequence, in sequence order.
+/// The parts of a planning sequence, in sequence order; the constants below index it.
 pub const SEGMENTS: [&str; 7] = ["prompt", "observed frames", "command + ego", "answer text", "seed frame", "forecast frames", "action tokens"];
+const PROMPT: usize = 0;
+const OBSERVED_FRAMES: usize = 1;
+const COMMAND_EGO: usize = 2;
+const ANSWER_TEXT: usize = 3;
+const SEED_FRAME: usize = 4;
+pub const FORECAST_FRAMES: usize = 5;
+const ACTION_TOKENS: usize = 6;
 
 /// Shares of attention mass per segment (same order as [`SEGMENTS`]; they sum to 1).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -61,22 +68,22 @@ pub fn segment_of_positions(ex: &PlanningExample, layout: &VocabLayout) -> Vec<u
     (0..ids.len())
         .map(|pos| {
             if pos == s.command || Some(pos) == s.ego {
-                2
+                COMMAND_EGO
             } else if pos < s.command {
                 let id = ids[pos] as u32;
                 if layout.is_text_token(id) || id == layout.mmu() || id == layout.t2d() {
-                    0
+                    PROMPT
                 } else {
-                    1
+                    OBSERVED_FRAMES
                 }
             } else if s.answer.as_ref().is_some_and(|a| a.contains(&pos)) {
-                3
+                ANSWER_TEXT
             } else if s.future_frames.first().is_some_and(|f| f.contains(&pos)) {
-                4
+                SEED_FRAME
             } else if s.future_frames.iter().skip(1).any(|f| f.contains(&pos)) {
-                5
+                FORECAST_FRAMES
             } else {
-                6
+                ACTION_TOKENS
             }
         })
         .collect()
@@ -159,7 +166,7 @@ mod tests {
         assert!(s.future_frames[1..].iter().flat_map(|f| f.clone()).all(|p| name(p) == "forecast frames"));
         assert!(s.action_queries.iter().all(|&p| name(p) == "action tokens"));
         assert_eq!(segs.len(), ex.sample.ids.len());
-        assert_eq!(segs.iter().filter(|&&g| g == 6).count(), 3, "the three <|act|> tokens");
+        assert_eq!(segs.iter().filter(|&&g| g == ACTION_TOKENS).count(), 3, "the three <|act|> tokens");
     }
 
     #[test]
