@@ -107,9 +107,10 @@ def kind(d):
     (a StaticCache with the decode steps as CUDA graphs)."""
     if d.get("impl") != "torch":
         # pwm's A/B switches make variants of their own, so that the headline row is the default
-        # configuration (fused kernels, masked SDPA, no gradient reduction).
+        # configuration (fused kernels, masked SDPA, no gradient reduction, no profiler attached).
         cmd = d.get("command", "")
-        flags = [("unfused", "--unfused" in cmd),
+        flags = [("profiled", "--profile" in cmd),
+                 ("unfused", "--unfused" in cmd),
                  ("prefix", d.get("attention") == "prefix"),
                  ("reduce " + str(d.get("grad_reduce")), d.get("grad_reduce") not in (None, "none"))]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
@@ -168,13 +169,16 @@ def render():
             # Face default, the others the stronger anchors (sparse logits, torch.compile, FlexAttention).
             latest = lambda k, run=None: next((d for d in reversed(same) if kind(d) == k and (run is None or d.get("run") == run)), None)
             variants = ["torch"] + [k for k in dict.fromkeys(kind(d) for d in same) if k.startswith("torch ")]
-            p = latest("pwm")
+            # pwm's headline: the default configuration, a profiled line only where the run has
+            # no unprofiled one (the profiler's own cost is small, but a plain line is cleaner).
+            pwm_line = lambda run=None: latest("pwm", run) or latest("pwm profiled", run)
+            p = pwm_line()
             refs = {k: latest(k) for k in variants}
             # Prefer the lines of the latest run that has pwm and the plain reference (one device call, one card).
             runs = [d.get("run") for d in same if d.get("run")]
             for run in reversed(runs):
-                if latest("pwm", run) and latest("torch", run):
-                    p = latest("pwm", run)
+                if pwm_line(run) and latest("torch", run):
+                    p = pwm_line(run)
                     # An anchor this run did not measure keeps its latest line from an earlier
                     # run, dated in its label.
                     refs = {k: latest(k, run) or latest(k) for k in variants}
