@@ -16,7 +16,7 @@ use crate::checkpoint::{AsyncSaver, CheckpointStore, SaveRequest};
 use crate::dist::SingleProcess;
 use crate::engine::state;
 use crate::model::Phi;
-use crate::optim::{default_decay_rule, AdamW, AdamWParams, FlatParams};
+use crate::optim::{default_decay_rule, AdamW, AdamWParams, FlatParams, SLOT_ALIGN};
 use anyhow::{Context, Result};
 use serde_json::json;
 use std::time::Instant;
@@ -30,8 +30,8 @@ pub fn run(ctx: &Ctx) -> Result<()> {
         vs.set_kind(ctx.kind);
     }
     let _model = Phi::new(&vs.root(), &cfg)?;
-    let flat = FlatParams::adopt_padded(vs.variables().into_iter().collect(), default_decay_rule, 1)?;
-    let opt = AdamW::new(AdamWParams { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }, &flat.data, flat.decay_len, 0..flat.numel(), false);
+    let flat = FlatParams::adopt_padded(vs.variables().into_iter().collect(), default_decay_rule, 1, SLOT_ALIGN)?;
+    let opt = AdamW::new(AdamWParams { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }, &flat.data, flat.decay_len, 0..flat.used_len(), false);
     // Under $TMPDIR (the disk being measured).
     let scratch = tempfile::tempdir().context("cannot make a scratch directory under $TMPDIR")?;
     let store = CheckpointStore::new(scratch.path(), 2);
@@ -41,7 +41,7 @@ pub fn run(ctx: &Ctx) -> Result<()> {
     };
     let bytes: i64 = request(0)?.files.iter().flat_map(|f| f.tensors.iter()).map(|(_, t)| t.numel() as i64 * t.kind().elt_size_in_bytes() as i64).sum();
     let saves = ctx.steps.max(1) as u64;
-    let fields = merge(ctx.base_fields(), json!({ "params": flat.numel(), "state_bytes": bytes, "saves": saves, "dir": scratch.path().display().to_string() }));
+    let fields = merge(ctx.base_fields(), json!({ "params": flat.param_count(), "state_bytes": bytes, "saves": saves, "dir": scratch.path().display().to_string() }));
     let remove = |dir: &std::path::Path| std::fs::remove_dir_all(dir).with_context(|| format!("cannot remove {}", dir.display()));
 
     // Asynchronous: the stall is the snapshot; the write goes on while "training" (here:

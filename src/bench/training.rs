@@ -28,7 +28,7 @@ use super::flops::{layout, param_counts, train_flops_per_token};
 use super::{emit, merge, round, time_steps, Ctx, Size};
 use crate::loss::{dynamic_focal_loss_at, DflConfig};
 use crate::model::{Phi, PhiConfig};
-use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams};
+use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, SLOT_ALIGN};
 use crate::planner::config::{FinetuneData, FinetuneSchedule, HeadsConfig, PlanningStyle};
 use crate::planner::example::{collate_examples, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
 use crate::planner::PlannerModel;
@@ -111,10 +111,10 @@ pub struct FlatStep {
 }
 
 impl FlatStep {
-    /// Packs `vars` as the engine does (decayed first, no padding on one rank).
+    /// Lays out `vars` as the engine does (decayed first, aligned slots, no padding on one rank).
     pub fn new(vars: Vec<(String, Tensor)>, with_optimizer: bool, lr: f64, clip: f64) -> Result<Self> {
-        let flat = FlatParams::adopt_padded(vars, default_decay_rule, 1)?;
-        let opt = with_optimizer.then(|| AdamW::new(adamw_params(), &flat.data, flat.decay_len, 0..flat.numel(), false));
+        let flat = FlatParams::adopt_padded(vars, default_decay_rule, 1, SLOT_ALIGN)?;
+        let opt = with_optimizer.then(|| AdamW::new(adamw_params(), &flat.data, flat.decay_len, 0..flat.used_len(), false));
         Ok(Self { flat, opt, lr, clip, reduce: GradReduce::None, comm: None, overlap: None })
     }
 
@@ -153,7 +153,7 @@ impl FlatStep {
             }
         }
         if let Some(opt) = &mut self.opt {
-            let mut grad = self.flat.grad.narrow(0, 0, self.flat.numel());
+            let mut grad = self.flat.grad.narrow(0, 0, self.flat.used_len());
             let norm = grad_norm(&grad).double_value(&[]);
             clip_grad_norm(&mut grad, norm, self.clip);
             opt.step(self.lr, &grad, &self.flat.data)?;

@@ -31,7 +31,7 @@ pub fn check_ranks_agree(comm: &dyn Communicator, cfg: &Config, flat: &FlatParam
         code_version: crate::code_version().into(),
         config: flat_keys(&cfg.to_toml()?)?,
         layout_digest: layout_digest.into(),
-        numel: flat.numel(),
+        numel: flat.used_len(),
         padded_len: flat.padded_len(),
         param_dtype: format!("{:?}", flat.kind()),
     };

@@ -14,7 +14,7 @@ use crate::dist::Communicator;
 use crate::file_names::EXTRA_FILE;
 use crate::observe::profiler::ProfileWindow;
 use crate::observe::{peak_tflops, MetricsSink, Progress, StepRecord};
-use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrCurve};
+use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrCurve, SLOT_ALIGN};
 use anyhow::{bail, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -148,7 +148,7 @@ impl Engine<'_> {
         }
 
         let zero1 = cfg.dist.zero1 && world > 1;
-        let mut flat = FlatParams::adopt_padded(task.named_parameters(), default_decay_rule, world as i64)?;
+        let mut flat = FlatParams::adopt_padded(task.named_parameters(), default_decay_rule, world as i64, SLOT_ALIGN)?;
         // Before the first collective whose size depends on the config.
         super::agreement::check_ranks_agree(self.comm, cfg, &flat, &state::layout_digest(&flat))?;
         if resume.is_none() {
@@ -158,7 +158,7 @@ impl Engine<'_> {
             let r = crate::dist::shard_range(flat.padded_len() as usize, world, self.comm.rank());
             r.start as i64..r.end as i64
         } else {
-            0..flat.numel()
+            0..flat.used_len()
         };
         let opt = AdamW::new(AdamWParams::from(&cfg.optim), &flat.data, flat.decay_len, shard, zero1);
         let o = &cfg.optim;
@@ -169,7 +169,7 @@ impl Engine<'_> {
             param_dtype: format!("{:?}", flat.kind()),
             ..Default::default()
         };
-        info!("{} trainable parameters ({:?}), world size {world}", flat.numel(), flat.kind());
+        info!("{} trainable parameters ({:?}), world size {world}", flat.param_count(), flat.kind());
 
         let overlap = super::grad_overlap::reducer_for(cfg, self.comm, &mut flat, zero1)?;
         let mut t = Training { flat, opt, ts, zero1, overlap };
@@ -193,11 +193,11 @@ impl Engine<'_> {
             .map_err(|e| anyhow::anyhow!("{}: {e:#}", rp.dir.display()))?;
         let saved: TrainerState = serde_json::from_value(rp.manifest.trainer.clone())
             .map_err(|e| anyhow::anyhow!("{}: trainer state: {e}", rp.dir.display()))?;
-        if saved.layout_digest != t.ts.layout_digest {
+        let Some(layout) = state::saved_layout(&t.flat, &saved.layout_digest) else {
             bail!("{}: parameter layout differs from this model (was the config changed?)", rp.dir.display());
-        }
+        };
         state::load_model(&rp.dir, &rp.manifest, &t.flat)?;
-        state::load_optimizer(&rp.dir, &rp.manifest, &t.flat, &mut t.opt, saved.adam_step)?;
+        state::load_optimizer(&rp.dir, &rp.manifest, &t.flat, &mut t.opt, saved.adam_step, layout)?;
         task.load_state(self.rank_state(rp)?)?;
         if rp.manifest.tensors.contains_key(EXTRA_FILE) || rp.manifest.files.contains_key(EXTRA_FILE) {
             let extra = crate::io::safetensors::load_all(&rp.dir.join(EXTRA_FILE))?;

@@ -27,9 +27,20 @@ pub struct ParamSlot {
     pub var: Tensor,
 }
 
-/// All trainable parameters of a model packed into one buffer; decayed parameters first, then
-/// the rest, each part in name order, so the layout is deterministic and weight decay is a
-/// single `narrow` of the buffer.
+/// Where a training run's parameters start in the flat buffer: every slot's offset is a multiple
+/// of 64 elements (128 bytes in bf16, 256 in fp32).
+///
+/// Why: packed end to end, one odd-length parameter shifts every later one off the 16-byte
+/// alignment cuBLAS and the vectorised kernels need. The paper model's `lm_head.bias` has 66 690
+/// elements, so every bias after it sat at 4-byte alignment, and cuBLASLt ran each forward
+/// GEMM with its bias epilogue as an sm80 `align2` kernel: 67 ms of a 261 ms H100 step
+/// (benches/RESULTS.md, round 5). The holes are zeros and never a parameter; the whole model
+/// loses at most 63 elements per parameter.
+pub const SLOT_ALIGN: i64 = 64;
+
+/// All trainable parameters of a model in one buffer; decayed parameters first, then the rest,
+/// each part in name order, so the layout is deterministic and weight decay is a single
+/// `narrow` of the buffer.
 #[derive(Debug)]
 pub struct FlatParams {
     pub slots: Vec<ParamSlot>,
@@ -39,9 +50,12 @@ pub struct FlatParams {
     pub data: Tensor,
     /// Flat gradients, same dtype and layout: [N + padding].
     pub grad: Tensor,
-    /// N: elements that belong to parameters.
-    numel: i64,
-    /// Elements `[0, decay_len)` are weight-decayed.
+    /// Elements that belong to parameters.
+    param_count: i64,
+    /// The end of the last parameter: `[0, used_len)` holds every parameter (and the alignment
+    /// holes between them), `[used_len, padded_len)` only the world-size padding.
+    used_len: i64,
+    /// Elements `[0, decay_len)` are weight-decayed (holes included: they stay zero).
     pub decay_len: i64,
     grads_bound: bool,
 }
@@ -53,13 +67,16 @@ pub fn default_decay_rule(_name: &str, var: &Tensor) -> bool {
 }
 
 impl FlatParams {
-    /// Packs `vars` (name, variable) into a flat buffer. All must share dtype and device.
+    /// Packs `vars` (name, variable) end to end into a flat buffer (no alignment: the
+    /// tokenizer's discriminator, whose checkpoints store this buffer whole). All must share
+    /// dtype and device.
     pub fn adopt(vars: Vec<(String, Tensor)>, decay_rule: impl Fn(&str, &Tensor) -> bool) -> Result<Self> {
-        Self::adopt_padded(vars, decay_rule, 1)
+        Self::adopt_padded(vars, decay_rule, 1, 1)
     }
 
-    /// As [`Self::adopt`], with the buffers padded to a multiple of `multiple` elements.
-    pub fn adopt_padded(mut vars: Vec<(String, Tensor)>, decay_rule: impl Fn(&str, &Tensor) -> bool, multiple: i64) -> Result<Self> {
+    /// As [`Self::adopt`], every slot starting at a multiple of `align` elements ([`SLOT_ALIGN`]
+    /// for training) and the buffers padded to a multiple of `multiple` elements.
+    pub fn adopt_padded(mut vars: Vec<(String, Tensor)>, decay_rule: impl Fn(&str, &Tensor) -> bool, multiple: i64, align: i64) -> Result<Self> {
         if vars.is_empty() {
             bail!("model has no trainable parameters");
         }
@@ -74,35 +91,61 @@ impl FlatParams {
             let (da, db) = (decay_rule(&a.0, &a.1), decay_rule(&b.0, &b.1));
             db.cmp(&da).then_with(|| a.0.cmp(&b.0))
         });
-        let numel: i64 = vars.iter().map(|(_, v)| v.numel() as i64).sum();
+        let decays: Vec<bool> = vars.iter().map(|(n, v)| decay_rule(n, v)).collect();
+        let numels: Vec<i64> = vars.iter().map(|(_, v)| v.numel() as i64).collect();
+        let offsets = aligned_offsets(&numels, align);
+        let used_len = offsets.last().zip(numels.last()).map_or(0, |(o, n)| o + n);
         let m = multiple.max(1);
-        let total = (numel + m - 1) / m * m;
+        let total = (used_len + m - 1) / m * m;
         let data = Tensor::zeros([total], (kind, device));
         let mut slots = Vec::with_capacity(vars.len());
-        let mut offset = 0;
         let mut decay_len = 0;
         tch::no_grad(|| {
-            for (name, mut var) in vars {
+            for (((name, mut var), offset), decay) in vars.into_iter().zip(offsets).zip(decays) {
                 let numel = var.numel() as i64;
                 let shape = var.size();
-                let decay = decay_rule(&name, &var);
                 let mut view = data.narrow(0, offset, numel).view(shape.as_slice());
                 view.copy_(&var);
                 var.set_data(&view);
                 if decay {
-                    decay_len += numel;
+                    decay_len = offset + numel;
                 }
                 slots.push(ParamSlot { name, offset, numel, shape, decay, var });
-                offset += numel;
             }
         });
         let grad = Tensor::zeros([total], (kind, device));
-        Ok(Self { slots, data, grad, numel, decay_len, grads_bound: false })
+        Ok(Self { slots, data, grad, param_count: numels.iter().sum(), used_len, decay_len, grads_bound: false })
     }
 
-    /// Number of trainable elements (without the padding).
-    pub fn numel(&self) -> i64 {
-        self.numel
+    /// Number of trainable elements.
+    pub fn param_count(&self) -> i64 {
+        self.param_count
+    }
+
+    /// The end of the last parameter in the buffers (the parameters plus the alignment holes).
+    pub fn used_len(&self) -> i64 {
+        self.used_len
+    }
+
+    /// Every slot's offset had the parameters been packed end to end, in slot order: the layout
+    /// of checkpoints written before [`SLOT_ALIGN`], which [`Self::from_packed`] reads.
+    pub fn packed_offsets(&self) -> Vec<i64> {
+        aligned_offsets(&self.slots.iter().map(|s| s.numel).collect::<Vec<_>>(), 1)
+    }
+
+    /// A buffer laid out packed (see [`Self::packed_offsets`], at least `param_count` long)
+    /// moved into this layout: `[used_len]`, zeros in the holes.
+    pub fn from_packed(&self, packed: &Tensor) -> Result<Tensor> {
+        if packed.size()[0] < self.param_count {
+            bail!("a packed buffer of {} elements cannot hold {} parameters", packed.size()[0], self.param_count);
+        }
+        let out = Tensor::zeros([self.used_len], (packed.kind(), packed.device()));
+        tch::no_grad(|| {
+            for (slot, from) in self.slots.iter().zip(self.packed_offsets()) {
+                out.narrow(0, slot.offset, slot.numel).copy_(&packed.narrow(0, from, slot.numel));
+            }
+        });
+        Ok(out)
     }
 
     /// Length of the padded buffers.
@@ -181,6 +224,20 @@ impl FlatParams {
     }
 }
 
+/// Offsets of consecutive slots of `numels` elements, each rounded up to a multiple of `align`.
+fn aligned_offsets(numels: &[i64], align: i64) -> Vec<i64> {
+    let a = align.max(1);
+    let mut next = 0;
+    numels
+        .iter()
+        .map(|n| {
+            let offset = (next + a - 1) / a * a;
+            next = offset + n;
+            offset
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -192,7 +249,8 @@ mod tests {
         let lin = nn::linear(vs.root() / "lin", 3, 2, Default::default());
         let vars: Vec<_> = vs.variables().into_iter().collect();
         let mut flat = FlatParams::adopt(vars, default_decay_rule).unwrap();
-        assert_eq!(flat.numel(), 8);
+        assert_eq!(flat.param_count(), 8);
+        assert_eq!(flat.used_len(), 8, "packed: no holes");
         assert_eq!(flat.decay_len, 6, "weight first, bias after");
         // An in-place update of the buffer changes the model.
         tch::no_grad(|| {
@@ -212,5 +270,32 @@ mod tests {
         lin.forward(&x).sum(Kind::Float).backward();
         flat.bind_grads();
         assert_eq!(flat.grad.sum(Kind::Float).double_value(&[]), 8.0);
+    }
+
+    #[test]
+    fn training_slots_are_aligned_and_a_packed_buffer_moves_into_them() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let root = vs.root();
+        let w = (&root / "a").var("weight", &[3, 5], nn::Init::Randn { mean: 0.0, stdev: 1.0 });
+        let b1 = (&root / "a").var("bias", &[3], nn::Init::Const(2.0));
+        let b2 = (&root / "b").var("bias", &[7], nn::Init::Const(3.0));
+        let flat = FlatParams::adopt_padded(vs.variables().into_iter().collect(), default_decay_rule, 4, 8).unwrap();
+        let offsets: Vec<(&str, i64)> = flat.slots.iter().map(|s| (s.name.as_str(), s.offset)).collect();
+        assert_eq!(offsets, vec![("a.weight", 0), ("a.bias", 16), ("b.bias", 24)]);
+        assert_eq!((flat.param_count(), flat.used_len(), flat.padded_len(), flat.decay_len), (25, 31, 32, 15));
+        // The variables are views of their aligned slots, and the holes are zeros.
+        assert_eq!(w.data_ptr(), flat.data.data_ptr());
+        assert!(b1.allclose(&flat.data.narrow(0, 16, 3), 0.0, 0.0, false) && b2.allclose(&flat.data.narrow(0, 24, 7), 0.0, 0.0, false));
+        assert_eq!(flat.data.narrow(0, 15, 1).double_value(&[0]), 0.0);
+        assert_eq!(flat.data.narrow(0, 19, 5).abs().sum(Kind::Float).double_value(&[]), 0.0);
+        // A buffer of the old packed layout (offsets 0, 15, 18) lands in the same slots.
+        assert_eq!(flat.packed_offsets(), vec![0, 15, 18]);
+        let packed = Tensor::arange(25, (Kind::Float, Device::Cpu));
+        let moved = flat.from_packed(&packed).unwrap();
+        assert_eq!(moved.size(), vec![31]);
+        let at = |i: i64| moved.double_value(&[i]);
+        assert_eq!((at(0), at(14), at(16), at(18), at(24), at(30)), (0.0, 14.0, 15.0, 17.0, 18.0, 24.0));
+        assert_eq!(at(15) + at(19) + at(23), 0.0, "holes stay zero");
+        assert!(flat.from_packed(&packed.narrow(0, 0, 20)).is_err());
     }
 }

@@ -7,7 +7,7 @@ mod scaler;
 mod lr_curve;
 
 pub use adamw::{AdamW, AdamWParams};
-pub use flat::{default_decay_rule, FlatParams, ParamSlot};
+pub use flat::{default_decay_rule, FlatParams, ParamSlot, SLOT_ALIGN};
 pub use scaler::LossScaler;
 pub use lr_curve::{Decay, LrCurve};
 

@@ -173,7 +173,7 @@ impl TokenizerTask {
         let disc = PatchDiscriminator::new(&sched.loss.discriminator, device)?;
         let disc_flat = FlatParams::adopt(disc.vs.variables().into_iter().collect(), default_decay_rule)?;
         let hp = AdamWParams { beta1: 0.5, beta2: 0.9, eps: 1e-8, weight_decay: 0.0 };
-        let disc_opt = AdamW::new(hp, &disc_flat.data, disc_flat.decay_len, 0..disc_flat.numel(), false);
+        let disc_opt = AdamW::new(hp, &disc_flat.data, disc_flat.decay_len, 0..disc_flat.used_len(), false);
         let loss = TokenizerLoss::new(&sched.loss, device)?;
 
         let mix = SourceMix::new(&loaded, cfg.run.seed);
@@ -393,9 +393,13 @@ impl Task for TokenizerTask {
     fn load_extra_tensors(&mut self, tensors: &[(String, Tensor)]) -> Result<()> {
         let get = |n: &str| tensors.iter().find(|(k, _)| k == n).map(|(_, t)| t.shallow_clone()).with_context(|| format!("checkpoint extras have no `{n}`"));
         tch::no_grad(|| -> Result<()> {
-            self.disc_flat.data.copy_(&get("disc.params")?);
-            self.disc_opt.exp_avg.copy_(&get("disc.exp_avg")?);
-            self.disc_opt.exp_avg_sq.copy_(&get("disc.exp_avg_sq")?);
+            for (name, mut into) in [("disc.params", self.disc_flat.data.shallow_clone()), ("disc.exp_avg", self.disc_opt.exp_avg.shallow_clone()), ("disc.exp_avg_sq", self.disc_opt.exp_avg_sq.shallow_clone())] {
+                let saved = get(name)?;
+                if saved.size() != into.size() {
+                    anyhow::bail!("checkpoint extras: `{name}` has {:?} elements, this discriminator {:?} (another `loss.discriminator` config?)", saved.size(), into.size());
+                }
+                into.f_copy_(&saved)?;
+            }
             Ok(())
         })?;
         self.disc_opt.step = get("disc.step")?.int64_value(&[0]) as u64;
