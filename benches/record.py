@@ -109,8 +109,10 @@ def kind(d):
         # pwm's A/B switches make variants of their own, so that the headline row is the default
         # configuration (fused kernels, masked SDPA, no gradient reduction, no profiler attached).
         cmd = d.get("command", "")
-        flags = [("profiled", "--profile" in cmd),
-                 ("unfused", "--unfused" in cmd),
+        args = cmd.split()
+        flags = [("profiled", "--profile" in args),
+                 ("unfused", "--unfused" in args),
+                 ("unfused-adamw", "--unfused-adamw" in args),
                  ("prefix", d.get("attention") == "prefix"),
                  ("reduce " + str(d.get("grad_reduce")), d.get("grad_reduce") not in (None, "none"))]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])

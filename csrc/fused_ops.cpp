@@ -1,11 +1,12 @@
-// Autograd functions around the fused CUDA kernels of csrc/fused_qk.cu and csrc/fused_add.cu, for
-// src/runtime/fused_ops.rs.
+// Autograd functions around the fused CUDA kernels of csrc/fused_qk.cu and csrc/fused_add.cu, and
+// the launcher of the optimizer's csrc/fused_adamw.cu, for src/runtime/fused_ops.rs.
 //
 // tch can neither define autograd functions nor launch custom kernels, so this file wraps the
 // kernel launchers in a `torch::autograd::Function`: libtorch's autograd then calls the fused
 // backward like any built-in op's, and the result is an ordinary tensor to tch.
 //
 // Every entry point catches all C++ exceptions and reports them as a message and status -1.
+#include "fused_adamw.h"
 #include "fused_add.h"
 #include "fused_qk.h"
 
@@ -185,6 +186,54 @@ int pwm_qk_norm_rotary(void* x, void* weight, void* bias, void* cos, void* sin, 
     write_error(err, err_len, e.what());
   } catch (...) {
     write_error(err, err_len, "unknown C++ exception in the fused qk-norm rotary op");
+  }
+  return -1;
+}
+
+// One AdamW step over a shard (src/optim/adamw.rs): `grad`, `master`, `exp_avg`, `exp_avg_sq` and
+// `param_out` (nullptr when the master is the parameter buffer) are `at::Tensor*` of one length on
+// one CUDA device, contiguous; the moments and the master fp32. Updates them in place on the
+// current stream. Returns 0, or -1 with a message in `err`.
+int pwm_adamw_step(void* grad, void* master, void* exp_avg, void* exp_avg_sq, void* param_out, int64_t decay_end,
+                   double lr, double beta1, double beta2, double eps, double weight_decay, double bias_correction1,
+                   double bias_correction2_sqrt, char* err, size_t err_len) {
+  try {
+    const at::Tensor& g = *static_cast<at::Tensor*>(grad);
+    const at::Tensor& p = *static_cast<at::Tensor*>(master);
+    const at::Tensor& m = *static_cast<at::Tensor*>(exp_avg);
+    const at::Tensor& v = *static_cast<at::Tensor*>(exp_avg_sq);
+    const at::Tensor* out = static_cast<at::Tensor*>(param_out);
+    require(p.is_cuda(), "the master weights must be a CUDA tensor");
+    for (const at::Tensor* t : {&g, &p, &m, &v}) {
+      require(t->device() == p.device() && t->dim() == 1 && t->numel() == p.numel() && t->is_contiguous(),
+              "gradient, master and moments must be contiguous [n] on one device");
+    }
+    for (const at::Tensor* t : {&p, &m, &v}) require(t->scalar_type() == at::kFloat, "the master and the moments must be fp32");
+    if (out != nullptr) {
+      require(out->device() == p.device() && out->numel() == p.numel() && out->is_contiguous(),
+              "the parameter copy must be contiguous [n] on the master's device");
+    }
+    const c10::cuda::CUDAGuard guard(p.device());
+    pwm_fused::AdamWScalars s;
+    s.n = p.numel();
+    s.decay_end = decay_end;
+    s.decay_factor = float(1.0 - lr * weight_decay);
+    s.lerp_weight = float(1.0 - beta1);
+    s.beta2 = float(beta2);
+    s.one_minus_beta2 = float(1.0 - beta2);
+    s.inv_bias_correction2 = float(1.0) / float(bias_correction2_sqrt);
+    s.eps = float(eps);
+    s.neg_step_size = float(-(lr / bias_correction1));
+    void* stream = c10::cuda::getCurrentCUDAStream(p.device().index()).stream();
+    raise_if(pwm_fused::adamw_step(dtype_code(g), out != nullptr ? dtype_code(*out) : 0, s, g.data_ptr(),
+                                   p.data_ptr<float>(), m.data_ptr<float>(), v.data_ptr<float>(),
+                                   out != nullptr ? out->data_ptr() : nullptr, stream),
+             "fused AdamW step");
+    return 0;
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+  } catch (...) {
+    write_error(err, err_len, "unknown C++ exception in the fused AdamW step");
   }
   return -1;
 }

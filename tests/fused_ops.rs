@@ -1,8 +1,8 @@
 //! The fused CUDA kernels against the unfused composition they replace: output and the
 //! gradients of x, weight and bias, fp32 and bf16, tiny and paper head sizes, B > 1, shared and
 //! per-sample rotary angles (`pwm::bench::fused::accuracy_cases`); the fused residual sum
-//! against two adds. Also that a model with
-//! `model.fused_kernels` on gives the same logits and gradients as with it off.
+//! against two adds; the one-kernel AdamW step against the composition of libtorch ops. Also that
+//! a model with `model.fused_kernels` on gives the same logits and gradients as with it off.
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
@@ -120,4 +120,41 @@ fn the_tiny_model_is_rebuilt_identically() {
 fn a_model_with_fused_kernels_matches_one_without() {
     let Some(device) = gpu() else { return };
     assert_same_outputs(&tiny_model_outputs(device, true), &tiny_model_outputs(device, false), "fused vs unfused");
+}
+
+/// AdamW over a shard of a flat buffer, `steps` steps with fresh gradients: the master, both
+/// moments and the parameters, from the fused kernel (`fused`) or the composition.
+fn adamw_run(device: Device, param_kind: Kind, grad_kind: Kind, sharded: bool, fused: bool) -> Vec<Tensor> {
+    use pwm::optim::{AdamW, AdamWParams};
+    tch::manual_seed(11);
+    let n = 10_000;
+    let params = (Tensor::randn([n], (Kind::Float, device)) * 0.5).to_kind(param_kind);
+    let shard = if sharded { 1_000..7_003 } else { 0..n };
+    let hp = AdamWParams { beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
+    // Decay ends inside the shard, so both sides of the boundary are checked.
+    let mut opt = AdamW::new(hp, &params, 4_321, shard.clone(), sharded);
+    opt.fused = fused;
+    for step in 0..3 {
+        let g = (Tensor::randn([shard.end - shard.start], (Kind::Float, device)) * (0.1 + step as f64)).to_kind(grad_kind);
+        opt.step(3e-3, &g, &params).unwrap();
+    }
+    vec![opt.master_view(&params).copy(), opt.exp_avg.copy(), opt.exp_avg_sq.copy(), params.to_kind(Kind::Float)]
+}
+
+#[test]
+fn the_fused_adamw_step_matches_the_composition() {
+    let Some(device) = gpu() else { return };
+    let cases = [(Kind::Float, Kind::Float, false), (Kind::Float, Kind::Float, true), (Kind::BFloat16, Kind::BFloat16, false), (Kind::BFloat16, Kind::BFloat16, true), (Kind::Half, Kind::Half, true)];
+    for (param_kind, grad_kind, sharded) in cases {
+        let (f, u) = (adamw_run(device, param_kind, grad_kind, sharded, true), adamw_run(device, param_kind, grad_kind, sharded, false));
+        for (what, (a, b)) in ["master", "exp_avg", "exp_avg_sq", "parameters"].iter().zip(f.iter().zip(&u)) {
+            let diff = (a - b).abs().max().double_value(&[]);
+            let scale = b.abs().max().double_value(&[]).max(1e-12);
+            eprintln!("adamw {param_kind:?} params, {grad_kind:?} grads, sharded {sharded}: {what} differs by {diff:.3e} (max |x| {scale:.3e})");
+            // fp32 throughout: only the order of a few roundings differs. The rounded parameter
+            // copies may differ by one unit of their dtype where the masters straddle a rounding edge.
+            let tol = if *what == "parameters" && param_kind != Kind::Float { 1e-2 } else { 1e-5 };
+            assert!(diff <= tol * scale, "{what}: {diff} > {tol} × {scale} ({param_kind:?}, sharded {sharded})");
+        }
+    }
 }

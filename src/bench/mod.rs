@@ -90,6 +90,10 @@ pub struct BenchArgs {
     /// fused CUDA kernels are compiled in (`model.fused_kernels = false`), for an A/B.
     #[arg(long)]
     pub unfused: bool,
+    /// pretrain / train: the AdamW step as the composition of libtorch ops instead of the one
+    /// fused kernel (`optim.fused = false`), for an A/B.
+    #[arg(long)]
+    pub unfused_adamw: bool,
     /// pretrain / train: `model.attention` of the model, `mask` (default) or `prefix`
     /// (docs/ATTENTION.md), for an A/B of the whole step.
     #[arg(long, default_value = "mask")]
@@ -99,7 +103,7 @@ pub struct BenchArgs {
 impl BenchArgs {
     /// Arguments for `which` on `device` with every other option at its default.
     pub fn new(which: &str, device: &str) -> Self {
-        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None, grad_reduce: "none".into(), unfused: false, attention: "mask".into() }
+        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None, grad_reduce: "none".into(), unfused: false, unfused_adamw: false, attention: "mask".into() }
     }
 }
 
@@ -139,6 +143,8 @@ pub struct Ctx {
     pub grad_reduce: training::GradReduce,
     /// `--unfused`.
     pub unfused: bool,
+    /// `--unfused-adamw`.
+    pub unfused_adamw: bool,
     /// `--attention`.
     pub attention: crate::config::AttentionKernel,
 }
@@ -191,6 +197,7 @@ impl Ctx {
             profile: a.profile.clone(),
             grad_reduce: a.grad_reduce.parse()?,
             unfused: a.unfused,
+            unfused_adamw: a.unfused_adamw,
             attention: a.attention.parse().map_err(|e| anyhow::anyhow!("--attention: {e}"))?,
         })
     }

@@ -162,11 +162,22 @@ impl FlatStep {
     }
 
     pub fn optimizer_name(&self) -> &'static str {
-        match (&self.opt, self.flat.kind()) {
-            (None, _) => "none",
-            (Some(_), Kind::Float) => "pwm AdamW (flat buffer, fp32)",
-            (Some(_), _) => "pwm AdamW (flat buffer, fp32 master + moments)",
+        let fused = self.opt.as_ref().is_some_and(|o| o.fused && crate::runtime::fused_ops::fused_available(self.flat.device()));
+        match (&self.opt, self.flat.kind(), fused) {
+            (None, _, _) => "none",
+            (Some(_), Kind::Float, false) => "pwm AdamW (flat buffer, fp32)",
+            (Some(_), Kind::Float, true) => "pwm AdamW (flat buffer, fp32, one fused kernel)",
+            (Some(_), _, false) => "pwm AdamW (flat buffer, fp32 master + moments)",
+            (Some(_), _, true) => "pwm AdamW (flat buffer, fp32 master + moments, one fused kernel)",
         }
+    }
+
+    /// Runs the AdamW step unfused (`--unfused-adamw`).
+    pub fn unfused_adamw(mut self, unfused: bool) -> Self {
+        if let Some(o) = &mut self.opt {
+            o.fused = !unfused;
+        }
+        self
     }
 }
 
@@ -257,7 +268,7 @@ pub fn pretrain(ctx: &Ctx) -> Result<()> {
     let vs = var_store(ctx);
     let model = Phi::new(&vs.root(), &cfg)?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 1e-4, 1.0)?.reducing(ctx.grad_reduce, ctx.device)?;
+    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 1e-4, 1.0)?.reducing(ctx.grad_reduce, ctx.device)?.unfused_adamw(ctx.unfused_adamw);
     let dfl = DflConfig::default();
     let mut probe = MemProbe::start(ctx.device);
     let mut last_loss = f64::NAN;
@@ -384,7 +395,7 @@ pub fn train(ctx: &Ctx) -> Result<()> {
     let vs = var_store(ctx);
     let model = planner_model(&vs, &cfg, ctx.size, &nl, &layout)?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 3e-5, 4.0)?.reducing(ctx.grad_reduce, ctx.device)?;
+    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 3e-5, 4.0)?.reducing(ctx.grad_reduce, ctx.device)?.unfused_adamw(ctx.unfused_adamw);
     // The schedule's defaults are the nuScenes weights with DFL on.
     let sched = FinetuneSchedule::default();
     let mut probe = MemProbe::start(ctx.device);

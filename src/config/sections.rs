@@ -142,6 +142,9 @@ pub struct OptimConfig {
     pub loss_scale_growth_interval: u64,
     /// fp16 dynamic loss scaler: factor applied on overflow.
     pub loss_scale_backoff: f64,
+    /// Run each AdamW step as one CUDA kernel where the build has it (`csrc/fused_adamw.cu`);
+    /// off: the composition of libtorch ops (the CPU always runs that).
+    pub fused: bool,
 }
 
 impl Default for OptimConfig {
@@ -161,6 +164,7 @@ impl Default for OptimConfig {
             loss_scale_init: 65536.0,
             loss_scale_growth_interval: 1000,
             loss_scale_backoff: 0.5,
+            fused: true,
         }
     }
 }

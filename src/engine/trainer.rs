@@ -160,7 +160,8 @@ impl Engine<'_> {
         } else {
             0..flat.used_len()
         };
-        let opt = AdamW::new(AdamWParams::from(&cfg.optim), &flat.data, flat.decay_len, shard, zero1);
+        let mut opt = AdamW::new(AdamWParams::from(&cfg.optim), &flat.data, flat.decay_len, shard, zero1);
+        opt.fused = cfg.optim.fused;
         let o = &cfg.optim;
         let fp16 = flat.kind() == Kind::Half;
         let ts = TrainerState {

@@ -9,8 +9,13 @@
 //! master is a separate fp32 buffer and the parameters are refreshed from it after each step
 //! (the Megatron / torchtitan layout). Under ZeRO-1 the optimizer holds only the slice
 //! `[shard.start, shard.end)` of the master and moments.
+//!
+//! On CUDA the step is one kernel (`runtime::fused_ops::adamw_step`: each element read and
+//! written once) unless `fused` is off; elsewhere, and as the reference, the composition of
+//! libtorch ops below.
 
 use crate::config::OptimConfig;
+use crate::runtime::fused_ops::{self, AdamWScalars};
 use anyhow::Result;
 use std::ops::Range;
 use tch::{Kind, Tensor};
@@ -45,6 +50,8 @@ pub struct AdamW {
     pub master: Option<Tensor>,
     pub exp_avg: Tensor,
     pub exp_avg_sq: Tensor,
+    /// Run the step as one fused kernel where the device has it (`optim.fused`, default on).
+    pub fused: bool,
 }
 
 impl AdamW {
@@ -61,7 +68,7 @@ impl AdamW {
             Some(tch::no_grad(|| params.narrow(0, shard.start, len).to_kind(Kind::Float).copy().detach()))
         };
         let zeros = || Tensor::zeros([len], (Kind::Float, device));
-        Self { hp, step: 0, shard, decay_len, master, exp_avg: zeros(), exp_avg_sq: zeros() }
+        Self { hp, step: 0, shard, decay_len, master, exp_avg: zeros(), exp_avg_sq: zeros(), fused: true }
     }
 
     /// The fp32 master weights of the shard (a view of the parameters when fp32 and unsharded).
@@ -82,11 +89,18 @@ impl AdamW {
         let bias_correction1 = 1.0 - hp.beta1.powi(t);
         let bias_correction2_sqrt = (1.0 - hp.beta2.powi(t)).sqrt();
         let step_size = lr / bias_correction1;
+        // Decoupled weight decay on the decayed part of this shard.
+        let decay_end = self.decay_len.clamp(self.shard.start, self.shard.end) - self.shard.start;
+        let len = self.shard.end - self.shard.start;
         tch::no_grad(|| -> Result<()> {
-            let g = if grad_shard.kind() == Kind::Float { grad_shard.shallow_clone() } else { grad_shard.to_kind(Kind::Float) };
             let mut p = self.master_view(params);
-            // Decoupled weight decay on the decayed part of this shard.
-            let decay_end = self.decay_len.clamp(self.shard.start, self.shard.end) - self.shard.start;
+            if self.fused && fused_ops::adamw_supported(grad_shard, &p) && grad_shard.is_contiguous() {
+                let out = self.master.is_some().then(|| params.narrow(0, self.shard.start, len));
+                let weight_decay = if decay_end > 0 { hp.weight_decay } else { 0.0 };
+                let s = AdamWScalars { lr, beta1: hp.beta1, beta2: hp.beta2, eps: hp.eps, weight_decay, bias_correction1, bias_correction2_sqrt, decay_end };
+                return fused_ops::adamw_step(grad_shard, &p, &self.exp_avg, &self.exp_avg_sq, out.as_ref(), &s);
+            }
+            let g = if grad_shard.kind() == Kind::Float { grad_shard.shallow_clone() } else { grad_shard.to_kind(Kind::Float) };
             if hp.weight_decay != 0.0 && decay_end > 0 {
                 let _ = p.narrow(0, 0, decay_end).f_mul_scalar_(1.0 - lr * hp.weight_decay)?;
             }
@@ -97,7 +111,6 @@ impl AdamW {
             let _ = denom.f_add_scalar_(hp.eps)?;
             let _ = p.f_addcdiv_(&(&self.exp_avg * -step_size), &denom)?;
             if self.master.is_some() {
-                let len = self.shard.end - self.shard.start;
                 let _ = params.narrow(0, self.shard.start, len).f_copy_(&p)?;
             }
             Ok(())

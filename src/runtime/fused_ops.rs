@@ -3,9 +3,11 @@
 //! passes).
 //!
 //! [`qk_norm_rotary`] is the per-head LayerNorm + partial rotary of attention's q and k in one
-//! kernel each way; [`add3`] the residual sum `attn + mlp + x` of a block in one kernel. The caller keeps the unfused composition of the same ops (the reference,
-//! and what the CPU and builds without nvcc run); [`fused_available`] says which one a device
-//! gets.
+//! kernel each way; [`add3`] the residual sum `attn + mlp + x` of a block in one kernel;
+//! [`adamw_step`] a whole AdamW step over a shard of the flat buffer in one pass
+//! (`csrc/fused_adamw.cu`). The caller keeps the unfused composition of the same ops (the
+//! reference, and what the CPU and builds without nvcc run); [`fused_available`] says which one
+//! a device gets.
 
 use anyhow::{bail, Result};
 use tch::{Device, Kind, Tensor};
@@ -29,6 +31,24 @@ mod shim {
             err_len: usize,
         ) -> c_int;
         pub fn pwm_add3(a: *mut c_void, b: *mut c_void, c: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        #[allow(clippy::too_many_arguments)]
+        pub fn pwm_adamw_step(
+            grad: *mut c_void,
+            master: *mut c_void,
+            exp_avg: *mut c_void,
+            exp_avg_sq: *mut c_void,
+            param_out: *mut c_void,
+            decay_end: i64,
+            lr: f64,
+            beta1: f64,
+            beta2: f64,
+            eps: f64,
+            weight_decay: f64,
+            bias_correction1: f64,
+            bias_correction2_sqrt: f64,
+            err: *mut c_char,
+            err_len: usize,
+        ) -> c_int;
     }
 }
 
@@ -120,6 +140,62 @@ fn call(_x: &Tensor, _weight: &Tensor, _bias: &Tensor, _cos: &Tensor, _sin: &Ten
     bail!("this build has no fused kernels (nvcc was not found or csrc/fused_qk.cu did not compile; see the build warnings)")
 }
 
+/// The scalars of one AdamW step, as `optim::AdamW::step` computes them.
+#[derive(Debug, Clone, Copy)]
+pub struct AdamWScalars {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+    /// `1 − β1ᵗ`.
+    pub bias_correction1: f64,
+    /// `√(1 − β2ᵗ)`.
+    pub bias_correction2_sqrt: f64,
+    /// Elements `[0, decay_end)` of the shard are weight-decayed.
+    pub decay_end: i64,
+}
+
+/// Whether [`adamw_step`] takes this gradient and master: a CUDA device with the kernels, an
+/// fp32 master and an fp32/bf16/fp16 gradient.
+pub fn adamw_supported(grad: &Tensor, master: &Tensor) -> bool {
+    fused_available(master.device()) && master.kind() == Kind::Float && matches!(grad.kind(), Kind::Float | Kind::BFloat16 | Kind::Half)
+}
+
+/// One AdamW step in one kernel: updates `master`, `exp_avg` and `exp_avg_sq` (fp32, `[n]`) in
+/// place from `grad` (`[n]`), and writes the new master, rounded, into `param_out` (the
+/// parameters' own `[n]` slice, when the master is a separate copy). All contiguous on one CUDA
+/// device. The same maths as the composition in `optim::adamw`, within fp32 rounding.
+pub fn adamw_step(grad: &Tensor, master: &Tensor, exp_avg: &Tensor, exp_avg_sq: &Tensor, param_out: Option<&Tensor>, s: &AdamWScalars) -> Result<()> {
+    if !fused_available(master.device()) {
+        bail!("fused AdamW: no fused kernels for {:?} (compiled in: {})", master.device(), compiled());
+    }
+    #[cfg(pwm_fused_kernels)]
+    {
+        let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
+        let mut err = [0u8; 512];
+        // SAFETY: live tensor handles; the shim checks devices, dtypes, lengths and contiguity
+        // before it writes through them.
+        let rc = unsafe {
+            shim::pwm_adamw_step(
+                p(grad), p(master), p(exp_avg), p(exp_avg_sq), param_out.map_or(std::ptr::null_mut(), p), s.decay_end,
+                s.lr, s.beta1, s.beta2, s.eps, s.weight_decay, s.bias_correction1, s.bias_correction2_sqrt,
+                err.as_mut_ptr() as *mut _, err.len(),
+            )
+        };
+        if rc != 0 {
+            let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
+            bail!("fused AdamW ({} elements, gradient {:?}): {}", master.numel(), grad.kind(), String::from_utf8_lossy(&err[..end]));
+        }
+        Ok(())
+    }
+    #[cfg(not(pwm_fused_kernels))]
+    {
+        let _ = (grad, exp_avg, exp_avg_sq, param_out, s);
+        unreachable!("fused_available is false without the kernels")
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -135,5 +211,9 @@ mod tests {
         assert!(e.contains("no fused kernels for Cpu"), "{e}");
         assert!(!add3_supported(&x, &x, &x));
         assert!(add3(&x, &x, &x).unwrap_err().to_string().contains("no fused kernels for Cpu"));
+        let v = Tensor::zeros([4], (Kind::Float, Device::Cpu));
+        assert!(!adamw_supported(&v, &v));
+        let s = AdamWScalars { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, bias_correction1: 0.1, bias_correction2_sqrt: 0.03, decay_end: 0 };
+        assert!(adamw_step(&v, &v, &v, &v, None, &s).unwrap_err().to_string().contains("no fused kernels for Cpu"));
     }
 }
