@@ -11,6 +11,15 @@ use pwm::bench::fused::{accuracy_cases, add3_cases, compare, compare_add3, toler
 use pwm::runtime::fused_ops;
 use tch::{Device, Kind, Tensor};
 
+/// One test at a time: the tests seed and draw from libtorch's global generators, and the test
+/// harness runs them on parallel threads, so without this lock one test's draws interleave with
+/// another's and two "identical" builds differ (what failed the model comparisons on the first
+/// H100 runs; CPU-only CI never saw it, the GPU tests return before drawing there).
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 fn gpu() -> Option<Device> {
     if !tch::Cuda::is_available() {
         eprintln!("skipped: no CUDA device");
@@ -25,6 +34,7 @@ fn gpu() -> Option<Device> {
 
 #[test]
 fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
+    let _serial = serial();
     let Some(device) = gpu() else { return };
     let mut bad = Vec::new();
     for c in accuracy_cases() {
@@ -39,6 +49,7 @@ fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
 
 #[test]
 fn the_fused_residual_sum_matches_two_adds() {
+    let _serial = serial();
     let Some(device) = gpu() else { return };
     for c in add3_cases() {
         let (out, grads) = compare_add3(&c, device).unwrap();
@@ -54,6 +65,7 @@ fn the_fused_residual_sum_matches_two_adds() {
 
 #[test]
 fn qk_norm_rotary_rejects_bad_inputs_with_a_message() {
+    let _serial = serial();
     let Some(device) = gpu() else { return };
     let x = Tensor::zeros([1, 3, 32], (Kind::Float, device));
     let w = Tensor::ones([8], (Kind::Float, device));
@@ -111,6 +123,7 @@ fn assert_same_outputs(a: &(Tensor, Vec<Tensor>), b: &(Tensor, Vec<Tensor>), wha
 /// the same model, which is what this checks (on the CPU, where runs are deterministic).
 #[test]
 fn the_tiny_model_is_rebuilt_identically() {
+    let _serial = serial();
     let first = tiny_model_outputs(Device::Cpu, false);
     let second = tiny_model_outputs(Device::Cpu, false);
     assert_same_outputs(&first, &second, "two unfused builds on the CPU");
@@ -118,6 +131,7 @@ fn the_tiny_model_is_rebuilt_identically() {
 
 #[test]
 fn a_model_with_fused_kernels_matches_one_without() {
+    let _serial = serial();
     let Some(device) = gpu() else { return };
     assert_same_outputs(&tiny_model_outputs(device, true), &tiny_model_outputs(device, false), "fused vs unfused");
 }
@@ -143,6 +157,7 @@ fn adamw_run(device: Device, param_kind: Kind, grad_kind: Kind, sharded: bool, f
 
 #[test]
 fn the_fused_adamw_step_matches_the_composition() {
+    let _serial = serial();
     let Some(device) = gpu() else { return };
     let cases = [(Kind::Float, Kind::Float, false), (Kind::Float, Kind::Float, true), (Kind::BFloat16, Kind::BFloat16, false), (Kind::BFloat16, Kind::BFloat16, true), (Kind::Half, Kind::Half, true)];
     for (param_kind, grad_kind, sharded) in cases {
