@@ -57,7 +57,7 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_grad_hooks)");
     println!("cargo:rerun-if-changed=csrc/prefix_attention.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_prefix_attention)");
-    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_ops.cpp"] {
+    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/fused_ops.cpp"] {
         println!("cargo:rerun-if-changed={f}");
     }
     println!("cargo:rerun-if-env-changed=PWM_NO_FUSED_KERNELS");

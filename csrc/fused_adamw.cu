@@ -13,15 +13,10 @@
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
 
+#include "fused_convert.cuh"
+
 namespace pwm_fused {
 namespace {
-
-__device__ __forceinline__ float to_f(float v) { return v; }
-__device__ __forceinline__ float to_f(__nv_bfloat16 v) { return __bfloat162float(v); }
-__device__ __forceinline__ float to_f(__half v) { return __half2float(v); }
-__device__ __forceinline__ void store(float* p, float v) { *p = v; }
-__device__ __forceinline__ void store(__nv_bfloat16* p, float v) { *p = __float2bfloat16(v); }
-__device__ __forceinline__ void store(__half* p, float v) { *p = __float2half(v); }
 
 template <typename G, typename P>
 __global__ void adamw_kernel(AdamWScalars s, const G* __restrict__ grad, float* __restrict__ master,
@@ -39,7 +34,7 @@ __global__ void adamw_kernel(AdamWScalars s, const G* __restrict__ grad, float* 
     exp_avg[i] = m;
     exp_avg_sq[i] = v;
     master[i] = p;
-    if (param_out != nullptr) store(param_out + i, p);
+    if (param_out != nullptr) param_out[i] = from_f<P>(p);
   }
 }
 

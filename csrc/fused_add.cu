@@ -9,21 +9,16 @@
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
 
+#include "fused_convert.cuh"
+
 namespace pwm_fused {
 namespace {
-
-__device__ __forceinline__ float to_f(float v) { return v; }
-__device__ __forceinline__ float to_f(__nv_bfloat16 v) { return __bfloat162float(v); }
-__device__ __forceinline__ float to_f(__half v) { return __half2float(v); }
-__device__ __forceinline__ void store(float* p, float v) { *p = v; }
-__device__ __forceinline__ void store(__nv_bfloat16* p, float v) { *p = __float2bfloat16(v); }
-__device__ __forceinline__ void store(__half* p, float v) { *p = __float2half(v); }
 
 template <typename T>
 __global__ void add3_kernel(int64_t n, const T* __restrict__ a, const T* __restrict__ b, const T* __restrict__ c,
                             T* __restrict__ out) {
   for (int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; i < n; i += int64_t(gridDim.x) * blockDim.x) {
-    store(out + i, to_f(a[i]) + to_f(b[i]) + to_f(c[i]));
+    out[i] = from_f<T>(to_f(a[i]) + to_f(b[i]) + to_f(c[i]));
   }
 }
 

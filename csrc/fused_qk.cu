@@ -17,6 +17,8 @@
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
 
+#include "fused_convert.cuh"
+
 #include <atomic>
 #include <type_traits>
 
@@ -28,14 +30,6 @@ constexpr int kWarp = 32;
 // head keeps 2 registers per array instead of 8 and more warps fit an SM.
 // Warps per block: 8 keeps 256 threads a block and, at Dh = 256, 16 KiB of shared memory.
 constexpr int kWarps = 8;
-
-__device__ __forceinline__ float to_f(float v) { return v; }
-__device__ __forceinline__ float to_f(__nv_bfloat16 v) { return __bfloat162float(v); }
-__device__ __forceinline__ float to_f(__half v) { return __half2float(v); }
-template <typename T> __device__ __forceinline__ T from_f(float v);
-template <> __device__ __forceinline__ float from_f<float>(float v) { return v; }
-template <> __device__ __forceinline__ __nv_bfloat16 from_f<__nv_bfloat16>(float v) { return __float2bfloat16(v); }
-template <> __device__ __forceinline__ __half from_f<__half>(float v) { return __float2half(v); }
 
 __device__ __forceinline__ float warp_sum(float v) {
 #pragma unroll

@@ -47,6 +47,13 @@ pub fn run(ctx: &Ctx) -> Result<()> {
     // Asynchronous: the stall is the snapshot; the write goes on while "training" (here:
     // waiting) continues, and `finish` says when the commit landed.
     let mut saver = AsyncSaver::new(ctx.device);
+    // As the trainer does: the host buffers are made (and pinned) on a background thread while
+    // the first steps run; here the wait for them is timed apart, so the first save's stall is
+    // what training sees after at least that many seconds of steps.
+    let t0 = Instant::now();
+    saver.prepare(&request(0)?.files)?;
+    saver.adopt_prepared()?;
+    let prepare_s = t0.elapsed().as_secs_f64();
     let (mut stalls, mut writes) = (Vec::new(), Vec::new());
     for step in 1..=saves + 1 {
         ctx.sync();
@@ -62,6 +69,7 @@ pub fn run(ctx: &Ctx) -> Result<()> {
         "mode": "async",
         "stall_s": round(steady, 3),
         "stall_s_first": round(stalls[0], 3),
+        "prepare_s": round(prepare_s, 3),
         "write_s": round(median(&writes[1..]), 3),
         "snapshot_gb_per_s": round(bytes as f64 / steady.max(1e-9) / 1e9, 3),
         "pinned": ctx.device.is_cuda(),

@@ -46,19 +46,53 @@ pub struct SaveTiming {
     pub stall_s: f64,
 }
 
+/// Host buffers by (file, tensor name).
+type Buffers = BTreeMap<(String, String), Tensor>;
+
 /// Saves whose writing runs on a background thread (one at a time).
 pub struct AsyncSaver {
     /// The CUDA device whose state is copied into pinned host buffers; `None` on the CPU.
     pin_for: Option<Device>,
     /// Host buffers of the last save by file and tensor name, reused when the shape matches.
-    buffers: BTreeMap<(String, String), Tensor>,
+    buffers: Buffers,
+    /// Buffers being allocated ahead of the first save ([`Self::prepare`]).
+    preparing: Option<JoinHandle<Result<Buffers>>>,
     pending: Option<Pending>,
 }
 
 impl AsyncSaver {
     /// A saver for state that lives on `device`.
     pub fn new(device: Device) -> Self {
-        Self { pin_for: matches!(device, Device::Cuda(_)).then_some(device), buffers: BTreeMap::new(), pending: None }
+        Self { pin_for: matches!(device, Device::Cuda(_)).then_some(device), buffers: BTreeMap::new(), preparing: None, pending: None }
+    }
+
+    /// Allocates (and on a GPU pins) the host buffers for saves of `files`' tensors on a
+    /// background thread, while training runs, so the first save's stall is only the copy. At
+    /// the paper's size allocating and pinning 20.7 GB made the first save stall 11.9 s against
+    /// 0.39 s for every later one (one H100 host, benches/RESULTS.md round 5). Only shapes and
+    /// dtypes are read; the first save waits for the thread if it is still running.
+    pub fn prepare(&mut self, files: &[FilePayload]) -> Result<()> {
+        let wanted: Vec<((String, String), Vec<i64>, tch::Kind)> =
+            files.iter().flat_map(|f| f.tensors.iter().map(move |(name, t)| ((f.name.clone(), name.clone()), t.size(), t.kind()))).collect();
+        let pin_for = self.pin_for;
+        let thread = std::thread::Builder::new()
+            .name("pwm-ckpt-prepare".into())
+            .spawn(move || wanted.into_iter().map(|(key, size, kind)| Ok((key, host_buffer(pin_for, &size, kind)?))).collect())
+            .map_err(|e| anyhow!("cannot start the checkpoint buffer thread: {e}"))?;
+        self.preparing = Some(thread);
+        Ok(())
+    }
+
+    /// Takes over the buffers [`Self::prepare`] made, waiting for them if needed (the first
+    /// save does this itself).
+    pub fn adopt_prepared(&mut self) -> Result<()> {
+        if let Some(thread) = self.preparing.take() {
+            let prepared = thread.join().map_err(|_| anyhow!("the checkpoint buffer thread panicked"))?.map_err(|e| e.context("preparing the checkpoint's host buffers"))?;
+            for (key, buffer) in prepared {
+                self.buffers.entry(key).or_insert(buffer);
+            }
+        }
+        Ok(())
     }
 
     /// Whether a save is being written.
@@ -118,6 +152,7 @@ impl AsyncSaver {
     /// Host copies of every tensor of `files` (the training step changes the originals in
     /// place). One synchronous copy each: into pinned memory it runs at bus speed.
     fn snapshot(&mut self, files: Vec<FilePayload>) -> Result<Vec<FilePayload>> {
+        self.adopt_prepared()?;
         tch::no_grad(|| {
             files
                 .into_iter()
@@ -129,7 +164,7 @@ impl AsyncSaver {
                             let key = (f.name.clone(), name.clone());
                             let mut host = match self.buffers.remove(&key) {
                                 Some(b) if b.size() == t.size() && b.kind() == t.kind() => b,
-                                _ => self.host_buffer(&t)?,
+                                _ => host_buffer(self.pin_for, &t.size(), t.kind())?,
                             };
                             host.f_copy_(&t).map_err(|e| anyhow!("checkpoint snapshot of {name}: {e}"))?;
                             Ok((name, host))
@@ -141,17 +176,6 @@ impl AsyncSaver {
         })
     }
 
-    fn host_buffer(&self, like: &Tensor) -> Result<Tensor> {
-        let host = Tensor::f_empty(like.size(), (like.kind(), Device::Cpu))?;
-        Ok(match self.pin_for {
-            // `_pin_memory`, not `pin_memory`: tch always passes the device argument, which
-            // libtorch 2.11's `pin_memory` / `is_pinned` warn about once per tensor (hundreds of
-            // lines per save); the buffer is freshly allocated, so its is-pinned check is moot.
-            Some(dev) => host.f_internal_pin_memory(dev)?,
-            None => host,
-        })
-    }
-
     fn keep_buffers(&mut self, files: Vec<FilePayload>) {
         for f in files {
             for (name, t) in f.tensors {
@@ -159,6 +183,18 @@ impl AsyncSaver {
             }
         }
     }
+}
+
+/// A host buffer of `size` and `kind`, pinned for `pin_for`'s transfers when it is a GPU.
+fn host_buffer(pin_for: Option<Device>, size: &[i64], kind: tch::Kind) -> Result<Tensor> {
+    let host = Tensor::f_empty(size, (kind, Device::Cpu))?;
+    Ok(match pin_for {
+        // `_pin_memory`, not `pin_memory`: tch always passes the device argument, which
+        // libtorch 2.11's `pin_memory` / `is_pinned` warn about once per tensor (hundreds of
+        // lines per save); the buffer is freshly allocated, so its is-pinned check is moot.
+        Some(dev) => host.f_internal_pin_memory(dev)?,
+        None => host,
+    })
 }
 
 #[cfg(test)]
@@ -197,6 +233,26 @@ mod tests {
         let m2 = verify(&second).unwrap();
         assert!(crate::checkpoint::load_tensor(&second, &m2, "w").unwrap().equal(&w));
         assert_eq!(store.list().unwrap().len(), 2);
+    }
+
+    /// Buffers made ahead by `prepare` are the ones the first save copies into, and the save
+    /// holds the state of its step.
+    #[test]
+    fn the_first_save_uses_the_prepared_buffers() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = CheckpointStore::new(dir.path(), 3);
+        let w = Tensor::arange(64, (Kind::Float, Device::Cpu));
+        let mut saver = AsyncSaver::new(Device::Cpu);
+        saver.prepare(&request(1, &w).files).unwrap();
+        saver.adopt_prepared().unwrap();
+        let key = ("model.safetensors".to_string(), "w".to_string());
+        let prepared = saver.buffers[&key].data_ptr();
+        saver.start(&store, &SingleProcess, request(1, &w)).unwrap();
+        assert!(!saver.buffers.contains_key(&key), "the snapshot took the prepared buffer");
+        let first = saver.finish(&store, &SingleProcess).unwrap().unwrap();
+        assert_eq!(saver.buffers[&key].data_ptr(), prepared, "and hands it back for the next save");
+        let m = verify(&first).unwrap();
+        assert!(crate::checkpoint::load_tensor(&first, &m, "w").unwrap().equal(&w));
     }
 
     /// A writer that fails (its directory is gone) makes the commit fail with the writer's

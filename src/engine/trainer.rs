@@ -104,6 +104,11 @@ impl Engine<'_> {
         let mut window = ThroughputWindow::new(peak_tflops(&self.device_name), task.flops_per_token(), self.comm.world_size());
         let mut profile = ProfileWindow::new(&cfg.logging.profile_steps, self.run_dir, rank, t.flat.device())?;
         let mut saver = AsyncSaver::new(t.flat.device());
+        if cfg.checkpoint.async_save {
+            // Pin the snapshot's host buffers while the first steps run (the shapes of a save
+            // are fixed; the task's extra tensors, if any, get theirs at the first save).
+            saver.prepare(&state::payload(rank, &t.flat, &t.opt, Vec::new(), t.zero1))?;
+        }
 
         while t.ts.step < stop_at {
             profile.before_step(t.ts.step + 1);

@@ -90,7 +90,7 @@ mod tests {
         let k = Tensor::randn([b, h, l, dh], (Kind::Float, Device::Cpu));
         // Sample 0 hides key 5 from every row; sample 1 is plain causal.
         let causal = Tensor::ones([l, l], (Kind::Bool, Device::Cpu)).tril(0);
-        let mut allowed = causal.unsqueeze(0).repeat([b, 1, 1]);
+        let allowed = causal.unsqueeze(0).repeat([b, 1, 1]);
         let _ = allowed.get(0).narrow(1, 5, 1).fill_(0);
         let mask = Tensor::zeros([b, 1, l, l], (Kind::Float, Device::Cpu)).masked_fill(&allowed.logical_not().unsqueeze(1), f64::NEG_INFINITY);
         let full = (q.matmul(&k.transpose(2, 3)) / 2.0 + &mask).softmax(-1, Kind::Float).mean_dim([1i64].as_slice(), false, Kind::Float);
