@@ -159,16 +159,6 @@ fn two_rank_checkpoint_resumes_on_one_two_and_three_ranks() {
 }
 
 /// Waits until `run`'s metrics.jsonl has at least `n` lines.
-fn wait_for_steps(run: &Path, n: usize) {
-    for _ in 0..600 {
-        let lines = std::fs::read_to_string(run.join("metrics.jsonl")).map(|t| t.lines().count()).unwrap_or(0);
-        if lines >= n {
-            return;
-        }
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
-    panic!("run {} did not reach {n} logged steps", run.display());
-}
 
 /// Process ids of the `pwm` processes that descend from `root`.
 fn pwm_descendants(root: u32) -> Vec<u32> {
@@ -217,7 +207,7 @@ fn sigterm_on_one_rank_checkpoints_every_rank_and_exits_zero() {
                 .spawn()
                 .unwrap()
         };
-        wait_for_steps(&run, 3);
+        wait_for_logged_steps(&run, 3, 30);
         let target = if np == 1 { child.id() } else { *pwm_descendants(child.id()).last().expect("a rank process") };
         assert!(Command::new("kill").args(["-TERM", &target.to_string()]).status().unwrap().success());
         let out = child.wait_with_output().unwrap();

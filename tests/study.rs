@@ -1,7 +1,8 @@
 //! `pwm study` end to end at a tiny scale: a two-cell, one-seed grid (forecasting on / off)
 //! through the binary, interrupted after its first cell and resumed; the resumed run reuses the
 //! finished cell untouched and writes the table (Markdown + JSON) and both plots. A grid with
-//! a cell that cannot run fails before training anything.
+//! a cell that cannot run fails before training anything. SIGTERM stops the whole study, not
+//! only the run it is in, and leaves that run unmarked and resumable.
 
 mod common;
 use common::*;
@@ -102,4 +103,52 @@ pretrain = ["short"]
         let img = image::open(out.join(png)).unwrap();
         assert!(img.width() > 100 && img.height() > 100, "{png}");
     }
+}
+
+/// A preemption signal makes the run in progress save a checkpoint and return early; the study
+/// must then stop with an error that says how to resume, and must neither mark that run done
+/// nor go on to the next one (it used to do both, so `timeout` could not stop a study).
+#[test]
+fn sigterm_stops_the_study_and_leaves_the_interrupted_run_resumable() {
+    let d = tempfile::tempdir().unwrap();
+    let (out, shards) = (d.path().join("study"), d.path().join("shards"));
+    let file = d.path().join("study.toml");
+    let spec = format!(
+        r#"[study]
+shards = "{shards}"
+tokenize_config = "{tokenize}"
+tokenize_set = ["data.synth.scenes=40", "logging.progress=false"]
+pretrain_config = "{pretrain}"
+pretrain_set = ["logging.progress=false", "train.eval_every=0", "train.log_every=1", "checkpoint.every=0"]
+finetune_config = "{finetune}"
+finetune_set = ["logging.progress=false", "train.eval_every=0"]
+finetune_steps = 2
+eval_clips = 4
+
+[study.pretrain_steps]
+long = 100000
+
+[grid]
+horizon = [0]
+pretrain = ["long"]
+"#,
+        shards = shards.display(),
+        tokenize = repo_file("configs/debug/tokenize.toml").display(),
+        pretrain = repo_file("configs/debug/pretrain.toml").display(),
+        finetune = repo_file("configs/debug/finetune_nuscenes.toml").display(),
+    );
+    std::fs::write(&file, spec).unwrap();
+    let child = pwm().args(["study", &file.display().to_string(), "--out", &out.display().to_string()]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let pretraining = out.join("pretrain/long-seed0");
+    wait_for_logged_steps(&pretraining, 2, 300);
+    assert!(std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(!o.status.success(), "the study must not report success after a signal:\n{t}");
+    assert!(t.contains("stopped at step") && t.contains("run the same `pwm study` command again"), "{t}");
+    assert!(!out.join("pretrain/long-seed0.done").exists(), "the interrupted pretraining is not marked done");
+    assert!(!out.join("cells").exists(), "no fine-tuning started after the signal");
+    let store = pwm::checkpoint::CheckpointStore::new(&pretraining, 2);
+    let (step, _) = store.list().unwrap().first().cloned().expect("the interrupted run saved a checkpoint to resume from");
+    assert!(step >= 2 && step < 100000, "{step}");
 }

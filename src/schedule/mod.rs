@@ -18,6 +18,20 @@ use anyhow::{Context, Result};
 use std::path::Path;
 use tracing::info;
 
+/// [`train`] for a stage of a pipeline (`pwm demo`, `pwm study`): an error when the run stopped
+/// before its end. A preemption signal (SIGTERM, SIGUSR1) makes a run save a checkpoint and
+/// return early; the stages after it must neither go on from the unfinished run nor mark it
+/// done, and the caller's process must stop rather than start the next run. Running `rerun`
+/// again resumes the stage from its checkpoint.
+pub fn train_stage(cfg: Config, run_dir: &Path, comm: &dyn Communicator, rerun: &str) -> Result<RunOutcome> {
+    let name = cfg.run.name.clone();
+    let outcome = train(cfg, run_dir, comm)?;
+    if outcome.stopped_early {
+        anyhow::bail!("{name} ({}) stopped at step {} before its end (a preemption signal); run the same `{rerun}` command again to resume it", run_dir.display(), outcome.step);
+    }
+    Ok(outcome)
+}
+
 /// Runs `cfg`'s schedule in `run_dir` on this process's rank of `comm`.
 pub fn train(mut cfg: Config, run_dir: &Path, comm: &dyn Communicator) -> Result<RunOutcome> {
     let device = select_device(&cfg.run, comm.local_rank())?;

@@ -119,7 +119,8 @@ fn pretraining(cfg: &StudyConfig, level: &str, seed: u64, out: &Path) -> Result<
         let mut sets = cfg.study.pretrain_set.clone();
         sets.extend([format!("data.shards={}", cfg.study.shards.display()), format!("train.steps={steps}"), format!("run.seed={seed}"), format!("run.name=study-pretrain-{level}-seed{seed}"), format!("run.device={}", cfg.study.device)]);
         println!("study: pretrain {level} (seed {seed}, {steps} steps) -> {}", dir.display());
-        crate::schedule::train(Config::load(&cfg.study.pretrain_config, &sets)?, &dir, &SingleProcess)?;
+        // A run cut short by SIGTERM stops the study here, before its `.done` marker.
+        crate::schedule::train_stage(Config::load(&cfg.study.pretrain_config, &sets)?, &dir, &SingleProcess, "pwm study")?;
         crate::io::durable::write_atomic(&done, b"done\n")?;
     }
     Ok(Some(dir))
@@ -160,7 +161,8 @@ fn run_cell(cfg: &StudyConfig, cell: &CellSpec, seed: u64, out: &Path, dir: &Pat
     let s = &cfg.study;
     let run_dir = dir.join("run");
     println!("study: cell {} seed {seed} -> {}", cell.id(), run_dir.display());
-    crate::schedule::train(finetune_config(cfg, cell, seed, init.as_deref())?, &run_dir, &SingleProcess)?;
+    // A run cut short by SIGTERM stops the study here, before the cell is evaluated.
+    crate::schedule::train_stage(finetune_config(cfg, cell, seed, init.as_deref())?, &run_dir, &SingleProcess, "pwm study")?;
     let opts = EvalOptions { pictures: 0, mlp_scenes: 0, shards: s.eval_shards.display().to_string(), device: s.device, batch_size: s.eval_batch_size, attention_clips: s.attention_clips, ..Default::default() };
     let scores = clip_scores(&run_dir, &opts)?;
     Ok(CellResult { spec: cell.clone(), seed, clips: scores.ours, constant_velocity: scores.constant_velocity, attention: scores.attention, seconds: t0.elapsed().as_secs_f64() })

@@ -97,3 +97,16 @@ pub fn losses(run_dir: &Path) -> Vec<(u64, f64)> {
         })
         .collect()
 }
+
+/// Waits until `run`'s `metrics.jsonl` has `n` lines (logged steps), for at most `secs` seconds.
+pub fn wait_for_logged_steps(run: &Path, n: usize, secs: u64) {
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(secs);
+    while std::time::Instant::now() < until {
+        let lines = std::fs::read_to_string(run.join("metrics.jsonl")).map(|t| t.lines().count()).unwrap_or(0);
+        if lines >= n {
+            return;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    panic!("run {} did not reach {n} logged steps in {secs} s", run.display());
+}

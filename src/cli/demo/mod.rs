@@ -43,12 +43,7 @@ impl Clock {
 
 fn train(e: Embedded, run_dir: &Path, sets: &[String]) -> Result<BTreeMap<String, f64>> {
     println!("demo: {} -> {}", e.path, run_dir.display());
-    let outcome = crate::schedule::train(config(e, sets)?, run_dir, &SingleProcess)?;
-    // A stage cut short by a preemption signal has saved its checkpoint; the later stages must
-    // not go on from it as if it had finished. Running the demo again resumes that stage.
-    if outcome.stopped_early {
-        anyhow::bail!("demo: {} stopped at step {} before its end (a preemption signal); run the same `pwm demo` command again to resume it", e.path, outcome.step);
-    }
+    let outcome = crate::schedule::train_stage(config(e, sets)?, run_dir, &SingleProcess, "pwm demo").with_context(|| format!("demo: {}", e.path))?;
     Ok(outcome.eval)
 }
 
