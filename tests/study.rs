@@ -119,9 +119,9 @@ shards = "{shards}"
 tokenize_config = "{tokenize}"
 tokenize_set = ["data.synth.scenes=40", "logging.progress=false"]
 pretrain_config = "{pretrain}"
-pretrain_set = ["logging.progress=false", "train.eval_every=0", "train.log_every=1", "checkpoint.every=0"]
+pretrain_set = ["data.eval_clips=4", "logging.progress=false", "train.eval_every=0", "train.log_every=1", "checkpoint.every=0"]
 finetune_config = "{finetune}"
-finetune_set = ["logging.progress=false", "train.eval_every=0"]
+finetune_set = ["logging.progress=false", "train.eval_every=0", "optim.warmup_steps=1"]
 finetune_steps = 2
 eval_clips = 4
 
@@ -138,13 +138,25 @@ pretrain = ["long"]
         finetune = repo_file("configs/debug/finetune_nuscenes.toml").display(),
     );
     std::fs::write(&file, spec).unwrap();
-    let child = pwm().args(["study", &file.display().to_string(), "--out", &out.display().to_string()]).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    // The output goes to a file: an unread pipe would fill up and block the study.
+    let log = d.path().join("study.log");
+    let sink = std::fs::File::create(&log).unwrap();
+    let mut child = pwm().args(["study", &file.display().to_string(), "--out", &out.display().to_string()]).stdout(sink.try_clone().unwrap()).stderr(sink).spawn().unwrap();
     let pretraining = out.join("pretrain/long-seed0");
-    wait_for_logged_steps(&pretraining, 2, 300);
+    // Until the pretraining run has logged two steps (or the study has died on its own).
+    let logged = || std::fs::read_to_string(pretraining.join("metrics.jsonl")).map(|t| t.lines().count()).unwrap_or(0);
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    while logged() < 2 {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the study ended ({status}) before its pretraining logged two steps:\n{}", std::fs::read_to_string(&log).unwrap());
+        }
+        assert!(std::time::Instant::now() < until, "no two logged pretraining steps in 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
     assert!(std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
-    let o = child.wait_with_output().unwrap();
-    let t = text(&o);
-    assert!(!o.status.success(), "the study must not report success after a signal:\n{t}");
+    let status = child.wait().unwrap();
+    let t = std::fs::read_to_string(&log).unwrap();
+    assert!(!status.success(), "the study must not report success after a signal:\n{t}");
     assert!(t.contains("stopped at step") && t.contains("run the same `pwm study` command again"), "{t}");
     assert!(!out.join("pretrain/long-seed0.done").exists(), "the interrupted pretraining is not marked done");
     assert!(!out.join("cells").exists(), "no fine-tuning started after the signal");
