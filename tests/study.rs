@@ -7,19 +7,27 @@
 mod common;
 use common::*;
 
+/// Writes `dir/study.toml`: the debug configs on a 40-scene world tokenised into `dir/shards`,
+/// then `rest` (the runs' overrides, sizes and grid). Returns the file and the output folder.
+fn write_study(dir: &std::path::Path, rest: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let file = dir.join("study.toml");
+    let head = format!(
+        "[study]\nshards = \"{}\"\ntokenize_config = \"{}\"\ntokenize_set = [\"data.synth.scenes=40\", \"logging.progress=false\"]\npretrain_config = \"{}\"\nfinetune_config = \"{}\"\n",
+        dir.join("shards").display(),
+        repo_file("configs/debug/tokenize.toml").display(),
+        repo_file("configs/debug/pretrain.toml").display(),
+        repo_file("configs/debug/finetune_nuscenes.toml").display(),
+    );
+    std::fs::write(&file, head + rest).unwrap();
+    (file, dir.join("study"))
+}
+
 #[test]
 fn a_two_cell_study_is_interrupted_resumed_and_writes_its_table_and_plots() {
     let d = tempfile::tempdir().unwrap();
-    let (out, shards) = (d.path().join("study"), d.path().join("shards"));
-    let file = d.path().join("study.toml");
-    let spec = format!(
-        r#"[study]
-shards = "{shards}"
-tokenize_config = "{tokenize}"
-tokenize_set = ["data.synth.scenes=40", "logging.progress=false"]
-pretrain_config = "{pretrain}"
-pretrain_set = ["data.eval_clips=4", "optim.warmup_steps=1", "logging.progress=false", "train.eval_every=0", "checkpoint.every=5"]
-finetune_config = "{finetune}"
+    let (file, out) = write_study(
+        d.path(),
+        r#"pretrain_set = ["data.eval_clips=4", "optim.warmup_steps=1", "logging.progress=false", "train.eval_every=0", "checkpoint.every=5"]
 finetune_set = ["logging.progress=false", "optim.warmup_steps=1", "train.eval_every=0", "checkpoint.every=6", "train.batch_size=4"]
 finetune_steps = 6
 seeds = 1
@@ -33,12 +41,7 @@ short = 5
 horizon = [2, 0]
 pretrain = ["short"]
 "#,
-        shards = shards.display(),
-        tokenize = repo_file("configs/debug/tokenize.toml").display(),
-        pretrain = repo_file("configs/debug/pretrain.toml").display(),
-        finetune = repo_file("configs/debug/finetune_nuscenes.toml").display(),
     );
-    std::fs::write(&file, spec).unwrap();
     let run = |extra: &[&str]| {
         let mut args = vec!["study".to_string(), file.display().to_string(), "--out".into(), out.display().to_string()];
         for s in extra {
@@ -111,16 +114,9 @@ pretrain = ["short"]
 #[test]
 fn sigterm_stops_the_study_and_leaves_the_interrupted_run_resumable() {
     let d = tempfile::tempdir().unwrap();
-    let (out, shards) = (d.path().join("study"), d.path().join("shards"));
-    let file = d.path().join("study.toml");
-    let spec = format!(
-        r#"[study]
-shards = "{shards}"
-tokenize_config = "{tokenize}"
-tokenize_set = ["data.synth.scenes=40", "logging.progress=false"]
-pretrain_config = "{pretrain}"
-pretrain_set = ["data.eval_clips=4", "logging.progress=false", "train.eval_every=0", "train.log_every=1", "checkpoint.every=0"]
-finetune_config = "{finetune}"
+    let (file, out) = write_study(
+        d.path(),
+        r#"pretrain_set = ["data.eval_clips=4", "logging.progress=false", "train.eval_every=0", "train.log_every=1", "checkpoint.every=0"]
 finetune_set = ["logging.progress=false", "train.eval_every=0", "optim.warmup_steps=1"]
 finetune_steps = 2
 eval_clips = 4
@@ -132,12 +128,7 @@ long = 100000
 horizon = [0]
 pretrain = ["long"]
 "#,
-        shards = shards.display(),
-        tokenize = repo_file("configs/debug/tokenize.toml").display(),
-        pretrain = repo_file("configs/debug/pretrain.toml").display(),
-        finetune = repo_file("configs/debug/finetune_nuscenes.toml").display(),
     );
-    std::fs::write(&file, spec).unwrap();
     // The output goes to a file: an unread pipe would fill up and block the study.
     let log = d.path().join("study.log");
     let sink = std::fs::File::create(&log).unwrap();
