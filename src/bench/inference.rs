@@ -1,4 +1,5 @@
-//! `pwm bench forecast` and `pwm bench plan`: KV-cached inference at batch 1, timed.
+//! `pwm bench forecast` and `pwm bench plan`: KV-cached inference at batch 1, timed; `plan`
+//! then sweeps the batched planner's samples/s (`plan.batched`).
 //!
 //! Both reuse one [`Decoder`] across the timed calls, so on CUDA its decode steps are captured
 //! as CUDA graphs during the warm-up and replayed in the timed calls (`cuda_graphs` in the JSON;
@@ -168,5 +169,57 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         "cuda_graphs": decoder.uses_graphs(),
     });
     emit("plan", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
+    plan_batched(ctx, &model, &layout, &nl, 1e3 / latency)
+}
+
+/// Batches of the batched planner's sweep: `--batch B` alone, else a doubling range that
+/// reaches what a paper-size card holds (32 plans of 1.3k tokens keep 9 GB of KV cache).
+fn plan_batches(ctx: &Ctx) -> Vec<usize> {
+    match (ctx.batch, ctx.size) {
+        (Some(b), _) => vec![b as usize],
+        (None, super::Size::Paper) if ctx.device.is_cuda() => vec![4, 16, 32, 64],
+        _ => vec![2, 4, 8],
+    }
+}
+
+/// `plan.batched`: samples/s of [`crate::planner::batched::plan_batch`] (what `pwm plan` and
+/// `pwm eval` run with `plan.batch_size` / `eval.batch_size` > 1) at each batch of the sweep,
+/// on distinct examples of the same shape, beside the batch-1 CUDA-graph loop's rate; the
+/// fastest batch is marked `best`.
+fn plan_batched(ctx: &Ctx, model: &crate::planner::PlannerModel, layout: &crate::vocab::VocabLayout, nl: &NuscenesLayout, batch1_samples_per_s: f64) -> Result<()> {
+    let mut rates = Vec::new();
+    for b in plan_batches(ctx) {
+        let mut rng = ChaCha8Rng::seed_from_u64(SEED + b as u64);
+        let exs = (0..b as u64).map(|i| planning_example(&mut rng, layout, nl, i)).collect::<Result<Vec<_>>>()?;
+        let pbs = exs.iter().map(|ex| collate_examples(std::slice::from_ref(ex), layout, 2, ctx.device)).collect::<Result<Vec<_>>>()?;
+        let items: Vec<_> = exs.iter().zip(&pbs).collect();
+        let mut probe = MemProbe::start(ctx.device);
+        // A batched plan is b plans' work: fewer timed repeats keep the sweep short.
+        let short = Ctx { steps: ctx.steps.min(5).max(1), warmup: ctx.warmup.min(1), profile: None, ..ctx.clone() };
+        let mut planned = 0;
+        let timing = time_steps(&short, &format!("batch-{b}"), Some(&mut probe), || {
+            planned = crate::planner::batched::plan_batch(model, layout, &items, ANSWER_TOKENS)?.len();
+            Ok(())
+        })?;
+        if planned != b {
+            bail!("batched planning returned {planned} plans for a batch of {b}");
+        }
+        let ms = timing.median();
+        rates.push((b, b as f64 / (ms / 1e3)));
+        let line = json!({
+            "batch": b,
+            "step_ms": round(ms, 3),
+            "samples_per_s": round(b as f64 / (ms / 1e3), 3),
+            "batch1_samples_per_s": round(batch1_samples_per_s, 3),
+            "speedup_vs_batch1": round(b as f64 / (ms / 1e3) / batch1_samples_per_s, 3),
+            "answer_tokens": ANSWER_TOKENS,
+            "steps": short.steps,
+            "warmup": short.warmup,
+        });
+        emit("plan.batched", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
+    }
+    if let Some(&(b, rate)) = rates.iter().max_by(|x, y| x.1.total_cmp(&y.1)) {
+        emit("plan.batched", &ctx.device_name, merge(ctx.base_fields(), json!({ "best": true, "batch": b, "samples_per_s": round(rate, 3), "batch1_samples_per_s": round(batch1_samples_per_s, 3) })));
+    }
     Ok(())
 }

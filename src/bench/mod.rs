@@ -12,7 +12,7 @@
 //! | `pretrain` | forward + DFL + backward + AdamW step on the video pretraining sequence ([`training`]) |
 //! | `train` | the same on the nuScenes planning sequence with the planning heads and losses ([`training`]) |
 //! | `forecast` | KV-cached frame-at-a-time forecasting at batch 1 ([`inference`]) |
-//! | `plan` | KV-cached planning (prefill, answer, frames, action queries) at batch 1 ([`inference`]) |
+//! | `plan` | KV-cached planning (prefill, answer, frames, action queries) at batch 1, then the batched planner's samples/s over a sweep of batches ([`inference`]) |
 //! | `attention` | attention for the PWM mask, masked SDPA against prefix attention, on the `train` batch: differences and fwd+bwd time ([`attention`]) |
 //! | `fused` | each fused CUDA kernel against the composition it replaces: differences and fwd+bwd time ([`fused`]) |
 //! | `checkpoint` | the training stall of one save, synchronous vs asynchronous, of the engine's state for the model of `--size` ([`checkpoint`]) |
@@ -56,8 +56,9 @@ pub struct BenchArgs {
     /// Warm-up steps, not measured (default 3 on cuda, 1 on cpu).
     #[arg(long)]
     pub warmup: Option<usize>,
-    /// Batch of pretrain / train (default 4; 1 for the paper size on cpu) and tokenizer (default 8;
-    /// 1 for the paper size on cpu).
+    /// Batch of pretrain / train (default 4; 1 for the paper size on cpu), tokenizer (default 8;
+    /// 1 for the paper size on cpu) and plan's batched planner (default: a sweep, 4 to 64 on cuda,
+    /// 2 to 8 on cpu; batch 1 is always timed first).
     #[arg(long)]
     pub batch: Option<i64>,
     /// Frames of the pretraining clip / forecasting history (default 24, the paper's).
