@@ -1,4 +1,5 @@
-// Autograd functions around the fused CUDA kernels of csrc/fused_qk.cu and csrc/fused_add.cu, and
+// Autograd functions around the fused CUDA kernels of csrc/fused_qk.cu, csrc/fused_add.cu and
+// csrc/bounded_attention.cu, and
 // the launcher of the optimizer's csrc/fused_adamw.cu, for src/runtime/fused_ops.rs.
 //
 // tch can neither define autograd functions nor launch custom kernels, so this file wraps the
@@ -6,14 +7,17 @@
 // backward like any built-in op's, and the result is an ordinary tensor to tch.
 //
 // Every entry point catches all C++ exceptions and reports them as a message and status -1.
+#include "bounded_attention.h"
 #include "fused_adamw.h"
 #include "fused_add.h"
 #include "fused_qk.h"
 
+#include <ATen/ATen.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
 #include <torch/csrc/autograd/custom_function.h>
 
+#include <cstdint>
 #include <cstring>
 #include <exception>
 #include <stdexcept>
@@ -152,6 +156,89 @@ struct Add3 : public torch::autograd::Function<Add3> {
   }
 };
 
+// A [B, H, L, Dh] bf16 operand as the attention kernels read it: head dim contiguous and every
+// row 16-byte aligned, else a contiguous copy.
+at::Tensor attention_operand(const at::Tensor& t) {
+  const bool ok = t.stride(3) == 1 && t.stride(2) % 8 == 0 && t.stride(1) % 8 == 0 && t.stride(0) % 8 == 0 &&
+                  reinterpret_cast<uintptr_t>(t.data_ptr()) % 16 == 0;
+  return ok ? t : t.contiguous();
+}
+
+pwm_fused::BhlStrides strides_of(const at::Tensor& t) { return {t.stride(0), t.stride(1), t.stride(2)}; }
+
+// Attention of q, k, v [B, H, L, Dh] (bf16, one CUDA device) where row i of sample b sees keys
+// 0 .. bounds[b][i] - 1 (int32 [B, L], each in 1 ..= L). The output is a [B, H, L, Dh] view of a
+// [B, L, H, Dh] tensor, so merging the heads afterwards is free.
+struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
+  static at::Tensor forward(AutogradContext* ctx, const at::Tensor& q_in, const at::Tensor& k_in,
+                            const at::Tensor& v_in, const at::Tensor& bounds, double scale) {
+    require(q_in.is_cuda() && q_in.dim() == 4, "q must be a CUDA tensor [B, H, L, Dh]");
+    require(k_in.sizes() == q_in.sizes() && v_in.sizes() == q_in.sizes(), "q, k and v must have one shape [B, H, L, Dh]");
+    for (const at::Tensor* t : {&q_in, &k_in, &v_in}) {
+      require(t->device() == q_in.device() && t->scalar_type() == at::kBFloat16, "q, k and v must be bf16 on one device");
+    }
+    const int64_t B = q_in.size(0), H = q_in.size(1), L = q_in.size(2), D = q_in.size(3);
+    require(D == 32 || D == 64, "bounded attention takes head dims 32 and 64");
+    require(bounds.device() == q_in.device() && bounds.scalar_type() == at::kInt && bounds.dim() == 2 &&
+                bounds.size(0) == B && bounds.size(1) == L && bounds.is_contiguous(),
+            "the bounds must be contiguous int32 [B, L] on q's device");
+    const c10::cuda::CUDAGuard guard(q_in.device());
+    const at::Tensor q = attention_operand(q_in), k = attention_operand(k_in), v = attention_operand(v_in);
+    const pwm_fused::BoundedShape s = shape(q, scale);
+    at::Tensor out = at::empty({B, L, H, D}, q.options());
+    at::Tensor lse2 = at::empty({B, H, L}, q.options().dtype(at::kFloat));
+    void* stream = c10::cuda::getCurrentCUDAStream(q.device().index()).stream();
+    raise_if(pwm_fused::bounded_attention_forward(s, q.data_ptr(), strides_of(q), k.data_ptr(), strides_of(k), v.data_ptr(),
+                                                  strides_of(v), bounds.data_ptr<int32_t>(), out.data_ptr(),
+                                                  lse2.data_ptr<float>(), stream),
+             "bounded attention forward");
+    at::Tensor o = out.permute({0, 2, 1, 3});
+    // The largest bound of each row block, which the backward's tile skipping reads.
+    const int64_t blk = pwm_fused::kBoundedBlock, tiles = (L + blk - 1) / blk;
+    at::Tensor block_max = at::constant_pad_nd(bounds, {0, tiles * blk - L}, 0).view({B, tiles, blk}).amax(-1).contiguous();
+    ctx->save_for_backward({q, k, v, o, lse2});
+    ctx->saved_data["bounds"] = bounds;
+    ctx->saved_data["block_max"] = block_max;
+    ctx->saved_data["scale"] = scale;
+    return o;
+  }
+
+  static variable_list backward(AutogradContext* ctx, variable_list grads) {
+    const auto saved = ctx->get_saved_variables();
+    const at::Tensor &q = saved[0], &k = saved[1], &v = saved[2], &o = saved[3], &lse2 = saved[4];
+    const at::Tensor bounds = ctx->saved_data["bounds"].toTensor();
+    const at::Tensor block_max = ctx->saved_data["block_max"].toTensor();
+    const double scale = ctx->saved_data["scale"].toDouble();
+    const c10::cuda::CUDAGuard guard(q.device());
+    if (!grads[0].defined()) return {at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
+    const at::Tensor dout = attention_operand(grads[0].to(at::kBFloat16));
+    const at::Tensor delta = (dout.to(at::kFloat) * o.to(at::kFloat)).sum(-1).contiguous();
+    at::Tensor dq_accum = at::zeros(q.sizes(), q.options().dtype(at::kFloat));
+    at::Tensor dk = at::empty(q.sizes(), q.options()), dv = at::empty(q.sizes(), q.options());
+    const pwm_fused::BoundedShape s = shape(q, scale);
+    void* stream = c10::cuda::getCurrentCUDAStream(q.device().index()).stream();
+    raise_if(pwm_fused::bounded_attention_backward(s, q.data_ptr(), strides_of(q), k.data_ptr(), strides_of(k),
+                                                   v.data_ptr(), strides_of(v), dout.data_ptr(), strides_of(dout),
+                                                   bounds.data_ptr<int32_t>(), block_max.data_ptr<int32_t>(),
+                                                   lse2.data_ptr<float>(), delta.data_ptr<float>(),
+                                                   dq_accum.data_ptr<float>(), dk.data_ptr(), dv.data_ptr(), stream),
+             "bounded attention backward");
+    at::Tensor dq = dq_accum.mul(scale).to(at::kBFloat16);
+    return {dq, dk, dv, at::Tensor(), at::Tensor()};
+  }
+
+  static pwm_fused::BoundedShape shape(const at::Tensor& q, double scale) {
+    pwm_fused::BoundedShape s;
+    s.batch = int(q.size(0));
+    s.heads = int(q.size(1));
+    s.len = int(q.size(2));
+    s.head_dim = int(q.size(3));
+    s.scale = float(scale);
+    s.scale_log2 = float(scale * 1.4426950408889634);
+    return s;
+  }
+};
+
 }  // namespace
 
 extern "C" {
@@ -234,6 +321,23 @@ int pwm_adamw_step(void* grad, void* master, void* exp_avg, void* exp_avg_sq, vo
     write_error(err, err_len, e.what());
   } catch (...) {
     write_error(err, err_len, "unknown C++ exception in the fused AdamW step");
+  }
+  return -1;
+}
+
+// Bounded attention with autograd (csrc/bounded_attention.cu): `q`, `k`, `v` `at::Tensor*` bf16
+// [B, H, L, Dh], `bounds` int32 [B, L]; on success `*out` is a new `at::Tensor*` [B, H, L, Dh]
+// that the caller owns. Returns 0, or -1 with a message in `err`.
+int pwm_bounded_attention(void* q, void* k, void* v, void* bounds, double scale, void** out, char* err, size_t err_len) {
+  try {
+    at::Tensor y = BoundedAttention::apply(*static_cast<at::Tensor*>(q), *static_cast<at::Tensor*>(k),
+                                           *static_cast<at::Tensor*>(v), *static_cast<at::Tensor*>(bounds), scale);
+    *out = new at::Tensor(std::move(y));
+    return 0;
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+  } catch (...) {
+    write_error(err, err_len, "unknown C++ exception in bounded attention");
   }
   return -1;
 }

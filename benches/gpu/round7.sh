@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# One device call for what the earlier rounds left unmeasured, in order of what must not be
-# lost if the call is cut short: the GPU rows of `pwm bench data` (issues 14 / 15), the batch-1
+# One device call for the bounded attention kernel and what the earlier rounds left unmeasured,
+# in order of what must not be lost if the call is cut short: the kernel's GPU tests, its A/B
+# against the masked SDPA (`bench attention`, the fine-tuning step with `--attention bounded`),
+# the GPU rows of `pwm bench data` (issues 14 / 15), the batch-1
 # plan and the batched planner's sweep with the eager PyTorch plan beside them, forecasting
 # beside its eager reference, the fine-tuning step beside the strongest PyTorch anchor
 # (sparse logits + torch.compile + FlexAttention), and the first-save checkpoint stall with the
 # snapshot buffers pinned at start. Every step is capped to what the call has left (TOTAL_S).
-#   benches/gpu/prepare.sh && <device run, carry [".device/pwm"]> bash benches/gpu/round7.sh
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention"]> bash benches/gpu/round7.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 START=$SECONDS
@@ -25,12 +27,15 @@ cmd, commit = sys.argv[1], sys.argv[2]
 for l in sys.stdin:
     d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R" | cut -c1-300; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; tail -6 /tmp/err.txt; } >>"$OUT/logs.txt"; }
 REF=benches/reference/pwm_reference.py
+[ -x .device/bounded_attention ] && { timeout 90 .device/bounded_attention --nocapture 2>&1 | grep -v "^\s*$" | tail -30 | tee "$OUT/bounded_test.txt"; }
+run 90 "$PWM" bench attention --device cuda --size paper
+run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention bounded
+run 60 "$PWM" bench train --device cuda --size paper --steps 10
 run 90 "$PWM" bench data --device cuda
 run 90 "$PWM" bench plan --device cuda --size paper
 run 60 "$PYTHON" $REF plan --device cuda --size paper --commit "$COMMIT"
 run 60 "$PWM" bench forecast --device cuda --size paper
 run 60 "$PYTHON" $REF forecast --device cuda --size paper --commit "$COMMIT"
-run 60 "$PWM" bench train --device cuda --size paper --steps 10
 run 240 "$PYTHON" $REF train --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex
 # Two async saves (the first after the pinning that `prepare` started) and one sync save.
 run 150 "$PWM" bench checkpoint --device cuda --size paper --steps 1

@@ -1,40 +1,91 @@
 //! `pwm bench attention`: attention for the PWM mask, the masked SDPA (`model.attention =
-//! "mask"`) against prefix attention (`"prefix"`, docs/ATTENTION.md), on the batch of `pwm bench
-//! train` (the nuScenes planning sequence, ≈1620 tokens, batch 4) with the model's heads (paper:
-//! 32 of 64): the largest difference of the output and of dq, dk, dv (relative to the mask
-//! path's largest value), and the time of forward + backward of each, with plain causal SDPA
-//! (the same FLOPs without the frames' lookahead) as the floor. Exits non-zero when a
-//! difference exceeds [`fused::tolerance`].
+//! "mask"`) against prefix attention (`"prefix"`) and, on CUDA bf16, the bounded flash kernel
+//! (`"bounded"`, docs/ATTENTION.md), on the batch of `pwm bench train` (the nuScenes planning
+//! sequence, ≈1650 tokens, batch 4) with the model's heads (paper: 32 of 64): the largest
+//! difference of the output and of dq, dk, dv (relative to the mask path's largest value), and
+//! the time of forward + backward of each, with plain causal SDPA (the same FLOPs without the
+//! frames' lookahead) as the floor. Exits non-zero when a difference exceeds
+//! [`fused::tolerance`].
+//!
+//! [`check_bounded`] is the bounded kernel's accuracy check on any batch of layouts, against
+//! fp32 masked SDPA, beside the bf16 masked SDPA's own error (`tests/bounded_attention.rs`).
 
 use super::fused::{self, rel_diff, time_ms};
 use super::{emit, print_line, training, Ctx};
 use crate::model::prefix::PrefixIndex;
-use crate::runtime::prefix_attention;
-use crate::sequence::additive_mask;
+use crate::runtime::{bounded_attention, prefix_attention};
+use crate::sequence::{additive_mask, block_mask, prefix_layout, AttnSpec};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// Which attention a timed call runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Path {
     Mask,
     Prefix,
+    Bounded,
     Causal,
 }
 
+/// The kernels' inputs for one layout: the additive mask and both prefix indexes.
+struct Routes {
+    mask: Tensor,
+    prefix: PrefixIndex,
+    bounded: Option<PrefixIndex>,
+}
+
 /// Output and the gradients of q, k, v under the upstream gradient `dout`.
-fn forward_backward(path: Path, qkv: &[Tensor; 3], dout: &Tensor, mask: &Tensor, index: &PrefixIndex) -> Result<Vec<Tensor>> {
+fn forward_backward(path: Path, qkv: &[Tensor; 3], dout: &Tensor, r: &Routes) -> Result<Vec<Tensor>> {
     let [q, k, v] = qkv;
     let out = match path {
-        Path::Mask => Tensor::f_scaled_dot_product_attention(q, k, v, Some(mask), 0.0, false, None, false)?,
-        Path::Prefix => index.attend(q, k, v)?,
+        Path::Mask => Tensor::f_scaled_dot_product_attention(q, k, v, Some(&r.mask), 0.0, false, None, false)?,
+        Path::Prefix => r.prefix.attend(q, k, v)?,
+        Path::Bounded => r.bounded.as_ref().context("no bounded kernel for these inputs")?.attend(q, k, v)?,
         Path::Causal => Tensor::f_scaled_dot_product_attention(q, k, v, None::<&Tensor>, 0.0, true, None, false)?,
     };
     let loss = out.f_mul(dout)?.f_sum(Kind::Float)?;
     let mut grads = Tensor::f_run_backward(&[&loss], &[q, k, v], false, false)?;
     grads.insert(0, out.detach());
     Ok(grads)
+}
+
+/// Leaves q, k, v and an upstream gradient of `shape` in `kind`, seeded.
+fn random_inputs(shape: [i64; 4], kind: Kind, device: Device, seed: i64) -> Result<([Tensor; 3], Tensor)> {
+    tch::manual_seed(seed);
+    let leaf = || -> Result<Tensor> { Ok(Tensor::f_randn(shape, (Kind::Float, device))?.f_to_kind(kind)?.set_requires_grad(true)) };
+    let qkv = [leaf()?, leaf()?, leaf()?];
+    Ok((qkv, Tensor::f_randn(shape, (Kind::Float, device))?.f_to_kind(kind)?))
+}
+
+/// Relative errors (output, dq, dk, dv) of the bounded kernel and of the bf16 masked SDPA, both
+/// against the masked SDPA in fp32 on the same bf16-rounded inputs.
+#[derive(Debug, Clone, Copy)]
+pub struct BoundedCheck {
+    pub bounded: [f64; 4],
+    pub mask: [f64; 4],
+}
+
+/// [`BoundedCheck`] for a batch of prefix-shaped layouts of one length with `heads` heads of
+/// `head_dim` on `device` (which must take the kernel: CUDA, a build with it).
+pub fn check_bounded(specs: &[&AttnSpec], heads: i64, head_dim: i64, device: Device, seed: i64) -> Result<BoundedCheck> {
+    let len = specs.first().map_or(0, |s| s.len());
+    let layout = prefix_layout(specs, len).context("the layouts are not prefix-shaped")?;
+    let batch = specs.len() as i64;
+    let bounded = PrefixIndex::bounded(&layout, batch, len as i64, device)?;
+    let mask_bool = block_mask(specs, len, device)?;
+    let (qkv, dout) = random_inputs([batch, heads, len as i64, head_dim], Kind::BFloat16, device, seed)?;
+    let fp32 = |t: &Tensor| -> Result<Tensor> { Ok(t.f_detach()?.f_to_kind(Kind::Float)?.set_requires_grad(true)) };
+    let qkv32 = [fp32(&qkv[0])?, fp32(&qkv[1])?, fp32(&qkv[2])?];
+    let dout32 = dout.f_to_kind(Kind::Float)?;
+    let routes = |kind: Kind| -> Result<Routes> {
+        Ok(Routes { mask: additive_mask(&mask_bool, kind)?, prefix: PrefixIndex::new(&layout, batch, len as i64, device)?, bounded: None })
+    };
+    let reference = forward_backward(Path::Mask, &qkv32, &dout32, &routes(Kind::Float)?)?;
+    let mask = forward_backward(Path::Mask, &qkv, &dout, &routes(Kind::BFloat16)?)?;
+    let got = forward_backward(Path::Bounded, &qkv, &dout, &Routes { bounded: Some(bounded), ..routes(Kind::BFloat16)? })?;
+    let errs = |x: &[Tensor]| -> Result<[f64; 4]> { Ok([rel_diff(&x[0], &reference[0])?, rel_diff(&x[1], &reference[1])?, rel_diff(&x[2], &reference[2])?, rel_diff(&x[3], &reference[3])?]) };
+    Ok(BoundedCheck { bounded: errs(&got)?, mask: errs(&mask)? })
 }
 
 /// `pwm bench attention`.
@@ -47,44 +98,59 @@ pub fn run(ctx: &Ctx) -> Result<()> {
     let b = &pb.batch;
     let (batch, len) = (b.ids_BL.size()[0], b.ids_BL.size()[1]);
     let layout = b.prefix.as_ref().context("the train bench's layout is not prefix-shaped (sequence::mask::prefix_spans), so prefix attention cannot run on it")?;
-    let index = PrefixIndex::new(layout, batch, len, ctx.device)?;
     let spans: Vec<usize> = layout.spans.iter().map(Vec::len).collect();
     let mut lengths: Vec<usize> = layout.spans.iter().flatten().map(|s| s.1).collect();
     lengths.sort_unstable();
     lengths.dedup();
-    tch::manual_seed(11);
     let shape = [batch, cfg.num_heads, len, cfg.head_dim()];
-    let leaf = || -> Result<Tensor> { Ok(Tensor::f_randn(shape, (Kind::Float, ctx.device))?.f_to_kind(ctx.kind)?.set_requires_grad(true)) };
-    let qkv = [leaf()?, leaf()?, leaf()?];
-    let dout = Tensor::f_randn(shape, (Kind::Float, ctx.device))?.f_to_kind(ctx.kind)?;
-    // The model's mask: additive in the activation dtype.
-    let mask = additive_mask(&b.mask_B1LL, ctx.kind)?;
-    let want = forward_backward(Path::Mask, &qkv, &dout, &mask, &index)?;
-    let got = forward_backward(Path::Prefix, &qkv, &dout, &mask, &index)?;
-    let diffs = (0..4).map(|i| rel_diff(&got[i], &want[i])).collect::<Result<Vec<_>>>()?;
+    let (qkv, dout) = random_inputs(shape, ctx.kind, ctx.device, 11)?;
+    let with_bounded = bounded_attention::supported(ctx.device, ctx.kind, cfg.head_dim());
+    let routes = Routes {
+        // The model's mask: additive in the activation dtype.
+        mask: additive_mask(&b.mask_B1LL, ctx.kind)?,
+        prefix: PrefixIndex::new(layout, batch, len, ctx.device)?,
+        bounded: if with_bounded { Some(PrefixIndex::bounded(layout, batch, len, ctx.device)?) } else { None },
+    };
+    let want = forward_backward(Path::Mask, &qkv, &dout, &routes)?;
+    let diffs_of = |path: Path| -> Result<Vec<f64>> {
+        let got = forward_backward(path, &qkv, &dout, &routes)?;
+        (0..4).map(|i| rel_diff(&got[i], &want[i])).collect()
+    };
+    let mut paths = vec![Path::Prefix];
+    if with_bounded {
+        paths.push(Path::Bounded);
+    }
+    let diffs = paths.iter().map(|&p| diffs_of(p)).collect::<Result<Vec<_>>>()?;
     let tol = fused::tolerance(ctx.kind);
     let (warm, reps) = (ctx.warmup.max(1) * 3, ctx.steps * 3);
-    let mut ms = Vec::new();
-    for path in [Path::Mask, Path::Prefix, Path::Causal] {
-        ms.push(time_ms(|| forward_backward(path, &qkv, &dout, &mask, &index).map(drop), warm, reps, ctx)?);
-    }
-    let ok = diffs.iter().all(|d| *d <= tol);
+    let time = |path: Path| time_ms(|| forward_backward(path, &qkv, &dout, &routes).map(drop), warm, reps, ctx);
+    let (mask_ms, causal_ms) = (time(Path::Mask)?, time(Path::Causal)?);
+    let ms = paths.iter().map(|&p| time(p)).collect::<Result<Vec<_>>>()?;
+    let ok = diffs.iter().flatten().all(|d| *d <= tol);
     let label = format!("B{batch} H{} L{len} Dh{} {}", cfg.num_heads, cfg.head_dim(), ctx.dtype());
+    let name = |p: Path| if p == Path::Prefix { "prefix" } else { "bounded" };
+    let per_path: serde_json::Map<String, serde_json::Value> = paths
+        .iter()
+        .zip(&diffs)
+        .zip(&ms)
+        .map(|((&p, d), &t)| (name(p).to_string(), json!({"rel_diff": {"out": d[0], "dq": d[1], "dk": d[2], "dv": d[3]}, "fwd_bwd_ms": t, "speedup_over_mask": mask_ms / t})))
+        .collect();
     emit(
         "attention",
         &ctx.device_name,
-        json!({"case": label, "size": ctx.size.name(), "spans_per_sample": spans, "span_lengths": lengths,
-               "rel_diff": {"out": diffs[0], "dq": diffs[1], "dk": diffs[2], "dv": diffs[3]}, "tolerance": tol, "ok": ok,
-               "fwd_bwd_ms": {"mask": ms[0], "prefix": ms[1], "causal": ms[2]}, "speedup_prefix_over_mask": ms[0] / ms[1]}),
+        json!({"case": label, "size": ctx.size.name(), "spans_per_sample": spans, "span_lengths": lengths, "tolerance": tol, "ok": ok,
+               "fwd_bwd_ms": {"mask": mask_ms, "causal": causal_ms}, "paths": per_path}),
     );
     print_line("");
-    print_line(&format!("{:<28} {:>9} {:>9} {:>9} {:>9} {:>7} {:>9} {:>10} {:>10} {:>8}", "case", "out", "dq", "dk", "dv", "tol", "mask ms", "prefix ms", "causal ms", "speedup"));
-    print_line(&format!(
-        "{:<28} {:>9.2e} {:>9.2e} {:>9.2e} {:>9.2e} {:>7.0e} {:>9.3} {:>10.3} {:>10.3} {:>7.2}x{}",
-        label, diffs[0], diffs[1], diffs[2], diffs[3], tol, ms[0], ms[1], ms[2], ms[0] / ms[1], if ok { "" } else { "  FAIL" }
-    ));
+    print_line(&format!("{:<28} {:<8} {:>9} {:>9} {:>9} {:>9} {:>7} {:>9} {:>9} {:>10} {:>8}", "case", "path", "out", "dq", "dk", "dv", "tol", "mask ms", "path ms", "causal ms", "speedup"));
+    for ((&p, d), &t) in paths.iter().zip(&diffs).zip(&ms) {
+        print_line(&format!(
+            "{:<28} {:<8} {:>9.2e} {:>9.2e} {:>9.2e} {:>9.2e} {:>7.0e} {:>9.3} {:>9.3} {:>10.3} {:>7.2}x{}",
+            label, name(p), d[0], d[1], d[2], d[3], tol, mask_ms, t, causal_ms, mask_ms / t, if d.iter().all(|x| *x <= tol) { "" } else { "  FAIL" }
+        ));
+    }
     if !ok {
-        bail!("prefix attention differs from the masked SDPA beyond tolerance {tol:e}: out {:.2e}, dq {:.2e}, dk {:.2e}, dv {:.2e}", diffs[0], diffs[1], diffs[2], diffs[3]);
+        bail!("an attention path differs from the masked SDPA beyond tolerance {tol:e}: {per_path:?}");
     }
     Ok(())
 }

@@ -21,7 +21,7 @@
 //! depend on the values. `--size` picks the paper's transformer (1.49 B parameters, vocabulary
 //! 66690) or a tiny one with a small vocabulary and the SAME sequence layouts (for CPU checks).
 
-mod attention;
+pub mod attention;
 mod checkpoint;
 mod corpora;
 mod cuda_mem;
@@ -95,7 +95,7 @@ pub struct BenchArgs {
     /// fused kernel (`optim.fused = false`), for an A/B.
     #[arg(long)]
     pub unfused_adamw: bool,
-    /// pretrain / train: `model.attention` of the model, `mask` (default) or `prefix`
+    /// pretrain / train: `model.attention` of the model, `mask` (default), `prefix` or `bounded`
     /// (docs/ATTENTION.md), for an A/B of the whole step.
     #[arg(long, default_value = "mask")]
     pub attention: String,

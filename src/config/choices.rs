@@ -138,6 +138,10 @@ choice! {
         /// Causal flash attention plus each frame span's lookahead, merged by logsumexp, where
         /// the batch is prefix-shaped and the build has the shim; the mask elsewhere (decoding).
         Prefix = "prefix",
+        /// The flash kernel with a per-row key bound (`csrc/bounded_attention.cu`), where the
+        /// batch is prefix-shaped and the activations are CUDA bf16 with head dim 32 or 64; the
+        /// mask elsewhere (decoding, the CPU).
+        Bounded = "bounded",
     }
 }
 

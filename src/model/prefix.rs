@@ -1,24 +1,32 @@
-//! The device side of `model.attention = "prefix"`: a batch's frame spans
+//! The device side of `model.attention = "prefix"` and `"bounded"`: a batch's frame spans
 //! ([`crate::sequence::PrefixLayout`], built on the host by collation) turned once per forward
-//! into the index tensors `runtime::prefix_attention` reads, grouped by span length (every
-//! layer reuses them). docs/ATTENTION.md has the method.
+//! into what the kernel reads (every layer reuses it): for `prefix` the index tensors of
+//! `runtime::prefix_attention`, grouped by span length; for `bounded` the per-row key bounds of
+//! `runtime::bounded_attention`. docs/ATTENTION.md has the methods.
 //!
 //! Legend: B batch, L tokens, n spans of one length F.
 
 use crate::config::AttentionKernel;
 use crate::model::config::PhiConfig;
-use crate::runtime::prefix_attention;
+use crate::runtime::{bounded_attention, prefix_attention};
 use crate::sequence::PrefixLayout;
 use anyhow::{bail, Result};
 use std::collections::BTreeMap;
 use tch::{Device, Kind, Tensor};
 
-/// A batch's spans on the device: per span length F, int64 `[n, F]` of flattened rows
-/// `b * L + start + r`.
+/// A batch's spans on the device, in the form its attention kernel reads them.
 #[derive(Debug)]
 pub struct PrefixIndex {
-    groups: Vec<Tensor>,
-    max_row: i64,
+    route: Route,
+}
+
+#[derive(Debug)]
+enum Route {
+    /// `model.attention = "prefix"`: per span length F, int64 `[n, F]` of flattened rows
+    /// `b * L + start + r`, and the largest of them.
+    Spans { groups: Vec<Tensor>, max_row: i64 },
+    /// `model.attention = "bounded"`: int32 `[B, L]`, the exclusive key bound of every row.
+    Bounds(Tensor),
 }
 
 impl PrefixIndex {
@@ -44,15 +52,24 @@ impl PrefixIndex {
             .into_iter()
             .map(|(f, rows)| Ok(Tensor::from_slice(&rows).f_view([-1, f as i64])?.f_to_device(device)?))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { groups, max_row })
+        Ok(Self { route: Route::Spans { groups, max_row } })
+    }
+
+    /// The per-row key bounds of `layout` for the bounded kernel (same shape checks as [`Self::new`]).
+    pub fn bounded(layout: &PrefixLayout, batch: i64, len: i64, device: Device) -> Result<Self> {
+        if layout.spans.len() as i64 != batch || layout.len as i64 != len {
+            bail!("prefix layout of {} samples × {} tokens does not fit a batch of [{batch}, {len}]", layout.spans.len(), layout.len);
+        }
+        Ok(Self { route: Route::Bounds(bounded_attention::bounds_of(&layout.spans, layout.len)?.f_to_device(device)?) })
     }
 
     /// The index for `layout` when `cfg` asks for prefix attention and this build can run it for
     /// activations of `kind`; `None` means the mask path.
     pub fn for_model(cfg: &PhiConfig, layout: Option<&PrefixLayout>, batch: i64, len: i64, kind: Kind, device: Device) -> Result<Option<Self>> {
         let probe = Tensor::f_empty([0], (kind, Device::Cpu))?;
-        match layout {
-            Some(l) if cfg.attention == AttentionKernel::Prefix && prefix_attention::available(&probe) => Ok(Some(Self::new(l, batch, len, device)?)),
+        match (layout, cfg.attention) {
+            (Some(l), AttentionKernel::Prefix) if prefix_attention::available(&probe) => Ok(Some(Self::new(l, batch, len, device)?)),
+            (Some(l), AttentionKernel::Bounded) if bounded_attention::supported(device, kind, cfg.head_dim()) => Ok(Some(Self::bounded(l, batch, len, device)?)),
             _ => Ok(None),
         }
     }
@@ -60,7 +77,11 @@ impl PrefixIndex {
     /// Attention of `q`, `k`, `v` `[B, H, L, Dh]` over this layout, with SDPA's default scale.
     pub fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
         let dh = q.size().last().copied().unwrap_or(1);
-        prefix_attention::attend(q, k, v, &self.groups, self.max_row, 1.0 / (dh as f64).sqrt())
+        let scale = 1.0 / (dh as f64).sqrt();
+        match &self.route {
+            Route::Spans { groups, max_row } => prefix_attention::attend(q, k, v, groups, *max_row, scale),
+            Route::Bounds(bounds) => bounded_attention::attend(q, k, v, bounds, scale),
+        }
     }
 }
 
@@ -155,8 +176,10 @@ mod tests {
         let got = PrefixIndex::for_model(&prefix, Some(&layout), 1, 6, Kind::Float, Device::Cpu).unwrap();
         assert_eq!(got.is_some(), prefix_attention::compiled());
         assert!(PrefixIndex::for_model(&prefix, None, 1, 6, Kind::Float, Device::Cpu).unwrap().is_none(), "no layout: the mask");
+        let bounded = PhiConfig { attention: AttentionKernel::Bounded, ..prefix.clone() };
+        assert!(PrefixIndex::for_model(&bounded, Some(&layout), 1, 6, Kind::BFloat16, Device::Cpu).unwrap().is_none(), "bounded on the CPU: the mask");
         let q = Tensor::zeros([1, 1, 6, 4], (Kind::Float, Device::Cpu));
-        let far = PrefixIndex { groups: vec![], max_row: 6 };
+        let far = PrefixIndex { route: Route::Spans { groups: vec![], max_row: 6 } };
         assert!(far.attend(&q, &q, &q).unwrap_err().to_string().contains("span row 6 lies outside the 6 rows"));
     }
 }

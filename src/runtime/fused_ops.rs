@@ -112,7 +112,7 @@ pub fn add3(a: &Tensor, b: &Tensor, c: &Tensor) -> Result<Tensor> {
 /// Runs a shim entry point that returns a new `at::Tensor*` through its `out` argument and
 /// turns a failure into an error naming `what` and `x`'s shape and dtype.
 #[cfg(pwm_fused_kernels)]
-fn owned_result(what: &str, x: &Tensor, f: impl FnOnce(*mut *mut std::ffi::c_void, *mut std::ffi::c_char, usize) -> std::ffi::c_int) -> Result<Tensor> {
+pub(crate) fn owned_result(what: &str, x: &Tensor, f: impl FnOnce(*mut *mut std::ffi::c_void, *mut std::ffi::c_char, usize) -> std::ffi::c_int) -> Result<Tensor> {
     let mut err = [0u8; 512];
     let mut out: *mut std::ffi::c_void = std::ptr::null_mut();
     let rc = f(&mut out, err.as_mut_ptr() as *mut _, err.len());

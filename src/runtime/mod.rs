@@ -2,8 +2,10 @@
 //! name), the parameter dtype, threads and determinism, per-step seeding and a well-mixed hash,
 //! the preemption signal flag, peak host memory, CUDA graphs ([`cuda_graph`]), gradient-ready
 //! hooks ([`grad_hooks`]), the fused CUDA kernels compiled into the binary ([`fused_ops`]) and
-//! attention for prefix-shaped layouts without a mask ([`prefix_attention`]).
+//! attention for prefix-shaped layouts without a mask ([`prefix_attention`], and the bounded
+//! flash kernel [`bounded_attention`]).
 
+pub mod bounded_attention;
 pub mod cuda_graph;
 pub mod fused_ops;
 pub mod grad_hooks;

@@ -1,0 +1,45 @@
+// Launchers of the bounded attention kernels (csrc/bounded_attention.cu), called by
+// csrc/fused_ops.cpp. Attention where query row i of a sample sees exactly the keys
+// 0 .. bound[b][i] - 1: the PWM mask (docs/ATTENTION.md), whose rows all see a prefix.
+// Plain pointers and the stream as `void*`, like csrc/fused_qk.h; bf16 only (the training dtype).
+#pragma once
+
+#include <cstdint>
+
+namespace pwm_fused {
+
+// Query rows per forward tile and per backward step; keys per forward step and per backward
+// tile. The host groups `bounds` by this many rows for the backward's tile skipping.
+constexpr int kBoundedBlock = 64;
+
+// Strides in elements of a [B, H, L, Dh] operand whose head dim is contiguous.
+struct BhlStrides {
+  int64_t b, h, l;
+};
+
+struct BoundedShape {
+  int batch, heads, len, head_dim;
+  // Softmax scale times log2(e): the kernels work in base 2.
+  float scale_log2;
+  // The natural scale (for dK and dQ).
+  float scale;
+};
+
+// Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);
+// bounds: int32 [B, L] in 1 ..= L; out: bf16 [B, L, H, Dh] contiguous; lse2: fp32 [B, H, L]
+// (the base-2 log-sum-exp of each row's scaled scores, for the backward).
+// Returns nullptr, or a static message (unsupported head dim or a CUDA launch error).
+const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlStrides qs, const void* k, BhlStrides ks,
+                                      const void* v, BhlStrides vs, const int32_t* bounds, void* out, float* lse2,
+                                      void* stream);
+
+// Backward. dout: bf16 [B, H, L, Dh] with strides dos; delta: fp32 [B, H, L] = rowsum(dO * O);
+// block_max: int32 [B, ceil(L / kBoundedBlock)], the largest bound of each row block;
+// dq_accum: fp32 [B, H, L, Dh] contiguous, zeroed (dS K is added into it, unscaled);
+// dk, dv: bf16 [B, H, L, Dh] contiguous (written).
+const char* bounded_attention_backward(const BoundedShape& s, const void* q, BhlStrides qs, const void* k,
+                                       BhlStrides ks, const void* v, BhlStrides vs, const void* dout, BhlStrides dos,
+                                       const int32_t* bounds, const int32_t* block_max, const float* lse2,
+                                       const float* delta, float* dq_accum, void* dk, void* dv, void* stream);
+
+}  // namespace pwm_fused

@@ -1,0 +1,124 @@
+//! The bounded flash kernel (`model.attention = "bounded"`, csrc/bounded_attention.cu) against
+//! the masked SDPA: output and the gradients of q, k, v on layouts with causal runs, frame spans
+//! of 7 to 450 tokens, lengths that are not a multiple of the 64-row tile,
+//! head dims 32 and 64, each within the bf16 masked SDPA's own error of the fp32 reference; and
+//! a model whose attention is bounded giving the mask path's hidden states and gradients on a
+//! right-padded batch.
+//!
+//! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
+//! skipped and passes. Only the error path for unsupported inputs runs on the CPU.
+
+use pwm::bench::attention::check_bounded;
+use pwm::config::AttentionKernel;
+use pwm::model::{phi::Phi, PhiConfig};
+use pwm::runtime::{bounded_attention, fused_ops};
+use pwm::sequence::{block_mask, prefix_layout, AttnSpec};
+use tch::{Device, Kind, Tensor};
+
+/// One test at a time: both seed and draw from libtorch's global generators.
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+fn gpu() -> Option<Device> {
+    if !tch::Cuda::is_available() || !fused_ops::compiled() {
+        eprintln!("skipped: needs a CUDA device and a build with the fused kernels");
+        return None;
+    }
+    Some(Device::Cuda(0))
+}
+
+/// A layout of causal runs (`c`), frame spans (`s`) and trailing pads (`p`).
+fn spec(parts: &[(char, usize)]) -> AttnSpec {
+    let mut s = AttnSpec::new();
+    for &(kind, n) in parts {
+        match kind {
+            's' => s.push_block(n),
+            'p' => s.push_pad(n),
+            _ => s.push_causal(n),
+        }
+    }
+    s
+}
+
+#[test]
+fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
+    let _serial = serial();
+    let Some(device) = gpu() else { return };
+    // 200 tokens (3 full tiles + 8 rows), spans that straddle tile edges. (Padded samples are
+    // the model test's: pad rows differ from the mask path by design, and this test's upstream
+    // gradient reaches every row.)
+    let a = spec(&[('c', 10), ('s', 7), ('c', 5), ('s', 40), ('c', 20), ('s', 7), ('s', 7), ('c', 3), ('s', 40), ('c', 61)]);
+    let b = spec(&[('s', 40), ('s', 40), ('c', 17), ('s', 7), ('c', 1), ('s', 7), ('c', 88)]);
+    // The paper's span lengths: a 450-token context frame and 30-token frames.
+    let c = spec(&[('c', 5), ('s', 450), ('s', 30), ('c', 3), ('s', 30), ('s', 30), ('c', 12)]);
+    // Plain causal and a single span over everything.
+    let d = spec(&[('c', 130)]);
+    let e = spec(&[('s', 130)]);
+    let cases: [(&[&AttnSpec], i64); 4] = [(&[&a, &b], 3), (&[&c], 2), (&[&d], 1), (&[&e], 1)];
+    let mut bad = Vec::new();
+    for (i, (specs, heads)) in cases.iter().enumerate() {
+        for head_dim in bounded_attention::HEAD_DIMS {
+            let got = check_bounded(specs, *heads, head_dim, device, 7 + i as i64).unwrap();
+            eprintln!("case {i} Dh {head_dim}: {got:?}");
+            for (what, (&kernel, &mask)) in ["out", "dq", "dk", "dv"].iter().zip(got.bounded.iter().zip(&got.mask)) {
+                // The kernel rounds P and dS to bf16 for the tensor cores as flash kernels do:
+                // within twice the bf16 masked SDPA's error of fp32, plus bf16's last bit.
+                if kernel > 2.0 * mask + 8e-3 {
+                    bad.push(format!("case {i} Dh {head_dim} {what}: kernel {kernel:.2e} vs bf16 mask {mask:.2e}"));
+                }
+            }
+        }
+    }
+    assert!(bad.is_empty(), "beyond the masked SDPA's error:\n{}", bad.join("\n"));
+}
+
+/// Hidden states of a seeded two-layer bf16 model (head dim 32) on a prefix-shaped batch, and
+/// the gradients of two attention weights, with `model.attention` = `attention`.
+fn model_outputs(device: Device, attention: AttentionKernel) -> (Tensor, Vec<Tensor>) {
+    let cfg = PhiConfig { vocab_size: 50, hidden_size: 64, num_layers: 2, num_heads: 2, intermediate_size: 128, rotary_dim: 8, max_position_embeddings: 256, attention, ..PhiConfig::paper() };
+    tch::manual_seed(3);
+    let mut vs = tch::nn::VarStore::new(device);
+    let phi = Phi::new(&vs.root(), &cfg).unwrap();
+    vs.bfloat16();
+    let specs = [spec(&[('c', 9), ('s', 30), ('c', 4), ('s', 30), ('s', 30), ('c', 47)]), spec(&[('s', 70), ('c', 9), ('s', 30), ('c', 21), ('p', 20)])];
+    let refs: Vec<&AttnSpec> = specs.iter().collect();
+    let layout = prefix_layout(&refs, 150).expect("prefix-shaped");
+    let mask = block_mask(&refs, 150, device).unwrap();
+    let x = (Tensor::randn([2, 150, 64], (Kind::Float, device)) * 0.5).to_kind(Kind::BFloat16);
+    let h = phi.forward_batch(&x, &mask, Some(&layout)).unwrap();
+    // Pad rows (the last 20 of sample 1) differ by design (docs/ATTENTION.md): not compared.
+    let real = Tensor::cat(&[h.get(0), h.get(1).narrow(0, 0, 130)], 0).to_kind(Kind::Float);
+    let loss = real.square().mean(Kind::Float);
+    let vars = vs.variables();
+    let params: Vec<&Tensor> = ["model.layers.0.self_attn.q_proj.weight", "model.layers.1.self_attn.v_proj.weight"].iter().map(|n| &vars[*n]).collect();
+    let grads = Tensor::run_backward(&[&loss], &params, false, false);
+    (real.detach(), grads)
+}
+
+#[test]
+fn a_model_with_bounded_attention_matches_the_mask_path() {
+    let _serial = serial();
+    let Some(device) = gpu() else { return };
+    let (want, got) = (model_outputs(device, AttentionKernel::Mask), model_outputs(device, AttentionKernel::Bounded));
+    let rel = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
+    let h = rel(&got.0, &want.0);
+    assert!(h < 3e-2, "hidden states differ by {h:e} (relative)");
+    for (i, (g, w)) in got.1.iter().zip(&want.1).enumerate() {
+        let d = rel(g, w);
+        assert!(d < 5e-2, "gradient {i} differs by {d:e} (relative)");
+    }
+}
+
+#[test]
+fn unsupported_inputs_are_errors_that_say_what_the_kernel_takes() {
+    let device = gpu().unwrap_or(Device::Cpu);
+    let q = Tensor::zeros([1, 2, 8, 64], (Kind::Float, device));
+    let bounds = bounded_attention::bounds_of(&[vec![(0, 4)]], 8).unwrap().to_device(device);
+    let e = bounded_attention::attend(&q, &q, &q, &bounds, 0.125).unwrap_err().to_string();
+    assert!(e.contains("CUDA bf16, head dims [32, 64]"), "{e}");
+    let wrong = bounded_attention::bounds_of(&[vec![(0, 4)]], 7).unwrap().to_device(device);
+    let e = bounded_attention::attend(&q, &q, &q, &wrong, 0.125).unwrap_err().to_string();
+    assert!(e.contains("bounds must be int32 [B, L] = [1, 8]"), "{e}");
+}
