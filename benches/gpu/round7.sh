@@ -31,6 +31,7 @@ REF=benches/reference/pwm_reference.py
 run 90 "$PWM" bench attention --device cuda --size paper
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention bounded
 run 60 "$PWM" bench train --device cuda --size paper --steps 10
+run 60 "$PWM" bench train --device cuda --size paper --steps 3 --attention bounded --profile /tmp/pwm-profile
 run 90 "$PWM" bench data --device cuda
 run 90 "$PWM" bench plan --device cuda --size paper
 run 60 "$PYTHON" $REF plan --device cuda --size paper --commit "$COMMIT"
