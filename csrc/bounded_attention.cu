@@ -82,11 +82,36 @@ __device__ __forceinline__ void b_rows(uint32_t& b0, uint32_t& b1, const Tile<D>
   b1 = pair(&t.v[n0 + g][k0 + 2 * q + 8]);
 }
 
-// B(k, n) = T[k][n] (the tile holds B's rows: V for P V).
-template <int D>
-__device__ __forceinline__ void b_cols(uint32_t& b0, uint32_t& b1, const Tile<D>& t, int n0, int k0, int g, int q) {
-  b0 = pack(t.v[k0 + 2 * q][n0 + g], t.v[k0 + 2 * q + 1][n0 + g]);
-  b1 = pack(t.v[k0 + 2 * q + 8][n0 + g], t.v[k0 + 2 * q + 9][n0 + g]);
+// Four 8 x 8 blocks of a row-major bf16 array (`pitch` elements a row), transposed the way
+// `ldmatrix.trans` delivers them: r[i] holds block T[row0 + (i & 1) * 8 ..][col0 + (i >> 1) * 8 ..]
+// with thread (g, q) getting T[2q][g] (low half) and T[2q + 1][g]. That is B(k, n) = T[k][n] for
+// the n-blocks col0 and col0 + 8 (r[0], r[1] and r[2], r[3]), and the transposed A of rows
+// col0 .. col0 + 15 (a = r[0], r[2], r[1], r[3]). kLdsm: one `ldmatrix.x4.trans` (rows are
+// 16-byte aligned: even pitch of a multiple of 8, col0 a multiple of 8); else eight 16-bit loads.
+template <bool kLdsm>
+__device__ __forceinline__ void trans_x4(uint32_t r[4], const bf16* base, int pitch, int row0, int col0, int lane) {
+  if constexpr (kLdsm) {
+    const int i = lane >> 3;
+    const bf16* p = base + (row0 + (i & 1) * 8 + (lane & 7)) * pitch + col0 + (i >> 1) * 8;
+    const uint32_t addr = static_cast<uint32_t>(__cvta_generic_to_shared(p));
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+                 : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+                 : "r"(addr));
+  } else {
+    const int g = lane >> 2, q = lane & 3;
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const int r0 = row0 + (i & 1) * 8 + 2 * q, c = col0 + (i >> 1) * 8 + g;
+      r[i] = pack(base[r0 * pitch + c], base[(r0 + 1) * pitch + c]);
+    }
+  }
+}
+
+// B(k, n) = T[k][n] (the tile holds B's rows: V for P V) for the n-blocks n0 and n0 + 8:
+// b[0], b[1] and b[2], b[3].
+template <int D, bool kLdsm>
+__device__ __forceinline__ void b_cols_pair(uint32_t b[4], const Tile<D>& t, int n0, int k0, int lane) {
+  trans_x4<kLdsm>(b, &t.v[0][0], Tile<D>::kPitch, k0, n0, lane);
 }
 
 struct FwdArgs {
@@ -98,7 +123,7 @@ struct FwdArgs {
   float* lse2;
 };
 
-template <int D>
+template <int D, bool kLdsm>
 __global__ void __launch_bounds__(kThreads) bounded_forward_kernel(FwdArgs a) {
   constexpr int kN = kTile / 8;   // C tiles across the keys of a step
   constexpr int kDn = D / 8;      // C tiles across the head dim
@@ -205,10 +230,11 @@ __global__ void __launch_bounds__(kThreads) bounded_forward_kernel(FwdArgs a) {
       const uint32_t p[4] = {pack_f(s[2 * kk][0], s[2 * kk][1]), pack_f(s[2 * kk][2], s[2 * kk][3]),
                              pack_f(s[2 * kk + 1][0], s[2 * kk + 1][1]), pack_f(s[2 * kk + 1][2], s[2 * kk + 1][3])};
 #pragma unroll
-      for (int j = 0; j < kDn; ++j) {
-        uint32_t b0, b1;
-        b_cols<D>(b0, b1, sV, j * 8, kk * 16, g, q);
-        mma(o[j], p, b0, b1);
+      for (int j = 0; j < kDn; j += 2) {
+        uint32_t bb[4];
+        b_cols_pair<D, kLdsm>(bb, sV, j * 8, kk * 16, lane);
+        mma(o[j], p, bb[0], bb[1]);
+        mma(o[j + 1], p, bb[2], bb[3]);
       }
     }
   }
@@ -256,7 +282,7 @@ struct BwdShared {
   int bound[kTile];
 };
 
-template <int D>
+template <int D, bool kLdsm>
 __global__ void __launch_bounds__(kThreads) bounded_backward_kernel(BwdArgs a) {
   constexpr int kN = kTile / 8;  // C tiles across the 64 queries of a step
   constexpr int kDn = D / 8;
@@ -331,10 +357,11 @@ __global__ void __launch_bounds__(kThreads) bounded_backward_kernel(BwdArgs a) {
       const uint32_t p[4] = {pack_f(pt[2 * kk][0], pt[2 * kk][1]), pack_f(pt[2 * kk][2], pt[2 * kk][3]),
                              pack_f(pt[2 * kk + 1][0], pt[2 * kk + 1][1]), pack_f(pt[2 * kk + 1][2], pt[2 * kk + 1][3])};
 #pragma unroll
-      for (int j = 0; j < kDn; ++j) {
-        uint32_t b0, b1;
-        b_cols<D>(b0, b1, sm.dout, j * 8, kk * 16, g, q);
-        mma(dv[j], p, b0, b1);
+      for (int j = 0; j < kDn; j += 2) {
+        uint32_t bb[4];
+        b_cols_pair<D, kLdsm>(bb, sm.dout, j * 8, kk * 16, lane);
+        mma(dv[j], p, bb[0], bb[1]);
+        mma(dv[j + 1], p, bb[2], bb[3]);
       }
     }
     // dPᵀ = V dOᵀ, then dSᵀ = Pᵀ (dPᵀ - delta) in place.
@@ -361,10 +388,11 @@ __global__ void __launch_bounds__(kThreads) bounded_backward_kernel(BwdArgs a) {
       const uint32_t p[4] = {pack_f(ds[2 * kk][0], ds[2 * kk][1]), pack_f(ds[2 * kk][2], ds[2 * kk][3]),
                              pack_f(ds[2 * kk + 1][0], ds[2 * kk + 1][1]), pack_f(ds[2 * kk + 1][2], ds[2 * kk + 1][3])};
 #pragma unroll
-      for (int j = 0; j < kDn; ++j) {
-        uint32_t b0, b1;
-        b_cols<D>(b0, b1, sm.q, j * 8, kk * 16, g, q);
-        mma(dk[j], p, b0, b1);
+      for (int j = 0; j < kDn; j += 2) {
+        uint32_t bb[4];
+        b_cols_pair<D, kLdsm>(bb, sm.q, j * 8, kk * 16, lane);
+        mma(dk[j], p, bb[0], bb[1]);
+        mma(dk[j + 1], p, bb[2], bb[3]);
       }
     }
 #pragma unroll
@@ -382,15 +410,15 @@ __global__ void __launch_bounds__(kThreads) bounded_backward_kernel(BwdArgs a) {
 #pragma unroll
     for (int kk = 0; kk < kTile / 16; ++kk) {
       const int k0 = kk * 16;
-      const uint32_t p[4] = {pack(sm.ds[k0 + 2 * q][m0 + g], sm.ds[k0 + 2 * q + 1][m0 + g]),
-                             pack(sm.ds[k0 + 2 * q][m0 + g + 8], sm.ds[k0 + 2 * q + 1][m0 + g + 8]),
-                             pack(sm.ds[k0 + 2 * q + 8][m0 + g], sm.ds[k0 + 2 * q + 9][m0 + g]),
-                             pack(sm.ds[k0 + 2 * q + 8][m0 + g + 8], sm.ds[k0 + 2 * q + 9][m0 + g + 8])};
+      uint32_t t4[4];
+      trans_x4<kLdsm>(t4, &sm.ds[0][0], kTile + 8, k0, m0, lane);
+      const uint32_t p[4] = {t4[0], t4[2], t4[1], t4[3]};
 #pragma unroll
-      for (int j = 0; j < kDn; ++j) {
-        uint32_t b0, b1;
-        b_cols<D>(b0, b1, sm.k, j * 8, k0, g, q);
-        mma(dq[j], p, b0, b1);
+      for (int j = 0; j < kDn; j += 2) {
+        uint32_t bb[4];
+        b_cols_pair<D, kLdsm>(bb, sm.k, j * 8, k0, lane);
+        mma(dq[j], p, bb[0], bb[1]);
+        mma(dq[j + 1], p, bb[2], bb[3]);
       }
     }
     const int r_lo = row0 + m0 + g, r_hi = r_lo + 8;
@@ -438,9 +466,11 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
             bounds, static_cast<bf16*>(out), lse2};
   const dim3 grid((s.len + kTile - 1) / kTile, s.heads, s.batch);
   auto st = static_cast<cudaStream_t>(stream);
-  switch (s.head_dim) {
-    case 32: bounded_forward_kernel<32><<<grid, kThreads, 0, st>>>(a); break;
-    case 64: bounded_forward_kernel<64><<<grid, kThreads, 0, st>>>(a); break;
+  switch (s.head_dim * 2 + (s.ldmatrix ? 1 : 0)) {
+    case 64: bounded_forward_kernel<32, false><<<grid, kThreads, 0, st>>>(a); break;
+    case 65: bounded_forward_kernel<32, true><<<grid, kThreads, 0, st>>>(a); break;
+    case 128: bounded_forward_kernel<64, false><<<grid, kThreads, 0, st>>>(a); break;
+    case 129: bounded_forward_kernel<64, true><<<grid, kThreads, 0, st>>>(a); break;
     default: return "bounded attention takes head dims 32 and 64";
   }
   return launched();
@@ -456,9 +486,11 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
             static_cast<bf16*>(dk), static_cast<bf16*>(dv)};
   const dim3 grid((s.len + kTile - 1) / kTile, s.heads, s.batch);
   auto st = static_cast<cudaStream_t>(stream);
-  switch (s.head_dim) {
-    case 32: bounded_backward_kernel<32><<<grid, kThreads, 0, st>>>(a); break;
-    case 64: bounded_backward_kernel<64><<<grid, kThreads, 0, st>>>(a); break;
+  switch (s.head_dim * 2 + (s.ldmatrix ? 1 : 0)) {
+    case 64: bounded_backward_kernel<32, false><<<grid, kThreads, 0, st>>>(a); break;
+    case 65: bounded_backward_kernel<32, true><<<grid, kThreads, 0, st>>>(a); break;
+    case 128: bounded_backward_kernel<64, false><<<grid, kThreads, 0, st>>>(a); break;
+    case 129: bounded_backward_kernel<64, true><<<grid, kThreads, 0, st>>>(a); break;
     default: return "bounded attention takes head dims 32 and 64";
   }
   return launched();

@@ -23,6 +23,9 @@ struct BoundedShape {
   float scale_log2;
   // The natural scale (for dK and dQ).
   float scale;
+  // Transposed operands through `ldmatrix.trans` (else 16-bit shared loads): the same values,
+  // kept switchable (PWM_BOUNDED_LDMATRIX=0) for the A/B of benches/RESULTS.md.
+  bool ldmatrix;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

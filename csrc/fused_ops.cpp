@@ -18,6 +18,7 @@
 #include <torch/csrc/autograd/custom_function.h>
 
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
 #include <exception>
 #include <stdexcept>
@@ -235,6 +236,8 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.head_dim = int(q.size(3));
     s.scale = float(scale);
     s.scale_log2 = float(scale * 1.4426950408889634);
+    const char* ldsm = std::getenv("PWM_BOUNDED_LDMATRIX");
+    s.ldmatrix = ldsm == nullptr || std::strcmp(ldsm, "0") != 0;
     return s;
   }
 };

@@ -58,19 +58,24 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     let e = spec(&[('s', 130)]);
     let cases: [(&[&AttnSpec], i64); 4] = [(&[&a, &b], 3), (&[&c], 2), (&[&d], 1), (&[&e], 1)];
     let mut bad = Vec::new();
-    for (i, (specs, heads)) in cases.iter().enumerate() {
-        for head_dim in bounded_attention::HEAD_DIMS {
-            let got = check_bounded(specs, *heads, head_dim, device, 7 + i as i64).unwrap();
-            eprintln!("case {i} Dh {head_dim}: {got:?}");
-            for (what, (&kernel, &mask)) in ["out", "dq", "dk", "dv"].iter().zip(got.bounded.iter().zip(&got.mask)) {
-                // The kernel rounds P and dS to bf16 for the tensor cores as flash kernels do:
-                // within twice the bf16 masked SDPA's error of fp32, plus bf16's last bit.
-                if kernel > 2.0 * mask + 8e-3 {
-                    bad.push(format!("case {i} Dh {head_dim} {what}: kernel {kernel:.2e} vs bf16 mask {mask:.2e}"));
+    // Both ways of loading the transposed operands (ldmatrix.trans and 16-bit loads).
+    for ldmatrix in ["1", "0"] {
+        std::env::set_var("PWM_BOUNDED_LDMATRIX", ldmatrix);
+        for (i, (specs, heads)) in cases.iter().enumerate() {
+            for head_dim in bounded_attention::HEAD_DIMS {
+                let got = check_bounded(specs, *heads, head_dim, device, 7 + i as i64).unwrap();
+                eprintln!("ldmatrix {ldmatrix} case {i} Dh {head_dim}: {got:?}");
+                for (what, (&kernel, &mask)) in ["out", "dq", "dk", "dv"].iter().zip(got.bounded.iter().zip(&got.mask)) {
+                    // The kernel rounds P and dS to bf16 for the tensor cores as flash kernels
+                    // do: within twice the bf16 masked SDPA's error of fp32, plus bf16's last bit.
+                    if kernel > 2.0 * mask + 8e-3 {
+                        bad.push(format!("ldmatrix {ldmatrix} case {i} Dh {head_dim} {what}: kernel {kernel:.2e} vs bf16 mask {mask:.2e}"));
+                    }
                 }
             }
         }
     }
+    std::env::remove_var("PWM_BOUNDED_LDMATRIX");
     assert!(bad.is_empty(), "beyond the masked SDPA's error:\n{}", bad.join("\n"));
 }
 
