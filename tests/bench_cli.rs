@@ -55,8 +55,17 @@ fn model_benchmarks_print_json_lines_with_the_required_fields() {
         let out = run_pwm(&args);
         assert!(out.status.success(), "pwm bench {bench} failed:\n{}", text(&out));
         let lines = json_lines(&String::from_utf8_lossy(&out.stdout));
-        assert_eq!(lines.len(), 1, "pwm bench {bench}: one line expected:\n{}", text(&out));
+        // plan then sweeps the batched planner: one line per batch (here --batch 1) and the best.
+        let expected = if bench == "plan" { 3 } else { 1 };
+        assert_eq!(lines.len(), expected, "pwm bench {bench}: {expected} lines expected:\n{}", text(&out));
         check_line(&lines[0], bench, "pwm");
+        for l in &lines[1..] {
+            assert_eq!(l["bench"], "plan.batched", "{l}");
+            assert!(l["samples_per_s"].as_f64().is_some_and(|r| r > 0.0) && l["batch"] == 1, "{l}");
+        }
+        if bench == "plan" {
+            assert_eq!(lines[2]["best"], true, "the last line names the best batch: {}", lines[2]);
+        }
         let l = &lines[0];
         assert!(l["commit"].as_str().is_some_and(|c| !c.is_empty()), "{l}");
         assert!(l["peak_mem_bytes"].as_i64().is_some_and(|b| b > 0), "{l}");
