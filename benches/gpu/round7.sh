@@ -29,12 +29,12 @@ for l in sys.stdin:
 REF=benches/reference/pwm_reference.py
 [ -x .device/bounded_attention ] && { timeout 90 .device/bounded_attention --nocapture 2>&1 | grep -v "^\s*$" | tail -30 | tee "$OUT/bounded_test.txt"; }
 run 90 "$PWM" bench attention --device cuda --size paper
-run 60 env PWM_BOUNDED_LDMATRIX=0 "$PWM" bench attention --device cuda --size paper
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention bounded
 run 60 "$PWM" bench train --device cuda --size paper --steps 10
-run 60 "$PWM" bench train --device cuda --size paper --steps 3 --attention bounded --profile /tmp/pwm-profile
 run 90 "$PWM" bench data --device cuda
 run 90 "$PWM" bench plan --device cuda --size paper
+run 60 env PWM_BOUNDED_LDMATRIX=0 "$PWM" bench attention --device cuda --size paper
+run 60 "$PWM" bench train --device cuda --size paper --steps 3 --attention bounded --profile /tmp/pwm-profile
 run 60 "$PYTHON" $REF plan --device cuda --size paper --commit "$COMMIT"
 run 60 "$PWM" bench forecast --device cuda --size paper
 run 60 "$PYTHON" $REF forecast --device cuda --size paper --commit "$COMMIT"
