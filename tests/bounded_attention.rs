@@ -2,8 +2,9 @@
 //! the masked SDPA: output and the gradients of q, k, v on layouts with causal runs, frame spans
 //! of 7 to 450 tokens, lengths that are not a multiple of the 64-row tile,
 //! head dims 32 and 64, each within the bf16 masked SDPA's own error of the fp32 reference; and
-//! a model whose attention is bounded giving the mask path's hidden states and gradients on a
-//! right-padded batch.
+//! a model whose attention is bounded as close to the fp32 mask path (hidden states and
+//! gradients, on a right-padded batch) as the bf16 mask path is. Also strided inputs (the
+//! `[B, L, H, Dh]` views the model passes).
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes. Only the error path for unsupported inputs runs on the CPU.
@@ -62,14 +63,16 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     for ldmatrix in ["1", "0"] {
         std::env::set_var("PWM_BOUNDED_LDMATRIX", ldmatrix);
         for (i, (specs, heads)) in cases.iter().enumerate() {
-            for head_dim in bounded_attention::HEAD_DIMS {
-                let got = check_bounded(specs, *heads, head_dim, device, 7 + i as i64).unwrap();
-                eprintln!("ldmatrix {ldmatrix} case {i} Dh {head_dim}: {got:?}");
+            // Contiguous inputs, and the strided [B, L, H, Dh] views the model passes.
+            for (head_dim, strided) in bounded_attention::HEAD_DIMS.iter().flat_map(|&d| [(d, false), (d, true)]) {
+                let got = check_bounded(specs, *heads, head_dim, device, 7 + i as i64, strided).unwrap();
+                let case = format!("ldmatrix {ldmatrix} case {i} Dh {head_dim} strided {strided}");
+                eprintln!("{case}: {got:?}");
                 for (what, (&kernel, &mask)) in ["out", "dq", "dk", "dv"].iter().zip(got.bounded.iter().zip(&got.mask)) {
                     // The kernel rounds P and dS to bf16 for the tensor cores as flash kernels
                     // do: within twice the bf16 masked SDPA's error of fp32, plus bf16's last bit.
                     if kernel > 2.0 * mask + 8e-3 {
-                        bad.push(format!("ldmatrix {ldmatrix} case {i} Dh {head_dim} {what}: kernel {kernel:.2e} vs bf16 mask {mask:.2e}"));
+                        bad.push(format!("{case} {what}: kernel {kernel:.2e} vs bf16 mask {mask:.2e}"));
                     }
                 }
             }
@@ -79,19 +82,22 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     assert!(bad.is_empty(), "beyond the masked SDPA's error:\n{}", bad.join("\n"));
 }
 
-/// Hidden states of a seeded two-layer bf16 model (head dim 32) on a prefix-shaped batch, and
-/// the gradients of two attention weights, with `model.attention` = `attention`.
-fn model_outputs(device: Device, attention: AttentionKernel) -> (Tensor, Vec<Tensor>) {
+/// Hidden states of a seeded two-layer model (head dim 32) in `kind` on a right-padded
+/// prefix-shaped batch, and the gradients of two attention weights, with `model.attention` =
+/// `attention`; all as fp32.
+fn model_outputs(device: Device, attention: AttentionKernel, kind: Kind) -> Vec<Tensor> {
     let cfg = PhiConfig { vocab_size: 50, hidden_size: 64, num_layers: 2, num_heads: 2, intermediate_size: 128, rotary_dim: 8, max_position_embeddings: 256, attention, ..PhiConfig::paper() };
     tch::manual_seed(3);
     let mut vs = tch::nn::VarStore::new(device);
     let phi = Phi::new(&vs.root(), &cfg).unwrap();
-    vs.bfloat16();
+    if kind == Kind::BFloat16 {
+        vs.bfloat16();
+    }
     let specs = [spec(&[('c', 9), ('s', 30), ('c', 4), ('s', 30), ('s', 30), ('c', 47)]), spec(&[('s', 70), ('c', 9), ('s', 30), ('c', 21), ('p', 20)])];
     let refs: Vec<&AttnSpec> = specs.iter().collect();
     let layout = prefix_layout(&refs, 150).expect("prefix-shaped");
     let mask = block_mask(&refs, 150, device).unwrap();
-    let x = (Tensor::randn([2, 150, 64], (Kind::Float, device)) * 0.5).to_kind(Kind::BFloat16);
+    let x = (Tensor::randn([2, 150, 64], (Kind::Float, device)) * 0.5).to_kind(kind);
     let h = phi.forward_batch(&x, &mask, Some(&layout)).unwrap();
     // Pad rows (the last 20 of sample 1) differ by design (docs/ATTENTION.md): not compared.
     let real = Tensor::cat(&[h.get(0), h.get(1).narrow(0, 0, 130)], 0).to_kind(Kind::Float);
@@ -99,20 +105,23 @@ fn model_outputs(device: Device, attention: AttentionKernel) -> (Tensor, Vec<Ten
     let vars = vs.variables();
     let params: Vec<&Tensor> = ["model.layers.0.self_attn.q_proj.weight", "model.layers.1.self_attn.v_proj.weight"].iter().map(|n| &vars[*n]).collect();
     let grads = Tensor::run_backward(&[&loss], &params, false, false);
-    (real.detach(), grads)
+    std::iter::once(real.detach()).chain(grads.iter().map(|g| g.to_kind(Kind::Float))).collect()
 }
 
 #[test]
-fn a_model_with_bounded_attention_matches_the_mask_path() {
+fn a_model_with_bounded_attention_is_as_close_to_fp32_as_the_mask_path() {
     let _serial = serial();
     let Some(device) = gpu() else { return };
-    let (want, got) = (model_outputs(device, AttentionKernel::Mask), model_outputs(device, AttentionKernel::Bounded));
-    let rel = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
-    let h = rel(&got.0, &want.0);
-    assert!(h < 3e-2, "hidden states differ by {h:e} (relative)");
-    for (i, (g, w)) in got.1.iter().zip(&want.1).enumerate() {
-        let d = rel(g, w);
-        assert!(d < 5e-2, "gradient {i} differs by {d:e} (relative)");
+    // The fp32 mask path is the reference; two bf16 paths differ from each other by both
+    // their roundings, so each is compared with the reference instead.
+    let reference = model_outputs(device, AttentionKernel::Mask, Kind::Float);
+    let mask = model_outputs(device, AttentionKernel::Mask, Kind::BFloat16);
+    let bounded = model_outputs(device, AttentionKernel::Bounded, Kind::BFloat16);
+    let rel = |a: &Tensor, r: &Tensor| (a - r).abs().max().double_value(&[]) / r.abs().max().double_value(&[]).max(1e-12);
+    for (i, what) in ["hidden states", "layer 0 q_proj gradient", "layer 1 v_proj gradient"].iter().enumerate() {
+        let (e_bounded, e_mask) = (rel(&bounded[i], &reference[i]), rel(&mask[i], &reference[i]));
+        eprintln!("{what}: bounded {e_bounded:.3e}, bf16 mask {e_mask:.3e}");
+        assert!(e_bounded <= 2.0 * e_mask + 1e-2, "{what}: bounded {e_bounded:e} from fp32, the bf16 mask path {e_mask:e}");
     }
 }
 

@@ -50,12 +50,22 @@ fn forward_backward(path: Path, qkv: &[Tensor; 3], dout: &Tensor, r: &Routes) ->
     Ok(grads)
 }
 
-/// Leaves q, k, v and an upstream gradient of `shape` in `kind`, seeded.
-fn random_inputs(shape: [i64; 4], kind: Kind, device: Device, seed: i64) -> Result<([Tensor; 3], Tensor)> {
+/// q, k, v (requiring grad) and an upstream gradient of `shape` `[B, H, L, Dh]` in `kind`,
+/// seeded. `strided`: each is the `[B, H, L, Dh]` view of a `[B, L, H, Dh]` tensor, the layout
+/// the model hands attention (heads split from the projections, the gradient of the merge).
+fn random_inputs(shape: [i64; 4], kind: Kind, device: Device, seed: i64, strided: bool) -> Result<([Tensor; 3], Tensor)> {
     tch::manual_seed(seed);
-    let leaf = || -> Result<Tensor> { Ok(Tensor::f_randn(shape, (Kind::Float, device))?.f_to_kind(kind)?.set_requires_grad(true)) };
-    let qkv = [leaf()?, leaf()?, leaf()?];
-    Ok((qkv, Tensor::f_randn(shape, (Kind::Float, device))?.f_to_kind(kind)?))
+    let [b, h, l, d] = shape;
+    let base = |grad: bool| -> Result<Tensor> {
+        let at = if strided { [b, l, h, d] } else { shape };
+        let t = Tensor::f_randn(at, (Kind::Float, device))?.f_to_kind(kind)?.set_requires_grad(grad);
+        Ok(if strided { t.f_transpose(1, 2)? } else { t })
+    };
+    // Gradients are taken with respect to these tensors (views, when strided), not their bases.
+    let input = || base(true);
+    let draw = || base(false);
+    let qkv = [input()?, input()?, input()?];
+    Ok((qkv, draw()?))
 }
 
 /// Relative errors (output, dq, dk, dv) of the bounded kernel and of the bf16 masked SDPA, both
@@ -67,14 +77,15 @@ pub struct BoundedCheck {
 }
 
 /// [`BoundedCheck`] for a batch of prefix-shaped layouts of one length with `heads` heads of
-/// `head_dim` on `device` (which must take the kernel: CUDA, a build with it).
-pub fn check_bounded(specs: &[&AttnSpec], heads: i64, head_dim: i64, device: Device, seed: i64) -> Result<BoundedCheck> {
+/// `head_dim` on `device` (which must take the kernel: CUDA, a build with it); `strided` as in
+/// [`random_inputs`].
+pub fn check_bounded(specs: &[&AttnSpec], heads: i64, head_dim: i64, device: Device, seed: i64, strided: bool) -> Result<BoundedCheck> {
     let len = specs.first().map_or(0, |s| s.len());
     let layout = prefix_layout(specs, len).context("the layouts are not prefix-shaped")?;
     let batch = specs.len() as i64;
     let bounded = PrefixIndex::bounded(&layout, batch, len as i64, device)?;
     let mask_bool = block_mask(specs, len, device)?;
-    let (qkv, dout) = random_inputs([batch, heads, len as i64, head_dim], Kind::BFloat16, device, seed)?;
+    let (qkv, dout) = random_inputs([batch, heads, len as i64, head_dim], Kind::BFloat16, device, seed, strided)?;
     let fp32 = |t: &Tensor| -> Result<Tensor> { Ok(t.f_detach()?.f_to_kind(Kind::Float)?.set_requires_grad(true)) };
     let qkv32 = [fp32(&qkv[0])?, fp32(&qkv[1])?, fp32(&qkv[2])?];
     let dout32 = dout.f_to_kind(Kind::Float)?;
@@ -103,7 +114,7 @@ pub fn run(ctx: &Ctx) -> Result<()> {
     lengths.sort_unstable();
     lengths.dedup();
     let shape = [batch, cfg.num_heads, len, cfg.head_dim()];
-    let (qkv, dout) = random_inputs(shape, ctx.kind, ctx.device, 11)?;
+    let (qkv, dout) = random_inputs(shape, ctx.kind, ctx.device, 11, false)?;
     let with_bounded = bounded_attention::supported(ctx.device, ctx.kind, cfg.head_dim());
     let routes = Routes {
         // The model's mask: additive in the activation dtype.
