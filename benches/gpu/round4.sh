@@ -10,23 +10,7 @@
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/fused_ops", ".device/dist_selftest", ".device/shards"]> bash benches/gpu/round4.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
-START=$SECONDS
-TOTAL="${TOTAL_S:-570}"
-source benches/gpu/env.sh
-R="$OUT/results.jsonl"; : >>"$R"
-COMMIT="$("$PWM" env --json | "$PYTHON" -c 'import json,sys; print(json.load(sys.stdin)["pwm"])')"
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/nvidia-smi.txt"
-# json lines of a command go to $R tagged with the command; its stderr tail to logs.txt.
-# `run LIMIT CMD...`: each step gets at most LIMIT seconds and never more than the call has left
-# (TOTAL minus a 20 s margin for packing up), and is skipped when under 15 s remain.
-left() { echo $((TOTAL - (SECONDS - START) - 20)); }
-run() { local lim="$1"; shift; local l; l="$(left)"; [ "$l" -lt "$lim" ] && lim="$l"
-  [ "$lim" -lt 15 ] && { echo "== skipped (time): $*" | tee -a "$OUT/logs.txt"; return; }
-  echo "== $*"; timeout --kill-after=5 "$lim" "$@" 2>"/tmp/err.txt" | grep '^{' | "$PYTHON" -c '
-import json, sys
-cmd, commit = sys.argv[1], sys.argv[2]
-for l in sys.stdin:
-    d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R"; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; tail -6 /tmp/err.txt; } >>"$OUT/logs.txt"; }
+source benches/gpu/capped.sh
 # NCCL on one GPU, with the stream-ordering proofs (default stream and the communication stream
 # of the deferred bucket reductions).
 [ -x .device/dist_selftest ] && { timeout 60 .device/dist_selftest nccl 2>&1 | tail -12 | tee "$OUT/nccl_selftest.txt"; }

@@ -10,22 +10,7 @@
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention"]> bash benches/gpu/round7.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
-START=$SECONDS
-TOTAL="${TOTAL_S:-570}"
-source benches/gpu/env.sh
-R="$OUT/results.jsonl"; : >>"$R"
-COMMIT="$("$PWM" env --json | "$PYTHON" -c 'import json,sys; print(json.load(sys.stdin)["pwm"])')"
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/nvidia-smi.txt"
-left() { echo $((TOTAL - (SECONDS - START) - 20)); }
-# `run LIMIT CMD...`: the command's JSON lines, tagged with it and the commit, go to $R; its
-# stderr tail to logs.txt. At most LIMIT seconds, never more than the call has left.
-run() { local lim="$1"; shift; local l; l="$(left)"; [ "$l" -lt "$lim" ] && lim="$l"
-  [ "$lim" -lt 15 ] && { echo "== skipped (time): $*" | tee -a "$OUT/logs.txt"; return; }
-  echo "== $*"; timeout --kill-after=5 "$lim" "$@" 2>"/tmp/err.txt" | grep '^{' | "$PYTHON" -c '
-import json, sys
-cmd, commit = sys.argv[1], sys.argv[2]
-for l in sys.stdin:
-    d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R" | cut -c1-300; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; tail -6 /tmp/err.txt; } >>"$OUT/logs.txt"; }
+source benches/gpu/capped.sh
 REF=benches/reference/pwm_reference.py
 [ -x .device/bounded_attention ] && { timeout 90 .device/bounded_attention --nocapture 2>&1 | grep -v "^\s*$" | tail -30 | tee "$OUT/bounded_test.txt"; }
 run 90 "$PWM" bench attention --device cuda --size paper

@@ -1,0 +1,21 @@
+# Sourced by the round scripts (benches/gpu/round*.sh) after they cd to the repository root: the
+# machine's environment (env.sh), the call's time budget (TOTAL_S, default 570 s) and the
+# capped step runner. Lines of every command go to $OUT/results.jsonl, tagged with the command
+# and pwm's commit; the tail of its stderr to $OUT/logs.txt.
+START=$SECONDS
+TOTAL="${TOTAL_S:-570}"
+source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
+R="$OUT/results.jsonl"; : >>"$R"
+COMMIT="$("$PWM" env --json | "$PYTHON" -c 'import json,sys; print(json.load(sys.stdin)["pwm"])')"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/nvidia-smi.txt"
+# json lines of a command go to $R tagged with the command; its stderr tail to logs.txt.
+# `run LIMIT CMD...`: each step gets at most LIMIT seconds and never more than the call has left
+# (TOTAL minus a 20 s margin for packing up), and is skipped when under 15 s remain.
+left() { echo $((TOTAL - (SECONDS - START) - 20)); }
+run() { local lim="$1"; shift; local l; l="$(left)"; [ "$l" -lt "$lim" ] && lim="$l"
+  [ "$lim" -lt 15 ] && { echo "== skipped (time): $*" | tee -a "$OUT/logs.txt"; return; }
+  echo "== $*"; timeout --kill-after=5 "$lim" "$@" 2>"/tmp/err.txt" | grep '^{' | "$PYTHON" -c '
+import json, sys
+cmd, commit = sys.argv[1], sys.argv[2]
+for l in sys.stdin:
+    d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R"; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; tail -6 /tmp/err.txt; } >>"$OUT/logs.txt"; }
