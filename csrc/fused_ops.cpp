@@ -242,6 +242,20 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
   }
 };
 
+// Runs `body` (which returns the entry point's status) and turns any C++ exception into status
+// -1 with its message in `err`: no exception crosses into Rust.
+template <typename F>
+int guarded(char* err, size_t err_len, const char* what, F&& body) {
+  try {
+    return body();
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+  } catch (...) {
+    write_error(err, err_len, (std::string("unknown C++ exception in ") + what).c_str());
+  }
+  return -1;
+}
+
 }  // namespace
 
 extern "C" {
@@ -249,16 +263,11 @@ extern "C" {
 // a + b + c with autograd (three `at::Tensor*` of one shape, dtype and CUDA device); on success
 // `*out` is a new `at::Tensor*` the caller owns. Returns 0, or -1 with a message in `err`.
 int pwm_add3(void* a, void* b, void* c, void** out, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "the fused residual sum", [&] {
     at::Tensor y = Add3::apply(*static_cast<at::Tensor*>(a), *static_cast<at::Tensor*>(b), *static_cast<at::Tensor*>(c));
     *out = new at::Tensor(std::move(y));
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception in the fused residual sum");
-  }
-  return -1;
+  });
 }
 
 // rotary(LayerNorm(split_heads(x))) with autograd: `x`, `weight`, `bias`, `cos`, `sin` are
@@ -266,18 +275,13 @@ int pwm_add3(void* a, void* b, void* c, void** out, char* err, size_t err_len) {
 // that the caller owns. Returns 0, or -1 with a message in `err`.
 int pwm_qk_norm_rotary(void* x, void* weight, void* bias, void* cos, void* sin, double eps, int64_t heads,
                        int64_t rotary_dim, void** out, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "the fused qk-norm rotary op", [&] {
     at::Tensor y = QkNormRotary::apply(*static_cast<at::Tensor*>(x), *static_cast<at::Tensor*>(weight),
                                        *static_cast<at::Tensor*>(bias), *static_cast<at::Tensor*>(cos),
                                        *static_cast<at::Tensor*>(sin), eps, heads, rotary_dim);
     *out = new at::Tensor(std::move(y));
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception in the fused qk-norm rotary op");
-  }
-  return -1;
+  });
 }
 
 // One AdamW step over a shard (src/optim/adamw.rs): `grad`, `master`, `exp_avg`, `exp_avg_sq` and
@@ -287,7 +291,7 @@ int pwm_qk_norm_rotary(void* x, void* weight, void* bias, void* cos, void* sin, 
 int pwm_adamw_step(void* grad, void* master, void* exp_avg, void* exp_avg_sq, void* param_out, int64_t decay_end,
                    double lr, double beta1, double beta2, double eps, double weight_decay, double bias_correction1,
                    double bias_correction2_sqrt, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "the fused AdamW step", [&] {
     const at::Tensor& g = *static_cast<at::Tensor*>(grad);
     const at::Tensor& p = *static_cast<at::Tensor*>(master);
     const at::Tensor& m = *static_cast<at::Tensor*>(exp_avg);
@@ -320,29 +324,19 @@ int pwm_adamw_step(void* grad, void* master, void* exp_avg, void* exp_avg_sq, vo
                                    out != nullptr ? out->data_ptr() : nullptr, stream),
              "fused AdamW step");
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception in the fused AdamW step");
-  }
-  return -1;
+  });
 }
 
 // Bounded attention with autograd (csrc/bounded_attention.cu): `q`, `k`, `v` `at::Tensor*` bf16
 // [B, H, L, Dh], `bounds` int32 [B, L]; on success `*out` is a new `at::Tensor*` [B, H, L, Dh]
 // that the caller owns. Returns 0, or -1 with a message in `err`.
 int pwm_bounded_attention(void* q, void* k, void* v, void* bounds, double scale, void** out, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "bounded attention", [&] {
     at::Tensor y = BoundedAttention::apply(*static_cast<at::Tensor*>(q), *static_cast<at::Tensor*>(k),
                                            *static_cast<at::Tensor*>(v), *static_cast<at::Tensor*>(bounds), scale);
     *out = new at::Tensor(std::move(y));
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception in bounded attention");
-  }
-  return -1;
+  });
 }
 
 }  // extern "C"
