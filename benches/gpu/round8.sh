@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# One device call for the double-buffered bounded attention kernels (cp.async, ldmatrix for every
+# operand, three backward CTAs an SM): their GPU tests first (kernel against fp32, both load
+# paths, strided inputs; the model against an fp32 reference), then the A/B that decides the
+# default: one layer (`bench attention`, both load paths), the fine-tuning and pretraining steps
+# with `--attention bounded` beside the mask in the same call, and the bounded step's profile.
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention", ".device/fused_ops"]> bash benches/gpu/round8.sh
+set -uo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source benches/gpu/capped.sh
+[ -x .device/bounded_attention ] && { timeout 120 .device/bounded_attention --nocapture 2>&1 | grep -v "^\s*$" | tail -30 | tee "$OUT/bounded_test.txt"; }
+run 90 "$PWM" bench attention --device cuda --size paper
+run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention bounded
+run 60 "$PWM" bench train --device cuda --size paper --steps 10
+run 60 env PWM_BOUNDED_LDMATRIX=0 "$PWM" bench attention --device cuda --size paper
+run 60 "$PWM" bench train --device cuda --size paper --steps 3 --attention bounded --profile /tmp/pwm-profile
+run 60 "$PWM" bench pretrain --device cuda --size paper --steps 5 --attention bounded
+run 60 "$PWM" bench pretrain --device cuda --size paper --steps 5
+[ -x .device/fused_ops ] && { timeout 60 .device/fused_ops 2>&1 | tail -4 | tee "$OUT/fused_test.txt"; }
+ls -la "$OUT"
