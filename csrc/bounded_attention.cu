@@ -111,29 +111,37 @@ __global__ void __launch_bounds__(kThreads, 4) bounded_forward_kernel(FwdArgs a)
         mma_pair(s[j], s[j + 1], qf[kk], bb);
       }
     }
-    // Scale to base 2 and mask the keys past each row's bound (only tiles that cross a bound).
-    const bool crosses = key0 + kTile > min_bound;
+    // Mask the keys past each row's bound, in the tiles that cross a bound only (CTA-uniform).
+    if (key0 + kTile > min_bound) {
+#pragma unroll
+      for (int j = 0; j < kN; ++j) {
+#pragma unroll
+        for (int e = 0; e < 2; ++e) {
+          const int col = key0 + j * 8 + 2 * q + e;
+          if (col >= bound_lo) s[j][e] = -INFINITY;
+          if (col >= bound_hi) s[j][2 + e] = -INFINITY;
+        }
+      }
+    }
+    // The running maxima stay in raw score units; the scale to base 2 rides on the exponent's
+    // multiply-add (one FFMA an element instead of a multiply and a subtraction).
     float mx_lo = m_lo, mx_hi = m_hi;
 #pragma unroll
     for (int j = 0; j < kN; ++j) {
-#pragma unroll
-      for (int e = 0; e < 2; ++e) {
-        const int col = key0 + j * 8 + 2 * q + e;
-        s[j][e] = (crosses && col >= bound_lo) ? -INFINITY : s[j][e] * sl2;
-        s[j][2 + e] = (crosses && col >= bound_hi) ? -INFINITY : s[j][2 + e] * sl2;
-        mx_lo = fmaxf(mx_lo, s[j][e]);
-        mx_hi = fmaxf(mx_hi, s[j][2 + e]);
-      }
+      mx_lo = fmaxf(mx_lo, fmaxf(s[j][0], s[j][1]));
+      mx_hi = fmaxf(mx_hi, fmaxf(s[j][2], s[j][3]));
     }
     // The four threads of a row group hold its 64 scores.
     mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 1));
     mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 2));
     mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 1));
     mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 2));
-    // Key 0 is in every row's bound, so the maxima are finite from the first tile on.
-    const float alpha_lo = exp2f(m_lo - mx_lo), alpha_hi = exp2f(m_hi - mx_hi);
+    // Key 0 is in every row's bound, so the maxima are finite from the first tile on (and the
+    // first alpha is exp2(-inf) = 0).
+    const float alpha_lo = exp2_fast((m_lo - mx_lo) * sl2), alpha_hi = exp2_fast((m_hi - mx_hi) * sl2);
     m_lo = mx_lo;
     m_hi = mx_hi;
+    const float ms_lo = m_lo * sl2, ms_hi = m_hi * sl2;
     l_lo *= alpha_lo;
     l_hi *= alpha_hi;
 #pragma unroll
@@ -145,10 +153,10 @@ __global__ void __launch_bounds__(kThreads, 4) bounded_forward_kernel(FwdArgs a)
     }
 #pragma unroll
     for (int j = 0; j < kN; ++j) {
-      s[j][0] = exp2f(s[j][0] - m_lo);
-      s[j][1] = exp2f(s[j][1] - m_lo);
-      s[j][2] = exp2f(s[j][2] - m_hi);
-      s[j][3] = exp2f(s[j][3] - m_hi);
+      s[j][0] = exp2_fast(fmaf(s[j][0], sl2, -ms_lo));
+      s[j][1] = exp2_fast(fmaf(s[j][1], sl2, -ms_lo));
+      s[j][2] = exp2_fast(fmaf(s[j][2], sl2, -ms_hi));
+      s[j][3] = exp2_fast(fmaf(s[j][3], sl2, -ms_hi));
       l_lo += s[j][0] + s[j][1];
       l_hi += s[j][2] + s[j][3];
     }
@@ -187,8 +195,8 @@ __global__ void __launch_bounds__(kThreads, 4) bounded_forward_kernel(FwdArgs a)
   }
   if (q == 0) {
     float* lse = a.lse2 + (int64_t(b) * H + h) * L;
-    if (r_lo < L) lse[r_lo] = m_lo + log2f(l_lo);
-    if (r_hi < L) lse[r_hi] = m_hi + log2f(l_hi);
+    if (r_lo < L) lse[r_lo] = m_lo * sl2 + log2f(l_lo);
+    if (r_hi < L) lse[r_hi] = m_hi * sl2 + log2f(l_hi);
   }
 }
 
@@ -305,8 +313,8 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
         const int r = j * 8 + 2 * q + e;
         const float lse = st.lse[r];
         const int bound = st.bound[r];
-        pt[j][e] = key_lo < bound ? exp2f(pt[j][e] * sl2 - lse) : 0.f;
-        pt[j][2 + e] = key_hi < bound ? exp2f(pt[j][2 + e] * sl2 - lse) : 0.f;
+        pt[j][e] = key_lo < bound ? exp2_fast(pt[j][e] * sl2 - lse) : 0.f;
+        pt[j][2 + e] = key_hi < bound ? exp2_fast(pt[j][2 + e] * sl2 - lse) : 0.f;
       }
     }
     // dV += Pᵀ dO.

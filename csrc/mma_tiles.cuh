@@ -44,16 +44,22 @@ struct Tile {
 };
 
 // Four 8 x 8 blocks of a row-major bf16 array (`pitch` elements a row): r[i] is the block at rows
-// row0 + (i & 1) * 8, columns col0 + (i >> 1) * 8. Thread (g, q) gets, as stored, the block's
-// (g, 2q), (g, 2q + 1); with kTrans, transposed, its (2q, g) in the low half and (2q + 1, g).
+// row0 + (i & 1) * 8, columns col0 + (i >> 1) * 8 (kDownFirst), else at rows row0 + (i >> 1) * 8,
+// columns col0 + (i & 1) * 8. Thread (g, q) gets, as stored, the block's (g, 2q), (g, 2q + 1);
+// with kTrans, transposed, its (2q, g) in the low half and (2q + 1, g). The order is chosen so
+// that r is the operand registers of the products as they are (an `mma` takes its A as four
+// consecutive registers and each B as two): reordering them would cost a move per register.
 // kLdsm: one `ldmatrix.x4` (rows 16-byte aligned: a pitch and col0 that are multiples of 8);
 // else 32-bit (as stored) or 16-bit (transposed) shared loads, kept for the A/B of
 // benches/RESULTS.md (PWM_BOUNDED_LDMATRIX=0).
-template <bool kLdsm, bool kTrans>
+template <bool kLdsm, bool kTrans, bool kDownFirst>
 __device__ __forceinline__ void blocks_x4(uint32_t r[4], const bf16* base, int pitch, int row0, int col0, int lane) {
+  // Block i's offset: (down, across) in units of 8.
+  auto down = [](int i) { return kDownFirst ? (i & 1) : (i >> 1); };
+  auto across = [](int i) { return kDownFirst ? (i >> 1) : (i & 1); };
   if constexpr (kLdsm) {
     const int i = lane >> 3;
-    const bf16* p = base + (row0 + (i & 1) * 8 + (lane & 7)) * pitch + col0 + (i >> 1) * 8;
+    const bf16* p = base + (row0 + down(i) * 8 + (lane & 7)) * pitch + col0 + across(i) * 8;
     const uint32_t addr = static_cast<uint32_t>(__cvta_generic_to_shared(p));
     if constexpr (kTrans) {
       asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
@@ -68,7 +74,7 @@ __device__ __forceinline__ void blocks_x4(uint32_t r[4], const bf16* base, int p
     const int g = lane >> 2, q = lane & 3;
 #pragma unroll
     for (int i = 0; i < 4; ++i) {
-      const int r0 = row0 + (i & 1) * 8, c0 = col0 + (i >> 1) * 8;
+      const int r0 = row0 + down(i) * 8, c0 = col0 + across(i) * 8;
       if constexpr (kTrans) {
         r[i] = pack(base[(r0 + 2 * q) * pitch + c0 + g], base[(r0 + 2 * q + 1) * pitch + c0 + g]);
       } else {
@@ -81,36 +87,26 @@ __device__ __forceinline__ void blocks_x4(uint32_t r[4], const bf16* base, int p
 // The A fragment of rows m0 .. m0 + 15, columns k0 .. k0 + 15 of a row-major tile.
 template <bool kLdsm, class T>
 __device__ __forceinline__ void a_rows(uint32_t a[4], const T& t, int m0, int k0, int lane) {
-  blocks_x4<kLdsm, false>(a, &t.v[0][0], T::kPitch, m0, k0, lane);
+  blocks_x4<kLdsm, false, true>(a, &t.v[0][0], T::kPitch, m0, k0, lane);
 }
 
 // The A fragment of A(m, k) = T[k0 + k][m0 + m]: a transposed tile (dSᵀ for dQ = dS K).
 template <bool kLdsm, class T>
 __device__ __forceinline__ void a_cols(uint32_t a[4], const T& t, int m0, int k0, int lane) {
-  uint32_t r[4];
-  blocks_x4<kLdsm, true>(r, &t.v[0][0], T::kPitch, k0, m0, lane);
-  a[0] = r[0];
-  a[1] = r[2];
-  a[2] = r[1];
-  a[3] = r[3];
+  blocks_x4<kLdsm, true, false>(a, &t.v[0][0], T::kPitch, k0, m0, lane);
 }
 
 // B(k, n) = T[n][k] (the tile holds B's columns as rows: K for Q Kᵀ) for the n-blocks n0 and
 // n0 + 8 over k0 .. k0 + 15: b[0], b[1] for n0 and b[2], b[3] for n0 + 8.
 template <bool kLdsm, class T>
 __device__ __forceinline__ void b_rows_pair(uint32_t b[4], const T& t, int n0, int k0, int lane) {
-  uint32_t r[4];
-  blocks_x4<kLdsm, false>(r, &t.v[0][0], T::kPitch, n0, k0, lane);
-  b[0] = r[0];
-  b[1] = r[2];
-  b[2] = r[1];
-  b[3] = r[3];
+  blocks_x4<kLdsm, false, false>(b, &t.v[0][0], T::kPitch, n0, k0, lane);
 }
 
 // B(k, n) = T[k][n] (the tile holds B's rows: V for P V), the same n-blocks and order.
 template <bool kLdsm, class T>
 __device__ __forceinline__ void b_cols_pair(uint32_t b[4], const T& t, int n0, int k0, int lane) {
-  blocks_x4<kLdsm, true>(b, &t.v[0][0], T::kPitch, k0, n0, lane);
+  blocks_x4<kLdsm, true, true>(b, &t.v[0][0], T::kPitch, k0, n0, lane);
 }
 
 // C(16 x 16) += A(16 x 16k) B(16k x 16): the two C tiles n0 / 8 and n0 / 8 + 1 of `c`.
@@ -125,6 +121,14 @@ __device__ __forceinline__ void c_to_a(uint32_t a[4], const float lo[4], const f
   a[1] = pack_f(lo[2], lo[3]);
   a[2] = pack_f(hi[0], hi[1]);
   a[3] = pack_f(hi[2], hi[3]);
+}
+
+// 2^x by the SFU alone (`ex2.approx.ftz`): exp2f adds a rescaling around it for results below
+// 2^-126, which the softmax rounds to zero anyway. -inf gives 0.
+__device__ __forceinline__ float exp2_fast(float x) {
+  float y;
+  asm("ex2.approx.ftz.f32 %0, %1;\n" : "=f"(y) : "f"(x));
+  return y;
 }
 
 // cp.async: 16 (or 4) bytes global -> shared without passing through registers; `valid` false
@@ -147,8 +151,11 @@ __device__ __forceinline__ void async_wait_all() { asm volatile("cp.async.wait_g
 template <int R, int D, int kThreads>
 __device__ __forceinline__ void load_tile_async(Tile<R, D>& t, const bf16* src, int64_t ld, int row0, int rows, int tid) {
   constexpr int kChunks = D / 8;  // 16-byte pieces of a row
+  static_assert(R * kChunks % kThreads == 0, "every thread copies the same number of pieces");
+  // A trip count known at compile time (the loop unrolls without remainder code).
 #pragma unroll
-  for (int i = tid; i < R * kChunks; i += kThreads) {
+  for (int it = 0; it < R * kChunks / kThreads; ++it) {
+    const int i = tid + it * kThreads;
     const int r = i / kChunks, c = (i % kChunks) * 8;
     const bool valid = r < rows;
     copy16_async(&t.v[r][c], valid ? src + int64_t(row0 + r) * ld + c : src, valid);

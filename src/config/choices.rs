@@ -132,7 +132,7 @@ choice! {
 choice! {
     /// `model.attention`: how attention applies the PWM mask (docs/ATTENTION.md). The same
     /// maths either way, so it may change on resume.
-    AttentionKernel, default Mask {
+    AttentionKernel, default Bounded {
         /// SDPA with the additive block mask (every backend, every layout).
         Mask = "mask",
         /// Causal flash attention plus each frame span's lookahead, merged by logsumexp, where
@@ -140,7 +140,8 @@ choice! {
         Prefix = "prefix",
         /// The flash kernel with a per-row key bound (`csrc/bounded_attention.cu`), where the
         /// batch is prefix-shaped and the activations are CUDA bf16 with head dim 32 or 64; the
-        /// mask elsewhere (decoding, the CPU).
+        /// mask elsewhere (decoding, the CPU). The default: on one H100 it makes the paper-size
+        /// fine-tuning step 1.06× faster than the mask (benches/RESULTS.md, round 8).
         Bounded = "bounded",
     }
 }

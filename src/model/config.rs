@@ -37,9 +37,9 @@ pub struct PhiConfig {
     /// CUDA device, in a build that compiled them. The CPU always runs the unfused ops. Not a
     /// model property: never written to, and defaulted when read from, a `config.json`.
     pub fused_kernels: bool,
-    /// How attention applies the PWM mask: `"mask"` (SDPA with the block mask) or `"prefix"`
-    /// (causal flash + span lookahead, docs/ATTENTION.md). Not a model property, like
-    /// `fused_kernels`. Default `"mask"`: prefix is correct but slower on an H100 (docs/ATTENTION.md).
+    /// How attention applies the PWM mask: `"bounded"` (the flash kernel with a per-row key
+    /// bound, CUDA bf16; the default), `"mask"` (SDPA with the block mask) or `"prefix"` (causal
+    /// flash + span lookahead), docs/ATTENTION.md. Not a model property, like `fused_kernels`.
     pub attention: AttentionKernel,
 }
 
@@ -73,7 +73,7 @@ impl PhiConfig {
             qk_layernorm: true,
             initializer_range: 0.02,
             fused_kernels: FUSED_KERNELS_DEFAULT,
-            attention: AttentionKernel::Mask,
+            attention: AttentionKernel::default(),
         }
     }
 
@@ -165,7 +165,7 @@ impl PhiConfig {
             qk_layernorm: v.get("qk_layernorm").and_then(Value::as_bool).unwrap_or(false),
             initializer_range: v.get("initializer_range").and_then(Value::as_f64).unwrap_or(0.02),
             fused_kernels: FUSED_KERNELS_DEFAULT,
-            attention: AttentionKernel::Mask,
+            attention: AttentionKernel::default(),
         };
         cfg.validate().with_context(|| format!("invalid model config in {}", file.display()))?;
         Ok(cfg)

@@ -176,7 +176,7 @@ impl ModelDir {
             qk_layernorm: true,
             initializer_range: 0.02,
             fused_kernels: crate::model::config::FUSED_KERNELS_DEFAULT,
-            attention: crate::config::AttentionKernel::Mask,
+            attention: crate::config::AttentionKernel::default(),
         };
         tracing::info!(dir = %self.dir.display(), ?cfg, "Show-o directory without a Phi config.json: config inferred from the weights");
         cfg.validate().with_context(|| format!("config inferred from the weights of {}", self.dir.display()))?;

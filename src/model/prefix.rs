@@ -170,8 +170,12 @@ mod tests {
         let layout = prefix_layout(&[&s], 6).unwrap();
         let e = PrefixIndex::new(&layout, 2, 6, Device::Cpu).unwrap_err().to_string();
         assert!(e.contains("1 samples × 6 tokens") && e.contains("[2, 6]"), "{e}");
-        let cfg = crate::test_support::tiny_phi_config(50, 32, 4, 64);
+        let cfg = PhiConfig { attention: AttentionKernel::Mask, ..crate::test_support::tiny_phi_config(50, 32, 4, 64) };
         assert!(PrefixIndex::for_model(&cfg, Some(&layout), 1, 6, Kind::Float, Device::Cpu).unwrap().is_none(), "attention = mask");
+        // The default is bounded, which the CPU runs as the mask.
+        let default = crate::test_support::tiny_phi_config(50, 32, 4, 64);
+        assert_eq!(default.attention, AttentionKernel::Bounded);
+        assert!(PrefixIndex::for_model(&default, Some(&layout), 1, 6, Kind::BFloat16, Device::Cpu).unwrap().is_none(), "the default on the CPU: the mask");
         let prefix = PhiConfig { attention: AttentionKernel::Prefix, ..cfg };
         let got = PrefixIndex::for_model(&prefix, Some(&layout), 1, 6, Kind::Float, Device::Cpu).unwrap();
         assert_eq!(got.is_some(), prefix_attention::compiled());
