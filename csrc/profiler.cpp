@@ -49,7 +49,9 @@ typedef void (*pwm_profile_event_fn)(void* ctx, const char* name, int on_device,
 // or -1 with a message in `err` (e.g. a profiler already running).
 int pwm_profiler_start(int with_cuda, char* err, size_t err_len) {
   try {
-    impl::ProfilerConfig config(impl::ProfilerState::KINETO);
+    // Input shapes on: the trace then says which tensors a kernel's operator had (how a copy
+    // or cast is told from another); profiled steps are never the measured ones.
+    impl::ProfilerConfig config(impl::ProfilerState::KINETO, /*report_input_shapes=*/true);
     auto acts = activities(with_cuda);
     prof::prepareProfiler(config, acts);
     prof::enableProfiler(config, acts);

@@ -13,10 +13,12 @@ pub use lr_curve::{Decay, LrCurve};
 
 use tch::{Kind, Tensor};
 
-/// The L2 norm of a flat gradient buffer, computed in fp32, as a 0-dim device tensor (reading
-/// it on the host is a sync point; callers decide when).
+/// The L2 norm of a flat gradient buffer, accumulated in fp32, as a 0-dim device tensor (reading
+/// it on the host is a sync point; callers decide when). The reduction reads a bf16 buffer as it
+/// is: casting it first would write and read an fp32 copy of every gradient (9 GB a step at
+/// paper size, about 3 ms on an H100).
 pub fn grad_norm(grad: &Tensor) -> Tensor {
-    tch::no_grad(|| grad.to_kind(Kind::Float).norm())
+    tch::no_grad(|| grad.norm_scalaropt_dtype(2, Kind::Float))
 }
 
 /// Scales `grad` in place so its norm is at most `max_norm` (`torch.nn.utils.clip_grad_norm_`:
@@ -32,4 +34,20 @@ pub fn clip_grad_norm(grad: &mut Tensor, norm: f64, max_norm: f64) -> f64 {
         });
     }
     coef
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grad_norm_of_a_bf16_buffer_is_the_fp32_norm_of_its_values() {
+        // Values whose squares overflow nothing but whose bf16 sum of squares would lose bits.
+        let g = (Tensor::randn([100_003], (Kind::Float, tch::Device::Cpu)) * 3.0).to_kind(Kind::BFloat16);
+        let got = grad_norm(&g);
+        assert_eq!(got.kind(), Kind::Float);
+        let want = g.to_kind(Kind::Double).square().sum(Kind::Double).sqrt().double_value(&[]);
+        let got = got.double_value(&[]);
+        assert!((got - want).abs() <= 1e-5 * want, "norm {got} vs {want}");
+    }
 }
