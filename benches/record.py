@@ -107,13 +107,17 @@ def kind(d):
     (a StaticCache with the decode steps as CUDA graphs)."""
     if d.get("impl") != "torch":
         # pwm's A/B switches make variants of their own, so that the headline row is the default
-        # configuration (fused kernels, masked SDPA, no gradient reduction, no profiler attached).
+        # configuration (fused kernels, bounded attention, no gradient reduction, no profiler
+        # attached). The masked SDPA was the default until 2026-12-24: a run's mask line is the
+        # headline only where the run has no bounded one (see `pwm_line` in `render`).
         cmd = d.get("command", "")
         args = cmd.split()
         flags = [("profiled", "--profile" in args),
                  ("unfused", "--unfused" in args),
                  ("unfused-adamw", "--unfused-adamw" in args),
                  ("prefix", d.get("attention") == "prefix"),
+                 # (decoding always runs the mask, whatever a forecast / plan line records)
+                 ("mask", d.get("attention") == "mask" and d.get("bench") in ("train", "pretrain")),
                  ("reduce " + str(d.get("grad_reduce")), d.get("grad_reduce") not in (None, "none"))]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
@@ -173,7 +177,7 @@ def render():
             variants = ["torch"] + [k for k in dict.fromkeys(kind(d) for d in same) if k.startswith("torch ")]
             # pwm's headline: the default configuration, a profiled line only where the run has
             # no unprofiled one (the profiler's own cost is small, but a plain line is cleaner).
-            pwm_line = lambda run=None: latest("pwm", run) or latest("pwm profiled", run)
+            pwm_line = lambda run=None: latest("pwm", run) or latest("pwm mask", run) or latest("pwm profiled", run) or latest("pwm mask profiled", run)
             p = pwm_line()
             refs = {k: latest(k) for k in variants}
             # Prefer the lines of the latest run that has pwm and the plain reference (one device call, one card).
