@@ -22,7 +22,7 @@ template <typename G, typename P>
 __global__ void adamw_kernel(AdamWScalars s, const G* __restrict__ grad, float* __restrict__ master,
                              float* __restrict__ exp_avg, float* __restrict__ exp_avg_sq, P* __restrict__ param_out) {
   for (int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; i < s.n; i += int64_t(gridDim.x) * blockDim.x) {
-    const float g = to_f(grad[i]);
+    const float g = to_f(grad[i]) * s.grad_scale;
     float p = master[i];
     if (i < s.decay_end) p *= s.decay_factor;
     // lerp(m, g, w) with libtorch's two branches (exact at both ends).

@@ -20,6 +20,9 @@ struct AdamWScalars {
   float inv_bias_correction2; // 1 / sqrt(1 - beta2^t) (libtorch divides by a scalar so)
   float eps;
   float neg_step_size;        // -lr / (1 - beta1^t)
+  // The gradient is multiplied by this as it is read: 1 / (loss scale × ranks) × the clipping
+  // factor, so that neither is a pass of its own over the gradient.
+  float grad_scale;
 };
 
 // master, exp_avg, exp_avg_sq: fp32 [n], updated in place; grad: [n] in `grad_dtype`;

@@ -284,13 +284,13 @@ int pwm_qk_norm_rotary(void* x, void* weight, void* bias, void* cos, void* sin, 
   });
 }
 
-// One AdamW step over a shard (src/optim/adamw.rs): `grad`, `master`, `exp_avg`, `exp_avg_sq` and
+// One AdamW step over a shard (src/optim/adamw.rs) on `grad` × `grad_scale`: `grad`, `master`, `exp_avg`, `exp_avg_sq` and
 // `param_out` (nullptr when the master is the parameter buffer) are `at::Tensor*` of one length on
 // one CUDA device, contiguous; the moments and the master fp32. Updates them in place on the
 // current stream. Returns 0, or -1 with a message in `err`.
 int pwm_adamw_step(void* grad, void* master, void* exp_avg, void* exp_avg_sq, void* param_out, int64_t decay_end,
                    double lr, double beta1, double beta2, double eps, double weight_decay, double bias_correction1,
-                   double bias_correction2_sqrt, char* err, size_t err_len) {
+                   double bias_correction2_sqrt, double grad_scale, char* err, size_t err_len) {
   return guarded(err, err_len, "the fused AdamW step", [&] {
     const at::Tensor& g = *static_cast<at::Tensor*>(grad);
     const at::Tensor& p = *static_cast<at::Tensor*>(master);
@@ -318,6 +318,7 @@ int pwm_adamw_step(void* grad, void* master, void* exp_avg, void* exp_avg_sq, vo
     s.inv_bias_correction2 = float(1.0) / float(bias_correction2_sqrt);
     s.eps = float(eps);
     s.neg_step_size = float(-(lr / bias_correction1));
+    s.grad_scale = float(grad_scale);
     void* stream = c10::cuda::getCurrentCUDAStream(p.device().index()).stream();
     raise_if(pwm_fused::adamw_step(dtype_code(g), out != nullptr ? dtype_code(*out) : 0, s, g.data_ptr(),
                                    p.data_ptr<float>(), m.data_ptr<float>(), v.data_ptr<float>(),

@@ -150,7 +150,8 @@ fn adamw_run(device: Device, param_kind: Kind, grad_kind: Kind, sharded: bool, f
     opt.fused = fused;
     for step in 0..3 {
         let g = (Tensor::randn([shard.end - shard.start], (Kind::Float, device)) * (0.1 + step as f64)).to_kind(grad_kind);
-        opt.step(3e-3, &g, &params).unwrap();
+        // A gradient factor (unscaling × clipping) other than 1 on two of the steps.
+        opt.step(3e-3, &g, [1.0, 0.37, 2.5][step], &params).unwrap();
     }
     vec![opt.master_view(&params).copy(), opt.exp_avg.copy(), opt.exp_avg_sq.copy(), params.to_kind(Kind::Float)]
 }

@@ -1,15 +1,17 @@
 #!/usr/bin/env bash
 # One device call after round 9: the bounded kernel's GPU tests, one layer against the masked
 # SDPA, the fine-tuning and pretraining steps (default attention, i.e. bounded, and the mask)
-# with the gradient norm read straight from the bf16 buffer, the fine-tuning step's profile with
+# with the gradient norm read straight from the bf16 buffer and the clipping factor applied by
+# the AdamW kernel (tests/fused_ops.rs checks it against the composition first), the fine-tuning step's profile with
 # the operators behind its costliest kernels (benches/gpu/trace_ops.py), and the strongest
 # PyTorch fine-tuning anchor rerun last (the card may differ from round 9's).
-#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention"]> bash benches/gpu/round10.sh
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention", ".device/fused_ops"]> bash benches/gpu/round10.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/capped.sh
 REF=benches/reference/pwm_reference.py
 [ -x .device/bounded_attention ] && { timeout 120 .device/bounded_attention --nocapture 2>&1 | grep -v "^\s*$" | tail -4 | tee "$OUT/bounded_test.txt"; }
+[ -x .device/fused_ops ] && { timeout 90 .device/fused_ops --nocapture 2>&1 | grep -E "adamw|test result|FAILED|panicked" | tail -24 | tee "$OUT/fused_test.txt"; }
 run 60 "$PWM" bench attention --device cuda --size paper
 run 60 "$PWM" bench train --device cuda --size paper --steps 10
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention mask

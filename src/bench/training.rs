@@ -28,7 +28,7 @@ use super::flops::{layout, param_counts, train_flops_per_token};
 use super::{emit, merge, round, time_steps, Ctx, Size};
 use crate::loss::{dynamic_focal_loss_at, DflConfig};
 use crate::model::{Phi, PhiConfig};
-use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, SLOT_ALIGN};
+use crate::optim::{clip_factor, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, SLOT_ALIGN};
 use crate::planner::config::{FinetuneData, FinetuneSchedule, HeadsConfig, PlanningStyle};
 use crate::planner::example::{collate_examples, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
 use crate::planner::PlannerModel;
@@ -153,10 +153,9 @@ impl FlatStep {
             }
         }
         if let Some(opt) = &mut self.opt {
-            let mut grad = self.flat.grad.narrow(0, 0, self.flat.used_len());
+            let grad = self.flat.grad.narrow(0, 0, self.flat.used_len());
             let norm = grad_norm(&grad).double_value(&[]);
-            clip_grad_norm(&mut grad, norm, self.clip);
-            opt.step(self.lr, &grad, &self.flat.data)?;
+            opt.step(self.lr, &grad, clip_factor(norm, self.clip), &self.flat.data)?;
         }
         Ok(loss.double_value(&[]))
     }

@@ -14,7 +14,7 @@ use crate::dist::Communicator;
 use crate::file_names::EXTRA_FILE;
 use crate::observe::profiler::ProfileWindow;
 use crate::observe::{peak_tflops, MetricsSink, Progress, StepRecord};
-use crate::optim::{clip_grad_norm, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrCurve, SLOT_ALIGN};
+use crate::optim::{clip_factor, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrCurve, SLOT_ALIGN};
 use anyhow::{bail, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -252,18 +252,20 @@ impl Engine<'_> {
         let scale = t.ts.scaler.as_ref().map(|s| s.scale()).unwrap_or(1.0);
         let local = self.forward_backward(&mut t.flat, t.overlap.as_mut(), task, step, scale)?;
 
-        // reduce: average gradients (and take the loss scale out) over ranks (the sum over ranks
-        // is already done when it overlapped backward).
+        // reduce: sum gradients over ranks (already done when it overlapped backward). The
+        // average over ranks and the loss scale's removal are the factor `unscale`, which the
+        // norm takes into account and the optimizer applies as it reads the gradient.
         let summed = t.overlap.is_some();
-        let mut grad = self.reduce_gradients(&mut t.flat, &t.opt.shard, t.zero1, summed, scale)?;
+        let grad = self.reduce_gradients(&mut t.flat, &t.opt.shard, t.zero1, summed)?;
+        let unscale = 1.0 / (scale * self.comm.world_size() as f64);
         // This host read of the norm and the loss is the step's one sync point: the non-finite
         // decision needs it.
-        let norm = self.global_norm(&grad, t.zero1)?;
+        let norm = self.global_norm(&grad, t.zero1)? * unscale;
         let out = self.reduce_sums(local, norm, lr)?;
 
         if self.accept(&mut t.ts, step, out.loss, norm)? {
-            clip_grad_norm(&mut grad, norm, self.cfg.optim.clip_norm);
-            t.opt.step(lr, &grad, &t.flat.data)?;
+            let clip = clip_factor(norm, self.cfg.optim.clip_norm);
+            t.opt.step(lr, &grad, unscale * clip, &t.flat.data)?;
             if t.zero1 {
                 // Every rank stepped its slice; gather the updated parameters everywhere.
                 crate::dist::all_gather_flat(self.comm, &mut t.flat.data)?;
@@ -415,12 +417,13 @@ impl Engine<'_> {
         Ok(preempted)
     }
 
-    /// The averaged gradient of the optimizer's shard: all-reduced in buckets (or, under ZeRO-1,
-    /// reduce-scattered to the shard), divided by world size and loss scale. `summed`: the sum
-    /// over ranks was already taken during backward.
-    fn reduce_gradients(&self, flat: &mut FlatParams, shard: &std::ops::Range<i64>, zero1: bool, summed: bool, scale: f64) -> Result<Tensor> {
+    /// The gradient of the optimizer's shard summed over ranks: all-reduced in buckets (or,
+    /// under ZeRO-1, reduce-scattered to the shard); still to be divided by world size and loss
+    /// scale, which the optimizer does as it reads it. `summed`: the sum over ranks was already
+    /// taken during backward.
+    fn reduce_gradients(&self, flat: &mut FlatParams, shard: &std::ops::Range<i64>, zero1: bool, summed: bool) -> Result<Tensor> {
         let world = self.comm.world_size();
-        let mut g = if zero1 {
+        Ok(if zero1 {
             let mut s = Tensor::zeros([shard.end - shard.start], (flat.kind(), flat.device()));
             crate::dist::reduce_scatter_flat(self.comm, &flat.grad, &mut s)?;
             s
@@ -429,23 +432,16 @@ impl Engine<'_> {
                 crate::dist::all_reduce_buckets(self.comm, &mut flat.grad, crate::dist::bucket_bytes(&self.cfg.dist)?)?;
             }
             flat.grad.narrow(0, shard.start, shard.end - shard.start)
-        };
-        let unscale = 1.0 / (scale * world as f64);
-        if unscale != 1.0 {
-            tch::no_grad(|| {
-                let _ = g.g_mul_scalar_(unscale);
-            });
-        }
-        Ok(g)
+        })
     }
 
-    /// Global L2 norm of the averaged gradient (summed over shards under ZeRO-1).
+    /// Global L2 norm of the gradient as reduced (over the shards under ZeRO-1).
     fn global_norm(&self, grad: &Tensor, zero1: bool) -> Result<f64> {
+        let local = grad_norm(grad).double_value(&[]);
         if !zero1 {
-            return Ok(grad_norm(grad).double_value(&[]));
+            return Ok(local);
         }
-        let local = tch::no_grad(|| grad.to_kind(Kind::Float).square().sum(Kind::Float)).double_value(&[]);
-        Ok(self.comm.all_reduce_f64(&[local])?[0].sqrt())
+        Ok(self.comm.all_reduce_f64(&[local * local])?[0].sqrt())
     }
 
     /// Whether any rank received a preemption signal (all ranks agree).

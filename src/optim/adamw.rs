@@ -79,10 +79,12 @@ impl AdamW {
         }
     }
 
-    /// One AdamW step with learning rate `lr` on the shard. `grad_shard` holds the (already
-    /// averaged, clipped) gradients of the shard in any float dtype; `params` is the FULL flat
+    /// One AdamW step with learning rate `lr` on the shard. The gradient is `grad_scale` ×
+    /// `grad_shard` (any float dtype, read as is): the averaging over ranks, the loss scale and
+    /// the clipping factor ride on the one pass the step makes anyway (each was a pass of its
+    /// own over the gradient, about 2 ms at paper size on an H100). `params` is the FULL flat
     /// parameter buffer, whose shard is refreshed from the master afterwards.
-    pub fn step(&mut self, lr: f64, grad_shard: &Tensor, params: &Tensor) -> Result<()> {
+    pub fn step(&mut self, lr: f64, grad_shard: &Tensor, grad_scale: f64, params: &Tensor) -> Result<()> {
         self.step += 1;
         let hp = self.hp.clone();
         let t = self.step as i32;
@@ -97,10 +99,13 @@ impl AdamW {
             if self.fused && fused_ops::adamw_supported(grad_shard, &p) && grad_shard.is_contiguous() {
                 let out = self.master.is_some().then(|| params.narrow(0, self.shard.start, len));
                 let weight_decay = if decay_end > 0 { hp.weight_decay } else { 0.0 };
-                let s = AdamWScalars { lr, beta1: hp.beta1, beta2: hp.beta2, eps: hp.eps, weight_decay, bias_correction1, bias_correction2_sqrt, decay_end };
+                let s = AdamWScalars { lr, beta1: hp.beta1, beta2: hp.beta2, eps: hp.eps, weight_decay, bias_correction1, bias_correction2_sqrt, decay_end, grad_scale };
                 return fused_ops::adamw_step(grad_shard, &p, &self.exp_avg, &self.exp_avg_sq, out.as_ref(), &s);
             }
+            // In fp32, as the fused kernel multiplies (the factor rounded to fp32 like a Scalar
+            // operand of an fp32 op).
             let g = if grad_shard.kind() == Kind::Float { grad_shard.shallow_clone() } else { grad_shard.to_kind(Kind::Float) };
+            let g = if grad_scale == 1.0 { g } else { g.f_mul_scalar(grad_scale)? };
             if hp.weight_decay != 0.0 && decay_end > 0 {
                 let _ = p.narrow(0, 0, decay_end).f_mul_scalar_(1.0 - lr * hp.weight_decay)?;
             }
@@ -146,12 +151,14 @@ mod tests {
         let params = Tensor::from_slice(&[1.0f32, -2.0, 0.5, 3.0]);
         let mut opt = AdamW::new(hp.clone(), &params, 2, 0..4, false);
         let grads = [[0.1f32, -0.3, 0.7, 0.2], [0.05, 0.2, -0.4, 0.0], [-0.2, 0.1, 0.3, 1.0]];
-        for g in &grads {
-            opt.step(1e-2, &Tensor::from_slice(g), &params).unwrap();
+        // The gradient factor (unscaling × clipping) the step applies as it reads the gradient.
+        let scales = [1.0, 0.25, 3.0];
+        for (g, s) in grads.iter().zip(scales) {
+            opt.step(1e-2, &Tensor::from_slice(g), s, &params).unwrap();
         }
         let got: Vec<f32> = Vec::try_from(&params).unwrap();
         for (j, p0) in [1.0, -2.0, 0.5, 3.0].iter().enumerate() {
-            let gs: Vec<f64> = grads.iter().map(|g| g[j] as f64).collect();
+            let gs: Vec<f64> = grads.iter().zip(scales).map(|(g, s)| g[j] as f64 * s).collect();
             let want = reference(*p0, &gs, 1e-2, &hp, j < 2);
             assert!((got[j] as f64 - want).abs() < 1e-6, "elem {j}: {} vs {want}", got[j]);
         }
@@ -164,7 +171,7 @@ mod tests {
         let mut opt = AdamW::new(hp, &params, 0, 0..2, false);
         assert!(opt.master.is_some());
         for _ in 0..10 {
-            opt.step(1e-3, &Tensor::from_slice(&[1.0f32, 1.0]).to_kind(Kind::BFloat16), &params).unwrap();
+            opt.step(1e-3, &Tensor::from_slice(&[1.0f32, 1.0]).to_kind(Kind::BFloat16), 1.0, &params).unwrap();
         }
         let master: Vec<f32> = Vec::try_from(opt.master.as_ref().unwrap()).unwrap();
         assert!((master[0] - 0.99).abs() < 1e-5, "{master:?}");

@@ -21,24 +21,27 @@ pub fn grad_norm(grad: &Tensor) -> Tensor {
     tch::no_grad(|| grad.norm_scalaropt_dtype(2, Kind::Float))
 }
 
-/// Scales `grad` in place so its norm is at most `max_norm` (`torch.nn.utils.clip_grad_norm_`:
-/// factor `max_norm / (norm + 1e-6)`, clamped to 1). Returns the factor applied.
-pub fn clip_grad_norm(grad: &mut Tensor, norm: f64, max_norm: f64) -> f64 {
+/// The factor that brings a gradient of norm `norm` to at most `max_norm`
+/// (`torch.nn.utils.clip_grad_norm_`'s `max_norm / (norm + 1e-6)`, clamped to 1; 1 when
+/// `max_norm` ≤ 0, no clipping). The optimizer applies it as it reads the gradient
+/// ([`AdamW::step`]'s `grad_scale`), not as a pass of its own.
+pub fn clip_factor(norm: f64, max_norm: f64) -> f64 {
     if max_norm <= 0.0 {
         return 1.0;
     }
-    let coef = (max_norm / (norm + 1e-6)).min(1.0);
-    if coef < 1.0 {
-        tch::no_grad(|| {
-            let _ = grad.g_mul_scalar_(coef);
-        });
-    }
-    coef
+    (max_norm / (norm + 1e-6)).min(1.0)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn clip_factor_brings_the_norm_to_the_limit_and_never_raises_it() {
+        assert!((clip_factor(8.0, 4.0) - 4.0 / (8.0 + 1e-6)).abs() < 1e-15);
+        assert_eq!(clip_factor(2.0, 4.0), 1.0);
+        assert_eq!(clip_factor(1e9, 0.0), 1.0, "max_norm 0: no clipping");
+    }
 
     #[test]
     fn grad_norm_of_a_bf16_buffer_is_the_fp32_norm_of_its_values() {

@@ -46,6 +46,7 @@ mod shim {
             weight_decay: f64,
             bias_correction1: f64,
             bias_correction2_sqrt: f64,
+            grad_scale: f64,
             err: *mut c_char,
             err_len: usize,
         ) -> c_int;
@@ -154,6 +155,8 @@ pub struct AdamWScalars {
     pub bias_correction2_sqrt: f64,
     /// Elements `[0, decay_end)` of the shard are weight-decayed.
     pub decay_end: i64,
+    /// The factor the gradient is multiplied by as it is read (unscaling and clipping).
+    pub grad_scale: f64,
 }
 
 /// Whether [`adamw_step`] takes this gradient and master: a CUDA device with the kernels, an
@@ -179,7 +182,7 @@ pub fn adamw_step(grad: &Tensor, master: &Tensor, exp_avg: &Tensor, exp_avg_sq: 
         let rc = unsafe {
             shim::pwm_adamw_step(
                 p(grad), p(master), p(exp_avg), p(exp_avg_sq), param_out.map_or(std::ptr::null_mut(), p), s.decay_end,
-                s.lr, s.beta1, s.beta2, s.eps, s.weight_decay, s.bias_correction1, s.bias_correction2_sqrt,
+                s.lr, s.beta1, s.beta2, s.eps, s.weight_decay, s.bias_correction1, s.bias_correction2_sqrt, s.grad_scale,
                 err.as_mut_ptr() as *mut _, err.len(),
             )
         };
@@ -213,7 +216,7 @@ mod tests {
         assert!(add3(&x, &x, &x).unwrap_err().to_string().contains("no fused kernels for Cpu"));
         let v = Tensor::zeros([4], (Kind::Float, Device::Cpu));
         assert!(!adamw_supported(&v, &v));
-        let s = AdamWScalars { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, bias_correction1: 0.1, bias_correction2_sqrt: 0.03, decay_end: 0 };
+        let s = AdamWScalars { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, bias_correction1: 0.1, bias_correction2_sqrt: 0.03, decay_end: 0, grad_scale: 1.0 };
         assert!(adamw_step(&v, &v, &v, &v, None, &s).unwrap_err().to_string().contains("no fused kernels for Cpu"));
     }
 }

@@ -334,7 +334,7 @@ impl Task for TokenizerTask {
         d.loss.backward();
         self.disc_flat.bind_grads();
         let g = self.disc_flat.grad.shallow_clone();
-        self.disc_opt.step(self.disc_lr, &g, &self.disc_flat.data)
+        self.disc_opt.step(self.disc_lr, &g, 1.0, &self.disc_flat.data)
     }
 
     fn evaluate(&mut self, step: u64, sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
