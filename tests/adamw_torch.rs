@@ -26,7 +26,7 @@ fn adamw_matches_torch_optim_adamw() {
     let params = p0.copy();
     let mut opt = AdamW::new(hp, &params, decay_len, 0..n, false);
     for i in 0..k {
-        opt.step(lr, &grads.get(i), &params).unwrap();
+        opt.step(lr, &grads.get(i), 1.0, &params).unwrap();
     }
     let reference = st::SafetensorsFile::open(&out).unwrap();
     for (name, ours) in [("params", &params), ("exp_avg", &opt.exp_avg), ("exp_avg_sq", &opt.exp_avg_sq)] {
