@@ -19,5 +19,6 @@ run 60 "$PWM" bench pretrain --device cuda --size paper --steps 5
 run 60 "$PWM" bench train --device cuda --size paper --steps 3 --profile /tmp/pwm-profile
 T=/tmp/pwm-profile/train-step.trace.json
 [ -f "$T" ] && { "$PYTHON" benches/gpu/trace_ops.py "$T" --top 25 > "$OUT/trace_ops.jsonl"; "$PYTHON" benches/gpu/trace_ops.py "$T" --match direct_copy --top 10 > "$OUT/trace_copies.jsonl"; }
-run 200 "$PYTHON" $REF train --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex
+# NO_ANCHOR=1 leaves the anchor out where the call has too little device time for it (145 s).
+[ -z "${NO_ANCHOR:-}" ] && run 200 "$PYTHON" $REF train --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex
 ls -la "$OUT"
