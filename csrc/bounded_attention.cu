@@ -85,8 +85,7 @@ __global__ void __launch_bounds__(kThreads, 4) bounded_forward_kernel(FwdArgs a)
   const int bound_lo = s_bound[m0 + g], bound_hi = s_bound[m0 + g + 8];
   const int key_tiles = (s_max + kTile - 1) / kTile, min_bound = s_min;
   float o[kDn][4];
-#pragma unroll
-  for (int j = 0; j < kDn; ++j) o[j][0] = o[j][1] = o[j][2] = o[j][3] = 0.f;
+  zero<kDn>(o);
   float m_lo = -INFINITY, m_hi = -INFINITY, l_lo = 0.f, l_hi = 0.f;
   const float sl2 = a.s.scale_log2;
   for (int kt = 0; kt < key_tiles; ++kt) {
@@ -99,18 +98,10 @@ __global__ void __launch_bounds__(kThreads, 4) bounded_forward_kernel(FwdArgs a)
     }
     const KTile<D>& tK = sK[cur];
     const KTile<D>& tV = sV[cur];
+    // S = Q Kᵀ (this warp's 16 rows x the step's 64 keys).
     float s[kN][4];
-#pragma unroll
-    for (int j = 0; j < kN; ++j) s[j][0] = s[j][1] = s[j][2] = s[j][3] = 0.f;
-#pragma unroll
-    for (int kk = 0; kk < kDk; ++kk) {
-#pragma unroll
-      for (int j = 0; j < kN; j += 2) {
-        uint32_t bb[4];
-        b_rows_pair<kLdsm>(bb, tK, j * 8, kk * 16, lane);
-        mma_pair(s[j], s[j + 1], qf[kk], bb);
-      }
-    }
+    zero<kN>(s);
+    mma_abt<kLdsm, kTile, D>(s, [&](uint32_t a[4], int kk) { for (int i = 0; i < 4; ++i) a[i] = qf[kk][i]; }, tK, lane);
     // Mask the keys past each row's bound, in the tiles that cross a bound only (CTA-uniform).
     if (key0 + kTile > min_bound) {
 #pragma unroll
@@ -161,17 +152,7 @@ __global__ void __launch_bounds__(kThreads, 4) bounded_forward_kernel(FwdArgs a)
       l_hi += s[j][2] + s[j][3];
     }
     // O += P V over the step's 64 keys, 16 at a time.
-#pragma unroll
-    for (int kk = 0; kk < kTile / 16; ++kk) {
-      uint32_t p[4];
-      c_to_a(p, s[2 * kk], s[2 * kk + 1]);
-#pragma unroll
-      for (int j = 0; j < kDn; j += 2) {
-        uint32_t bb[4];
-        b_cols_pair<kLdsm>(bb, tV, j * 8, kk * 16, lane);
-        mma_pair(o[j], o[j + 1], p, bb);
-      }
-    }
+    mma_ab<kLdsm, D, kTile>(o, [&](uint32_t p[4], int kk) { c_to_a(p, s[2 * kk], s[2 * kk + 1]); }, tV, lane);
     // The next tile has landed, and no warp reads this one any more.
     async_wait_all();
     __syncthreads();
@@ -256,7 +237,6 @@ template <int D, bool kLdsm>
 __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a) {
   constexpr int kN = kTile / 8;  // C tiles across the 64 queries of a step
   constexpr int kDn = D / 8;
-  constexpr int kDk = D / 16;
   extern __shared__ __align__(16) unsigned char smem[];
   BwdShared<D>& sm = *reinterpret_cast<BwdShared<D>*>(smem);
   const int L = a.s.len, H = a.s.heads;
@@ -277,11 +257,8 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
   // each use: holding them would cost 32 registers, and a fourth of the occupancy).
   const int n0 = warp * 16, m0 = warp * 16;
   float dk[kDn][4], dv[kDn][4];
-#pragma unroll
-  for (int j = 0; j < kDn; ++j) {
-    dk[j][0] = dk[j][1] = dk[j][2] = dk[j][3] = 0.f;
-    dv[j][0] = dv[j][1] = dv[j][2] = dv[j][3] = 0.f;
-  }
+  zero<kDn>(dk);
+  zero<kDn>(dv);
   const int key_lo = key0 + n0 + g, key_hi = key_lo + 8;
   const float sl2 = a.s.scale_log2;
   float* dqp = a.dq_accum + bh * L * D;
@@ -293,19 +270,8 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
     const int row0 = qt * kTile;
     // Pᵀ (this warp's 16 keys x the 64 queries), recomputed from the forward's log-sum-exp.
     float pt[kN][4];
-#pragma unroll
-    for (int j = 0; j < kN; ++j) pt[j][0] = pt[j][1] = pt[j][2] = pt[j][3] = 0.f;
-#pragma unroll
-    for (int kk = 0; kk < kDk; ++kk) {
-      uint32_t kf[4];
-      a_rows<kLdsm>(kf, sm.k, n0, kk * 16, lane);
-#pragma unroll
-      for (int j = 0; j < kN; j += 2) {
-        uint32_t bb[4];
-        b_rows_pair<kLdsm>(bb, st.q, j * 8, kk * 16, lane);
-        mma_pair(pt[j], pt[j + 1], kf, bb);
-      }
-    }
+    zero<kN>(pt);
+    mma_abt<kLdsm, kTile, D>(pt, [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.k, n0, kk * 16, lane); }, st.q, lane);
 #pragma unroll
     for (int j = 0; j < kN; ++j) {
 #pragma unroll
@@ -318,32 +284,11 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
       }
     }
     // dV += Pᵀ dO.
-#pragma unroll
-    for (int kk = 0; kk < kTile / 16; ++kk) {
-      uint32_t p[4];
-      c_to_a(p, pt[2 * kk], pt[2 * kk + 1]);
-#pragma unroll
-      for (int j = 0; j < kDn; j += 2) {
-        uint32_t bb[4];
-        b_cols_pair<kLdsm>(bb, st.dout, j * 8, kk * 16, lane);
-        mma_pair(dv[j], dv[j + 1], p, bb);
-      }
-    }
+    mma_ab<kLdsm, D, kTile>(dv, [&](uint32_t p[4], int kk) { c_to_a(p, pt[2 * kk], pt[2 * kk + 1]); }, st.dout, lane);
     // dPᵀ = V dOᵀ, then dSᵀ = Pᵀ (dPᵀ - delta) in place.
     float ds[kN][4];
-#pragma unroll
-    for (int j = 0; j < kN; ++j) ds[j][0] = ds[j][1] = ds[j][2] = ds[j][3] = 0.f;
-#pragma unroll
-    for (int kk = 0; kk < kDk; ++kk) {
-      uint32_t vf[4];
-      a_rows<kLdsm>(vf, sm.v, n0, kk * 16, lane);
-#pragma unroll
-      for (int j = 0; j < kN; j += 2) {
-        uint32_t bb[4];
-        b_rows_pair<kLdsm>(bb, st.dout, j * 8, kk * 16, lane);
-        mma_pair(ds[j], ds[j + 1], vf, bb);
-      }
-    }
+    zero<kN>(ds);
+    mma_abt<kLdsm, kTile, D>(ds, [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.v, n0, kk * 16, lane); }, st.dout, lane);
 #pragma unroll
     for (int j = 0; j < kN; ++j) {
 #pragma unroll
@@ -354,17 +299,7 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
       }
     }
     // dK += dSᵀ Q (scaled at the end), and dSᵀ to shared memory for dQ.
-#pragma unroll
-    for (int kk = 0; kk < kTile / 16; ++kk) {
-      uint32_t p[4];
-      c_to_a(p, ds[2 * kk], ds[2 * kk + 1]);
-#pragma unroll
-      for (int j = 0; j < kDn; j += 2) {
-        uint32_t bb[4];
-        b_cols_pair<kLdsm>(bb, st.q, j * 8, kk * 16, lane);
-        mma_pair(dk[j], dk[j + 1], p, bb);
-      }
-    }
+    mma_ab<kLdsm, D, kTile>(dk, [&](uint32_t p[4], int kk) { c_to_a(p, ds[2 * kk], ds[2 * kk + 1]); }, st.q, lane);
 #pragma unroll
     for (int j = 0; j < kN; ++j) {
       *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g][j * 8 + 2 * q]) = pack_f(ds[j][0], ds[j][1]);
@@ -374,19 +309,8 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
     // dQ (this warp's 16 query rows x Dh) += dS K over the tile's 64 keys: A(m = query,
     // k = key) = dSᵀ[key][query], B(k = key, n = d) = K[key][d].
     float dq[kDn][4];
-#pragma unroll
-    for (int j = 0; j < kDn; ++j) dq[j][0] = dq[j][1] = dq[j][2] = dq[j][3] = 0.f;
-#pragma unroll
-    for (int kk = 0; kk < kTile / 16; ++kk) {
-      uint32_t p[4];
-      a_cols<kLdsm>(p, sm.ds, m0, kk * 16, lane);
-#pragma unroll
-      for (int j = 0; j < kDn; j += 2) {
-        uint32_t bb[4];
-        b_cols_pair<kLdsm>(bb, sm.k, j * 8, kk * 16, lane);
-        mma_pair(dq[j], dq[j + 1], p, bb);
-      }
-    }
+    zero<kDn>(dq);
+    mma_ab<kLdsm, D, kTile>(dq, [&](uint32_t p[4], int kk) { a_cols<kLdsm>(p, sm.ds, m0, kk * 16, lane); }, sm.k, lane);
     const int r_lo = row0 + m0 + g, r_hi = r_lo + 8;
 #pragma unroll
     for (int j = 0; j < kDn; ++j) {

@@ -131,6 +131,47 @@ __device__ __forceinline__ float exp2_fast(float x) {
   return y;
 }
 
+template <int N>
+__device__ __forceinline__ void zero(float c[N][4]) {
+#pragma unroll
+  for (int j = 0; j < N; ++j) c[j][0] = c[j][1] = c[j][2] = c[j][3] = 0.f;
+}
+
+// The warp-level products of the attention kernels, C (16 rows, as N / 8 C tiles) += A B over
+// K: `a_frag(a, kk)` writes the A fragment of A's columns kk * 16 .. kk * 16 + 15 (from
+// registers, probabilities held as C tiles, or a shared tile). The loops are unrolled, so
+// a_frag's copies cost nothing.
+// - mma_abt: B = Tᵀ, T's rows 0 .. N - 1 holding B's columns (Q Kᵀ, K Qᵀ, V dOᵀ);
+// - mma_ab: B = T, T's rows 0 .. K - 1 holding B's rows (P V, Pᵀ dO, dSᵀ Q, dS K).
+template <bool kLdsm, int N, int K, class T, class AFrag>
+__device__ __forceinline__ void mma_abt(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane) {
+#pragma unroll
+  for (int kk = 0; kk < K / 16; ++kk) {
+    uint32_t a[4];
+    a_frag(a, kk);
+#pragma unroll
+    for (int j = 0; j < N / 8; j += 2) {
+      uint32_t b[4];
+      b_rows_pair<kLdsm>(b, t, j * 8, kk * 16, lane);
+      mma_pair(c[j], c[j + 1], a, b);
+    }
+  }
+}
+template <bool kLdsm, int N, int K, class T, class AFrag>
+__device__ __forceinline__ void mma_ab(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane) {
+#pragma unroll
+  for (int kk = 0; kk < K / 16; ++kk) {
+    uint32_t a[4];
+    a_frag(a, kk);
+#pragma unroll
+    for (int j = 0; j < N / 8; j += 2) {
+      uint32_t b[4];
+      b_cols_pair<kLdsm>(b, t, j * 8, kk * 16, lane);
+      mma_pair(c[j], c[j + 1], a, b);
+    }
+  }
+}
+
 // cp.async: 16 (or 4) bytes global -> shared without passing through registers; `valid` false
 // writes zeros and reads nothing (the source must still be a mapped address).
 __device__ __forceinline__ void copy16_async(void* dst, const void* src, bool valid) {
