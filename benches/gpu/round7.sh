@@ -12,7 +12,7 @@ set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/capped.sh
 REF=benches/reference/pwm_reference.py
-[ -x .device/bounded_attention ] && { timeout 90 .device/bounded_attention --nocapture 2>&1 | grep -v "^\s*$" | tail -30 | tee "$OUT/bounded_test.txt"; }
+gpu_test bounded_attention 90 30
 run 90 "$PWM" bench attention --device cuda --size paper
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention bounded
 run 60 "$PWM" bench train --device cuda --size paper --steps 10

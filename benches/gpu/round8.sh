@@ -8,7 +8,7 @@
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/capped.sh
-[ -x .device/bounded_attention ] && { timeout 120 .device/bounded_attention --nocapture 2>&1 | grep -v "^\s*$" | tail -30 | tee "$OUT/bounded_test.txt"; }
+gpu_test bounded_attention 120 30
 run 90 "$PWM" bench attention --device cuda --size paper
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention bounded
 run 60 "$PWM" bench train --device cuda --size paper --steps 10
@@ -16,5 +16,5 @@ run 60 env PWM_BOUNDED_LDMATRIX=0 "$PWM" bench attention --device cuda --size pa
 run 60 "$PWM" bench train --device cuda --size paper --steps 3 --attention bounded --profile /tmp/pwm-profile
 run 60 "$PWM" bench pretrain --device cuda --size paper --steps 5 --attention bounded
 run 60 "$PWM" bench pretrain --device cuda --size paper --steps 5
-[ -x .device/fused_ops ] && { timeout 60 .device/fused_ops 2>&1 | tail -4 | tee "$OUT/fused_test.txt"; }
+gpu_test fused_ops 60 4
 ls -la "$OUT"

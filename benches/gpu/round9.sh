@@ -9,7 +9,7 @@ set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/capped.sh
 REF=benches/reference/pwm_reference.py
-[ -x .device/bounded_attention ] && { timeout 120 .device/bounded_attention --nocapture 2>&1 | grep -v "^\s*$" | tail -12 | tee "$OUT/bounded_test.txt"; }
+gpu_test bounded_attention 120 12
 run 60 "$PWM" bench attention --device cuda --size paper
 run 60 "$PWM" bench train --device cuda --size paper --steps 10
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention mask
