@@ -15,8 +15,8 @@ use tch::{Kind, Tensor};
 
 /// The L2 norm of a flat gradient buffer, accumulated in fp32, as a 0-dim device tensor (reading
 /// it on the host is a sync point; callers decide when). The reduction reads a bf16 buffer as it
-/// is: casting it first would write and read an fp32 copy of every gradient (9 GB a step at
-/// paper size, about 3 ms on an H100).
+/// is: casting it first would write and read an fp32 copy of every gradient (9 GB of traffic a
+/// step at paper size, about 3 ms at an H100's memory bandwidth).
 pub fn grad_norm(grad: &Tensor) -> Tensor {
     tch::no_grad(|| grad.norm_scalaropt_dtype(2, Kind::Float))
 }
