@@ -95,16 +95,16 @@ pub struct BenchArgs {
     /// fused kernel (`optim.fused = false`), for an A/B.
     #[arg(long)]
     pub unfused_adamw: bool,
-    /// pretrain / train: `model.attention` of the model, `bounded` (default, as training's),
+    /// pretrain / train: `model.attention` of the model, `bounded` (default: training's default),
     /// `mask` or `prefix` (docs/ATTENTION.md), for an A/B of the whole step.
-    #[arg(long, default_value = "bounded")]
+    #[arg(long, default_value = crate::config::AttentionKernel::default().as_str())]
     pub attention: String,
 }
 
 impl BenchArgs {
     /// Arguments for `which` on `device` with every other option at its default.
     pub fn new(which: &str, device: &str) -> Self {
-        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None, grad_reduce: "none".into(), unfused: false, unfused_adamw: false, attention: "bounded".into() }
+        Self { which: which.into(), device: device.into(), size: None, steps: None, warmup: None, batch: None, frames: None, dtype: None, threads: None, dump: None, profile: None, grad_reduce: "none".into(), unfused: false, unfused_adamw: false, attention: crate::config::AttentionKernel::default().as_str().into() }
     }
 }
 
