@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# One device call after round 9: the bounded kernel's GPU tests, one layer against the masked
-# SDPA (dropped: measured in rounds 8 and 9), the fine-tuning and pretraining steps (default attention, i.e. bounded, and the mask)
-# with the gradient norm read straight from the bf16 buffer and the clipping factor applied by
-# the AdamW kernel (tests/fused_ops.rs checks it against the composition first), the fine-tuning step's profile with
-# the operators behind its costliest kernels (benches/gpu/trace_ops.py), the planning loop's profile, and the strongest
+# One device call after round 9: the bounded kernel's GPU tests; the fine-tuning and pretraining
+# steps (default attention, i.e. bounded, and the mask) with the gradient norm read straight from
+# the bf16 buffer and the clipping factor applied by the AdamW kernel (tests/fused_ops.rs checks it
+# against the composition first); the fine-tuning step's profile with the operators behind its
+# costliest kernels (benches/gpu/trace_ops.py); the planning loop's profile; and the strongest
 # PyTorch fine-tuning anchor rerun last (the card may differ from round 9's).
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention", ".device/fused_ops"]> bash benches/gpu/round10.sh
 set -uo pipefail
