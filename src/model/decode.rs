@@ -3,10 +3,10 @@
 //! At batch 1 a decode step of the paper-size model is a few hundred small kernels; launched one
 //! by one through tch they cost milliseconds of host dispatch, while the GPU work (reading the
 //! weights once) takes under one. A [`Decoder`] owns a [`KvCache`] and, for each kind of step it
-//! is asked for (chunk length, attention, head), a [`DecodeStep`] whose shapes and buffers never
-//! change: positions and mask come from the cache's device-side length, keys and values are
-//! written at device-side positions, and attention reads the whole capacity with unfilled columns
-//! masked. On CUDA the first run of a step captures it as a graph (after a warm-up run), and
+//! is asked for (chunk length, attention, and a head, or embeddings in and hidden states out), a
+//! [`DecodeStep`] whose shapes and buffers never change: positions and mask come from the cache's
+//! device-side length, keys and values are written at device-side positions, and attention reads
+//! the whole capacity with unfilled columns masked. On CUDA the first run of a step captures it as a graph (after a warm-up run), and
 //! later runs replay it: one launch per step, and no host round trip, since the greedy choice is
 //! made on the device and the next step's input ids come out of the step itself.
 //!
@@ -60,13 +60,23 @@ impl StepHead {
     }
 }
 
+/// What a step is fed and what it returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StepIo {
+    /// Ids `[1, T]` in, the head's greedy output out.
+    Ids(StepHead),
+    /// Embeddings `[1, T, D]` in (slots already filled, e.g. the action queries), the
+    /// final-LayerNorm hidden states `[1, T, D]` out.
+    Embeds,
+}
+
 /// One kind of step: its static input, and its graph once captured.
 struct DecodeStep {
     t: i64,
     attn: ChunkAttention,
-    head: StepHead,
-    /// Static input ids `[1, T]` the step reads.
-    ids_1T: Tensor,
+    io: StepIo,
+    /// Static input the step reads: ids `[1, T]` or embeddings `[1, T, D]`.
+    input: Tensor,
     /// The captured graph and the output tensor it writes.
     graph: Option<(CudaGraph, Tensor)>,
     /// Capture failed once: run eagerly from then on.
@@ -122,30 +132,51 @@ impl<'m> Decoder<'m> {
         if ids_1T.size() != [1, t] {
             bail!("a decode step takes ids [1, T], got {:?}", ids_1T.size());
         }
+        self.run_step(ids_1T, t, attn, StepIo::Ids(head))
+    }
+
+    /// Feeds embeddings `x_1TD` (in the model's kind, on its device) as one chunk, attending as
+    /// `attn`, commits it, and returns the final-LayerNorm hidden states `[1, T, D]` (a static
+    /// output, as in [`Self::step`]). For chunks whose embeddings are not plain token
+    /// embeddings: the planner's action queries.
+    pub fn step_embeds(&mut self, x_1TD: &Tensor, attn: ChunkAttention) -> Result<Tensor> {
+        let s = x_1TD.size();
+        let d = self.model.config().hidden_size;
+        if s.len() != 3 || s[0] != 1 || s[2] != d {
+            bail!("an embeddings decode step takes [1, T, {d}], got {s:?}");
+        }
+        self.run_step(&x_1TD.f_to_kind(self.model.kind())?, s[1], attn, StepIo::Embeds)
+    }
+
+    /// The step of kind (`t`, `attn`, `io`) on `input`: captured on its first run where graphs
+    /// are on, replayed after.
+    fn run_step(&mut self, input: &Tensor, t: i64, attn: ChunkAttention, io: StepIo) -> Result<Tensor> {
         self.cache.check_room(t)?;
         let device = self.model.device();
-        let idx = match self.steps.iter().position(|s| s.t == t && s.attn == attn && s.head == head) {
+        let idx = match self.steps.iter().position(|s| s.t == t && s.attn == attn && s.io == io) {
             Some(i) => i,
             None => {
-                let ids = Tensor::f_zeros([1, t], (Kind::Int64, device))?;
-                self.steps.push(DecodeStep { t, attn, head, ids_1T: ids, graph: None, eager_only: !self.use_graphs });
+                let input = input.f_zeros_like()?;
+                self.steps.push(DecodeStep { t, attn, io, input, graph: None, eager_only: !self.use_graphs });
                 self.steps.len() - 1
             }
         };
         tch::no_grad(|| -> Result<Tensor> {
             let (model, cache) = (self.model, &mut self.cache);
             let step = &mut self.steps[idx];
-            step.ids_1T.f_copy_(ids_1T)?;
+            step.input.f_copy_(input)?;
             cache.sync_len_tensor()?;
-            let run = |cache: &mut KvCache, ids: &Tensor| -> Result<Tensor> {
-                let h = model.forward_fixed(&model.embed(ids)?, cache, attn)?;
-                head.apply(model, &h)
+            let run = |cache: &mut KvCache, input: &Tensor| -> Result<Tensor> {
+                match io {
+                    StepIo::Ids(head) => head.apply(model, &model.forward_fixed(&model.embed(input)?, cache, attn)?),
+                    StepIo::Embeds => model.forward_fixed(input, cache, attn),
+                }
             };
             if step.graph.is_none() && !step.eager_only {
-                let static_ids = step.ids_1T.shallow_clone();
+                let static_input = step.input.shallow_clone();
                 let mut out = None;
                 let mut body = || -> Result<()> {
-                    out = Some(run(&mut *cache, &static_ids)?);
+                    out = Some(run(&mut *cache, &static_input)?);
                     Ok(())
                 };
                 let ordinal = match device {
@@ -157,7 +188,7 @@ impl<'m> Decoder<'m> {
                 match CudaGraph::capture(ordinal, 1, &mut body) {
                     Ok(g) => step.graph = Some((g, out.context("the captured step produced no output")?)),
                     Err(e) => {
-                        warn!("decode step (T = {t}, {attn:?}) runs without a CUDA graph: {e:#}");
+                        warn!("decode step (T = {t}, {attn:?}, {io:?}) runs without a CUDA graph: {e:#}");
                         step.eager_only = true;
                     }
                 }
@@ -167,7 +198,7 @@ impl<'m> Decoder<'m> {
                     graph.replay()?;
                     out.shallow_clone()
                 }
-                None => run(cache, &step.ids_1T)?,
+                None => run(cache, &step.input)?,
             };
             cache.advance(t)?;
             self.calls += 1;

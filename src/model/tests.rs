@@ -447,6 +447,23 @@ fn fixed_shape_steps_match_cached_chunks_and_survive_reuse() {
     assert_eq!(reused, run(&mut Decoder::new(&m, 30).unwrap(), &other));
     assert_eq!((first[1], first[4], first[5]), (45, 46, 45), "frame ids are framed by sod / eod");
     assert!(first[2..4].iter().all(|&c| (30..40).contains(&c)));
+    // An embeddings step (the planner's action queries: embeddings with some rows replaced)
+    // gives the hidden states the host-length chunk path gives, twice on one decoder.
+    let x = tch::no_grad(|| m.embed(&chunk).unwrap() * 0.5);
+    let mut c = KvCache::new(m.config(), 1, 30, Kind::Float, Device::Cpu).unwrap();
+    let mut d = Decoder::new(&m, 30).unwrap();
+    tch::no_grad(|| {
+        for cache in [&mut c, &mut d.cache] {
+            let _ = m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(cache)).unwrap();
+        }
+    });
+    for _ in 0..2 {
+        let want = tch::no_grad(|| m.forward_chunk(&x, &mut c, ChunkAttention::Causal, None)).unwrap();
+        let got = d.step_embeds(&x, ChunkAttention::Causal).unwrap();
+        assert!(max_rel(&got, &want) < 1e-5, "embeddings step: {}", max_rel(&got, &want));
+    }
+    assert_eq!(d.cache.len(), 18);
+    assert!(d.step_embeds(&chunk, ChunkAttention::Causal).is_err(), "ids are not embeddings");
     // A step that does not fit is an error, not a panic.
     let mut small = Decoder::new(&m, 12).unwrap();
     let _ = tch::no_grad(|| m.forward_embeds(&m.embed(&prefill).unwrap(), None, None, Some(&mut small.cache))).unwrap();

@@ -5,7 +5,7 @@
 //!    bidirectional chunk of 30 tokens; the outputs of a frame predict the next frame;
 //! 4. feed the `<|act|>` tokens with the action queries and read the waypoints from the head.
 //!
-//! Text and frame steps are fixed-shape [`Decoder`] steps (CUDA graphs on a GPU). Nothing leaves
+//! Text, frame and action steps are fixed-shape [`Decoder`] steps (CUDA graphs on a GPU). Nothing leaves
 //! the device inside the loops except each text token (to stop at `<|eot|>`); a frame step's
 //! greedy output ids are the next step's input, and the frames are read once at the end.
 
@@ -148,7 +148,9 @@ pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayo
         let m = slots.action_queries.len();
         let q_pos = Tensor::arange_start((n_act - m) as i64, n_act as i64, (Kind::Int64, device)).view([1, m as i64]);
         let x = model.heads.fill_queries(&phi.embed(&ids_tensor(&acts, device))?, &q_pos)?;
-        let h = phi.forward_chunk(&x, &mut decoder.cache, ChunkAttention::Causal, None)?;
+        // A fixed-shape step too: eager, its few hundred batch-1 kernels would cost
+        // milliseconds of host dispatch.
+        let h = decoder.step_embeds(&x, ChunkAttention::Causal)?;
         calls += 1;
         let wp = model.heads.waypoints(&h, &q_pos)?.squeeze_dim(0).to_device(Device::Cpu);
         let o = wp.size()[1] as usize;
