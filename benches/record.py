@@ -116,9 +116,12 @@ def kind(d):
                  ("unfused", "--unfused" in args),
                  ("unfused-adamw", "--unfused-adamw" in args),
                  ("prefix", d.get("attention") == "prefix"),
-                 # (decoding always runs the mask, whatever a forecast / plan line records)
+                 # (decoding's attention is the mask or the decode kernel, whatever a forecast /
+                 # plan line's `attention` records)
                  ("mask", d.get("attention") == "mask" and d.get("bench") in ("train", "pretrain")),
-                 ("reduce " + str(d.get("grad_reduce")), d.get("grad_reduce") not in (None, "none"))]
+                 ("reduce " + str(d.get("grad_reduce")), d.get("grad_reduce") not in (None, "none")),
+                 # decode steps on the masked SDPA instead of the split-key kernel (2026-12-24)
+                 ("sdpa-decode", "PWM_DECODE_KERNEL=0" in args)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
     flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),

@@ -1,6 +1,6 @@
 // Autograd functions around the fused CUDA kernels of csrc/fused_qk.cu, csrc/fused_add.cu and
-// csrc/bounded_attention.cu, and
-// the launcher of the optimizer's csrc/fused_adamw.cu, for src/runtime/fused_ops.rs.
+// csrc/bounded_attention.cu, and the launchers of the optimizer's csrc/fused_adamw.cu and of the
+// decode steps' csrc/decode_attention.cu, for src/runtime/.
 //
 // tch can neither define autograd functions nor launch custom kernels, so this file wraps the
 // kernel launchers in a `torch::autograd::Function`: libtorch's autograd then calls the fused
@@ -8,6 +8,7 @@
 //
 // Every entry point catches all C++ exceptions and reports them as a message and status -1.
 #include "bounded_attention.h"
+#include "decode_attention.h"
 #include "fused_adamw.h"
 #include "fused_add.h"
 #include "fused_qk.h"
@@ -336,6 +337,56 @@ int pwm_bounded_attention(void* q, void* k, void* v, void* bounds, double scale,
     at::Tensor y = BoundedAttention::apply(*static_cast<at::Tensor*>(q), *static_cast<at::Tensor*>(k),
                                            *static_cast<at::Tensor*>(v), *static_cast<at::Tensor*>(bounds), scale);
     *out = new at::Tensor(std::move(y));
+    return 0;
+  });
+}
+
+// Decode attention (csrc/decode_attention.cu, no autograd: decoding runs under no_grad): `q`
+// [B, H, T, Dh] against the whole cache `k`, `v` [B, H, M, Dh] with the additive `mask`
+// [B or 1, 1, T, M], all bf16 on one CUDA device; `kv_end` an int64 scalar there, the first key
+// column no row sees. On success `*out` is a new `at::Tensor*` [B, H, T, Dh], a view of a
+// [B, T, H, Dh] tensor, that the caller owns. Returns 0, or -1 with a message in `err`.
+int pwm_decode_attention(void* q_in, void* k_in, void* v_in, void* mask_in, void* kv_end_in, double scale, void** out,
+                         char* err, size_t err_len) {
+  return guarded(err, err_len, "decode attention", [&] {
+    const at::Tensor& q0 = *static_cast<at::Tensor*>(q_in);
+    const at::Tensor& k0 = *static_cast<at::Tensor*>(k_in);
+    const at::Tensor& v0 = *static_cast<at::Tensor*>(v_in);
+    const at::Tensor& mask0 = *static_cast<at::Tensor*>(mask_in);
+    const at::Tensor& kv_end = *static_cast<at::Tensor*>(kv_end_in);
+    require(q0.is_cuda() && q0.dim() == 4 && k0.dim() == 4 && k0.sizes() == v0.sizes(),
+            "q must be a CUDA tensor [B, H, T, Dh] and k, v [B, H, M, Dh] of one shape");
+    const int64_t B = q0.size(0), H = q0.size(1), T = q0.size(2), D = q0.size(3), M = k0.size(2);
+    require(k0.size(0) == B && k0.size(1) == H && k0.size(3) == D, "k and v must match q in batch, heads and head dim");
+    for (const at::Tensor* t : {&q0, &k0, &v0, &mask0}) {
+      require(t->device() == q0.device() && t->scalar_type() == at::kBFloat16, "q, k, v and the mask must be bf16 on one device");
+    }
+    require(mask0.dim() == 4 && (mask0.size(0) == 1 || mask0.size(0) == B) && mask0.size(1) == 1 && mask0.size(2) == T &&
+                mask0.size(3) == M,
+            "the mask must be [B or 1, 1, T, M]");
+    require(kv_end.device() == q0.device() && kv_end.scalar_type() == at::kLong && kv_end.numel() == 1,
+            "kv_end must be an int64 scalar on q's device");
+    const auto inner = [](const at::Tensor& t) { return t.stride(-1) == 1 ? t : t.contiguous(); };
+    const at::Tensor q = inner(q0), k = inner(k0), v = inner(v0), mask = inner(mask0);
+    const c10::cuda::CUDAGuard guard(q.device());
+    pwm_fused::DecodeShape s;
+    s.batch = int(B), s.heads = int(H), s.rows = int(T), s.capacity = int(M), s.head_dim = int(D);
+    s.scale = float(scale);
+    s.q_b = q.stride(0), s.q_h = q.stride(1), s.q_t = q.stride(2);
+    s.k_b = k.stride(0), s.k_h = k.stride(1), s.k_m = k.stride(2);
+    s.v_b = v.stride(0), s.v_h = v.stride(1), s.v_m = v.stride(2);
+    s.mask_b = mask.size(0) == 1 ? 0 : mask.stride(0), s.mask_t = mask.stride(2);
+    const int64_t splits = (M + pwm_fused::kDecodeSplitKeys - 1) / pwm_fused::kDecodeSplitKeys;
+    const auto f32 = q.options().dtype(at::kFloat);
+    at::Tensor partial = at::empty({B, H, splits, T, D}, f32);
+    at::Tensor stats = at::empty({B, H, splits, T, 2}, f32);
+    at::Tensor o = at::empty({B, T, H, D}, q.options());
+    void* stream = c10::cuda::getCurrentCUDAStream(q.device().index()).stream();
+    raise_if(pwm_fused::decode_attention(s, q.data_ptr(), k.data_ptr(), v.data_ptr(), mask.data_ptr(),
+                                         kv_end.data_ptr<int64_t>(), partial.data_ptr<float>(), stats.data_ptr<float>(),
+                                         o.data_ptr(), stream),
+             "decode attention");
+    *out = new at::Tensor(o.permute({0, 2, 1, 3}));
     return 0;
   });
 }

@@ -3,22 +3,30 @@
 # steps (default attention, i.e. bounded, and the mask) with the gradient norm read straight from
 # the bf16 buffer and the clipping factor applied by the AdamW kernel (tests/fused_ops.rs checks it
 # against the composition first); the fine-tuning step's profile with the operators behind its
-# costliest kernels (benches/gpu/trace_ops.py); the planning loop's profile; and the strongest
+# costliest kernels (benches/gpu/trace_ops.py); planning and forecasting with the split-key decode
+# attention and without it (tests/decode_attention.rs first), and planning's profile; and the strongest
 # PyTorch fine-tuning anchor rerun last (the card may differ from round 9's).
-#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention", ".device/fused_ops"]> bash benches/gpu/round10.sh
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention", ".device/fused_ops", ".device/decode_attention"]> bash benches/gpu/round10.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/capped.sh
 REF=benches/reference/pwm_reference.py
 gpu_test bounded_attention 120 4
 gpu_test fused_ops 90 40
+gpu_test decode_attention 60 20
+# Planning at batch 1 (112 ms against the 60 ms target) and forecasting: the split-key decode
+# attention against the masked SDPA (PWM_DECODE_KERNEL=0), first: they are new.
+run 60 "$PWM" bench plan --device cuda --size paper
+run 60 env PWM_DECODE_KERNEL=0 "$PWM" bench plan --device cuda --size paper
+run 45 "$PWM" bench forecast --device cuda --size paper
+run 45 env PWM_DECODE_KERNEL=0 "$PWM" bench forecast --device cuda --size paper
 run 60 "$PWM" bench train --device cuda --size paper --steps 10
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention mask
 run 60 "$PWM" bench pretrain --device cuda --size paper --steps 5
 run 60 "$PWM" bench train --device cuda --size paper --steps 3 --profile /tmp/pwm-profile
 T=/tmp/pwm-profile/train-step.trace.json
 [ -f "$T" ] && { "$PYTHON" benches/gpu/trace_ops.py "$T" --top 25 > "$OUT/trace_ops.jsonl"; "$PYTHON" benches/gpu/trace_ops.py "$T" --match direct_copy --top 10 > "$OUT/trace_copies.jsonl"; }
-# Planning at batch 1 (112 ms against the 60 ms target): where its device time goes, graphs included.
+# Where planning's time goes.
 run 60 "$PWM" bench plan --device cuda --size paper --steps 3 --profile /tmp/pwm-plan-profile
 # NO_ANCHOR=1 leaves the anchor out where the call has too little device time for it (145 s).
 [ -z "${NO_ANCHOR:-}" ] && run 200 "$PYTHON" $REF train --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex

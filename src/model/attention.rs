@@ -8,7 +8,8 @@
 //! softmax statistics in fp32 for bf16/fp16 inputs (the `fp32 softmax` of the spec). With a
 //! [`PrefixIndex`] (`model.attention = "prefix"`, a prefix-shaped batch, no cache) the same
 //! attention runs without the mask: causal flash plus the frame spans' lookahead
-//! (docs/ATTENTION.md).
+//! (docs/ATTENTION.md). A fixed-shape decode step on CUDA runs the split-key kernel of
+//! [`decode_attention`] over the cache instead of the masked SDPA.
 //!
 //! Legend: B batch, L query tokens, K key tokens, D hidden, H heads, Dh head dim.
 
@@ -18,6 +19,7 @@ use crate::model::kv_cache::KvCache;
 use crate::model::prefix::PrefixIndex;
 use crate::model::layers::{LayerNorm, Linear};
 use crate::model::qk_norm;
+use crate::runtime::decode_attention;
 use crate::model::rotary::{self, RotaryAngles};
 use anyhow::{bail, Result};
 use tch::{nn, Tensor};
@@ -87,12 +89,12 @@ impl Attention {
             None => (rotary::apply(&self.split(&q_BLD)?, angles, self.rotary_dim)?, rotary::apply(&self.split(&k_BLD)?, angles, self.rotary_dim)?),
         };
         let cached = cache.is_some();
-        let (keys, values, prefix) = match cache {
+        let (keys, values, prefix, fixed_end) = match cache {
             Some(c) => {
                 let (k, v) = c.append(self.layer, &k_BHLDh, &v)?;
-                (k, v, None)
+                (k, v, None, c.fixed_step_end().map(Tensor::shallow_clone))
             }
-            None => (k_BHLDh, v, prefix),
+            None => (k_BHLDh, v, prefix, None),
         };
         if !cached && attention_probe::active() {
             if prefix.is_some() {
@@ -105,9 +107,13 @@ impl Attention {
             bail!("attention layer {}: a KV-cache step needs an explicit mask", self.layer);
         }
         // scale None = 1/sqrt(Dh); dropout 0 (Phi-1.5 and PWM train without attention dropout).
-        let o_BHLDh = match prefix {
-            Some(p) => p.attend(&q_BHLDh, &keys, &values)?,
-            None => Tensor::f_scaled_dot_product_attention(&q_BHLDh, &keys, &values, mask, 0.0, is_causal, None, false)?,
+        let o_BHLDh = match (prefix, fixed_end, mask) {
+            (Some(p), _, _) => p.attend(&q_BHLDh, &keys, &values)?,
+            // A fixed-shape decode step: its few rows against the whole cache, split by keys.
+            (None, Some(end), Some(m)) if decode_attention::supported(&q_BHLDh) => {
+                decode_attention::attend(&q_BHLDh, &keys, &values, m, &end, 1.0 / (self.head_dim as f64).sqrt())?
+            }
+            _ => Tensor::f_scaled_dot_product_attention(&q_BHLDh, &keys, &values, mask, 0.0, is_causal, None, false)?,
         };
         let s = h_BLD.size();
         let o_BLD = o_BHLDh.f_transpose(1, 2)?.f_reshape([s[0], s[1], s[2]])?;

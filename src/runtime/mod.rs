@@ -3,10 +3,12 @@
 //! the preemption signal flag, peak host memory, CUDA graphs ([`cuda_graph`]), gradient-ready
 //! hooks ([`grad_hooks`]), the fused CUDA kernels compiled into the binary ([`fused_ops`]) and
 //! attention for prefix-shaped layouts without a mask ([`prefix_attention`], and the bounded
-//! flash kernel [`bounded_attention`]).
+//! flash kernel [`bounded_attention`]), and the decode steps' split-key attention
+//! ([`decode_attention`]).
 
 pub mod bounded_attention;
 pub mod cuda_graph;
+pub mod decode_attention;
 pub mod fused_ops;
 pub mod grad_hooks;
 pub mod prefix_attention;

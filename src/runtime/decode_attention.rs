@@ -1,0 +1,81 @@
+//! Attention of a decode step: a chunk of a few query rows (one text token, a 30-token frame,
+//! the action queries) against the whole KV-cache capacity with an additive mask, as the
+//! fixed-shape steps of [`crate::model::decode`] run it. `csrc/decode_attention.cu` splits the
+//! keys into 64-key blocks, one CTA per block and head, and merges the blocks by their
+//! log-sum-exp; blocks at or past the filled length (a device scalar) do no work. At batch 1
+//! that puts hundreds of CTAs on the cache where the masked SDPA runs one tile of queries per
+//! head across all of it.
+//!
+//! Forward only (decoding runs under `no_grad`). Elsewhere (CPU, fp32, builds without nvcc,
+//! `PWM_DECODE_KERNEL=0`) the caller keeps the masked SDPA, which [`supported`] tells apart.
+//!
+//! Legend: B batch, H heads, T query rows, M cache capacity, Dh head dim.
+
+use anyhow::{bail, Result};
+use tch::{Kind, Tensor};
+
+#[cfg(pwm_fused_kernels)]
+mod shim {
+    use std::ffi::{c_char, c_int, c_void};
+    extern "C" {
+        #[allow(clippy::too_many_arguments)]
+        pub fn pwm_decode_attention(q: *mut c_void, k: *mut c_void, v: *mut c_void, mask: *mut c_void, kv_end: *mut c_void, scale: f64, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+    }
+}
+
+/// Head dims the kernel is compiled for.
+pub const HEAD_DIMS: [i64; 2] = [32, 64];
+/// The most query rows a step may have (`kDecodeMaxRows` in `csrc/decode_attention.h`).
+pub const MAX_ROWS: i64 = 32;
+
+/// Whether [`attend`] takes queries `q_BHTDh`: a CUDA device with the fused kernels, bf16, a head
+/// dim of [`HEAD_DIMS`], at most [`MAX_ROWS`] rows, and `PWM_DECODE_KERNEL` not set to `0`
+/// (the A/B switch of `pwm bench plan` / `forecast`).
+pub fn supported(q_BHTDh: &Tensor) -> bool {
+    let s = q_BHTDh.size();
+    s.len() == 4
+        && super::fused_ops::fused_available(q_BHTDh.device())
+        && q_BHTDh.kind() == Kind::BFloat16
+        && HEAD_DIMS.contains(&s[3])
+        && (1..=MAX_ROWS).contains(&s[2])
+        && std::env::var("PWM_DECODE_KERNEL").map_or(true, |v| v != "0")
+}
+
+/// Attention of `q` `[B, H, T, Dh]` over the cache `k`, `v` `[B, H, M, Dh]` with the additive
+/// `mask` `[B|1, 1, T, M]` (all bf16 on one CUDA device), scores scaled by `scale`; `kv_end` is
+/// an int64 scalar on that device, the first key column no row sees (the mask must hide every
+/// column at or past it; the kernel skips them). The result is a `[B, H, T, Dh]` view of a
+/// `[B, T, H, Dh]` tensor, so merging the heads after it copies nothing.
+pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scale: f64) -> Result<Tensor> {
+    if !supported(q) {
+        bail!("decode attention: no kernel for {:?} {:?} {:?} (CUDA bf16 [B, H, T <= {MAX_ROWS}, Dh], head dims {HEAD_DIMS:?})", q.size(), q.kind(), q.device());
+    }
+    call(q, k, v, mask, kv_end, scale)
+}
+
+#[cfg(pwm_fused_kernels)]
+fn call(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scale: f64) -> Result<Tensor> {
+    let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
+    // SAFETY: live tensor handles the shim only reads; it checks shapes, dtypes and devices.
+    super::fused_ops::owned_result("decode attention", q, |out, err, len| unsafe { shim::pwm_decode_attention(p(q), p(k), p(v), p(mask), p(kv_end), scale, out, err, len) })
+}
+
+#[cfg(not(pwm_fused_kernels))]
+fn call(_q: &Tensor, _k: &Tensor, _v: &Tensor, _mask: &Tensor, _kv_end: &Tensor, _scale: f64) -> Result<Tensor> {
+    bail!("this build has no fused kernels (nvcc was not found or csrc/decode_attention.cu did not compile; see the build warnings)")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn the_cpu_and_fp32_keep_the_masked_sdpa() {
+        let q = Tensor::zeros([1, 2, 3, 64], (Kind::BFloat16, Device::Cpu));
+        assert!(!supported(&q));
+        assert!(!supported(&q.to_kind(Kind::Float)));
+        let err = attend(&q, &q, &q, &q, &Tensor::from(3i64), 0.125).unwrap_err().to_string();
+        assert!(err.contains("no kernel for [1, 2, 3, 64]"), "{err}");
+    }
+}

@@ -1,0 +1,157 @@
+//! The split-key decode attention kernel (csrc/decode_attention.cu) against the masked SDPA:
+//! one query row, the 7 action queries, a 30-token frame and the 32-row limit, causal and
+//! bidirectional chunks, pad columns in the cache, a mask shared by the batch or one per sample,
+//! head dims 32 and 64; each within twice the bf16 SDPA's own error of the fp32 reference. The
+//! cache columns past the filled length hold NaN, so a kernel that read them would fail. And a
+//! paper-shaped decoder (head dim 64) whose frame and text steps, graphs and all, give the
+//! hidden states of the masked SDPA path.
+//!
+//! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
+//! skipped and passes.
+
+use pwm::model::{phi::Phi, ChunkAttention, Decoder, KvCache, PhiConfig};
+use pwm::runtime::{decode_attention, fused_ops};
+use pwm::sequence::mask::{additive_mask, visibility_mask_at};
+use tch::{Device, Kind, Tensor};
+
+/// One test at a time: both seed libtorch's global generator and flip `PWM_DECODE_KERNEL`.
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+fn gpu() -> Option<Device> {
+    if !tch::Cuda::is_available() || !fused_ops::compiled() {
+        eprintln!("skipped: needs a CUDA device and a build with the fused kernels");
+        return None;
+    }
+    Some(Device::Cuda(0))
+}
+
+/// One case: `b` samples, `h` heads, `t` rows appended after `filled` cached positions of a
+/// capacity `m`, head dim `dh`; `pads` cached columns flagged as `[PAD]`; `shared` one mask for
+/// the batch.
+struct Case {
+    b: i64,
+    h: i64,
+    t: i64,
+    m: i64,
+    filled: i64,
+    dh: i64,
+    attn: ChunkAttention,
+    pads: &'static [i64],
+    shared: bool,
+}
+
+/// Max-abs error relative to the reference's max-abs, of the kernel and of the bf16 SDPA.
+fn errors(c: &Case, device: Device, seed: i64) -> (f64, f64) {
+    tch::manual_seed(seed);
+    let bf = (Kind::BFloat16, device);
+    let q = Tensor::randn([c.b, c.h, c.t, c.dh], bf);
+    let k = Tensor::randn([c.b, c.h, c.m, c.dh], bf);
+    let v = Tensor::randn([c.b, c.h, c.m, c.dh], bf);
+    let end = c.filled + c.t;
+    // Unfilled columns are garbage the mask hides; NaN there fails any kernel that reads them.
+    if end < c.m {
+        let _ = k.narrow(2, end, c.m - end).fill_(f64::NAN);
+        let _ = v.narrow(2, end, c.m - end).fill_(f64::NAN);
+    }
+    let mb = if c.shared { 1 } else { c.b };
+    let pad = Tensor::zeros([mb, c.m], (Kind::Bool, device));
+    for &p in c.pads {
+        let _ = pad.narrow(1, p, 1).fill_(1);
+    }
+    // Sample 1 (when there is one and masks are per sample) also hides its first column.
+    if !c.shared && c.b > 1 {
+        let _ = pad.get(1).narrow(0, 0, 1).fill_(1);
+    }
+    let rows = Tensor::arange_start(c.filled, end, (Kind::Int64, device));
+    let horizon = match c.attn {
+        ChunkAttention::Causal => &rows + 1,
+        ChunkAttention::Bidirectional => Tensor::full([c.t], end, (Kind::Int64, device)),
+    }
+    .unsqueeze(0)
+    .expand([mb, c.t], false);
+    let visible = visibility_mask_at(&horizon, &pad, &rows).unwrap();
+    let mask = additive_mask(&visible, Kind::BFloat16).unwrap();
+    let kv_end = Tensor::from(end).to_device(device);
+    let scale = 1.0 / (c.dh as f64).sqrt();
+    let got = decode_attention::attend(&q, &k, &v, &mask, &kv_end, scale).unwrap();
+    assert_eq!(got.size(), [c.b, c.h, c.t, c.dh]);
+    // The references see only the filled columns (SDPA would carry the NaN through).
+    let (kf, vf, mf) = (k.narrow(2, 0, end), v.narrow(2, 0, end), visible.narrow(3, 0, end));
+    let f = |x: &Tensor| x.to_kind(Kind::Float);
+    let want = Tensor::scaled_dot_product_attention(&f(&q), &f(&kf), &f(&vf), Some(&additive_mask(&mf, Kind::Float).unwrap()), 0.0, false, None, false);
+    let sdpa_bf16 = Tensor::scaled_dot_product_attention(&q, &kf, &vf, Some(&mask.narrow(3, 0, end)), 0.0, false, None, false);
+    let rel = |a: &Tensor| (f(a) - &want).abs().max().double_value(&[]) / want.abs().max().double_value(&[]).max(1e-12);
+    (rel(&got), rel(&sdpa_bf16))
+}
+
+#[test]
+fn the_kernel_matches_the_masked_sdpa() {
+    let _serial = serial();
+    let Some(device) = gpu() else { return };
+    let (causal, bidir) = (ChunkAttention::Causal, ChunkAttention::Bidirectional);
+    let mut bad = Vec::new();
+    for dh in decode_attention::HEAD_DIMS {
+        let cases = [
+            // A text token late in a planning cache (capacity not a multiple of 64).
+            Case { b: 1, h: 32, t: 1, m: 1651, filled: 1300, dh, attn: causal, pads: &[], shared: true },
+            // A 30-token frame, the filled length mid-split, pad columns in the cache.
+            Case { b: 1, h: 8, t: 30, m: 1651, filled: 1010, dh, attn: bidir, pads: &[3, 64, 700], shared: true },
+            // The action queries at the very end of the cache.
+            Case { b: 1, h: 4, t: 7, m: 200, filled: 193, dh, attn: causal, pads: &[], shared: true },
+            // The row limit, a cache shorter than one split, a batch with a mask per sample.
+            Case { b: 2, h: 3, t: 32, m: 40, filled: 5, dh, attn: bidir, pads: &[1], shared: false },
+            Case { b: 3, h: 2, t: 5, m: 300, filled: 130, dh, attn: causal, pads: &[], shared: true },
+        ];
+        for (i, c) in cases.iter().enumerate() {
+            let (kernel, sdpa) = errors(c, device, 11 + i as i64);
+            eprintln!("Dh {dh} case {i}: kernel {kernel:.2e}, bf16 SDPA {sdpa:.2e}");
+            if !(kernel <= 2.0 * sdpa + 8e-3) {
+                bad.push(format!("Dh {dh} case {i}: kernel {kernel:.2e} vs bf16 SDPA {sdpa:.2e}"));
+            }
+        }
+    }
+    assert!(bad.is_empty(), "beyond the bf16 SDPA's error:\n{}", bad.join("\n"));
+}
+
+/// The hidden states of a seeded two-layer bf16 model (head dim 64) over a decoder: a prefill,
+/// two frame steps and a text step, with `PWM_DECODE_KERNEL` = `kernel`; as fp32.
+fn decoder_outputs(device: Device, kernel: &str) -> Vec<Tensor> {
+    std::env::set_var("PWM_DECODE_KERNEL", kernel);
+    let cfg = PhiConfig { vocab_size: 64, hidden_size: 128, num_layers: 2, num_heads: 2, intermediate_size: 256, rotary_dim: 16, max_position_embeddings: 512, ..PhiConfig::paper() };
+    tch::manual_seed(5);
+    let mut vs = tch::nn::VarStore::new(device);
+    let phi = Phi::new(&vs.root(), &cfg).unwrap();
+    vs.bfloat16();
+    let prefill = Tensor::randint(64, [1, 150], (Kind::Int64, device));
+    let frame = Tensor::randint(64, [1, 30], (Kind::Int64, device));
+    let x_frame = tch::no_grad(|| phi.embed(&frame).unwrap());
+    let x_text = tch::no_grad(|| phi.embed(&frame.narrow(1, 0, 1)).unwrap());
+    let mut d = Decoder::new(&phi, 300).unwrap();
+    let _ = tch::no_grad(|| phi.forward_embeds(&phi.embed(&prefill).unwrap(), None, None, Some(&mut d.cache))).unwrap();
+    let mut out = Vec::new();
+    for (x, attn) in [(&x_frame, ChunkAttention::Bidirectional), (&x_frame, ChunkAttention::Bidirectional), (&x_text, ChunkAttention::Causal)] {
+        out.push(d.step_embeds(x, attn).unwrap().to_kind(Kind::Float));
+    }
+    std::env::remove_var("PWM_DECODE_KERNEL");
+    out
+}
+
+#[test]
+fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
+    let _serial = serial();
+    let Some(device) = gpu() else { return };
+    let (with, without) = (decoder_outputs(device, "1"), decoder_outputs(device, "0"));
+    for (i, (a, b)) in with.iter().zip(&without).enumerate() {
+        let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
+        eprintln!("step {i}: kernel vs masked SDPA {rel:.2e}");
+        // Two bf16 paths of a two-layer model: a few of bf16's last bits apart.
+        assert!(rel < 3e-2, "step {i}: the kernel's hidden states are {rel:e} from the masked SDPA's");
+    }
+    // The fixed-step cache exists on the GPU path only through `Decoder`; a plain cache step
+    // (prefill, `forward_chunk`) never takes the kernel.
+    let cache = KvCache::new(&PhiConfig { num_layers: 1, ..PhiConfig::paper() }, 1, 8, Kind::BFloat16, device).unwrap();
+    assert!(cache.fixed_step_end().is_none());
+}
