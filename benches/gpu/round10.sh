@@ -16,8 +16,8 @@ gpu_test fused_ops 90 40
 gpu_test decode_attention 60 20
 # Planning at batch 1 (112 ms against the 60 ms target) and forecasting: the split-key decode
 # attention against the masked SDPA (PWM_DECODE_KERNEL=0), first: they are new.
-run 60 "$PWM" bench plan --device cuda --size paper
-run 60 env PWM_DECODE_KERNEL=0 "$PWM" bench plan --device cuda --size paper
+run 60 "$PWM" bench plan --device cuda --size paper --batch 16
+run 60 env PWM_DECODE_KERNEL=0 "$PWM" bench plan --device cuda --size paper --batch 16
 run 45 "$PWM" bench forecast --device cuda --size paper
 run 45 env PWM_DECODE_KERNEL=0 "$PWM" bench forecast --device cuda --size paper
 run 60 "$PWM" bench train --device cuda --size paper --steps 10
@@ -27,7 +27,7 @@ run 60 "$PWM" bench train --device cuda --size paper --steps 3 --profile /tmp/pw
 T=/tmp/pwm-profile/train-step.trace.json
 [ -f "$T" ] && { "$PYTHON" benches/gpu/trace_ops.py "$T" --top 25 > "$OUT/trace_ops.jsonl"; "$PYTHON" benches/gpu/trace_ops.py "$T" --match direct_copy --top 10 > "$OUT/trace_copies.jsonl"; }
 # Where planning's time goes.
-run 60 "$PWM" bench plan --device cuda --size paper --steps 3 --profile /tmp/pwm-plan-profile
+run 60 "$PWM" bench plan --device cuda --size paper --batch 1 --steps 3 --profile /tmp/pwm-plan-profile
 # NO_ANCHOR=1 leaves the anchor out where the call has too little device time for it (145 s).
 [ -z "${NO_ANCHOR:-}" ] && run 200 "$PYTHON" $REF train --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex
 ls -la "$OUT"
