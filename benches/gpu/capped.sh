@@ -21,5 +21,8 @@ for l in sys.stdin:
     d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R"; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; tail -6 /tmp/err.txt; } >>"$OUT/logs.txt"; }
 # `gpu_test NAME LIMIT LINES`: the staged test binary .device/NAME (prepare.sh), when carried,
 # with its output's last LINES non-empty lines kept in $OUT/NAME.txt.
-gpu_test() { local name="$1" lim="$2" lines="$3"; [ -x ".device/$name" ] || return 0
+# Capped like `run`.
+gpu_test() { local name="$1" lim="$2" lines="$3" l; [ -x ".device/$name" ] || return 0
+  l="$(left)"; [ "$l" -lt "$lim" ] && lim="$l"
+  [ "$lim" -lt 15 ] && { echo "== skipped (time): $name" | tee -a "$OUT/logs.txt"; return; }
   timeout "$lim" ".device/$name" --nocapture 2>&1 | grep -v "^\s*$" | tail -"$lines" | tee "$OUT/$name.txt"; }
