@@ -9,26 +9,15 @@
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes. Only the error path for unsupported inputs runs on the CPU.
 
+mod common;
+
+use common::{kernel_gpu, serial};
 use pwm::bench::attention::check_bounded;
 use pwm::config::AttentionKernel;
 use pwm::model::{phi::Phi, PhiConfig};
-use pwm::runtime::{bounded_attention, fused_ops};
+use pwm::runtime::bounded_attention;
 use pwm::sequence::{block_mask, prefix_layout, AttnSpec};
 use tch::{Device, Kind, Tensor};
-
-/// One test at a time: both seed and draw from libtorch's global generators.
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-
-fn gpu() -> Option<Device> {
-    if !tch::Cuda::is_available() || !fused_ops::compiled() {
-        eprintln!("skipped: needs a CUDA device and a build with the fused kernels");
-        return None;
-    }
-    Some(Device::Cuda(0))
-}
 
 /// A layout of causal runs (`c`), frame spans (`s`) and trailing pads (`p`).
 fn spec(parts: &[(char, usize)]) -> AttnSpec {
@@ -46,7 +35,7 @@ fn spec(parts: &[(char, usize)]) -> AttnSpec {
 #[test]
 fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     let _serial = serial();
-    let Some(device) = gpu() else { return };
+    let Some(device) = kernel_gpu() else { return };
     // 200 tokens (3 full tiles + 8 rows), spans that straddle tile edges. (Padded samples are
     // the model test's: pad rows differ from the mask path by design, and this test's upstream
     // gradient reaches every row.)
@@ -111,7 +100,7 @@ fn model_outputs(device: Device, attention: AttentionKernel, kind: Kind) -> Vec<
 #[test]
 fn a_model_with_bounded_attention_is_as_close_to_fp32_as_the_mask_path() {
     let _serial = serial();
-    let Some(device) = gpu() else { return };
+    let Some(device) = kernel_gpu() else { return };
     // The fp32 mask path is the reference; two bf16 paths differ from each other by both
     // their roundings, so each is compared with the reference instead.
     let reference = model_outputs(device, AttentionKernel::Mask, Kind::Float);
@@ -127,7 +116,7 @@ fn a_model_with_bounded_attention_is_as_close_to_fp32_as_the_mask_path() {
 
 #[test]
 fn unsupported_inputs_are_errors_that_say_what_the_kernel_takes() {
-    let device = gpu().unwrap_or(Device::Cpu);
+    let device = kernel_gpu().unwrap_or(Device::Cpu);
     let q = Tensor::zeros([1, 2, 8, 64], (Kind::Float, device));
     let bounds = bounded_attention::bounds_of(&[vec![(0, 4)]], 8).unwrap().to_device(device);
     let e = bounded_attention::attend(&q, &q, &q, &bounds, 0.125).unwrap_err().to_string();

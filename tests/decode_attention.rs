@@ -9,24 +9,13 @@
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
 
+mod common;
+
+use common::{kernel_gpu, serial};
 use pwm::model::{phi::Phi, ChunkAttention, Decoder, KvCache, PhiConfig};
-use pwm::runtime::{decode_attention, fused_ops};
+use pwm::runtime::decode_attention;
 use pwm::sequence::mask::{additive_mask, visibility_mask_at};
 use tch::{Device, Kind, Tensor};
-
-/// One test at a time: both seed libtorch's global generator and flip `PWM_DECODE_KERNEL`.
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-
-fn gpu() -> Option<Device> {
-    if !tch::Cuda::is_available() || !fused_ops::compiled() {
-        eprintln!("skipped: needs a CUDA device and a build with the fused kernels");
-        return None;
-    }
-    Some(Device::Cuda(0))
-}
 
 /// One case: `b` samples, `h` heads, `t` rows appended after `filled` cached positions of a
 /// capacity `m`, head dim `dh`; `pads` cached columns flagged as `[PAD]`; `shared` one mask for
@@ -90,7 +79,7 @@ fn errors(c: &Case, device: Device, seed: i64) -> (f64, f64) {
 #[test]
 fn the_kernel_matches_the_masked_sdpa() {
     let _serial = serial();
-    let Some(device) = gpu() else { return };
+    let Some(device) = kernel_gpu() else { return };
     let (causal, bidir) = (ChunkAttention::Causal, ChunkAttention::Bidirectional);
     let mut bad = Vec::new();
     for dh in decode_attention::HEAD_DIMS {
@@ -142,7 +131,7 @@ fn decoder_outputs(device: Device, kernel: &str) -> Vec<Tensor> {
 #[test]
 fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
     let _serial = serial();
-    let Some(device) = gpu() else { return };
+    let Some(device) = kernel_gpu() else { return };
     let (with, without) = (decoder_outputs(device, "1"), decoder_outputs(device, "0"));
     for (i, (a, b)) in with.iter().zip(&without).enumerate() {
         let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);

@@ -7,35 +7,17 @@
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
 
+mod common;
+
+use common::{kernel_gpu, serial};
 use pwm::bench::fused::{accuracy_cases, add3_cases, compare, compare_add3, tolerance};
 use pwm::runtime::fused_ops;
 use tch::{Device, Kind, Tensor};
 
-/// One test at a time: the tests seed and draw from libtorch's global generators, and the test
-/// harness runs them on parallel threads, so without this lock one test's draws interleave with
-/// another's and two "identical" builds differ (what failed the model comparisons on the first
-/// H100 runs; CPU-only CI never saw it, the GPU tests return before drawing there).
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-
-fn gpu() -> Option<Device> {
-    if !tch::Cuda::is_available() {
-        eprintln!("skipped: no CUDA device");
-        return None;
-    }
-    if !fused_ops::compiled() {
-        eprintln!("skipped: this build has no fused kernels (nvcc was not found at build time; see the build warnings)");
-        return None;
-    }
-    Some(Device::Cuda(0))
-}
-
 #[test]
 fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
     let _serial = serial();
-    let Some(device) = gpu() else { return };
+    let Some(device) = kernel_gpu() else { return };
     let mut bad = Vec::new();
     for c in accuracy_cases() {
         let d = compare(&c, device).unwrap();
@@ -50,7 +32,7 @@ fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
 #[test]
 fn the_fused_residual_sum_matches_two_adds() {
     let _serial = serial();
-    let Some(device) = gpu() else { return };
+    let Some(device) = kernel_gpu() else { return };
     for c in add3_cases() {
         let (out, grads) = compare_add3(&c, device).unwrap();
         eprintln!("{c:?}: out {out:e}, grads {grads:e}");
@@ -66,7 +48,7 @@ fn the_fused_residual_sum_matches_two_adds() {
 #[test]
 fn qk_norm_rotary_rejects_bad_inputs_with_a_message() {
     let _serial = serial();
-    let Some(device) = gpu() else { return };
+    let Some(device) = kernel_gpu() else { return };
     let x = Tensor::zeros([1, 3, 32], (Kind::Float, device));
     let w = Tensor::ones([8], (Kind::Float, device));
     let cs = Tensor::ones([1, 1, 3, 4], (Kind::Float, device));
@@ -132,7 +114,7 @@ fn the_tiny_model_is_rebuilt_identically() {
 #[test]
 fn a_model_with_fused_kernels_matches_one_without() {
     let _serial = serial();
-    let Some(device) = gpu() else { return };
+    let Some(device) = kernel_gpu() else { return };
     assert_same_outputs(&tiny_model_outputs(device, true), &tiny_model_outputs(device, false), "fused vs unfused");
 }
 
@@ -159,7 +141,7 @@ fn adamw_run(device: Device, param_kind: Kind, grad_kind: Kind, sharded: bool, f
 #[test]
 fn the_fused_adamw_step_matches_the_composition() {
     let _serial = serial();
-    let Some(device) = gpu() else { return };
+    let Some(device) = kernel_gpu() else { return };
     let cases = [(Kind::Float, Kind::Float, false), (Kind::Float, Kind::Float, true), (Kind::BFloat16, Kind::BFloat16, false), (Kind::BFloat16, Kind::BFloat16, true), (Kind::Half, Kind::Half, true)];
     for (param_kind, grad_kind, sharded) in cases {
         let (f, u) = (adamw_run(device, param_kind, grad_kind, sharded, true), adamw_run(device, param_kind, grad_kind, sharded, false));

@@ -1,4 +1,5 @@
-//! Helpers shared by the integration tests: the built binary, the venv's Python, tiny configs.
+//! Helpers shared by the integration tests: the built binary, the venv's Python, tiny configs,
+//! and the GPU tests' device and lock.
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
@@ -109,4 +110,28 @@ pub fn wait_for_logged_steps(run: &Path, n: usize, secs: u64) {
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     panic!("run {} did not reach {n} logged steps in {secs} s", run.display());
+}
+
+/// One test at a time, for the GPU tests: they seed and draw from libtorch's global generators
+/// (and some set environment switches), and the test harness runs them on parallel threads, so
+/// without this lock one test's draws interleave with another's and two "identical" builds
+/// differ (what failed the model comparisons on the first H100 runs; CPU-only CI never saw it,
+/// the GPU tests return before drawing there).
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// The GPU of the fused-kernel tests, or None (with the reason printed: the test then passes
+/// without running, as on CI) where there is no CUDA device or the build has no kernels.
+pub fn kernel_gpu() -> Option<tch::Device> {
+    if !tch::Cuda::is_available() {
+        eprintln!("skipped: no CUDA device");
+        return None;
+    }
+    if !pwm::runtime::fused_ops::compiled() {
+        eprintln!("skipped: this build has no fused kernels (nvcc was not found at build time; see the build warnings)");
+        return None;
+    }
+    Some(tch::Device::Cuda(0))
 }
