@@ -120,8 +120,8 @@ def kind(d):
                  # plan line's `attention` records)
                  ("mask", d.get("attention") == "mask" and d.get("bench") in ("train", "pretrain")),
                  ("reduce " + str(d.get("grad_reduce")), d.get("grad_reduce") not in (None, "none")),
-                 # decode steps on the masked SDPA instead of the split-key kernel (2026-12-24)
-                 ("sdpa-decode", "PWM_DECODE_KERNEL=0" in args)]
+                 # decode steps on the split-key kernel, opt-in until measured (2026-12-24)
+                 ("decode-kernel", "PWM_DECODE_KERNEL=1" in args)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
     flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),

@@ -80,6 +80,8 @@ fn errors(c: &Case, device: Device, seed: i64) -> (f64, f64) {
 fn the_kernel_matches_the_masked_sdpa() {
     let _serial = serial();
     let Some(device) = kernel_gpu() else { return };
+    // The kernel is opt-in (runtime::decode_attention).
+    std::env::set_var("PWM_DECODE_KERNEL", "1");
     let (causal, bidir) = (ChunkAttention::Causal, ChunkAttention::Bidirectional);
     let mut bad = Vec::new();
     for dh in decode_attention::HEAD_DIMS {
@@ -102,6 +104,7 @@ fn the_kernel_matches_the_masked_sdpa() {
             }
         }
     }
+    std::env::remove_var("PWM_DECODE_KERNEL");
     assert!(bad.is_empty(), "beyond the bf16 SDPA's error:\n{}", bad.join("\n"));
 }
 

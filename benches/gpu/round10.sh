@@ -15,18 +15,18 @@ REF=benches/reference/pwm_reference.py
 gpu_test decode_attention 60 20
 gpu_test fused_ops 90 40
 # Planning at batch 1 (112 ms against the 60 ms target) and forecasting: the split-key decode
-# attention against the masked SDPA (PWM_DECODE_KERNEL=0), first: they are new.
+# attention (opt-in, PWM_DECODE_KERNEL=1) against the masked SDPA, first: they are new.
+run 60 env PWM_DECODE_KERNEL=1 "$PWM" bench plan --device cuda --size paper --batch 16
 run 60 "$PWM" bench plan --device cuda --size paper --batch 16
-run 60 env PWM_DECODE_KERNEL=0 "$PWM" bench plan --device cuda --size paper --batch 16
+run 45 env PWM_DECODE_KERNEL=1 "$PWM" bench forecast --device cuda --size paper
 run 45 "$PWM" bench forecast --device cuda --size paper
-run 45 env PWM_DECODE_KERNEL=0 "$PWM" bench forecast --device cuda --size paper
 run 60 "$PWM" bench train --device cuda --size paper --steps 10
 run 60 "$PWM" bench pretrain --device cuda --size paper --steps 5
 run 60 "$PWM" bench train --device cuda --size paper --steps 3 --profile /tmp/pwm-profile
 T=/tmp/pwm-profile/train-step.trace.json
 [ -f "$T" ] && { "$PYTHON" benches/gpu/trace_ops.py "$T" --top 25 > "$OUT/trace_ops.jsonl"; "$PYTHON" benches/gpu/trace_ops.py "$T" --match direct_copy --top 10 > "$OUT/trace_copies.jsonl"; }
 # Where planning's time goes.
-run 60 "$PWM" bench plan --device cuda --size paper --batch 1 --steps 3 --profile /tmp/pwm-plan-profile
+run 60 env PWM_DECODE_KERNEL=1 "$PWM" bench plan --device cuda --size paper --batch 1 --steps 3 --profile /tmp/pwm-plan-profile
 # The mask A/B and the bounded kernel's tests (both measured in rounds 8 and 9) where time is left.
 run 60 "$PWM" bench train --device cuda --size paper --steps 10 --attention mask
 gpu_test bounded_attention 120 4

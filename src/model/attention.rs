@@ -8,8 +8,8 @@
 //! softmax statistics in fp32 for bf16/fp16 inputs (the `fp32 softmax` of the spec). With a
 //! [`PrefixIndex`] (`model.attention = "prefix"`, a prefix-shaped batch, no cache) the same
 //! attention runs without the mask: causal flash plus the frame spans' lookahead
-//! (docs/ATTENTION.md). A fixed-shape decode step on CUDA runs the split-key kernel of
-//! [`decode_attention`] over the cache instead of the masked SDPA.
+//! (docs/ATTENTION.md). A fixed-shape decode step on CUDA can run the split-key kernel of
+//! [`decode_attention`] over the cache instead of the masked SDPA (opt-in for now).
 //!
 //! Legend: B batch, L query tokens, K key tokens, D hidden, H heads, Dh head dim.
 

@@ -6,8 +6,11 @@
 //! that puts hundreds of CTAs on the cache where the masked SDPA runs one tile of queries per
 //! head across all of it.
 //!
-//! Forward only (decoding runs under `no_grad`). Elsewhere (CPU, fp32, builds without nvcc,
-//! `PWM_DECODE_KERNEL=0`) the caller keeps the masked SDPA, which [`supported`] tells apart.
+//! Forward only (decoding runs under `no_grad`). Opt-in with `PWM_DECODE_KERNEL=1` until its GPU
+//! test (`tests/decode_attention.rs`) and the plan / forecast A/B of `benches/gpu/round10.sh`
+//! have run on a card: it was built in a session that got no GPU. Elsewhere (CPU, fp32, builds
+//! without nvcc, the switch unset) the caller keeps the masked SDPA, which [`supported`] tells
+//! apart.
 //!
 //! Legend: B batch, H heads, T query rows, M cache capacity, Dh head dim.
 
@@ -28,9 +31,8 @@ pub const HEAD_DIMS: [i64; 2] = [32, 64];
 /// The most query rows a step may have (`kDecodeMaxRows` in `csrc/decode_attention.h`).
 pub const MAX_ROWS: i64 = 32;
 
-/// Whether [`attend`] takes queries `q_BHTDh`: a CUDA device with the fused kernels, bf16, a head
-/// dim of [`HEAD_DIMS`], at most [`MAX_ROWS`] rows, and `PWM_DECODE_KERNEL` not set to `0`
-/// (the A/B switch of `pwm bench plan` / `forecast`).
+/// Whether [`attend`] takes queries `q_BHTDh`: `PWM_DECODE_KERNEL=1` (module docs), a CUDA device
+/// with the fused kernels, bf16, a head dim of [`HEAD_DIMS`] and at most [`MAX_ROWS`] rows.
 pub fn supported(q_BHTDh: &Tensor) -> bool {
     let s = q_BHTDh.size();
     s.len() == 4
@@ -38,7 +40,7 @@ pub fn supported(q_BHTDh: &Tensor) -> bool {
         && q_BHTDh.kind() == Kind::BFloat16
         && HEAD_DIMS.contains(&s[3])
         && (1..=MAX_ROWS).contains(&s[2])
-        && std::env::var("PWM_DECODE_KERNEL").map_or(true, |v| v != "0")
+        && std::env::var("PWM_DECODE_KERNEL").is_ok_and(|v| v == "1")
 }
 
 /// Attention of `q` `[B, H, T, Dh]` over the cache `k`, `v` `[B, H, M, Dh]` with the additive
@@ -48,7 +50,7 @@ pub fn supported(q_BHTDh: &Tensor) -> bool {
 /// `[B, T, H, Dh]` tensor, so merging the heads after it copies nothing.
 pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scale: f64) -> Result<Tensor> {
     if !supported(q) {
-        bail!("decode attention: no kernel for {:?} {:?} {:?} (CUDA bf16 [B, H, T <= {MAX_ROWS}, Dh], head dims {HEAD_DIMS:?})", q.size(), q.kind(), q.device());
+        bail!("decode attention: no kernel for {:?} {:?} {:?} (CUDA bf16 [B, H, T <= {MAX_ROWS}, Dh], head dims {HEAD_DIMS:?}, with PWM_DECODE_KERNEL=1)", q.size(), q.kind(), q.device());
     }
     call(q, k, v, mask, kv_end, scale)
 }
