@@ -94,13 +94,14 @@ pub fn forecast_with(decoder: &mut Decoder, layout: &VocabLayout, seq: &VideoSeq
             return Ok(out);
         }
         if let Sampling::Temperature(_) = sampling {
-            // Sampled frames are read on the host and fed back through the ordinary cached step.
+            // Sampled frames are read on the host (the sampler runs there) and fed back through a
+            // fixed-shape step that returns hidden states, replayed as a graph like the greedy one.
             let mut logits = model.lm_head(&last_frame)?;
             for i in 0..n_future {
                 let codes = next_frame(&logits, layout, sampling)?;
                 if i + 1 < n_future {
                     let ids = Tensor::from_slice(&frame_ids(layout, &codes)?).view([1, frame_len]).to_device(device);
-                    let h = model.forward_chunk(&model.embed(&ids)?, &mut decoder.cache, ChunkAttention::Bidirectional, None)?;
+                    let h = decoder.step_embeds(&model.embed(&ids)?, ChunkAttention::Bidirectional)?;
                     logits = model.lm_head(&h)?;
                     out.forward_calls += 1;
                 }
@@ -172,5 +173,10 @@ mod tests {
         let reference = forecast_uncached(&model, &layout, &seq, &history, 5).unwrap();
         assert_eq!(cached.frames, reference);
         assert!(cached.frames.iter().flatten().all(|&c| c < 16));
+        // The sampled path (host sampler, hidden-state steps) at a temperature that leaves only
+        // the top code: the greedy frames, at the same cost.
+        let sampled = forecast(&model, &layout, &seq, &history, 5, Sampling::Temperature(1e-4)).unwrap();
+        assert_eq!(sampled.frames, reference);
+        assert_eq!(sampled.forward_calls, 5);
     }
 }
