@@ -45,6 +45,14 @@ fn check_line(line: &Value, bench: &str, implementation: &str) {
         // prefill + 20 answer tokens + the end of text + seed and 11 forecast frames + the queries.
         assert_eq!(line["forward_calls"], 35, "{line}");
     }
+    if bench == "plan" && implementation == "pwm" {
+        // Where the time goes (pwm only): each part of the plan took some, and together they
+        // are about one plan (median against median, on a shared CPU: a wide margin).
+        let parts = ["prefill", "answer", "frames", "actions"].map(|k| line["phases_ms"][k].as_f64().unwrap_or(-1.0));
+        assert!(parts.iter().all(|&ms| ms > 0.0), "{line}");
+        let (sum, latency) = (parts.iter().sum::<f64>(), line["latency_ms"].as_f64().unwrap());
+        assert!(sum > 0.3 * latency && sum < 3.0 * latency, "parts {sum} ms against a plan of {latency} ms: {line}");
+    }
 }
 
 #[test]

@@ -21,7 +21,7 @@ use super::flops::{forward_flops, layout, param_counts};
 use super::training::{planner_model, planning_example, random_clip, NuscenesLayout, SEED};
 use super::{emit, merge, round, time_steps, Ctx};
 use crate::forecast::{forecast_len, forecast_with, Sampling};
-use crate::planner::infer::{plan_len, plan_with};
+use crate::planner::infer::{plan_len, plan_timed, plan_with, PlanPhases};
 use crate::model::{Decoder, Phi};
 use crate::planner::example::collate_examples;
 use crate::sequence::VideoSeqConfig;
@@ -132,6 +132,25 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         Ok(())
     })?;
     let out = out.context("no plan was run")?;
+    // Where a plan's time goes: a few more plans with a device sync after each part (the
+    // measured ones above have none); the median of each part.
+    let mut parts = Vec::new();
+    for _ in 0..ctx.steps.clamp(1, 3) {
+        let mut p = PlanPhases::default();
+        let _ = plan_timed(&mut decoder, &model, &layout, &ex, &pb, ANSWER_TOKENS, Some(&mut p))?;
+        parts.push(p);
+    }
+    let median = |f: fn(&PlanPhases) -> f64| {
+        let mut v: Vec<f64> = parts.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        round(v[v.len() / 2], 3)
+    };
+    let phases = json!({
+        "prefill": median(|p| p.prefill_ms),
+        "answer": median(|p| p.answer_ms),
+        "frames": median(|p| p.frames_ms),
+        "actions": median(|p| p.actions_ms),
+    });
     if out.answer.len() != ANSWER_TOKENS || out.waypoints.len() != nl.waypoints {
         bail!("plan produced {} answer tokens and {} waypoints, expected {ANSWER_TOKENS} and {}", out.answer.len(), out.waypoints.len(), nl.waypoints);
     }
@@ -167,6 +186,7 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         "warmup": ctx.warmup,
         "weights": "random (seeded); eot suppressed for a fixed-length answer",
         "cuda_graphs": decoder.uses_graphs(),
+        "phases_ms": phases,
     });
     emit("plan", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
     plan_batched(ctx, &model, &layout, &nl, 1e3 / latency)

@@ -89,7 +89,52 @@ pub fn plan(model: &PlannerModel, layout: &VocabLayout, ex: &PlanningExample, pb
 /// [`plan`] on a reusable decoder of `model.phi` (reset here), whose captured CUDA graphs of the
 /// text step and the frame step carry over from call to call.
 pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayout, ex: &PlanningExample, pb: &PlanningBatch, max_answer: usize) -> Result<PlanOutput> {
+    plan_timed(decoder, model, layout, ex, pb, max_answer, None)
+}
+
+/// Wall time of each part of one plan, in ms (`pwm bench plan`). Each part ends with a device
+/// synchronisation, which a plan without timing does not pay.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlanPhases {
+    /// The prefill and the answer's first token (host-side collation included).
+    pub prefill_ms: f64,
+    /// The rest of the answer, one step a token.
+    pub answer_ms: f64,
+    /// The seed frame and the forecast frames.
+    pub frames_ms: f64,
+    /// The action queries and the waypoint head, up to the waypoints on the host.
+    pub actions_ms: f64,
+}
+
+/// Marks the phases of a plan when asked to: [`Self::lap`] waits for the device and returns the
+/// ms since the previous lap.
+struct Laps {
+    device: Device,
+    last: std::time::Instant,
+}
+
+impl Laps {
+    fn lap(&mut self) -> f64 {
+        if let Device::Cuda(i) = self.device {
+            tch::Cuda::synchronize(i as i64);
+        }
+        let now = std::time::Instant::now();
+        let ms = (now - self.last).as_secs_f64() * 1e3;
+        self.last = now;
+        ms
+    }
+}
+
+/// [`plan_with`], and with `phases` the time of each of its parts.
+#[allow(clippy::too_many_arguments)]
+pub fn plan_timed(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayout, ex: &PlanningExample, pb: &PlanningBatch, max_answer: usize, mut phases: Option<&mut PlanPhases>) -> Result<PlanOutput> {
     let device = pb.batch.ids_BL.device();
+    let mut laps = phases.is_some().then(|| Laps { device, last: std::time::Instant::now() });
+    let mut lap = |set: fn(&mut PlanPhases, f64)| {
+        if let (Some(l), Some(p)) = (laps.as_mut(), phases.as_deref_mut()) {
+            set(p, l.lap());
+        }
+    };
     let phi = &model.phi;
     let slots = &ex.slots;
     let Plan { prefill_end, n_act, .. } = Plan::of(ex);
@@ -113,6 +158,7 @@ pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayo
             let text_head = StepHead::NextToken { lo: 0, n: text_n };
             let eot = layout.eot() as i64;
             let mut tok = phi.lm_head_columns(&h.narrow(1, prefill_end as i64 - 1, 1), 0, text_n)?.argmax(2, false);
+            lap(|p, ms| p.prefill_ms = ms);
             for _ in 0..max_answer {
                 let id = tok.int64_value(&[0, 0]);
                 answer.push(id as u32);
@@ -126,6 +172,11 @@ pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayo
                 let _ = decoder.step(&ids_tensor(&[eot], device), ChunkAttention::Causal, text_head)?;
                 calls += 1;
             }
+        }
+        if slots.answer.is_none() {
+            lap(|p, ms| p.prefill_ms = ms);
+        } else {
+            lap(|p, ms| p.answer_ms = ms);
         }
         // 3. future frames: the seed, then each forecast; a frame step's output ids are the
         // next frame's input, so the frames stay on the device until the end.
@@ -143,6 +194,7 @@ pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayo
             }
         }
         let frames = codes_of(&frame_ids, layout)?;
+        lap(|p, ms| p.frames_ms = ms);
         // 4. action queries.
         let acts = vec![layout.act() as i64; n_act];
         let m = slots.action_queries.len();
@@ -156,6 +208,7 @@ pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayo
         let o = wp.size()[1] as usize;
         let flat = Vec::<f32>::try_from(wp.view([-1]))?;
         let waypoints = flat.chunks(o).map(|c| c.iter().map(|&v| v as f64).collect()).collect();
+        lap(|p, ms| p.actions_ms = ms);
         Ok(PlanOutput { waypoints, answer, frames, forward_calls: calls })
     })
 }
