@@ -366,15 +366,10 @@ int pwm_decode_attention(void* q_in, void* k_in, void* v_in, void* mask_in, void
             "the mask must be [B or 1, 1, T, M]");
     require(kv_end.device() == q0.device() && kv_end.scalar_type() == at::kLong && kv_end.numel() == 1,
             "kv_end must be an int64 scalar on q's device");
-    // The kernel loads q, k and v four elements (8 bytes) at a time and the mask one at a time;
-    // anything else gets a contiguous copy rather than an error.
-    const auto rows_of_four = [](const at::Tensor& t) {
-      const bool ok = t.stride(3) == 1 && t.stride(2) % 4 == 0 && t.stride(1) % 4 == 0 && t.stride(0) % 4 == 0 &&
-                      reinterpret_cast<uintptr_t>(t.data_ptr()) % 8 == 0;
-      return ok ? t : t.contiguous();
-    };
+    // q, k and v as the bounded kernel takes them (rows 16-byte aligned: more than the decode
+    // kernel's 8-byte loads need); the mask only needs its key dim contiguous.
     const auto inner = [](const at::Tensor& t) { return t.stride(-1) == 1 ? t : t.contiguous(); };
-    const at::Tensor q = rows_of_four(q0), k = rows_of_four(k0), v = rows_of_four(v0), mask = inner(mask0);
+    const at::Tensor q = attention_operand(q0), k = attention_operand(k0), v = attention_operand(v0), mask = inner(mask0);
     const c10::cuda::CUDAGuard guard(q.device());
     pwm_fused::DecodeShape s;
     s.batch = int(B), s.heads = int(H), s.rows = int(T), s.capacity = int(M), s.head_dim = int(D);

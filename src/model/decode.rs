@@ -6,9 +6,10 @@
 //! is asked for (chunk length, attention, and a head, or embeddings in and hidden states out), a
 //! [`DecodeStep`] whose shapes and buffers never change: positions and mask come from the cache's
 //! device-side length, keys and values are written at device-side positions, and attention reads
-//! the whole capacity with unfilled columns masked. On CUDA the first run of a step captures it as a graph (after a warm-up run), and
-//! later runs replay it: one launch per step, and no host round trip, since the greedy choice is
-//! made on the device and the next step's input ids come out of the step itself.
+//! the whole capacity with unfilled columns masked. On CUDA the first run of a step captures it
+//! as a graph (after a warm-up run), and later runs replay it: one launch per step, and no host
+//! round trip, since the greedy choice is made on the device and the next step's input ids come
+//! out of the step itself.
 //!
 //! Graphs are bound to the decoder's cache buffers, so keep one decoder for many calls (reset
 //! it in between) to pay the capture once. Elsewhere (CPU, builds without the shim,

@@ -39,7 +39,7 @@ pub struct KvCache {
     len_t: Tensor,
     /// Set during a fixed-shape step: the positions `[T]` the chunk is written at, and the
     /// first column no row of the chunk sees (`len_t + T`, an int64 scalar on the device).
-    fixed_pos_T: Option<(Tensor, Tensor)>,
+    fixed_step: Option<(Tensor, Tensor)>,
     len: i64,
     max_len: i64,
     batch: i64,
@@ -65,7 +65,7 @@ impl KvCache {
         }
         let key_pad_BM = Tensor::f_zeros([batch, max_len], (Kind::Bool, device))?;
         let len_t = Tensor::f_zeros([], (Kind::Int64, device))?;
-        Ok(Self { k_BHMDh: k, v_BHMDh: v, key_pad_BM, len_t, fixed_pos_T: None, len: 0, max_len, batch, kind })
+        Ok(Self { k_BHMDh: k, v_BHMDh: v, key_pad_BM, len_t, fixed_step: None, len: 0, max_len, batch, kind })
     }
 
     /// Number of cached positions.
@@ -141,7 +141,7 @@ impl KvCache {
     /// During a fixed-shape step the chunk goes to the step's device-side positions instead, and
     /// the whole buffers (all `max_len` columns) come back.
     pub fn append(&mut self, layer: usize, k_BHTDh: &Tensor, v_BHTDh: &Tensor) -> Result<(Tensor, Tensor)> {
-        if let Some((pos_T, _)) = &self.fixed_pos_T {
+        if let Some((pos_T, _)) = &self.fixed_step {
             let kb = self.k_BHMDh.get_mut(layer).with_context(|| format!("KvCache has no layer {layer}"))?;
             let _ = kb.f_index_copy_(2, pos_T, k_BHTDh)?;
             let vb = &mut self.v_BHMDh[layer];
@@ -188,18 +188,18 @@ impl KvCache {
         let horizon_BT = horizon_T.f_unsqueeze(0)?.f_expand([self.batch, t], false)?;
         let mask = visibility_mask_at(&horizon_BT, &self.key_pad_BM, &pos_T)?;
         let end = self.len_t.f_add_scalar(t)?;
-        self.fixed_pos_T = Some((pos_T.shallow_clone(), end));
+        self.fixed_step = Some((pos_T.shallow_clone(), end));
         Ok((pos_T, additive_mask(&mask, self.kind)?))
     }
 
     /// During a fixed-shape step, the first key column no row of the chunk sees (an int64
     /// scalar on the device; the step's mask hides it and every column after it).
     pub fn fixed_step_end(&self) -> Option<&Tensor> {
-        self.fixed_pos_T.as_ref().map(|(_, end)| end)
+        self.fixed_step.as_ref().map(|(_, end)| end)
     }
 
     /// Ends a fixed-shape step (the caller commits it with [`Self::advance`]).
     pub fn end_fixed_step(&mut self) {
-        self.fixed_pos_T = None;
+        self.fixed_step = None;
     }
 }

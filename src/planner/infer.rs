@@ -87,7 +87,7 @@ pub fn plan(model: &PlannerModel, layout: &VocabLayout, ex: &PlanningExample, pb
 }
 
 /// [`plan`] on a reusable decoder of `model.phi` (reset here), whose captured CUDA graphs of the
-/// text step and the frame step carry over from call to call.
+/// text, frame and action steps carry over from call to call.
 pub fn plan_with(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLayout, ex: &PlanningExample, pb: &PlanningBatch, max_answer: usize) -> Result<PlanOutput> {
     plan_timed(decoder, model, layout, ex, pb, max_answer, None)
 }
