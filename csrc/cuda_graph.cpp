@@ -120,4 +120,44 @@ void pwm_cuda_graph_free(void* graph) {
   }
 }
 
+// A marker recorded on the current stream of CUDA device `device` (free it with
+// pwm_stream_marker_free), or null with a message in `err`. pwm_stream_marker_wait blocks the
+// host until the work queued before the marker has finished, not the work queued after it: a
+// decode loop reads one step's token while the next step already runs.
+void* pwm_stream_marker_record(int device, char* err, size_t err_len) {
+  try {
+    const auto dev = static_cast<c10::DeviceIndex>(device);
+    c10::DeviceGuard device_guard(c10::Device(c10::DeviceType::CUDA, dev));
+    auto ev = std::make_unique<c10::Event>(c10::DeviceType::CUDA);
+    ev->record(c10::cuda::getCurrentCUDAStream(dev).unwrap());
+    return ev.release();
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+    return nullptr;
+  } catch (...) {
+    write_error(err, err_len, "unknown C++ exception");
+    return nullptr;
+  }
+}
+
+int pwm_stream_marker_wait(void* marker, char* err, size_t err_len) {
+  try {
+    static_cast<c10::Event*>(marker)->synchronize();
+    return 0;
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+    return -1;
+  } catch (...) {
+    write_error(err, err_len, "unknown C++ exception");
+    return -1;
+  }
+}
+
+void pwm_stream_marker_free(void* marker) {
+  try {
+    delete static_cast<c10::Event*>(marker);
+  } catch (...) {
+  }
+}
+
 }  // extern "C"

@@ -19,15 +19,29 @@ namespace pwm_fused {
 namespace {
 
 constexpr int kThreads = 128;
+// Resident one-tile (RT = 1) split CTAs an SM must hold, as shared memory allows: at batch 1 a
+// 1651-key cache has 26 x 32 = 832 of them, so 6 per SM on 132 SMs is one wave where the
+// unbounded 96 registers would allow only 5. (The four-tile variant is held to 5 by its
+// shared memory, and bounding its registers would spill.) An A800's 164 KiB of shared memory
+// holds 4, which the registers already allow.
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+constexpr int kSplitCtasPerSm = 6;
+#else
+constexpr int kSplitCtasPerSm = 4;
+#endif
 
 __device__ __forceinline__ float load_bf16(const __nv_bfloat16* p) { return __bfloat162float(*p); }
 
-// Four bf16 at `p` (8-byte aligned) as fp32.
-__device__ __forceinline__ float4 load4(const __nv_bfloat16* p) {
-  const uint2 raw = *reinterpret_cast<const uint2*>(p);
-  const float2 a = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(&raw.x));
-  const float2 b = __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(&raw.y));
-  return make_float4(a.x, a.y, b.x, b.y);
+// bf16 per 16-byte load.
+constexpr int kVec = 8;
+
+// Eight bf16 (one 16-byte load) as fp32 at `dst` (16-byte aligned).
+__device__ __forceinline__ void store8(float* dst, uint4 raw) {
+  const __nv_bfloat162* p = reinterpret_cast<const __nv_bfloat162*>(&raw);
+  const float2 a = __bfloat1622float2(p[0]), b = __bfloat1622float2(p[1]);
+  const float2 c = __bfloat1622float2(p[2]), d = __bfloat1622float2(p[3]);
+  reinterpret_cast<float4*>(dst)[0] = make_float4(a.x, a.y, b.x, b.y);
+  reinterpret_cast<float4*>(dst)[1] = make_float4(c.x, c.y, d.x, d.y);
 }
 
 __device__ __forceinline__ float dot4(float4 a, float4 b, float acc) {
@@ -39,13 +53,16 @@ __device__ __forceinline__ float dot4(float4 a, float4 b, float acc) {
 // Register tiles of RT x 4 products make each shared-memory load feed several multiply-adds.
 // RT = 1 serves up to 8 rows (text tokens, the action queries), RT = 4 up to 32 (a frame).
 template <int DH, int RT>
-__global__ void __launch_bounds__(kThreads) decode_split_kernel(DecodeShape s, const __nv_bfloat16* __restrict__ q,
+__global__ void __launch_bounds__(kThreads, RT == 1 ? kSplitCtasPerSm : 1) decode_split_kernel(DecodeShape s, const __nv_bfloat16* __restrict__ q,
                                                                  const __nv_bfloat16* __restrict__ k,
                                                                  const __nv_bfloat16* __restrict__ v,
                                                                  const __nv_bfloat16* __restrict__ mask,
                                                                  const int64_t* __restrict__ kv_end,
                                                                  float* __restrict__ partial, float* __restrict__ stats) {
   constexpr int N = kDecodeSplitKeys, ROWS = 8 * RT, DT = DH / 16;
+  // 16-byte loads a thread issues for the q rows and for each of k and v.
+  constexpr int Q_LOADS = (ROWS * DH / kVec + kThreads - 1) / kThreads, KV_LOADS = N * DH / kVec / kThreads;
+  static_assert(N * DH % (kVec * kThreads) == 0, "a split's keys must divide into whole loads");
   // K rows padded by four floats: 16-byte aligned, and consecutive keys four banks apart.
   constexpr int KP = DH + 4;
   static_assert(N == 64 && DH % 16 == 0 && DH <= N, "the tiling assumes 64 keys a split and DH <= 64");
@@ -63,22 +80,51 @@ __global__ void __launch_bounds__(kThreads) decode_split_kernel(DecodeShape s, c
   __shared__ __align__(16) float ks[N * KP];
   __shared__ __align__(16) float vs[N * DH];
 
+  // Every global load of the CTA is issued before the first one is used: at batch 1 the kernel
+  // is one wave of CTAs, so its time is one CTA's latency, and loads issued back to back
+  // overlap where a loop of load-convert-store waits for each in turn. 16-byte loads (the
+  // caller's operands have 16-byte aligned rows).
+  const int tx = tid % 16, ty = tid / 16;
+  const uint4 zero = make_uint4(0u, 0u, 0u, 0u);
   const __nv_bfloat16* qb = q + b * s.q_b + h * s.q_h;
-  for (int i = tid * 4; i < ROWS * DH; i += kThreads * 4) {
-    const int t = i / DH, d = i % DH;
-    *reinterpret_cast<float4*>(&qp[i]) = t < T ? load4(qb + t * s.q_t + d) : make_float4(0.f, 0.f, 0.f, 0.f);
+  uint4 qr[Q_LOADS];
+#pragma unroll
+  for (int u = 0; u < Q_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec, t = i / DH, d = i % DH;
+    qr[u] = (i < ROWS * DH && t < T) ? *reinterpret_cast<const uint4*>(qb + t * s.q_t + d) : zero;
   }
   const __nv_bfloat16* kb = k + b * s.k_b + h * s.k_h + int64_t(key0) * s.k_m;
   const __nv_bfloat16* vb = v + b * s.v_b + h * s.v_h + int64_t(key0) * s.v_m;
-  for (int i = tid * 4; i < N * DH; i += kThreads * 4) {
-    const int j = i / DH, d = i % DH;
-    const float4 zero = make_float4(0.f, 0.f, 0.f, 0.f);
-    *reinterpret_cast<float4*>(&ks[j * KP + d]) = j < keys ? load4(kb + int64_t(j) * s.k_m + d) : zero;
-    *reinterpret_cast<float4*>(&vs[j * DH + d]) = j < keys ? load4(vb + int64_t(j) * s.v_m + d) : zero;
+  uint4 kr[KV_LOADS], vr[KV_LOADS];
+#pragma unroll
+  for (int u = 0; u < KV_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec, j = i / DH, d = i % DH;
+    kr[u] = j < keys ? *reinterpret_cast<const uint4*>(kb + int64_t(j) * s.k_m + d) : zero;
+    vr[u] = j < keys ? *reinterpret_cast<const uint4*>(vb + int64_t(j) * s.v_m + d) : zero;
+  }
+  // The mask entries of this thread's scores (rows ty + 8 r, keys tx + 16 c); -inf outside.
+  const __nv_bfloat16* mb = mask + b * s.mask_b + key0;
+  float mk[RT][4];
+#pragma unroll
+  for (int r = 0; r < RT; ++r)
+#pragma unroll
+    for (int c = 0; c < 4; ++c) {
+      const int t = ty + 8 * r, j = tx + 16 * c;
+      mk[r][c] = (t < T && j < keys) ? load_bf16(mb + int64_t(t) * s.mask_t + j) : -INFINITY;
+    }
+#pragma unroll
+  for (int u = 0; u < Q_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec;
+    if (i < ROWS * DH) store8(&qp[i], qr[u]);
+  }
+#pragma unroll
+  for (int u = 0; u < KV_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec, j = i / DH, d = i % DH;
+    store8(&ks[j * KP + d], kr[u]);
+    store8(&vs[j * DH + d], vr[u]);
   }
   __syncthreads();
 
-  const int tx = tid % 16, ty = tid / 16;
   float acc[RT][4];
 #pragma unroll
   for (int r = 0; r < RT; ++r)
@@ -97,15 +143,11 @@ __global__ void __launch_bounds__(kThreads) decode_split_kernel(DecodeShape s, c
       for (int c = 0; c < 4; ++c) acc[r][c] = dot4(qv[r], kv[c], acc[r][c]);
   }
   __syncthreads();  // q is no longer read: its buffer takes the scores
-  const __nv_bfloat16* mb = mask + b * s.mask_b + key0;
 #pragma unroll
   for (int r = 0; r < RT; ++r) {
     const int t = ty + 8 * r;
 #pragma unroll
-    for (int c = 0; c < 4; ++c) {
-      const int j = tx + 16 * c;
-      qp[t * N + j] = (t < T && j < keys) ? acc[r][c] * s.scale + load_bf16(mb + int64_t(t) * s.mask_t + j) : -INFINITY;
-    }
+    for (int c = 0; c < 4; ++c) qp[t * N + tx + 16 * c] = mk[r][c] == -INFINITY ? -INFINITY : fmaf(acc[r][c], s.scale, mk[r][c]);
   }
   __syncthreads();
 
@@ -168,18 +210,31 @@ template <int DH>
 __global__ void __launch_bounds__(DH) decode_merge_kernel(DecodeShape s, int splits, const int64_t* __restrict__ kv_end,
                                                           const float* __restrict__ partial,
                                                           const float* __restrict__ stats, __nv_bfloat16* __restrict__ out) {
+  // The used splits' (m, l) pairs, loaded by all threads at once, then each split's weight
+  // e^(m_s - M) computed once: the loops below read shared memory, and the partial outputs
+  // (one per thread and split, independent loads) are the only global reads in a chain.
+  extern __shared__ float st[];
   const int t = blockIdx.x, h = blockIdx.y, b = blockIdx.z, d = threadIdx.x, T = s.rows;
   const int64_t end = *kv_end < s.capacity ? *kv_end : int64_t(s.capacity);
   const int used = int((end + kDecodeSplitKeys - 1) / kDecodeSplitKeys);
   const int64_t base = (int64_t(b) * s.heads + h) * splits;
+  for (int sp = d; sp < used; sp += DH) {
+    st[2 * sp] = stats[((base + sp) * T + t) * 2];
+    st[2 * sp + 1] = stats[((base + sp) * T + t) * 2 + 1];
+  }
+  __syncthreads();
   float m_all = -INFINITY;
-  for (int sp = 0; sp < used; ++sp) m_all = fmaxf(m_all, stats[((base + sp) * T + t) * 2]);
+  for (int sp = 0; sp < used; ++sp) m_all = fmaxf(m_all, st[2 * sp]);
+  __syncthreads();
+  // Weights in place of the maxima: 0 for a split this row sees no key of (m = -inf).
+  for (int sp = d; sp < used; sp += DH) st[2 * sp] = st[2 * sp] == -INFINITY ? 0.f : __expf(st[2 * sp] - m_all);
+  __syncthreads();
   float num = 0.f, den = 0.f;
   if (m_all != -INFINITY) {
+#pragma unroll 4
     for (int sp = 0; sp < used; ++sp) {
-      const float* st = stats + ((base + sp) * T + t) * 2;
-      const float w = st[0] == -INFINITY ? 0.f : __expf(st[0] - m_all);
-      den = fmaf(w, st[1], den);
+      const float w = st[2 * sp];
+      den = fmaf(w, st[2 * sp + 1], den);
       num = fmaf(w, partial[((base + sp) * T + t) * DH + d], num);
     }
   }
@@ -194,7 +249,7 @@ const char* launch(const DecodeShape& s, const void* q, const void* k, const voi
   decode_split_kernel<DH, RT><<<dim3(splits, s.heads, s.batch), kThreads, 0, stream>>>(
       s, static_cast<const __nv_bfloat16*>(q), static_cast<const __nv_bfloat16*>(k), static_cast<const __nv_bfloat16*>(v),
       static_cast<const __nv_bfloat16*>(mask), kv_end, partial, stats);
-  decode_merge_kernel<DH><<<dim3(s.rows, s.heads, s.batch), DH, 0, stream>>>(s, splits, kv_end, partial, stats,
+  decode_merge_kernel<DH><<<dim3(s.rows, s.heads, s.batch), DH, 2 * splits * sizeof(float), stream>>>(s, splits, kv_end, partial, stats,
                                                                             static_cast<__nv_bfloat16*>(out));
   const cudaError_t e = cudaGetLastError();
   return e == cudaSuccess ? nullptr : cudaGetErrorString(e);
@@ -213,13 +268,15 @@ const char* decode_attention(const DecodeShape& s, const void* q, const void* k,
                              const int64_t* kv_end, float* partial, float* stats, void* out, void* stream) {
   if (s.rows < 1 || s.rows > kDecodeMaxRows) return "decode attention takes 1 to 32 query rows";
   if (s.batch < 1 || s.heads < 1 || s.capacity < 1) return "decode attention needs a non-empty batch, heads and cache";
-  // Four-element (8-byte) loads of q, k and v rows.
+  // Eight-element (16-byte) loads of q, k and v rows.
   for (const int64_t stride : {s.q_b, s.q_h, s.q_t, s.k_b, s.k_h, s.k_m, s.v_b, s.v_h, s.v_m}) {
-    if (stride % 4 != 0) return "decode attention needs q, k, v strides that are multiples of 4";
+    if (stride % kVec != 0) return "decode attention needs q, k, v strides that are multiples of 8";
   }
   for (const void* p : {q, k, v}) {
-    if (reinterpret_cast<uintptr_t>(p) % 8 != 0) return "decode attention needs 8-byte aligned q, k, v";
+    if (reinterpret_cast<uintptr_t>(p) % 16 != 0) return "decode attention needs 16-byte aligned q, k, v";
   }
+  // The merge keeps every split's (m, l) in shared memory (48 KiB: up to 6144 splits).
+  if ((s.capacity + kDecodeSplitKeys - 1) / kDecodeSplitKeys > 6144) return "decode attention takes caches of up to 393216 keys";
   const auto st = static_cast<cudaStream_t>(stream);
   switch (s.head_dim) {
     case 32: return launch_rows<32>(s, q, k, v, mask, kv_end, partial, stats, out, st);

@@ -79,16 +79,30 @@ pwm_fused::QkShape shape_of(const at::Tensor& x, const at::Tensor& w, const at::
   s.head_dim = int(dh);
   s.rotary_dim = int(rotary_dim);
   s.cos_batch_stride = cos.size(0) == 1 ? 0 : L * rotary_dim;
+  s.x_row_stride = x.size(2);  // the caller passes x as the kernels read it (qk_input)
   return s;
+}
+
+// x as the qk kernels read it: [B, L, H*Dh] whose (b, l) rows are evenly spaced with the width
+// contiguous (the q or k columns of a fused q|k|v projection are, at a row stride of 3 H*Dh),
+// else a contiguous copy. Returns the stride between rows.
+std::pair<at::Tensor, int64_t> qk_input(const at::Tensor& x) {
+  const int64_t L = x.size(1), row = x.stride(1);
+  const bool rows_ok = x.stride(2) == 1 && row >= x.size(2) && (x.size(0) == 1 || x.stride(0) == L * row);
+  if (rows_ok) return {x, row};
+  at::Tensor c = x.contiguous();
+  return {c, c.size(2)};
 }
 
 struct QkNormRotary : public torch::autograd::Function<QkNormRotary> {
   static at::Tensor forward(AutogradContext* ctx, const at::Tensor& x_in, const at::Tensor& w, const at::Tensor& b,
                             const at::Tensor& cos_in, const at::Tensor& sin_in, double eps, int64_t heads,
                             int64_t rotary_dim) {
-    const pwm_fused::QkShape s = shape_of(x_in, w, b, cos_in, sin_in, heads, rotary_dim);
+    pwm_fused::QkShape s = shape_of(x_in, w, b, cos_in, sin_in, heads, rotary_dim);
     const c10::cuda::CUDAGuard guard(x_in.device());
-    const at::Tensor x = x_in.contiguous(), cos = cos_in.contiguous(), sin = sin_in.contiguous();
+    const auto [x, x_row_stride] = qk_input(x_in);
+    s.x_row_stride = x_row_stride;
+    const at::Tensor cos = cos_in.contiguous(), sin = sin_in.contiguous();
     const at::Tensor wc = w.contiguous(), bc = b.contiguous();
     const int64_t B = x.size(0), L = x.size(1);
     at::Tensor out = at::empty({B, heads, L, s.head_dim}, x.options());
@@ -110,7 +124,8 @@ struct QkNormRotary : public torch::autograd::Function<QkNormRotary> {
     const at::Tensor &x = saved[0], &w = saved[1], &cos = saved[2], &sin = saved[3], &mean = saved[4], &rstd = saved[5];
     const int64_t heads = ctx->saved_data["heads"].toInt();
     const int64_t rotary_dim = ctx->saved_data["rotary_dim"].toInt();
-    const pwm_fused::QkShape s = shape_of(x, w, w, cos, sin, heads, rotary_dim);
+    pwm_fused::QkShape s = shape_of(x, w, w, cos, sin, heads, rotary_dim);
+    s.x_row_stride = qk_input(x).second;  // x was saved as the forward read it
     const c10::cuda::CUDAGuard guard(x.device());
     // The incoming gradient may be a broadcast or a strided view (the kernel reads [B, H, L, Dh]),
     // or undefined where autograd knows it is zero.
@@ -119,7 +134,7 @@ struct QkNormRotary : public torch::autograd::Function<QkNormRotary> {
                                             : at::zeros({B, heads, L, s.head_dim}, x.options());
     const int device = x.device().index();
     const int blocks = pwm_fused::qk_backward_blocks(s, device);
-    at::Tensor dx = at::empty_like(x);
+    at::Tensor dx = at::empty(x.sizes(), x.options());  // contiguous, as the kernel writes it
     at::Tensor dw_part = at::empty({blocks, s.head_dim}, x.options().dtype(at::kFloat));
     at::Tensor db_part = at::empty({blocks, s.head_dim}, x.options().dtype(at::kFloat));
     void* stream = c10::cuda::getCurrentCUDAStream(device).stream();

@@ -51,6 +51,11 @@ __device__ __forceinline__ RowPlace place(const QkShape& s, int64_t row) {
   return {((b * s.heads + h) * s.seq + l) * s.head_dim, b * s.cos_batch_stride + l * s.rotary_dim};
 }
 
+// Where row `row` of x starts: its (b, l) row of x, then its head.
+__device__ __forceinline__ int64_t x_offset(const QkShape& s, int64_t row) {
+  return (row / s.heads) * s.x_row_stride + (row % s.heads) * s.head_dim;
+}
+
 template <typename T, int kPerLane>
 __global__ void __launch_bounds__(kWarps * kWarp) qk_forward_kernel(QkShape s, const T* __restrict__ x,
     const T* __restrict__ w, const T* __restrict__ bias, const T* __restrict__ cos, const T* __restrict__ sin, float eps,
@@ -60,7 +65,7 @@ __global__ void __launch_bounds__(kWarps * kWarp) qk_forward_kernel(QkShape s, c
   const int dh = s.head_dim, half = s.rotary_dim / 2;
   float* y = smem + warp * dh;
   for (int64_t row = int64_t(blockIdx.x) * kWarps + warp; row < s.rows; row += int64_t(gridDim.x) * kWarps) {
-    const T* xr = x + row * dh;
+    const T* xr = x + x_offset(s, row);
     float v[kPerLane];
     float sum = 0.f;
 #pragma unroll
@@ -132,7 +137,7 @@ __global__ void __launch_bounds__(kWarps * kWarp) qk_backward_kernel(QkShape s, 
     __syncwarp();
     const T* c = cos + p.angle_offset;
     const T* sn = sin + p.angle_offset;
-    const T* xr = x + row * dh;
+    const T* xr = x + x_offset(s, row);
     const float mean = mean_in[row], rstd = rstd_in[row];
     float xhat[kPerLane], dxhat[kPerLane];
     float sum1 = 0.f, sum2 = 0.f;
@@ -192,6 +197,7 @@ const char* check(const QkShape& s) {
   if (s.head_dim < 1 || s.head_dim > kMaxHeadDim) return "the head dim must be within 1..=256";
   if (s.rotary_dim < 0 || s.rotary_dim > s.head_dim || s.rotary_dim % 2 != 0) return "the rotary dim must be even and at most the head dim";
   if (s.rows < 0 || s.seq < 1 || s.heads < 1) return "the row count, sequence length and head count must be positive";
+  if (s.x_row_stride < s.heads * s.head_dim) return "x's rows must not overlap (row stride >= H*Dh)";
   return nullptr;
 }
 

@@ -5,7 +5,9 @@
 //
 // Layout: `x` is a q or k projection `[B, L, H*Dh]`, i.e. `rows = B*L*H` rows of `Dh` values with
 // row index ((b*L + l)*H + h); the output is `[B, H, L, Dh]`. `cos`/`sin` are `[Bc, 1, L, R]`
-// with Bc = 1 (`cos_batch_stride` 0) or B (`cos_batch_stride` L*R). Every pointer is contiguous.
+// with Bc = 1 (`cos_batch_stride` 0) or B (`cos_batch_stride` L*R). x's (b, l) rows are
+// `x_row_stride` apart (H*Dh when contiguous; more when x is the q or k part of a fused q|k|v
+// projection); every other pointer is contiguous, dx included.
 // `dtype`: 0 fp32, 1 bf16, 2 fp16, for x, weight, bias, cos, sin, out, grad and dx alike.
 // Each launcher returns nullptr, or a static message (invalid argument or a CUDA launch error).
 #pragma once
@@ -24,6 +26,7 @@ struct QkShape {
   int head_dim;   // Dh
   int rotary_dim; // R, even, <= Dh
   int64_t cos_batch_stride;
+  int64_t x_row_stride;  // elements between x rows (b, l) and (b, l + 1), >= H*Dh
 };
 
 // out = rotary(LayerNorm(x)); mean and rstd: fp32 [rows], saved for the backward.

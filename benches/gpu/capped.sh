@@ -18,7 +18,7 @@ run() { local lim="$1"; shift; local l; l="$(left)"; [ "$l" -lt "$lim" ] && lim=
 import json, sys
 cmd, commit = sys.argv[1], sys.argv[2]
 for l in sys.stdin:
-    d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R"; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; tail -6 /tmp/err.txt; } >>"$OUT/logs.txt"; }
+    d = json.loads(l); d.setdefault("command", cmd); d.setdefault("commit", commit); print(json.dumps(d))' "$*" "$COMMIT" | tee -a "$R"; { echo "== $* (exit ${PIPESTATUS[0]}, $((SECONDS-START)) s)"; grep -v "^frame #" /tmp/err.txt | tail -6; } >>"$OUT/logs.txt"; }
 # `gpu_test NAME LIMIT LINES`: the staged test binary .device/NAME (prepare.sh), when carried,
 # with its output's last LINES non-empty lines kept in $OUT/NAME.txt.
 # Capped like `run`.

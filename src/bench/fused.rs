@@ -26,33 +26,41 @@ pub struct QkCase {
     pub rotary_dim: i64,
     /// cos / sin `[B, 1, L, R]` (per-sample positions) instead of `[1, 1, L, R]`.
     pub per_sample_angles: bool,
+    /// x is the middle third of a `[B, L, 3 H*Dh]` tensor (the k columns of a packed q|k|v
+    /// projection, `Attention::pack_qkv`): rows 3 H*Dh apart, read in place by the kernel.
+    pub strided_x: bool,
     pub kind: Kind,
 }
 
 impl QkCase {
     /// The paper's attention: batch 4 of the 1621-token fine-tuning sequence, 32 heads of 64.
     pub fn paper(kind: Kind) -> Self {
-        Self { batch: 4, seq: 1621, heads: 32, head_dim: 64, rotary_dim: 32, per_sample_angles: false, kind }
+        Self { batch: 4, seq: 1621, heads: 32, head_dim: 64, rotary_dim: 32, per_sample_angles: false, strided_x: false, kind }
     }
 
     fn label(&self) -> String {
         let angles = if self.per_sample_angles { "B" } else { "1" };
-        format!("B{} L{} H{} Dh{} R{} cos[{angles}] {}", self.batch, self.seq, self.heads, self.head_dim, self.rotary_dim, super::dtype_name(self.kind))
+        let x = if self.strided_x { " x[..3D]" } else { "" };
+        format!("B{} L{} H{} Dh{} R{} cos[{angles}]{x} {}", self.batch, self.seq, self.heads, self.head_dim, self.rotary_dim, super::dtype_name(self.kind))
     }
 }
 
 /// The accuracy cases: the tiny test heads (Dh 16, R 8), the paper's (Dh 64, R 32), the
 /// largest head dim, a head dim that is no multiple of 32 and no rotary at all, with shared and
-/// per-sample angles, in fp32 and bf16, plus the paper shape in bf16.
+/// per-sample angles, in fp32 and bf16, plus the paper shape in bf16; and x read in place as
+/// the k columns of a packed q|k|v projection (small, and a paper-size decode chunk).
 pub fn accuracy_cases() -> Vec<QkCase> {
     let shapes = [(2, 7, 4, 16, 8, true), (1, 9, 2, 16, 8, false), (2, 33, 3, 64, 32, true), (3, 5, 2, 256, 64, false), (2, 6, 2, 40, 0, true), (1, 4, 1, 24, 24, false)];
     let mut cases = Vec::new();
     for kind in [Kind::Float, Kind::BFloat16] {
         for (batch, seq, heads, head_dim, rotary_dim, per_sample_angles) in shapes {
-            cases.push(QkCase { batch, seq, heads, head_dim, rotary_dim, per_sample_angles, kind });
+            cases.push(QkCase { batch, seq, heads, head_dim, rotary_dim, per_sample_angles, strided_x: false, kind });
         }
+        cases.push(QkCase { batch: 2, seq: 7, heads: 4, head_dim: 16, rotary_dim: 8, per_sample_angles: true, strided_x: true, kind });
     }
     cases.push(QkCase::paper(Kind::BFloat16));
+    // A decode step's k of the packed projection: one frame chunk at batch 1.
+    cases.push(QkCase { batch: 1, seq: 30, strided_x: true, ..QkCase::paper(Kind::BFloat16) });
     cases
 }
 
@@ -97,7 +105,12 @@ fn inputs(c: &QkCase, device: Device) -> Result<QkInputs> {
     let opts = (Kind::Float, device);
     let d = c.heads * c.head_dim;
     // Non-zero means and non-unit scales, so a wrong statistic cannot hide.
-    let x = (Tensor::f_randn([c.batch, c.seq, d], opts)? * 1.5 + 0.3).f_to_kind(c.kind)?.set_requires_grad(true);
+    let x = if c.strided_x {
+        let qkv = (Tensor::f_randn([c.batch, c.seq, 3 * d], opts)? * 1.5 + 0.3).f_to_kind(c.kind)?.set_requires_grad(true);
+        qkv.f_narrow(2, d, d)?
+    } else {
+        (Tensor::f_randn([c.batch, c.seq, d], opts)? * 1.5 + 0.3).f_to_kind(c.kind)?.set_requires_grad(true)
+    };
     let weight = (Tensor::f_randn([c.head_dim], opts)? * 0.5 + 1.0).f_to_kind(c.kind)?.set_requires_grad(true);
     let bias = (Tensor::f_randn([c.head_dim], opts)? * 0.2).f_to_kind(c.kind)?.set_requires_grad(true);
     // Positions past the sequence start, different per sample when the angles are per sample.

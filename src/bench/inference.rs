@@ -52,6 +52,7 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
     let history = random_clip(&mut rng, &layout, &seq, frames);
     let vs = var_store(ctx);
     let model = Phi::new(&vs.root(), &cfg)?;
+    model.pack_qkv()?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     let (params, matmul_params) = param_counts(&named);
     let prefix_len = seq.sequence_len(frames) as i64;
@@ -95,6 +96,8 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
             "warmup": ctx.warmup,
             "sampling": "greedy",
             "cuda_graphs": decoder.uses_graphs(),
+            "qkv_packed": decoder.model().qkv_packed(),
+            "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
     });
     emit("forecast", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
     if calls.0 != 1 || calls.1 != FORECAST_FRAMES {
@@ -115,6 +118,7 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
     let pb = collate_examples(std::slice::from_ref(&ex), &layout, 2, ctx.device)?;
     let vs = var_store(ctx);
     let model = planner_model(&vs, &cfg, ctx.size, &nl, &layout)?;
+    model.phi.pack_qkv()?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     let (params, matmul_params) = param_counts(&named);
     // Fixed work: greedy decoding never picks eot, so the answer is always ANSWER_TOKENS long.
@@ -186,6 +190,8 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         "warmup": ctx.warmup,
         "weights": "random (seeded); eot suppressed for a fixed-length answer",
         "cuda_graphs": decoder.uses_graphs(),
+        "qkv_packed": decoder.model().qkv_packed(),
+        "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
         "phases_ms": phases,
     });
     emit("plan", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));

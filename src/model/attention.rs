@@ -4,6 +4,13 @@
 //! With qk-LayerNorm, the norm and the rotary of q and k go through `qk_norm` (one fused kernel
 //! on CUDA where `model.fused_kernels` is on).
 //!
+//! For inference, [`Attention::pack_qkv`] moves the three projection weights side by side in
+//! one buffer, so q, k and v come out of one GEMM (`[3D, D]`): at batch 1 a decode step reads
+//! each weight once either way, and one launch over 25 MB streams at a higher bandwidth than
+//! three over 8 MB. The packed path is taken only while the variables still sit that way
+//! ([`Attention::packed_qkv`]), so anything that re-points them (an optimizer's flat buffer)
+//! simply returns the layer to three GEMMs.
+//!
 //! Scores go through `Tensor::scaled_dot_product_attention`; its CPU and CUDA kernels keep the
 //! softmax statistics in fp32 for bf16/fp16 inputs (the `fp32 softmax` of the spec). With a
 //! [`PrefixIndex`] (`model.attention = "prefix"`, a prefix-shaped batch, no cache) the same
@@ -66,6 +73,58 @@ impl Attention {
         })
     }
 
+    /// The q|k|v weight `[3D, D]` and bias `[3D]` as views of one buffer each, where the three
+    /// projections' variables lie back to back in memory (as [`Self::pack_qkv`] leaves them).
+    pub fn packed_qkv(&self) -> Option<(Tensor, Tensor)> {
+        let lins = [&self.q_proj, &self.k_proj, &self.v_proj];
+        let w = back_to_back(&lins.map(|l| &l.weight))?;
+        let b = back_to_back(&lins.map(|l| &l.bias))?;
+        Some((w, b))
+    }
+
+    /// Re-points the q, k and v projection variables into one weight and one bias buffer
+    /// (values unchanged), for inference. Refuses variables that are views into a larger
+    /// buffer, such as an optimizer's flat parameter buffer: moving them out would leave the
+    /// optimizer updating a copy.
+    pub fn pack_qkv(&self) -> Result<()> {
+        if self.packed_qkv().is_some() {
+            return Ok(());
+        }
+        let lins = [&self.q_proj, &self.k_proj, &self.v_proj];
+        for (name, l) in ["q_proj", "k_proj", "v_proj"].iter().zip(lins) {
+            if !spans_its_storage(&l.weight) || !spans_its_storage(&l.bias) {
+                bail!("attention layer {}: {name} is a view into a larger buffer (an optimizer's flat buffer?); pack q/k/v only on an inference model", self.layer);
+            }
+        }
+        tch::no_grad(|| -> Result<()> {
+            let w = Tensor::f_cat(&lins.map(|l| &l.weight), 0)?;
+            let b = Tensor::f_cat(&lins.map(|l| &l.bias), 0)?;
+            let (rows, n) = (self.q_proj.weight.size()[0], self.q_proj.bias.size()[0]);
+            for (i, l) in lins.iter().enumerate() {
+                l.weight.shallow_clone().set_data(&w.f_narrow(0, i as i64 * rows, rows)?);
+                l.bias.shallow_clone().set_data(&b.f_narrow(0, i as i64 * n, n)?);
+            }
+            Ok(())
+        })?;
+        if self.packed_qkv().is_none() {
+            bail!("attention layer {}: q/k/v packing did not take", self.layer);
+        }
+        Ok(())
+    }
+
+    /// The q, k, v projections of `h_BLD`, `[B, L, D]` each: one GEMM where the weights are
+    /// packed (strided views of its `[B, L, 3D]` output), else three.
+    fn project_qkv(&self, h_BLD: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        match self.packed_qkv() {
+            Some((w, b)) => {
+                let qkv = h_BLD.f_linear(&w, Some(&b))?;
+                let d = self.q_proj.weight.size()[0];
+                Ok((qkv.f_narrow(2, 0, d)?, qkv.f_narrow(2, d, d)?, qkv.f_narrow(2, 2 * d, d)?))
+            }
+            None => Ok((self.q_proj.forward(h_BLD)?, self.k_proj.forward(h_BLD)?, self.v_proj.forward(h_BLD)?)),
+        }
+    }
+
     /// `x_BLD` → heads `[B, H, L, Dh]`.
     fn split(&self, x_BLD: &Tensor) -> Result<Tensor> {
         let s = x_BLD.size();
@@ -79,8 +138,8 @@ impl Attention {
     /// and values are appended to it. `prefix`: the batch's spans, used instead of the mask
     /// when there is no cache (a cached step always takes the mask).
     pub fn forward(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
-        let (q_BLD, k_BLD) = (self.q_proj.forward(h_BLD)?, self.k_proj.forward(h_BLD)?);
-        let v = self.split(&self.v_proj.forward(h_BLD)?)?;
+        let (q_BLD, k_BLD, v_BLD) = self.project_qkv(h_BLD)?;
+        let v = self.split(&v_BLD)?;
         let (q_BHLDh, k_BHLDh) = match &self.qk_norm {
             Some((qn, kn)) => (
                 qk_norm::apply(&q_BLD, qn, angles, self.heads, self.rotary_dim, self.fused)?,
@@ -119,4 +178,39 @@ impl Attention {
         let o_BLD = o_BHLDh.f_transpose(1, 2)?.f_reshape([s[0], s[1], s[2]])?;
         self.dense.forward(&o_BLD)
     }
+}
+
+/// One tensor viewing `parts` stacked along dim 0, when they are contiguous, of one kind, device
+/// and trailing shape, and each starts where the previous one ends in the same storage.
+fn back_to_back(parts: &[&Tensor; 3]) -> Option<Tensor> {
+    let first = parts[0];
+    let (size, kind, device) = (first.size(), first.kind(), first.device());
+    let bytes = first.numel() * kind.elt_size_in_bytes();
+    for (i, t) in parts.iter().enumerate() {
+        if !t.is_contiguous() || t.size() != size || t.kind() != kind || t.device() != device {
+            return None;
+        }
+        if t.data_ptr() as usize != first.data_ptr() as usize + i * bytes {
+            return None;
+        }
+    }
+    // Adjacent addresses may still be three allocations of one caching-allocator segment: the
+    // view below then runs past the first one's storage, which `as_strided` refuses (None).
+    let mut stacked = size.clone();
+    stacked[0] *= 3;
+    let mut strides = first.stride();
+    if strides.is_empty() {
+        return None;
+    }
+    strides[0] = size[1..].iter().product::<i64>().max(1);
+    first.f_as_strided(stacked, strides, None).ok()
+}
+
+/// Whether `t` is its storage's only content: it starts at the storage's first element and the
+/// storage holds nothing past its end. (tch has no storage accessors; a view at storage offset
+/// 0 gives the storage's base address, and `as_strided` refuses views past the storage's end.)
+fn spans_its_storage(t: &Tensor) -> bool {
+    let Ok(base) = t.f_as_strided([1], [1], Some(0)) else { return false };
+    let n = t.numel() as i64;
+    t.is_contiguous() && base.data_ptr() == t.data_ptr() && t.f_as_strided([n + 1], [1], Some(0)).is_err()
 }

@@ -60,6 +60,16 @@ impl DecoderLayer {
         })
     }
 
+    /// Packs the attention's q/k/v projections for inference ([`Attention::pack_qkv`]).
+    pub fn pack_qkv(&self) -> Result<()> {
+        self.self_attn.pack_qkv()
+    }
+
+    /// Whether the attention's q/k/v projections run as one GEMM ([`Attention::packed_qkv`]).
+    pub fn qkv_packed(&self) -> bool {
+        self.self_attn.packed_qkv().is_some()
+    }
+
     /// Applies the block to the residual stream `x_BLD`.
     pub fn forward(&self, x_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         let run = || -> Result<Tensor> {

@@ -72,6 +72,8 @@ pub fn load_phi(dir: &Path, opts: &LoadOptions) -> Result<LoadedPhi> {
         k => bail!("unsupported parameter kind {k:?}"),
     }
     load_weights(&vs, &src, opts.vocab.as_ref())?;
+    // Loaded models only run inference (forecasting, logits): one q/k/v GEMM per layer.
+    model.pack_qkv()?;
     Ok(LoadedPhi { vs, model, config, layout: src.layout })
 }
 

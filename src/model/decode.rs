@@ -18,7 +18,7 @@
 //!
 //! Legend: T chunk length, V vocabulary.
 
-use crate::runtime::cuda_graph::CudaGraph;
+use crate::runtime::cuda_graph::{CudaGraph, StreamMarker};
 use crate::model::{ChunkAttention, KvCache, Phi};
 use anyhow::{bail, Context, Result};
 use tch::{Device, Kind, Tensor};
@@ -205,5 +205,52 @@ impl<'m> Decoder<'m> {
             self.calls += 1;
             Ok(out)
         })
+    }
+}
+
+/// Reads step outputs (a token id `[1, 1]`) on the host without draining the device queue, so a
+/// decode loop can launch the next step before it looks at the token (to stop at a stop
+/// token): [`Self::start`] queues a non-blocking copy to the host (libtorch stages a
+/// non-blocking device-to-host copy in pinned memory) and marks the stream, [`Self::finish`]
+/// waits for that mark only. Reading with `int64_value` instead waits for every queued kernel,
+/// leaving the GPU idle while the host launches the next step (about 0.4 ms a token at paper
+/// size). Off CUDA (or without the shim) it reads at once.
+pub struct TokenReadback {
+    /// The CUDA device to mark, where markers exist.
+    cuda: Option<usize>,
+    pending: Option<(Tensor, StreamMarker)>,
+    value: Option<i64>,
+}
+
+impl TokenReadback {
+    /// A reader for tokens on `device`.
+    pub fn new(device: Device) -> Self {
+        let cuda = match device {
+            Device::Cuda(i) if CudaGraph::available() => Some(i),
+            _ => None,
+        };
+        Self { cuda, pending: None, value: None }
+    }
+
+    /// Queues the read of `tok_11`'s value; call before launching the work that overwrites it.
+    pub fn start(&mut self, tok_11: &Tensor) -> Result<()> {
+        match self.cuda {
+            Some(device) => {
+                let host = tok_11.f_to_device_(Device::Cpu, Kind::Int64, true, false)?;
+                self.pending = Some((host, StreamMarker::record(device)?));
+            }
+            None => self.value = Some(tok_11.f_int64_value(&[0, 0])?),
+        }
+        Ok(())
+    }
+
+    /// The value queued by the last [`Self::start`], waiting for its copy only.
+    pub fn finish(&mut self) -> Result<i64> {
+        if let Some(v) = self.value.take() {
+            return Ok(v);
+        }
+        let (host, marker) = self.pending.take().context("TokenReadback::finish without a start")?;
+        marker.wait()?;
+        Ok(host.f_int64_value(&[0, 0])?)
     }
 }

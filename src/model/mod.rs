@@ -28,7 +28,7 @@ pub mod rotary;
 
 pub use checkpoint::{is_phi_variable, load_phi, load_weights, save_hf, LoadOptions, LoadedPhi};
 pub use config::PhiConfig;
-pub use decode::{Decoder, StepHead};
+pub use decode::{Decoder, StepHead, TokenReadback};
 pub use kv_cache::{ChunkAttention, KvCache};
 pub use logits::{logits_tool, logits_tool_with};
 pub use model_dir::{CheckpointLayout, ModelDir};

@@ -52,6 +52,19 @@ impl Phi {
         })
     }
 
+    /// Puts every layer's q, k and v projection weights side by side in memory, so each layer
+    /// projects them with one GEMM (docs/ATTENTION.md, "Decode attention"). For inference models
+    /// only (the loaders and the inference benchmarks call it after loading and casting):
+    /// it re-points the variables, and refuses ones that live in an optimizer's flat buffer.
+    pub fn pack_qkv(&self) -> Result<()> {
+        self.layers.iter().try_for_each(DecoderLayer::pack_qkv)
+    }
+
+    /// Whether every layer projects q, k and v with one GEMM ([`Self::pack_qkv`]).
+    pub fn qkv_packed(&self) -> bool {
+        self.layers.iter().all(DecoderLayer::qkv_packed)
+    }
+
     /// The configuration the model was built with.
     pub fn config(&self) -> &PhiConfig {
         &self.cfg

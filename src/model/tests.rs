@@ -108,6 +108,48 @@ fn kv_cache_chunks_match_full_forward_with_block_mask() {
 }
 
 #[test]
+fn packed_qkv_projections_give_the_same_model_and_refuse_a_flat_buffer() {
+    let (vs, m) = tiny_model(4);
+    let ids = Tensor::randint(50, [2, 6], (Kind::Int64, Device::Cpu));
+    let before = m.forward(&ids, None).unwrap();
+    assert!(!m.qkv_packed(), "separately allocated projections are not back to back");
+    m.pack_qkv().unwrap();
+    assert!(m.qkv_packed());
+    m.pack_qkv().unwrap(); // idempotent
+    // The VarStore's own variables moved too (checkpoints, loaders and the heads see them).
+    let w = &vs.variables()["model.layers.1.self_attn.k_proj.weight"];
+    let q = &vs.variables()["model.layers.1.self_attn.q_proj.weight"];
+    assert_eq!(w.data_ptr() as usize, q.data_ptr() as usize + (q.numel() * 4));
+    let packed = m.forward(&ids, None).unwrap();
+    assert!(max_rel(&packed, &before) < 1e-5, "one q|k|v GEMM must compute the three projections");
+    // Writing the packed buffer through a variable changes the model (no stale copy).
+    tch::no_grad(|| {
+        let _ = w.shallow_clone().fill_(0.0);
+    });
+    assert!(max_rel(&m.forward(&ids, None).unwrap(), &before) > 1e-4);
+
+    // Variables inside a larger buffer (an optimizer's flat buffer) are left alone, with a reason.
+    let (vs2, m2) = tiny_model(5);
+    let vars = vs2.variables();
+    let total: i64 = vars.values().map(|t| t.numel() as i64).sum();
+    let flat = Tensor::zeros([total], (Kind::Float, Device::Cpu));
+    let mut off = 0;
+    tch::no_grad(|| {
+        for v in vars.values() {
+            let mut v = v.shallow_clone();
+            let k = v.numel() as i64;
+            let mut view = flat.narrow(0, off, k).view(v.size().as_slice());
+            view.copy_(&v);
+            v.set_data(&view);
+            off += k;
+        }
+    });
+    let err = format!("{:#}", m2.pack_qkv().unwrap_err());
+    assert!(err.contains("flat buffer"), "{err}");
+    assert!(!m2.qkv_packed());
+}
+
+#[test]
 fn set_data_repointing_is_seen_by_the_model() {
     // The engine re-points variables into a flat buffer with set_data; the model must follow.
     let (vs, m) = tiny_model(3);

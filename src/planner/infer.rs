@@ -12,7 +12,7 @@
 use super::example::{PlanningExample, PlanningBatch};
 use super::PlannerModel;
 use crate::forecast::codes_of;
-use crate::model::{ChunkAttention, Decoder, StepHead};
+use crate::model::{ChunkAttention, Decoder, StepHead, TokenReadback};
 use crate::sequence::{collate, Sample};
 use crate::vocab::VocabLayout;
 use anyhow::{bail, Result};
@@ -151,8 +151,11 @@ pub fn plan_timed(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLay
         let h = phi.forward_embeds(&x, Some(&hb.mask_B1LL), None, Some(&mut decoder.cache))?;
         let mut calls = 1;
         // 2. answer text: the first token from the prefill, then one step per token; each
-        // token is read on the host only to stop at `<|eot|>`.
+        // token is read on the host only to stop at `<|eot|>`, after the step that feeds it
+        // back is queued (the step on `<|eot|>` itself belongs to the plan), so the device
+        // never waits for the host.
         let mut answer = Vec::new();
+        let mut readback = TokenReadback::new(device);
         if slots.answer.is_some() {
             let text_n = layout.text_vocab_size() as i64;
             let text_head = StepHead::NextToken { lo: 0, n: text_n };
@@ -160,9 +163,11 @@ pub fn plan_timed(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLay
             let mut tok = phi.lm_head_columns(&h.narrow(1, prefill_end as i64 - 1, 1), 0, text_n)?.argmax(2, false);
             lap(|p, ms| p.prefill_ms = ms);
             for _ in 0..max_answer {
-                let id = tok.int64_value(&[0, 0]);
+                readback.start(&tok)?;
+                let next = decoder.step(&tok, ChunkAttention::Causal, text_head)?;
+                let id = readback.finish()?;
                 answer.push(id as u32);
-                tok = decoder.step(&tok, ChunkAttention::Causal, text_head)?;
+                tok = next;
                 calls += 1;
                 if id == eot {
                     break;

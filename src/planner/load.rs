@@ -66,6 +66,8 @@ impl LoadedPlanner {
         let src = ModelDir::open(&checkpoint)?;
         load_weights(&vs, &src, None)?;
         load_heads(&vs, &src, true)?;
+        // A loaded planner only plans: one q/k/v GEMM per layer.
+        model.phi.pack_qkv()?;
         Ok(Self { checkpoint, cfg, vs, model, builder, text, dataset, device, all_records: false })
     }
 

@@ -23,6 +23,9 @@ mod shim {
         pub fn pwm_cuda_graph_capture(device: c_int, step: Step, ctx: *mut c_void, warmup: c_int, err: *mut c_char, err_len: usize) -> *mut c_void;
         pub fn pwm_cuda_graph_replay(graph: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         pub fn pwm_cuda_graph_free(graph: *mut c_void);
+        pub fn pwm_stream_marker_record(device: c_int, err: *mut c_char, err_len: usize) -> *mut c_void;
+        pub fn pwm_stream_marker_wait(marker: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        pub fn pwm_stream_marker_free(marker: *mut c_void);
     }
 }
 
@@ -122,5 +125,57 @@ impl Drop for CudaGraph {
     fn drop(&mut self) {
         // SAFETY: `raw` came from `capture` and is freed once.
         unsafe { shim::pwm_cuda_graph_free(self.raw.as_ptr()) }
+    }
+}
+
+/// A point in the current CUDA stream's queue (a CUDA event): [`StreamMarker::wait`] blocks the
+/// host until the work queued before it has finished, and not the work queued after it, where a
+/// plain device synchronisation (reading a value with `int64_value`) waits for everything.
+#[derive(Debug)]
+pub struct StreamMarker {
+    #[cfg(pwm_cuda_graphs)]
+    raw: std::ptr::NonNull<std::ffi::c_void>,
+}
+
+impl StreamMarker {
+    /// Records a marker on the current stream of CUDA device `device`.
+    #[cfg(pwm_cuda_graphs)]
+    pub fn record(device: usize) -> Result<Self> {
+        let mut err = vec![0u8; 512];
+        // SAFETY: the shim catches every C++ exception and writes at most `err.len()` bytes.
+        let raw = unsafe { shim::pwm_stream_marker_record(device as i32, err.as_mut_ptr() as *mut _, err.len()) };
+        match std::ptr::NonNull::new(raw) {
+            Some(raw) => Ok(Self { raw }),
+            None => bail!("recording a CUDA stream marker failed: {}", message(&err)),
+        }
+    }
+
+    #[cfg(not(pwm_cuda_graphs))]
+    pub fn record(_device: usize) -> Result<Self> {
+        bail!("this pwm build has no CUDA stream markers (csrc/cuda_graph.cpp was not compiled)")
+    }
+
+    /// Blocks until the work queued before the marker has finished.
+    #[cfg(pwm_cuda_graphs)]
+    pub fn wait(&self) -> Result<()> {
+        let mut err = vec![0u8; 512];
+        // SAFETY: `raw` is a live event from `record`; the shim catches C++ exceptions.
+        if unsafe { shim::pwm_stream_marker_wait(self.raw.as_ptr(), err.as_mut_ptr() as *mut _, err.len()) } != 0 {
+            bail!("waiting for a CUDA stream marker failed: {}", message(&err));
+        }
+        Ok(())
+    }
+
+    #[cfg(not(pwm_cuda_graphs))]
+    pub fn wait(&self) -> Result<()> {
+        bail!("this pwm build has no CUDA stream markers")
+    }
+}
+
+#[cfg(pwm_cuda_graphs)]
+impl Drop for StreamMarker {
+    fn drop(&mut self) {
+        // SAFETY: `raw` came from `record` and is freed once.
+        unsafe { shim::pwm_stream_marker_free(self.raw.as_ptr()) }
     }
 }

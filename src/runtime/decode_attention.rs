@@ -6,16 +6,16 @@
 //! that puts hundreds of CTAs on the cache where the masked SDPA runs one tile of queries per
 //! head across all of it.
 //!
-//! Forward only (decoding runs under `no_grad`). Opt-in with `PWM_DECODE_KERNEL=1` until its GPU
-//! test (`tests/decode_attention.rs`) and the plan / forecast A/B of `benches/gpu/round10.sh`
-//! have run on a card: it was built in a session that got no GPU. Elsewhere (CPU, fp32, builds
-//! without nvcc, the switch unset) the caller keeps the masked SDPA, which [`supported`] tells
-//! apart.
+//! Forward only (decoding runs under `no_grad`). On by default where it runs (a CUDA build with
+//! the fused kernels, bf16): its GPU test (`tests/decode_attention.rs`) passed on an H100 and it
+//! made planning and forecasting faster (benches/RESULTS.md, round 10). `PWM_DECODE_KERNEL=0`
+//! switches it off, for A/B runs. Elsewhere (CPU, fp32, builds without nvcc) the caller keeps
+//! the masked SDPA, which [`supported`] tells apart.
 //!
 //! Legend: B batch, H heads, T query rows, M cache capacity, Dh head dim.
 
 use anyhow::{bail, Result};
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 #[cfg(pwm_fused_kernels)]
 mod shim {
@@ -31,16 +31,17 @@ pub const HEAD_DIMS: [i64; 2] = [32, 64];
 /// The most query rows a step may have (`kDecodeMaxRows` in `csrc/decode_attention.h`).
 pub const MAX_ROWS: i64 = 32;
 
-/// Whether [`attend`] takes queries `q_BHTDh`: `PWM_DECODE_KERNEL=1` (module docs), a CUDA device
-/// with the fused kernels, bf16, a head dim of [`HEAD_DIMS`] and at most [`MAX_ROWS`] rows.
+/// Whether decode steps on `device` use the kernel: a CUDA device with the fused kernels, and
+/// `PWM_DECODE_KERNEL` not set to `0` (module docs).
+pub fn enabled(device: Device) -> bool {
+    super::fused_ops::fused_available(device) && std::env::var("PWM_DECODE_KERNEL").map_or(true, |v| v != "0")
+}
+
+/// Whether [`attend`] takes queries `q_BHTDh`: [`enabled`] on their device, bf16, a head dim of
+/// [`HEAD_DIMS`] and at most [`MAX_ROWS`] rows.
 pub fn supported(q_BHTDh: &Tensor) -> bool {
     let s = q_BHTDh.size();
-    s.len() == 4
-        && super::fused_ops::fused_available(q_BHTDh.device())
-        && q_BHTDh.kind() == Kind::BFloat16
-        && HEAD_DIMS.contains(&s[3])
-        && (1..=MAX_ROWS).contains(&s[2])
-        && std::env::var("PWM_DECODE_KERNEL").is_ok_and(|v| v == "1")
+    s.len() == 4 && q_BHTDh.kind() == Kind::BFloat16 && HEAD_DIMS.contains(&s[3]) && (1..=MAX_ROWS).contains(&s[2]) && enabled(q_BHTDh.device())
 }
 
 /// Attention of `q` `[B, H, T, Dh]` over the cache `k`, `v` `[B, H, M, Dh]` with the additive
@@ -50,7 +51,7 @@ pub fn supported(q_BHTDh: &Tensor) -> bool {
 /// `[B, T, H, Dh]` tensor, so merging the heads after it copies nothing.
 pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scale: f64) -> Result<Tensor> {
     if !supported(q) {
-        bail!("decode attention: no kernel for {:?} {:?} {:?} (CUDA bf16 [B, H, T <= {MAX_ROWS}, Dh], head dims {HEAD_DIMS:?}, with PWM_DECODE_KERNEL=1)", q.size(), q.kind(), q.device());
+        bail!("decode attention: no kernel for {:?} {:?} {:?} (CUDA bf16 [B, H, T <= {MAX_ROWS}, Dh], head dims {HEAD_DIMS:?}, PWM_DECODE_KERNEL not 0)", q.size(), q.kind(), q.device());
     }
     call(q, k, v, mask, kv_end, scale)
 }
@@ -70,7 +71,6 @@ fn call(_q: &Tensor, _k: &Tensor, _v: &Tensor, _mask: &Tensor, _kv_end: &Tensor,
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::Device;
 
     #[test]
     fn the_cpu_and_fp32_keep_the_masked_sdpa() {
