@@ -120,8 +120,11 @@ def kind(d):
                  # plan line's `attention` records)
                  ("mask", d.get("attention") == "mask" and d.get("bench") in ("train", "pretrain")),
                  ("reduce " + str(d.get("grad_reduce")), d.get("grad_reduce") not in (None, "none")),
-                 # decode steps on the split-key kernel, opt-in until measured (2026-12-24)
-                 ("decode-kernel", "PWM_DECODE_KERNEL=1" in args)]
+                 # decode steps: binaries before 3d394fe ran the masked SDPA unless
+                 # PWM_DECODE_KERNEL=1; later ones run the split-key kernel by default, record
+                 # it as `decode_kernel`, and take PWM_DECODE_KERNEL=0 for the masked SDPA
+                 ("decode-kernel", "decode_kernel" not in d and "PWM_DECODE_KERNEL=1" in args),
+                 ("decode-sdpa", d.get("decode_kernel") is False and bool(d.get("fused_kernels")))]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
     flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),

@@ -300,6 +300,54 @@ int pwm_qk_norm_rotary(void* x, void* weight, void* bias, void* cos, void* sin, 
   });
 }
 
+// A decode step's q, k, v (csrc/fused_qk.h `qkv_decode`, no autograd: decoding runs under
+// no_grad): `qkv` [B, T, 3 H*Dh] the packed projection, the q and k LayerNorms' weight and bias
+// [Dh], `cos` / `sin` [B or 1, 1, T, R], `positions` int64 [T], and the layer's caches `k_cache`,
+// `v_cache` [B, H, M, Dh] (contiguous), written in place at the positions. On success `*out` is
+// a new `at::Tensor*`: q [B, H, T, Dh]. Returns 0, or -1 with a message in `err`.
+int pwm_qkv_decode(void* qkv_in, void* qw, void* qb, void* kw, void* kb, void* cos_in, void* sin_in, void* pos_in,
+                   double eps, int64_t heads, int64_t rotary_dim, void* k_cache_in, void* v_cache_in, void** out,
+                   char* err, size_t err_len) {
+  return guarded(err, err_len, "the fused decode q/k/v op", [&] {
+    const at::Tensor& qkv = *static_cast<at::Tensor*>(qkv_in);
+    const at::Tensor& pos = *static_cast<at::Tensor*>(pos_in);
+    at::Tensor& k_cache = *static_cast<at::Tensor*>(k_cache_in);
+    at::Tensor& v_cache = *static_cast<at::Tensor*>(v_cache_in);
+    require(qkv.is_cuda() && qkv.dim() == 3 && qkv.is_contiguous() && qkv.size(2) % 3 == 0,
+            "qkv must be a contiguous CUDA tensor [B, T, 3 H*Dh]");
+    require(!at::GradMode::is_enabled() || !qkv.requires_grad(), "the fused decode q/k/v op has no backward: run it under no_grad");
+    const int64_t B = qkv.size(0), T = qkv.size(1), width = qkv.size(2) / 3;
+    // The q part's view, for the checks and the shape the qk kernels share.
+    const at::Tensor q_part = qkv.narrow(2, 0, width);
+    const at::Tensor& qwt = *static_cast<at::Tensor*>(qw);
+    const at::Tensor& qbt = *static_cast<at::Tensor*>(qb);
+    const at::Tensor& kwt = *static_cast<at::Tensor*>(kw);
+    const at::Tensor& kbt = *static_cast<at::Tensor*>(kb);
+    const at::Tensor cos = static_cast<at::Tensor*>(cos_in)->contiguous(), sin = static_cast<at::Tensor*>(sin_in)->contiguous();
+    pwm_fused::QkShape s = shape_of(q_part, qwt, qbt, cos, sin, heads, rotary_dim);
+    shape_of(q_part, kwt, kbt, cos, sin, heads, rotary_dim);
+    s.x_row_stride = 3 * width;
+    for (const at::Tensor* c : {&k_cache, &v_cache}) {
+      require(c->device() == qkv.device() && c->scalar_type() == qkv.scalar_type() && c->is_contiguous() && c->dim() == 4 &&
+                  c->size(0) == B && c->size(1) == heads && c->size(3) == s.head_dim,
+              "the caches must be contiguous [B, H, M, Dh] of qkv's dtype and device");
+    }
+    require(k_cache.sizes() == v_cache.sizes(), "the k and v caches must have one shape");
+    require(pos.device() == qkv.device() && pos.scalar_type() == at::kLong && pos.dim() == 1 && pos.size(0) == T && pos.is_contiguous(),
+            "positions must be contiguous int64 [T] on qkv's device");
+    const c10::cuda::CUDAGuard guard(qkv.device());
+    const at::Tensor wq = qwt.contiguous(), bq = qbt.contiguous(), wk = kwt.contiguous(), bk = kbt.contiguous();
+    at::Tensor q = at::empty({B, heads, T, s.head_dim}, qkv.options());
+    void* stream = c10::cuda::getCurrentCUDAStream(qkv.device().index()).stream();
+    raise_if(pwm_fused::qkv_decode(dtype_code(qkv), s, k_cache.size(2), qkv.data_ptr(), wq.data_ptr(), bq.data_ptr(), wk.data_ptr(),
+                                   bk.data_ptr(), cos.data_ptr(), sin.data_ptr(), pos.data_ptr<int64_t>(), float(eps),
+                                   q.data_ptr(), k_cache.data_ptr(), v_cache.data_ptr(), stream),
+             "fused decode q/k/v");
+    *out = new at::Tensor(std::move(q));
+    return 0;
+  });
+}
+
 // One AdamW step over a shard (src/optim/adamw.rs) on `grad` × `grad_scale`: `grad`, `master`, `exp_avg`, `exp_avg_sq` and
 // `param_out` (nullptr when the master is the parameter buffer) are `at::Tensor*` of one length on
 // one CUDA device, contiguous; the moments and the master fp32. Updates them in place on the

@@ -56,61 +56,101 @@ __device__ __forceinline__ int64_t x_offset(const QkShape& s, int64_t row) {
   return (row / s.heads) * s.x_row_stride + (row % s.heads) * s.head_dim;
 }
 
+// One warp's row: LayerNorm of the Dh values at `xr` (fp32 statistics), then the partial rotary
+// with the angles at `c` / `sn`, written to `o`. `y` is the warp's Dh floats of shared memory.
+// Returns the row's mean and rstd.
+template <typename T, int kPerLane>
+__device__ __forceinline__ float2 norm_rotate_row(int dh, int rotary_dim, const T* xr, const T* w, const T* bias,
+                                                  const T* c, const T* sn, float eps, float* y, int lane, T* o) {
+  const int half = rotary_dim / 2;
+  float v[kPerLane];
+  float sum = 0.f;
+#pragma unroll
+  for (int i = 0; i < kPerLane; ++i) {
+    const int d = lane + i * kWarp;
+    v[i] = d < dh ? to_f(xr[d]) : 0.f;
+    sum += v[i];
+  }
+  const float mean = warp_sum(sum) / dh;
+  float sq = 0.f;
+#pragma unroll
+  for (int i = 0; i < kPerLane; ++i) {
+    const int d = lane + i * kWarp;
+    const float cen = d < dh ? v[i] - mean : 0.f;
+    sq += cen * cen;
+  }
+  // Biased variance, two-pass in registers (as accurate as libtorch's Welford).
+  const float rstd = rsqrtf(warp_sum(sq) / dh + eps);
+#pragma unroll
+  for (int i = 0; i < kPerLane; ++i) {
+    const int d = lane + i * kWarp;
+    if (d < dh) y[d] = (v[i] - mean) * rstd * to_f(w[d]) + to_f(bias[d]);
+  }
+  __syncwarp();
+#pragma unroll
+  for (int i = 0; i < kPerLane; ++i) {
+    const int d = lane + i * kWarp;
+    if (d >= dh) continue;
+    float r = y[d];
+    if (d < rotary_dim) {
+      // rotate_half: (x1, x2) → (-x2, x1) over the first R dims.
+      const float partner = d < half ? -y[d + half] : y[d - half];
+      r = r * to_f(c[d]) + partner * to_f(sn[d]);
+    }
+    o[d] = from_f<T>(r);
+  }
+  __syncwarp();  // the next row overwrites y
+  return make_float2(mean, rstd);
+}
+
 template <typename T, int kPerLane>
 __global__ void __launch_bounds__(kWarps * kWarp) qk_forward_kernel(QkShape s, const T* __restrict__ x,
     const T* __restrict__ w, const T* __restrict__ bias, const T* __restrict__ cos, const T* __restrict__ sin, float eps,
     T* __restrict__ out, float* __restrict__ mean_out, float* __restrict__ rstd_out) {
   extern __shared__ float smem[];
   const int warp = threadIdx.x / kWarp, lane = threadIdx.x % kWarp;
-  const int dh = s.head_dim, half = s.rotary_dim / 2;
+  float* y = smem + warp * s.head_dim;
+  for (int64_t row = int64_t(blockIdx.x) * kWarps + warp; row < s.rows; row += int64_t(gridDim.x) * kWarps) {
+    const RowPlace p = place(s, row);
+    const float2 stats = norm_rotate_row<T, kPerLane>(s.head_dim, s.rotary_dim, x + x_offset(s, row), w, bias,
+                                                      cos + p.angle_offset, sin + p.angle_offset, eps, y, lane,
+                                                      out + p.out_offset);
+    if (lane == 0) {
+      mean_out[row] = stats.x;
+      rstd_out[row] = stats.y;
+    }
+  }
+}
+
+// A decode step's attention inputs from the packed projection qkv [B, T, 3 H Dh] (rows of
+// (b, t, h), one warp each): q normalised and rotated into q_out [B, H, T, Dh]; k normalised and
+// rotated, and v as it is, written into the contiguous caches [B, H, M, Dh] at position pos[t].
+// One launch where the composition takes four (q, k, and the two cache writes).
+template <typename T, int kPerLane>
+__global__ void __launch_bounds__(kWarps * kWarp) qkv_decode_kernel(QkShape s, int64_t capacity, const T* __restrict__ qkv,
+    const T* __restrict__ qw, const T* __restrict__ qb, const T* __restrict__ kw, const T* __restrict__ kb,
+    const T* __restrict__ cos, const T* __restrict__ sin, const int64_t* __restrict__ pos, float eps,
+    T* __restrict__ q_out, T* __restrict__ k_cache, T* __restrict__ v_cache) {
+  extern __shared__ float smem[];
+  const int warp = threadIdx.x / kWarp, lane = threadIdx.x % kWarp;
+  const int dh = s.head_dim;
+  const int64_t width = s.heads * dh;
   float* y = smem + warp * dh;
   for (int64_t row = int64_t(blockIdx.x) * kWarps + warp; row < s.rows; row += int64_t(gridDim.x) * kWarps) {
-    const T* xr = x + x_offset(s, row);
-    float v[kPerLane];
-    float sum = 0.f;
-#pragma unroll
-    for (int i = 0; i < kPerLane; ++i) {
-      const int d = lane + i * kWarp;
-      v[i] = d < dh ? to_f(xr[d]) : 0.f;
-      sum += v[i];
-    }
-    const float mean = warp_sum(sum) / dh;
-    float sq = 0.f;
-#pragma unroll
-    for (int i = 0; i < kPerLane; ++i) {
-      const int d = lane + i * kWarp;
-      const float c = d < dh ? v[i] - mean : 0.f;
-      sq += c * c;
-    }
-    // Biased variance, two-pass in registers (as accurate as libtorch's Welford).
-    const float rstd = rsqrtf(warp_sum(sq) / dh + eps);
-    if (lane == 0) {
-      mean_out[row] = mean;
-      rstd_out[row] = rstd;
-    }
-#pragma unroll
-    for (int i = 0; i < kPerLane; ++i) {
-      const int d = lane + i * kWarp;
-      if (d < dh) y[d] = (v[i] - mean) * rstd * to_f(w[d]) + to_f(bias[d]);
-    }
-    __syncwarp();
     const RowPlace p = place(s, row);
+    const int64_t h = row % s.heads, bl = row / s.heads, l = bl % s.seq, b = bl / s.seq;
+    const T* xq = qkv + x_offset(s, row);
     const T* c = cos + p.angle_offset;
     const T* sn = sin + p.angle_offset;
-    T* o = out + p.out_offset;
+    norm_rotate_row<T, kPerLane>(dh, s.rotary_dim, xq, qw, qb, c, sn, eps, y, lane, q_out + p.out_offset);
+    const int64_t slot = ((b * s.heads + h) * capacity + pos[l]) * dh;
+    norm_rotate_row<T, kPerLane>(dh, s.rotary_dim, xq + width, kw, kb, c, sn, eps, y, lane, k_cache + slot);
+    const T* xv = xq + 2 * width;
 #pragma unroll
     for (int i = 0; i < kPerLane; ++i) {
       const int d = lane + i * kWarp;
-      if (d >= dh) continue;
-      float r = y[d];
-      if (d < s.rotary_dim) {
-        // rotate_half: (x1, x2) → (-x2, x1) over the first R dims.
-        const float partner = d < half ? -y[d + half] : y[d - half];
-        r = r * to_f(c[d]) + partner * to_f(sn[d]);
-      }
-      o[d] = from_f<T>(r);
+      if (d < dh) v_cache[slot + d] = xv[d];
     }
-    __syncwarp();  // the next row overwrites y
   }
 }
 
@@ -230,6 +270,20 @@ const char* forward_as(const QkShape& s, const void* x, const void* w, const voi
 }
 
 template <typename T>
+const char* qkv_decode_as(const QkShape& s, int64_t capacity, const void* qkv, const void* qw, const void* qb,
+                          const void* kw, const void* kb, const void* cos, const void* sin, const int64_t* pos, float eps,
+                          void* q_out, void* k_cache, void* v_cache, cudaStream_t st) {
+  const size_t shared = size_t(kWarps) * s.head_dim * sizeof(float);
+  return per_lane(s.head_dim, [&](auto n) {
+    qkv_decode_kernel<T, decltype(n)::value><<<unsigned(forward_blocks(s)), kWarps * kWarp, shared, st>>>(s, capacity,
+        static_cast<const T*>(qkv), static_cast<const T*>(qw), static_cast<const T*>(qb), static_cast<const T*>(kw),
+        static_cast<const T*>(kb), static_cast<const T*>(cos), static_cast<const T*>(sin), pos, eps,
+        static_cast<T*>(q_out), static_cast<T*>(k_cache), static_cast<T*>(v_cache));
+    return launched();
+  });
+}
+
+template <typename T>
 const char* backward_as(const QkShape& s, int blocks, const void* grad, const void* x, const void* w, const void* cos,
                         const void* sin, const float* mean, const float* rstd, void* dx, float* dw, float* db,
                         cudaStream_t st) {
@@ -255,6 +309,23 @@ const char* qk_norm_rotary_forward(int dtype, const QkShape& s, const void* x, c
     case 0: return forward_as<float>(s, x, weight, bias, cos, sin, eps, out, mean, rstd, st);
     case 1: return forward_as<__nv_bfloat16>(s, x, weight, bias, cos, sin, eps, out, mean, rstd, st);
     case 2: return forward_as<__half>(s, x, weight, bias, cos, sin, eps, out, mean, rstd, st);
+    default: return "unsupported dtype (expected fp32, bf16 or fp16)";
+  }
+}
+
+const char* qkv_decode(int dtype, const QkShape& s, int64_t capacity, const void* qkv, const void* q_weight,
+                       const void* q_bias, const void* k_weight, const void* k_bias, const void* cos, const void* sin,
+                       const int64_t* positions, float eps, void* q_out, void* k_cache, void* v_cache, void* stream) {
+  if (const char* e = check(s)) return e;
+  if (s.x_row_stride != 3 * s.heads * s.head_dim) return "qkv must be [B, T, 3 H*Dh] contiguous";
+  if (capacity < s.seq) return "the cache must hold at least the step's rows";
+  if (s.rows == 0) return nullptr;
+  if (forward_blocks(s) > 0x7fffffff) return "too many rows for one launch";
+  auto st = static_cast<cudaStream_t>(stream);
+  switch (dtype) {
+    case 0: return qkv_decode_as<float>(s, capacity, qkv, q_weight, q_bias, k_weight, k_bias, cos, sin, positions, eps, q_out, k_cache, v_cache, st);
+    case 1: return qkv_decode_as<__nv_bfloat16>(s, capacity, qkv, q_weight, q_bias, k_weight, k_bias, cos, sin, positions, eps, q_out, k_cache, v_cache, st);
+    case 2: return qkv_decode_as<__half>(s, capacity, qkv, q_weight, q_bias, k_weight, k_bias, cos, sin, positions, eps, q_out, k_cache, v_cache, st);
     default: return "unsupported dtype (expected fp32, bf16 or fp16)";
   }
 }

@@ -4,7 +4,7 @@
 //! head dims 32 and 64; each within twice the bf16 SDPA's own error of the fp32 reference. The
 //! cache columns past the filled length hold NaN, so a kernel that read them would fail. And a
 //! paper-shaped decoder (head dim 64) whose frame and text steps, graphs and all, give the
-//! hidden states of the masked SDPA path.
+//! hidden states of the masked SDPA path, with the projections unpacked and packed.
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
@@ -109,14 +109,20 @@ fn the_kernel_matches_the_masked_sdpa() {
 }
 
 /// The hidden states of a seeded two-layer bf16 model (head dim 64) over a decoder: a prefill,
-/// two frame steps and a text step, with `PWM_DECODE_KERNEL` = `kernel`; as fp32.
-fn decoder_outputs(device: Device, kernel: &str) -> Vec<Tensor> {
+/// two frame steps and a text step, with `PWM_DECODE_KERNEL` = `kernel`, and the q/k/v
+/// projections packed (`Phi::pack_qkv`: one GEMM, and the fused decode q/k/v kernel writing the
+/// cache) or not; as fp32.
+fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
     std::env::set_var("PWM_DECODE_KERNEL", kernel);
     let cfg = PhiConfig { vocab_size: 64, hidden_size: 128, num_layers: 2, num_heads: 2, intermediate_size: 256, rotary_dim: 16, max_position_embeddings: 512, ..PhiConfig::paper() };
     tch::manual_seed(5);
     let mut vs = tch::nn::VarStore::new(device);
     let phi = Phi::new(&vs.root(), &cfg).unwrap();
     vs.bfloat16();
+    if packed {
+        phi.pack_qkv().unwrap();
+        assert!(phi.qkv_packed());
+    }
     let prefill = Tensor::randint(64, [1, 150], (Kind::Int64, device));
     let frame = Tensor::randint(64, [1, 30], (Kind::Int64, device));
     let x_frame = tch::no_grad(|| phi.embed(&frame).unwrap());
@@ -135,12 +141,21 @@ fn decoder_outputs(device: Device, kernel: &str) -> Vec<Tensor> {
 fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
     let _serial = serial();
     let Some(device) = kernel_gpu() else { return };
-    let (with, without) = (decoder_outputs(device, "1"), decoder_outputs(device, "0"));
+    let (with, without) = (decoder_outputs(device, "1", false), decoder_outputs(device, "0", false));
     for (i, (a, b)) in with.iter().zip(&without).enumerate() {
         let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
         eprintln!("step {i}: kernel vs masked SDPA {rel:.2e}");
         // Two bf16 paths of a two-layer model: a few of bf16's last bits apart.
         assert!(rel < 3e-2, "step {i}: the kernel's hidden states are {rel:e} from the masked SDPA's");
+    }
+    // The same with packed projections (what the loaders and benchmarks run): the q/k/v GEMM,
+    // the fused decode q/k/v kernel writing the cache, against the three GEMMs, the two qk
+    // kernels and the two cache copies.
+    let packed = decoder_outputs(device, "1", true);
+    for (i, (a, b)) in packed.iter().zip(&with).enumerate() {
+        let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
+        eprintln!("step {i}: packed vs unpacked {rel:.2e}");
+        assert!(rel < 3e-2, "step {i}: the packed model's hidden states are {rel:e} from the unpacked one's");
     }
     // The fixed-step cache exists on the GPU path only through `Decoder`; a plain cache step
     // (prefill, `forward_chunk`) never takes the kernel.

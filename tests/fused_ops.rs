@@ -2,7 +2,9 @@
 //! gradients of x, weight and bias, fp32 and bf16, tiny and paper head sizes, B > 1, shared and
 //! per-sample rotary angles (`pwm::bench::fused::accuracy_cases`); the fused residual sum
 //! against two adds; the one-kernel AdamW step against the composition of libtorch ops. Also that
-//! a model with `model.fused_kernels` on gives the same logits and gradients as with it off.
+//! a model with `model.fused_kernels` on gives the same logits and gradients as with it off; the
+//! fused decode q/k/v op (packed projection in, q out, k and v into the cache) against the
+//! composition.
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
@@ -24,6 +26,68 @@ fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
         eprintln!("{c:?}: {d:?}");
         if d.worst() > tolerance(c.kind) {
             bad.push(format!("{c:?}: {d:?}"));
+        }
+    }
+    assert!(bad.is_empty(), "beyond tolerance:\n{}", bad.join("\n"));
+}
+
+/// The fused decode q/k/v op against the composition it replaces (two qk kernels' maths via
+/// `qk_norm::composed`, then `index_copy_` of k and v into the caches): q, and both whole caches
+/// (the step's positions written, every other column untouched).
+fn decode_qkv_errors(device: Device, kind: Kind, (b, t, h, dh, r, m, at): (i64, i64, i64, i64, i64, i64, i64)) -> (f64, f64, f64, bool) {
+    use pwm::model::{qk_norm, rotary};
+    tch::manual_seed(21);
+    let opts = (Kind::Float, device);
+    let d = h * dh;
+    let qkv = (Tensor::randn([b, t, 3 * d], opts) * 1.5 + 0.3).to_kind(kind);
+    let norm = |s: f64| ((Tensor::randn([dh], opts) * 0.5 + s).to_kind(kind), (Tensor::randn([dh], opts) * 0.2).to_kind(kind));
+    let (qn, kn) = (norm(1.0), norm(0.8));
+    let pos = Tensor::arange(t, (Kind::Int64, device)) + at;
+    let angles = rotary::angles(&pos, r, 10000.0, kind).unwrap();
+    let k_cache = Tensor::randn([b, h, m, dh], opts).to_kind(kind);
+    let v_cache = Tensor::randn([b, h, m, dh], opts).to_kind(kind);
+    let (k_ref, v_ref) = (k_cache.copy(), v_cache.copy());
+    let q = tch::no_grad(|| {
+        fused_ops::qkv_decode(&fused_ops::DecodeQkv {
+            qkv: &qkv,
+            q_norm: (&qn.0, &qn.1),
+            k_norm: (&kn.0, &kn.1),
+            eps: 1e-5,
+            cos: &angles.cos,
+            sin: &angles.sin,
+            heads: h,
+            rotary_dim: r,
+            positions: &pos,
+            k_cache: &k_cache,
+            v_cache: &v_cache,
+        })
+        .unwrap()
+    });
+    let part = |i: i64| qkv.narrow(2, i * d, d);
+    let q_want = qk_norm::composed(&part(0), &qn.0, &qn.1, 1e-5, &angles, h, r).unwrap();
+    let k_want = qk_norm::composed(&part(1), &kn.0, &kn.1, 1e-5, &angles, h, r).unwrap();
+    let v_want = part(2).view([b, t, h, dh]).transpose(1, 2);
+    let (k_ref, v_ref) = (k_ref.index_copy(2, &pos, &k_want), v_ref.index_copy(2, &pos, &v_want));
+    let rel = |a: &Tensor, w: &Tensor| {
+        let (a, w) = (a.to_kind(Kind::Double), w.to_kind(Kind::Double));
+        (a - &w).abs().max().double_value(&[]) / w.abs().max().double_value(&[]).max(1e-12)
+    };
+    (rel(&q, &q_want), rel(&k_cache, &k_ref), rel(&v_cache, &v_ref), v_cache.equal(&v_ref))
+}
+
+#[test]
+fn the_fused_decode_qkv_matches_the_composition() {
+    let _serial = serial();
+    let Some(device) = kernel_gpu() else { return };
+    let mut bad = Vec::new();
+    // (B, T, H, Dh, R, cache M, first position): a text token, a paper-size frame, a batch of two.
+    for shape in [(1, 1, 32, 64, 32, 1651, 1300), (1, 30, 32, 64, 32, 1651, 1010), (2, 7, 4, 16, 8, 40, 30)] {
+        for kind in [Kind::Float, Kind::BFloat16] {
+            let (q, k, v, v_exact) = decode_qkv_errors(device, kind, shape);
+            eprintln!("decode qkv {shape:?} {kind:?}: q {q:.2e}, k cache {k:.2e}, v cache {v:.2e} (exact {v_exact})");
+            if q.max(k) > tolerance(kind) || !v_exact {
+                bad.push(format!("{shape:?} {kind:?}: q {q:e}, k {k:e}, v exact {v_exact}"));
+            }
         }
     }
     assert!(bad.is_empty(), "beyond tolerance:\n{}", bad.join("\n"));

@@ -16,7 +16,7 @@
 //! [`PrefixIndex`] (`model.attention = "prefix"`, a prefix-shaped batch, no cache) the same
 //! attention runs without the mask: causal flash plus the frame spans' lookahead
 //! (docs/ATTENTION.md). A fixed-shape decode step on CUDA can run the split-key kernel of
-//! [`decode_attention`] over the cache instead of the masked SDPA (opt-in for now).
+//! [`decode_attention`] over the cache instead of the masked SDPA (steps of 2 rows or more).
 //!
 //! Legend: B batch, L query tokens, K key tokens, D hidden, H heads, Dh head dim.
 
@@ -26,7 +26,7 @@ use crate::model::kv_cache::KvCache;
 use crate::model::prefix::PrefixIndex;
 use crate::model::layers::{LayerNorm, Linear};
 use crate::model::qk_norm;
-use crate::runtime::decode_attention;
+use crate::runtime::{decode_attention, fused_ops};
 use crate::model::rotary::{self, RotaryAngles};
 use anyhow::{bail, Result};
 use tch::{nn, Tensor};
@@ -125,6 +125,37 @@ impl Attention {
         }
     }
 
+    /// A fixed-shape decode step with packed projections, qk-LayerNorm and the fused kernels:
+    /// the packed GEMM, then one kernel for q and for the chunk's keys and values written into
+    /// the cache (`fused_ops::qkv_decode`). Returns q, the layer's whole key and value buffers
+    /// and the step's end column, or `None` where the composition runs instead.
+    fn fused_decode_step(&self, h_BLD: &Tensor, angles: &RotaryAngles, cache: &KvCache) -> Result<Option<(Tensor, Tensor, Tensor, Tensor)>> {
+        let (Some((qn, kn)), Some(end)) = (&self.qk_norm, cache.fixed_step_end()) else { return Ok(None) };
+        let Some((w, b)) = self.packed_qkv().filter(|_| self.fused) else { return Ok(None) };
+        let Some((pos_T, k_cache, v_cache)) = cache.fixed_step_slots(self.layer) else { return Ok(None) };
+        if angles.cos.kind() != h_BLD.kind() || !fused_ops::fused_available(h_BLD.device()) || !k_cache.is_contiguous() || !v_cache.is_contiguous() {
+            return Ok(None);
+        }
+        let qkv = h_BLD.f_linear(&w, Some(&b))?;
+        if !fused_ops::qkv_decode_supported(&qkv, self.head_dim) {
+            return Ok(None);
+        }
+        let q = fused_ops::qkv_decode(&fused_ops::DecodeQkv {
+            qkv: &qkv,
+            q_norm: (&qn.weight, &qn.bias),
+            k_norm: (&kn.weight, &kn.bias),
+            eps: qn.eps(),
+            cos: &angles.cos,
+            sin: &angles.sin,
+            heads: self.heads,
+            rotary_dim: self.rotary_dim,
+            positions: &pos_T,
+            k_cache: &k_cache,
+            v_cache: &v_cache,
+        })?;
+        Ok(Some((q, k_cache, v_cache, end.shallow_clone())))
+    }
+
     /// `x_BLD` → heads `[B, H, L, Dh]`.
     fn split(&self, x_BLD: &Tensor) -> Result<Tensor> {
         let s = x_BLD.size();
@@ -138,22 +169,31 @@ impl Attention {
     /// and values are appended to it. `prefix`: the batch's spans, used instead of the mask
     /// when there is no cache (a cached step always takes the mask).
     pub fn forward(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
-        let (q_BLD, k_BLD, v_BLD) = self.project_qkv(h_BLD)?;
-        let v = self.split(&v_BLD)?;
-        let (q_BHLDh, k_BHLDh) = match &self.qk_norm {
-            Some((qn, kn)) => (
-                qk_norm::apply(&q_BLD, qn, angles, self.heads, self.rotary_dim, self.fused)?,
-                qk_norm::apply(&k_BLD, kn, angles, self.heads, self.rotary_dim, self.fused)?,
-            ),
-            None => (rotary::apply(&self.split(&q_BLD)?, angles, self.rotary_dim)?, rotary::apply(&self.split(&k_BLD)?, angles, self.rotary_dim)?),
-        };
         let cached = cache.is_some();
-        let (keys, values, prefix, fixed_end) = match cache {
-            Some(c) => {
-                let (k, v) = c.append(self.layer, &k_BHLDh, &v)?;
-                (k, v, None, c.fixed_step_end().map(Tensor::shallow_clone))
+        let fused_step = match cache.as_deref() {
+            Some(c) => self.fused_decode_step(h_BLD, angles, c)?,
+            None => None,
+        };
+        let (q_BHLDh, keys, values, prefix, fixed_end) = match fused_step {
+            Some((q, k, v, end)) => (q, k, v, None, Some(end)),
+            None => {
+                let (q_BLD, k_BLD, v_BLD) = self.project_qkv(h_BLD)?;
+                let v = self.split(&v_BLD)?;
+                let (q_BHLDh, k_BHLDh) = match &self.qk_norm {
+                    Some((qn, kn)) => (
+                        qk_norm::apply(&q_BLD, qn, angles, self.heads, self.rotary_dim, self.fused)?,
+                        qk_norm::apply(&k_BLD, kn, angles, self.heads, self.rotary_dim, self.fused)?,
+                    ),
+                    None => (rotary::apply(&self.split(&q_BLD)?, angles, self.rotary_dim)?, rotary::apply(&self.split(&k_BLD)?, angles, self.rotary_dim)?),
+                };
+                match cache {
+                    Some(c) => {
+                        let (k, v) = c.append(self.layer, &k_BHLDh, &v)?;
+                        (q_BHLDh, k, v, None, c.fixed_step_end().map(Tensor::shallow_clone))
+                    }
+                    None => (q_BHLDh, k_BHLDh, v, prefix, None),
+                }
             }
-            None => (k_BHLDh, v, prefix, None),
         };
         if !cached && attention_probe::active() {
             if prefix.is_some() {
@@ -169,7 +209,7 @@ impl Attention {
         let o_BHLDh = match (prefix, fixed_end, mask) {
             (Some(p), _, _) => p.attend(&q_BHLDh, &keys, &values)?,
             // A fixed-shape decode step: its few rows against the whole cache, split by keys.
-            (None, Some(end), Some(m)) if decode_attention::supported(&q_BHLDh) => {
+            (None, Some(end), Some(m)) if decode_attention::preferred(&q_BHLDh) => {
                 decode_attention::attend(&q_BHLDh, &keys, &values, m, &end, 1.0 / (self.head_dim as f64).sqrt())?
             }
             _ => Tensor::f_scaled_dot_product_attention(&q_BHLDh, &keys, &values, mask, 0.0, is_causal, None, false)?,

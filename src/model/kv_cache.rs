@@ -198,6 +198,14 @@ impl KvCache {
         self.fixed_step.as_ref().map(|(_, end)| end)
     }
 
+    /// During a fixed-shape step: the chunk's positions `[T]` and layer `layer`'s whole key and
+    /// value buffers `[B, H, M, Dh]`, for a kernel that writes the chunk into them itself
+    /// (`runtime::fused_ops::qkv_decode`, in place of [`Self::append`]).
+    pub fn fixed_step_slots(&self, layer: usize) -> Option<(Tensor, Tensor, Tensor)> {
+        let (pos_T, _) = self.fixed_step.as_ref()?;
+        Some((pos_T.shallow_clone(), self.k_BHMDh.get(layer)?.shallow_clone(), self.v_BHMDh.get(layer)?.shallow_clone()))
+    }
+
     /// Ends a fixed-shape step (the caller commits it with [`Self::advance`]).
     pub fn end_fixed_step(&mut self) {
         self.fixed_step = None;

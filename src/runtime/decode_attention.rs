@@ -44,6 +44,15 @@ pub fn supported(q_BHTDh: &Tensor) -> bool {
     s.len() == 4 && q_BHTDh.kind() == Kind::BFloat16 && HEAD_DIMS.contains(&s[3]) && (1..=MAX_ROWS).contains(&s[2]) && enabled(q_BHTDh.device())
 }
 
+/// Whether a decode step should take the kernel: [`supported`], and more than one row. A
+/// one-row step (a text token) runs faster on cuDNN's SDPA, which has a single-query path
+/// (H200, round 12: 40.9 against 46.3 ms for a plan's 20 answer tokens), while for 7 and 28 rows
+/// the kernel wins (2.7 against 3.4 ms for the action queries, 30.3 against 38.2 ms for 11
+/// frames; benches/RESULTS.md).
+pub fn preferred(q_BHTDh: &Tensor) -> bool {
+    q_BHTDh.size().get(2).is_some_and(|&t| t > 1) && supported(q_BHTDh)
+}
+
 /// Attention of `q` `[B, H, T, Dh]` over the cache `k`, `v` `[B, H, M, Dh]` with the additive
 /// `mask` `[B|1, 1, T, M]` (all bf16 on one CUDA device), scores scaled by `scale`; `kv_end` is
 /// an int64 scalar on that device, the first key column no row sees (the mask must hide every

@@ -4,7 +4,8 @@
 //!
 //! [`qk_norm_rotary`] is the per-head LayerNorm + partial rotary of attention's q and k in one
 //! kernel each way; [`add3`] the residual sum `attn + mlp + x` of a block in one kernel;
-//! [`adamw_step`] a whole AdamW step over a shard of the flat buffer in one pass
+//! [`qkv_decode`] a decode step's q, k and v from the packed projection, written straight into
+//! the KV cache; [`adamw_step`] a whole AdamW step over a shard of the flat buffer in one pass
 //! (`csrc/fused_adamw.cu`). The caller keeps the unfused composition of the same ops (the
 //! reference, and what the CPU and builds without nvcc run); [`fused_available`] says which one
 //! a device gets.
@@ -26,6 +27,25 @@ mod shim {
             eps: f64,
             heads: i64,
             rotary_dim: i64,
+            out: *mut *mut c_void,
+            err: *mut c_char,
+            err_len: usize,
+        ) -> c_int;
+        #[allow(clippy::too_many_arguments)]
+        pub fn pwm_qkv_decode(
+            qkv: *mut c_void,
+            q_weight: *mut c_void,
+            q_bias: *mut c_void,
+            k_weight: *mut c_void,
+            k_bias: *mut c_void,
+            cos: *mut c_void,
+            sin: *mut c_void,
+            positions: *mut c_void,
+            eps: f64,
+            heads: i64,
+            rotary_dim: i64,
+            k_cache: *mut c_void,
+            v_cache: *mut c_void,
             out: *mut *mut c_void,
             err: *mut c_char,
             err_len: usize,
@@ -139,6 +159,57 @@ fn call(x: &Tensor, weight: &Tensor, bias: &Tensor, cos: &Tensor, sin: &Tensor, 
 #[allow(clippy::too_many_arguments)]
 fn call(_x: &Tensor, _weight: &Tensor, _bias: &Tensor, _cos: &Tensor, _sin: &Tensor, _eps: f64, _heads: i64, _rotary_dim: i64) -> Result<Tensor> {
     bail!("this build has no fused kernels (nvcc was not found or csrc/fused_qk.cu did not compile; see the build warnings)")
+}
+
+/// The inputs of [`qkv_decode`]: one layer's packed projection output and what it goes through.
+pub struct DecodeQkv<'a> {
+    /// The packed q|k|v projection `[B, T, 3 H*Dh]`, contiguous.
+    pub qkv: &'a Tensor,
+    /// The q and k LayerNorms' (weight, bias), `[Dh]` each.
+    pub q_norm: (&'a Tensor, &'a Tensor),
+    pub k_norm: (&'a Tensor, &'a Tensor),
+    pub eps: f64,
+    /// Rotary angles `[B|1, 1, T, R]`.
+    pub cos: &'a Tensor,
+    pub sin: &'a Tensor,
+    pub heads: i64,
+    pub rotary_dim: i64,
+    /// Where the step's rows go in the cache: int64 `[T]` on the device.
+    pub positions: &'a Tensor,
+    /// The layer's caches `[B, H, M, Dh]`, contiguous, written in place.
+    pub k_cache: &'a Tensor,
+    pub v_cache: &'a Tensor,
+}
+
+/// Whether [`qkv_decode`] takes a `[B, T, 3 H*Dh]` projection of `qkv`'s dtype with head dim
+/// `head_dim`: the fused kernels on its device, fp32/bf16/fp16, contiguous.
+pub fn qkv_decode_supported(qkv: &Tensor, head_dim: i64) -> bool {
+    fused_available(qkv.device()) && matches!(qkv.kind(), Kind::Float | Kind::BFloat16 | Kind::Half) && qkv.dim() == 3 && qkv.is_contiguous() && head_dim <= MAX_HEAD_DIM
+}
+
+/// A decode step's attention inputs in one kernel: returns q = rotary(LayerNorm_q(q part))
+/// `[B, H, T, Dh]`, and writes rotary(LayerNorm_k(k part)) and the v part into the caches at the
+/// step's positions (where the composition runs two qk kernels and two `index_copy_`). Forward
+/// only: call it under `no_grad`. Errors (never panics) on inputs the kernel does not take.
+pub fn qkv_decode(a: &DecodeQkv) -> Result<Tensor> {
+    if !fused_available(a.qkv.device()) {
+        bail!("fused decode q/k/v: no fused kernels for {:?} (compiled in: {})", a.qkv.device(), compiled());
+    }
+    #[cfg(pwm_fused_kernels)]
+    {
+        let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
+        let what = format!("fused decode q/k/v (qkv {:?}, heads {})", a.qkv.size(), a.heads);
+        // SAFETY: live tensor handles; the shim checks shapes, dtypes, devices and contiguity
+        // before it writes into the caches.
+        owned_result(&what, a.qkv, |out, err, len| unsafe {
+            shim::pwm_qkv_decode(
+                p(a.qkv), p(a.q_norm.0), p(a.q_norm.1), p(a.k_norm.0), p(a.k_norm.1), p(a.cos), p(a.sin), p(a.positions), a.eps, a.heads, a.rotary_dim,
+                p(a.k_cache), p(a.v_cache), out, err, len,
+            )
+        })
+    }
+    #[cfg(not(pwm_fused_kernels))]
+    unreachable!("fused_available is false without the kernels")
 }
 
 /// The scalars of one AdamW step, as `optim::AdamW::step` computes them.

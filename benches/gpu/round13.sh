@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# After round 12: the GPU tests of the fused decode q/k/v kernel (packed projection in, q out,
+# k and v written straight into the KV cache) and of a packed model's decoder steps; planning
+# and forecasting with it and with the decode kernel kept for steps of 2 rows or more (text
+# tokens back on cuDNN's SDPA), the masked SDPA everywhere (PWM_DECODE_KERNEL=0), and round
+# 10's binary in the same call when carried; planning's profile with its operators.
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/fused_ops", ".device/decode_attention", ".device/pwm-r10"]> bash benches/gpu/round13.sh
+set -uo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+source benches/gpu/capped.sh
+gpu_test decode_attention 60 12
+gpu_test fused_ops 90 12
+run 60 "$PWM" bench plan --device cuda --size paper --batch 1
+run 60 env PWM_DECODE_KERNEL=0 "$PWM" bench plan --device cuda --size paper --batch 1
+[ -x .device/pwm-r10 ] && run 60 env PWM_DECODE_KERNEL=1 .device/pwm-r10 bench plan --device cuda --size paper --batch 1
+run 45 "$PWM" bench forecast --device cuda --size paper
+run 60 "$PWM" bench plan --device cuda --size paper --batch 1 --steps 3 --profile /tmp/pwm-plan-profile
+T=/tmp/pwm-plan-profile/plan-plan.trace.json
+[ -f "$T" ] && "$PYTHON" benches/gpu/trace_ops.py "$T" --top 30 > "$OUT/trace_plan.jsonl"
+ls -la "$OUT"
