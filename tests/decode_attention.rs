@@ -80,7 +80,7 @@ fn errors(c: &Case, device: Device, seed: i64) -> (f64, f64) {
 fn the_kernel_matches_the_masked_sdpa() {
     let _serial = serial();
     let Some(device) = kernel_gpu() else { return };
-    // The kernel is opt-in (runtime::decode_attention).
+    // On whatever the environment says (it is the default; PWM_DECODE_KERNEL=0 turns it off).
     std::env::set_var("PWM_DECODE_KERNEL", "1");
     let (causal, bidir) = (ChunkAttention::Causal, ChunkAttention::Bidirectional);
     let mut bad = Vec::new();
