@@ -41,6 +41,19 @@ void write_error(char* err, size_t err_len, const std::string& what) {
   err[n] = '\0';
 }
 
+// Runs `f`, turning any C++ exception into a message in `err`: returns f's result, or `failed`.
+template <typename R, typename F>
+R catching(char* err, size_t err_len, R failed, F f) {
+  try {
+    return f();
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+  } catch (...) {
+    write_error(err, err_len, "unknown C++ exception");
+  }
+  return failed;
+}
+
 // Makes `waiter` wait for the work queued so far on `producer` (device-side, no host sync).
 void stream_wait(const c10::Stream& waiter, const c10::Stream& producer) {
   c10::Event ev(c10::DeviceType::CUDA);
@@ -59,7 +72,7 @@ typedef int (*pwm_graph_step)(void* ctx);
 // call and returns the graph (free it with pwm_cuda_graph_free), or null with a message in
 // `err` when the step failed or could not be captured (e.g. it synchronised with the host).
 void* pwm_cuda_graph_capture(int device, pwm_graph_step step, void* ctx, int warmup, char* err, size_t err_len) {
-  try {
+  return catching<void*>(err, err_len, nullptr, [&]() -> void* {
     const auto dev = static_cast<c10::DeviceIndex>(device);
     c10::DeviceGuard device_guard(c10::Device(c10::DeviceType::CUDA, dev));
     const c10::Stream previous = c10::cuda::getCurrentCUDAStream(dev).unwrap();
@@ -90,27 +103,15 @@ void* pwm_cuda_graph_capture(int device, pwm_graph_step step, void* ctx, int war
     }
     stream_wait(previous, side);
     return graph.release();
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-    return nullptr;
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception");
-    return nullptr;
-  }
+  });
 }
 
 // Replays a captured graph on the current stream. Returns 0, or -1 with a message in `err`.
 int pwm_cuda_graph_replay(void* graph, char* err, size_t err_len) {
-  try {
+  return catching(err, err_len, -1, [&] {
     static_cast<at::cuda::CUDAGraph*>(graph)->replay();
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-    return -1;
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception");
-    return -1;
-  }
+  });
 }
 
 void pwm_cuda_graph_free(void* graph) {
@@ -125,32 +126,20 @@ void pwm_cuda_graph_free(void* graph) {
 // host until the work queued before the marker has finished, not the work queued after it: a
 // decode loop reads one step's token while the next step already runs.
 void* pwm_stream_marker_record(int device, char* err, size_t err_len) {
-  try {
+  return catching<void*>(err, err_len, nullptr, [&]() -> void* {
     const auto dev = static_cast<c10::DeviceIndex>(device);
     c10::DeviceGuard device_guard(c10::Device(c10::DeviceType::CUDA, dev));
     auto ev = std::make_unique<c10::Event>(c10::DeviceType::CUDA);
     ev->record(c10::cuda::getCurrentCUDAStream(dev).unwrap());
     return ev.release();
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-    return nullptr;
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception");
-    return nullptr;
-  }
+  });
 }
 
 int pwm_stream_marker_wait(void* marker, char* err, size_t err_len) {
-  try {
+  return catching(err, err_len, -1, [&] {
     static_cast<c10::Event*>(marker)->synchronize();
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-    return -1;
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception");
-    return -1;
-  }
+  });
 }
 
 void pwm_stream_marker_free(void* marker) {
