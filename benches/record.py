@@ -124,7 +124,9 @@ def kind(d):
                  # PWM_DECODE_KERNEL=1; later ones run the split-key kernel by default, record
                  # it as `decode_kernel`, and take PWM_DECODE_KERNEL=0 for the masked SDPA
                  ("decode-kernel", "decode_kernel" not in d and "PWM_DECODE_KERNEL=1" in args),
-                 ("decode-sdpa", d.get("decode_kernel") is False and bool(d.get("fused_kernels")))]
+                 ("decode-sdpa", d.get("decode_kernel") is False and bool(d.get("fused_kernels"))),
+                 # the fused decode q/k/v kernel, opt-in (PWM_DECODE_QKV=1) until measured
+                 ("decode-qkv", d.get("decode_qkv") is True)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
     flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),

@@ -120,6 +120,8 @@ fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
     let phi = Phi::new(&vs.root(), &cfg).unwrap();
     vs.bfloat16();
     if packed {
+        // The fused decode q/k/v kernel is opt-in until this test has passed on a card.
+        std::env::set_var("PWM_DECODE_QKV", "1");
         phi.pack_qkv().unwrap();
         assert!(phi.qkv_packed());
     }
@@ -134,6 +136,7 @@ fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
         out.push(d.step_embeds(x, attn).unwrap().to_kind(Kind::Float));
     }
     std::env::remove_var("PWM_DECODE_KERNEL");
+    std::env::remove_var("PWM_DECODE_QKV");
     out
 }
 

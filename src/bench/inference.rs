@@ -98,6 +98,7 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
             "cuda_graphs": decoder.uses_graphs(),
             "qkv_packed": decoder.model().qkv_packed(),
             "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
+            "decode_qkv": crate::runtime::fused_ops::qkv_decode_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
     });
     emit("forecast", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
     if calls.0 != 1 || calls.1 != FORECAST_FRAMES {
@@ -192,6 +193,7 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         "cuda_graphs": decoder.uses_graphs(),
         "qkv_packed": decoder.model().qkv_packed(),
         "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
+        "decode_qkv": crate::runtime::fused_ops::qkv_decode_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
         "phases_ms": phases,
     });
     emit("plan", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));

@@ -125,13 +125,14 @@ impl Attention {
         }
     }
 
-    /// A fixed-shape decode step with packed projections, qk-LayerNorm and the fused kernels:
+    /// A fixed-shape decode step with packed projections, qk-LayerNorm and the fused kernels
+    /// (opt-in for now, [`fused_ops::qkv_decode_enabled`]):
     /// the packed GEMM, then one kernel for q and for the chunk's keys and values written into
     /// the cache (`fused_ops::qkv_decode`). Returns q, the layer's whole key and value buffers
     /// and the step's end column, or `None` where the composition runs instead.
     fn fused_decode_step(&self, h_BLD: &Tensor, angles: &RotaryAngles, cache: &KvCache) -> Result<Option<(Tensor, Tensor, Tensor, Tensor)>> {
         let (Some((qn, kn)), Some(end)) = (&self.qk_norm, cache.fixed_step_end()) else { return Ok(None) };
-        let Some((w, b)) = self.packed_qkv().filter(|_| self.fused) else { return Ok(None) };
+        let Some((w, b)) = self.packed_qkv().filter(|_| self.fused && fused_ops::qkv_decode_enabled()) else { return Ok(None) };
         let Some((pos_T, k_cache, v_cache)) = cache.fixed_step_slots(self.layer) else { return Ok(None) };
         if angles.cos.kind() != h_BLD.kind() || !fused_ops::fused_available(h_BLD.device()) || !k_cache.is_contiguous() || !v_cache.is_contiguous() {
             return Ok(None);

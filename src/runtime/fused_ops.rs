@@ -181,6 +181,14 @@ pub struct DecodeQkv<'a> {
     pub v_cache: &'a Tensor,
 }
 
+/// Whether decode steps use [`qkv_decode`]: opt-in with `PWM_DECODE_QKV=1` until its GPU tests
+/// (`tests/fused_ops.rs`, `tests/decode_attention.rs`) have run on a card: it was written in a
+/// session whose device time ran out first. `benches/gpu/round13.sh` runs them, then planning
+/// and forecasting with and without it.
+pub fn qkv_decode_enabled() -> bool {
+    std::env::var("PWM_DECODE_QKV").is_ok_and(|v| v == "1")
+}
+
 /// Whether [`qkv_decode`] takes a `[B, T, 3 H*Dh]` projection of `qkv`'s dtype with head dim
 /// `head_dim`: the fused kernels on its device, fp32/bf16/fp16, contiguous.
 pub fn qkv_decode_supported(qkv: &Tensor, head_dim: i64) -> bool {
