@@ -112,10 +112,17 @@ impl Attention {
         Ok(())
     }
 
+    /// [`Self::packed_qkv`] where no gradient is being recorded: the stacked view would route
+    /// every gradient to the q variable alone, so with autograd on (grad mode and trainable
+    /// weights: the view then requires grad) the three GEMMs run.
+    fn packed_for_inference(&self) -> Option<(Tensor, Tensor)> {
+        self.packed_qkv().filter(|(w, b)| !w.requires_grad() && !b.requires_grad())
+    }
+
     /// The q, k, v projections of `h_BLD`, `[B, L, D]` each: one GEMM where the weights are
-    /// packed (strided views of its `[B, L, 3D]` output), else three.
+    /// packed and no gradient is recorded (strided views of its `[B, L, 3D]` output), else three.
     fn project_qkv(&self, h_BLD: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        match self.packed_qkv() {
+        match self.packed_for_inference() {
             Some((w, b)) => {
                 let qkv = h_BLD.f_linear(&w, Some(&b))?;
                 let d = self.q_proj.weight.size()[0];
@@ -132,7 +139,7 @@ impl Attention {
     /// and the step's end column, or `None` where the composition runs instead.
     fn fused_decode_step(&self, h_BLD: &Tensor, angles: &RotaryAngles, cache: &KvCache) -> Result<Option<(Tensor, Tensor, Tensor, Tensor)>> {
         let (Some((qn, kn)), Some(end)) = (&self.qk_norm, cache.fixed_step_end()) else { return Ok(None) };
-        let Some((w, b)) = self.packed_qkv().filter(|_| self.fused && fused_ops::qkv_decode_enabled()) else { return Ok(None) };
+        let Some((w, b)) = self.packed_for_inference().filter(|_| self.fused && fused_ops::qkv_decode_enabled()) else { return Ok(None) };
         let Some((pos_T, k_cache, v_cache)) = cache.fixed_step_slots(self.layer) else { return Ok(None) };
         if angles.cos.kind() != h_BLD.kind() || !fused_ops::fused_available(h_BLD.device()) || !k_cache.is_contiguous() || !v_cache.is_contiguous() {
             return Ok(None);

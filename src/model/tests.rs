@@ -120,8 +120,14 @@ fn packed_qkv_projections_give_the_same_model_and_refuse_a_flat_buffer() {
     let w = &vs.variables()["model.layers.1.self_attn.k_proj.weight"];
     let q = &vs.variables()["model.layers.1.self_attn.q_proj.weight"];
     assert_eq!(w.data_ptr() as usize, q.data_ptr() as usize + (q.numel() * 4));
-    let packed = m.forward(&ids, None).unwrap();
+    // Inference (no gradient recorded) takes the one GEMM.
+    let packed = tch::no_grad(|| m.forward(&ids, None)).unwrap();
     assert!(max_rel(&packed, &before) < 1e-5, "one q|k|v GEMM must compute the three projections");
+    // With autograd on the three GEMMs run, so every projection gets its own gradient.
+    let k = &vs.variables()["model.layers.0.self_attn.k_proj.weight"];
+    let loss = m.forward(&ids, None).unwrap().square().sum(Kind::Float);
+    let g = Tensor::run_backward(&[&loss], &[k], false, false);
+    assert!(g[0].abs().sum(Kind::Float).double_value(&[]) > 0.0, "k_proj must get a gradient");
     // Writing the packed buffer through a variable changes the model (no stale copy).
     tch::no_grad(|| {
         let _ = w.shallow_clone().fill_(0.0);
