@@ -119,10 +119,10 @@ impl Attention {
         self.packed_qkv().filter(|(w, b)| !w.requires_grad() && !b.requires_grad())
     }
 
-    /// The q, k, v projections of `h_BLD`, `[B, L, D]` each: one GEMM where the weights are
-    /// packed and no gradient is recorded (strided views of its `[B, L, 3D]` output), else three.
-    fn project_qkv(&self, h_BLD: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        match self.packed_for_inference() {
+    /// The q, k, v projections of `h_BLD`, `[B, L, D]` each: one GEMM with the `packed` weights
+    /// ([`Self::packed_for_inference`]; strided views of its `[B, L, 3D]` output), else three.
+    fn project_qkv(&self, h_BLD: &Tensor, packed: Option<(Tensor, Tensor)>) -> Result<(Tensor, Tensor, Tensor)> {
+        match packed {
             Some((w, b)) => {
                 let qkv = h_BLD.f_linear(&w, Some(&b))?;
                 let d = self.q_proj.weight.size()[0];
@@ -137,14 +137,14 @@ impl Attention {
     /// the packed GEMM, then one kernel for q and for the chunk's keys and values written into
     /// the cache (`fused_ops::qkv_decode`). Returns q, the layer's whole key and value buffers
     /// and the step's end column, or `None` where the composition runs instead.
-    fn fused_decode_step(&self, h_BLD: &Tensor, angles: &RotaryAngles, cache: &KvCache) -> Result<Option<(Tensor, Tensor, Tensor, Tensor)>> {
+    fn fused_decode_step(&self, h_BLD: &Tensor, angles: &RotaryAngles, cache: &KvCache, packed: Option<&(Tensor, Tensor)>) -> Result<Option<(Tensor, Tensor, Tensor, Tensor)>> {
         let (Some((qn, kn)), Some(end)) = (&self.qk_norm, cache.fixed_step_end()) else { return Ok(None) };
-        let Some((w, b)) = self.packed_for_inference().filter(|_| self.fused && fused_ops::qkv_decode_enabled()) else { return Ok(None) };
+        let Some((w, b)) = packed.filter(|_| self.fused && fused_ops::qkv_decode_enabled()) else { return Ok(None) };
         let Some((pos_T, k_cache, v_cache)) = cache.fixed_step_slots(self.layer) else { return Ok(None) };
         if angles.cos.kind() != h_BLD.kind() || !fused_ops::fused_available(h_BLD.device()) || !k_cache.is_contiguous() || !v_cache.is_contiguous() {
             return Ok(None);
         }
-        let qkv = h_BLD.f_linear(&w, Some(&b))?;
+        let qkv = h_BLD.f_linear(w, Some(b))?;
         if !fused_ops::qkv_decode_supported(&qkv, self.head_dim) {
             return Ok(None);
         }
@@ -178,14 +178,15 @@ impl Attention {
     /// when there is no cache (a cached step always takes the mask).
     pub fn forward(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         let cached = cache.is_some();
+        let packed = self.packed_for_inference();
         let fused_step = match cache.as_deref() {
-            Some(c) => self.fused_decode_step(h_BLD, angles, c)?,
+            Some(c) => self.fused_decode_step(h_BLD, angles, c, packed.as_ref())?,
             None => None,
         };
         let (q_BHLDh, keys, values, prefix, fixed_end) = match fused_step {
             Some((q, k, v, end)) => (q, k, v, None, Some(end)),
             None => {
-                let (q_BLD, k_BLD, v_BLD) = self.project_qkv(h_BLD)?;
+                let (q_BLD, k_BLD, v_BLD) = self.project_qkv(h_BLD, packed)?;
                 let v = self.split(&v_BLD)?;
                 let (q_BHLDh, k_BHLDh) = match &self.qk_norm {
                     Some((qn, kn)) => (

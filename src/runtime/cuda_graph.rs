@@ -43,6 +43,16 @@ fn message(buf: &[u8]) -> String {
     String::from_utf8_lossy(&buf[..end]).into_owned()
 }
 
+/// Runs a shim entry point that returns 0 or a status with a message in its `err` buffer.
+#[cfg(pwm_cuda_graphs)]
+fn status(what: &str, call: impl FnOnce(*mut std::ffi::c_char, usize) -> std::ffi::c_int) -> Result<()> {
+    let mut err = vec![0u8; 512];
+    if call(err.as_mut_ptr() as *mut _, err.len()) != 0 {
+        bail!("{what} failed: {}", message(&err));
+    }
+    Ok(())
+}
+
 /// What the trampoline hands the shim: the closure and where its error goes.
 #[cfg(pwm_cuda_graphs)]
 struct StepCtx<'a> {
@@ -105,13 +115,8 @@ impl CudaGraph {
     /// Launches the captured work on the current stream.
     #[cfg(pwm_cuda_graphs)]
     pub fn replay(&self) -> Result<()> {
-        let mut err = vec![0u8; 512];
         // SAFETY: `raw` is a live graph from `capture`; the shim catches C++ exceptions.
-        let rc = unsafe { shim::pwm_cuda_graph_replay(self.raw.as_ptr(), err.as_mut_ptr() as *mut _, err.len()) };
-        if rc != 0 {
-            bail!("CUDA graph replay failed: {}", message(&err));
-        }
-        Ok(())
+        status("CUDA graph replay", |err, len| unsafe { shim::pwm_cuda_graph_replay(self.raw.as_ptr(), err, len) })
     }
 
     #[cfg(not(pwm_cuda_graphs))]
@@ -158,12 +163,8 @@ impl StreamMarker {
     /// Blocks until the work queued before the marker has finished.
     #[cfg(pwm_cuda_graphs)]
     pub fn wait(&self) -> Result<()> {
-        let mut err = vec![0u8; 512];
         // SAFETY: `raw` is a live event from `record`; the shim catches C++ exceptions.
-        if unsafe { shim::pwm_stream_marker_wait(self.raw.as_ptr(), err.as_mut_ptr() as *mut _, err.len()) } != 0 {
-            bail!("waiting for a CUDA stream marker failed: {}", message(&err));
-        }
-        Ok(())
+        status("waiting for a CUDA stream marker", |err, len| unsafe { shim::pwm_stream_marker_wait(self.raw.as_ptr(), err, len) })
     }
 
     #[cfg(not(pwm_cuda_graphs))]
