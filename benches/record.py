@@ -126,7 +126,10 @@ def kind(d):
                  ("decode-kernel", "decode_kernel" not in d and "PWM_DECODE_KERNEL=1" in args),
                  ("decode-sdpa", d.get("decode_kernel") is False and bool(d.get("fused_kernels"))),
                  # the fused decode q/k/v kernel, opt-in (PWM_DECODE_QKV=1) until measured
-                 ("decode-qkv", d.get("decode_qkv") is True)]
+                 ("decode-qkv", d.get("decode_qkv") is True),
+                 # binaries from 2026-12-24 on run q|k|v|fc1 as one GEMM; PWM_PACK_MLP=0 keeps
+                 # fc1 apart (lines before them have no `mlp_packed`)
+                 ("mlp-apart", d.get("mlp_packed") is False and d.get("qkv_packed") is True)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
     flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),

@@ -301,7 +301,8 @@ int pwm_qk_norm_rotary(void* x, void* weight, void* bias, void* cos, void* sin, 
 }
 
 // A decode step's q, k, v (csrc/fused_qk.h `qkv_decode`, no autograd: decoding runs under
-// no_grad): `qkv` [B, T, 3 H*Dh] the packed projection, the q and k LayerNorms' weight and bias
+// no_grad): `qkv` [B, T, 3 H*Dh] the packed projection (width contiguous, rows evenly spaced:
+// contiguous, or the leading columns of a block's q|k|v|fc1 GEMM), the q and k LayerNorms' weight and bias
 // [Dh], `cos` / `sin` [B or 1, 1, T, R], `positions` int64 [T], and the layer's caches `k_cache`,
 // `v_cache` [B, H, M, Dh] (contiguous), written in place at the positions. On success `*out` is
 // a new `at::Tensor*`: q [B, H, T, Dh]. Returns 0, or -1 with a message in `err`.
@@ -313,8 +314,9 @@ int pwm_qkv_decode(void* qkv_in, void* qw, void* qb, void* kw, void* kb, void* c
     const at::Tensor& pos = *static_cast<at::Tensor*>(pos_in);
     at::Tensor& k_cache = *static_cast<at::Tensor*>(k_cache_in);
     at::Tensor& v_cache = *static_cast<at::Tensor*>(v_cache_in);
-    require(qkv.is_cuda() && qkv.dim() == 3 && qkv.is_contiguous() && qkv.size(2) % 3 == 0,
-            "qkv must be a contiguous CUDA tensor [B, T, 3 H*Dh]");
+    require(qkv.is_cuda() && qkv.dim() == 3 && qkv.size(2) % 3 == 0 && qkv.stride(2) == 1 && qkv.stride(1) >= qkv.size(2) &&
+                (qkv.size(0) == 1 || qkv.stride(0) == qkv.size(1) * qkv.stride(1)),
+            "qkv must be a CUDA tensor [B, T, 3 H*Dh] with its width contiguous and its rows evenly spaced");
     require(!at::GradMode::is_enabled() || !qkv.requires_grad(), "the fused decode q/k/v op has no backward: run it under no_grad");
     const int64_t B = qkv.size(0), T = qkv.size(1), width = qkv.size(2) / 3;
     // The q part's view, for the checks and the shape the qk kernels share.
@@ -326,7 +328,7 @@ int pwm_qkv_decode(void* qkv_in, void* qw, void* qb, void* kw, void* kb, void* c
     const at::Tensor cos = static_cast<at::Tensor*>(cos_in)->contiguous(), sin = static_cast<at::Tensor*>(sin_in)->contiguous();
     pwm_fused::QkShape s = shape_of(q_part, qwt, qbt, cos, sin, heads, rotary_dim);
     shape_of(q_part, kwt, kbt, cos, sin, heads, rotary_dim);
-    s.x_row_stride = 3 * width;
+    s.x_row_stride = qkv.stride(1);
     for (const at::Tensor* c : {&k_cache, &v_cache}) {
       require(c->device() == qkv.device() && c->scalar_type() == qkv.scalar_type() && c->is_contiguous() && c->dim() == 4 &&
                   c->size(0) == B && c->size(1) == heads && c->size(3) == s.head_dim,

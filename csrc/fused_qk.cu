@@ -317,7 +317,7 @@ const char* qkv_decode(int dtype, const QkShape& s, int64_t capacity, const void
                        const void* q_bias, const void* k_weight, const void* k_bias, const void* cos, const void* sin,
                        const int64_t* positions, float eps, void* q_out, void* k_cache, void* v_cache, void* stream) {
   if (const char* e = check(s)) return e;
-  if (s.x_row_stride != 3 * s.heads * s.head_dim) return "qkv must be [B, T, 3 H*Dh] contiguous";
+  if (s.x_row_stride < 3 * s.heads * s.head_dim) return "qkv's rows must not overlap (row stride >= 3 H*Dh)";
   if (capacity < s.seq) return "the cache must hold at least the step's rows";
   if (s.rows == 0) return nullptr;
   if (forward_blocks(s) > 0x7fffffff) return "too many rows for one launch";

@@ -34,8 +34,8 @@ const char* qk_norm_rotary_forward(int dtype, const QkShape& s, const void* x, c
                                    const void* cos, const void* sin, float eps, void* out, float* mean, float* rstd,
                                    void* stream);
 
-// A decode step's q, k, v from the packed projection qkv [B, T, 3 H*Dh] (contiguous;
-// s.x_row_stride = 3 H*Dh): q = rotary(LayerNorm_q(q part)) into q_out [B, H, T, Dh]; and
+// A decode step's q, k, v from the packed projection qkv [B, T, 3 H*Dh] (rows s.x_row_stride
+// >= 3 H*Dh apart): q = rotary(LayerNorm_q(q part)) into q_out [B, H, T, Dh]; and
 // rotary(LayerNorm_k(k part)) and the v part into the contiguous caches [B, H, capacity, Dh] at
 // positions[t] (int64 [T] on the device). No statistics are saved: inference only.
 const char* qkv_decode(int dtype, const QkShape& s, int64_t capacity, const void* qkv, const void* q_weight,

@@ -34,12 +34,14 @@ fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
 /// The fused decode q/k/v op against the composition it replaces (two qk kernels' maths via
 /// `qk_norm::composed`, then `index_copy_` of k and v into the caches): q, and both whole caches
 /// (the step's positions written, every other column untouched).
-fn decode_qkv_errors(device: Device, kind: Kind, (b, t, h, dh, r, m, at): (i64, i64, i64, i64, i64, i64, i64)) -> (f64, f64, f64, bool) {
+/// `fc1_width` > 0: q|k|v are the leading columns of a wider packed projection (a block's
+/// q|k|v|fc1 GEMM), read at that row stride in place.
+fn decode_qkv_errors(device: Device, kind: Kind, (b, t, h, dh, r, m, at): (i64, i64, i64, i64, i64, i64, i64), fc1_width: i64) -> (f64, f64, f64, bool) {
     use pwm::model::{qk_norm, rotary};
     tch::manual_seed(21);
     let opts = (Kind::Float, device);
     let d = h * dh;
-    let qkv = (Tensor::randn([b, t, 3 * d], opts) * 1.5 + 0.3).to_kind(kind);
+    let qkv = (Tensor::randn([b, t, 3 * d + fc1_width], opts) * 1.5 + 0.3).to_kind(kind).narrow(2, 0, 3 * d);
     let norm = |s: f64| ((Tensor::randn([dh], opts) * 0.5 + s).to_kind(kind), (Tensor::randn([dh], opts) * 0.2).to_kind(kind));
     let (qn, kn) = (norm(1.0), norm(0.8));
     let pos = Tensor::arange(t, (Kind::Int64, device)) + at;
@@ -82,11 +84,11 @@ fn the_fused_decode_qkv_matches_the_composition() {
     let mut bad = Vec::new();
     // (B, T, H, Dh, R, cache M, first position): a text token, a paper-size frame, a batch of two.
     for shape in [(1, 1, 32, 64, 32, 1651, 1300), (1, 30, 32, 64, 32, 1651, 1010), (2, 7, 4, 16, 8, 40, 30)] {
-        for kind in [Kind::Float, Kind::BFloat16] {
-            let (q, k, v, v_exact) = decode_qkv_errors(device, kind, shape);
-            eprintln!("decode qkv {shape:?} {kind:?}: q {q:.2e}, k cache {k:.2e}, v cache {v:.2e} (exact {v_exact})");
+        for (kind, fc1_width) in [(Kind::Float, 0), (Kind::BFloat16, 0), (Kind::BFloat16, 4 * shape.2 * shape.3)] {
+            let (q, k, v, v_exact) = decode_qkv_errors(device, kind, shape, fc1_width);
+            eprintln!("decode qkv {shape:?} {kind:?} fc1 {fc1_width}: q {q:.2e}, k cache {k:.2e}, v cache {v:.2e} (exact {v_exact})");
             if q.max(k) > tolerance(kind) || !v_exact {
-                bad.push(format!("{shape:?} {kind:?}: q {q:e}, k {k:e}, v exact {v_exact}"));
+                bad.push(format!("{shape:?} {kind:?} fc1 {fc1_width}: q {q:e}, k {k:e}, v exact {v_exact}"));
             }
         }
     }

@@ -27,7 +27,7 @@ pub struct QkCase {
     /// cos / sin `[B, 1, L, R]` (per-sample positions) instead of `[1, 1, L, R]`.
     pub per_sample_angles: bool,
     /// x is the middle third of a `[B, L, 3 H*Dh]` tensor (the k columns of a packed q|k|v
-    /// projection, `Attention::pack_qkv`): rows 3 H*Dh apart, read in place by the kernel.
+    /// projection, `model::packing`): rows 3 H*Dh apart, read in place by the kernel.
     pub strided_x: bool,
     pub kind: Kind,
 }

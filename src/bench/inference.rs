@@ -52,7 +52,7 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
     let history = random_clip(&mut rng, &layout, &seq, frames);
     let vs = var_store(ctx);
     let model = Phi::new(&vs.root(), &cfg)?;
-    model.pack_qkv()?;
+    model.pack_for_inference()?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     let (params, matmul_params) = param_counts(&named);
     let prefix_len = seq.sequence_len(frames) as i64;
@@ -97,6 +97,7 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
             "sampling": "greedy",
             "cuda_graphs": decoder.uses_graphs(),
             "qkv_packed": decoder.model().qkv_packed(),
+            "mlp_packed": decoder.model().inputs_packed() && crate::model::block::mlp_packing_enabled(),
             "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
             "decode_qkv": crate::runtime::fused_ops::qkv_decode_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
     });
@@ -119,7 +120,7 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
     let pb = collate_examples(std::slice::from_ref(&ex), &layout, 2, ctx.device)?;
     let vs = var_store(ctx);
     let model = planner_model(&vs, &cfg, ctx.size, &nl, &layout)?;
-    model.phi.pack_qkv()?;
+    model.phi.pack_for_inference()?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     let (params, matmul_params) = param_counts(&named);
     // Fixed work: greedy decoding never picks eot, so the answer is always ANSWER_TOKENS long.
@@ -192,6 +193,7 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         "weights": "random (seeded); eot suppressed for a fixed-length answer",
         "cuda_graphs": decoder.uses_graphs(),
         "qkv_packed": decoder.model().qkv_packed(),
+        "mlp_packed": decoder.model().inputs_packed() && crate::model::block::mlp_packing_enabled(),
         "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
         "decode_qkv": crate::runtime::fused_ops::qkv_decode_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
         "phases_ms": phases,

@@ -4,11 +4,10 @@
 //! With qk-LayerNorm, the norm and the rotary of q and k go through `qk_norm` (one fused kernel
 //! on CUDA where `model.fused_kernels` is on).
 //!
-//! For inference, [`Attention::pack_qkv`] moves the three projection weights side by side in
-//! one buffer, so q, k and v come out of one GEMM (`[3D, D]`): at batch 1 a decode step reads
-//! each weight once either way, and one launch over 25 MB streams at a higher bandwidth than
-//! three over 8 MB. The packed path is taken only while the variables still sit that way
-//! ([`Attention::packed_qkv`]), so anything that re-points them (an optimizer's flat buffer)
+//! For inference, the block packs the q, k and v projection weights side by side in one buffer
+//! (`model::packing`, with the MLP's fc1 after them), so q, k and v come out of one GEMM: the
+//! packed path is taken only while the variables still sit that way ([`Attention::packed_qkv`])
+//! and no gradient is recorded, so anything that re-points them (an optimizer's flat buffer)
 //! simply returns the layer to three GEMMs.
 //!
 //! Scores go through `Tensor::scaled_dot_product_attention`; its CPU and CUDA kernels keep the
@@ -25,6 +24,7 @@ use crate::model::config::PhiConfig;
 use crate::model::kv_cache::KvCache;
 use crate::model::prefix::PrefixIndex;
 use crate::model::layers::{LayerNorm, Linear};
+use crate::model::packing;
 use crate::model::qk_norm;
 use crate::runtime::{decode_attention, fused_ops};
 use crate::model::rotary::{self, RotaryAngles};
@@ -73,83 +73,45 @@ impl Attention {
         })
     }
 
+    /// The q, k and v projections, in packing order (`DecoderLayer::pack_for_inference` stacks
+    /// them with the MLP's fc1, which reads the same input).
+    pub fn input_projections(&self) -> [&Linear; 3] {
+        [&self.q_proj, &self.k_proj, &self.v_proj]
+    }
+
     /// The q|k|v weight `[3D, D]` and bias `[3D]` as views of one buffer each, where the three
-    /// projections' variables lie back to back in memory (as [`Self::pack_qkv`] leaves them).
+    /// projections' variables lie back to back in memory (as packing leaves them).
     pub fn packed_qkv(&self) -> Option<(Tensor, Tensor)> {
-        let lins = [&self.q_proj, &self.k_proj, &self.v_proj];
-        let w = back_to_back(&lins.map(|l| &l.weight))?;
-        let b = back_to_back(&lins.map(|l| &l.bias))?;
-        Some((w, b))
+        let lins = self.input_projections();
+        Some((packing::stacked(&lins.map(|l| &l.weight))?, packing::stacked(&lins.map(|l| &l.bias))?))
     }
 
-    /// Re-points the q, k and v projection variables into one weight and one bias buffer
-    /// (values unchanged), for inference. Refuses variables that are views into a larger
-    /// buffer, such as an optimizer's flat parameter buffer: moving them out would leave the
-    /// optimizer updating a copy.
-    pub fn pack_qkv(&self) -> Result<()> {
-        if self.packed_qkv().is_some() {
-            return Ok(());
-        }
-        let lins = [&self.q_proj, &self.k_proj, &self.v_proj];
-        for (name, l) in ["q_proj", "k_proj", "v_proj"].iter().zip(lins) {
-            if !spans_its_storage(&l.weight) || !spans_its_storage(&l.bias) {
-                bail!("attention layer {}: {name} is a view into a larger buffer (an optimizer's flat buffer?); pack q/k/v only on an inference model", self.layer);
-            }
-        }
-        tch::no_grad(|| -> Result<()> {
-            let w = Tensor::f_cat(&lins.map(|l| &l.weight), 0)?;
-            let b = Tensor::f_cat(&lins.map(|l| &l.bias), 0)?;
-            let (rows, n) = (self.q_proj.weight.size()[0], self.q_proj.bias.size()[0]);
-            for (i, l) in lins.iter().enumerate() {
-                l.weight.shallow_clone().set_data(&w.f_narrow(0, i as i64 * rows, rows)?);
-                l.bias.shallow_clone().set_data(&b.f_narrow(0, i as i64 * n, n)?);
-            }
-            Ok(())
-        })?;
-        if self.packed_qkv().is_none() {
-            bail!("attention layer {}: q/k/v packing did not take", self.layer);
-        }
-        Ok(())
-    }
-
-    /// [`Self::packed_qkv`] where no gradient is being recorded: the stacked view would route
-    /// every gradient to the q variable alone, so with autograd on (grad mode and trainable
-    /// weights: the view then requires grad) the three GEMMs run.
-    fn packed_for_inference(&self) -> Option<(Tensor, Tensor)> {
-        self.packed_qkv().filter(|(w, b)| !w.requires_grad() && !b.requires_grad())
-    }
-
-    /// The q, k, v projections of `h_BLD`, `[B, L, D]` each: one GEMM with the `packed` weights
-    /// ([`Self::packed_for_inference`]; strided views of its `[B, L, 3D]` output), else three.
-    fn project_qkv(&self, h_BLD: &Tensor, packed: Option<(Tensor, Tensor)>) -> Result<(Tensor, Tensor, Tensor)> {
-        match packed {
-            Some((w, b)) => {
-                let qkv = h_BLD.f_linear(&w, Some(&b))?;
-                let d = self.q_proj.weight.size()[0];
-                Ok((qkv.f_narrow(2, 0, d)?, qkv.f_narrow(2, d, d)?, qkv.f_narrow(2, 2 * d, d)?))
-            }
-            None => Ok((self.q_proj.forward(h_BLD)?, self.k_proj.forward(h_BLD)?, self.v_proj.forward(h_BLD)?)),
+    /// The projections of `h_BLD`: one q|k|v GEMM with packed weights where no gradient is
+    /// being recorded (the stacked view would route every gradient to the q variable alone, so
+    /// with autograd on, the three GEMMs run), else three.
+    pub fn project(&self, h_BLD: &Tensor) -> Result<Projection> {
+        match self.packed_qkv().filter(|(w, b)| !w.requires_grad() && !b.requires_grad()) {
+            Some((w, b)) => Ok(Projection::Packed(h_BLD.f_linear(&w, Some(&b))?)),
+            None => Ok(Projection::Separate(self.q_proj.forward(h_BLD)?, self.k_proj.forward(h_BLD)?, self.v_proj.forward(h_BLD)?)),
         }
     }
 
-    /// A fixed-shape decode step with packed projections, qk-LayerNorm and the fused kernels
-    /// (opt-in for now, [`fused_ops::qkv_decode_enabled`]):
-    /// the packed GEMM, then one kernel for q and for the chunk's keys and values written into
-    /// the cache (`fused_ops::qkv_decode`). Returns q, the layer's whole key and value buffers
-    /// and the step's end column, or `None` where the composition runs instead.
-    fn fused_decode_step(&self, h_BLD: &Tensor, angles: &RotaryAngles, cache: &KvCache, packed: Option<&(Tensor, Tensor)>) -> Result<Option<(Tensor, Tensor, Tensor, Tensor)>> {
+    /// A fixed-shape decode step with a packed projection `qkv_BL3D`, qk-LayerNorm and the
+    /// fused kernels (opt-in for now, [`fused_ops::qkv_decode_enabled`]): one kernel for q and
+    /// for the chunk's keys and values written into the cache (`fused_ops::qkv_decode`).
+    /// Returns q, the layer's whole key and value buffers and the step's end column, or `None`
+    /// where the composition runs instead.
+    fn fused_decode_step(&self, qkv_BL3D: &Tensor, angles: &RotaryAngles, cache: &KvCache) -> Result<Option<(Tensor, Tensor, Tensor, Tensor)>> {
         let (Some((qn, kn)), Some(end)) = (&self.qk_norm, cache.fixed_step_end()) else { return Ok(None) };
-        let Some((w, b)) = packed.filter(|_| self.fused && fused_ops::qkv_decode_enabled()) else { return Ok(None) };
-        let Some((pos_T, k_cache, v_cache)) = cache.fixed_step_slots(self.layer) else { return Ok(None) };
-        if angles.cos.kind() != h_BLD.kind() || !fused_ops::fused_available(h_BLD.device()) || !k_cache.is_contiguous() || !v_cache.is_contiguous() {
+        if !self.fused || !fused_ops::qkv_decode_enabled() {
             return Ok(None);
         }
-        let qkv = h_BLD.f_linear(w, Some(b))?;
-        if !fused_ops::qkv_decode_supported(&qkv, self.head_dim) {
+        let Some((pos_T, k_cache, v_cache)) = cache.fixed_step_slots(self.layer) else { return Ok(None) };
+        if angles.cos.kind() != qkv_BL3D.kind() || !k_cache.is_contiguous() || !v_cache.is_contiguous() || !fused_ops::qkv_decode_supported(qkv_BL3D, self.head_dim) {
             return Ok(None);
         }
         let q = fused_ops::qkv_decode(&fused_ops::DecodeQkv {
-            qkv: &qkv,
+            qkv: qkv_BL3D,
             q_norm: (&qn.weight, &qn.bias),
             k_norm: (&kn.weight, &kn.bias),
             eps: qn.eps(),
@@ -177,16 +139,22 @@ impl Attention {
     /// and values are appended to it. `prefix`: the batch's spans, used instead of the mask
     /// when there is no cache (a cached step always takes the mask).
     pub fn forward(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
+        self.attend(self.project(h_BLD)?, angles, mask, prefix, cache)
+    }
+
+    /// [`Self::forward`] from the input's projections ([`Self::project`], or the q|k|v columns
+    /// of a block's packed input GEMM).
+    pub fn attend(&self, projection: Projection, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         let cached = cache.is_some();
-        let packed = self.packed_for_inference();
-        let fused_step = match cache.as_deref() {
-            Some(c) => self.fused_decode_step(h_BLD, angles, c, packed.as_ref())?,
-            None => None,
+        let (batch, len) = projection.batch_and_len();
+        let fused_step = match (&projection, cache.as_deref()) {
+            (Projection::Packed(qkv), Some(c)) => self.fused_decode_step(qkv, angles, c)?,
+            _ => None,
         };
         let (q_BHLDh, keys, values, prefix, fixed_end) = match fused_step {
             Some((q, k, v, end)) => (q, k, v, None, Some(end)),
             None => {
-                let (q_BLD, k_BLD, v_BLD) = self.project_qkv(h_BLD, packed)?;
+                let (q_BLD, k_BLD, v_BLD) = projection.into_parts(self.heads * self.head_dim)?;
                 let v = self.split(&v_BLD)?;
                 let (q_BHLDh, k_BHLDh) = match &self.qk_norm {
                     Some((qn, kn)) => (
@@ -223,43 +191,33 @@ impl Attention {
             }
             _ => Tensor::f_scaled_dot_product_attention(&q_BHLDh, &keys, &values, mask, 0.0, is_causal, None, false)?,
         };
-        let s = h_BLD.size();
-        let o_BLD = o_BHLDh.f_transpose(1, 2)?.f_reshape([s[0], s[1], s[2]])?;
+        let o_BLD = o_BHLDh.f_transpose(1, 2)?.f_reshape([batch, len, self.heads * self.head_dim])?;
         self.dense.forward(&o_BLD)
     }
 }
 
-/// One tensor viewing `parts` stacked along dim 0, when they are contiguous, of one kind, device
-/// and trailing shape, and each starts where the previous one ends in the same storage.
-fn back_to_back(parts: &[&Tensor; 3]) -> Option<Tensor> {
-    let first = parts[0];
-    let (size, kind, device) = (first.size(), first.kind(), first.device());
-    let bytes = first.numel() * kind.elt_size_in_bytes();
-    for (i, t) in parts.iter().enumerate() {
-        if !t.is_contiguous() || t.size() != size || t.kind() != kind || t.device() != device {
-            return None;
-        }
-        if t.data_ptr() as usize != first.data_ptr() as usize + i * bytes {
-            return None;
-        }
-    }
-    // Adjacent addresses may still be three allocations of one caching-allocator segment: the
-    // view below then runs past the first one's storage, which `as_strided` refuses (None).
-    let mut stacked = size.clone();
-    stacked[0] *= 3;
-    let mut strides = first.stride();
-    if strides.is_empty() {
-        return None;
-    }
-    strides[0] = size[1..].iter().product::<i64>().max(1);
-    first.f_as_strided(stacked, strides, None).ok()
+/// A block input's q, k and v projections, `[B, L, D]` each.
+pub enum Projection {
+    /// One GEMM's output whose first 3D columns are q|k|v (`[B, L, 3D]`, or the leading
+    /// columns of a wider packed GEMM): strided views, no copies.
+    Packed(Tensor),
+    /// Three GEMMs' outputs.
+    Separate(Tensor, Tensor, Tensor),
 }
 
-/// Whether `t` is its storage's only content: it starts at the storage's first element and the
-/// storage holds nothing past its end. (tch has no storage accessors; a view at storage offset
-/// 0 gives the storage's base address, and `as_strided` refuses views past the storage's end.)
-fn spans_its_storage(t: &Tensor) -> bool {
-    let Ok(base) = t.f_as_strided([1], [1], Some(0)) else { return false };
-    let n = t.numel() as i64;
-    t.is_contiguous() && base.data_ptr() == t.data_ptr() && t.f_as_strided([n + 1], [1], Some(0)).is_err()
+impl Projection {
+    fn batch_and_len(&self) -> (i64, i64) {
+        let s = match self {
+            Projection::Packed(t) | Projection::Separate(t, _, _) => t.size(),
+        };
+        (s[0], s[1])
+    }
+
+    /// q, k and v, `[B, L, width]` each.
+    fn into_parts(self, width: i64) -> Result<(Tensor, Tensor, Tensor)> {
+        match self {
+            Projection::Packed(t) => Ok((t.f_narrow(2, 0, width)?, t.f_narrow(2, width, width)?, t.f_narrow(2, 2 * width, width)?)),
+            Projection::Separate(q, k, v) => Ok((q, k, v)),
+        }
+    }
 }

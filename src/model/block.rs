@@ -2,17 +2,28 @@
 //! parallel, `x = x + attn(ln(x)) + mlp(ln(x))` (docs/MODEL.md §1). On CUDA with
 //! `model.fused_kernels`, the three-way sum is one kernel (`runtime::fused_ops::add3`).
 //!
+//! An inference model packs the four projections of the normalised input (q, k, v and fc1)
+//! into one buffer ([`DecoderLayer::pack_for_inference`], `model::packing`), and the layer runs
+//! them as one `[3D + F, D]` GEMM while no gradient is recorded; `PWM_PACK_MLP=0` keeps fc1 a
+//! GEMM of its own (the A/B switch of the benchmarks).
+//!
 //! Legend: B batch, L tokens, D hidden, F MLP width.
 
-use crate::model::attention::Attention;
+use crate::model::attention::{Attention, Projection};
 use crate::model::config::PhiConfig;
 use crate::model::kv_cache::KvCache;
 use crate::model::layers::{LayerNorm, Linear};
+use crate::model::packing;
 use crate::model::prefix::PrefixIndex;
 use crate::model::rotary::RotaryAngles;
 use crate::runtime::fused_ops;
 use anyhow::{Context, Result};
 use tch::{nn, Tensor};
+
+/// Whether packed layers run fc1 in their q|k|v GEMM (`PWM_PACK_MLP` not `0`; module docs).
+pub fn mlp_packing_enabled() -> bool {
+    std::env::var("PWM_PACK_MLP").map_or(true, |v| v != "0")
+}
 
 /// fc1 (D→F) → GELU (tanh approximation, HF `gelu_new`) → fc2 (F→D), both with bias.
 #[derive(Debug)]
@@ -32,8 +43,13 @@ impl Mlp {
 
     /// `h_BLD` → `[B, L, D]`.
     pub fn forward(&self, h_BLD: &Tensor) -> Result<Tensor> {
-        let a_BLF = self.fc1.forward(h_BLD)?.f_gelu("tanh")?;
-        self.fc2.forward(&a_BLF)
+        self.from_fc1_output(&self.fc1.forward(h_BLD)?)
+    }
+
+    /// GELU then fc2 of fc1's output `a_BLF` (a view of a packed GEMM's columns, or
+    /// [`Self::forward`]'s own).
+    pub fn from_fc1_output(&self, a_BLF: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&a_BLF.f_gelu("tanh")?)
     }
 }
 
@@ -60,9 +76,19 @@ impl DecoderLayer {
         })
     }
 
-    /// Packs the attention's q/k/v projections for inference ([`Attention::pack_qkv`]).
-    pub fn pack_qkv(&self) -> Result<()> {
-        self.self_attn.pack_qkv()
+    /// The linear layers that read the normalised input, in packing order: q, k, v, fc1.
+    fn input_linears(&self) -> [&Linear; 4] {
+        let [q, k, v] = self.self_attn.input_projections();
+        [q, k, v, &self.mlp.fc1]
+    }
+
+    /// Re-points the q, k, v and fc1 variables into one weight and one bias buffer (values
+    /// unchanged), for inference; refuses variables inside a larger buffer (`model::packing`).
+    pub fn pack_for_inference(&self) -> Result<()> {
+        let lins = self.input_linears();
+        let owner = format!("decoder layer {}", self.index);
+        packing::stack_in_one_buffer(&lins.map(|l| &l.weight), &["q_proj.weight", "k_proj.weight", "v_proj.weight", "fc1.weight"], &owner)?;
+        packing::stack_in_one_buffer(&lins.map(|l| &l.bias), &["q_proj.bias", "k_proj.bias", "v_proj.bias", "fc1.bias"], &owner)
     }
 
     /// Whether the attention's q/k/v projections run as one GEMM ([`Attention::packed_qkv`]).
@@ -70,12 +96,37 @@ impl DecoderLayer {
         self.self_attn.packed_qkv().is_some()
     }
 
+    /// The packed `[3D + F, D]` weight and `[3D + F]` bias of q|k|v|fc1, where the variables lie
+    /// that way ([`Self::pack_for_inference`]).
+    pub fn packed_inputs(&self) -> Option<(Tensor, Tensor)> {
+        let lins = self.input_linears();
+        Some((packing::stacked(&lins.map(|l| &l.weight))?, packing::stacked(&lins.map(|l| &l.bias))?))
+    }
+
+    /// [`Self::packed_inputs`] where it runs: no gradient recorded (the stacked view would send
+    /// every gradient to q_proj) and `PWM_PACK_MLP` not `0`.
+    fn packed_inputs_for_inference(&self) -> Option<(Tensor, Tensor)> {
+        if !mlp_packing_enabled() {
+            return None;
+        }
+        self.packed_inputs().filter(|(w, b)| !w.requires_grad() && !b.requires_grad())
+    }
+
     /// Applies the block to the residual stream `x_BLD`.
     pub fn forward(&self, x_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         let run = || -> Result<Tensor> {
             let h_BLD = self.input_layernorm.forward(x_BLD)?;
-            let attn_BLD = self.self_attn.forward(&h_BLD, angles, mask, prefix, cache)?;
-            let mlp_BLD = self.mlp.forward(&h_BLD)?;
+            let (attn_BLD, mlp_BLD) = match self.packed_inputs_for_inference() {
+                Some((w, b)) => {
+                    // q|k|v|fc1 in one GEMM; attention and the MLP read strided column views.
+                    let y = h_BLD.f_linear(&w, Some(&b))?;
+                    let qkv_width = 3 * h_BLD.size()[2];
+                    let qkv = y.f_narrow(2, 0, qkv_width)?;
+                    let a_BLF = y.f_narrow(2, qkv_width, y.size()[2] - qkv_width)?;
+                    (self.self_attn.attend(Projection::Packed(qkv), angles, mask, prefix, cache)?, self.mlp.from_fc1_output(&a_BLF)?)
+                }
+                None => (self.self_attn.forward(&h_BLD, angles, mask, prefix, cache)?, self.mlp.forward(&h_BLD)?),
+            };
             if self.fused && fused_ops::add3_supported(&attn_BLD, &mlp_BLD, x_BLD) {
                 // One kernel, summed in fp32 and rounded once (the same result in fp32).
                 return fused_ops::add3(&attn_BLD, &mlp_BLD, x_BLD);

@@ -73,7 +73,7 @@ pub fn load_phi(dir: &Path, opts: &LoadOptions) -> Result<LoadedPhi> {
     }
     load_weights(&vs, &src, opts.vocab.as_ref())?;
     // Loaded models only run inference (forecasting, logits): one q/k/v GEMM per layer.
-    model.pack_qkv()?;
+    model.pack_for_inference()?;
     Ok(LoadedPhi { vs, model, config, layout: src.layout })
 }
 

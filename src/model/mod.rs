@@ -20,6 +20,7 @@ pub mod kv_cache;
 pub mod layers;
 pub mod logits;
 pub mod model_dir;
+pub mod packing;
 pub mod phi;
 pub mod prefix;
 pub mod qk_norm;

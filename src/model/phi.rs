@@ -52,17 +52,23 @@ impl Phi {
         })
     }
 
-    /// Puts every layer's q, k and v projection weights side by side in memory, so each layer
-    /// projects them with one GEMM (docs/ATTENTION.md, "Decode attention"). For inference models
-    /// only (the loaders and the inference benchmarks call it after loading and casting):
-    /// it re-points the variables, and refuses ones that live in an optimizer's flat buffer.
-    pub fn pack_qkv(&self) -> Result<()> {
-        self.layers.iter().try_for_each(DecoderLayer::pack_qkv)
+    /// Puts every layer's q, k, v and fc1 weights side by side in memory, so each layer runs
+    /// the four projections of its input as one GEMM (docs/ATTENTION.md, "Decode attention").
+    /// For inference models only (the loaders and the inference benchmarks call it after
+    /// loading and casting): it re-points the variables, and refuses ones that live in an
+    /// optimizer's flat buffer.
+    pub fn pack_for_inference(&self) -> Result<()> {
+        self.layers.iter().try_for_each(DecoderLayer::pack_for_inference)
     }
 
-    /// Whether every layer projects q, k and v with one GEMM ([`Self::pack_qkv`]).
+    /// Whether every layer projects q, k and v with one GEMM ([`Self::pack_for_inference`]).
     pub fn qkv_packed(&self) -> bool {
         self.layers.iter().all(DecoderLayer::qkv_packed)
+    }
+
+    /// Whether every layer's q|k|v|fc1 weights form one buffer ([`Self::pack_for_inference`]).
+    pub fn inputs_packed(&self) -> bool {
+        self.layers.iter().all(|l| l.packed_inputs().is_some())
     }
 
     /// The configuration the model was built with.

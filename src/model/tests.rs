@@ -108,31 +108,50 @@ fn kv_cache_chunks_match_full_forward_with_block_mask() {
 }
 
 #[test]
-fn packed_qkv_projections_give_the_same_model_and_refuse_a_flat_buffer() {
+fn packed_block_inputs_give_the_same_model_and_refuse_a_flat_buffer() {
     let (vs, m) = tiny_model(4);
     let ids = Tensor::randint(50, [2, 6], (Kind::Int64, Device::Cpu));
     let before = m.forward(&ids, None).unwrap();
-    assert!(!m.qkv_packed(), "separately allocated projections are not back to back");
-    m.pack_qkv().unwrap();
-    assert!(m.qkv_packed());
-    m.pack_qkv().unwrap(); // idempotent
-    // The VarStore's own variables moved too (checkpoints, loaders and the heads see them).
-    let w = &vs.variables()["model.layers.1.self_attn.k_proj.weight"];
-    let q = &vs.variables()["model.layers.1.self_attn.q_proj.weight"];
-    assert_eq!(w.data_ptr() as usize, q.data_ptr() as usize + (q.numel() * 4));
-    // Inference (no gradient recorded) takes the one GEMM.
+    assert!(!m.qkv_packed() && !m.inputs_packed(), "separately allocated projections are not back to back");
+    m.pack_for_inference().unwrap();
+    assert!(m.qkv_packed() && m.inputs_packed());
+    m.pack_for_inference().unwrap(); // idempotent
+    // The VarStore's own variables moved too (checkpoints, loaders and the heads see them):
+    // k after q, fc1 after v.
+    let vars = vs.variables();
+    let (q, k) = (&vars["model.layers.1.self_attn.q_proj.weight"], &vars["model.layers.1.self_attn.k_proj.weight"]);
+    assert_eq!(k.data_ptr() as usize, q.data_ptr() as usize + (q.numel() * 4));
+    let (v, fc1) = (&vars["model.layers.1.self_attn.v_proj.weight"], &vars["model.layers.1.mlp.fc1.weight"]);
+    assert_eq!(fc1.data_ptr() as usize, v.data_ptr() as usize + (v.numel() * 4));
+    // Inference (no gradient recorded) takes the one q|k|v|fc1 GEMM.
     let packed = tch::no_grad(|| m.forward(&ids, None)).unwrap();
-    assert!(max_rel(&packed, &before) < 1e-5, "one q|k|v GEMM must compute the three projections");
-    // With autograd on the three GEMMs run, so every projection gets its own gradient.
-    let k = &vs.variables()["model.layers.0.self_attn.k_proj.weight"];
+    assert!(max_rel(&packed, &before) < 1e-5, "one q|k|v|fc1 GEMM must compute the four projections");
+    // q|k|v packed with fc1 apart (the attention's own one GEMM) computes the same model.
+    let (vs3, m3) = tiny_model(4);
+    let vars3 = vs3.variables();
+    for layer in 0..tiny_cfg().num_layers {
+        let names = ["q_proj", "k_proj", "v_proj"].map(|n| format!("model.layers.{layer}.self_attn.{n}.weight"));
+        let parts = names.each_ref().map(|n| &vars3[n.as_str()]);
+        crate::model::packing::stack_in_one_buffer(&parts, &["q", "k", "v"], "test").unwrap();
+        let names = ["q_proj", "k_proj", "v_proj"].map(|n| format!("model.layers.{layer}.self_attn.{n}.bias"));
+        let parts = names.each_ref().map(|n| &vars3[n.as_str()]);
+        crate::model::packing::stack_in_one_buffer(&parts, &["q", "k", "v"], "test").unwrap();
+    }
+    assert!(m3.qkv_packed() && !m3.inputs_packed());
+    let qkv_only = tch::no_grad(|| m3.forward(&ids, None)).unwrap();
+    assert!(max_rel(&qkv_only, &before) < 1e-5, "one q|k|v GEMM must compute the three projections");
+    // With autograd on the separate GEMMs run, so every projection gets its own gradient.
+    let (k0, fc1_0) = (&vars["model.layers.0.self_attn.k_proj.weight"], &vars["model.layers.0.mlp.fc1.bias"]);
     let loss = m.forward(&ids, None).unwrap().square().sum(Kind::Float);
-    let g = Tensor::run_backward(&[&loss], &[k], false, false);
-    assert!(g[0].abs().sum(Kind::Float).double_value(&[]) > 0.0, "k_proj must get a gradient");
+    let g = Tensor::run_backward(&[&loss], &[k0, fc1_0], false, false);
+    for (name, g) in ["k_proj.weight", "fc1.bias"].iter().zip(&g) {
+        assert!(g.abs().sum(Kind::Float).double_value(&[]) > 0.0, "{name} must get a gradient");
+    }
     // Writing the packed buffer through a variable changes the model (no stale copy).
     tch::no_grad(|| {
-        let _ = w.shallow_clone().fill_(0.0);
+        let _ = fc1.shallow_clone().fill_(0.0);
     });
-    assert!(max_rel(&m.forward(&ids, None).unwrap(), &before) > 1e-4);
+    assert!(max_rel(&tch::no_grad(|| m.forward(&ids, None)).unwrap(), &before) > 1e-4);
 
     // Variables inside a larger buffer (an optimizer's flat buffer) are left alone, with a reason.
     let (vs2, m2) = tiny_model(5);
@@ -150,8 +169,8 @@ fn packed_qkv_projections_give_the_same_model_and_refuse_a_flat_buffer() {
             off += k;
         }
     });
-    let err = format!("{:#}", m2.pack_qkv().unwrap_err());
-    assert!(err.contains("flat buffer"), "{err}");
+    let err = format!("{:#}", m2.pack_for_inference().unwrap_err());
+    assert!(err.contains("flat buffer") && err.contains("decoder layer 0"), "{err}");
     assert!(!m2.qkv_packed());
 }
 

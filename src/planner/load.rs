@@ -67,7 +67,7 @@ impl LoadedPlanner {
         load_weights(&vs, &src, None)?;
         load_heads(&vs, &src, true)?;
         // A loaded planner only plans: one q/k/v GEMM per layer.
-        model.phi.pack_qkv()?;
+        model.phi.pack_for_inference()?;
         Ok(Self { checkpoint, cfg, vs, model, builder, text, dataset, device, all_records: false })
     }
 

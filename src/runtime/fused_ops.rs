@@ -163,7 +163,8 @@ fn call(_x: &Tensor, _weight: &Tensor, _bias: &Tensor, _cos: &Tensor, _sin: &Ten
 
 /// The inputs of [`qkv_decode`]: one layer's packed projection output and what it goes through.
 pub struct DecodeQkv<'a> {
-    /// The packed q|k|v projection `[B, T, 3 H*Dh]`, contiguous.
+    /// The packed q|k|v projection `[B, T, 3 H*Dh]`: the width contiguous, rows evenly spaced
+    /// (contiguous, or the leading columns of a wider packed GEMM's output).
     pub qkv: &'a Tensor,
     /// The q and k LayerNorms' (weight, bias), `[Dh]` each.
     pub q_norm: (&'a Tensor, &'a Tensor),
@@ -190,9 +191,12 @@ pub fn qkv_decode_enabled() -> bool {
 }
 
 /// Whether [`qkv_decode`] takes a `[B, T, 3 H*Dh]` projection of `qkv`'s dtype with head dim
-/// `head_dim`: the fused kernels on its device, fp32/bf16/fp16, contiguous.
+/// `head_dim`: the fused kernels on its device, fp32/bf16/fp16, its width contiguous and its
+/// rows evenly spaced (as [`DecodeQkv::qkv`] says).
 pub fn qkv_decode_supported(qkv: &Tensor, head_dim: i64) -> bool {
-    fused_available(qkv.device()) && matches!(qkv.kind(), Kind::Float | Kind::BFloat16 | Kind::Half) && qkv.dim() == 3 && qkv.is_contiguous() && head_dim <= MAX_HEAD_DIM
+    let (size, stride) = (qkv.size(), qkv.stride());
+    let rows_ok = size.len() == 3 && stride[2] == 1 && stride[1] >= size[2] && (size[0] == 1 || stride[0] == size[1] * stride[1]);
+    fused_available(qkv.device()) && matches!(qkv.kind(), Kind::Float | Kind::BFloat16 | Kind::Half) && rows_ok && head_dim <= MAX_HEAD_DIM
 }
 
 /// A decode step's attention inputs in one kernel: returns q = rotary(LayerNorm_q(q part))

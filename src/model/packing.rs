@@ -1,0 +1,116 @@
+//! Weight packing for inference models: variables that one input feeds (a block's q, k, v and
+//! fc1 projections all read the block's normalised input) re-pointed into one buffer, stacked
+//! along dim 0, so the layer runs them as one GEMM. At batch 1 a decode step reads every weight
+//! once either way; one launch over 58 MB streams at a higher bandwidth than four over 8 to
+//! 33 MB, and saves the launches (docs/ATTENTION.md, "Decode attention").
+//!
+//! The variables keep their names and values, and every write through them reaches the packed
+//! buffer (they become views of it with `set_data`, which shallow clones see). Callers check
+//! [`stacked`] at each forward, so anything that re-points the variables later simply returns
+//! the layer to separate GEMMs. Packing refuses variables that are views into a larger buffer,
+//! such as an optimizer's flat parameter buffer: moving them out would leave the optimizer
+//! updating a copy.
+
+use anyhow::{bail, Result};
+use tch::Tensor;
+
+/// One tensor viewing `parts` stacked along dim 0, when they are contiguous, of one kind,
+/// device and trailing shape, and each starts where the previous one ends in the same storage.
+pub fn stacked(parts: &[&Tensor]) -> Option<Tensor> {
+    let first = *parts.first()?;
+    let (size, kind, device) = (first.size(), first.kind(), first.device());
+    if size.is_empty() {
+        return None;
+    }
+    let mut next = first.data_ptr() as usize;
+    let mut rows = 0;
+    for t in parts {
+        let s = t.size();
+        if !t.is_contiguous() || s.len() != size.len() || s[1..] != size[1..] || t.kind() != kind || t.device() != device {
+            return None;
+        }
+        if t.data_ptr() as usize != next {
+            return None;
+        }
+        next += t.numel() * kind.elt_size_in_bytes();
+        rows += s[0];
+    }
+    // Adjacent addresses may still be separate allocations of one caching-allocator segment:
+    // the view below then runs past the first one's storage, which `as_strided` refuses (None).
+    let mut whole = size.clone();
+    whole[0] = rows;
+    let mut strides = first.stride();
+    strides[0] = size[1..].iter().product::<i64>().max(1);
+    first.f_as_strided(whole, strides, None).ok()
+}
+
+/// Re-points `parts` into one new buffer, stacked along dim 0 in the order given, values
+/// unchanged (no-op when they already are). `names` name the parts in errors, `owner` the
+/// layer they belong to. Call it outside any optimizer: parts that are views into a larger
+/// buffer are refused.
+pub fn stack_in_one_buffer(parts: &[&Tensor], names: &[&str], owner: &str) -> Result<()> {
+    if stacked(parts).is_some() {
+        return Ok(());
+    }
+    for (name, t) in names.iter().zip(parts) {
+        if !spans_its_storage(t) {
+            bail!("{owner}: {name} is a view into a larger buffer (an optimizer's flat buffer?); pack weights only on an inference model");
+        }
+    }
+    tch::no_grad(|| -> Result<()> {
+        let buffer = Tensor::f_cat(parts, 0)?;
+        let mut row = 0;
+        for t in parts {
+            let rows = t.size()[0];
+            t.shallow_clone().set_data(&buffer.f_narrow(0, row, rows)?);
+            row += rows;
+        }
+        Ok(())
+    })?;
+    if stacked(parts).is_none() {
+        bail!("{owner}: packing {} did not take", names.join(", "));
+    }
+    Ok(())
+}
+
+/// Whether `t` is its storage's only content: it starts at the storage's first element and the
+/// storage holds nothing past its end. (tch has no storage accessors; a view at storage offset
+/// 0 gives the storage's base address, and `as_strided` refuses views past the storage's end.)
+fn spans_its_storage(t: &Tensor) -> bool {
+    let Ok(base) = t.f_as_strided([1], [1], Some(0)) else { return false };
+    let n = t.numel() as i64;
+    t.is_contiguous() && base.data_ptr() == t.data_ptr() && t.f_as_strided([n + 1], [1], Some(0)).is_err()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    #[test]
+    fn parts_of_different_heights_stack_into_one_view_and_stay_writable() {
+        let a = Tensor::randn([2, 3], (Kind::Float, Device::Cpu));
+        let b = Tensor::randn([4, 3], (Kind::Float, Device::Cpu));
+        let (a0, b0) = (a.copy(), b.copy());
+        assert!(stacked(&[&a, &b]).is_none(), "two allocations are not one view");
+        stack_in_one_buffer(&[&a, &b], &["a", "b"], "test").unwrap();
+        let whole = stacked(&[&a, &b]).unwrap();
+        assert_eq!(whole.size(), [6, 3]);
+        assert!(whole.equal(&Tensor::cat(&[&a0, &b0], 0)), "values unchanged");
+        let _ = b.shallow_clone().fill_(7.0);
+        assert_eq!(whole.double_value(&[5, 2]), 7.0, "writes through a part reach the buffer");
+        // Idempotent, and a trailing-shape mismatch is never one view.
+        stack_in_one_buffer(&[&a, &b], &["a", "b"], "test").unwrap();
+        let c = Tensor::zeros([2, 4], (Kind::Float, Device::Cpu));
+        assert!(stacked(&[&a, &c]).is_none());
+    }
+
+    #[test]
+    fn views_into_a_larger_buffer_are_refused_by_name() {
+        let flat = Tensor::zeros([10], (Kind::Float, Device::Cpu));
+        let a = flat.narrow(0, 0, 4).view([2, 2]);
+        let b = Tensor::zeros([2, 2], (Kind::Float, Device::Cpu));
+        let err = format!("{:#}", stack_in_one_buffer(&[&b, &a], &["first", "second"], "layer 3").unwrap_err());
+        assert!(err.contains("layer 3") && err.contains("second") && err.contains("flat buffer"), "{err}");
+    }
+}
