@@ -127,6 +127,8 @@ def kind(d):
                  ("decode-sdpa", d.get("decode_kernel") is False and bool(d.get("fused_kernels"))),
                  # the fused decode q/k/v kernel, opt-in (PWM_DECODE_QKV=1) until measured
                  ("decode-qkv", d.get("decode_qkv") is True),
+                 # the fused residual sum + next LayerNorm, opt-in (PWM_RESIDUAL_NORM=1) until measured
+                 ("residual-norm", d.get("residual_norm") is True),
                  # binaries from 2026-12-24 on run q|k|v|fc1 as one GEMM; PWM_PACK_MLP=0 keeps
                  # fc1 apart (lines before them have no `mlp_packed`)
                  ("mlp-apart", d.get("mlp_packed") is False and d.get("qkv_packed") is True)]

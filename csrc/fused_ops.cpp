@@ -18,6 +18,7 @@
 #include <c10/cuda/CUDAStream.h>
 #include <torch/csrc/autograd/custom_function.h>
 
+#include <algorithm>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -282,6 +283,44 @@ int pwm_add3(void* a, void* b, void* c, void** out, char* err, size_t err_len) {
   return guarded(err, err_len, "the fused residual sum", [&] {
     at::Tensor y = Add3::apply(*static_cast<at::Tensor*>(a), *static_cast<at::Tensor*>(b), *static_cast<at::Tensor*>(c));
     *out = new at::Tensor(std::move(y));
+    return 0;
+  });
+}
+
+// Inference only (no autograd): `x_out` = a + b + c and `h_out` = LayerNorm(x_out) with `weight`
+// and `bias` [D] and `eps`, where a, b, c are `at::Tensor*` of one shape [..., D], dtype and CUDA
+// device, and `x_out`, `h_out` contiguous tensors of that shape the caller allocated (written in
+// place). Returns 0, or -1 with a message in `err`.
+int pwm_add3_layer_norm(void* a_in, void* b_in, void* c_in, void* w_in, void* bias_in, double eps, void* x_out_in,
+                        void* h_out_in, char* err, size_t err_len) {
+  return guarded(err, err_len, "the fused residual sum + LayerNorm", [&] {
+    const at::Tensor& a_t = *static_cast<at::Tensor*>(a_in);
+    const at::Tensor& w_t = *static_cast<at::Tensor*>(w_in);
+    const at::Tensor& bias_t = *static_cast<at::Tensor*>(bias_in);
+    at::Tensor& x_out = *static_cast<at::Tensor*>(x_out_in);
+    at::Tensor& h_out = *static_cast<at::Tensor*>(h_out_in);
+    require(a_t.is_cuda() && a_t.dim() >= 1, "the summands must be CUDA tensors [..., D]");
+    const int64_t dim = a_t.size(-1);
+    for (const at::Tensor* t : {static_cast<at::Tensor*>(b_in), static_cast<at::Tensor*>(c_in), &x_out, &h_out}) {
+      require(t->sizes() == a_t.sizes(), "the summands and the outputs must have one shape");
+      require(t->device() == a_t.device() && t->scalar_type() == a_t.scalar_type(), "the summands and the outputs must share a device and a dtype");
+    }
+    for (const at::Tensor* t : {&w_t, &bias_t}) {
+      require(t->dim() == 1 && t->size(0) == dim && t->device() == a_t.device() && t->scalar_type() == a_t.scalar_type(),
+              "the LayerNorm weight and bias must be [D] of the summands' dtype and device");
+    }
+    require(x_out.is_contiguous() && h_out.is_contiguous(), "the outputs must be contiguous");
+    require(!at::GradMode::is_enabled() || !(a_t.requires_grad() || static_cast<at::Tensor*>(b_in)->requires_grad() ||
+                                             static_cast<at::Tensor*>(c_in)->requires_grad() || w_t.requires_grad()),
+            "the fused residual sum + LayerNorm has no backward: run it under no_grad");
+    const c10::cuda::CUDAGuard guard(a_t.device());
+    const at::Tensor a = a_t.contiguous(), b = static_cast<at::Tensor*>(b_in)->contiguous(), c = static_cast<at::Tensor*>(c_in)->contiguous();
+    const at::Tensor w = w_t.contiguous(), bias = bias_t.contiguous();
+    void* stream = c10::cuda::getCurrentCUDAStream(a.device().index()).stream();
+    raise_if(pwm_fused::add3_layer_norm_forward(dtype_code(a), a.numel() / std::max<int64_t>(dim, 1), dim, a.data_ptr(), b.data_ptr(),
+                                                c.data_ptr(), w.data_ptr(), bias.data_ptr(), float(eps), x_out.data_ptr(),
+                                                h_out.data_ptr(), stream),
+             "fused residual sum + LayerNorm");
     return 0;
   });
 }

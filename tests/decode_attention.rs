@@ -111,7 +111,8 @@ fn the_kernel_matches_the_masked_sdpa() {
 /// The hidden states of a seeded two-layer bf16 model (head dim 64) over a decoder: a prefill,
 /// two frame steps and a text step, with `PWM_DECODE_KERNEL` = `kernel`, and the q/k/v and
 /// fc1 projections packed (`Phi::pack_for_inference`: one GEMM, and the fused decode q/k/v
-/// kernel reading its q|k|v columns in place and writing the cache) or not; as fp32.
+/// kernel reading its q|k|v columns in place and writing the cache, each block's residual sum
+/// and the next LayerNorm in one kernel) or not; as fp32.
 fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
     std::env::set_var("PWM_DECODE_KERNEL", kernel);
     let cfg = PhiConfig { vocab_size: 64, hidden_size: 128, num_layers: 2, num_heads: 2, intermediate_size: 256, rotary_dim: 16, max_position_embeddings: 512, ..PhiConfig::paper() };
@@ -120,8 +121,10 @@ fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
     let phi = Phi::new(&vs.root(), &cfg).unwrap();
     vs.bfloat16();
     if packed {
-        // The fused decode q/k/v kernel is opt-in until this test has passed on a card.
+        // The fused decode q/k/v kernel and the fused residual sum + LayerNorm are opt-in
+        // until this test has passed on a card.
         std::env::set_var("PWM_DECODE_QKV", "1");
+        std::env::set_var("PWM_RESIDUAL_NORM", "1");
         phi.pack_for_inference().unwrap();
         assert!(phi.qkv_packed() && phi.inputs_packed());
     }
@@ -137,6 +140,7 @@ fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
     }
     std::env::remove_var("PWM_DECODE_KERNEL");
     std::env::remove_var("PWM_DECODE_QKV");
+    std::env::remove_var("PWM_RESIDUAL_NORM");
     out
 }
 

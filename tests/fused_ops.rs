@@ -3,8 +3,8 @@
 //! per-sample rotary angles (`pwm::bench::fused::accuracy_cases`); the fused residual sum
 //! against two adds; the one-kernel AdamW step against the composition of libtorch ops. Also that
 //! a model with `model.fused_kernels` on gives the same logits and gradients as with it off; the
-//! fused decode q/k/v op (packed projection in, q out, k and v into the cache) against the
-//! composition.
+//! fused decode q/k/v op (packed projection in, q out, k and v into the cache) and the fused
+//! residual sum + LayerNorm against the compositions.
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
@@ -109,6 +109,53 @@ fn the_fused_residual_sum_matches_two_adds() {
     let a = Tensor::ones([2, 3], (Kind::Float, device));
     let e = fused_ops::add3(&a, &a, &Tensor::ones([3, 2], (Kind::Float, device))).unwrap_err().to_string();
     assert!(e.contains("one shape"), "{e}");
+}
+
+/// The fused residual sum + LayerNorm (inference) against `add3` then libtorch's LayerNorm:
+/// Phi-1.5's width (2048), the widest taken (4096), one not a multiple of the block (100), one
+/// and many rows, fp32 and bf16; its refusals; and a tiny model's inference logits with it on
+/// (`PWM_RESIDUAL_NORM=1`: each block's sum and the next norm in one kernel) and off.
+#[test]
+fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
+    let _serial = serial();
+    let Some(device) = kernel_gpu() else { return };
+    let mut bad = Vec::new();
+    for (shape, kind) in [([1, 1, 2048], Kind::BFloat16), ([1, 30, 2048], Kind::BFloat16), ([2, 7, 100], Kind::Float), ([1, 3, 4096], Kind::BFloat16), ([1, 5, 2048], Kind::Float)] {
+        tch::manual_seed(3);
+        let opts = (Kind::Float, device);
+        let dim = shape[2];
+        let t = |scale: f64, shift: f64| (Tensor::randn(shape, opts) * scale + shift).to_kind(kind);
+        let (a, b, c) = (t(1.0, 0.0), t(0.5, 0.0), t(2.0, 0.7));
+        let w = (Tensor::randn([dim], opts) * 0.3 + 1.0).to_kind(kind);
+        let bias = (Tensor::randn([dim], opts) * 0.1).to_kind(kind);
+        let (x, h) = tch::no_grad(|| fused_ops::add3_layer_norm(&a, &b, &c, &w, &bias, 1e-5)).unwrap();
+        // add3's sum: fp32, a + b + c in that order, rounded once.
+        let x_want = (a.to_kind(Kind::Float) + b.to_kind(Kind::Float) + c.to_kind(Kind::Float)).to_kind(kind);
+        let h_want = x_want.layer_norm([dim], Some(&w), Some(&bias), 1e-5, false);
+        let rel = (h.to_kind(Kind::Double) - h_want.to_kind(Kind::Double)).abs().max().double_value(&[]) / h_want.to_kind(Kind::Double).abs().max().double_value(&[]);
+        eprintln!("residual norm {shape:?} {kind:?}: x exact {}, h {rel:.2e}", x.equal(&x_want));
+        if !x.equal(&x_want) || rel > tolerance(kind) {
+            bad.push(format!("{shape:?} {kind:?}: x exact {}, h {rel:e}", x.equal(&x_want)));
+        }
+    }
+    assert!(bad.is_empty(), "beyond tolerance:\n{}", bad.join("\n"));
+    let a = Tensor::zeros([1, 2, 8], (Kind::Float, device));
+    let e = tch::no_grad(|| fused_ops::add3_layer_norm(&a, &a, &a, &Tensor::ones([4], (Kind::Float, device)), &a.narrow(2, 0, 4).view([4]), 1e-5)).unwrap_err().to_string();
+    assert!(e.contains("weight and bias must be [D]"), "{e}");
+    let wide = Tensor::zeros([1, 1, 4100], (Kind::Float, device));
+    assert!(!fused_ops::add3_layer_norm_supported(&wide, &wide, &wide, &Tensor::ones([4100], (Kind::Float, device))));
+
+    let cfg = pwm::model::PhiConfig { vocab_size: 50, hidden_size: 64, num_layers: 3, num_heads: 4, intermediate_size: 128, rotary_dim: 8, max_position_embeddings: 32, ..pwm::model::PhiConfig::paper() };
+    tch::manual_seed(8);
+    let vs = tch::nn::VarStore::new(device);
+    let phi = pwm::model::phi::Phi::new(&vs.root(), &cfg).unwrap();
+    let ids = Tensor::from_slice(&[1i64, 4, 9, 2, 7, 3, 8, 5, 6, 11]).view([2, 5]).to(device);
+    let off = tch::no_grad(|| phi.forward(&ids, None)).unwrap();
+    std::env::set_var("PWM_RESIDUAL_NORM", "1");
+    let on = tch::no_grad(|| phi.forward(&ids, None));
+    std::env::remove_var("PWM_RESIDUAL_NORM");
+    let on = on.unwrap();
+    assert!(on.allclose(&off, 1e-4, 1e-4, false), "logits differ by {}", (&on - &off).abs().max().double_value(&[]));
 }
 
 #[test]

@@ -100,6 +100,8 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
             "mlp_packed": decoder.model().inputs_packed() && crate::model::block::mlp_packing_enabled(),
             "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
             "decode_qkv": crate::runtime::fused_ops::qkv_decode_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
+        "residual_norm": crate::runtime::fused_ops::residual_norm_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
+            "residual_norm": crate::runtime::fused_ops::residual_norm_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
     });
     emit("forecast", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
     if calls.0 != 1 || calls.1 != FORECAST_FRAMES {
@@ -196,6 +198,7 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         "mlp_packed": decoder.model().inputs_packed() && crate::model::block::mlp_packing_enabled(),
         "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
         "decode_qkv": crate::runtime::fused_ops::qkv_decode_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
+        "residual_norm": crate::runtime::fused_ops::residual_norm_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
         "phases_ms": phases,
     });
     emit("plan", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));

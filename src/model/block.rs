@@ -116,24 +116,57 @@ impl DecoderLayer {
     pub fn forward(&self, x_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         let run = || -> Result<Tensor> {
             let h_BLD = self.input_layernorm.forward(x_BLD)?;
-            let (attn_BLD, mlp_BLD) = match self.packed_inputs_for_inference() {
-                Some((w, b)) => {
-                    // q|k|v|fc1 in one GEMM; attention and the MLP read strided column views.
-                    let y = h_BLD.f_linear(&w, Some(&b))?;
-                    let qkv_width = 3 * h_BLD.size()[2];
-                    let qkv = y.f_narrow(2, 0, qkv_width)?;
-                    let a_BLF = y.f_narrow(2, qkv_width, y.size()[2] - qkv_width)?;
-                    (self.self_attn.attend(Projection::Packed(qkv), angles, mask, prefix, cache)?, self.mlp.from_fc1_output(&a_BLF)?)
-                }
-                None => (self.self_attn.forward(&h_BLD, angles, mask, prefix, cache)?, self.mlp.forward(&h_BLD)?),
-            };
-            if self.fused && fused_ops::add3_supported(&attn_BLD, &mlp_BLD, x_BLD) {
-                // One kernel, summed in fp32 and rounded once (the same result in fp32).
-                return fused_ops::add3(&attn_BLD, &mlp_BLD, x_BLD);
-            }
-            // Same summation order as transformers: attn + mlp + residual.
-            Ok(attn_BLD.f_add(&mlp_BLD)?.f_add(x_BLD)?)
+            let (attn_BLD, mlp_BLD) = self.branches(&h_BLD, angles, mask, prefix, cache)?;
+            self.residual_sum(&attn_BLD, &mlp_BLD, x_BLD)
         };
         run().with_context(|| format!("decoder layer {}", self.index))
+    }
+
+    /// [`Self::forward`] given `h_BLD` = this block's LayerNorm of `x_BLD` (the previous block
+    /// computed it), returning the new residual stream and `next_norm` of it: with the fused
+    /// kernels and `PWM_RESIDUAL_NORM=1` at inference, the sum and the norm are one kernel
+    /// (`fused_ops::add3_layer_norm`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_normed(&self, x_BLD: &Tensor, h_BLD: &Tensor, next_norm: &LayerNorm, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<(Tensor, Tensor)> {
+        let run = || -> Result<(Tensor, Tensor)> {
+            let (attn_BLD, mlp_BLD) = self.branches(h_BLD, angles, mask, prefix, cache)?;
+            if self.fused && fused_ops::residual_norm_enabled() && fused_ops::add3_layer_norm_supported(&attn_BLD, &mlp_BLD, x_BLD, &next_norm.weight) {
+                return fused_ops::add3_layer_norm(&attn_BLD, &mlp_BLD, x_BLD, &next_norm.weight, &next_norm.bias, next_norm.eps());
+            }
+            let x_next = self.residual_sum(&attn_BLD, &mlp_BLD, x_BLD)?;
+            let h_next = next_norm.forward(&x_next)?;
+            Ok((x_next, h_next))
+        };
+        run().with_context(|| format!("decoder layer {}", self.index))
+    }
+
+    /// The block's LayerNorm (what [`Self::forward_normed`] expects as `h`).
+    pub fn input_norm(&self) -> &LayerNorm {
+        &self.input_layernorm
+    }
+
+    /// The attention and MLP branches of the normalised input `h_BLD`.
+    fn branches(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<(Tensor, Tensor)> {
+        match self.packed_inputs_for_inference() {
+            Some((w, b)) => {
+                // q|k|v|fc1 in one GEMM; attention and the MLP read strided column views.
+                let y = h_BLD.f_linear(&w, Some(&b))?;
+                let qkv_width = 3 * h_BLD.size()[2];
+                let qkv = y.f_narrow(2, 0, qkv_width)?;
+                let a_BLF = y.f_narrow(2, qkv_width, y.size()[2] - qkv_width)?;
+                Ok((self.self_attn.attend(Projection::Packed(qkv), angles, mask, prefix, cache)?, self.mlp.from_fc1_output(&a_BLF)?))
+            }
+            None => Ok((self.self_attn.forward(h_BLD, angles, mask, prefix, cache)?, self.mlp.forward(h_BLD)?)),
+        }
+    }
+
+    /// `attn + mlp + x`.
+    fn residual_sum(&self, attn_BLD: &Tensor, mlp_BLD: &Tensor, x_BLD: &Tensor) -> Result<Tensor> {
+        if self.fused && fused_ops::add3_supported(attn_BLD, mlp_BLD, x_BLD) {
+            // One kernel, summed in fp32 and rounded once (the same result in fp32).
+            return fused_ops::add3(attn_BLD, mlp_BLD, x_BLD);
+        }
+        // Same summation order as transformers: attn + mlp + residual.
+        Ok(attn_BLD.f_add(mlp_BLD)?.f_add(x_BLD)?)
     }
 }

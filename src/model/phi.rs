@@ -15,7 +15,8 @@ use crate::model::config::PhiConfig;
 use crate::model::kv_cache::{ChunkAttention, KvCache};
 use crate::model::layers::{LayerNorm, Linear};
 use crate::model::prefix::PrefixIndex;
-use crate::model::rotary;
+use crate::model::rotary::{self, RotaryAngles};
+use crate::runtime::fused_ops;
 use crate::sequence::mask::{additive_mask, masked_value, PrefixLayout};
 use anyhow::{bail, Context, Result};
 use tch::{nn, nn::Init, Kind, Tensor};
@@ -149,14 +150,32 @@ impl Phi {
             None => Tensor::f_arange_start(offset, offset + l, (Kind::Int64, x.device()))?,
         };
         let angles = rotary::angles(&positions, self.cfg.rotary_dim, self.cfg.rope_theta, x.kind())?;
-        let mut h = x;
-        for layer in &self.layers {
-            h = layer.forward(&h, &angles, mask.as_ref(), prefix.as_ref(), cache.as_deref_mut())?;
-        }
+        let h = self.blocks(&x, &angles, mask.as_ref(), prefix.as_ref(), cache.as_deref_mut())?;
         if let Some(c) = cache {
             c.advance(l)?;
         }
-        self.final_layernorm.forward(&h)
+        Ok(h)
+    }
+
+    /// The decoder layers then the final LayerNorm over `x_BLD`. With the fused residual norm
+    /// (`fused_ops::residual_norm_enabled`, fused kernels), each block's residual sum and the
+    /// next LayerNorm run as one kernel where no gradient is recorded
+    /// ([`DecoderLayer::forward_normed`]); otherwise each block normalises its own input.
+    fn blocks(&self, x_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
+        let chained = self.cfg.fused_kernels && fused_ops::residual_norm_enabled() && fused_ops::fused_available(x_BLD.device()) && !self.layers.is_empty();
+        if !chained {
+            let mut x = x_BLD.shallow_clone();
+            for layer in &self.layers {
+                x = layer.forward(&x, angles, mask, prefix, cache.as_deref_mut())?;
+            }
+            return self.final_layernorm.forward(&x);
+        }
+        let (mut x, mut h) = (x_BLD.shallow_clone(), self.layers[0].input_norm().forward(x_BLD)?);
+        for (i, layer) in self.layers.iter().enumerate() {
+            let next_norm = self.layers.get(i + 1).map_or(&self.final_layernorm, DecoderLayer::input_norm);
+            (x, h) = layer.forward_normed(&x, &h, next_norm, angles, mask, prefix, cache.as_deref_mut())?;
+        }
+        Ok(h)
     }
 
     /// Appends one chunk (`x_BTD`) to `cache` with the chunk rows attending as `attn`
@@ -175,15 +194,11 @@ impl Phi {
         let (pos_T, mask) = cache.begin_fixed_step(x_BTD.size()[1], attn)?;
         let blocks = |cache: &mut KvCache| -> Result<Tensor> {
             let angles = rotary::angles(&pos_T, self.cfg.rotary_dim, self.cfg.rope_theta, self.kind())?;
-            let mut h = x_BTD.f_to_kind(self.kind())?;
-            for layer in &self.layers {
-                h = layer.forward(&h, &angles, Some(&mask), None, Some(&mut *cache))?;
-            }
-            Ok(h)
+            self.blocks(&x_BTD.f_to_kind(self.kind())?, &angles, Some(&mask), None, Some(cache))
         };
         let h = blocks(cache);
         cache.end_fixed_step();
-        self.final_layernorm.forward(&h?)
+        h
     }
 
     /// `h_BLD` → logits `[B, L, V]` (in the parameter dtype).

@@ -3,7 +3,8 @@
 //! passes).
 //!
 //! [`qk_norm_rotary`] is the per-head LayerNorm + partial rotary of attention's q and k in one
-//! kernel each way; [`add3`] the residual sum `attn + mlp + x` of a block in one kernel;
+//! kernel each way; [`add3`] the residual sum `attn + mlp + x` of a block in one kernel, and
+//! [`add3_layer_norm`] the same sum with the next LayerNorm (inference);
 //! [`qkv_decode`] a decode step's q, k and v from the packed projection, written straight into
 //! the KV cache; [`adamw_step`] a whole AdamW step over a shard of the flat buffer in one pass
 //! (`csrc/fused_adamw.cu`). The caller keeps the unfused composition of the same ops (the
@@ -51,6 +52,19 @@ mod shim {
             err_len: usize,
         ) -> c_int;
         pub fn pwm_add3(a: *mut c_void, b: *mut c_void, c: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        #[allow(clippy::too_many_arguments)]
+        pub fn pwm_add3_layer_norm(
+            a: *mut c_void,
+            b: *mut c_void,
+            c: *mut c_void,
+            weight: *mut c_void,
+            bias: *mut c_void,
+            eps: f64,
+            x_out: *mut c_void,
+            h_out: *mut c_void,
+            err: *mut c_char,
+            err_len: usize,
+        ) -> c_int;
         #[allow(clippy::too_many_arguments)]
         pub fn pwm_adamw_step(
             grad: *mut c_void,
@@ -126,6 +140,55 @@ pub fn add3(a: &Tensor, b: &Tensor, c: &Tensor) -> Result<Tensor> {
     #[cfg(not(pwm_fused_kernels))]
     {
         let _ = (b, c);
+        unreachable!("fused_available is false without the kernels")
+    }
+}
+
+/// The widest row [`add3_layer_norm`] takes (`kAdd3NormMaxDim` in `csrc/fused_add.h`).
+pub const ADD3_NORM_MAX_DIM: i64 = 4096;
+
+/// Whether inference steps fuse a block's residual sum with the next LayerNorm
+/// ([`add3_layer_norm`]): opt-in with `PWM_RESIDUAL_NORM=1` until its GPU test
+/// (`tests/fused_ops.rs`) has run on a card; `benches/gpu/round14.sh` runs it and the A/B.
+pub fn residual_norm_enabled() -> bool {
+    std::env::var("PWM_RESIDUAL_NORM").is_ok_and(|v| v == "1")
+}
+
+/// Whether [`add3_layer_norm`] takes these summands and a LayerNorm `weight`: [`add3_supported`],
+/// a width up to [`ADD3_NORM_MAX_DIM`] and a weight of that width in the summands' dtype, with
+/// no gradient to record.
+pub fn add3_layer_norm_supported(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Tensor) -> bool {
+    let dim = a.size().last().copied().unwrap_or(0);
+    add3_supported(a, b, c)
+        && (1..=ADD3_NORM_MAX_DIM).contains(&dim)
+        && weight.size() == [dim]
+        && weight.kind() == a.kind()
+        && ![a, b, c].iter().any(|t| t.requires_grad())
+}
+
+/// Inference only: `x = a + b + c` (as [`add3`]) and `h = LayerNorm(x)` with `weight`, `bias`
+/// and `eps` over the last dimension, in one kernel; returns `(x, h)`. Call it under `no_grad`.
+pub fn add3_layer_norm(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<(Tensor, Tensor)> {
+    if !fused_available(a.device()) {
+        bail!("fused residual sum + LayerNorm: no fused kernels for {:?} (compiled in: {})", a.device(), compiled());
+    }
+    #[cfg(pwm_fused_kernels)]
+    {
+        let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
+        let (x, h) = (a.f_empty_like()?, a.f_empty_like()?);
+        let mut err = [0u8; 512];
+        // SAFETY: live tensor handles; the shim checks shapes, dtypes, devices and contiguity
+        // before it writes into x and h.
+        let rc = unsafe { shim::pwm_add3_layer_norm(p(a), p(b), p(c), p(weight), p(bias), eps, p(&x), p(&h), err.as_mut_ptr() as *mut _, err.len()) };
+        if rc != 0 {
+            let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
+            bail!("fused residual sum + LayerNorm ({:?} {:?}): {}", a.size(), a.kind(), String::from_utf8_lossy(&err[..end]));
+        }
+        Ok((x, h))
+    }
+    #[cfg(not(pwm_fused_kernels))]
+    {
+        let _ = (b, c, weight, bias, eps);
         unreachable!("fused_available is false without the kernels")
     }
 }
@@ -297,6 +360,9 @@ mod tests {
         assert!(e.contains("no fused kernels for Cpu"), "{e}");
         assert!(!add3_supported(&x, &x, &x));
         assert!(add3(&x, &x, &x).unwrap_err().to_string().contains("no fused kernels for Cpu"));
+        let n = Tensor::ones([8], (Kind::Float, Device::Cpu));
+        assert!(!add3_layer_norm_supported(&x, &x, &x, &n));
+        assert!(add3_layer_norm(&x, &x, &x, &n, &n, 1e-5).unwrap_err().to_string().contains("no fused kernels for Cpu"));
         let v = Tensor::zeros([4], (Kind::Float, Device::Cpu));
         assert!(!adamw_supported(&v, &v));
         let s = AdamWScalars { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, bias_correction1: 0.1, bias_correction2_sqrt: 0.03, decay_end: 0, grad_scale: 1.0 };
