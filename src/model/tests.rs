@@ -147,6 +147,17 @@ fn packed_block_inputs_give_the_same_model_and_refuse_a_flat_buffer() {
     for (name, g) in ["k_proj.weight", "fc1.bias"].iter().zip(&g) {
         assert!(g.abs().sum(Kind::Float).double_value(&[]) > 0.0, "{name} must get a gradient");
     }
+    // Cached steps (a prefill, then a fixed-shape step) read the packed columns the same way.
+    let (_vs4, plain) = tiny_model(4);
+    let cached_step = |model: &Phi| -> Tensor {
+        let mut c = KvCache::new(model.config(), 2, 12, Kind::Float, Device::Cpu).unwrap();
+        tch::no_grad(|| {
+            let _ = model.forward_embeds(&model.embed(&ids).unwrap(), None, None, Some(&mut c)).unwrap();
+            c.sync_len_tensor().unwrap();
+            model.forward_fixed(&model.embed(&ids.narrow(1, 0, 2)).unwrap(), &mut c, ChunkAttention::Bidirectional).unwrap()
+        })
+    };
+    assert!(max_rel(&cached_step(&m), &cached_step(&plain)) < 1e-5, "packed cached steps");
     // Writing the packed buffer through a variable changes the model (no stale copy).
     tch::no_grad(|| {
         let _ = fc1.shallow_clone().fill_(0.0);
