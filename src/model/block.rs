@@ -5,7 +5,9 @@
 //! An inference model packs the four projections of the normalised input (q, k, v and fc1)
 //! into one buffer ([`DecoderLayer::pack_for_inference`], `model::packing`), and the layer runs
 //! them as one `[3D + F, D]` GEMM while no gradient is recorded; `PWM_PACK_MLP=0` keeps fc1 a
-//! GEMM of its own (the A/B switch of the benchmarks).
+//! GEMM of its own (the A/B switch of the benchmarks). At inference the residual sum can also
+//! carry the next block's LayerNorm in the same kernel ([`DecoderLayer::forward_normed`],
+//! opt-in `PWM_RESIDUAL_NORM=1`; `Phi::blocks` chains the layers that way).
 //!
 //! Legend: B batch, L tokens, D hidden, F MLP width.
 
