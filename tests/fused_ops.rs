@@ -145,7 +145,7 @@ fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
     let wide = Tensor::zeros([1, 1, 4100], (Kind::Float, device));
     assert!(!fused_ops::add3_layer_norm_supported(&wide, &wide, &wide, &Tensor::ones([4100], (Kind::Float, device))));
 
-    let cfg = pwm::model::PhiConfig { vocab_size: 50, hidden_size: 64, num_layers: 3, num_heads: 4, intermediate_size: 128, rotary_dim: 8, max_position_embeddings: 32, ..pwm::model::PhiConfig::paper() };
+    let cfg = pwm::model::PhiConfig { vocab_size: 50, hidden_size: 64, num_layers: 3, num_heads: 4, intermediate_size: 128, rotary_dim: 8, max_position_embeddings: 32, fused_kernels: true, ..pwm::model::PhiConfig::paper() };
     tch::manual_seed(8);
     let vs = tch::nn::VarStore::new(device);
     let phi = pwm::model::phi::Phi::new(&vs.root(), &cfg).unwrap();
