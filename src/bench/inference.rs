@@ -95,15 +95,8 @@ pub fn forecast(ctx: &Ctx) -> Result<()> {
             "steps": ctx.steps,
             "warmup": ctx.warmup,
             "sampling": "greedy",
-            "cuda_graphs": decoder.uses_graphs(),
-            "qkv_packed": decoder.model().qkv_packed(),
-            "mlp_packed": decoder.model().inputs_packed() && crate::model::block::mlp_packing_enabled(),
-            "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
-            "decode_qkv": crate::runtime::fused_ops::qkv_decode_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
-        "residual_norm": crate::runtime::fused_ops::residual_norm_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
-            "residual_norm": crate::runtime::fused_ops::residual_norm_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
     });
-    emit("forecast", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
+    emit("forecast", &ctx.device_name, merge(merge(merge(ctx.transformer_fields(), line), decode_switches(ctx, &decoder)), probe.finish()));
     if calls.0 != 1 || calls.1 != FORECAST_FRAMES {
         bail!("forecast made {} and {} forward calls, expected 1 and {FORECAST_FRAMES}", calls.0, calls.1);
     }
@@ -193,15 +186,9 @@ pub fn plan(ctx: &Ctx) -> Result<()> {
         "steps": ctx.steps,
         "warmup": ctx.warmup,
         "weights": "random (seeded); eot suppressed for a fixed-length answer",
-        "cuda_graphs": decoder.uses_graphs(),
-        "qkv_packed": decoder.model().qkv_packed(),
-        "mlp_packed": decoder.model().inputs_packed() && crate::model::block::mlp_packing_enabled(),
-        "decode_kernel": crate::runtime::decode_attention::enabled(ctx.device),
-        "decode_qkv": crate::runtime::fused_ops::qkv_decode_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
-        "residual_norm": crate::runtime::fused_ops::residual_norm_enabled() && crate::runtime::fused_ops::fused_available(ctx.device),
         "phases_ms": phases,
     });
-    emit("plan", &ctx.device_name, merge(merge(ctx.transformer_fields(), line), probe.finish()));
+    emit("plan", &ctx.device_name, merge(merge(merge(ctx.transformer_fields(), line), decode_switches(ctx, &decoder)), probe.finish()));
     plan_batched(ctx, &model, &layout, &nl, 1e3 / latency)
 }
 
@@ -255,4 +242,20 @@ fn plan_batched(ctx: &Ctx, model: &crate::planner::PlannerModel, layout: &crate:
         emit("plan.batched", &ctx.device_name, merge(ctx.base_fields(), json!({ "best": true, "batch": b, "samples_per_s": round(rate, 3), "batch1_samples_per_s": round(batch1_samples_per_s, 3) })));
     }
     Ok(())
+}
+
+/// The decode loop's A/B switches as a bench line records them (`benches/record.py` files each
+/// non-default one as a variant): CUDA graphs, the packed projections, and the decode kernels
+/// that take effect on the context's device.
+fn decode_switches(ctx: &Ctx, decoder: &Decoder) -> serde_json::Value {
+    use crate::runtime::{decode_attention, fused_ops};
+    let fused = fused_ops::fused_available(ctx.device);
+    json!({
+        "cuda_graphs": decoder.uses_graphs(),
+        "qkv_packed": decoder.model().qkv_packed(),
+        "mlp_packed": decoder.model().inputs_packed() && crate::model::block::mlp_packing_enabled(),
+        "decode_kernel": decode_attention::enabled(ctx.device),
+        "decode_qkv": fused_ops::qkv_decode_enabled() && fused,
+        "residual_norm": fused_ops::residual_norm_enabled() && fused,
+    })
 }

@@ -82,15 +82,13 @@ impl Attention {
     /// The q|k|v weight `[3D, D]` and bias `[3D]` as views of one buffer each, where the three
     /// projections' variables lie back to back in memory (as packing leaves them).
     pub fn packed_qkv(&self) -> Option<(Tensor, Tensor)> {
-        let lins = self.input_projections();
-        Some((packing::stacked(&lins.map(|l| &l.weight))?, packing::stacked(&lins.map(|l| &l.bias))?))
+        packing::stacked_linears(&self.input_projections())
     }
 
     /// The projections of `h_BLD`: one q|k|v GEMM with packed weights where no gradient is
-    /// being recorded (the stacked view would route every gradient to the q variable alone, so
-    /// with autograd on, the three GEMMs run), else three.
+    /// being recorded (`packing::for_inference`), else three.
     pub fn project(&self, h_BLD: &Tensor) -> Result<Projection> {
-        match self.packed_qkv().filter(|(w, b)| !w.requires_grad() && !b.requires_grad()) {
+        match packing::for_inference(&self.input_projections()) {
             Some((w, b)) => Ok(Projection::Packed(h_BLD.f_linear(&w, Some(&b))?)),
             None => Ok(Projection::Separate(self.q_proj.forward(h_BLD)?, self.k_proj.forward(h_BLD)?, self.v_proj.forward(h_BLD)?)),
         }

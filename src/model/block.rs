@@ -101,17 +101,13 @@ impl DecoderLayer {
     /// The packed `[3D + F, D]` weight and `[3D + F]` bias of q|k|v|fc1, where the variables lie
     /// that way ([`Self::pack_for_inference`]).
     pub fn packed_inputs(&self) -> Option<(Tensor, Tensor)> {
-        let lins = self.input_linears();
-        Some((packing::stacked(&lins.map(|l| &l.weight))?, packing::stacked(&lins.map(|l| &l.bias))?))
+        packing::stacked_linears(&self.input_linears())
     }
 
-    /// [`Self::packed_inputs`] where it runs: no gradient recorded (the stacked view would send
-    /// every gradient to q_proj) and `PWM_PACK_MLP` not `0`.
+    /// [`Self::packed_inputs`] where it runs: no gradient recorded (`packing::for_inference`)
+    /// and `PWM_PACK_MLP` not `0`.
     fn packed_inputs_for_inference(&self) -> Option<(Tensor, Tensor)> {
-        if !mlp_packing_enabled() {
-            return None;
-        }
-        self.packed_inputs().filter(|(w, b)| !w.requires_grad() && !b.requires_grad())
+        mlp_packing_enabled().then(|| packing::for_inference(&self.input_linears())).flatten()
     }
 
     /// Applies the block to the residual stream `x_BLD`.

@@ -11,8 +11,24 @@
 //! such as an optimizer's flat parameter buffer: moving them out would leave the optimizer
 //! updating a copy.
 
+use crate::model::layers::Linear;
 use anyhow::{bail, Result};
 use tch::Tensor;
+
+/// The weights and the biases of `linears`, each [`stacked`]: one `[ΣO, I]` weight and one
+/// `[ΣO]` bias, where both lie that way.
+pub fn stacked_linears(linears: &[&Linear]) -> Option<(Tensor, Tensor)> {
+    let weights: Vec<&Tensor> = linears.iter().map(|l| &l.weight).collect();
+    let biases: Vec<&Tensor> = linears.iter().map(|l| &l.bias).collect();
+    Some((stacked(&weights)?, stacked(&biases)?))
+}
+
+/// [`stacked_linears`] where the one GEMM may run: no gradient is being recorded through the
+/// views (with autograd on, a stacked view would route every gradient to the first variable
+/// alone, so the separate GEMMs run instead).
+pub fn for_inference(linears: &[&Linear]) -> Option<(Tensor, Tensor)> {
+    stacked_linears(linears).filter(|(w, b)| !w.requires_grad() && !b.requires_grad())
+}
 
 /// One tensor viewing `parts` stacked along dim 0, when they are contiguous, of one kind,
 /// device and trailing shape, and each starts where the previous one ends in the same storage.
