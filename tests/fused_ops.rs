@@ -140,7 +140,7 @@ fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
     }
     assert!(bad.is_empty(), "beyond tolerance:\n{}", bad.join("\n"));
     let a = Tensor::zeros([1, 2, 8], (Kind::Float, device));
-    let e = tch::no_grad(|| fused_ops::add3_layer_norm(&a, &a, &a, &Tensor::ones([4], (Kind::Float, device)), &a.narrow(2, 0, 4).view([4]), 1e-5)).unwrap_err().to_string();
+    let e = tch::no_grad(|| fused_ops::add3_layer_norm(&a, &a, &a, &Tensor::ones([4], (Kind::Float, device)), &Tensor::zeros([4], (Kind::Float, device)), 1e-5)).unwrap_err().to_string();
     assert!(e.contains("weight and bias must be [D]"), "{e}");
     let wide = Tensor::zeros([1, 1, 4100], (Kind::Float, device));
     assert!(!fused_ops::add3_layer_norm_supported(&wide, &wide, &wide, &Tensor::ones([4100], (Kind::Float, device))));

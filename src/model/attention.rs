@@ -105,7 +105,19 @@ impl Attention {
             return Ok(None);
         }
         let Some((pos_T, k_cache, v_cache)) = cache.fixed_step_slots(self.layer) else { return Ok(None) };
-        if angles.cos.kind() != qkv_BL3D.kind() || !k_cache.is_contiguous() || !v_cache.is_contiguous() || !fused_ops::qkv_decode_supported(qkv_BL3D, self.head_dim) {
+        let declined = if angles.cos.kind() != qkv_BL3D.kind() {
+            Some(format!("rotary angles in {:?}, projection in {:?}", angles.cos.kind(), qkv_BL3D.kind()))
+        } else if !k_cache.is_contiguous() || !v_cache.is_contiguous() {
+            Some("the KV cache is not contiguous".to_string())
+        } else if !fused_ops::qkv_decode_supported(qkv_BL3D, self.head_dim) {
+            Some(format!("projection {:?} {:?} strides {:?}, head dim {}", qkv_BL3D.size(), qkv_BL3D.kind(), qkv_BL3D.stride(), self.head_dim))
+        } else {
+            None
+        };
+        if let Some(why) = declined {
+            // The user asked for the kernel (PWM_DECODE_QKV=1): say once why it does not run.
+            static SAID: std::sync::Once = std::sync::Once::new();
+            SAID.call_once(|| tracing::warn!("fused decode q/k/v not taken ({why}): the composition runs"));
             return Ok(None);
         }
         let q = fused_ops::qkv_decode(&fused_ops::DecodeQkv {

@@ -262,6 +262,14 @@ pub fn qkv_decode_supported(qkv: &Tensor, head_dim: i64) -> bool {
     fused_available(qkv.device()) && matches!(qkv.kind(), Kind::Float | Kind::BFloat16 | Kind::Half) && rows_ok && head_dim <= MAX_HEAD_DIM
 }
 
+static QKV_DECODE_CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// How many times [`qkv_decode`] was called in this process (a captured CUDA graph's replays
+/// do not call it again): lets a test see that a model's decode steps took the kernel.
+pub fn qkv_decode_calls() -> usize {
+    QKV_DECODE_CALLS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// A decode step's attention inputs in one kernel: returns q = rotary(LayerNorm_q(q part))
 /// `[B, H, T, Dh]`, and writes rotary(LayerNorm_k(k part)) and the v part into the caches at the
 /// step's positions (where the composition runs two qk kernels and two `index_copy_`). Forward
@@ -276,12 +284,14 @@ pub fn qkv_decode(a: &DecodeQkv) -> Result<Tensor> {
         let what = format!("fused decode q/k/v (qkv {:?}, heads {})", a.qkv.size(), a.heads);
         // SAFETY: live tensor handles; the shim checks shapes, dtypes, devices and contiguity
         // before it writes into the caches.
-        owned_result(&what, a.qkv, |out, err, len| unsafe {
+        let q = owned_result(&what, a.qkv, |out, err, len| unsafe {
             shim::pwm_qkv_decode(
                 p(a.qkv), p(a.q_norm.0), p(a.q_norm.1), p(a.k_norm.0), p(a.k_norm.1), p(a.cos), p(a.sin), p(a.positions), a.eps, a.heads, a.rotary_dim,
                 p(a.k_cache), p(a.v_cache), out, err, len,
             )
-        })
+        })?;
+        QKV_DECODE_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        Ok(q)
     }
     #[cfg(not(pwm_fused_kernels))]
     unreachable!("fused_available is false without the kernels")
