@@ -250,10 +250,12 @@ fn plan_batched(ctx: &Ctx, model: &crate::planner::PlannerModel, layout: &crate:
 fn decode_switches(ctx: &Ctx, decoder: &Decoder) -> serde_json::Value {
     use crate::runtime::{decode_attention, fused_ops};
     let fused = fused_ops::fused_available(ctx.device);
+    // What a decode step (no gradient recorded) runs, not how the weights lie.
+    let (qkv_packed, mlp_packed) = tch::no_grad(|| decoder.model().runs_packed_gemms());
     json!({
         "cuda_graphs": decoder.uses_graphs(),
-        "qkv_packed": decoder.model().qkv_packed(),
-        "mlp_packed": decoder.model().inputs_packed() && crate::model::block::mlp_packing_enabled(),
+        "qkv_packed": qkv_packed,
+        "mlp_packed": mlp_packed,
         "decode_kernel": decode_attention::enabled(ctx.device),
         "decode_qkv": fused_ops::qkv_decode_enabled() && fused,
         "residual_norm": fused_ops::residual_norm_enabled() && fused,

@@ -110,6 +110,14 @@ impl DecoderLayer {
         mlp_packing_enabled().then(|| packing::for_inference(&self.input_linears())).flatten()
     }
 
+    /// Whether a forward now (in the current grad mode) runs q|k|v|fc1 as one GEMM, and whether
+    /// it runs q|k|v as one GEMM (either way): what benchmarks report, rather than how the
+    /// variables lie.
+    pub fn runs_packed_gemms(&self) -> (bool, bool) {
+        let inputs = self.packed_inputs_for_inference().is_some();
+        (inputs || packing::for_inference(&self.self_attn.input_projections()).is_some(), inputs)
+    }
+
     /// Applies the block to the residual stream `x_BLD`.
     pub fn forward(&self, x_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         let run = || -> Result<Tensor> {

@@ -23,11 +23,34 @@ pub fn stacked_linears(linears: &[&Linear]) -> Option<(Tensor, Tensor)> {
     Some((stacked(&weights)?, stacked(&biases)?))
 }
 
-/// [`stacked_linears`] where the one GEMM may run: no gradient is being recorded through the
-/// views (with autograd on, a stacked view would route every gradient to the first variable
-/// alone, so the separate GEMMs run instead).
+/// [`stacked_linears`] where the one GEMM may run: no gradient is being recorded (with autograd
+/// on, a stacked view would route every gradient to the first variable alone, so the separate
+/// GEMMs run instead).
+///
+/// The test is grad mode and the variables' own flags, not the stacked view's: `as_strided` of
+/// a variable that requires a gradient reports `requires_grad` even under `no_grad`, so
+/// filtering on the view (as rounds 13 and 14 did) turned the packing off everywhere.
 pub fn for_inference(linears: &[&Linear]) -> Option<(Tensor, Tensor)> {
-    stacked_linears(linears).filter(|(w, b)| !w.requires_grad() && !b.requires_grad())
+    let records = grad_mode_enabled() && linears.iter().any(|l| l.weight.requires_grad() || l.bias.requires_grad());
+    if records {
+        return None;
+    }
+    stacked_linears(linears)
+}
+
+/// Whether autograd records operations on this thread now (`torch.is_grad_enabled()`), which
+/// tch does not expose: torch-sys's setter returns the previous mode, so set it and put it back.
+fn grad_mode_enabled() -> bool {
+    // SAFETY: `at_grad_set_enabled` sets the thread-local grad mode and returns the previous one
+    // (-1 if libtorch raised, taken as "enabled": the separate GEMMs are always correct).
+    unsafe {
+        let previous = torch_sys::at_grad_set_enabled(0);
+        if previous < 0 {
+            return true;
+        }
+        torch_sys::at_grad_set_enabled(previous);
+        previous != 0
+    }
 }
 
 /// One tensor viewing `parts` stacked along dim 0, when they are contiguous, of one kind,

@@ -72,6 +72,13 @@ impl Phi {
         self.layers.iter().all(|l| l.packed_inputs().is_some())
     }
 
+    /// Whether every layer's forward, in the current grad mode, runs q|k|v as one GEMM and
+    /// whether it runs q|k|v|fc1 as one ([`DecoderLayer::runs_packed_gemms`]).
+    pub fn runs_packed_gemms(&self) -> (bool, bool) {
+        let layers: Vec<(bool, bool)> = self.layers.iter().map(DecoderLayer::runs_packed_gemms).collect();
+        (layers.iter().all(|l| l.0), layers.iter().all(|l| l.1))
+    }
+
     /// The configuration the model was built with.
     pub fn config(&self) -> &PhiConfig {
         &self.cfg

@@ -19,7 +19,10 @@ fn packed_block_inputs_give_the_same_model_and_refuse_a_flat_buffer() {
     assert_eq!(k.data_ptr() as usize, q.data_ptr() as usize + (q.numel() * 4));
     let (v, fc1) = (&vars["model.layers.1.self_attn.v_proj.weight"], &vars["model.layers.1.mlp.fc1.weight"]);
     assert_eq!(fc1.data_ptr() as usize, v.data_ptr() as usize + (v.numel() * 4));
-    // Inference (no gradient recorded) takes the one q|k|v|fc1 GEMM.
+    // Inference (no gradient recorded) takes the one q|k|v|fc1 GEMM; with autograd on, the
+    // separate GEMMs run (the variables require gradients).
+    assert_eq!(tch::no_grad(|| m.runs_packed_gemms()), (true, true), "a packed model must run the packed GEMMs under no_grad");
+    assert_eq!(m.runs_packed_gemms(), (false, false));
     let packed = tch::no_grad(|| m.forward(&ids, None)).unwrap();
     assert!(max_rel(&packed, &before) < 1e-5, "one q|k|v|fc1 GEMM must compute the four projections");
     // q|k|v packed with fc1 apart (the attention's own one GEMM) computes the same model.
@@ -34,6 +37,7 @@ fn packed_block_inputs_give_the_same_model_and_refuse_a_flat_buffer() {
         crate::model::packing::stack_in_one_buffer(&parts, &["q", "k", "v"], "test").unwrap();
     }
     assert!(m3.qkv_packed() && !m3.inputs_packed());
+    assert_eq!(tch::no_grad(|| m3.runs_packed_gemms()), (true, false));
     let qkv_only = tch::no_grad(|| m3.forward(&ids, None)).unwrap();
     assert!(max_rel(&qkv_only, &before) < 1e-5, "one q|k|v GEMM must compute the three projections");
     // With autograd on the separate GEMMs run, so every projection gets its own gradient.
