@@ -113,6 +113,8 @@ def kind(d):
         cmd = d.get("command", "")
         args = cmd.split()
         flags = [("profiled", "--profile" in args),
+                 # an earlier round's binary run as the same call's baseline (.device/pwm-r12)
+                 ("baseline", any(a.startswith(".device/pwm-r") for a in args)),
                  ("unfused", "--unfused" in args),
                  ("unfused-adamw", "--unfused-adamw" in args),
                  ("prefix", d.get("attention") == "prefix"),
@@ -125,10 +127,12 @@ def kind(d):
                  # it as `decode_kernel`, and take PWM_DECODE_KERNEL=0 for the masked SDPA
                  ("decode-kernel", "decode_kernel" not in d and "PWM_DECODE_KERNEL=1" in args),
                  ("decode-sdpa", d.get("decode_kernel") is False and bool(d.get("fused_kernels"))),
-                 # the fused decode q/k/v kernel, opt-in (PWM_DECODE_QKV=1) until measured
-                 ("decode-qkv", d.get("decode_qkv") is True),
-                 # the fused residual sum + next LayerNorm, opt-in (PWM_RESIDUAL_NORM=1) until measured
-                 ("residual-norm", d.get("residual_norm") is True),
+                 # the fused decode q/k/v kernel and the fused residual sum + next LayerNorm:
+                 # the default since round 16 (2026-12-24), so a line is a variant where it
+                 # records either off (PWM_DECODE_QKV=0 / PWM_RESIDUAL_NORM=0, or a binary from
+                 # rounds 14-16 run without the then opt-ins); older lines lack the fields
+                 ("no-decode-qkv", d.get("decode_qkv") is False),
+                 ("no-residual-norm", d.get("residual_norm") is False),
                  # binaries from 2026-12-24 on run q|k|v|fc1 as one GEMM; PWM_PACK_MLP=0 keeps
                  # fc1 apart (lines before them have no `mlp_packed`)
                  ("mlp-apart", d.get("mlp_packed") is False and d.get("qkv_packed") is True)]

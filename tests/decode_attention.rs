@@ -120,11 +120,13 @@ fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
     let mut vs = tch::nn::VarStore::new(device);
     let phi = Phi::new(&vs.root(), &cfg).unwrap();
     vs.bfloat16();
+    // The fused decode q/k/v kernel and the fused residual sum + LayerNorm (both on by
+    // default) with the packed model, both off without it: the comparison is packed and fused
+    // against three GEMMs, two qk kernels, two cache copies and a separate LayerNorm.
+    let fused = if packed { "1" } else { "0" };
+    std::env::set_var("PWM_DECODE_QKV", fused);
+    std::env::set_var("PWM_RESIDUAL_NORM", fused);
     if packed {
-        // The fused decode q/k/v kernel and the fused residual sum + LayerNorm are opt-in
-        // until this test has passed on a card.
-        std::env::set_var("PWM_DECODE_QKV", "1");
-        std::env::set_var("PWM_RESIDUAL_NORM", "1");
         phi.pack_for_inference().unwrap();
         assert!(phi.qkv_packed() && phi.inputs_packed());
     }

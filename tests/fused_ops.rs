@@ -114,7 +114,8 @@ fn the_fused_residual_sum_matches_two_adds() {
 /// The fused residual sum + LayerNorm (inference) against `add3` then libtorch's LayerNorm:
 /// Phi-1.5's width (2048), the widest taken (4096), one not a multiple of the block (100), one
 /// and many rows, fp32 and bf16; its refusals; and a tiny model's inference logits with it on
-/// (`PWM_RESIDUAL_NORM=1`: each block's sum and the next norm in one kernel) and off.
+/// (`PWM_RESIDUAL_NORM=1`, the default: each block's sum and the next norm in one kernel) and off
+/// (`PWM_RESIDUAL_NORM=0`).
 #[test]
 fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
     let _serial = serial();
@@ -150,6 +151,7 @@ fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
     let vs = tch::nn::VarStore::new(device);
     let phi = pwm::model::phi::Phi::new(&vs.root(), &cfg).unwrap();
     let ids = Tensor::from_slice(&[1i64, 4, 9, 2, 7, 3, 8, 5, 6, 11]).view([2, 5]).to(device);
+    std::env::set_var("PWM_RESIDUAL_NORM", "0");
     let off = tch::no_grad(|| phi.forward(&ids, None)).unwrap();
     std::env::set_var("PWM_RESIDUAL_NORM", "1");
     let on = tch::no_grad(|| phi.forward(&ids, None));

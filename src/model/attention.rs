@@ -95,7 +95,7 @@ impl Attention {
     }
 
     /// A fixed-shape decode step with a packed projection `qkv_BL3D`, qk-LayerNorm and the
-    /// fused kernels (opt-in for now, [`fused_ops::qkv_decode_enabled`]): one kernel for q and
+    /// fused kernels (on unless `PWM_DECODE_QKV=0`, [`fused_ops::qkv_decode_enabled`]): one kernel for q and
     /// for the chunk's keys and values written into the cache (`fused_ops::qkv_decode`).
     /// Returns q, the layer's whole key and value buffers and the step's end column, or `None`
     /// where the composition runs instead.
@@ -115,9 +115,10 @@ impl Attention {
             None
         };
         if let Some(why) = declined {
-            // The user asked for the kernel (PWM_DECODE_QKV=1): say once why it does not run.
+            // Say once (at debug level) why the kernel does not run: the composition is correct,
+            // only slower.
             static SAID: std::sync::Once = std::sync::Once::new();
-            SAID.call_once(|| tracing::warn!("fused decode q/k/v not taken ({why}): the composition runs"));
+            SAID.call_once(|| tracing::debug!("fused decode q/k/v not taken ({why}): the composition runs"));
             return Ok(None);
         }
         let q = fused_ops::qkv_decode(&fused_ops::DecodeQkv {

@@ -7,7 +7,7 @@
 //! them as one `[3D + F, D]` GEMM while no gradient is recorded; `PWM_PACK_MLP=0` keeps fc1 a
 //! GEMM of its own (the A/B switch of the benchmarks). At inference the residual sum can also
 //! carry the next block's LayerNorm in the same kernel ([`DecoderLayer::forward_normed`],
-//! opt-in `PWM_RESIDUAL_NORM=1`; `Phi::blocks` chains the layers that way).
+//! on unless `PWM_RESIDUAL_NORM=0`; `Phi::blocks` chains the layers that way).
 //!
 //! Legend: B batch, L tokens, D hidden, F MLP width.
 
@@ -130,7 +130,7 @@ impl DecoderLayer {
 
     /// [`Self::forward`] given `h_BLD` = this block's LayerNorm of `x_BLD` (the previous block
     /// computed it), returning the new residual stream and `next_norm` of it: with the fused
-    /// kernels and `PWM_RESIDUAL_NORM=1` at inference, the sum and the norm are one kernel
+    /// kernels at inference (unless `PWM_RESIDUAL_NORM=0`), the sum and the norm are one kernel
     /// (`fused_ops::add3_layer_norm`).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_normed(&self, x_BLD: &Tensor, h_BLD: &Tensor, next_norm: &LayerNorm, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<(Tensor, Tensor)> {

@@ -148,10 +148,10 @@ pub fn add3(a: &Tensor, b: &Tensor, c: &Tensor) -> Result<Tensor> {
 pub const ADD3_NORM_MAX_DIM: i64 = 4096;
 
 /// Whether inference steps fuse a block's residual sum with the next LayerNorm
-/// ([`add3_layer_norm`]): opt-in with `PWM_RESIDUAL_NORM=1` until its GPU test
-/// (`tests/fused_ops.rs`) has run on a card; `benches/gpu/round14.sh` runs it and the A/B.
+/// ([`add3_layer_norm`]): on unless `PWM_RESIDUAL_NORM=0` (the A/B switch). On an H200
+/// (2026-12-24, benches/RESULTS.md round 16) it took planning from 85.0 to 81.8 ms alone.
 pub fn residual_norm_enabled() -> bool {
-    std::env::var("PWM_RESIDUAL_NORM").is_ok_and(|v| v == "1")
+    std::env::var("PWM_RESIDUAL_NORM").map_or(true, |v| v != "0")
 }
 
 /// Whether [`add3_layer_norm`] takes these summands and a LayerNorm `weight`: [`add3_supported`],
@@ -245,12 +245,11 @@ pub struct DecodeQkv<'a> {
     pub v_cache: &'a Tensor,
 }
 
-/// Whether decode steps use [`qkv_decode`]: opt-in with `PWM_DECODE_QKV=1` until its GPU tests
-/// (`tests/fused_ops.rs`, `tests/decode_attention.rs`) have run on a card: it was written in a
-/// session whose device time ran out first. `benches/gpu/round13.sh` runs them, then planning
-/// and forecasting with and without it.
+/// Whether decode steps use [`qkv_decode`]: on unless `PWM_DECODE_QKV=0` (the A/B switch). On
+/// an H200 (2026-12-24, benches/RESULTS.md round 16) it took planning from 85.0 to 77.2 ms
+/// alone, and to 75.3 ms with the fused residual norm.
 pub fn qkv_decode_enabled() -> bool {
-    std::env::var("PWM_DECODE_QKV").is_ok_and(|v| v == "1")
+    std::env::var("PWM_DECODE_QKV").map_or(true, |v| v != "0")
 }
 
 /// Whether [`qkv_decode`] takes a `[B, T, 3 H*Dh]` projection of `qkv`'s dtype with head dim
