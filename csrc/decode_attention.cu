@@ -206,6 +206,145 @@ __global__ void __launch_bounds__(kThreads, RT == 1 ? kSplitCtasPerSm : 1) decod
   }
 }
 
+// One m16n8k16 tensor-core product, bf16 operands and fp32 accumulators (sm_80 and later):
+// d += a b for a 16 x 16 tile of a (row-major) and a 16 x 8 tile of b (column-major).
+__device__ __forceinline__ void mma_bf16(float (&d)[4], const uint32_t (&a)[4], const uint32_t (&b)[2]) {
+  asm volatile("mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, {%0,%1,%2,%3};\n"
+               : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
+               : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]));
+}
+
+// Two consecutive bf16 of shared memory as one 32-bit operand register (4-byte aligned).
+__device__ __forceinline__ uint32_t pair(const __nv_bfloat16* p) { return *reinterpret_cast<const uint32_t*>(p); }
+
+// The split kernel on the tensor cores: the same split, statistics and partial outputs as
+// decode_split_kernel, but S = Q K^T and O = P V as m16n8k16 products (MT tiles of 16 query
+// rows; P rounded to bf16 for the second product, as flash attention does), so a 28-row frame
+// costs about what loading the split's keys and values costs, where the CUDA-core kernel spends
+// most of its time in the multiply-adds. The four warps take the 16 x 8 output tiles in turn.
+// Tiles in shared memory are bf16 rows padded by 8 elements, so the fragment loads of a warp
+// (8 rows x 4 consecutive pairs) hit 32 distinct banks; V is stored transposed, so P V reads
+// its operand pairs the same way.
+template <int DH, int MT>
+__global__ void __launch_bounds__(kThreads) decode_split_mma_kernel(DecodeShape s, const __nv_bfloat16* __restrict__ q,
+                                                                   const __nv_bfloat16* __restrict__ k,
+                                                                   const __nv_bfloat16* __restrict__ v,
+                                                                   const __nv_bfloat16* __restrict__ mask,
+                                                                   const int64_t* __restrict__ kv_end,
+                                                                   float* __restrict__ partial, float* __restrict__ stats) {
+  constexpr int N = kDecodeSplitKeys, ROWS = 16 * MT, WARPS = kThreads / 32;
+  constexpr int RS = DH + 8, KS = N + 8, SS = N + 4;  // row strides: q / k tiles, P / V^T, scores
+  constexpr int Q_LOADS = (ROWS * DH / kVec + kThreads - 1) / kThreads, KV_LOADS = (N * DH / kVec + kThreads - 1) / kThreads;
+  static_assert(N == 64 && DH % 16 == 0 && DH <= 128, "the tiling assumes 64 keys a split and a head dim of 16k <= 128");
+  const int split = blockIdx.x, h = blockIdx.y, b = blockIdx.z, tid = threadIdx.x;
+  const int key0 = split * N;
+  const int64_t end = *kv_end;
+  if (key0 >= end) return;  // the merge reads only the splits below the end
+  const int64_t stop = end < s.capacity ? end : int64_t(s.capacity);
+  const int keys = stop - key0 < N ? int(stop - key0) : N;
+  const int T = s.rows;
+
+  // q's tile, then (once the scores are out) P's: both ROWS rows of at most RS bf16.
+  __shared__ __align__(16) __nv_bfloat16 qp[ROWS * (RS > KS ? RS : KS)];
+  __shared__ __align__(16) __nv_bfloat16 ks[N * RS];
+  __shared__ __align__(16) __nv_bfloat16 vt[DH * KS];
+  __shared__ __align__(16) float sc[ROWS * SS];
+
+  // All global loads first (one wave of CTAs at batch 1: the loads of a CTA should overlap).
+  const uint4 zero = make_uint4(0u, 0u, 0u, 0u);
+  const __nv_bfloat16* qb = q + b * s.q_b + h * s.q_h;
+  uint4 qr[Q_LOADS];
+#pragma unroll
+  for (int u = 0; u < Q_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec, t = i / DH, d = i % DH;
+    qr[u] = (i < ROWS * DH && t < T) ? *reinterpret_cast<const uint4*>(qb + t * s.q_t + d) : zero;
+  }
+  const __nv_bfloat16* kb = k + b * s.k_b + h * s.k_h + int64_t(key0) * s.k_m;
+  const __nv_bfloat16* vb = v + b * s.v_b + h * s.v_h + int64_t(key0) * s.v_m;
+  uint4 kr[KV_LOADS], vr[KV_LOADS];
+#pragma unroll
+  for (int u = 0; u < KV_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec, j = i / DH, d = i % DH;
+    const bool in = i < N * DH && j < keys;  // keys past the filled length are never read
+    kr[u] = in ? *reinterpret_cast<const uint4*>(kb + int64_t(j) * s.k_m + d) : zero;
+    vr[u] = in ? *reinterpret_cast<const uint4*>(vb + int64_t(j) * s.v_m + d) : zero;
+  }
+#pragma unroll
+  for (int u = 0; u < Q_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec, t = i / DH, d = i % DH;
+    if (i < ROWS * DH) *reinterpret_cast<uint4*>(&qp[t * RS + d]) = qr[u];
+  }
+#pragma unroll
+  for (int u = 0; u < KV_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec, j = i / DH, d = i % DH;
+    if (i < N * DH) {
+      *reinterpret_cast<uint4*>(&ks[j * RS + d]) = kr[u];
+      const __nv_bfloat16* e = reinterpret_cast<const __nv_bfloat16*>(&vr[u]);
+#pragma unroll
+      for (int x = 0; x < kVec; ++x) vt[(d + x) * KS + j] = e[x];
+    }
+  }
+  __syncthreads();
+
+  const int warp = tid / 32, lane = tid % 32, g = lane / 4, tg = lane % 4;
+  // S = Q K^T: MT x 8 tiles of 16 rows x 8 keys.
+  for (int tile = warp; tile < MT * (N / 8); tile += WARPS) {
+    const int m0 = (tile / (N / 8)) * 16, n0 = (tile % (N / 8)) * 8;
+    float c[4] = {0.f, 0.f, 0.f, 0.f};
+#pragma unroll
+    for (int k0 = 0; k0 < DH; k0 += 16) {
+      const uint32_t a[4] = {pair(&qp[(m0 + g) * RS + k0 + 2 * tg]), pair(&qp[(m0 + g + 8) * RS + k0 + 2 * tg]),
+                             pair(&qp[(m0 + g) * RS + k0 + 2 * tg + 8]), pair(&qp[(m0 + g + 8) * RS + k0 + 2 * tg + 8])};
+      const uint32_t bb[2] = {pair(&ks[(n0 + g) * RS + k0 + 2 * tg]), pair(&ks[(n0 + g) * RS + k0 + 2 * tg + 8])};
+      mma_bf16(c, a, bb);
+    }
+    *reinterpret_cast<float2*>(&sc[(m0 + g) * SS + n0 + 2 * tg]) = make_float2(c[0], c[1]);
+    *reinterpret_cast<float2*>(&sc[(m0 + g + 8) * SS + n0 + 2 * tg]) = make_float2(c[2], c[3]);
+  }
+  __syncthreads();  // the scores are out; q's tile takes P
+
+  // Row statistics: one warp per row, two keys a lane; scaled scores plus the mask, -inf for
+  // keys past the end and for the padding rows >= T.
+  float* st = stats + ((int64_t(b) * s.heads + h) * gridDim.x + split) * T * 2;
+  const __nv_bfloat16* mb = mask + b * s.mask_b + key0;
+  for (int t = warp; t < ROWS; t += WARPS) {
+    const auto score = [&](int j) {
+      if (t >= T || j >= keys) return -INFINITY;
+      const float m = load_bf16(mb + int64_t(t) * s.mask_t + j);
+      return m == -INFINITY ? -INFINITY : fmaf(sc[t * SS + j], s.scale, m);
+    };
+    const float a = score(lane), c = score(lane + 32);
+    float m = fmaxf(a, c);
+    for (int o = 16; o > 0; o /= 2) m = fmaxf(m, __shfl_xor_sync(0xffffffffu, m, o));
+    const float pa = m == -INFINITY ? 0.f : __expf(a - m), pc = m == -INFINITY ? 0.f : __expf(c - m);
+    qp[t * KS + lane] = __float2bfloat16(pa);
+    qp[t * KS + lane + 32] = __float2bfloat16(pc);
+    float l = pa + pc;
+    for (int o = 16; o > 0; o /= 2) l += __shfl_xor_sync(0xffffffffu, l, o);
+    if (lane == 0 && t < T) {
+      st[t * 2] = m;
+      st[t * 2 + 1] = l;
+    }
+  }
+  __syncthreads();
+
+  // O = P V: MT x DH / 8 tiles of 16 rows x 8 head-dim lanes.
+  float* out = partial + ((int64_t(b) * s.heads + h) * gridDim.x + split) * T * DH;
+  for (int tile = warp; tile < MT * (DH / 8); tile += WARPS) {
+    const int m0 = (tile / (DH / 8)) * 16, n0 = (tile % (DH / 8)) * 8;
+    float c[4] = {0.f, 0.f, 0.f, 0.f};
+#pragma unroll
+    for (int k0 = 0; k0 < N; k0 += 16) {
+      const uint32_t a[4] = {pair(&qp[(m0 + g) * KS + k0 + 2 * tg]), pair(&qp[(m0 + g + 8) * KS + k0 + 2 * tg]),
+                             pair(&qp[(m0 + g) * KS + k0 + 2 * tg + 8]), pair(&qp[(m0 + g + 8) * KS + k0 + 2 * tg + 8])};
+      const uint32_t bb[2] = {pair(&vt[(n0 + g) * KS + k0 + 2 * tg]), pair(&vt[(n0 + g) * KS + k0 + 2 * tg + 8])};
+      mma_bf16(c, a, bb);
+    }
+    if (m0 + g < T) *reinterpret_cast<float2*>(&out[(m0 + g) * DH + n0 + 2 * tg]) = make_float2(c[0], c[1]);
+    if (m0 + g + 8 < T) *reinterpret_cast<float2*>(&out[(m0 + g + 8) * DH + n0 + 2 * tg]) = make_float2(c[2], c[3]);
+  }
+}
+
 template <int DH>
 __global__ void __launch_bounds__(DH) decode_merge_kernel(DecodeShape s, int splits, const int64_t* __restrict__ kv_end,
                                                           const float* __restrict__ partial,
@@ -242,13 +381,22 @@ __global__ void __launch_bounds__(DH) decode_merge_kernel(DecodeShape s, int spl
   out[((int64_t(b) * T + t) * s.heads + h) * DH + d] = __float2bfloat16(den > 0.f ? num / den : 0.f);
 }
 
-template <int DH, int RT>
+template <int DH, int RT, bool MMA>
 const char* launch(const DecodeShape& s, const void* q, const void* k, const void* v, const void* mask,
                    const int64_t* kv_end, float* partial, float* stats, void* out, cudaStream_t stream) {
   const int splits = (s.capacity + kDecodeSplitKeys - 1) / kDecodeSplitKeys;
-  decode_split_kernel<DH, RT><<<dim3(splits, s.heads, s.batch), kThreads, 0, stream>>>(
-      s, static_cast<const __nv_bfloat16*>(q), static_cast<const __nv_bfloat16*>(k), static_cast<const __nv_bfloat16*>(v),
-      static_cast<const __nv_bfloat16*>(mask), kv_end, partial, stats);
+  const auto args = [&](auto kernel) {
+    kernel<<<dim3(splits, s.heads, s.batch), kThreads, 0, stream>>>(
+        s, static_cast<const __nv_bfloat16*>(q), static_cast<const __nv_bfloat16*>(k), static_cast<const __nv_bfloat16*>(v),
+        static_cast<const __nv_bfloat16*>(mask), kv_end, partial, stats);
+  };
+  // RT is the CUDA-core kernel's rows per thread (1: up to 8 rows, 4: up to 32); the tensor-core
+  // kernel takes 16-row tiles (1: up to 16 rows, 2: up to 32).
+  if constexpr (MMA) {
+    args(decode_split_mma_kernel<DH, RT>);
+  } else {
+    args(decode_split_kernel<DH, RT>);
+  }
   decode_merge_kernel<DH><<<dim3(s.rows, s.heads, s.batch), DH, 2 * splits * sizeof(float), stream>>>(s, splits, kv_end, partial, stats,
                                                                             static_cast<__nv_bfloat16*>(out));
   const cudaError_t e = cudaGetLastError();
@@ -258,8 +406,12 @@ const char* launch(const DecodeShape& s, const void* q, const void* k, const voi
 template <int DH>
 const char* launch_rows(const DecodeShape& s, const void* q, const void* k, const void* v, const void* mask,
                         const int64_t* kv_end, float* partial, float* stats, void* out, cudaStream_t stream) {
-  return s.rows <= 8 ? launch<DH, 1>(s, q, k, v, mask, kv_end, partial, stats, out, stream)
-                     : launch<DH, 4>(s, q, k, v, mask, kv_end, partial, stats, out, stream);
+  if (s.tensor_cores) {
+    return s.rows <= 16 ? launch<DH, 1, true>(s, q, k, v, mask, kv_end, partial, stats, out, stream)
+                        : launch<DH, 2, true>(s, q, k, v, mask, kv_end, partial, stats, out, stream);
+  }
+  return s.rows <= 8 ? launch<DH, 1, false>(s, q, k, v, mask, kv_end, partial, stats, out, stream)
+                     : launch<DH, 4, false>(s, q, k, v, mask, kv_end, partial, stats, out, stream);
 }
 
 }  // namespace

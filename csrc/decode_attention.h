@@ -17,6 +17,9 @@ constexpr int kDecodeMaxRows = 32;
 
 struct DecodeShape {
   int batch, heads, rows, capacity, head_dim;
+  // Nonzero: the split kernel on the tensor cores (mma.sync, sm_80 and later), else on the
+  // CUDA cores.
+  int tensor_cores;
   float scale;
   // Strides in elements: q [B, H, T, Dh], k and v [B, H, M, Dh] (head dim contiguous);
   // the mask [B or 1, 1, T, M] (key dim contiguous; batch stride 0 when shared).

@@ -450,8 +450,8 @@ int pwm_bounded_attention(void* q, void* k, void* v, void* bounds, double scale,
 // [B or 1, 1, T, M], all bf16 on one CUDA device; `kv_end` an int64 scalar there, the first key
 // column no row sees. On success `*out` is a new `at::Tensor*` [B, H, T, Dh], a view of a
 // [B, T, H, Dh] tensor, that the caller owns. Returns 0, or -1 with a message in `err`.
-int pwm_decode_attention(void* q_in, void* k_in, void* v_in, void* mask_in, void* kv_end_in, double scale, void** out,
-                         char* err, size_t err_len) {
+int pwm_decode_attention(void* q_in, void* k_in, void* v_in, void* mask_in, void* kv_end_in, double scale, int tensor_cores,
+                         void** out, char* err, size_t err_len) {
   return guarded(err, err_len, "decode attention", [&] {
     const at::Tensor& q0 = *static_cast<at::Tensor*>(q_in);
     const at::Tensor& k0 = *static_cast<at::Tensor*>(k_in);
@@ -478,6 +478,7 @@ int pwm_decode_attention(void* q_in, void* k_in, void* v_in, void* mask_in, void
     pwm_fused::DecodeShape s;
     s.batch = int(B), s.heads = int(H), s.rows = int(T), s.capacity = int(M), s.head_dim = int(D);
     s.scale = float(scale);
+    s.tensor_cores = tensor_cores;
     s.q_b = q.stride(0), s.q_h = q.stride(1), s.q_t = q.stride(2);
     s.k_b = k.stride(0), s.k_h = k.stride(1), s.k_m = k.stride(2);
     s.v_b = v.stride(0), s.v_h = v.stride(1), s.v_m = v.stride(2);

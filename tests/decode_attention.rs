@@ -84,26 +84,34 @@ fn the_kernel_matches_the_masked_sdpa() {
     std::env::set_var("PWM_DECODE_KERNEL", "1");
     let (causal, bidir) = (ChunkAttention::Causal, ChunkAttention::Bidirectional);
     let mut bad = Vec::new();
-    for dh in decode_attention::HEAD_DIMS {
-        let cases = [
-            // A text token late in a planning cache (capacity not a multiple of 64).
-            Case { b: 1, h: 32, t: 1, m: 1651, filled: 1300, dh, attn: causal, pads: &[], shared: true },
-            // A 30-token frame, the filled length mid-split, pad columns in the cache.
-            Case { b: 1, h: 8, t: 30, m: 1651, filled: 1010, dh, attn: bidir, pads: &[3, 64, 700], shared: true },
-            // The action queries at the very end of the cache.
-            Case { b: 1, h: 4, t: 7, m: 200, filled: 193, dh, attn: causal, pads: &[], shared: true },
-            // The row limit, a cache shorter than one split, a batch with a mask per sample.
-            Case { b: 2, h: 3, t: 32, m: 40, filled: 5, dh, attn: bidir, pads: &[1], shared: false },
-            Case { b: 3, h: 2, t: 5, m: 300, filled: 130, dh, attn: causal, pads: &[], shared: true },
-        ];
-        for (i, c) in cases.iter().enumerate() {
-            let (kernel, sdpa) = errors(c, device, 11 + i as i64);
-            eprintln!("Dh {dh} case {i}: kernel {kernel:.2e}, bf16 SDPA {sdpa:.2e}");
-            if !(kernel <= 2.0 * sdpa + 8e-3) {
-                bad.push(format!("Dh {dh} case {i}: kernel {kernel:.2e} vs bf16 SDPA {sdpa:.2e}"));
+    // The CUDA-core split kernel and the tensor-core one (PWM_DECODE_MMA=1), on the same cases.
+    for (variant, mma) in [("cuda cores", "0"), ("tensor cores", "1")] {
+        std::env::set_var("PWM_DECODE_MMA", mma);
+        for dh in decode_attention::HEAD_DIMS {
+            let cases = [
+                // A text token late in a planning cache (capacity not a multiple of 64).
+                Case { b: 1, h: 32, t: 1, m: 1651, filled: 1300, dh, attn: causal, pads: &[], shared: true },
+                // A 30-token frame, the filled length mid-split, pad columns in the cache.
+                Case { b: 1, h: 8, t: 30, m: 1651, filled: 1010, dh, attn: bidir, pads: &[3, 64, 700], shared: true },
+                // The action queries at the very end of the cache.
+                Case { b: 1, h: 4, t: 7, m: 200, filled: 193, dh, attn: causal, pads: &[], shared: true },
+                // The row limit, a cache shorter than one split, a batch with a mask per sample.
+                Case { b: 2, h: 3, t: 32, m: 40, filled: 5, dh, attn: bidir, pads: &[1], shared: false },
+                Case { b: 3, h: 2, t: 5, m: 300, filled: 130, dh, attn: causal, pads: &[], shared: true },
+                // Either side of the tensor-core kernel's 16-row tile.
+                Case { b: 1, h: 4, t: 16, m: 500, filled: 421, dh, attn: bidir, pads: &[100], shared: true },
+                Case { b: 1, h: 4, t: 17, m: 500, filled: 64, dh, attn: causal, pads: &[], shared: true },
+            ];
+            for (i, c) in cases.iter().enumerate() {
+                let (kernel, sdpa) = errors(c, device, 11 + i as i64);
+                eprintln!("{variant}, Dh {dh} case {i}: kernel {kernel:.2e}, bf16 SDPA {sdpa:.2e}");
+                if !(kernel <= 2.0 * sdpa + 8e-3) {
+                    bad.push(format!("{variant}, Dh {dh} case {i}: kernel {kernel:.2e} vs bf16 SDPA {sdpa:.2e}"));
+                }
             }
         }
     }
+    std::env::remove_var("PWM_DECODE_MMA");
     std::env::remove_var("PWM_DECODE_KERNEL");
     assert!(bad.is_empty(), "beyond the bf16 SDPA's error:\n{}", bad.join("\n"));
 }
@@ -168,6 +176,18 @@ fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
         let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
         eprintln!("step {i}: packed vs unpacked {rel:.2e}");
         assert!(rel < 3e-2, "step {i}: the packed model's hidden states are {rel:e} from the unpacked one's");
+    }
+    // The tensor-core split kernel (PWM_DECODE_MMA=1) in the same packed decoder, one-row steps
+    // included (PWM_DECODE_ONE_ROW=1), against the masked SDPA's steps.
+    std::env::set_var("PWM_DECODE_MMA", "1");
+    std::env::set_var("PWM_DECODE_ONE_ROW", "1");
+    let mma = decoder_outputs(device, "1", true);
+    std::env::remove_var("PWM_DECODE_MMA");
+    std::env::remove_var("PWM_DECODE_ONE_ROW");
+    for (i, (a, b)) in mma.iter().zip(&without).enumerate() {
+        let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
+        eprintln!("step {i}: tensor-core kernel vs masked SDPA {rel:.2e}");
+        assert!(rel < 3e-2, "step {i}: the tensor-core kernel's hidden states are {rel:e} from the masked SDPA's");
     }
     // The fixed-step cache exists on the GPU path only through `Decoder`; a plain cache step
     // (prefill, `forward_chunk`) never takes the kernel.

@@ -22,7 +22,7 @@ mod shim {
     use std::ffi::{c_char, c_int, c_void};
     extern "C" {
         #[allow(clippy::too_many_arguments)]
-        pub fn pwm_decode_attention(q: *mut c_void, k: *mut c_void, v: *mut c_void, mask: *mut c_void, kv_end: *mut c_void, scale: f64, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        pub fn pwm_decode_attention(q: *mut c_void, k: *mut c_void, v: *mut c_void, mask: *mut c_void, kv_end: *mut c_void, scale: f64, tensor_cores: c_int, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
     }
 }
 
@@ -49,8 +49,21 @@ pub fn supported(q_BHTDh: &Tensor) -> bool {
 /// (H200, round 12: 40.9 against 46.3 ms for a plan's 20 answer tokens), while for 7 and 28 rows
 /// the kernel wins (2.7 against 3.4 ms for the action queries, 30.3 against 38.2 ms for 11
 /// frames; benches/RESULTS.md).
+///
+/// `PWM_DECODE_ONE_ROW=1` sends one-row steps to the kernel too (the A/B of the tensor-core
+/// kernel at one row).
 pub fn preferred(q_BHTDh: &Tensor) -> bool {
-    q_BHTDh.size().get(2).is_some_and(|&t| t > 1) && supported(q_BHTDh)
+    let one_row = std::env::var("PWM_DECODE_ONE_ROW").is_ok_and(|v| v == "1");
+    q_BHTDh.size().get(2).is_some_and(|&t| t > 1 || one_row) && supported(q_BHTDh)
+}
+
+/// Whether the split kernel runs on the tensor cores (`mma.sync`: S = Q Kᵀ and O = P V as
+/// 16 × 8 tiles, P rounded to bf16 as flash attention does) rather than the CUDA cores:
+/// opt-in with `PWM_DECODE_MMA=1` until `tests/decode_attention.rs` has run it on a card and
+/// the plan A/B says it is faster. The CUDA-core kernel's frame steps read 13.5 MB of keys and
+/// values a layer at 0.5 TB/s (H200, round 16): its multiply-adds, not its loads, set the pace.
+pub fn tensor_cores_enabled() -> bool {
+    std::env::var("PWM_DECODE_MMA").is_ok_and(|v| v == "1")
 }
 
 /// Attention of `q` `[B, H, T, Dh]` over the cache `k`, `v` `[B, H, M, Dh]` with the additive
@@ -67,9 +80,10 @@ pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor
 
 #[cfg(pwm_fused_kernels)]
 fn call(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scale: f64) -> Result<Tensor> {
+    use std::ffi::c_int;
     let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
     // SAFETY: live tensor handles the shim only reads; it checks shapes, dtypes and devices.
-    super::fused_ops::owned_result("decode attention", q, |out, err, len| unsafe { shim::pwm_decode_attention(p(q), p(k), p(v), p(mask), p(kv_end), scale, out, err, len) })
+    super::fused_ops::owned_result("decode attention", q, |out, err, len| unsafe { shim::pwm_decode_attention(p(q), p(k), p(v), p(mask), p(kv_end), scale, c_int::from(tensor_cores_enabled()), out, err, len) })
 }
 
 #[cfg(not(pwm_fused_kernels))]
