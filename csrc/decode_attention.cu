@@ -225,8 +225,13 @@ __device__ __forceinline__ uint32_t pair(const __nv_bfloat16* p) { return *reint
 // Tiles in shared memory are bf16 rows padded by 8 elements, so the fragment loads of a warp
 // (8 rows x 4 consecutive pairs) hit 32 distinct banks; V is stored transposed, so P V reads
 // its operand pairs the same way.
+// Eight resident CTAs an SM (64 registers a thread; 23 KiB of shared memory each at paper
+// shapes): 1056 on an H100 or H200, so a 1651-key cache's 832 split CTAs on 32 heads are one
+// wave; the A800's 108 SMs take 864.
+constexpr int kMmaCtasPerSm = 8;
+
 template <int DH, int MT>
-__global__ void __launch_bounds__(kThreads) decode_split_mma_kernel(DecodeShape s, const __nv_bfloat16* __restrict__ q,
+__global__ void __launch_bounds__(kThreads, kMmaCtasPerSm) decode_split_mma_kernel(DecodeShape s, const __nv_bfloat16* __restrict__ q,
                                                                    const __nv_bfloat16* __restrict__ k,
                                                                    const __nv_bfloat16* __restrict__ v,
                                                                    const __nv_bfloat16* __restrict__ mask,
@@ -244,11 +249,16 @@ __global__ void __launch_bounds__(kThreads) decode_split_mma_kernel(DecodeShape 
   const int keys = stop - key0 < N ? int(stop - key0) : N;
   const int T = s.rows;
 
-  // q's tile, then (once the scores are out) P's: both ROWS rows of at most RS bf16.
+  // q's tile, then (once the scores are out) P's: both ROWS rows of at most RS bf16. K's tile,
+  // then the fp32 scores: sharing the buffers keeps a CTA at 23 KiB (paper shapes), so the
+  // 832 CTAs of a 1651-key cache on 32 heads are one wave on 132 SMs (at 32 KiB only 6 fit an
+  // SM: two waves).
+  constexpr int K_BYTES = N * RS * 2, S_BYTES = ROWS * SS * 4;
   __shared__ __align__(16) __nv_bfloat16 qp[ROWS * (RS > KS ? RS : KS)];
-  __shared__ __align__(16) __nv_bfloat16 ks[N * RS];
+  __shared__ __align__(16) unsigned char k_then_scores[K_BYTES > S_BYTES ? K_BYTES : S_BYTES];
   __shared__ __align__(16) __nv_bfloat16 vt[DH * KS];
-  __shared__ __align__(16) float sc[ROWS * SS];
+  __nv_bfloat16* ks = reinterpret_cast<__nv_bfloat16*>(k_then_scores);
+  float* sc = reinterpret_cast<float*>(k_then_scores);
 
   // All global loads first (one wave of CTAs at batch 1: the loads of a CTA should overlap).
   const uint4 zero = make_uint4(0u, 0u, 0u, 0u);
@@ -284,36 +294,58 @@ __global__ void __launch_bounds__(kThreads) decode_split_mma_kernel(DecodeShape 
       for (int x = 0; x < kVec; ++x) vt[(d + x) * KS + j] = e[x];
     }
   }
+  // The mask entries of this thread's rows in the statistics below (rows warp + 4 r, keys lane
+  // and lane + 32), loaded now so that they arrive during the first product; -inf outside.
+  const int warp = tid / 32, lane = tid % 32, g = lane / 4, tg = lane % 4;
+  constexpr int ROWS_PER_WARP = ROWS / WARPS;
+  const __nv_bfloat16* mb = mask + b * s.mask_b + key0;
+  __nv_bfloat16 mk[ROWS_PER_WARP][2];
+#pragma unroll
+  for (int r = 0; r < ROWS_PER_WARP; ++r)
+#pragma unroll
+    for (int c = 0; c < 2; ++c) {
+      const int t = warp + WARPS * r, j = lane + 32 * c;
+      mk[r][c] = (t < T && j < keys) ? mb[int64_t(t) * s.mask_t + j] : __float2bfloat16(-INFINITY);
+    }
   __syncthreads();
 
-  const int warp = tid / 32, lane = tid % 32, g = lane / 4, tg = lane % 4;
-  // S = Q K^T: MT x 8 tiles of 16 rows x 8 keys.
-  for (int tile = warp; tile < MT * (N / 8); tile += WARPS) {
-    const int m0 = (tile / (N / 8)) * 16, n0 = (tile % (N / 8)) * 8;
-    float c[4] = {0.f, 0.f, 0.f, 0.f};
+  // S = Q K^T: MT x 8 tiles of 16 rows x 8 keys, held in registers until every warp is done
+  // with K (the scores then take K's buffer).
+  constexpr int S_TILES = MT * (N / 8) / WARPS;
+  static_assert(MT * (N / 8) % WARPS == 0 && ROWS % WARPS == 0, "the warps share the tiles and rows evenly");
+  float acc[S_TILES][4];
+#pragma unroll
+  for (int i = 0; i < S_TILES; ++i) {
+    const int tile = warp + WARPS * i, m0 = (tile / (N / 8)) * 16, n0 = (tile % (N / 8)) * 8;
+    acc[i][0] = acc[i][1] = acc[i][2] = acc[i][3] = 0.f;
 #pragma unroll
     for (int k0 = 0; k0 < DH; k0 += 16) {
       const uint32_t a[4] = {pair(&qp[(m0 + g) * RS + k0 + 2 * tg]), pair(&qp[(m0 + g + 8) * RS + k0 + 2 * tg]),
                              pair(&qp[(m0 + g) * RS + k0 + 2 * tg + 8]), pair(&qp[(m0 + g + 8) * RS + k0 + 2 * tg + 8])};
       const uint32_t bb[2] = {pair(&ks[(n0 + g) * RS + k0 + 2 * tg]), pair(&ks[(n0 + g) * RS + k0 + 2 * tg + 8])};
-      mma_bf16(c, a, bb);
+      mma_bf16(acc[i], a, bb);
     }
-    *reinterpret_cast<float2*>(&sc[(m0 + g) * SS + n0 + 2 * tg]) = make_float2(c[0], c[1]);
-    *reinterpret_cast<float2*>(&sc[(m0 + g + 8) * SS + n0 + 2 * tg]) = make_float2(c[2], c[3]);
+  }
+  __syncthreads();  // K and q are no longer read
+#pragma unroll
+  for (int i = 0; i < S_TILES; ++i) {
+    const int tile = warp + WARPS * i, m0 = (tile / (N / 8)) * 16, n0 = (tile % (N / 8)) * 8;
+    *reinterpret_cast<float2*>(&sc[(m0 + g) * SS + n0 + 2 * tg]) = make_float2(acc[i][0], acc[i][1]);
+    *reinterpret_cast<float2*>(&sc[(m0 + g + 8) * SS + n0 + 2 * tg]) = make_float2(acc[i][2], acc[i][3]);
   }
   __syncthreads();  // the scores are out; q's tile takes P
 
   // Row statistics: one warp per row, two keys a lane; scaled scores plus the mask, -inf for
   // keys past the end and for the padding rows >= T.
   float* st = stats + ((int64_t(b) * s.heads + h) * gridDim.x + split) * T * 2;
-  const __nv_bfloat16* mb = mask + b * s.mask_b + key0;
-  for (int t = warp; t < ROWS; t += WARPS) {
-    const auto score = [&](int j) {
-      if (t >= T || j >= keys) return -INFINITY;
-      const float m = load_bf16(mb + int64_t(t) * s.mask_t + j);
-      return m == -INFINITY ? -INFINITY : fmaf(sc[t * SS + j], s.scale, m);
+#pragma unroll
+  for (int r = 0; r < ROWS_PER_WARP; ++r) {
+    const int t = warp + WARPS * r;
+    const auto score = [&](int cc) {
+      const float m = __bfloat162float(mk[r][cc]);
+      return m == -INFINITY ? -INFINITY : fmaf(sc[t * SS + lane + 32 * cc], s.scale, m);
     };
-    const float a = score(lane), c = score(lane + 32);
+    const float a = score(0), c = score(1);
     float m = fmaxf(a, c);
     for (int o = 16; o > 0; o /= 2) m = fmaxf(m, __shfl_xor_sync(0xffffffffu, m, o));
     const float pa = m == -INFINITY ? 0.f : __expf(a - m), pc = m == -INFINITY ? 0.f : __expf(c - m);
