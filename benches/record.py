@@ -133,6 +133,10 @@ def kind(d):
                  # rounds 14-16 run without the then opt-ins); older lines lack the fields
                  ("no-decode-qkv", d.get("decode_qkv") is False),
                  ("no-residual-norm", d.get("residual_norm") is False),
+                 # the tensor-core split kernel, the default since round 18 (PWM_DECODE_MMA=0
+                 # for the CUDA-core one), and one-row steps on the kernel (PWM_DECODE_ONE_ROW=1)
+                 ("no-decode-mma", d.get("decode_mma") is False),
+                 ("decode-one-row", d.get("decode_one_row") is True),
                  # binaries from 2026-12-24 on run q|k|v|fc1 as one GEMM; PWM_PACK_MLP=0 keeps
                  # fc1 apart (lines before them have no `mlp_packed`)
                  ("mlp-apart", d.get("mlp_packed") is False and d.get("qkv_packed") is True)]

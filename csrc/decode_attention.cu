@@ -214,6 +214,13 @@ __device__ __forceinline__ void mma_bf16(float (&d)[4], const uint32_t (&a)[4], 
                : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b[0]), "r"(b[1]));
 }
 
+// The b operand of an m16n8k16 product from a row-major 16 x 8 tile of shared memory (16 rows
+// of 8 bf16, 16-byte aligned): two 8 x 8 matrices loaded transposed, lanes 0-15 naming the rows.
+__device__ __forceinline__ void ldmatrix_x2_trans(uint32_t (&b)[2], const __nv_bfloat16* row) {
+  const uint32_t addr = static_cast<uint32_t>(__cvta_generic_to_shared(row));
+  asm volatile("ldmatrix.sync.aligned.m8n8.x2.trans.shared.b16 {%0,%1}, [%2];\n" : "=r"(b[0]), "=r"(b[1]) : "r"(addr));
+}
+
 // Two consecutive bf16 of shared memory as one 32-bit operand register (4-byte aligned).
 __device__ __forceinline__ uint32_t pair(const __nv_bfloat16* p) { return *reinterpret_cast<const uint32_t*>(p); }
 
@@ -223,8 +230,9 @@ __device__ __forceinline__ uint32_t pair(const __nv_bfloat16* p) { return *reint
 // costs about what loading the split's keys and values costs, where the CUDA-core kernel spends
 // most of its time in the multiply-adds. The four warps take the 16 x 8 output tiles in turn.
 // Tiles in shared memory are bf16 rows padded by 8 elements, so the fragment loads of a warp
-// (8 rows x 4 consecutive pairs) hit 32 distinct banks; V is stored transposed, so P V reads
-// its operand pairs the same way.
+// (8 rows x 4 consecutive pairs) hit 32 distinct banks; P V reads V's operand through
+// ldmatrix.trans from the same row-major layout (a transposed copy would cost 8-way
+// conflicted two-byte stores).
 // Eight resident CTAs an SM (64 registers a thread; 23 KiB of shared memory each at paper
 // shapes): 1056 on an H100 or H200, so a 1651-key cache's 832 split CTAs on 32 heads are one
 // wave; the A800's 108 SMs take 864.
@@ -256,7 +264,7 @@ __global__ void __launch_bounds__(kThreads, kMmaCtasPerSm) decode_split_mma_kern
   constexpr int K_BYTES = N * RS * 2, S_BYTES = ROWS * SS * 4;
   __shared__ __align__(16) __nv_bfloat16 qp[ROWS * (RS > KS ? RS : KS)];
   __shared__ __align__(16) unsigned char k_then_scores[K_BYTES > S_BYTES ? K_BYTES : S_BYTES];
-  __shared__ __align__(16) __nv_bfloat16 vt[DH * KS];
+  __shared__ __align__(16) __nv_bfloat16 vs[N * RS];
   __nv_bfloat16* ks = reinterpret_cast<__nv_bfloat16*>(k_then_scores);
   float* sc = reinterpret_cast<float*>(k_then_scores);
 
@@ -289,9 +297,7 @@ __global__ void __launch_bounds__(kThreads, kMmaCtasPerSm) decode_split_mma_kern
     const int i = (tid + u * kThreads) * kVec, j = i / DH, d = i % DH;
     if (i < N * DH) {
       *reinterpret_cast<uint4*>(&ks[j * RS + d]) = kr[u];
-      const __nv_bfloat16* e = reinterpret_cast<const __nv_bfloat16*>(&vr[u]);
-#pragma unroll
-      for (int x = 0; x < kVec; ++x) vt[(d + x) * KS + j] = e[x];
+      *reinterpret_cast<uint4*>(&vs[j * RS + d]) = vr[u];
     }
   }
   // The mask entries of this thread's rows in the statistics below (rows warp + 4 r, keys lane
@@ -369,7 +375,8 @@ __global__ void __launch_bounds__(kThreads, kMmaCtasPerSm) decode_split_mma_kern
     for (int k0 = 0; k0 < N; k0 += 16) {
       const uint32_t a[4] = {pair(&qp[(m0 + g) * KS + k0 + 2 * tg]), pair(&qp[(m0 + g + 8) * KS + k0 + 2 * tg]),
                              pair(&qp[(m0 + g) * KS + k0 + 2 * tg + 8]), pair(&qp[(m0 + g + 8) * KS + k0 + 2 * tg + 8])};
-      const uint32_t bb[2] = {pair(&vt[(n0 + g) * KS + k0 + 2 * tg]), pair(&vt[(n0 + g) * KS + k0 + 2 * tg + 8])};
+      uint32_t bb[2];
+      ldmatrix_x2_trans(bb, &vs[(k0 + lane % 16) * RS + n0]);
       mma_bf16(c, a, bb);
     }
     if (m0 + g < T) *reinterpret_cast<float2*>(&out[(m0 + g) * DH + n0 + 2 * tg]) = make_float2(c[0], c[1]);

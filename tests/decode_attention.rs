@@ -84,7 +84,8 @@ fn the_kernel_matches_the_masked_sdpa() {
     std::env::set_var("PWM_DECODE_KERNEL", "1");
     let (causal, bidir) = (ChunkAttention::Causal, ChunkAttention::Bidirectional);
     let mut bad = Vec::new();
-    // The CUDA-core split kernel and the tensor-core one (PWM_DECODE_MMA=1), on the same cases.
+    // The CUDA-core split kernel (PWM_DECODE_MMA=0) and the tensor-core one (the default), on
+    // the same cases.
     for (variant, mma) in [("cuda cores", "0"), ("tensor cores", "1")] {
         std::env::set_var("PWM_DECODE_MMA", mma);
         for dh in decode_attention::HEAD_DIMS {
@@ -158,6 +159,8 @@ fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
 fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
     let _serial = serial();
     let Some(device) = kernel_gpu() else { return };
+    // The CUDA-core split kernel first; the tensor-core one (the default) below.
+    std::env::set_var("PWM_DECODE_MMA", "0");
     let (with, without) = (decoder_outputs(device, "1", false), decoder_outputs(device, "0", false));
     for (i, (a, b)) in with.iter().zip(&without).enumerate() {
         let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
@@ -177,8 +180,9 @@ fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
         eprintln!("step {i}: packed vs unpacked {rel:.2e}");
         assert!(rel < 3e-2, "step {i}: the packed model's hidden states are {rel:e} from the unpacked one's");
     }
-    // The tensor-core split kernel (PWM_DECODE_MMA=1) in the same packed decoder, one-row steps
-    // included (PWM_DECODE_ONE_ROW=1), against the masked SDPA's steps.
+    // The tensor-core split kernel (the default; PWM_DECODE_MMA=1 says so explicitly) in the
+    // same packed decoder, one-row steps included (PWM_DECODE_ONE_ROW=1), against the masked
+    // SDPA's steps.
     std::env::set_var("PWM_DECODE_MMA", "1");
     std::env::set_var("PWM_DECODE_ONE_ROW", "1");
     let mma = decoder_outputs(device, "1", true);

@@ -257,6 +257,8 @@ fn decode_switches(ctx: &Ctx, decoder: &Decoder) -> serde_json::Value {
         "qkv_packed": qkv_packed,
         "mlp_packed": mlp_packed,
         "decode_kernel": decode_attention::enabled(ctx.device),
+        "decode_mma": decode_attention::enabled(ctx.device) && decode_attention::tensor_cores_enabled(),
+        "decode_one_row": decode_attention::enabled(ctx.device) && decode_attention::one_row_enabled(),
         "decode_qkv": fused_ops::qkv_decode_enabled() && fused,
         "residual_norm": fused_ops::residual_norm_enabled() && fused,
     })

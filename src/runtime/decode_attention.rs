@@ -53,17 +53,23 @@ pub fn supported(q_BHTDh: &Tensor) -> bool {
 /// `PWM_DECODE_ONE_ROW=1` sends one-row steps to the kernel too (the A/B of the tensor-core
 /// kernel at one row).
 pub fn preferred(q_BHTDh: &Tensor) -> bool {
-    let one_row = std::env::var("PWM_DECODE_ONE_ROW").is_ok_and(|v| v == "1");
-    q_BHTDh.size().get(2).is_some_and(|&t| t > 1 || one_row) && supported(q_BHTDh)
+    q_BHTDh.size().get(2).is_some_and(|&t| t > 1 || one_row_enabled()) && supported(q_BHTDh)
 }
 
 /// Whether the split kernel runs on the tensor cores (`mma.sync`: S = Q Kᵀ and O = P V as
-/// 16 × 8 tiles, P rounded to bf16 as flash attention does) rather than the CUDA cores:
-/// opt-in with `PWM_DECODE_MMA=1` until `tests/decode_attention.rs` has run it on a card and
-/// the plan A/B says it is faster. The CUDA-core kernel's frame steps read 13.5 MB of keys and
-/// values a layer at 0.5 TB/s (H200, round 16): its multiply-adds, not its loads, set the pace.
+/// 16 × 8 tiles, P rounded to bf16 as flash attention does) rather than the CUDA cores: on
+/// unless `PWM_DECODE_MMA=0` (the A/B switch). The CUDA-core kernel's frame steps read 13.5 MB
+/// of keys and values a layer at 0.5 TB/s, bound by its multiply-adds; on the tensor cores a
+/// frame step's layer takes 15 against 27 µs, planning 68.5 against 71.9 ms and forecasting
+/// 488 against 432 frames/s (H200, benches/RESULTS.md round 18). One-row steps stay on cuDNN
+/// (35.8 against 33.6 ms for the answer's 20 tokens with them on the kernel).
 pub fn tensor_cores_enabled() -> bool {
-    std::env::var("PWM_DECODE_MMA").is_ok_and(|v| v == "1")
+    std::env::var("PWM_DECODE_MMA").map_or(true, |v| v != "0")
+}
+
+/// Whether one-row steps take the kernel (`PWM_DECODE_ONE_ROW=1`, see [`preferred`]).
+pub fn one_row_enabled() -> bool {
+    std::env::var("PWM_DECODE_ONE_ROW").is_ok_and(|v| v == "1")
 }
 
 /// Attention of `q` `[B, H, T, Dh]` over the cache `k`, `v` `[B, H, M, Dh]` with the additive
