@@ -48,6 +48,34 @@ __device__ __forceinline__ float dot4(float4 a, float4 b, float acc) {
   return fmaf(a.x, b.x, fmaf(a.y, b.y, fmaf(a.z, b.z, fmaf(a.w, b.w, acc))));
 }
 
+// A split CTA's global loads, all issued before any is used (at batch 1 the kernels are one
+// wave of CTAs, so their time is one CTA's latency, and loads issued back to back overlap where
+// a loop of load-convert-store waits for each in turn): the ROWS q rows (zeros from row T on)
+// and the split's keys and values (zeros from key `keys` on: columns past the filled length are
+// never read), 16-byte loads (the caller's operands have 16-byte aligned rows).
+template <int DH, int ROWS, int Q_LOADS, int KV_LOADS>
+__device__ __forceinline__ void issue_split_loads(const DecodeShape& s, const __nv_bfloat16* q, const __nv_bfloat16* k,
+                                                  const __nv_bfloat16* v, int b, int h, int key0, int keys, int tid,
+                                                  uint4 (&qr)[Q_LOADS], uint4 (&kr)[KV_LOADS], uint4 (&vr)[KV_LOADS]) {
+  constexpr int N = kDecodeSplitKeys;
+  const uint4 zero = make_uint4(0u, 0u, 0u, 0u);
+  const __nv_bfloat16* qb = q + b * s.q_b + h * s.q_h;
+#pragma unroll
+  for (int u = 0; u < Q_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec, t = i / DH, d = i % DH;
+    qr[u] = (i < ROWS * DH && t < s.rows) ? *reinterpret_cast<const uint4*>(qb + t * s.q_t + d) : zero;
+  }
+  const __nv_bfloat16* kb = k + b * s.k_b + h * s.k_h + int64_t(key0) * s.k_m;
+  const __nv_bfloat16* vb = v + b * s.v_b + h * s.v_h + int64_t(key0) * s.v_m;
+#pragma unroll
+  for (int u = 0; u < KV_LOADS; ++u) {
+    const int i = (tid + u * kThreads) * kVec, j = i / DH, d = i % DH;
+    const bool in = i < N * DH && j < keys;
+    kr[u] = in ? *reinterpret_cast<const uint4*>(kb + int64_t(j) * s.k_m + d) : zero;
+    vr[u] = in ? *reinterpret_cast<const uint4*>(vb + int64_t(j) * s.v_m + d) : zero;
+  }
+}
+
 // The threads as a 8 x 16 grid: `ty` picks rows ty, ty + 8, ... (RT of them), `tx` picks keys
 // tx, tx + 16, tx + 32, tx + 48 for the scores and DH / 16 consecutive head-dim lanes for P V.
 // Register tiles of RT x 4 products make each shared-memory load feed several multiply-adds.
@@ -80,28 +108,9 @@ __global__ void __launch_bounds__(kThreads, RT == 1 ? kSplitCtasPerSm : 1) decod
   __shared__ __align__(16) float ks[N * KP];
   __shared__ __align__(16) float vs[N * DH];
 
-  // Every global load of the CTA is issued before the first one is used: at batch 1 the kernel
-  // is one wave of CTAs, so its time is one CTA's latency, and loads issued back to back
-  // overlap where a loop of load-convert-store waits for each in turn. 16-byte loads (the
-  // caller's operands have 16-byte aligned rows).
   const int tx = tid % 16, ty = tid / 16;
-  const uint4 zero = make_uint4(0u, 0u, 0u, 0u);
-  const __nv_bfloat16* qb = q + b * s.q_b + h * s.q_h;
-  uint4 qr[Q_LOADS];
-#pragma unroll
-  for (int u = 0; u < Q_LOADS; ++u) {
-    const int i = (tid + u * kThreads) * kVec, t = i / DH, d = i % DH;
-    qr[u] = (i < ROWS * DH && t < T) ? *reinterpret_cast<const uint4*>(qb + t * s.q_t + d) : zero;
-  }
-  const __nv_bfloat16* kb = k + b * s.k_b + h * s.k_h + int64_t(key0) * s.k_m;
-  const __nv_bfloat16* vb = v + b * s.v_b + h * s.v_h + int64_t(key0) * s.v_m;
-  uint4 kr[KV_LOADS], vr[KV_LOADS];
-#pragma unroll
-  for (int u = 0; u < KV_LOADS; ++u) {
-    const int i = (tid + u * kThreads) * kVec, j = i / DH, d = i % DH;
-    kr[u] = j < keys ? *reinterpret_cast<const uint4*>(kb + int64_t(j) * s.k_m + d) : zero;
-    vr[u] = j < keys ? *reinterpret_cast<const uint4*>(vb + int64_t(j) * s.v_m + d) : zero;
-  }
+  uint4 qr[Q_LOADS], kr[KV_LOADS], vr[KV_LOADS];
+  issue_split_loads<DH, ROWS>(s, q, k, v, b, h, key0, keys, tid, qr, kr, vr);
   // The mask entries of this thread's scores (rows ty + 8 r, keys tx + 16 c); -inf outside.
   const __nv_bfloat16* mb = mask + b * s.mask_b + key0;
   float mk[RT][4];
@@ -268,25 +277,8 @@ __global__ void __launch_bounds__(kThreads, kMmaCtasPerSm) decode_split_mma_kern
   __nv_bfloat16* ks = reinterpret_cast<__nv_bfloat16*>(k_then_scores);
   float* sc = reinterpret_cast<float*>(k_then_scores);
 
-  // All global loads first (one wave of CTAs at batch 1: the loads of a CTA should overlap).
-  const uint4 zero = make_uint4(0u, 0u, 0u, 0u);
-  const __nv_bfloat16* qb = q + b * s.q_b + h * s.q_h;
-  uint4 qr[Q_LOADS];
-#pragma unroll
-  for (int u = 0; u < Q_LOADS; ++u) {
-    const int i = (tid + u * kThreads) * kVec, t = i / DH, d = i % DH;
-    qr[u] = (i < ROWS * DH && t < T) ? *reinterpret_cast<const uint4*>(qb + t * s.q_t + d) : zero;
-  }
-  const __nv_bfloat16* kb = k + b * s.k_b + h * s.k_h + int64_t(key0) * s.k_m;
-  const __nv_bfloat16* vb = v + b * s.v_b + h * s.v_h + int64_t(key0) * s.v_m;
-  uint4 kr[KV_LOADS], vr[KV_LOADS];
-#pragma unroll
-  for (int u = 0; u < KV_LOADS; ++u) {
-    const int i = (tid + u * kThreads) * kVec, j = i / DH, d = i % DH;
-    const bool in = i < N * DH && j < keys;  // keys past the filled length are never read
-    kr[u] = in ? *reinterpret_cast<const uint4*>(kb + int64_t(j) * s.k_m + d) : zero;
-    vr[u] = in ? *reinterpret_cast<const uint4*>(vb + int64_t(j) * s.v_m + d) : zero;
-  }
+  uint4 qr[Q_LOADS], kr[KV_LOADS], vr[KV_LOADS];
+  issue_split_loads<DH, ROWS>(s, q, k, v, b, h, key0, keys, tid, qr, kr, vr);
 #pragma unroll
   for (int u = 0; u < Q_LOADS; ++u) {
     const int i = (tid + u * kThreads) * kVec, t = i / DH, d = i % DH;
