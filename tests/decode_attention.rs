@@ -106,7 +106,8 @@ fn the_kernel_matches_the_masked_sdpa() {
             for (i, c) in cases.iter().enumerate() {
                 let (kernel, sdpa) = errors(c, device, 11 + i as i64);
                 eprintln!("{variant}, Dh {dh} case {i}: kernel {kernel:.2e}, bf16 SDPA {sdpa:.2e}");
-                if !(kernel <= 2.0 * sdpa + 8e-3) {
+                // (a NaN error fails too)
+                if kernel.is_nan() || kernel > 2.0 * sdpa + 8e-3 {
                     bad.push(format!("{variant}, Dh {dh} case {i}: kernel {kernel:.2e} vs bf16 SDPA {sdpa:.2e}"));
                 }
             }

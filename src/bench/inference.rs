@@ -215,7 +215,7 @@ fn plan_batched(ctx: &Ctx, model: &crate::planner::PlannerModel, layout: &crate:
         let items: Vec<_> = exs.iter().zip(&pbs).collect();
         let mut probe = MemProbe::start(ctx.device);
         // A batched plan is b plans' work: fewer timed repeats keep the sweep short.
-        let short = Ctx { steps: ctx.steps.min(5).max(1), warmup: ctx.warmup.min(1), profile: None, ..ctx.clone() };
+        let short = Ctx { steps: ctx.steps.clamp(1, 5), warmup: ctx.warmup.min(1), profile: None, ..ctx.clone() };
         let mut planned = 0;
         let timing = time_steps(&short, &format!("batch-{b}"), Some(&mut probe), || {
             planned = crate::planner::batched::plan_batch(model, layout, &items, ANSWER_TOKENS)?.len();
