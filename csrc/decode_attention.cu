@@ -76,6 +76,22 @@ __device__ __forceinline__ void issue_split_loads(const DecodeShape& s, const __
   }
 }
 
+// A split's statistics of one row whose 64 scores a warp holds two a lane (keys lane and
+// lane + 32): the row maximum m, the probabilities e^(score - m) of the lane's two keys, and
+// their sum l over the row. A row that sees none of the split's keys (and a padding row >= T)
+// has m = -inf: its probabilities are 0.
+struct RowStats {
+  float m, l, pa, pc;
+};
+__device__ __forceinline__ RowStats row_stats(float a, float c) {
+  float m = fmaxf(a, c);
+  for (int o = 16; o > 0; o /= 2) m = fmaxf(m, __shfl_xor_sync(0xffffffffu, m, o));
+  const float pa = m == -INFINITY ? 0.f : __expf(a - m), pc = m == -INFINITY ? 0.f : __expf(c - m);
+  float l = pa + pc;
+  for (int o = 16; o > 0; o /= 2) l += __shfl_xor_sync(0xffffffffu, l, o);
+  return {m, l, pa, pc};
+}
+
 // The threads as a 8 x 16 grid: `ty` picks rows ty, ty + 8, ... (RT of them), `tx` picks keys
 // tx, tx + 16, tx + 32, tx + 48 for the scores and DH / 16 consecutive head-dim lanes for P V.
 // Register tiles of RT x 4 products make each shared-memory load feed several multiply-adds.
@@ -165,18 +181,12 @@ __global__ void __launch_bounds__(kThreads, RT == 1 ? kSplitCtasPerSm : 1) decod
   float* st = stats + ((int64_t(b) * s.heads + h) * gridDim.x + split) * T * 2;
   for (int t = warp; t < ROWS; t += kThreads / 32) {
     const float a = qp[t * N + lane], c = qp[t * N + lane + 32];
-    float m = fmaxf(a, c);
-    for (int o = 16; o > 0; o /= 2) m = fmaxf(m, __shfl_xor_sync(0xffffffffu, m, o));
-    // A row that sees none of the split's keys (and the padding rows >= T) has m = -inf:
-    // its probabilities are 0.
-    const float pa = m == -INFINITY ? 0.f : __expf(a - m), pc = m == -INFINITY ? 0.f : __expf(c - m);
-    qp[t * N + lane] = pa;
-    qp[t * N + lane + 32] = pc;
-    float l = pa + pc;
-    for (int o = 16; o > 0; o /= 2) l += __shfl_xor_sync(0xffffffffu, l, o);
+    const RowStats rs = row_stats(a, c);
+    qp[t * N + lane] = rs.pa;
+    qp[t * N + lane + 32] = rs.pc;
     if (lane == 0 && t < T) {
-      st[t * 2] = m;
-      st[t * 2 + 1] = l;
+      st[t * 2] = rs.m;
+      st[t * 2 + 1] = rs.l;
     }
   }
   __syncthreads();
@@ -344,16 +354,12 @@ __global__ void __launch_bounds__(kThreads, kMmaCtasPerSm) decode_split_mma_kern
       return m == -INFINITY ? -INFINITY : fmaf(sc[t * SS + lane + 32 * cc], s.scale, m);
     };
     const float a = score(0), c = score(1);
-    float m = fmaxf(a, c);
-    for (int o = 16; o > 0; o /= 2) m = fmaxf(m, __shfl_xor_sync(0xffffffffu, m, o));
-    const float pa = m == -INFINITY ? 0.f : __expf(a - m), pc = m == -INFINITY ? 0.f : __expf(c - m);
-    qp[t * KS + lane] = __float2bfloat16(pa);
-    qp[t * KS + lane + 32] = __float2bfloat16(pc);
-    float l = pa + pc;
-    for (int o = 16; o > 0; o /= 2) l += __shfl_xor_sync(0xffffffffu, l, o);
+    const RowStats rs = row_stats(a, c);
+    qp[t * KS + lane] = __float2bfloat16(rs.pa);
+    qp[t * KS + lane + 32] = __float2bfloat16(rs.pc);
     if (lane == 0 && t < T) {
-      st[t * 2] = m;
-      st[t * 2 + 1] = l;
+      st[t * 2] = rs.m;
+      st[t * 2 + 1] = rs.l;
     }
   }
   __syncthreads();
