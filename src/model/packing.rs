@@ -29,7 +29,7 @@ pub fn stacked_linears(linears: &[&Linear]) -> Option<(Tensor, Tensor)> {
 ///
 /// The test is grad mode and the variables' own flags, not the stacked view's: `as_strided` of
 /// a variable that requires a gradient reports `requires_grad` even under `no_grad`, so
-/// filtering on the view (as rounds 13 and 14 did) turned the packing off everywhere.
+/// filtering on the view (from `682f4a6` until `f7b3f9c`) turned the packing off everywhere.
 pub fn for_inference(linears: &[&Linear]) -> Option<(Tensor, Tensor)> {
     let records = grad_mode_enabled() && linears.iter().any(|l| l.weight.requires_grad() || l.bias.requires_grad());
     if records {

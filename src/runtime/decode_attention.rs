@@ -60,9 +60,9 @@ pub fn preferred(q_BHTDh: &Tensor) -> bool {
 /// 16 × 8 tiles, P rounded to bf16 as flash attention does) rather than the CUDA cores: on
 /// unless `PWM_DECODE_MMA=0` (the A/B switch). The CUDA-core kernel's frame steps read 13.5 MB
 /// of keys and values a layer at 0.5 TB/s, bound by its multiply-adds; on the tensor cores a
-/// frame step's layer takes 15 against 27 µs, planning 68.5 against 71.9 ms and forecasting
-/// 488 against 432 frames/s (H200, benches/RESULTS.md round 18). One-row steps stay on cuDNN
-/// (35.8 against 33.6 ms for the answer's 20 tokens with them on the kernel).
+/// frame step's layer takes 12.8 against 27 µs, planning 69.4 against 73.6 ms and forecasting
+/// 503 against 422 frames/s (H200, benches/RESULTS.md round 19). One-row steps stay on cuDNN
+/// (35.8 against 33.6 ms for the answer's 20 tokens with them on the kernel, round 18).
 pub fn tensor_cores_enabled() -> bool {
     std::env::var("PWM_DECODE_MMA").map_or(true, |v| v != "0")
 }
