@@ -24,7 +24,7 @@ use tch::{nn, Tensor};
 
 /// Whether packed layers run fc1 in their q|k|v GEMM (`PWM_PACK_MLP` not `0`; module docs).
 pub fn mlp_packing_enabled() -> bool {
-    std::env::var("PWM_PACK_MLP").map_or(true, |v| v != "0")
+    crate::runtime::env_switch("PWM_PACK_MLP", true)
 }
 
 /// fc1 (D→F) → GELU (tanh approximation, HF `gelu_new`) → fc2 (F→D), both with bias.

@@ -87,7 +87,7 @@ struct DecodeStep {
 /// Whether decode steps on `device` are captured as CUDA graphs: CUDA, a build with the shim,
 /// and `PWM_CUDA_GRAPHS` not set to `0`.
 pub fn graphs_enabled(device: Device) -> bool {
-    device.is_cuda() && CudaGraph::available() && std::env::var("PWM_CUDA_GRAPHS").map_or(true, |v| v != "0")
+    device.is_cuda() && CudaGraph::available() && crate::runtime::env_switch("PWM_CUDA_GRAPHS", true)
 }
 
 /// A KV cache plus the decode steps run on it (module docs).

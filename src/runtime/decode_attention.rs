@@ -34,7 +34,7 @@ pub const MAX_ROWS: i64 = 32;
 /// Whether decode steps on `device` use the kernel: a CUDA device with the fused kernels, and
 /// `PWM_DECODE_KERNEL` not set to `0` (module docs).
 pub fn enabled(device: Device) -> bool {
-    super::fused_ops::fused_available(device) && std::env::var("PWM_DECODE_KERNEL").map_or(true, |v| v != "0")
+    super::fused_ops::fused_available(device) && super::env_switch("PWM_DECODE_KERNEL", true)
 }
 
 /// Whether [`attend`] takes queries `q_BHTDh`: [`enabled`] on their device, bf16, a head dim of
@@ -64,12 +64,12 @@ pub fn preferred(q_BHTDh: &Tensor) -> bool {
 /// 503 against 422 frames/s (H200, benches/RESULTS.md round 19). One-row steps stay on cuDNN
 /// (35.8 against 33.6 ms for the answer's 20 tokens with them on the kernel, round 18).
 pub fn tensor_cores_enabled() -> bool {
-    std::env::var("PWM_DECODE_MMA").map_or(true, |v| v != "0")
+    super::env_switch("PWM_DECODE_MMA", true)
 }
 
 /// Whether one-row steps take the kernel (`PWM_DECODE_ONE_ROW=1`, see [`preferred`]).
 pub fn one_row_enabled() -> bool {
-    std::env::var("PWM_DECODE_ONE_ROW").is_ok_and(|v| v == "1")
+    super::env_switch("PWM_DECODE_ONE_ROW", false)
 }
 
 /// Attention of `q` `[B, H, T, Dh]` over the cache `k`, `v` `[B, H, M, Dh]` with the additive

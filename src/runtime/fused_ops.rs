@@ -151,7 +151,7 @@ pub const ADD3_NORM_MAX_DIM: i64 = 4096;
 /// ([`add3_layer_norm`]): on unless `PWM_RESIDUAL_NORM=0` (the A/B switch). On an H200
 /// (2026-12-24, benches/RESULTS.md round 16) it took planning from 85.0 to 81.8 ms alone.
 pub fn residual_norm_enabled() -> bool {
-    std::env::var("PWM_RESIDUAL_NORM").map_or(true, |v| v != "0")
+    super::env_switch("PWM_RESIDUAL_NORM", true)
 }
 
 /// Whether [`add3_layer_norm`] takes these summands and a LayerNorm `weight`: [`add3_supported`],
@@ -249,7 +249,7 @@ pub struct DecodeQkv<'a> {
 /// an H200 (2026-12-24, benches/RESULTS.md round 16) it took planning from 85.0 to 77.2 ms
 /// alone, and to 75.3 ms with the fused residual norm.
 pub fn qkv_decode_enabled() -> bool {
-    std::env::var("PWM_DECODE_QKV").map_or(true, |v| v != "0")
+    super::env_switch("PWM_DECODE_QKV", true)
 }
 
 /// Whether [`qkv_decode`] takes a `[B, T, 3 H*Dh]` projection of `qkv`'s dtype with head dim

@@ -19,6 +19,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use tch::{Device, Kind};
 
+/// A performance A/B switch read from the environment at each use (tests and benchmarks flip
+/// them within one process): unset gives `default`, `0` turns it off, any other value on.
+/// `PWM_CUDA_GRAPHS`, `PWM_PACK_MLP`, `PWM_DECODE_KERNEL`, `PWM_DECODE_MMA`, `PWM_DECODE_QKV`
+/// and `PWM_RESIDUAL_NORM` default to on, `PWM_DECODE_ONE_ROW` to off (docs/ATTENTION.md).
+pub fn env_switch(name: &str, default: bool) -> bool {
+    std::env::var(name).map_or(default, |v| v != "0")
+}
+
 /// Resolves `run.device` for the process with local rank `local_rank` (one GPU per process).
 pub fn select_device(run: &RunConfig, local_rank: usize) -> Result<Device> {
     resolve_device(run.device, local_rank)
