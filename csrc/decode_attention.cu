@@ -415,7 +415,7 @@ __global__ void __launch_bounds__(DH) decode_merge_kernel(DecodeShape s, int spl
     }
   }
   // A row that sees no key at all (never the case in a decode step) comes out as zeros.
-  out[((int64_t(b) * T + t) * s.heads + h) * DH + d] = __float2bfloat16(den > 0.f ? num / den : 0.f);
+  out[int64_t(b) * s.out_b + int64_t(t) * s.out_t + h * DH + d] = __float2bfloat16(den > 0.f ? num / den : 0.f);
 }
 
 template <int DH, int RT, bool MMA>

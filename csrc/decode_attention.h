@@ -22,13 +22,14 @@ struct DecodeShape {
   int tensor_cores;
   float scale;
   // Strides in elements: q [B, H, T, Dh], k and v [B, H, M, Dh] (head dim contiguous);
-  // the mask [B or 1, 1, T, M] (key dim contiguous; batch stride 0 when shared).
-  int64_t q_b, q_h, q_t, k_b, k_h, k_m, v_b, v_h, v_m, mask_b, mask_t;
+  // the mask [B or 1, 1, T, M] (key dim contiguous; batch stride 0 when shared); the output
+  // [B, T, H * Dh] (heads side by side; its rows may lie wider apart, inside a larger buffer).
+  int64_t q_b, q_h, q_t, k_b, k_h, k_m, v_b, v_h, v_m, mask_b, mask_t, out_b, out_t;
 };
 
 // q, k, v, mask: bf16. kv_end: int64 scalar on the device, the first key column no row can see
 // (the filled length plus T). partial: fp32 [B, H, S, T, Dh] and stats: fp32 [B, H, S, T, 2]
-// workspace, S = ceil(M / kDecodeSplitKeys); out: bf16 [B, T, H, Dh] contiguous.
+// workspace, S = ceil(M / kDecodeSplitKeys); out: bf16 [B, T, H * Dh] with the strides of `s`.
 // Returns nullptr, or a static message (unsupported shape or a CUDA launch error).
 const char* decode_attention(const DecodeShape& s, const void* q, const void* k, const void* v, const void* mask,
                              const int64_t* kv_end, float* partial, float* stats, void* out, void* stream);

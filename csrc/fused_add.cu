@@ -56,13 +56,14 @@ __device__ float block_sum(float v, float* scratch) {
 
 // x = a + b + c (rounded to T, as `add3` writes it), then h = LayerNorm(x) * w + bias over the
 // row, with the statistics of the rounded x in fp32 (what LayerNorm reads in the composition):
-// mean, then the mean squared deviation from it (two passes over registers).
+// mean, then the mean squared deviation from it (two passes over registers). `b`'s rows are
+// `b_row_stride` apart: `dim`, or 0 for one row added to every row (a bias).
 template <typename T, int kPerThread>
 __global__ void __launch_bounds__(kNormThreads) add3_layer_norm_kernel(int dim, const T* __restrict__ a,
-    const T* __restrict__ b, const T* __restrict__ c, const T* __restrict__ w, const T* __restrict__ bias, float eps,
-    T* __restrict__ x_out, T* __restrict__ h_out) {
+    const T* __restrict__ b, int64_t b_row_stride, const T* __restrict__ c, const T* __restrict__ w,
+    const T* __restrict__ bias, float eps, T* __restrict__ x_out, T* __restrict__ h_out) {
   __shared__ float scratch[kNormThreads / 32];
-  const int64_t base = int64_t(blockIdx.x) * dim;
+  const int64_t base = int64_t(blockIdx.x) * dim, b_base = int64_t(blockIdx.x) * b_row_stride;
   float v[kPerThread];
   float sum = 0.f;
 #pragma unroll
@@ -70,7 +71,7 @@ __global__ void __launch_bounds__(kNormThreads) add3_layer_norm_kernel(int dim, 
     const int d = threadIdx.x + i * kNormThreads;
     v[i] = 0.f;
     if (d < dim) {
-      const T x = from_f<T>(to_f(a[base + d]) + to_f(b[base + d]) + to_f(c[base + d]));
+      const T x = from_f<T>(to_f(a[base + d]) + to_f(b[b_base + d]) + to_f(c[base + d]));
       x_out[base + d] = x;
       v[i] = to_f(x);
       sum += v[i];
@@ -92,10 +93,10 @@ __global__ void __launch_bounds__(kNormThreads) add3_layer_norm_kernel(int dim, 
 }
 
 template <typename T>
-const char* add3_layer_norm_as(int64_t rows, int dim, const void* a, const void* b, const void* c, const void* w,
-                               const void* bias, float eps, void* x_out, void* h_out, cudaStream_t st) {
+const char* add3_layer_norm_as(int64_t rows, int dim, const void* a, const void* b, int64_t b_row_stride, const void* c,
+                               const void* w, const void* bias, float eps, void* x_out, void* h_out, cudaStream_t st) {
   const auto launch = [&](auto kernel) {
-    kernel<<<unsigned(rows), kNormThreads, 0, st>>>(dim, static_cast<const T*>(a), static_cast<const T*>(b),
+    kernel<<<unsigned(rows), kNormThreads, 0, st>>>(dim, static_cast<const T*>(a), static_cast<const T*>(b), b_row_stride,
                                                      static_cast<const T*>(c), static_cast<const T*>(w),
                                                      static_cast<const T*>(bias), eps, static_cast<T*>(x_out),
                                                      static_cast<T*>(h_out));
@@ -110,16 +111,18 @@ const char* add3_layer_norm_as(int64_t rows, int dim, const void* a, const void*
 
 }  // namespace
 
-const char* add3_layer_norm_forward(int dtype, int64_t rows, int64_t dim, const void* a, const void* b, const void* c,
-                                    const void* w, const void* bias, float eps, void* x_out, void* h_out, void* stream) {
+const char* add3_layer_norm_forward(int dtype, int64_t rows, int64_t dim, const void* a, const void* b, bool b_broadcast,
+                                    const void* c, const void* w, const void* bias, float eps, void* x_out, void* h_out,
+                                    void* stream) {
   if (dim < 1 || dim > kAdd3NormMaxDim) return "the normalised width must be 1 to 4096";
+  const int64_t b_row_stride = b_broadcast ? 0 : dim;
   if (rows > 0x7fffffff) return "too many rows for one launch";
   if (rows == 0) return nullptr;
   auto st = static_cast<cudaStream_t>(stream);
   switch (dtype) {
-    case 0: return add3_layer_norm_as<float>(rows, int(dim), a, b, c, w, bias, eps, x_out, h_out, st);
-    case 1: return add3_layer_norm_as<__nv_bfloat16>(rows, int(dim), a, b, c, w, bias, eps, x_out, h_out, st);
-    case 2: return add3_layer_norm_as<__half>(rows, int(dim), a, b, c, w, bias, eps, x_out, h_out, st);
+    case 0: return add3_layer_norm_as<float>(rows, int(dim), a, b, b_row_stride, c, w, bias, eps, x_out, h_out, st);
+    case 1: return add3_layer_norm_as<__nv_bfloat16>(rows, int(dim), a, b, b_row_stride, c, w, bias, eps, x_out, h_out, st);
+    case 2: return add3_layer_norm_as<__half>(rows, int(dim), a, b, b_row_stride, c, w, bias, eps, x_out, h_out, st);
     default: return "unsupported dtype (expected fp32, bf16 or fp16)";
   }
 }

@@ -15,7 +15,10 @@ constexpr int64_t kAdd3NormMaxDim = 4096;
 
 // Inference only: x_out = a + b + c (as `add3_forward`) and h_out = LayerNorm(x_out) with
 // weight `w` and `bias` ([dim]) over each of `rows` contiguous rows of `dim`, statistics in fp32.
-const char* add3_layer_norm_forward(int dtype, int64_t rows, int64_t dim, const void* a, const void* b, const void* c,
-                                    const void* w, const void* bias, float eps, void* x_out, void* h_out, void* stream);
+// `b_broadcast`: `b` is one row of `dim`, added to every row (a block's output-projection bias
+// when its two output GEMMs run as one, src/model/block.rs).
+const char* add3_layer_norm_forward(int dtype, int64_t rows, int64_t dim, const void* a, const void* b, bool b_broadcast,
+                                    const void* c, const void* w, const void* bias, float eps, void* x_out, void* h_out,
+                                    void* stream);
 
 }  // namespace pwm_fused

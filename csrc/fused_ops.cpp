@@ -289,20 +289,26 @@ int pwm_add3(void* a, void* b, void* c, void** out, char* err, size_t err_len) {
 
 // Inference only (no autograd): `x_out` = a + b + c and `h_out` = LayerNorm(x_out) with `weight`
 // and `bias` [D] and `eps`, where a, b, c are `at::Tensor*` of one shape [..., D], dtype and CUDA
-// device, and `x_out`, `h_out` contiguous tensors of that shape the caller allocated (written in
-// place). Returns 0, or -1 with a message in `err`.
+// device (b may instead be one row [D], added to every row), and `x_out`, `h_out` contiguous
+// tensors of that shape the caller allocated (written in place). Returns 0, or -1 with a message
+// in `err`.
 int pwm_add3_layer_norm(void* a_in, void* b_in, void* c_in, void* w_in, void* bias_in, double eps, void* x_out_in,
                         void* h_out_in, char* err, size_t err_len) {
   return guarded(err, err_len, "the fused residual sum + LayerNorm", [&] {
     const at::Tensor& a_t = *static_cast<at::Tensor*>(a_in);
+    const at::Tensor& b_t = *static_cast<at::Tensor*>(b_in);
+    const at::Tensor& c_t = *static_cast<at::Tensor*>(c_in);
     const at::Tensor& w_t = *static_cast<at::Tensor*>(w_in);
     const at::Tensor& bias_t = *static_cast<at::Tensor*>(bias_in);
     at::Tensor& x_out = *static_cast<at::Tensor*>(x_out_in);
     at::Tensor& h_out = *static_cast<at::Tensor*>(h_out_in);
     require(a_t.is_cuda() && a_t.dim() >= 1, "the summands must be CUDA tensors [..., D]");
     const int64_t dim = a_t.size(-1);
-    for (const at::Tensor* t : {static_cast<at::Tensor*>(b_in), static_cast<at::Tensor*>(c_in), &x_out, &h_out}) {
-      require(t->sizes() == a_t.sizes(), "the summands and the outputs must have one shape");
+    // b: a summand of a's shape, or one row [D] added to every row (a bias).
+    const bool b_broadcast = b_t.dim() == 1 && a_t.dim() > 1;
+    require(b_t.sizes() == a_t.sizes() || (b_broadcast && b_t.size(0) == dim), "b must have the summands' shape or be one row [D]");
+    for (const at::Tensor* t : std::initializer_list<const at::Tensor*>{&b_t, &c_t, &x_out, &h_out}) {
+      require(t == &b_t || t->sizes() == a_t.sizes(), "the summands and the outputs must have one shape");
       require(t->device() == a_t.device() && t->scalar_type() == a_t.scalar_type(), "the summands and the outputs must share a device and a dtype");
     }
     for (const at::Tensor* t : {&w_t, &bias_t}) {
@@ -310,16 +316,15 @@ int pwm_add3_layer_norm(void* a_in, void* b_in, void* c_in, void* w_in, void* bi
               "the LayerNorm weight and bias must be [D] of the summands' dtype and device");
     }
     require(x_out.is_contiguous() && h_out.is_contiguous(), "the outputs must be contiguous");
-    require(!at::GradMode::is_enabled() || !(a_t.requires_grad() || static_cast<at::Tensor*>(b_in)->requires_grad() ||
-                                             static_cast<at::Tensor*>(c_in)->requires_grad() || w_t.requires_grad()),
+    require(!at::GradMode::is_enabled() || !(a_t.requires_grad() || b_t.requires_grad() || c_t.requires_grad() || w_t.requires_grad()),
             "the fused residual sum + LayerNorm has no backward: run it under no_grad");
     const c10::cuda::CUDAGuard guard(a_t.device());
-    const at::Tensor a = a_t.contiguous(), b = static_cast<at::Tensor*>(b_in)->contiguous(), c = static_cast<at::Tensor*>(c_in)->contiguous();
+    const at::Tensor a = a_t.contiguous(), b = b_t.contiguous(), c = c_t.contiguous();
     const at::Tensor w = w_t.contiguous(), bias = bias_t.contiguous();
     void* stream = c10::cuda::getCurrentCUDAStream(a.device().index()).stream();
     raise_if(pwm_fused::add3_layer_norm_forward(dtype_code(a), a.numel() / std::max<int64_t>(dim, 1), dim, a.data_ptr(), b.data_ptr(),
-                                                c.data_ptr(), w.data_ptr(), bias.data_ptr(), float(eps), x_out.data_ptr(),
-                                                h_out.data_ptr(), stream),
+                                                b_broadcast, c.data_ptr(), w.data_ptr(), bias.data_ptr(), float(eps),
+                                                x_out.data_ptr(), h_out.data_ptr(), stream),
              "fused residual sum + LayerNorm");
     return 0;
   });
@@ -448,10 +453,12 @@ int pwm_bounded_attention(void* q, void* k, void* v, void* bounds, double scale,
 // Decode attention (csrc/decode_attention.cu, no autograd: decoding runs under no_grad): `q`
 // [B, H, T, Dh] against the whole cache `k`, `v` [B, H, M, Dh] with the additive `mask`
 // [B or 1, 1, T, M], all bf16 on one CUDA device; `kv_end` an int64 scalar there, the first key
-// column no row sees. On success `*out` is a new `at::Tensor*` [B, H, T, Dh], a view of a
-// [B, T, H, Dh] tensor, that the caller owns. Returns 0, or -1 with a message in `err`.
+// column no row sees. `dest`: null, or an `at::Tensor*` bf16 [B, T, H*Dh] (last dim contiguous,
+// e.g. the leading columns of a wider buffer) the result is written into. On success `*out` is a
+// new `at::Tensor*` the caller owns: `dest`'s tensor, or a [B, H, T, Dh] view of a new
+// [B, T, H, Dh] one. Returns 0, or -1 with a message in `err`.
 int pwm_decode_attention(void* q_in, void* k_in, void* v_in, void* mask_in, void* kv_end_in, double scale, int tensor_cores,
-                         void** out, char* err, size_t err_len) {
+                         void* dest_in, void** out, char* err, size_t err_len) {
   return guarded(err, err_len, "decode attention", [&] {
     const at::Tensor& q0 = *static_cast<at::Tensor*>(q_in);
     const at::Tensor& k0 = *static_cast<at::Tensor*>(k_in);
@@ -487,13 +494,24 @@ int pwm_decode_attention(void* q_in, void* k_in, void* v_in, void* mask_in, void
     const auto f32 = q.options().dtype(at::kFloat);
     at::Tensor partial = at::empty({B, H, splits, T, D}, f32);
     at::Tensor stats = at::empty({B, H, splits, T, 2}, f32);
-    at::Tensor o = at::empty({B, T, H, D}, q.options());
+    // The output: the caller's [B, T, H*Dh] (heads side by side, rows anywhere apart), or a new
+    // [B, T, H, Dh] handed back as its [B, H, T, Dh] view.
+    at::Tensor o;
+    if (dest_in != nullptr) {
+      o = *static_cast<at::Tensor*>(dest_in);
+      require(o.device() == q.device() && o.scalar_type() == at::kBFloat16 && o.dim() == 3 && o.size(0) == B && o.size(1) == T &&
+                  o.size(2) == H * D && o.stride(2) == 1,
+              "the output must be bf16 [B, T, H*Dh] on q's device with its last dim contiguous");
+    } else {
+      o = at::empty({B, T, H * D}, q.options());
+    }
+    s.out_b = o.stride(0), s.out_t = o.stride(1);
     void* stream = c10::cuda::getCurrentCUDAStream(q.device().index()).stream();
     raise_if(pwm_fused::decode_attention(s, q.data_ptr(), k.data_ptr(), v.data_ptr(), mask.data_ptr(),
                                          kv_end.data_ptr<int64_t>(), partial.data_ptr<float>(), stats.data_ptr<float>(),
                                          o.data_ptr(), stream),
              "decode attention");
-    *out = new at::Tensor(o.permute({0, 2, 1, 3}));
+    *out = new at::Tensor(dest_in != nullptr ? o : o.view({B, T, H, D}).permute({0, 2, 1, 3}));
     return 0;
   });
 }

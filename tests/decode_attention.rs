@@ -4,7 +4,8 @@
 //! head dims 32 and 64; each within twice the bf16 SDPA's own error of the fp32 reference. The
 //! cache columns past the filled length hold NaN, so a kernel that read them would fail. And a
 //! paper-shaped decoder (head dim 64) whose frame and text steps, graphs and all, give the
-//! hidden states of the masked SDPA path, with the projections unpacked and packed.
+//! hidden states of the masked SDPA path, with the projections unpacked and packed (dense and
+//! fc2 as one GEMM, the kernel writing into that GEMM's input, and as two).
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
@@ -67,6 +68,13 @@ fn errors(c: &Case, device: Device, seed: i64) -> (f64, f64) {
     let scale = 1.0 / (c.dh as f64).sqrt();
     let got = decode_attention::attend(&q, &k, &v, &mask, &kv_end, scale).unwrap();
     assert_eq!(got.size(), [c.b, c.h, c.t, c.dh]);
+    // Written into the leading columns of a wider buffer (a packed block's output-GEMM input):
+    // the same values, the columns past them untouched.
+    let width = c.h * c.dh;
+    let wide = Tensor::full([c.b, c.t, width + 24], 7.0, bf);
+    decode_attention::attend_into(&q, &k, &v, &mask, &kv_end, scale, &wide.narrow(2, 0, width)).unwrap();
+    assert!(wide.narrow(2, 0, width).equal(&got.transpose(1, 2).reshape([c.b, c.t, width])), "attend_into wrote other values than attend");
+    assert!(wide.narrow(2, width, 24).eq(7.0).all().int64_value(&[]) == 1, "attend_into wrote past its columns");
     // The references see only the filled columns (SDPA would carry the NaN through).
     let (kf, vf, mf) = (k.narrow(2, 0, end), v.narrow(2, 0, end), visible.narrow(3, 0, end));
     let f = |x: &Tensor| x.to_kind(Kind::Float);
@@ -121,8 +129,9 @@ fn the_kernel_matches_the_masked_sdpa() {
 /// The hidden states of a seeded two-layer bf16 model (head dim 64) over a decoder: a prefill,
 /// two frame steps and a text step, with `PWM_DECODE_KERNEL` = `kernel`, and the q/k/v and
 /// fc1 projections packed (`Phi::pack_for_inference`: one GEMM, and the fused decode q/k/v
-/// kernel reading its q|k|v columns in place and writing the cache, each block's residual sum
-/// and the next LayerNorm in one kernel) or not; as fp32.
+/// kernel reading its q|k|v columns in place and writing the cache, dense|fc2 as one GEMM
+/// unless `PWM_PACK_OUTPUT=0`, each block's residual sum and the next LayerNorm in one kernel)
+/// or not; as fp32.
 fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
     std::env::set_var("PWM_DECODE_KERNEL", kernel);
     let cfg = PhiConfig { vocab_size: 64, hidden_size: 128, num_layers: 2, num_heads: 2, intermediate_size: 256, rotary_dim: 16, max_position_embeddings: 512, ..PhiConfig::paper() };
@@ -138,7 +147,7 @@ fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
     std::env::set_var("PWM_RESIDUAL_NORM", fused);
     if packed {
         phi.pack_for_inference().unwrap();
-        assert!(phi.qkv_packed() && phi.inputs_packed());
+        assert!(phi.qkv_packed() && phi.inputs_packed() && phi.outputs_packed());
     }
     let prefill = Tensor::randint(64, [1, 150], (Kind::Int64, device));
     let frame = Tensor::randint(64, [1, 30], (Kind::Int64, device));
@@ -180,6 +189,15 @@ fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
         let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
         eprintln!("step {i}: packed vs unpacked {rel:.2e}");
         assert!(rel < 3e-2, "step {i}: the packed model's hidden states are {rel:e} from the unpacked one's");
+    }
+    // dense and fc2 as two GEMMs again (PWM_PACK_OUTPUT=0) in the packed model.
+    std::env::set_var("PWM_PACK_OUTPUT", "0");
+    let two_outputs = decoder_outputs(device, "1", true);
+    std::env::remove_var("PWM_PACK_OUTPUT");
+    for (i, (a, b)) in two_outputs.iter().zip(&with).enumerate() {
+        let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
+        eprintln!("step {i}: packed, dense and fc2 apart, vs unpacked {rel:.2e}");
+        assert!(rel < 3e-2, "step {i}: with dense and fc2 apart the hidden states are {rel:e} from the unpacked one's");
     }
     // The tensor-core split kernel (the default; PWM_DECODE_MMA=1 says so explicitly) in the
     // same packed decoder, one-row steps included (PWM_DECODE_ONE_ROW=1), against the masked

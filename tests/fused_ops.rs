@@ -113,7 +113,8 @@ fn the_fused_residual_sum_matches_two_adds() {
 
 /// The fused residual sum + LayerNorm (inference) against `add3` then libtorch's LayerNorm:
 /// Phi-1.5's width (2048), the widest taken (4096), one not a multiple of the block (100), one
-/// and many rows, fp32 and bf16; its refusals; and a tiny model's inference logits with it on
+/// and many rows, fp32 and bf16, with `b` a whole summand or one row added to every row (the
+/// bias of a block whose two output GEMMs run as one); its refusals; and a tiny model's inference logits with it on
 /// (`PWM_RESIDUAL_NORM=1`, the default: each block's sum and the next norm in one kernel) and off
 /// (`PWM_RESIDUAL_NORM=0`).
 #[test]
@@ -121,12 +122,15 @@ fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
     let _serial = serial();
     let Some(device) = kernel_gpu() else { return };
     let mut bad = Vec::new();
-    for (shape, kind) in [([1, 1, 2048], Kind::BFloat16), ([1, 30, 2048], Kind::BFloat16), ([2, 7, 100], Kind::Float), ([1, 3, 4096], Kind::BFloat16), ([1, 5, 2048], Kind::Float)] {
+    let cases = [([1, 1, 2048], Kind::BFloat16, false), ([1, 30, 2048], Kind::BFloat16, false), ([2, 7, 100], Kind::Float, false), ([1, 3, 4096], Kind::BFloat16, false), ([1, 5, 2048], Kind::Float, false), ([1, 30, 2048], Kind::BFloat16, true), ([2, 7, 100], Kind::Float, true)];
+    for (shape, kind, broadcast) in cases {
         tch::manual_seed(3);
         let opts = (Kind::Float, device);
         let dim = shape[2];
         let t = |scale: f64, shift: f64| (Tensor::randn(shape, opts) * scale + shift).to_kind(kind);
-        let (a, b, c) = (t(1.0, 0.0), t(0.5, 0.0), t(2.0, 0.7));
+        let (a, c) = (t(1.0, 0.0), t(2.0, 0.7));
+        let b = if broadcast { (Tensor::randn([dim], opts) * 0.5).to_kind(kind) } else { t(0.5, 0.0) };
+        assert!(fused_ops::add3_layer_norm_supported(&a, &b, &c, &Tensor::ones([dim], (kind, device))), "{shape:?} {kind:?} broadcast {broadcast}");
         let w = (Tensor::randn([dim], opts) * 0.3 + 1.0).to_kind(kind);
         let bias = (Tensor::randn([dim], opts) * 0.1).to_kind(kind);
         let (x, h) = tch::no_grad(|| fused_ops::add3_layer_norm(&a, &b, &c, &w, &bias, 1e-5)).unwrap();
@@ -134,9 +138,9 @@ fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
         let x_want = (a.to_kind(Kind::Float) + b.to_kind(Kind::Float) + c.to_kind(Kind::Float)).to_kind(kind);
         let h_want = x_want.layer_norm([dim], Some(&w), Some(&bias), 1e-5, false);
         let rel = (h.to_kind(Kind::Double) - h_want.to_kind(Kind::Double)).abs().max().double_value(&[]) / h_want.to_kind(Kind::Double).abs().max().double_value(&[]);
-        eprintln!("residual norm {shape:?} {kind:?}: x exact {}, h {rel:.2e}", x.equal(&x_want));
+        eprintln!("residual norm {shape:?} {kind:?} broadcast {broadcast}: x exact {}, h {rel:.2e}", x.equal(&x_want));
         if !x.equal(&x_want) || rel > tolerance(kind) {
-            bad.push(format!("{shape:?} {kind:?}: x exact {}, h {rel:e}", x.equal(&x_want)));
+            bad.push(format!("{shape:?} {kind:?} broadcast {broadcast}: x exact {}, h {rel:e}", x.equal(&x_want)));
         }
     }
     assert!(bad.is_empty(), "beyond tolerance:\n{}", bad.join("\n"));
@@ -145,6 +149,10 @@ fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
     assert!(e.contains("weight and bias must be [D]"), "{e}");
     let wide = Tensor::zeros([1, 1, 4100], (Kind::Float, device));
     assert!(!fused_ops::add3_layer_norm_supported(&wide, &wide, &wide, &Tensor::ones([4100], (Kind::Float, device))));
+    let (rows, short_row) = (Tensor::zeros([1, 2, 8], (Kind::Float, device)), Tensor::zeros([4], (Kind::Float, device)));
+    assert!(!fused_ops::add3_layer_norm_supported(&rows, &short_row, &rows, &Tensor::ones([8], (Kind::Float, device))), "a row of the wrong width is no bias");
+    let e = tch::no_grad(|| fused_ops::add3_layer_norm(&rows, &short_row, &rows, &Tensor::ones([8], (Kind::Float, device)), &Tensor::zeros([8], (Kind::Float, device)), 1e-5)).unwrap_err().to_string();
+    assert!(e.contains("one row [D]"), "{e}");
 
     let cfg = pwm::model::PhiConfig { vocab_size: 50, hidden_size: 64, num_layers: 3, num_heads: 4, intermediate_size: 128, rotary_dim: 8, max_position_embeddings: 32, fused_kernels: true, ..pwm::model::PhiConfig::paper() };
     tch::manual_seed(8);

@@ -251,11 +251,12 @@ fn decode_switches(ctx: &Ctx, decoder: &Decoder) -> serde_json::Value {
     use crate::runtime::{decode_attention, fused_ops};
     let fused = fused_ops::fused_available(ctx.device);
     // What a decode step (no gradient recorded) runs, not how the weights lie.
-    let (qkv_packed, mlp_packed) = tch::no_grad(|| decoder.model().runs_packed_gemms());
+    let packed = tch::no_grad(|| decoder.model().runs_packed_gemms());
     json!({
         "cuda_graphs": decoder.uses_graphs(),
-        "qkv_packed": qkv_packed,
-        "mlp_packed": mlp_packed,
+        "qkv_packed": packed.qkv,
+        "mlp_packed": packed.inputs,
+        "output_packed": packed.outputs,
         "decode_kernel": decode_attention::enabled(ctx.device),
         "decode_mma": decode_attention::enabled(ctx.device) && decode_attention::tensor_cores_enabled(),
         "decode_one_row": decode_attention::enabled(ctx.device) && decode_attention::one_row_enabled(),

@@ -156,6 +156,20 @@ impl Attention {
     /// [`Self::forward`] from the input's projections ([`Self::project`], or the q|k|v columns
     /// of a block's packed input GEMM).
     pub fn attend(&self, projection: Projection, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
+        self.dense.forward(&self.attend_heads(projection, angles, mask, prefix, cache, None)?)
+    }
+
+    /// The output projection (`dense`), which a packed block runs in one GEMM with the MLP's
+    /// fc2 (`DecoderLayer::pack_for_inference`).
+    pub fn output_projection(&self) -> &Linear {
+        &self.dense
+    }
+
+    /// [`Self::attend`] without the output projection: the heads side by side, `[B, L, D]`.
+    /// With `dest_BLD` (`[B, L, D]`, last dim contiguous: the leading columns of a packed
+    /// block's output-GEMM input) the result is written there and returned as that tensor; the
+    /// decode kernel writes it directly, other paths copy once.
+    pub fn attend_heads(&self, projection: Projection, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>, dest_BLD: Option<&Tensor>) -> Result<Tensor> {
         let cached = cache.is_some();
         let (batch, len) = projection.batch_and_len();
         let fused_step = match (&projection, cache.as_deref()) {
@@ -198,12 +212,24 @@ impl Attention {
             (Some(p), _, _) => p.attend(&q_BHLDh, &keys, &values)?,
             // A fixed-shape decode step: its few rows against the whole cache, split by keys.
             (None, Some(end), Some(m)) if decode_attention::preferred(&q_BHLDh) => {
-                decode_attention::attend(&q_BHLDh, &keys, &values, m, &end, 1.0 / (self.head_dim as f64).sqrt())?
+                let scale = 1.0 / (self.head_dim as f64).sqrt();
+                if let Some(dest) = dest_BLD {
+                    decode_attention::attend_into(&q_BHLDh, &keys, &values, m, &end, scale, dest)?;
+                    return Ok(dest.shallow_clone());
+                }
+                decode_attention::attend(&q_BHLDh, &keys, &values, m, &end, scale)?
             }
             _ => Tensor::f_scaled_dot_product_attention(&q_BHLDh, &keys, &values, mask, 0.0, is_causal, None, false)?,
         };
-        let o_BLD = o_BHLDh.f_transpose(1, 2)?.f_reshape([batch, len, self.heads * self.head_dim])?;
-        self.dense.forward(&o_BLD)
+        let o_BLHDh = o_BHLDh.f_transpose(1, 2)?;
+        match dest_BLD {
+            // One copy kernel, straight from the heads' layout (a reshape first could copy too).
+            Some(dest) => {
+                dest.f_view([batch, len, self.heads, self.head_dim])?.f_copy_(&o_BLHDh)?;
+                Ok(dest.shallow_clone())
+            }
+            None => Ok(o_BLHDh.f_reshape([batch, len, self.heads * self.head_dim])?),
+        }
     }
 }
 

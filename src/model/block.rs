@@ -5,9 +5,13 @@
 //! An inference model packs the four projections of the normalised input (q, k, v and fc1)
 //! into one buffer ([`DecoderLayer::pack_for_inference`], `model::packing`), and the layer runs
 //! them as one `[3D + F, D]` GEMM while no gradient is recorded; `PWM_PACK_MLP=0` keeps fc1 a
-//! GEMM of its own (the A/B switch of the benchmarks). At inference the residual sum can also
-//! carry the next block's LayerNorm in the same kernel ([`DecoderLayer::forward_normed`],
-//! on unless `PWM_RESIDUAL_NORM=0`; `Phi::blocks` chains the layers that way).
+//! GEMM of its own (the A/B switch of the benchmarks). The two projections whose outputs are
+//! summed, attention's `dense` and the MLP's `fc2`, go side by side as one `[D, D + F]` weight:
+//! the heads' output and GELU(fc1) are written next to each other and one GEMM computes
+//! `dense(o) + fc2(g)` less dense's bias, which the residual sum adds (`PWM_PACK_OUTPUT=0` keeps
+//! two GEMMs). At inference the residual sum can also carry the next block's LayerNorm in the
+//! same kernel ([`DecoderLayer::forward_normed`], on unless `PWM_RESIDUAL_NORM=0`; `Phi::blocks`
+//! chains the layers that way).
 //!
 //! Legend: B batch, L tokens, D hidden, F MLP width.
 
@@ -25,6 +29,30 @@ use tch::{nn, Tensor};
 /// Whether packed layers run fc1 in their q|k|v GEMM (`PWM_PACK_MLP` not `0`; module docs).
 pub fn mlp_packing_enabled() -> bool {
     crate::runtime::env_switch("PWM_PACK_MLP", true)
+}
+
+/// Whether packed layers run dense and fc2 as one GEMM (`PWM_PACK_OUTPUT` not `0`; module docs).
+pub fn output_packing_enabled() -> bool {
+    crate::runtime::env_switch("PWM_PACK_OUTPUT", true)
+}
+
+/// Which packed GEMMs a layer's forward runs now (in the current grad mode): what benchmarks
+/// report, rather than how the variables lie.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PackedGemms {
+    /// q|k|v as one GEMM (alone or with fc1).
+    pub qkv: bool,
+    /// q|k|v|fc1 as one GEMM.
+    pub inputs: bool,
+    /// dense|fc2 as one GEMM.
+    pub outputs: bool,
+}
+
+/// What a block adds to its residual stream: two summands, each of the stream's shape or (a
+/// bias) one row `[D]`.
+struct Update {
+    a_BLD: Tensor,
+    b_BLD: Tensor,
 }
 
 /// fc1 (D→F) → GELU (tanh approximation, HF `gelu_new`) → fc2 (F→D), both with bias.
@@ -84,13 +112,20 @@ impl DecoderLayer {
         [q, k, v, &self.mlp.fc1]
     }
 
-    /// Re-points the q, k, v and fc1 variables into one weight and one bias buffer (values
-    /// unchanged), for inference; refuses variables inside a larger buffer (`model::packing`).
+    /// The linear layers whose outputs the residual stream sums, in packing order: dense, fc2.
+    fn output_linears(&self) -> [&Linear; 2] {
+        [self.self_attn.output_projection(), &self.mlp.fc2]
+    }
+
+    /// Re-points the q, k, v and fc1 variables into one weight and one bias buffer, and the
+    /// dense and fc2 weights side by side into one `[D, D + F]` buffer (values unchanged), for
+    /// inference; refuses variables inside a larger buffer (`model::packing`).
     pub fn pack_for_inference(&self) -> Result<()> {
         let lins = self.input_linears();
         let owner = format!("decoder layer {}", self.index);
         packing::stack_in_one_buffer(&lins.map(|l| &l.weight), &["q_proj.weight", "k_proj.weight", "v_proj.weight", "fc1.weight"], &owner)?;
-        packing::stack_in_one_buffer(&lins.map(|l| &l.bias), &["q_proj.bias", "k_proj.bias", "v_proj.bias", "fc1.bias"], &owner)
+        packing::stack_in_one_buffer(&lins.map(|l| &l.bias), &["q_proj.bias", "k_proj.bias", "v_proj.bias", "fc1.bias"], &owner)?;
+        packing::place_side_by_side(&self.output_linears().map(|l| &l.weight), &["dense.weight", "fc2.weight"], &owner)
     }
 
     /// Whether the attention's q/k/v projections run as one GEMM ([`Attention::packed_qkv`]).
@@ -110,20 +145,33 @@ impl DecoderLayer {
         mlp_packing_enabled().then(|| packing::for_inference(&self.input_linears())).flatten()
     }
 
-    /// Whether a forward now (in the current grad mode) runs q|k|v|fc1 as one GEMM, and whether
-    /// it runs q|k|v as one GEMM (either way): what benchmarks report, rather than how the
-    /// variables lie.
-    pub fn runs_packed_gemms(&self) -> (bool, bool) {
+    /// The `[D, D + F]` weight of dense|fc2 where the variables lie side by side
+    /// ([`Self::pack_for_inference`]).
+    pub fn packed_outputs(&self) -> Option<Tensor> {
+        packing::side_by_side(&self.output_linears().map(|l| &l.weight))
+    }
+
+    /// [`Self::packed_outputs`] where it runs: no gradient recorded and `PWM_PACK_OUTPUT` not `0`.
+    fn packed_outputs_for_inference(&self) -> Option<Tensor> {
+        output_packing_enabled().then(|| packing::side_by_side_for_inference(&self.output_linears())).flatten()
+    }
+
+    /// Which packed GEMMs a forward runs now ([`PackedGemms`]).
+    pub fn runs_packed_gemms(&self) -> PackedGemms {
         let inputs = self.packed_inputs_for_inference().is_some();
-        (inputs || packing::for_inference(&self.self_attn.input_projections()).is_some(), inputs)
+        PackedGemms {
+            qkv: inputs || packing::for_inference(&self.self_attn.input_projections()).is_some(),
+            inputs,
+            outputs: self.packed_outputs_for_inference().is_some(),
+        }
     }
 
     /// Applies the block to the residual stream `x_BLD`.
     pub fn forward(&self, x_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         let run = || -> Result<Tensor> {
             let h_BLD = self.input_layernorm.forward(x_BLD)?;
-            let (attn_BLD, mlp_BLD) = self.branches(&h_BLD, angles, mask, prefix, cache)?;
-            self.residual_sum(&attn_BLD, &mlp_BLD, x_BLD)
+            let u = self.update(&h_BLD, angles, mask, prefix, cache)?;
+            self.residual_sum(&u.a_BLD, &u.b_BLD, x_BLD)
         };
         run().with_context(|| format!("decoder layer {}", self.index))
     }
@@ -135,11 +183,11 @@ impl DecoderLayer {
     #[allow(clippy::too_many_arguments)]
     pub fn forward_normed(&self, x_BLD: &Tensor, h_BLD: &Tensor, next_norm: &LayerNorm, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<(Tensor, Tensor)> {
         let run = || -> Result<(Tensor, Tensor)> {
-            let (attn_BLD, mlp_BLD) = self.branches(h_BLD, angles, mask, prefix, cache)?;
-            if self.fused && fused_ops::residual_norm_enabled() && fused_ops::add3_layer_norm_supported(&attn_BLD, &mlp_BLD, x_BLD, &next_norm.weight) {
-                return fused_ops::add3_layer_norm(&attn_BLD, &mlp_BLD, x_BLD, &next_norm.weight, &next_norm.bias, next_norm.eps());
+            let Update { a_BLD, b_BLD } = self.update(h_BLD, angles, mask, prefix, cache)?;
+            if self.fused && fused_ops::residual_norm_enabled() && fused_ops::add3_layer_norm_supported(&a_BLD, &b_BLD, x_BLD, &next_norm.weight) {
+                return fused_ops::add3_layer_norm(&a_BLD, &b_BLD, x_BLD, &next_norm.weight, &next_norm.bias, next_norm.eps());
             }
-            let x_next = self.residual_sum(&attn_BLD, &mlp_BLD, x_BLD)?;
+            let x_next = self.residual_sum(&a_BLD, &b_BLD, x_BLD)?;
             let h_next = next_norm.forward(&x_next)?;
             Ok((x_next, h_next))
         };
@@ -151,28 +199,43 @@ impl DecoderLayer {
         &self.input_layernorm
     }
 
-    /// The attention and MLP branches of the normalised input `h_BLD`.
-    fn branches(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<(Tensor, Tensor)> {
-        match self.packed_inputs_for_inference() {
+    /// What the block adds to the residual stream for the normalised input `h_BLD`: the
+    /// attention and MLP branches, or, with dense|fc2 packed, one GEMM's sum and dense's bias.
+    fn update(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Update> {
+        let (projection, a_BLF) = match self.packed_inputs_for_inference() {
             Some((w, b)) => {
                 // q|k|v|fc1 in one GEMM; attention and the MLP read strided column views.
                 let y = h_BLD.f_linear(&w, Some(&b))?;
                 let qkv_width = 3 * h_BLD.size()[2];
                 let qkv = y.f_narrow(2, 0, qkv_width)?;
                 let a_BLF = y.f_narrow(2, qkv_width, y.size()[2] - qkv_width)?;
-                Ok((self.self_attn.attend(Projection::Packed(qkv), angles, mask, prefix, cache)?, self.mlp.from_fc1_output(&a_BLF)?))
+                (Projection::Packed(qkv), a_BLF)
             }
-            None => Ok((self.self_attn.forward(h_BLD, angles, mask, prefix, cache)?, self.mlp.forward(h_BLD)?)),
-        }
+            None => (self.self_attn.project(h_BLD)?, self.mlp.fc1.forward(h_BLD)?),
+        };
+        let Some(w_out) = self.packed_outputs_for_inference() else {
+            let a_BLD = self.self_attn.attend(projection, angles, mask, prefix, cache)?;
+            return Ok(Update { a_BLD, b_BLD: self.mlp.from_fc1_output(&a_BLF)? });
+        };
+        // [heads | GELU(fc1)] side by side, then one GEMM against [dense | fc2]: the sum of the
+        // two branches but for dense's bias.
+        let (s, f) = (h_BLD.size(), a_BLF.size()[2]);
+        let (bsz, len, d) = (s[0], s[1], s[2]);
+        let joined = Tensor::f_empty([bsz, len, d + f], (h_BLD.kind(), h_BLD.device()))?;
+        // Both write into `joined` (their returned handles are views of it).
+        let _heads = self.self_attn.attend_heads(projection, angles, mask, prefix, cache, Some(&joined.f_narrow(2, 0, d)?))?;
+        let _gelu = a_BLF.f_gelu_out(&joined.f_narrow(2, d, f)?, "tanh")?;
+        let a_BLD = joined.f_linear(&w_out, Some(&self.mlp.fc2.bias))?;
+        Ok(Update { a_BLD, b_BLD: self.self_attn.output_projection().bias.shallow_clone() })
     }
 
-    /// `attn + mlp + x`.
-    fn residual_sum(&self, attn_BLD: &Tensor, mlp_BLD: &Tensor, x_BLD: &Tensor) -> Result<Tensor> {
-        if self.fused && fused_ops::add3_supported(attn_BLD, mlp_BLD, x_BLD) {
+    /// `a + b + x` for an [`Update`]'s summands (`attn + mlp + x`).
+    fn residual_sum(&self, a_BLD: &Tensor, b_BLD: &Tensor, x_BLD: &Tensor) -> Result<Tensor> {
+        if self.fused && fused_ops::add3_supported(a_BLD, b_BLD, x_BLD) {
             // One kernel, summed in fp32 and rounded once (the same result in fp32).
-            return fused_ops::add3(attn_BLD, mlp_BLD, x_BLD);
+            return fused_ops::add3(a_BLD, b_BLD, x_BLD);
         }
-        // Same summation order as transformers: attn + mlp + residual.
-        Ok(attn_BLD.f_add(mlp_BLD)?.f_add(x_BLD)?)
+        // Same summation order as transformers: attn + mlp + residual (a bias `b` broadcasts).
+        Ok(a_BLD.f_add(b_BLD)?.f_add(x_BLD)?)
     }
 }

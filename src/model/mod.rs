@@ -28,6 +28,7 @@ pub mod resize;
 pub mod rotary;
 
 pub use checkpoint::{is_phi_variable, load_phi, load_weights, save_hf, LoadOptions, LoadedPhi};
+pub use block::PackedGemms;
 pub use config::PhiConfig;
 pub use decode::{Decoder, StepHead, TokenReadback};
 pub use kv_cache::{ChunkAttention, KvCache};

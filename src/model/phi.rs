@@ -10,7 +10,7 @@
 //!
 //! Legend: B batch, L tokens, Lk key tokens (cached + L), D hidden, V vocab.
 
-use crate::model::block::DecoderLayer;
+use crate::model::block::{DecoderLayer, PackedGemms};
 use crate::model::config::PhiConfig;
 use crate::model::kv_cache::{ChunkAttention, KvCache};
 use crate::model::layers::{LayerNorm, Linear};
@@ -53,8 +53,9 @@ impl Phi {
         })
     }
 
-    /// Puts every layer's q, k, v and fc1 weights side by side in memory, so each layer runs
-    /// the four projections of its input as one GEMM (docs/ATTENTION.md, "Decode attention").
+    /// Puts every layer's q, k, v and fc1 weights back to back in memory, so each layer runs
+    /// the four projections of its input as one GEMM, and its dense and fc2 weights side by
+    /// side, so the two output projections run as one (docs/ATTENTION.md, "Decode attention").
     /// For inference models only (the loaders and the inference benchmarks call it after
     /// loading and casting): it re-points the variables, and refuses ones that live in an
     /// optimizer's flat buffer.
@@ -72,11 +73,16 @@ impl Phi {
         self.layers.iter().all(|l| l.packed_inputs().is_some())
     }
 
-    /// Whether every layer's forward, in the current grad mode, runs q|k|v as one GEMM and
-    /// whether it runs q|k|v|fc1 as one ([`DecoderLayer::runs_packed_gemms`]).
-    pub fn runs_packed_gemms(&self) -> (bool, bool) {
-        let layers: Vec<(bool, bool)> = self.layers.iter().map(DecoderLayer::runs_packed_gemms).collect();
-        (layers.iter().all(|l| l.0), layers.iter().all(|l| l.1))
+    /// Which packed GEMMs every layer's forward runs in the current grad mode
+    /// ([`DecoderLayer::runs_packed_gemms`]).
+    pub fn runs_packed_gemms(&self) -> PackedGemms {
+        let layers: Vec<PackedGemms> = self.layers.iter().map(DecoderLayer::runs_packed_gemms).collect();
+        PackedGemms { qkv: layers.iter().all(|l| l.qkv), inputs: layers.iter().all(|l| l.inputs), outputs: layers.iter().all(|l| l.outputs) }
+    }
+
+    /// Whether every layer's dense and fc2 weights lie side by side ([`Self::pack_for_inference`]).
+    pub fn outputs_packed(&self) -> bool {
+        self.layers.iter().all(|l| l.packed_outputs().is_some())
     }
 
     /// The configuration the model was built with.

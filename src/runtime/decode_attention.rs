@@ -22,7 +22,7 @@ mod shim {
     use std::ffi::{c_char, c_int, c_void};
     extern "C" {
         #[allow(clippy::too_many_arguments)]
-        pub fn pwm_decode_attention(q: *mut c_void, k: *mut c_void, v: *mut c_void, mask: *mut c_void, kv_end: *mut c_void, scale: f64, tensor_cores: c_int, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        pub fn pwm_decode_attention(q: *mut c_void, k: *mut c_void, v: *mut c_void, mask: *mut c_void, kv_end: *mut c_void, scale: f64, tensor_cores: c_int, dest: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
     }
 }
 
@@ -78,25 +78,39 @@ pub fn one_row_enabled() -> bool {
 /// column at or past it; the kernel skips them). The result is a `[B, H, T, Dh]` view of a
 /// `[B, T, H, Dh]` tensor, so merging the heads after it copies nothing.
 pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scale: f64) -> Result<Tensor> {
+    check(q)?;
+    call(q, k, v, mask, kv_end, scale, None)
+}
+
+/// [`attend`] written into `dest_BTD`, bf16 `[B, T, H * Dh]` with its last dim contiguous (its
+/// rows may lie wider apart: the leading columns of a block's output-GEMM input,
+/// `model::block`), so no copy follows the kernel.
+pub fn attend_into(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scale: f64, dest_BTD: &Tensor) -> Result<()> {
+    check(q)?;
+    call(q, k, v, mask, kv_end, scale, Some(dest_BTD)).map(drop)
+}
+
+fn check(q: &Tensor) -> Result<()> {
     if !supported(q) {
         bail!("decode attention: no kernel for {:?} {:?} {:?} (CUDA bf16 [B, H, T <= {MAX_ROWS}, Dh], head dims {HEAD_DIMS:?}, PWM_DECODE_KERNEL not 0)", q.size(), q.kind(), q.device());
     }
-    call(q, k, v, mask, kv_end, scale)
+    Ok(())
 }
 
 #[cfg(pwm_fused_kernels)]
-fn call(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scale: f64) -> Result<Tensor> {
+fn call(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scale: f64, dest: Option<&Tensor>) -> Result<Tensor> {
     use std::ffi::c_int;
     let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
-    // SAFETY: live tensor handles the shim only reads; it checks shapes, dtypes and devices.
-    super::fused_ops::owned_result("decode attention", q, |out, err, len| unsafe { shim::pwm_decode_attention(p(q), p(k), p(v), p(mask), p(kv_end), scale, c_int::from(tensor_cores_enabled()), out, err, len) })
+    let dest = dest.map_or(std::ptr::null_mut(), p);
+    // SAFETY: live tensor handles the shim only reads (but `dest`, which it checks and writes);
+    // it checks shapes, dtypes and devices.
+    super::fused_ops::owned_result("decode attention", q, |out, err, len| unsafe { shim::pwm_decode_attention(p(q), p(k), p(v), p(mask), p(kv_end), scale, c_int::from(tensor_cores_enabled()), dest, out, err, len) })
 }
 
 #[cfg(not(pwm_fused_kernels))]
-fn call(_q: &Tensor, _k: &Tensor, _v: &Tensor, _mask: &Tensor, _kv_end: &Tensor, _scale: f64) -> Result<Tensor> {
+fn call(_q: &Tensor, _k: &Tensor, _v: &Tensor, _mask: &Tensor, _kv_end: &Tensor, _scale: f64, _dest: Option<&Tensor>) -> Result<Tensor> {
     bail!("this build has no fused kernels (nvcc was not found or csrc/decode_attention.cu did not compile; see the build warnings)")
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -154,20 +154,25 @@ pub fn residual_norm_enabled() -> bool {
     super::env_switch("PWM_RESIDUAL_NORM", true)
 }
 
-/// Whether [`add3_layer_norm`] takes these summands and a LayerNorm `weight`: [`add3_supported`],
-/// a width up to [`ADD3_NORM_MAX_DIM`] and a weight of that width in the summands' dtype, with
-/// no gradient to record.
+/// Whether [`add3_layer_norm`] takes these summands and a LayerNorm `weight`: one
+/// fp32/bf16/fp16 dtype on a device with the kernels, `a` and `c` of one shape and `b` of that
+/// shape or one row `[D]` (a bias, added to every row), a width up to [`ADD3_NORM_MAX_DIM`] and
+/// a weight of that width, with no gradient to record.
 pub fn add3_layer_norm_supported(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Tensor) -> bool {
     let dim = a.size().last().copied().unwrap_or(0);
-    add3_supported(a, b, c)
+    let b_fits = b.size() == a.size() || (b.size() == [dim] && a.dim() > 1);
+    add3_supported(a, c, c)
+        && b_fits
+        && b.kind() == a.kind()
         && (1..=ADD3_NORM_MAX_DIM).contains(&dim)
         && weight.size() == [dim]
         && weight.kind() == a.kind()
         && ![a, b, c].iter().any(|t| t.requires_grad())
 }
 
-/// Inference only: `x = a + b + c` (as [`add3`]) and `h = LayerNorm(x)` with `weight`, `bias`
-/// and `eps` over the last dimension, in one kernel; returns `(x, h)`. Call it under `no_grad`.
+/// Inference only: `x = a + b + c` (as [`add3`]; `b` may be one row `[D]`, added to every row)
+/// and `h = LayerNorm(x)` with `weight`, `bias` and `eps` over the last dimension, in one
+/// kernel; returns `(x, h)`. Call it under `no_grad`.
 pub fn add3_layer_norm(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<(Tensor, Tensor)> {
     if !fused_available(a.device()) {
         bail!("fused residual sum + LayerNorm: no fused kernels for {:?} (compiled in: {})", a.device(), compiled());

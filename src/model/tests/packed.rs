@@ -8,9 +8,9 @@ fn packed_block_inputs_give_the_same_model_and_refuse_a_flat_buffer() {
     let (vs, m) = tiny_model(4);
     let ids = Tensor::randint(50, [2, 6], (Kind::Int64, Device::Cpu));
     let before = m.forward(&ids, None).unwrap();
-    assert!(!m.qkv_packed() && !m.inputs_packed(), "separately allocated projections are not back to back");
+    assert!(!m.qkv_packed() && !m.inputs_packed() && !m.outputs_packed(), "separately allocated projections are not back to back");
     m.pack_for_inference().unwrap();
-    assert!(m.qkv_packed() && m.inputs_packed());
+    assert!(m.qkv_packed() && m.inputs_packed() && m.outputs_packed());
     m.pack_for_inference().unwrap(); // idempotent
     // The VarStore's own variables moved too (checkpoints, loaders and the heads see them):
     // k after q, fc1 after v.
@@ -19,12 +19,18 @@ fn packed_block_inputs_give_the_same_model_and_refuse_a_flat_buffer() {
     assert_eq!(k.data_ptr() as usize, q.data_ptr() as usize + (q.numel() * 4));
     let (v, fc1) = (&vars["model.layers.1.self_attn.v_proj.weight"], &vars["model.layers.1.mlp.fc1.weight"]);
     assert_eq!(fc1.data_ptr() as usize, v.data_ptr() as usize + (v.numel() * 4));
+    // fc2's columns start where dense's first row ends; rows D + F apart in both.
+    let (dense, fc2) = (&vars["model.layers.1.self_attn.dense.weight"], &vars["model.layers.1.mlp.fc2.weight"]);
+    let (d, f) = (tiny_cfg().hidden_size, tiny_cfg().intermediate_size);
+    assert_eq!(fc2.data_ptr() as usize, dense.data_ptr() as usize + (d as usize * 4));
+    assert_eq!((dense.stride(), fc2.stride()), (vec![d + f, 1], vec![d + f, 1]));
     // Inference (no gradient recorded) takes the one q|k|v|fc1 GEMM; with autograd on, the
     // separate GEMMs run (the variables require gradients).
-    assert_eq!(tch::no_grad(|| m.runs_packed_gemms()), (true, true), "a packed model must run the packed GEMMs under no_grad");
-    assert_eq!(m.runs_packed_gemms(), (false, false));
+    let gemms = |qkv, inputs, outputs| PackedGemms { qkv, inputs, outputs };
+    assert_eq!(tch::no_grad(|| m.runs_packed_gemms()), gemms(true, true, true), "a packed model must run the packed GEMMs under no_grad");
+    assert_eq!(m.runs_packed_gemms(), gemms(false, false, false));
     let packed = tch::no_grad(|| m.forward(&ids, None)).unwrap();
-    assert!(max_rel(&packed, &before) < 1e-5, "one q|k|v|fc1 GEMM must compute the four projections");
+    assert!(max_rel(&packed, &before) < 1e-5, "one q|k|v|fc1 GEMM and one dense|fc2 GEMM must compute the six projections");
     // q|k|v packed with fc1 apart (the attention's own one GEMM) computes the same model.
     let (vs3, m3) = tiny_model(4);
     let vars3 = vs3.variables();
@@ -36,15 +42,16 @@ fn packed_block_inputs_give_the_same_model_and_refuse_a_flat_buffer() {
         let parts = names.each_ref().map(|n| &vars3[n.as_str()]);
         crate::model::packing::stack_in_one_buffer(&parts, &["q", "k", "v"], "test").unwrap();
     }
-    assert!(m3.qkv_packed() && !m3.inputs_packed());
-    assert_eq!(tch::no_grad(|| m3.runs_packed_gemms()), (true, false));
+    assert!(m3.qkv_packed() && !m3.inputs_packed() && !m3.outputs_packed());
+    assert_eq!(tch::no_grad(|| m3.runs_packed_gemms()), gemms(true, false, false));
     let qkv_only = tch::no_grad(|| m3.forward(&ids, None)).unwrap();
     assert!(max_rel(&qkv_only, &before) < 1e-5, "one q|k|v GEMM must compute the three projections");
     // With autograd on the separate GEMMs run, so every projection gets its own gradient.
     let (k0, fc1_0) = (&vars["model.layers.0.self_attn.k_proj.weight"], &vars["model.layers.0.mlp.fc1.bias"]);
+    let (dense0, fc2_0) = (&vars["model.layers.0.self_attn.dense.weight"], &vars["model.layers.0.mlp.fc2.weight"]);
     let loss = m.forward(&ids, None).unwrap().square().sum(Kind::Float);
-    let g = Tensor::run_backward(&[&loss], &[k0, fc1_0], false, false);
-    for (name, g) in ["k_proj.weight", "fc1.bias"].iter().zip(&g) {
+    let g = Tensor::run_backward(&[&loss], &[k0, fc1_0, dense0, fc2_0], false, false);
+    for (name, g) in ["k_proj.weight", "fc1.bias", "dense.weight", "fc2.weight"].iter().zip(&g) {
         assert!(g.abs().sum(Kind::Float).double_value(&[]) > 0.0, "{name} must get a gradient");
     }
     // Cached steps (a prefill, then a fixed-shape step) read the packed columns the same way.
