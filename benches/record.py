@@ -139,7 +139,12 @@ def kind(d):
                  ("decode-one-row", d.get("decode_one_row") is True),
                  # binaries from 2026-12-24 on run q|k|v|fc1 as one GEMM; PWM_PACK_MLP=0 keeps
                  # fc1 apart (lines before them have no `mlp_packed`)
-                 ("mlp-apart", d.get("mlp_packed") is False and d.get("qkv_packed") is True)]
+                 ("mlp-apart", d.get("mlp_packed") is False and d.get("qkv_packed") is True),
+                 # from round 22 (2026-12-24) dense|fc2 run as one GEMM; PWM_PACK_OUTPUT=0
+                 # keeps them apart (older lines have no `output_packed`)
+                 ("outputs-apart", d.get("output_packed") is False and d.get("qkv_packed") is True),
+                 # from round 22 the greedy text head kernel (PWM_GREEDY_HEAD=0: linear + argmax)
+                 ("no-greedy-head", d.get("greedy_head") is False)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
     flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),

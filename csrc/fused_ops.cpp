@@ -1,6 +1,6 @@
 // Autograd functions around the fused CUDA kernels of csrc/fused_qk.cu, csrc/fused_add.cu and
 // csrc/bounded_attention.cu, and the launchers of the optimizer's csrc/fused_adamw.cu and of the
-// decode steps' csrc/decode_attention.cu, for src/runtime/.
+// decode steps' csrc/decode_attention.cu and csrc/greedy_head.cu, for src/runtime/.
 //
 // tch can neither define autograd functions nor launch custom kernels, so this file wraps the
 // kernel launchers in a `torch::autograd::Function`: libtorch's autograd then calls the fused
@@ -12,6 +12,7 @@
 #include "fused_adamw.h"
 #include "fused_add.h"
 #include "fused_qk.h"
+#include "greedy_head.h"
 
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAGuard.h>
@@ -512,6 +513,38 @@ int pwm_decode_attention(void* q_in, void* k_in, void* v_in, void* mask_in, void
                                          o.data_ptr(), stream),
              "decode attention");
     *out = new at::Tensor(dest_in != nullptr ? o : o.view({B, T, H, D}).permute({0, 2, 1, 3}));
+    return 0;
+  });
+}
+
+// The greedy text head (csrc/greedy_head.cu, no autograd: decoding runs under no_grad): `h`
+// bf16 [B, D] (D contiguous, rows evenly spaced), `w` [n, D] (the head's rows, D contiguous) and
+// `bias` [n] on one CUDA device. On success `*out` is a new `at::Tensor*` int64 [B]: `lo` plus
+// each row's argmax of `h w^T + bias` in bf16. Returns 0, or -1 with a message in `err`.
+int pwm_greedy_head(void* h_in, void* w_in, void* bias_in, int64_t lo, void** out, char* err, size_t err_len) {
+  return guarded(err, err_len, "the greedy head", [&] {
+    const at::Tensor& h0 = *static_cast<at::Tensor*>(h_in);
+    const at::Tensor& w = *static_cast<at::Tensor*>(w_in);
+    const at::Tensor& bias0 = *static_cast<at::Tensor*>(bias_in);
+    require(h0.is_cuda() && h0.dim() == 2 && w.dim() == 2 && bias0.dim() == 1 && w.size(1) == h0.size(1) && bias0.size(0) == w.size(0),
+            "h must be a CUDA tensor [B, D], w [n, D] and bias [n]");
+    for (const at::Tensor* t : {&h0, &w, &bias0}) {
+      require(t->device() == h0.device() && t->scalar_type() == at::kBFloat16, "h, w and bias must be bf16 on one device");
+    }
+    require(w.stride(1) == 1, "w's rows must be contiguous");
+    require(!at::GradMode::is_enabled() || !(h0.requires_grad() || w.requires_grad()), "the greedy head has no backward: run it under no_grad");
+    const at::Tensor h = h0.stride(1) == 1 ? h0 : h0.contiguous(), bias = bias0.contiguous();
+    const c10::cuda::CUDAGuard guard(h.device());
+    const int64_t B = h.size(0), n = w.size(0), blocks = (n + pwm_fused::kGreedyRowsPerBlock - 1) / pwm_fused::kGreedyRowsPerBlock;
+    at::Tensor partial_val = at::empty({B, blocks}, h.options().dtype(at::kFloat));
+    at::Tensor partial_idx = at::empty({B, blocks}, h.options().dtype(at::kInt));
+    at::Tensor ids = at::empty({B}, h.options().dtype(at::kLong));
+    void* stream = c10::cuda::getCurrentCUDAStream(h.device().index()).stream();
+    raise_if(pwm_fused::greedy_head(int(std::min<int64_t>(B, INT32_MAX)), n, int(std::min<int64_t>(h.size(1), INT32_MAX)), h.data_ptr(),
+                                    B > 1 ? h.stride(0) : h.size(1), w.data_ptr(), n > 1 ? w.stride(0) : w.size(1), bias.data_ptr(), lo,
+                                    partial_val.data_ptr<float>(), partial_idx.data_ptr<int>(), ids.data_ptr<int64_t>(), stream),
+             "greedy head");
+    *out = new at::Tensor(std::move(ids));
     return 0;
   });
 }

@@ -1,19 +1,23 @@
 #!/usr/bin/env bash
 # dense and fc2 as one [D, D + F] GEMM (PWM_PACK_OUTPUT, the default; the decode kernel writes
-# the heads into that GEMM's input, dense's bias rides in the residual-norm kernel): the GPU
-# tests of the decode kernels and the fused ops (which cover the row_stats refactor, not yet run
-# on a card), planning and forecasting against PWM_PACK_OUTPUT=0, twice, and a planning profile.
-#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/decode_attention", ".device/fused_ops"]> bash benches/gpu/round22.sh
+# the heads into that GEMM's input, dense's bias rides in the residual-norm kernel) and the
+# greedy text head (PWM_GREEDY_HEAD, the default): the GPU tests of the decode kernels, the
+# greedy head and the fused ops (which cover the row_stats refactor, not yet run on a card),
+# planning against each switch off, twice, forecasting against PWM_PACK_OUTPUT=0, and a
+# planning profile.
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/decode_attention", ".device/fused_ops", ".device/greedy_head"]> bash benches/gpu/round22.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/capped.sh
 PLAN=(bench plan --device cuda --size paper --batch 1)
 FORECAST=(bench forecast --device cuda --size paper)
 gpu_test decode_attention 60 40
+gpu_test greedy_head 40 20
 gpu_test fused_ops 60 20
 for _ in 1 2; do
   run 50 "$PWM" "${PLAN[@]}"
   run 50 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
+  run 50 env PWM_GREEDY_HEAD=0 "$PWM" "${PLAN[@]}"
 done
 run 40 "$PWM" "${FORECAST[@]}"
 run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${FORECAST[@]}"

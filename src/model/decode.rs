@@ -53,10 +53,7 @@ impl StepHead {
                 let eod_t = Tensor::f_full([b, 1], eod, (Kind::Int64, dev))?;
                 Ok(Tensor::f_cat(&[&sod_t, &ids, &eod_t], 1)?)
             }
-            StepHead::NextToken { lo, n } => {
-                let logits = model.lm_head_columns(&h_1TD.f_narrow(1, t - 1, 1)?, lo, n)?;
-                Ok(logits.f_argmax(2, false)?.f_add_scalar(lo)?)
-            }
+            StepHead::NextToken { lo, n } => model.greedy_ids(&h_1TD.f_narrow(1, t - 1, 1)?, lo, n),
         }
     }
 }

@@ -16,7 +16,7 @@ use crate::model::kv_cache::{ChunkAttention, KvCache};
 use crate::model::layers::{LayerNorm, Linear};
 use crate::model::prefix::PrefixIndex;
 use crate::model::rotary::{self, RotaryAngles};
-use crate::runtime::fused_ops;
+use crate::runtime::{fused_ops, greedy_head};
 use crate::sequence::mask::{additive_mask, masked_value, PrefixLayout};
 use anyhow::{bail, Context, Result};
 use tch::{nn, nn::Init, Kind, Tensor};
@@ -225,6 +225,21 @@ impl Phi {
         let w = self.lm_head.weight.f_narrow(0, lo, n)?;
         let b = self.lm_head.bias.f_narrow(0, lo, n)?;
         Ok(h_BLD.f_linear(&w, Some(&b))?)
+    }
+
+    /// The greedy choice among vocabulary ids `lo .. lo + n` for hidden states `h_BLD`:
+    /// `lo + argmax` of [`Self::lm_head_columns`], int64 `[B, L]`. One row a sample (a text
+    /// token) on CUDA in bf16 runs the greedy-head kernel, which never writes the logits
+    /// (`runtime::greedy_head`).
+    pub fn greedy_ids(&self, h_BLD: &Tensor, lo: i64, n: i64) -> Result<Tensor> {
+        let s = h_BLD.size();
+        if s.len() == 3 && s[1] == 1 {
+            let (h_BD, w) = (h_BLD.f_select(1, 0)?, self.lm_head.weight.f_narrow(0, lo, n)?);
+            if greedy_head::supported(&h_BD, &w) {
+                return Ok(greedy_head::next_ids(&h_BD, &w, &self.lm_head.bias.f_narrow(0, lo, n)?, lo)?.f_unsqueeze(1)?);
+            }
+        }
+        Ok(self.lm_head_columns(h_BLD, lo, n)?.f_argmax(2, false)?.f_add_scalar(lo)?)
     }
 
     /// ids → logits with an optional mask (see [`Self::forward_embeds`]); no cache.
