@@ -144,7 +144,9 @@ def kind(d):
                  # keeps them apart (older lines have no `output_packed`)
                  ("outputs-apart", d.get("output_packed") is False and d.get("qkv_packed") is True),
                  # from round 22 the greedy text head kernel (PWM_GREEDY_HEAD=0: linear + argmax)
-                 ("no-greedy-head", d.get("greedy_head") is False)]
+                 ("no-greedy-head", d.get("greedy_head") is False),
+                 # and the MLP's GELU in the fused decode q/k/v kernel (PWM_DECODE_GELU=0 apart)
+                 ("no-decode-gelu", d.get("decode_gelu") is False and d.get("output_packed") is True)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
     flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),

@@ -349,11 +349,13 @@ int pwm_qk_norm_rotary(void* x, void* weight, void* bias, void* cos, void* sin, 
 // no_grad): `qkv` [B, T, 3 H*Dh] the packed projection (width contiguous, rows evenly spaced:
 // contiguous, or the leading columns of a block's q|k|v|fc1 GEMM), the q and k LayerNorms' weight and bias
 // [Dh], `cos` / `sin` [B or 1, 1, T, R], `positions` int64 [T], and the layer's caches `k_cache`,
-// `v_cache` [B, H, M, Dh] (contiguous), written in place at the positions. On success `*out` is
-// a new `at::Tensor*`: q [B, H, T, Dh]. Returns 0, or -1 with a message in `err`.
+// `v_cache` [B, H, M, Dh] (contiguous), written in place at the positions. `gelu_in`,
+// `gelu_out`: null, or [B, T, F] tensors of qkv's dtype (width contiguous, rows evenly spaced):
+// the kernel also writes GELU(tanh) of the first into the second. On success `*out` is a new
+// `at::Tensor*`: q [B, H, T, Dh]. Returns 0, or -1 with a message in `err`.
 int pwm_qkv_decode(void* qkv_in, void* qw, void* qb, void* kw, void* kb, void* cos_in, void* sin_in, void* pos_in,
-                   double eps, int64_t heads, int64_t rotary_dim, void* k_cache_in, void* v_cache_in, void** out,
-                   char* err, size_t err_len) {
+                   double eps, int64_t heads, int64_t rotary_dim, void* k_cache_in, void* v_cache_in, void* gelu_in,
+                   void* gelu_out, void** out, char* err, size_t err_len) {
   return guarded(err, err_len, "the fused decode q/k/v op", [&] {
     const at::Tensor& qkv = *static_cast<at::Tensor*>(qkv_in);
     const at::Tensor& pos = *static_cast<at::Tensor*>(pos_in);
@@ -384,11 +386,26 @@ int pwm_qkv_decode(void* qkv_in, void* qw, void* qb, void* kw, void* kb, void* c
             "positions must be contiguous int64 [T] on qkv's device");
     const c10::cuda::CUDAGuard guard(qkv.device());
     const at::Tensor wq = qwt.contiguous(), bq = qbt.contiguous(), wk = kwt.contiguous(), bk = kbt.contiguous();
+    pwm_fused::DecodeGelu gelu{nullptr, nullptr, 0, 0, 0};
+    require((gelu_in == nullptr) == (gelu_out == nullptr), "the GELU needs both its input and its output");
+    if (gelu_in != nullptr) {
+      const at::Tensor& gi = *static_cast<at::Tensor*>(gelu_in);
+      const at::Tensor& go = *static_cast<at::Tensor*>(gelu_out);
+      // Rows (b, t) one stride apart: t's stride, or b's where a sample has one row.
+      const auto row_stride = [&](const at::Tensor& t) { return T > 1 ? t.stride(1) : B > 1 ? t.stride(0) : t.size(2); };
+      for (const at::Tensor* t : {&gi, &go}) {
+        require(t->device() == qkv.device() && t->scalar_type() == qkv.scalar_type() && t->dim() == 3 && t->size(0) == B &&
+                    t->size(1) == T && t->size(2) == gi.size(2) && t->stride(2) == 1 && row_stride(*t) >= t->size(2) &&
+                    (B == 1 || T == 1 || t->stride(0) == T * t->stride(1)),
+                "the GELU's input and output must be [B, T, F] of qkv's dtype and device, width contiguous, rows evenly spaced");
+      }
+      gelu = {gi.data_ptr(), go.data_ptr(), gi.size(2), row_stride(gi), row_stride(go)};
+    }
     at::Tensor q = at::empty({B, heads, T, s.head_dim}, qkv.options());
     void* stream = c10::cuda::getCurrentCUDAStream(qkv.device().index()).stream();
     raise_if(pwm_fused::qkv_decode(dtype_code(qkv), s, k_cache.size(2), qkv.data_ptr(), wq.data_ptr(), bq.data_ptr(), wk.data_ptr(),
                                    bk.data_ptr(), cos.data_ptr(), sin.data_ptr(), pos.data_ptr<int64_t>(), float(eps),
-                                   q.data_ptr(), k_cache.data_ptr(), v_cache.data_ptr(), stream),
+                                   q.data_ptr(), k_cache.data_ptr(), v_cache.data_ptr(), gelu, stream),
              "fused decode q/k/v");
     *out = new at::Tensor(std::move(q));
     return 0;

@@ -19,7 +19,9 @@
 
 #include "fused_convert.cuh"
 
+#include <algorithm>
 #include <atomic>
+#include <cmath>
 #include <type_traits>
 
 namespace pwm_fused {
@@ -122,15 +124,25 @@ __global__ void __launch_bounds__(kWarps * kWarp) qk_forward_kernel(QkShape s, c
   }
 }
 
+// GELU with the tanh approximation in the order and fp32 arithmetic of libtorch's CUDA kernel
+// (`gelu(approximate="tanh")`, HF `gelu_new`), so the fused decode step rounds as the separate op.
+__device__ __forceinline__ float gelu_tanh(float x) {
+  constexpr float kBeta = float(M_SQRT2 * M_2_SQRTPI * 0.5);
+  constexpr float kKappa = 0.044715f;
+  const float inner = kBeta * (x + kKappa * (x * x * x));
+  return 0.5f * x * (1.f + tanhf(inner));
+}
+
 // A decode step's attention inputs from the packed projection qkv [B, T, 3 H Dh] (rows of
 // (b, t, h), one warp each): q normalised and rotated into q_out [B, H, T, Dh]; k normalised and
 // rotated, and v as it is, written into the contiguous caches [B, H, M, Dh] at position pos[t].
-// One launch where the composition takes four (q, k, and the two cache writes).
+// One launch where the composition takes four (q, k, and the two cache writes). With `g.in`,
+// also the MLP's GELU of the same GEMM's fc1 columns (a fifth launch saved).
 template <typename T, int kPerLane>
 __global__ void __launch_bounds__(kWarps * kWarp) qkv_decode_kernel(QkShape s, int64_t capacity, const T* __restrict__ qkv,
     const T* __restrict__ qw, const T* __restrict__ qb, const T* __restrict__ kw, const T* __restrict__ kb,
     const T* __restrict__ cos, const T* __restrict__ sin, const int64_t* __restrict__ pos, float eps,
-    T* __restrict__ q_out, T* __restrict__ k_cache, T* __restrict__ v_cache) {
+    T* __restrict__ q_out, T* __restrict__ k_cache, T* __restrict__ v_cache, DecodeGelu g) {
   extern __shared__ float smem[];
   const int warp = threadIdx.x / kWarp, lane = threadIdx.x % kWarp;
   const int dh = s.head_dim;
@@ -151,6 +163,15 @@ __global__ void __launch_bounds__(kWarps * kWarp) qkv_decode_kernel(QkShape s, i
       const int d = lane + i * kWarp;
       if (d < dh) v_cache[slot + d] = xv[d];
     }
+  }
+  if (g.in == nullptr) return;
+  // The GELU rows (b, t): the whole grid, one element a thread at a time.
+  const T* gin = static_cast<const T*>(g.in);
+  T* gout = static_cast<T*>(g.out);
+  const int64_t total = (s.rows / s.heads) * g.width;
+  for (int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; i < total; i += int64_t(gridDim.x) * blockDim.x) {
+    const int64_t r = i / g.width, f = i % g.width;
+    gout[r * g.out_row_stride + f] = from_f<T>(gelu_tanh(to_f(gin[r * g.in_row_stride + f])));
   }
 }
 
@@ -272,13 +293,16 @@ const char* forward_as(const QkShape& s, const void* x, const void* w, const voi
 template <typename T>
 const char* qkv_decode_as(const QkShape& s, int64_t capacity, const void* qkv, const void* qw, const void* qb,
                           const void* kw, const void* kb, const void* cos, const void* sin, const int64_t* pos, float eps,
-                          void* q_out, void* k_cache, void* v_cache, cudaStream_t st) {
+                          void* q_out, void* k_cache, void* v_cache, const DecodeGelu& g, cudaStream_t st) {
   const size_t shared = size_t(kWarps) * s.head_dim * sizeof(float);
+  // Enough blocks for the head rows, and for the GELU at about four elements a thread.
+  const int64_t gelu_blocks = g.in == nullptr ? 0 : ((s.rows / s.heads) * g.width + 4 * kWarps * kWarp - 1) / (4 * kWarps * kWarp);
+  const int64_t blocks = std::max(forward_blocks(s), gelu_blocks);
   return per_lane(s.head_dim, [&](auto n) {
-    qkv_decode_kernel<T, decltype(n)::value><<<unsigned(forward_blocks(s)), kWarps * kWarp, shared, st>>>(s, capacity,
+    qkv_decode_kernel<T, decltype(n)::value><<<unsigned(blocks), kWarps * kWarp, shared, st>>>(s, capacity,
         static_cast<const T*>(qkv), static_cast<const T*>(qw), static_cast<const T*>(qb), static_cast<const T*>(kw),
         static_cast<const T*>(kb), static_cast<const T*>(cos), static_cast<const T*>(sin), pos, eps,
-        static_cast<T*>(q_out), static_cast<T*>(k_cache), static_cast<T*>(v_cache));
+        static_cast<T*>(q_out), static_cast<T*>(k_cache), static_cast<T*>(v_cache), g);
     return launched();
   });
 }
@@ -315,17 +339,19 @@ const char* qk_norm_rotary_forward(int dtype, const QkShape& s, const void* x, c
 
 const char* qkv_decode(int dtype, const QkShape& s, int64_t capacity, const void* qkv, const void* q_weight,
                        const void* q_bias, const void* k_weight, const void* k_bias, const void* cos, const void* sin,
-                       const int64_t* positions, float eps, void* q_out, void* k_cache, void* v_cache, void* stream) {
+                       const int64_t* positions, float eps, void* q_out, void* k_cache, void* v_cache, const DecodeGelu& gelu,
+                       void* stream) {
   if (const char* e = check(s)) return e;
+  if (gelu.in != nullptr && (gelu.out == nullptr || gelu.width < 1)) return "the GELU needs an output and a width";
   if (s.x_row_stride < 3 * s.heads * s.head_dim) return "qkv's rows must not overlap (row stride >= 3 H*Dh)";
   if (capacity < s.seq) return "the cache must hold at least the step's rows";
   if (s.rows == 0) return nullptr;
   if (forward_blocks(s) > 0x7fffffff) return "too many rows for one launch";
   auto st = static_cast<cudaStream_t>(stream);
   switch (dtype) {
-    case 0: return qkv_decode_as<float>(s, capacity, qkv, q_weight, q_bias, k_weight, k_bias, cos, sin, positions, eps, q_out, k_cache, v_cache, st);
-    case 1: return qkv_decode_as<__nv_bfloat16>(s, capacity, qkv, q_weight, q_bias, k_weight, k_bias, cos, sin, positions, eps, q_out, k_cache, v_cache, st);
-    case 2: return qkv_decode_as<__half>(s, capacity, qkv, q_weight, q_bias, k_weight, k_bias, cos, sin, positions, eps, q_out, k_cache, v_cache, st);
+    case 0: return qkv_decode_as<float>(s, capacity, qkv, q_weight, q_bias, k_weight, k_bias, cos, sin, positions, eps, q_out, k_cache, v_cache, gelu, st);
+    case 1: return qkv_decode_as<__nv_bfloat16>(s, capacity, qkv, q_weight, q_bias, k_weight, k_bias, cos, sin, positions, eps, q_out, k_cache, v_cache, gelu, st);
+    case 2: return qkv_decode_as<__half>(s, capacity, qkv, q_weight, q_bias, k_weight, k_bias, cos, sin, positions, eps, q_out, k_cache, v_cache, gelu, st);
     default: return "unsupported dtype (expected fp32, bf16 or fp16)";
   }
 }

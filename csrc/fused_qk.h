@@ -38,9 +38,19 @@ const char* qk_norm_rotary_forward(int dtype, const QkShape& s, const void* x, c
 // >= 3 H*Dh apart): q = rotary(LayerNorm_q(q part)) into q_out [B, H, T, Dh]; and
 // rotary(LayerNorm_k(k part)) and the v part into the contiguous caches [B, H, capacity, Dh] at
 // positions[t] (int64 [T] on the device). No statistics are saved: inference only.
+// With `gelu.in` set, the same launch also writes GELU (tanh approximation) of the MLP's fc1
+// output `in` [B, T, width] into `out` [B, T, width] (both of qkv's dtype, rows of (b, t) the
+// given strides apart, width contiguous): a packed block's fc1 columns, written into its output
+// GEMM's input (src/model/block.rs). `gelu.in` null: no GELU.
+struct DecodeGelu {
+  const void* in;
+  void* out;
+  int64_t width, in_row_stride, out_row_stride;
+};
 const char* qkv_decode(int dtype, const QkShape& s, int64_t capacity, const void* qkv, const void* q_weight,
                        const void* q_bias, const void* k_weight, const void* k_bias, const void* cos, const void* sin,
-                       const int64_t* positions, float eps, void* q_out, void* k_cache, void* v_cache, void* stream);
+                       const int64_t* positions, float eps, void* q_out, void* k_cache, void* v_cache, const DecodeGelu& gelu,
+                       void* stream);
 
 // The number of blocks `qk_norm_rotary_backward` uses (rows of its dweight/dbias partials).
 int qk_backward_blocks(const QkShape& s, int device);

@@ -35,13 +35,20 @@ fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
 /// `qk_norm::composed`, then `index_copy_` of k and v into the caches): q, and both whole caches
 /// (the step's positions written, every other column untouched).
 /// `fc1_width` > 0: q|k|v are the leading columns of a wider packed projection (a block's
-/// q|k|v|fc1 GEMM), read at that row stride in place.
-fn decode_qkv_errors(device: Device, kind: Kind, (b, t, h, dh, r, m, at): (i64, i64, i64, i64, i64, i64, i64), fc1_width: i64) -> (f64, f64, f64, bool) {
+/// q|k|v|fc1 GEMM), read at that row stride in place, and the same launch writes the GELU of
+/// the fc1 columns into the trailing columns of a wider buffer (a packed block's output-GEMM
+/// input), checked against `gelu("tanh")` (the last value: its error, and whether it is exact).
+#[allow(clippy::type_complexity)]
+fn decode_qkv_errors(device: Device, kind: Kind, (b, t, h, dh, r, m, at): (i64, i64, i64, i64, i64, i64, i64), fc1_width: i64) -> (f64, f64, f64, bool, Option<(f64, bool)>) {
     use pwm::model::{qk_norm, rotary};
     tch::manual_seed(21);
     let opts = (Kind::Float, device);
     let d = h * dh;
-    let qkv = (Tensor::randn([b, t, 3 * d + fc1_width], opts) * 1.5 + 0.3).to_kind(kind).narrow(2, 0, 3 * d);
+    let packed = (Tensor::randn([b, t, 3 * d + fc1_width], opts) * 1.5 + 0.3).to_kind(kind);
+    let qkv = packed.narrow(2, 0, 3 * d);
+    let fc1 = packed.narrow(2, 3 * d, fc1_width);
+    let joined = Tensor::full([b, t, d + fc1_width], 9.0, (kind, device));
+    let gelu_dest = joined.narrow(2, d, fc1_width);
     let norm = |s: f64| ((Tensor::randn([dh], opts) * 0.5 + s).to_kind(kind), (Tensor::randn([dh], opts) * 0.2).to_kind(kind));
     let (qn, kn) = (norm(1.0), norm(0.8));
     let pos = Tensor::arange(t, (Kind::Int64, device)) + at;
@@ -62,6 +69,7 @@ fn decode_qkv_errors(device: Device, kind: Kind, (b, t, h, dh, r, m, at): (i64, 
             positions: &pos,
             k_cache: &k_cache,
             v_cache: &v_cache,
+            gelu: (fc1_width > 0).then_some((&fc1, &gelu_dest)),
         })
         .unwrap()
     });
@@ -74,7 +82,13 @@ fn decode_qkv_errors(device: Device, kind: Kind, (b, t, h, dh, r, m, at): (i64, 
         let (a, w) = (a.to_kind(Kind::Double), w.to_kind(Kind::Double));
         (a - &w).abs().max().double_value(&[]) / w.abs().max().double_value(&[]).max(1e-12)
     };
-    (rel(&q, &q_want), rel(&k_cache, &k_ref), rel(&v_cache, &v_ref), v_cache.equal(&v_ref))
+    let gelu = (fc1_width > 0).then(|| {
+        let want = fc1.gelu("tanh");
+        let untouched = joined.narrow(2, 0, d).eq(9.0).all().int64_value(&[]) == 1;
+        // The columns before the GELU's must keep their values: an error of 1 flags a stray write.
+        (if untouched { rel(&gelu_dest, &want) } else { 1.0 }, gelu_dest.equal(&want))
+    });
+    (rel(&q, &q_want), rel(&k_cache, &k_ref), rel(&v_cache, &v_ref), v_cache.equal(&v_ref), gelu)
 }
 
 #[test]
@@ -85,10 +99,10 @@ fn the_fused_decode_qkv_matches_the_composition() {
     // (B, T, H, Dh, R, cache M, first position): a text token, a paper-size frame, a batch of two.
     for shape in [(1, 1, 32, 64, 32, 1651, 1300), (1, 30, 32, 64, 32, 1651, 1010), (2, 7, 4, 16, 8, 40, 30)] {
         for (kind, fc1_width) in [(Kind::Float, 0), (Kind::BFloat16, 0), (Kind::BFloat16, 4 * shape.2 * shape.3)] {
-            let (q, k, v, v_exact) = decode_qkv_errors(device, kind, shape, fc1_width);
-            eprintln!("decode qkv {shape:?} {kind:?} fc1 {fc1_width}: q {q:.2e}, k cache {k:.2e}, v cache {v:.2e} (exact {v_exact})");
-            if q.max(k) > tolerance(kind) || !v_exact {
-                bad.push(format!("{shape:?} {kind:?} fc1 {fc1_width}: q {q:e}, k {k:e}, v exact {v_exact}"));
+            let (q, k, v, v_exact, gelu) = decode_qkv_errors(device, kind, shape, fc1_width);
+            eprintln!("decode qkv {shape:?} {kind:?} fc1 {fc1_width}: q {q:.2e}, k cache {k:.2e}, v cache {v:.2e} (exact {v_exact}), GELU (error, exact) {gelu:?}");
+            if q.max(k) > tolerance(kind) || !v_exact || gelu.is_some_and(|(e, _)| e > tolerance(kind)) {
+                bad.push(format!("{shape:?} {kind:?} fc1 {fc1_width}: q {q:e}, k {k:e}, v exact {v_exact}, GELU {gelu:?}"));
             }
         }
     }

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # dense and fc2 as one [D, D + F] GEMM (PWM_PACK_OUTPUT, the default; the decode kernel writes
 # the heads into that GEMM's input, dense's bias rides in the residual-norm kernel) and the
-# greedy text head (PWM_GREEDY_HEAD, the default): the GPU tests of the decode kernels, the
+# greedy text head (PWM_GREEDY_HEAD, the default) and the MLP's GELU inside the fused decode
+# q/k/v kernel (PWM_DECODE_GELU, the default): the GPU tests of the decode kernels, the
 # greedy head and the fused ops (which cover the row_stats refactor, not yet run on a card),
 # planning against each switch off, twice, forecasting against PWM_PACK_OUTPUT=0, and a
 # planning profile.
@@ -18,6 +19,7 @@ for _ in 1 2; do
   run 50 "$PWM" "${PLAN[@]}"
   run 50 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
   run 50 env PWM_GREEDY_HEAD=0 "$PWM" "${PLAN[@]}"
+  run 50 env PWM_DECODE_GELU=0 "$PWM" "${PLAN[@]}"
 done
 run 40 "$PWM" "${FORECAST[@]}"
 run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${FORECAST[@]}"

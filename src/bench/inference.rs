@@ -263,5 +263,6 @@ fn decode_switches(ctx: &Ctx, decoder: &Decoder) -> serde_json::Value {
         "decode_qkv": fused_ops::qkv_decode_enabled() && fused,
         "residual_norm": fused_ops::residual_norm_enabled() && fused,
         "greedy_head": greedy_head::enabled(ctx.device),
+        "decode_gelu": crate::model::block::decode_gelu_enabled() && packed.outputs && fused_ops::qkv_decode_enabled() && fused,
     })
 }

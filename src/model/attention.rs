@@ -98,8 +98,9 @@ impl Attention {
     /// fused kernels (on unless `PWM_DECODE_QKV=0`, [`fused_ops::qkv_decode_enabled`]): one kernel for q and
     /// for the chunk's keys and values written into the cache (`fused_ops::qkv_decode`).
     /// Returns q, the layer's whole key and value buffers and the step's end column, or `None`
-    /// where the composition runs instead.
-    fn fused_decode_step(&self, qkv_BL3D: &Tensor, angles: &RotaryAngles, cache: &KvCache) -> Result<Option<(Tensor, Tensor, Tensor, Tensor)>> {
+    /// where the composition runs instead. `gelu`: the MLP's GELU the same launch also writes
+    /// (`DecodeQkv::gelu`), done exactly when this returns `Some`.
+    fn fused_decode_step(&self, qkv_BL3D: &Tensor, angles: &RotaryAngles, cache: &KvCache, gelu: Option<(&Tensor, &Tensor)>) -> Result<Option<(Tensor, Tensor, Tensor, Tensor)>> {
         let (Some((qn, kn)), Some(end)) = (&self.qk_norm, cache.fixed_step_end()) else { return Ok(None) };
         if !self.fused || !fused_ops::qkv_decode_enabled() {
             return Ok(None);
@@ -133,6 +134,7 @@ impl Attention {
             positions: &pos_T,
             k_cache: &k_cache,
             v_cache: &v_cache,
+            gelu,
         })?;
         Ok(Some((q, k_cache, v_cache, end.shallow_clone())))
     }
@@ -156,7 +158,7 @@ impl Attention {
     /// [`Self::forward`] from the input's projections ([`Self::project`], or the q|k|v columns
     /// of a block's packed input GEMM).
     pub fn attend(&self, projection: Projection, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
-        self.dense.forward(&self.attend_heads(projection, angles, mask, prefix, cache, None)?)
+        self.dense.forward(&self.attend_heads(projection, angles, mask, prefix, cache, None)?.0)
     }
 
     /// The output projection (`dense`), which a packed block runs in one GEMM with the MLP's
@@ -165,17 +167,19 @@ impl Attention {
         &self.dense
     }
 
-    /// [`Self::attend`] without the output projection: the heads side by side, `[B, L, D]`.
-    /// With `dest_BLD` (`[B, L, D]`, last dim contiguous: the leading columns of a packed
-    /// block's output-GEMM input) the result is written there and returned as that tensor; the
-    /// decode kernel writes it directly, other paths copy once.
-    pub fn attend_heads(&self, projection: Projection, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>, dest_BLD: Option<&Tensor>) -> Result<Tensor> {
+    /// [`Self::attend`] without the output projection: the heads side by side, `[B, L, D]`,
+    /// and whether the MLP's GELU that `into` offers was done alongside. With `into` the heads
+    /// are written into `into.heads` and returned as that tensor: the decode kernel writes them
+    /// directly, other paths copy once.
+    pub fn attend_heads(&self, projection: Projection, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>, into: Option<HeadsInto>) -> Result<(Tensor, bool)> {
         let cached = cache.is_some();
         let (batch, len) = projection.batch_and_len();
         let fused_step = match (&projection, cache.as_deref()) {
-            (Projection::Packed(qkv), Some(c)) => self.fused_decode_step(qkv, angles, c)?,
+            (Projection::Packed(qkv), Some(c)) => self.fused_decode_step(qkv, angles, c, into.as_ref().and_then(|i| i.gelu))?,
             _ => None,
         };
+        let gelu_done = fused_step.is_some() && into.as_ref().is_some_and(|i| i.gelu.is_some());
+        let dest_BLD = into.as_ref().map(|i| i.heads);
         let (q_BHLDh, keys, values, prefix, fixed_end) = match fused_step {
             Some((q, k, v, end)) => (q, k, v, None, Some(end)),
             None => {
@@ -215,7 +219,7 @@ impl Attention {
                 let scale = 1.0 / (self.head_dim as f64).sqrt();
                 if let Some(dest) = dest_BLD {
                     decode_attention::attend_into(&q_BHLDh, &keys, &values, m, &end, scale, dest)?;
-                    return Ok(dest.shallow_clone());
+                    return Ok((dest.shallow_clone(), gelu_done));
                 }
                 decode_attention::attend(&q_BHLDh, &keys, &values, m, &end, scale)?
             }
@@ -226,11 +230,21 @@ impl Attention {
             // One copy kernel, straight from the heads' layout (a reshape first could copy too).
             Some(dest) => {
                 dest.f_view([batch, len, self.heads, self.head_dim])?.f_copy_(&o_BLHDh)?;
-                Ok(dest.shallow_clone())
+                Ok((dest.shallow_clone(), gelu_done))
             }
-            None => Ok(o_BLHDh.f_reshape([batch, len, self.heads * self.head_dim])?),
+            None => Ok((o_BLHDh.f_reshape([batch, len, self.heads * self.head_dim])?, gelu_done)),
         }
     }
+}
+
+/// Where a packed block takes [`Attention::attend_heads`]'s output: the leading columns of its
+/// output GEMM's input, and the MLP's GELU, which a decode step's fused q/k/v kernel can write
+/// in the same launch.
+pub struct HeadsInto<'a> {
+    /// `[B, L, D]`, last dim contiguous.
+    pub heads: &'a Tensor,
+    /// fc1's output and where its GELU goes, `[B, L, F]` each.
+    pub gelu: Option<(&'a Tensor, &'a Tensor)>,
 }
 
 /// A block input's q, k and v projections, `[B, L, D]` each.

@@ -9,13 +9,14 @@
 //! summed, attention's `dense` and the MLP's `fc2`, go side by side as one `[D, D + F]` weight:
 //! the heads' output and GELU(fc1) are written next to each other and one GEMM computes
 //! `dense(o) + fc2(g)` less dense's bias, which the residual sum adds (`PWM_PACK_OUTPUT=0` keeps
-//! two GEMMs). At inference the residual sum can also carry the next block's LayerNorm in the
+//! two GEMMs); in a decode step the fused q/k/v kernel writes the GELU too (`PWM_DECODE_GELU=0`
+//! leaves it a kernel of its own). At inference the residual sum can also carry the next block's LayerNorm in the
 //! same kernel ([`DecoderLayer::forward_normed`], on unless `PWM_RESIDUAL_NORM=0`; `Phi::blocks`
 //! chains the layers that way).
 //!
 //! Legend: B batch, L tokens, D hidden, F MLP width.
 
-use crate::model::attention::{Attention, Projection};
+use crate::model::attention::{Attention, HeadsInto, Projection};
 use crate::model::config::PhiConfig;
 use crate::model::kv_cache::KvCache;
 use crate::model::layers::{LayerNorm, Linear};
@@ -34,6 +35,12 @@ pub fn mlp_packing_enabled() -> bool {
 /// Whether packed layers run dense and fc2 as one GEMM (`PWM_PACK_OUTPUT` not `0`; module docs).
 pub fn output_packing_enabled() -> bool {
     crate::runtime::env_switch("PWM_PACK_OUTPUT", true)
+}
+
+/// Whether a packed layer's decode steps compute the MLP's GELU in the fused decode q/k/v
+/// kernel (`PWM_DECODE_GELU` not `0`), saving its own launch.
+pub fn decode_gelu_enabled() -> bool {
+    crate::runtime::env_switch("PWM_DECODE_GELU", true)
 }
 
 /// Which packed GEMMs a layer's forward runs now (in the current grad mode): what benchmarks
@@ -222,9 +229,14 @@ impl DecoderLayer {
         let (s, f) = (h_BLD.size(), a_BLF.size()[2]);
         let (bsz, len, d) = (s[0], s[1], s[2]);
         let joined = Tensor::f_empty([bsz, len, d + f], (h_BLD.kind(), h_BLD.device()))?;
-        // Both write into `joined` (their returned handles are views of it).
-        let _heads = self.self_attn.attend_heads(projection, angles, mask, prefix, cache, Some(&joined.f_narrow(2, 0, d)?))?;
-        let _gelu = a_BLF.f_gelu_out(&joined.f_narrow(2, d, f)?, "tanh")?;
+        // Both write into `joined`: the GELU in the decode step's fused q/k/v kernel where that
+        // runs, else on its own.
+        let (heads, gelu) = (joined.f_narrow(2, 0, d)?, joined.f_narrow(2, d, f)?);
+        let into = HeadsInto { heads: &heads, gelu: decode_gelu_enabled().then_some((&a_BLF, &gelu)) };
+        let (_, gelu_done) = self.self_attn.attend_heads(projection, angles, mask, prefix, cache, Some(into))?;
+        if !gelu_done {
+            let _written = a_BLF.f_gelu_out(&gelu, "tanh")?;
+        }
         let a_BLD = joined.f_linear(&w_out, Some(&self.mlp.fc2.bias))?;
         Ok(Update { a_BLD, b_BLD: self.self_attn.output_projection().bias.shallow_clone() })
     }

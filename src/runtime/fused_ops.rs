@@ -47,6 +47,8 @@ mod shim {
             rotary_dim: i64,
             k_cache: *mut c_void,
             v_cache: *mut c_void,
+            gelu_in: *mut c_void,
+            gelu_out: *mut c_void,
             out: *mut *mut c_void,
             err: *mut c_char,
             err_len: usize,
@@ -248,6 +250,10 @@ pub struct DecodeQkv<'a> {
     /// The layer's caches `[B, H, M, Dh]`, contiguous, written in place.
     pub k_cache: &'a Tensor,
     pub v_cache: &'a Tensor,
+    /// The MLP's fc1 output and where its GELU (tanh) goes, `[B, T, F]` each (width contiguous,
+    /// rows evenly spaced: columns of a packed block's GEMMs), done in the same launch; `None`
+    /// leaves the GELU to the caller.
+    pub gelu: Option<(&'a Tensor, &'a Tensor)>,
 }
 
 /// Whether decode steps use [`qkv_decode`]: on unless `PWM_DECODE_QKV=0` (the A/B switch). On
@@ -276,7 +282,8 @@ pub fn qkv_decode_calls() -> usize {
 
 /// A decode step's attention inputs in one kernel: returns q = rotary(LayerNorm_q(q part))
 /// `[B, H, T, Dh]`, and writes rotary(LayerNorm_k(k part)) and the v part into the caches at the
-/// step's positions (where the composition runs two qk kernels and two `index_copy_`). Forward
+/// step's positions (where the composition runs two qk kernels and two `index_copy_`), and the
+/// MLP's GELU where [`DecodeQkv::gelu`] asks for it. Forward
 /// only: call it under `no_grad`. Errors (never panics) on inputs the kernel does not take.
 pub fn qkv_decode(a: &DecodeQkv) -> Result<Tensor> {
     if !fused_available(a.qkv.device()) {
@@ -291,7 +298,7 @@ pub fn qkv_decode(a: &DecodeQkv) -> Result<Tensor> {
         let q = owned_result(&what, a.qkv, |out, err, len| unsafe {
             shim::pwm_qkv_decode(
                 p(a.qkv), p(a.q_norm.0), p(a.q_norm.1), p(a.k_norm.0), p(a.k_norm.1), p(a.cos), p(a.sin), p(a.positions), a.eps, a.heads, a.rotary_dim,
-                p(a.k_cache), p(a.v_cache), out, err, len,
+                p(a.k_cache), p(a.v_cache), a.gelu.map_or(std::ptr::null_mut(), |g| p(g.0)), a.gelu.map_or(std::ptr::null_mut(), |g| p(g.1)), out, err, len,
             )
         })?;
         QKV_DECODE_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
