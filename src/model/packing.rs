@@ -106,28 +106,7 @@ pub fn stacked(parts: &[&Tensor]) -> Option<Tensor> {
 /// layer they belong to. Call it outside any optimizer: parts that are views into a larger
 /// buffer are refused.
 pub fn stack_in_one_buffer(parts: &[&Tensor], names: &[&str], owner: &str) -> Result<()> {
-    if stacked(parts).is_some() {
-        return Ok(());
-    }
-    for (name, t) in names.iter().zip(parts) {
-        if !spans_its_storage(t) {
-            bail!("{owner}: {name} is a view into a larger buffer (an optimizer's flat buffer?); pack weights only on an inference model");
-        }
-    }
-    tch::no_grad(|| -> Result<()> {
-        let buffer = Tensor::f_cat(parts, 0)?;
-        let mut row = 0;
-        for t in parts {
-            let rows = t.size()[0];
-            t.shallow_clone().set_data(&buffer.f_narrow(0, row, rows)?);
-            row += rows;
-        }
-        Ok(())
-    })?;
-    if stacked(parts).is_none() {
-        bail!("{owner}: packing {} did not take", names.join(", "));
-    }
-    Ok(())
+    repoint_into_one_buffer(parts, names, owner, 0, stacked)
 }
 
 /// One `[O, ΣI]` tensor viewing the 2-D `parts` (`[O, I_k]` each) side by side along dim 1,
@@ -160,7 +139,14 @@ pub fn side_by_side(parts: &[&Tensor]) -> Option<Tensor> {
 /// block of it (rows `ΣI` apart). Refuses parts that are views into a larger buffer, as
 /// [`stack_in_one_buffer`] does.
 pub fn place_side_by_side(parts: &[&Tensor], names: &[&str], owner: &str) -> Result<()> {
-    if side_by_side(parts).is_some() {
+    repoint_into_one_buffer(parts, names, owner, 1, side_by_side)
+}
+
+/// The re-pointing of [`stack_in_one_buffer`] and [`place_side_by_side`]: `parts` concatenated
+/// along `dim` into one buffer, each re-pointed to its slice of it, unless `one_view` already
+/// sees them as one tensor; afterwards it must.
+fn repoint_into_one_buffer(parts: &[&Tensor], names: &[&str], owner: &str, dim: i64, one_view: fn(&[&Tensor]) -> Option<Tensor>) -> Result<()> {
+    if one_view(parts).is_some() {
         return Ok(());
     }
     for (name, t) in names.iter().zip(parts) {
@@ -169,17 +155,17 @@ pub fn place_side_by_side(parts: &[&Tensor], names: &[&str], owner: &str) -> Res
         }
     }
     tch::no_grad(|| -> Result<()> {
-        let buffer = Tensor::f_cat(parts, 1)?;
-        let mut col = 0;
+        let buffer = Tensor::f_cat(parts, dim)?;
+        let mut start = 0;
         for t in parts {
-            let cols = t.size()[1];
-            t.shallow_clone().set_data(&buffer.f_narrow(1, col, cols)?);
-            col += cols;
+            let len = t.size()[dim as usize];
+            t.shallow_clone().set_data(&buffer.f_narrow(dim, start, len)?);
+            start += len;
         }
         Ok(())
     })?;
-    if side_by_side(parts).is_none() {
-        bail!("{owner}: packing {} side by side did not take", names.join(", "));
+    if one_view(parts).is_none() {
+        bail!("{owner}: packing {} into one buffer did not take", names.join(", "));
     }
     Ok(())
 }
