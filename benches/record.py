@@ -146,7 +146,9 @@ def kind(d):
                  # from round 22 the greedy text head kernel (PWM_GREEDY_HEAD=0: linear + argmax)
                  ("no-greedy-head", d.get("greedy_head") is False),
                  # and the MLP's GELU in the fused decode q/k/v kernel (PWM_DECODE_GELU=0 apart)
-                 ("no-decode-gelu", d.get("decode_gelu") is False and d.get("output_packed") is True)]
+                 ("no-decode-gelu", d.get("decode_gelu") is False and d.get("output_packed") is True),
+                 # libtorch's GEMMs autotuned by TunableOp (an environment switch of libtorch)
+                 ("tunableop", "PYTORCH_TUNABLEOP_ENABLED=1" in args)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
     cmd = d.get("command", "")
     flags = [("sparse", d.get("logits") == "supervised" or "--sparse-logits" in cmd),

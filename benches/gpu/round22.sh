@@ -18,6 +18,9 @@ gpu_test fused_ops 60 20
 # Each switch off once between two default runs, then forecasting; a second pass and the
 # profile where the call has time left (machines are scarce: the first pass is what counts).
 run 50 "$PWM" "${PLAN[@]}"
+# libtorch's own GEMM autotuner (TunableOp: cuBLAS / cuBLASLt solutions timed per shape on
+# first use, here in the steps' warm-up runs before their graph capture).
+run 90 env PYTORCH_TUNABLEOP_ENABLED=1 PYTORCH_TUNABLEOP_FILENAME="$OUT/tunableop.csv" "$PWM" "${PLAN[@]}"
 run 50 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 run 50 env PWM_GREEDY_HEAD=0 "$PWM" "${PLAN[@]}"
 run 50 env PWM_DECODE_GELU=0 "$PWM" "${PLAN[@]}"
