@@ -295,8 +295,9 @@ const char* qkv_decode_as(const QkShape& s, int64_t capacity, const void* qkv, c
                           const void* kw, const void* kb, const void* cos, const void* sin, const int64_t* pos, float eps,
                           void* q_out, void* k_cache, void* v_cache, const DecodeGelu& g, cudaStream_t st) {
   const size_t shared = size_t(kWarps) * s.head_dim * sizeof(float);
-  // Enough blocks for the head rows, and for the GELU at about four elements a thread.
-  const int64_t gelu_blocks = g.in == nullptr ? 0 : ((s.rows / s.heads) * g.width + 4 * kWarps * kWarp - 1) / (4 * kWarps * kWarp);
+  // Enough blocks for the head rows, and for the GELU at one element a thread (a text token's
+  // 8192 are then 32 blocks rather than a few threads walking it; capped for long chunks).
+  const int64_t gelu_blocks = g.in == nullptr ? 0 : std::min<int64_t>(((s.rows / s.heads) * g.width + kWarps * kWarp - 1) / (kWarps * kWarp), 4096);
   const int64_t blocks = std::max(forward_blocks(s), gelu_blocks);
   return per_lane(s.head_dim, [&](auto n) {
     qkv_decode_kernel<T, decltype(n)::value><<<unsigned(blocks), kWarps * kWarp, shared, st>>>(s, capacity,

@@ -181,10 +181,13 @@ fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
     // The same with packed projections (what the loaders and benchmarks run): the q/k/v GEMM,
     // the fused decode q/k/v kernel writing the cache, against the three GEMMs, the two qk
     // kernels and the two cache copies.
-    let calls_before = fused_ops::qkv_decode_calls();
+    let (calls_before, norm_calls_before) = (fused_ops::qkv_decode_calls(), fused_ops::add3_layer_norm_calls());
     let packed = decoder_outputs(device, "1", true);
     // Three steps of two layers, each captured once (a warm-up run and the capture record it).
     assert!(fused_ops::qkv_decode_calls() >= calls_before + 6, "the packed decoder's steps did not take the fused decode q/k/v kernel");
+    // ... and each block's residual sum (dense's bias a broadcast row: a variable, which says
+    // `requires_grad` under no_grad too) in the fused residual-norm kernel, not LayerNorm apart.
+    assert!(fused_ops::add3_layer_norm_calls() >= norm_calls_before + 6, "the packed decoder's steps did not take the fused residual sum + LayerNorm");
     for (i, (a, b)) in packed.iter().zip(&with).enumerate() {
         let rel = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]).max(1e-12);
         eprintln!("step {i}: packed vs unpacked {rel:.2e}");

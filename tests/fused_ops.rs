@@ -145,6 +145,11 @@ fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
         let (a, c) = (t(1.0, 0.0), t(2.0, 0.7));
         let b = if broadcast { (Tensor::randn([dim], opts) * 0.5).to_kind(kind) } else { t(0.5, 0.0) };
         assert!(fused_ops::add3_layer_norm_supported(&a, &b, &c, &Tensor::ones([dim], (kind, device))), "{shape:?} {kind:?} broadcast {broadcast}");
+        // A summand that is a variable (a bias) says requires_grad even under no_grad: taken
+        // there, refused where autograd would record.
+        let var = b.copy().set_requires_grad(true);
+        assert!(tch::no_grad(|| fused_ops::add3_layer_norm_supported(&a, &var, &c, &Tensor::ones([dim], (kind, device)))), "a variable summand under no_grad");
+        assert!(!fused_ops::add3_layer_norm_supported(&a, &var, &c, &Tensor::ones([dim], (kind, device))), "a variable summand with autograd on");
         let w = (Tensor::randn([dim], opts) * 0.3 + 1.0).to_kind(kind);
         let bias = (Tensor::randn([dim], opts) * 0.1).to_kind(kind);
         let (x, h) = tch::no_grad(|| fused_ops::add3_layer_norm(&a, &b, &c, &w, &bias, 1e-5)).unwrap();

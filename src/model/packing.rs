@@ -53,22 +53,7 @@ pub fn side_by_side_for_inference(linears: &[&Linear]) -> Option<Tensor> {
 /// Whether autograd would record a GEMM of `linears` now: grad mode is on and one of their
 /// variables requires a gradient.
 fn records_gradients(linears: &[&Linear]) -> bool {
-    grad_mode_enabled() && linears.iter().any(|l| l.weight.requires_grad() || l.bias.requires_grad())
-}
-
-/// Whether autograd records operations on this thread now (`torch.is_grad_enabled()`), which
-/// tch does not expose: torch-sys's setter returns the previous mode, so set it and put it back.
-fn grad_mode_enabled() -> bool {
-    // SAFETY: `at_grad_set_enabled` sets the thread-local grad mode and returns the previous one
-    // (-1 if libtorch raised, taken as "enabled": the separate GEMMs are always correct).
-    unsafe {
-        let previous = torch_sys::at_grad_set_enabled(0);
-        if previous < 0 {
-            return true;
-        }
-        torch_sys::at_grad_set_enabled(previous);
-        previous != 0
-    }
+    crate::runtime::grad_mode_enabled() && linears.iter().any(|l| l.weight.requires_grad() || l.bias.requires_grad())
 }
 
 /// One tensor viewing `parts` stacked along dim 0, when they are contiguous, of one kind,

@@ -169,7 +169,17 @@ pub fn add3_layer_norm_supported(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Te
         && (1..=ADD3_NORM_MAX_DIM).contains(&dim)
         && weight.size() == [dim]
         && weight.kind() == a.kind()
-        && ![a, b, c].iter().any(|t| t.requires_grad())
+        // No gradient to record: grad mode off, or nothing requiring one (a bias `b` is a
+        // variable, which says `requires_grad` even under `no_grad`).
+        && !(super::grad_mode_enabled() && [a, b, c, weight].iter().any(|t| t.requires_grad()))
+}
+
+static ADD3_LAYER_NORM_CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// How many times [`add3_layer_norm`] ran in this process (graph replays do not call it again):
+/// lets a test see that a model's steps took the fused kernel rather than its composition.
+pub fn add3_layer_norm_calls() -> usize {
+    ADD3_LAYER_NORM_CALLS.load(std::sync::atomic::Ordering::Relaxed)
 }
 
 /// Inference only: `x = a + b + c` (as [`add3`]; `b` may be one row `[D]`, added to every row)
@@ -191,6 +201,7 @@ pub fn add3_layer_norm(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Tensor, bias
             let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
             bail!("fused residual sum + LayerNorm ({:?} {:?}): {}", a.size(), a.kind(), String::from_utf8_lossy(&err[..end]));
         }
+        ADD3_LAYER_NORM_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         Ok((x, h))
     }
     #[cfg(not(pwm_fused_kernels))]

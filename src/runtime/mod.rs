@@ -29,6 +29,23 @@ pub fn env_switch(name: &str, default: bool) -> bool {
     std::env::var(name).map_or(default, |v| v != "0")
 }
 
+/// Whether autograd records operations on this thread now (`torch.is_grad_enabled()`), which
+/// tch does not expose: torch-sys's setter returns the previous mode, so set it and put it back.
+/// A variable's own `requires_grad` stays true under `no_grad`, so "would this record a
+/// gradient" is this and the flag together.
+pub fn grad_mode_enabled() -> bool {
+    // SAFETY: `at_grad_set_enabled` sets the thread-local grad mode and returns the previous one
+    // (-1 if libtorch raised, taken as "enabled": callers then take their autograd-safe path).
+    unsafe {
+        let previous = torch_sys::at_grad_set_enabled(0);
+        if previous < 0 {
+            return true;
+        }
+        torch_sys::at_grad_set_enabled(previous);
+        previous != 0
+    }
+}
+
 /// Resolves `run.device` for the process with local rank `local_rank` (one GPU per process).
 pub fn select_device(run: &RunConfig, local_rank: usize) -> Result<Device> {
     resolve_device(run.device, local_rank)
