@@ -3,7 +3,8 @@
 # LayerNorm (dense's bias, a variable, reported requires_grad under no_grad and the fused
 # residual-norm kernel refused it). Fixed, with a call counter the decode test asserts; the GELU
 # in the fused decode q/k/v kernel at one element a thread. The GPU tests, then planning and
-# forecasting against PWM_PACK_OUTPUT=0 and planning against PWM_DECODE_GELU=0, and a profile.
+# forecasting against PWM_PACK_OUTPUT=0, planning against PWM_DECODE_GELU=0 and with
+# PWM_DECODE_ONE_ROW=1, and a profile.
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/decode_attention", ".device/fused_ops"]> bash benches/gpu/round23.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
@@ -19,6 +20,9 @@ done
 run 50 env PWM_DECODE_GELU=0 "$PWM" "${PLAN[@]}"
 run 40 "$PWM" "${FORECAST[@]}"
 run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${FORECAST[@]}"
+# One-row steps on the split kernel again: its merge now writes into the output GEMM's input,
+# where cuDNN's result is copied there.
+run 50 env PWM_DECODE_ONE_ROW=1 "$PWM" "${PLAN[@]}"
 rm -rf /tmp/prof; run 60 "$PWM" "${PLAN[@]}" --steps 3 --profile /tmp/prof
 [ -f /tmp/prof/plan-plan.trace.json ] && "$PYTHON" benches/gpu/trace_ops.py /tmp/prof/plan-plan.trace.json --top 25 > "$OUT/trace_plan.jsonl"
 ls -la "$OUT"
