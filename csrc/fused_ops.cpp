@@ -1,6 +1,7 @@
 // Autograd functions around the fused CUDA kernels of csrc/fused_qk.cu, csrc/fused_add.cu and
 // csrc/bounded_attention.cu, and the launchers of the optimizer's csrc/fused_adamw.cu and of the
-// decode steps' csrc/decode_attention.cu and csrc/greedy_head.cu, for src/runtime/.
+// decode steps' csrc/decode_attention.cu, csrc/greedy_head.cu and csrc/row_gemv.cu, for
+// src/runtime/.
 //
 // tch can neither define autograd functions nor launch custom kernels, so this file wraps the
 // kernel launchers in a `torch::autograd::Function`: libtorch's autograd then calls the fused
@@ -13,6 +14,7 @@
 #include "fused_add.h"
 #include "fused_qk.h"
 #include "greedy_head.h"
+#include "row_gemv.h"
 
 #include <ATen/ATen.h>
 #include <c10/cuda/CUDAGuard.h>
@@ -562,6 +564,33 @@ int pwm_greedy_head(void* h_in, void* w_in, void* bias_in, int64_t lo, void** ou
                                     partial_val.data_ptr<float>(), partial_idx.data_ptr<int>(), ids.data_ptr<int64_t>(), stream),
              "greedy head");
     *out = new at::Tensor(std::move(ids));
+    return 0;
+  });
+}
+
+// The few-row GEMM of a decode step (csrc/row_gemv.cu, no autograd): x [rows, D] (contiguous
+// rows), w [n, D] (contiguous rows), bias [n] or null -> a new y [rows, n].
+int pwm_row_gemv(void* x_in, void* w_in, void* bias_in, void** out, char* err, size_t err_len) {
+  return guarded(err, err_len, "the few-row GEMM", [&] {
+    const at::Tensor& x = *static_cast<at::Tensor*>(x_in);
+    const at::Tensor& w = *static_cast<at::Tensor*>(w_in);
+    const at::Tensor* bias = static_cast<at::Tensor*>(bias_in);
+    require(x.is_cuda() && x.dim() == 2 && w.dim() == 2 && w.size(1) == x.size(1), "x must be a CUDA tensor [rows, D] and w [n, D]");
+    require(bias == nullptr || (bias->dim() == 1 && bias->size(0) == w.size(0) && bias->is_contiguous()), "bias must be a contiguous [n]");
+    for (const at::Tensor* t : {&x, &w, bias}) {
+      if (t != nullptr) require(t->device() == x.device() && t->scalar_type() == at::kBFloat16, "x, w and bias must be bf16 on one device");
+    }
+    require(x.stride(1) == 1 && w.stride(1) == 1, "x's and w's rows must be contiguous");
+    require(!at::GradMode::is_enabled() || !(x.requires_grad() || w.requires_grad()), "the few-row GEMM has no backward: run it under no_grad");
+    const c10::cuda::CUDAGuard guard(x.device());
+    const int64_t rows = x.size(0), n = w.size(0);
+    at::Tensor y = at::empty({rows, n}, x.options());
+    void* stream = c10::cuda::getCurrentCUDAStream(x.device().index()).stream();
+    raise_if(pwm_fused::row_gemv(int(std::min<int64_t>(rows, INT32_MAX)), n, int(std::min<int64_t>(x.size(1), INT32_MAX)), x.data_ptr(),
+                                 rows > 1 ? x.stride(0) : x.size(1), w.data_ptr(), n > 1 ? w.stride(0) : w.size(1),
+                                 bias != nullptr ? bias->data_ptr() : nullptr, y.data_ptr(), n, stream),
+             "few-row GEMM");
+    *out = new at::Tensor(std::move(y));
     return 0;
   });
 }

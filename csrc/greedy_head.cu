@@ -4,13 +4,14 @@
 // At batch 1 a text token's head is a GEMV over 50295 rows of 2048 bf16 weights (206 MB), then
 // an argmax over the logits. cuBLAS runs that GEMV at about 1.9 TB/s on an H200 (106 us a token,
 // benches/RESULTS.md); it is a pure stream of the weights, so here every warp scores rows with
-// 16-byte loads, eight in flight per lane, keeps the best (value, index) of its rows, and each
+// 16-byte loads, eight in flight per lane (csrc/row_dot.cuh), keeps the best (value, index) of its rows, and each
 // CTA writes one pair per batch row; a second kernel picks the best pair. The comparison is on
 // the logit rounded to bf16 with ties to the lower index: what `linear` then `argmax` do in bf16
 // (the fp32 dot products are summed in another order than cuBLAS's, so a near-tie may resolve
 // to the other of two logits one bf16 step apart; a NaN logit is never picked, where argmax
 // would pick it).
 #include "greedy_head.h"
+#include "row_dot.cuh"
 
 #include <cuda_bf16.h>
 #include <cuda_runtime.h>
@@ -24,24 +25,9 @@ namespace {
 constexpr int kThreads = 256;
 constexpr int kWarps = kThreads / 32;
 constexpr int kRowsPerWarp = kGreedyRowsPerBlock / kWarps;
-// 16-byte chunks a lane loads before it multiplies: eight in flight (a 2048-wide row is 256
-// chunks, eight per lane).
-constexpr int kChunksInFlight = 8;
 
 // Whether (v, i) beats (bv, bi) as torch.argmax chooses: the larger value, the lower index on a tie.
 __device__ __forceinline__ bool better(float v, int i, float bv, int bi) { return v > bv || (v == bv && i < bi); }
-
-__device__ __forceinline__ float dot8(const uint4& a, const uint4& b, float acc) {
-  const __nv_bfloat162* x = reinterpret_cast<const __nv_bfloat162*>(&a);
-  const __nv_bfloat162* y = reinterpret_cast<const __nv_bfloat162*>(&b);
-#pragma unroll
-  for (int k = 0; k < 4; ++k) {
-    const float2 xf = __bfloat1622float2(x[k]), yf = __bfloat1622float2(y[k]);
-    acc = fmaf(xf.x, yf.x, acc);
-    acc = fmaf(xf.y, yf.y, acc);
-  }
-  return acc;
-}
 
 // One CTA scores kGreedyRowsPerBlock rows for every batch row (B is the compiled bound, `batch`
 // the rows in use): h sits in shared memory, each warp takes every kWarps-th row of the block.
@@ -53,11 +39,7 @@ __global__ void __launch_bounds__(kThreads) greedy_score_kernel(int batch, int64
   extern __shared__ uint4 h_s[];  // [batch][dim / 8] chunks
   __shared__ float warp_val[kWarps][B];
   __shared__ int warp_idx[kWarps][B];
-  const int chunks = dim / 8;
-  for (int i = threadIdx.x; i < batch * chunks; i += kThreads) {
-    const int b = i / chunks, c = i % chunks;
-    h_s[i] = *reinterpret_cast<const uint4*>(h + b * h_stride + int64_t(c) * 8);
-  }
+  rows_to_shared(h_s, h, h_stride, batch, dim);
   __syncthreads();
   const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
   float best_v[B];
@@ -67,36 +49,14 @@ __global__ void __launch_bounds__(kThreads) greedy_score_kernel(int batch, int64
   for (int r = 0; r < kRowsPerWarp; ++r) {
     const int64_t row = int64_t(blockIdx.x) * kGreedyRowsPerBlock + r * kWarps + warp;
     if (row >= n) break;
-    const uint4* wr = reinterpret_cast<const uint4*>(w + row * w_stride);
     float acc[B];
-#pragma unroll
-    for (int b = 0; b < B; ++b) acc[b] = 0.f;
-    for (int c0 = 0; c0 < chunks; c0 += 32 * kChunksInFlight) {
-      // The weights are read once a step: stream them past the caches (__ldcs).
-      uint4 wv[kChunksInFlight];
-#pragma unroll
-      for (int k = 0; k < kChunksInFlight; ++k) {
-        const int c = c0 + k * 32 + lane;
-        wv[k] = c < chunks ? __ldcs(wr + c) : make_uint4(0, 0, 0, 0);
-      }
-#pragma unroll
-      for (int k = 0; k < kChunksInFlight; ++k) {
-        const int c = c0 + k * 32 + lane;
-        if (c < chunks) {
-#pragma unroll
-          for (int b = 0; b < B; ++b) {
-            if (b < batch) acc[b] = dot8(wv[k], h_s[b * chunks + c], acc[b]);
-          }
-        }
-      }
-    }
+    lane_dots<B>(reinterpret_cast<const uint4*>(w + row * w_stride), h_s, dim / 8, batch, lane, acc);
+    warp_sum<B>(acc);
     const float bias_r = __bfloat162float(bias[row]);
 #pragma unroll
     for (int b = 0; b < B; ++b) {
-      float s = acc[b];
-      for (int o = 16; o > 0; o /= 2) s += __shfl_xor_sync(0xffffffffu, s, o);
       // The logit as `linear` writes it in bf16.
-      const float v = __bfloat162float(__float2bfloat16(s + bias_r));
+      const float v = __bfloat162float(__float2bfloat16(acc[b] + bias_r));
       if (better(v, int(row), best_v[b], best_i[b])) best_v[b] = v, best_i[b] = int(row);
     }
   }

@@ -14,7 +14,7 @@ mod common;
 
 use common::{kernel_gpu, serial};
 use pwm::model::{phi::Phi, ChunkAttention, Decoder, KvCache, PhiConfig};
-use pwm::runtime::{decode_attention, fused_ops};
+use pwm::runtime::{decode_attention, fused_ops, row_gemv};
 use pwm::sequence::mask::{additive_mask, visibility_mask_at};
 use tch::{Device, Kind, Tensor};
 
@@ -181,8 +181,11 @@ fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
     // The same with packed projections (what the loaders and benchmarks run): the q/k/v GEMM,
     // the fused decode q/k/v kernel writing the cache, against the three GEMMs, the two qk
     // kernels and the two cache copies.
-    let (calls_before, norm_calls_before) = (fused_ops::qkv_decode_calls(), fused_ops::add3_layer_norm_calls());
+    let (calls_before, norm_calls_before, gemv_before) = (fused_ops::qkv_decode_calls(), fused_ops::add3_layer_norm_calls(), row_gemv::calls());
     let packed = decoder_outputs(device, "1", true);
+    // The text step's two packed GEMMs a layer on the few-row GEMM kernel (the frame steps' 30
+    // rows stay on cuBLAS).
+    assert!(row_gemv::calls() >= gemv_before + 4, "the packed decoder's one-row step did not take the few-row GEMM");
     // Three steps of two layers, each captured once (a warm-up run and the capture record it).
     assert!(fused_ops::qkv_decode_calls() >= calls_before + 6, "the packed decoder's steps did not take the fused decode q/k/v kernel");
     // ... and each block's residual sum (dense's bias a broadcast row: a variable, which says

@@ -248,7 +248,7 @@ fn plan_batched(ctx: &Ctx, model: &crate::planner::PlannerModel, layout: &crate:
 /// non-default one as a variant): CUDA graphs, the packed projections, and the decode kernels
 /// that take effect on the context's device.
 fn decode_switches(ctx: &Ctx, decoder: &Decoder) -> serde_json::Value {
-    use crate::runtime::{decode_attention, fused_ops, greedy_head};
+    use crate::runtime::{decode_attention, fused_ops, greedy_head, row_gemv};
     let fused = fused_ops::fused_available(ctx.device);
     // What a decode step (no gradient recorded) runs, not how the weights lie.
     let packed = tch::no_grad(|| decoder.model().runs_packed_gemms());
@@ -263,6 +263,8 @@ fn decode_switches(ctx: &Ctx, decoder: &Decoder) -> serde_json::Value {
         "decode_qkv": fused_ops::qkv_decode_enabled() && fused,
         "residual_norm": fused_ops::residual_norm_enabled() && fused,
         "greedy_head": greedy_head::enabled(ctx.device),
+        // the packed GEMMs of one-row steps on the few-row GEMM kernel
+        "row_gemv": row_gemv::enabled(ctx.device) && packed.qkv,
         "decode_gelu": crate::model::block::decode_gelu_enabled() && packed.outputs && fused_ops::qkv_decode_enabled() && fused,
     })
 }

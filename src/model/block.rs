@@ -10,7 +10,8 @@
 //! the heads' output and GELU(fc1) are written next to each other and one GEMM computes
 //! `dense(o) + fc2(g)` less dense's bias, which the residual sum adds (`PWM_PACK_OUTPUT=0` keeps
 //! two GEMMs); in a decode step the fused q/k/v kernel writes the GELU too (`PWM_DECODE_GELU=0`
-//! leaves it a kernel of its own). At inference the residual sum can also carry the next block's LayerNorm in the
+//! leaves it a kernel of its own). Both packed GEMMs of a step of at most eight rows run on the
+//! few-row GEMM kernel (`runtime::row_gemv`, `PWM_ROW_GEMV=0` keeps cuBLAS). At inference the residual sum can also carry the next block's LayerNorm in the
 //! same kernel ([`DecoderLayer::forward_normed`], on unless `PWM_RESIDUAL_NORM=0`; `Phi::blocks`
 //! chains the layers that way).
 //!
@@ -23,7 +24,7 @@ use crate::model::layers::{LayerNorm, Linear};
 use crate::model::packing;
 use crate::model::prefix::PrefixIndex;
 use crate::model::rotary::RotaryAngles;
-use crate::runtime::fused_ops;
+use crate::runtime::{fused_ops, row_gemv};
 use anyhow::{Context, Result};
 use tch::{nn, Tensor};
 
@@ -212,7 +213,7 @@ impl DecoderLayer {
         let (projection, a_BLF) = match self.packed_inputs_for_inference() {
             Some((w, b)) => {
                 // q|k|v|fc1 in one GEMM; attention and the MLP read strided column views.
-                let y = h_BLD.f_linear(&w, Some(&b))?;
+                let y = row_gemv::linear(h_BLD, &w, Some(&b))?;
                 let qkv_width = 3 * h_BLD.size()[2];
                 let qkv = y.f_narrow(2, 0, qkv_width)?;
                 let a_BLF = y.f_narrow(2, qkv_width, y.size()[2] - qkv_width)?;
@@ -237,7 +238,7 @@ impl DecoderLayer {
         if !gelu_done {
             let _written = a_BLF.f_gelu_out(&gelu, "tanh")?;
         }
-        let a_BLD = joined.f_linear(&w_out, Some(&self.mlp.fc2.bias))?;
+        let a_BLD = row_gemv::linear(&joined, &w_out, Some(&self.mlp.fc2.bias))?;
         Ok(Update { a_BLD, b_BLD: self.self_attn.output_projection().bias.shallow_clone() })
     }
 

@@ -1,0 +1,131 @@
+//! The few-row GEMM of a decode step: `x Wᵀ + b` for 1 to [`MAX_ROWS`] rows of `x`, in one
+//! kernel (`csrc/row_gemv.cu`) that streams each weight row once with x in shared memory and a
+//! grid that is resident all at once. A one-row step of the paper-scale model spends most of
+//! its time in its two packed GEMMs a layer (q|k|v|fc1 and dense|fc2, 101 MB of weights),
+//! which cuBLAS streamed at 3.4 and 2.7 TB/s on an H200 (benches/RESULTS.md, round 22).
+//!
+//! The result is `linear`'s in bf16 up to the order of the fp32 sums. Forward only (decoding
+//! runs under `no_grad`). On where it runs (CUDA with the fused kernels, bf16, contiguous
+//! rows, x fitting 48 KiB of shared memory) unless `PWM_ROW_GEMV=0`; elsewhere the caller
+//! runs `linear`.
+//!
+//! Legend: R rows of x, K width, N weight rows.
+
+use anyhow::{bail, Result};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use tch::{Kind, Tensor};
+
+#[cfg(pwm_fused_kernels)]
+mod shim {
+    use std::ffi::{c_char, c_int, c_void};
+    extern "C" {
+        pub fn pwm_row_gemv(x: *mut c_void, w: *mut c_void, bias: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+    }
+}
+
+/// The most rows of x one call takes (`kRowGemvMaxRows` in `csrc/row_gemv.h`).
+pub const MAX_ROWS: i64 = 8;
+/// x's bytes must fit this much shared memory (`kRowGemvSharedBytes`).
+const SHARED_BYTES: i64 = 48 * 1024;
+
+static CALLS: AtomicUsize = AtomicUsize::new(0);
+
+/// How many times the kernel ran in this process (graph replays do not call it again): lets a
+/// test see that a model's steps took it rather than `linear`.
+pub fn calls() -> usize {
+    CALLS.load(Ordering::Relaxed)
+}
+
+/// Whether few-row steps on `device` use the kernel: the fused kernels there, and
+/// `PWM_ROW_GEMV` not `0` (the A/B switch).
+pub fn enabled(device: tch::Device) -> bool {
+    super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_GEMV", true)
+}
+
+/// Whether `x_RK Wᵀ` runs on the kernel: the fused kernels on x's (CUDA) device, no gradient
+/// recorded, `PWM_ROW_GEMV` not `0`, bf16, 1 to [`MAX_ROWS`] contiguous rows of a width that is a
+/// multiple of 8 and fits 48 KiB, weight rows contiguous and 16-byte aligned.
+pub fn supported(x_RK: &Tensor, w_NK: &Tensor) -> bool {
+    let (s, ws) = (x_RK.size(), w_NK.size());
+    s.len() == 2
+        && ws.len() == 2
+        && ws[1] == s[1]
+        && (1..=MAX_ROWS).contains(&s[0])
+        && s[1] % 8 == 0
+        && s[0] * s[1] * 2 <= SHARED_BYTES
+        && x_RK.kind() == Kind::BFloat16
+        && w_NK.kind() == Kind::BFloat16
+        && x_RK.stride()[1] == 1
+        && (s[0] == 1 || x_RK.stride()[0] % 8 == 0)
+        && w_NK.stride()[1] == 1
+        && (ws[0] == 1 || w_NK.stride()[0] % 8 == 0)
+        && x_RK.data_ptr() as usize % 16 == 0
+        && w_NK.data_ptr() as usize % 16 == 0
+        && !super::grad_mode_enabled()
+        && enabled(x_RK.device())
+}
+
+/// `x Wᵀ + b` for x of any leading shape `[.., K]` whose rows number 1 to [`MAX_ROWS`]: the
+/// kernel where [`supported`], else `linear`.
+pub fn linear(x: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tensor> {
+    let s = x.size();
+    let (k, rows) = (s[s.len() - 1], s[..s.len() - 1].iter().product::<i64>());
+    if x.is_contiguous() && rows <= MAX_ROWS {
+        let x_RK = x.f_view([rows, k])?;
+        if supported(&x_RK, w_NK) {
+            let mut out = s.clone();
+            *out.last_mut().expect("x has a last dim") = w_NK.size()[0];
+            return Ok(call(&x_RK, w_NK, bias_N)?.f_view(out.as_slice())?);
+        }
+    }
+    Ok(x.f_linear(w_NK, bias_N)?)
+}
+
+/// `x_RK Wᵀ + b` on the kernel, `[R, N]`; an error naming the shapes where not [`supported`].
+pub fn row_gemv(x_RK: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tensor> {
+    if !supported(x_RK, w_NK) {
+        bail!(
+            "few-row GEMM: no kernel for x {:?} {:?} and w {:?} on {:?} (CUDA bf16 under no_grad, 1 to {MAX_ROWS} contiguous rows, width a multiple of 8, x within 48 KiB, PWM_ROW_GEMV not 0)",
+            x_RK.size(),
+            x_RK.kind(),
+            w_NK.size(),
+            x_RK.device()
+        );
+    }
+    call(x_RK, w_NK, bias_N)
+}
+
+#[cfg(pwm_fused_kernels)]
+fn call(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let p = |t: &Tensor| t.as_ptr() as *mut std::ffi::c_void;
+    let b = bias.map_or(std::ptr::null_mut(), p);
+    CALLS.fetch_add(1, Ordering::Relaxed);
+    // SAFETY: live tensor handles (or null for no bias) the shim only reads; it checks shapes,
+    // dtypes and devices.
+    super::fused_ops::owned_result("few-row GEMM", x, |out, err, len| unsafe { shim::pwm_row_gemv(p(x), p(w), b, out, err, len) })
+}
+
+#[cfg(not(pwm_fused_kernels))]
+fn call(_x: &Tensor, _w: &Tensor, _bias: Option<&Tensor>) -> Result<Tensor> {
+    bail!("this build has no fused kernels (nvcc was not found or csrc/row_gemv.cu did not compile; see the build warnings)")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn the_cpu_runs_linear_and_the_kernel_call_names_the_shapes() {
+        let x = Tensor::randn([1, 2, 16], (Kind::Float, Device::Cpu));
+        let w = Tensor::randn([24, 16], (Kind::Float, Device::Cpu));
+        let b = Tensor::randn([24], (Kind::Float, Device::Cpu));
+        let y = linear(&x, &w, Some(&b)).unwrap();
+        assert_eq!(y.size(), vec![1, 2, 24]);
+        assert!(y.allclose(&x.linear(&w, Some(&b)), 1e-6, 1e-6, false));
+        let xb = x.view([2, 16]).to_kind(Kind::BFloat16);
+        assert!(!supported(&xb, &w.to_kind(Kind::BFloat16)));
+        let err = row_gemv(&xb, &w.to_kind(Kind::BFloat16), None).unwrap_err().to_string();
+        assert!(err.contains("no kernel for x [2, 16]") && err.contains("w [24, 16]"), "{err}");
+    }
+}

@@ -1,0 +1,75 @@
+//! The few-row GEMM of a decode step (csrc/row_gemv.cu) against fp32 `linear`: the paper's two
+//! packed GEMMs at one row (q|k|v|fc1, 14336 x 2048, and dense|fc2, 2048 x 10240), each row
+//! count up to the limit, widths below one lane's chunk, weight-row counts that leave warps
+//! idle, no bias, x read through a row stride, the `[B, L, K]` entry point against bf16
+//! `linear`; and its refusals.
+//!
+//! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
+//! skipped and passes.
+
+mod common;
+
+use common::{kernel_gpu, serial};
+use pwm::runtime::row_gemv;
+use tch::{Kind, Tensor};
+
+/// The largest error of `got` against the fp32 product, over the largest |product|.
+fn relative_error(got: &Tensor, x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> f64 {
+    let f = |t: &Tensor| t.to_kind(Kind::Float);
+    let want = f(x).linear(&f(w), bias.map(f).as_ref());
+    (f(got) - &want).abs().max().double_value(&[]) / want.abs().max().double_value(&[]).max(1e-12)
+}
+
+#[test]
+fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
+    let _serial = serial();
+    let Some(device) = kernel_gpu() else { return };
+    let bf = (Kind::BFloat16, device);
+    let mut bad = Vec::new();
+    // (rows, weight rows, width, with bias)
+    let cases = [(1, 14336, 2048, true), (1, 2048, 10240, true), (2, 2048, 10240, false), (3, 1000, 136, true), (8, 777, 2048, true), (5, 64, 64, false), (1, 1, 8, true), (4, 13, 1000, true)];
+    for (i, &(rows, n, k, with_bias)) in cases.iter().enumerate() {
+        tch::manual_seed(70 + i as i64);
+        let w = (Tensor::randn([n, k], (Kind::Float, device)) * 0.05).to_kind(Kind::BFloat16);
+        let bias = with_bias.then(|| (Tensor::randn([n], (Kind::Float, device)) * 0.1).to_kind(Kind::BFloat16));
+        // Rows 2k apart (the first half of each row of a wider tensor).
+        let x = Tensor::randn([rows, 2 * k], bf).narrow(1, 0, k);
+        let got = tch::no_grad(|| row_gemv::row_gemv(&x, &w, bias.as_ref())).unwrap();
+        assert_eq!((got.size(), got.kind()), (vec![rows, n], Kind::BFloat16));
+        let rel = relative_error(&got, &x, &w, bias.as_ref());
+        let cublas = relative_error(&tch::no_grad(|| x.linear(&w, bias.as_ref())), &x, &w, bias.as_ref());
+        eprintln!("case {i} (rows {rows}, n {n}, K {k}): {rel:.2e} from fp32 (bf16 linear: {cublas:.2e})");
+        // One bf16 rounding of each output: at most half a step, 2^-9 of the largest, plus
+        // the fp32 sums' order.
+        if rel > 4e-3 {
+            bad.push(format!("case {i} (rows {rows}, n {n}, K {k}): {rel:e}"));
+        }
+    }
+    assert!(bad.is_empty(), "beyond one bf16 rounding of the fp32 product:\n{}", bad.join("\n"));
+
+    // The model's entry point: a [1, 1, K] step on the kernel, a [1, 30, K] one on `linear`.
+    let w = Tensor::randn([300, 256], bf);
+    let b = Tensor::randn([300], bf);
+    let before = row_gemv::calls();
+    let step = Tensor::randn([1, 1, 256], bf);
+    let y = tch::no_grad(|| row_gemv::linear(&step, &w, Some(&b))).unwrap();
+    assert_eq!(row_gemv::calls(), before + 1, "a one-row step did not take the kernel");
+    assert_eq!(y.size(), [1, 1, 300]);
+    assert!(relative_error(&y, &step, &w, Some(&b)) < 4e-3);
+    let frame = Tensor::randn([1, 30, 256], bf);
+    let y = tch::no_grad(|| row_gemv::linear(&frame, &w, Some(&b))).unwrap();
+    assert_eq!((row_gemv::calls(), y.size()), (before + 1, vec![1, 30, 300]), "30 rows are cuBLAS's");
+
+    // Refusals: more rows than the limit, fp32, a width not a multiple of 8, x beyond 48 KiB,
+    // a gradient being recorded, the switch off.
+    let refused = |x: &Tensor, w: &Tensor| !tch::no_grad(|| row_gemv::supported(x, w));
+    assert!(refused(&Tensor::zeros([9, 64], bf), &Tensor::zeros([10, 64], bf)));
+    assert!(refused(&Tensor::zeros([1, 64], (Kind::Float, device)), &Tensor::zeros([10, 64], (Kind::Float, device))));
+    assert!(refused(&Tensor::zeros([1, 60], bf), &Tensor::zeros([10, 60], bf)));
+    assert!(refused(&Tensor::zeros([3, 10240], bf), &Tensor::zeros([10, 10240], bf)));
+    assert!(!row_gemv::supported(&Tensor::zeros([1, 64], bf), &Tensor::zeros([10, 64], bf)), "with grad mode on it must refuse");
+    std::env::set_var("PWM_ROW_GEMV", "0");
+    assert!(refused(&Tensor::zeros([1, 64], bf), &Tensor::zeros([10, 64], bf)), "PWM_ROW_GEMV=0 turns it off");
+    std::env::remove_var("PWM_ROW_GEMV");
+    assert!(!refused(&Tensor::zeros([1, 64], bf), &Tensor::zeros([10, 64], bf)));
+}
