@@ -3,31 +3,33 @@
 # LayerNorm (dense's bias, a variable, reported requires_grad under no_grad and the fused
 # residual-norm kernel refused it). Fixed, with a call counter the decode test asserts; the GELU
 # in the fused decode q/k/v kernel at one element a thread. New: the few-row GEMM kernel for the
-# two packed GEMMs of one-row steps (csrc/row_gemv.cu, PWM_ROW_GEMV=0 keeps cuBLAS). The GPU
-# tests, then planning against PWM_ROW_GEMV=0 and PWM_PACK_OUTPUT=0 (twice), forecasting, a
-# profile, and the remaining switches where time is left.
-#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/row_gemv", ".device/decode_attention", ".device/fused_ops", ".device/greedy_head"]> TOTAL_S=270 bash benches/gpu/round23.sh
+# two packed GEMMs of one-row steps (csrc/row_gemv.cu, PWM_ROW_GEMV=0 keeps cuBLAS). Its GPU
+# test and the decode test, planning against PWM_ROW_GEMV=0 (twice) and PWM_PACK_OUTPUT=0,
+# forecasting, then the other tests, a profile and the remaining switches where time is left.
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/row_gemv", ".device/decode_attention", ".device/fused_ops", ".device/greedy_head"]> TOTAL_S=130 bash benches/gpu/round23.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/capped.sh
 PLAN=(bench plan --device cuda --size paper --batch 1)
 FORECAST=(bench forecast --device cuda --size paper)
-gpu_test row_gemv 40 14
-gpu_test decode_attention 60 12
-gpu_test greedy_head 40 8
-gpu_test fused_ops 60 8
+gpu_test row_gemv 30 14
+gpu_test decode_attention 40 12
+# What counts first (the call may be short): the new kernel against cuBLAS, twice.
 for _ in 1 2; do
-  run 50 "$PWM" "${PLAN[@]}"
-  run 50 env PWM_ROW_GEMV=0 "$PWM" "${PLAN[@]}"
-  run 50 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
+  run 40 "$PWM" "${PLAN[@]}"
+  run 40 env PWM_ROW_GEMV=0 "$PWM" "${PLAN[@]}"
 done
+run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 run 40 "$PWM" "${FORECAST[@]}"
 run 40 env PWM_ROW_GEMV=0 "$PWM" "${FORECAST[@]}"
+gpu_test greedy_head 30 8
 rm -rf /tmp/prof; run 60 "$PWM" "${PLAN[@]}" --steps 3 --profile /tmp/prof
 [ -f /tmp/prof/plan-plan.trace.json ] && "$PYTHON" benches/gpu/trace_ops.py /tmp/prof/plan-plan.trace.json --top 25 > "$OUT/trace_plan.jsonl"
+gpu_test fused_ops 40 8
+run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 # One-row steps on the split kernel again: its merge now writes into the output GEMM's input,
 # where cuDNN's result is copied there.
-run 50 env PWM_DECODE_ONE_ROW=1 "$PWM" "${PLAN[@]}"
-run 50 env PWM_DECODE_GELU=0 "$PWM" "${PLAN[@]}"
-run 50 env PWM_ROW_GEMV=0 PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
+run 40 env PWM_DECODE_ONE_ROW=1 "$PWM" "${PLAN[@]}"
+run 40 env PWM_DECODE_GELU=0 "$PWM" "${PLAN[@]}"
+run 40 env PWM_ROW_GEMV=0 PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 ls -la "$OUT"
