@@ -147,9 +147,9 @@ def kind(d):
                  ("no-greedy-head", d.get("greedy_head") is False),
                  # and the MLP's GELU in the fused decode q/k/v kernel (PWM_DECODE_GELU=0 apart)
                  ("no-decode-gelu", d.get("decode_gelu") is False and d.get("output_packed") is True),
-                 # from round 23 the packed GEMMs of few-row steps on the few-row GEMM kernel
-                 # (PWM_ROW_GEMV=0: cuBLAS)
-                 ("no-row-gemv", d.get("row_gemv") is False and d.get("qkv_packed") is True),
+                 # the packed GEMMs of few-row steps on the few-row GEMM kernel (opt-in,
+                 # PWM_ROW_GEMV=1, from round 23; older lines have no `row_gemv`)
+                 ("row-gemv", d.get("row_gemv") is True),
                  # libtorch's GEMMs autotuned by TunableOp (an environment switch of libtorch)
                  ("tunableop", "PYTORCH_TUNABLEOP_ENABLED=1" in args)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])

@@ -182,9 +182,11 @@ fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
     // the fused decode q/k/v kernel writing the cache, against the three GEMMs, the two qk
     // kernels and the two cache copies.
     let (calls_before, norm_calls_before, gemv_before) = (fused_ops::qkv_decode_calls(), fused_ops::add3_layer_norm_calls(), row_gemv::calls());
+    // With the few-row GEMM kernel (opt-in, runtime::row_gemv) for the text step's two packed
+    // GEMMs a layer; the frame steps' 30 rows stay on cuBLAS.
+    std::env::set_var("PWM_ROW_GEMV", "1");
     let packed = decoder_outputs(device, "1", true);
-    // The text step's two packed GEMMs a layer on the few-row GEMM kernel (the frame steps' 30
-    // rows stay on cuBLAS).
+    std::env::remove_var("PWM_ROW_GEMV");
     assert!(row_gemv::calls() >= gemv_before + 4, "the packed decoder's one-row step did not take the few-row GEMM");
     // Three steps of two layers, each captured once (a warm-up run and the capture record it).
     assert!(fused_ops::qkv_decode_calls() >= calls_before + 6, "the packed decoder's steps did not take the fused decode q/k/v kernel");

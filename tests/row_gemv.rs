@@ -24,6 +24,8 @@ fn relative_error(got: &Tensor, x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -
 fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
     let _serial = serial();
     let Some(device) = kernel_gpu() else { return };
+    // Opt-in until measured (runtime::row_gemv).
+    std::env::set_var("PWM_ROW_GEMV", "1");
     let bf = (Kind::BFloat16, device);
     let mut bad = Vec::new();
     // (rows, weight rows, width, with bias)
@@ -68,8 +70,8 @@ fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
     assert!(refused(&Tensor::zeros([1, 60], bf), &Tensor::zeros([10, 60], bf)));
     assert!(refused(&Tensor::zeros([3, 10240], bf), &Tensor::zeros([10, 10240], bf)));
     assert!(!row_gemv::supported(&Tensor::zeros([1, 64], bf), &Tensor::zeros([10, 64], bf)), "with grad mode on it must refuse");
+    assert!(!refused(&Tensor::zeros([1, 64], bf), &Tensor::zeros([10, 64], bf)));
     std::env::set_var("PWM_ROW_GEMV", "0");
     assert!(refused(&Tensor::zeros([1, 64], bf), &Tensor::zeros([10, 64], bf)), "PWM_ROW_GEMV=0 turns it off");
     std::env::remove_var("PWM_ROW_GEMV");
-    assert!(!refused(&Tensor::zeros([1, 64], bf), &Tensor::zeros([10, 64], bf)));
 }

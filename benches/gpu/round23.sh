@@ -3,8 +3,8 @@
 # LayerNorm (dense's bias, a variable, reported requires_grad under no_grad and the fused
 # residual-norm kernel refused it). Fixed, with a call counter the decode test asserts; the GELU
 # in the fused decode q/k/v kernel at one element a thread. New: the few-row GEMM kernel for the
-# two packed GEMMs of one-row steps (csrc/row_gemv.cu, PWM_ROW_GEMV=0 keeps cuBLAS). Its GPU
-# test and the decode test, planning against PWM_ROW_GEMV=0 (twice) and PWM_PACK_OUTPUT=0,
+# two packed GEMMs of one-row steps (csrc/row_gemv.cu, opt-in: PWM_ROW_GEMV=1). Its GPU test and
+# the decode test, planning with PWM_ROW_GEMV=1 against cuBLAS (twice) and PWM_PACK_OUTPUT=0,
 # forecasting, then the other tests, a profile and the remaining switches where time is left.
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/row_gemv", ".device/decode_attention", ".device/fused_ops", ".device/greedy_head"]> TOTAL_S=130 bash benches/gpu/round23.sh
 set -uo pipefail
@@ -17,13 +17,13 @@ gpu_test decode_attention 40 12
 # What counts first (the call may be short): the new kernel against cuBLAS, twice.
 for _ in 1 2; do
   run 40 "$PWM" "${PLAN[@]}"
-  run 40 env PWM_ROW_GEMV=0 "$PWM" "${PLAN[@]}"
+  run 40 env PWM_ROW_GEMV=1 "$PWM" "${PLAN[@]}"
 done
 run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 run 40 "$PWM" "${FORECAST[@]}"
-run 40 env PWM_ROW_GEMV=0 "$PWM" "${FORECAST[@]}"
+run 40 env PWM_ROW_GEMV=1 "$PWM" "${FORECAST[@]}"
 gpu_test greedy_head 30 8
-rm -rf /tmp/prof; run 60 "$PWM" "${PLAN[@]}" --steps 3 --profile /tmp/prof
+rm -rf /tmp/prof; run 60 env PWM_ROW_GEMV=1 "$PWM" "${PLAN[@]}" --steps 3 --profile /tmp/prof
 [ -f /tmp/prof/plan-plan.trace.json ] && "$PYTHON" benches/gpu/trace_ops.py /tmp/prof/plan-plan.trace.json --top 25 > "$OUT/trace_plan.jsonl"
 gpu_test fused_ops 40 8
 run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
@@ -31,5 +31,5 @@ run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 # where cuDNN's result is copied there.
 run 40 env PWM_DECODE_ONE_ROW=1 "$PWM" "${PLAN[@]}"
 run 40 env PWM_DECODE_GELU=0 "$PWM" "${PLAN[@]}"
-run 40 env PWM_ROW_GEMV=0 PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
+run 40 env PWM_ROW_GEMV=1 PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 ls -la "$OUT"

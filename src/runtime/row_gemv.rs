@@ -5,9 +5,10 @@
 //! which cuBLAS streamed at 3.4 and 2.7 TB/s on an H200 (benches/RESULTS.md, round 22).
 //!
 //! The result is `linear`'s in bf16 up to the order of the fp32 sums. Forward only (decoding
-//! runs under `no_grad`). On where it runs (CUDA with the fused kernels, bf16, contiguous
-//! rows, x fitting 48 KiB of shared memory) unless `PWM_ROW_GEMV=0`; elsewhere the caller
-//! runs `linear`.
+//! runs under `no_grad`). Opt-in with `PWM_ROW_GEMV=1` where it can run (CUDA with the fused
+//! kernels, bf16, contiguous rows, x fitting 48 KiB of shared memory): written in a session
+//! whose GPU time ran out before its test and A/B ran (`benches/gpu/round23.sh` runs both); it
+//! becomes the default once it has been measured faster. Elsewhere the caller runs `linear`.
 //!
 //! Legend: R rows of x, K width, N weight rows.
 
@@ -37,13 +38,13 @@ pub fn calls() -> usize {
 }
 
 /// Whether few-row steps on `device` use the kernel: the fused kernels there, and
-/// `PWM_ROW_GEMV` not `0` (the A/B switch).
+/// `PWM_ROW_GEMV=1` (the A/B switch; off by default until measured, module docs).
 pub fn enabled(device: tch::Device) -> bool {
-    super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_GEMV", true)
+    super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_GEMV", false)
 }
 
 /// Whether `x_RK Wᵀ` runs on the kernel: the fused kernels on x's (CUDA) device, no gradient
-/// recorded, `PWM_ROW_GEMV` not `0`, bf16, 1 to [`MAX_ROWS`] contiguous rows of a width that is a
+/// recorded, `PWM_ROW_GEMV=1`, bf16, 1 to [`MAX_ROWS`] contiguous rows of a width that is a
 /// multiple of 8 and fits 48 KiB, weight rows contiguous and 16-byte aligned.
 pub fn supported(x_RK: &Tensor, w_NK: &Tensor) -> bool {
     let (s, ws) = (x_RK.size(), w_NK.size());
@@ -85,7 +86,7 @@ pub fn linear(x: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tens
 pub fn row_gemv(x_RK: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tensor> {
     if !supported(x_RK, w_NK) {
         bail!(
-            "few-row GEMM: no kernel for x {:?} {:?} and w {:?} on {:?} (CUDA bf16 under no_grad, 1 to {MAX_ROWS} contiguous rows, width a multiple of 8, x within 48 KiB, PWM_ROW_GEMV not 0)",
+            "few-row GEMM: no kernel for x {:?} {:?} and w {:?} on {:?} (CUDA bf16 under no_grad, 1 to {MAX_ROWS} contiguous rows, width a multiple of 8, x within 48 KiB, PWM_ROW_GEMV=1)",
             x_RK.size(),
             x_RK.kind(),
             w_NK.size(),
