@@ -12,7 +12,7 @@
 //! Legend: B batch rows, D hidden, n head rows.
 
 use anyhow::{bail, Result};
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
 #[cfg(pwm_fused_kernels)]
 mod shim {
@@ -32,21 +32,11 @@ pub fn enabled(device: tch::Device) -> bool {
 }
 
 /// Whether the kernel scores `h_BD` against the head rows `w_nD`: the fused kernels on their
-/// (CUDA) device, `PWM_GREEDY_HEAD` not `0`, bf16, 1 to [`MAX_BATCH`] rows, a width that is a
-/// multiple of 8 with the batch's rows fitting 48 KiB of shared memory, contiguous weight rows.
+/// (CUDA) device, `PWM_GREEDY_HEAD` not `0`, and operands it can stream
+/// (`row_gemv::streamable`: bf16, 1 to [`MAX_BATCH`] rows, a width that is a multiple of 8 with
+/// the batch's rows fitting 48 KiB of shared memory, contiguous aligned rows).
 pub fn supported(h_BD: &Tensor, w_nD: &Tensor) -> bool {
-    let (s, ws) = (h_BD.size(), w_nD.size());
-    s.len() == 2
-        && ws.len() == 2
-        && ws[1] == s[1]
-        && (1..=MAX_BATCH).contains(&s[0])
-        && s[1] % 8 == 0
-        && s[0] * s[1] * 2 <= 48 * 1024
-        && h_BD.kind() == Kind::BFloat16
-        && w_nD.kind() == Kind::BFloat16
-        && w_nD.stride()[1] == 1
-        && (ws[0] == 1 || w_nD.stride()[0] % 8 == 0)
-        && enabled(h_BD.device())
+    super::row_gemv::streamable(h_BD, w_nD, MAX_BATCH) && enabled(h_BD.device())
 }
 
 /// `lo + argmax(h_BD w_nDᵀ + bias_n)` per row, int64 `[B]`, on the device (module docs).
@@ -72,7 +62,7 @@ fn call(_h: &Tensor, _w: &Tensor, _bias: &Tensor, _lo: i64) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::Device;
+    use tch::{Device, Kind};
 
     #[test]
     fn the_cpu_is_refused_with_the_shapes_named() {

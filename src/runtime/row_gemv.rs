@@ -43,27 +43,28 @@ pub fn enabled(device: tch::Device) -> bool {
     super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_GEMV", false)
 }
 
-/// Whether `x_RK Wᵀ` runs on the kernel: the fused kernels on x's (CUDA) device, no gradient
-/// recorded, `PWM_ROW_GEMV=1`, bf16, 1 to [`MAX_ROWS`] contiguous rows of a width that is a
-/// multiple of 8 and fits 48 KiB, weight rows contiguous and 16-byte aligned.
+/// Whether `x_RK Wᵀ` runs on the kernel: [`streamable`] operands, no gradient recorded, and
+/// [`enabled`] on x's device.
 pub fn supported(x_RK: &Tensor, w_NK: &Tensor) -> bool {
+    streamable(x_RK, w_NK, MAX_ROWS) && !super::grad_mode_enabled() && enabled(x_RK.device())
+}
+
+/// The operands the weight-streaming kernels (this one and `greedy_head`, `csrc/row_dot.cuh`)
+/// take: bf16 `x` of 1 to `max_rows` rows and `w` of the same width, a multiple of 8, each with
+/// contiguous rows a multiple of 8 elements apart and 16-byte aligned, x within 48 KiB.
+pub(crate) fn streamable(x_RK: &Tensor, w_NK: &Tensor, max_rows: i64) -> bool {
     let (s, ws) = (x_RK.size(), w_NK.size());
+    let rows_ok = |t: &Tensor, n: i64| t.stride()[1] == 1 && (n == 1 || t.stride()[0] % 8 == 0) && t.data_ptr() as usize % 16 == 0;
     s.len() == 2
         && ws.len() == 2
         && ws[1] == s[1]
-        && (1..=MAX_ROWS).contains(&s[0])
+        && (1..=max_rows).contains(&s[0])
         && s[1] % 8 == 0
         && s[0] * s[1] * 2 <= SHARED_BYTES
         && x_RK.kind() == Kind::BFloat16
         && w_NK.kind() == Kind::BFloat16
-        && x_RK.stride()[1] == 1
-        && (s[0] == 1 || x_RK.stride()[0] % 8 == 0)
-        && w_NK.stride()[1] == 1
-        && (ws[0] == 1 || w_NK.stride()[0] % 8 == 0)
-        && x_RK.data_ptr() as usize % 16 == 0
-        && w_NK.data_ptr() as usize % 16 == 0
-        && !super::grad_mode_enabled()
-        && enabled(x_RK.device())
+        && rows_ok(x_RK, s[0])
+        && rows_ok(w_NK, ws[0])
 }
 
 /// `x Wᵀ + b` for x of any leading shape `[.., K]` whose rows number 1 to [`MAX_ROWS`]: the
