@@ -54,7 +54,7 @@ pub fn supported(x_RK: &Tensor, w_NK: &Tensor) -> bool {
 /// contiguous rows a multiple of 8 elements apart and 16-byte aligned, x within 48 KiB.
 pub(crate) fn streamable(x_RK: &Tensor, w_NK: &Tensor, max_rows: i64) -> bool {
     let (s, ws) = (x_RK.size(), w_NK.size());
-    let rows_ok = |t: &Tensor, n: i64| t.stride()[1] == 1 && (n == 1 || t.stride()[0] % 8 == 0) && t.data_ptr() as usize % 16 == 0;
+    let rows_ok = |t: &Tensor, n: i64| t.stride()[1] == 1 && (n == 1 || t.stride()[0] % 8 == 0) && (t.data_ptr() as usize).is_multiple_of(16);
     s.len() == 2
         && ws.len() == 2
         && ws[1] == s[1]
