@@ -217,7 +217,7 @@ fn sigterm_on_one_rank_checkpoints_every_rank_and_exits_zero() {
         let store = pwm::checkpoint::CheckpointStore::new(&run, 2);
         let (step, dir) = store.list().unwrap().first().cloned().expect("a committed checkpoint");
         pwm::checkpoint::verify(&dir).unwrap();
-        assert!(step >= 3 && step < 100000);
+        assert!((3..100000).contains(&step));
         // The same command resumes (stop it right after via stop_at).
         let mut again = args.clone();
         again.extend(["--set".into(), format!("train.stop_at={}", step + 2)]);

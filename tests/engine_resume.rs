@@ -13,8 +13,7 @@ fn train(cfg: &Path, run_dir: &Path, sets: &[&str]) -> std::process::Output {
         args.push("--set");
         args.push(s);
     }
-    let out = run_pwm(&args);
-    out
+    run_pwm(&args)
 }
 
 fn ok(o: std::process::Output) -> String {

@@ -153,5 +153,5 @@ pretrain = ["long"]
     assert!(!out.join("cells").exists(), "no fine-tuning started after the signal");
     let store = pwm::checkpoint::CheckpointStore::new(&pretraining, 2);
     let (step, _) = store.list().unwrap().first().cloned().expect("the interrupted run saved a checkpoint to resume from");
-    assert!(step >= 2 && step < 100000, "{step}");
+    assert!((2..100000).contains(&step), "{step}");
 }

@@ -81,7 +81,7 @@ pub fn run(dir: &Path, sets: &[String]) -> Result<()> {
             .collect();
         let t0 = Instant::now();
         let needed = forecast_len(&layout, &seq, &history, opts.frames)?;
-        if decoder.as_ref().map_or(true, |d| d.cache.max_len() < needed) {
+        if decoder.as_ref().is_none_or(|d| d.cache.max_len() < needed) {
             decoder = Some(Decoder::new(&loaded.model, needed)?);
         }
         let fc = forecast_with(decoder.as_mut().expect("made above"), &layout, &seq, &history, opts.frames, sampling)?;

@@ -92,7 +92,7 @@ impl TrainConfig {
             return Ok(());
         }
         let per = self.grad_accum.max(1) * world.max(1);
-        if self.global_batch % per != 0 {
+        if !self.global_batch.is_multiple_of(per) {
             anyhow::bail!(
                 "config {file}: key `train.global_batch` = {} does not split over {} rank(s) × train.grad_accum = {}: expected a multiple of {per}",
                 self.global_batch, world, self.grad_accum

@@ -405,7 +405,7 @@ impl Engine<'_> {
         }
         let every = self.cfg.checkpoint.every;
         let preempted = self.preempted()?;
-        if (every > 0 && t.ts.step % every == 0) || last || preempted {
+        if (every > 0 && t.ts.step.is_multiple_of(every)) || last || preempted {
             if let Some(dir) = self.save(store, saver, t, task, last || preempted)? {
                 outcome.last_checkpoint = Some(dir);
             }

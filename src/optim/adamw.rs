@@ -116,7 +116,7 @@ impl AdamW {
             let _ = denom.f_add_scalar_(hp.eps)?;
             let _ = p.f_addcdiv_(&(&self.exp_avg * -step_size), &denom)?;
             if self.master.is_some() {
-                let _ = params.narrow(0, self.shard.start, len).f_copy_(&p)?;
+                params.narrow(0, self.shard.start, len).f_copy_(&p)?;
             }
             Ok(())
         })

@@ -59,7 +59,7 @@ impl Columns {
                 mask.extend((0..t).map(|c| seen_in_chunk.contains(&c)));
                 pos.push(*next + if live[row] { r as i64 } else { 0 });
             }
-            cols.extend(std::iter::repeat(live[row]).take(t));
+            cols.extend(std::iter::repeat_n(live[row], t));
             if live[row] {
                 *next += t as i64;
             }

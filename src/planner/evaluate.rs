@@ -146,7 +146,7 @@ pub fn plan_clips(p: &LoadedPlanner, n: usize, batch_size: usize) -> Result<Vec<
         // One decoder for all clips (its graphs are captured once); prompts differ in length,
         // so it is remade with room to spare when a clip does not fit.
         let needed = p.plan_len(&ex);
-        if decoder.as_ref().map_or(true, |d: &Decoder| d.cache.max_len() < needed) {
+        if decoder.as_ref().is_none_or(|d: &Decoder| d.cache.max_len() < needed) {
             decoder = Some(p.decoder(needed + 64)?);
         }
         let decoder = decoder.as_mut().expect("made above");

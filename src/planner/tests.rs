@@ -133,7 +133,7 @@ fn batched_plan_equals_each_batch_1_plan() {
     let future = |k: u32| vec![vec![1u32, 2, 3], vec![4, 5, k % 8], vec![0, k % 8, 2]];
     // Prompts of three lengths (system prompt and history differ); one example has no answer,
     // so its row feeds dead columns while the others generate text.
-    let exs = vec![
+    let exs = [
         example_with(&l, &[3, 4, 5], 2, Some(&[7, 8]), &future(1)),
         example_with(&l, &[3, 4, 5, 6, 7, 8, 9], 3, Some(&[7]), &future(2)),
         example_with(&l, &[5], 1, None, &future(3)),

@@ -195,7 +195,7 @@ impl PretrainTask {
 
         let (vs, model) = setup::seeded_var_store(cfg.run.seed, at, |root| Phi::new(root, &model_cfg))?;
         let layout = tokens.layout;
-        let shape = SampleShape { layout: layout.clone(), seq, clip_frames: data.clip_frames, start_every: tokens.carried_context_every.unwrap_or(1), text: Arc::clone(&clips.text) };
+        let shape = SampleShape { layout, seq, clip_frames: data.clip_frames, start_every: tokens.carried_context_every.unwrap_or(1), text: Arc::clone(&clips.text) };
         let mix = TaskMix::new(&[(Objective::Video, sched.mix_video), (Objective::Caption, sched.mix_caption), (Objective::Text, sched.mix_text)])?;
         let ratio = format!("{}:{}:{}", sched.mix_video, sched.mix_caption, sched.mix_text);
         let mut loaders = BTreeMap::new();

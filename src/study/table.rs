@@ -64,7 +64,7 @@ pub fn rows(cfg: &StudyConfig, results: &[CellResult]) -> Vec<Row> {
         })
         .collect();
     if let Some(r) = results.first() {
-        let cv = vec![r.constant_velocity.clone()];
+        let cv = [r.constant_velocity.clone()];
         let metrics = METRICS.iter().map(|(name, f)| (name.to_string(), estimate(&cv.iter().map(|s| s.iter().map(f).collect()).collect::<Vec<_>>(), b, 0))).collect();
         out.push(Row { cell: "constant velocity".into(), spec: None, seeds: 1, scenes: r.constant_velocity.len(), metrics });
     }

@@ -419,7 +419,7 @@ impl Machine<'_> {
 }
 
 fn pairs_of(items: &[usize]) -> Result<Vec<(usize, usize)>, String> {
-    if items.len() % 2 != 0 {
+    if !items.len().is_multiple_of(2) {
         return Err(format!("{} items for a dict (expected key, value pairs)", items.len()));
     }
     Ok(items.chunks_exact(2).map(|p| (p[0], p[1])).collect())
