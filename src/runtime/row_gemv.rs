@@ -68,11 +68,12 @@ pub(crate) fn streamable(x_RK: &Tensor, w_NK: &Tensor, max_rows: i64) -> bool {
 }
 
 /// `x Wᵀ + b` for x of any leading shape `[.., K]` whose rows number 1 to [`MAX_ROWS`]: the
-/// kernel where [`supported`], else `linear`.
+/// kernel where [`supported`] (and the bias, if any, is a contiguous bf16 `[N]`), else `linear`.
 pub fn linear(x: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tensor> {
     let s = x.size();
     let (k, rows) = (s[s.len() - 1], s[..s.len() - 1].iter().product::<i64>());
-    if x.is_contiguous() && rows <= MAX_ROWS {
+    let bias_ok = bias_N.is_none_or(|b| b.kind() == Kind::BFloat16 && b.size() == [w_NK.size()[0]] && b.is_contiguous());
+    if bias_ok && x.is_contiguous() && rows <= MAX_ROWS {
         let x_RK = x.f_view([rows, k])?;
         if supported(&x_RK, w_NK) {
             let mut out = s.clone();
