@@ -33,7 +33,7 @@ fn refused(o: Output) -> String {
     assert!(!o.status.success(), "expected a refusal:\n{t}");
     assert!(!t.contains("panicked") && !t.contains("RUST_BACKTRACE"), "{t}");
     let err = String::from_utf8_lossy(&o.stderr);
-    err.lines().filter(|l| l.starts_with("error:")).next_back().unwrap_or_else(|| panic!("no error line:\n{t}")).to_string()
+    err.lines().rfind(|l| l.starts_with("error:")).unwrap_or_else(|| panic!("no error line:\n{t}")).to_string()
 }
 
 fn wait_until(what: &str, limit: Duration, mut done: impl FnMut() -> bool) {

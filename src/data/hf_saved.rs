@@ -12,6 +12,7 @@
 //! - `conversations`: a list of `{from, value}` structs; the caption is the `value` of the first
 //!   turn `from` "gpt";
 //! - `id` (optional; a string or an integer): the sample's key, else `<file stem>/<row>`.
+//!
 //! A column of another type, a missing `state.json` or a file that is not an Arrow stream is a
 //! one-line error naming the file; rows are handed over as they are (the caller counts skips).
 //! `datasets` writes uncompressed record batches, so arrow-ipc's LZ4 / zstd support is off.

@@ -43,7 +43,7 @@ pub fn enabled(device: tch::Device) -> bool {
     super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_GEMV", false)
 }
 
-/// Whether `x_RK Wᵀ` runs on the kernel: [`streamable`] operands, no gradient recorded, and
+/// Whether `x_RK Wᵀ` runs on the kernel: operands the kernels can stream (`streamable`), no gradient recorded, and
 /// [`enabled`] on x's device.
 pub fn supported(x_RK: &Tensor, w_NK: &Tensor) -> bool {
     streamable(x_RK, w_NK, MAX_ROWS) && !super::grad_mode_enabled() && enabled(x_RK.device())

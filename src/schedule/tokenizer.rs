@@ -10,6 +10,7 @@
 //!   last of them the low-resolution inputs
 //!   ([`WindowPick::random`]; evaluation uses the fixed [`WindowPick::evenly_spaced`]); the L1
 //!   weight grows with a frame's distance from the context.
+//!
 //! The frames come from one or more sources mixed by weight ([`super::tokenizer_sources`]:
 //! OpenDV-YouTube, nuScenes CAM_FRONT, frame folders, the synthetic world); each source holds
 //! out its last clips as a fixed evaluation set, reported per source.
