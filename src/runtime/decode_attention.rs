@@ -111,6 +111,7 @@ fn call(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, kv_end: &Tensor, scal
 fn call(_q: &Tensor, _k: &Tensor, _v: &Tensor, _mask: &Tensor, _kv_end: &Tensor, _scale: f64, _dest: Option<&Tensor>) -> Result<Tensor> {
     bail!("this build has no fused kernels (nvcc was not found or csrc/decode_attention.cu did not compile; see the build warnings)")
 }
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -43,10 +43,10 @@ pub fn enabled(device: tch::Device) -> bool {
     super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_GEMV", false)
 }
 
-/// Whether `x_RK Wᵀ` runs on the kernel: operands the kernels can stream (`streamable`), no gradient recorded, and
-/// [`enabled`] on x's device.
+/// Whether `x_RK Wᵀ` runs on the kernel: [`enabled`] on x's device, operands the kernels can
+/// stream (`streamable`), no gradient recorded (cheapest test first: every packed GEMM asks).
 pub fn supported(x_RK: &Tensor, w_NK: &Tensor) -> bool {
-    streamable(x_RK, w_NK, MAX_ROWS) && !super::grad_mode_enabled() && enabled(x_RK.device())
+    enabled(x_RK.device()) && streamable(x_RK, w_NK, MAX_ROWS) && !super::grad_mode_enabled()
 }
 
 /// The operands the weight-streaming kernels (this one and `greedy_head`, `csrc/row_dot.cuh`)
@@ -70,6 +70,9 @@ pub(crate) fn streamable(x_RK: &Tensor, w_NK: &Tensor, max_rows: i64) -> bool {
 /// `x Wᵀ + b` for x of any leading shape `[.., K]` whose rows number 1 to [`MAX_ROWS`]: the
 /// kernel where [`supported`] (and the bias, if any, is a contiguous bf16 `[N]`), else `linear`.
 pub fn linear(x: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tensor> {
+    if !enabled(x.device()) {
+        return Ok(x.f_linear(w_NK, bias_N)?);
+    }
     let s = x.size();
     let (k, rows) = (s[s.len() - 1], s[..s.len() - 1].iter().product::<i64>());
     let bias_ok = bias_N.is_none_or(|b| b.kind() == Kind::BFloat16 && b.size() == [w_NK.size()[0]] && b.is_contiguous());
