@@ -32,4 +32,10 @@ run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 run 40 env PWM_DECODE_ONE_ROW=1 "$PWM" "${PLAN[@]}"
 run 40 env PWM_DECODE_GELU=0 "$PWM" "${PLAN[@]}"
 run 40 env PWM_ROW_GEMV=1 PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
+# The fine-tuning step's profile (the last one is round 9's): where its 145 ms go now. The three
+# tests' outputs share one file so the call stays within the 8 files that come back.
+for t in greedy_head fused_ops; do [ -f "$OUT/$t.txt" ] && { echo "== $t"; cat "$OUT/$t.txt"; rm "$OUT/$t.txt"; }; done >>"$OUT/tests.txt"
+rm -rf /tmp/proft; run 90 "$PWM" bench train --device cuda --size paper --steps 3 --profile /tmp/proft
+T=/tmp/proft/train-step.trace.json
+[ -f "$T" ] && { "$PYTHON" benches/gpu/trace_ops.py "$T" --top 40 > "$OUT/trace_train.jsonl"; "$PYTHON" benches/gpu/trace_ops.py "$T" --match elementwise --top 15 >> "$OUT/trace_train.jsonl"; }
 ls -la "$OUT"
