@@ -30,6 +30,10 @@
 //!    merged by logsumexp, an autograd function tch cannot define; docs/ATTENTION.md) against the
 //!    libtorch headers, CPU or CUDA build alike, and set `cfg(pwm_prefix_attention)`; without
 //!    it, `model.attention = "prefix"` runs the masked SDPA.
+//! 9. compile `csrc/linear_grad.cpp` (a linear layer whose backward adds the weight gradient into
+//!    the weight's `.grad` in its own GEMM, an autograd function tch cannot define) against the
+//!    libtorch headers, CPU or CUDA build alike, and set `cfg(pwm_linear_grad)`; without it,
+//!    autograd adds each weight gradient into the flat buffer in a pass of its own.
 use std::path::{Path, PathBuf};
 
 fn main() {
@@ -58,6 +62,8 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_grad_hooks)");
     println!("cargo:rerun-if-changed=csrc/prefix_attention.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_prefix_attention)");
+    println!("cargo:rerun-if-changed=csrc/linear_grad.cpp");
+    println!("cargo:rustc-check-cfg=cfg(pwm_linear_grad)");
     for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/fused_ops.cpp"] {
         println!("cargo:rerun-if-changed={f}");
     }
@@ -72,6 +78,7 @@ fn main() {
     compile_profiler(&lib_dir);
     compile_grad_hooks(&lib_dir);
     compile_prefix_attention(&lib_dir);
+    compile_linear_grad(&lib_dir);
     println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
     println!("cargo:rustc-env=PWM_LIBTORCH_LIB={}", lib_dir.display());
     let has_cuda = lib_dir.join("libtorch_cuda.so").exists();
@@ -146,6 +153,12 @@ fn compile_grad_hooks(lib_dir: &Path) {
 fn compile_prefix_attention(lib_dir: &Path) {
     let fallback = "model.attention = \"prefix\" runs the masked SDPA";
     compile_shim(lib_dir, "prefix_attention", "torch/csrc/autograd/custom_function.h", &[], "pwm_prefix_attention", fallback);
+}
+
+/// The weight-gradient accumulation shim (CPU or CUDA libtorch alike: only ATen ops).
+fn compile_linear_grad(lib_dir: &Path) {
+    let fallback = "autograd adds each weight gradient into the flat buffer in a pass of its own";
+    compile_shim(lib_dir, "linear_grad", "torch/csrc/autograd/custom_function.h", &[], "pwm_linear_grad", fallback);
 }
 
 /// The CUDA runtime headers next to libtorch: the torch wheel's `nvidia/cu*/include` (CUDA 13

@@ -5,7 +5,9 @@
 # in the fused decode q/k/v kernel at one element a thread. New: the few-row GEMM kernel for the
 # two packed GEMMs of one-row steps (csrc/row_gemv.cu, opt-in: PWM_ROW_GEMV=1). Its GPU test and
 # the decode test, planning with PWM_ROW_GEMV=1 against cuBLAS (twice) and PWM_PACK_OUTPUT=0,
-# forecasting, then the other tests, a profile and the remaining switches where time is left.
+# forecasting; the fine-tuning step with the weight gradients accumulated by their GEMMs
+# (csrc/linear_grad.cpp) against autograd's add; then the other tests, a profile and the
+# remaining switches where time is left, and the fine-tuning step's profile.
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/row_gemv", ".device/decode_attention", ".device/fused_ops", ".device/greedy_head"]> TOTAL_S=130 bash benches/gpu/round23.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
@@ -22,6 +24,10 @@ done
 run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 run 40 "$PWM" "${FORECAST[@]}"
 run 40 env PWM_ROW_GEMV=1 "$PWM" "${FORECAST[@]}"
+# The linear layers' weight gradients accumulated by their own GEMMs (csrc/linear_grad.cpp,
+# default on) against AccumulateGrad's separate add (PWM_GRAD_INTO_SLOT=0).
+run 75 "$PWM" bench train --device cuda --size paper --steps 10
+run 75 env PWM_GRAD_INTO_SLOT=0 "$PWM" bench train --device cuda --size paper --steps 10
 gpu_test greedy_head 30 8
 rm -rf /tmp/prof; run 60 env PWM_ROW_GEMV=1 "$PWM" "${PLAN[@]}" --steps 3 --profile /tmp/prof
 [ -f /tmp/prof/plan-plan.trace.json ] && "$PYTHON" benches/gpu/trace_ops.py /tmp/prof/plan-plan.trace.json --top 25 > "$OUT/trace_plan.jsonl"

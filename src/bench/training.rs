@@ -211,6 +211,8 @@ fn step_fields(ctx: &Ctx, stepper: &FlatStep, timing: &super::Timing, last_loss:
         "optimizer": stepper.optimizer_name(),
         "grad_reduce": stepper.reduce.name(),
         "logits": "supervised",
+        // weight gradients added into the flat buffer by their own GEMMs (PWM_GRAD_INTO_SLOT)
+        "grad_into_slot": crate::runtime::linear_grad::enabled(),
         "steps": ctx.steps,
         "warmup": ctx.warmup,
         "step_ms_min": round(timing.min(), 3),

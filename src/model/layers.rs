@@ -4,6 +4,7 @@
 //! transposes or fused copies): the engine re-points every variable into one flat buffer with
 //! `set_data`, which a shallow clone sees because it shares the same TensorImpl.
 
+use crate::runtime::{grad_mode_enabled, linear_grad};
 use anyhow::{Context, Result};
 use tch::{nn, nn::Init, Tensor};
 
@@ -26,8 +27,12 @@ impl Linear {
         Ok(Self { weight, bias })
     }
 
-    /// Applies the layer to `x_...I` giving `y_...O`.
+    /// Applies the layer to `x_...I` giving `y_...O`. Where a gradient is recorded, the
+    /// backward adds dW into the weight's `.grad` in its own GEMM (`runtime::linear_grad`).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if linear_grad::enabled() && self.weight.requires_grad() && grad_mode_enabled() {
+            return linear_grad::linear(x, &self.weight, Some(&self.bias));
+        }
         Ok(x.f_linear(&self.weight, Some(&self.bias))?)
     }
 }

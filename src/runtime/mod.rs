@@ -4,7 +4,9 @@
 //! hooks ([`grad_hooks`]), the fused CUDA kernels compiled into the binary ([`fused_ops`]) and
 //! attention for prefix-shaped layouts without a mask ([`prefix_attention`], and the bounded
 //! flash kernel [`bounded_attention`]), and the decode steps' split-key attention
-//! ([`decode_attention`]), greedy text head ([`greedy_head`]) and few-row GEMM ([`row_gemv`]).
+//! ([`decode_attention`]), greedy text head ([`greedy_head`]) and few-row GEMM ([`row_gemv`]),
+//! and the linear layer whose backward accumulates into the flat gradient buffer
+//! ([`linear_grad`]).
 
 pub mod bounded_attention;
 pub mod cuda_graph;
@@ -12,6 +14,7 @@ pub mod decode_attention;
 pub mod fused_ops;
 pub mod grad_hooks;
 pub mod greedy_head;
+pub mod linear_grad;
 pub mod prefix_attention;
 pub mod row_gemv;
 
@@ -24,7 +27,8 @@ use tch::{Device, Kind};
 /// A performance A/B switch read from the environment at each use (tests and benchmarks flip
 /// them within one process): unset gives `default`, `0` turns it off, any other value on.
 /// `PWM_CUDA_GRAPHS`, `PWM_PACK_MLP`, `PWM_PACK_OUTPUT`, `PWM_DECODE_KERNEL`, `PWM_DECODE_MMA`,
-/// `PWM_DECODE_QKV`, `PWM_DECODE_GELU`, `PWM_RESIDUAL_NORM` and `PWM_GREEDY_HEAD` default to on,
+/// `PWM_DECODE_QKV`, `PWM_DECODE_GELU`, `PWM_RESIDUAL_NORM`, `PWM_GREEDY_HEAD` and
+/// `PWM_GRAD_INTO_SLOT` default to on,
 /// `PWM_DECODE_ONE_ROW` and `PWM_ROW_GEMV` to off (docs/ATTENTION.md).
 pub fn env_switch(name: &str, default: bool) -> bool {
     std::env::var(name).map_or(default, |v| v != "0")

@@ -1,0 +1,173 @@
+//! A linear layer whose backward adds the weight gradient into the weight's `.grad` in the
+//! gradient GEMM itself (`csrc/linear_grad.cpp`; Megatron-LM's gradient-accumulation fusion).
+//!
+//! Once the engine has bound every `.grad` into its flat gradient buffer, a plain `linear`'s
+//! backward writes dW to a temporary and autograd's AccumulateGrad adds it into the buffer: an
+//! extra pass over every weight, reading two and writing one copy of it, each backward. With
+//! the shim the GEMM accumulates (`grad.addmm_(dyᵀ, x)`, summed in fp32 and rounded once) and
+//! returns no weight gradient; AccumulateGrad, which still runs after it, adds nothing but calls
+//! the weight's post-accumulate-grad hook, so the data-parallel reducer's bucket bookkeeping
+//! (`dist::overlap`) sees the same events (the tests below pin that). A weight without a `.grad` yet,
+//! or with one of another dtype or layout, gets its gradient the usual way.
+//!
+//! tch can define no autograd function, hence the shim. `PWM_GRAD_INTO_SLOT=0` turns it off
+//! (the A/B switch of the benchmarks); a build without the shim runs `linear`.
+
+use super::env_switch;
+use anyhow::{bail, Result};
+use tch::Tensor;
+
+#[cfg(pwm_linear_grad)]
+mod shim {
+    use std::ffi::{c_char, c_int, c_void};
+    extern "C" {
+        pub fn pwm_linear_into_grad(x: *mut c_void, weight: *mut c_void, bias: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        pub fn pwm_linear_into_grad_count() -> i64;
+    }
+}
+
+/// Whether this build has the shim (`csrc/linear_grad.cpp` compiled).
+pub fn compiled() -> bool {
+    cfg!(pwm_linear_grad)
+}
+
+/// Whether layers should call [`linear`]: the shim is compiled in and not switched off
+/// (`PWM_GRAD_INTO_SLOT=0`).
+pub fn enabled() -> bool {
+    compiled() && env_switch("PWM_GRAD_INTO_SLOT", true)
+}
+
+/// How many backward passes of this process added a weight gradient into its `.grad` in place
+/// (0 without the shim): what tests assert to know the fused path ran.
+pub fn accumulated_in_place() -> i64 {
+    #[cfg(pwm_linear_grad)]
+    // SAFETY: reads an atomic counter.
+    return unsafe { shim::pwm_linear_into_grad_count() };
+    #[cfg(not(pwm_linear_grad))]
+    0
+}
+
+/// `x Wᵀ + b` of `x` `[..., in]`, `weight` `[out, in]`, `bias` `[out]`, whose backward adds dW
+/// into `weight.grad()` in place where that is defined (see the module docs). The forward is
+/// libtorch's `linear`.
+pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let w = weight.size();
+    if w.len() != 2 || x.dim() == 0 || x.size().last() != Some(&w[1]) {
+        bail!("linear: input {:?} does not match a weight of shape {w:?} (expected [..., {}])", x.size(), w.get(1).copied().unwrap_or(0));
+    }
+    call(x, weight, bias)
+}
+
+#[cfg(pwm_linear_grad)]
+fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    use std::ffi::c_void;
+    let p = |t: &Tensor| t.as_ptr() as *mut c_void;
+    let mut err = [0u8; 512];
+    let mut out: *mut c_void = std::ptr::null_mut();
+    // SAFETY: x, weight and bias are live tensor handles the shim only reads (a null bias is
+    // "none").
+    let rc = unsafe { shim::pwm_linear_into_grad(p(x), p(weight), bias.map_or(std::ptr::null_mut(), p), &mut out, err.as_mut_ptr() as *mut _, err.len()) };
+    if rc != 0 || out.is_null() {
+        let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
+        bail!("linear ({:?} × {:?}ᵀ): {}", x.size(), weight.size(), String::from_utf8_lossy(&err[..end]));
+    }
+    // SAFETY: on success the shim hands over a new `at::Tensor*`; the returned `Tensor` owns it.
+    Ok(unsafe { Tensor::from_ptr(out as *mut _) })
+}
+
+#[cfg(not(pwm_linear_grad))]
+fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    Ok(x.f_linear(weight, bias)?)
+}
+
+#[cfg(all(test, pwm_linear_grad, pwm_grad_hooks))]
+mod tests {
+    use super::*;
+    use crate::runtime::grad_hooks::{set_grad, GradReadyHooks};
+    use tch::{Device, Kind};
+
+    /// Deterministic values of about unit size (not the global RNG, which the test threads share).
+    fn randn(shape: &[i64], seed: i64) -> Tensor {
+        let n: i64 = shape.iter().product();
+        (Tensor::arange(n, (Kind::Double, Device::Cpu)) * (0.7 + seed as f64) + seed as f64).sin().view(shape)
+    }
+
+    /// Gradients of `sum(y * r)` for y = linear(x, w, b), through the shim or libtorch's linear.
+    fn grads(shim: bool, preset: Option<(&Tensor, &Tensor)>) -> (Tensor, Tensor, Tensor) {
+        let x = randn(&[2, 5, 4], 1).set_requires_grad(true);
+        let w = randn(&[3, 4], 2).set_requires_grad(true);
+        let b = randn(&[3], 3).set_requires_grad(true);
+        let r = randn(&[2, 5, 3], 4);
+        if let Some((gw, gb)) = preset {
+            set_grad(&w, gw).unwrap();
+            set_grad(&b, gb).unwrap();
+        }
+        let y = if shim { linear(&x, &w, Some(&b)).unwrap() } else { x.linear(&w, Some(&b)) };
+        (y * &r).sum(Kind::Double).backward();
+        (x.grad(), w.grad(), b.grad())
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn gradients_equal_libtorch_linear_with_and_without_a_preset_grad() {
+        let (dx, dw, db) = grads(false, None);
+        // No `.grad` yet: dW comes back through autograd (the in-place count of this test's
+        // weight cannot be told apart from other tests' here, so only the values are checked).
+        let (sx, sw, sb) = grads(true, None);
+        assert!(max_diff(&dx, &sx) < 1e-12 && max_diff(&dw, &sw) < 1e-12 && max_diff(&db, &sb) < 1e-12);
+        // A `.grad` that already holds values (a view into a flat buffer): dW is added into it,
+        // in place, and the buffer around the view is untouched.
+        let flat = Tensor::full([20], 0.5, (Kind::Double, Device::Cpu));
+        let (gw, gb) = (flat.narrow(0, 1, 12).view([3, 4]), flat.narrow(0, 15, 3));
+        let before = accumulated_in_place();
+        let (_, sw, sb) = grads(true, Some((&gw, &gb)));
+        assert!(accumulated_in_place() > before, "the backward took the in-place path");
+        assert_eq!(sw.data_ptr(), gw.data_ptr(), "the weight's .grad is still the flat buffer's view");
+        assert!(max_diff(&sw, &(&dw + 0.5)) < 1e-12 && max_diff(&sb, &(&db + 0.5)) < 1e-12);
+        let f = Vec::<f64>::try_from(&flat).unwrap();
+        assert_eq!((f[0], f[13], f[14], f[18], f[19]), (0.5, 0.5, 0.5, 0.5, 0.5));
+    }
+
+    #[test]
+    fn the_weight_hook_fires_once_per_backward_after_its_gradient_is_in_place() {
+        let w = randn(&[3, 4], 2).set_requires_grad(true);
+        let b = randn(&[3], 3).set_requires_grad(true);
+        let flat = Tensor::zeros([15], (Kind::Double, Device::Cpu));
+        set_grad(&w, &flat.narrow(0, 0, 12).view([3, 4])).unwrap();
+        set_grad(&b, &flat.narrow(0, 12, 3)).unwrap();
+        let mut seen: Vec<(usize, f64)> = Vec::new();
+        {
+            let (pw, pb) = (&w, &b);
+            let _hooks = GradReadyHooks::install(vec![pw, pb], |i| {
+                let g = if i == 0 { pw.grad() } else { pb.grad() };
+                seen.push((i, g.abs().sum(Kind::Double).double_value(&[])));
+            })
+            .unwrap();
+            for seed in [5, 6] {
+                let x = randn(&[7, 4], seed);
+                linear(&x, &w, Some(&b)).unwrap().sum(Kind::Double).backward();
+            }
+        }
+        let weight_calls: Vec<f64> = seen.iter().filter(|(i, _)| *i == 0).map(|(_, s)| *s).collect();
+        assert_eq!(weight_calls.len(), 2, "one weight hook a backward: {seen:?}");
+        // Called after the accumulation: the gradient is non-zero at the first call, and
+        // different (two backwards' sum) at the second.
+        assert!(weight_calls[0] > 0.0 && weight_calls[1] != weight_calls[0], "{seen:?}");
+        assert_eq!(seen.iter().filter(|(i, _)| *i == 1).count(), 2, "the bias keeps AccumulateGrad's hook: {seen:?}");
+    }
+
+    #[test]
+    fn a_bias_free_layer_and_a_mismatched_input() {
+        let x = randn(&[6, 4], 1).set_requires_grad(true);
+        let w = randn(&[3, 4], 2).set_requires_grad(true);
+        let y = linear(&x, &w, None).unwrap();
+        assert!(max_diff(&y, &x.linear::<Tensor>(&w, None)) < 1e-12);
+        y.sum(Kind::Double).backward();
+        assert!(max_diff(&w.grad(), &x.sum_dim_intlist(0, true, Kind::Double).expand([3, 4], false)) < 1e-12);
+        let e = linear(&randn(&[6, 5], 1), &w, None).unwrap_err().to_string();
+        assert!(e.contains("[6, 5]") && e.contains("[3, 4]") && e.contains("[..., 4]"), "{e}");
+    }
+}
