@@ -530,3 +530,35 @@ fn prefix_attention_gives_the_mask_paths_loss_and_gradients() {
     let loss_causal = (m.lm_head(&h).unwrap() * &weights).sum(Kind::Float).double_value(&[]);
     assert!((loss_causal - loss_mask).abs() > 1e-3 * loss_mask.abs().max(1.0), "causal {loss_causal} vs mask {loss_mask}");
 }
+
+/// The linear layers' backward adds dW into the flat gradient buffer in its own GEMM
+/// (`runtime::linear_grad`): over two backward passes into bound gradients, the buffer equals
+/// what autograd's separate adds give (`PWM_GRAD_INTO_SLOT=0`), and the fused path ran.
+#[cfg(all(pwm_linear_grad, pwm_grad_hooks))]
+#[test]
+fn weight_gradients_accumulated_by_the_gemms_equal_autograds_adds() {
+    use crate::optim::{default_decay_rule, FlatParams};
+    use crate::runtime::linear_grad;
+    let cfg = tiny_cfg();
+    let ids = Tensor::from_slice(&(0..24).map(|i| (i * 7) % 50).collect::<Vec<i64>>()).view([2, 12]);
+    let weights = Tensor::from_slice(&(0..2 * 12 * 50).map(|i| ((i as f32) * 0.37).sin()).collect::<Vec<f32>>()).view([2, 12, 50]);
+    let run = |into_slot: bool| {
+        std::env::set_var("PWM_GRAD_INTO_SLOT", if into_slot { "1" } else { "0" });
+        let (vs, m) = crate::test_support::seeded_phi(&cfg, 21, 0.2);
+        let mut flat = FlatParams::adopt(vs.variables().into_iter().collect(), default_decay_rule).unwrap();
+        flat.preset_grads().unwrap();
+        let before = linear_grad::accumulated_in_place();
+        for _ in 0..2 {
+            (m.forward(&ids, None).unwrap() * &weights).sum(Kind::Float).backward();
+        }
+        (flat.grad.copy(), linear_grad::accumulated_in_place() - before)
+    };
+    let (fused, fused_calls) = run(true);
+    let (plain, _) = run(false);
+    std::env::remove_var("PWM_GRAD_INTO_SLOT");
+    // Every layer's q, k, v, dense, fc1 and fc2 and the head, twice.
+    let linears = 6 * cfg.num_layers + 1;
+    assert!(fused_calls >= 2 * linears, "{fused_calls} in-place accumulations, expected at least {}", 2 * linears);
+    assert!(plain.abs().sum(Kind::Double).double_value(&[]) > 0.0);
+    assert!(max_rel(&fused, &plain) < 1e-5, "relative difference {:e}", max_rel(&fused, &plain));
+}
