@@ -21,7 +21,7 @@
 //!    the trainer can reduce gradient buckets during backward) against the libtorch headers and
 //!    set `cfg(pwm_grad_hooks)`; without it, `dist.overlap_grad_reduce` reduces after backward.
 //! 7. compile the fused CUDA kernels `csrc/fused_qk.cu`, `csrc/fused_add.cu`, `csrc/fused_adamw.cu`,
-//!    `csrc/bounded_attention.cu`, `csrc/decode_attention.cu`, `csrc/greedy_head.cu`, `csrc/row_gemv.cu` with nvcc
+//!    `csrc/bounded_attention.cu`, `csrc/decode_attention.cu`, `csrc/greedy_head.cu`, `csrc/row_gemv.cu`, `csrc/row_mma.cu` with nvcc
 //!    (the venv's `nvidia-cuda-nvcc` package, or `$CUDA_HOME/bin/nvcc`) for sm_80 and sm_90
 //!    (+ PTX), and their autograd wrapper `csrc/fused_ops.cpp`, when libtorch is a CUDA build; link the CUDA runtime libtorch itself
 //!    loads and set `cfg(pwm_fused_kernels)`. Without nvcc, or with `PWM_NO_FUSED_KERNELS` set,
@@ -64,7 +64,7 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_prefix_attention)");
     println!("cargo:rerun-if-changed=csrc/linear_grad.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_linear_grad)");
-    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/fused_ops.cpp"] {
+    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/row_mma.cu", "csrc/mma_tiles.cuh", "csrc/fused_ops.cpp"] {
         println!("cargo:rerun-if-changed={f}");
     }
     println!("cargo:rerun-if-env-changed=PWM_NO_FUSED_KERNELS");
@@ -255,7 +255,7 @@ fn compile_fused_kernels(lib_dir: &Path) {
         .arg(&cuda)
         .arg("-o")
         .arg(&archive)
-        .args(["csrc/fused_qk.cu", "csrc/fused_add.cu", "csrc/fused_adamw.cu", "csrc/bounded_attention.cu", "csrc/decode_attention.cu", "csrc/greedy_head.cu", "csrc/row_gemv.cu"]);
+        .args(["csrc/fused_qk.cu", "csrc/fused_add.cu", "csrc/fused_adamw.cu", "csrc/bounded_attention.cu", "csrc/decode_attention.cu", "csrc/greedy_head.cu", "csrc/row_gemv.cu", "csrc/row_mma.cu"]);
     // nvcc's host compiler is `g++` from PATH unless the build names another.
     if let Some(cxx) = std::env::var_os("CXX") {
         cmd.arg("-ccbin").arg(cxx);

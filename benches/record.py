@@ -150,6 +150,9 @@ def kind(d):
                  # the packed GEMMs of few-row steps on the few-row GEMM kernel (opt-in,
                  # PWM_ROW_GEMV=1, from round 23; older lines have no `row_gemv`)
                  ("row-gemv", d.get("row_gemv") is True),
+                 # and those of 9 to 32 rows (frame steps) on the tensor-core kernel (opt-in,
+                 # PWM_ROW_MMA=1, from round 23)
+                 ("row-mma", d.get("row_mma") is True),
                  # training: weight gradients accumulated by their own GEMMs, the default from
                  # round 23 (PWM_GRAD_INTO_SLOT=0: autograd's separate add; older lines lack it)
                  ("grad-add", d.get("grad_into_slot") is False),

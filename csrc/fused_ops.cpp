@@ -568,8 +568,9 @@ int pwm_greedy_head(void* h_in, void* w_in, void* bias_in, int64_t lo, void** ou
   });
 }
 
-// The few-row GEMM of a decode step (csrc/row_gemv.cu, no autograd): x [rows, D] (contiguous
-// rows), w [n, D] (contiguous rows), bias [n] or null -> a new y [rows, n].
+// The few-row GEMM of a decode step (csrc/row_gemv.cu up to 8 rows, csrc/row_mma.cu up to 32;
+// no autograd): x [rows, D] (contiguous rows), w [n, D] (contiguous rows), bias [n] or null ->
+// a new y [rows, n].
 int pwm_row_gemv(void* x_in, void* w_in, void* bias_in, void** out, char* err, size_t err_len) {
   return guarded(err, err_len, "the few-row GEMM", [&] {
     const at::Tensor& x = *static_cast<at::Tensor*>(x_in);
@@ -586,10 +587,19 @@ int pwm_row_gemv(void* x_in, void* w_in, void* bias_in, void** out, char* err, s
     const int64_t rows = x.size(0), n = w.size(0);
     at::Tensor y = at::empty({rows, n}, x.options());
     void* stream = c10::cuda::getCurrentCUDAStream(x.device().index()).stream();
-    raise_if(pwm_fused::row_gemv(int(std::min<int64_t>(rows, INT32_MAX)), n, int(std::min<int64_t>(x.size(1), INT32_MAX)), x.data_ptr(),
-                                 rows > 1 ? x.stride(0) : x.size(1), w.data_ptr(), n > 1 ? w.stride(0) : w.size(1),
-                                 bias != nullptr ? bias->data_ptr() : nullptr, y.data_ptr(), n, stream),
-             "few-row GEMM");
+    const int r = int(std::min<int64_t>(rows, INT32_MAX)), dim = int(std::min<int64_t>(x.size(1), INT32_MAX));
+    const int64_t xs = rows > 1 ? x.stride(0) : x.size(1), ws = n > 1 ? w.stride(0) : w.size(1);
+    const void* b = bias != nullptr ? bias->data_ptr() : nullptr;
+    if (rows <= pwm_fused::kRowGemvMaxRows) {
+      raise_if(pwm_fused::row_gemv(r, n, dim, x.data_ptr(), xs, w.data_ptr(), ws, b, y.data_ptr(), n, stream), "few-row GEMM");
+    } else {
+      // 9 to 32 rows on the tensor cores; a K split sums its CTAs' tiles through this workspace.
+      const int split = pwm_fused::row_mma_k_split(n, dim);
+      at::Tensor partial = at::empty({split > 1 ? split * pwm_fused::kRowMmaMaxRows * n : 0}, x.options().dtype(at::kFloat));
+      raise_if(pwm_fused::row_mma(r, n, dim, x.data_ptr(), xs, w.data_ptr(), ws, b, y.data_ptr(), n, split,
+                                  split > 1 ? partial.data_ptr<float>() : nullptr, stream),
+               "few-row GEMM (tensor cores)");
+    }
     *out = new at::Tensor(std::move(y));
     return 0;
   });

@@ -134,7 +134,9 @@ fn the_kernel_matches_the_masked_sdpa() {
 /// or not; as fp32.
 fn decoder_outputs(device: Device, kernel: &str, packed: bool) -> Vec<Tensor> {
     std::env::set_var("PWM_DECODE_KERNEL", kernel);
-    let cfg = PhiConfig { vocab_size: 64, hidden_size: 128, num_layers: 2, num_heads: 2, intermediate_size: 256, rotary_dim: 16, max_position_embeddings: 512, ..PhiConfig::paper() };
+    // Widths the tensor-core few-row GEMM takes (multiples of 256: q|k|v|fc1 is 1280 x 256,
+    // dense|fc2 256 x 768).
+    let cfg = PhiConfig { vocab_size: 64, hidden_size: 256, num_layers: 2, num_heads: 4, intermediate_size: 512, rotary_dim: 16, max_position_embeddings: 512, ..PhiConfig::paper() };
     tch::manual_seed(5);
     let mut vs = tch::nn::VarStore::new(device);
     let phi = Phi::new(&vs.root(), &cfg).unwrap();
@@ -182,12 +184,14 @@ fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
     // the fused decode q/k/v kernel writing the cache, against the three GEMMs, the two qk
     // kernels and the two cache copies.
     let (calls_before, norm_calls_before, gemv_before) = (fused_ops::qkv_decode_calls(), fused_ops::add3_layer_norm_calls(), row_gemv::calls());
-    // With the few-row GEMM kernel (opt-in, runtime::row_gemv) for the text step's two packed
-    // GEMMs a layer; the frame steps' 30 rows stay on cuBLAS.
+    // With the few-row GEMM kernels (opt-in, runtime::row_gemv) for the two packed GEMMs a layer
+    // of the text step (CUDA cores) and of the two 30-row frame steps (tensor cores).
     std::env::set_var("PWM_ROW_GEMV", "1");
+    std::env::set_var("PWM_ROW_MMA", "1");
     let packed = decoder_outputs(device, "1", true);
     std::env::remove_var("PWM_ROW_GEMV");
-    assert!(row_gemv::calls() >= gemv_before + 4, "the packed decoder's one-row step did not take the few-row GEMM");
+    std::env::remove_var("PWM_ROW_MMA");
+    assert!(row_gemv::calls() >= gemv_before + 12, "the packed decoder's steps did not take the few-row GEMMs");
     // Three steps of two layers, each captured once (a warm-up run and the capture record it).
     assert!(fused_ops::qkv_decode_calls() >= calls_before + 6, "the packed decoder's steps did not take the fused decode q/k/v kernel");
     // ... and each block's residual sum (dense's bias a broadcast row: a variable, which says

@@ -1,8 +1,11 @@
-//! The few-row GEMM of a decode step (csrc/row_gemv.cu) against fp32 `linear`: the paper's two
-//! packed GEMMs at one row (q|k|v|fc1, 14336 x 2048, and dense|fc2, 2048 x 10240), each row
-//! count up to the limit, widths below one lane's chunk, weight-row counts that leave warps
-//! idle, no bias, x read through a row stride, the `[B, L, K]` entry point against bf16
-//! `linear`; and its refusals.
+//! The few-row GEMMs of a decode step against fp32 `linear`. The CUDA-core kernel
+//! (csrc/row_gemv.cu): the paper's two packed GEMMs at one row (q|k|v|fc1, 14336 x 2048, and
+//! dense|fc2, 2048 x 10240), each row count up to the limit, widths below one lane's chunk,
+//! weight-row counts that leave warps idle, no bias, x read through a row stride, the
+//! `[B, L, K]` entry point against bf16 `linear`; and its refusals. The tensor-core kernel
+//! (csrc/row_mma.cu): both packed GEMMs at a frame step's 28 and 30 rows (dense|fc2 with K split
+//! over CTAs), every x-row tile count (9 to 32 rows), no bias, strided x, repeated launches (the
+//! split's counters must come back to zero), the entry point and its refusals.
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
@@ -74,4 +77,59 @@ fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
     std::env::set_var("PWM_ROW_GEMV", "0");
     assert!(refused(&Tensor::zeros([1, 64], bf), &Tensor::zeros([10, 64], bf)), "PWM_ROW_GEMV=0 turns it off");
     std::env::remove_var("PWM_ROW_GEMV");
+}
+
+#[test]
+fn the_tensor_core_kernel_matches_the_fp32_product_rounded_to_bf16() {
+    let _serial = serial();
+    let Some(device) = kernel_gpu() else { return };
+    // Opt-in until measured (runtime::row_gemv).
+    std::env::set_var("PWM_ROW_MMA", "1");
+    let bf = (Kind::BFloat16, device);
+    let mut bad = Vec::new();
+    // (rows, weight rows, width, with bias): the frame steps' two packed GEMMs, then every
+    // count of 8-row x tiles with partly filled ones, a width of one warp step per warp, and
+    // a weight of 32 rows (one CTA: split K).
+    let cases = [(30, 14336, 2048, true), (28, 2048, 10240, true), (30, 2048, 10240, false), (9, 64, 256, true), (16, 96, 512, true),
+        (17, 4096, 2048, false), (25, 320, 768, true), (32, 32, 2048, true), (31, 14336, 2048, true)];
+    for (i, &(rows, n, k, with_bias)) in cases.iter().enumerate() {
+        tch::manual_seed(90 + i as i64);
+        let w = (Tensor::randn([n, k], (Kind::Float, device)) * 0.05).to_kind(Kind::BFloat16);
+        let bias = with_bias.then(|| (Tensor::randn([n], (Kind::Float, device)) * 0.1).to_kind(Kind::BFloat16));
+        let x = Tensor::randn([rows, 2 * k], bf).narrow(1, 0, k);
+        // Three launches: the split kernel's counters must be back at zero after each.
+        let runs: Vec<Tensor> = (0..3).map(|_| tch::no_grad(|| row_gemv::row_gemv(&x, &w, bias.as_ref())).unwrap()).collect();
+        let got = &runs[0];
+        assert_eq!((got.size(), got.kind()), (vec![rows, n], Kind::BFloat16));
+        let rel = relative_error(got, &x, &w, bias.as_ref());
+        let cublas = relative_error(&tch::no_grad(|| x.linear(&w, bias.as_ref())), &x, &w, bias.as_ref());
+        let repeat = runs.iter().map(|r| (r - got).abs().max().double_value(&[])).fold(0.0, f64::max);
+        eprintln!("tensor cores, case {i} (rows {rows}, n {n}, K {k}): {rel:.2e} from fp32 (bf16 linear: {cublas:.2e}), repeats differ by {repeat}");
+        if rel > 4e-3 || repeat != 0.0 {
+            bad.push(format!("case {i} (rows {rows}, n {n}, K {k}): {rel:e}, repeats differ by {repeat}"));
+        }
+    }
+    assert!(bad.is_empty(), "beyond one bf16 rounding of the fp32 product, or not repeatable:\n{}", bad.join("\n"));
+
+    // The model's entry point: a [1, 30, K] frame step on the kernel.
+    let w = Tensor::randn([320, 512], bf);
+    let b = Tensor::randn([320], bf);
+    let before = row_gemv::calls();
+    let frame = Tensor::randn([1, 30, 512], bf);
+    let y = tch::no_grad(|| row_gemv::linear(&frame, &w, Some(&b))).unwrap();
+    assert_eq!((row_gemv::calls(), y.size()), (before + 1, vec![1, 30, 320]), "a 30-row step did not take the kernel");
+    assert!(relative_error(&y, &frame, &w, Some(&b)) < 4e-3);
+
+    // Refusals: 33 rows, a width not a multiple of 256, weight rows not a multiple of 32, fp32,
+    // a gradient being recorded, the switch off.
+    let refused = |x: &Tensor, w: &Tensor| !tch::no_grad(|| row_gemv::supported(x, w));
+    assert!(refused(&Tensor::zeros([33, 256], bf), &Tensor::zeros([32, 256], bf)));
+    assert!(refused(&Tensor::zeros([30, 264], bf), &Tensor::zeros([32, 264], bf)));
+    assert!(refused(&Tensor::zeros([30, 256], bf), &Tensor::zeros([48, 256], bf)));
+    assert!(refused(&Tensor::zeros([30, 256], (Kind::Float, device)), &Tensor::zeros([32, 256], (Kind::Float, device))));
+    assert!(!row_gemv::supported(&Tensor::zeros([30, 256], bf), &Tensor::zeros([32, 256], bf)), "with grad mode on it must refuse");
+    assert!(!refused(&Tensor::zeros([30, 256], bf), &Tensor::zeros([32, 256], bf)));
+    std::env::set_var("PWM_ROW_MMA", "0");
+    assert!(refused(&Tensor::zeros([30, 256], bf), &Tensor::zeros([32, 256], bf)), "PWM_ROW_MMA=0 turns it off");
+    std::env::remove_var("PWM_ROW_MMA");
 }

@@ -265,6 +265,7 @@ fn decode_switches(ctx: &Ctx, decoder: &Decoder) -> serde_json::Value {
         "greedy_head": greedy_head::enabled(ctx.device),
         // the packed GEMMs of one-row steps on the few-row GEMM kernel
         "row_gemv": row_gemv::enabled(ctx.device) && packed.qkv,
+        "row_mma": row_gemv::mma_enabled(ctx.device) && packed.qkv,
         "decode_gelu": crate::model::block::decode_gelu_enabled() && packed.outputs && fused_ops::qkv_decode_enabled() && fused,
     })
 }

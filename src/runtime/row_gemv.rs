@@ -1,14 +1,17 @@
-//! The few-row GEMM of a decode step: `x Wᵀ + b` for 1 to [`MAX_ROWS`] rows of `x`, in one
-//! kernel (`csrc/row_gemv.cu`) that streams each weight row once with x in shared memory and a
-//! grid that is resident all at once. A one-row step of the paper-scale model spends most of
-//! its time in its two packed GEMMs a layer (q|k|v|fc1 and dense|fc2, 101 MB of weights),
-//! which cuBLAS streamed at 3.4 and 2.7 TB/s on an H200 (benches/RESULTS.md, round 22).
+//! The few-row GEMMs of a decode step: `x Wᵀ + b` for 1 to [`MAX_ROWS`] rows of `x` on the CUDA
+//! cores (`csrc/row_gemv.cu`: each weight row streamed once with x in shared memory, a grid
+//! resident all at once) and for 9 to [`MMA_MAX_ROWS`] on the tensor cores (`csrc/row_mma.cu`:
+//! W loaded straight into the A operand of `mma.sync`, K split over CTAs where the weight has
+//! few rows). A one-row step of the paper-scale model spends most of its time in its two packed
+//! GEMMs a layer (q|k|v|fc1 and dense|fc2, 101 MB of weights), which cuBLAS streamed at 3.4 and
+//! 2.7 TB/s on an H200 (benches/RESULTS.md, round 22); a frame step (28 to 30 rows) runs the
+//! same two at about 3 TB/s.
 //!
 //! The result is `linear`'s in bf16 up to the order of the fp32 sums. Forward only (decoding
-//! runs under `no_grad`). Opt-in with `PWM_ROW_GEMV=1` where it can run (CUDA with the fused
-//! kernels, bf16, contiguous rows, x fitting 48 KiB of shared memory): written in a session
-//! whose GPU time ran out before its test and A/B ran (`benches/gpu/round23.sh` runs both); it
-//! becomes the default once it has been measured faster. Elsewhere the caller runs `linear`.
+//! runs under `no_grad`). Both kernels are opt-in until measured (`PWM_ROW_GEMV=1` for up to 8
+//! rows, `PWM_ROW_MMA=1` for 9 to 32) where they can run (CUDA with the fused kernels, bf16,
+//! contiguous rows; x within 48 KiB of shared memory for the first, a width that is a multiple
+//! of 256 and a multiple of 32 weight rows for the second). Elsewhere the caller runs `linear`.
 //!
 //! Legend: R rows of x, K width, N weight rows.
 
@@ -26,6 +29,8 @@ mod shim {
 
 /// The most rows of x one call takes (`kRowGemvMaxRows` in `csrc/row_gemv.h`).
 pub const MAX_ROWS: i64 = 8;
+/// The most rows of x the tensor-core kernel takes (`kRowMmaMaxRows`).
+pub const MMA_MAX_ROWS: i64 = 32;
 /// x's bytes must fit this much shared memory (`kRowGemvSharedBytes`).
 const SHARED_BYTES: i64 = 48 * 1024;
 
@@ -43,10 +48,43 @@ pub fn enabled(device: tch::Device) -> bool {
     super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_GEMV", false)
 }
 
-/// Whether `x_RK Wᵀ` runs on the kernel: [`enabled`] on x's device, operands the kernels can
-/// stream (`streamable`), no gradient recorded (cheapest test first: every packed GEMM asks).
+/// Whether steps of 9 to [`MMA_MAX_ROWS`] rows on `device` use the tensor-core kernel: the
+/// fused kernels there, and `PWM_ROW_MMA=1` (off by default until measured).
+pub fn mma_enabled(device: tch::Device) -> bool {
+    super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_MMA", false)
+}
+
+/// Whether `x_RK Wᵀ` runs on a kernel: up to [`MAX_ROWS`] rows, [`enabled`] and operands the
+/// CUDA-core kernel can stream (`streamable`); 9 to [`MMA_MAX_ROWS`], [`mma_enabled`] and
+/// operands the tensor-core kernel takes; no gradient recorded (cheapest tests first: every
+/// packed GEMM asks).
 pub fn supported(x_RK: &Tensor, w_NK: &Tensor) -> bool {
-    enabled(x_RK.device()) && streamable(x_RK, w_NK, MAX_ROWS) && !super::grad_mode_enabled()
+    let rows = x_RK.size().first().copied().unwrap_or(0);
+    let kernel = if rows <= MAX_ROWS {
+        enabled(x_RK.device()) && streamable(x_RK, w_NK, MAX_ROWS)
+    } else {
+        mma_enabled(x_RK.device()) && mma_operands(x_RK, w_NK)
+    };
+    kernel && !super::grad_mode_enabled()
+}
+
+/// The operands of the tensor-core kernel: bf16 `x` of 9 to [`MMA_MAX_ROWS`] rows and `w` of
+/// the same width, a multiple of 256; a multiple of 32 weight rows, at most 131072; contiguous
+/// rows a multiple of 8 elements apart, 16-byte aligned.
+fn mma_operands(x_RK: &Tensor, w_NK: &Tensor) -> bool {
+    let (s, ws) = (x_RK.size(), w_NK.size());
+    let rows_ok = |t: &Tensor| t.stride()[1] == 1 && t.stride()[0] % 8 == 0 && (t.data_ptr() as usize).is_multiple_of(16);
+    s.len() == 2
+        && ws.len() == 2
+        && ws[1] == s[1]
+        && (MAX_ROWS + 1..=MMA_MAX_ROWS).contains(&s[0])
+        && s[1] % 256 == 0
+        && ws[0] % 32 == 0
+        && ws[0] <= 131_072
+        && x_RK.kind() == Kind::BFloat16
+        && w_NK.kind() == Kind::BFloat16
+        && rows_ok(x_RK)
+        && rows_ok(w_NK)
 }
 
 /// The operands the weight-streaming kernels (this one and `greedy_head`, `csrc/row_dot.cuh`)
@@ -67,16 +105,16 @@ pub(crate) fn streamable(x_RK: &Tensor, w_NK: &Tensor, max_rows: i64) -> bool {
         && rows_ok(w_NK, ws[0])
 }
 
-/// `x Wᵀ + b` for x of any leading shape `[.., K]` whose rows number 1 to [`MAX_ROWS`]: the
-/// kernel where [`supported`] (and the bias, if any, is a contiguous bf16 `[N]`), else `linear`.
+/// `x Wᵀ + b` for x of any leading shape `[.., K]`: a kernel where [`supported`] (rows 1 to
+/// [`MMA_MAX_ROWS`], and the bias, if any, a contiguous bf16 `[N]`), else `linear`.
 pub fn linear(x: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tensor> {
-    if !enabled(x.device()) {
+    if !enabled(x.device()) && !mma_enabled(x.device()) {
         return Ok(x.f_linear(w_NK, bias_N)?);
     }
     let s = x.size();
     let (k, rows) = (s[s.len() - 1], s[..s.len() - 1].iter().product::<i64>());
     let bias_ok = bias_N.is_none_or(|b| b.kind() == Kind::BFloat16 && b.size() == [w_NK.size()[0]] && b.is_contiguous());
-    if bias_ok && x.is_contiguous() && rows <= MAX_ROWS {
+    if bias_ok && x.is_contiguous() && rows <= MMA_MAX_ROWS {
         let x_RK = x.f_view([rows, k])?;
         if supported(&x_RK, w_NK) {
             let mut out = s.clone();
@@ -91,7 +129,7 @@ pub fn linear(x: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tens
 pub fn row_gemv(x_RK: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tensor> {
     if !supported(x_RK, w_NK) {
         bail!(
-            "few-row GEMM: no kernel for x {:?} {:?} and w {:?} on {:?} (CUDA bf16 under no_grad, 1 to {MAX_ROWS} contiguous rows, width a multiple of 8, x within 48 KiB, PWM_ROW_GEMV=1)",
+            "few-row GEMM: no kernel for x {:?} {:?} and w {:?} on {:?} (CUDA bf16 under no_grad with contiguous rows: 1 to {MAX_ROWS} rows of a width that is a multiple of 8 within 48 KiB with PWM_ROW_GEMV=1, or 9 to {MMA_MAX_ROWS} rows of a width that is a multiple of 256 and a multiple of 32 weight rows with PWM_ROW_MMA=1)",
             x_RK.size(),
             x_RK.kind(),
             w_NK.size(),
