@@ -17,20 +17,21 @@ PLAN=(bench plan --device cuda --size paper --batch 1)
 FORECAST=(bench forecast --device cuda --size paper)
 gpu_test row_gemv 40 24
 gpu_test decode_attention 40 12
-# What counts first (the call may be short): the new kernels against cuBLAS, twice: text steps
-# on the CUDA-core few-row GEMM, then frame steps on the tensor-core one as well.
-for _ in 1 2; do
-  run 40 "$PWM" "${PLAN[@]}"
-  run 40 env PWM_ROW_GEMV=1 "$PWM" "${PLAN[@]}"
-  run 40 env PWM_ROW_GEMV=1 PWM_ROW_MMA=1 "$PWM" "${PLAN[@]}"
-done
+# What counts first (the call may be short): the new kernels against cuBLAS (text steps on the
+# CUDA-core few-row GEMM, then frame steps on the tensor-core one as well), forecasting, and
+# the weight gradients accumulated by their own GEMMs (csrc/linear_grad.cpp, default on)
+# against AccumulateGrad's separate add (PWM_GRAD_INTO_SLOT=0); then each again.
+run 40 "$PWM" "${PLAN[@]}"
+run 40 env PWM_ROW_GEMV=1 "$PWM" "${PLAN[@]}"
+run 40 env PWM_ROW_GEMV=1 PWM_ROW_MMA=1 "$PWM" "${PLAN[@]}"
 run 40 "$PWM" "${FORECAST[@]}"
 run 40 env PWM_ROW_MMA=1 "$PWM" "${FORECAST[@]}"
-run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
-# The linear layers' weight gradients accumulated by their own GEMMs (csrc/linear_grad.cpp,
-# default on) against AccumulateGrad's separate add (PWM_GRAD_INTO_SLOT=0).
 run 75 "$PWM" bench train --device cuda --size paper --steps 10
 run 75 env PWM_GRAD_INTO_SLOT=0 "$PWM" bench train --device cuda --size paper --steps 10
+run 40 "$PWM" "${PLAN[@]}"
+run 40 env PWM_ROW_GEMV=1 "$PWM" "${PLAN[@]}"
+run 40 env PWM_ROW_GEMV=1 PWM_ROW_MMA=1 "$PWM" "${PLAN[@]}"
+run 40 env PWM_PACK_OUTPUT=0 "$PWM" "${PLAN[@]}"
 gpu_test greedy_head 30 8
 rm -rf /tmp/prof; run 60 env PWM_ROW_GEMV=1 PWM_ROW_MMA=1 "$PWM" "${PLAN[@]}" --steps 3 --profile /tmp/prof
 [ -f /tmp/prof/plan-plan.trace.json ] && "$PYTHON" benches/gpu/trace_ops.py /tmp/prof/plan-plan.trace.json --top 25 > "$OUT/trace_plan.jsonl"
