@@ -147,9 +147,11 @@ def kind(d):
                  ("no-greedy-head", d.get("greedy_head") is False),
                  # and the MLP's GELU in the fused decode q/k/v kernel (PWM_DECODE_GELU=0 apart)
                  ("no-decode-gelu", d.get("decode_gelu") is False and d.get("output_packed") is True),
-                 # the packed GEMMs of few-row steps on the few-row GEMM kernel (opt-in,
-                 # PWM_ROW_GEMV=1, from round 23; older lines have no `row_gemv`)
-                 ("row-gemv", d.get("row_gemv") is True),
+                 # the packed GEMMs of few-row steps on the few-row GEMM kernel: opt-in in
+                 # round 23 (whose PWM_ROW_GEMV=1 lines also ran the 7-row action step on it),
+                 # the default after it (PWM_ROW_GEMV=0 keeps cuBLAS); older lines have no
+                 # `row_gemv` and ran cuBLAS
+                 ("no-row-gemv", d.get("row_gemv") is False),
                  # and those of 9 to 32 rows (frame steps) on the tensor-core kernel (opt-in,
                  # PWM_ROW_MMA=1, from round 23)
                  ("row-mma", d.get("row_mma") is True),

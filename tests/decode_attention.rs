@@ -184,8 +184,9 @@ fn decoder_steps_with_the_kernel_match_the_masked_sdpa_steps() {
     // the fused decode q/k/v kernel writing the cache, against the three GEMMs, the two qk
     // kernels and the two cache copies.
     let (calls_before, norm_calls_before, gemv_before) = (fused_ops::qkv_decode_calls(), fused_ops::add3_layer_norm_calls(), row_gemv::calls());
-    // With the few-row GEMM kernels (opt-in, runtime::row_gemv) for the two packed GEMMs a layer
-    // of the text step (CUDA cores) and of the two 30-row frame steps (tensor cores).
+    // With the few-row GEMM kernels (runtime::row_gemv: the first on by default, the second
+    // opt-in) for the two packed GEMMs a layer of the text step (CUDA cores) and of the two
+    // 30-row frame steps (tensor cores).
     std::env::set_var("PWM_ROW_GEMV", "1");
     std::env::set_var("PWM_ROW_MMA", "1");
     let packed = decoder_outputs(device, "1", true);

@@ -27,7 +27,7 @@ fn relative_error(got: &Tensor, x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -
 fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
     let _serial = serial();
     let Some(device) = kernel_gpu() else { return };
-    // Opt-in until measured (runtime::row_gemv).
+    // On by default (runtime::row_gemv); said explicitly in case the environment turned it off.
     std::env::set_var("PWM_ROW_GEMV", "1");
     let bf = (Kind::BFloat16, device);
     let mut bad = Vec::new();
@@ -52,7 +52,8 @@ fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
     }
     assert!(bad.is_empty(), "beyond one bf16 rounding of the fp32 product:\n{}", bad.join("\n"));
 
-    // The model's entry point: a [1, 1, K] step on the kernel, a [1, 30, K] one on `linear`.
+    // The model's entry point: a [1, 1, K] step on the kernel, a [1, 7, K] one (the action
+    // queries, faster on cuBLAS) and a [1, 30, K] one (PWM_ROW_MMA unset) on `linear`.
     let w = Tensor::randn([300, 256], bf);
     let b = Tensor::randn([300], bf);
     let before = row_gemv::calls();
@@ -61,6 +62,9 @@ fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
     assert_eq!(row_gemv::calls(), before + 1, "a one-row step did not take the kernel");
     assert_eq!(y.size(), [1, 1, 300]);
     assert!(relative_error(&y, &step, &w, Some(&b)) < 4e-3);
+    let actions = Tensor::randn([1, 7, 256], bf);
+    let y = tch::no_grad(|| row_gemv::linear(&actions, &w, Some(&b))).unwrap();
+    assert_eq!((row_gemv::calls(), y.size()), (before + 1, vec![1, 7, 300]), "7 rows are cuBLAS's");
     let frame = Tensor::randn([1, 30, 256], bf);
     let y = tch::no_grad(|| row_gemv::linear(&frame, &w, Some(&b))).unwrap();
     assert_eq!((row_gemv::calls(), y.size()), (before + 1, vec![1, 30, 300]), "30 rows are cuBLAS's");
@@ -83,7 +87,7 @@ fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
 fn the_tensor_core_kernel_matches_the_fp32_product_rounded_to_bf16() {
     let _serial = serial();
     let Some(device) = kernel_gpu() else { return };
-    // Opt-in until measured (runtime::row_gemv).
+    // Opt-in: slower than cuBLAS so far (runtime::row_gemv).
     std::env::set_var("PWM_ROW_MMA", "1");
     let bf = (Kind::BFloat16, device);
     let mut bad = Vec::new();

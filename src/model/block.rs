@@ -10,9 +10,10 @@
 //! the heads' output and GELU(fc1) are written next to each other and one GEMM computes
 //! `dense(o) + fc2(g)` less dense's bias, which the residual sum adds (`PWM_PACK_OUTPUT=0` keeps
 //! two GEMMs); in a decode step the fused q/k/v kernel writes the GELU too (`PWM_DECODE_GELU=0`
-//! leaves it a kernel of its own). With `PWM_ROW_GEMV=1` both packed GEMMs of a step of at most
-//! eight rows run on the few-row GEMM kernel (`runtime::row_gemv`; opt-in until it has been
-//! measured on a GPU). At inference the residual sum can also carry the next block's LayerNorm in the
+//! leaves it a kernel of its own). Both packed GEMMs of a one- or two-row step (a text token)
+//! run on the few-row GEMM kernel (`runtime::row_gemv`; `PWM_ROW_GEMV=0` keeps cuBLAS), and with
+//! `PWM_ROW_MMA=1` those of 9 to 32 rows (a frame) on its tensor-core sibling (opt-in: slower
+//! than cuBLAS so far). At inference the residual sum can also carry the next block's LayerNorm in the
 //! same kernel ([`DecoderLayer::forward_normed`], on unless `PWM_RESIDUAL_NORM=0`; `Phi::blocks`
 //! chains the layers that way).
 //!

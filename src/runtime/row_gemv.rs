@@ -8,10 +8,19 @@
 //! same two at about 3 TB/s.
 //!
 //! The result is `linear`'s in bf16 up to the order of the fp32 sums. Forward only (decoding
-//! runs under `no_grad`). Both kernels are opt-in until measured (`PWM_ROW_GEMV=1` for up to 8
-//! rows, `PWM_ROW_MMA=1` for 9 to 32) where they can run (CUDA with the fused kernels, bf16,
-//! contiguous rows; x within 48 KiB of shared memory for the first, a width that is a multiple
-//! of 256 and a multiple of 32 weight rows for the second). Elsewhere the caller runs `linear`.
+//! runs under `no_grad`). Where they can run (CUDA with the fused kernels, bf16, contiguous rows;
+//! x within 48 KiB of shared memory for the first, a width that is a multiple of 256 and a
+//! multiple of 32 weight rows for the second) the model's steps ([`linear`]) take:
+//! - the CUDA-core kernel for 1 or 2 rows ([`PREFERRED_ROWS`]), by default (`PWM_ROW_GEMV=0`
+//!   keeps cuBLAS). Measured on an H100 (benches/RESULTS.md, round 23): a plan's 20 text steps
+//!   1.6 ms faster, but the 7-row action step 0.9 ms slower (62 µs a GEMM: at 7 rows the
+//!   multiply-adds, not the loads, bound it), so steps of 3 to 8 rows stay on cuBLAS, though
+//!   [`row_gemv`] still takes them;
+//! - the tensor-core kernel for 9 to 32 rows only with `PWM_ROW_MMA=1`: in round 23 it ran a
+//!   frame step's GEMMs at about 30 µs where cuBLAS took 24 (a plan 3.4 ms slower), so it stays
+//!   opt-in (benches/RESULTS.md says what it would need).
+//!
+//! Elsewhere the caller runs `linear`.
 //!
 //! Legend: R rows of x, K width, N weight rows.
 
@@ -29,6 +38,8 @@ mod shim {
 
 /// The most rows of x one call takes (`kRowGemvMaxRows` in `csrc/row_gemv.h`).
 pub const MAX_ROWS: i64 = 8;
+/// The most rows a model step sends to the CUDA-core kernel (the module docs say why).
+pub const PREFERRED_ROWS: i64 = 2;
 /// The most rows of x the tensor-core kernel takes (`kRowMmaMaxRows`).
 pub const MMA_MAX_ROWS: i64 = 32;
 /// x's bytes must fit this much shared memory (`kRowGemvSharedBytes`).
@@ -42,10 +53,10 @@ pub fn calls() -> usize {
     CALLS.load(Ordering::Relaxed)
 }
 
-/// Whether few-row steps on `device` use the kernel: the fused kernels there, and
-/// `PWM_ROW_GEMV=1` (the A/B switch; off by default until measured, module docs).
+/// Whether few-row steps on `device` use the CUDA-core kernel: the fused kernels there, unless
+/// `PWM_ROW_GEMV=0` (the A/B switch).
 pub fn enabled(device: tch::Device) -> bool {
-    super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_GEMV", false)
+    super::fused_ops::fused_available(device) && super::env_switch("PWM_ROW_GEMV", true)
 }
 
 /// Whether steps of 9 to [`MMA_MAX_ROWS`] rows on `device` use the tensor-core kernel: the
@@ -105,8 +116,9 @@ pub(crate) fn streamable(x_RK: &Tensor, w_NK: &Tensor, max_rows: i64) -> bool {
         && rows_ok(w_NK, ws[0])
 }
 
-/// `x Wᵀ + b` for x of any leading shape `[.., K]`: a kernel where [`supported`] (rows 1 to
-/// [`MMA_MAX_ROWS`], and the bias, if any, a contiguous bf16 `[N]`), else `linear`.
+/// `x Wᵀ + b` for x of any leading shape `[.., K]`: a kernel where [`supported`] and preferred
+/// (1 to [`PREFERRED_ROWS`] or 9 to [`MMA_MAX_ROWS`] rows; the bias, if any, a contiguous bf16
+/// `[N]`), else `linear`.
 pub fn linear(x: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tensor> {
     if !enabled(x.device()) && !mma_enabled(x.device()) {
         return Ok(x.f_linear(w_NK, bias_N)?);
@@ -114,7 +126,8 @@ pub fn linear(x: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tens
     let s = x.size();
     let (k, rows) = (s[s.len() - 1], s[..s.len() - 1].iter().product::<i64>());
     let bias_ok = bias_N.is_none_or(|b| b.kind() == Kind::BFloat16 && b.size() == [w_NK.size()[0]] && b.is_contiguous());
-    if bias_ok && x.is_contiguous() && rows <= MMA_MAX_ROWS {
+    let preferred = rows <= PREFERRED_ROWS || (MAX_ROWS < rows && rows <= MMA_MAX_ROWS);
+    if bias_ok && preferred && x.is_contiguous() {
         let x_RK = x.f_view([rows, k])?;
         if supported(&x_RK, w_NK) {
             let mut out = s.clone();
@@ -129,7 +142,7 @@ pub fn linear(x: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tens
 pub fn row_gemv(x_RK: &Tensor, w_NK: &Tensor, bias_N: Option<&Tensor>) -> Result<Tensor> {
     if !supported(x_RK, w_NK) {
         bail!(
-            "few-row GEMM: no kernel for x {:?} {:?} and w {:?} on {:?} (CUDA bf16 under no_grad with contiguous rows: 1 to {MAX_ROWS} rows of a width that is a multiple of 8 within 48 KiB with PWM_ROW_GEMV=1, or 9 to {MMA_MAX_ROWS} rows of a width that is a multiple of 256 and a multiple of 32 weight rows with PWM_ROW_MMA=1)",
+            "few-row GEMM: no kernel for x {:?} {:?} and w {:?} on {:?} (CUDA bf16 under no_grad with contiguous rows: 1 to {MAX_ROWS} rows of a width that is a multiple of 8 within 48 KiB unless PWM_ROW_GEMV=0, or 9 to {MMA_MAX_ROWS} rows of a width that is a multiple of 256 and a multiple of 32 weight rows with PWM_ROW_MMA=1)",
             x_RK.size(),
             x_RK.kind(),
             w_NK.size(),
