@@ -8,6 +8,8 @@
 // backward like any built-in op's, and the result is an ordinary tensor to tch.
 //
 // Every entry point catches all C++ exceptions and reports them as a message and status -1.
+#include "shim_error.h"
+
 #include "bounded_attention.h"
 #include "decode_attention.h"
 #include "fused_adamw.h"
@@ -34,12 +36,7 @@ namespace {
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
-void write_error(char* err, size_t err_len, const char* msg) {
-  if (err != nullptr && err_len > 0) {
-    std::strncpy(err, msg, err_len - 1);
-    err[err_len - 1] = '\0';
-  }
-}
+using pwm_shim::write_error;
 
 int dtype_code(const at::Tensor& t) {
   switch (t.scalar_type()) {

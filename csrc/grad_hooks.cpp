@@ -8,6 +8,8 @@
 // flat gradient buffer is in place before the first backward). Only libtorch_cpu's headers are needed.
 //
 // Every entry point catches all C++ exceptions and reports them as a message and status -1.
+#include "shim_error.h"
+
 #include <torch/csrc/autograd/function_hook.h>
 #include <torch/csrc/autograd/variable.h>
 
@@ -23,12 +25,7 @@ typedef void (*pwm_grad_ready_fn)(void* ctx, int64_t index);
 
 namespace {
 
-void write_error(char* err, size_t err_len, const char* msg) {
-  if (err != nullptr && err_len > 0) {
-    std::strncpy(err, msg, err_len - 1);
-    err[err_len - 1] = '\0';
-  }
-}
+using pwm_shim::write_error;
 
 struct RustGradReadyHook : torch::autograd::PostAccumulateGradHook {
   RustGradReadyHook(pwm_grad_ready_fn fn, void* ctx, int64_t index) : fn_(fn), ctx_(ctx), index_(index) {}

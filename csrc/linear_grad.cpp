@@ -16,6 +16,8 @@
 // buffer) or one of another dtype, shape or layout, the backward returns dW and autograd
 // accumulates it as usual. Only ATen calls: builds against CPU and CUDA libtorch alike. Every
 // entry point catches all C++ exceptions and reports them as a message and status -1.
+#include "shim_error.h"
+
 #include <torch/csrc/autograd/custom_function.h>
 
 #include <ATen/ATen.h>
@@ -36,12 +38,7 @@ std::atomic<int64_t> accumulated_in_place{0};
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
-void write_error(char* err, size_t err_len, const char* msg) {
-  if (err != nullptr && err_len > 0) {
-    std::strncpy(err, msg, err_len - 1);
-    err[err_len - 1] = '\0';
-  }
-}
+using pwm_shim::write_error;
 
 // Whether dW may be added into `grad` in place by one GEMM.
 bool accumulable(const at::Tensor& grad, const at::Tensor& weight, const at::Tensor& dy) {

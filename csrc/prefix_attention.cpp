@@ -14,6 +14,8 @@
 // output and logsumexp, hence a C++ `torch::autograd::Function`. Only ATen calls: the same file
 // builds against CPU and CUDA libtorch. Every entry point catches all C++ exceptions and reports
 // them as a message and status -1.
+#include "shim_error.h"
+
 #include <torch/csrc/autograd/custom_function.h>
 
 #include <ATen/ATen.h>
@@ -31,12 +33,7 @@ namespace {
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
-void write_error(char* err, size_t err_len, const char* msg) {
-  if (err != nullptr && err_len > 0) {
-    std::strncpy(err, msg, err_len - 1);
-    err[err_len - 1] = '\0';
-  }
-}
+using pwm_shim::write_error;
 
 void require(bool ok, const std::string& what) {
   if (!ok) throw std::invalid_argument(what);

@@ -9,6 +9,8 @@
 //
 // Only libtorch_cpu's headers are needed (no CUDA headers): the CUDA activity is Kineto's. Every
 // entry point catches all C++ exceptions and reports them as a message and a negative status.
+#include "shim_error.h"
+
 #include <torch/csrc/autograd/profiler_kineto.h>
 
 #include <cstdint>
@@ -22,12 +24,7 @@ namespace {
 namespace prof = torch::autograd::profiler;
 namespace impl = torch::profiler::impl;
 
-void write_error(char* err, size_t err_len, const char* msg) {
-  if (err != nullptr && err_len > 0) {
-    std::strncpy(err, msg, err_len - 1);
-    err[err_len - 1] = '\0';
-  }
-}
+using pwm_shim::write_error;
 
 std::set<impl::ActivityType> activities(int with_cuda) {
   std::set<impl::ActivityType> a{impl::ActivityType::CPU};
