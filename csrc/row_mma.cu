@@ -200,6 +200,7 @@ unsigned* tile_counters(cudaStream_t st) {
 
 int row_mma_k_split(int64_t n, int dim) {
   int device = 0, sms = 0;
+  // Only the split choice depends on it: where the query fails, an H100's count is a fair guess.
   if (cudaGetDevice(&device) != cudaSuccess || cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device) != cudaSuccess) sms = 132;
   const int64_t tiles = n / kTileRows, steps = dim / (int64_t(kChunk) * kWarps);
   // The fewest splits that give every SM two CTAs (the most it holds at once), among those

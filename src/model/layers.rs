@@ -30,7 +30,8 @@ impl Linear {
     /// Applies the layer to `x_...I` giving `y_...O`. Where a gradient is recorded, the
     /// backward adds dW into the weight's `.grad` in its own GEMM (`runtime::linear_grad`).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if linear_grad::enabled() && self.weight.requires_grad() && grad_mode_enabled() {
+        // Cheapest test first: frozen weights and inference never read the switch.
+        if self.weight.requires_grad() && grad_mode_enabled() && linear_grad::enabled() {
             return linear_grad::linear(x, &self.weight, Some(&self.bias));
         }
         Ok(x.f_linear(&self.weight, Some(&self.bias))?)
