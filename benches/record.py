@@ -158,6 +158,9 @@ def kind(d):
                  # training: weight gradients accumulated by their own GEMMs, the default from
                  # round 23 (PWM_GRAD_INTO_SLOT=0: autograd's separate add; older lines lack it)
                  ("grad-add", d.get("grad_into_slot") is False),
+                 # and the LM head's logits in 16-byte aligned rows, the default from round 25
+                 # (PWM_ALIGN_ROWS=0: rows of 66 690 elements; older lines lack the field)
+                 ("unaligned-rows", d.get("aligned_rows") is False and d.get("grad_into_slot") is True),
                  # libtorch's GEMMs autotuned by TunableOp (an environment switch of libtorch)
                  ("tunableop", "PYTORCH_TUNABLEOP_ENABLED=1" in args)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])

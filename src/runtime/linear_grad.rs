@@ -10,6 +10,11 @@
 //! (`dist::overlap`) sees the same events (the tests below pin that). A weight without a `.grad` yet,
 //! or with one of another dtype or layout, gets its gradient the usual way.
 //!
+//! On CUDA the same layer gives a wide output whose width is not a multiple of 8 (the LM head's
+//! 66 690-word vocabulary) rows 16 bytes apart, and copies the incoming gradient into such rows
+//! for the backward's GEMMs: cuBLAS runs its fast kernels only on aligned leading dimensions
+//! (`PWM_ALIGN_ROWS=0` keeps plain rows).
+//!
 //! tch can define no autograd function, hence the shim. `PWM_GRAD_INTO_SLOT=0` turns it off
 //! (the A/B switch of the benchmarks); a build without the shim runs `linear`.
 
@@ -21,7 +26,7 @@ use tch::Tensor;
 mod shim {
     use std::ffi::{c_char, c_int, c_void};
     extern "C" {
-        pub fn pwm_linear_into_grad(x: *mut c_void, weight: *mut c_void, bias: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        pub fn pwm_linear_into_grad(x: *mut c_void, weight: *mut c_void, bias: *mut c_void, out_align: i64, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         pub fn pwm_linear_into_grad_count() -> i64;
     }
 }
@@ -47,26 +52,55 @@ pub fn accumulated_in_place() -> i64 {
     0
 }
 
+/// Elements between the starts of two output rows that cuBLAS's fastest 16-bit kernels need:
+/// 16 bytes.
+const ALIGNED_ROW_ELEMENTS: i64 = 8;
+
+/// Narrower outputs keep plain rows: their GEMMs are small whatever the kernel, and their
+/// consumers (the waypoint head's few columns) need not meet a padded stride.
+const MIN_PADDED_WIDTH: i64 = 1024;
+
+/// Whether [`linear`] gives outputs on CUDA 16-byte aligned rows (`PWM_ALIGN_ROWS`, default on;
+/// `0` for the benchmarks' A/B).
+pub fn aligns_rows() -> bool {
+    env_switch("PWM_ALIGN_ROWS", true)
+}
+
 /// `x Wᵀ + b` of `x` `[..., in]`, `weight` `[out, in]`, `bias` `[out]`, whose backward adds dW
-/// into `weight.grad()` in place where that is defined (see the module docs). The forward is
-/// libtorch's `linear`.
+/// into `weight.grad()` in place where that is defined (see the module docs). On CUDA, an
+/// output of at least 1024 columns that are not a multiple of 8 (the LM head's vocabulary) gets
+/// 16-byte aligned rows ([`linear_with_row_alignment`], unless [`aligns_rows`] is off);
+/// otherwise the forward is libtorch's `linear`.
 pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let wide = weight.size().first().is_some_and(|&out| out >= MIN_PADDED_WIDTH);
+    let align = if wide && weight.device().is_cuda() && aligns_rows() { ALIGNED_ROW_ELEMENTS } else { 1 };
+    linear_with_row_alignment(x, weight, bias, align)
+}
+
+/// [`linear`] whose output rows (and the copy of their gradient the backward makes, where the
+/// incoming one's rows are not) start `align` elements apart when `out` is not a multiple of
+/// `align`: the result is `[..., out]` with a padded row stride, not contiguous. Values and
+/// gradients are those of `linear`.
+pub fn linear_with_row_alignment(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, align: i64) -> Result<Tensor> {
     let w = weight.size();
     if w.len() != 2 || x.dim() == 0 || x.size().last() != Some(&w[1]) {
         bail!("linear: input {:?} does not match a weight of shape {w:?} (expected [..., {}])", x.size(), w.get(1).copied().unwrap_or(0));
     }
-    call(x, weight, bias)
+    if align < 1 {
+        bail!("linear: row alignment must be at least 1 element, got {align}");
+    }
+    call(x, weight, bias, align)
 }
 
 #[cfg(pwm_linear_grad)]
-fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, align: i64) -> Result<Tensor> {
     use std::ffi::c_void;
     let p = |t: &Tensor| t.as_ptr() as *mut c_void;
     let mut err = [0u8; 512];
     let mut out: *mut c_void = std::ptr::null_mut();
     // SAFETY: x, weight and bias are live tensor handles the shim only reads (a null bias is
     // "none").
-    let rc = unsafe { shim::pwm_linear_into_grad(p(x), p(weight), bias.map_or(std::ptr::null_mut(), p), &mut out, err.as_mut_ptr() as *mut _, err.len()) };
+    let rc = unsafe { shim::pwm_linear_into_grad(p(x), p(weight), bias.map_or(std::ptr::null_mut(), p), align, &mut out, err.as_mut_ptr() as *mut _, err.len()) };
     if rc != 0 || out.is_null() {
         let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
         bail!("linear ({:?} × {:?}ᵀ): {}", x.size(), weight.size(), String::from_utf8_lossy(&err[..end]));
@@ -76,7 +110,7 @@ fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
 }
 
 #[cfg(not(pwm_linear_grad))]
-fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, _align: i64) -> Result<Tensor> {
     Ok(x.f_linear(weight, bias)?)
 }
 
@@ -92,8 +126,9 @@ mod tests {
         (Tensor::arange(n, (Kind::Double, Device::Cpu)) * (0.7 + seed as f64) + seed as f64).sin().view(shape)
     }
 
-    /// Gradients of `sum(y * r)` for y = linear(x, w, b), through the shim or libtorch's linear.
-    fn grads(shim: bool, preset: Option<(&Tensor, &Tensor)>) -> (Tensor, Tensor, Tensor) {
+    /// Gradients of `sum(y * r)` for y = linear(x, w, b), through the shim with rows `align`
+    /// elements apart, or libtorch's linear (`None`).
+    fn grads(align: Option<i64>, preset: Option<(&Tensor, &Tensor)>) -> (Tensor, Tensor, Tensor) {
         let x = randn(&[2, 5, 4], 1).set_requires_grad(true);
         let w = randn(&[3, 4], 2).set_requires_grad(true);
         let b = randn(&[3], 3).set_requires_grad(true);
@@ -102,7 +137,11 @@ mod tests {
             set_grad(&w, gw).unwrap();
             set_grad(&b, gb).unwrap();
         }
-        let y = if shim { linear(&x, &w, Some(&b)).unwrap() } else { x.linear(&w, Some(&b)) };
+        let y = match align {
+            Some(a) => linear_with_row_alignment(&x, &w, Some(&b), a).unwrap(),
+            None => x.linear(&w, Some(&b)),
+        };
+        assert!(max_diff(&y, &x.linear(&w, Some(&b))) < 1e-12);
         (y * &r).sum(Kind::Double).backward();
         (x.grad(), w.grad(), b.grad())
     }
@@ -113,22 +152,46 @@ mod tests {
 
     #[test]
     fn gradients_equal_libtorch_linear_with_and_without_a_preset_grad() {
-        let (dx, dw, db) = grads(false, None);
+        let (dx, dw, db) = grads(None, None);
         // No `.grad` yet: dW comes back through autograd (the in-place count of this test's
         // weight cannot be told apart from other tests' here, so only the values are checked).
-        let (sx, sw, sb) = grads(true, None);
+        let (sx, sw, sb) = grads(Some(1), None);
         assert!(max_diff(&dx, &sx) < 1e-12 && max_diff(&dw, &sw) < 1e-12 && max_diff(&db, &sb) < 1e-12);
         // A `.grad` that already holds values (a view into a flat buffer): dW is added into it,
         // in place, and the buffer around the view is untouched.
         let flat = Tensor::full([20], 0.5, (Kind::Double, Device::Cpu));
         let (gw, gb) = (flat.narrow(0, 1, 12).view([3, 4]), flat.narrow(0, 15, 3));
         let before = accumulated_in_place();
-        let (_, sw, sb) = grads(true, Some((&gw, &gb)));
+        let (_, sw, sb) = grads(Some(1), Some((&gw, &gb)));
         assert!(accumulated_in_place() > before, "the backward took the in-place path");
         assert_eq!(sw.data_ptr(), gw.data_ptr(), "the weight's .grad is still the flat buffer's view");
         assert!(max_diff(&sw, &(&dw + 0.5)) < 1e-12 && max_diff(&sb, &(&db + 0.5)) < 1e-12);
         let f = Vec::<f64>::try_from(&flat).unwrap();
         assert_eq!((f[0], f[13], f[14], f[18], f[19]), (0.5, 0.5, 0.5, 0.5, 0.5));
+    }
+
+    #[test]
+    fn rows_padded_to_an_alignment_change_no_value_or_gradient() {
+        let (dx, dw, db) = grads(None, None);
+        let x = randn(&[2, 5, 4], 1);
+        let (w, b) = (randn(&[3, 4], 2), randn(&[3], 3));
+        // 3 outputs in rows 8 elements apart: not contiguous, yet equal to `linear`.
+        let y = linear_with_row_alignment(&x, &w, Some(&b), 8).unwrap();
+        assert_eq!((y.size(), y.stride()), (vec![2, 5, 3], vec![40, 8, 1]));
+        assert!(!y.is_contiguous());
+        // A width that is a multiple already keeps plain rows.
+        let w8 = randn(&[8, 4], 5);
+        assert!(linear_with_row_alignment(&x, &w8, None, 8).unwrap().is_contiguous());
+        // Gradients, with no `.grad` yet and accumulated into a preset one (the backward copies
+        // the contiguous incoming gradient into padded rows for its GEMMs).
+        let (sx, sw, sb) = grads(Some(8), None);
+        assert!(max_diff(&dx, &sx) < 1e-12 && max_diff(&dw, &sw) < 1e-12 && max_diff(&db, &sb) < 1e-12);
+        let flat = Tensor::full([16], 0.25, (Kind::Double, Device::Cpu));
+        let (gw, gb) = (flat.narrow(0, 0, 12).view([3, 4]), flat.narrow(0, 12, 3));
+        let (px, pw, pb) = grads(Some(8), Some((&gw, &gb)));
+        assert_eq!(pw.data_ptr(), gw.data_ptr());
+        assert!(max_diff(&dx, &px) < 1e-12 && max_diff(&pw, &(&dw + 0.25)) < 1e-12 && max_diff(&pb, &(&db + 0.25)) < 1e-12);
+        assert!(linear_with_row_alignment(&x, &w, None, 0).unwrap_err().to_string().contains("at least 1"));
     }
 
     #[test]

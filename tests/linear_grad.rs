@@ -1,0 +1,75 @@
+//! The training linear layer of csrc/linear_grad.cpp on a GPU, in bf16: an output width that is
+//! not a multiple of 8 (the LM head's vocabulary) in 16-byte aligned rows, its forward and its
+//! backward (dx, dW accumulated into a preset `.grad`, db) against the fp32 composition, and
+//! against the same layer with plain rows. The CPU tests (src/runtime/linear_grad.rs) check the
+//! values exactly in fp64; this one checks that cuBLAS takes the padded row strides as they are.
+//!
+//! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
+//! skipped and passes.
+
+mod common;
+
+use common::{kernel_gpu, serial};
+use pwm::runtime::linear_grad;
+use tch::{Device, Kind, Tensor};
+
+/// The largest error of `got` against `want` over the largest |want|.
+fn relative(got: &Tensor, want: &Tensor) -> f64 {
+    let got = got.to_kind(Kind::Float);
+    (&got - want).abs().max().double_value(&[]) / want.abs().max().double_value(&[]).max(1e-12)
+}
+
+/// Output, dx, dW (added into a `.grad` preset to `preset`) and db of `sum(y * r)` through the
+/// shim with rows `align` elements apart.
+fn run(align: i64, x: &Tensor, w: &Tensor, b: &Tensor, r: &Tensor, preset: f64) -> (Tensor, Tensor, Tensor, Tensor) {
+    let x = x.detach().set_requires_grad(true);
+    let w = w.detach().set_requires_grad(true);
+    let b = b.detach().set_requires_grad(true);
+    let flat = Tensor::full([w.numel() as i64 + 8], preset, (w.kind(), w.device()));
+    pwm::runtime::grad_hooks::set_grad(&w, &flat.narrow(0, 8, w.numel() as i64).view_as(&w)).unwrap();
+    let y = linear_grad::linear_with_row_alignment(&x, &w, Some(&b), align).unwrap();
+    (&y * r).sum(Kind::Float).backward();
+    (y.detach(), x.grad(), w.grad(), b.grad())
+}
+
+#[test]
+fn padded_output_rows_on_the_gpu_match_the_fp32_composition() {
+    let _serial = serial();
+    let Some(device) = kernel_gpu() else { return };
+    if !linear_grad::compiled() {
+        eprintln!("skipped: this build has no linear_grad shim");
+        return;
+    }
+    let bf = (Kind::BFloat16, device);
+    // (batch, rows, in, out): the LM head's width and a small odd one.
+    for (i, &(bsz, rows, k, n)) in [(2, 300, 512, 4001), (1, 1024, 2048, 66690)].iter().enumerate() {
+        tch::manual_seed(90 + i as i64);
+        let x = Tensor::randn([bsz, rows, k], bf);
+        let w = (Tensor::randn([n, k], (Kind::Float, device)) * 0.03).to_kind(Kind::BFloat16);
+        let b = (Tensor::randn([n], (Kind::Float, device)) * 0.1).to_kind(Kind::BFloat16);
+        let r = Tensor::randn([bsz, rows, n], bf);
+        let (y, dx, dw, db) = run(8, &x, &w, &b, &r, 0.5);
+        let padded = (n + 7) / 8 * 8;
+        assert_eq!((y.size(), y.stride()), (vec![bsz, rows, n], vec![rows * padded, padded, 1]), "case {i}: rows in a padded stride");
+        // The fp32 composition of the same bf16 values.
+        let f = |t: &Tensor| t.to_kind(Kind::Float);
+        let y32 = f(&x).linear(&f(&w), Some(&f(&b)));
+        let r2 = f(&r).view([-1, n]);
+        let dx32 = r2.mm(&f(&w)).view([bsz, rows, k]);
+        let dw32 = r2.tr().mm(&f(&x).view([-1, k])) + 0.5;
+        let db32 = r2.sum_dim_intlist(0, false, Kind::Float) + 0.5;
+        let errs = [relative(&y, &y32), relative(&dx, &dx32), relative(&dw, &dw32), relative(&db, &db32)];
+        // The same layer with plain rows (cuBLAS's align-2 kernels): the same bound.
+        let (py, pdx, pdw, _) = run(1, &x, &w, &b, &r, 0.5);
+        assert!(py.is_contiguous());
+        let plain = [relative(&py, &y32), relative(&pdx, &dx32), relative(&pdw, &dw32)];
+        let show = |v: &[f64]| v.iter().map(|e| format!("{e:.2e}")).collect::<Vec<_>>().join(" / ");
+        eprintln!("case {i} ({bsz}x{rows} x {k} -> {n}): y / dx / dW / db {} from fp32; plain rows {}", show(&errs), show(&plain));
+        // One bf16 rounding of each result (2^-9 of the largest) plus the sums' order; db, a
+        // column sum of up to 2048 values, gets twice that.
+        for ((what, e), bound) in ["y", "dx", "dW", "db"].iter().zip(errs).zip([8e-3, 8e-3, 8e-3, 1.6e-2]) {
+            assert!(e < bound, "case {i}: {what} is {e:e} from the fp32 composition (bound {bound:e})");
+        }
+        assert_eq!(dw.device(), Device::Cuda(0));
+    }
+}
