@@ -87,7 +87,7 @@ pub fn forecast_with(decoder: &mut Decoder, layout: &VocabLayout, seq: &VideoSeq
     let (lo, n) = (r.start as i64, (r.end - r.start) as i64);
     let head = StepHead::NextFrame { sod: layout.sod() as i64, eod: layout.eod() as i64, codes_lo: lo, codes_n: n };
     tch::no_grad(|| {
-        let h = model.forward_embeds(&model.embed(&prefix.ids_BL)?, Some(&prefix.mask_B1LL), None, Some(&mut decoder.cache))?;
+        let h = model.prefill_batch(&model.embed(&prefix.ids_BL)?, &prefix.mask_B1LL, prefix.prefix.as_ref(), &mut decoder.cache)?;
         let last_frame = h.narrow(1, l - frame_len, frame_len);
         let mut out = Forecast { frames: Vec::with_capacity(n_future), forward_calls: 1 };
         if n_future == 0 {

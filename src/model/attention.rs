@@ -12,9 +12,9 @@
 //!
 //! Scores go through `Tensor::scaled_dot_product_attention`; its CPU and CUDA kernels keep the
 //! softmax statistics in fp32 for bf16/fp16 inputs (the `fp32 softmax` of the spec). With a
-//! [`PrefixIndex`] (`model.attention = "prefix"`, a prefix-shaped batch, no cache) the same
-//! attention runs without the mask: causal flash plus the frame spans' lookahead
-//! (docs/ATTENTION.md). A fixed-shape decode step on CUDA can run the split-key kernel of
+//! [`PrefixIndex`] (`model.attention = "prefix"` or `"bounded"`, a prefix-shaped batch, no
+//! cache or an empty one: a prefill) the same attention runs without the mask: causal flash
+//! plus the frame spans' lookahead, or the per-row key bounds (docs/ATTENTION.md). A fixed-shape decode step on CUDA can run the split-key kernel of
 //! [`decode_attention`] over the cache instead of the masked SDPA (steps of 2 rows or more).
 //!
 //! Legend: B batch, L query tokens, K key tokens, D hidden, H heads, Dh head dim.
@@ -150,7 +150,8 @@ impl Attention {
     /// `mask`: additive `[B|1, 1, L, K]` in the activation dtype, or `None` for plain causal
     /// attention (only valid without a cache). With a cache, K = cached + L and the chunk's keys
     /// and values are appended to it. `prefix`: the batch's spans, used instead of the mask
-    /// when there is no cache (a cached step always takes the mask).
+    /// when there is no cache or the cache was empty (a prefill); a later cached step always
+    /// takes the mask.
     pub fn forward(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Tensor> {
         self.attend(self.project(h_BLD)?, angles, mask, prefix, cache)
     }
@@ -193,6 +194,11 @@ impl Attention {
                     None => (rotary::apply(&self.split(&q_BLD)?, angles, self.rotary_dim)?, rotary::apply(&self.split(&k_BLD)?, angles, self.rotary_dim)?),
                 };
                 match cache {
+                    // A prefill with spans: the chunk's own keys are all the cache holds.
+                    Some(c) if prefix.is_some() => {
+                        let _cached_views = c.append(self.layer, &k_BHLDh, &v)?;
+                        (q_BHLDh, k_BHLDh, v, prefix, None)
+                    }
                     Some(c) => {
                         let (k, v) = c.append(self.layer, &k_BHLDh, &v)?;
                         (q_BHLDh, k, v, None, c.fixed_step_end().map(Tensor::shallow_clone))

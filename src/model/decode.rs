@@ -90,7 +90,8 @@ pub fn graphs_enabled(device: Device) -> bool {
 /// A KV cache plus the decode steps run on it (module docs).
 pub struct Decoder<'m> {
     model: &'m Phi,
-    /// The cache; prefill with `model.forward_embeds(.., Some(&mut decoder.cache))`.
+    /// The cache; prefill with `model.prefill_batch(.., &mut decoder.cache)` (or
+    /// `model.forward_embeds(.., Some(&mut decoder.cache))`).
     pub cache: KvCache,
     steps: Vec<DecodeStep>,
     use_graphs: bool,

@@ -127,6 +127,18 @@ impl Phi {
         self.run(x_BLD, Some(mask), prefix, None, None)
     }
 
+    /// A prefill: `x_BLD` (a collated batch's embeddings) into the empty `cache`, with the
+    /// batch's block mask and its spans when collation found them. With spans and a kernel for
+    /// them (`model.attention`, as in training) the chunk attends through that kernel over its
+    /// own keys, which are all the cache holds, and the mask is not read; otherwise through the
+    /// mask. Keys and values go into the cache either way.
+    pub fn prefill_batch(&self, x_BLD: &Tensor, mask: &Tensor, prefix: Option<&PrefixLayout>, cache: &mut KvCache) -> Result<Tensor> {
+        if cache.len() != 0 {
+            bail!("prefill_batch: the KV cache already holds {} positions (reset it first)", cache.len());
+        }
+        self.run(x_BLD, Some(mask), prefix, None, Some(cache))
+    }
+
     fn run(&self, x_BLD: &Tensor, mask: Option<&Tensor>, prefix: Option<&PrefixLayout>, positions: Option<&Tensor>, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
         let s = x_BLD.size();
         if s.len() != 3 || s[2] != self.cfg.hidden_size {
@@ -145,13 +157,14 @@ impl Phi {
         }
         let lk = offset + l;
         let x = x_BLD.f_to_kind(self.kind())?;
-        let prefix = match cache {
-            Some(_) => None,
-            None => PrefixIndex::for_model(&self.cfg, prefix, b, l, self.kind(), x.device())?,
+        // Spans describe the whole key range only for a chunk that starts the sequence.
+        let prefix = match offset {
+            0 => PrefixIndex::for_model(&self.cfg, prefix, b, l, self.kind(), x.device())?,
+            _ => None,
         };
         let mask = match (mask, cache.as_deref_mut()) {
             // The prefix path never reads the mask: skip its [B, 1, L, L] float copy.
-            (Some(_), None) if prefix.is_some() => None,
+            (Some(_), _) if prefix.is_some() => None,
             (Some(m), _) => Some(self.normalise_mask(m, b, l, lk)?),
             // A cached step without a mask is a causal chunk; SDPA's is_causal cannot express it
             // (it aligns the triangle top-left), so the mask is built explicitly.

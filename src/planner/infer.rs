@@ -148,7 +148,7 @@ pub fn plan_timed(decoder: &mut Decoder, model: &PlannerModel, layout: &VocabLay
     tch::no_grad(|| {
         let s = &pb.slots;
         let x = model.heads.fill_conditions(&phi.embed(&hb.ids_BL)?, &s.command_pos_B1, &s.command_B, s.ego.as_ref())?;
-        let h = phi.forward_embeds(&x, Some(&hb.mask_B1LL), None, Some(&mut decoder.cache))?;
+        let h = phi.prefill_batch(&x, &hb.mask_B1LL, hb.prefix.as_ref(), &mut decoder.cache)?;
         let mut calls = 1;
         // 2. answer text: the first token from the prefill, then one step per token; each
         // token is read on the host only to stop at `<|eot|>`, after the step that feeds it

@@ -6,6 +6,7 @@ use crate::sequence::mask::{block_mask, AttnSpec};
 use tch::{nn::VarStore, Device, Kind, Tensor};
 
 mod packed;
+mod prefill;
 
 fn tiny_cfg() -> PhiConfig {
     crate::test_support::tiny_phi_config(50, 32, 4, 64)
