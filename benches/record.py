@@ -155,6 +155,9 @@ def kind(d):
                  # and those of 9 to 32 rows (frame steps) on the tensor-core kernel (opt-in,
                  # PWM_ROW_MMA=1, from round 23)
                  ("row-mma", d.get("row_mma") is True),
+                 # the prefill through the training attention kernel, the default from round
+                 # 25 (PWM_PREFILL_SPANS=0: the masked SDPA; older lines lack the field)
+                 ("masked-prefill", d.get("prefill_spans") is False),
                  # training: weight gradients accumulated by their own GEMMs, the default from
                  # round 23 (PWM_GRAD_INTO_SLOT=0: autograd's separate add; older lines lack it)
                  ("grad-add", d.get("grad_into_slot") is False),

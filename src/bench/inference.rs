@@ -267,5 +267,7 @@ fn decode_switches(ctx: &Ctx, decoder: &Decoder) -> serde_json::Value {
         "row_gemv": row_gemv::enabled(ctx.device) && packed.qkv,
         "row_mma": row_gemv::mma_enabled(ctx.device) && packed.qkv,
         "decode_gelu": crate::model::block::decode_gelu_enabled() && packed.outputs && fused_ops::qkv_decode_enabled() && fused,
+        // the prefill through the training attention kernel instead of the masked SDPA
+        "prefill_spans": decoder.model().prefills_through_spans(),
     })
 }

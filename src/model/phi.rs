@@ -132,11 +132,18 @@ impl Phi {
     /// them (`model.attention`, as in training) the chunk attends through that kernel over its
     /// own keys, which are all the cache holds, and the mask is not read; otherwise through the
     /// mask. Keys and values go into the cache either way.
+    /// `PWM_PREFILL_SPANS=0` always takes the mask (the benchmarks' A/B).
     pub fn prefill_batch(&self, x_BLD: &Tensor, mask: &Tensor, prefix: Option<&PrefixLayout>, cache: &mut KvCache) -> Result<Tensor> {
         if cache.len() != 0 {
             bail!("prefill_batch: the KV cache already holds {} positions (reset it first)", cache.len());
         }
+        let prefix = prefix.filter(|_| prefill_spans_enabled());
         self.run(x_BLD, Some(mask), prefix, None, Some(cache))
+    }
+
+    /// Whether [`Self::prefill_batch`] of a batch with spans attends through them here.
+    pub fn prefills_through_spans(&self) -> bool {
+        prefill_spans_enabled() && PrefixIndex::available(&self.cfg, self.kind(), self.embed_tokens.device())
     }
 
     fn run(&self, x_BLD: &Tensor, mask: Option<&Tensor>, prefix: Option<&PrefixLayout>, positions: Option<&Tensor>, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
@@ -301,4 +308,9 @@ pub fn gather_positions(h_BLD: &Tensor, pos_BN: &Tensor) -> Result<Tensor> {
     }
     let idx_BND = pos_BN.f_unsqueeze(-1)?.f_expand([ps[0], ps[1], hs[2]], false)?;
     Ok(h_BLD.f_gather(1, &idx_BND, false)?)
+}
+
+/// The `PWM_PREFILL_SPANS` switch (default on) of [`Phi::prefill_batch`].
+fn prefill_spans_enabled() -> bool {
+    crate::runtime::env_switch("PWM_PREFILL_SPANS", true)
 }

@@ -66,11 +66,20 @@ impl PrefixIndex {
     /// The index for `layout` when `cfg` asks for prefix attention and this build can run it for
     /// activations of `kind`; `None` means the mask path.
     pub fn for_model(cfg: &PhiConfig, layout: Option<&PrefixLayout>, batch: i64, len: i64, kind: Kind, device: Device) -> Result<Option<Self>> {
-        let probe = Tensor::f_empty([0], (kind, Device::Cpu))?;
         match (layout, cfg.attention) {
-            (Some(l), AttentionKernel::Prefix) if prefix_attention::available(&probe) => Ok(Some(Self::new(l, batch, len, device)?)),
-            (Some(l), AttentionKernel::Bounded) if bounded_attention::supported(device, kind, cfg.head_dim()) => Ok(Some(Self::bounded(l, batch, len, device)?)),
+            (Some(l), AttentionKernel::Prefix) if Self::available(cfg, kind, device) => Ok(Some(Self::new(l, batch, len, device)?)),
+            (Some(l), AttentionKernel::Bounded) if Self::available(cfg, kind, device) => Ok(Some(Self::bounded(l, batch, len, device)?)),
             _ => Ok(None),
+        }
+    }
+
+    /// Whether `cfg.attention` names a span kernel that this build runs for `kind` on `device`
+    /// (what [`Self::for_model`] needs besides a layout).
+    pub fn available(cfg: &PhiConfig, kind: Kind, device: Device) -> bool {
+        match cfg.attention {
+            AttentionKernel::Prefix => Tensor::f_empty([0], (kind, Device::Cpu)).is_ok_and(|probe| prefix_attention::available(&probe)),
+            AttentionKernel::Bounded => bounded_attention::supported(device, kind, cfg.head_dim()),
+            AttentionKernel::Mask => false,
         }
     }
 
