@@ -12,17 +12,21 @@
 // queued; src/runtime/linear_grad.rs's tests pin that. Megatron-LM calls this
 // gradient-accumulation fusion.
 //
+// SharedInputLinears does the same for the four layers of a block that read one input (q, k, v
+// and fc1), and also sums their input gradients inside the GEMMs that form them.
+//
 // Where the weight has no `.grad` yet (the first backward, before the engine binds the flat
 // buffer) or one of another dtype, shape or layout, the backward returns dW and autograd
 // accumulates it as usual.
 //
 // An output width that is not a multiple of `out_align` (the paper's vocabulary of 66 690 in
-// the LM head) gets rows padded to one: the output and, in the backward, a copy of dy live in
-// buffers whose row stride is rounded up, so every row starts 16 bytes aligned. cuBLAS picks its
-// fastest kernels only for such leading dimensions; with 66 690 it falls back to cutlass's
-// `align2` kernels, which ran the head's three GEMMs at about a third of the rate (the round 23
-// profile in benches/RESULTS.md). The copy of dy (one read and write of the logits' gradient)
-// costs far less than that. Only ATen calls: builds against CPU and CUDA libtorch alike. Every
+// the LM head) is padded to one: the forward multiplies by a copy of the weight with zero rows
+// appended and returns the first `out` columns of the product (rows `padded` elements apart),
+// and the backward pads dy with zero columns the same way. cuBLAS picks its fast kernels only
+// where the GEMM's extents and leading dimensions are multiples of 8; with 66 690 it fell back
+// to cutlass's `align2` kernels, which ran the head's GEMMs at about a third of the rate (the
+// round 23 and 24 profiles in benches/RESULTS.md). The copies (the weight once a forward, dy
+// once a backward) cost far less than that. Only ATen calls: builds against CPU and CUDA libtorch alike. Every
 // entry point catches all C++ exceptions and reports them as a message and status -1.
 #include "shim_error.h"
 
@@ -31,6 +35,7 @@
 #include <ATen/ATen.h>
 
 #include <algorithm>
+#include <array>
 #include <cstring>
 #include <atomic>
 #include <cstdint>
@@ -44,6 +49,8 @@ namespace {
 
 // Backward passes that added dW in place (for the tests: that the fused path runs at all).
 std::atomic<int64_t> accumulated_in_place{0};
+// Backward passes of SharedInputLinears (likewise).
+std::atomic<int64_t> shared_input_backwards{0};
 
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
@@ -59,25 +66,14 @@ bool accumulable(const at::Tensor& grad, const at::Tensor& weight, const at::Ten
 // `n` rounded up to a multiple of `align` (`align` <= 1: `n`).
 int64_t padded_width(int64_t n, int64_t align) { return align > 1 ? (n + align - 1) / align * align : n; }
 
-// An uninitialised tensor of `sizes` whose rows (the last dimension, `sizes.back()` wide) start
-// `align` elements apart: its own storage, not a view; the padding columns are never read.
-at::Tensor empty_padded_rows(at::IntArrayRef sizes, int64_t align, const at::TensorOptions& opts) {
-  std::vector<int64_t> strides(sizes.size(), 1);
-  int64_t step = padded_width(sizes.back(), align);
-  for (int64_t d = static_cast<int64_t>(sizes.size()) - 2; d >= 0; --d) {
-    strides[d] = step;
-    step *= sizes[d];
-  }
-  return at::empty_strided(sizes, strides, opts);
-}
-
-// `t` as `[rows, n]` rows starting `align` elements apart: itself where its layout already is
-// one, else a copy in such a buffer.
-at::Tensor with_aligned_rows(const at::Tensor& t, int64_t n, int64_t align) {
-  at::Tensor t2 = t.reshape({-1, n});
-  if (align <= 1 || (t2.stride(1) == 1 && t2.stride(0) % align == 0)) return t2;
-  at::Tensor out = empty_padded_rows(t2.sizes(), align, t2.options());
-  out.copy_(t2);
+// `t` in the leading part of a new tensor `size` long along `dim` (at least t's size there),
+// the rest of which is zero.
+at::Tensor zero_padded(const at::Tensor& t, int64_t dim, int64_t size) {
+  std::vector<int64_t> sizes = t.sizes().vec();
+  sizes[dim] = size;
+  at::Tensor out = at::empty(sizes, t.options());
+  out.narrow(dim, 0, t.size(dim)).copy_(t);
+  out.narrow(dim, t.size(dim), size - t.size(dim)).zero_();
   return out;
 }
 
@@ -96,18 +92,18 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
     const int64_t align = out % std::max<int64_t>(out_align, 1) == 0 ? 1 : out_align;
     ctx->saved_data["align"] = align;
     if (align == 1) return at::linear(x, weight, bias);
-    // The GEMM writes straight into the padded rows (cuBLAS takes the row stride as ldc).
-    std::vector<int64_t> sizes = x.sizes().vec();
-    sizes.back() = out;
-    at::Tensor y = empty_padded_rows(sizes, align, x.options());
-    at::Tensor y2 = y.view({-1, out});
+    // The product against the weight padded with zero rows to a multiple of `align`: every
+    // extent and leading dimension of the GEMM is then a multiple of 8 (cuBLAS's fast kernels
+    // need the extents too, not only the strides). The output is a view of its first `out`
+    // columns; the padded weight is kept for the backward's dx.
+    const int64_t padded = padded_width(out, align);
+    const at::Tensor w_p = zero_padded(weight, 0, padded);
     const at::Tensor x2 = x.reshape({-1, in});
-    if (bias.has_value()) {
-      at::addmm_out(y2, *bias, x2, weight.t());
-    } else {
-      at::mm_out(y2, x2, weight.t());
-    }
-    return y;
+    const at::Tensor y_p = bias.has_value() ? at::addmm(zero_padded(*bias, 0, padded), x2, w_p.t()) : x2.mm(w_p.t());
+    ctx->saved_data["padded_weight"] = w_p;
+    std::vector<int64_t> sizes = x.sizes().vec();
+    sizes.back() = padded;
+    return y_p.view(sizes).narrow(-1, 0, out);
   }
 
   static variable_list backward(AutogradContext* ctx, variable_list grads) {
@@ -115,10 +111,17 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
     const at::Tensor &x = saved[0], &w = saved[1];
     const at::Tensor& dy = grads[0];
     if (!dy.defined()) return {at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
-    const int64_t out = w.size(0), in = w.size(1);
-    const at::Tensor dy2 = with_aligned_rows(dy, out, ctx->saved_data["align"].toInt());
-    at::Tensor dx, dw, db;
-    if (ctx->needs_input_grad(0)) dx = dy2.mm(w).view(x.sizes());
+    const int64_t out = w.size(0), in = w.size(1), align = ctx->saved_data["align"].toInt();
+    at::Tensor dy2 = dy.reshape({-1, out}), dx, dw, db;
+    if (align > 1) {
+      // dy with zero columns against the padded weight's zero rows (aligned extents again);
+      // dW and db read its first `out` columns, rows `padded` apart.
+      const at::Tensor dy_p = zero_padded(dy2, 1, padded_width(out, align));
+      if (ctx->needs_input_grad(0)) dx = dy_p.mm(ctx->saved_data["padded_weight"].toTensor()).view(x.sizes());
+      dy2 = dy_p.narrow(1, 0, out);
+    } else if (ctx->needs_input_grad(0)) {
+      dx = dy2.mm(w).view(x.sizes());
+    }
     if (ctx->needs_input_grad(1)) {
       const at::Tensor param = ctx->saved_data["weight"].toTensor();
       at::Tensor grad = param.grad();
@@ -132,6 +135,73 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
     }
     if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = dy2.sum(0);
     return {dx, dw, db, at::Tensor()};
+  }
+};
+
+
+// The four linear layers that read one input (a Phi block's q, k, v and fc1 all read the
+// normalised block input) as one autograd node. Their forwards are four plain GEMMs; the
+// backward forms dx with the first GEMM and adds the other three products into it with
+// `addmm_` (beta = 1), where autograd would write four products and sum them with three more
+// passes over dx; each dW goes into its weight's `.grad` as in LinearIntoGrad.
+struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears> {
+  static constexpr int kLayers = 4;
+
+  static variable_list forward(AutogradContext* ctx, const at::Tensor& x, const at::Tensor& w0, const at::Tensor& w1,
+                               const at::Tensor& w2, const at::Tensor& w3, const at::Tensor& b0, const at::Tensor& b1,
+                               const at::Tensor& b2, const at::Tensor& b3) {
+    const std::array<const at::Tensor*, kLayers> ws{&w0, &w1, &w2, &w3}, bs{&b0, &b1, &b2, &b3};
+    variable_list ys;
+    for (int i = 0; i < kLayers; ++i) {
+      const at::Tensor &w = *ws[i], &b = *bs[i];
+      if (w.dim() != 2 || x.dim() < 1 || x.size(-1) != w.size(1) || b.dim() != 1 || b.size(0) != w.size(0)) {
+        throw std::invalid_argument("shared-input linears: x [..., " + std::to_string(x.dim() ? x.size(-1) : 0) +
+                                    "] does not match layer " + std::to_string(i) + "'s weight " + c10::str(w.sizes()) +
+                                    " and bias " + c10::str(b.sizes()));
+      }
+      ys.push_back(at::linear(x, w, b));
+      ctx->saved_data["weight" + std::to_string(i)] = w;
+    }
+    ctx->save_for_backward({x, w0, w1, w2, w3});
+    // An output no loss reads keeps an undefined gradient (no GEMMs over zeros for it).
+    ctx->set_materialize_grads(false);
+    return ys;
+  }
+
+  static variable_list backward(AutogradContext* ctx, variable_list grads) {
+    const auto saved = ctx->get_saved_variables();
+    const at::Tensor& x = saved[0];
+    const int64_t in = x.size(-1);
+    const at::Tensor x2 = x.reshape({-1, in});
+    variable_list out(1 + 2 * kLayers);
+    at::Tensor dx;
+    for (int i = 0; i < kLayers; ++i) {
+      const at::Tensor& dy = grads[i];
+      if (!dy.defined()) continue;
+      const at::Tensor& w = saved[1 + i];
+      const at::Tensor dy2 = dy.reshape({-1, w.size(0)});
+      if (ctx->needs_input_grad(0)) {
+        if (dx.defined()) {
+          dx.addmm_(dy2, w);
+        } else {
+          dx = dy2.mm(w);
+        }
+      }
+      if (ctx->needs_input_grad(1 + i)) {
+        const at::Tensor param = ctx->saved_data["weight" + std::to_string(i)].toTensor();
+        at::Tensor grad = param.grad();
+        if (accumulable(grad, param, dy)) {
+          grad.addmm_(dy2.t(), x2);
+          accumulated_in_place.fetch_add(1, std::memory_order_relaxed);
+        } else {
+          out[1 + i] = dy2.t().mm(x2);
+        }
+      }
+      if (ctx->needs_input_grad(1 + kLayers + i)) out[1 + kLayers + i] = dy2.sum(0);
+    }
+    if (dx.defined()) out[0] = dx.view(x.sizes());
+    shared_input_backwards.fetch_add(1, std::memory_order_relaxed);
+    return out;
   }
 };
 
@@ -158,7 +228,28 @@ int pwm_linear_into_grad(void* x, void* weight, void* bias, int64_t out_align, v
   return -1;
 }
 
+// q, k, v and fc1 of one block (SharedInputLinears): `x` and the four `weights` / `biases`
+// (`at::Tensor*` each) give four new `at::Tensor*` in `outs`, which the caller owns. Returns 0,
+// or -1 with a message in `err`.
+int pwm_shared_input_linears(void* x, void* const* weights, void* const* biases, void** outs, char* err, size_t err_len) {
+  try {
+    auto t = [](void* const* p, int i) -> const at::Tensor& { return *static_cast<at::Tensor*>(p[i]); };
+    variable_list ys = SharedInputLinears::apply(*static_cast<at::Tensor*>(x), t(weights, 0), t(weights, 1), t(weights, 2),
+                                                 t(weights, 3), t(biases, 0), t(biases, 1), t(biases, 2), t(biases, 3));
+    for (int i = 0; i < SharedInputLinears::kLayers; ++i) outs[i] = new at::Tensor(std::move(ys[i]));
+    return 0;
+  } catch (const std::exception& e) {
+    write_error(err, err_len, e.what());
+  } catch (...) {
+    write_error(err, err_len, "unknown C++ exception in shared_input_linears");
+  }
+  return -1;
+}
+
 // How many backward passes so far added dW into the weight's `.grad` in place.
 int64_t pwm_linear_into_grad_count() { return accumulated_in_place.load(std::memory_order_relaxed); }
+
+// How many backward passes of the shared-input node so far.
+int64_t pwm_shared_input_backward_count() { return shared_input_backwards.load(std::memory_order_relaxed); }
 
 }  // extern "C"

@@ -213,6 +213,8 @@ fn step_fields(ctx: &Ctx, stepper: &FlatStep, timing: &super::Timing, last_loss:
         "logits": "supervised",
         // weight gradients added into the flat buffer by their own GEMMs (PWM_GRAD_INTO_SLOT)
         "grad_into_slot": crate::runtime::linear_grad::enabled(),
+        // ... and q, k, v, fc1 of a block as one node summing their input gradients in its GEMMs
+        "shared_input_grad": crate::runtime::linear_grad::shared_input_enabled(),
         // ... with the LM head's logits (and their gradient) in 16-byte aligned rows (PWM_ALIGN_ROWS)
         "aligned_rows": crate::runtime::linear_grad::enabled() && crate::runtime::linear_grad::aligns_rows(),
         "steps": ctx.steps,

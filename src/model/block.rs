@@ -26,7 +26,7 @@ use crate::model::layers::{LayerNorm, Linear};
 use crate::model::packing;
 use crate::model::prefix::PrefixIndex;
 use crate::model::rotary::RotaryAngles;
-use crate::runtime::{fused_ops, row_gemv};
+use crate::runtime::{fused_ops, grad_mode_enabled, linear_grad, row_gemv};
 use anyhow::{Context, Result};
 use tch::{nn, Tensor};
 
@@ -221,7 +221,10 @@ impl DecoderLayer {
                 let a_BLF = y.f_narrow(2, qkv_width, y.size()[2] - qkv_width)?;
                 (Projection::Packed(qkv), a_BLF)
             }
-            None => (self.self_attn.project(h_BLD)?, self.mlp.fc1.forward(h_BLD)?),
+            None => match self.shared_input_projections(h_BLD)? {
+                Some([q, k, v, a_BLF]) => (Projection::Separate(q, k, v), a_BLF),
+                None => (self.self_attn.project(h_BLD)?, self.mlp.fc1.forward(h_BLD)?),
+            },
         };
         let Some(w_out) = self.packed_outputs_for_inference() else {
             let a_BLD = self.self_attn.attend(projection, angles, mask, prefix, cache)?;
@@ -242,6 +245,17 @@ impl DecoderLayer {
         }
         let a_BLD = row_gemv::linear(&joined, &w_out, Some(&self.mlp.fc2.bias))?;
         Ok(Update { a_BLD, b_BLD: self.self_attn.output_projection().bias.shallow_clone() })
+    }
+
+    /// q, k, v and fc1 of `h_BLD` as one autograd node where a gradient is recorded
+    /// (`linear_grad::shared_input`: the backward sums their input gradients inside its GEMMs);
+    /// `None` where no gradient is recorded or the switch is off.
+    fn shared_input_projections(&self, h_BLD: &Tensor) -> Result<Option<[Tensor; 4]>> {
+        let lins = self.input_linears();
+        if !(lins.iter().all(|l| l.weight.requires_grad()) && grad_mode_enabled() && linear_grad::shared_input_enabled()) {
+            return Ok(None);
+        }
+        Ok(Some(linear_grad::shared_input(h_BLD, lins.map(|l| (&l.weight, &l.bias)))?))
     }
 
     /// `a + b + x` for an [`Update`]'s summands (`attn + mlp + x`).

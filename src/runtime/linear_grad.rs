@@ -10,10 +10,12 @@
 //! (`dist::overlap`) sees the same events (the tests below pin that). A weight without a `.grad` yet,
 //! or with one of another dtype or layout, gets its gradient the usual way.
 //!
-//! On CUDA the same layer gives a wide output whose width is not a multiple of 8 (the LM head's
-//! 66 690-word vocabulary) rows 16 bytes apart, and copies the incoming gradient into such rows
-//! for the backward's GEMMs: cuBLAS runs its fast kernels only on aligned leading dimensions
-//! (`PWM_ALIGN_ROWS=0` keeps plain rows).
+//! On CUDA the same layer pads a wide output whose width is not a multiple of 8 (the LM head's
+//! 66 690-word vocabulary) to one: the forward multiplies by the weight with zero rows appended
+//! (a copy) and returns the product's leading columns, rows 16 bytes apart, and the backward
+//! pads the incoming gradient with zero columns. cuBLAS runs its fast kernels only where a
+//! GEMM's extents and leading dimensions are multiples of 8 (`PWM_ALIGN_ROWS=0` keeps plain
+//! rows).
 //!
 //! tch can define no autograd function, hence the shim. `PWM_GRAD_INTO_SLOT=0` turns it off
 //! (the A/B switch of the benchmarks); a build without the shim runs `linear`.
@@ -27,7 +29,9 @@ mod shim {
     use std::ffi::{c_char, c_int, c_void};
     extern "C" {
         pub fn pwm_linear_into_grad(x: *mut c_void, weight: *mut c_void, bias: *mut c_void, out_align: i64, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        pub fn pwm_shared_input_linears(x: *mut c_void, weights: *const *mut c_void, biases: *const *mut c_void, outs: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         pub fn pwm_linear_into_grad_count() -> i64;
+        pub fn pwm_shared_input_backward_count() -> i64;
     }
 }
 
@@ -66,6 +70,15 @@ pub fn aligns_rows() -> bool {
     env_switch("PWM_ALIGN_ROWS", true)
 }
 
+/// How many backward passes of [`shared_input`] nodes this process ran (0 without the shim).
+pub fn shared_input_backwards() -> i64 {
+    #[cfg(pwm_linear_grad)]
+    // SAFETY: reads an atomic counter.
+    return unsafe { shim::pwm_shared_input_backward_count() };
+    #[cfg(not(pwm_linear_grad))]
+    0
+}
+
 /// `x Wᵀ + b` of `x` `[..., in]`, `weight` `[out, in]`, `bias` `[out]`, whose backward adds dW
 /// into `weight.grad()` in place where that is defined (see the module docs). On CUDA, an
 /// output of at least 1024 columns that are not a multiple of 8 (the LM head's vocabulary) gets
@@ -77,10 +90,9 @@ pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tens
     linear_with_row_alignment(x, weight, bias, align)
 }
 
-/// [`linear`] whose output rows (and the copy of their gradient the backward makes, where the
-/// incoming one's rows are not) start `align` elements apart when `out` is not a multiple of
-/// `align`: the result is `[..., out]` with a padded row stride, not contiguous. Values and
-/// gradients are those of `linear`.
+/// [`linear`] with `out` padded to a multiple of `align` inside (module docs): the result is
+/// `[..., out]` with rows `align`-rounded elements apart, not contiguous, when `out` is not a
+/// multiple already. Values and gradients are those of `linear`.
 pub fn linear_with_row_alignment(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, align: i64) -> Result<Tensor> {
     let w = weight.size();
     if w.len() != 2 || x.dim() == 0 || x.size().last() != Some(&w[1]) {
@@ -112,6 +124,50 @@ fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, align: i64) -> Resul
 #[cfg(not(pwm_linear_grad))]
 fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, _align: i64) -> Result<Tensor> {
     Ok(x.f_linear(weight, bias)?)
+}
+
+/// Whether a block's four input projections run as one [`shared_input`] node where a gradient
+/// is recorded: [`enabled`] and `PWM_SHARED_INPUT_GRAD` not `0` (the benchmarks' A/B).
+pub fn shared_input_enabled() -> bool {
+    enabled() && env_switch("PWM_SHARED_INPUT_GRAD", true)
+}
+
+/// `x W_iᵀ + b_i` of four layers `(W_i, b_i)` that read one `x` `[..., in]` (a Phi block's q, k,
+/// v and fc1), as one autograd node: its backward adds the four input gradients inside the
+/// GEMMs that form them (`addmm_`, beta = 1) where autograd would sum four products in three more
+/// passes, and adds each dW into its weight's `.grad` as [`linear`] does. Values and gradients
+/// are those of four `linear`s.
+pub fn shared_input(x: &Tensor, layers: [(&Tensor, &Tensor); 4]) -> Result<[Tensor; 4]> {
+    for (i, (w, b)) in layers.iter().enumerate() {
+        let s = w.size();
+        if s.len() != 2 || x.dim() == 0 || x.size().last() != Some(&s[1]) || b.size() != [s[0]] {
+            bail!("shared-input linears: input {:?} does not match layer {i}'s weight {s:?} and bias {:?}", x.size(), b.size());
+        }
+    }
+    shared_input_call(x, layers)
+}
+
+#[cfg(pwm_linear_grad)]
+fn shared_input_call(x: &Tensor, layers: [(&Tensor, &Tensor); 4]) -> Result<[Tensor; 4]> {
+    use std::ffi::c_void;
+    let p = |t: &Tensor| t.as_ptr() as *mut c_void;
+    let (weights, biases) = (layers.map(|(w, _)| p(w)), layers.map(|(_, b)| p(b)));
+    let mut outs: [*mut c_void; 4] = [std::ptr::null_mut(); 4];
+    let mut err = [0u8; 512];
+    // SAFETY: live tensor handles the shim only reads; on success it writes four new handles.
+    let rc = unsafe { shim::pwm_shared_input_linears(p(x), weights.as_ptr(), biases.as_ptr(), outs.as_mut_ptr(), err.as_mut_ptr() as *mut _, err.len()) };
+    if rc != 0 || outs.iter().any(|o| o.is_null()) {
+        let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
+        bail!("shared-input linears of {:?}: {}", x.size(), String::from_utf8_lossy(&err[..end]));
+    }
+    // SAFETY: each is a new `at::Tensor*` the shim handed over; each `Tensor` owns one.
+    Ok(outs.map(|o| unsafe { Tensor::from_ptr(o as *mut _) }))
+}
+
+#[cfg(not(pwm_linear_grad))]
+fn shared_input_call(x: &Tensor, layers: [(&Tensor, &Tensor); 4]) -> Result<[Tensor; 4]> {
+    let [a, b, c, d] = layers.map(|(w, bias)| x.f_linear(w, Some(bias)));
+    Ok([a?, b?, c?, d?])
 }
 
 #[cfg(all(test, pwm_linear_grad, pwm_grad_hooks))]
@@ -192,6 +248,69 @@ mod tests {
         assert_eq!(pw.data_ptr(), gw.data_ptr());
         assert!(max_diff(&dx, &px) < 1e-12 && max_diff(&pw, &(&dw + 0.25)) < 1e-12 && max_diff(&pb, &(&db + 0.25)) < 1e-12);
         assert!(linear_with_row_alignment(&x, &w, None, 0).unwrap_err().to_string().contains("at least 1"));
+    }
+
+    #[test]
+    fn four_layers_on_one_input_give_four_linears_values_and_gradients() {
+        let widths = [3, 3, 2, 5];
+        let params = |preset: bool| -> Vec<(Tensor, Tensor)> {
+            widths
+                .iter()
+                .enumerate()
+                .map(|(i, &n)| {
+                    let (w, b) = (randn(&[n, 4], 10 + i as i64).set_requires_grad(true), randn(&[n], 20 + i as i64).set_requires_grad(true));
+                    // Layers 1 and 3 accumulate into a preset `.grad` (the flat buffer's case).
+                    if preset && i % 2 == 1 {
+                        set_grad(&w, &Tensor::full([n, 4], 0.5, (Kind::Double, Device::Cpu))).unwrap();
+                    }
+                    (w, b)
+                })
+                .collect()
+        };
+        // `used`: which outputs reach the loss (an unused one gets no gradient at all).
+        let run = |shared: bool, used: [bool; 4]| {
+            let x = randn(&[2, 3, 4], 1).set_requires_grad(true);
+            let ps = params(shared);
+            let ys: Vec<Tensor> = if shared {
+                shared_input(&x, [0, 1, 2, 3].map(|i| (&ps[i].0, &ps[i].1))).unwrap().into()
+            } else {
+                ps.iter().map(|(w, b)| x.linear(w, Some(b))).collect()
+            };
+            let mut loss = Tensor::zeros([], (Kind::Double, Device::Cpu));
+            for (i, y) in ys.iter().enumerate().filter(|(i, _)| used[*i]) {
+                loss = loss + (y * randn(&y.size(), 30 + i as i64)).sum(Kind::Double);
+            }
+            loss.backward();
+            let mut grads = vec![x.grad()];
+            for (i, (w, b)) in ps.iter().enumerate() {
+                // The preset 0.5 taken back out, so both paths compare as plain gradients.
+                let preset = if shared && i % 2 == 1 { 0.5 } else { 0.0 };
+                grads.push(if w.grad().defined() { w.grad() - preset } else { w.grad() });
+                grads.push(b.grad());
+            }
+            (ys, grads)
+        };
+        for used in [[true; 4], [true, false, true, false], [false, true, false, true]] {
+            let before = accumulated_in_place();
+            let ((ys, gs), (want_ys, want_gs)) = (run(true, used), run(false, used));
+            for (y, w) in ys.iter().zip(&want_ys) {
+                assert!(max_diff(y, w) < 1e-12);
+            }
+            for (k, (g, w)) in gs.iter().zip(&want_gs).enumerate() {
+                let preset_layer = k >= 1 && ((k - 1) / 2) % 2 == 1 && (k - 1) % 2 == 0;
+                match (g.defined(), w.defined()) {
+                    (true, true) => assert!(max_diff(g, w) < 1e-12, "{used:?}: gradient {k}"),
+                    // A preset `.grad` stays defined (and unchanged) when its layer is unused.
+                    (true, false) => assert!(preset_layer && g.abs().max().double_value(&[]) == 0.0, "{used:?}: gradient {k}"),
+                    (g_def, w_def) => assert_eq!(g_def, w_def, "{used:?}: gradient {k}"),
+                }
+            }
+            let used_presets = [1, 3].iter().filter(|&&i| used[i]).count() as i64;
+            assert!(accumulated_in_place() >= before + used_presets, "the used preset layers took the in-place path");
+        }
+        let (w, b) = (randn(&[3, 5], 1), randn(&[3], 2));
+        let e = shared_input(&randn(&[2, 4], 3), [(&w, &b); 4]).unwrap_err().to_string();
+        assert!(e.contains("[2, 4]") && e.contains("[3, 5]") && e.contains("layer 0"), "{e}");
     }
 
     #[test]

@@ -543,23 +543,29 @@ fn weight_gradients_accumulated_by_the_gemms_equal_autograds_adds() {
     let cfg = tiny_cfg();
     let ids = Tensor::from_slice(&(0..24).map(|i| (i * 7) % 50).collect::<Vec<i64>>()).view([2, 12]);
     let weights = Tensor::from_slice(&(0..2 * 12 * 50).map(|i| ((i as f32) * 0.37).sin()).collect::<Vec<f32>>()).view([2, 12, 50]);
-    let run = |into_slot: bool| {
+    // `shared`: a block's q, k, v and fc1 as one node (PWM_SHARED_INPUT_GRAD).
+    let run = |into_slot: bool, shared: bool| {
         std::env::set_var("PWM_GRAD_INTO_SLOT", if into_slot { "1" } else { "0" });
+        std::env::set_var("PWM_SHARED_INPUT_GRAD", if shared { "1" } else { "0" });
         let (vs, m) = crate::test_support::seeded_phi(&cfg, 21, 0.2);
         let mut flat = FlatParams::adopt(vs.variables().into_iter().collect(), default_decay_rule).unwrap();
         flat.preset_grads().unwrap();
-        let before = linear_grad::accumulated_in_place();
+        let (before, shared_before) = (linear_grad::accumulated_in_place(), linear_grad::shared_input_backwards());
         for _ in 0..2 {
             (m.forward(&ids, None).unwrap() * &weights).sum(Kind::Float).backward();
         }
-        (flat.grad.copy(), linear_grad::accumulated_in_place() - before)
+        (flat.grad.copy(), linear_grad::accumulated_in_place() - before, linear_grad::shared_input_backwards() - shared_before)
     };
-    let (fused, fused_calls) = run(true);
-    let (plain, _) = run(false);
+    let (fused, fused_calls, shared_nodes) = run(true, true);
+    let (separate, _, _) = run(true, false);
+    let (plain, _, _) = run(false, false);
     std::env::remove_var("PWM_GRAD_INTO_SLOT");
-    // Every layer's q, k, v, dense, fc1 and fc2 and the head, twice.
+    std::env::remove_var("PWM_SHARED_INPUT_GRAD");
+    // Every layer's q, k, v, dense, fc1 and fc2 and the head, twice; every block's shared node.
     let linears = 6 * cfg.num_layers + 1;
     assert!(fused_calls >= 2 * linears, "{fused_calls} in-place accumulations, expected at least {}", 2 * linears);
+    assert!(shared_nodes >= 2 * cfg.num_layers, "{shared_nodes} shared-input backwards, expected at least {}", 2 * cfg.num_layers);
     assert!(plain.abs().sum(Kind::Double).double_value(&[]) > 0.0);
     assert!(max_rel(&fused, &plain) < 1e-5, "relative difference {:e}", max_rel(&fused, &plain));
+    assert!(max_rel(&separate, &plain) < 1e-5, "separate linears: relative difference {:e}", max_rel(&separate, &plain));
 }
