@@ -230,10 +230,10 @@ def render():
             pwm_line = lambda run=None: latest("pwm", run) or latest("pwm mask", run) or latest("pwm profiled", run) or latest("pwm mask profiled", run)
             p = pwm_line()
             refs = {k: latest(k) for k in variants}
-            # Prefer the lines of the latest run that has pwm and the plain reference (one device call, one card).
+            # Prefer the lines of the latest run that has pwm and a reference (one device call, one card).
             runs = [d.get("run") for d in same if d.get("run")]
             for run in reversed(runs):
-                if pwm_line(run) and latest("torch", run):
+                if pwm_line(run) and any(latest(k, run) for k in variants):
                     p = pwm_line(run)
                     # An anchor this run did not measure keeps its latest line from an earlier
                     # run, dated in its label.
