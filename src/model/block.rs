@@ -17,6 +17,11 @@
 //! same kernel ([`DecoderLayer::forward_normed`], on unless `PWM_RESIDUAL_NORM=0`; `Phi::blocks`
 //! chains the layers that way).
 //!
+//! In training the same four projections run as one autograd node
+//! (`runtime::linear_grad::shared_input`): four GEMMs forward, and a backward that sums their
+//! input gradients inside the GEMMs forming them instead of autograd's three adds a block
+//! (`PWM_SHARED_INPUT_GRAD=0` keeps four separate layers).
+//!
 //! Legend: B batch, L tokens, D hidden, F MLP width.
 
 use crate::model::attention::{Attention, HeadsInto, Projection};
