@@ -36,6 +36,7 @@
 
 #include <algorithm>
 #include <array>
+#include <cstdlib>
 #include <cstring>
 #include <atomic>
 #include <cstdint>
@@ -75,6 +76,24 @@ at::Tensor zero_padded(const at::Tensor& t, int64_t dim, int64_t size) {
   out.narrow(dim, 0, t.size(dim)).copy_(t);
   out.narrow(dim, t.size(dim), size - t.size(dim)).zero_();
   return out;
+}
+
+// An A/B switch of the environment, read at each use as src/runtime/mod.rs's `env_switch`
+// reads them: unset gives `dflt`, "0" turns it off, anything else on.
+bool env_switch(const char* name, bool dflt) {
+  const char* v = std::getenv(name);
+  return v == nullptr ? dflt : std::strcmp(v, "0") != 0;
+}
+
+// The bias gradient of `dy2` [rows, out]: its column sums, by libtorch's reduction or, on CUDA
+// with PWM_BIAS_GRAD_GEMV=1, as cuBLAS's product with a vector of ones (both sum in fp32 and
+// round once). The training profile had the reductions of [6604, 2048] bf16 gradients at about
+// 1 TB/s, a third of the card's bandwidth; the switch measures whether the GEMV streams faster.
+at::Tensor bias_grad(const at::Tensor& dy2) {
+  if (dy2.is_cuda() && env_switch("PWM_BIAS_GRAD_GEMV", false)) {
+    return at::mv(dy2.t(), at::ones({dy2.size(0)}, dy2.options()));
+  }
+  return dy2.sum(0);
 }
 
 struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
@@ -133,7 +152,7 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
         dw = dy2.t().mm(x2);
       }
     }
-    if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = dy2.sum(0);
+    if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = bias_grad(dy2);
     return {dx, dw, db, at::Tensor()};
   }
 };
@@ -197,7 +216,7 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
           out[1 + i] = dy2.t().mm(x2);
         }
       }
-      if (ctx->needs_input_grad(1 + kLayers + i)) out[1 + kLayers + i] = dy2.sum(0);
+      if (ctx->needs_input_grad(1 + kLayers + i)) out[1 + kLayers + i] = bias_grad(dy2);
     }
     if (dx.defined()) out[0] = dx.view(x.sizes());
     shared_input_backwards.fetch_add(1, std::memory_order_relaxed);
