@@ -164,7 +164,8 @@ def kind(d):
                  # and a block's q, k, v and fc1 as one node summing their input gradients in its
                  # GEMMs, the default from round 25 (PWM_SHARED_INPUT_GRAD=0: autograd's adds)
                  ("input-grad-adds", d.get("shared_input_grad") is False and d.get("grad_into_slot") is True),
-                 # and the bias gradients as cuBLAS GEMVs with ones (opt-in, PWM_BIAS_GRAD_GEMV=1)
+                 # and the bias gradients as cuBLAS GEMVs with ones (round 26's opt-in
+                 # PWM_BIAS_GRAD_GEMV=1; slower, removed after it)
                  ("bias-gemv", d.get("bias_grad_gemv") is True),
                  # and the LM head's logits in 16-byte aligned rows, the default from round 25
                  # (PWM_ALIGN_ROWS=0: rows of 66 690 elements; older lines lack the field)

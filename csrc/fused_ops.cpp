@@ -36,6 +36,7 @@ namespace {
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
+using pwm_shim::guarded;
 using pwm_shim::write_error;
 
 int dtype_code(const at::Tensor& t) {
@@ -258,20 +259,6 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     return s;
   }
 };
-
-// Runs `body` (which returns the entry point's status) and turns any C++ exception into status
-// -1 with its message in `err`: no exception crosses into Rust.
-template <typename F>
-int guarded(char* err, size_t err_len, const char* what, F&& body) {
-  try {
-    return body();
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, (std::string("unknown C++ exception in ") + what).c_str());
-  }
-  return -1;
-}
 
 }  // namespace
 

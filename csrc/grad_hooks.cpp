@@ -25,6 +25,7 @@ typedef void (*pwm_grad_ready_fn)(void* ctx, int64_t index);
 
 namespace {
 
+using pwm_shim::guarded;
 using pwm_shim::write_error;
 
 struct RustGradReadyHook : torch::autograd::PostAccumulateGradHook {
@@ -44,7 +45,7 @@ extern "C" {
 // that calls `fn(ctx, index)` after each backward's accumulation into its gradient. Replaces any
 // hook installed before. Returns 0, or -1 with a message in `err`.
 int pwm_grad_hook_set(void* tensor, pwm_grad_ready_fn fn, void* ctx, int64_t index, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "installing a gradient hook", [&] {
     const auto& t = *static_cast<at::Tensor*>(tensor);
     if (!t.requires_grad() || !t.is_leaf()) {
       write_error(err, err_len, "the tensor is not a leaf that requires grad");
@@ -52,32 +53,22 @@ int pwm_grad_hook_set(void* tensor, pwm_grad_ready_fn fn, void* ctx, int64_t ind
     }
     torch::autograd::impl::set_post_acc_grad_hooks(t, std::make_unique<RustGradReadyHook>(fn, ctx, index));
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception while installing a gradient hook");
-  }
-  return -1;
+  });
 }
 
 // Removes the hook `pwm_grad_hook_set` installed on `tensor`. Returns 0, or -1 with a message.
 int pwm_grad_hook_clear(void* tensor, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "removing a gradient hook", [&] {
     const auto& t = *static_cast<at::Tensor*>(tensor);
     torch::autograd::impl::set_post_acc_grad_hooks(t, nullptr);
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception while removing a gradient hook");
-  }
-  return -1;
+  });
 }
 
 // Makes `grad` (an `at::Tensor*` of the same shape, dtype and device) the `.grad` of `tensor`,
 // so backward accumulates into it in place from the first pass on. Returns 0, or -1.
 int pwm_grad_set(void* tensor, void* grad, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "setting a gradient", [&] {
     const auto& t = *static_cast<at::Tensor*>(tensor);
     const auto& g = *static_cast<at::Tensor*>(grad);
     if (t.sizes() != g.sizes() || t.scalar_type() != g.scalar_type() || t.device() != g.device()) {
@@ -86,12 +77,7 @@ int pwm_grad_set(void* tensor, void* grad, char* err, size_t err_len) {
     }
     t.mutable_grad() = g;
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception while setting a gradient");
-  }
-  return -1;
+  });
 }
 
 }  // extern "C"

@@ -36,7 +36,6 @@
 
 #include <algorithm>
 #include <array>
-#include <cstdlib>
 #include <cstring>
 #include <atomic>
 #include <cstdint>
@@ -56,7 +55,7 @@ std::atomic<int64_t> shared_input_backwards{0};
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
-using pwm_shim::write_error;
+using pwm_shim::guarded;
 
 // Whether dW may be added into `grad` in place by one GEMM.
 bool accumulable(const at::Tensor& grad, const at::Tensor& weight, const at::Tensor& dy) {
@@ -76,24 +75,6 @@ at::Tensor zero_padded(const at::Tensor& t, int64_t dim, int64_t size) {
   out.narrow(dim, 0, t.size(dim)).copy_(t);
   out.narrow(dim, t.size(dim), size - t.size(dim)).zero_();
   return out;
-}
-
-// An A/B switch of the environment, read at each use as src/runtime/mod.rs's `env_switch`
-// reads them: unset gives `dflt`, "0" turns it off, anything else on.
-bool env_switch(const char* name, bool dflt) {
-  const char* v = std::getenv(name);
-  return v == nullptr ? dflt : std::strcmp(v, "0") != 0;
-}
-
-// The bias gradient of `dy2` [rows, out]: its column sums, by libtorch's reduction or, on CUDA
-// with PWM_BIAS_GRAD_GEMV=1, as cuBLAS's product with a vector of ones (both sum in fp32 and
-// round once). The training profile had the reductions of [6604, 2048] bf16 gradients at about
-// 1 TB/s, a third of the card's bandwidth; the switch measures whether the GEMV streams faster.
-at::Tensor bias_grad(const at::Tensor& dy2) {
-  if (dy2.is_cuda() && env_switch("PWM_BIAS_GRAD_GEMV", false)) {
-    return at::mv(dy2.t(), at::ones({dy2.size(0)}, dy2.options()));
-  }
-  return dy2.sum(0);
 }
 
 struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
@@ -152,7 +133,7 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
         dw = dy2.t().mm(x2);
       }
     }
-    if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = bias_grad(dy2);
+    if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = dy2.sum(0);
     return {dx, dw, db, at::Tensor()};
   }
 };
@@ -216,7 +197,7 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
           out[1 + i] = dy2.t().mm(x2);
         }
       }
-      if (ctx->needs_input_grad(1 + kLayers + i)) out[1 + kLayers + i] = bias_grad(dy2);
+      if (ctx->needs_input_grad(1 + kLayers + i)) out[1 + kLayers + i] = dy2.sum(0);
     }
     if (dx.defined()) out[0] = dx.view(x.sizes());
     shared_input_backwards.fetch_add(1, std::memory_order_relaxed);
@@ -233,36 +214,26 @@ extern "C" {
 // `out` is not a multiple of it (1: plain rows). On success `*out` is a new `at::Tensor*` the
 // caller owns. Returns 0, or -1 with a message in `err`.
 int pwm_linear_into_grad(void* x, void* weight, void* bias, int64_t out_align, void** out, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "linear_into_grad", [&] {
     const std::optional<at::Tensor> b =
         bias != nullptr ? std::optional<at::Tensor>(*static_cast<at::Tensor*>(bias)) : std::nullopt;
     at::Tensor y = LinearIntoGrad::apply(*static_cast<at::Tensor*>(x), *static_cast<at::Tensor*>(weight), b, out_align);
     *out = new at::Tensor(std::move(y));
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception in linear_into_grad");
-  }
-  return -1;
+  });
 }
 
 // q, k, v and fc1 of one block (SharedInputLinears): `x` and the four `weights` / `biases`
 // (`at::Tensor*` each) give four new `at::Tensor*` in `outs`, which the caller owns. Returns 0,
 // or -1 with a message in `err`.
 int pwm_shared_input_linears(void* x, void* const* weights, void* const* biases, void** outs, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "shared_input_linears", [&] {
     auto t = [](void* const* p, int i) -> const at::Tensor& { return *static_cast<at::Tensor*>(p[i]); };
     variable_list ys = SharedInputLinears::apply(*static_cast<at::Tensor*>(x), t(weights, 0), t(weights, 1), t(weights, 2),
                                                  t(weights, 3), t(biases, 0), t(biases, 1), t(biases, 2), t(biases, 3));
     for (int i = 0; i < SharedInputLinears::kLayers; ++i) outs[i] = new at::Tensor(std::move(ys[i]));
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception in shared_input_linears");
-  }
-  return -1;
+  });
 }
 
 // How many backward passes so far added dW into the weight's `.grad` in place.

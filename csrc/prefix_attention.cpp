@@ -33,7 +33,7 @@ namespace {
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
-using pwm_shim::write_error;
+using pwm_shim::guarded;
 
 void require(bool ok, const std::string& what) {
   if (!ok) throw std::invalid_argument(what);
@@ -228,7 +228,7 @@ extern "C" {
 // -1 with a message in `err`.
 int pwm_prefix_attention(void* q, void* k, void* v, void** groups, int64_t n_groups, double scale, void** out,
                          char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "prefix attention", [&] {
     std::vector<at::Tensor> spans;
     spans.reserve(size_t(n_groups));
     for (int64_t i = 0; i < n_groups; ++i) spans.push_back(*static_cast<at::Tensor*>(groups[i]));
@@ -236,12 +236,7 @@ int pwm_prefix_attention(void* q, void* k, void* v, void** groups, int64_t n_gro
                                           *static_cast<at::Tensor*>(v), std::move(spans), scale);
     *out = new at::Tensor(std::move(y));
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception in prefix attention");
-  }
-  return -1;
+  });
 }
 
 }  // extern "C"

@@ -24,6 +24,7 @@ namespace {
 namespace prof = torch::autograd::profiler;
 namespace impl = torch::profiler::impl;
 
+using pwm_shim::guarded;
 using pwm_shim::write_error;
 
 std::set<impl::ActivityType> activities(int with_cuda) {
@@ -45,7 +46,7 @@ typedef void (*pwm_profile_event_fn)(void* ctx, const char* name, int on_device,
 // Starts collecting: CPU operators, plus CUDA activity when `with_cuda` is non-zero. Returns 0,
 // or -1 with a message in `err` (e.g. a profiler already running).
 int pwm_profiler_start(int with_cuda, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "starting the profiler", [&] {
     // Input shapes on: the trace then says which tensors a kernel's operator had (how a copy
     // or cast is told from another); profiled steps are never the measured ones.
     impl::ProfilerConfig config(impl::ProfilerState::KINETO, /*report_input_shapes=*/true);
@@ -53,18 +54,13 @@ int pwm_profiler_start(int with_cuda, char* err, size_t err_len) {
     prof::prepareProfiler(config, acts);
     prof::enableProfiler(config, acts);
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception while starting the profiler");
-  }
-  return -1;
+  });
 }
 
 // Stops collecting, calls `on_event` once per event, and saves the Chrome trace to
 // `trace_path` unless it is null. Returns 0, or -1 with a message in `err`.
 int pwm_profiler_stop(const char* trace_path, pwm_profile_event_fn on_event, void* ctx, char* err, size_t err_len) {
-  try {
+  return guarded(err, err_len, "stopping the profiler", [&] {
     auto result = prof::disableProfiler();
     if (!result) {
       write_error(err, err_len, "the profiler returned no result (was it started?)");
@@ -78,12 +74,7 @@ int pwm_profiler_stop(const char* trace_path, pwm_profile_event_fn on_event, voi
       result->save(trace_path);
     }
     return 0;
-  } catch (const std::exception& e) {
-    write_error(err, err_len, e.what());
-  } catch (...) {
-    write_error(err, err_len, "unknown C++ exception while stopping the profiler");
-  }
-  return -1;
+  });
 }
 
 }  // extern "C"

@@ -1,8 +1,7 @@
 //! The training linear layer of csrc/linear_grad.cpp on a GPU, in bf16: an output width that is
 //! not a multiple of 8 (the LM head's vocabulary) padded to one inside, its forward and its
 //! backward (dx, dW accumulated into a preset `.grad`, db) against the fp32 composition and
-//! against the same layer with plain rows, and the bias gradient as a GEMV
-//! (`PWM_BIAS_GRAD_GEMV=1`). The CPU tests (src/runtime/linear_grad.rs) check the values exactly
+//! against the same layer with plain rows. The CPU tests (src/runtime/linear_grad.rs) check the values exactly
 //! in fp64; this one checks the padded GEMMs and their kernels on the card.
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
@@ -72,12 +71,5 @@ fn padded_output_rows_on_the_gpu_match_the_fp32_composition() {
             assert!(e < bound, "case {i}: {what} is {e:e} from the fp32 composition (bound {bound:e})");
         }
         assert_eq!(dw.device(), Device::Cuda(0));
-        // The bias gradient as cuBLAS's product with ones (PWM_BIAS_GRAD_GEMV=1): the same bound.
-        std::env::set_var("PWM_BIAS_GRAD_GEMV", "1");
-        let (_, _, _, gemv_db) = run(8, &x, &w, &b, &r, 0.5);
-        std::env::remove_var("PWM_BIAS_GRAD_GEMV");
-        let e = relative(&gemv_db, &db32);
-        eprintln!("case {i}: db as a GEMV {e:.2e} from fp32");
-        assert!(e < 1.6e-2, "case {i}: the GEMV's db is {e:e} from the fp32 composition");
     }
 }

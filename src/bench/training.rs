@@ -215,8 +215,6 @@ fn step_fields(ctx: &Ctx, stepper: &FlatStep, timing: &super::Timing, last_loss:
         "grad_into_slot": crate::runtime::linear_grad::enabled(),
         // ... and q, k, v, fc1 of a block as one node summing their input gradients in its GEMMs
         "shared_input_grad": crate::runtime::linear_grad::shared_input_enabled(),
-        // bias gradients as cuBLAS GEMVs with ones (PWM_BIAS_GRAD_GEMV=1) instead of reductions
-        "bias_grad_gemv": crate::runtime::linear_grad::enabled() && crate::runtime::env_switch("PWM_BIAS_GRAD_GEMV", false),
         // ... with the LM head's logits (and their gradient) in 16-byte aligned rows (PWM_ALIGN_ROWS)
         "aligned_rows": crate::runtime::linear_grad::enabled() && crate::runtime::linear_grad::aligns_rows(),
         "steps": ctx.steps,

@@ -29,8 +29,7 @@ use tch::{Device, Kind};
 /// `PWM_CUDA_GRAPHS`, `PWM_PACK_MLP`, `PWM_PACK_OUTPUT`, `PWM_DECODE_KERNEL`, `PWM_DECODE_MMA`,
 /// `PWM_DECODE_QKV`, `PWM_DECODE_GELU`, `PWM_RESIDUAL_NORM`, `PWM_GREEDY_HEAD`, `PWM_ROW_GEMV`,
 /// `PWM_GRAD_INTO_SLOT`, `PWM_SHARED_INPUT_GRAD`, `PWM_ALIGN_ROWS` and `PWM_PREFILL_SPANS` default
-/// to on, `PWM_DECODE_ONE_ROW`, `PWM_ROW_MMA` and `PWM_BIAS_GRAD_GEMV` (read by
-/// csrc/linear_grad.cpp) to off
+/// to on, `PWM_DECODE_ONE_ROW` and `PWM_ROW_MMA` to off
 /// (docs/ATTENTION.md).
 pub fn env_switch(name: &str, default: bool) -> bool {
     std::env::var(name).map_or(default, |v| v != "0")
