@@ -26,8 +26,10 @@
 // where the GEMM's extents and leading dimensions are multiples of 8; with 66 690 it fell back
 // to cutlass's `align2` kernels, which ran the head's GEMMs at about a third of the rate (the
 // round 23 and 24 profiles in benches/RESULTS.md). The copies (the weight once a forward, dy
-// once a backward) cost far less than that. Only ATen calls: builds against CPU and CUDA libtorch alike. Every
-// entry point catches all C++ exceptions and reports them as a message and status -1.
+// once a backward) cost far less than that.
+//
+// Only ATen calls: builds against CPU and CUDA libtorch alike. Every entry point catches all
+// C++ exceptions and reports them as a message and status -1.
 #include "shim_error.h"
 
 #include <torch/csrc/autograd/custom_function.h>
@@ -61,6 +63,17 @@ using pwm_shim::guarded;
 bool accumulable(const at::Tensor& grad, const at::Tensor& weight, const at::Tensor& dy) {
   return grad.defined() && grad.sizes() == weight.sizes() && grad.scalar_type() == dy.scalar_type() &&
          grad.device() == weight.device() && grad.is_contiguous() && !grad.is_sparse();
+}
+
+// dW = dy2ᵀ x2 of the parameter `param` ([rows, out] and [rows, in] operands): added into its
+// `.grad` in place where that can take it (an undefined result: nothing for autograd to add),
+// else returned for autograd to accumulate.
+at::Tensor weight_grad(const at::Tensor& param, const at::Tensor& dy2, const at::Tensor& x2) {
+  at::Tensor grad = param.grad();
+  if (!accumulable(grad, param, dy2)) return dy2.t().mm(x2);
+  grad.addmm_(dy2.t(), x2);
+  accumulated_in_place.fetch_add(1, std::memory_order_relaxed);
+  return at::Tensor();
 }
 
 // `n` rounded up to a multiple of `align` (`align` <= 1: `n`).
@@ -122,22 +135,11 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
     } else if (ctx->needs_input_grad(0)) {
       dx = dy2.mm(w).view(x.sizes());
     }
-    if (ctx->needs_input_grad(1)) {
-      const at::Tensor param = ctx->saved_data["weight"].toTensor();
-      at::Tensor grad = param.grad();
-      const at::Tensor x2 = x.reshape({-1, in});
-      if (accumulable(grad, param, dy)) {
-        grad.addmm_(dy2.t(), x2);
-        accumulated_in_place.fetch_add(1, std::memory_order_relaxed);
-      } else {
-        dw = dy2.t().mm(x2);
-      }
-    }
+    if (ctx->needs_input_grad(1)) dw = weight_grad(ctx->saved_data["weight"].toTensor(), dy2, x.reshape({-1, in}));
     if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = dy2.sum(0);
     return {dx, dw, db, at::Tensor()};
   }
 };
-
 
 // The four linear layers that read one input (a Phi block's q, k, v and fc1 all read the
 // normalised block input) as one autograd node. Their forwards are four plain GEMMs; the
@@ -187,16 +189,7 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
           dx = dy2.mm(w);
         }
       }
-      if (ctx->needs_input_grad(1 + i)) {
-        const at::Tensor param = ctx->saved_data["weight" + std::to_string(i)].toTensor();
-        at::Tensor grad = param.grad();
-        if (accumulable(grad, param, dy)) {
-          grad.addmm_(dy2.t(), x2);
-          accumulated_in_place.fetch_add(1, std::memory_order_relaxed);
-        } else {
-          out[1 + i] = dy2.t().mm(x2);
-        }
-      }
+      if (ctx->needs_input_grad(1 + i)) out[1 + i] = weight_grad(ctx->saved_data["weight" + std::to_string(i)].toTensor(), dy2, x2);
       if (ctx->needs_input_grad(1 + kLayers + i)) out[1 + kLayers + i] = dy2.sum(0);
     }
     if (dx.defined()) out[0] = dx.view(x.sizes());

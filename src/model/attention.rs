@@ -14,8 +14,9 @@
 //! softmax statistics in fp32 for bf16/fp16 inputs (the `fp32 softmax` of the spec). With a
 //! [`PrefixIndex`] (`model.attention = "prefix"` or `"bounded"`, a prefix-shaped batch, no
 //! cache or an empty one: a prefill) the same attention runs without the mask: causal flash
-//! plus the frame spans' lookahead, or the per-row key bounds (docs/ATTENTION.md). A fixed-shape decode step on CUDA can run the split-key kernel of
-//! [`decode_attention`] over the cache instead of the masked SDPA (steps of 2 rows or more).
+//! plus the frame spans' lookahead, or the per-row key bounds (docs/ATTENTION.md). A
+//! fixed-shape decode step on CUDA can run the split-key kernel of [`decode_attention`] over
+//! the cache instead of the masked SDPA (steps of 2 rows or more).
 //!
 //! Legend: B batch, L query tokens, K key tokens, D hidden, H heads, Dh head dim.
 
