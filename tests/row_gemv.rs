@@ -23,6 +23,12 @@ fn relative_error(got: &Tensor, x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -
     (f(got) - &want).abs().max().double_value(&[]) / want.abs().max().double_value(&[]).max(1e-12)
 }
 
+/// [`relative_error`] of `got` and, for comparison, of bf16 `linear` (cuBLAS) on the same inputs.
+fn errors_beside_cublas(got: &Tensor, x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> (f64, f64) {
+    let cublas = tch::no_grad(|| x.linear(w, bias));
+    (relative_error(got, x, w, bias), relative_error(&cublas, x, w, bias))
+}
+
 #[test]
 fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
     let _serial = serial();
@@ -41,8 +47,7 @@ fn the_kernel_matches_the_fp32_product_rounded_to_bf16() {
         let x = Tensor::randn([rows, 2 * k], bf).narrow(1, 0, k);
         let got = tch::no_grad(|| row_gemv::row_gemv(&x, &w, bias.as_ref())).unwrap();
         assert_eq!((got.size(), got.kind()), (vec![rows, n], Kind::BFloat16));
-        let rel = relative_error(&got, &x, &w, bias.as_ref());
-        let cublas = relative_error(&tch::no_grad(|| x.linear(&w, bias.as_ref())), &x, &w, bias.as_ref());
+        let (rel, cublas) = errors_beside_cublas(&got, &x, &w, bias.as_ref());
         eprintln!("case {i} (rows {rows}, n {n}, K {k}): {rel:.2e} from fp32 (bf16 linear: {cublas:.2e})");
         // One bf16 rounding of each output: at most half a step, 2^-9 of the largest, plus
         // the fp32 sums' order.
@@ -105,8 +110,7 @@ fn the_tensor_core_kernel_matches_the_fp32_product_rounded_to_bf16() {
         let runs: Vec<Tensor> = (0..3).map(|_| tch::no_grad(|| row_gemv::row_gemv(&x, &w, bias.as_ref())).unwrap()).collect();
         let got = &runs[0];
         assert_eq!((got.size(), got.kind()), (vec![rows, n], Kind::BFloat16));
-        let rel = relative_error(got, &x, &w, bias.as_ref());
-        let cublas = relative_error(&tch::no_grad(|| x.linear(&w, bias.as_ref())), &x, &w, bias.as_ref());
+        let (rel, cublas) = errors_beside_cublas(got, &x, &w, bias.as_ref());
         let repeat = runs.iter().map(|r| (r - got).abs().max().double_value(&[])).fold(0.0, f64::max);
         eprintln!("tensor cores, case {i} (rows {rows}, n {n}, K {k}): {rel:.2e} from fp32 (bf16 linear: {cublas:.2e}), repeats differ by {repeat}");
         if rel > 4e-3 || repeat != 0.0 {
