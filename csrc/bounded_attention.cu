@@ -189,6 +189,7 @@ struct BwdArgs {
   const float *lse2, *delta;
   float* dq_accum;
   bf16 *dk, *dv;
+  BhlStrides dks, dvs;
 };
 
 // The query side of one backward step: Q and dO rows and their statistics.
@@ -324,18 +325,72 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
     qt = next;
   }
   const float scale = a.s.scale;
+  bf16* dkp = a.dk + b * a.dks.b + h * a.dks.h;
+  bf16* dvp = a.dv + b * a.dvs.b + h * a.dvs.h;
 #pragma unroll
   for (int j = 0; j < kDn; ++j) {
     const int col = j * 8 + 2 * q;
     if (key_lo < L) {
-      *reinterpret_cast<uint32_t*>(a.dk + (bh * L + key_lo) * D + col) = pack_f(dk[j][0] * scale, dk[j][1] * scale);
-      *reinterpret_cast<uint32_t*>(a.dv + (bh * L + key_lo) * D + col) = pack_f(dv[j][0], dv[j][1]);
+      *reinterpret_cast<uint32_t*>(dkp + key_lo * a.dks.l + col) = pack_f(dk[j][0] * scale, dk[j][1] * scale);
+      *reinterpret_cast<uint32_t*>(dvp + key_lo * a.dvs.l + col) = pack_f(dv[j][0], dv[j][1]);
     }
     if (key_hi < L) {
-      *reinterpret_cast<uint32_t*>(a.dk + (bh * L + key_hi) * D + col) = pack_f(dk[j][2] * scale, dk[j][3] * scale);
-      *reinterpret_cast<uint32_t*>(a.dv + (bh * L + key_hi) * D + col) = pack_f(dv[j][2], dv[j][3]);
+      *reinterpret_cast<uint32_t*>(dkp + key_hi * a.dks.l + col) = pack_f(dk[j][2] * scale, dk[j][3] * scale);
+      *reinterpret_cast<uint32_t*>(dvp + key_hi * a.dvs.l + col) = pack_f(dv[j][2], dv[j][3]);
     }
   }
+}
+
+// The backward's prologue and epilogue, element-wise, kVecRowThreads threads a block.
+constexpr int kVecRowThreads = 256;
+
+struct PrepareArgs {
+  const bf16 *dout, *out;
+  BhlStrides dos, os;
+  float *delta, *dq_accum;
+  int heads, len;
+  uint32_t rows;  // B * H * L
+};
+
+// delta = rowsum(dO * O) and the row's dQ accumulator zeroed: D / 8 lanes a row, eight values
+// a lane in one 16-byte load of each operand, the row's sum over its lanes by shuffles. Rows past
+// the end compute on the last row (the shuffles need every lane) and store nothing.
+template <int D>
+__global__ void __launch_bounds__(kVecRowThreads) bounded_prepare_kernel(PrepareArgs a) {
+  constexpr int kLanes = D / 8, kRows = kVecRowThreads / kLanes;
+  const int c0 = (threadIdx.x % kLanes) * 8;
+  const uint32_t want = blockIdx.x * kRows + threadIdx.x / kLanes;
+  const bool valid = want < a.rows;
+  const uint32_t r = valid ? want : a.rows - 1;
+  const uint32_t bh = r / uint32_t(a.len), l = r - bh * uint32_t(a.len), b = bh / uint32_t(a.heads), h = bh - b * uint32_t(a.heads);
+  const uint4 dov = *reinterpret_cast<const uint4*>(a.dout + b * a.dos.b + h * a.dos.h + l * a.dos.l + c0);
+  const uint4 ov = *reinterpret_cast<const uint4*>(a.out + b * a.os.b + h * a.os.h + l * a.os.l + c0);
+  const __nv_bfloat162* dp = reinterpret_cast<const __nv_bfloat162*>(&dov);
+  const __nv_bfloat162* op = reinterpret_cast<const __nv_bfloat162*>(&ov);
+  float acc = 0.f;
+#pragma unroll
+  for (int i = 0; i < 4; ++i) {
+    const float2 d2 = __bfloat1622float2(dp[i]), o2 = __bfloat1622float2(op[i]);
+    acc = fmaf(d2.x, o2.x, acc);
+    acc = fmaf(d2.y, o2.y, acc);
+  }
+#pragma unroll
+  for (int o = kLanes / 2; o > 0; o /= 2) acc += __shfl_xor_sync(kFull, acc, o);
+  if (!valid) return;
+  if (c0 == 0) a.delta[r] = acc;
+  float4* dq = reinterpret_cast<float4*>(a.dq_accum + int64_t(r) * D + c0);
+  dq[0] = make_float4(0.f, 0.f, 0.f, 0.f);
+  dq[1] = make_float4(0.f, 0.f, 0.f, 0.f);
+}
+
+// dq = scale * dq_accum in bf16, eight values a thread.
+__global__ void __launch_bounds__(kVecRowThreads) bounded_finish_dq_kernel(const float4* __restrict__ acc, float scale,
+                                                                          uint4* __restrict__ dq, int64_t groups) {
+  const int64_t i = int64_t(blockIdx.x) * kVecRowThreads + threadIdx.x;
+  if (i >= groups) return;
+  const float4 lo = acc[2 * i], hi = acc[2 * i + 1];
+  dq[i] = make_uint4(pack_f(lo.x * scale, lo.y * scale), pack_f(lo.z * scale, lo.w * scale),
+                     pack_f(hi.x * scale, hi.y * scale), pack_f(hi.z * scale, hi.w * scale));
 }
 
 const char* launched() {
@@ -374,14 +429,44 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
   }
 }
 
+const char* bounded_attention_prepare(const BoundedShape& s, const void* dout, BhlStrides dos, const void* out,
+                                      BhlStrides os, float* delta, float* dq_accum, void* stream) {
+  const int64_t rows = int64_t(s.batch) * s.heads * s.len;
+  if (rows == 0) return nullptr;
+  if (rows >= (int64_t(1) << 31)) return "bounded attention: too many rows for one launch";
+  const PrepareArgs a{static_cast<const bf16*>(dout), static_cast<const bf16*>(out), dos, os, delta, dq_accum,
+                      s.heads, s.len, uint32_t(rows)};
+  auto st = static_cast<cudaStream_t>(stream);
+  auto run = [&](auto kernel, int lanes) {
+    const int64_t per_block = kVecRowThreads / lanes;
+    kernel<<<unsigned((rows + per_block - 1) / per_block), kVecRowThreads, 0, st>>>(a);
+    return launched();
+  };
+  switch (s.head_dim) {
+    case 32: return run(bounded_prepare_kernel<32>, 4);
+    case 64: return run(bounded_prepare_kernel<64>, 8);
+    default: return "bounded attention takes head dims 32 and 64";
+  }
+}
+
+const char* bounded_attention_finish_dq(const BoundedShape& s, const float* dq_accum, void* dq, void* stream) {
+  const int64_t groups = int64_t(s.batch) * s.heads * s.len * s.head_dim / 8;
+  if (groups == 0) return nullptr;
+  const int64_t blocks = (groups + kVecRowThreads - 1) / kVecRowThreads;
+  bounded_finish_dq_kernel<<<unsigned(blocks), kVecRowThreads, 0, static_cast<cudaStream_t>(stream)>>>(
+      reinterpret_cast<const float4*>(dq_accum), s.scale, static_cast<uint4*>(dq), groups);
+  return launched();
+}
+
 const char* bounded_attention_backward(const BoundedShape& s, const void* q, BhlStrides qs, const void* k,
                                        BhlStrides ks, const void* v, BhlStrides vs, const void* dout, BhlStrides dos,
                                        const int32_t* bounds, const int32_t* block_max, const float* lse2,
-                                       const float* delta, float* dq_accum, void* dk, void* dv, void* stream) {
+                                       const float* delta, float* dq_accum, void* dk, BhlStrides dks, void* dv,
+                                       BhlStrides dvs, void* stream) {
   if (s.batch == 0 || s.heads == 0 || s.len == 0) return nullptr;
   BwdArgs a{s, static_cast<const bf16*>(q), static_cast<const bf16*>(k), static_cast<const bf16*>(v),
             static_cast<const bf16*>(dout), qs, ks, vs, dos, bounds, block_max, lse2, delta, dq_accum,
-            static_cast<bf16*>(dk), static_cast<bf16*>(dv)};
+            static_cast<bf16*>(dk), static_cast<bf16*>(dv), dks, dvs};
   const dim3 grid((s.len + kTile - 1) / kTile, s.heads, s.batch);
   auto st = static_cast<cudaStream_t>(stream);
   switch (s.head_dim * 2 + (s.ldmatrix ? 1 : 0)) {

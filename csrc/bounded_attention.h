@@ -36,13 +36,23 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
                                       const void* v, BhlStrides vs, const int32_t* bounds, void* out, float* lse2,
                                       void* stream);
 
+// The backward's row statistic and dQ accumulator, in one pass over dO and O (both bf16
+// [B, H, L, Dh], the given strides, rows 16-byte aligned): delta = rowsum(dO * O) in fp32
+// ([B, H, L] contiguous), and dq_accum (fp32 [B, H, L, Dh] contiguous) zeroed.
+const char* bounded_attention_prepare(const BoundedShape& s, const void* dout, BhlStrides dos, const void* out,
+                                      BhlStrides os, float* delta, float* dq_accum, void* stream);
+
 // Backward. dout: bf16 [B, H, L, Dh] with strides dos; delta: fp32 [B, H, L] = rowsum(dO * O);
 // block_max: int32 [B, ceil(L / kBoundedBlock)], the largest bound of each row block;
 // dq_accum: fp32 [B, H, L, Dh] contiguous, zeroed (dS K is added into it, unscaled);
-// dk, dv: bf16 [B, H, L, Dh] contiguous (written).
+// dk, dv: bf16 [B, H, L, Dh] with strides dks, dvs (rows 4-byte aligned; written).
 const char* bounded_attention_backward(const BoundedShape& s, const void* q, BhlStrides qs, const void* k,
                                        BhlStrides ks, const void* v, BhlStrides vs, const void* dout, BhlStrides dos,
                                        const int32_t* bounds, const int32_t* block_max, const float* lse2,
-                                       const float* delta, float* dq_accum, void* dk, void* dv, void* stream);
+                                       const float* delta, float* dq_accum, void* dk, BhlStrides dks, void* dv,
+                                       BhlStrides dvs, void* stream);
+
+// dq = scale * dq_accum rounded to bf16 (both [B, H, L, Dh] contiguous, 16-byte aligned).
+const char* bounded_attention_finish_dq(const BoundedShape& s, const float* dq_accum, void* dq, void* stream);
 
 }  // namespace pwm_fused

@@ -16,5 +16,26 @@ template <> __device__ __forceinline__ float from_f<float>(float v) { return v; 
 template <> __device__ __forceinline__ __nv_bfloat16 from_f<__nv_bfloat16>(float v) { return __float2bfloat16(v); }
 template <> __device__ __forceinline__ __half from_f<__half>(float v) { return __float2half(v); }
 
+// Eight 16-bit values (bf16 or fp16) at a 16-byte aligned address, as fp32: one vector load.
+template <typename T>
+__device__ __forceinline__ void load8(const T* p, float (&v)[8]) {
+  static_assert(sizeof(T) == 2, "load8 takes 16-bit values");
+  const uint4 raw = *reinterpret_cast<const uint4*>(p);
+  const T* e = reinterpret_cast<const T*>(&raw);
+#pragma unroll
+  for (int i = 0; i < 8; ++i) v[i] = to_f(e[i]);
+}
+
+// Eight fp32 values rounded to a 16-bit dtype and stored at a 16-byte aligned address at once.
+template <typename T>
+__device__ __forceinline__ void store8(T* p, const float (&v)[8]) {
+  static_assert(sizeof(T) == 2, "store8 takes 16-bit values");
+  uint4 raw;
+  T* e = reinterpret_cast<T*>(&raw);
+#pragma unroll
+  for (int i = 0; i < 8; ++i) e[i] = from_f<T>(v[i]);
+  *reinterpret_cast<uint4*>(p) = raw;
+}
+
 }  // namespace
 }  // namespace pwm_fused

@@ -24,6 +24,7 @@
 #include <torch/csrc/autograd/custom_function.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -96,6 +97,23 @@ std::pair<at::Tensor, int64_t> qk_input(const at::Tensor& x) {
   return {c, c.size(2)};
 }
 
+// Whether the training qk kernels take their vector form where a call qualifies
+// (csrc/fused_qk_vec.cuh): on unless PWM_QK_VECTOR=0, the A/B switch of benches/RESULTS.md.
+bool vector_kernels() {
+  const char* v = std::getenv("PWM_QK_VECTOR");
+  return v == nullptr || std::strcmp(v, "0") != 0;
+}
+
+// Forward and backward passes that took the vector kernels (for the tests).
+std::atomic<int64_t> qk_vector_passes{0};
+
+// Whether this pass takes the vector kernels (counted).
+bool take_vector_path(int dtype, const pwm_fused::QkShape& s, std::initializer_list<const void*> pointers) {
+  const bool vector = vector_kernels() && pwm_fused::qk_vector_path(dtype, s, pointers);
+  if (vector) qk_vector_passes.fetch_add(1, std::memory_order_relaxed);
+  return vector;
+}
+
 struct QkNormRotary : public torch::autograd::Function<QkNormRotary> {
   static at::Tensor forward(AutogradContext* ctx, const at::Tensor& x_in, const at::Tensor& w, const at::Tensor& b,
                             const at::Tensor& cos_in, const at::Tensor& sin_in, double eps, int64_t heads,
@@ -110,6 +128,7 @@ struct QkNormRotary : public torch::autograd::Function<QkNormRotary> {
     at::Tensor out = at::empty({B, heads, L, s.head_dim}, x.options());
     at::Tensor mean = at::empty({s.rows}, x.options().dtype(at::kFloat));
     at::Tensor rstd = at::empty({s.rows}, x.options().dtype(at::kFloat));
+    s.vector = take_vector_path(dtype_code(x), s, {x.data_ptr(), wc.data_ptr(), bc.data_ptr(), cos.data_ptr(), sin.data_ptr(), out.data_ptr()});
     void* stream = c10::cuda::getCurrentCUDAStream(x.device().index()).stream();
     raise_if(pwm_fused::qk_norm_rotary_forward(dtype_code(x), s, x.data_ptr(), wc.data_ptr(), bc.data_ptr(),
                                                cos.data_ptr(), sin.data_ptr(), float(eps), out.data_ptr(),
@@ -135,18 +154,18 @@ struct QkNormRotary : public torch::autograd::Function<QkNormRotary> {
     const at::Tensor g = grads[0].defined() ? grads[0].to(x.scalar_type()).contiguous()
                                             : at::zeros({B, heads, L, s.head_dim}, x.options());
     const int device = x.device().index();
-    const int blocks = pwm_fused::qk_backward_blocks(s, device);
     at::Tensor dx = at::empty(x.sizes(), x.options());  // contiguous, as the kernel writes it
-    at::Tensor dw_part = at::empty({blocks, s.head_dim}, x.options().dtype(at::kFloat));
-    at::Tensor db_part = at::empty({blocks, s.head_dim}, x.options().dtype(at::kFloat));
+    s.vector = take_vector_path(dtype_code(x), s, {g.data_ptr(), x.data_ptr(), w.data_ptr(), cos.data_ptr(), sin.data_ptr(), dx.data_ptr()});
+    const int blocks = pwm_fused::qk_backward_blocks(s, device);
+    // The per-block partial sums (a workspace) and the parameter gradients the kernels form from them.
+    at::Tensor parts = at::empty({2, blocks, s.head_dim}, x.options().dtype(at::kFloat));
+    at::Tensor dw = at::empty({s.head_dim}, w.options()), db = at::empty({s.head_dim}, w.options());
     void* stream = c10::cuda::getCurrentCUDAStream(device).stream();
     raise_if(pwm_fused::qk_norm_rotary_backward(dtype_code(x), s, blocks, g.data_ptr(), x.data_ptr(), w.data_ptr(),
                                                 cos.data_ptr(), sin.data_ptr(), mean.data_ptr<float>(),
-                                                rstd.data_ptr<float>(), dx.data_ptr(), dw_part.data_ptr<float>(),
-                                                db_part.data_ptr<float>(), stream),
+                                                rstd.data_ptr<float>(), dx.data_ptr(), parts[0].data_ptr<float>(),
+                                                parts[1].data_ptr<float>(), dw.data_ptr(), db.data_ptr(), stream),
              "fused qk-norm rotary backward");
-    at::Tensor dw = dw_part.sum(0).to(w.scalar_type());
-    at::Tensor db = db_part.sum(0).to(w.scalar_type());
     // No gradient for cos, sin (angles of position ids) nor for the scalars.
     return {dx, dw, db, at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
   }
@@ -231,19 +250,48 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     const c10::cuda::CUDAGuard guard(q.device());
     if (!grads[0].defined()) return {at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
     const at::Tensor dout = attention_operand(grads[0].to(at::kBFloat16));
-    const at::Tensor delta = (dout.to(at::kFloat) * o.to(at::kFloat)).sum(-1).contiguous();
-    at::Tensor dq_accum = at::zeros(q.sizes(), q.options().dtype(at::kFloat));
-    at::Tensor dk = at::empty(q.sizes(), q.options()), dv = at::empty(q.sizes(), q.options());
     const pwm_fused::BoundedShape s = shape(q, scale);
     void* stream = c10::cuda::getCurrentCUDAStream(q.device().index()).stream();
+    const int64_t B = q.size(0), H = q.size(1), L = q.size(2), D = q.size(3);
+    const bool fused = fused_passes();
+    at::Tensor delta, dq_accum, dq;
+    if (fused) {
+      delta = at::empty({B, H, L}, q.options().dtype(at::kFloat));
+      dq_accum = at::empty(q.sizes(), q.options().dtype(at::kFloat));
+      raise_if(pwm_fused::bounded_attention_prepare(s, dout.data_ptr(), strides_of(dout), o.data_ptr(), strides_of(o),
+                                                    delta.data_ptr<float>(), dq_accum.data_ptr<float>(), stream),
+               "bounded attention backward's row statistics");
+    } else {
+      delta = (dout.to(at::kFloat) * o.to(at::kFloat)).sum(-1).contiguous();
+      dq_accum = at::zeros(q.sizes(), q.options().dtype(at::kFloat));
+    }
+    // dV in the [B, L, H, Dh] layout v came from (the heads of the q|k|v projection), so the
+    // view back to [B, L, H*Dh] costs no copy; dK in [B, H, L, Dh], as the qk backward reads it.
+    at::Tensor dk = at::empty(q.sizes(), q.options());
+    at::Tensor dv = fused ? at::empty({B, L, H, D}, q.options()).permute({0, 2, 1, 3}) : at::empty(q.sizes(), q.options());
     raise_if(pwm_fused::bounded_attention_backward(s, q.data_ptr(), strides_of(q), k.data_ptr(), strides_of(k),
                                                    v.data_ptr(), strides_of(v), dout.data_ptr(), strides_of(dout),
                                                    bounds.data_ptr<int32_t>(), block_max.data_ptr<int32_t>(),
                                                    lse2.data_ptr<float>(), delta.data_ptr<float>(),
-                                                   dq_accum.data_ptr<float>(), dk.data_ptr(), dv.data_ptr(), stream),
+                                                   dq_accum.data_ptr<float>(), dk.data_ptr(), strides_of(dk),
+                                                   dv.data_ptr(), strides_of(dv), stream),
              "bounded attention backward");
-    at::Tensor dq = dq_accum.mul(scale).to(at::kBFloat16);
+    if (fused) {
+      dq = at::empty(q.sizes(), q.options());
+      raise_if(pwm_fused::bounded_attention_finish_dq(s, dq_accum.data_ptr<float>(), dq.data_ptr(), stream),
+               "bounded attention backward's dQ");
+    } else {
+      dq = dq_accum.mul(scale).to(at::kBFloat16);
+    }
     return {dq, dk, dv, at::Tensor(), at::Tensor()};
+  }
+
+  // The backward's row statistics, dQ conversion and dV layout in pwm's own passes
+  // (bounded_attention_prepare / _finish_dq); PWM_BOUNDED_PREP=0 keeps libtorch's five
+  // element-wise ops and a contiguous dV (the A/B of benches/RESULTS.md).
+  static bool fused_passes() {
+    const char* v = std::getenv("PWM_BOUNDED_PREP");
+    return v == nullptr || std::strcmp(v, "0") != 0;
   }
 
   static pwm_fused::BoundedShape shape(const at::Tensor& q, double scale) {
@@ -263,6 +311,9 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
 }  // namespace
 
 extern "C" {
+
+// How many qk-norm rotary passes took the vector kernels so far.
+int64_t pwm_qk_vector_passes() { return qk_vector_passes.load(std::memory_order_relaxed); }
 
 // a + b + c with autograd (three `at::Tensor*` of one shape, dtype and CUDA device); on success
 // `*out` is a new `at::Tensor*` the caller owns. Returns 0, or -1 with a message in `err`.

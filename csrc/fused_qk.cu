@@ -18,6 +18,7 @@
 #include <cuda_runtime.h>
 
 #include "fused_convert.cuh"
+#include "fused_qk_vec.cuh"
 
 #include <algorithm>
 #include <atomic>
@@ -254,6 +255,31 @@ __global__ void __launch_bounds__(kWarps * kWarp) qk_backward_kernel(QkShape s, 
   }
 }
 
+// dweight and dbias from the backward's per-block partials ([blocks, Dh] each): one block,
+// column c of the two (2 Dh <= 512) summed by 512 / (2 Dh) threads over interleaved blocks,
+// then those sums in order: the same result at every launch.
+constexpr int kParamThreads = 512;
+template <typename T>
+__global__ void __launch_bounds__(kParamThreads) qk_param_grads_kernel(int blocks, int dh, const float* __restrict__ dw_part,
+    const float* __restrict__ db_part, T* __restrict__ dw, T* __restrict__ db) {
+  __shared__ float sums[kParamThreads];
+  const int cols = 2 * dh, slices = kParamThreads / cols;
+  const int col = threadIdx.x % cols, slice = threadIdx.x / cols;
+  float acc = 0.f;
+  if (slice < slices) {
+    const float* src = col < dh ? dw_part + col : db_part + (col - dh);
+#pragma unroll 8
+    for (int k = slice; k < blocks; k += slices) acc += src[int64_t(k) * dh];
+  }
+  sums[threadIdx.x] = acc;
+  __syncthreads();
+  if (threadIdx.x >= cols) return;
+  float total = 0.f;
+  for (int k = 0; k < slices; ++k) total += sums[k * cols + threadIdx.x];
+  if (col < dh) dw[col] = from_f<T>(total);
+  else db[col - dh] = from_f<T>(total);
+}
+
 const char* check(const QkShape& s) {
   if (s.head_dim < 1 || s.head_dim > kMaxHeadDim) return "the head dim must be within 1..=256";
   if (s.rotary_dim < 0 || s.rotary_dim > s.head_dim || s.rotary_dim % 2 != 0) return "the rotary dim must be even and at most the head dim";
@@ -267,7 +293,25 @@ const char* launched() {
   return e == cudaSuccess ? nullptr : cudaGetErrorString(e);
 }
 
-int64_t forward_blocks(const QkShape& s) { return (s.rows + kWarps - 1) / kWarps; }
+// Rows a block of the forward (and of the backward's first sweep) takes.
+int64_t rows_per_block(const QkShape& s) { return s.vector ? kVecThreads / (s.head_dim / 8) : kWarps; }
+
+int64_t forward_blocks(const QkShape& s) { return (s.rows + rows_per_block(s) - 1) / rows_per_block(s); }
+
+// Calls `f(std::integral_constant<int, N>{})` with the lanes a row N = Dh / 8 of the vector
+// kernels (Dh a power of two in 8..=256, as `qk_vector_path` requires).
+template <typename F>
+const char* vec_lanes(int head_dim, F f) {
+  switch (head_dim) {
+    case 8: return f(std::integral_constant<int, 1>{});
+    case 16: return f(std::integral_constant<int, 2>{});
+    case 32: return f(std::integral_constant<int, 4>{});
+    case 64: return f(std::integral_constant<int, 8>{});
+    case 128: return f(std::integral_constant<int, 16>{});
+    case 256: return f(std::integral_constant<int, 32>{});
+    default: return "the vector qk kernels take head dims 8, 16, 32, 64, 128 and 256";
+  }
+}
 
 // Calls `f(std::integral_constant<int, N>{})` with the values per lane N for the head dim.
 template <typename F>
@@ -281,6 +325,16 @@ const char* per_lane(int head_dim, F f) {
 template <typename T>
 const char* forward_as(const QkShape& s, const void* x, const void* w, const void* b, const void* cos, const void* sin,
                        float eps, void* out, float* mean, float* rstd, cudaStream_t st) {
+  if constexpr (sizeof(T) == 2) {
+    if (s.vector) {
+      return vec_lanes(s.head_dim, [&](auto n) {
+        qk_forward_vec_kernel<T, decltype(n)::value><<<unsigned(forward_blocks(s)), kVecThreads, 0, st>>>(s,
+            static_cast<const T*>(x), static_cast<const T*>(w), static_cast<const T*>(b), static_cast<const T*>(cos),
+            static_cast<const T*>(sin), eps, static_cast<T*>(out), mean, rstd);
+        return launched();
+      });
+    }
+  }
   const size_t shared = size_t(kWarps) * s.head_dim * sizeof(float);
   return per_lane(s.head_dim, [&](auto n) {
     qk_forward_kernel<T, decltype(n)::value><<<unsigned(forward_blocks(s)), kWarps * kWarp, shared, st>>>(s,
@@ -310,23 +364,51 @@ const char* qkv_decode_as(const QkShape& s, int64_t capacity, const void* qkv, c
 
 template <typename T>
 const char* backward_as(const QkShape& s, int blocks, const void* grad, const void* x, const void* w, const void* cos,
-                        const void* sin, const float* mean, const float* rstd, void* dx, float* dw, float* db,
-                        cudaStream_t st) {
-  const size_t shared = 2 * size_t(kWarps) * s.head_dim * sizeof(float);
-  return per_lane(s.head_dim, [&](auto n) {
-    qk_backward_kernel<T, decltype(n)::value><<<unsigned(blocks), kWarps * kWarp, shared, st>>>(s,
-        static_cast<const T*>(grad), static_cast<const T*>(x), static_cast<const T*>(w), static_cast<const T*>(cos),
-        static_cast<const T*>(sin), mean, rstd, static_cast<T*>(dx), dw, db);
-    return launched();
-  });
+                        const void* sin, const float* mean, const float* rstd, void* dx, float* dw_part, float* db_part,
+                        void* dw, void* db, cudaStream_t st) {
+  auto sweep = [&]() -> const char* {
+    if constexpr (sizeof(T) == 2) {
+      if (s.vector) {
+        return vec_lanes(s.head_dim, [&](auto n) {
+          qk_backward_vec_kernel<T, decltype(n)::value><<<unsigned(blocks), kVecThreads, 0, st>>>(s,
+              static_cast<const T*>(grad), static_cast<const T*>(x), static_cast<const T*>(w),
+              static_cast<const T*>(cos), static_cast<const T*>(sin), mean, rstd, static_cast<T*>(dx), dw_part, db_part);
+          return launched();
+        });
+      }
+    }
+    const size_t shared = 2 * size_t(kWarps) * s.head_dim * sizeof(float);
+    return per_lane(s.head_dim, [&](auto n) {
+      qk_backward_kernel<T, decltype(n)::value><<<unsigned(blocks), kWarps * kWarp, shared, st>>>(s,
+          static_cast<const T*>(grad), static_cast<const T*>(x), static_cast<const T*>(w), static_cast<const T*>(cos),
+          static_cast<const T*>(sin), mean, rstd, static_cast<T*>(dx), dw_part, db_part);
+      return launched();
+    });
+  };
+  if (const char* e = sweep()) return e;
+  qk_param_grads_kernel<T><<<1, kParamThreads, 0, st>>>(blocks, s.head_dim, dw_part, db_part, static_cast<T*>(dw),
+                                                         static_cast<T*>(db));
+  return launched();
 }
 
 }  // namespace
+
+bool qk_vector_path(int dtype, const QkShape& s, std::initializer_list<const void*> pointers) {
+  const int dh = s.head_dim;
+  const bool shape_ok = (dtype == 1 || dtype == 2) && dh >= 8 && dh <= kMaxHeadDim && (dh & (dh - 1)) == 0 &&
+                        s.rotary_dim % 16 == 0 && s.x_row_stride % 8 == 0 && s.rows < (int64_t(1) << 31);
+  if (!shape_ok) return false;
+  for (const void* p : pointers) {
+    if (reinterpret_cast<uintptr_t>(p) % 16 != 0) return false;
+  }
+  return true;
+}
 
 const char* qk_norm_rotary_forward(int dtype, const QkShape& s, const void* x, const void* weight, const void* bias,
                                    const void* cos, const void* sin, float eps, void* out, float* mean, float* rstd,
                                    void* stream) {
   if (const char* e = check(s)) return e;
+  if (s.vector && !qk_vector_path(dtype, s, {x, weight, bias, cos, sin, out})) return "the call does not qualify for the vector qk kernels";
   if (s.rows == 0) return nullptr;
   if (forward_blocks(s) > 0x7fffffff) return "too many rows for one launch";
   auto st = static_cast<cudaStream_t>(stream);
@@ -370,20 +452,24 @@ int qk_backward_blocks(const QkShape& s, int device) {
     if (device >= 0 && device < 64) sms[device].store(n, std::memory_order_relaxed);
   }
   const int64_t needed = forward_blocks(s);
-  const int64_t cap = int64_t(n) * 8;
+  // The vector kernel's 256-thread blocks are register-heavy (three resident an SM by its launch
+  // bounds): one wave of them. The one-warp-a-row kernel's blocks are lighter.
+  const int64_t cap = int64_t(n) * (s.vector ? kVecBackwardBlocksPerSm : 8);
   return int(needed < cap ? (needed > 0 ? needed : 1) : cap);
 }
 
 const char* qk_norm_rotary_backward(int dtype, const QkShape& s, int blocks, const void* grad, const void* x,
                                     const void* weight, const void* cos, const void* sin, const float* mean,
-                                    const float* rstd, void* dx, float* dweight_part, float* dbias_part, void* stream) {
+                                    const float* rstd, void* dx, float* dweight_part, float* dbias_part,
+                                    void* dweight, void* dbias, void* stream) {
   if (const char* e = check(s)) return e;
   if (blocks < 1) return "the backward needs at least one block";
+  if (s.vector && !qk_vector_path(dtype, s, {grad, x, weight, cos, sin, dx})) return "the call does not qualify for the vector qk kernels";
   auto st = static_cast<cudaStream_t>(stream);
   switch (dtype) {
-    case 0: return backward_as<float>(s, blocks, grad, x, weight, cos, sin, mean, rstd, dx, dweight_part, dbias_part, st);
-    case 1: return backward_as<__nv_bfloat16>(s, blocks, grad, x, weight, cos, sin, mean, rstd, dx, dweight_part, dbias_part, st);
-    case 2: return backward_as<__half>(s, blocks, grad, x, weight, cos, sin, mean, rstd, dx, dweight_part, dbias_part, st);
+    case 0: return backward_as<float>(s, blocks, grad, x, weight, cos, sin, mean, rstd, dx, dweight_part, dbias_part, dweight, dbias, st);
+    case 1: return backward_as<__nv_bfloat16>(s, blocks, grad, x, weight, cos, sin, mean, rstd, dx, dweight_part, dbias_part, dweight, dbias, st);
+    case 2: return backward_as<__half>(s, blocks, grad, x, weight, cos, sin, mean, rstd, dx, dweight_part, dbias_part, dweight, dbias, st);
     default: return "unsupported dtype (expected fp32, bf16 or fp16)";
   }
 }

@@ -13,6 +13,7 @@
 #pragma once
 
 #include <cstdint>
+#include <initializer_list>
 
 namespace pwm_fused {
 
@@ -27,7 +28,15 @@ struct QkShape {
   int rotary_dim; // R, even, <= Dh
   int64_t cos_batch_stride;
   int64_t x_row_stride;  // elements between x rows (b, l) and (b, l + 1), >= H*Dh
+  // The training kernels' vector form (8 values a lane in 16-byte accesses, Dh / 8 lanes a row)
+  // instead of one warp a row: set only where `qk_vector_path` holds for the call.
+  bool vector = false;
 };
+
+// Whether the vector kernels take this call: a 16-bit dtype (1 bf16, 2 fp16), Dh a power of two
+// in 8..=256, R a multiple of 16 (a row's rotation partner then sits R / 16 lanes away), x's
+// rows a multiple of 8 elements apart, fewer than 2^31 rows, and every pointer 16-byte aligned.
+bool qk_vector_path(int dtype, const QkShape& s, std::initializer_list<const void*> pointers);
 
 // out = rotary(LayerNorm(x)); mean and rstd: fp32 [rows], saved for the backward.
 const char* qk_norm_rotary_forward(int dtype, const QkShape& s, const void* x, const void* weight, const void* bias,
@@ -52,13 +61,17 @@ const char* qkv_decode(int dtype, const QkShape& s, int64_t capacity, const void
                        const int64_t* positions, float eps, void* q_out, void* k_cache, void* v_cache, const DecodeGelu& gelu,
                        void* stream);
 
-// The number of blocks `qk_norm_rotary_backward` uses (rows of its dweight/dbias partials).
+// The number of blocks `qk_norm_rotary_backward` uses (rows of its dweight/dbias partials): for
+// the vector kernels (`s.vector`) as many as are resident on the device at once.
 int qk_backward_blocks(const QkShape& s, int device);
 
-// dx ([B, L, H*Dh] like x), and fp32 partial sums of dweight and dbias, [blocks, Dh] each,
-// from the output gradient `grad` ([B, H, L, Dh]) and the saved mean and rstd.
+// dx ([B, L, H*Dh] like x) from the output gradient `grad` ([B, H, L, Dh]) and the saved mean
+// and rstd, and the LayerNorm's dweight and dbias ([Dh], x's dtype): each block writes fp32
+// partial sums into `dweight_part` / `dbias_part` ([blocks, Dh] each, a workspace), which a
+// second kernel sums in block order (deterministic, no atomics).
 const char* qk_norm_rotary_backward(int dtype, const QkShape& s, int blocks, const void* grad, const void* x,
                                     const void* weight, const void* cos, const void* sin, const float* mean,
-                                    const float* rstd, void* dx, float* dweight_part, float* dbias_part, void* stream);
+                                    const float* rstd, void* dx, float* dweight_part, float* dbias_part,
+                                    void* dweight, void* dbias, void* stream);
 
 }  // namespace pwm_fused

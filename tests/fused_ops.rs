@@ -20,14 +20,28 @@ use tch::{Device, Kind, Tensor};
 fn qk_norm_rotary_matches_the_composition_forward_and_backward() {
     let _serial = serial();
     let Some(device) = kernel_gpu() else { return };
+    // Both forms of the kernels: the vector one where a case qualifies (the default), then the
+    // one-warp-a-row kernels everywhere.
     let mut bad = Vec::new();
-    for c in accuracy_cases() {
-        let d = compare(&c, device).unwrap();
-        eprintln!("{c:?}: {d:?}");
-        if d.worst() > tolerance(c.kind) {
-            bad.push(format!("{c:?}: {d:?}"));
+    for vector in [true, false] {
+        std::env::set_var("PWM_QK_VECTOR", if vector { "1" } else { "0" });
+        let before = fused_ops::qk_vector_passes();
+        for c in accuracy_cases() {
+            let d = compare(&c, device).unwrap();
+            eprintln!("vector {vector} {c:?}: {d:?}");
+            if d.worst() > tolerance(c.kind) {
+                bad.push(format!("vector {vector} {c:?}: {d:?}"));
+            }
+        }
+        let passes = fused_ops::qk_vector_passes() - before;
+        // A forward and a backward for each bf16 case of a power-of-two head dim and R % 16 == 0.
+        let qualifying = accuracy_cases().iter().filter(|c| c.kind == Kind::BFloat16 && (c.head_dim as u64).is_power_of_two() && c.head_dim >= 8 && c.rotary_dim % 16 == 0).count() as i64;
+        let want = if vector { 2 * qualifying } else { 0 };
+        if passes != want {
+            bad.push(format!("vector {vector}: {passes} passes took the vector kernels, expected {want}"));
         }
     }
+    std::env::remove_var("PWM_QK_VECTOR");
     assert!(bad.is_empty(), "beyond tolerance:\n{}", bad.join("\n"));
 }
 
@@ -265,9 +279,11 @@ fn a_model_with_fused_kernels_matches_one_without() {
 fn adamw_run(device: Device, param_kind: Kind, grad_kind: Kind, sharded: bool, fused: bool) -> Vec<Tensor> {
     use pwm::optim::{AdamW, AdamWParams};
     tch::manual_seed(11);
-    let n = 10_000;
+    // Whole: the four-element kernel and its three-element tail. Sharded at an odd offset: the
+    // parameter copy is not vector-aligned, so the one-element kernel runs.
+    let n = 10_003;
     let params = (Tensor::randn([n], (Kind::Float, device)) * 0.5).to_kind(param_kind);
-    let shard = if sharded { 1_000..7_003 } else { 0..n };
+    let shard = if sharded { 1_001..7_003 } else { 0..n };
     let hp = AdamWParams { beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
     // Decay ends inside the shard, so both sides of the boundary are checked.
     let mut opt = AdamW::new(hp, &params, 4_321, shard.clone(), sharded);
@@ -295,6 +311,16 @@ fn the_fused_adamw_step_matches_the_composition() {
             // copies may differ by one unit of their dtype where the masters straddle a rounding edge.
             let tol = if *what == "parameters" && param_kind != Kind::Float { 1e-2 } else { 1e-5 };
             assert!(diff <= tol * scale, "{what}: {diff} > {tol} × {scale} ({param_kind:?}, sharded {sharded})");
+        }
+    }
+    // The four-element kernel computes each element as the one-element kernel does: bit-equal.
+    for param_kind in [Kind::Float, Kind::BFloat16] {
+        let vector = adamw_run(device, param_kind, param_kind, false, true);
+        std::env::set_var("PWM_ADAMW_VECTOR", "0");
+        let scalar = adamw_run(device, param_kind, param_kind, false, true);
+        std::env::remove_var("PWM_ADAMW_VECTOR");
+        for (what, (a, b)) in ["master", "exp_avg", "exp_avg_sq", "parameters"].iter().zip(vector.iter().zip(&scalar)) {
+            assert!(a.equal(b), "{param_kind:?} {what}: the four-element kernel differs from the one-element kernel");
         }
     }
 }

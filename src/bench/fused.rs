@@ -46,11 +46,24 @@ impl QkCase {
 }
 
 /// The accuracy cases: the tiny test heads (Dh 16, R 8), the paper's (Dh 64, R 32), the
-/// largest head dim, a head dim that is no multiple of 32 and no rotary at all, with shared and
+/// largest head dim, a head dim that is no multiple of 32 and no rotary at all, head dims the
+/// vector kernels take (8 to 256) and ones they leave to the one-warp-a-row kernels, with shared and
 /// per-sample angles, in fp32 and bf16, plus the paper shape in bf16; and x read in place as
 /// the k columns of a packed q|k|v projection (small, and a paper-size decode chunk).
 pub fn accuracy_cases() -> Vec<QkCase> {
-    let shapes = [(2, 7, 4, 16, 8, true), (1, 9, 2, 16, 8, false), (2, 33, 3, 64, 32, true), (3, 5, 2, 256, 64, false), (2, 6, 2, 40, 0, true), (1, 4, 1, 24, 24, false)];
+    // The first four take the bf16 kernels' vector form (csrc/fused_qk_vec.cuh) too: rotation
+    // partners 1, 2 and 4 lanes away, one lane and 32 lanes a row, no rotation.
+    let shapes = [
+        (2, 9, 4, 32, 16, true),
+        (2, 33, 3, 64, 32, true),
+        (3, 5, 2, 256, 64, false),
+        (2, 7, 2, 8, 0, true),
+        (1, 5, 3, 128, 0, false),
+        (2, 7, 4, 16, 8, true),
+        (1, 9, 2, 16, 8, false),
+        (2, 6, 2, 40, 0, true),
+        (1, 4, 1, 24, 24, false),
+    ];
     let mut cases = Vec::new();
     for kind in [Kind::Float, Kind::BFloat16] {
         for (batch, seq, heads, head_dim, rotary_dim, per_sample_angles) in shapes {

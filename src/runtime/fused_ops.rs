@@ -53,6 +53,7 @@ mod shim {
             err: *mut c_char,
             err_len: usize,
         ) -> c_int;
+        pub fn pwm_qk_vector_passes() -> i64;
         pub fn pwm_add3(a: *mut c_void, b: *mut c_void, c: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         #[allow(clippy::too_many_arguments)]
         pub fn pwm_add3_layer_norm(
@@ -119,6 +120,17 @@ pub fn qk_norm_rotary(x_BLD: &Tensor, weight: &Tensor, bias: &Tensor, cos: &Tens
         bail!("fused qk-norm rotary: no fused kernels for {:?} (compiled in: {})", x_BLD.device(), compiled());
     }
     call(x_BLD, weight, bias, cos, sin, eps, heads, rotary_dim)
+}
+
+/// How many passes of [`qk_norm_rotary`] (forwards and backwards) ran the kernels' vector form
+/// in this process (`csrc/fused_qk_vec.cuh`; `PWM_QK_VECTOR=0` turns it off): lets a test see
+/// that the paper's head shapes take it. 0 without the kernels.
+pub fn qk_vector_passes() -> i64 {
+    #[cfg(pwm_fused_kernels)]
+    // SAFETY: reads an atomic counter.
+    return unsafe { shim::pwm_qk_vector_passes() };
+    #[cfg(not(pwm_fused_kernels))]
+    0
 }
 
 /// Whether [`add3`] takes these summands: the device has the kernels, one shape and one
