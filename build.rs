@@ -23,7 +23,7 @@
 //! 7. compile the fused CUDA kernels `csrc/fused_qk.cu`, `csrc/fused_add.cu`, `csrc/fused_adamw.cu`,
 //!    `csrc/bounded_attention.cu`, `csrc/decode_attention.cu`, `csrc/greedy_head.cu`, `csrc/row_gemv.cu`, `csrc/row_mma.cu` with nvcc
 //!    (the venv's `nvidia-cuda-nvcc` package, or `$CUDA_HOME/bin/nvcc`) for sm_80 and sm_90
-//!    (+ PTX), and their autograd wrapper `csrc/fused_ops.cpp`, when libtorch is a CUDA build; link the CUDA runtime libtorch itself
+//!    (+ PTX), and their wrappers `csrc/fused_ops.cpp` (autograd) and `csrc/decode_ops.cpp` (inference), when libtorch is a CUDA build; link the CUDA runtime libtorch itself
 //!    loads and set `cfg(pwm_fused_kernels)`. Without nvcc, or with `PWM_NO_FUSED_KERNELS` set,
 //!    a warning, and the model runs the unfused composition of the same ops.
 //! 8. compile `csrc/prefix_attention.cpp` (attention for the PWM mask as two causal flash calls
@@ -65,7 +65,7 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_prefix_attention)");
     println!("cargo:rerun-if-changed=csrc/linear_grad.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_linear_grad)");
-    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_qk_vec.cuh", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/row_mma.cu", "csrc/mma_tiles.cuh", "csrc/fused_ops.cpp"] {
+    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_qk_vec.cuh", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/row_mma.cu", "csrc/mma_tiles.cuh", "csrc/column_sum.cu", "csrc/column_sum.h", "csrc/fused_ops.cpp", "csrc/decode_ops.cpp", "csrc/fused_shim.h"] {
         println!("cargo:rerun-if-changed={f}");
     }
     println!("cargo:rerun-if-env-changed=PWM_NO_FUSED_KERNELS");
@@ -100,6 +100,11 @@ fn main() {
 /// success it sets `cfg(<cfg>)`; a missing header or a failed compile is a warning ending in
 /// `fallback` (what pwm does without the shim), never a build error.
 fn compile_shim(lib_dir: &Path, name: &str, needs: &str, extra: &[PathBuf], cfg: &str, fallback: &str) -> bool {
+    compile_shim_sources(lib_dir, name, &[], needs, extra, cfg, fallback)
+}
+
+/// [`compile_shim`] of `csrc/<name>.cpp` and the files `csrc/<more>.cpp` into one archive.
+fn compile_shim_sources(lib_dir: &Path, name: &str, more: &[&str], needs: &str, extra: &[PathBuf], cfg: &str, fallback: &str) -> bool {
     let include = lib_dir.join("../include");
     if !include.join(needs).exists() {
         println!("cargo:warning={needs} not found under {}; {fallback}", include.display());
@@ -108,6 +113,9 @@ fn compile_shim(lib_dir: &Path, name: &str, needs: &str, extra: &[PathBuf], cfg:
     let abi = std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into());
     let mut build = cc::Build::new();
     build.cpp(true).std("c++17").file(format!("csrc/{name}.cpp")).include(&include).include(include.join("torch/csrc/api/include"));
+    for file in more {
+        build.file(format!("csrc/{file}.cpp"));
+    }
     for dir in extra {
         build.include(dir);
     }
@@ -256,7 +264,7 @@ fn compile_fused_kernels(lib_dir: &Path) {
         .arg(&cuda)
         .arg("-o")
         .arg(&archive)
-        .args(["csrc/fused_qk.cu", "csrc/fused_add.cu", "csrc/fused_adamw.cu", "csrc/bounded_attention.cu", "csrc/decode_attention.cu", "csrc/greedy_head.cu", "csrc/row_gemv.cu", "csrc/row_mma.cu"]);
+        .args(["csrc/fused_qk.cu", "csrc/fused_add.cu", "csrc/fused_adamw.cu", "csrc/bounded_attention.cu", "csrc/decode_attention.cu", "csrc/greedy_head.cu", "csrc/row_gemv.cu", "csrc/row_mma.cu", "csrc/column_sum.cu"]);
     // nvcc's host compiler is `g++` from PATH unless the build names another.
     if let Some(cxx) = std::env::var_os("CXX") {
         cmd.arg("-ccbin").arg(cxx);
@@ -274,7 +282,7 @@ fn compile_fused_kernels(lib_dir: &Path) {
             return;
         }
     }
-    if !compile_shim(lib_dir, "fused_ops", "torch/csrc/autograd/custom_function.h", &[cuda], "pwm_fused_kernels", fallback) {
+    if !compile_shim_sources(lib_dir, "fused_ops", &["decode_ops"], "torch/csrc/autograd/custom_function.h", &[cuda], "pwm_fused_kernels", fallback) {
         return;
     }
     // After the shim's archive, so the linker resolves the shim's calls into the kernels.

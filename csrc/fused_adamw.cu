@@ -28,16 +28,20 @@ bool adamw_vector_enabled() {
   return e == nullptr || std::strcmp(e, "0") != 0;
 }
 
-// One element's step, in the composition's order of operations (src/optim/adamw.rs).
+// One element's step, in the composition's order of operations (src/optim/adamw.rs). Every
+// rounding is spelled out (`__f*_rn`, never contracted by the compiler), so the one- and the
+// four-element kernels round alike wherever their code is scheduled; the products the
+// composition's own kernels fuse (lerp's, addcmul's) are the explicit FMAs.
 __device__ __forceinline__ void adamw_element(const AdamWScalars& s, int64_t i, float g_raw, float& p, float& m, float& v) {
-  const float g = g_raw * s.grad_scale;
-  if (i < s.decay_end) p *= s.decay_factor;
+  const float g = __fmul_rn(g_raw, s.grad_scale);
+  if (i < s.decay_end) p = __fmul_rn(p, s.decay_factor);
   // lerp(m, g, w) with libtorch's two branches (exact at both ends).
-  const float m0 = m, w = s.lerp_weight;
-  m = w < 0.5f ? m0 + w * (g - m0) : g - (g - m0) * (1.f - w);
-  v = v * s.beta2 + (g * s.one_minus_beta2) * g;
-  const float denom = sqrtf(v) * s.inv_bias_correction2 + s.eps;
-  p += (m * s.neg_step_size) / denom;
+  const float m0 = m, w = s.lerp_weight, diff = __fsub_rn(g, m0);
+  m = w < 0.5f ? __fmaf_rn(w, diff, m0) : __fmaf_rn(-diff, __fsub_rn(1.f, w), g);
+  // v β2 + (1 - β2) g², as mul_ then addcmul_.
+  v = __fmaf_rn(__fmul_rn(g, s.one_minus_beta2), g, __fmul_rn(v, s.beta2));
+  const float denom = __fadd_rn(__fmul_rn(__fsqrt_rn(v), s.inv_bias_correction2), s.eps);
+  p = __fadd_rn(p, __fdiv_rn(__fmul_rn(m, s.neg_step_size), denom));
 }
 
 template <typename G, typename P>

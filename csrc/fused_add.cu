@@ -26,12 +26,49 @@ __global__ void add3_kernel(int64_t n, const T* __restrict__ a, const T* __restr
   }
 }
 
+// The same sum eight 16-bit values a thread, in 16-byte loads and stores (the scalar kernel's
+// 2-byte accesses ran the paper's [4, 1651, 2048] sum at about 2 TB/s on an H100, round 28's
+// profile); n a multiple of 8 and every pointer 16-byte aligned. The same fp32 arithmetic, so
+// the same bits.
+template <typename T>
+__global__ void add3_vec8_kernel(int64_t groups, const T* __restrict__ a, const T* __restrict__ b,
+                                 const T* __restrict__ c, T* __restrict__ out) {
+  for (int64_t g = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; g < groups; g += int64_t(gridDim.x) * blockDim.x) {
+    float va[8], vb[8], vc[8];
+    load8(a + 8 * g, va);
+    load8(b + 8 * g, vb);
+    load8(c + 8 * g, vc);
+#pragma unroll
+    for (int i = 0; i < 8; ++i) va[i] = va[i] + vb[i] + vc[i];
+    store8(out + 8 * g, va);
+  }
+}
+
+template <typename T>
+bool vec8_aligned(int64_t n, const void* a, const void* b, const void* c, const void* out) {
+  if constexpr (sizeof(T) != 2) {
+    return false;
+  } else {
+    auto ok = [](const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; };
+    return n % 8 == 0 && ok(a) && ok(b) && ok(c) && ok(out);
+  }
+}
+
 template <typename T>
 const char* add3_as(int64_t n, const void* a, const void* b, const void* c, void* out, cudaStream_t st) {
   constexpr int kThreads = 256;
+  const bool vector = vec8_aligned<T>(n, a, b, c, out);
   // Grid-stride: enough blocks to fill any card, capped so the block count fits the launch.
-  const int64_t blocks = (n + kThreads - 1) / kThreads;
-  const unsigned grid = unsigned(blocks < 65536 ? blocks : 65536);
+  const int64_t blocks = ((vector ? n / 8 : n) + kThreads - 1) / kThreads;
+  const unsigned grid = unsigned(blocks < 1 ? 1 : (blocks < 65536 ? blocks : 65536));
+  if constexpr (sizeof(T) == 2) {
+    if (vector) {
+      add3_vec8_kernel<T><<<grid, kThreads, 0, st>>>(n / 8, static_cast<const T*>(a), static_cast<const T*>(b),
+                                                     static_cast<const T*>(c), static_cast<T*>(out));
+      const cudaError_t e = cudaGetLastError();
+      return e == cudaSuccess ? nullptr : cudaGetErrorString(e);
+    }
+  }
   add3_kernel<T><<<grid, kThreads, 0, st>>>(n, static_cast<const T*>(a), static_cast<const T*>(b),
                                             static_cast<const T*>(c), static_cast<T*>(out));
   const cudaError_t e = cudaGetLastError();

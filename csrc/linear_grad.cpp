@@ -12,6 +12,10 @@
 // queued; src/runtime/linear_grad.rs's tests pin that. Megatron-LM calls this
 // gradient-accumulation fusion.
 //
+// On CUDA the bias gradients' column sums run in pwm's kernel (csrc/column_sum.cu, handed over
+// as a function pointer since this file builds without CUDA) and are added into the bias's
+// `.grad` the same way.
+//
 // SharedInputLinears does the same for the four layers of a block that read one input (q, k, v
 // and fc1), and also sums their input gradients inside the GEMMs that form them.
 //
@@ -59,6 +63,15 @@ using torch::autograd::variable_list;
 
 using pwm_shim::guarded;
 
+// The GPU column sums of the bias gradients (csrc/column_sum.cu through csrc/fused_ops.cpp,
+// which builds only against CUDA libtorch: src/runtime/linear_grad.rs hands its entry point
+// over at first use). It writes Σ_rows dy2 into `into` (adding to its values when `accumulate`)
+// and returns false where it does not take the operands, which then go to libtorch's sum.
+using ColumnSum = bool (*)(const at::Tensor& dy2, const at::Tensor& into, bool accumulate);
+std::atomic<ColumnSum> column_sum{nullptr};
+// Bias gradients the column-sum kernel added into `.grad` in place (for the tests).
+std::atomic<int64_t> bias_sums_in_place{0};
+
 // Whether dW may be added into `grad` in place by one GEMM.
 bool accumulable(const at::Tensor& grad, const at::Tensor& weight, const at::Tensor& dy) {
   return grad.defined() && grad.sizes() == weight.sizes() && grad.scalar_type() == dy.scalar_type() &&
@@ -74,6 +87,26 @@ at::Tensor weight_grad(const at::Tensor& param, const at::Tensor& dy2, const at:
   grad.addmm_(dy2.t(), x2);
   accumulated_in_place.fetch_add(1, std::memory_order_relaxed);
   return at::Tensor();
+}
+
+// db = Σ_rows dy2 of the bias `param`: on the GPU through the column-sum kernel, added into its
+// `.grad` in place where that can take it (an undefined result, as for dW), else a new tensor;
+// libtorch's reduction where the kernel is not registered or does not take dy2.
+at::Tensor bias_grad(const at::Tensor& param, const at::Tensor& dy2) {
+  const ColumnSum sum = column_sum.load(std::memory_order_acquire);
+  if (sum != nullptr && dy2.is_cuda()) {
+    at::Tensor grad = param.grad();
+    if (accumulable(grad, param, dy2)) {
+      if (sum(dy2, grad, true)) {
+        bias_sums_in_place.fetch_add(1, std::memory_order_relaxed);
+        return at::Tensor();
+      }
+    } else {
+      at::Tensor db = at::empty({dy2.size(1)}, dy2.options());
+      if (sum(dy2, db, false)) return db;
+    }
+  }
+  return dy2.sum(0);
 }
 
 // `n` rounded up to a multiple of `align` (`align` <= 1: `n`).
@@ -101,6 +134,7 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
     // The parameter itself (not its saved copy) owns the `.grad` the backward adds into.
     ctx->saved_data["weight"] = weight;
     ctx->saved_data["has_bias"] = bias.has_value();
+    if (bias.has_value()) ctx->saved_data["bias"] = *bias;
     const int64_t out = weight.size(0), in = weight.size(1);
     const int64_t align = out % std::max<int64_t>(out_align, 1) == 0 ? 1 : out_align;
     ctx->saved_data["align"] = align;
@@ -136,7 +170,7 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
       dx = dy2.mm(w).view(x.sizes());
     }
     if (ctx->needs_input_grad(1)) dw = weight_grad(ctx->saved_data["weight"].toTensor(), dy2, x.reshape({-1, in}));
-    if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = dy2.sum(0);
+    if (ctx->saved_data["has_bias"].toBool() && ctx->needs_input_grad(2)) db = bias_grad(ctx->saved_data["bias"].toTensor(), dy2);
     return {dx, dw, db, at::Tensor()};
   }
 };
@@ -163,6 +197,7 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
       }
       ys.push_back(at::linear(x, w, b));
       ctx->saved_data["weight" + std::to_string(i)] = w;
+      ctx->saved_data["bias" + std::to_string(i)] = b;
     }
     ctx->save_for_backward({x, w0, w1, w2, w3});
     // An output no loss reads keeps an undefined gradient (no GEMMs over zeros for it).
@@ -190,7 +225,7 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
         }
       }
       if (ctx->needs_input_grad(1 + i)) out[1 + i] = weight_grad(ctx->saved_data["weight" + std::to_string(i)].toTensor(), dy2, x2);
-      if (ctx->needs_input_grad(1 + kLayers + i)) out[1 + kLayers + i] = dy2.sum(0);
+      if (ctx->needs_input_grad(1 + kLayers + i)) out[1 + kLayers + i] = bias_grad(ctx->saved_data["bias" + std::to_string(i)].toTensor(), dy2);
     }
     if (dx.defined()) out[0] = dx.view(x.sizes());
     shared_input_backwards.fetch_add(1, std::memory_order_relaxed);
@@ -231,6 +266,12 @@ int pwm_shared_input_linears(void* x, void* const* weights, void* const* biases,
 
 // How many backward passes so far added dW into the weight's `.grad` in place.
 int64_t pwm_linear_into_grad_count() { return accumulated_in_place.load(std::memory_order_relaxed); }
+
+// Hands over the GPU column sums of the bias gradients (a `ColumnSum`; null: libtorch's sum).
+void pwm_linear_grad_use_column_sum(void* f) { column_sum.store(reinterpret_cast<ColumnSum>(f), std::memory_order_release); }
+
+// How many bias gradients the column-sum kernel added into `.grad` in place so far.
+int64_t pwm_bias_sums_in_place() { return bias_sums_in_place.load(std::memory_order_relaxed); }
 
 // How many backward passes of the shared-input node so far.
 int64_t pwm_shared_input_backward_count() { return shared_input_backwards.load(std::memory_order_relaxed); }

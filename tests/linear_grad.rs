@@ -2,7 +2,8 @@
 //! not a multiple of 8 (the LM head's vocabulary) padded to one inside, its forward and its
 //! backward (dx, dW accumulated into a preset `.grad`, db) against the fp32 composition and
 //! against the same layer with plain rows. The CPU tests (src/runtime/linear_grad.rs) check the values exactly
-//! in fp64; this one checks the padded GEMMs and their kernels on the card.
+//! in fp64; this one checks the padded GEMMs and their kernels on the card, and the bias
+//! gradients' column-sum kernel.
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
@@ -71,5 +72,69 @@ fn padded_output_rows_on_the_gpu_match_the_fp32_composition() {
             assert!(e < bound, "case {i}: {what} is {e:e} from the fp32 composition (bound {bound:e})");
         }
         assert_eq!(dw.device(), Device::Cuda(0));
+    }
+}
+
+/// The bias gradients' column sums (csrc/column_sum.cu) on the card: added into a preset bias
+/// `.grad` in place (counted) or written fresh, for a linear layer and for the four layers of a
+/// shared-input node, against the fp32 sums; and libtorch's reduction with the kernel switched
+/// off (`PWM_BIAS_COLUMN_SUM=0`), which the counter must not see.
+#[test]
+fn bias_gradients_take_the_column_sum_kernel_and_match_the_fp32_sums() {
+    let _serial = serial();
+    let Some(device) = kernel_gpu() else { return };
+    if !linear_grad::compiled() {
+        eprintln!("skipped: this build has no linear_grad shim");
+        return;
+    }
+    let bf = (Kind::BFloat16, device);
+    let preset_grad = |b: &Tensor, value: f64| {
+        let flat = Tensor::full([b.numel() as i64 + 8], value, (Kind::BFloat16, device));
+        pwm::runtime::grad_hooks::set_grad(b, &flat.narrow(0, 8, b.numel() as i64)).unwrap();
+    };
+    // (rows, in, out, preset .grad, kernel on): the paper's widths, a few rows, the switch off.
+    let cases = [(1400, 256, 2048, Some(0.25), true), (333, 128, 8192, None, true), (5, 64, 64, Some(-1.0), true), (700, 64, 2048, Some(0.5), false)];
+    for (i, &(rows, k, n, preset, kernel)) in cases.iter().enumerate() {
+        tch::manual_seed(120 + i as i64);
+        let x = Tensor::randn([rows, k], bf).set_requires_grad(true);
+        let w = ((Tensor::randn([n, k], (Kind::Float, device)) * 0.05).to_kind(Kind::BFloat16)).set_requires_grad(true);
+        let b = Tensor::zeros([n], bf).set_requires_grad(true);
+        let r = Tensor::randn([rows, n], bf);
+        if let Some(v) = preset {
+            preset_grad(&b, v);
+        }
+        std::env::set_var("PWM_BIAS_COLUMN_SUM", if kernel { "1" } else { "0" });
+        let before = linear_grad::bias_sums_in_place();
+        let y = linear_grad::linear_with_row_alignment(&x, &w, Some(&b), 1).unwrap();
+        (&y * &r).sum(Kind::Float).backward();
+        let in_place = linear_grad::bias_sums_in_place() - before;
+        std::env::remove_var("PWM_BIAS_COLUMN_SUM");
+        let db32 = r.to_kind(Kind::Float).sum_dim_intlist(0, false, Kind::Float) + preset.unwrap_or(0.0);
+        let err = relative(&b.grad(), &db32);
+        eprintln!("case {i} ({rows} x {k} -> {n}, preset {preset:?}, kernel {kernel}): db {err:.2e} from fp32, {in_place} in place");
+        assert!(err < 1.6e-2, "case {i}: db is {err:e} from the fp32 sums");
+        let want = i64::from(kernel && preset.is_some());
+        assert_eq!(in_place, want, "case {i}: bias sums added in place");
+    }
+    // A shared-input node: q, k, v and fc1's four biases, each with a preset `.grad`.
+    tch::manual_seed(130);
+    let (rows, k, widths) = (600, 128, [128, 128, 128, 512]);
+    let x = Tensor::randn([rows, k], bf).set_requires_grad(true);
+    let layers: Vec<(Tensor, Tensor)> = widths
+        .iter()
+        .map(|&n| (((Tensor::randn([n, k], (Kind::Float, device)) * 0.05).to_kind(Kind::BFloat16)).set_requires_grad(true), Tensor::zeros([n], bf).set_requires_grad(true)))
+        .collect();
+    for (_, b) in &layers {
+        preset_grad(b, 0.125);
+    }
+    let before = linear_grad::bias_sums_in_place();
+    let ys = linear_grad::shared_input(&x, [0, 1, 2, 3].map(|j| (&layers[j].0, &layers[j].1))).unwrap();
+    let rs: Vec<Tensor> = widths.iter().map(|&n| Tensor::randn([rows, n], bf)).collect();
+    let loss = ys.iter().zip(&rs).map(|(y, r)| (y * r).sum(Kind::Float)).fold(Tensor::zeros([], (Kind::Float, device)), |a, l| a + l);
+    loss.backward();
+    assert_eq!(linear_grad::bias_sums_in_place() - before, 4, "the shared-input node's four bias sums in place");
+    for (j, ((_, b), r)) in layers.iter().zip(&rs).enumerate() {
+        let err = relative(&b.grad(), &(r.to_kind(Kind::Float).sum_dim_intlist(0, false, Kind::Float) + 0.125));
+        assert!(err < 1.6e-2, "shared-input layer {j}: db is {err:e} from the fp32 sums");
     }
 }

@@ -4,7 +4,13 @@
 #   benches/gpu/prepare.sh && <device run with carry [".device"]> bash benches/gpu/<script>.sh
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
-cargo build --release --no-default-features --bin pwm --example dist_selftest
+# The shims and kernels fall back to the unfused ops when they do not compile (a build
+# warning, not an error): a GPU run must not measure such a binary, so say so and stop.
+cargo build --release --no-default-features --bin pwm --example dist_selftest 2>&1 | tee /tmp/pwm-prepare-build.log
+if grep -E "did not compile|nvcc failed|not found .*; " /tmp/pwm-prepare-build.log; then
+  echo "a shim or the CUDA kernels did not build (above): not staging this binary" >&2
+  exit 1
+fi
 mkdir -p .device
 cp target/release/pwm .device/pwm
 # The NCCL self-test on one GPU (stream-ordering proofs), which round4.sh runs first.

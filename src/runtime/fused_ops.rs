@@ -54,6 +54,7 @@ mod shim {
             err_len: usize,
         ) -> c_int;
         pub fn pwm_qk_vector_passes() -> i64;
+        pub fn pwm_fused_column_sum() -> *mut c_void;
         pub fn pwm_add3(a: *mut c_void, b: *mut c_void, c: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         #[allow(clippy::too_many_arguments)]
         pub fn pwm_add3_layer_norm(
@@ -131,6 +132,16 @@ pub fn qk_vector_passes() -> i64 {
     return unsafe { shim::pwm_qk_vector_passes() };
     #[cfg(not(pwm_fused_kernels))]
     0
+}
+
+/// The entry point of the bias gradients' column-sum kernel (`csrc/column_sum.cu`), which
+/// [`super::linear_grad`] hands to its shim: null without the kernels.
+pub(crate) fn column_sum_entry() -> *mut std::ffi::c_void {
+    #[cfg(pwm_fused_kernels)]
+    // SAFETY: returns a function pointer; calls nothing.
+    return unsafe { shim::pwm_fused_column_sum() };
+    #[cfg(not(pwm_fused_kernels))]
+    std::ptr::null_mut()
 }
 
 /// Whether [`add3`] takes these summands: the device has the kernels, one shape and one

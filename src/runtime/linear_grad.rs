@@ -32,6 +32,8 @@ mod shim {
         pub fn pwm_shared_input_linears(x: *mut c_void, weights: *const *mut c_void, biases: *const *mut c_void, outs: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         pub fn pwm_linear_into_grad_count() -> i64;
         pub fn pwm_shared_input_backward_count() -> i64;
+        pub fn pwm_linear_grad_use_column_sum(f: *mut c_void);
+        pub fn pwm_bias_sums_in_place() -> i64;
     }
 }
 
@@ -54,6 +56,32 @@ pub fn accumulated_in_place() -> i64 {
     return unsafe { shim::pwm_linear_into_grad_count() };
     #[cfg(not(pwm_linear_grad))]
     0
+}
+
+/// How many bias gradients of this process the GPU column-sum kernel added into `.grad` in
+/// place (0 without the shim or the kernels).
+pub fn bias_sums_in_place() -> i64 {
+    #[cfg(pwm_linear_grad)]
+    // SAFETY: reads an atomic counter.
+    return unsafe { shim::pwm_bias_sums_in_place() };
+    #[cfg(not(pwm_linear_grad))]
+    0
+}
+
+/// Hands the shim the GPU column sums of the bias gradients (`csrc/column_sum.cu`), once: it
+/// builds without CUDA, so it cannot link them itself. `PWM_BIAS_COLUMN_SUM=0` makes the kernel
+/// decline every call (libtorch's reduction then), without a restart.
+#[cfg(pwm_linear_grad)]
+fn hand_over_column_sums() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let entry = super::fused_ops::column_sum_entry();
+        if !entry.is_null() {
+            // SAFETY: a function pointer of the type the shim expects (`ColumnSum`), valid for
+            // the life of the process.
+            unsafe { shim::pwm_linear_grad_use_column_sum(entry) };
+        }
+    });
 }
 
 /// Elements between the starts of two output rows that cuBLAS's fastest 16-bit kernels need:
@@ -107,6 +135,7 @@ pub fn linear_with_row_alignment(x: &Tensor, weight: &Tensor, bias: Option<&Tens
 #[cfg(pwm_linear_grad)]
 fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, align: i64) -> Result<Tensor> {
     use std::ffi::c_void;
+    hand_over_column_sums();
     let p = |t: &Tensor| t.as_ptr() as *mut c_void;
     let mut err = [0u8; 512];
     let mut out: *mut c_void = std::ptr::null_mut();
@@ -151,6 +180,7 @@ pub fn shared_input(x: &Tensor, layers: [(&Tensor, &Tensor); 4]) -> Result<[Tens
 fn shared_input_call(x: &Tensor, layers: [(&Tensor, &Tensor); 4]) -> Result<[Tensor; 4]> {
     use std::ffi::c_void;
     let p = |t: &Tensor| t.as_ptr() as *mut c_void;
+    hand_over_column_sums();
     let (weights, biases) = (layers.map(|(w, _)| p(w)), layers.map(|(_, b)| p(b)));
     let mut outs: [*mut c_void; 4] = [std::ptr::null_mut(); 4];
     let mut err = [0u8; 512];
