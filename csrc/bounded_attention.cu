@@ -2,11 +2,12 @@
 // which is the PWM mask (every row sees a prefix: up to its frame's end, or up to itself).
 // docs/ATTENTION.md has the method and the measurements.
 //
-// One tile of 64 query rows (forward) or 64 keys (backward) per CTA, 4 warps of 16 rows each,
-// tensor cores through `mma.sync.m16n8k16` (bf16 in, fp32 accumulate; sm_80 and sm_90 alike;
-// csrc/mma_tiles.cuh has the fragments). The forward walks the key tiles up to the largest bound
-// of its rows, with an online softmax in base 2; the tiles above every bound are never read, and
-// only the tiles that cross a bound are masked. The backward (FlashAttention-2's) walks, per key
+// One tile of 128 query rows (forward; 8 warps) or 64 keys (backward; 4 warps) per CTA, 16 rows
+// a warp, tensor cores through `mma.sync.m16n8k16` (bf16 in, fp32 accumulate; sm_80 and sm_90
+// alike; csrc/mma_tiles.cuh has the fragments). The forward walks the 64-key tiles up to the
+// largest bound of its rows, with an online softmax in base 2; the tiles above every bound are
+// never read, a warp skips those above all of its own rows', and only the tiles that cross one of
+// a warp's bounds are masked. The backward (FlashAttention-2's) walks, per key
 // tile, the query tiles whose largest bound reaches it, recomputes P from the saved log-sum-exp,
 // accumulates dK and dV in registers and adds dQ into an fp32 buffer with atomics. Both copy the
 // next tile in with cp.async while computing on the current one (double buffering).
@@ -15,6 +16,7 @@
 #include "mma_tiles.cuh"
 
 #include <climits>
+#include <type_traits>
 
 namespace pwm_fused {
 namespace {
@@ -27,11 +29,19 @@ constexpr unsigned kFull = 0xffffffffu;
 template <int D>
 using KTile = Tile<kTile, D>;
 
-// Starts the copy of rows row0 .. row0 + 63 of a [L, D] operand into `t` (zeros past `len`).
-template <int D>
-__device__ __forceinline__ void fetch(KTile<D>& t, const bf16* src, int64_t ld, int row0, int len, int tid) {
-  load_tile_async<kTile, D, kThreads>(t, src, ld, row0, min(kTile, len - row0), tid);
+// Starts the copy of rows row0 .. row0 + R - 1 of a [L, D] operand into `t` (zeros past `len`)
+// by the CTA's kN threads.
+template <int D, int R = kTile, int kN = kThreads>
+__device__ __forceinline__ void fetch(Tile<R, D>& t, const bf16* src, int64_t ld, int row0, int len, int tid) {
+  load_tile_async<R, D, kN>(t, src, ld, row0, min(R, len - row0), tid);
 }
+
+// The forward's CTA: kRows query rows (128 by default, 64 with PWM_BOUNDED_WIDE_FWD=0), warps of
+// 16 rows, against 64-key tiles. Each K and V tile copied in serves all the CTA's rows: on an
+// H100 the 64-row version was bound by the L2 traffic of those copies (64 % of its throughput
+// against 34 % of the tensor pipe; Nsight Compute, round 29).
+template <int kRows>
+constexpr int fwd_threads() { return kRows / 16 * 32; }
 
 struct FwdArgs {
   BoundedShape s;
@@ -42,48 +52,70 @@ struct FwdArgs {
   float* lse2;
 };
 
-template <int D, bool kLdsm>
-__global__ void __launch_bounds__(kThreads, 4) bounded_forward_kernel(FwdArgs a) {
+// Shared memory of the forward (dynamic: over the 48 KB of static shared memory at Dh 64): the
+// query tile, two K and V tiles (the current one and the next, in flight), the rows' bounds.
+template <int D, int kRows>
+struct FwdShared {
+  Tile<kRows, D> q;
+  KTile<D> k[2], v[2];
+  int bound[kRows];
+  int max_bound, min_bound;
+};
+
+// Two CTAs of 128 rows an SM, or four of 64 (registers capped at 128 either way).
+template <int D, bool kLdsm, int kRows>
+__global__ void __launch_bounds__(fwd_threads<kRows>(), 512 / fwd_threads<kRows>()) bounded_forward_kernel(FwdArgs a) {
+  constexpr int kFwdRows = kRows, kFwdThreads = fwd_threads<kRows>();
   constexpr int kN = kTile / 8;   // C tiles across the keys of a step
   constexpr int kDn = D / 8;      // C tiles across the head dim
   constexpr int kDk = D / 16;     // k-steps over the head dim
-  __shared__ __align__(16) KTile<D> sQ, sK[2], sV[2];
-  __shared__ int s_bound[kTile];
-  __shared__ int s_max, s_min;
+  extern __shared__ __align__(16) unsigned char smem[];
+  FwdShared<D, kRows>& sm = *reinterpret_cast<FwdShared<D, kRows>*>(smem);
+  KTile<D>* sK = sm.k;
+  KTile<D>* sV = sm.v;
   const int L = a.s.len;
   // The last query tiles see the most keys: launch them first.
-  const int row0 = (gridDim.x - 1 - blockIdx.x) * kTile;
+  const int row0 = (gridDim.x - 1 - blockIdx.x) * kFwdRows;
   const int h = blockIdx.y, b = blockIdx.z;
   const int tid = threadIdx.x, warp = tid / 32, lane = tid % 32, g = lane / 4, q = lane % 4;
-  const int rows = min(kTile, L - row0);
+  const int rows = min(kFwdRows, L - row0);
   const bf16* kp = a.k + b * a.ks.b + h * a.ks.h;
   const bf16* vp = a.v + b * a.vs.b + h * a.vs.h;
   // Key tile 0 is in every row's bound: its copy starts with Q's, before the bounds are known.
-  fetch<D>(sQ, a.q + b * a.qs.b + h * a.qs.h, a.qs.l, row0, L, tid);
-  fetch<D>(sK[0], kp, a.ks.l, 0, L, tid);
-  fetch<D>(sV[0], vp, a.vs.l, 0, L, tid);
+  fetch<D, kFwdRows, kFwdThreads>(sm.q, a.q + b * a.qs.b + h * a.qs.h, a.qs.l, row0, L, tid);
+  fetch<D, kTile, kFwdThreads>(sK[0], kp, a.ks.l, 0, L, tid);
+  fetch<D, kTile, kFwdThreads>(sV[0], vp, a.vs.l, 0, L, tid);
   async_commit();
   if (tid == 0) {
-    s_max = 1;
-    s_min = INT_MAX;
+    sm.max_bound = 1;
+    sm.min_bound = INT_MAX;
   }
   __syncthreads();
-  if (tid < kTile) {
+  if (tid < kFwdRows) {
     // Rows past the end see key 0 only; they are never written.
     int bound = 1;
     if (tid < rows) bound = min(max(a.bounds[int64_t(b) * L + row0 + tid], 1), L);
-    s_bound[tid] = bound;
-    atomicMax(&s_max, bound);
-    atomicMin(&s_min, bound);
+    sm.bound[tid] = bound;
+    atomicMax(&sm.max_bound, bound);
+    atomicMin(&sm.min_bound, bound);
   }
   async_wait_all();
   __syncthreads();
   const int m0 = warp * 16;
   uint32_t qf[kDk][4];
 #pragma unroll
-  for (int kk = 0; kk < kDk; ++kk) a_rows<kLdsm>(qf[kk], sQ, m0, kk * 16, lane);
-  const int bound_lo = s_bound[m0 + g], bound_hi = s_bound[m0 + g + 8];
-  const int key_tiles = (s_max + kTile - 1) / kTile, min_bound = s_min;
+  for (int kk = 0; kk < kDk; ++kk) a_rows<kLdsm>(qf[kk], sm.q, m0, kk * 16, lane);
+  const int bound_lo = sm.bound[m0 + g], bound_hi = sm.bound[m0 + g + 8];
+  const int key_tiles = (sm.max_bound + kTile - 1) / kTile;
+  // This warp's widest and narrowest bound (warp-uniform): it skips the key tiles past all of
+  // its rows (a 128-row tile's first warps end well before its last ones), and masks only the
+  // tiles that cross one of its rows' bounds.
+  int warp_max = max(bound_lo, bound_hi), warp_min = min(bound_lo, bound_hi);
+#pragma unroll
+  for (int o = 16; o > 0; o /= 2) {
+    warp_max = max(warp_max, __shfl_xor_sync(kFull, warp_max, o));
+    warp_min = min(warp_min, __shfl_xor_sync(kFull, warp_min, o));
+  }
   float o[kDn][4];
   zero<kDn>(o);
   float m_lo = -INFINITY, m_hi = -INFINITY, l_lo = 0.f, l_hi = 0.f;
@@ -92,67 +124,69 @@ __global__ void __launch_bounds__(kThreads, 4) bounded_forward_kernel(FwdArgs a)
     const int key0 = kt * kTile, cur = kt & 1;
     if (kt + 1 < key_tiles) {
       // The buffer the previous step read: every warp passed the barrier at that step's end.
-      fetch<D>(sK[cur ^ 1], kp, a.ks.l, key0 + kTile, L, tid);
-      fetch<D>(sV[cur ^ 1], vp, a.vs.l, key0 + kTile, L, tid);
+      fetch<D, kTile, kFwdThreads>(sK[cur ^ 1], kp, a.ks.l, key0 + kTile, L, tid);
+      fetch<D, kTile, kFwdThreads>(sV[cur ^ 1], vp, a.vs.l, key0 + kTile, L, tid);
       async_commit();
     }
     const KTile<D>& tK = sK[cur];
     const KTile<D>& tV = sV[cur];
-    // S = Q Kᵀ (this warp's 16 rows x the step's 64 keys).
-    float s[kN][4];
-    zero<kN>(s);
-    mma_abt<kLdsm, kTile, D>(s, [&](uint32_t a[4], int kk) { for (int i = 0; i < 4; ++i) a[i] = qf[kk][i]; }, tK, lane);
-    // Mask the keys past each row's bound, in the tiles that cross a bound only (CTA-uniform).
-    if (key0 + kTile > min_bound) {
+    if (key0 < warp_max) {
+      // S = Q Kᵀ (this warp's 16 rows x the step's 64 keys).
+      float s[kN][4];
+      zero<kN>(s);
+      mma_abt<kLdsm, kTile, D>(s, [&](uint32_t a[4], int kk) { for (int i = 0; i < 4; ++i) a[i] = qf[kk][i]; }, tK, lane);
+      // Mask the keys past each row's bound, in the tiles that cross a bound only (warp-uniform).
+      if (key0 + kTile > warp_min) {
 #pragma unroll
-      for (int j = 0; j < kN; ++j) {
+        for (int j = 0; j < kN; ++j) {
 #pragma unroll
-        for (int e = 0; e < 2; ++e) {
-          const int col = key0 + j * 8 + 2 * q + e;
-          if (col >= bound_lo) s[j][e] = -INFINITY;
-          if (col >= bound_hi) s[j][2 + e] = -INFINITY;
+          for (int e = 0; e < 2; ++e) {
+            const int col = key0 + j * 8 + 2 * q + e;
+            if (col >= bound_lo) s[j][e] = -INFINITY;
+            if (col >= bound_hi) s[j][2 + e] = -INFINITY;
+          }
         }
       }
-    }
-    // The running maxima stay in raw score units; the scale to base 2 rides on the exponent's
-    // multiply-add (one FFMA an element instead of a multiply and a subtraction).
-    float mx_lo = m_lo, mx_hi = m_hi;
+      // The running maxima stay in raw score units; the scale to base 2 rides on the exponent's
+      // multiply-add (one FFMA an element instead of a multiply and a subtraction).
+      float mx_lo = m_lo, mx_hi = m_hi;
 #pragma unroll
-    for (int j = 0; j < kN; ++j) {
-      mx_lo = fmaxf(mx_lo, fmaxf(s[j][0], s[j][1]));
-      mx_hi = fmaxf(mx_hi, fmaxf(s[j][2], s[j][3]));
-    }
-    // The four threads of a row group hold its 64 scores.
-    mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 1));
-    mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 2));
-    mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 1));
-    mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 2));
-    // Key 0 is in every row's bound, so the maxima are finite from the first tile on (and the
-    // first alpha is exp2(-inf) = 0).
-    const float alpha_lo = exp2_fast((m_lo - mx_lo) * sl2), alpha_hi = exp2_fast((m_hi - mx_hi) * sl2);
-    m_lo = mx_lo;
-    m_hi = mx_hi;
-    const float ms_lo = m_lo * sl2, ms_hi = m_hi * sl2;
-    l_lo *= alpha_lo;
-    l_hi *= alpha_hi;
+      for (int j = 0; j < kN; ++j) {
+        mx_lo = fmaxf(mx_lo, fmaxf(s[j][0], s[j][1]));
+        mx_hi = fmaxf(mx_hi, fmaxf(s[j][2], s[j][3]));
+      }
+      // The four threads of a row group hold its 64 scores.
+      mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 1));
+      mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 2));
+      mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 1));
+      mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 2));
+      // Key 0 is in every row's bound, so the maxima are finite from the first tile on (and the
+      // first alpha is exp2(-inf) = 0).
+      const float alpha_lo = exp2_fast((m_lo - mx_lo) * sl2), alpha_hi = exp2_fast((m_hi - mx_hi) * sl2);
+      m_lo = mx_lo;
+      m_hi = mx_hi;
+      const float ms_lo = m_lo * sl2, ms_hi = m_hi * sl2;
+      l_lo *= alpha_lo;
+      l_hi *= alpha_hi;
 #pragma unroll
-    for (int j = 0; j < kDn; ++j) {
-      o[j][0] *= alpha_lo;
-      o[j][1] *= alpha_lo;
-      o[j][2] *= alpha_hi;
-      o[j][3] *= alpha_hi;
-    }
+      for (int j = 0; j < kDn; ++j) {
+        o[j][0] *= alpha_lo;
+        o[j][1] *= alpha_lo;
+        o[j][2] *= alpha_hi;
+        o[j][3] *= alpha_hi;
+      }
 #pragma unroll
-    for (int j = 0; j < kN; ++j) {
-      s[j][0] = exp2_fast(fmaf(s[j][0], sl2, -ms_lo));
-      s[j][1] = exp2_fast(fmaf(s[j][1], sl2, -ms_lo));
-      s[j][2] = exp2_fast(fmaf(s[j][2], sl2, -ms_hi));
-      s[j][3] = exp2_fast(fmaf(s[j][3], sl2, -ms_hi));
-      l_lo += s[j][0] + s[j][1];
-      l_hi += s[j][2] + s[j][3];
+      for (int j = 0; j < kN; ++j) {
+        s[j][0] = exp2_fast(fmaf(s[j][0], sl2, -ms_lo));
+        s[j][1] = exp2_fast(fmaf(s[j][1], sl2, -ms_lo));
+        s[j][2] = exp2_fast(fmaf(s[j][2], sl2, -ms_hi));
+        s[j][3] = exp2_fast(fmaf(s[j][3], sl2, -ms_hi));
+        l_lo += s[j][0] + s[j][1];
+        l_hi += s[j][2] + s[j][3];
+      }
+      // O += P V over the step's 64 keys, 16 at a time.
+      mma_ab<kLdsm, D, kTile>(o, [&](uint32_t p[4], int kk) { c_to_a(p, s[2 * kk], s[2 * kk + 1]); }, tV, lane);
     }
-    // O += P V over the step's 64 keys, 16 at a time.
-    mma_ab<kLdsm, D, kTile>(o, [&](uint32_t p[4], int kk) { c_to_a(p, s[2 * kk], s[2 * kk + 1]); }, tV, lane);
     // The next tile has landed, and no warp reads this one any more.
     async_wait_all();
     __syncthreads();
@@ -231,6 +265,29 @@ __device__ __forceinline__ void fetch_step(QueryStep<D>& st, const BwdArgs& a, i
     copy4_async(&st.bound[tid], a.bounds + int64_t(b) * L + r, valid);
   }
   async_commit();
+}
+
+// dq[r_lo][col, col + 1] += c[0], c[1] and dq[r_hi][col, col + 1] += c[2], c[3] (an mma C
+// fragment; rows past `len` skipped). With `vec4` on sm_90, the lanes of a row group pair up
+// (q = 2m, 2m + 1) and trade halves first, so that each adds four consecutive columns of one row
+// with one 16-byte vector atomic: half the L2 requests of two 8-byte ones (the L2 ran at 78 % of
+// its throughput in this kernel, Nsight Compute, round 29). Otherwise atomic_add2's 8-byte
+// atomics (scalar ones before sm_90); PWM_BOUNDED_DQ_VEC4=0 asks for those, for the A/B.
+template <int D>
+__device__ __forceinline__ void add_dq(float* dqp, int r_lo, int r_hi, int col, int len, const float c[4], int q, bool vec4) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  if (vec4) {
+    const bool even = (q & 1) == 0;
+    const float give0 = even ? c[2] : c[0], give1 = even ? c[3] : c[1];
+    const float got0 = __shfl_xor_sync(kFull, give0, 1), got1 = __shfl_xor_sync(kFull, give1, 1);
+    const int row = even ? r_lo : r_hi, col0 = even ? col : col - 2;
+    const float4 v = even ? make_float4(c[0], c[1], got0, got1) : make_float4(got0, got1, c[2], c[3]);
+    if (row < len) atomicAdd(reinterpret_cast<float4*>(dqp + int64_t(row) * D + col0), v);
+    return;
+  }
+#endif
+  if (r_lo < len) atomic_add2(dqp + int64_t(r_lo) * D + col, c[0], c[1]);
+  if (r_hi < len) atomic_add2(dqp + int64_t(r_hi) * D + col, c[2], c[3]);
 }
 
 // Three CTAs an SM at Dh 64 (registers capped at 168): 12 warps to hide each other's latency.
@@ -314,11 +371,7 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
     mma_ab<kLdsm, D, kTile>(dq, [&](uint32_t p[4], int kk) { a_cols<kLdsm>(p, sm.ds, m0, kk * 16, lane); }, sm.k, lane);
     const int r_lo = row0 + m0 + g, r_hi = r_lo + 8;
 #pragma unroll
-    for (int j = 0; j < kDn; ++j) {
-      const int col = j * 8 + 2 * q;
-      if (r_lo < L) atomic_add2(dqp + int64_t(r_lo) * D + col, dq[j][0], dq[j][1]);
-      if (r_hi < L) atomic_add2(dqp + int64_t(r_hi) * D + col, dq[j][2], dq[j][3]);
-    }
+    for (int j = 0; j < kDn; ++j) add_dq<D>(dqp, r_lo, r_hi, j * 8 + 2 * q, L, dq[j], q, a.s.vec4_dq);
     // The next step's copies have landed, and no warp reads this step's buffers or dSᵀ any more.
     async_wait_all();
     __syncthreads();
@@ -402,11 +455,11 @@ const char* launched() {
 // carve-out (the kernels run several CTAs an SM on shared memory) and, over 48 KB, opting in
 // (per device: cheap enough to repeat at every launch).
 template <class Args>
-const char* launch(void (*kernel)(Args), dim3 grid, int bytes, cudaStream_t stream, const Args& a) {
+const char* launch(void (*kernel)(Args), dim3 grid, int threads, int bytes, cudaStream_t stream, const Args& a) {
   cudaError_t e = cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout, cudaSharedmemCarveoutMaxShared);
   if (e == cudaSuccess && bytes > 0) e = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes);
   if (e != cudaSuccess) return cudaGetErrorString(e);
-  kernel<<<grid, kThreads, bytes, stream>>>(a);
+  kernel<<<grid, threads, bytes, stream>>>(a);
   return launched();
 }
 
@@ -418,13 +471,23 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
   if (s.batch == 0 || s.heads == 0 || s.len == 0) return nullptr;
   FwdArgs a{s, static_cast<const bf16*>(q), static_cast<const bf16*>(k), static_cast<const bf16*>(v), qs, ks, vs,
             bounds, static_cast<bf16*>(out), lse2};
-  const dim3 grid((s.len + kTile - 1) / kTile, s.heads, s.batch);
   auto st = static_cast<cudaStream_t>(stream);
-  switch (s.head_dim * 2 + (s.ldmatrix ? 1 : 0)) {
-    case 64: return launch(bounded_forward_kernel<32, false>, grid, 0, st, a);
-    case 65: return launch(bounded_forward_kernel<32, true>, grid, 0, st, a);
-    case 128: return launch(bounded_forward_kernel<64, false>, grid, 0, st, a);
-    case 129: return launch(bounded_forward_kernel<64, true>, grid, 0, st, a);
+  auto run = [&](auto kernel, auto rows) {
+    constexpr int kRows = decltype(rows)::value;
+    const dim3 grid((s.len + kRows - 1) / kRows, s.heads, s.batch);
+    return launch(kernel, grid, fwd_threads<kRows>(), int(s.head_dim == 32 ? sizeof(FwdShared<32, kRows>) : sizeof(FwdShared<64, kRows>)), st, a);
+  };
+  using Wide = std::integral_constant<int, 2 * kTile>;
+  using Narrow = std::integral_constant<int, kTile>;
+  switch (s.head_dim * 4 + (s.ldmatrix ? 2 : 0) + (s.wide_forward ? 1 : 0)) {
+    case 128: return run(bounded_forward_kernel<32, false, kTile>, Narrow{});
+    case 129: return run(bounded_forward_kernel<32, false, 2 * kTile>, Wide{});
+    case 130: return run(bounded_forward_kernel<32, true, kTile>, Narrow{});
+    case 131: return run(bounded_forward_kernel<32, true, 2 * kTile>, Wide{});
+    case 256: return run(bounded_forward_kernel<64, false, kTile>, Narrow{});
+    case 257: return run(bounded_forward_kernel<64, false, 2 * kTile>, Wide{});
+    case 258: return run(bounded_forward_kernel<64, true, kTile>, Narrow{});
+    case 259: return run(bounded_forward_kernel<64, true, 2 * kTile>, Wide{});
     default: return "bounded attention takes head dims 32 and 64";
   }
 }
@@ -470,10 +533,10 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
   const dim3 grid((s.len + kTile - 1) / kTile, s.heads, s.batch);
   auto st = static_cast<cudaStream_t>(stream);
   switch (s.head_dim * 2 + (s.ldmatrix ? 1 : 0)) {
-    case 64: return launch(bounded_backward_kernel<32, false>, grid, sizeof(BwdShared<32>), st, a);
-    case 65: return launch(bounded_backward_kernel<32, true>, grid, sizeof(BwdShared<32>), st, a);
-    case 128: return launch(bounded_backward_kernel<64, false>, grid, sizeof(BwdShared<64>), st, a);
-    case 129: return launch(bounded_backward_kernel<64, true>, grid, sizeof(BwdShared<64>), st, a);
+    case 64: return launch(bounded_backward_kernel<32, false>, grid, kThreads, sizeof(BwdShared<32>), st, a);
+    case 65: return launch(bounded_backward_kernel<32, true>, grid, kThreads, sizeof(BwdShared<32>), st, a);
+    case 128: return launch(bounded_backward_kernel<64, false>, grid, kThreads, sizeof(BwdShared<64>), st, a);
+    case 129: return launch(bounded_backward_kernel<64, true>, grid, kThreads, sizeof(BwdShared<64>), st, a);
     default: return "bounded attention takes head dims 32 and 64";
   }
 }

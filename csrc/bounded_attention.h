@@ -26,6 +26,10 @@ struct BoundedShape {
   // Transposed operands through `ldmatrix.trans` (else 16-bit shared loads): the same values,
   // kept switchable (PWM_BOUNDED_LDMATRIX=0) for the A/B of benches/RESULTS.md.
   bool ldmatrix;
+  // The forward in 128-row CTAs (else 64) and dQ added in 16-byte vector atomics on sm_90 (else
+  // 8-byte ones): PWM_BOUNDED_WIDE_FWD=0 and PWM_BOUNDED_DQ_VEC4=0 turn them off for the A/B.
+  bool wide_forward = true;
+  bool vec4_dq = true;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

@@ -240,8 +240,13 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.head_dim = int(q.size(3));
     s.scale = float(scale);
     s.scale_log2 = float(scale * 1.4426950408889634);
-    const char* ldsm = std::getenv("PWM_BOUNDED_LDMATRIX");
-    s.ldmatrix = ldsm == nullptr || std::strcmp(ldsm, "0") != 0;
+    auto on = [](const char* name) {
+      const char* v = std::getenv(name);
+      return v == nullptr || std::strcmp(v, "0") != 0;
+    };
+    s.ldmatrix = on("PWM_BOUNDED_LDMATRIX");
+    s.wide_forward = on("PWM_BOUNDED_WIDE_FWD");
+    s.vec4_dq = on("PWM_BOUNDED_DQ_VEC4");
     return s;
   }
 };

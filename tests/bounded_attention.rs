@@ -48,17 +48,21 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     let e = spec(&[('s', 130)]);
     let cases: [(&[&AttnSpec], i64); 4] = [(&[&a, &b], 3), (&[&c], 2), (&[&d], 1), (&[&e], 1)];
     let mut bad = Vec::new();
-    // Both ways of loading the transposed operands (ldmatrix.trans and 16-bit loads), and the
+    // Both ways of loading the transposed operands (ldmatrix.trans and 16-bit loads); the
     // backward's row statistics, dQ conversion and dV layout in pwm's passes (the default) and
-    // in libtorch's ops (PWM_BOUNDED_PREP=0).
-    for (ldmatrix, prep) in [("1", "1"), ("0", "1"), ("1", "0")] {
+    // in libtorch's ops (PWM_BOUNDED_PREP=0); the forward in 128-row CTAs (the default) and in
+    // 64-row ones; dQ in 16-byte atomics (the default on sm_90) and in 8-byte ones.
+    let modes = [("1", "1", "1", "1"), ("0", "1", "1", "1"), ("1", "0", "0", "0")];
+    for (ldmatrix, prep, wide, vec4) in modes {
         std::env::set_var("PWM_BOUNDED_LDMATRIX", ldmatrix);
         std::env::set_var("PWM_BOUNDED_PREP", prep);
+        std::env::set_var("PWM_BOUNDED_WIDE_FWD", wide);
+        std::env::set_var("PWM_BOUNDED_DQ_VEC4", vec4);
         for (i, (specs, heads)) in cases.iter().enumerate() {
             // Contiguous inputs, and the strided [B, L, H, Dh] views the model passes.
             for (head_dim, strided) in bounded_attention::HEAD_DIMS.iter().flat_map(|&d| [(d, false), (d, true)]) {
                 let got = check_bounded(specs, *heads, head_dim, device, 7 + i as i64, strided).unwrap();
-                let case = format!("ldmatrix {ldmatrix} prep {prep} case {i} Dh {head_dim} strided {strided}");
+                let case = format!("ldmatrix {ldmatrix} prep {prep} wide {wide} vec4 {vec4} case {i} Dh {head_dim} strided {strided}");
                 eprintln!("{case}: {got:?}");
                 for (what, (&kernel, &mask)) in ["out", "dq", "dk", "dv"].iter().zip(got.bounded.iter().zip(&got.mask)) {
                     // The kernel rounds P and dS to bf16 for the tensor cores as flash kernels
@@ -72,6 +76,8 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     }
     std::env::remove_var("PWM_BOUNDED_LDMATRIX");
     std::env::remove_var("PWM_BOUNDED_PREP");
+    std::env::remove_var("PWM_BOUNDED_WIDE_FWD");
+    std::env::remove_var("PWM_BOUNDED_DQ_VEC4");
     assert!(bad.is_empty(), "beyond the masked SDPA's error:\n{}", bad.join("\n"));
 }
 
