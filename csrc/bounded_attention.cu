@@ -235,13 +235,13 @@ struct QueryStep {
 };
 
 // Shared memory of the backward (dynamic: over the 48 KB of static shared memory at Dh 64): the
-// key tile's K and V, two query steps (the current one and the next, in flight) and dSᵀ of the
-// step (keys x queries).
-template <int D>
+// CTA's kKeys keys of K and V, two query steps (the current one and the next, in flight) and dSᵀ
+// of the step (keys x queries).
+template <int D, int kKeys>
 struct BwdShared {
-  KTile<D> k, v;
+  Tile<kKeys, D> k, v;
   QueryStep<D> step[2];
-  Tile<kTile, kTile> ds;
+  Tile<kKeys, kTile> ds;
 };
 
 // The first query tile at or after `qt` with a row whose bound passes key0 (CTA-uniform), or
@@ -251,12 +251,13 @@ __device__ __forceinline__ int next_query_tile(const int32_t* block_max, int qt,
   return qt;
 }
 
-// Starts the copies of query tile `qt` into `st`; rows past the end get bound 0 (no key).
-template <int D>
+// Starts the copies of query tile `qt` into `st` by the CTA's kN threads; rows past the end get
+// bound 0 (no key).
+template <int D, int kN>
 __device__ __forceinline__ void fetch_step(QueryStep<D>& st, const BwdArgs& a, int qt, int64_t bh, int b, int h, int tid) {
   const int L = a.s.len, row0 = qt * kTile;
-  fetch<D>(st.q, a.q + b * a.qs.b + h * a.qs.h, a.qs.l, row0, L, tid);
-  fetch<D>(st.dout, a.dout + b * a.dos.b + h * a.dos.h, a.dos.l, row0, L, tid);
+  fetch<D, kTile, kN>(st.q, a.q + b * a.qs.b + h * a.qs.h, a.qs.l, row0, L, tid);
+  fetch<D, kTile, kN>(st.dout, a.dout + b * a.dos.b + h * a.dos.h, a.dos.l, row0, L, tid);
   if (tid < kTile) {
     const bool valid = row0 + tid < L;
     const int64_t r = valid ? row0 + tid : 0;
@@ -290,30 +291,44 @@ __device__ __forceinline__ void add_dq(float* dqp, int r_lo, int r_hi, int col, 
   if (r_hi < len) atomic_add2(dqp + int64_t(r_hi) * D + col, c[2], c[3]);
 }
 
-// Three CTAs an SM at Dh 64 (registers capped at 168): 12 warps to hide each other's latency.
-template <int D, bool kLdsm>
-__global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a) {
+// kKeys keys a CTA, 16 a warp (64 by default; 128 with PWM_BOUNDED_WIDE_BWD=1). 64: three CTAs
+// an SM at Dh 64 (registers capped at 168), 12 warps to hide each other's latency. 128: each
+// query step's Q and dO copies and its dQ atomics serve twice the keys (both bound the 64-key
+// kernel by L2 traffic, Nsight Compute, round 29), at one CTA of 8 warps an SM.
+template <int kKeys>
+constexpr int bwd_threads() { return kKeys * 2; }
+
+template <int D, bool kLdsm, int kKeys>
+__global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) bounded_backward_kernel(BwdArgs a) {
   constexpr int kN = kTile / 8;  // C tiles across the 64 queries of a step
   constexpr int kDn = D / 8;
+  constexpr int kThreadsB = bwd_threads<kKeys>();
+  // dQ of a step (64 queries x Dh over the CTA's keys) is split over the warps: 16 query rows
+  // and Dh / kSplit columns each.
+  constexpr int kSplit = kKeys / kTile;
+  constexpr int kDqN = kDn / kSplit;
   extern __shared__ __align__(16) unsigned char smem[];
-  BwdShared<D>& sm = *reinterpret_cast<BwdShared<D>*>(smem);
+  BwdShared<D, kKeys>& sm = *reinterpret_cast<BwdShared<D, kKeys>*>(smem);
   const int L = a.s.len, H = a.s.heads;
-  const int key0 = blockIdx.x * kTile;
+  const int key0 = blockIdx.x * kKeys;
   const int h = blockIdx.y, b = blockIdx.z;
   const int tid = threadIdx.x, warp = tid / 32, lane = tid % 32, g = lane / 4, q = lane % 4;
   const int64_t bh = int64_t(b) * H + h;
   const int q_tiles = (L + kTile - 1) / kTile;
   const int32_t* block_max = a.block_max + int64_t(b) * q_tiles;
-  fetch<D>(sm.k, a.k + b * a.ks.b + h * a.ks.h, a.ks.l, key0, L, tid);
-  fetch<D>(sm.v, a.v + b * a.vs.b + h * a.vs.h, a.vs.l, key0, L, tid);
+  fetch<D, kKeys, kThreadsB>(sm.k, a.k + b * a.ks.b + h * a.ks.h, a.ks.l, key0, L, tid);
+  fetch<D, kKeys, kThreadsB>(sm.v, a.v + b * a.vs.b + h * a.vs.h, a.vs.l, key0, L, tid);
   int qt = next_query_tile(block_max, 0, q_tiles, key0);
-  if (qt < q_tiles) fetch_step<D>(sm.step[0], a, qt, bh, b, h, tid);
+  if (qt < q_tiles) fetch_step<D, kThreadsB>(sm.step[0], a, qt, bh, b, h, tid);
   else async_commit();
   async_wait_all();
   __syncthreads();
   // This warp's 16 keys (the A operand of Sᵀ = K Qᵀ and dPᵀ = V dOᵀ, read from shared memory at
   // each use: holding them would cost 32 registers, and a fourth of the occupancy).
-  const int n0 = warp * 16, m0 = warp * 16;
+  const int n0 = warp * 16;
+  // This warp's share of dQ: query rows m0 .. m0 + 15, columns d0 .. d0 + Dh / kSplit - 1.
+  const int m0 = kSplit == 1 ? warp * 16 : (warp % (kTile / 16)) * 16;
+  const int d0 = kSplit == 1 ? 0 : (warp / (kTile / 16)) * (D / kSplit);
   float dk[kDn][4], dv[kDn][4];
   zero<kDn>(dk);
   zero<kDn>(dv);
@@ -323,7 +338,7 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
   for (int cur = 0; qt < q_tiles; cur ^= 1) {
     const int next = next_query_tile(block_max, qt + 1, q_tiles, key0);
     // Into the buffer the previous step read: every warp passed the barrier at that step's end.
-    if (next < q_tiles) fetch_step<D>(sm.step[cur ^ 1], a, next, bh, b, h, tid);
+    if (next < q_tiles) fetch_step<D, kThreadsB>(sm.step[cur ^ 1], a, next, bh, b, h, tid);
     const QueryStep<D>& st = sm.step[cur];
     const int row0 = qt * kTile;
     // Pᵀ (this warp's 16 keys x the 64 queries), recomputed from the forward's log-sum-exp.
@@ -364,14 +379,14 @@ __global__ void __launch_bounds__(kThreads, 3) bounded_backward_kernel(BwdArgs a
       *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g + 8][j * 8 + 2 * q]) = pack_f(ds[j][2], ds[j][3]);
     }
     __syncthreads();
-    // dQ (this warp's 16 query rows x Dh) += dS K over the tile's 64 keys: A(m = query,
-    // k = key) = dSᵀ[key][query], B(k = key, n = d) = K[key][d].
-    float dq[kDn][4];
-    zero<kDn>(dq);
-    mma_ab<kLdsm, D, kTile>(dq, [&](uint32_t p[4], int kk) { a_cols<kLdsm>(p, sm.ds, m0, kk * 16, lane); }, sm.k, lane);
+    // dQ (this warp's 16 query rows x its Dh / kSplit columns) += dS K over the CTA's keys:
+    // A(m = query, k = key) = dSᵀ[key][query], B(k = key, n = d) = K[key][d0 + d].
+    float dq[kDqN][4];
+    zero<kDqN>(dq);
+    mma_ab<kLdsm, D / kSplit, kKeys>(dq, [&](uint32_t p[4], int kk) { a_cols<kLdsm>(p, sm.ds, m0, kk * 16, lane); }, sm.k, lane, d0);
     const int r_lo = row0 + m0 + g, r_hi = r_lo + 8;
 #pragma unroll
-    for (int j = 0; j < kDn; ++j) add_dq<D>(dqp, r_lo, r_hi, j * 8 + 2 * q, L, dq[j], q, a.s.vec4_dq);
+    for (int j = 0; j < kDqN; ++j) add_dq<D>(dqp, r_lo, r_hi, d0 + j * 8 + 2 * q, L, dq[j], q, a.s.vec4_dq);
     // The next step's copies have landed, and no warp reads this step's buffers or dSᵀ any more.
     async_wait_all();
     __syncthreads();
@@ -530,13 +545,23 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
   BwdArgs a{s, static_cast<const bf16*>(q), static_cast<const bf16*>(k), static_cast<const bf16*>(v),
             static_cast<const bf16*>(dout), qs, ks, vs, dos, bounds, block_max, lse2, delta, dq_accum,
             static_cast<bf16*>(dk), static_cast<bf16*>(dv), dks, dvs};
-  const dim3 grid((s.len + kTile - 1) / kTile, s.heads, s.batch);
   auto st = static_cast<cudaStream_t>(stream);
-  switch (s.head_dim * 2 + (s.ldmatrix ? 1 : 0)) {
-    case 64: return launch(bounded_backward_kernel<32, false>, grid, kThreads, sizeof(BwdShared<32>), st, a);
-    case 65: return launch(bounded_backward_kernel<32, true>, grid, kThreads, sizeof(BwdShared<32>), st, a);
-    case 128: return launch(bounded_backward_kernel<64, false>, grid, kThreads, sizeof(BwdShared<64>), st, a);
-    case 129: return launch(bounded_backward_kernel<64, true>, grid, kThreads, sizeof(BwdShared<64>), st, a);
+  auto run = [&](auto kernel, auto keys) {
+    constexpr int kKeys = decltype(keys)::value;
+    const dim3 grid((s.len + kKeys - 1) / kKeys, s.heads, s.batch);
+    return launch(kernel, grid, bwd_threads<kKeys>(), int(s.head_dim == 32 ? sizeof(BwdShared<32, kKeys>) : sizeof(BwdShared<64, kKeys>)), st, a);
+  };
+  using Wide = std::integral_constant<int, 2 * kTile>;
+  using Narrow = std::integral_constant<int, kTile>;
+  switch (s.head_dim * 4 + (s.ldmatrix ? 2 : 0) + (s.wide_backward ? 1 : 0)) {
+    case 128: return run(bounded_backward_kernel<32, false, kTile>, Narrow{});
+    case 129: return run(bounded_backward_kernel<32, false, 2 * kTile>, Wide{});
+    case 130: return run(bounded_backward_kernel<32, true, kTile>, Narrow{});
+    case 131: return run(bounded_backward_kernel<32, true, 2 * kTile>, Wide{});
+    case 256: return run(bounded_backward_kernel<64, false, kTile>, Narrow{});
+    case 257: return run(bounded_backward_kernel<64, false, 2 * kTile>, Wide{});
+    case 258: return run(bounded_backward_kernel<64, true, kTile>, Narrow{});
+    case 259: return run(bounded_backward_kernel<64, true, 2 * kTile>, Wide{});
     default: return "bounded attention takes head dims 32 and 64";
   }
 }

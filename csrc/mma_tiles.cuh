@@ -143,8 +143,9 @@ __device__ __forceinline__ void zero(float c[N][4]) {
 // a_frag's copies cost nothing.
 // - mma_abt: B = Tᵀ, T's rows 0 .. N - 1 holding B's columns (Q Kᵀ, K Qᵀ, V dOᵀ);
 // - mma_ab: B = T, T's rows 0 .. K - 1 holding B's rows (P V, Pᵀ dO, dSᵀ Q, dS K).
+// `n_off`: B's columns start at that column of T (a warp's share of a wider product).
 template <bool kLdsm, bool kBt, int N, int K, class T, class AFrag>
-__device__ __forceinline__ void mma_product(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane) {
+__device__ __forceinline__ void mma_product(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane, int n_off) {
 #pragma unroll
   for (int kk = 0; kk < K / 16; ++kk) {
     uint32_t a[4];
@@ -153,21 +154,21 @@ __device__ __forceinline__ void mma_product(float c[N / 8][4], AFrag&& a_frag, c
     for (int j = 0; j < N / 8; j += 2) {
       uint32_t b[4];
       if constexpr (kBt) {
-        b_rows_pair<kLdsm>(b, t, j * 8, kk * 16, lane);
+        b_rows_pair<kLdsm>(b, t, n_off + j * 8, kk * 16, lane);
       } else {
-        b_cols_pair<kLdsm>(b, t, j * 8, kk * 16, lane);
+        b_cols_pair<kLdsm>(b, t, n_off + j * 8, kk * 16, lane);
       }
       mma_pair(c[j], c[j + 1], a, b);
     }
   }
 }
 template <bool kLdsm, int N, int K, class T, class AFrag>
-__device__ __forceinline__ void mma_abt(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane) {
-  mma_product<kLdsm, true, N, K>(c, a_frag, t, lane);
+__device__ __forceinline__ void mma_abt(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane, int n_off = 0) {
+  mma_product<kLdsm, true, N, K>(c, a_frag, t, lane, n_off);
 }
 template <bool kLdsm, int N, int K, class T, class AFrag>
-__device__ __forceinline__ void mma_ab(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane) {
-  mma_product<kLdsm, false, N, K>(c, a_frag, t, lane);
+__device__ __forceinline__ void mma_ab(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane, int n_off = 0) {
+  mma_product<kLdsm, false, N, K>(c, a_frag, t, lane, n_off);
 }
 
 // cp.async: 16 (or 4) bytes global -> shared without passing through registers; `valid` false

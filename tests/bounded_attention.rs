@@ -51,18 +51,20 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     // Both ways of loading the transposed operands (ldmatrix.trans and 16-bit loads); the
     // backward's row statistics, dQ conversion and dV layout in pwm's passes (the default) and
     // in libtorch's ops (PWM_BOUNDED_PREP=0); the forward in 128-row CTAs (the default) and in
-    // 64-row ones; dQ in 16-byte atomics (the default on sm_90) and in 8-byte ones.
-    let modes = [("1", "1", "1", "1"), ("0", "1", "1", "1"), ("1", "0", "0", "0")];
-    for (ldmatrix, prep, wide, vec4) in modes {
+    // 64-row ones; dQ in 16-byte atomics (the default on sm_90) and in 8-byte ones; the backward
+    // in 64-key CTAs (the default) and in 128-key ones (PWM_BOUNDED_WIDE_BWD=1).
+    let modes = [("1", "1", "1", "1", "0"), ("0", "1", "1", "1", "1"), ("1", "0", "0", "0", "0"), ("1", "1", "1", "1", "1")];
+    for (ldmatrix, prep, wide, vec4, wide_bwd) in modes {
         std::env::set_var("PWM_BOUNDED_LDMATRIX", ldmatrix);
         std::env::set_var("PWM_BOUNDED_PREP", prep);
         std::env::set_var("PWM_BOUNDED_WIDE_FWD", wide);
         std::env::set_var("PWM_BOUNDED_DQ_VEC4", vec4);
+        std::env::set_var("PWM_BOUNDED_WIDE_BWD", wide_bwd);
         for (i, (specs, heads)) in cases.iter().enumerate() {
             // Contiguous inputs, and the strided [B, L, H, Dh] views the model passes.
             for (head_dim, strided) in bounded_attention::HEAD_DIMS.iter().flat_map(|&d| [(d, false), (d, true)]) {
                 let got = check_bounded(specs, *heads, head_dim, device, 7 + i as i64, strided).unwrap();
-                let case = format!("ldmatrix {ldmatrix} prep {prep} wide {wide} vec4 {vec4} case {i} Dh {head_dim} strided {strided}");
+                let case = format!("ldmatrix {ldmatrix} prep {prep} wide {wide} vec4 {vec4} wide_bwd {wide_bwd} case {i} Dh {head_dim} strided {strided}");
                 eprintln!("{case}: {got:?}");
                 for (what, (&kernel, &mask)) in ["out", "dq", "dk", "dv"].iter().zip(got.bounded.iter().zip(&got.mask)) {
                     // The kernel rounds P and dS to bf16 for the tensor cores as flash kernels
@@ -78,6 +80,7 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     std::env::remove_var("PWM_BOUNDED_PREP");
     std::env::remove_var("PWM_BOUNDED_WIDE_FWD");
     std::env::remove_var("PWM_BOUNDED_DQ_VEC4");
+    std::env::remove_var("PWM_BOUNDED_WIDE_BWD");
     assert!(bad.is_empty(), "beyond the masked SDPA's error:\n{}", bad.join("\n"));
 }
 
