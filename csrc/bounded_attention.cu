@@ -2,8 +2,7 @@
 // which is the PWM mask (every row sees a prefix: up to its frame's end, or up to itself).
 // docs/ATTENTION.md has the method and the measurements.
 //
-// One tile of 128 query rows (forward; 8 warps) or 64 keys (backward; 4 warps) per CTA, 16 rows
-// a warp, tensor cores through `mma.sync.m16n8k16` (bf16 in, fp32 accumulate; sm_80 and sm_90
+// One tile of 128 query rows (forward) or 128 keys (backward) per CTA, 8 warps of 16 rows, tensor cores through `mma.sync.m16n8k16` (bf16 in, fp32 accumulate; sm_80 and sm_90
 // alike; csrc/mma_tiles.cuh has the fragments). The forward walks the 64-key tiles up to the
 // largest bound of its rows, with an online softmax in base 2; the tiles above every bound are
 // never read, a warp skips those above all of its own rows', and only the tiles that cross one of
@@ -291,10 +290,11 @@ __device__ __forceinline__ void add_dq(float* dqp, int r_lo, int r_hi, int col, 
   if (r_hi < len) atomic_add2(dqp + int64_t(r_hi) * D + col, c[2], c[3]);
 }
 
-// kKeys keys a CTA, 16 a warp (64 by default; 128 with PWM_BOUNDED_WIDE_BWD=1). 64: three CTAs
-// an SM at Dh 64 (registers capped at 168), 12 warps to hide each other's latency. 128: each
-// query step's Q and dO copies and its dQ atomics serve twice the keys (both bound the 64-key
-// kernel by L2 traffic, Nsight Compute, round 29), at one CTA of 8 warps an SM.
+// kKeys keys a CTA, 16 a warp: 128 by default, 64 with PWM_BOUNDED_WIDE_BWD=0. 128: each query
+// step's Q and dO copies and its dQ atomics serve twice the keys (both bound the 64-key kernel
+// by L2 traffic, Nsight Compute, round 29), at one CTA of 8 warps an SM (246 registers, no
+// spills); 1.8 ms faster a fine-tuning step on an H100 (round 30). 64: three CTAs an SM at Dh
+// 64 (registers capped at 168, some spilled), 12 warps.
 template <int kKeys>
 constexpr int bwd_threads() { return kKeys * 2; }
 
@@ -341,42 +341,52 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
     if (next < q_tiles) fetch_step<D, kThreadsB>(sm.step[cur ^ 1], a, next, bh, b, h, tid);
     const QueryStep<D>& st = sm.step[cur];
     const int row0 = qt * kTile;
-    // Pᵀ (this warp's 16 keys x the 64 queries), recomputed from the forward's log-sum-exp.
-    float pt[kN][4];
-    zero<kN>(pt);
-    mma_abt<kLdsm, kTile, D>(pt, [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.k, n0, kk * 16, lane); }, st.q, lane);
+    // A warp whose 16 keys no row of the step reaches (near the diagonal of a 128-key CTA) has
+    // P = 0 there: nothing to add to dK or dV, and zeros for dQ's product (warp-uniform).
+    if (key0 + n0 >= block_max[qt]) {
 #pragma unroll
-    for (int j = 0; j < kN; ++j) {
-#pragma unroll
-      for (int e = 0; e < 2; ++e) {
-        const int r = j * 8 + 2 * q + e;
-        const float lse = st.lse[r];
-        const int bound = st.bound[r];
-        pt[j][e] = key_lo < bound ? exp2_fast(pt[j][e] * sl2 - lse) : 0.f;
-        pt[j][2 + e] = key_hi < bound ? exp2_fast(pt[j][2 + e] * sl2 - lse) : 0.f;
+      for (int j = 0; j < kN; ++j) {
+        *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g][j * 8 + 2 * q]) = 0u;
+        *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g + 8][j * 8 + 2 * q]) = 0u;
       }
-    }
-    // dV += Pᵀ dO.
-    mma_ab<kLdsm, D, kTile>(dv, [&](uint32_t p[4], int kk) { c_to_a(p, pt[2 * kk], pt[2 * kk + 1]); }, st.dout, lane);
-    // dPᵀ = V dOᵀ, then dSᵀ = Pᵀ (dPᵀ - delta) in place.
-    float ds[kN][4];
-    zero<kN>(ds);
-    mma_abt<kLdsm, kTile, D>(ds, [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.v, n0, kk * 16, lane); }, st.dout, lane);
+    } else {
+      // Pᵀ (this warp's 16 keys x the 64 queries), recomputed from the forward's log-sum-exp.
+      float pt[kN][4];
+      zero<kN>(pt);
+      mma_abt<kLdsm, kTile, D>(pt, [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.k, n0, kk * 16, lane); }, st.q, lane);
 #pragma unroll
-    for (int j = 0; j < kN; ++j) {
+      for (int j = 0; j < kN; ++j) {
 #pragma unroll
-      for (int e = 0; e < 2; ++e) {
-        const float dl = st.delta[j * 8 + 2 * q + e];
-        ds[j][e] = pt[j][e] * (ds[j][e] - dl);
-        ds[j][2 + e] = pt[j][2 + e] * (ds[j][2 + e] - dl);
+        for (int e = 0; e < 2; ++e) {
+          const int r = j * 8 + 2 * q + e;
+          const float lse = st.lse[r];
+          const int bound = st.bound[r];
+          pt[j][e] = key_lo < bound ? exp2_fast(pt[j][e] * sl2 - lse) : 0.f;
+          pt[j][2 + e] = key_hi < bound ? exp2_fast(pt[j][2 + e] * sl2 - lse) : 0.f;
+        }
       }
-    }
-    // dK += dSᵀ Q (scaled at the end), and dSᵀ to shared memory for dQ.
-    mma_ab<kLdsm, D, kTile>(dk, [&](uint32_t p[4], int kk) { c_to_a(p, ds[2 * kk], ds[2 * kk + 1]); }, st.q, lane);
+      // dV += Pᵀ dO.
+      mma_ab<kLdsm, D, kTile>(dv, [&](uint32_t p[4], int kk) { c_to_a(p, pt[2 * kk], pt[2 * kk + 1]); }, st.dout, lane);
+      // dPᵀ = V dOᵀ, then dSᵀ = Pᵀ (dPᵀ - delta) in place.
+      float ds[kN][4];
+      zero<kN>(ds);
+      mma_abt<kLdsm, kTile, D>(ds, [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.v, n0, kk * 16, lane); }, st.dout, lane);
 #pragma unroll
-    for (int j = 0; j < kN; ++j) {
-      *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g][j * 8 + 2 * q]) = pack_f(ds[j][0], ds[j][1]);
-      *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g + 8][j * 8 + 2 * q]) = pack_f(ds[j][2], ds[j][3]);
+      for (int j = 0; j < kN; ++j) {
+#pragma unroll
+        for (int e = 0; e < 2; ++e) {
+          const float dl = st.delta[j * 8 + 2 * q + e];
+          ds[j][e] = pt[j][e] * (ds[j][e] - dl);
+          ds[j][2 + e] = pt[j][2 + e] * (ds[j][2 + e] - dl);
+        }
+      }
+      // dK += dSᵀ Q (scaled at the end), and dSᵀ to shared memory for dQ.
+      mma_ab<kLdsm, D, kTile>(dk, [&](uint32_t p[4], int kk) { c_to_a(p, ds[2 * kk], ds[2 * kk + 1]); }, st.q, lane);
+#pragma unroll
+      for (int j = 0; j < kN; ++j) {
+        *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g][j * 8 + 2 * q]) = pack_f(ds[j][0], ds[j][1]);
+        *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g + 8][j * 8 + 2 * q]) = pack_f(ds[j][2], ds[j][3]);
+      }
     }
     __syncthreads();
     // dQ (this warp's 16 query rows x its Dh / kSplit columns) += dS K over the CTA's keys:

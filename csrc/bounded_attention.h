@@ -30,9 +30,8 @@ struct BoundedShape {
   // 8-byte ones): PWM_BOUNDED_WIDE_FWD=0 and PWM_BOUNDED_DQ_VEC4=0 turn them off for the A/B.
   bool wide_forward = true;
   bool vec4_dq = true;
-  // The backward in 128-key CTAs of 8 warps (else 64 keys, 4 warps): opt-in while it is
-  // measured (PWM_BOUNDED_WIDE_BWD=1).
-  bool wide_backward = false;
+  // The backward in 128-key CTAs of 8 warps (else 64 keys, 4 warps; PWM_BOUNDED_WIDE_BWD=0).
+  bool wide_backward = true;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

@@ -247,8 +247,7 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.ldmatrix = on("PWM_BOUNDED_LDMATRIX");
     s.wide_forward = on("PWM_BOUNDED_WIDE_FWD");
     s.vec4_dq = on("PWM_BOUNDED_DQ_VEC4");
-    const char* wide_bwd = std::getenv("PWM_BOUNDED_WIDE_BWD");
-    s.wide_backward = wide_bwd != nullptr && std::strcmp(wide_bwd, "1") == 0;
+    s.wide_backward = on("PWM_BOUNDED_WIDE_BWD");
     return s;
   }
 };

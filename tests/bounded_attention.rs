@@ -52,8 +52,8 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     // backward's row statistics, dQ conversion and dV layout in pwm's passes (the default) and
     // in libtorch's ops (PWM_BOUNDED_PREP=0); the forward in 128-row CTAs (the default) and in
     // 64-row ones; dQ in 16-byte atomics (the default on sm_90) and in 8-byte ones; the backward
-    // in 64-key CTAs (the default) and in 128-key ones (PWM_BOUNDED_WIDE_BWD=1).
-    let modes = [("1", "1", "1", "1", "0"), ("0", "1", "1", "1", "1"), ("1", "0", "0", "0", "0"), ("1", "1", "1", "1", "1")];
+    // in 128-key CTAs (the default) and in 64-key ones (PWM_BOUNDED_WIDE_BWD=0).
+    let modes = [("1", "1", "1", "1", "1"), ("0", "1", "1", "1", "1"), ("1", "0", "0", "0", "0"), ("1", "1", "1", "1", "0")];
     for (ldmatrix, prep, wide, vec4, wide_bwd) in modes {
         std::env::set_var("PWM_BOUNDED_LDMATRIX", ldmatrix);
         std::env::set_var("PWM_BOUNDED_PREP", prep);
