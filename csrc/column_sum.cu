@@ -13,8 +13,7 @@
 #include <cuda_runtime.h>
 
 #include "fused_convert.cuh"
-
-#include <atomic>
+#include "multiprocessors.cuh"
 
 namespace pwm_fused {
 namespace {
@@ -83,16 +82,7 @@ const char* launched() {
 }  // namespace
 
 int column_sum_splits(int64_t rows, int64_t cols, int device) {
-  // The SM count, cached per device (the attribute query is a driver call).
-  static std::atomic<int> sms[64];
-  int n = device >= 0 && device < 64 ? sms[device].load(std::memory_order_relaxed) : 0;
-  if (n == 0) {
-    if (cudaDeviceGetAttribute(&n, cudaDevAttrMultiProcessorCount, device) != cudaSuccess || n < 1) {
-      cudaGetLastError();  // clear the error: the fallback count below works on any card
-      n = 108;
-    }
-    if (device >= 0 && device < 64) sms[device].store(n, std::memory_order_relaxed);
-  }
+  const int n = multiprocessors(device);
   // About four CTAs an SM over the column tiles, and chunks of at least 8 rows.
   const int64_t tiles = (cols + kColsPerTile - 1) / kColsPerTile;
   int64_t splits = (int64_t(n) * 4 + tiles - 1) / tiles;

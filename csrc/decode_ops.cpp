@@ -22,13 +22,8 @@
 #include <cstdint>
 #include <initializer_list>
 
-using pwm_shim::attention_operand;
-using pwm_shim::dtype_code;
-using pwm_shim::guarded;
-using pwm_shim::qk_input;
-using pwm_shim::raise_if;
-using pwm_shim::require;
-using pwm_shim::shape_of;
+// The shims' shared helpers (csrc/fused_shim.h) and the error wrapper (csrc/shim_error.h).
+using namespace pwm_shim;
 
 extern "C" {
 

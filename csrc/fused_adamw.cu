@@ -44,16 +44,23 @@ __device__ __forceinline__ void adamw_element(const AdamWScalars& s, int64_t i, 
   p = __fadd_rn(p, __fdiv_rn(__fmul_rn(m, s.neg_step_size), denom));
 }
 
+// Element i's step, read and written in place.
+template <typename G, typename P>
+__device__ __forceinline__ void adamw_at(const AdamWScalars& s, int64_t i, const G* grad, float* master, float* exp_avg,
+                                         float* exp_avg_sq, P* param_out) {
+  float p = master[i], m = exp_avg[i], v = exp_avg_sq[i];
+  adamw_element(s, i, to_f(grad[i]), p, m, v);
+  exp_avg[i] = m;
+  exp_avg_sq[i] = v;
+  master[i] = p;
+  if (param_out != nullptr) param_out[i] = from_f<P>(p);
+}
+
 template <typename G, typename P>
 __global__ void adamw_kernel(AdamWScalars s, const G* __restrict__ grad, float* __restrict__ master,
                              float* __restrict__ exp_avg, float* __restrict__ exp_avg_sq, P* __restrict__ param_out) {
   for (int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; i < s.n; i += int64_t(gridDim.x) * blockDim.x) {
-    float p = master[i], m = exp_avg[i], v = exp_avg_sq[i];
-    adamw_element(s, i, to_f(grad[i]), p, m, v);
-    exp_avg[i] = m;
-    exp_avg_sq[i] = v;
-    master[i] = p;
-    if (param_out != nullptr) param_out[i] = from_f<P>(p);
+    adamw_at(s, i, grad, master, exp_avg, exp_avg_sq, param_out);
   }
 }
 
@@ -106,14 +113,7 @@ __global__ void adamw_vec4_kernel(AdamWScalars s, const G* __restrict__ grad, fl
     store4(master + i0, p);
     if (param_out != nullptr) store4(param_out + i0, p);
   }
-  if (blockIdx.x != 0 || threadIdx.x >= s.n % 4) return;
-  const int64_t i = 4 * groups + threadIdx.x;
-  float p = master[i], m = exp_avg[i], v = exp_avg_sq[i];
-  adamw_element(s, i, to_f(grad[i]), p, m, v);
-  exp_avg[i] = m;
-  exp_avg_sq[i] = v;
-  master[i] = p;
-  if (param_out != nullptr) param_out[i] = from_f<P>(p);
+  if (blockIdx.x == 0 && threadIdx.x < s.n % 4) adamw_at(s, 4 * groups + threadIdx.x, grad, master, exp_avg, exp_avg_sq, param_out);
 }
 
 // Whether every array of the step allows the four-element accesses (a shard's offset into the

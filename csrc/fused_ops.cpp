@@ -36,14 +36,8 @@ namespace {
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
 
-using pwm_shim::attention_operand;
-using pwm_shim::dtype_code;
-using pwm_shim::guarded;
-using pwm_shim::qk_input;
-using pwm_shim::raise_if;
-using pwm_shim::require;
-using pwm_shim::shape_of;
-using pwm_shim::strides_of;
+// The shims' shared helpers (csrc/fused_shim.h) and the error wrapper (csrc/shim_error.h).
+using namespace pwm_shim;
 
 // Whether the training qk kernels take their vector form where a call qualifies
 // (csrc/fused_qk_vec.cuh): on unless PWM_QK_VECTOR=0, the A/B switch of benches/RESULTS.md.

@@ -19,9 +19,9 @@
 
 #include "fused_convert.cuh"
 #include "fused_qk_vec.cuh"
+#include "multiprocessors.cuh"
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <type_traits>
 
@@ -441,16 +441,7 @@ const char* qkv_decode(int dtype, const QkShape& s, int64_t capacity, const void
 
 int qk_backward_blocks(const QkShape& s, int device) {
   // 8 blocks (64 warps) per SM: enough to fill the card, few enough that the partial sums stay small.
-  // The SM count is cached per device (the attribute query is a driver call).
-  static std::atomic<int> sms[64];
-  int n = device >= 0 && device < 64 ? sms[device].load(std::memory_order_relaxed) : 0;
-  if (n == 0) {
-    if (cudaDeviceGetAttribute(&n, cudaDevAttrMultiProcessorCount, device) != cudaSuccess || n < 1) {
-      cudaGetLastError();  // clear the error: the fallback count below works on any card
-      n = 108;
-    }
-    if (device >= 0 && device < 64) sms[device].store(n, std::memory_order_relaxed);
-  }
+  const int n = multiprocessors(device);
   const int64_t needed = forward_blocks(s);
   // The vector kernel's 256-thread blocks are register-heavy (three resident an SM by its launch
   // bounds): one wave of them. The one-warp-a-row kernel's blocks are lighter.

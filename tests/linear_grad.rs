@@ -14,6 +14,17 @@ use common::{kernel_gpu, serial};
 use pwm::runtime::linear_grad;
 use tch::{Device, Kind, Tensor};
 
+/// The GPU the kernel tests run on, when this build has both it and the linear_grad shim
+/// (otherwise the test says why it skips).
+fn shim_gpu() -> Option<Device> {
+    let device = kernel_gpu()?;
+    if !linear_grad::compiled() {
+        eprintln!("skipped: this build has no linear_grad shim");
+        return None;
+    }
+    Some(device)
+}
+
 /// The largest error of `got` against `want` over the largest |want|.
 fn relative(got: &Tensor, want: &Tensor) -> f64 {
     let got = got.to_kind(Kind::Float);
@@ -36,11 +47,7 @@ fn run(align: i64, x: &Tensor, w: &Tensor, b: &Tensor, r: &Tensor, preset: f64) 
 #[test]
 fn padded_output_rows_on_the_gpu_match_the_fp32_composition() {
     let _serial = serial();
-    let Some(device) = kernel_gpu() else { return };
-    if !linear_grad::compiled() {
-        eprintln!("skipped: this build has no linear_grad shim");
-        return;
-    }
+    let Some(device) = shim_gpu() else { return };
     let bf = (Kind::BFloat16, device);
     // (batch, rows, in, out): the LM head's width and a small odd one.
     for (i, &(bsz, rows, k, n)) in [(2, 300, 512, 4001), (1, 1024, 2048, 66690)].iter().enumerate() {
@@ -82,11 +89,7 @@ fn padded_output_rows_on_the_gpu_match_the_fp32_composition() {
 #[test]
 fn bias_gradients_take_the_column_sum_kernel_and_match_the_fp32_sums() {
     let _serial = serial();
-    let Some(device) = kernel_gpu() else { return };
-    if !linear_grad::compiled() {
-        eprintln!("skipped: this build has no linear_grad shim");
-        return;
-    }
+    let Some(device) = shim_gpu() else { return };
     let bf = (Kind::BFloat16, device);
     let preset_grad = |b: &Tensor, value: f64| {
         let flat = Tensor::full([b.numel() as i64 + 8], value, (Kind::BFloat16, device));
