@@ -488,6 +488,22 @@ const char* launch(void (*kernel)(Args), dim3 grid, int threads, int bytes, cuda
   return launched();
 }
 
+// Calls `f(D, kLdsm, kWide)`, each a compile-time constant (std::integral_constant), for the
+// shape's head dim, its fragment loads and `wide` (the 128-row or 128-key CTAs): the kernel
+// variant a launch takes.
+template <class F>
+const char* with_variant(const BoundedShape& s, bool wide, F&& f) {
+  auto with_dim = [&](auto d) -> const char* {
+    if (s.ldmatrix) return wide ? f(d, std::true_type{}, std::true_type{}) : f(d, std::true_type{}, std::false_type{});
+    return wide ? f(d, std::false_type{}, std::true_type{}) : f(d, std::false_type{}, std::false_type{});
+  };
+  switch (s.head_dim) {
+    case 32: return with_dim(std::integral_constant<int, 32>{});
+    case 64: return with_dim(std::integral_constant<int, 64>{});
+    default: return "bounded attention takes head dims 32 and 64";
+  }
+}
+
 }  // namespace
 
 const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlStrides qs, const void* k, BhlStrides ks,
@@ -496,25 +512,12 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
   if (s.batch == 0 || s.heads == 0 || s.len == 0) return nullptr;
   FwdArgs a{s, static_cast<const bf16*>(q), static_cast<const bf16*>(k), static_cast<const bf16*>(v), qs, ks, vs,
             bounds, static_cast<bf16*>(out), lse2};
-  auto st = static_cast<cudaStream_t>(stream);
-  auto run = [&](auto kernel, auto rows) {
-    constexpr int kRows = decltype(rows)::value;
+  return with_variant(s, s.wide_forward, [&](auto d, auto ldsm, auto wide) {
+    constexpr int D = decltype(d)::value, kRows = decltype(wide)::value ? 2 * kTile : kTile;
     const dim3 grid((s.len + kRows - 1) / kRows, s.heads, s.batch);
-    return launch(kernel, grid, fwd_threads<kRows>(), int(s.head_dim == 32 ? sizeof(FwdShared<32, kRows>) : sizeof(FwdShared<64, kRows>)), st, a);
-  };
-  using Wide = std::integral_constant<int, 2 * kTile>;
-  using Narrow = std::integral_constant<int, kTile>;
-  switch (s.head_dim * 4 + (s.ldmatrix ? 2 : 0) + (s.wide_forward ? 1 : 0)) {
-    case 128: return run(bounded_forward_kernel<32, false, kTile>, Narrow{});
-    case 129: return run(bounded_forward_kernel<32, false, 2 * kTile>, Wide{});
-    case 130: return run(bounded_forward_kernel<32, true, kTile>, Narrow{});
-    case 131: return run(bounded_forward_kernel<32, true, 2 * kTile>, Wide{});
-    case 256: return run(bounded_forward_kernel<64, false, kTile>, Narrow{});
-    case 257: return run(bounded_forward_kernel<64, false, 2 * kTile>, Wide{});
-    case 258: return run(bounded_forward_kernel<64, true, kTile>, Narrow{});
-    case 259: return run(bounded_forward_kernel<64, true, 2 * kTile>, Wide{});
-    default: return "bounded attention takes head dims 32 and 64";
-  }
+    return launch(bounded_forward_kernel<D, decltype(ldsm)::value, kRows>, grid, fwd_threads<kRows>(),
+                  int(sizeof(FwdShared<D, kRows>)), static_cast<cudaStream_t>(stream), a);
+  });
 }
 
 const char* bounded_attention_prepare(const BoundedShape& s, const void* dout, BhlStrides dos, const void* out,
@@ -555,25 +558,12 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
   BwdArgs a{s, static_cast<const bf16*>(q), static_cast<const bf16*>(k), static_cast<const bf16*>(v),
             static_cast<const bf16*>(dout), qs, ks, vs, dos, bounds, block_max, lse2, delta, dq_accum,
             static_cast<bf16*>(dk), static_cast<bf16*>(dv), dks, dvs};
-  auto st = static_cast<cudaStream_t>(stream);
-  auto run = [&](auto kernel, auto keys) {
-    constexpr int kKeys = decltype(keys)::value;
+  return with_variant(s, s.wide_backward, [&](auto d, auto ldsm, auto wide) {
+    constexpr int D = decltype(d)::value, kKeys = decltype(wide)::value ? 2 * kTile : kTile;
     const dim3 grid((s.len + kKeys - 1) / kKeys, s.heads, s.batch);
-    return launch(kernel, grid, bwd_threads<kKeys>(), int(s.head_dim == 32 ? sizeof(BwdShared<32, kKeys>) : sizeof(BwdShared<64, kKeys>)), st, a);
-  };
-  using Wide = std::integral_constant<int, 2 * kTile>;
-  using Narrow = std::integral_constant<int, kTile>;
-  switch (s.head_dim * 4 + (s.ldmatrix ? 2 : 0) + (s.wide_backward ? 1 : 0)) {
-    case 128: return run(bounded_backward_kernel<32, false, kTile>, Narrow{});
-    case 129: return run(bounded_backward_kernel<32, false, 2 * kTile>, Wide{});
-    case 130: return run(bounded_backward_kernel<32, true, kTile>, Narrow{});
-    case 131: return run(bounded_backward_kernel<32, true, 2 * kTile>, Wide{});
-    case 256: return run(bounded_backward_kernel<64, false, kTile>, Narrow{});
-    case 257: return run(bounded_backward_kernel<64, false, 2 * kTile>, Wide{});
-    case 258: return run(bounded_backward_kernel<64, true, kTile>, Narrow{});
-    case 259: return run(bounded_backward_kernel<64, true, 2 * kTile>, Wide{});
-    default: return "bounded attention takes head dims 32 and 64";
-  }
+    return launch(bounded_backward_kernel<D, decltype(ldsm)::value, kKeys>, grid, bwd_threads<kKeys>(),
+                  int(sizeof(BwdShared<D, kKeys>)), static_cast<cudaStream_t>(stream), a);
+  });
 }
 
 }  // namespace pwm_fused
