@@ -65,6 +65,8 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_prefix_attention)");
     println!("cargo:rerun-if-changed=csrc/linear_grad.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_linear_grad)");
+    println!("cargo:rerun-if-changed=csrc/gelu_gemm.cpp");
+    println!("cargo:rustc-check-cfg=cfg(pwm_gelu_gemm)");
     for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_qk_vec.cuh", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/row_mma.cu", "csrc/mma_tiles.cuh", "csrc/column_sum.cu", "csrc/column_sum.h", "csrc/multiprocessors.cuh", "csrc/fused_ops.cpp", "csrc/decode_ops.cpp", "csrc/fused_shim.h"] {
         println!("cargo:rerun-if-changed={f}");
     }
@@ -86,6 +88,7 @@ fn main() {
     if has_cuda && std::env::var_os("PWM_NO_CUDA_LINK").is_none() {
         compile_cuda_graph(&lib_dir);
         compile_fused_kernels(&lib_dir);
+        compile_gelu_gemm(&lib_dir);
         println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
         println!("cargo:rustc-link-arg=-ltorch_cuda");
         println!("cargo:rustc-link-arg=-Wl,--as-needed");
@@ -216,13 +219,19 @@ fn find_nvcc(lib_dir: &Path) -> Option<PathBuf> {
 /// file name with its major version (`libcudart.so.13`): the one libtorch_cuda loads, so the
 /// process keeps a single CUDA runtime.
 fn cudart(cuda_include: &Path) -> Option<(PathBuf, String)> {
+    versioned_library(cuda_include, "libcudart.so.")
+}
+
+/// The folder next to `cuda_include` (`lib` or `lib64`) holding `<prefix><major version>`, and
+/// that file's name (the highest version where several are).
+fn versioned_library(cuda_include: &Path, prefix: &str) -> Option<(PathBuf, String)> {
     for sub in ["lib", "lib64"] {
         let dir = cuda_include.parent()?.join(sub);
         let Ok(entries) = std::fs::read_dir(&dir) else { continue };
         let mut names: Vec<String> = entries
             .flatten()
             .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| n.strip_prefix("libcudart.so.").is_some_and(|v| !v.is_empty() && v.chars().all(|c| c.is_ascii_digit())))
+            .filter(|n| n.strip_prefix(prefix).is_some_and(|v| !v.is_empty() && v.chars().all(|c| c.is_ascii_digit())))
             .collect();
         names.sort();
         if let Some(name) = names.pop() {
@@ -230,6 +239,25 @@ fn cudart(cuda_include: &Path) -> Option<(PathBuf, String)> {
         }
     }
     None
+}
+
+/// The GEMMs with the MLP's GELU in cuBLASLt's epilogues (csrc/gelu_gemm.cpp; CUDA libtorch
+/// only). Without them training runs GELU and its backward as kernels of their own.
+fn compile_gelu_gemm(lib_dir: &Path) {
+    let fallback = "training runs the MLP's GELU as kernels of its own";
+    let Some(cuda) = cuda_include(lib_dir).filter(|c| c.join("cublasLt.h").exists()) else {
+        println!("cargo:warning=cuBLASLt's header (cublasLt.h) not found next to the CUDA runtime headers; {fallback}");
+        return;
+    };
+    let Some((dir, name)) = versioned_library(&cuda, "libcublasLt.so.") else {
+        println!("cargo:warning=the shared cuBLASLt library (libcublasLt.so.N) was not found next to {}; {fallback}", cuda.display());
+        return;
+    };
+    if compile_shim(lib_dir, "gelu_gemm", "ATen/cuda/CUDAContext.h", &[cuda], "pwm_gelu_gemm", fallback) {
+        println!("cargo:rustc-link-lib=dylib=c10_cuda");
+        println!("cargo:rustc-link-search=native={}", dir.display());
+        println!("cargo:rustc-link-lib=dylib:+verbatim={name}");
+    }
 }
 
 /// The fused kernels (CUDA libtorch only). nvcc runs directly rather than through `cc`'s CUDA

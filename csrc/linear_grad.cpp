@@ -17,7 +17,10 @@
 // `.grad` the same way.
 //
 // SharedInputLinears does the same for the four layers of a block that read one input (q, k, v
-// and fc1), and also sums their input gradients inside the GEMMs that form them.
+// and fc1), and also sums their input gradients inside the GEMMs that form them. Given the MLP's
+// second layer too it runs the whole MLP, fc2(gelu(fc1(x))), with the GELU and its derivative in
+// the epilogues of cuBLASLt's GEMMs on CUDA (csrc/gelu_gemm.cpp, handed over like the column
+// sums) instead of two passes of their own over the [rows, F] activations.
 //
 // Where the weight has no `.grad` yet (the first backward, before the engine binds the flat
 // buffer) or one of another dtype, shape or layout, the backward returns dW and autograd
@@ -49,6 +52,7 @@
 #include <optional>
 #include <stdexcept>
 #include <string>
+#include <utility>
 #include <vector>
 
 namespace {
@@ -71,6 +75,38 @@ using ColumnSum = bool (*)(const at::Tensor& dy2, const at::Tensor& into, bool a
 std::atomic<ColumnSum> column_sum{nullptr};
 // Bias gradients the column-sum kernel added into `.grad` in place (for the tests).
 std::atomic<int64_t> bias_sums_in_place{0};
+
+// The GPU GEMMs with the MLP's GELU in their epilogue (csrc/gelu_gemm.cpp, handed over like the
+// column sums): g = gelu(x2 w1ᵀ + b1) with a = x2 w1ᵀ + b1 alongside, and da = gelu'(a) ⊙ (dy2 w2).
+// Each returns false, having done nothing, where it does not take the operands.
+using GeluLinear = bool (*)(const at::Tensor& x2, const at::Tensor& w1, const at::Tensor& b1, const at::Tensor& g_out,
+                            const at::Tensor& a_out);
+using DgeluLinear = bool (*)(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a, const at::Tensor& da_out);
+std::atomic<GeluLinear> gelu_linear{nullptr};
+std::atomic<DgeluLinear> dgelu_linear{nullptr};
+
+// (a, g) of the MLP's first layer for x2 [rows, in]: a = x2 w1ᵀ + b1 and g = gelu(a) (tanh
+// approximation, the model's), through the epilogue GEMM where it takes them.
+std::pair<at::Tensor, at::Tensor> fc1_gelu(const at::Tensor& x2, const at::Tensor& w1, const at::Tensor& b1) {
+  const GeluLinear fused = gelu_linear.load(std::memory_order_acquire);
+  if (fused != nullptr && x2.is_cuda()) {
+    at::Tensor a = at::empty({x2.size(0), w1.size(0)}, x2.options()), g = at::empty_like(a);
+    if (fused(x2, w1, b1, g, a)) return {a, g};
+  }
+  at::Tensor a = at::linear(x2, w1, b1);
+  return {a, at::gelu(a, "tanh")};
+}
+
+// The gradient at the pre-activation `a` from dy2 [rows, out], the gradient at fc2's output:
+// gelu'(a) ⊙ (dy2 w2), through the epilogue GEMM where it takes them.
+at::Tensor dgelu(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a) {
+  const DgeluLinear fused = dgelu_linear.load(std::memory_order_acquire);
+  if (fused != nullptr && dy2.is_cuda()) {
+    at::Tensor da = at::empty_like(a);
+    if (fused(dy2.contiguous(), w2, a, da)) return da;
+  }
+  return at::gelu_backward(dy2.mm(w2), a, "tanh");
+}
 
 // Whether dW may be added into `grad` in place by one GEMM.
 bool accumulable(const at::Tensor& grad, const at::Tensor& weight, const at::Tensor& dy) {
@@ -180,14 +216,23 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
 // backward forms dx with the first GEMM and adds the other three products into it with
 // `addmm_` (beta = 1), where autograd would write four products and sum them with three more
 // passes over dx; each dW goes into its weight's `.grad` as in LinearIntoGrad.
+//
+// With the MLP's second layer (`w_out`, `b_out` defined) the fourth output is the MLP's,
+// fc2(gelu(fc1(x))): the forward keeps a = fc1(x) and g = gelu(a) for the backward (as the
+// separate nodes would), and the GELU runs in the epilogues of the GEMMs either side of it
+// where the GPU GEMMs take them (fc1_gelu, dgelu).
 struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears> {
   static constexpr int kLayers = 4;
+  // Inputs: x, the four weights, the four biases, then fc2's weight and bias.
+  static constexpr int kInputs = 1 + 2 * kLayers + 2;
 
   static variable_list forward(AutogradContext* ctx, const at::Tensor& x, const at::Tensor& w0, const at::Tensor& w1,
                                const at::Tensor& w2, const at::Tensor& w3, const at::Tensor& b0, const at::Tensor& b1,
-                               const at::Tensor& b2, const at::Tensor& b3) {
+                               const at::Tensor& b2, const at::Tensor& b3, const std::optional<at::Tensor>& w_out_opt,
+                               const std::optional<at::Tensor>& b_out_opt) {
     const std::array<const at::Tensor*, kLayers> ws{&w0, &w1, &w2, &w3}, bs{&b0, &b1, &b2, &b3};
-    variable_list ys;
+    const bool mlp = w_out_opt.has_value() && b_out_opt.has_value();
+    const at::Tensor w_out = mlp ? *w_out_opt : at::Tensor(), b_out = mlp ? *b_out_opt : at::Tensor();
     for (int i = 0; i < kLayers; ++i) {
       const at::Tensor &w = *ws[i], &b = *bs[i];
       if (w.dim() != 2 || x.dim() < 1 || x.size(-1) != w.size(1) || b.dim() != 1 || b.size(0) != w.size(0)) {
@@ -195,11 +240,29 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
                                     "] does not match layer " + std::to_string(i) + "'s weight " + c10::str(w.sizes()) +
                                     " and bias " + c10::str(b.sizes()));
       }
-      ys.push_back(at::linear(x, w, b));
       ctx->saved_data["weight" + std::to_string(i)] = w;
       ctx->saved_data["bias" + std::to_string(i)] = b;
     }
-    ctx->save_for_backward({x, w0, w1, w2, w3});
+    if (mlp && (w_out.dim() != 2 || w_out.size(1) != w3.size(0) || b_out.dim() != 1 ||
+                b_out.size(0) != w_out.size(0))) {
+      throw std::invalid_argument("shared-input linears: the MLP's second layer (weight " + c10::str(w_out.sizes()) +
+                                  ") does not follow its first (weight " + c10::str(w3.sizes()) + ")");
+    }
+    variable_list ys;
+    for (int i = 0; i < kLayers - (mlp ? 1 : 0); ++i) ys.push_back(at::linear(x, *ws[i], *bs[i]));
+    ctx->saved_data["mlp"] = mlp;
+    if (!mlp) {
+      ctx->save_for_backward({x, w0, w1, w2, w3});
+    } else {
+      const int64_t in = x.size(-1);
+      auto [a, g] = fc1_gelu(x.reshape({-1, in}), w3, b3);
+      std::vector<int64_t> sizes = x.sizes().vec();
+      sizes.back() = w_out.size(0);
+      ys.push_back(at::linear(g, w_out, b_out).view(sizes));
+      ctx->saved_data["weight_out"] = w_out;
+      ctx->saved_data["bias_out"] = b_out;
+      ctx->save_for_backward({x, w0, w1, w2, w3, w_out, a, g});
+    }
     // An output no loss reads keeps an undefined gradient (no GEMMs over zeros for it).
     ctx->set_materialize_grads(false);
     return ys;
@@ -210,13 +273,27 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
     const at::Tensor& x = saved[0];
     const int64_t in = x.size(-1);
     const at::Tensor x2 = x.reshape({-1, in});
-    variable_list out(1 + 2 * kLayers);
+    variable_list out(kInputs);
+    const bool mlp = ctx->saved_data["mlp"].toBool();
+    // The gradient at each layer's output ([rows, out]); with the MLP, the fourth comes from the
+    // MLP output's below.
+    std::array<at::Tensor, kLayers> dys;
+    for (int i = 0; i < kLayers - (mlp ? 1 : 0); ++i) {
+      if (grads[i].defined()) dys[i] = grads[i].reshape({-1, saved[1 + i].size(0)});
+    }
+    if (mlp && grads[kLayers - 1].defined()) {
+      // fc2's gradients from dy at the MLP's output, then the gradient at fc1's output.
+      const at::Tensor &w_out = saved[5], &a = saved[6], &g = saved[7];
+      const at::Tensor dy2 = grads[kLayers - 1].reshape({-1, w_out.size(0)});
+      if (ctx->needs_input_grad(kInputs - 2)) out[kInputs - 2] = weight_grad(ctx->saved_data["weight_out"].toTensor(), dy2, g);
+      if (ctx->needs_input_grad(kInputs - 1)) out[kInputs - 1] = bias_grad(ctx->saved_data["bias_out"].toTensor(), dy2);
+      dys[kLayers - 1] = dgelu(dy2, w_out, a);
+    }
     at::Tensor dx;
     for (int i = 0; i < kLayers; ++i) {
-      const at::Tensor& dy = grads[i];
-      if (!dy.defined()) continue;
+      const at::Tensor& dy2 = dys[i];
+      if (!dy2.defined()) continue;
       const at::Tensor& w = saved[1 + i];
-      const at::Tensor dy2 = dy.reshape({-1, w.size(0)});
       if (ctx->needs_input_grad(0)) {
         if (dx.defined()) {
           dx.addmm_(dy2, w);
@@ -252,13 +329,18 @@ int pwm_linear_into_grad(void* x, void* weight, void* bias, int64_t out_align, v
 }
 
 // q, k, v and fc1 of one block (SharedInputLinears): `x` and the four `weights` / `biases`
-// (`at::Tensor*` each) give four new `at::Tensor*` in `outs`, which the caller owns. Returns 0,
-// or -1 with a message in `err`.
-int pwm_shared_input_linears(void* x, void* const* weights, void* const* biases, void** outs, char* err, size_t err_len) {
+// (`at::Tensor*` each) give four new `at::Tensor*` in `outs`, which the caller owns; with fc2's
+// `w_out` and `b_out` (both non-null) the fourth is the MLP's output. Returns 0, or -1 with a
+// message in `err`.
+int pwm_shared_input_linears(void* x, void* const* weights, void* const* biases, void* w_out, void* b_out, void** outs,
+                             char* err, size_t err_len) {
   return guarded(err, err_len, "shared_input_linears", [&] {
     auto t = [](void* const* p, int i) -> const at::Tensor& { return *static_cast<at::Tensor*>(p[i]); };
+    const bool mlp = w_out != nullptr && b_out != nullptr;
+    auto maybe = [mlp](void* p) { return mlp ? std::optional<at::Tensor>(*static_cast<at::Tensor*>(p)) : std::nullopt; };
     variable_list ys = SharedInputLinears::apply(*static_cast<at::Tensor*>(x), t(weights, 0), t(weights, 1), t(weights, 2),
-                                                 t(weights, 3), t(biases, 0), t(biases, 1), t(biases, 2), t(biases, 3));
+                                                 t(weights, 3), t(biases, 0), t(biases, 1), t(biases, 2), t(biases, 3),
+                                                 maybe(w_out), maybe(b_out));
     for (int i = 0; i < SharedInputLinears::kLayers; ++i) outs[i] = new at::Tensor(std::move(ys[i]));
     return 0;
   });
@@ -269,6 +351,13 @@ int64_t pwm_linear_into_grad_count() { return accumulated_in_place.load(std::mem
 
 // Hands over the GPU column sums of the bias gradients (a `ColumnSum`; null: libtorch's sum).
 void pwm_linear_grad_use_column_sum(void* f) { column_sum.store(reinterpret_cast<ColumnSum>(f), std::memory_order_release); }
+
+// Hands over the GPU GEMMs with the GELU epilogues (a `GeluLinear` and a `DgeluLinear`; null:
+// the composition).
+void pwm_linear_grad_use_gelu_gemms(void* forward, void* backward) {
+  gelu_linear.store(reinterpret_cast<GeluLinear>(forward), std::memory_order_release);
+  dgelu_linear.store(reinterpret_cast<DgeluLinear>(backward), std::memory_order_release);
+}
 
 // How many bias gradients the column-sum kernel added into `.grad` in place so far.
 int64_t pwm_bias_sums_in_place() { return bias_sums_in_place.load(std::memory_order_relaxed); }

@@ -131,7 +131,7 @@ fn bias_gradients_take_the_column_sum_kernel_and_match_the_fp32_sums() {
         preset_grad(b, 0.125);
     }
     let before = linear_grad::bias_sums_in_place();
-    let ys = linear_grad::shared_input(&x, [0, 1, 2, 3].map(|j| (&layers[j].0, &layers[j].1))).unwrap();
+    let ys = linear_grad::shared_input(&x, [0, 1, 2, 3].map(|j| (&layers[j].0, &layers[j].1)), None).unwrap();
     let rs: Vec<Tensor> = widths.iter().map(|&n| Tensor::randn([rows, n], bf)).collect();
     let loss = ys.iter().zip(&rs).map(|(y, r)| (y * r).sum(Kind::Float)).fold(Tensor::zeros([], (Kind::Float, device)), |a, l| a + l);
     loss.backward();
@@ -139,5 +139,62 @@ fn bias_gradients_take_the_column_sum_kernel_and_match_the_fp32_sums() {
     for (j, ((_, b), r)) in layers.iter().zip(&rs).enumerate() {
         let err = relative(&b.grad(), &(r.to_kind(Kind::Float).sum_dim_intlist(0, false, Kind::Float) + 0.125));
         assert!(err < 1.6e-2, "shared-input layer {j}: db is {err:e} from the fp32 sums");
+    }
+}
+
+/// The shared-input node with the MLP inside on the card: q, k, v and the MLP
+/// fc2(gelu_tanh(fc1(x))) against the fp32 composition, with the GELU and its derivative in
+/// cuBLASLt's GEMM epilogues (csrc/gelu_gemm.cpp; two epilogue GEMMs counted a forward and
+/// backward) and, with `PWM_GELU_EPILOGUE=0`, as libtorch's kernels (none counted). fc1's and
+/// fc2's weights accumulate into preset `.grad`s, as in training.
+#[test]
+fn the_mlp_inside_the_shared_input_node_matches_the_fp32_composition() {
+    let _serial = serial();
+    let Some(device) = shim_gpu() else { return };
+    let bf = (Kind::BFloat16, device);
+    let (d, f) = (256, 1024);
+    // (batch, rows, epilogue on): an even count, an odd one, and the switch off.
+    for (i, &(bsz, rows, epilogue)) in [(2, 500, true), (1, 333, true), (2, 500, false)].iter().enumerate() {
+        tch::manual_seed(140 + i as i64);
+        let weight = |n: i64, k: i64| ((Tensor::randn([n, k], (Kind::Float, device)) * (1.0 / (k as f64).sqrt())).to_kind(Kind::BFloat16));
+        let bias = |n: i64| (Tensor::randn([n], (Kind::Float, device)) * 0.5).to_kind(Kind::BFloat16);
+        let x = Tensor::randn([bsz, rows, d], bf);
+        // q, k, v (d wide each), fc1 (d → f), fc2 (f → d).
+        let params: Vec<(Tensor, Tensor)> = [(d, d), (d, d), (d, d), (f, d), (d, f)].iter().map(|&(n, k)| (weight(n, k), bias(n))).collect();
+        let rs: Vec<Tensor> = (0..4).map(|_| Tensor::randn([bsz, rows, d], bf)).collect();
+        // Through the node.
+        let xg = x.detach().set_requires_grad(true);
+        let ps: Vec<(Tensor, Tensor)> = params.iter().map(|(w, b)| (w.detach().set_requires_grad(true), b.detach().set_requires_grad(true))).collect();
+        for (w, _) in &ps[3..] {
+            let flat = Tensor::full([w.numel() as i64 + 8], 0.25, bf);
+            pwm::runtime::grad_hooks::set_grad(w, &flat.narrow(0, 8, w.numel() as i64).view_as(w)).unwrap();
+        }
+        std::env::set_var("PWM_GELU_EPILOGUE", if epilogue { "1" } else { "0" });
+        let before = pwm::runtime::gelu_gemm::epilogue_gemms();
+        let ys = linear_grad::shared_input(&xg, [0, 1, 2, 3].map(|j| (&ps[j].0, &ps[j].1)), Some((&ps[4].0, &ps[4].1))).unwrap();
+        ys.iter().zip(&rs).map(|(y, r)| (y * r).sum(Kind::Float)).fold(Tensor::zeros([], (Kind::Float, device)), |a, l| a + l).backward();
+        let fused = pwm::runtime::gelu_gemm::epilogue_gemms() - before;
+        std::env::remove_var("PWM_GELU_EPILOGUE");
+        // The fp32 composition of the same bf16 values.
+        let x32 = x.to_kind(Kind::Float).set_requires_grad(true);
+        let p32: Vec<(Tensor, Tensor)> = params.iter().map(|(w, b)| (w.to_kind(Kind::Float).set_requires_grad(true), b.to_kind(Kind::Float).set_requires_grad(true))).collect();
+        let mut want: Vec<Tensor> = p32[..3].iter().map(|(w, b)| x32.linear(w, Some(b))).collect();
+        want.push(x32.linear(&p32[3].0, Some(&p32[3].1)).gelu("tanh").linear(&p32[4].0, Some(&p32[4].1)));
+        want.iter().zip(&rs).map(|(y, r)| (y * r.to_kind(Kind::Float)).sum(Kind::Float)).fold(Tensor::zeros([], (Kind::Float, device)), |a, l| a + l).backward();
+        let mut errs = vec![("mlp output", relative(&ys[3], &want[3])), ("q", relative(&ys[0], &want[0])), ("dx", relative(&xg.grad(), &x32.grad()))];
+        for (j, name) in ["fc1", "fc2"].iter().enumerate() {
+            let (w, b) = (&ps[3 + j], &p32[3 + j]);
+            errs.push((if j == 0 { "dW fc1" } else { "dW fc2" }, relative(&(w.0.grad().to_kind(Kind::Float) - 0.25), &b.0.grad())));
+            errs.push((if j == 0 { "db fc1" } else { "db fc2" }, relative(&w.1.grad(), &b.1.grad())));
+            assert_eq!(w.0.grad().device(), device, "{name}");
+        }
+        eprintln!("case {i} ({bsz}x{rows}, epilogue {epilogue}): {fused} epilogue GEMMs; {}", errs.iter().map(|(n, e)| format!("{n} {e:.2e}")).collect::<Vec<_>>().join(", "));
+        // A few bf16 roundings of each result; the bias sums over up to 1000 rows get twice that.
+        for (name, e) in &errs {
+            let bound = if name.starts_with("db") { 2e-2 } else { 1.2e-2 };
+            assert!(*e < bound, "case {i}: {name} is {e:e} from the fp32 composition (bound {bound:e})");
+        }
+        let want_fused = if epilogue && pwm::runtime::gelu_gemm::compiled() { 2 } else { 0 };
+        assert_eq!(fused, want_fused, "case {i}: GEMMs with a GELU epilogue");
     }
 }

@@ -20,7 +20,10 @@
 //! In training the same four projections run as one autograd node
 //! (`runtime::linear_grad::shared_input`): four GEMMs forward, and a backward that sums their
 //! input gradients inside the GEMMs forming them instead of autograd's three adds a block
-//! (`PWM_SHARED_INPUT_GRAD=0` keeps four separate layers).
+//! (`PWM_SHARED_INPUT_GRAD=0` keeps four separate layers). The same node runs the rest of the
+//! MLP, GELU and fc2, with the GELU and its derivative in the epilogues of cuBLASLt's GEMMs on
+//! CUDA (`runtime::gelu_gemm`; `PWM_SHARED_INPUT_MLP=0` leaves GELU and fc2 outside the node,
+//! `PWM_GELU_EPILOGUE=0` keeps them in it as kernels of their own).
 //!
 //! Legend: B batch, L tokens, D hidden, F MLP width.
 
@@ -61,6 +64,13 @@ pub struct PackedGemms {
     pub inputs: bool,
     /// dense|fc2 as one GEMM.
     pub outputs: bool,
+}
+
+/// The MLP branch as the input projections leave it: fc1's output still to go through GELU and
+/// fc2, or (the training node with the MLP inside) the branch's output itself.
+enum MlpBranch {
+    Fc1Output(Tensor),
+    Output(Tensor),
 }
 
 /// What a block adds to its residual stream: two summands, each of the stream's shape or (a
@@ -217,23 +227,30 @@ impl DecoderLayer {
     /// What the block adds to the residual stream for the normalised input `h_BLD`: the
     /// attention and MLP branches, or, with dense|fc2 packed, one GEMM's sum and dense's bias.
     fn update(&self, h_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<Update> {
-        let (projection, a_BLF) = match self.packed_inputs_for_inference() {
+        let (projection, mlp) = match self.packed_inputs_for_inference() {
             Some((w, b)) => {
                 // q|k|v|fc1 in one GEMM; attention and the MLP read strided column views.
                 let y = row_gemv::linear(h_BLD, &w, Some(&b))?;
                 let qkv_width = 3 * h_BLD.size()[2];
                 let qkv = y.f_narrow(2, 0, qkv_width)?;
                 let a_BLF = y.f_narrow(2, qkv_width, y.size()[2] - qkv_width)?;
-                (Projection::Packed(qkv), a_BLF)
+                (Projection::Packed(qkv), MlpBranch::Fc1Output(a_BLF))
             }
             None => match self.shared_input_projections(h_BLD)? {
-                Some([q, k, v, a_BLF]) => (Projection::Separate(q, k, v), a_BLF),
-                None => (self.self_attn.project(h_BLD)?, self.mlp.fc1.forward(h_BLD)?),
+                Some(([q, k, v], mlp)) => (Projection::Separate(q, k, v), mlp),
+                None => (self.self_attn.project(h_BLD)?, MlpBranch::Fc1Output(self.mlp.fc1.forward(h_BLD)?)),
             },
         };
-        let Some(w_out) = self.packed_outputs_for_inference() else {
-            let a_BLD = self.self_attn.attend(projection, angles, mask, prefix, cache)?;
-            return Ok(Update { a_BLD, b_BLD: self.mlp.from_fc1_output(&a_BLF)? });
+        let (w_out, a_BLF) = match (self.packed_outputs_for_inference(), mlp) {
+            (Some(w_out), MlpBranch::Fc1Output(a_BLF)) => (w_out, a_BLF),
+            (_, mlp) => {
+                let a_BLD = self.self_attn.attend(projection, angles, mask, prefix, cache)?;
+                let b_BLD = match mlp {
+                    MlpBranch::Fc1Output(a_BLF) => self.mlp.from_fc1_output(&a_BLF)?,
+                    MlpBranch::Output(y_BLD) => y_BLD,
+                };
+                return Ok(Update { a_BLD, b_BLD });
+            }
         };
         // [heads | GELU(fc1)] side by side, then one GEMM against [dense | fc2]: the sum of the
         // two branches but for dense's bias.
@@ -253,14 +270,18 @@ impl DecoderLayer {
     }
 
     /// q, k, v and fc1 of `h_BLD` as one autograd node where a gradient is recorded
-    /// (`linear_grad::shared_input`: the backward sums their input gradients inside its GEMMs);
-    /// `None` where no gradient is recorded or the switch is off.
-    fn shared_input_projections(&self, h_BLD: &Tensor) -> Result<Option<[Tensor; 4]>> {
+    /// (`linear_grad::shared_input`: the backward sums their input gradients inside its GEMMs),
+    /// with the rest of the MLP inside too unless `PWM_SHARED_INPUT_MLP=0` (GELU in the GEMMs'
+    /// epilogues on CUDA); `None` where no gradient is recorded or the switch is off.
+    fn shared_input_projections(&self, h_BLD: &Tensor) -> Result<Option<([Tensor; 3], MlpBranch)>> {
         let lins = self.input_linears();
         if !(lins.iter().all(|l| l.weight.requires_grad()) && grad_mode_enabled() && linear_grad::shared_input_enabled()) {
             return Ok(None);
         }
-        Ok(Some(linear_grad::shared_input(h_BLD, lins.map(|l| (&l.weight, &l.bias)))?))
+        let fc2 = &self.mlp.fc2;
+        let mlp = (linear_grad::shared_input_mlp_enabled() && fc2.weight.requires_grad()).then_some((&fc2.weight, &fc2.bias));
+        let [q, k, v, last] = linear_grad::shared_input(h_BLD, lins.map(|l| (&l.weight, &l.bias)), mlp)?;
+        Ok(Some(([q, k, v], if mlp.is_some() { MlpBranch::Output(last) } else { MlpBranch::Fc1Output(last) })))
     }
 
     /// `a + b + x` for an [`Update`]'s summands (`attn + mlp + x`).

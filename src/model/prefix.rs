@@ -50,7 +50,7 @@ impl PrefixIndex {
         }
         let groups = by_len
             .into_iter()
-            .map(|(f, rows)| Ok(Tensor::from_slice(&rows).f_view([-1, f as i64])?.f_to_device(device)?))
+            .map(|(f, rows)| Ok(crate::runtime::upload(&Tensor::from_slice(&rows).f_view([-1, f as i64])?, device)?))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { route: Route::Spans { groups, max_row } })
     }
@@ -60,7 +60,7 @@ impl PrefixIndex {
         if layout.spans.len() as i64 != batch || layout.len as i64 != len {
             bail!("prefix layout of {} samples × {} tokens does not fit a batch of [{batch}, {len}]", layout.spans.len(), layout.len);
         }
-        Ok(Self { route: Route::Bounds(bounded_attention::bounds_of(&layout.spans, layout.len)?.f_to_device(device)?) })
+        Ok(Self { route: Route::Bounds(crate::runtime::upload(&bounded_attention::bounds_of(&layout.spans, layout.len)?, device)?) })
     }
 
     /// The index for `layout` when `cfg` asks for prefix attention and this build can run it for

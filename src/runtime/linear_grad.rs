@@ -29,10 +29,12 @@ mod shim {
     use std::ffi::{c_char, c_int, c_void};
     extern "C" {
         pub fn pwm_linear_into_grad(x: *mut c_void, weight: *mut c_void, bias: *mut c_void, out_align: i64, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
-        pub fn pwm_shared_input_linears(x: *mut c_void, weights: *const *mut c_void, biases: *const *mut c_void, outs: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        #[allow(clippy::too_many_arguments)]
+        pub fn pwm_shared_input_linears(x: *mut c_void, weights: *const *mut c_void, biases: *const *mut c_void, w_out: *mut c_void, b_out: *mut c_void, outs: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         pub fn pwm_linear_into_grad_count() -> i64;
         pub fn pwm_shared_input_backward_count() -> i64;
         pub fn pwm_linear_grad_use_column_sum(f: *mut c_void);
+        pub fn pwm_linear_grad_use_gelu_gemms(forward: *mut c_void, backward: *mut c_void);
         pub fn pwm_bias_sums_in_place() -> i64;
     }
 }
@@ -68,11 +70,12 @@ pub fn bias_sums_in_place() -> i64 {
     0
 }
 
-/// Hands the shim the GPU column sums of the bias gradients (`csrc/column_sum.cu`), once: it
-/// builds without CUDA, so it cannot link them itself. `PWM_BIAS_COLUMN_SUM=0` makes the kernel
-/// decline every call (libtorch's reduction then), without a restart.
+/// Hands the shim the GPU kernels it cannot link itself (it builds without CUDA), once: the bias
+/// gradients' column sums (`csrc/column_sum.cu`) and the GEMMs with the MLP's GELU in their
+/// epilogues ([`super::gelu_gemm`]). `PWM_BIAS_COLUMN_SUM=0` and `PWM_GELU_EPILOGUE=0` make them
+/// decline every call (libtorch's ops then), without a restart.
 #[cfg(pwm_linear_grad)]
-fn hand_over_column_sums() {
+fn hand_over_kernels() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         let entry = super::fused_ops::column_sum_entry();
@@ -80,6 +83,12 @@ fn hand_over_column_sums() {
             // SAFETY: a function pointer of the type the shim expects (`ColumnSum`), valid for
             // the life of the process.
             unsafe { shim::pwm_linear_grad_use_column_sum(entry) };
+        }
+        let (forward, backward) = super::gelu_gemm::entries();
+        if !forward.is_null() && !backward.is_null() {
+            // SAFETY: function pointers of the types the shim expects (`GeluLinear`,
+            // `DgeluLinear`), valid for the life of the process.
+            unsafe { shim::pwm_linear_grad_use_gelu_gemms(forward, backward) };
         }
     });
 }
@@ -135,7 +144,7 @@ pub fn linear_with_row_alignment(x: &Tensor, weight: &Tensor, bias: Option<&Tens
 #[cfg(pwm_linear_grad)]
 fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, align: i64) -> Result<Tensor> {
     use std::ffi::c_void;
-    hand_over_column_sums();
+    hand_over_kernels();
     let p = |t: &Tensor| t.as_ptr() as *mut c_void;
     let mut err = [0u8; 512];
     let mut out: *mut c_void = std::ptr::null_mut();
@@ -161,31 +170,49 @@ pub fn shared_input_enabled() -> bool {
     enabled() && env_switch("PWM_SHARED_INPUT_GRAD", true)
 }
 
+/// Whether that node also runs the rest of the MLP (GELU and fc2, [`shared_input`]'s `mlp`):
+/// [`shared_input_enabled`] and `PWM_SHARED_INPUT_MLP` not `0` (the benchmarks' A/B).
+pub fn shared_input_mlp_enabled() -> bool {
+    shared_input_enabled() && env_switch("PWM_SHARED_INPUT_MLP", true)
+}
+
 /// `x W_iᵀ + b_i` of four layers `(W_i, b_i)` that read one `x` `[..., in]` (a Phi block's q, k,
 /// v and fc1), as one autograd node: its backward adds the four input gradients inside the
 /// GEMMs that form them (`addmm_`, beta = 1) where autograd would sum four products in three more
 /// passes, and adds each dW into its weight's `.grad` as [`linear`] does. Values and gradients
 /// are those of four `linear`s.
-pub fn shared_input(x: &Tensor, layers: [(&Tensor, &Tensor); 4]) -> Result<[Tensor; 4]> {
+///
+/// With `mlp` = fc2's `(W, b)` the fourth output is the MLP's, `fc2(gelu_tanh(fc1(x)))`, and on
+/// CUDA the GELU and its derivative run in the epilogues of the GEMMs either side of it
+/// ([`super::gelu_gemm`]); values and gradients are those of the composition up to rounding.
+pub fn shared_input(x: &Tensor, layers: [(&Tensor, &Tensor); 4], mlp: Option<(&Tensor, &Tensor)>) -> Result<[Tensor; 4]> {
     for (i, (w, b)) in layers.iter().enumerate() {
         let s = w.size();
         if s.len() != 2 || x.dim() == 0 || x.size().last() != Some(&s[1]) || b.size() != [s[0]] {
             bail!("shared-input linears: input {:?} does not match layer {i}'s weight {s:?} and bias {:?}", x.size(), b.size());
         }
     }
-    shared_input_call(x, layers)
+    if let Some((w, b)) = mlp {
+        let (s, fc1) = (w.size(), layers[3].0.size()[0]);
+        if s.len() != 2 || s[1] != fc1 || b.size() != [s[0]] {
+            bail!("shared-input linears: the MLP's second layer (weight {s:?}, bias {:?}) does not take fc1's {fc1} outputs", b.size());
+        }
+    }
+    shared_input_call(x, layers, mlp)
 }
 
 #[cfg(pwm_linear_grad)]
-fn shared_input_call(x: &Tensor, layers: [(&Tensor, &Tensor); 4]) -> Result<[Tensor; 4]> {
+fn shared_input_call(x: &Tensor, layers: [(&Tensor, &Tensor); 4], mlp: Option<(&Tensor, &Tensor)>) -> Result<[Tensor; 4]> {
     use std::ffi::c_void;
     let p = |t: &Tensor| t.as_ptr() as *mut c_void;
-    hand_over_column_sums();
+    hand_over_kernels();
     let (weights, biases) = (layers.map(|(w, _)| p(w)), layers.map(|(_, b)| p(b)));
+    let (w_out, b_out) = mlp.map_or((std::ptr::null_mut(), std::ptr::null_mut()), |(w, b)| (p(w), p(b)));
     let mut outs: [*mut c_void; 4] = [std::ptr::null_mut(); 4];
     let mut err = [0u8; 512];
-    // SAFETY: live tensor handles the shim only reads; on success it writes four new handles.
-    let rc = unsafe { shim::pwm_shared_input_linears(p(x), weights.as_ptr(), biases.as_ptr(), outs.as_mut_ptr(), err.as_mut_ptr() as *mut _, err.len()) };
+    // SAFETY: live tensor handles the shim only reads (null w_out / b_out: no MLP); on success
+    // it writes four new handles.
+    let rc = unsafe { shim::pwm_shared_input_linears(p(x), weights.as_ptr(), biases.as_ptr(), w_out, b_out, outs.as_mut_ptr(), err.as_mut_ptr() as *mut _, err.len()) };
     if rc != 0 || outs.iter().any(|o| o.is_null()) {
         let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
         bail!("shared-input linears of {:?}: {}", x.size(), String::from_utf8_lossy(&err[..end]));
@@ -195,8 +222,12 @@ fn shared_input_call(x: &Tensor, layers: [(&Tensor, &Tensor); 4]) -> Result<[Ten
 }
 
 #[cfg(not(pwm_linear_grad))]
-fn shared_input_call(x: &Tensor, layers: [(&Tensor, &Tensor); 4]) -> Result<[Tensor; 4]> {
+fn shared_input_call(x: &Tensor, layers: [(&Tensor, &Tensor); 4], mlp: Option<(&Tensor, &Tensor)>) -> Result<[Tensor; 4]> {
     let [a, b, c, d] = layers.map(|(w, bias)| x.f_linear(w, Some(bias)));
+    let d = match mlp {
+        Some((w, bias)) => d?.f_gelu("tanh")?.f_linear(w, Some(bias)),
+        None => d,
+    };
     Ok([a?, b?, c?, d?])
 }
 
@@ -302,7 +333,7 @@ mod tests {
             let x = randn(&[2, 3, 4], 1).set_requires_grad(true);
             let ps = params(shared);
             let ys: Vec<Tensor> = if shared {
-                shared_input(&x, [0, 1, 2, 3].map(|i| (&ps[i].0, &ps[i].1))).unwrap().into()
+                shared_input(&x, [0, 1, 2, 3].map(|i| (&ps[i].0, &ps[i].1)), None).unwrap().into()
             } else {
                 ps.iter().map(|(w, b)| x.linear(w, Some(b))).collect()
             };
@@ -339,8 +370,69 @@ mod tests {
             assert!(accumulated_in_place() >= before + used_presets, "the used preset layers took the in-place path");
         }
         let (w, b) = (randn(&[3, 5], 1), randn(&[3], 2));
-        let e = shared_input(&randn(&[2, 4], 3), [(&w, &b); 4]).unwrap_err().to_string();
+        let e = shared_input(&randn(&[2, 4], 3), [(&w, &b); 4], None).unwrap_err().to_string();
         assert!(e.contains("[2, 4]") && e.contains("[3, 5]") && e.contains("layer 0"), "{e}");
+    }
+
+    #[test]
+    fn the_mlp_inside_the_node_gives_the_compositions_values_and_gradients() {
+        // q, k, v of widths 3, 3, 2; fc1 4 → 5, fc2 5 → 6.
+        let shapes = [(3, 4), (3, 4), (2, 4), (5, 4), (6, 5)];
+        let params = |preset: bool| -> Vec<(Tensor, Tensor)> {
+            shapes
+                .iter()
+                .enumerate()
+                .map(|(i, &(n, k))| {
+                    let (w, b) = (randn(&[n, k], 40 + i as i64).set_requires_grad(true), randn(&[n], 50 + i as i64).set_requires_grad(true));
+                    // fc1 and fc2 accumulate into a preset `.grad` (the flat buffer's case).
+                    if preset && i >= 3 {
+                        set_grad(&w, &Tensor::full([n, k], 0.5, (Kind::Double, Device::Cpu))).unwrap();
+                    }
+                    (w, b)
+                })
+                .collect()
+        };
+        let run = |shared: bool, used: [bool; 4]| {
+            let x = randn(&[2, 3, 4], 1).set_requires_grad(true);
+            let ps = params(shared);
+            let ys: Vec<Tensor> = if shared {
+                shared_input(&x, [0, 1, 2, 3].map(|i| (&ps[i].0, &ps[i].1)), Some((&ps[4].0, &ps[4].1))).unwrap().into()
+            } else {
+                let mut ys: Vec<Tensor> = ps[..3].iter().map(|(w, b)| x.linear(w, Some(b))).collect();
+                ys.push(x.linear(&ps[3].0, Some(&ps[3].1)).gelu("tanh").linear(&ps[4].0, Some(&ps[4].1)));
+                ys
+            };
+            let mut loss = Tensor::zeros([], (Kind::Double, Device::Cpu));
+            for (i, y) in ys.iter().enumerate().filter(|(i, _)| used[*i]) {
+                loss = loss + (y * randn(&y.size(), 60 + i as i64)).sum(Kind::Double);
+            }
+            loss.backward();
+            let mut grads = vec![x.grad()];
+            for (i, (w, b)) in ps.iter().enumerate() {
+                let preset = if shared && i >= 3 { 0.5 } else { 0.0 };
+                grads.push(if w.grad().defined() { w.grad() - preset } else { w.grad() });
+                grads.push(b.grad());
+            }
+            (ys, grads)
+        };
+        for used in [[true; 4], [true, true, true, false], [false, false, false, true]] {
+            let ((ys, gs), (want_ys, want_gs)) = (run(true, used), run(false, used));
+            assert_eq!(ys[3].size(), [2, 3, 6], "the fourth output is the MLP's");
+            for (y, w) in ys.iter().zip(&want_ys) {
+                assert!(max_diff(y, w) < 1e-12);
+            }
+            for (k, (g, w)) in gs.iter().zip(&want_gs).enumerate() {
+                match (g.defined(), w.defined()) {
+                    (true, true) => assert!(max_diff(g, w) < 1e-12, "{used:?}: gradient {k}"),
+                    // A preset `.grad` stays defined (and unchanged) when the MLP is unused.
+                    (true, false) => assert!(!used[3] && g.abs().max().double_value(&[]) == 0.0, "{used:?}: gradient {k}"),
+                    (g_def, w_def) => assert_eq!(g_def, w_def, "{used:?}: gradient {k}"),
+                }
+            }
+        }
+        let ps = params(false);
+        let e = shared_input(&randn(&[2, 4], 3), [0, 1, 2, 3].map(|i| (&ps[i].0, &ps[i].1)), Some((&ps[0].0, &ps[0].1))).unwrap_err().to_string();
+        assert!(e.contains("second layer") && e.contains("[3, 4]"), "{e}");
     }
 
     #[test]

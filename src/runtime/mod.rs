@@ -6,12 +6,13 @@
 //! flash kernel [`bounded_attention`]), and the decode steps' split-key attention
 //! ([`decode_attention`]), greedy text head ([`greedy_head`]) and few-row GEMM ([`row_gemv`]),
 //! and the linear layer whose backward accumulates into the flat gradient buffer
-//! ([`linear_grad`]).
+//! ([`linear_grad`]), with the MLP's GELU in its GEMMs' epilogues ([`gelu_gemm`]).
 
 pub mod bounded_attention;
 pub mod cuda_graph;
 pub mod decode_attention;
 pub mod fused_ops;
+pub mod gelu_gemm;
 pub mod grad_hooks;
 pub mod greedy_head;
 pub mod linear_grad;
@@ -22,17 +23,30 @@ use crate::config::{DeviceSetting, Precision, RunConfig};
 use anyhow::{bail, Result};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use tch::{Device, Kind};
+use tch::{Device, Kind, Tensor};
 
 /// A performance A/B switch read from the environment at each use (tests and benchmarks flip
 /// them within one process): unset gives `default`, `0` turns it off, any other value on.
 /// `PWM_CUDA_GRAPHS`, `PWM_PACK_MLP`, `PWM_PACK_OUTPUT`, `PWM_DECODE_KERNEL`, `PWM_DECODE_MMA`,
 /// `PWM_DECODE_QKV`, `PWM_DECODE_GELU`, `PWM_RESIDUAL_NORM`, `PWM_GREEDY_HEAD`, `PWM_ROW_GEMV`,
-/// `PWM_GRAD_INTO_SLOT`, `PWM_SHARED_INPUT_GRAD`, `PWM_ALIGN_ROWS` and `PWM_PREFILL_SPANS` default
+/// `PWM_GRAD_INTO_SLOT`, `PWM_SHARED_INPUT_GRAD`, `PWM_SHARED_INPUT_MLP`, `PWM_ALIGN_ROWS` and `PWM_PREFILL_SPANS` default
 /// to on, `PWM_DECODE_ONE_ROW` and `PWM_ROW_MMA` to off
 /// (docs/ATTENTION.md).
 pub fn env_switch(name: &str, default: bool) -> bool {
     std::env::var(name).map_or(default, |v| v != "0")
+}
+
+/// `t`, a host tensor, on `device`. On CUDA the copy goes through pinned memory without
+/// blocking: it queues on the current stream and the host carries on. A copy from pageable
+/// memory first waits until the device has drained the stream, and the GPU then idles while the
+/// host catches up with its launches: each training forward made one such copy (the bounded
+/// kernel's key bounds), 0.6-0.7 ms of idle device a step in round 34's trace. libtorch's pinned
+/// allocator keeps the host buffer until the copy has run.
+pub fn upload(t: &Tensor, device: Device) -> Result<Tensor> {
+    if !device.is_cuda() || t.device() != Device::Cpu {
+        return Ok(t.f_to_device(device)?);
+    }
+    Ok(t.f_pin_memory(device)?.f_to_device_(device, t.kind(), true, false)?)
 }
 
 /// Whether autograd records operations on this thread now (`torch.is_grad_enabled()`), which

@@ -58,14 +58,14 @@ pub fn collate(samples: &[Sample], layout: &VocabLayout, pad_to: Option<usize>, 
         un.extend(s.unchanged.iter().copied().chain(std::iter::repeat_n(false, pad)));
     }
     let shape = [b as i64, len as i64];
-    let t = |v: &[i64]| -> Result<Tensor> { Ok(Tensor::from_slice(v).f_view(shape)?.f_to_device(device)?) };
+    let t = |v: &[i64]| -> Result<Tensor> { Ok(crate::runtime::upload(&Tensor::from_slice(v).f_view(shape)?, device)?) };
     let specs: Vec<_> = samples.iter().map(|s| &s.attn).collect();
     Ok(Batch {
         ids_BL: t(&ids)?,
         text_labels_BL: t(&tl)?,
         frame_labels_BL: t(&fl)?,
-        unchanged_BL: Tensor::from_slice(&un).f_view(shape)?.f_to_device(device)?,
-        frame_code_BL: Tensor::from_slice(&frame_codes(&fl, layout)).f_view(shape)?.f_to_device(device)?,
+        unchanged_BL: crate::runtime::upload(&Tensor::from_slice(&un).f_view(shape)?, device)?,
+        frame_code_BL: crate::runtime::upload(&Tensor::from_slice(&frame_codes(&fl, layout)).f_view(shape)?, device)?,
         mask_B1LL: block_mask(&specs, len, device)?,
         prefix: prefix_layout(&specs, len),
         text_rows: SupervisedRows::shifted(&tl, b, len, device)?,

@@ -127,8 +127,8 @@ pub fn block_mask(specs: &[&AttnSpec], len: usize, device: Device) -> Result<Ten
         pad.extend(padded.is_pad);
     }
     let b = specs.len() as i64;
-    let h = Tensor::from_slice(&horizon).f_view([b, len as i64])?.f_to_device(device)?;
-    let p = Tensor::from_slice(&pad).f_view([b, len as i64])?.f_to_device(device)?;
+    let h = crate::runtime::upload(&Tensor::from_slice(&horizon).f_view([b, len as i64])?, device)?;
+    let p = crate::runtime::upload(&Tensor::from_slice(&pad).f_view([b, len as i64])?, device)?;
     visibility_mask(&h, &p, 0)
 }
 

@@ -48,7 +48,7 @@ impl SupervisedRows {
         let sup = labels.iter().filter(|&&x| x != IGNORE_INDEX);
         let code: Vec<bool> = sup.clone().map(|x| !starts.contains(x) && !ends.contains(x)).collect();
         rows.frames = sup.filter(|x| starts.contains(x)).count() as i64;
-        rows.code_N = Tensor::from_slice(&code).f_to_device(device)?;
+        rows.code_N = crate::runtime::upload(&Tensor::from_slice(&code), device)?;
         Ok(rows)
     }
 
@@ -71,10 +71,10 @@ impl SupervisedRows {
             unchanged.push(same);
         }
         Ok(Self {
-            rows_N: Tensor::from_slice(&rows).f_to_device(device)?,
-            labels_N: Tensor::from_slice(&labels).f_to_device(device)?,
-            code_N: Tensor::from_slice(&vec![false; rows.len()]).f_to_device(device)?,
-            unchanged_N: Tensor::from_slice(&unchanged).f_to_device(device)?,
+            rows_N: crate::runtime::upload(&Tensor::from_slice(&rows), device)?,
+            labels_N: crate::runtime::upload(&Tensor::from_slice(&labels), device)?,
+            code_N: crate::runtime::upload(&Tensor::from_slice(&vec![false; rows.len()]), device)?,
+            unchanged_N: crate::runtime::upload(&Tensor::from_slice(&unchanged), device)?,
             frames: 0,
             positions,
         })

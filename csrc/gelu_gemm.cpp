@@ -1,0 +1,190 @@
+// The MLP's GELU inside cuBLASLt's GEMM epilogues, for csrc/linear_grad.cpp's training node
+// (SharedInputLinears with the MLP inside), handed over as function pointers like the column
+// sums (that file builds against CPU libtorch too):
+//
+//   forward, fc1:  g = gelu(x W1ᵀ + b1), with a = x W1ᵀ + b1 written alongside  (GELU_AUX_BIAS)
+//   backward, fc2: da = gelu'(a) ⊙ (dy W2)                                      (DGELU)
+//
+// Unfused, GELU and its backward are passes of their own over the [rows, F] activations (for
+// the paper's fine-tuning step 4 × 1651 rows × 8192, 1.7 and 2.5 ms a step on an H100,
+// benches/RESULTS.md round 31); in the epilogue they cost next to nothing. cuBLASLt's GELU is
+// the tanh approximation, the model's (`gelu_new`). Numerics differ from the composition only
+// in rounding: the epilogue applies GELU (and its derivative) to the fp32 accumulator, the
+// composition to its bf16 rounding.
+//
+// Each entry returns false, having done nothing, where it does not take the operands (dtype,
+// layout, alignment, or no cuBLASLt algorithm for them); the caller then runs the composition.
+// `PWM_GELU_EPILOGUE=0` makes both decline (the A/B switch of the benchmarks).
+#include <ATen/ATen.h>
+#include <ATen/cuda/CUDAContext.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <cublasLt.h>
+
+#include <atomic>
+#include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <map>
+#include <mutex>
+#include <stdexcept>
+#include <string>
+#include <tuple>
+
+namespace {
+
+bool epilogue_enabled() {
+  const char* v = std::getenv("PWM_GELU_EPILOGUE");
+  return v == nullptr || std::strcmp(v, "0") != 0;
+}
+
+// GEMMs that ran with a GELU epilogue (for the tests: that the fused path runs at all).
+std::atomic<int64_t> epilogue_gemms{0};
+
+void check(cublasStatus_t s, const char* what) {
+  if (s != CUBLAS_STATUS_SUCCESS) throw std::runtime_error(std::string("cuBLASLt ") + what + ": status " + std::to_string(int(s)));
+}
+
+// A GEMM in cuBLAS's column-major terms: D [m, n] (leading dimension ldd) = op(A) op(B) with
+// the epilogue's bias [m] and auxiliary matrix [m, n] (leading dimension ldd too). A row-major
+// [r, c] tensor is a column-major [c, r] one.
+struct Gemm {
+  cublasOperation_t ta, tb;
+  int64_t m, n, k;
+  const void* a;
+  int64_t lda;
+  const void* b;
+  int64_t ldb;
+  void* d;
+  int64_t ldd;
+  cublasLtEpilogue_t epilogue;
+  const void* bias;
+  void* aux;
+};
+
+// RAII holders of the descriptors one call creates.
+struct Descriptors {
+  cublasLtMatmulDesc_t op = nullptr;
+  cublasLtMatrixLayout_t a = nullptr, b = nullptr, d = nullptr;
+  cublasLtMatmulPreference_t pref = nullptr;
+  ~Descriptors() {
+    if (pref) cublasLtMatmulPreferenceDestroy(pref);
+    if (d) cublasLtMatrixLayoutDestroy(d);
+    if (b) cublasLtMatrixLayoutDestroy(b);
+    if (a) cublasLtMatrixLayoutDestroy(a);
+    if (op) cublasLtMatmulDescDestroy(op);
+  }
+};
+
+template <typename T>
+void set(cublasLtMatmulDesc_t desc, cublasLtMatmulDescAttributes_t attr, const T& value, const char* what) {
+  check(cublasLtMatmulDescSetAttribute(desc, attr, &value, sizeof(value)), what);
+}
+
+// The heuristic's first algorithm for a problem, looked up once per shape and device (pointers
+// are all 16-byte aligned here, which the key therefore leaves out).
+using AlgoKey = std::tuple<int, int, int, int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, int>;
+std::mutex algo_mutex;
+std::map<AlgoKey, std::pair<bool, cublasLtMatmulAlgo_t>> algos;
+
+// Runs `g` in bf16 with fp32 accumulation on the current stream; false where cuBLASLt has no
+// algorithm for it (nothing launched).
+bool run(const Gemm& g, int device) {
+  Descriptors ds;
+  check(cublasLtMatmulDescCreate(&ds.op, CUBLAS_COMPUTE_32F, CUDA_R_32F), "matmul descriptor");
+  set(ds.op, CUBLASLT_MATMUL_DESC_TRANSA, g.ta, "transa");
+  set(ds.op, CUBLASLT_MATMUL_DESC_TRANSB, g.tb, "transb");
+  set(ds.op, CUBLASLT_MATMUL_DESC_EPILOGUE, g.epilogue, "epilogue");
+  if (g.bias != nullptr) set(ds.op, CUBLASLT_MATMUL_DESC_BIAS_POINTER, g.bias, "bias pointer");
+  set(ds.op, CUBLASLT_MATMUL_DESC_EPILOGUE_AUX_POINTER, g.aux, "aux pointer");
+  set(ds.op, CUBLASLT_MATMUL_DESC_EPILOGUE_AUX_LD, g.ldd, "aux leading dimension");
+  set(ds.op, CUBLASLT_MATMUL_DESC_EPILOGUE_AUX_DATA_TYPE, CUDA_R_16BF, "aux data type");
+  const bool ta = g.ta == CUBLAS_OP_T, tb = g.tb == CUBLAS_OP_T;
+  check(cublasLtMatrixLayoutCreate(&ds.a, CUDA_R_16BF, ta ? g.k : g.m, ta ? g.m : g.k, g.lda), "layout A");
+  check(cublasLtMatrixLayoutCreate(&ds.b, CUDA_R_16BF, tb ? g.n : g.k, tb ? g.k : g.n, g.ldb), "layout B");
+  check(cublasLtMatrixLayoutCreate(&ds.d, CUDA_R_16BF, g.m, g.n, g.ldd), "layout D");
+  cublasLtHandle_t handle = at::cuda::getCurrentCUDABlasLtHandle();
+  const size_t workspace_size = at::cuda::getCUDABlasLtWorkspaceSize();
+  const AlgoKey key{device, int(g.ta) * 2 + int(g.tb), int(g.epilogue), g.m, g.n, g.k, g.lda, g.ldb, g.ldd, g.bias != nullptr};
+  cublasLtMatmulAlgo_t algo;
+  {
+    std::lock_guard<std::mutex> lock(algo_mutex);
+    auto it = algos.find(key);
+    if (it == algos.end()) {
+      check(cublasLtMatmulPreferenceCreate(&ds.pref), "preference");
+      check(cublasLtMatmulPreferenceSetAttribute(ds.pref, CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES, &workspace_size,
+                                                 sizeof(workspace_size)),
+            "workspace preference");
+      cublasLtMatmulHeuristicResult_t result{};
+      int found = 0;
+      const cublasStatus_t s = cublasLtMatmulAlgoGetHeuristic(handle, ds.op, ds.a, ds.b, ds.d, ds.d, ds.pref, 1, &result, &found);
+      const bool ok = s == CUBLAS_STATUS_SUCCESS && found > 0;
+      it = algos.emplace(key, std::make_pair(ok, result.algo)).first;
+    }
+    if (!it->second.first) return false;
+    algo = it->second.second;
+  }
+  const float one = 1.0f, zero = 0.0f;
+  cudaStream_t stream = c10::cuda::getCurrentCUDAStream(device).stream();
+  check(cublasLtMatmul(handle, ds.op, &one, g.a, ds.a, g.b, ds.b, &zero, g.d, ds.d, g.d, ds.d, &algo,
+                       at::cuda::getCUDABlasLtWorkspace(), workspace_size, stream),
+        "matmul");
+  epilogue_gemms.fetch_add(1, std::memory_order_relaxed);
+  return true;
+}
+
+bool aligned(const at::Tensor& t) { return reinterpret_cast<uintptr_t>(t.data_ptr()) % 16 == 0; }
+
+// A bf16 CUDA matrix on `device` whose rows are contiguous, 16-byte aligned and a multiple of 8
+// elements apart (cuBLASLt's fast kernels and its epilogue's auxiliary matrix need that).
+bool operand(const at::Tensor& t, const at::Device& device, int64_t rows, int64_t cols) {
+  return t.defined() && t.is_cuda() && t.device() == device && t.scalar_type() == at::kBFloat16 && t.dim() == 2 &&
+         t.size(0) == rows && t.size(1) == cols && t.stride(1) == 1 && t.stride(0) == cols && cols % 8 == 0 && aligned(t);
+}
+
+// `GeluLinear` (csrc/linear_grad.cpp): g_out = gelu(x2 w1ᵀ + b1) and a_out = x2 w1ᵀ + b1 for
+// x2 [rows, in], w1 [F, in], b1 [F]; g_out and a_out [rows, F], contiguous.
+bool gelu_linear(const at::Tensor& x2, const at::Tensor& w1, const at::Tensor& b1, const at::Tensor& g_out,
+                 const at::Tensor& a_out) {
+  if (!epilogue_enabled() || !x2.defined() || !x2.is_cuda() || x2.dim() != 2 || w1.dim() != 2) return false;
+  const at::Device device = x2.device();
+  const int64_t rows = x2.size(0), in = x2.size(1), f = w1.size(0);
+  const bool ok = operand(x2, device, rows, in) && operand(w1, device, f, in) && operand(g_out, device, rows, f) &&
+                  operand(a_out, device, rows, f) && b1.defined() && b1.device() == device &&
+                  b1.scalar_type() == at::kBFloat16 && b1.is_contiguous() && b1.numel() == f && aligned(b1) && rows > 0;
+  if (!ok) return false;
+  const c10::cuda::CUDAGuard guard(device);
+  // Column-major: D [F, rows] = W1ᵀ-as-stored [in, F]ᵀ · X-as-stored [in, rows].
+  const Gemm g{CUBLAS_OP_T, CUBLAS_OP_N, f, rows, in, w1.data_ptr(), in, x2.data_ptr(), in, g_out.data_ptr(), f,
+               CUBLASLT_EPILOGUE_GELU_AUX_BIAS, b1.data_ptr(), a_out.data_ptr()};
+  return run(g, device.index());
+}
+
+// `DgeluLinear` (csrc/linear_grad.cpp): da_out = gelu'(a) ⊙ (dy2 w2) for dy2 [rows, out],
+// w2 [out, F] and the pre-activation a [rows, F]; da_out [rows, F], contiguous.
+bool dgelu_linear(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a, const at::Tensor& da_out) {
+  if (!epilogue_enabled() || !dy2.defined() || !dy2.is_cuda() || dy2.dim() != 2 || w2.dim() != 2) return false;
+  const at::Device device = dy2.device();
+  const int64_t rows = dy2.size(0), out = dy2.size(1), f = w2.size(1);
+  const bool ok = operand(dy2, device, rows, out) && operand(w2, device, out, f) && operand(a, device, rows, f) &&
+                  operand(da_out, device, rows, f) && rows > 0;
+  if (!ok) return false;
+  const c10::cuda::CUDAGuard guard(device);
+  // Column-major: D [F, rows] = W2-as-stored [F, out] · dY-as-stored [out, rows].
+  const Gemm g{CUBLAS_OP_N, CUBLAS_OP_N, f, rows, out, w2.data_ptr(), f, dy2.data_ptr(), out, da_out.data_ptr(), f,
+               CUBLASLT_EPILOGUE_DGELU, nullptr, const_cast<void*>(a.data_ptr())};
+  return run(g, device.index());
+}
+
+}  // namespace
+
+extern "C" {
+
+// The two epilogue GEMMs, for pwm_linear_grad_use_gelu_gemms (csrc/linear_grad.cpp).
+void* pwm_fused_gelu_linear() { return reinterpret_cast<void*>(&gelu_linear); }
+void* pwm_fused_dgelu_linear() { return reinterpret_cast<void*>(&dgelu_linear); }
+
+// How many GEMMs ran with a GELU epilogue so far.
+int64_t pwm_gelu_epilogue_gemms() { return epilogue_gemms.load(std::memory_order_relaxed); }
+
+}  // extern "C"

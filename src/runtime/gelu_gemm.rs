@@ -1,0 +1,42 @@
+//! The MLP's GELU inside cuBLASLt's GEMM epilogues (`csrc/gelu_gemm.cpp`, CUDA libtorch only):
+//! fc1's GEMM writes `gelu(x W1ᵀ + b1)` and the pre-activation alongside, and the backward's
+//! GEMM forming fc2's input gradient applies GELU's derivative as it writes. The training node
+//! of a block's input projections and MLP ([`super::linear_grad::shared_input`]) receives both
+//! entry points at first use; they decline operands they do not take (then the node runs
+//! `gelu` and `gelu_backward` as kernels of their own), and `PWM_GELU_EPILOGUE=0` makes them
+//! decline everything (the benchmarks' A/B).
+
+#[cfg(pwm_gelu_gemm)]
+mod shim {
+    use std::ffi::c_void;
+    extern "C" {
+        pub fn pwm_fused_gelu_linear() -> *mut c_void;
+        pub fn pwm_fused_dgelu_linear() -> *mut c_void;
+        pub fn pwm_gelu_epilogue_gemms() -> i64;
+    }
+}
+
+/// Whether this build has the epilogue GEMMs (`csrc/gelu_gemm.cpp` compiled).
+pub fn compiled() -> bool {
+    cfg!(pwm_gelu_gemm)
+}
+
+/// The forward and backward entry points (`GeluLinear`, `DgeluLinear` in
+/// `csrc/linear_grad.cpp`), or nulls in a build without them.
+pub(crate) fn entries() -> (*mut std::ffi::c_void, *mut std::ffi::c_void) {
+    #[cfg(pwm_gelu_gemm)]
+    // SAFETY: each returns a function pointer; calls nothing.
+    return unsafe { (shim::pwm_fused_gelu_linear(), shim::pwm_fused_dgelu_linear()) };
+    #[cfg(not(pwm_gelu_gemm))]
+    (std::ptr::null_mut(), std::ptr::null_mut())
+}
+
+/// How many GEMMs of this process ran with a GELU epilogue (0 without them): what tests assert
+/// to know the fused path ran.
+pub fn epilogue_gemms() -> i64 {
+    #[cfg(pwm_gelu_gemm)]
+    // SAFETY: reads an atomic counter.
+    return unsafe { shim::pwm_gelu_epilogue_gemms() };
+    #[cfg(not(pwm_gelu_gemm))]
+    0
+}
