@@ -4,9 +4,10 @@
 // element is read once from each input and written once, summed in fp32. The backward of a sum
 // is the identity, so only the forward needs a kernel (csrc/fused_ops.cpp).
 //
-// For inference the sum can also be normalised by the next LayerNorm in the same kernel
-// (`add3_layer_norm`): a decode step at batch 1 is a few thousand elements a row, so the two
-// launches, not the bytes, are the cost.
+// The sum can also be normalised by the next LayerNorm in the same kernel (`add3_layer_norm`):
+// at inference a decode step at batch 1 is a few thousand elements a row, so the two launches,
+// not the bytes, are the cost; in training the pair is one autograd node whose backward is one
+// pass too (`add3_layer_norm_backward`).
 #include "fused_add.h"
 
 #include <cuda_bf16.h>
@@ -14,6 +15,7 @@
 #include <cuda_runtime.h>
 
 #include "fused_convert.cuh"
+#include "multiprocessors.cuh"
 
 namespace pwm_fused {
 namespace {
@@ -146,6 +148,159 @@ const char* add3_layer_norm_as(int64_t rows, int dim, const void* a, const void*
   return e == cudaSuccess ? nullptr : cudaGetErrorString(e);
 }
 
+// ---- Training: the residual sum and the next block's LayerNorm as one autograd node ---------
+//
+// The backward of (x, h) = (a + b + c, LayerNorm(x) * w + bias): the gradient at x is the one
+// from x's other reader (`dx`, the next residual sum; may be absent) plus LayerNorm's backward
+// of `dh`, and it is each summand's gradient. One pass reads x, dh and dx once and writes that
+// gradient; the statistics are recomputed from x as the forward computed them (in fp32, two
+// passes over registers), so nothing but x is kept from the forward. Unfused this was
+// LayerNorm's two backward kernels and autograd's add of the two gradients at x, about
+// 2.3 ms a fine-tuning step (benches/RESULTS.md round 31).
+//
+// A block walks rows blockIdx.x, + gridDim.x, ..., a thread holding eight contiguous values in
+// each of kChunks 16-byte pieces of a row, and sums dh·x̂ and dh for the norm's weight and bias
+// gradients over its rows; a second kernel adds the blocks' sums in block order (the same
+// result at every launch).
+constexpr int kNormBwdThreads = 256;
+
+__device__ float2 block_sum2(float2 v, float2* scratch) {
+  for (int o = 16; o > 0; o /= 2) {
+    v.x += __shfl_xor_sync(0xffffffffu, v.x, o);
+    v.y += __shfl_xor_sync(0xffffffffu, v.y, o);
+  }
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
+  __syncthreads();  // scratch may still be read by a previous call
+  if (lane == 0) scratch[warp] = v;
+  __syncthreads();
+  float2 total = make_float2(0.f, 0.f);
+#pragma unroll
+  for (int w = 0; w < kNormBwdThreads / 32; ++w) {
+    total.x += scratch[w].x;
+    total.y += scratch[w].y;
+  }
+  return total;
+}
+
+template <typename T, int kChunks>
+__global__ void __launch_bounds__(kNormBwdThreads) add3_layer_norm_backward_kernel(int64_t rows, int dim,
+    const T* __restrict__ x, const T* __restrict__ w, const T* __restrict__ dh, const T* __restrict__ dx, float eps,
+    T* __restrict__ g_out, float* __restrict__ part_w, float* __restrict__ part_b) {
+  __shared__ float2 scratch[kNormBwdThreads / 32];
+  float wv[kChunks][8], acc_w[kChunks][8], acc_b[kChunks][8];
+#pragma unroll
+  for (int j = 0; j < kChunks; ++j) {
+    const int col = (j * kNormBwdThreads + threadIdx.x) * 8;
+#pragma unroll
+    for (int i = 0; i < 8; ++i) acc_w[j][i] = acc_b[j][i] = wv[j][i] = 0.f;
+    if (col < dim) load8(w + col, wv[j]);
+  }
+  const float inv_dim = 1.f / float(dim);
+  for (int64_t r = blockIdx.x; r < rows; r += gridDim.x) {
+    const int64_t base = r * dim;
+    float xv[kChunks][8], gv[kChunks][8];
+    float sum = 0.f;
+#pragma unroll
+    for (int j = 0; j < kChunks; ++j) {
+      const int col = (j * kNormBwdThreads + threadIdx.x) * 8;
+#pragma unroll
+      for (int i = 0; i < 8; ++i) xv[j][i] = gv[j][i] = 0.f;
+      if (col < dim) {
+        load8(x + base + col, xv[j]);
+        load8(dh + base + col, gv[j]);
+      }
+#pragma unroll
+      for (int i = 0; i < 8; ++i) sum += xv[j][i];
+    }
+    const float mean = block_sum2(make_float2(sum, 0.f), scratch).x * inv_dim;
+    float dev = 0.f;
+#pragma unroll
+    for (int j = 0; j < kChunks; ++j) {
+      const int col = (j * kNormBwdThreads + threadIdx.x) * 8;
+      if (col < dim) {
+#pragma unroll
+        for (int i = 0; i < 8; ++i) dev += (xv[j][i] - mean) * (xv[j][i] - mean);
+      }
+    }
+    const float rstd = rsqrtf(block_sum2(make_float2(dev, 0.f), scratch).x * inv_dim + eps);
+    // x̂ in place of x; s = (Σ dh·w, Σ dh·w·x̂).
+    float2 s = make_float2(0.f, 0.f);
+#pragma unroll
+    for (int j = 0; j < kChunks; ++j) {
+#pragma unroll
+      for (int i = 0; i < 8; ++i) {
+        xv[j][i] = (xv[j][i] - mean) * rstd;
+        const float gw = gv[j][i] * wv[j][i];
+        s.x += gw;
+        s.y += gw * xv[j][i];
+      }
+    }
+    s = block_sum2(s, scratch);
+    const float c1 = s.x * inv_dim, c2 = s.y * inv_dim;
+#pragma unroll
+    for (int j = 0; j < kChunks; ++j) {
+      const int col = (j * kNormBwdThreads + threadIdx.x) * 8;
+      if (col >= dim) continue;
+      float out[8], other[8];
+      if (dx != nullptr) {
+        load8(dx + base + col, other);
+      } else {
+#pragma unroll
+        for (int i = 0; i < 8; ++i) other[i] = 0.f;
+      }
+#pragma unroll
+      for (int i = 0; i < 8; ++i) {
+        out[i] = rstd * (gv[j][i] * wv[j][i] - c1 - xv[j][i] * c2) + other[i];
+        acc_w[j][i] += gv[j][i] * xv[j][i];
+        acc_b[j][i] += gv[j][i];
+      }
+      store8(g_out + base + col, out);
+    }
+  }
+#pragma unroll
+  for (int j = 0; j < kChunks; ++j) {
+    const int col = (j * kNormBwdThreads + threadIdx.x) * 8;
+    if (col >= dim) continue;
+#pragma unroll
+    for (int i = 0; i < 8; ++i) {
+      part_w[int64_t(blockIdx.x) * dim + col + i] = acc_w[j][i];
+      part_b[int64_t(blockIdx.x) * dim + col + i] = acc_b[j][i];
+    }
+  }
+}
+
+// dw[c], db[c] = the blocks' partial sums of column c, added in block order.
+__global__ void norm_param_grads_kernel(int splits, int dim, const float* __restrict__ part_w,
+                                        const float* __restrict__ part_b, float* __restrict__ dw, float* __restrict__ db) {
+  const int c = blockIdx.x * blockDim.x + threadIdx.x;
+  if (c >= dim) return;
+  float sw = 0.f, sb = 0.f;
+  for (int s = 0; s < splits; ++s) {
+    sw += part_w[int64_t(s) * dim + c];
+    sb += part_b[int64_t(s) * dim + c];
+  }
+  dw[c] = sw;
+  db[c] = sb;
+}
+
+template <typename T>
+const char* add3_layer_norm_backward_as(int64_t rows, int dim, const void* x, const void* w, const void* dh,
+                                        const void* dx, float eps, void* g_out, int splits, float* part_w,
+                                        float* part_b, float* dw, float* db, cudaStream_t st) {
+  const auto launch = [&](auto kernel) {
+    kernel<<<unsigned(splits), kNormBwdThreads, 0, st>>>(rows, dim, static_cast<const T*>(x), static_cast<const T*>(w),
+                                                          static_cast<const T*>(dh), static_cast<const T*>(dx), eps,
+                                                          static_cast<T*>(g_out), part_w, part_b);
+  };
+  if (dim <= 8 * kNormBwdThreads) launch(add3_layer_norm_backward_kernel<T, 1>);
+  else launch(add3_layer_norm_backward_kernel<T, 2>);
+  cudaError_t e = cudaGetLastError();
+  if (e != cudaSuccess) return cudaGetErrorString(e);
+  norm_param_grads_kernel<<<unsigned((dim + 255) / 256), 256, 0, st>>>(splits, dim, part_w, part_b, dw, db);
+  e = cudaGetLastError();
+  return e == cudaSuccess ? nullptr : cudaGetErrorString(e);
+}
+
 }  // namespace
 
 const char* add3_layer_norm_forward(int dtype, int64_t rows, int64_t dim, const void* a, const void* b, bool b_broadcast,
@@ -172,6 +327,28 @@ const char* add3_forward(int dtype, int64_t n, const void* a, const void* b, con
     case 1: return add3_as<__nv_bfloat16>(n, a, b, c, out, st);
     case 2: return add3_as<__half>(n, a, b, c, out, st);
     default: return "unsupported dtype (expected fp32, bf16 or fp16)";
+  }
+}
+
+int add3_layer_norm_backward_splits(int64_t rows, int device) {
+  // Four blocks an SM, each over at least 4 rows.
+  int64_t splits = int64_t(multiprocessors(device)) * 4;
+  const int64_t most = (rows + 3) / 4;
+  if (splits > most) splits = most;
+  return int(splits < 1 ? 1 : splits);
+}
+
+const char* add3_layer_norm_backward(int dtype, int64_t rows, int64_t dim, const void* x, const void* w, const void* dh,
+                                     const void* dx, float eps, void* g_out, int splits, float* part_w, float* part_b,
+                                     float* dw, float* db, void* stream) {
+  if (dim < 8 || dim > kAdd3NormMaxDim || dim % 8 != 0) return "the normalised width must be a multiple of 8 from 8 to 4096";
+  if (splits < 1) return "the backward needs at least one block";
+  if (rows == 0) return nullptr;
+  auto st = static_cast<cudaStream_t>(stream);
+  switch (dtype) {
+    case 1: return add3_layer_norm_backward_as<__nv_bfloat16>(rows, int(dim), x, w, dh, dx, eps, g_out, splits, part_w, part_b, dw, db, st);
+    case 2: return add3_layer_norm_backward_as<__half>(rows, int(dim), x, w, dh, dx, eps, g_out, splits, part_w, part_b, dw, db, st);
+    default: return "the training residual norm takes bf16 or fp16";
   }
 }
 

@@ -136,6 +136,67 @@ struct Add3 : public torch::autograd::Function<Add3> {
   }
 };
 
+// Backward passes of Add3LayerNorm (for the tests: that the training node runs at all).
+std::atomic<int64_t> residual_norm_backwards{0};
+
+// Training: x = attn + mlp + residual and h = the next LayerNorm of x as one node (bf16 or fp16,
+// csrc/fused_add.cu), one kernel each way. Only x is kept: the backward recomputes the norm's
+// statistics from it. x's gradient, its other reader's plus the norm's, is each summand's.
+struct Add3LayerNorm : public torch::autograd::Function<Add3LayerNorm> {
+  static variable_list forward(AutogradContext* ctx, const at::Tensor& a_in, const at::Tensor& b_in,
+                               const at::Tensor& c_in, const at::Tensor& w_in, const at::Tensor& bias_in, double eps) {
+    require(a_in.is_cuda() && a_in.dim() >= 1, "the summands must be CUDA tensors [..., D]");
+    const int64_t dim = a_in.size(-1);
+    require(a_in.scalar_type() == at::kBFloat16 || a_in.scalar_type() == at::kHalf, "the training residual norm takes bf16 or fp16");
+    require(dim % 8 == 0 && dim <= pwm_fused::kAdd3NormMaxDim, "the normalised width must be a multiple of 8 up to 4096");
+    for (const at::Tensor* t : {&b_in, &c_in}) {
+      require(t->sizes() == a_in.sizes(), "the summands must have one shape");
+      require(t->device() == a_in.device() && t->scalar_type() == a_in.scalar_type(), "the summands must share a device and a dtype");
+    }
+    for (const at::Tensor* t : {&w_in, &bias_in}) {
+      require(t->dim() == 1 && t->size(0) == dim && t->device() == a_in.device() && t->scalar_type() == a_in.scalar_type(),
+              "the LayerNorm weight and bias must be [D] of the summands' dtype and device");
+    }
+    const c10::cuda::CUDAGuard guard(a_in.device());
+    const at::Tensor a = a_in.contiguous(), b = b_in.contiguous(), c = c_in.contiguous();
+    const at::Tensor w = w_in.contiguous(), bias = bias_in.contiguous();
+    at::Tensor x = at::empty_like(a), h = at::empty_like(a);
+    void* stream = c10::cuda::getCurrentCUDAStream(a.device().index()).stream();
+    raise_if(pwm_fused::add3_layer_norm_forward(dtype_code(a), a.numel() / dim, dim, a.data_ptr(), b.data_ptr(), false,
+                                                c.data_ptr(), w.data_ptr(), bias.data_ptr(), float(eps), x.data_ptr(),
+                                                h.data_ptr(), stream),
+             "training residual sum + LayerNorm");
+    ctx->save_for_backward({x, w});
+    ctx->saved_data["eps"] = eps;
+    // An output no loss reads keeps an undefined gradient (the last block's x).
+    ctx->set_materialize_grads(false);
+    return {x, h};
+  }
+
+  static variable_list backward(AutogradContext* ctx, variable_list grads) {
+    const at::Tensor &dx_in = grads[0], &dh_in = grads[1];
+    if (!dh_in.defined()) return {dx_in, dx_in, dx_in, at::Tensor(), at::Tensor(), at::Tensor()};
+    const auto saved = ctx->get_saved_variables();
+    const at::Tensor &x = saved[0], &w = saved[1];
+    const c10::cuda::CUDAGuard guard(x.device());
+    const int64_t dim = x.size(-1), rows = x.numel() / dim;
+    const at::Tensor dh = dh_in.contiguous(), dx = dx_in.defined() ? dx_in.contiguous() : at::Tensor();
+    const int device = x.device().index();
+    const int splits = pwm_fused::add3_layer_norm_backward_splits(rows, device);
+    at::Tensor g = at::empty_like(x);
+    at::Tensor parts = at::empty({2, splits, dim}, x.options().dtype(at::kFloat));
+    at::Tensor sums = at::empty({2, dim}, x.options().dtype(at::kFloat));
+    void* stream = c10::cuda::getCurrentCUDAStream(device).stream();
+    raise_if(pwm_fused::add3_layer_norm_backward(dtype_code(x), rows, dim, x.data_ptr(), w.data_ptr(), dh.data_ptr(),
+                                                 dx.defined() ? dx.data_ptr() : nullptr, float(ctx->saved_data["eps"].toDouble()),
+                                                 g.data_ptr(), splits, parts[0].data_ptr<float>(), parts[1].data_ptr<float>(),
+                                                 sums[0].data_ptr<float>(), sums[1].data_ptr<float>(), stream),
+             "training residual sum + LayerNorm backward");
+    residual_norm_backwards.fetch_add(1, std::memory_order_relaxed);
+    return {g, g, g, sums[0].to(w.scalar_type()), sums[1].to(w.scalar_type()), at::Tensor()};
+  }
+};
+
 // Attention of q, k, v [B, H, L, Dh] (bf16, one CUDA device) where row i of sample b sees keys
 // 0 .. bounds[b][i] - 1 (int32 [B, L], each in 1 ..= L). The output is a [B, H, L, Dh] view of a
 // [B, L, H, Dh] tensor, so merging the heads afterwards is free.
@@ -293,6 +354,23 @@ int pwm_add3(void* a, void* b, void* c, void** out, char* err, size_t err_len) {
     return 0;
   });
 }
+
+// Training: (x, h) = (a + b + c, LayerNorm(x) * weight + bias) with autograd (Add3LayerNorm):
+// `at::Tensor*` handles; on success `*x_out` and `*h_out` are new `at::Tensor*` the caller owns.
+// Returns 0, or -1 with a message in `err`.
+int pwm_add3_layer_norm_train(void* a, void* b, void* c, void* weight, void* bias, double eps, void** x_out, void** h_out,
+                              char* err, size_t err_len) {
+  return guarded(err, err_len, "the training residual sum + LayerNorm", [&] {
+    auto t = [](void* p) -> const at::Tensor& { return *static_cast<at::Tensor*>(p); };
+    variable_list xh = Add3LayerNorm::apply(t(a), t(b), t(c), t(weight), t(bias), eps);
+    *x_out = new at::Tensor(std::move(xh[0]));
+    *h_out = new at::Tensor(std::move(xh[1]));
+    return 0;
+  });
+}
+
+// How many backward passes of the training residual sum + LayerNorm so far.
+int64_t pwm_residual_norm_backwards() { return residual_norm_backwards.load(std::memory_order_relaxed); }
 
 // rotary(LayerNorm(split_heads(x))) with autograd: `x`, `weight`, `bias`, `cos`, `sin` are
 // `at::Tensor*` as tch hands them out; on success `*out` is a new `at::Tensor*` [B, H, L, Dh]

@@ -20,6 +20,7 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
 #include <cublasLt.h>
+#include <cuda_runtime.h>
 
 #include <atomic>
 #include <cstdint>
@@ -37,6 +38,10 @@ bool epilogue_enabled() {
   const char* v = std::getenv("PWM_GELU_EPILOGUE");
   return v == nullptr || std::strcmp(v, "0") != 0;
 }
+
+// Whether each shape's algorithm is chosen by timing the candidates (pwm_gelu_gemm_tuning; off
+// in the deterministic mode: the heuristic's first choice, the same in every process).
+std::atomic<bool> tuning{true};
 
 // GEMMs that ran with a GELU epilogue (for the tests: that the fused path runs at all).
 std::atomic<int64_t> epilogue_gemms{0};
@@ -66,9 +71,7 @@ struct Gemm {
 struct Descriptors {
   cublasLtMatmulDesc_t op = nullptr;
   cublasLtMatrixLayout_t a = nullptr, b = nullptr, d = nullptr;
-  cublasLtMatmulPreference_t pref = nullptr;
   ~Descriptors() {
-    if (pref) cublasLtMatmulPreferenceDestroy(pref);
     if (d) cublasLtMatrixLayoutDestroy(d);
     if (b) cublasLtMatrixLayoutDestroy(b);
     if (a) cublasLtMatrixLayoutDestroy(a);
@@ -81,11 +84,83 @@ void set(cublasLtMatmulDesc_t desc, cublasLtMatmulDescAttributes_t attr, const T
   check(cublasLtMatmulDescSetAttribute(desc, attr, &value, sizeof(value)), what);
 }
 
-// The heuristic's first algorithm for a problem, looked up once per shape and device (pointers
-// are all 16-byte aligned here, which the key therefore leaves out).
+// The algorithm for a problem, chosen once per shape and device (pointers are all 16-byte
+// aligned here, which the key therefore leaves out): the fastest on the card of the heuristic's
+// first kCandidates, timed at first use. The heuristic's own first choice was slower than
+// cuBLAS's plain GEMMs of the same shapes: 8.0 against 6.8 ms a fine-tuning step forward, 8.6
+// against 7.0 backward (benches/RESULTS.md round 35).
 using AlgoKey = std::tuple<int, int, int, int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, int>;
+struct Choice {
+  bool ok;
+  cublasLtMatmulAlgo_t algo;
+};
 std::mutex algo_mutex;
-std::map<AlgoKey, std::pair<bool, cublasLtMatmulAlgo_t>> algos;
+std::map<AlgoKey, Choice> algos;
+constexpr int kCandidates = 8;
+
+cublasStatus_t launch(const Gemm& g, const Descriptors& ds, const cublasLtMatmulAlgo_t& algo, cudaStream_t stream) {
+  const float one = 1.0f, zero = 0.0f;
+  return cublasLtMatmul(at::cuda::getCurrentCUDABlasLtHandle(), ds.op, &one, g.a, ds.a, g.b, ds.b, &zero, g.d, ds.d, g.d,
+                        ds.d, &algo, at::cuda::getCUDABlasLtWorkspace(), at::cuda::getCUDABlasLtWorkspaceSize(), stream);
+}
+
+// Device time of one launch of `algo` (the second of two, after one to warm up), or a negative
+// value where it does not run.
+float time_launch(const Gemm& g, const Descriptors& ds, const cublasLtMatmulAlgo_t& algo, cudaStream_t stream) {
+  cudaEvent_t start, stop;
+  if (cudaEventCreate(&start) != cudaSuccess) return -1.f;
+  if (cudaEventCreate(&stop) != cudaSuccess) {
+    cudaEventDestroy(start);
+    return -1.f;
+  }
+  float ms = -1.f;
+  if (launch(g, ds, algo, stream) == CUBLAS_STATUS_SUCCESS && cudaEventRecord(start, stream) == cudaSuccess &&
+      launch(g, ds, algo, stream) == CUBLAS_STATUS_SUCCESS && cudaEventRecord(stop, stream) == cudaSuccess &&
+      cudaEventSynchronize(stop) == cudaSuccess) {
+    cudaEventElapsedTime(&ms, start, stop);
+  }
+  cudaEventDestroy(start);
+  cudaEventDestroy(stop);
+  cudaGetLastError();  // a candidate that failed to launch leaves no error behind
+  return ms;
+}
+
+// The algorithm for `g` (looked up, or chosen now), or none where cuBLASLt has none for it.
+Choice choose(const Gemm& g, const Descriptors& ds, int device, cudaStream_t stream) {
+  const AlgoKey key{device, int(g.ta) * 2 + int(g.tb), int(g.epilogue), g.m, g.n, g.k, g.lda, g.ldb, g.ldd, g.bias != nullptr};
+  std::lock_guard<std::mutex> lock(algo_mutex);
+  auto it = algos.find(key);
+  if (it != algos.end()) return it->second;
+  cublasLtMatmulPreference_t pref = nullptr;
+  check(cublasLtMatmulPreferenceCreate(&pref), "preference");
+  const size_t workspace_size = at::cuda::getCUDABlasLtWorkspaceSize();
+  cublasLtMatmulHeuristicResult_t results[kCandidates] = {};
+  int found = 0;
+  const bool asked = cublasLtMatmulPreferenceSetAttribute(pref, CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES, &workspace_size,
+                                                          sizeof(workspace_size)) == CUBLAS_STATUS_SUCCESS &&
+                     cublasLtMatmulAlgoGetHeuristic(at::cuda::getCurrentCUDABlasLtHandle(), ds.op, ds.a, ds.b, ds.d, ds.d,
+                                                    pref, kCandidates, results, &found) == CUBLAS_STATUS_SUCCESS;
+  cublasLtMatmulPreferenceDestroy(pref);
+  Choice choice{asked && found > 0, {}};
+  if (choice.ok) {
+    choice.algo = results[0].algo;
+    // Timing needs the host to wait for the device: never inside a CUDA graph's capture, where
+    // the heuristic's choice stands.
+    cudaStreamCaptureStatus capturing = cudaStreamCaptureStatusNone;
+    cudaStreamIsCapturing(stream, &capturing);
+    float best = -1.f;
+    const bool timed = tuning.load(std::memory_order_relaxed) && found > 1 && capturing == cudaStreamCaptureStatusNone;
+    for (int i = 0; timed && i < found; ++i) {
+      const float ms = time_launch(g, ds, results[i].algo, stream);
+      if (ms >= 0.f && (best < 0.f || ms < best)) {
+        best = ms;
+        choice.algo = results[i].algo;
+      }
+    }
+  }
+  algos.emplace(key, choice);
+  return choice;
+}
 
 // Runs `g` in bf16 with fp32 accumulation on the current stream; false where cuBLASLt has no
 // algorithm for it (nothing launched).
@@ -103,32 +178,10 @@ bool run(const Gemm& g, int device) {
   check(cublasLtMatrixLayoutCreate(&ds.a, CUDA_R_16BF, ta ? g.k : g.m, ta ? g.m : g.k, g.lda), "layout A");
   check(cublasLtMatrixLayoutCreate(&ds.b, CUDA_R_16BF, tb ? g.n : g.k, tb ? g.k : g.n, g.ldb), "layout B");
   check(cublasLtMatrixLayoutCreate(&ds.d, CUDA_R_16BF, g.m, g.n, g.ldd), "layout D");
-  cublasLtHandle_t handle = at::cuda::getCurrentCUDABlasLtHandle();
-  const size_t workspace_size = at::cuda::getCUDABlasLtWorkspaceSize();
-  const AlgoKey key{device, int(g.ta) * 2 + int(g.tb), int(g.epilogue), g.m, g.n, g.k, g.lda, g.ldb, g.ldd, g.bias != nullptr};
-  cublasLtMatmulAlgo_t algo;
-  {
-    std::lock_guard<std::mutex> lock(algo_mutex);
-    auto it = algos.find(key);
-    if (it == algos.end()) {
-      check(cublasLtMatmulPreferenceCreate(&ds.pref), "preference");
-      check(cublasLtMatmulPreferenceSetAttribute(ds.pref, CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES, &workspace_size,
-                                                 sizeof(workspace_size)),
-            "workspace preference");
-      cublasLtMatmulHeuristicResult_t result{};
-      int found = 0;
-      const cublasStatus_t s = cublasLtMatmulAlgoGetHeuristic(handle, ds.op, ds.a, ds.b, ds.d, ds.d, ds.pref, 1, &result, &found);
-      const bool ok = s == CUBLAS_STATUS_SUCCESS && found > 0;
-      it = algos.emplace(key, std::make_pair(ok, result.algo)).first;
-    }
-    if (!it->second.first) return false;
-    algo = it->second.second;
-  }
-  const float one = 1.0f, zero = 0.0f;
   cudaStream_t stream = c10::cuda::getCurrentCUDAStream(device).stream();
-  check(cublasLtMatmul(handle, ds.op, &one, g.a, ds.a, g.b, ds.b, &zero, g.d, ds.d, g.d, ds.d, &algo,
-                       at::cuda::getCUDABlasLtWorkspace(), workspace_size, stream),
-        "matmul");
+  const Choice choice = choose(g, ds, device, stream);
+  if (!choice.ok) return false;
+  check(launch(g, ds, choice.algo, stream), "matmul");
   epilogue_gemms.fetch_add(1, std::memory_order_relaxed);
   return true;
 }
@@ -183,6 +236,9 @@ extern "C" {
 // The two epilogue GEMMs, for pwm_linear_grad_use_gelu_gemms (csrc/linear_grad.cpp).
 void* pwm_fused_gelu_linear() { return reinterpret_cast<void*>(&gelu_linear); }
 void* pwm_fused_dgelu_linear() { return reinterpret_cast<void*>(&dgelu_linear); }
+
+// Chooses each new shape's algorithm by timing (on != 0) or by the heuristic's first choice.
+void pwm_gelu_gemm_tuning(int on) { tuning.store(on != 0, std::memory_order_relaxed); }
 
 // How many GEMMs ran with a GELU epilogue so far.
 int64_t pwm_gelu_epilogue_gemms() { return epilogue_gemms.load(std::memory_order_relaxed); }

@@ -4,7 +4,7 @@
 //! against two adds; the one-kernel AdamW step against the composition of libtorch ops. Also that
 //! a model with `model.fused_kernels` on gives the same logits and gradients as with it off; the
 //! fused decode q/k/v op (packed projection in, q out, k and v into the cache) and the fused
-//! residual sum + LayerNorm against the compositions.
+//! residual sum + LayerNorm (inference, and training's autograd node) against the compositions.
 //!
 //! Needs a CUDA device and a build with the kernels; elsewhere (CI) each test prints why it
 //! skipped and passes.
@@ -199,6 +199,52 @@ fn the_fused_residual_norm_matches_the_sum_then_layer_norm() {
     std::env::remove_var("PWM_RESIDUAL_NORM");
     let on = on.unwrap();
     assert!(on.allclose(&off, 1e-4, 1e-4, false), "logits differ by {}", (&on - &off).abs().max().double_value(&[]));
+}
+
+/// The training residual norm (one autograd node, `fused_ops::add3_layer_norm_train`) against
+/// the fp32 composition: x, h and the gradients of the three summands, the norm's weight and its
+/// bias, with and without a gradient reaching x from another reader; counted backwards.
+#[test]
+fn the_training_residual_norm_matches_the_composition_forward_and_backward() {
+    let _serial = serial();
+    let Some(device) = kernel_gpu() else { return };
+    let opts = (Kind::Float, device);
+    // (shape, a gradient at x too): the paper's width, the widest, a small one.
+    for (i, (shape, with_dx)) in [([2, 333, 2048], true), ([1, 50, 4096], false), ([3, 7, 64], true)].into_iter().enumerate() {
+        tch::manual_seed(30 + i as i64);
+        let dim = shape[2];
+        let leaf = |scale: f64, shift: f64| (Tensor::randn(shape, opts) * scale + shift).to_kind(Kind::BFloat16).set_requires_grad(true);
+        let (a, b, c) = (leaf(1.0, 0.0), leaf(0.5, 0.1), leaf(2.0, 0.7));
+        let w = ((Tensor::randn([dim], opts) * 0.3 + 1.0).to_kind(Kind::BFloat16)).set_requires_grad(true);
+        let bias = ((Tensor::randn([dim], opts) * 0.1).to_kind(Kind::BFloat16)).set_requires_grad(true);
+        let (rx, rh) = (Tensor::randn(shape, opts), Tensor::randn(shape, opts));
+        assert!(fused_ops::add3_layer_norm_train_supported(&a, &b, &c, &w), "case {i}");
+        let before = fused_ops::residual_norm_backwards();
+        let (x, h) = fused_ops::add3_layer_norm_train(&a, &b, &c, &w, &bias, 1e-5).unwrap();
+        let loss = (&h * &rh).sum(Kind::Float) + if with_dx { (&x * &rx).sum(Kind::Float) } else { Tensor::zeros([], opts) };
+        loss.backward();
+        assert_eq!(fused_ops::residual_norm_backwards() - before, 1, "case {i}: the fused backward ran");
+        // The composition in fp32 from the same bf16 values, x rounded as add3 rounds it.
+        let f = |t: &Tensor| t.detach().to_kind(Kind::Float).set_requires_grad(true);
+        let (a32, b32, c32, w32, bias32) = (f(&a), f(&b), f(&c), f(&w), f(&bias));
+        let x32 = &a32 + &b32 + &c32;
+        let x_rounded = &x32 + (x32.to_kind(Kind::BFloat16).to_kind(Kind::Float) - &x32).detach();
+        let h32 = x_rounded.layer_norm([dim], Some(&w32), Some(&bias32), 1e-5, false);
+        let loss32 = (&h32 * &rh).sum(Kind::Float) + if with_dx { (&x_rounded * &rx).sum(Kind::Float) } else { Tensor::zeros([], opts) };
+        loss32.backward();
+        let rel = |got: &Tensor, want: &Tensor| (got.to_kind(Kind::Float) - want).abs().max().double_value(&[]) / want.abs().max().double_value(&[]).max(1e-12);
+        let errs = [("x", rel(&x, &x_rounded.detach())), ("h", rel(&h, &h32.detach())), ("da", rel(&a.grad(), &a32.grad())), ("db", rel(&b.grad(), &b32.grad())), ("dc", rel(&c.grad(), &c32.grad())), ("dw", rel(&w.grad(), &w32.grad())), ("dbias", rel(&bias.grad(), &bias32.grad()))];
+        eprintln!("training residual norm {shape:?} dx {with_dx}: {}", errs.iter().map(|(n, e)| format!("{n} {e:.2e}")).collect::<Vec<_>>().join(", "));
+        for (name, e) in errs {
+            // One bf16 rounding (2^-9 of the largest value) and fp32 sums over up to 666 rows.
+            assert!(e < 1.2e-2, "case {i}: {name} is {e:e} from the fp32 composition");
+        }
+    }
+    let f32s = Tensor::zeros([1, 2, 8], (Kind::Float, device));
+    assert!(!fused_ops::add3_layer_norm_train_supported(&f32s, &f32s, &f32s, &Tensor::ones([8], (Kind::Float, device))), "fp32 goes to the composition");
+    let odd = Tensor::zeros([1, 2, 12], (Kind::BFloat16, device));
+    let e = fused_ops::add3_layer_norm_train(&odd, &odd, &odd, &Tensor::ones([12], (Kind::BFloat16, device)), &Tensor::zeros([12], (Kind::BFloat16, device)), 1e-5).unwrap_err().to_string();
+    assert!(e.contains("multiple of 8"), "{e}");
 }
 
 #[test]

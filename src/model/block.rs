@@ -204,13 +204,17 @@ impl DecoderLayer {
     /// [`Self::forward`] given `h_BLD` = this block's LayerNorm of `x_BLD` (the previous block
     /// computed it), returning the new residual stream and `next_norm` of it: with the fused
     /// kernels at inference (unless `PWM_RESIDUAL_NORM=0`), the sum and the norm are one kernel
-    /// (`fused_ops::add3_layer_norm`).
+    /// (`fused_ops::add3_layer_norm`); in training (a gradient recorded) one autograd node with a
+    /// one-pass backward (`fused_ops::add3_layer_norm_train`, unless `PWM_TRAIN_RESIDUAL_NORM=0`).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_normed(&self, x_BLD: &Tensor, h_BLD: &Tensor, next_norm: &LayerNorm, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, cache: Option<&mut KvCache>) -> Result<(Tensor, Tensor)> {
         let run = || -> Result<(Tensor, Tensor)> {
             let Update { a_BLD, b_BLD } = self.update(h_BLD, angles, mask, prefix, cache)?;
             if self.fused && fused_ops::residual_norm_enabled() && fused_ops::add3_layer_norm_supported(&a_BLD, &b_BLD, x_BLD, &next_norm.weight) {
                 return fused_ops::add3_layer_norm(&a_BLD, &b_BLD, x_BLD, &next_norm.weight, &next_norm.bias, next_norm.eps());
+            }
+            if self.fused && fused_ops::train_residual_norm_enabled() && grad_mode_enabled() && fused_ops::add3_layer_norm_train_supported(&a_BLD, &b_BLD, x_BLD, &next_norm.weight) {
+                return fused_ops::add3_layer_norm_train(&a_BLD, &b_BLD, x_BLD, &next_norm.weight, &next_norm.bias, next_norm.eps());
             }
             let x_next = self.residual_sum(&a_BLD, &b_BLD, x_BLD)?;
             let h_next = next_norm.forward(&x_next)?;

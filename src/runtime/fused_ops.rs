@@ -57,6 +57,9 @@ mod shim {
         pub fn pwm_fused_column_sum() -> *mut c_void;
         pub fn pwm_add3(a: *mut c_void, b: *mut c_void, c: *mut c_void, out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         #[allow(clippy::too_many_arguments)]
+        pub fn pwm_add3_layer_norm_train(a: *mut c_void, b: *mut c_void, c: *mut c_void, weight: *mut c_void, bias: *mut c_void, eps: f64, x_out: *mut *mut c_void, h_out: *mut *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        pub fn pwm_residual_norm_backwards() -> i64;
+        #[allow(clippy::too_many_arguments)]
         pub fn pwm_add3_layer_norm(
             a: *mut c_void,
             b: *mut c_void,
@@ -195,6 +198,61 @@ pub fn add3_layer_norm_supported(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Te
         // No gradient to record: grad mode off, or nothing requiring one (a bias `b` is a
         // variable, which says `requires_grad` even under `no_grad`).
         && !(super::grad_mode_enabled() && [a, b, c, weight].iter().any(|t| t.requires_grad()))
+}
+
+/// Whether training fuses a block's residual sum with the next LayerNorm
+/// ([`add3_layer_norm_train`]): on unless `PWM_TRAIN_RESIDUAL_NORM=0` (the A/B switch).
+pub fn train_residual_norm_enabled() -> bool {
+    super::env_switch("PWM_TRAIN_RESIDUAL_NORM", true)
+}
+
+/// Whether [`add3_layer_norm_train`] takes these summands and a LayerNorm `weight`: bf16 or
+/// fp16 on a device with the kernels, three summands of one shape, and a width that is a
+/// multiple of 8 up to [`ADD3_NORM_MAX_DIM`] with a weight of that width and dtype.
+pub fn add3_layer_norm_train_supported(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Tensor) -> bool {
+    let dim = a.size().last().copied().unwrap_or(0);
+    matches!(a.kind(), Kind::BFloat16 | Kind::Half) && add3_supported(a, b, c) && dim % 8 == 0 && (8..=ADD3_NORM_MAX_DIM).contains(&dim) && weight.size() == [dim] && weight.kind() == a.kind()
+}
+
+/// How many backward passes of [`add3_layer_norm_train`] this process ran (0 without the
+/// kernels): lets a test see that training took the fused node.
+pub fn residual_norm_backwards() -> i64 {
+    #[cfg(pwm_fused_kernels)]
+    // SAFETY: reads an atomic counter.
+    return unsafe { shim::pwm_residual_norm_backwards() };
+    #[cfg(not(pwm_fused_kernels))]
+    0
+}
+
+/// Training: `x = a + b + c` and `h = LayerNorm(x)` with `weight`, `bias` and `eps`, as one
+/// autograd node with one kernel each way (`csrc/fused_add.cu`): the backward hands each summand
+/// the whole gradient at `x` (from x's other reader plus the norm's) and gives the norm's weight
+/// and bias gradients, recomputing the statistics from `x`. Returns `(x, h)`; values and
+/// gradients are those of [`add3`] then `layer_norm` up to fp32 rounding.
+pub fn add3_layer_norm_train(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<(Tensor, Tensor)> {
+    if !add3_layer_norm_train_supported(a, b, c, weight) {
+        bail!("training residual sum + LayerNorm: no kernel for {:?} {:?}, {:?}, {:?} and a weight {:?} (bf16 or fp16 summands of one shape on a device with the kernels, a width that is a multiple of 8 up to {ADD3_NORM_MAX_DIM})", a.size(), a.kind(), b.size(), c.size(), weight.size());
+    }
+    #[cfg(pwm_fused_kernels)]
+    {
+        use std::ffi::c_void;
+        let p = |t: &Tensor| t.as_ptr() as *mut c_void;
+        let (mut x, mut h): (*mut c_void, *mut c_void) = (std::ptr::null_mut(), std::ptr::null_mut());
+        let mut err = [0u8; 512];
+        // SAFETY: live tensor handles the shim only reads; on success it writes two new handles.
+        let rc = unsafe { shim::pwm_add3_layer_norm_train(p(a), p(b), p(c), p(weight), p(bias), eps, &mut x, &mut h, err.as_mut_ptr() as *mut _, err.len()) };
+        if rc != 0 || x.is_null() || h.is_null() {
+            let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
+            bail!("training residual sum + LayerNorm ({:?} {:?}): {}", a.size(), a.kind(), String::from_utf8_lossy(&err[..end]));
+        }
+        // SAFETY: each is a new `at::Tensor*` the shim handed over; each `Tensor` owns one.
+        Ok(unsafe { (Tensor::from_ptr(x as *mut _), Tensor::from_ptr(h as *mut _)) })
+    }
+    #[cfg(not(pwm_fused_kernels))]
+    {
+        let _ = (bias, eps);
+        unreachable!("add3_layer_norm_train_supported is false without the kernels")
+    }
 }
 
 static ADD3_LAYER_NORM_CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);

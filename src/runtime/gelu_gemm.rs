@@ -5,6 +5,10 @@
 //! entry points at first use; they decline operands they do not take (then the node runs
 //! `gelu` and `gelu_backward` as kernels of their own), and `PWM_GELU_EPILOGUE=0` makes them
 //! decline everything (the benchmarks' A/B).
+//!
+//! Each shape's cuBLASLt algorithm is the fastest of the heuristic's first eight, timed on the
+//! card at first use ([`set_tuning`]); the deterministic mode (`run.deterministic`) keeps the
+//! heuristic's first choice instead, the same in every process.
 
 #[cfg(pwm_gelu_gemm)]
 mod shim {
@@ -13,6 +17,7 @@ mod shim {
         pub fn pwm_fused_gelu_linear() -> *mut c_void;
         pub fn pwm_fused_dgelu_linear() -> *mut c_void;
         pub fn pwm_gelu_epilogue_gemms() -> i64;
+        pub fn pwm_gelu_gemm_tuning(on: i32);
     }
 }
 
@@ -29,6 +34,19 @@ pub(crate) fn entries() -> (*mut std::ffi::c_void, *mut std::ffi::c_void) {
     return unsafe { (shim::pwm_fused_gelu_linear(), shim::pwm_fused_dgelu_linear()) };
     #[cfg(not(pwm_gelu_gemm))]
     (std::ptr::null_mut(), std::ptr::null_mut())
+}
+
+/// Whether each shape's algorithm is chosen by timing the candidates at first use (default on;
+/// off: the heuristic's first choice). Like cuDNN's benchmark mode, timing can choose
+/// differently from run to run, and so change the last bits of the MLP's gradients.
+pub fn set_tuning(on: bool) {
+    #[cfg(pwm_gelu_gemm)]
+    // SAFETY: sets an atomic flag.
+    unsafe {
+        shim::pwm_gelu_gemm_tuning(i32::from(on))
+    };
+    #[cfg(not(pwm_gelu_gemm))]
+    let _ = on;
 }
 
 /// How many GEMMs of this process ran with a GELU epilogue (0 without them): what tests assert

@@ -36,17 +36,19 @@ pub fn env_switch(name: &str, default: bool) -> bool {
     std::env::var(name).map_or(default, |v| v != "0")
 }
 
-/// `t`, a host tensor, on `device`. On CUDA the copy goes through pinned memory without
-/// blocking: it queues on the current stream and the host carries on. A copy from pageable
-/// memory first waits until the device has drained the stream, and the GPU then idles while the
-/// host catches up with its launches: each training forward made one such copy (the bounded
-/// kernel's key bounds), 0.6-0.7 ms of idle device a step in round 34's trace. libtorch's pinned
-/// allocator keeps the host buffer until the copy has run.
+/// `t`, a host tensor, on `device`. On CUDA the copy does not block: it queues on the current
+/// stream and the host carries on. A blocking copy (libtorch's default) waits until the device
+/// has drained the stream, and the GPU then idles while the host catches up with its launches:
+/// each training forward made one such copy (the bounded kernel's key bounds), 0.6-0.7 ms of
+/// idle device a step in round 34's trace (benches/RESULTS.md). The source is pageable memory,
+/// which CUDA copies to a staging buffer before `cudaMemcpyAsync` returns, so `t` may be dropped
+/// at once; pinned memory would skip that copy, but tch can only ask for it through a
+/// deprecated argument that libtorch warns about at every call.
 pub fn upload(t: &Tensor, device: Device) -> Result<Tensor> {
     if !device.is_cuda() || t.device() != Device::Cpu {
         return Ok(t.f_to_device(device)?);
     }
-    Ok(t.f_pin_memory(device)?.f_to_device_(device, t.kind(), true, false)?)
+    Ok(t.f_to_device_(device, t.kind(), true, false)?)
 }
 
 /// Whether autograd records operations on this thread now (`torch.is_grad_enabled()`), which
@@ -108,7 +110,9 @@ pub fn configure_backend(run: &RunConfig, device: Device) {
         tch::set_num_threads(run.threads as i32);
     }
     if let Device::Cuda(_) = device {
+        // Both choose kernels by timing them, which can differ from run to run.
         tch::Cuda::cudnn_set_benchmark(!run.deterministic);
+        gelu_gemm::set_tuning(!run.deterministic);
     }
 }
 
