@@ -26,3 +26,9 @@ gpu_test() { local name="$1" lim="$2" lines="$3" l; [ -x ".device/$name" ] || re
   l="$(left)"; [ "$l" -lt "$lim" ] && lim="$l"
   [ "$lim" -lt 15 ] && { echo "== skipped (time): $name" | tee -a "$OUT/logs.txt"; return; }
   timeout "$lim" ".device/$name" --nocapture 2>&1 | grep -v "^\s*$" | tail -"$lines" | tee "$OUT/$name.txt"; }
+# `profile_train LIMIT`: three fine-tuning steps under pwm's profiler, with the costliest kernels
+# by operator ($OUT/trace_train.jsonl) and the step's idle gaps ($OUT/gaps_train.jsonl).
+profile_train() { rm -rf /tmp/proft; run "$1" "$PWM" bench train --device cuda --size paper --steps 3 --profile /tmp/proft
+  local t=/tmp/proft/train-step.trace.json; [ -f "$t" ] || return 0
+  "$PYTHON" benches/gpu/trace_ops.py "$t" --top 45 > "$OUT/trace_train.jsonl"
+  "$PYTHON" benches/gpu/gaps.py "$t" --marker adamw --top 12 > "$OUT/gaps_train.jsonl"; }

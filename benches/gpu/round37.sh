@@ -30,11 +30,7 @@ run 40 "$PWM" "${P[@]}"
 run 40 env PWM_SHARED_INPUT_MLP=0 PWM_TRAIN_RESIDUAL_NORM=0 "$PWM" "${P[@]}"
 run 210 "$PYTHON" $REF pretrain --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex
 run 40 "$PWM" "${P[@]}"
-rm -rf /tmp/proft; run 45 "$PWM" bench train --device cuda --size paper --steps 3 --profile /tmp/proft
-if [ -f /tmp/proft/train-step.trace.json ]; then
-  "$PYTHON" benches/gpu/trace_ops.py /tmp/proft/train-step.trace.json --top 45 > "$OUT/trace_train.jsonl"
-  "$PYTHON" benches/gpu/gaps.py /tmp/proft/train-step.trace.json --marker adamw --top 12 > "$OUT/gaps_train.jsonl"
-fi
+profile_train 45
 run 35 "$PWM" bench plan --device cuda --size paper --batch 1
 run 30 "$PWM" bench forecast --device cuda --size paper
 ls -la "$OUT"

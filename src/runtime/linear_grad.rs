@@ -311,23 +311,42 @@ mod tests {
         assert!(linear_with_row_alignment(&x, &w, None, 0).unwrap_err().to_string().contains("at least 1"));
     }
 
+    /// Linear layers `(W [n, k], b [n])` of `shapes` with seeded values (`seed + i`, `seed + 10 +
+    /// i`), those where `preset` says so with a `.grad` of 0.5 to accumulate into.
+    fn layers(shapes: &[(i64, i64)], seed: i64, preset: impl Fn(usize) -> bool) -> Vec<(Tensor, Tensor)> {
+        let mut out = Vec::new();
+        for (i, &(n, k)) in shapes.iter().enumerate() {
+            let (w, b) = (randn(&[n, k], seed + i as i64).set_requires_grad(true), randn(&[n], seed + 10 + i as i64).set_requires_grad(true));
+            if preset(i) {
+                set_grad(&w, &Tensor::full([n, k], 0.5, (Kind::Double, Device::Cpu))).unwrap();
+            }
+            out.push((w, b));
+        }
+        out
+    }
+
+    /// Backward of Σ_i sum(y_i · r_i) over the `used` outputs (r_i seeded `seed + i`), then the
+    /// gradients of x and of each layer's weight (less `preset(i)`, what its `.grad` held before)
+    /// and bias, in that order.
+    fn backward_grads(x: &Tensor, ys: &[Tensor], used: [bool; 4], seed: i64, layers: &[(Tensor, Tensor)], preset: impl Fn(usize) -> f64) -> Vec<Tensor> {
+        let mut loss = Tensor::zeros([], (Kind::Double, Device::Cpu));
+        for (i, y) in ys.iter().enumerate().filter(|(i, _)| used[*i]) {
+            loss = loss + (y * randn(&y.size(), seed + i as i64)).sum(Kind::Double);
+        }
+        loss.backward();
+        let mut grads = vec![x.grad()];
+        for (i, (w, b)) in layers.iter().enumerate() {
+            grads.push(if w.grad().defined() { w.grad() - preset(i) } else { w.grad() });
+            grads.push(b.grad());
+        }
+        grads
+    }
+
     #[test]
     fn four_layers_on_one_input_give_four_linears_values_and_gradients() {
         let widths = [3, 3, 2, 5];
-        let params = |preset: bool| -> Vec<(Tensor, Tensor)> {
-            widths
-                .iter()
-                .enumerate()
-                .map(|(i, &n)| {
-                    let (w, b) = (randn(&[n, 4], 10 + i as i64).set_requires_grad(true), randn(&[n], 20 + i as i64).set_requires_grad(true));
-                    // Layers 1 and 3 accumulate into a preset `.grad` (the flat buffer's case).
-                    if preset && i % 2 == 1 {
-                        set_grad(&w, &Tensor::full([n, 4], 0.5, (Kind::Double, Device::Cpu))).unwrap();
-                    }
-                    (w, b)
-                })
-                .collect()
-        };
+        // Layers 1 and 3 accumulate into a preset `.grad` (the flat buffer's case).
+        let params = |preset: bool| layers(&widths.map(|n| (n, 4)), 10, |i| preset && i % 2 == 1);
         // `used`: which outputs reach the loss (an unused one gets no gradient at all).
         let run = |shared: bool, used: [bool; 4]| {
             let x = randn(&[2, 3, 4], 1).set_requires_grad(true);
@@ -337,18 +356,8 @@ mod tests {
             } else {
                 ps.iter().map(|(w, b)| x.linear(w, Some(b))).collect()
             };
-            let mut loss = Tensor::zeros([], (Kind::Double, Device::Cpu));
-            for (i, y) in ys.iter().enumerate().filter(|(i, _)| used[*i]) {
-                loss = loss + (y * randn(&y.size(), 30 + i as i64)).sum(Kind::Double);
-            }
-            loss.backward();
-            let mut grads = vec![x.grad()];
-            for (i, (w, b)) in ps.iter().enumerate() {
-                // The preset 0.5 taken back out, so both paths compare as plain gradients.
-                let preset = if shared && i % 2 == 1 { 0.5 } else { 0.0 };
-                grads.push(if w.grad().defined() { w.grad() - preset } else { w.grad() });
-                grads.push(b.grad());
-            }
+            // The preset 0.5 taken back out, so both paths compare as plain gradients.
+            let grads = backward_grads(&x, &ys, used, 30, &ps, |i| if shared && i % 2 == 1 { 0.5 } else { 0.0 });
             (ys, grads)
         };
         for used in [[true; 4], [true, false, true, false], [false, true, false, true]] {
@@ -378,20 +387,8 @@ mod tests {
     fn the_mlp_inside_the_node_gives_the_compositions_values_and_gradients() {
         // q, k, v of widths 3, 3, 2; fc1 4 → 5, fc2 5 → 6.
         let shapes = [(3, 4), (3, 4), (2, 4), (5, 4), (6, 5)];
-        let params = |preset: bool| -> Vec<(Tensor, Tensor)> {
-            shapes
-                .iter()
-                .enumerate()
-                .map(|(i, &(n, k))| {
-                    let (w, b) = (randn(&[n, k], 40 + i as i64).set_requires_grad(true), randn(&[n], 50 + i as i64).set_requires_grad(true));
-                    // fc1 and fc2 accumulate into a preset `.grad` (the flat buffer's case).
-                    if preset && i >= 3 {
-                        set_grad(&w, &Tensor::full([n, k], 0.5, (Kind::Double, Device::Cpu))).unwrap();
-                    }
-                    (w, b)
-                })
-                .collect()
-        };
+        // fc1 and fc2 accumulate into a preset `.grad` (the flat buffer's case).
+        let params = |preset: bool| layers(&shapes, 40, |i| preset && i >= 3);
         let run = |shared: bool, used: [bool; 4]| {
             let x = randn(&[2, 3, 4], 1).set_requires_grad(true);
             let ps = params(shared);
@@ -402,17 +399,7 @@ mod tests {
                 ys.push(x.linear(&ps[3].0, Some(&ps[3].1)).gelu("tanh").linear(&ps[4].0, Some(&ps[4].1)));
                 ys
             };
-            let mut loss = Tensor::zeros([], (Kind::Double, Device::Cpu));
-            for (i, y) in ys.iter().enumerate().filter(|(i, _)| used[*i]) {
-                loss = loss + (y * randn(&y.size(), 60 + i as i64)).sum(Kind::Double);
-            }
-            loss.backward();
-            let mut grads = vec![x.grad()];
-            for (i, (w, b)) in ps.iter().enumerate() {
-                let preset = if shared && i >= 3 { 0.5 } else { 0.0 };
-                grads.push(if w.grad().defined() { w.grad() - preset } else { w.grad() });
-                grads.push(b.grad());
-            }
+            let grads = backward_grads(&x, &ys, used, 60, &ps, |i| if shared && i >= 3 { 0.5 } else { 0.0 });
             (ys, grads)
         };
         for used in [[true; 4], [true, true, true, false], [false, false, false, true]] {
