@@ -7,6 +7,7 @@
 // hundreds of CTAs at once instead of by one CTA per head.
 // Kernel 2, one CTA per (row, head, sample), one thread per head-dim lane: the softmax-weighted
 // merge of the splits, out = sum_s e^(m_s - M) o_s / sum_s e^(m_s - M) l_s with M = max_s m_s.
+#include "pdl.cuh"
 #include "decode_attention.h"
 
 #include <cuda_bf16.h>
@@ -103,6 +104,9 @@ __global__ void __launch_bounds__(kThreads, RT == 1 ? kSplitCtasPerSm : 1) decod
                                                                  const __nv_bfloat16* __restrict__ mask,
                                                                  const int64_t* __restrict__ kv_end,
                                                                  float* __restrict__ partial, float* __restrict__ stats) {
+  // PDL (csrc/pdl.cuh): nothing is read or written before the previous kernel is done.
+  dependency_wait();
+  dependents_may_launch();
   constexpr int N = kDecodeSplitKeys, ROWS = 8 * RT, DT = DH / 16;
   // 16-byte loads a thread issues for the q rows and for each of k and v.
   constexpr int Q_LOADS = (ROWS * DH / kVec + kThreads - 1) / kThreads, KV_LOADS = N * DH / kVec / kThreads;
@@ -264,6 +268,9 @@ __global__ void __launch_bounds__(kThreads, kMmaCtasPerSm) decode_split_mma_kern
                                                                    const __nv_bfloat16* __restrict__ mask,
                                                                    const int64_t* __restrict__ kv_end,
                                                                    float* __restrict__ partial, float* __restrict__ stats) {
+  // PDL (csrc/pdl.cuh): nothing is read or written before the previous kernel is done.
+  dependency_wait();
+  dependents_may_launch();
   constexpr int N = kDecodeSplitKeys, ROWS = 16 * MT, WARPS = kThreads / 32;
   constexpr int RS = DH + 8, KS = N + 8, SS = N + 4;  // row strides: q / k tiles, P / V^T, scores
   constexpr int Q_LOADS = (ROWS * DH / kVec + kThreads - 1) / kThreads, KV_LOADS = (N * DH / kVec + kThreads - 1) / kThreads;
@@ -386,6 +393,9 @@ template <int DH>
 __global__ void __launch_bounds__(DH) decode_merge_kernel(DecodeShape s, int splits, const int64_t* __restrict__ kv_end,
                                                           const float* __restrict__ partial,
                                                           const float* __restrict__ stats, __nv_bfloat16* __restrict__ out) {
+  // PDL (csrc/pdl.cuh): nothing is read or written before the previous kernel is done.
+  dependency_wait();
+  dependents_may_launch();
   // The used splits' (m, l) pairs, loaded by all threads at once, then each split's weight
   // e^(m_s - M) computed once: the loops below read shared memory, and the partial outputs
   // (one per thread and split, independent loads) are the only global reads in a chain.
@@ -423,7 +433,7 @@ const char* launch(const DecodeShape& s, const void* q, const void* k, const voi
                    const int64_t* kv_end, float* partial, float* stats, void* out, cudaStream_t stream) {
   const int splits = (s.capacity + kDecodeSplitKeys - 1) / kDecodeSplitKeys;
   const auto args = [&](auto kernel) {
-    kernel<<<dim3(splits, s.heads, s.batch), kThreads, 0, stream>>>(
+    launch_dependent(kernel, dim3(splits, s.heads, s.batch), dim3(kThreads), 0, stream,
         s, static_cast<const __nv_bfloat16*>(q), static_cast<const __nv_bfloat16*>(k), static_cast<const __nv_bfloat16*>(v),
         static_cast<const __nv_bfloat16*>(mask), kv_end, partial, stats);
   };
@@ -434,8 +444,8 @@ const char* launch(const DecodeShape& s, const void* q, const void* k, const voi
   } else {
     args(decode_split_kernel<DH, RT>);
   }
-  decode_merge_kernel<DH><<<dim3(s.rows, s.heads, s.batch), DH, 2 * splits * sizeof(float), stream>>>(s, splits, kv_end, partial, stats,
-                                                                            static_cast<__nv_bfloat16*>(out));
+  launch_dependent(decode_merge_kernel<DH>, dim3(s.rows, s.heads, s.batch), dim3(DH), 2 * splits * sizeof(float), stream, s, splits,
+                   kv_end, static_cast<const float*>(partial), static_cast<const float*>(stats), static_cast<__nv_bfloat16*>(out));
   const cudaError_t e = cudaGetLastError();
   return e == cudaSuccess ? nullptr : cudaGetErrorString(e);
 }

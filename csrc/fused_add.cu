@@ -8,6 +8,7 @@
 // at inference a decode step at batch 1 is a few thousand elements a row, so the two launches,
 // not the bytes, are the cost; in training the pair is one autograd node whose backward is one
 // pass too (`add3_layer_norm_backward`).
+#include "pdl.cuh"
 #include "fused_add.h"
 
 #include <cuda_bf16.h>
@@ -101,6 +102,9 @@ template <typename T, int kPerThread>
 __global__ void __launch_bounds__(kNormThreads) add3_layer_norm_kernel(int dim, const T* __restrict__ a,
     const T* __restrict__ b, int64_t b_row_stride, const T* __restrict__ c, const T* __restrict__ w,
     const T* __restrict__ bias, float eps, T* __restrict__ x_out, T* __restrict__ h_out) {
+  // PDL (csrc/pdl.cuh): nothing is read or written before the previous kernel is done.
+  dependency_wait();
+  dependents_may_launch();
   __shared__ float scratch[kNormThreads / 32];
   const int64_t base = int64_t(blockIdx.x) * dim, b_base = int64_t(blockIdx.x) * b_row_stride;
   float v[kPerThread];
@@ -135,7 +139,7 @@ template <typename T>
 const char* add3_layer_norm_as(int64_t rows, int dim, const void* a, const void* b, int64_t b_row_stride, const void* c,
                                const void* w, const void* bias, float eps, void* x_out, void* h_out, cudaStream_t st) {
   const auto launch = [&](auto kernel) {
-    kernel<<<unsigned(rows), kNormThreads, 0, st>>>(dim, static_cast<const T*>(a), static_cast<const T*>(b), b_row_stride,
+    launch_dependent(kernel, dim3(unsigned(rows)), dim3(kNormThreads), 0, st, dim, static_cast<const T*>(a), static_cast<const T*>(b), b_row_stride,
                                                      static_cast<const T*>(c), static_cast<const T*>(w),
                                                      static_cast<const T*>(bias), eps, static_cast<T*>(x_out),
                                                      static_cast<T*>(h_out));

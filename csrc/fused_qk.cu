@@ -11,6 +11,7 @@
 // Lane j of a warp holds the row's elements j, j+32, j+64, … (coalesced loads for any Dh ≤ 256).
 // The rotation pairs element d with d ± R/2, which another lane holds, so each warp exchanges its
 // row through a Dh-wide slice of shared memory.
+#include "pdl.cuh"
 #include "fused_qk.h"
 
 #include <cuda_bf16.h>
@@ -144,6 +145,9 @@ __global__ void __launch_bounds__(kWarps * kWarp) qkv_decode_kernel(QkShape s, i
     const T* __restrict__ qw, const T* __restrict__ qb, const T* __restrict__ kw, const T* __restrict__ kb,
     const T* __restrict__ cos, const T* __restrict__ sin, const int64_t* __restrict__ pos, float eps,
     T* __restrict__ q_out, T* __restrict__ k_cache, T* __restrict__ v_cache, DecodeGelu g) {
+  // PDL (csrc/pdl.cuh): nothing is read or written before the previous kernel is done.
+  dependency_wait();
+  dependents_may_launch();
   extern __shared__ float smem[];
   const int warp = threadIdx.x / kWarp, lane = threadIdx.x % kWarp;
   const int dh = s.head_dim;
@@ -354,7 +358,7 @@ const char* qkv_decode_as(const QkShape& s, int64_t capacity, const void* qkv, c
   const int64_t gelu_blocks = g.in == nullptr ? 0 : std::min<int64_t>(((s.rows / s.heads) * g.width + kWarps * kWarp - 1) / (kWarps * kWarp), 4096);
   const int64_t blocks = std::max(forward_blocks(s), gelu_blocks);
   return per_lane(s.head_dim, [&](auto n) {
-    qkv_decode_kernel<T, decltype(n)::value><<<unsigned(blocks), kWarps * kWarp, shared, st>>>(s, capacity,
+    launch_dependent(qkv_decode_kernel<T, decltype(n)::value>, dim3(unsigned(blocks)), dim3(kWarps * kWarp), shared, st, s, capacity,
         static_cast<const T*>(qkv), static_cast<const T*>(qw), static_cast<const T*>(qb), static_cast<const T*>(kw),
         static_cast<const T*>(kb), static_cast<const T*>(cos), static_cast<const T*>(sin), pos, eps,
         static_cast<T*>(q_out), static_cast<T*>(k_cache), static_cast<T*>(v_cache), g);

@@ -10,6 +10,7 @@
 // (the fp32 dot products are summed in another order than cuBLAS's, so a near-tie may resolve
 // to the other of two logits one bf16 step apart; a NaN logit is never picked, where argmax
 // would pick it).
+#include "pdl.cuh"
 #include "greedy_head.h"
 #include "row_dot.cuh"
 
@@ -36,6 +37,9 @@ __global__ void __launch_bounds__(kThreads) greedy_score_kernel(int batch, int64
                                                                int64_t h_stride, const __nv_bfloat16* __restrict__ w,
                                                                int64_t w_stride, const __nv_bfloat16* __restrict__ bias,
                                                                float* __restrict__ partial_val, int* __restrict__ partial_idx) {
+  // PDL (csrc/pdl.cuh): nothing is read or written before the previous kernel is done.
+  dependency_wait();
+  dependents_may_launch();
   extern __shared__ uint4 h_s[];  // [batch][dim / 8] chunks
   __shared__ float warp_val[kWarps][B];
   __shared__ int warp_idx[kWarps][B];
@@ -81,6 +85,9 @@ __global__ void __launch_bounds__(kThreads) greedy_score_kernel(int batch, int64
 __global__ void __launch_bounds__(kThreads) greedy_pick_kernel(int blocks, const float* __restrict__ partial_val,
                                                               const int* __restrict__ partial_idx, int64_t lo,
                                                               int64_t* __restrict__ ids) {
+  // PDL (csrc/pdl.cuh): nothing is read or written before the previous kernel is done.
+  dependency_wait();
+  dependents_may_launch();
   __shared__ float vals[kWarps];
   __shared__ int idxs[kWarps];
   const int b = blockIdx.x, warp = threadIdx.x / 32, lane = threadIdx.x % 32;
@@ -109,7 +116,7 @@ __global__ void __launch_bounds__(kThreads) greedy_pick_kernel(int blocks, const
 template <int B>
 void score(unsigned blocks, size_t shared, int batch, int64_t n, int dim, const void* h, int64_t h_stride, const void* w,
            int64_t w_stride, const void* bias, float* partial_val, int* partial_idx, cudaStream_t st) {
-  greedy_score_kernel<B><<<blocks, kThreads, shared, st>>>(batch, n, dim, static_cast<const __nv_bfloat16*>(h), h_stride,
+  launch_dependent(greedy_score_kernel<B>, dim3(blocks), dim3(kThreads), shared, st, batch, n, dim, static_cast<const __nv_bfloat16*>(h), h_stride,
                                                           static_cast<const __nv_bfloat16*>(w), w_stride,
                                                           static_cast<const __nv_bfloat16*>(bias), partial_val, partial_idx);
 }
@@ -133,7 +140,8 @@ const char* greedy_head(int batch, int64_t n, int dim, const void* h, int64_t h_
   else if (batch == 2) score<2>(blocks, shared, batch, n, dim, h, h_stride, w, w_stride, bias, partial_val, partial_idx, st);
   else if (batch <= 4) score<4>(blocks, shared, batch, n, dim, h, h_stride, w, w_stride, bias, partial_val, partial_idx, st);
   else score<8>(blocks, shared, batch, n, dim, h, h_stride, w, w_stride, bias, partial_val, partial_idx, st);
-  greedy_pick_kernel<<<unsigned(batch), kThreads, 0, st>>>(int(blocks), partial_val, partial_idx, lo, ids);
+  launch_dependent(greedy_pick_kernel, dim3(unsigned(batch)), dim3(kThreads), 0, st, int(blocks), static_cast<const float*>(partial_val),
+                   static_cast<const int*>(partial_idx), lo, ids);
   const cudaError_t e = cudaGetLastError();
   return e == cudaSuccess ? nullptr : cudaGetErrorString(e);
 }

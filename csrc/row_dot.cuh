@@ -52,6 +52,14 @@ __device__ __forceinline__ void lane_dots(const uint4* __restrict__ w_row, const
   }
 }
 
+// Asks L2 for a weight row of `dim` bf16 (16-byte aligned), the warp's lanes taking every 32nd
+// 128-byte line: no registers held, nothing waited for (csrc/row_gemv.cu issues it before its
+// dependency wait).
+__device__ __forceinline__ void prefetch_row_l2(const __nv_bfloat16* row, int dim, int lane) {
+  const char* p = reinterpret_cast<const char*>(row);
+  for (int off = lane * 128; off < dim * 2; off += 32 * 128) asm volatile("prefetch.global.L2 [%0];" ::"l"(p + off));
+}
+
 // Every lane ends with the warp's sum of acc[b].
 template <int B>
 __device__ __forceinline__ void warp_sum(float (&acc)[B]) {

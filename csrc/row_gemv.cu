@@ -7,6 +7,7 @@
 // reaches about 4 TB/s (the greedy head). Here x sits in shared memory and every warp streams
 // whole weight rows (csrc/row_dot.cuh). The grid is sized so that all CTAs are resident at
 // once and every warp owns the same number of rows: no tail wave.
+#include "pdl.cuh"
 #include "row_dot.cuh"
 #include "row_gemv.h"
 
@@ -30,10 +31,15 @@ __global__ void __launch_bounds__(kThreads, kBlocksPerSm) row_gemv_kernel(int ro
                     int64_t w_stride, const __nv_bfloat16* __restrict__ bias, __nv_bfloat16* __restrict__ y, int64_t y_stride,
                     int64_t rows_per_warp) {
   extern __shared__ uint4 x_s[];  // [rows][dim / 8] chunks
-  rows_to_shared(x_s, x, x_stride, rows, dim);
-  __syncthreads();
   const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
   const int64_t first = (int64_t(blockIdx.x) * kWarps + warp) * rows_per_warp;
+  // The weights owe nothing to the previous kernel: with PDL (csrc/pdl.cuh) their first
+  // stretch is on its way into L2 while that kernel finishes; x and y wait for it.
+  if (first < n) prefetch_row_l2(w + first * w_stride, dim, lane);
+  dependency_wait();
+  dependents_may_launch();
+  rows_to_shared(x_s, x, x_stride, rows, dim);
+  __syncthreads();
   for (int64_t j = first; j < first + rows_per_warp && j < n; ++j) {
     float acc[B];
     lane_dots<B>(reinterpret_cast<const uint4*>(w + j * w_stride), x_s, dim / 8, rows, lane, acc);
@@ -50,7 +56,7 @@ __global__ void __launch_bounds__(kThreads, kBlocksPerSm) row_gemv_kernel(int ro
 template <int B>
 void launch(int64_t blocks, size_t shared, int rows, int64_t n, int dim, const void* x, int64_t x_stride, const void* w, int64_t w_stride,
             const void* bias, void* y, int64_t y_stride, int64_t rows_per_warp, cudaStream_t st) {
-  row_gemv_kernel<B><<<unsigned(blocks), kThreads, shared, st>>>(rows, n, dim, static_cast<const __nv_bfloat16*>(x), x_stride,
+  launch_dependent(row_gemv_kernel<B>, dim3(unsigned(blocks)), dim3(kThreads), shared, st, rows, n, dim, static_cast<const __nv_bfloat16*>(x), x_stride,
                                                                static_cast<const __nv_bfloat16*>(w), w_stride,
                                                                static_cast<const __nv_bfloat16*>(bias), static_cast<__nv_bfloat16*>(y),
                                                                y_stride, rows_per_warp);
