@@ -167,6 +167,10 @@ const char* add3_layer_norm_as(int64_t rows, int dim, const void* a, const void*
 // gradients over its rows; a second kernel adds the blocks' sums in block order (the same
 // result at every launch).
 constexpr int kNormBwdThreads = 256;
+// Blocks resident on an SM at once (registers capped to fit them): a block walks its rows one
+// after another with three block-wide sums a row, so it is latency-bound, and a grid of
+// exactly one wave has no tail.
+constexpr int kNormBwdBlocksPerSm = 4;
 
 __device__ float2 block_sum2(float2 v, float2* scratch) {
   for (int o = 16; o > 0; o /= 2) {
@@ -187,7 +191,7 @@ __device__ float2 block_sum2(float2 v, float2* scratch) {
 }
 
 template <typename T, int kChunks>
-__global__ void __launch_bounds__(kNormBwdThreads) add3_layer_norm_backward_kernel(int64_t rows, int dim,
+__global__ void __launch_bounds__(kNormBwdThreads, kNormBwdBlocksPerSm) add3_layer_norm_backward_kernel(int64_t rows, int dim,
     const T* __restrict__ x, const T* __restrict__ w, const T* __restrict__ dh, const T* __restrict__ dx, float eps,
     T* __restrict__ g_out, float* __restrict__ part_w, float* __restrict__ part_b) {
   __shared__ float2 scratch[kNormBwdThreads / 32];
@@ -273,18 +277,35 @@ __global__ void __launch_bounds__(kNormBwdThreads) add3_layer_norm_backward_kern
   }
 }
 
-// dw[c], db[c] = the blocks' partial sums of column c, added in block order.
-__global__ void norm_param_grads_kernel(int splits, int dim, const float* __restrict__ part_w,
-                                        const float* __restrict__ part_b, float* __restrict__ dw, float* __restrict__ db) {
-  const int c = blockIdx.x * blockDim.x + threadIdx.x;
-  if (c >= dim) return;
-  float sw = 0.f, sb = 0.f;
-  for (int s = 0; s < splits; ++s) {
-    sw += part_w[int64_t(s) * dim + c];
-    sb += part_b[int64_t(s) * dim + c];
+// dw[c], db[c] = the blocks' partial sums of column c: a CTA takes 32 columns, its eight warps
+// every eighth block's partials each, in block order, and then the eight warps' sums in warp
+// order (the same result at every launch). One thread a column summing all the blocks in turn
+// ran at 0.4 TB/s (22 µs a call, benches/RESULTS.md round 37).
+constexpr int kFinishWarps = 8;
+
+__global__ void __launch_bounds__(kFinishWarps * 32) norm_param_grads_kernel(int splits, int dim,
+    const float* __restrict__ part_w, const float* __restrict__ part_b, float* __restrict__ dw, float* __restrict__ db) {
+  __shared__ float2 sums[kFinishWarps][32];
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
+  const int c = blockIdx.x * 32 + lane;
+  float2 acc = make_float2(0.f, 0.f);
+  if (c < dim) {
+    for (int s = warp; s < splits; s += kFinishWarps) {
+      acc.x += part_w[int64_t(s) * dim + c];
+      acc.y += part_b[int64_t(s) * dim + c];
+    }
   }
-  dw[c] = sw;
-  db[c] = sb;
+  sums[warp][lane] = acc;
+  __syncthreads();
+  if (warp != 0 || c >= dim) return;
+  float2 total = make_float2(0.f, 0.f);
+#pragma unroll
+  for (int k = 0; k < kFinishWarps; ++k) {
+    total.x += sums[k][lane].x;
+    total.y += sums[k][lane].y;
+  }
+  dw[c] = total.x;
+  db[c] = total.y;
 }
 
 template <typename T>
@@ -300,7 +321,7 @@ const char* add3_layer_norm_backward_as(int64_t rows, int dim, const void* x, co
   else launch(add3_layer_norm_backward_kernel<T, 2>);
   cudaError_t e = cudaGetLastError();
   if (e != cudaSuccess) return cudaGetErrorString(e);
-  norm_param_grads_kernel<<<unsigned((dim + 255) / 256), 256, 0, st>>>(splits, dim, part_w, part_b, dw, db);
+  norm_param_grads_kernel<<<unsigned((dim + 31) / 32), kFinishWarps * 32, 0, st>>>(splits, dim, part_w, part_b, dw, db);
   e = cudaGetLastError();
   return e == cudaSuccess ? nullptr : cudaGetErrorString(e);
 }
@@ -335,8 +356,8 @@ const char* add3_forward(int dtype, int64_t n, const void* a, const void* b, con
 }
 
 int add3_layer_norm_backward_splits(int64_t rows, int device) {
-  // Four blocks an SM, each over at least 4 rows.
-  int64_t splits = int64_t(multiprocessors(device)) * 4;
+  // One wave of kNormBwdBlocksPerSm blocks an SM, each over at least 4 rows.
+  int64_t splits = int64_t(multiprocessors(device)) * kNormBwdBlocksPerSm;
   const int64_t most = (rows + 3) / 4;
   if (splits > most) splits = most;
   return int(splits < 1 ? 1 : splits);
