@@ -7,10 +7,12 @@
 //
 // Unfused, GELU and its backward are passes of their own over the [rows, F] activations (for
 // the paper's fine-tuning step 4 × 1651 rows × 8192, 1.7 and 2.5 ms a step on an H100,
-// benches/RESULTS.md round 31); in the epilogue they cost next to nothing. cuBLASLt's GELU is
-// the tanh approximation, the model's (`gelu_new`). Numerics differ from the composition only
-// in rounding: the epilogue applies GELU (and its derivative) to the fp32 accumulator, the
-// composition to its bf16 rounding.
+// benches/RESULTS.md round 31). The epilogue GEMMs cuBLASLt offers are slower than its plain
+// ones of the same shapes (7.9 against 6.8 ms a step forward, 8.3 against 7.0 backward, round
+// 37), so the MLP nets about 2 ms of the 4.2. cuBLASLt's GELU is the tanh approximation, the
+// model's (`gelu_new`). Numerics differ from the composition only in rounding: the epilogue
+// applies GELU (and its derivative) to the fp32 accumulator, the composition to its bf16
+// rounding.
 //
 // Each entry returns false, having done nothing, where it does not take the operands (dtype,
 // layout, alignment, or no cuBLASLt algorithm for them); the caller then runs the composition.

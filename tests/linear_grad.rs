@@ -156,7 +156,7 @@ fn the_mlp_inside_the_shared_input_node_matches_the_fp32_composition() {
     // (batch, rows, epilogue on): an even count, an odd one, and the switch off.
     for (i, &(bsz, rows, epilogue)) in [(2, 500, true), (1, 333, true), (2, 500, false)].iter().enumerate() {
         tch::manual_seed(140 + i as i64);
-        let weight = |n: i64, k: i64| ((Tensor::randn([n, k], (Kind::Float, device)) * (1.0 / (k as f64).sqrt())).to_kind(Kind::BFloat16));
+        let weight = |n: i64, k: i64| (Tensor::randn([n, k], (Kind::Float, device)) * (1.0 / (k as f64).sqrt())).to_kind(Kind::BFloat16);
         let bias = |n: i64| (Tensor::randn([n], (Kind::Float, device)) * 0.5).to_kind(Kind::BFloat16);
         let x = Tensor::randn([bsz, rows, d], bf);
         // q, k, v (d wide each), fc1 (d → f), fc2 (f → d).
