@@ -50,7 +50,7 @@ impl PrefixIndex {
         }
         let groups = by_len
             .into_iter()
-            .map(|(f, rows)| Ok(crate::runtime::upload(&Tensor::from_slice(&rows).f_view([-1, f as i64])?, device)?))
+            .map(|(f, rows)| crate::runtime::upload(&Tensor::from_slice(&rows).f_view([-1, f as i64])?, device))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { route: Route::Spans { groups, max_row } })
     }

@@ -284,8 +284,8 @@ pub fn collate_examples(examples: &[PlanningExample], layout: &VocabLayout, wayp
     let batch = collate(&samples, layout, None, device)?;
     let b = examples.len() as i64;
     let m = examples[0].slots.action_queries.len() as i64;
-    let ints = |v: Vec<i64>, shape: &[i64]| -> Result<Tensor> { Ok(crate::runtime::upload(&Tensor::from_slice(&v).f_view(shape)?, device)?) };
-    let floats = |v: Vec<f32>, shape: &[i64]| -> Result<Tensor> { Ok(crate::runtime::upload(&Tensor::from_slice(&v).f_view(shape)?, device)?) };
+    let ints = |v: Vec<i64>, shape: &[i64]| -> Result<Tensor> { crate::runtime::upload(&Tensor::from_slice(&v).f_view(shape)?, device) };
+    let floats = |v: Vec<f32>, shape: &[i64]| -> Result<Tensor> { crate::runtime::upload(&Tensor::from_slice(&v).f_view(shape)?, device) };
     let ego = match examples[0].slots.ego {
         Some(_) => {
             let pos = examples.iter().map(|e| e.slots.ego.map(|p| p as i64).ok_or_else(|| anyhow!("mixed ego slots in one batch"))).collect::<Result<Vec<_>>>()?;

@@ -331,7 +331,7 @@ mod tests {
     fn backward_grads(x: &Tensor, ys: &[Tensor], used: [bool; 4], seed: i64, layers: &[(Tensor, Tensor)], preset: impl Fn(usize) -> f64) -> Vec<Tensor> {
         let mut loss = Tensor::zeros([], (Kind::Double, Device::Cpu));
         for (i, y) in ys.iter().enumerate().filter(|(i, _)| used[*i]) {
-            loss = loss + (y * randn(&y.size(), seed + i as i64)).sum(Kind::Double);
+            loss += (y * randn(&y.size(), seed + i as i64)).sum(Kind::Double);
         }
         loss.backward();
         let mut grads = vec![x.grad()];

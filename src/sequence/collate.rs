@@ -58,7 +58,7 @@ pub fn collate(samples: &[Sample], layout: &VocabLayout, pad_to: Option<usize>, 
         un.extend(s.unchanged.iter().copied().chain(std::iter::repeat_n(false, pad)));
     }
     let shape = [b as i64, len as i64];
-    let t = |v: &[i64]| -> Result<Tensor> { Ok(crate::runtime::upload(&Tensor::from_slice(v).f_view(shape)?, device)?) };
+    let t = |v: &[i64]| -> Result<Tensor> { crate::runtime::upload(&Tensor::from_slice(v).f_view(shape)?, device) };
     let specs: Vec<_> = samples.iter().map(|s| &s.attn).collect();
     Ok(Batch {
         ids_BL: t(&ids)?,
