@@ -215,20 +215,47 @@ bool gelu_linear(const at::Tensor& x2, const at::Tensor& w1, const at::Tensor& b
   return run(g, device.index());
 }
 
+// Whether the backward's epilogue also forms fc1's bias gradient (DGELU_BGRAD): on unless
+// PWM_GELU_BGRAD=0 (the A/B switch of the benchmarks).
+bool bgrad_enabled() {
+  const char* v = std::getenv("PWM_GELU_BGRAD");
+  return v == nullptr || std::strcmp(v, "0") != 0;
+}
+
+// GEMMs that formed fc1's bias gradient in their epilogue (for the tests).
+std::atomic<int64_t> bgrad_gemms{0};
+
 // `DgeluLinear` (csrc/linear_grad.cpp): da_out = gelu'(a) ⊙ (dy2 w2) for dy2 [rows, out],
-// w2 [out, F] and the pre-activation a [rows, F]; da_out [rows, F], contiguous.
-bool dgelu_linear(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a, const at::Tensor& da_out) {
-  if (!epilogue_enabled() || !dy2.defined() || !dy2.is_cuda() || dy2.dim() != 2 || w2.dim() != 2) return false;
+// w2 [out, F] and the pre-activation a [rows, F]; da_out [rows, F], contiguous. With db_out
+// defined ([F], bf16, contiguous) the same epilogue also writes db_out = Σ_rows da_out, fc1's
+// bias gradient (DGELU_BGRAD), where cuBLASLt has an algorithm for that: the column sums'
+// pass over da (about 0.9 ms of a fine-tuning step) is then gone. Returns 0 (declined, nothing
+// done), 1 (da_out written) or 2 (da_out and db_out written).
+int dgelu_linear(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a, const at::Tensor& da_out,
+                 const at::Tensor& db_out) {
+  if (!epilogue_enabled() || !dy2.defined() || !dy2.is_cuda() || dy2.dim() != 2 || w2.dim() != 2) return 0;
   const at::Device device = dy2.device();
   const int64_t rows = dy2.size(0), out = dy2.size(1), f = w2.size(1);
   const bool ok = operand(dy2, device, rows, out) && operand(w2, device, out, f) && operand(a, device, rows, f) &&
                   operand(da_out, device, rows, f) && rows > 0;
-  if (!ok) return false;
+  if (!ok) return 0;
   const c10::cuda::CUDAGuard guard(device);
-  // Column-major: D [F, rows] = W2-as-stored [F, out] · dY-as-stored [out, rows].
-  const Gemm g{CUBLAS_OP_N, CUBLAS_OP_N, f, rows, out, w2.data_ptr(), f, dy2.data_ptr(), out, da_out.data_ptr(), f,
-               CUBLASLT_EPILOGUE_DGELU, nullptr, const_cast<void*>(a.data_ptr())};
-  return run(g, device.index());
+  // Column-major: D [F, rows] = W2-as-stored [F, out] · dY-as-stored [out, rows]; the bias
+  // gradient sums D over its columns, i.e. over the rows of da.
+  Gemm g{CUBLAS_OP_N, CUBLAS_OP_N, f, rows, out, w2.data_ptr(), f, dy2.data_ptr(), out, da_out.data_ptr(), f,
+         CUBLASLT_EPILOGUE_DGELU, nullptr, const_cast<void*>(a.data_ptr())};
+  const bool db_ok = db_out.defined() && db_out.device() == device && db_out.scalar_type() == at::kBFloat16 &&
+                     db_out.is_contiguous() && db_out.numel() == f && aligned(db_out);
+  if (db_ok && bgrad_enabled()) {
+    Gemm with_db = g;
+    with_db.epilogue = CUBLASLT_EPILOGUE_DGELU_BGRAD;
+    with_db.bias = db_out.data_ptr();
+    if (run(with_db, device.index())) {
+      bgrad_gemms.fetch_add(1, std::memory_order_relaxed);
+      return 2;
+    }
+  }
+  return run(g, device.index()) ? 1 : 0;
 }
 
 }  // namespace
@@ -241,6 +268,9 @@ void* pwm_fused_dgelu_linear() { return reinterpret_cast<void*>(&dgelu_linear); 
 
 // Chooses each new shape's algorithm by timing (on != 0) or by the heuristic's first choice.
 void pwm_gelu_gemm_tuning(int on) { tuning.store(on != 0, std::memory_order_relaxed); }
+
+// How many backward GEMMs formed fc1's bias gradient in their epilogue so far.
+int64_t pwm_gelu_bgrad_gemms() { return bgrad_gemms.load(std::memory_order_relaxed); }
 
 // How many GEMMs ran with a GELU epilogue so far.
 int64_t pwm_gelu_epilogue_gemms() { return epilogue_gemms.load(std::memory_order_relaxed); }

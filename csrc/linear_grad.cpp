@@ -52,6 +52,7 @@
 #include <optional>
 #include <stdexcept>
 #include <string>
+#include <tuple>
 #include <utility>
 #include <vector>
 
@@ -81,7 +82,10 @@ std::atomic<int64_t> bias_sums_in_place{0};
 // Each returns false, having done nothing, where it does not take the operands.
 using GeluLinear = bool (*)(const at::Tensor& x2, const at::Tensor& w1, const at::Tensor& b1, const at::Tensor& g_out,
                             const at::Tensor& a_out);
-using DgeluLinear = bool (*)(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a, const at::Tensor& da_out);
+// The backward's may also form fc1's bias gradient into `db_out` (when defined): it returns 0
+// (declined), 1 (da_out) or 2 (da_out and db_out).
+using DgeluLinear = int (*)(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a, const at::Tensor& da_out,
+                            const at::Tensor& db_out);
 std::atomic<GeluLinear> gelu_linear{nullptr};
 std::atomic<DgeluLinear> dgelu_linear{nullptr};
 
@@ -98,14 +102,18 @@ std::pair<at::Tensor, at::Tensor> fc1_gelu(const at::Tensor& x2, const at::Tenso
 }
 
 // The gradient at the pre-activation `a` from dy2 [rows, out], the gradient at fc2's output:
-// gelu'(a) ⊙ (dy2 w2), through the epilogue GEMM where it takes them.
-at::Tensor dgelu(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a) {
+// gelu'(a) ⊙ (dy2 w2), through the epilogue GEMM where it takes them; with `want_db`, also
+// fc1's bias gradient Σ_rows da where that epilogue formed it (else undefined: the caller sums).
+std::pair<at::Tensor, at::Tensor> dgelu(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a, bool want_db) {
   const DgeluLinear fused = dgelu_linear.load(std::memory_order_acquire);
   if (fused != nullptr && dy2.is_cuda()) {
     at::Tensor da = at::empty_like(a);
-    if (fused(dy2.contiguous(), w2, a, da)) return da;
+    at::Tensor db = want_db ? at::empty({a.size(1)}, a.options()) : at::Tensor();
+    const int done = fused(dy2.contiguous(), w2, a, da, db);
+    if (done == 2) return {da, db};
+    if (done == 1) return {da, at::Tensor()};
   }
-  return at::gelu_backward(dy2.mm(w2), a, "tanh");
+  return {at::gelu_backward(dy2.mm(w2), a, "tanh"), at::Tensor()};
 }
 
 // Whether dW may be added into `grad` in place by one GEMM.
@@ -143,6 +151,15 @@ at::Tensor bias_grad(const at::Tensor& param, const at::Tensor& dy2) {
     }
   }
   return dy2.sum(0);
+}
+
+// A bias gradient `db` formed elsewhere (fc1's, in the backward GEMM's epilogue): added into its
+// `.grad` in place where that can take it (an undefined result), else returned.
+at::Tensor bias_grad_formed(const at::Tensor& param, const at::Tensor& db) {
+  at::Tensor grad = param.grad();
+  if (!accumulable(grad, param, db)) return db;
+  grad.add_(db);
+  return at::Tensor();
 }
 
 // `n` rounded up to a multiple of `align` (`align` <= 1: `n`).
@@ -278,6 +295,7 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
     // The gradient at each layer's output ([rows, out]); with the MLP, the fourth comes from the
     // MLP output's below.
     std::array<at::Tensor, kLayers> dys;
+    at::Tensor fc1_db;  // fc1's bias gradient where the MLP's backward GEMM formed it
     for (int i = 0; i < kLayers - (mlp ? 1 : 0); ++i) {
       if (grads[i].defined()) dys[i] = grads[i].reshape({-1, saved[1 + i].size(0)});
     }
@@ -287,7 +305,7 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
       const at::Tensor dy2 = grads[kLayers - 1].reshape({-1, w_out.size(0)});
       if (ctx->needs_input_grad(kInputs - 2)) out[kInputs - 2] = weight_grad(ctx->saved_data["weight_out"].toTensor(), dy2, g);
       if (ctx->needs_input_grad(kInputs - 1)) out[kInputs - 1] = bias_grad(ctx->saved_data["bias_out"].toTensor(), dy2);
-      dys[kLayers - 1] = dgelu(dy2, w_out, a);
+      std::tie(dys[kLayers - 1], fc1_db) = dgelu(dy2, w_out, a, ctx->needs_input_grad(2 * kLayers));
     }
     at::Tensor dx;
     for (int i = 0; i < kLayers; ++i) {
@@ -302,7 +320,10 @@ struct SharedInputLinears : public torch::autograd::Function<SharedInputLinears>
         }
       }
       if (ctx->needs_input_grad(1 + i)) out[1 + i] = weight_grad(ctx->saved_data["weight" + std::to_string(i)].toTensor(), dy2, x2);
-      if (ctx->needs_input_grad(1 + kLayers + i)) out[1 + kLayers + i] = bias_grad(ctx->saved_data["bias" + std::to_string(i)].toTensor(), dy2);
+      if (ctx->needs_input_grad(1 + kLayers + i)) {
+        const at::Tensor bias = ctx->saved_data["bias" + std::to_string(i)].toTensor();
+        out[1 + kLayers + i] = i == kLayers - 1 && fc1_db.defined() ? bias_grad_formed(bias, fc1_db) : bias_grad(bias, dy2);
+      }
     }
     if (dx.defined()) out[0] = dx.view(x.sizes());
     shared_input_backwards.fetch_add(1, std::memory_order_relaxed);

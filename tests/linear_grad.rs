@@ -170,10 +170,13 @@ fn the_mlp_inside_the_shared_input_node_matches_the_fp32_composition() {
             pwm::runtime::grad_hooks::set_grad(w, &flat.narrow(0, 8, w.numel() as i64).view_as(w)).unwrap();
         }
         std::env::set_var("PWM_GELU_EPILOGUE", if epilogue { "1" } else { "0" });
-        let before = pwm::runtime::gelu_gemm::epilogue_gemms();
+        let (before, bgrad_before) = (pwm::runtime::gelu_gemm::epilogue_gemms(), pwm::runtime::gelu_gemm::bgrad_gemms());
         let ys = linear_grad::shared_input(&xg, [0, 1, 2, 3].map(|j| (&ps[j].0, &ps[j].1)), Some((&ps[4].0, &ps[4].1))).unwrap();
         ys.iter().zip(&rs).map(|(y, r)| (y * r).sum(Kind::Float)).fold(Tensor::zeros([], (Kind::Float, device)), |a, l| a + l).backward();
         let fused = pwm::runtime::gelu_gemm::epilogue_gemms() - before;
+        // fc1's bias gradient in the backward's epilogue where cuBLASLt offers it (db fc1's
+        // bound below holds either way).
+        let bgrad = pwm::runtime::gelu_gemm::bgrad_gemms() - bgrad_before;
         std::env::remove_var("PWM_GELU_EPILOGUE");
         // The fp32 composition of the same bf16 values.
         let x32 = x.to_kind(Kind::Float).set_requires_grad(true);
@@ -188,7 +191,7 @@ fn the_mlp_inside_the_shared_input_node_matches_the_fp32_composition() {
             errs.push((if j == 0 { "db fc1" } else { "db fc2" }, relative(&w.1.grad(), &b.1.grad())));
             assert_eq!(w.0.grad().device(), device, "{name}");
         }
-        eprintln!("case {i} ({bsz}x{rows}, epilogue {epilogue}): {fused} epilogue GEMMs; {}", errs.iter().map(|(n, e)| format!("{n} {e:.2e}")).collect::<Vec<_>>().join(", "));
+        eprintln!("case {i} ({bsz}x{rows}, epilogue {epilogue}): {fused} epilogue GEMMs ({bgrad} forming fc1's bias gradient); {}", errs.iter().map(|(n, e)| format!("{n} {e:.2e}")).collect::<Vec<_>>().join(", "));
         // A few bf16 roundings of each result; the bias sums over up to 1000 rows get twice that.
         for (name, e) in &errs {
             let bound = if name.starts_with("db") { 2e-2 } else { 1.2e-2 };
@@ -196,5 +199,6 @@ fn the_mlp_inside_the_shared_input_node_matches_the_fp32_composition() {
         }
         let want_fused = if epilogue && pwm::runtime::gelu_gemm::compiled() { 2 } else { 0 };
         assert_eq!(fused, want_fused, "case {i}: GEMMs with a GELU epilogue");
+        assert!(bgrad <= i64::from(epilogue), "case {i}: {bgrad} bias-gradient epilogues");
     }
 }

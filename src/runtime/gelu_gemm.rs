@@ -1,6 +1,8 @@
 //! The MLP's GELU inside cuBLASLt's GEMM epilogues (`csrc/gelu_gemm.cpp`, CUDA libtorch only):
 //! fc1's GEMM writes `gelu(x W1ᵀ + b1)` and the pre-activation alongside, and the backward's
-//! GEMM forming fc2's input gradient applies GELU's derivative as it writes. The training node
+//! GEMM forming fc2's input gradient applies GELU's derivative as it writes and, where cuBLASLt
+//! offers it, sums fc1's bias gradient too (`PWM_GELU_BGRAD=0` leaves that to the column-sum
+//! kernel). The training node
 //! of a block's input projections and MLP ([`super::linear_grad::shared_input`]) receives both
 //! entry points at first use; they decline operands they do not take (then the node runs
 //! `gelu` and `gelu_backward` as kernels of their own), and `PWM_GELU_EPILOGUE=0` makes them
@@ -18,6 +20,7 @@ mod shim {
         pub fn pwm_fused_dgelu_linear() -> *mut c_void;
         pub fn pwm_gelu_epilogue_gemms() -> i64;
         pub fn pwm_gelu_gemm_tuning(on: i32);
+        pub fn pwm_gelu_bgrad_gemms() -> i64;
     }
 }
 
@@ -47,6 +50,17 @@ pub fn set_tuning(on: bool) {
     };
     #[cfg(not(pwm_gelu_gemm))]
     let _ = on;
+}
+
+/// How many backward GEMMs of this process also formed fc1's bias gradient in their epilogue
+/// (`DGELU_BGRAD`, unless `PWM_GELU_BGRAD=0` or cuBLASLt has no algorithm for it; 0 without
+/// the epilogue GEMMs).
+pub fn bgrad_gemms() -> i64 {
+    #[cfg(pwm_gelu_gemm)]
+    // SAFETY: reads an atomic counter.
+    return unsafe { shim::pwm_gelu_bgrad_gemms() };
+    #[cfg(not(pwm_gelu_gemm))]
+    0
 }
 
 /// How many GEMMs of this process ran with a GELU epilogue (0 without them): what tests assert
