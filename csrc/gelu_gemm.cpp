@@ -215,11 +215,13 @@ bool gelu_linear(const at::Tensor& x2, const at::Tensor& w1, const at::Tensor& b
   return run(g, device.index());
 }
 
-// Whether the backward's epilogue also forms fc1's bias gradient (DGELU_BGRAD): on unless
-// PWM_GELU_BGRAD=0 (the A/B switch of the benchmarks).
+// Whether the backward's epilogue also forms fc1's bias gradient (DGELU_BGRAD): off unless
+// PWM_GELU_BGRAD=1. It is correct (tests/linear_grad.rs) but cuBLASLt's kernels for it made the
+// fine-tuning step 7 ms slower on an H200 (131.8 against 124.6 ms, benches/RESULTS.md round 40),
+// where the column sums it replaces take about 0.9 ms.
 bool bgrad_enabled() {
   const char* v = std::getenv("PWM_GELU_BGRAD");
-  return v == nullptr || std::strcmp(v, "0") != 0;
+  return v != nullptr && std::strcmp(v, "0") != 0;
 }
 
 // GEMMs that formed fc1's bias gradient in their epilogue (for the tests).
@@ -227,10 +229,9 @@ std::atomic<int64_t> bgrad_gemms{0};
 
 // `DgeluLinear` (csrc/linear_grad.cpp): da_out = gelu'(a) ⊙ (dy2 w2) for dy2 [rows, out],
 // w2 [out, F] and the pre-activation a [rows, F]; da_out [rows, F], contiguous. With db_out
-// defined ([F], bf16, contiguous) the same epilogue also writes db_out = Σ_rows da_out, fc1's
-// bias gradient (DGELU_BGRAD), where cuBLASLt has an algorithm for that: the column sums'
-// pass over da (about 0.9 ms of a fine-tuning step) is then gone. Returns 0 (declined, nothing
-// done), 1 (da_out written) or 2 (da_out and db_out written).
+// defined ([F], bf16, contiguous) and PWM_GELU_BGRAD=1 the same epilogue also writes db_out =
+// Σ_rows da_out, fc1's bias gradient (DGELU_BGRAD), where cuBLASLt has an algorithm for that.
+// Returns 0 (declined, nothing done), 1 (da_out written) or 2 (da_out and db_out written).
 int dgelu_linear(const at::Tensor& dy2, const at::Tensor& w2, const at::Tensor& a, const at::Tensor& da_out,
                  const at::Tensor& db_out) {
   if (!epilogue_enabled() || !dy2.defined() || !dy2.is_cuda() || dy2.dim() != 2 || w2.dim() != 2) return 0;

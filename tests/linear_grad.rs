@@ -153,8 +153,9 @@ fn the_mlp_inside_the_shared_input_node_matches_the_fp32_composition() {
     let Some(device) = shim_gpu() else { return };
     let bf = (Kind::BFloat16, device);
     let (d, f) = (256, 1024);
-    // (batch, rows, epilogue on): an even count, an odd one, and the switch off.
-    for (i, &(bsz, rows, epilogue)) in [(2, 500, true), (1, 333, true), (2, 500, false)].iter().enumerate() {
+    // (batch, rows, epilogue on, fc1's bias gradient in it too): an even count (the default
+    // switches), an odd one with PWM_GELU_BGRAD=1, and the epilogues off.
+    for (i, &(bsz, rows, epilogue, bgrad_on)) in [(2, 500, true, false), (1, 333, true, true), (2, 500, false, false)].iter().enumerate() {
         tch::manual_seed(140 + i as i64);
         let weight = |n: i64, k: i64| (Tensor::randn([n, k], (Kind::Float, device)) * (1.0 / (k as f64).sqrt())).to_kind(Kind::BFloat16);
         let bias = |n: i64| (Tensor::randn([n], (Kind::Float, device)) * 0.5).to_kind(Kind::BFloat16);
@@ -170,14 +171,16 @@ fn the_mlp_inside_the_shared_input_node_matches_the_fp32_composition() {
             pwm::runtime::grad_hooks::set_grad(w, &flat.narrow(0, 8, w.numel() as i64).view_as(w)).unwrap();
         }
         std::env::set_var("PWM_GELU_EPILOGUE", if epilogue { "1" } else { "0" });
+        std::env::set_var("PWM_GELU_BGRAD", if bgrad_on { "1" } else { "0" });
         let (before, bgrad_before) = (pwm::runtime::gelu_gemm::epilogue_gemms(), pwm::runtime::gelu_gemm::bgrad_gemms());
         let ys = linear_grad::shared_input(&xg, [0, 1, 2, 3].map(|j| (&ps[j].0, &ps[j].1)), Some((&ps[4].0, &ps[4].1))).unwrap();
         ys.iter().zip(&rs).map(|(y, r)| (y * r).sum(Kind::Float)).fold(Tensor::zeros([], (Kind::Float, device)), |a, l| a + l).backward();
         let fused = pwm::runtime::gelu_gemm::epilogue_gemms() - before;
-        // fc1's bias gradient in the backward's epilogue where cuBLASLt offers it (db fc1's
-        // bound below holds either way).
+        // fc1's bias gradient in the backward's epilogue (PWM_GELU_BGRAD=1) where cuBLASLt
+        // offers it; db fc1's bound below holds either way.
         let bgrad = pwm::runtime::gelu_gemm::bgrad_gemms() - bgrad_before;
         std::env::remove_var("PWM_GELU_EPILOGUE");
+        std::env::remove_var("PWM_GELU_BGRAD");
         // The fp32 composition of the same bf16 values.
         let x32 = x.to_kind(Kind::Float).set_requires_grad(true);
         let p32: Vec<(Tensor, Tensor)> = params.iter().map(|(w, b)| (w.to_kind(Kind::Float).set_requires_grad(true), b.to_kind(Kind::Float).set_requires_grad(true))).collect();
@@ -199,6 +202,6 @@ fn the_mlp_inside_the_shared_input_node_matches_the_fp32_composition() {
         }
         let want_fused = if epilogue && pwm::runtime::gelu_gemm::compiled() { 2 } else { 0 };
         assert_eq!(fused, want_fused, "case {i}: GEMMs with a GELU epilogue");
-        assert!(bgrad <= i64::from(epilogue), "case {i}: {bgrad} bias-gradient epilogues");
+        assert!(bgrad <= i64::from(epilogue && bgrad_on), "case {i}: {bgrad} bias-gradient epilogues");
     }
 }

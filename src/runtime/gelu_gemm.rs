@@ -1,8 +1,8 @@
 //! The MLP's GELU inside cuBLASLt's GEMM epilogues (`csrc/gelu_gemm.cpp`, CUDA libtorch only):
 //! fc1's GEMM writes `gelu(x W1ᵀ + b1)` and the pre-activation alongside, and the backward's
-//! GEMM forming fc2's input gradient applies GELU's derivative as it writes and, where cuBLASLt
-//! offers it, sums fc1's bias gradient too (`PWM_GELU_BGRAD=0` leaves that to the column-sum
-//! kernel). The training node
+//! GEMM forming fc2's input gradient applies GELU's derivative as it writes (with
+//! `PWM_GELU_BGRAD=1` it sums fc1's bias gradient too, where cuBLASLt offers that: correct but
+//! 7 ms a step slower on an H200, so off by default). The training node
 //! of a block's input projections and MLP ([`super::linear_grad::shared_input`]) receives both
 //! entry points at first use; they decline operands they do not take (then the node runs
 //! `gelu` and `gelu_backward` as kernels of their own), and `PWM_GELU_EPILOGUE=0` makes them
@@ -53,7 +53,7 @@ pub fn set_tuning(on: bool) {
 }
 
 /// How many backward GEMMs of this process also formed fc1's bias gradient in their epilogue
-/// (`DGELU_BGRAD`, unless `PWM_GELU_BGRAD=0` or cuBLASLt has no algorithm for it; 0 without
+/// (`DGELU_BGRAD`: with `PWM_GELU_BGRAD=1`, where cuBLASLt has an algorithm for it; 0 without
 /// the epilogue GEMMs).
 pub fn bgrad_gemms() -> i64 {
     #[cfg(pwm_gelu_gemm)]
