@@ -36,19 +36,12 @@ pub struct CudaGraph {
     raw: std::ptr::NonNull<std::ffi::c_void>,
 }
 
-/// Text of a NUL-terminated message the shim wrote into `buf`.
-#[cfg(pwm_cuda_graphs)]
-fn message(buf: &[u8]) -> String {
-    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
-    String::from_utf8_lossy(&buf[..end]).into_owned()
-}
-
 /// Runs a shim entry point that returns 0 or a status with a message in its `err` buffer.
 #[cfg(pwm_cuda_graphs)]
 fn status(what: &str, call: impl FnOnce(*mut std::ffi::c_char, usize) -> std::ffi::c_int) -> Result<()> {
     let mut err = vec![0u8; 512];
     if call(err.as_mut_ptr() as *mut _, err.len()) != 0 {
-        bail!("{what} failed: {}", message(&err));
+        bail!("{what} failed: {}", super::shim_message(&err));
     }
     Ok(())
 }
@@ -98,7 +91,7 @@ impl CudaGraph {
         match std::ptr::NonNull::new(raw) {
             Some(raw) => Ok(Self { raw }),
             None => {
-                let why = message(&err);
+                let why = super::shim_message(&err);
                 match ctx.error {
                     Some(e) => Err(e.context(format!("CUDA graph capture: {why}"))),
                     None => bail!("CUDA graph capture failed: {why}"),
@@ -151,7 +144,7 @@ impl StreamMarker {
         let raw = unsafe { shim::pwm_stream_marker_record(device as i32, err.as_mut_ptr() as *mut _, err.len()) };
         match std::ptr::NonNull::new(raw) {
             Some(raw) => Ok(Self { raw }),
-            None => bail!("recording a CUDA stream marker failed: {}", message(&err)),
+            None => bail!("recording a CUDA stream marker failed: {}", super::shim_message(&err)),
         }
     }
 

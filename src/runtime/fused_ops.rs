@@ -242,8 +242,7 @@ pub fn add3_layer_norm_train(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Tensor
         // SAFETY: live tensor handles the shim only reads; on success it writes two new handles.
         let rc = unsafe { shim::pwm_add3_layer_norm_train(p(a), p(b), p(c), p(weight), p(bias), eps, &mut x, &mut h, err.as_mut_ptr() as *mut _, err.len()) };
         if rc != 0 || x.is_null() || h.is_null() {
-            let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
-            bail!("training residual sum + LayerNorm ({:?} {:?}): {}", a.size(), a.kind(), String::from_utf8_lossy(&err[..end]));
+            bail!("training residual sum + LayerNorm ({:?} {:?}): {}", a.size(), a.kind(), super::shim_message(&err));
         }
         // SAFETY: each is a new `at::Tensor*` the shim handed over; each `Tensor` owns one.
         Ok(unsafe { (Tensor::from_ptr(x as *mut _), Tensor::from_ptr(h as *mut _)) })
@@ -279,8 +278,7 @@ pub fn add3_layer_norm(a: &Tensor, b: &Tensor, c: &Tensor, weight: &Tensor, bias
         // before it writes into x and h.
         let rc = unsafe { shim::pwm_add3_layer_norm(p(a), p(b), p(c), p(weight), p(bias), eps, p(&x), p(&h), err.as_mut_ptr() as *mut _, err.len()) };
         if rc != 0 {
-            let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
-            bail!("fused residual sum + LayerNorm ({:?} {:?}): {}", a.size(), a.kind(), String::from_utf8_lossy(&err[..end]));
+            bail!("fused residual sum + LayerNorm ({:?} {:?}): {}", a.size(), a.kind(), super::shim_message(&err));
         }
         ADD3_LAYER_NORM_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         Ok((x, h))
@@ -300,8 +298,7 @@ pub(crate) fn owned_result(what: &str, x: &Tensor, f: impl FnOnce(*mut *mut std:
     let mut out: *mut std::ffi::c_void = std::ptr::null_mut();
     let rc = f(&mut out, err.as_mut_ptr() as *mut _, err.len());
     if rc != 0 || out.is_null() {
-        let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
-        bail!("{what} ({:?} {:?}): {}", x.size(), x.kind(), String::from_utf8_lossy(&err[..end]));
+        bail!("{what} ({:?} {:?}): {}", x.size(), x.kind(), super::shim_message(&err));
     }
     // SAFETY: on success the shim hands over a new `at::Tensor*`; the returned `Tensor` owns it
     // (freed by its drop).
@@ -446,8 +443,7 @@ pub fn adamw_step(grad: &Tensor, master: &Tensor, exp_avg: &Tensor, exp_avg_sq: 
             )
         };
         if rc != 0 {
-            let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
-            bail!("fused AdamW ({} elements, gradient {:?}): {}", master.numel(), grad.kind(), String::from_utf8_lossy(&err[..end]));
+            bail!("fused AdamW ({} elements, gradient {:?}): {}", master.numel(), grad.kind(), super::shim_message(&err));
         }
         Ok(())
     }

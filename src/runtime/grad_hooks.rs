@@ -54,12 +54,6 @@ unsafe extern "C" fn trampoline(ctx: *mut std::ffi::c_void, index: i64) {
     }
 }
 
-#[cfg(pwm_grad_hooks)]
-fn message(buf: &[u8]) -> String {
-    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
-    String::from_utf8_lossy(&buf[..end]).into_owned()
-}
-
 impl<'a> GradReadyHooks<'a> {
     /// Whether this build has the hook shim.
     pub fn available() -> bool {
@@ -82,7 +76,7 @@ impl<'a> GradReadyHooks<'a> {
             let rc = unsafe { shim::pwm_grad_hook_set(p.as_ptr() as *mut _, trampoline, ctx, i as i64, err.as_mut_ptr() as *mut _, err.len()) };
             if rc != 0 {
                 // `self` removes what was installed so far when it drops.
-                anyhow::bail!("cannot install a gradient hook on parameter {i}: {}", message(&err));
+                anyhow::bail!("cannot install a gradient hook on parameter {i}: {}", super::shim_message(&err));
             }
             self.params.push(p);
         }
@@ -109,7 +103,7 @@ impl Drop for GradReadyHooks<'_> {
             let rc = unsafe { shim::pwm_grad_hook_clear(p.as_ptr() as *mut _, err.as_mut_ptr() as *mut _, err.len()) };
             if rc != 0 {
                 // A hook left behind would call into freed memory at the next backward.
-                eprintln!("fatal: cannot remove a gradient hook: {}", message(&err));
+                eprintln!("fatal: cannot remove a gradient hook: {}", super::shim_message(&err));
                 std::process::abort();
             }
         }
@@ -125,7 +119,7 @@ pub fn set_grad(param: &Tensor, grad: &Tensor) -> Result<()> {
         // SAFETY: both are live tensor handles; the shim copies the handle of `grad`.
         let rc = unsafe { shim::pwm_grad_set(param.as_ptr() as *mut _, grad.as_ptr() as *mut _, err.as_mut_ptr() as *mut _, err.len()) };
         if rc != 0 {
-            anyhow::bail!("cannot set a parameter's gradient: {}", message(&err));
+            anyhow::bail!("cannot set a parameter's gradient: {}", super::shim_message(&err));
         }
         Ok(())
     }

@@ -152,8 +152,7 @@ fn call(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, align: i64) -> Resul
     // "none").
     let rc = unsafe { shim::pwm_linear_into_grad(p(x), p(weight), bias.map_or(std::ptr::null_mut(), p), align, &mut out, err.as_mut_ptr() as *mut _, err.len()) };
     if rc != 0 || out.is_null() {
-        let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
-        bail!("linear ({:?} × {:?}ᵀ): {}", x.size(), weight.size(), String::from_utf8_lossy(&err[..end]));
+        bail!("linear ({:?} × {:?}ᵀ): {}", x.size(), weight.size(), super::shim_message(&err));
     }
     // SAFETY: on success the shim hands over a new `at::Tensor*`; the returned `Tensor` owns it.
     Ok(unsafe { Tensor::from_ptr(out as *mut _) })
@@ -214,8 +213,7 @@ fn shared_input_call(x: &Tensor, layers: [(&Tensor, &Tensor); 4], mlp: Option<(&
     // it writes four new handles.
     let rc = unsafe { shim::pwm_shared_input_linears(p(x), weights.as_ptr(), biases.as_ptr(), w_out, b_out, outs.as_mut_ptr(), err.as_mut_ptr() as *mut _, err.len()) };
     if rc != 0 || outs.iter().any(|o| o.is_null()) {
-        let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
-        bail!("shared-input linears of {:?}: {}", x.size(), String::from_utf8_lossy(&err[..end]));
+        bail!("shared-input linears of {:?}: {}", x.size(), super::shim_message(&err));
     }
     // SAFETY: each is a new `at::Tensor*` the shim handed over; each `Tensor` owns one.
     Ok(outs.map(|o| unsafe { Tensor::from_ptr(o as *mut _) }))

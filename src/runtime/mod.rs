@@ -25,6 +25,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use tch::{Device, Kind, Tensor};
 
+/// The text of a NUL-terminated message a C++ shim wrote into `buf` (csrc/shim_error.h), for
+/// the error the Rust side reports.
+pub(crate) fn shim_message(buf: &[u8]) -> String {
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+    String::from_utf8_lossy(&buf[..end]).into_owned()
+}
+
 /// A performance A/B switch read from the environment at each use (tests and benchmarks flip
 /// them within one process): unset gives `default`, `0` turns it off, any other value on.
 /// `PWM_CUDA_GRAPHS`, `PWM_PACK_MLP`, `PWM_PACK_OUTPUT`, `PWM_DECODE_KERNEL`, `PWM_DECODE_MMA`,

@@ -74,8 +74,7 @@ fn call(q: &Tensor, k: &Tensor, v: &Tensor, groups: &[Tensor], scale: f64) -> Re
     // `groups.len()` of them.
     let rc = unsafe { shim::pwm_prefix_attention(p(q), p(k), p(v), ptrs.as_mut_ptr(), ptrs.len() as i64, scale, &mut out, err.as_mut_ptr() as *mut _, err.len()) };
     if rc != 0 || out.is_null() {
-        let end = err.iter().position(|&b| b == 0).unwrap_or(err.len());
-        bail!("prefix attention ({:?} {:?}): {}", q.size(), q.kind(), String::from_utf8_lossy(&err[..end]));
+        bail!("prefix attention ({:?} {:?}): {}", q.size(), q.kind(), super::shim_message(&err));
     }
     // SAFETY: on success the shim hands over a new `at::Tensor*`; the returned `Tensor` owns it.
     Ok(unsafe { Tensor::from_ptr(out as *mut _) })
