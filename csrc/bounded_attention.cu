@@ -35,12 +35,19 @@ __device__ __forceinline__ void fetch(Tile<R, D>& t, const bf16* src, int64_t ld
   load_tile_async<R, D, kN>(t, src, ld, row0, min(R, len - row0), tid);
 }
 
-// The forward's CTA: kRows query rows (128 by default, 64 with PWM_BOUNDED_WIDE_FWD=0), warps of
-// 16 rows, against 64-key tiles. Each K and V tile copied in serves all the CTA's rows: on an
-// H100 the 64-row version was bound by the L2 traffic of those copies (64 % of its throughput
-// against 34 % of the tensor pipe; Nsight Compute, round 29).
-template <int kRows>
-constexpr int fwd_threads() { return kRows / 16 * 32; }
+// The forward's CTA: kRows query rows (128 by default, 64 with PWM_BOUNDED_WIDE_FWD=0) against
+// 64-key tiles, warps of 16 * kMt rows. Each K and V tile copied in serves all the CTA's rows: on
+// an H100 the 64-row version was bound by the L2 traffic of those copies (64 % of its throughput
+// against 34 % of the tensor pipe; Nsight Compute, round 29). kMt = 2 (the default with ldmatrix;
+// PWM_BOUNDED_FWD_ROWS32=0 keeps 16): every K and V fragment a warp loads from shared memory
+// feeds two row tiles' products, halving the shared-memory reads a flop, which bound the
+// 16-row warps (each reads the whole K and V tile for 16 rows), as in FlashAttention-2.
+template <int kRows, int kMt>
+constexpr int fwd_threads() { return kRows / (16 * kMt) * 32; }
+// 16-row warps: two CTAs of 128 rows an SM, or four of 64 (128 registers either way). 32-row
+// warps hold twice the scores and outputs: two CTAs of 4 warps an SM.
+template <int kRows, int kMt>
+constexpr int fwd_min_blocks() { return kMt == 1 ? 512 / fwd_threads<kRows, 1>() : 2; }
 
 struct FwdArgs {
   BoundedShape s;
@@ -58,13 +65,72 @@ struct FwdShared {
   Tile<kRows, D> q;
   KTile<D> k[2], v[2];
   int bound[kRows];
-  int max_bound, min_bound;
+  int max_bound;
 };
 
-// Two CTAs of 128 rows an SM, or four of 64 (registers capped at 128 either way).
-template <int D, bool kLdsm, int kRows>
-__global__ void __launch_bounds__(fwd_threads<kRows>(), 512 / fwd_threads<kRows>()) bounded_forward_kernel(FwdArgs a) {
-  constexpr int kFwdRows = kRows, kFwdThreads = fwd_threads<kRows>();
+// The online softmax state of one 16-row tile: the thread's rows g ("lo") and g + 8 ("hi").
+struct RowPair {
+  int bound_lo, bound_hi;
+  float m_lo = -INFINITY, m_hi = -INFINITY, l_lo = 0.f, l_hi = 0.f;
+};
+
+// Masks the scores past each row's bound, rescales the output, and turns the scores into
+// probabilities (in place) for one 16-row tile and a 64-key step at key0.
+template <int kN, int kDn>
+__device__ __forceinline__ void online_softmax(float s[kN][4], float o[kDn][4], RowPair& r, int key0, bool masked, float sl2, int q) {
+  if (masked) {
+#pragma unroll
+    for (int j = 0; j < kN; ++j) {
+#pragma unroll
+      for (int e = 0; e < 2; ++e) {
+        const int col = key0 + j * 8 + 2 * q + e;
+        if (col >= r.bound_lo) s[j][e] = -INFINITY;
+        if (col >= r.bound_hi) s[j][2 + e] = -INFINITY;
+      }
+    }
+  }
+  // The running maxima stay in raw score units; the scale to base 2 rides on the exponent's
+  // multiply-add (one FFMA an element instead of a multiply and a subtraction).
+  float mx_lo = r.m_lo, mx_hi = r.m_hi;
+#pragma unroll
+  for (int j = 0; j < kN; ++j) {
+    mx_lo = fmaxf(mx_lo, fmaxf(s[j][0], s[j][1]));
+    mx_hi = fmaxf(mx_hi, fmaxf(s[j][2], s[j][3]));
+  }
+  // The four threads of a row group hold its 64 scores.
+  mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 1));
+  mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 2));
+  mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 1));
+  mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 2));
+  // Key 0 is in every row's bound and every warp computes the first tile, so the maxima are
+  // finite from the first tile on (and the first alpha is exp2(-inf) = 0).
+  const float alpha_lo = exp2_fast((r.m_lo - mx_lo) * sl2), alpha_hi = exp2_fast((r.m_hi - mx_hi) * sl2);
+  r.m_lo = mx_lo;
+  r.m_hi = mx_hi;
+  const float ms_lo = mx_lo * sl2, ms_hi = mx_hi * sl2;
+  r.l_lo *= alpha_lo;
+  r.l_hi *= alpha_hi;
+#pragma unroll
+  for (int j = 0; j < kDn; ++j) {
+    o[j][0] *= alpha_lo;
+    o[j][1] *= alpha_lo;
+    o[j][2] *= alpha_hi;
+    o[j][3] *= alpha_hi;
+  }
+#pragma unroll
+  for (int j = 0; j < kN; ++j) {
+    s[j][0] = exp2_fast(fmaf(s[j][0], sl2, -ms_lo));
+    s[j][1] = exp2_fast(fmaf(s[j][1], sl2, -ms_lo));
+    s[j][2] = exp2_fast(fmaf(s[j][2], sl2, -ms_hi));
+    s[j][3] = exp2_fast(fmaf(s[j][3], sl2, -ms_hi));
+    r.l_lo += s[j][0] + s[j][1];
+    r.l_hi += s[j][2] + s[j][3];
+  }
+}
+
+template <int D, bool kLdsm, int kRows, int kMt>
+__global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRows, kMt>()) bounded_forward_kernel(FwdArgs a) {
+  constexpr int kFwdThreads = fwd_threads<kRows, kMt>();
   constexpr int kN = kTile / 8;   // C tiles across the keys of a step
   constexpr int kDn = D / 8;      // C tiles across the head dim
   constexpr int kDk = D / 16;     // k-steps over the head dim
@@ -73,51 +139,56 @@ __global__ void __launch_bounds__(fwd_threads<kRows>(), 512 / fwd_threads<kRows>
   KTile<D>* sK = sm.k;
   KTile<D>* sV = sm.v;
   const int L = a.s.len;
-  // The last query tiles see the most keys: launch them first.
-  const int row0 = (gridDim.x - 1 - blockIdx.x) * kFwdRows;
-  const int h = blockIdx.y, b = blockIdx.z;
+  // Row tiles in blockIdx.y, the last first (they see the most keys), with the heads in x: the
+  // costliest CTAs of a sample launch before the cheaper ones of any head, which shortens the
+  // tail, and the CTAs in flight share the K and V of one sample's heads in L2.
+  const int row0 = (gridDim.y - 1 - blockIdx.y) * kRows;
+  const int h = blockIdx.x, b = blockIdx.z;
   const int tid = threadIdx.x, warp = tid / 32, lane = tid % 32, g = lane / 4, q = lane % 4;
-  const int rows = min(kFwdRows, L - row0);
+  const int rows = min(kRows, L - row0);
   const bf16* kp = a.k + b * a.ks.b + h * a.ks.h;
   const bf16* vp = a.v + b * a.vs.b + h * a.vs.h;
   // Key tile 0 is in every row's bound: its copy starts with Q's, before the bounds are known.
-  fetch<D, kFwdRows, kFwdThreads>(sm.q, a.q + b * a.qs.b + h * a.qs.h, a.qs.l, row0, L, tid);
+  fetch<D, kRows, kFwdThreads>(sm.q, a.q + b * a.qs.b + h * a.qs.h, a.qs.l, row0, L, tid);
   fetch<D, kTile, kFwdThreads>(sK[0], kp, a.ks.l, 0, L, tid);
   fetch<D, kTile, kFwdThreads>(sV[0], vp, a.vs.l, 0, L, tid);
   async_commit();
-  if (tid == 0) {
-    sm.max_bound = 1;
-    sm.min_bound = INT_MAX;
-  }
+  if (tid == 0) sm.max_bound = 1;
   __syncthreads();
-  if (tid < kFwdRows) {
+  for (int i = tid; i < kRows; i += kFwdThreads) {
     // Rows past the end see key 0 only; they are never written.
     int bound = 1;
-    if (tid < rows) bound = min(max(a.bounds[int64_t(b) * L + row0 + tid], 1), L);
-    sm.bound[tid] = bound;
+    if (i < rows) bound = min(max(a.bounds[int64_t(b) * L + row0 + i], 1), L);
+    sm.bound[i] = bound;
     atomicMax(&sm.max_bound, bound);
-    atomicMin(&sm.min_bound, bound);
   }
   async_wait_all();
   __syncthreads();
-  const int m0 = warp * 16;
-  uint32_t qf[kDk][4];
-#pragma unroll
-  for (int kk = 0; kk < kDk; ++kk) a_rows<kLdsm>(qf[kk], sm.q, m0, kk * 16, lane);
-  const int bound_lo = sm.bound[m0 + g], bound_hi = sm.bound[m0 + g + 8];
-  const int key_tiles = (sm.max_bound + kTile - 1) / kTile;
+  const int m0 = warp * 16 * kMt;
+  uint32_t qf[kMt][kDk][4];
+  RowPair rp[kMt];
   // This warp's widest and narrowest bound (warp-uniform): it skips the key tiles past all of
   // its rows (a 128-row tile's first warps end well before its last ones), and masks only the
   // tiles that cross one of its rows' bounds.
-  int warp_max = max(bound_lo, bound_hi), warp_min = min(bound_lo, bound_hi);
+  int warp_max = 1, warp_min = INT_MAX;
+#pragma unroll
+  for (int t = 0; t < kMt; ++t) {
+#pragma unroll
+    for (int kk = 0; kk < kDk; ++kk) a_rows<kLdsm>(qf[t][kk], sm.q, m0 + 16 * t, kk * 16, lane);
+    rp[t].bound_lo = sm.bound[m0 + 16 * t + g];
+    rp[t].bound_hi = sm.bound[m0 + 16 * t + g + 8];
+    warp_max = max(warp_max, max(rp[t].bound_lo, rp[t].bound_hi));
+    warp_min = min(warp_min, min(rp[t].bound_lo, rp[t].bound_hi));
+  }
+  const int key_tiles = (sm.max_bound + kTile - 1) / kTile;
 #pragma unroll
   for (int o = 16; o > 0; o /= 2) {
     warp_max = max(warp_max, __shfl_xor_sync(kFull, warp_max, o));
     warp_min = min(warp_min, __shfl_xor_sync(kFull, warp_min, o));
   }
-  float o[kDn][4];
-  zero<kDn>(o);
-  float m_lo = -INFINITY, m_hi = -INFINITY, l_lo = 0.f, l_hi = 0.f;
+  float o[kMt][kDn][4];
+#pragma unroll
+  for (int t = 0; t < kMt; ++t) zero<kDn>(o[t]);
   const float sl2 = a.s.scale_log2;
   for (int kt = 0; kt < key_tiles; ++kt) {
     const int key0 = kt * kTile, cur = kt & 1;
@@ -127,90 +198,50 @@ __global__ void __launch_bounds__(fwd_threads<kRows>(), 512 / fwd_threads<kRows>
       fetch<D, kTile, kFwdThreads>(sV[cur ^ 1], vp, a.vs.l, key0 + kTile, L, tid);
       async_commit();
     }
-    const KTile<D>& tK = sK[cur];
-    const KTile<D>& tV = sV[cur];
     if (key0 < warp_max) {
-      // S = Q Kᵀ (this warp's 16 rows x the step's 64 keys).
-      float s[kN][4];
-      zero<kN>(s);
-      mma_abt<kLdsm, kTile, D>(s, [&](uint32_t a[4], int kk) { for (int i = 0; i < 4; ++i) a[i] = qf[kk][i]; }, tK, lane);
-      // Mask the keys past each row's bound, in the tiles that cross a bound only (warp-uniform).
-      if (key0 + kTile > warp_min) {
+      // S = Q Kᵀ (this warp's rows x the step's 64 keys).
+      float s[kMt][kN][4];
 #pragma unroll
-        for (int j = 0; j < kN; ++j) {
+      for (int t = 0; t < kMt; ++t) zero<kN>(s[t]);
+      mma_rows<kLdsm, true, kMt, kTile, D>(s, [&](uint32_t f[4], int t, int kk) { for (int i = 0; i < 4; ++i) f[i] = qf[t][kk][i]; },
+                                           sK[cur], lane, 0);
+      // Masking only in the tiles that cross a bound (warp-uniform).
+      const bool masked = key0 + kTile > warp_min;
 #pragma unroll
-          for (int e = 0; e < 2; ++e) {
-            const int col = key0 + j * 8 + 2 * q + e;
-            if (col >= bound_lo) s[j][e] = -INFINITY;
-            if (col >= bound_hi) s[j][2 + e] = -INFINITY;
-          }
-        }
-      }
-      // The running maxima stay in raw score units; the scale to base 2 rides on the exponent's
-      // multiply-add (one FFMA an element instead of a multiply and a subtraction).
-      float mx_lo = m_lo, mx_hi = m_hi;
-#pragma unroll
-      for (int j = 0; j < kN; ++j) {
-        mx_lo = fmaxf(mx_lo, fmaxf(s[j][0], s[j][1]));
-        mx_hi = fmaxf(mx_hi, fmaxf(s[j][2], s[j][3]));
-      }
-      // The four threads of a row group hold its 64 scores.
-      mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 1));
-      mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 2));
-      mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 1));
-      mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 2));
-      // Key 0 is in every row's bound, so the maxima are finite from the first tile on (and the
-      // first alpha is exp2(-inf) = 0).
-      const float alpha_lo = exp2_fast((m_lo - mx_lo) * sl2), alpha_hi = exp2_fast((m_hi - mx_hi) * sl2);
-      m_lo = mx_lo;
-      m_hi = mx_hi;
-      const float ms_lo = m_lo * sl2, ms_hi = m_hi * sl2;
-      l_lo *= alpha_lo;
-      l_hi *= alpha_hi;
-#pragma unroll
-      for (int j = 0; j < kDn; ++j) {
-        o[j][0] *= alpha_lo;
-        o[j][1] *= alpha_lo;
-        o[j][2] *= alpha_hi;
-        o[j][3] *= alpha_hi;
-      }
-#pragma unroll
-      for (int j = 0; j < kN; ++j) {
-        s[j][0] = exp2_fast(fmaf(s[j][0], sl2, -ms_lo));
-        s[j][1] = exp2_fast(fmaf(s[j][1], sl2, -ms_lo));
-        s[j][2] = exp2_fast(fmaf(s[j][2], sl2, -ms_hi));
-        s[j][3] = exp2_fast(fmaf(s[j][3], sl2, -ms_hi));
-        l_lo += s[j][0] + s[j][1];
-        l_hi += s[j][2] + s[j][3];
-      }
+      for (int t = 0; t < kMt; ++t) online_softmax<kN, kDn>(s[t], o[t], rp[t], key0, masked, sl2, q);
       // O += P V over the step's 64 keys, 16 at a time.
-      mma_ab<kLdsm, D, kTile>(o, [&](uint32_t p[4], int kk) { c_to_a(p, s[2 * kk], s[2 * kk + 1]); }, tV, lane);
+      mma_rows<kLdsm, false, kMt, D, kTile>(o, [&](uint32_t p[4], int t, int kk) { c_to_a(p, s[t][2 * kk], s[t][2 * kk + 1]); },
+                                            sV[cur], lane, 0);
     }
     // The next tile has landed, and no warp reads this one any more.
     async_wait_all();
     __syncthreads();
   }
-  l_lo += __shfl_xor_sync(kFull, l_lo, 1);
-  l_lo += __shfl_xor_sync(kFull, l_lo, 2);
-  l_hi += __shfl_xor_sync(kFull, l_hi, 1);
-  l_hi += __shfl_xor_sync(kFull, l_hi, 2);
   const int H = a.s.heads;
-  const int r_lo = row0 + m0 + g, r_hi = r_lo + 8;
-  const float inv_lo = 1.f / l_lo, inv_hi = 1.f / l_hi;
 #pragma unroll
-  for (int j = 0; j < kDn; ++j) {
-    const int col = j * 8 + 2 * q;
-    if (r_lo < L) {
-      *reinterpret_cast<uint32_t*>(a.out + ((int64_t(b) * L + r_lo) * H + h) * D + col) = pack_f(o[j][0] * inv_lo, o[j][1] * inv_lo);
+  for (int t = 0; t < kMt; ++t) {
+    RowPair& r = rp[t];
+    r.l_lo += __shfl_xor_sync(kFull, r.l_lo, 1);
+    r.l_lo += __shfl_xor_sync(kFull, r.l_lo, 2);
+    r.l_hi += __shfl_xor_sync(kFull, r.l_hi, 1);
+    r.l_hi += __shfl_xor_sync(kFull, r.l_hi, 2);
+    const int r_lo = row0 + m0 + 16 * t + g, r_hi = r_lo + 8;
+    const float inv_lo = 1.f / r.l_lo, inv_hi = 1.f / r.l_hi;
+#pragma unroll
+    for (int j = 0; j < kDn; ++j) {
+      const int col = j * 8 + 2 * q;
+      if (r_lo < L) {
+        *reinterpret_cast<uint32_t*>(a.out + ((int64_t(b) * L + r_lo) * H + h) * D + col) = pack_f(o[t][j][0] * inv_lo, o[t][j][1] * inv_lo);
+      }
+      if (r_hi < L) {
+        *reinterpret_cast<uint32_t*>(a.out + ((int64_t(b) * L + r_hi) * H + h) * D + col) = pack_f(o[t][j][2] * inv_hi, o[t][j][3] * inv_hi);
+      }
     }
-    if (r_hi < L) {
-      *reinterpret_cast<uint32_t*>(a.out + ((int64_t(b) * L + r_hi) * H + h) * D + col) = pack_f(o[j][2] * inv_hi, o[j][3] * inv_hi);
+    if (q == 0) {
+      float* lse = a.lse2 + (int64_t(b) * H + h) * L;
+      if (r_lo < L) lse[r_lo] = r.m_lo * sl2 + log2f(r.l_lo);
+      if (r_hi < L) lse[r_hi] = r.m_hi * sl2 + log2f(r.l_hi);
     }
-  }
-  if (q == 0) {
-    float* lse = a.lse2 + (int64_t(b) * H + h) * L;
-    if (r_lo < L) lse[r_lo] = m_lo * sl2 + log2f(l_lo);
-    if (r_hi < L) lse[r_hi] = m_hi * sl2 + log2f(l_hi);
   }
 }
 
@@ -235,12 +266,13 @@ struct QueryStep {
 
 // Shared memory of the backward (dynamic: over the 48 KB of static shared memory at Dh 64): the
 // CTA's kKeys keys of K and V, two query steps (the current one and the next, in flight) and dSᵀ
-// of the step (keys x queries).
+// (keys x queries) of two steps: a step writes one while the slower warps may still read the
+// previous step's for dQ, so one barrier a step suffices.
 template <int D, int kKeys>
 struct BwdShared {
   Tile<kKeys, D> k, v;
   QueryStep<D> step[2];
-  Tile<kKeys, kTile> ds;
+  Tile<kKeys, kTile> ds[2];
 };
 
 // The first query tile at or after `qt` with a row whose bound passes key0 (CTA-uniform), or
@@ -310,8 +342,11 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
   extern __shared__ __align__(16) unsigned char smem[];
   BwdShared<D, kKeys>& sm = *reinterpret_cast<BwdShared<D, kKeys>*>(smem);
   const int L = a.s.len, H = a.s.heads;
-  const int key0 = blockIdx.x * kKeys;
-  const int h = blockIdx.y, b = blockIdx.z;
+  // Key tiles in blockIdx.y, the first first (they meet the most query tiles), with the heads in
+  // x: the costliest CTAs of a sample launch before the cheaper ones of any head, which shortens
+  // the tail, and the CTAs in flight share the Q and dO of one sample's heads in L2.
+  const int key0 = blockIdx.y * kKeys;
+  const int h = blockIdx.x, b = blockIdx.z;
   const int tid = threadIdx.x, warp = tid / 32, lane = tid % 32, g = lane / 4, q = lane % 4;
   const int64_t bh = int64_t(b) * H + h;
   const int q_tiles = (L + kTile - 1) / kTile;
@@ -335,19 +370,23 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
   const int key_lo = key0 + n0 + g, key_hi = key_lo + 8;
   const float sl2 = a.s.scale_log2;
   float* dqp = a.dq_accum + bh * L * D;
+  // The barrier that ends a step (PWM_BOUNDED_ONE_BARRIER=0 restores it): without it, the next
+  // step's copies are awaited before dQ's barrier, which then also publishes them.
+  const bool end_barrier = !a.s.one_barrier;
   for (int cur = 0; qt < q_tiles; cur ^= 1) {
     const int next = next_query_tile(block_max, qt + 1, q_tiles, key0);
     // Into the buffer the previous step read: every warp passed the barrier at that step's end.
     if (next < q_tiles) fetch_step<D, kThreadsB>(sm.step[cur ^ 1], a, next, bh, b, h, tid);
     const QueryStep<D>& st = sm.step[cur];
+    Tile<kKeys, kTile>& sds = sm.ds[end_barrier ? 0 : cur];
     const int row0 = qt * kTile;
     // A warp whose 16 keys no row of the step reaches (near the diagonal of a 128-key CTA) has
     // P = 0 there: nothing to add to dK or dV, and zeros for dQ's product (warp-uniform).
     if (key0 + n0 >= block_max[qt]) {
 #pragma unroll
       for (int j = 0; j < kN; ++j) {
-        *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g][j * 8 + 2 * q]) = 0u;
-        *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g + 8][j * 8 + 2 * q]) = 0u;
+        *reinterpret_cast<uint32_t*>(&sds.v[n0 + g][j * 8 + 2 * q]) = 0u;
+        *reinterpret_cast<uint32_t*>(&sds.v[n0 + g + 8][j * 8 + 2 * q]) = 0u;
       }
     } else {
       // Pᵀ (this warp's 16 keys x the 64 queries), recomputed from the forward's log-sum-exp.
@@ -384,22 +423,29 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
       mma_ab<kLdsm, D, kTile>(dk, [&](uint32_t p[4], int kk) { c_to_a(p, ds[2 * kk], ds[2 * kk + 1]); }, st.q, lane);
 #pragma unroll
       for (int j = 0; j < kN; ++j) {
-        *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g][j * 8 + 2 * q]) = pack_f(ds[j][0], ds[j][1]);
-        *reinterpret_cast<uint32_t*>(&sm.ds.v[n0 + g + 8][j * 8 + 2 * q]) = pack_f(ds[j][2], ds[j][3]);
+        *reinterpret_cast<uint32_t*>(&sds.v[n0 + g][j * 8 + 2 * q]) = pack_f(ds[j][0], ds[j][1]);
+        *reinterpret_cast<uint32_t*>(&sds.v[n0 + g + 8][j * 8 + 2 * q]) = pack_f(ds[j][2], ds[j][3]);
       }
     }
+    // With one barrier a step, it publishes dSᵀ and the next step's copies, and says that no
+    // warp reads this step's Q and dO any more (dQ reads dSᵀ and K only): the step after next
+    // may copy into them, and the next step writes the other dSᵀ. A warp cannot write this
+    // dSᵀ again before every warp has passed the next step's barrier, after its dQ here.
+    if (!end_barrier) async_wait_all();
     __syncthreads();
     // dQ (this warp's 16 query rows x its Dh / kSplit columns) += dS K over the CTA's keys:
     // A(m = query, k = key) = dSᵀ[key][query], B(k = key, n = d) = K[key][d0 + d].
     float dq[kDqN][4];
     zero<kDqN>(dq);
-    mma_ab<kLdsm, D / kSplit, kKeys>(dq, [&](uint32_t p[4], int kk) { a_cols<kLdsm>(p, sm.ds, m0, kk * 16, lane); }, sm.k, lane, d0);
+    mma_ab<kLdsm, D / kSplit, kKeys>(dq, [&](uint32_t p[4], int kk) { a_cols<kLdsm>(p, sds, m0, kk * 16, lane); }, sm.k, lane, d0);
     const int r_lo = row0 + m0 + g, r_hi = r_lo + 8;
 #pragma unroll
     for (int j = 0; j < kDqN; ++j) add_dq<D>(dqp, r_lo, r_hi, d0 + j * 8 + 2 * q, L, dq[j], q, a.s.vec4_dq);
-    // The next step's copies have landed, and no warp reads this step's buffers or dSᵀ any more.
-    async_wait_all();
-    __syncthreads();
+    if (end_barrier) {
+      // The next step's copies have landed, and no warp reads this step's buffers or dSᵀ any more.
+      async_wait_all();
+      __syncthreads();
+    }
     qt = next;
   }
   const float scale = a.s.scale;
@@ -514,9 +560,18 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
             bounds, static_cast<bf16*>(out), lse2};
   return with_variant(s, s.wide_forward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kRows = decltype(wide)::value ? 2 * kTile : kTile;
-    const dim3 grid((s.len + kRows - 1) / kRows, s.heads, s.batch);
-    return launch(bounded_forward_kernel<D, decltype(ldsm)::value, kRows>, grid, fwd_threads<kRows>(),
-                  int(sizeof(FwdShared<D, kRows>)), static_cast<cudaStream_t>(stream), a);
+    constexpr bool kLdsm = decltype(ldsm)::value;
+    auto go = [&](auto mt) {
+      constexpr int kMt = decltype(mt)::value;
+      const dim3 grid(s.heads, (s.len + kRows - 1) / kRows, s.batch);
+      return launch(bounded_forward_kernel<D, kLdsm, kRows, kMt>, grid, fwd_threads<kRows, kMt>(),
+                    int(sizeof(FwdShared<D, kRows>)), static_cast<cudaStream_t>(stream), a);
+    };
+    // 32-row warps take ldmatrix's fragments and the 128-row CTA (four warps); else 16 rows.
+    if constexpr (kLdsm && kRows == 2 * kTile) {
+      if (s.forward_rows32) return go(std::integral_constant<int, 2>{});
+    }
+    return go(std::integral_constant<int, 1>{});
   });
 }
 
@@ -560,7 +615,7 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
             static_cast<bf16*>(dk), static_cast<bf16*>(dv), dks, dvs};
   return with_variant(s, s.wide_backward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kKeys = decltype(wide)::value ? 2 * kTile : kTile;
-    const dim3 grid((s.len + kKeys - 1) / kKeys, s.heads, s.batch);
+    const dim3 grid(s.heads, (s.len + kKeys - 1) / kKeys, s.batch);
     return launch(bounded_backward_kernel<D, decltype(ldsm)::value, kKeys>, grid, bwd_threads<kKeys>(),
                   int(sizeof(BwdShared<D, kKeys>)), static_cast<cudaStream_t>(stream), a);
   });

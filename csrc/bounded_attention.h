@@ -32,6 +32,11 @@ struct BoundedShape {
   bool vec4_dq = true;
   // The backward in 128-key CTAs of 8 warps (else 64 keys, 4 warps; PWM_BOUNDED_WIDE_BWD=0).
   bool wide_backward = true;
+  // The forward's warps take 32 rows (else 16; PWM_BOUNDED_FWD_ROWS32=0), where the CTA is 128
+  // rows and the fragments come through ldmatrix; the backward's steps end without a second
+  // barrier (dSᵀ in two buffers; PWM_BOUNDED_ONE_BARRIER=0).
+  bool forward_rows32 = true;
+  bool one_barrier = true;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

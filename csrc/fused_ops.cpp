@@ -303,6 +303,8 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.wide_forward = on("PWM_BOUNDED_WIDE_FWD");
     s.vec4_dq = on("PWM_BOUNDED_DQ_VEC4");
     s.wide_backward = on("PWM_BOUNDED_WIDE_BWD");
+    s.forward_rows32 = on("PWM_BOUNDED_FWD_ROWS32");
+    s.one_barrier = on("PWM_BOUNDED_ONE_BARRIER");
     return s;
   }
 };

@@ -137,19 +137,21 @@ __device__ __forceinline__ void zero(float c[N][4]) {
   for (int j = 0; j < N; ++j) c[j][0] = c[j][1] = c[j][2] = c[j][3] = 0.f;
 }
 
-// The warp-level products of the attention kernels, C (16 rows, as N / 8 C tiles) += A B over
-// K: `a_frag(a, kk)` writes the A fragment of A's columns kk * 16 .. kk * 16 + 15 (from
-// registers, probabilities held as C tiles, or a shared tile). The loops are unrolled, so
-// a_frag's copies cost nothing.
+// The warp-level products of the attention kernels, C (kM row tiles of 16, each as N / 8 C tiles)
+// += A B over K: `a_frag(a, m, kk)` writes the A fragment of row tile m, A's columns
+// kk * 16 .. kk * 16 + 15 (from registers, probabilities held as C tiles, or a shared tile). Each
+// B fragment is loaded once for the kM row tiles: a warp of 32 rows reads half the shared memory
+// a flop of one of 16 rows does. The loops are unrolled, so a_frag's copies cost nothing.
 // - mma_abt: B = Tᵀ, T's rows 0 .. N - 1 holding B's columns (Q Kᵀ, K Qᵀ, V dOᵀ);
 // - mma_ab: B = T, T's rows 0 .. K - 1 holding B's rows (P V, Pᵀ dO, dSᵀ Q, dS K).
 // `n_off`: B's columns start at that column of T (a warp's share of a wider product).
-template <bool kLdsm, bool kBt, int N, int K, class T, class AFrag>
-__device__ __forceinline__ void mma_product(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane, int n_off) {
+template <bool kLdsm, bool kBt, int kM, int N, int K, class T, class AFrag>
+__device__ __forceinline__ void mma_rows(float c[kM][N / 8][4], AFrag&& a_frag, const T& t, int lane, int n_off) {
 #pragma unroll
   for (int kk = 0; kk < K / 16; ++kk) {
-    uint32_t a[4];
-    a_frag(a, kk);
+    uint32_t a[kM][4];
+#pragma unroll
+    for (int m = 0; m < kM; ++m) a_frag(a[m], m, kk);
 #pragma unroll
     for (int j = 0; j < N / 8; j += 2) {
       uint32_t b[4];
@@ -158,9 +160,16 @@ __device__ __forceinline__ void mma_product(float c[N / 8][4], AFrag&& a_frag, c
       } else {
         b_cols_pair<kLdsm>(b, t, n_off + j * 8, kk * 16, lane);
       }
-      mma_pair(c[j], c[j + 1], a, b);
+#pragma unroll
+      for (int m = 0; m < kM; ++m) mma_pair(c[m][j], c[m][j + 1], a[m], b);
     }
   }
+}
+// One row tile of 16: `a_frag(a, kk)`.
+template <bool kLdsm, bool kBt, int N, int K, class T, class AFrag>
+__device__ __forceinline__ void mma_product(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane, int n_off) {
+  mma_rows<kLdsm, kBt, 1, N, K>(reinterpret_cast<float(*)[N / 8][4]>(c), [&](uint32_t a[4], int, int kk) { a_frag(a, kk); },
+                                t, lane, n_off);
 }
 template <bool kLdsm, int N, int K, class T, class AFrag>
 __device__ __forceinline__ void mma_abt(float c[N / 8][4], AFrag&& a_frag, const T& t, int lane, int n_off = 0) {

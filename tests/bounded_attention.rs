@@ -48,23 +48,35 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     let e = spec(&[('s', 130)]);
     let cases: [(&[&AttnSpec], i64); 4] = [(&[&a, &b], 3), (&[&c], 2), (&[&d], 1), (&[&e], 1)];
     let mut bad = Vec::new();
-    // Both ways of loading the transposed operands (ldmatrix.trans and 16-bit loads); the
-    // backward's row statistics, dQ conversion and dV layout in pwm's passes (the default) and
-    // in libtorch's ops (PWM_BOUNDED_PREP=0); the forward in 128-row CTAs (the default) and in
-    // 64-row ones; dQ in 16-byte atomics (the default on sm_90) and in 8-byte ones; the backward
-    // in 128-key CTAs (the default) and in 64-key ones (PWM_BOUNDED_WIDE_BWD=0).
-    let modes = [("1", "1", "1", "1", "1"), ("0", "1", "1", "1", "1"), ("1", "0", "0", "0", "0"), ("1", "1", "1", "1", "0")];
-    for (ldmatrix, prep, wide, vec4, wide_bwd) in modes {
-        std::env::set_var("PWM_BOUNDED_LDMATRIX", ldmatrix);
-        std::env::set_var("PWM_BOUNDED_PREP", prep);
-        std::env::set_var("PWM_BOUNDED_WIDE_FWD", wide);
-        std::env::set_var("PWM_BOUNDED_DQ_VEC4", vec4);
-        std::env::set_var("PWM_BOUNDED_WIDE_BWD", wide_bwd);
+    // Each mode sets these switches (docs/ATTENTION.md), in this order:
+    // - PWM_BOUNDED_LDMATRIX: the transposed operands through ldmatrix.trans, or 16-bit loads;
+    // - PWM_BOUNDED_PREP: the backward's row statistics, dQ conversion and dV layout in pwm's
+    //   passes, or in libtorch's ops;
+    // - PWM_BOUNDED_WIDE_FWD: the forward in 128-row CTAs, or 64-row ones;
+    // - PWM_BOUNDED_DQ_VEC4: dQ in 16-byte atomics (sm_90), or 8-byte ones;
+    // - PWM_BOUNDED_WIDE_BWD: the backward in 128-key CTAs, or 64-key ones;
+    // - PWM_BOUNDED_FWD_ROWS32: the forward's warps at 32 rows, or 16;
+    // - PWM_BOUNDED_ONE_BARRIER: one barrier a backward step (two dS buffers), or two.
+    // The first mode is the default; the others take each alternative at least once.
+    const SWITCHES: [&str; 7] = [
+        "PWM_BOUNDED_LDMATRIX",
+        "PWM_BOUNDED_PREP",
+        "PWM_BOUNDED_WIDE_FWD",
+        "PWM_BOUNDED_DQ_VEC4",
+        "PWM_BOUNDED_WIDE_BWD",
+        "PWM_BOUNDED_FWD_ROWS32",
+        "PWM_BOUNDED_ONE_BARRIER",
+    ];
+    let modes = ["1111111", "0111111", "1000000", "1111011", "1111100"];
+    for mode in modes {
+        for (name, value) in SWITCHES.iter().zip(mode.chars()) {
+            std::env::set_var(name, value.to_string());
+        }
         for (i, (specs, heads)) in cases.iter().enumerate() {
             // Contiguous inputs, and the strided [B, L, H, Dh] views the model passes.
             for (head_dim, strided) in bounded_attention::HEAD_DIMS.iter().flat_map(|&d| [(d, false), (d, true)]) {
                 let got = check_bounded(specs, *heads, head_dim, device, 7 + i as i64, strided).unwrap();
-                let case = format!("ldmatrix {ldmatrix} prep {prep} wide {wide} vec4 {vec4} wide_bwd {wide_bwd} case {i} Dh {head_dim} strided {strided}");
+                let case = format!("switches {mode} case {i} Dh {head_dim} strided {strided}");
                 eprintln!("{case}: {got:?}");
                 for (what, (&kernel, &mask)) in ["out", "dq", "dk", "dv"].iter().zip(got.bounded.iter().zip(&got.mask)) {
                     // The kernel rounds P and dS to bf16 for the tensor cores as flash kernels
@@ -76,11 +88,9 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
             }
         }
     }
-    std::env::remove_var("PWM_BOUNDED_LDMATRIX");
-    std::env::remove_var("PWM_BOUNDED_PREP");
-    std::env::remove_var("PWM_BOUNDED_WIDE_FWD");
-    std::env::remove_var("PWM_BOUNDED_DQ_VEC4");
-    std::env::remove_var("PWM_BOUNDED_WIDE_BWD");
+    for name in SWITCHES {
+        std::env::remove_var(name);
+    }
     assert!(bad.is_empty(), "beyond the masked SDPA's error:\n{}", bad.join("\n"));
 }
 
