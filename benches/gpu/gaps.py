@@ -9,7 +9,8 @@ whose name contains --marker; without one, at idle stretches over --split-ms), k
 --last of them, and prints JSON lines:
   - one per step: span, busy and idle ms, idle by gap size;
   - the largest gaps, with the kernels either side, the host runtime calls that overlapped the
-    gap, and whether the next kernel's launch call began only after the gap opened (the host was
+    gap (in a chrome trace also the operators around each call, outermost first: which code
+    synced or was slow), and whether the next kernel's launch call began only after the gap opened (the host was
     late, i.e. launch-bound) or before it (the device waited on something else);
   - idle summed by the kernel that ended the gap, largest first (which region of the step idles).
 Standard library only (it runs on the GPU machine's Python).
@@ -21,6 +22,7 @@ import sqlite3
 
 
 def from_sqlite(path):
+    """(device intervals, runtime calls by correlation id, host operators): nsys has no operators."""
     db = sqlite3.connect(path)
     names = dict(db.execute("SELECT id, value FROM StringIds"))
     tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
@@ -36,12 +38,12 @@ def from_sqlite(path):
     if "CUPTI_ACTIVITY_KIND_RUNTIME" in tables:
         for s, e, c, n in db.execute("SELECT start, end, correlationId, nameId FROM CUPTI_ACTIVITY_KIND_RUNTIME"):
             host[c] = (s / 1e3, e / 1e3, names.get(n, "?"))
-    return dev, host
+    return dev, host, []
 
 
 def from_chrome(path):
     events = json.load(open(path))["traceEvents"]
-    dev, host = [], {}
+    dev, host, ops = [], {}, []
     for e in events:
         cat, args = e.get("cat"), e.get("args", {})
         if e.get("ph") != "X":
@@ -51,7 +53,15 @@ def from_chrome(path):
             dev.append((e["ts"], e["ts"] + e["dur"], name, args.get("correlation")))
         elif cat == "cuda_runtime" or cat == "cuda_driver":
             host[args.get("correlation")] = (e["ts"], e["ts"] + e["dur"], e["name"])
-    return dev, host
+        elif cat in ("cpu_op", "user_annotation"):
+            ops.append((e["ts"], e["ts"] + e["dur"], e["name"]))
+    return dev, host, ops
+
+
+def stack_at(ops, t, depth=3):
+    """The innermost `depth` host operators running at time t, outermost first."""
+    around = sorted((o for o in ops if o[0] <= t <= o[1]), key=lambda o: (o[0], -o[1]))
+    return " > ".join(o[2] for o in around[-depth:])
 
 
 def steps_of(dev, marker, split_us):
@@ -82,7 +92,7 @@ def main():
     ap.add_argument("--split-ms", type=float, default=20.0)
     ap.add_argument("--top", type=int, default=15)
     a = ap.parse_args()
-    dev, host = (from_sqlite if a.run.endswith(".sqlite") else from_chrome)(a.run)
+    dev, host, ops = (from_sqlite if a.run.endswith(".sqlite") else from_chrome)(a.run)
     dev.sort()
     steps = steps_of(dev, a.marker, a.split_ms * 1e3)
     # With --marker, each step's idle includes the gap after the previous step's last kernel (the
@@ -116,10 +126,16 @@ def main():
                           "device_ops": len(step), "idle_ms_by_gap": {k: round(v / 1e3, 3) for k, v in sorted(by_size.items())}}))
     for g, opened, prev, nxt in sorted(gaps_all, key=lambda x: -x[0])[: a.top]:
         launch = host.get(nxt[3])
-        overlapping = collections.Counter(n for s, e, n in host_by_time if s < opened + g and e > opened)
-        print(json.dumps({"gap_us": round(g, 1), "after": short(prev[2]) if prev else None, "before": short(nxt[2]),
-                          "launch_began_after_gap_opened_us": round(launch[0] - opened, 1) if launch else None,
-                          "launch_call": launch[2] if launch else None, "host_calls_during_gap": dict(overlapping.most_common(6))}))
+        during = [(s, n) for s, e, n in host_by_time if s < opened + g and e > opened]
+        overlapping = collections.Counter(n for _, n in during)
+        line = {"gap_us": round(g, 1), "after": short(prev[2]) if prev else None, "before": short(nxt[2]),
+                "launch_began_after_gap_opened_us": round(launch[0] - opened, 1) if launch else None,
+                "launch_call": launch[2] if launch else None, "host_calls_during_gap": dict(overlapping.most_common(6))}
+        if ops:
+            line["host_ops_during_gap"] = dict(collections.Counter(f"{n} in {stack_at(ops, s)}" for s, n in during).most_common(6))
+            if launch:
+                line["launch_op"] = stack_at(ops, launch[0])
+        print(json.dumps(line))
     for name, (n, us) in sorted(by_next.items(), key=lambda kv: -kv[1][1])[: a.top]:
         print(json.dumps({"idle_before": name, "gaps": n, "idle_ms_over_steps": round(us / 1e3, 3)}))
 

@@ -138,7 +138,11 @@ impl FlatStep {
         self.flat.zero_grads();
     }
 
-    /// Backward of `loss`, then clip and step. Returns the loss (host read).
+    /// Backward of `loss`, then clip and step. Returns the loss, read with the gradient norm
+    /// before the optimizer step as the engine's step reads it (`Engine::step`): the device
+    /// then runs AdamW while the host returns, drops the step's graph and queues the next
+    /// step. Read after the step, the device idled through that host work (0.7 ms a
+    /// fine-tuning step on an H100, round 37's trace).
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<f64> {
         match (&self.comm, &mut self.overlap) {
             (Some(comm), Some(reducer)) => backward_reducing(comm.as_ref(), reducer, &self.flat, loss)?,
@@ -152,12 +156,12 @@ impl FlatStep {
                 self.flat.bind_grads();
             }
         }
-        if let Some(opt) = &mut self.opt {
-            let grad = self.flat.grad.narrow(0, 0, self.flat.used_len());
-            let norm = grad_norm(&grad).double_value(&[]);
-            opt.step(self.lr, &grad, clip_factor(norm, self.clip), &self.flat.data)?;
-        }
-        Ok(loss.double_value(&[]))
+        let Some(opt) = &mut self.opt else { return Ok(loss.double_value(&[])) };
+        let grad = self.flat.grad.narrow(0, 0, self.flat.used_len());
+        let norm = grad_norm(&grad).double_value(&[]);
+        let value = loss.double_value(&[]);
+        opt.step(self.lr, &grad, clip_factor(norm, self.clip), &self.flat.data)?;
+        Ok(value)
     }
 
     pub fn optimizer_name(&self) -> &'static str {
