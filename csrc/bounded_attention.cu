@@ -249,7 +249,7 @@ struct BwdArgs {
   BoundedShape s;
   const bf16 *q, *k, *v, *dout;
   BhlStrides qs, ks, vs, dos;
-  const int32_t *bounds, *block_max;
+  const int32_t *bounds, *block_max, *block_min;
   const float *lse2, *delta;
   float* dq_accum;
   bf16 *dk, *dv;
@@ -330,7 +330,7 @@ __device__ __forceinline__ void add_dq(float* dqp, int r_lo, int r_hi, int col, 
 template <int kKeys>
 constexpr int bwd_threads() { return kKeys * 2; }
 
-template <int D, bool kLdsm, int kKeys>
+template <int D, bool kLdsm, int kKeys, bool kPaired>
 __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) bounded_backward_kernel(BwdArgs a) {
   constexpr int kN = kTile / 8;  // C tiles across the 64 queries of a step
   constexpr int kDn = D / 8;
@@ -351,6 +351,7 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
   const int64_t bh = int64_t(b) * H + h;
   const int q_tiles = (L + kTile - 1) / kTile;
   const int32_t* block_max = a.block_max + int64_t(b) * q_tiles;
+  const int32_t* block_min = a.block_min + int64_t(b) * q_tiles;
   fetch<D, kKeys, kThreadsB>(sm.k, a.k + b * a.ks.b + h * a.ks.h, a.ks.l, key0, L, tid);
   fetch<D, kKeys, kThreadsB>(sm.v, a.v + b * a.vs.b + h * a.vs.h, a.vs.l, key0, L, tid);
   int qt = next_query_tile(block_max, 0, q_tiles, key0);
@@ -389,27 +390,48 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
         *reinterpret_cast<uint32_t*>(&sds.v[n0 + g + 8][j * 8 + 2 * q]) = 0u;
       }
     } else {
-      // Pᵀ (this warp's 16 keys x the 64 queries), recomputed from the forward's log-sum-exp.
-      float pt[kN][4];
+      // Pᵀ (this warp's 16 keys x the 64 queries), recomputed from the forward's log-sum-exp, and
+      // dPᵀ = V dOᵀ. kPaired: the two products in one loop, then dV += Pᵀ dO and dK += dSᵀ Q in
+      // another, so that each loop has two independent chains of loads and mmas (the kernel
+      // runs 8 warps an SM, and its warps mostly wait on their ldmatrix results: Nsight
+      // Compute, round 41); else one product after the other, dV before dPᵀ.
+      float pt[kN][4], ds[kN][4];
       zero<kN>(pt);
-      mma_abt<kLdsm, kTile, D>(pt, [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.k, n0, kk * 16, lane); }, st.q, lane);
+      zero<kN>(ds);
+      auto k_rows = [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.k, n0, kk * 16, lane); };
+      auto v_rows = [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.v, n0, kk * 16, lane); };
+      auto p_frag = [&](uint32_t p[4], int kk) { c_to_a(p, pt[2 * kk], pt[2 * kk + 1]); };
+      auto ds_frag = [&](uint32_t p[4], int kk) { c_to_a(p, ds[2 * kk], ds[2 * kk + 1]); };
+      if constexpr (kPaired) {
+        mma_two<kLdsm, true, kTile, D>(pt, k_rows, st.q, ds, v_rows, st.dout, lane);
+      } else {
+        mma_abt<kLdsm, kTile, D>(pt, k_rows, st.q, lane);
+      }
+      // Where every row of the step reaches past this warp's 16 keys (most steps, away from the
+      // diagonal), no element needs its bound tested (warp-uniform).
+      const bool masked = !a.s.mask_skip || block_min[qt] < key0 + n0 + 16;
 #pragma unroll
       for (int j = 0; j < kN; ++j) {
 #pragma unroll
         for (int e = 0; e < 2; ++e) {
           const int r = j * 8 + 2 * q + e;
           const float lse = st.lse[r];
-          const int bound = st.bound[r];
-          pt[j][e] = key_lo < bound ? exp2_fast(pt[j][e] * sl2 - lse) : 0.f;
-          pt[j][2 + e] = key_hi < bound ? exp2_fast(pt[j][2 + e] * sl2 - lse) : 0.f;
+          const float p_lo = exp2_fast(pt[j][e] * sl2 - lse), p_hi = exp2_fast(pt[j][2 + e] * sl2 - lse);
+          if (masked) {
+            const int bound = st.bound[r];
+            pt[j][e] = key_lo < bound ? p_lo : 0.f;
+            pt[j][2 + e] = key_hi < bound ? p_hi : 0.f;
+          } else {
+            pt[j][e] = p_lo;
+            pt[j][2 + e] = p_hi;
+          }
         }
       }
-      // dV += Pᵀ dO.
-      mma_ab<kLdsm, D, kTile>(dv, [&](uint32_t p[4], int kk) { c_to_a(p, pt[2 * kk], pt[2 * kk + 1]); }, st.dout, lane);
-      // dPᵀ = V dOᵀ, then dSᵀ = Pᵀ (dPᵀ - delta) in place.
-      float ds[kN][4];
-      zero<kN>(ds);
-      mma_abt<kLdsm, kTile, D>(ds, [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.v, n0, kk * 16, lane); }, st.dout, lane);
+      if constexpr (!kPaired) {
+        mma_ab<kLdsm, D, kTile>(dv, p_frag, st.dout, lane);
+        mma_abt<kLdsm, kTile, D>(ds, v_rows, st.dout, lane);
+      }
+      // dSᵀ = Pᵀ (dPᵀ - delta), in place.
 #pragma unroll
       for (int j = 0; j < kN; ++j) {
 #pragma unroll
@@ -420,7 +442,11 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
         }
       }
       // dK += dSᵀ Q (scaled at the end), and dSᵀ to shared memory for dQ.
-      mma_ab<kLdsm, D, kTile>(dk, [&](uint32_t p[4], int kk) { c_to_a(p, ds[2 * kk], ds[2 * kk + 1]); }, st.q, lane);
+      if constexpr (kPaired) {
+        mma_two<kLdsm, false, D, kTile>(dv, p_frag, st.dout, dk, ds_frag, st.q, lane);
+      } else {
+        mma_ab<kLdsm, D, kTile>(dk, ds_frag, st.q, lane);
+      }
 #pragma unroll
       for (int j = 0; j < kN; ++j) {
         *reinterpret_cast<uint32_t*>(&sds.v[n0 + g][j * 8 + 2 * q]) = pack_f(ds[j][0], ds[j][1]);
@@ -606,18 +632,26 @@ const char* bounded_attention_finish_dq(const BoundedShape& s, const float* dq_a
 
 const char* bounded_attention_backward(const BoundedShape& s, const void* q, BhlStrides qs, const void* k,
                                        BhlStrides ks, const void* v, BhlStrides vs, const void* dout, BhlStrides dos,
-                                       const int32_t* bounds, const int32_t* block_max, const float* lse2,
+                                       const int32_t* bounds, const int32_t* block_max, const int32_t* block_min, const float* lse2,
                                        const float* delta, float* dq_accum, void* dk, BhlStrides dks, void* dv,
                                        BhlStrides dvs, void* stream) {
   if (s.batch == 0 || s.heads == 0 || s.len == 0) return nullptr;
   BwdArgs a{s, static_cast<const bf16*>(q), static_cast<const bf16*>(k), static_cast<const bf16*>(v),
-            static_cast<const bf16*>(dout), qs, ks, vs, dos, bounds, block_max, lse2, delta, dq_accum,
+            static_cast<const bf16*>(dout), qs, ks, vs, dos, bounds, block_max, block_min, lse2, delta, dq_accum,
             static_cast<bf16*>(dk), static_cast<bf16*>(dv), dks, dvs};
   return with_variant(s, s.wide_backward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kKeys = decltype(wide)::value ? 2 * kTile : kTile;
-    const dim3 grid(s.heads, (s.len + kKeys - 1) / kKeys, s.batch);
-    return launch(bounded_backward_kernel<D, decltype(ldsm)::value, kKeys>, grid, bwd_threads<kKeys>(),
-                  int(sizeof(BwdShared<D, kKeys>)), static_cast<cudaStream_t>(stream), a);
+    constexpr bool kLdsm = decltype(ldsm)::value;
+    auto go = [&](auto paired) {
+      const dim3 grid(s.heads, (s.len + kKeys - 1) / kKeys, s.batch);
+      return launch(bounded_backward_kernel<D, kLdsm, kKeys, decltype(paired)::value>, grid, bwd_threads<kKeys>(),
+                    int(sizeof(BwdShared<D, kKeys>)), static_cast<cudaStream_t>(stream), a);
+    };
+    // The paired products on the default path (ldmatrix, 128 keys) only.
+    if constexpr (kLdsm && kKeys == 2 * kTile) {
+      if (s.paired_products) return go(std::true_type{});
+    }
+    return go(std::false_type{});
   });
 }
 

@@ -37,6 +37,12 @@ struct BoundedShape {
   // barrier (dSᵀ in two buffers; PWM_BOUNDED_ONE_BARRIER=0).
   bool forward_rows32 = true;
   bool one_barrier = true;
+  // The backward leaves the bound test out where a query step's rows all reach past a warp's
+  // keys (PWM_BOUNDED_MASK_SKIP=0 tests every element).
+  bool mask_skip = true;
+  // The backward's products two at a time (Sᵀ with dPᵀ, dV with dK) on its default path
+  // (PWM_BOUNDED_BWD_PAIRED=0: one at a time).
+  bool paired_products = true;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);
@@ -54,12 +60,13 @@ const char* bounded_attention_prepare(const BoundedShape& s, const void* dout, B
                                       BhlStrides os, float* delta, float* dq_accum, void* stream);
 
 // Backward. dout: bf16 [B, H, L, Dh] with strides dos; delta: fp32 [B, H, L] = rowsum(dO * O);
-// block_max: int32 [B, ceil(L / kBoundedBlock)], the largest bound of each row block;
+// block_max, block_min: int32 [B, ceil(L / kBoundedBlock)], the largest and smallest bound of
+// each row block (a partial last block counts its missing rows as 0);
 // dq_accum: fp32 [B, H, L, Dh] contiguous, zeroed (dS K is added into it, unscaled);
 // dk, dv: bf16 [B, H, L, Dh] with strides dks, dvs (rows 4-byte aligned; written).
 const char* bounded_attention_backward(const BoundedShape& s, const void* q, BhlStrides qs, const void* k,
                                        BhlStrides ks, const void* v, BhlStrides vs, const void* dout, BhlStrides dos,
-                                       const int32_t* bounds, const int32_t* block_max, const float* lse2,
+                                       const int32_t* bounds, const int32_t* block_max, const int32_t* block_min, const float* lse2,
                                        const float* delta, float* dq_accum, void* dk, BhlStrides dks, void* dv,
                                        BhlStrides dvs, void* stream);
 

@@ -224,12 +224,14 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
                                                   lse2.data_ptr<float>(), stream),
              "bounded attention forward");
     at::Tensor o = out.permute({0, 2, 1, 3});
-    // The largest bound of each row block, which the backward's tile skipping reads.
+    // The largest bound of each row block, which the backward's tile skipping reads, and the
+    // smallest, which says where it can leave the mask out (a partial last block gets 0: masked).
     const int64_t blk = pwm_fused::kBoundedBlock, tiles = (L + blk - 1) / blk;
-    at::Tensor block_max = at::constant_pad_nd(bounds, {0, tiles * blk - L}, 0).view({B, tiles, blk}).amax(-1).contiguous();
+    const auto [block_min, block_max] = at::aminmax(at::constant_pad_nd(bounds, {0, tiles * blk - L}, 0).view({B, tiles, blk}), -1);
     ctx->save_for_backward({q, k, v, o, lse2});
     ctx->saved_data["bounds"] = bounds;
-    ctx->saved_data["block_max"] = block_max;
+    ctx->saved_data["block_max"] = block_max.contiguous();
+    ctx->saved_data["block_min"] = block_min.contiguous();
     ctx->saved_data["scale"] = scale;
     return o;
   }
@@ -239,6 +241,7 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     const at::Tensor &q = saved[0], &k = saved[1], &v = saved[2], &o = saved[3], &lse2 = saved[4];
     const at::Tensor bounds = ctx->saved_data["bounds"].toTensor();
     const at::Tensor block_max = ctx->saved_data["block_max"].toTensor();
+    const at::Tensor block_min = ctx->saved_data["block_min"].toTensor();
     const double scale = ctx->saved_data["scale"].toDouble();
     const c10::cuda::CUDAGuard guard(q.device());
     if (!grads[0].defined()) return {at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
@@ -265,7 +268,7 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     raise_if(pwm_fused::bounded_attention_backward(s, q.data_ptr(), strides_of(q), k.data_ptr(), strides_of(k),
                                                    v.data_ptr(), strides_of(v), dout.data_ptr(), strides_of(dout),
                                                    bounds.data_ptr<int32_t>(), block_max.data_ptr<int32_t>(),
-                                                   lse2.data_ptr<float>(), delta.data_ptr<float>(),
+                                                   block_min.data_ptr<int32_t>(), lse2.data_ptr<float>(), delta.data_ptr<float>(),
                                                    dq_accum.data_ptr<float>(), dk.data_ptr(), strides_of(dk),
                                                    dv.data_ptr(), strides_of(dv), stream),
              "bounded attention backward");
@@ -305,6 +308,8 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.wide_backward = on("PWM_BOUNDED_WIDE_BWD");
     s.forward_rows32 = on("PWM_BOUNDED_FWD_ROWS32");
     s.one_barrier = on("PWM_BOUNDED_ONE_BARRIER");
+    s.mask_skip = on("PWM_BOUNDED_MASK_SKIP");
+    s.paired_products = on("PWM_BOUNDED_BWD_PAIRED");
     return s;
   }
 };

@@ -180,6 +180,33 @@ __device__ __forceinline__ void mma_ab(float c[N / 8][4], AFrag&& a_frag, const 
   mma_product<kLdsm, false, N, K>(c, a_frag, t, lane, n_off);
 }
 
+// Two independent products in one loop, C1 += A1 B1 and C2 += A2 B2 (both N wide over K, B1
+// and B2 both Tᵀ or both T as kBt says): each step loads both pairs of B fragments and issues
+// both pairs of mmas, so a warp has two chains in flight to cover its loads' latency.
+template <bool kLdsm, bool kBt, int N, int K, class T1, class F1, class T2, class F2>
+__device__ __forceinline__ void mma_two(float c1[N / 8][4], F1&& a1_frag, const T1& t1, float c2[N / 8][4], F2&& a2_frag,
+                                        const T2& t2, int lane) {
+#pragma unroll
+  for (int kk = 0; kk < K / 16; ++kk) {
+    uint32_t a1[4], a2[4];
+    a1_frag(a1, kk);
+    a2_frag(a2, kk);
+#pragma unroll
+    for (int j = 0; j < N / 8; j += 2) {
+      uint32_t b1[4], b2[4];
+      if constexpr (kBt) {
+        b_rows_pair<kLdsm>(b1, t1, j * 8, kk * 16, lane);
+        b_rows_pair<kLdsm>(b2, t2, j * 8, kk * 16, lane);
+      } else {
+        b_cols_pair<kLdsm>(b1, t1, j * 8, kk * 16, lane);
+        b_cols_pair<kLdsm>(b2, t2, j * 8, kk * 16, lane);
+      }
+      mma_pair(c1[j], c1[j + 1], a1, b1);
+      mma_pair(c2[j], c2[j + 1], a2, b2);
+    }
+  }
+}
+
 // cp.async: 16 (or 4) bytes global -> shared without passing through registers; `valid` false
 // writes zeros and reads nothing (the source must still be a mapped address).
 __device__ __forceinline__ void copy16_async(void* dst, const void* src, bool valid) {

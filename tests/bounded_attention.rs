@@ -56,9 +56,12 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     // - PWM_BOUNDED_DQ_VEC4: dQ in 16-byte atomics (sm_90), or 8-byte ones;
     // - PWM_BOUNDED_WIDE_BWD: the backward in 128-key CTAs, or 64-key ones;
     // - PWM_BOUNDED_FWD_ROWS32: the forward's warps at 32 rows, or 16;
-    // - PWM_BOUNDED_ONE_BARRIER: one barrier a backward step (two dS buffers), or two.
+    // - PWM_BOUNDED_ONE_BARRIER: one barrier a backward step (two dS buffers), or two;
+    // - PWM_BOUNDED_MASK_SKIP: the backward's bound test left out where no row needs it, or
+    //   made everywhere;
+    // - PWM_BOUNDED_BWD_PAIRED: the backward's products two at a time, or one at a time.
     // The first mode is the default; the others take each alternative at least once.
-    const SWITCHES: [&str; 7] = [
+    const SWITCHES: [&str; 9] = [
         "PWM_BOUNDED_LDMATRIX",
         "PWM_BOUNDED_PREP",
         "PWM_BOUNDED_WIDE_FWD",
@@ -66,8 +69,10 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
         "PWM_BOUNDED_WIDE_BWD",
         "PWM_BOUNDED_FWD_ROWS32",
         "PWM_BOUNDED_ONE_BARRIER",
+        "PWM_BOUNDED_MASK_SKIP",
+        "PWM_BOUNDED_BWD_PAIRED",
     ];
-    let modes = ["1111111", "0111111", "1000000", "1111011", "1111100"];
+    let modes = ["111111111", "011111111", "100000000", "111101111", "111110000"];
     for mode in modes {
         for (name, value) in SWITCHES.iter().zip(mode.chars()) {
             std::env::set_var(name, value.to_string());

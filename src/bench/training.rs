@@ -139,8 +139,8 @@ impl FlatStep {
     }
 
     /// Backward of `loss`, then clip and step. Returns the loss, read with the gradient norm
-    /// before the optimizer step as the engine's step reads it (`Engine::step`): the device
-    /// then runs AdamW while the host returns, drops the step's graph and queues the next
+    /// before the optimizer step as the engine's step reads them (`Engine::step`, one copy): the
+    /// device then runs AdamW while the host returns, drops the step's graph and queues the next
     /// step. Read after the step, the device idled through that host work (0.7 ms a
     /// fine-tuning step on an H100, round 37's trace).
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<f64> {
@@ -158,10 +158,11 @@ impl FlatStep {
         }
         let Some(opt) = &mut self.opt else { return Ok(loss.double_value(&[])) };
         let grad = self.flat.grad.narrow(0, 0, self.flat.used_len());
-        let norm = grad_norm(&grad).double_value(&[]);
-        let value = loss.double_value(&[]);
-        opt.step(self.lr, &grad, clip_factor(norm, self.clip), &self.flat.data)?;
-        Ok(value)
+        // One copy for both values, as the engine reads them.
+        let on_device = [grad_norm(&grad), loss.detach().to_kind(Kind::Float)];
+        let host = Vec::<f64>::try_from(Tensor::f_stack(&on_device, 0)?.f_to_kind(Kind::Double)?)?;
+        opt.step(self.lr, &grad, clip_factor(host[0], self.clip), &self.flat.data)?;
+        Ok(host[1])
     }
 
     pub fn optimizer_name(&self) -> &'static str {

@@ -73,6 +73,26 @@ struct LocalSums {
     data_wait_s: f64,
 }
 
+/// [`LocalSums`] read to the host.
+struct HostSums {
+    loss: f64,
+    parts: BTreeMap<String, (f64, u32)>,
+    tokens: u64,
+    samples: u64,
+    data_wait_s: f64,
+}
+
+/// This rank's gradient norm and its loss sums, read from the device in one copy: every host
+/// read waits for the device, and the host then takes a while to issue the next call (about
+/// 0.25 ms a read on an H100 in round 41's trace, benches/RESULTS.md), with the device idle.
+fn read_step_values(grad: &Tensor, local: LocalSums) -> Result<(f64, HostSums)> {
+    let mut on_device = vec![grad_norm(grad), local.loss];
+    on_device.extend(local.parts.values().map(|(sum, _)| sum.shallow_clone()));
+    let host = Vec::<f64>::try_from(Tensor::f_stack(&on_device, 0)?.f_to_kind(Kind::Double)?)?;
+    let parts = local.parts.into_iter().zip(&host[2..]).map(|((name, (_, n)), &sum)| (name, (sum, n))).collect();
+    Ok((host[0], HostSums { loss: host[1], parts, tokens: local.tokens, samples: local.samples, data_wait_s: local.data_wait_s }))
+}
+
 /// One finished step, with values averaged (losses) or summed (tokens, samples) over ranks.
 struct StepOutput {
     loss: f64,
@@ -260,7 +280,8 @@ impl Engine<'_> {
         let unscale = 1.0 / (scale * self.comm.world_size() as f64);
         // This host read of the norm and the loss is the step's one sync point: the non-finite
         // decision needs it.
-        let norm = self.global_norm(&grad, t.zero1)? * unscale;
+        let (local_norm, local) = read_step_values(&grad, local)?;
+        let norm = self.global_norm(local_norm, t.zero1)? * unscale;
         let out = self.reduce_sums(local, norm, lr)?;
 
         if self.accept(&mut t.ts, step, out.loss, norm)? {
@@ -311,10 +332,10 @@ impl Engine<'_> {
 
     /// Averages the loss and its parts, and sums tokens and samples, over ranks (one small
     /// all-reduce of host values).
-    fn reduce_sums(&self, local: LocalSums, grad_norm: f64, lr: f64) -> Result<StepOutput> {
+    fn reduce_sums(&self, local: HostSums, grad_norm: f64, lr: f64) -> Result<StepOutput> {
         let (accum, world) = (self.cfg.train.grad_accum as f64, self.comm.world_size() as f64);
-        let mut host = vec![local.loss.double_value(&[]) / accum, local.tokens as f64, local.samples as f64];
-        host.extend(local.parts.values().map(|(sum, n)| sum.double_value(&[]) / *n as f64));
+        let mut host = vec![local.loss / accum, local.tokens as f64, local.samples as f64];
+        host.extend(local.parts.values().map(|(sum, n)| sum / *n as f64));
         let global = self.comm.all_reduce_f64(&host)?;
         let losses = local.parts.into_keys().zip(global[3..].iter().map(|v| v / world)).collect();
         Ok(StepOutput {
@@ -436,8 +457,7 @@ impl Engine<'_> {
     }
 
     /// Global L2 norm of the gradient as reduced (over the shards under ZeRO-1).
-    fn global_norm(&self, grad: &Tensor, zero1: bool) -> Result<f64> {
-        let local = grad_norm(grad).double_value(&[]);
+    fn global_norm(&self, local: f64, zero1: bool) -> Result<f64> {
         if !zero1 {
             return Ok(local);
         }
