@@ -330,7 +330,7 @@ __device__ __forceinline__ void add_dq(float* dqp, int r_lo, int r_hi, int col, 
 template <int kKeys>
 constexpr int bwd_threads() { return kKeys * 2; }
 
-template <int D, bool kLdsm, int kKeys, bool kPaired>
+template <int D, bool kLdsm, int kKeys, bool kPaired, bool kHoldKV>
 __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) bounded_backward_kernel(BwdArgs a) {
   constexpr int kN = kTile / 8;  // C tiles across the 64 queries of a step
   constexpr int kDn = D / 8;
@@ -359,9 +359,21 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
   else async_commit();
   async_wait_all();
   __syncthreads();
-  // This warp's 16 keys (the A operand of Sᵀ = K Qᵀ and dPᵀ = V dOᵀ, read from shared memory at
-  // each use: holding them would cost 32 registers, and a fourth of the occupancy).
+  // This warp's 16 keys: the A operand of Sᵀ = K Qᵀ and dPᵀ = V dOᵀ. kHoldKV holds their
+  // fragments for the whole CTA (32 registers: the paired 128-key kernel runs one CTA an SM at
+  // 216 without them, so they cost no occupancy, and each step's products start without
+  // waiting on shared memory); else they are read at each use (the 64-key kernel runs three
+  // CTAs an SM at 168 registers).
   const int n0 = warp * 16;
+  constexpr int kDk = D / 16;
+  uint32_t kf[kHoldKV ? kDk : 1][4], vf[kHoldKV ? kDk : 1][4];
+  if constexpr (kHoldKV) {
+#pragma unroll
+    for (int kk = 0; kk < kDk; ++kk) {
+      a_rows<kLdsm>(kf[kk], sm.k, n0, kk * 16, lane);
+      a_rows<kLdsm>(vf[kk], sm.v, n0, kk * 16, lane);
+    }
+  }
   // This warp's share of dQ: query rows m0 .. m0 + 15, columns d0 .. d0 + Dh / kSplit - 1.
   const int m0 = kSplit == 1 ? warp * 16 : (warp % (kTile / 16)) * 16;
   const int d0 = kSplit == 1 ? 0 : (warp / (kTile / 16)) * (D / kSplit);
@@ -398,8 +410,20 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
       float pt[kN][4], ds[kN][4];
       zero<kN>(pt);
       zero<kN>(ds);
-      auto k_rows = [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.k, n0, kk * 16, lane); };
-      auto v_rows = [&](uint32_t a[4], int kk) { a_rows<kLdsm>(a, sm.v, n0, kk * 16, lane); };
+      auto k_rows = [&](uint32_t a[4], int kk) {
+        if constexpr (kHoldKV) {
+          for (int i = 0; i < 4; ++i) a[i] = kf[kk][i];
+        } else {
+          a_rows<kLdsm>(a, sm.k, n0, kk * 16, lane);
+        }
+      };
+      auto v_rows = [&](uint32_t a[4], int kk) {
+        if constexpr (kHoldKV) {
+          for (int i = 0; i < 4; ++i) a[i] = vf[kk][i];
+        } else {
+          a_rows<kLdsm>(a, sm.v, n0, kk * 16, lane);
+        }
+      };
       auto p_frag = [&](uint32_t p[4], int kk) { c_to_a(p, pt[2 * kk], pt[2 * kk + 1]); };
       auto ds_frag = [&](uint32_t p[4], int kk) { c_to_a(p, ds[2 * kk], ds[2 * kk + 1]); };
       if constexpr (kPaired) {
@@ -642,16 +666,18 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
   return with_variant(s, s.wide_backward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kKeys = decltype(wide)::value ? 2 * kTile : kTile;
     constexpr bool kLdsm = decltype(ldsm)::value;
-    auto go = [&](auto paired) {
+    auto go = [&](auto paired, auto hold) {
       const dim3 grid(s.heads, (s.len + kKeys - 1) / kKeys, s.batch);
-      return launch(bounded_backward_kernel<D, kLdsm, kKeys, decltype(paired)::value>, grid, bwd_threads<kKeys>(),
-                    int(sizeof(BwdShared<D, kKeys>)), static_cast<cudaStream_t>(stream), a);
+      return launch(bounded_backward_kernel<D, kLdsm, kKeys, decltype(paired)::value, decltype(hold)::value>, grid,
+                    bwd_threads<kKeys>(), int(sizeof(BwdShared<D, kKeys>)), static_cast<cudaStream_t>(stream), a);
     };
-    // The paired products on the default path (ldmatrix, 128 keys) only.
+    // The paired products and the held K and V fragments on the default path (ldmatrix, 128
+    // keys) only.
     if constexpr (kLdsm && kKeys == 2 * kTile) {
-      if (s.paired_products) return go(std::true_type{});
+      if (s.paired_products && s.hold_kv) return go(std::true_type{}, std::true_type{});
+      if (s.paired_products) return go(std::true_type{}, std::false_type{});
     }
-    return go(std::false_type{});
+    return go(std::false_type{}, std::false_type{});
   });
 }
 

@@ -43,6 +43,9 @@ struct BoundedShape {
   // The backward's products two at a time (Sᵀ with dPᵀ, dV with dK) on its default path
   // (PWM_BOUNDED_BWD_PAIRED=0: one at a time).
   bool paired_products = true;
+  // The paired backward holds its warp's K and V fragments in registers for the whole CTA
+  // (PWM_BOUNDED_BWD_HOLD_KV=0: read at each use).
+  bool hold_kv = true;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

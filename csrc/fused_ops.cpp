@@ -310,6 +310,7 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.one_barrier = on("PWM_BOUNDED_ONE_BARRIER");
     s.mask_skip = on("PWM_BOUNDED_MASK_SKIP");
     s.paired_products = on("PWM_BOUNDED_BWD_PAIRED");
+    s.hold_kv = on("PWM_BOUNDED_BWD_HOLD_KV");
     return s;
   }
 };

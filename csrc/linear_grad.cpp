@@ -48,6 +48,7 @@
 #include <cstring>
 #include <atomic>
 #include <cstdint>
+#include <cstdlib>
 #include <exception>
 #include <optional>
 #include <stdexcept>
@@ -122,13 +123,31 @@ bool accumulable(const at::Tensor& grad, const at::Tensor& weight, const at::Ten
          grad.device() == weight.device() && grad.is_contiguous() && !grad.is_sparse();
 }
 
+// grad [out, in] += dy2ᵀ x2. On CUDA an `out` that is not a multiple of 8 (the LM head's 66 690
+// words) splits into the rows up to its last multiple of 8 and the few after: cuBLAS runs its
+// sm90 kernels only where every extent is a multiple of 8, and ran the LM head's whole product
+// as an sm80 CUTLASS kernel at about half their rate (1.5 ms a fine-tuning step on an H100,
+// benches/RESULTS.md round 41). The leading part keeps dy2's and grad's 16-byte aligned
+// starts. PWM_WGRAD_SPLIT=0 keeps one GEMM.
+void add_weight_grad(at::Tensor& grad, const at::Tensor& dy2, const at::Tensor& x2) {
+  const char* v = std::getenv("PWM_WGRAD_SPLIT");
+  const bool split = v == nullptr || std::strcmp(v, "0") != 0;
+  const int64_t out = grad.size(0), head = out / 8 * 8;
+  if (!split || !dy2.is_cuda() || head == out || head == 0) {
+    grad.addmm_(dy2.t(), x2);
+    return;
+  }
+  grad.narrow(0, 0, head).addmm_(dy2.narrow(1, 0, head).t(), x2);
+  grad.narrow(0, head, out - head).addmm_(dy2.narrow(1, head, out - head).t(), x2);
+}
+
 // dW = dy2ᵀ x2 of the parameter `param` ([rows, out] and [rows, in] operands): added into its
 // `.grad` in place where that can take it (an undefined result: nothing for autograd to add),
 // else returned for autograd to accumulate.
 at::Tensor weight_grad(const at::Tensor& param, const at::Tensor& dy2, const at::Tensor& x2) {
   at::Tensor grad = param.grad();
   if (!accumulable(grad, param, dy2)) return dy2.t().mm(x2);
-  grad.addmm_(dy2.t(), x2);
+  add_weight_grad(grad, dy2, x2);
   accumulated_in_place.fetch_add(1, std::memory_order_relaxed);
   return at::Tensor();
 }

@@ -59,9 +59,11 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     // - PWM_BOUNDED_ONE_BARRIER: one barrier a backward step (two dS buffers), or two;
     // - PWM_BOUNDED_MASK_SKIP: the backward's bound test left out where no row needs it, or
     //   made everywhere;
-    // - PWM_BOUNDED_BWD_PAIRED: the backward's products two at a time, or one at a time.
+    // - PWM_BOUNDED_BWD_PAIRED: the backward's products two at a time, or one at a time;
+    // - PWM_BOUNDED_BWD_HOLD_KV: the paired backward's K and V fragments held in registers, or
+    //   read at each use.
     // The first mode is the default; the others take each alternative at least once.
-    const SWITCHES: [&str; 9] = [
+    const SWITCHES: [&str; 10] = [
         "PWM_BOUNDED_LDMATRIX",
         "PWM_BOUNDED_PREP",
         "PWM_BOUNDED_WIDE_FWD",
@@ -71,8 +73,9 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
         "PWM_BOUNDED_ONE_BARRIER",
         "PWM_BOUNDED_MASK_SKIP",
         "PWM_BOUNDED_BWD_PAIRED",
+        "PWM_BOUNDED_BWD_HOLD_KV",
     ];
-    let modes = ["111111111", "011111111", "100000000", "111101111", "111110000"];
+    let modes = ["1111111111", "0111111111", "1000000000", "1111011111", "1111100000", "1111111110"];
     for mode in modes {
         for (name, value) in SWITCHES.iter().zip(mode.chars()) {
             std::env::set_var(name, value.to_string());
