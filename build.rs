@@ -22,7 +22,7 @@
 //!    set `cfg(pwm_grad_hooks)`; without it, `dist.overlap_grad_reduce` reduces after backward.
 //! 7. compile the fused CUDA kernels `csrc/fused_qk.cu`, `csrc/fused_add.cu`, `csrc/fused_adamw.cu`,
 //!    `csrc/bounded_attention.cu`, `csrc/decode_attention.cu`, `csrc/greedy_head.cu`, `csrc/row_gemv.cu`, `csrc/row_mma.cu` with nvcc
-//!    (the venv's `nvidia-cuda-nvcc` package, or `$CUDA_HOME/bin/nvcc`) for sm_80 and sm_90
+//!    (the venv's `nvidia-cuda-nvcc` package, or `$CUDA_HOME/bin/nvcc`) for sm_80 and sm_90a
 //!    (+ PTX), and their wrappers `csrc/fused_ops.cpp` (autograd) and `csrc/decode_ops.cpp` (inference), when libtorch is a CUDA build; link the CUDA runtime libtorch itself
 //!    loads and set `cfg(pwm_fused_kernels)`. Without nvcc, or with `PWM_NO_FUSED_KERNELS` set,
 //!    a warning, and the model runs the unfused composition of the same ops.
@@ -285,7 +285,9 @@ fn compile_fused_kernels(lib_dir: &Path) {
     let archive = out_dir.join("libpwm_fused_qk.a");
     let mut cmd = std::process::Command::new(&nvcc);
     cmd.args(["--lib", "-O3", "-std=c++17", "--expt-relaxed-constexpr", "-Xcompiler", "-fPIC"])
-        .args(["-gencode", "arch=compute_80,code=sm_80", "-gencode", "arch=compute_90,code=sm_90"])
+        // sm_90a: the H100 and H200's own target, with wgmma (csrc/wgmma.cuh); its code runs on
+        // compute capability 9.0 only, which the launchers check before they pick a wgmma kernel.
+        .args(["-gencode", "arch=compute_80,code=sm_80", "-gencode", "arch=compute_90a,code=sm_90a"])
         .args(["-gencode", "arch=compute_90,code=compute_90"])
         .arg(format!("-D_GLIBCXX_USE_CXX11_ABI={}", std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into())))
         .arg("-I")

@@ -13,7 +13,9 @@
 #include "bounded_attention.h"
 
 #include "mma_tiles.cuh"
+#include "wgmma.cuh"
 
+#include <atomic>
 #include <climits>
 #include <type_traits>
 
@@ -30,8 +32,9 @@ using KTile = Tile<kTile, D>;
 
 // Starts the copy of rows row0 .. row0 + R - 1 of a [L, D] operand into `t` (zeros past `len`)
 // by the CTA's kN threads.
-template <int D, int R = kTile, int kN = kThreads>
-__device__ __forceinline__ void fetch(Tile<R, D>& t, const bf16* src, int64_t ld, int row0, int len, int tid) {
+template <int D, int R = kTile, int kN = kThreads, class T>
+__device__ __forceinline__ void fetch(T& t, const bf16* src, int64_t ld, int row0, int len, int tid) {
+  static_assert(T::kRows == R, "the tile holds R rows");
   load_tile_async<R, D, kN>(t, src, ld, row0, min(R, len - row0), tid);
 }
 
@@ -256,10 +259,10 @@ struct BwdArgs {
   BhlStrides dks, dvs;
 };
 
-// The query side of one backward step: Q and dO rows and their statistics.
-template <int D>
+// The query side of one backward step: Q and dO rows (tiles of type QT) and their statistics.
+template <class QT>
 struct QueryStep {
-  KTile<D> q, dout;
+  QT q, dout;
   float lse[kTile], delta[kTile];
   int bound[kTile];
 };
@@ -268,12 +271,16 @@ struct QueryStep {
 // CTA's kKeys keys of K and V, two query steps (the current one and the next, in flight) and dSᵀ
 // (keys x queries) of two steps: a step writes one while the slower warps may still read the
 // previous step's for dQ, so one barrier a step suffices.
-template <int D, int kKeys>
+// kSwizzled (the wgmma kernel, Dh 64): K, V, Q and dO in wgmma's swizzled rows.
+template <int D, int kKeys, bool kSwizzled>
 struct BwdShared {
-  Tile<kKeys, D> k, v;
-  QueryStep<D> step[2];
+  using KeyTile = std::conditional_t<kSwizzled, SwizzledTile<kKeys>, Tile<kKeys, D>>;
+  using QueryTile = std::conditional_t<kSwizzled, SwizzledTile<kTile>, KTile<D>>;
+  KeyTile k, v;
+  QueryStep<QueryTile> step[2];
   Tile<kKeys, kTile> ds[2];
 };
+
 
 // The first query tile at or after `qt` with a row whose bound passes key0 (CTA-uniform), or
 // `q_tiles` when none is left.
@@ -284,8 +291,8 @@ __device__ __forceinline__ int next_query_tile(const int32_t* block_max, int qt,
 
 // Starts the copies of query tile `qt` into `st` by the CTA's kN threads; rows past the end get
 // bound 0 (no key).
-template <int D, int kN>
-__device__ __forceinline__ void fetch_step(QueryStep<D>& st, const BwdArgs& a, int qt, int64_t bh, int b, int h, int tid) {
+template <int D, int kN, class QT>
+__device__ __forceinline__ void fetch_step(QueryStep<QT>& st, const BwdArgs& a, int qt, int64_t bh, int b, int h, int tid) {
   const int L = a.s.len, row0 = qt * kTile;
   fetch<D, kTile, kN>(st.q, a.q + b * a.qs.b + h * a.qs.h, a.qs.l, row0, L, tid);
   fetch<D, kTile, kN>(st.dout, a.dout + b * a.dos.b + h * a.dos.h, a.dos.l, row0, L, tid);
@@ -330,8 +337,12 @@ __device__ __forceinline__ void add_dq(float* dqp, int r_lo, int r_hi, int col, 
 template <int kKeys>
 constexpr int bwd_threads() { return kKeys * 2; }
 
-template <int D, bool kLdsm, int kKeys, bool kPaired, bool kHoldKV>
+// kWgmma (sm_90a, Dh 64, 128 keys, paired): Sᵀ and dPᵀ by the warpgroups' wgmma straight from
+// the swizzled tiles, each warpgroup 64 keys x the step's 64 queries; the other products stay
+// mma.sync, reading the same tiles.
+template <int D, bool kLdsm, int kKeys, bool kPaired, bool kHoldKV, bool kWgmma>
 __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) bounded_backward_kernel(BwdArgs a) {
+  static_assert(!kWgmma || (D == 64 && kKeys == 2 * kTile && kPaired && !kHoldKV && kLdsm), "the wgmma kernel's shape");
   constexpr int kN = kTile / 8;  // C tiles across the 64 queries of a step
   constexpr int kDn = D / 8;
   constexpr int kThreadsB = bwd_threads<kKeys>();
@@ -339,8 +350,16 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
   // and Dh / kSplit columns each.
   constexpr int kSplit = kKeys / kTile;
   constexpr int kDqN = kDn / kSplit;
+  // The swizzled tiles start on 1024-byte boundaries: the dynamic shared memory is declared so,
+  // and a CTA that found it otherwise would stop rather than compute garbage.
+  // (Two names for the one dynamic block: a declaration's alignment is the symbol's.)
   extern __shared__ __align__(16) unsigned char smem[];
-  BwdShared<D, kKeys>& sm = *reinterpret_cast<BwdShared<D, kKeys>*>(smem);
+  extern __shared__ __align__(1024) unsigned char smem_1024[];
+  using Shared = BwdShared<D, kKeys, kWgmma>;
+  Shared& sm = *reinterpret_cast<Shared*>(kWgmma ? smem_1024 : smem);
+  if constexpr (kWgmma) {
+    if (wgmma::shared_addr(smem_1024) % 1024 != 0) __trap();
+  }
   const int L = a.s.len, H = a.s.heads;
   // Key tiles in blockIdx.y, the first first (they meet the most query tiles), with the heads in
   // x: the costliest CTAs of a sample launch before the cheaper ones of any head, which shortens
@@ -358,6 +377,7 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
   if (qt < q_tiles) fetch_step<D, kThreadsB>(sm.step[0], a, qt, bh, b, h, tid);
   else async_commit();
   async_wait_all();
+  if constexpr (kWgmma) wgmma::shared_writes_to_async_proxy();
   __syncthreads();
   // This warp's 16 keys: the A operand of Sᵀ = K Qᵀ and dPᵀ = V dOᵀ. kHoldKV holds their
   // fragments for the whole CTA (32 registers: the paired 128-key kernel runs one CTA an SM at
@@ -390,12 +410,14 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
     const int next = next_query_tile(block_max, qt + 1, q_tiles, key0);
     // Into the buffer the previous step read: every warp passed the barrier at that step's end.
     if (next < q_tiles) fetch_step<D, kThreadsB>(sm.step[cur ^ 1], a, next, bh, b, h, tid);
-    const QueryStep<D>& st = sm.step[cur];
+    const auto& st = sm.step[cur];
     Tile<kKeys, kTile>& sds = sm.ds[end_barrier ? 0 : cur];
     const int row0 = qt * kTile;
     // A warp whose 16 keys no row of the step reaches (near the diagonal of a 128-key CTA) has
-    // P = 0 there: nothing to add to dK or dV, and zeros for dQ's product (warp-uniform).
-    if (key0 + n0 >= block_max[qt]) {
+    // P = 0 there: nothing to add to dK or dV, and zeros for dQ's product (warp-uniform; with
+    // wgmma, warpgroup-uniform: its four warps issue the products together).
+    const int skip_key = kWgmma ? key0 + (warp / 4) * 64 : key0 + n0;
+    if (skip_key >= block_max[qt]) {
 #pragma unroll
       for (int j = 0; j < kN; ++j) {
         *reinterpret_cast<uint32_t*>(&sds.v[n0 + g][j * 8 + 2 * q]) = 0u;
@@ -426,7 +448,25 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
       };
       auto p_frag = [&](uint32_t p[4], int kk) { c_to_a(p, pt[2 * kk], pt[2 * kk + 1]); };
       auto ds_frag = [&](uint32_t p[4], int kk) { c_to_a(p, ds[2 * kk], ds[2 * kk + 1]); };
-      if constexpr (kPaired) {
+      if constexpr (kWgmma) {
+        // This warpgroup's 64 keys against the step's 64 queries, over the head dim in four
+        // k-steps of 16 (32 bytes further along each swizzled row).
+        const uint32_t k_at = wgmma::shared_addr(sm.k.addr((warp / 4) * 64, 0)), v_at = wgmma::shared_addr(sm.v.addr((warp / 4) * 64, 0));
+        const uint32_t q_at = wgmma::shared_addr(st.q.addr(0, 0)), do_at = wgmma::shared_addr(st.dout.addr(0, 0));
+        wgmma::fence();
+#pragma unroll
+        for (int kk = 0; kk < D / 16; ++kk) {
+          wgmma::mma_64x64x16(pt, wgmma::k_major_desc(k_at + 32 * kk), wgmma::k_major_desc(q_at + 32 * kk), kk > 0);
+        }
+#pragma unroll
+        for (int kk = 0; kk < D / 16; ++kk) {
+          wgmma::mma_64x64x16(ds, wgmma::k_major_desc(v_at + 32 * kk), wgmma::k_major_desc(do_at + 32 * kk), kk > 0);
+        }
+        wgmma::commit();
+        wgmma::wait<0>();
+        wgmma::hold(pt);
+        wgmma::hold(ds);
+      } else if constexpr (kPaired) {
         mma_two<kLdsm, true, kTile, D>(pt, k_rows, st.q, ds, v_rows, st.dout, lane);
       } else {
         mma_abt<kLdsm, kTile, D>(pt, k_rows, st.q, lane);
@@ -481,7 +521,10 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
     // warp reads this step's Q and dO any more (dQ reads dSᵀ and K only): the step after next
     // may copy into them, and the next step writes the other dSᵀ. A warp cannot write this
     // dSᵀ again before every warp has passed the next step's barrier, after its dQ here.
-    if (!end_barrier) async_wait_all();
+    if (!end_barrier) {
+      async_wait_all();
+      if constexpr (kWgmma) wgmma::shared_writes_to_async_proxy();
+    }
     __syncthreads();
     // dQ (this warp's 16 query rows x its Dh / kSplit columns) += dS K over the CTA's keys:
     // A(m = query, k = key) = dSᵀ[key][query], B(k = key, n = d) = K[key][d0 + d].
@@ -494,6 +537,7 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
     if (end_barrier) {
       // The next step's copies have landed, and no warp reads this step's buffers or dSᵀ any more.
       async_wait_all();
+      if constexpr (kWgmma) wgmma::shared_writes_to_async_proxy();
       __syncthreads();
     }
     qt = next;
@@ -565,6 +609,27 @@ __global__ void __launch_bounds__(kVecRowThreads) bounded_finish_dq_kernel(const
   const float4 lo = acc[2 * i], hi = acc[2 * i + 1];
   dq[i] = make_uint4(pack_f(lo.x * scale, lo.y * scale), pack_f(lo.z * scale, lo.w * scale),
                      pack_f(hi.x * scale, hi.y * scale), pack_f(hi.z * scale, hi.w * scale));
+}
+
+// Whether the current device is compute capability 9.0 (H100, H200), whose code this build
+// compiles for sm_90a, the target with wgmma. Cached per device: a driver query.
+bool on_sm90() {
+  static std::atomic<int> cached[64];  // 0 unknown, 1 no, 2 yes
+  int device = 0;
+  if (cudaGetDevice(&device) != cudaSuccess || device < 0 || device >= 64) {
+    cudaGetLastError();
+    return false;
+  }
+  int known = cached[device].load(std::memory_order_relaxed);
+  if (known == 0) {
+    int major = 0, minor = 0;
+    const bool ok = cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device) == cudaSuccess &&
+                    cudaDeviceGetAttribute(&minor, cudaDevAttrComputeCapabilityMinor, device) == cudaSuccess;
+    if (!ok) cudaGetLastError();
+    known = ok && major == 9 && minor == 0 ? 2 : 1;
+    cached[device].store(known, std::memory_order_relaxed);
+  }
+  return known == 2;
 }
 
 const char* launched() {
@@ -666,18 +731,22 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
   return with_variant(s, s.wide_backward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kKeys = decltype(wide)::value ? 2 * kTile : kTile;
     constexpr bool kLdsm = decltype(ldsm)::value;
-    auto go = [&](auto paired, auto hold) {
+    auto go = [&](auto paired, auto hold, auto wg) {
+      using Shared = BwdShared<D, kKeys, decltype(wg)::value>;
       const dim3 grid(s.heads, (s.len + kKeys - 1) / kKeys, s.batch);
-      return launch(bounded_backward_kernel<D, kLdsm, kKeys, decltype(paired)::value, decltype(hold)::value>, grid,
-                    bwd_threads<kKeys>(), int(sizeof(BwdShared<D, kKeys>)), static_cast<cudaStream_t>(stream), a);
+      return launch(bounded_backward_kernel<D, kLdsm, kKeys, decltype(paired)::value, decltype(hold)::value, decltype(wg)::value>,
+                    grid, bwd_threads<kKeys>(), int(sizeof(Shared)), static_cast<cudaStream_t>(stream), a);
     };
-    // The paired products and the held K and V fragments on the default path (ldmatrix, 128
-    // keys) only.
+    // The wgmma kernel, the paired products and the held K and V fragments on the default path
+    // (ldmatrix, 128 keys) only; wgmma at Dh 64 on sm_90 (the build's sm_90a code).
     if constexpr (kLdsm && kKeys == 2 * kTile) {
-      if (s.paired_products && s.hold_kv) return go(std::true_type{}, std::true_type{});
-      if (s.paired_products) return go(std::true_type{}, std::false_type{});
+      if constexpr (D == 64) {
+        if (s.wgmma && s.paired_products && on_sm90()) return go(std::true_type{}, std::false_type{}, std::true_type{});
+      }
+      if (s.paired_products && s.hold_kv) return go(std::true_type{}, std::true_type{}, std::false_type{});
+      if (s.paired_products) return go(std::true_type{}, std::false_type{}, std::false_type{});
     }
-    return go(std::false_type{}, std::false_type{});
+    return go(std::false_type{}, std::false_type{}, std::false_type{});
   });
 }
 

@@ -46,6 +46,8 @@ struct BoundedShape {
   // The paired backward holds its warp's K and V fragments in registers for the whole CTA
   // (PWM_BOUNDED_BWD_HOLD_KV=0: read at each use).
   bool hold_kv = true;
+  // On sm_90 at Dh 64, the backward's Sᵀ and dPᵀ through wgmma (PWM_BOUNDED_WGMMA=0: mma.sync).
+  bool wgmma = true;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

@@ -311,6 +311,7 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.mask_skip = on("PWM_BOUNDED_MASK_SKIP");
     s.paired_products = on("PWM_BOUNDED_BWD_PAIRED");
     s.hold_kv = on("PWM_BOUNDED_BWD_HOLD_KV");
+    s.wgmma = on("PWM_BOUNDED_WGMMA");
     return s;
   }
 };

@@ -41,9 +41,24 @@ struct Tile {
   static constexpr int kRows = R;
   static constexpr int kPitch = D + 8;
   bf16 v[R][kPitch];
+  __device__ __forceinline__ const bf16* addr(int r, int c) const { return &v[r][c]; }
+  __device__ __forceinline__ bf16* addr(int r, int c) { return &v[r][c]; }
 };
 
-// Four 8 x 8 blocks of a row-major bf16 array (`pitch` elements a row): r[i] is the block at rows
+// A tile of R rows of 64 bf16 in the layout of wgmma's 128-byte swizzle (sm_90): row r is the
+// 128 bytes at r * 128, its 16-byte chunk c stored at chunk c ^ (r % 8), so the 8 rows of an
+// `ldmatrix` block fall in distinct banks without padding, and the tensor cores read the tile
+// straight from shared memory (csrc/wgmma.cuh). Aligned to the swizzle's 1024-byte period.
+template <int R>
+struct SwizzledTile {
+  static constexpr int kRows = R;
+  alignas(1024) bf16 v[R][64];
+  __device__ __forceinline__ static int chunk_col(int r, int c) { return ((((c >> 3) ^ r) & 7) << 3) | (c & 7); }
+  __device__ __forceinline__ const bf16* addr(int r, int c) const { return &v[r][chunk_col(r, c)]; }
+  __device__ __forceinline__ bf16* addr(int r, int c) { return &v[r][chunk_col(r, c)]; }
+};
+
+// Four 8 x 8 blocks of a bf16 tile (Tile or SwizzledTile, addressed through its `addr`): r[i] is the block at rows
 // row0 + (i & 1) * 8, columns col0 + (i >> 1) * 8 (kDownFirst), else at rows row0 + (i >> 1) * 8,
 // columns col0 + (i & 1) * 8. Thread (g, q) gets, as stored, the block's (g, 2q), (g, 2q + 1);
 // with kTrans, transposed, its (2q, g) in the low half and (2q + 1, g). The order is chosen so
@@ -52,14 +67,14 @@ struct Tile {
 // kLdsm: one `ldmatrix.x4` (rows 16-byte aligned: a pitch and col0 that are multiples of 8);
 // else 32-bit (as stored) or 16-bit (transposed) shared loads, kept for the A/B of
 // benches/RESULTS.md (PWM_BOUNDED_LDMATRIX=0).
-template <bool kLdsm, bool kTrans, bool kDownFirst>
-__device__ __forceinline__ void blocks_x4(uint32_t r[4], const bf16* base, int pitch, int row0, int col0, int lane) {
+template <bool kLdsm, bool kTrans, bool kDownFirst, class T>
+__device__ __forceinline__ void blocks_x4(uint32_t r[4], const T& t, int row0, int col0, int lane) {
   // Block i's offset: (down, across) in units of 8.
   auto down = [](int i) { return kDownFirst ? (i & 1) : (i >> 1); };
   auto across = [](int i) { return kDownFirst ? (i >> 1) : (i & 1); };
   if constexpr (kLdsm) {
     const int i = lane >> 3;
-    const bf16* p = base + (row0 + down(i) * 8 + (lane & 7)) * pitch + col0 + across(i) * 8;
+    const bf16* p = t.addr(row0 + down(i) * 8 + (lane & 7), col0 + across(i) * 8);
     const uint32_t addr = static_cast<uint32_t>(__cvta_generic_to_shared(p));
     if constexpr (kTrans) {
       asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
@@ -76,9 +91,9 @@ __device__ __forceinline__ void blocks_x4(uint32_t r[4], const bf16* base, int p
     for (int i = 0; i < 4; ++i) {
       const int r0 = row0 + down(i) * 8, c0 = col0 + across(i) * 8;
       if constexpr (kTrans) {
-        r[i] = pack(base[(r0 + 2 * q) * pitch + c0 + g], base[(r0 + 2 * q + 1) * pitch + c0 + g]);
+        r[i] = pack(*t.addr(r0 + 2 * q, c0 + g), *t.addr(r0 + 2 * q + 1, c0 + g));
       } else {
-        r[i] = pair(base + (r0 + g) * pitch + c0 + 2 * q);
+        r[i] = pair(t.addr(r0 + g, c0 + 2 * q));
       }
     }
   }
@@ -87,26 +102,26 @@ __device__ __forceinline__ void blocks_x4(uint32_t r[4], const bf16* base, int p
 // The A fragment of rows m0 .. m0 + 15, columns k0 .. k0 + 15 of a row-major tile.
 template <bool kLdsm, class T>
 __device__ __forceinline__ void a_rows(uint32_t a[4], const T& t, int m0, int k0, int lane) {
-  blocks_x4<kLdsm, false, true>(a, &t.v[0][0], T::kPitch, m0, k0, lane);
+  blocks_x4<kLdsm, false, true>(a, t, m0, k0, lane);
 }
 
 // The A fragment of A(m, k) = T[k0 + k][m0 + m]: a transposed tile (dSᵀ for dQ = dS K).
 template <bool kLdsm, class T>
 __device__ __forceinline__ void a_cols(uint32_t a[4], const T& t, int m0, int k0, int lane) {
-  blocks_x4<kLdsm, true, false>(a, &t.v[0][0], T::kPitch, k0, m0, lane);
+  blocks_x4<kLdsm, true, false>(a, t, k0, m0, lane);
 }
 
 // B(k, n) = T[n][k] (the tile holds B's columns as rows: K for Q Kᵀ) for the n-blocks n0 and
 // n0 + 8 over k0 .. k0 + 15: b[0], b[1] for n0 and b[2], b[3] for n0 + 8.
 template <bool kLdsm, class T>
 __device__ __forceinline__ void b_rows_pair(uint32_t b[4], const T& t, int n0, int k0, int lane) {
-  blocks_x4<kLdsm, false, false>(b, &t.v[0][0], T::kPitch, n0, k0, lane);
+  blocks_x4<kLdsm, false, false>(b, t, n0, k0, lane);
 }
 
 // B(k, n) = T[k][n] (the tile holds B's rows: V for P V), the same n-blocks and order.
 template <bool kLdsm, class T>
 __device__ __forceinline__ void b_cols_pair(uint32_t b[4], const T& t, int n0, int k0, int lane) {
-  blocks_x4<kLdsm, true, true>(b, &t.v[0][0], T::kPitch, k0, n0, lane);
+  blocks_x4<kLdsm, true, true>(b, t, k0, n0, lane);
 }
 
 // C(16 x 16) += A(16 x 16k) B(16k x 16): the two C tiles n0 / 8 and n0 / 8 + 1 of `c`.
@@ -224,8 +239,8 @@ __device__ __forceinline__ void async_wait_all() { asm volatile("cp.async.wait_g
 // Starts copying rows row0 .. row0 + R - 1 of a [L, D] operand (row stride `ld` elements, rows
 // 16-byte aligned) into `t`; rows at or past `rows` become zeros (they are masked, and zeros keep
 // NaN out of the products).
-template <int R, int D, int kThreads>
-__device__ __forceinline__ void load_tile_async(Tile<R, D>& t, const bf16* src, int64_t ld, int row0, int rows, int tid) {
+template <int R, int D, int kThreads, class T>
+__device__ __forceinline__ void load_tile_async(T& t, const bf16* src, int64_t ld, int row0, int rows, int tid) {
   constexpr int kChunks = D / 8;  // 16-byte pieces of a row
   static_assert(R * kChunks % kThreads == 0, "every thread copies the same number of pieces");
   // A trip count known at compile time (the loop unrolls without remainder code).
@@ -234,7 +249,7 @@ __device__ __forceinline__ void load_tile_async(Tile<R, D>& t, const bf16* src, 
     const int i = tid + it * kThreads;
     const int r = i / kChunks, c = (i % kChunks) * 8;
     const bool valid = r < rows;
-    copy16_async(&t.v[r][c], valid ? src + int64_t(row0 + r) * ld + c : src, valid);
+    copy16_async(t.addr(r, c), valid ? src + int64_t(row0 + r) * ld + c : src, valid);
   }
 }
 

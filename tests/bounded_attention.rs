@@ -61,9 +61,11 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     //   made everywhere;
     // - PWM_BOUNDED_BWD_PAIRED: the backward's products two at a time, or one at a time;
     // - PWM_BOUNDED_BWD_HOLD_KV: the paired backward's K and V fragments held in registers, or
-    //   read at each use.
+    //   read at each use;
+    // - PWM_BOUNDED_WGMMA: the backward's Sᵀ and dPᵀ through wgmma on sm_90 at Dh 64, or
+    //   mma.sync.
     // The first mode is the default; the others take each alternative at least once.
-    const SWITCHES: [&str; 10] = [
+    const SWITCHES: [&str; 11] = [
         "PWM_BOUNDED_LDMATRIX",
         "PWM_BOUNDED_PREP",
         "PWM_BOUNDED_WIDE_FWD",
@@ -74,8 +76,9 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
         "PWM_BOUNDED_MASK_SKIP",
         "PWM_BOUNDED_BWD_PAIRED",
         "PWM_BOUNDED_BWD_HOLD_KV",
+        "PWM_BOUNDED_WGMMA",
     ];
-    let modes = ["1111111111", "0111111111", "1000000000", "1111011111", "1111100000", "1111111110"];
+    let modes = ["11111111111", "01111111111", "10000000000", "11110111111", "11111011111", "11111000000", "11111111100", "11111111110"];
     for mode in modes {
         for (name, value) in SWITCHES.iter().zip(mode.chars()) {
             std::env::set_var(name, value.to_string());
