@@ -340,8 +340,11 @@ constexpr int bwd_threads() { return kKeys * 2; }
 // kWgmma (sm_90a, Dh 64, 128 keys, paired): Sᵀ and dPᵀ by the warpgroups' wgmma straight from
 // the swizzled tiles, each warpgroup 64 keys x the step's 64 queries; the other products stay
 // mma.sync, reading the same tiles.
-template <int D, bool kLdsm, int kKeys, bool kPaired, bool kHoldKV, bool kWgmma>
+// kWgmmaRs (with kWgmma): dV += Pᵀ dO and dK += dSᵀ Q through wgmma too, Pᵀ and dSᵀ from
+// registers, dO and Q read down their rows.
+template <int D, bool kLdsm, int kKeys, bool kPaired, bool kHoldKV, bool kWgmma, bool kWgmmaRs>
 __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) bounded_backward_kernel(BwdArgs a) {
+  static_assert(kWgmma || !kWgmmaRs, "the register-A products come with the wgmma kernel");
   static_assert(!kWgmma || (D == 64 && kKeys == 2 * kTile && kPaired && !kHoldKV && kLdsm), "the wgmma kernel's shape");
   constexpr int kN = kTile / 8;  // C tiles across the 64 queries of a step
   constexpr int kDn = D / 8;
@@ -506,7 +509,23 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
         }
       }
       // dK += dSᵀ Q (scaled at the end), and dSᵀ to shared memory for dQ.
-      if constexpr (kPaired) {
+      if constexpr (kWgmmaRs) {
+        // Over the step's 64 queries in four k-steps of 16 rows of dO and Q; waited for at the
+        // step's end, so they run beside the dSᵀ stores and dQ's mma.sync.
+        const uint32_t q_at = wgmma::shared_addr(st.q.addr(0, 0)), do_at = wgmma::shared_addr(st.dout.addr(0, 0));
+        uint32_t pa[kN / 2][4], sa[kN / 2][4];
+#pragma unroll
+        for (int kk = 0; kk < kN / 2; ++kk) {
+          p_frag(pa[kk], kk);
+          ds_frag(sa[kk], kk);
+        }
+        wgmma::fence();
+#pragma unroll
+        for (int kk = 0; kk < kN / 2; ++kk) wgmma::mma_64x64x16_rs(dv, pa[kk], wgmma::mn_major_desc(do_at + 2048 * kk));
+#pragma unroll
+        for (int kk = 0; kk < kN / 2; ++kk) wgmma::mma_64x64x16_rs(dk, sa[kk], wgmma::mn_major_desc(q_at + 2048 * kk));
+        wgmma::commit();
+      } else if constexpr (kPaired) {
         mma_two<kLdsm, false, D, kTile>(dv, p_frag, st.dout, dk, ds_frag, st.q, lane);
       } else {
         mma_ab<kLdsm, D, kTile>(dk, ds_frag, st.q, lane);
@@ -534,6 +553,13 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
     const int r_lo = row0 + m0 + g, r_hi = r_lo + 8;
 #pragma unroll
     for (int j = 0; j < kDqN; ++j) add_dq<D>(dqp, r_lo, r_hi, d0 + j * 8 + 2 * q, L, dq[j], q, a.s.vec4_dq);
+    if constexpr (kWgmmaRs) {
+      // dV and dK of this step are done (and its Q and dO no longer read) before the next
+      // step's copies may overwrite them or its products add to them.
+      wgmma::wait<0>();
+      wgmma::hold(dv);
+      wgmma::hold(dk);
+    }
     if (end_barrier) {
       // The next step's copies have landed, and no warp reads this step's buffers or dSᵀ any more.
       async_wait_all();
@@ -731,22 +757,25 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
   return with_variant(s, s.wide_backward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kKeys = decltype(wide)::value ? 2 * kTile : kTile;
     constexpr bool kLdsm = decltype(ldsm)::value;
-    auto go = [&](auto paired, auto hold, auto wg) {
+    auto go = [&](auto paired, auto hold, auto wg, auto rs) {
       using Shared = BwdShared<D, kKeys, decltype(wg)::value>;
       const dim3 grid(s.heads, (s.len + kKeys - 1) / kKeys, s.batch);
-      return launch(bounded_backward_kernel<D, kLdsm, kKeys, decltype(paired)::value, decltype(hold)::value, decltype(wg)::value>,
+      return launch(bounded_backward_kernel<D, kLdsm, kKeys, decltype(paired)::value, decltype(hold)::value, decltype(wg)::value,
+                                            decltype(rs)::value>,
                     grid, bwd_threads<kKeys>(), int(sizeof(Shared)), static_cast<cudaStream_t>(stream), a);
     };
+    using no = std::false_type;
+    using yes = std::true_type;
     // The wgmma kernel, the paired products and the held K and V fragments on the default path
     // (ldmatrix, 128 keys) only; wgmma at Dh 64 on sm_90 (the build's sm_90a code).
     if constexpr (kLdsm && kKeys == 2 * kTile) {
       if constexpr (D == 64) {
-        if (s.wgmma && s.paired_products && on_sm90()) return go(std::true_type{}, std::false_type{}, std::true_type{});
+        if (s.wgmma && s.paired_products && on_sm90()) return s.wgmma_rs ? go(yes{}, no{}, yes{}, yes{}) : go(yes{}, no{}, yes{}, no{});
       }
-      if (s.paired_products && s.hold_kv) return go(std::true_type{}, std::true_type{}, std::false_type{});
-      if (s.paired_products) return go(std::true_type{}, std::false_type{}, std::false_type{});
+      if (s.paired_products && s.hold_kv) return go(yes{}, yes{}, no{}, no{});
+      if (s.paired_products) return go(yes{}, no{}, no{}, no{});
     }
-    return go(std::false_type{}, std::false_type{}, std::false_type{});
+    return go(no{}, no{}, no{}, no{});
   });
 }
 

@@ -48,6 +48,8 @@ struct BoundedShape {
   bool hold_kv = true;
   // On sm_90 at Dh 64, the backward's Sᵀ and dPᵀ through wgmma (PWM_BOUNDED_WGMMA=0: mma.sync).
   bool wgmma = true;
+  // With it, dV and dK through wgmma too (PWM_BOUNDED_WGMMA_RS=0: mma.sync).
+  bool wgmma_rs = true;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

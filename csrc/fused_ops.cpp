@@ -312,6 +312,7 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.paired_products = on("PWM_BOUNDED_BWD_PAIRED");
     s.hold_kv = on("PWM_BOUNDED_BWD_HOLD_KV");
     s.wgmma = on("PWM_BOUNDED_WGMMA");
+    s.wgmma_rs = on("PWM_BOUNDED_WGMMA_RS");
     return s;
   }
 };

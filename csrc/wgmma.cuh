@@ -74,6 +74,36 @@ __device__ __forceinline__ void mma_64x64x16(float (&c)[8][4], uint64_t a, uint6
 #endif
 }
 
+// The descriptor of an MN-major operand in the same swizzled rows, 64 wide (one swizzle atom):
+// B of dV = Pᵀ dO and dK = dSᵀ Q, whose contraction runs down the tile's rows (a k-step of 16
+// rows is 2048 bytes further on) and whose n dimension runs along them. Both byte offsets are
+// 1024: one is the stride of the 8-row groups, the other (between 64-wide atoms along n) is
+// unused at this width.
+__device__ __forceinline__ uint64_t mn_major_desc(uint32_t addr) {
+  return uint64_t((addr & 0x3FFFF) >> 4) | (uint64_t(1024 >> 4) << 16) | (uint64_t(1024 >> 4) << 32) | (uint64_t(1) << 62);
+}
+
+// c += A B over 16 of k: A from registers (this warp's 16 rows of the warpgroup's 64, as
+// mma.sync's A fragment: probabilities packed to bf16), B = 64 columns of the MN-major tile at
+// descriptor `b`. The A registers stay the tensor cores' until wait().
+__device__ __forceinline__ void mma_64x64x16_rs(float (&c)[8][4], const uint32_t a[4], uint64_t b) {
+#ifdef PWM_WGMMA_BUILT
+  asm volatile(
+      "{\n"
+      ".reg .pred p;\n"
+      "setp.ne.b32 p, 1, 0;\n"
+      "wgmma.mma_async.sync.aligned.m64n64k16.f32.bf16.bf16 "
+      "{%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15, "
+      "%16, %17, %18, %19, %20, %21, %22, %23, %24, %25, %26, %27, %28, %29, %30, %31}, "
+      "{%32, %33, %34, %35}, %36, p, 1, 1, 1;\n"
+      "}\n"
+      : "+f"(c[0][0]), "+f"(c[0][1]), "+f"(c[0][2]), "+f"(c[0][3]), "+f"(c[1][0]), "+f"(c[1][1]), "+f"(c[1][2]), "+f"(c[1][3]), "+f"(c[2][0]), "+f"(c[2][1]), "+f"(c[2][2]), "+f"(c[2][3]), "+f"(c[3][0]), "+f"(c[3][1]), "+f"(c[3][2]), "+f"(c[3][3]), "+f"(c[4][0]), "+f"(c[4][1]), "+f"(c[4][2]), "+f"(c[4][3]), "+f"(c[5][0]), "+f"(c[5][1]), "+f"(c[5][2]), "+f"(c[5][3]), "+f"(c[6][0]), "+f"(c[6][1]), "+f"(c[6][2]), "+f"(c[6][3]), "+f"(c[7][0]), "+f"(c[7][1]), "+f"(c[7][2]), "+f"(c[7][3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(b));
+#else
+  __trap();
+#endif
+}
+
 __device__ __forceinline__ void fence() {
 #ifdef PWM_WGMMA_BUILT
   asm volatile("wgmma.fence.sync.aligned;\n" ::: "memory");

@@ -63,9 +63,10 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     // - PWM_BOUNDED_BWD_HOLD_KV: the paired backward's K and V fragments held in registers, or
     //   read at each use;
     // - PWM_BOUNDED_WGMMA: the backward's Sᵀ and dPᵀ through wgmma on sm_90 at Dh 64, or
-    //   mma.sync.
+    //   mma.sync;
+    // - PWM_BOUNDED_WGMMA_RS: with it, dV and dK through wgmma too, or mma.sync.
     // The first mode is the default; the others take each alternative at least once.
-    const SWITCHES: [&str; 11] = [
+    const SWITCHES: [&str; 12] = [
         "PWM_BOUNDED_LDMATRIX",
         "PWM_BOUNDED_PREP",
         "PWM_BOUNDED_WIDE_FWD",
@@ -77,8 +78,9 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
         "PWM_BOUNDED_BWD_PAIRED",
         "PWM_BOUNDED_BWD_HOLD_KV",
         "PWM_BOUNDED_WGMMA",
+        "PWM_BOUNDED_WGMMA_RS",
     ];
-    let modes = ["11111111111", "01111111111", "10000000000", "11110111111", "11111011111", "11111000000", "11111111100", "11111111110"];
+    let modes = ["111111111111", "011111111111", "100000000000", "111101111111", "111110111111", "111111111110", "111110000000", "111111111000", "111111111100"];
     for mode in modes {
         for (name, value) in SWITCHES.iter().zip(mode.chars()) {
             std::env::set_var(name, value.to_string());
