@@ -67,7 +67,7 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_linear_grad)");
     println!("cargo:rerun-if-changed=csrc/gelu_gemm.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_gelu_gemm)");
-    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_qk_vec.cuh", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/row_mma.cu", "csrc/mma_tiles.cuh", "csrc/column_sum.cu", "csrc/column_sum.h", "csrc/multiprocessors.cuh", "csrc/fused_ops.cpp", "csrc/decode_ops.cpp", "csrc/fused_shim.h"] {
+    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_qk_vec.cuh", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/bounded_forward.cuh", "csrc/bounded_backward.cuh", "csrc/wgmma.cuh", "csrc/pdl.cuh", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/row_mma.cu", "csrc/mma_tiles.cuh", "csrc/column_sum.cu", "csrc/column_sum.h", "csrc/multiprocessors.cuh", "csrc/fused_ops.cpp", "csrc/decode_ops.cpp", "csrc/fused_shim.h"] {
         println!("cargo:rerun-if-changed={f}");
     }
     println!("cargo:rerun-if-env-changed=PWM_NO_FUSED_KERNELS");

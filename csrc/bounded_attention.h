@@ -32,10 +32,11 @@ struct BoundedShape {
   bool vec4_dq = true;
   // The backward in 128-key CTAs of 8 warps (else 64 keys, 4 warps; PWM_BOUNDED_WIDE_BWD=0).
   bool wide_backward = true;
-  // The forward's warps take 32 rows (else 16; PWM_BOUNDED_FWD_ROWS32=0), where the CTA is 128
-  // rows and the fragments come through ldmatrix; the backward's steps end without a second
-  // barrier (dSᵀ in two buffers; PWM_BOUNDED_ONE_BARRIER=0).
-  bool forward_rows32 = true;
+  // The forward's warps take 32 rows (else 16), where the CTA is 128 rows, the fragments come
+  // through ldmatrix and, with 1 (the default), the grid is at least four waves;
+  // PWM_BOUNDED_FWD_ROWS32=0 never, =2 whatever the grid (the GPU test's small shapes). The
+  // backward's steps end without a second barrier (dSᵀ in two buffers; PWM_BOUNDED_ONE_BARRIER=0).
+  int forward_rows32 = 1;
   bool one_barrier = true;
   // The backward leaves the bound test out where a query step's rows all reach past a warp's
   // keys (PWM_BOUNDED_MASK_SKIP=0 tests every element).

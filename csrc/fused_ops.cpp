@@ -306,7 +306,8 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.wide_forward = on("PWM_BOUNDED_WIDE_FWD");
     s.vec4_dq = on("PWM_BOUNDED_DQ_VEC4");
     s.wide_backward = on("PWM_BOUNDED_WIDE_BWD");
-    s.forward_rows32 = on("PWM_BOUNDED_FWD_ROWS32");
+    const char* rows32 = std::getenv("PWM_BOUNDED_FWD_ROWS32");
+    s.forward_rows32 = rows32 == nullptr ? 1 : std::atoi(rows32);
     s.one_barrier = on("PWM_BOUNDED_ONE_BARRIER");
     s.mask_skip = on("PWM_BOUNDED_MASK_SKIP");
     s.paired_products = on("PWM_BOUNDED_BWD_PAIRED");

@@ -55,7 +55,8 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     // - PWM_BOUNDED_WIDE_FWD: the forward in 128-row CTAs, or 64-row ones;
     // - PWM_BOUNDED_DQ_VEC4: dQ in 16-byte atomics (sm_90), or 8-byte ones;
     // - PWM_BOUNDED_WIDE_BWD: the backward in 128-key CTAs, or 64-key ones;
-    // - PWM_BOUNDED_FWD_ROWS32: the forward's warps at 32 rows, or 16;
+    // - PWM_BOUNDED_FWD_ROWS32: the forward's warps at 32 rows always (2), where the grid is
+    //   four waves (1, the default: never at these small shapes), or never (0);
     // - PWM_BOUNDED_ONE_BARRIER: one barrier a backward step (two dS buffers), or two;
     // - PWM_BOUNDED_MASK_SKIP: the backward's bound test left out where no row needs it, or
     //   made everywhere;
@@ -65,7 +66,8 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     // - PWM_BOUNDED_WGMMA: the backward's Sᵀ and dPᵀ through wgmma on sm_90 at Dh 64, or
     //   mma.sync;
     // - PWM_BOUNDED_WGMMA_RS: with it, dV and dK through wgmma too, or mma.sync.
-    // The first mode is the default; the others take each alternative at least once.
+    // The first mode is the default but for the 32-row warps; the others take each alternative
+    // at least once.
     const SWITCHES: [&str; 12] = [
         "PWM_BOUNDED_LDMATRIX",
         "PWM_BOUNDED_PREP",
@@ -80,7 +82,7 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
         "PWM_BOUNDED_WGMMA",
         "PWM_BOUNDED_WGMMA_RS",
     ];
-    let modes = ["111111111111", "011111111111", "100000000000", "111101111111", "111110111111", "111111111110", "111110000000", "111111111000", "111111111100"];
+    let modes = ["111112111111", "011111111111", "100000000000", "111102111111", "111112011111", "111111111110", "111112000000", "111110111000", "111112111100"];
     for mode in modes {
         for (name, value) in SWITCHES.iter().zip(mode.chars()) {
             std::env::set_var(name, value.to_string());

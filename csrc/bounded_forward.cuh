@@ -1,0 +1,214 @@
+// The bounded attention's forward kernel, included by csrc/bounded_attention.cu inside its
+// anonymous namespace (after the tile helpers, before the launchers): not a header of its own.
+// docs/ATTENTION.md has the method and the measurements.
+#pragma once
+
+// The forward's CTA: kRows query rows (128 by default, 64 with PWM_BOUNDED_WIDE_FWD=0) against
+// 64-key tiles, warps of 16 * kMt rows. Each K and V tile copied in serves all the CTA's rows: on
+// an H100 the 64-row version was bound by the L2 traffic of those copies (64 % of its throughput
+// against 34 % of the tensor pipe; Nsight Compute, round 29). kMt = 2 (the default with ldmatrix;
+// PWM_BOUNDED_FWD_ROWS32=0 keeps 16): every K and V fragment a warp loads from shared memory
+// feeds two row tiles' products, halving the shared-memory reads a flop, which bound the
+// 16-row warps (each reads the whole K and V tile for 16 rows), as in FlashAttention-2.
+template <int kRows, int kMt>
+constexpr int fwd_threads() { return kRows / (16 * kMt) * 32; }
+// 16-row warps: two CTAs of 128 rows an SM, or four of 64 (128 registers either way). 32-row
+// warps hold twice the scores and outputs: two CTAs of 4 warps an SM.
+template <int kRows, int kMt>
+constexpr int fwd_min_blocks() { return kMt == 1 ? 512 / fwd_threads<kRows, 1>() : 2; }
+
+struct FwdArgs {
+  BoundedShape s;
+  const bf16 *q, *k, *v;
+  BhlStrides qs, ks, vs;
+  const int32_t* bounds;
+  bf16* out;
+  float* lse2;
+};
+
+// Shared memory of the forward (dynamic: over the 48 KB of static shared memory at Dh 64): the
+// query tile, two K and V tiles (the current one and the next, in flight), the rows' bounds.
+template <int D, int kRows>
+struct FwdShared {
+  Tile<kRows, D> q;
+  KTile<D> k[2], v[2];
+  int bound[kRows];
+  int max_bound;
+};
+
+// The online softmax state of one 16-row tile: the thread's rows g ("lo") and g + 8 ("hi").
+struct RowPair {
+  int bound_lo, bound_hi;
+  float m_lo = -INFINITY, m_hi = -INFINITY, l_lo = 0.f, l_hi = 0.f;
+};
+
+// Masks the scores past each row's bound, rescales the output, and turns the scores into
+// probabilities (in place) for one 16-row tile and a 64-key step at key0.
+template <int kN, int kDn>
+__device__ __forceinline__ void online_softmax(float s[kN][4], float o[kDn][4], RowPair& r, int key0, bool masked, float sl2, int q) {
+  if (masked) {
+#pragma unroll
+    for (int j = 0; j < kN; ++j) {
+#pragma unroll
+      for (int e = 0; e < 2; ++e) {
+        const int col = key0 + j * 8 + 2 * q + e;
+        if (col >= r.bound_lo) s[j][e] = -INFINITY;
+        if (col >= r.bound_hi) s[j][2 + e] = -INFINITY;
+      }
+    }
+  }
+  // The running maxima stay in raw score units; the scale to base 2 rides on the exponent's
+  // multiply-add (one FFMA an element instead of a multiply and a subtraction).
+  float mx_lo = r.m_lo, mx_hi = r.m_hi;
+#pragma unroll
+  for (int j = 0; j < kN; ++j) {
+    mx_lo = fmaxf(mx_lo, fmaxf(s[j][0], s[j][1]));
+    mx_hi = fmaxf(mx_hi, fmaxf(s[j][2], s[j][3]));
+  }
+  // The four threads of a row group hold its 64 scores.
+  mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 1));
+  mx_lo = fmaxf(mx_lo, __shfl_xor_sync(kFull, mx_lo, 2));
+  mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 1));
+  mx_hi = fmaxf(mx_hi, __shfl_xor_sync(kFull, mx_hi, 2));
+  // Key 0 is in every row's bound and every warp computes the first tile, so the maxima are
+  // finite from the first tile on (and the first alpha is exp2(-inf) = 0).
+  const float alpha_lo = exp2_fast((r.m_lo - mx_lo) * sl2), alpha_hi = exp2_fast((r.m_hi - mx_hi) * sl2);
+  r.m_lo = mx_lo;
+  r.m_hi = mx_hi;
+  const float ms_lo = mx_lo * sl2, ms_hi = mx_hi * sl2;
+  r.l_lo *= alpha_lo;
+  r.l_hi *= alpha_hi;
+#pragma unroll
+  for (int j = 0; j < kDn; ++j) {
+    o[j][0] *= alpha_lo;
+    o[j][1] *= alpha_lo;
+    o[j][2] *= alpha_hi;
+    o[j][3] *= alpha_hi;
+  }
+#pragma unroll
+  for (int j = 0; j < kN; ++j) {
+    s[j][0] = exp2_fast(fmaf(s[j][0], sl2, -ms_lo));
+    s[j][1] = exp2_fast(fmaf(s[j][1], sl2, -ms_lo));
+    s[j][2] = exp2_fast(fmaf(s[j][2], sl2, -ms_hi));
+    s[j][3] = exp2_fast(fmaf(s[j][3], sl2, -ms_hi));
+    r.l_lo += s[j][0] + s[j][1];
+    r.l_hi += s[j][2] + s[j][3];
+  }
+}
+
+template <int D, bool kLdsm, int kRows, int kMt>
+__global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRows, kMt>()) bounded_forward_kernel(FwdArgs a) {
+  constexpr int kFwdThreads = fwd_threads<kRows, kMt>();
+  constexpr int kN = kTile / 8;   // C tiles across the keys of a step
+  constexpr int kDn = D / 8;      // C tiles across the head dim
+  constexpr int kDk = D / 16;     // k-steps over the head dim
+  extern __shared__ __align__(16) unsigned char smem[];
+  FwdShared<D, kRows>& sm = *reinterpret_cast<FwdShared<D, kRows>*>(smem);
+  KTile<D>* sK = sm.k;
+  KTile<D>* sV = sm.v;
+  const int L = a.s.len;
+  // Row tiles in blockIdx.y, the last first (they see the most keys), with the heads in x: the
+  // costliest CTAs of a sample launch before the cheaper ones of any head, which shortens the
+  // tail, and the CTAs in flight share the K and V of one sample's heads in L2.
+  const int row0 = (gridDim.y - 1 - blockIdx.y) * kRows;
+  const int h = blockIdx.x, b = blockIdx.z;
+  const int tid = threadIdx.x, warp = tid / 32, lane = tid % 32, g = lane / 4, q = lane % 4;
+  const int rows = min(kRows, L - row0);
+  const bf16* kp = a.k + b * a.ks.b + h * a.ks.h;
+  const bf16* vp = a.v + b * a.vs.b + h * a.vs.h;
+  // Key tile 0 is in every row's bound: its copy starts with Q's, before the bounds are known.
+  fetch<D, kRows, kFwdThreads>(sm.q, a.q + b * a.qs.b + h * a.qs.h, a.qs.l, row0, L, tid);
+  fetch<D, kTile, kFwdThreads>(sK[0], kp, a.ks.l, 0, L, tid);
+  fetch<D, kTile, kFwdThreads>(sV[0], vp, a.vs.l, 0, L, tid);
+  async_commit();
+  if (tid == 0) sm.max_bound = 1;
+  __syncthreads();
+  for (int i = tid; i < kRows; i += kFwdThreads) {
+    // Rows past the end see key 0 only; they are never written.
+    int bound = 1;
+    if (i < rows) bound = min(max(a.bounds[int64_t(b) * L + row0 + i], 1), L);
+    sm.bound[i] = bound;
+    atomicMax(&sm.max_bound, bound);
+  }
+  async_wait_all();
+  __syncthreads();
+  const int m0 = warp * 16 * kMt;
+  uint32_t qf[kMt][kDk][4];
+  RowPair rp[kMt];
+  // This warp's widest and narrowest bound (warp-uniform): it skips the key tiles past all of
+  // its rows (a 128-row tile's first warps end well before its last ones), and masks only the
+  // tiles that cross one of its rows' bounds.
+  int warp_max = 1, warp_min = INT_MAX;
+#pragma unroll
+  for (int t = 0; t < kMt; ++t) {
+#pragma unroll
+    for (int kk = 0; kk < kDk; ++kk) a_rows<kLdsm>(qf[t][kk], sm.q, m0 + 16 * t, kk * 16, lane);
+    rp[t].bound_lo = sm.bound[m0 + 16 * t + g];
+    rp[t].bound_hi = sm.bound[m0 + 16 * t + g + 8];
+    warp_max = max(warp_max, max(rp[t].bound_lo, rp[t].bound_hi));
+    warp_min = min(warp_min, min(rp[t].bound_lo, rp[t].bound_hi));
+  }
+  const int key_tiles = (sm.max_bound + kTile - 1) / kTile;
+#pragma unroll
+  for (int o = 16; o > 0; o /= 2) {
+    warp_max = max(warp_max, __shfl_xor_sync(kFull, warp_max, o));
+    warp_min = min(warp_min, __shfl_xor_sync(kFull, warp_min, o));
+  }
+  float o[kMt][kDn][4];
+#pragma unroll
+  for (int t = 0; t < kMt; ++t) zero<kDn>(o[t]);
+  const float sl2 = a.s.scale_log2;
+  for (int kt = 0; kt < key_tiles; ++kt) {
+    const int key0 = kt * kTile, cur = kt & 1;
+    if (kt + 1 < key_tiles) {
+      // The buffer the previous step read: every warp passed the barrier at that step's end.
+      fetch<D, kTile, kFwdThreads>(sK[cur ^ 1], kp, a.ks.l, key0 + kTile, L, tid);
+      fetch<D, kTile, kFwdThreads>(sV[cur ^ 1], vp, a.vs.l, key0 + kTile, L, tid);
+      async_commit();
+    }
+    if (key0 < warp_max) {
+      // S = Q Kᵀ (this warp's rows x the step's 64 keys).
+      float s[kMt][kN][4];
+#pragma unroll
+      for (int t = 0; t < kMt; ++t) zero<kN>(s[t]);
+      mma_rows<kLdsm, true, kMt, kTile, D>(s, [&](uint32_t f[4], int t, int kk) { for (int i = 0; i < 4; ++i) f[i] = qf[t][kk][i]; },
+                                           sK[cur], lane, 0);
+      // Masking only in the tiles that cross a bound (warp-uniform).
+      const bool masked = key0 + kTile > warp_min;
+#pragma unroll
+      for (int t = 0; t < kMt; ++t) online_softmax<kN, kDn>(s[t], o[t], rp[t], key0, masked, sl2, q);
+      // O += P V over the step's 64 keys, 16 at a time.
+      mma_rows<kLdsm, false, kMt, D, kTile>(o, [&](uint32_t p[4], int t, int kk) { c_to_a(p, s[t][2 * kk], s[t][2 * kk + 1]); },
+                                            sV[cur], lane, 0);
+    }
+    // The next tile has landed, and no warp reads this one any more.
+    async_wait_all();
+    __syncthreads();
+  }
+  const int H = a.s.heads;
+#pragma unroll
+  for (int t = 0; t < kMt; ++t) {
+    RowPair& r = rp[t];
+    r.l_lo += __shfl_xor_sync(kFull, r.l_lo, 1);
+    r.l_lo += __shfl_xor_sync(kFull, r.l_lo, 2);
+    r.l_hi += __shfl_xor_sync(kFull, r.l_hi, 1);
+    r.l_hi += __shfl_xor_sync(kFull, r.l_hi, 2);
+    const int r_lo = row0 + m0 + 16 * t + g, r_hi = r_lo + 8;
+    const float inv_lo = 1.f / r.l_lo, inv_hi = 1.f / r.l_hi;
+#pragma unroll
+    for (int j = 0; j < kDn; ++j) {
+      const int col = j * 8 + 2 * q;
+      if (r_lo < L) {
+        *reinterpret_cast<uint32_t*>(a.out + ((int64_t(b) * L + r_lo) * H + h) * D + col) = pack_f(o[t][j][0] * inv_lo, o[t][j][1] * inv_lo);
+      }
+      if (r_hi < L) {
+        *reinterpret_cast<uint32_t*>(a.out + ((int64_t(b) * L + r_hi) * H + h) * D + col) = pack_f(o[t][j][2] * inv_hi, o[t][j][3] * inv_hi);
+      }
+    }
+    if (q == 0) {
+      float* lse = a.lse2 + (int64_t(b) * H + h) * L;
+      if (r_lo < L) lse[r_lo] = r.m_lo * sl2 + log2f(r.l_lo);
+      if (r_hi < L) lse[r_hi] = r.m_hi * sl2 + log2f(r.l_hi);
+    }
+  }
+}
