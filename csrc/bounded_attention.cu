@@ -159,24 +159,31 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
   return with_variant(s, s.wide_forward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kRows = decltype(wide)::value ? 2 * kTile : kTile;
     constexpr bool kLdsm = decltype(ldsm)::value;
-    auto go = [&](auto mt) {
+    auto go = [&](auto mt, auto wg) {
       constexpr int kMt = decltype(mt)::value;
+      constexpr bool kWg = decltype(wg)::value;
       const dim3 grid(s.heads, (s.len + kRows - 1) / kRows, s.batch);
-      return launch(bounded_forward_kernel<D, kLdsm, kRows, kMt>, grid, fwd_threads<kRows, kMt>(),
-                    int(sizeof(FwdShared<D, kRows>)), static_cast<cudaStream_t>(stream), a);
+      return launch(bounded_forward_kernel<D, kLdsm, kRows, kMt, kWg>, grid, fwd_threads<kRows, kMt>(),
+                    int(sizeof(FwdShared<D, kRows, kWg>)), static_cast<cudaStream_t>(stream), a);
     };
+    using one = std::integral_constant<int, 1>;
+    using two = std::integral_constant<int, 2>;
     // 32-row warps take ldmatrix's fragments and the 128-row CTA (four warps), and a grid of at
     // least four waves of their two CTAs an SM: a 4-warp CTA takes longer than an 8-warp one,
     // and a grid of a wave or two (a plan's prefill at batch 1: 320 CTAs) waits on its last
     // CTAs (round 44: the prefill 1.7 ms slower on an H200). Else 16 rows.
     if constexpr (kLdsm && kRows == 2 * kTile) {
+      // On sm_90 at Dh 64 the wgmma kernel, whatever the grid (8-warp CTAs).
+      if constexpr (D == 64) {
+        if (s.wgmma_forward && on_sm90()) return go(one{}, std::true_type{});
+      }
       int device = 0;
       cudaGetDevice(&device);
       const int64_t ctas = int64_t(s.heads) * ((s.len + kRows - 1) / kRows) * s.batch;
       const bool waves = ctas >= int64_t(4) * 2 * multiprocessors(device);
-      if (s.forward_rows32 == 2 || (s.forward_rows32 == 1 && waves)) return go(std::integral_constant<int, 2>{});
+      if (s.forward_rows32 == 2 || (s.forward_rows32 == 1 && waves)) return go(two{}, std::false_type{});
     }
-    return go(std::integral_constant<int, 1>{});
+    return go(one{}, std::false_type{});
   });
 }
 

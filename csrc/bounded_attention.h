@@ -51,6 +51,8 @@ struct BoundedShape {
   bool wgmma = true;
   // With it, dV and dK through wgmma too (PWM_BOUNDED_WGMMA_RS=0: mma.sync).
   bool wgmma_rs = true;
+  // The forward through wgmma on sm_90 at Dh 64 (PWM_BOUNDED_WGMMA_FWD=0: mma.sync).
+  bool wgmma_forward = true;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

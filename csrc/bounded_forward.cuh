@@ -27,13 +27,16 @@ struct FwdArgs {
 };
 
 // Shared memory of the forward (dynamic: over the 48 KB of static shared memory at Dh 64): the
-// query tile, two K and V tiles (the current one and the next, in flight), the rows' bounds.
-template <int D, int kRows>
+// query tile, two K and V tiles (the current one and the next, in flight), the rows' bounds and
+// the largest bound of the CTA and of each 64-row warpgroup. kSwizzled (the wgmma kernel): the
+// tiles in wgmma's swizzled rows.
+template <int D, int kRows, bool kSwizzled = false>
 struct FwdShared {
-  Tile<kRows, D> q;
-  KTile<D> k[2], v[2];
+  std::conditional_t<kSwizzled, SwizzledTile<kRows>, Tile<kRows, D>> q;
+  std::conditional_t<kSwizzled, SwizzledTile<kTile>, KTile<D>> k[2], v[2];
   int bound[kRows];
   int max_bound;
+  int group_max[(kRows + 63) / 64];
 };
 
 // The online softmax state of one 16-row tile: the thread's rows g ("lo") and g + 8 ("hi").
@@ -96,16 +99,26 @@ __device__ __forceinline__ void online_softmax(float s[kN][4], float o[kDn][4], 
   }
 }
 
-template <int D, bool kLdsm, int kRows, int kMt>
+// kWgmma (sm_90a, Dh 64, 128 rows of 16-row warps): S = Q Kᵀ and O += P V through the warpgroups'
+// wgmma, each warpgroup 64 rows: Q and K read as K-major tiles, P from registers, V down its rows
+// (the backward's products, csrc/wgmma.cuh); a warpgroup skips a key tile only as a whole.
+template <int D, bool kLdsm, int kRows, int kMt, bool kWgmma>
 __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRows, kMt>()) bounded_forward_kernel(FwdArgs a) {
+  static_assert(!kWgmma || (D == 64 && kRows == 2 * kTile && kMt == 1 && kLdsm), "the wgmma kernel's shape");
   constexpr int kFwdThreads = fwd_threads<kRows, kMt>();
   constexpr int kN = kTile / 8;   // C tiles across the keys of a step
   constexpr int kDn = D / 8;      // C tiles across the head dim
   constexpr int kDk = D / 16;     // k-steps over the head dim
+  // (Two names for the one dynamic block: a declaration's alignment is the symbol's.)
   extern __shared__ __align__(16) unsigned char smem[];
-  FwdShared<D, kRows>& sm = *reinterpret_cast<FwdShared<D, kRows>*>(smem);
-  KTile<D>* sK = sm.k;
-  KTile<D>* sV = sm.v;
+  extern __shared__ __align__(1024) unsigned char smem_1024[];
+  using Shared = FwdShared<D, kRows, kWgmma>;
+  Shared& sm = *reinterpret_cast<Shared*>(kWgmma ? smem_1024 : smem);
+  if constexpr (kWgmma) {
+    if (wgmma::shared_addr(smem_1024) % 1024 != 0) __trap();
+  }
+  auto* sK = sm.k;
+  auto* sV = sm.v;
   const int L = a.s.len;
   // Row tiles in blockIdx.y, the last first (they see the most keys), with the heads in x: the
   // costliest CTAs of a sample launch before the cheaper ones of any head, which shortens the
@@ -121,7 +134,10 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
   fetch<D, kTile, kFwdThreads>(sK[0], kp, a.ks.l, 0, L, tid);
   fetch<D, kTile, kFwdThreads>(sV[0], vp, a.vs.l, 0, L, tid);
   async_commit();
-  if (tid == 0) sm.max_bound = 1;
+  if (tid == 0) {
+    sm.max_bound = 1;
+    for (int w = 0; w < (kRows + 63) / 64; ++w) sm.group_max[w] = 1;
+  }
   __syncthreads();
   for (int i = tid; i < kRows; i += kFwdThreads) {
     // Rows past the end see key 0 only; they are never written.
@@ -129,11 +145,14 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
     if (i < rows) bound = min(max(a.bounds[int64_t(b) * L + row0 + i], 1), L);
     sm.bound[i] = bound;
     atomicMax(&sm.max_bound, bound);
+    atomicMax(&sm.group_max[i / 64], bound);
   }
   async_wait_all();
+  if constexpr (kWgmma) wgmma::shared_writes_to_async_proxy();
   __syncthreads();
   const int m0 = warp * 16 * kMt;
-  uint32_t qf[kMt][kDk][4];
+  // The A fragments of Q (mma.sync; the wgmma kernel reads Q from shared memory).
+  uint32_t qf[kMt][kWgmma ? 1 : kDk][4];
   RowPair rp[kMt];
   // This warp's widest and narrowest bound (warp-uniform): it skips the key tiles past all of
   // its rows (a 128-row tile's first warps end well before its last ones), and masks only the
@@ -141,8 +160,10 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
   int warp_max = 1, warp_min = INT_MAX;
 #pragma unroll
   for (int t = 0; t < kMt; ++t) {
+    if constexpr (!kWgmma) {
 #pragma unroll
-    for (int kk = 0; kk < kDk; ++kk) a_rows<kLdsm>(qf[t][kk], sm.q, m0 + 16 * t, kk * 16, lane);
+      for (int kk = 0; kk < kDk; ++kk) a_rows<kLdsm>(qf[t][kk], sm.q, m0 + 16 * t, kk * 16, lane);
+    }
     rp[t].bound_lo = sm.bound[m0 + 16 * t + g];
     rp[t].bound_hi = sm.bound[m0 + 16 * t + g + 8];
     warp_max = max(warp_max, max(rp[t].bound_lo, rp[t].bound_hi));
@@ -154,6 +175,8 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
     warp_max = max(warp_max, __shfl_xor_sync(kFull, warp_max, o));
     warp_min = min(warp_min, __shfl_xor_sync(kFull, warp_min, o));
   }
+  // The key tiles past every row of this warp (mma.sync) or of its warpgroup (wgmma) are skipped.
+  const int skip_from = kWgmma ? sm.group_max[warp / 4] : warp_max;
   float o[kMt][kDn][4];
 #pragma unroll
   for (int t = 0; t < kMt; ++t) zero<kDn>(o[t]);
@@ -166,23 +189,51 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
       fetch<D, kTile, kFwdThreads>(sV[cur ^ 1], vp, a.vs.l, key0 + kTile, L, tid);
       async_commit();
     }
-    if (key0 < warp_max) {
+    if (key0 < skip_from) {
       // S = Q Kᵀ (this warp's rows x the step's 64 keys).
       float s[kMt][kN][4];
 #pragma unroll
       for (int t = 0; t < kMt; ++t) zero<kN>(s[t]);
-      mma_rows<kLdsm, true, kMt, kTile, D>(s, [&](uint32_t f[4], int t, int kk) { for (int i = 0; i < 4; ++i) f[i] = qf[t][kk][i]; },
-                                           sK[cur], lane, 0);
+      if constexpr (kWgmma) {
+        // The warpgroup's 64 rows of Q against the tile's 64 keys, over the head dim in four
+        // k-steps of 16 (32 bytes further along each swizzled row).
+        const uint32_t q_at = wgmma::shared_addr(sm.q.addr((warp / 4) * 64, 0)), k_at = wgmma::shared_addr(sK[cur].addr(0, 0));
+        wgmma::fence();
+#pragma unroll
+        for (int kk = 0; kk < kDk; ++kk) {
+          wgmma::mma_64x64x16(s[0], wgmma::k_major_desc(q_at + 32 * kk), wgmma::k_major_desc(k_at + 32 * kk), kk > 0);
+        }
+        wgmma::commit();
+        wgmma::wait<0>();
+        wgmma::hold(s[0]);
+      } else {
+        mma_rows<kLdsm, true, kMt, kTile, D>(s, [&](uint32_t f[4], int t, int kk) { for (int i = 0; i < 4; ++i) f[i] = qf[t][kk][i]; },
+                                             sK[cur], lane, 0);
+      }
       // Masking only in the tiles that cross a bound (warp-uniform).
       const bool masked = key0 + kTile > warp_min;
 #pragma unroll
       for (int t = 0; t < kMt; ++t) online_softmax<kN, kDn>(s[t], o[t], rp[t], key0, masked, sl2, q);
       // O += P V over the step's 64 keys, 16 at a time.
-      mma_rows<kLdsm, false, kMt, D, kTile>(o, [&](uint32_t p[4], int t, int kk) { c_to_a(p, s[t][2 * kk], s[t][2 * kk + 1]); },
-                                            sV[cur], lane, 0);
+      if constexpr (kWgmma) {
+        const uint32_t v_at = wgmma::shared_addr(sV[cur].addr(0, 0));
+        uint32_t pa[kN / 2][4];
+#pragma unroll
+        for (int kk = 0; kk < kN / 2; ++kk) c_to_a(pa[kk], s[0][2 * kk], s[0][2 * kk + 1]);
+        wgmma::fence();
+#pragma unroll
+        for (int kk = 0; kk < kN / 2; ++kk) wgmma::mma_64x64x16_rs(o[0], pa[kk], wgmma::mn_major_desc(v_at + 2048 * kk));
+        wgmma::commit();
+        wgmma::wait<0>();
+        wgmma::hold(o[0]);
+      } else {
+        mma_rows<kLdsm, false, kMt, D, kTile>(o, [&](uint32_t p[4], int t, int kk) { c_to_a(p, s[t][2 * kk], s[t][2 * kk + 1]); },
+                                              sV[cur], lane, 0);
+      }
     }
     // The next tile has landed, and no warp reads this one any more.
     async_wait_all();
+    if constexpr (kWgmma) wgmma::shared_writes_to_async_proxy();
     __syncthreads();
   }
   const int H = a.s.heads;

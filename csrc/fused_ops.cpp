@@ -314,6 +314,7 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.hold_kv = on("PWM_BOUNDED_BWD_HOLD_KV");
     s.wgmma = on("PWM_BOUNDED_WGMMA");
     s.wgmma_rs = on("PWM_BOUNDED_WGMMA_RS");
+    s.wgmma_forward = on("PWM_BOUNDED_WGMMA_FWD");
     return s;
   }
 };

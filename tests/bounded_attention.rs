@@ -65,10 +65,12 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     //   read at each use;
     // - PWM_BOUNDED_WGMMA: the backward's Sᵀ and dPᵀ through wgmma on sm_90 at Dh 64, or
     //   mma.sync;
-    // - PWM_BOUNDED_WGMMA_RS: with it, dV and dK through wgmma too, or mma.sync.
-    // The first mode is the default but for the 32-row warps; the others take each alternative
-    // at least once.
-    const SWITCHES: [&str; 12] = [
+    // - PWM_BOUNDED_WGMMA_RS: with it, dV and dK through wgmma too, or mma.sync;
+    // - PWM_BOUNDED_WGMMA_FWD: the forward through wgmma on sm_90 at Dh 64 (ahead of the 32-row
+    //   warps), or mma.sync.
+    // The first mode is the default (the 32-row warps forced, behind the wgmma forward on sm_90);
+    // the others take each alternative at least once.
+    const SWITCHES: [&str; 13] = [
         "PWM_BOUNDED_LDMATRIX",
         "PWM_BOUNDED_PREP",
         "PWM_BOUNDED_WIDE_FWD",
@@ -81,8 +83,19 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
         "PWM_BOUNDED_BWD_HOLD_KV",
         "PWM_BOUNDED_WGMMA",
         "PWM_BOUNDED_WGMMA_RS",
+        "PWM_BOUNDED_WGMMA_FWD",
     ];
-    let modes = ["111112111111", "011111111111", "100000000000", "111102111111", "111112011111", "111111111110", "111112000000", "111110111000", "111112111100"];
+    let modes = [
+        "1111121111111",
+        "0111111111111",
+        "1000000000000",
+        "1111021111111",
+        "1111120111111",
+        "1111111111101",
+        "1111120000000",
+        "1111101110000",
+        "1111121111000",
+    ];
     for mode in modes {
         for (name, value) in SWITCHES.iter().zip(mode.chars()) {
             std::env::set_var(name, value.to_string());
