@@ -39,6 +39,22 @@ __device__ __forceinline__ void fetch(T& t, const bf16* src, int64_t ld, int row
   load_tile_async<R, D, kN>(t, src, ld, row0, min(R, len - row0), tid);
 }
 
+// The CTA's dynamic shared memory as an S. kSwizzled: the wgmma kernels' swizzled tiles start on
+// 1024-byte boundaries; the block is declared so, and a CTA that found it otherwise stops rather
+// than computing garbage. (Two names for the one dynamic block: a declaration's alignment is
+// the symbol's.)
+template <class S, bool kSwizzled>
+__device__ __forceinline__ S& dynamic_shared() {
+  extern __shared__ __align__(16) unsigned char smem[];
+  extern __shared__ __align__(1024) unsigned char smem_1024[];
+  if constexpr (kSwizzled) {
+    if (wgmma::shared_addr(smem_1024) % 1024 != 0) __trap();
+    return *reinterpret_cast<S*>(smem_1024);
+  } else {
+    return *reinterpret_cast<S*>(smem);
+  }
+}
+
 #include "bounded_forward.cuh"
 #include "bounded_backward.cuh"
 

@@ -109,16 +109,7 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
   // and Dh / kSplit columns each.
   constexpr int kSplit = kKeys / kTile;
   constexpr int kDqN = kDn / kSplit;
-  // The swizzled tiles start on 1024-byte boundaries: the dynamic shared memory is declared so,
-  // and a CTA that found it otherwise would stop rather than compute garbage.
-  // (Two names for the one dynamic block: a declaration's alignment is the symbol's.)
-  extern __shared__ __align__(16) unsigned char smem[];
-  extern __shared__ __align__(1024) unsigned char smem_1024[];
-  using Shared = BwdShared<D, kKeys, kWgmma>;
-  Shared& sm = *reinterpret_cast<Shared*>(kWgmma ? smem_1024 : smem);
-  if constexpr (kWgmma) {
-    if (wgmma::shared_addr(smem_1024) % 1024 != 0) __trap();
-  }
+  auto& sm = dynamic_shared<BwdShared<D, kKeys, kWgmma>, kWgmma>();
   const int L = a.s.len, H = a.s.heads;
   // Key tiles in blockIdx.y, the first first (they meet the most query tiles), with the heads in
   // x: the costliest CTAs of a sample launch before the cheaper ones of any head, which shortens

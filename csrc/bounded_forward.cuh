@@ -109,14 +109,7 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
   constexpr int kN = kTile / 8;   // C tiles across the keys of a step
   constexpr int kDn = D / 8;      // C tiles across the head dim
   constexpr int kDk = D / 16;     // k-steps over the head dim
-  // (Two names for the one dynamic block: a declaration's alignment is the symbol's.)
-  extern __shared__ __align__(16) unsigned char smem[];
-  extern __shared__ __align__(1024) unsigned char smem_1024[];
-  using Shared = FwdShared<D, kRows, kWgmma>;
-  Shared& sm = *reinterpret_cast<Shared*>(kWgmma ? smem_1024 : smem);
-  if constexpr (kWgmma) {
-    if (wgmma::shared_addr(smem_1024) % 1024 != 0) __trap();
-  }
+  auto& sm = dynamic_shared<FwdShared<D, kRows, kWgmma>, kWgmma>();
   auto* sK = sm.k;
   auto* sV = sm.v;
   const int L = a.s.len;

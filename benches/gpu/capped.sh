@@ -32,3 +32,10 @@ profile_train() { rm -rf /tmp/proft; run "$1" "$PWM" bench train --device cuda -
   local t=/tmp/proft/train-step.trace.json; [ -f "$t" ] || return 0
   "$PYTHON" benches/gpu/trace_ops.py "$t" --top 45 > "$OUT/trace_train.jsonl"
   "$PYTHON" benches/gpu/gaps.py "$t" --marker adamw --top 12 > "$OUT/gaps_train.jsonl"; }
+# `ncu_kernel REGEX LIMIT CMD...`: Nsight Compute on one launch of the kernels matching REGEX
+# while CMD runs (clocks left alone; the sections the rounds compare), into $OUT/ncu_REGEX.txt.
+# Skipped unless LIMIT seconds are left.
+ncu_kernel() { local k="$1" lim="$2"; shift 2; [ "$(left)" -gt "$lim" ] || return 0
+  timeout "$lim" ncu --clock-control none -k "regex:$k" -c 1 --section SpeedOfLight --section Occupancy --section LaunchStats \
+    --section WarpStateStats --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis --section SchedulerStats "$@" > "$OUT/ncu_$k.txt" 2>&1
+  echo "== ncu $k (exit $?, $((SECONDS-START)) s)" >> "$OUT/logs.txt"; }

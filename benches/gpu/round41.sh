@@ -23,10 +23,6 @@ run 30 env PWM_BOUNDED_FWD_ROWS32=0 PWM_BOUNDED_ONE_BARRIER=0 "$PWM" "${T[@]}"
 run 30 "$PWM" "${T[@]}"
 run 35 "$PWM" bench pretrain --device cuda --size paper --steps 10
 profile_train 40
-SECTIONS=(--section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis --section SchedulerStats)
-for k in bounded_forward_kernel bounded_backward_kernel; do
-  l="$(left)"; [ "$l" -gt 45 ] || continue
-  timeout 45 ncu --clock-control none -k "regex:$k" -c 1 "${SECTIONS[@]}" "$PWM" "${ATT[@]}" --steps 2 > "$OUT/ncu_$k.txt" 2>&1
-  echo "== ncu $k (exit $?, $((SECONDS-START)) s)" >> "$OUT/logs.txt"
-done
+ncu_kernel bounded_forward_kernel 45 "$PWM" "${ATT[@]}" --steps 2
+ncu_kernel bounded_backward_kernel 45 "$PWM" "${ATT[@]}" --steps 2
 ls -la "$OUT"

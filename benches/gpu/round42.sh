@@ -23,9 +23,5 @@ run 30 env PWM_BOUNDED_BWD_PAIRED=0 PWM_BOUNDED_MASK_SKIP=0 "$PWM" "${T[@]}"
 run 30 "$PWM" "${T[@]}"
 run 35 "$PWM" bench pretrain --device cuda --size paper --steps 10
 profile_train 40
-SECTIONS=(--section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis --section SchedulerStats)
-l="$(left)"; if [ "$l" -gt 45 ]; then
-  timeout 45 ncu --clock-control none -k "regex:bounded_backward_kernel" -c 1 "${SECTIONS[@]}" "$PWM" "${ATT[@]}" --steps 2 > "$OUT/ncu_bounded_backward_kernel.txt" 2>&1
-  echo "== ncu bounded_backward_kernel (exit $?, $((SECONDS-START)) s)" >> "$OUT/logs.txt"
-fi
+ncu_kernel bounded_backward_kernel 45 "$PWM" "${ATT[@]}" --steps 2
 ls -la "$OUT"
