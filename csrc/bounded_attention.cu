@@ -16,7 +16,6 @@
 #include "multiprocessors.cuh"
 #include "wgmma.cuh"
 
-#include <atomic>
 #include <climits>
 #include <type_traits>
 
@@ -111,24 +110,14 @@ __global__ void __launch_bounds__(kVecRowThreads) bounded_finish_dq_kernel(const
 }
 
 // Whether the current device is compute capability 9.0 (H100, H200), whose code this build
-// compiles for sm_90a, the target with wgmma. Cached per device: a driver query.
+// compiles for sm_90a, the target with wgmma.
 bool on_sm90() {
-  static std::atomic<int> cached[64];  // 0 unknown, 1 no, 2 yes
   int device = 0;
-  if (cudaGetDevice(&device) != cudaSuccess || device < 0 || device >= 64) {
+  if (cudaGetDevice(&device) != cudaSuccess) {
     cudaGetLastError();
     return false;
   }
-  int known = cached[device].load(std::memory_order_relaxed);
-  if (known == 0) {
-    int major = 0, minor = 0;
-    const bool ok = cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device) == cudaSuccess &&
-                    cudaDeviceGetAttribute(&minor, cudaDevAttrComputeCapabilityMinor, device) == cudaSuccess;
-    if (!ok) cudaGetLastError();
-    known = ok && major == 9 && minor == 0 ? 2 : 1;
-    cached[device].store(known, std::memory_order_relaxed);
-  }
-  return known == 2;
+  return compute_capability(device) == 90;
 }
 
 const char* launched() {
