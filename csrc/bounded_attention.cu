@@ -173,15 +173,15 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
     };
     using one = std::integral_constant<int, 1>;
     using two = std::integral_constant<int, 2>;
-    // 32-row warps take ldmatrix's fragments and the 128-row CTA (four warps), and a grid of at
-    // least four waves of their two CTAs an SM: a 4-warp CTA takes longer than an 8-warp one,
-    // and a grid of a wave or two (a plan's prefill at batch 1: 320 CTAs) waits on its last
-    // CTAs (round 44: the prefill 1.7 ms slower on an H200). Else 16 rows.
     if constexpr (kLdsm && kRows == 2 * kTile) {
       // On sm_90 at Dh 64 the wgmma kernel, whatever the grid (8-warp CTAs).
       if constexpr (D == 64) {
         if (s.wgmma_forward && on_sm90()) return go(one{}, std::true_type{});
       }
+      // Else 32-row warps, which take ldmatrix's fragments and the 128-row CTA (four warps), on a
+      // grid of at least four waves of their two CTAs an SM: a 4-warp CTA takes longer than an
+      // 8-warp one, and a grid of a wave or two (a plan's prefill at batch 1: 320 CTAs) waits on
+      // its last CTAs (round 44: the prefill 1.7 ms slower on an H200). Else 16 rows.
       int device = 0;
       cudaGetDevice(&device);
       const int64_t ctas = int64_t(s.heads) * ((s.len + kRows - 1) / kRows) * s.batch;
