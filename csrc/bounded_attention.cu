@@ -164,11 +164,11 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
   return with_variant(s, s.wide_forward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kRows = decltype(wide)::value ? 2 * kTile : kTile;
     constexpr bool kLdsm = decltype(ldsm)::value;
-    auto go = [&](auto mt, auto wg) {
+    auto go = [&](auto mt, auto wg, auto overlap) {
       constexpr int kMt = decltype(mt)::value;
       constexpr bool kWg = decltype(wg)::value;
       const dim3 grid(s.heads, (s.len + kRows - 1) / kRows, s.batch);
-      return launch(bounded_forward_kernel<D, kLdsm, kRows, kMt, kWg>, grid, fwd_threads<kRows, kMt>(),
+      return launch(bounded_forward_kernel<D, kLdsm, kRows, kMt, kWg, decltype(overlap)::value>, grid, fwd_threads<kRows, kMt>(),
                     int(sizeof(FwdShared<D, kRows, kWg>)), static_cast<cudaStream_t>(stream), a);
     };
     using one = std::integral_constant<int, 1>;
@@ -176,7 +176,9 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
     if constexpr (kLdsm && kRows == 2 * kTile) {
       // On sm_90 at Dh 64 the wgmma kernel, whatever the grid (8-warp CTAs).
       if constexpr (D == 64) {
-        if (s.wgmma_forward && on_sm90()) return go(one{}, std::true_type{});
+        if (s.wgmma_forward && on_sm90()) {
+          return s.forward_overlap ? go(one{}, std::true_type{}, std::true_type{}) : go(one{}, std::true_type{}, std::false_type{});
+        }
       }
       // Else 32-row warps, which take ldmatrix's fragments and the 128-row CTA (four warps), on a
       // grid of at least four waves of their two CTAs an SM: a 4-warp CTA takes longer than an
@@ -186,9 +188,9 @@ const char* bounded_attention_forward(const BoundedShape& s, const void* q, BhlS
       cudaGetDevice(&device);
       const int64_t ctas = int64_t(s.heads) * ((s.len + kRows - 1) / kRows) * s.batch;
       const bool waves = ctas >= int64_t(4) * 2 * multiprocessors(device);
-      if (s.forward_rows32 == 2 || (s.forward_rows32 == 1 && waves)) return go(two{}, std::false_type{});
+      if (s.forward_rows32 == 2 || (s.forward_rows32 == 1 && waves)) return go(two{}, std::false_type{}, std::false_type{});
     }
-    return go(one{}, std::false_type{});
+    return go(one{}, std::false_type{}, std::false_type{});
   });
 }
 
@@ -233,11 +235,11 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
   return with_variant(s, s.wide_backward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kKeys = decltype(wide)::value ? 2 * kTile : kTile;
     constexpr bool kLdsm = decltype(ldsm)::value;
-    auto go = [&](auto paired, auto hold, auto wg, auto rs) {
+    auto go = [&](auto paired, auto hold, auto wg, auto rs, auto dq) {
       using Shared = BwdShared<D, kKeys, decltype(wg)::value>;
       const dim3 grid(s.heads, (s.len + kKeys - 1) / kKeys, s.batch);
       return launch(bounded_backward_kernel<D, kLdsm, kKeys, decltype(paired)::value, decltype(hold)::value, decltype(wg)::value,
-                                            decltype(rs)::value>,
+                                            decltype(rs)::value, decltype(dq)::value>,
                     grid, bwd_threads<kKeys>(), int(sizeof(Shared)), static_cast<cudaStream_t>(stream), a);
     };
     using no = std::false_type;
@@ -246,12 +248,15 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
     // (ldmatrix, 128 keys) only; wgmma at Dh 64 on sm_90 (the build's sm_90a code).
     if constexpr (kLdsm && kKeys == 2 * kTile) {
       if constexpr (D == 64) {
-        if (s.wgmma && s.paired_products && on_sm90()) return s.wgmma_rs ? go(yes{}, no{}, yes{}, yes{}) : go(yes{}, no{}, yes{}, no{});
+        if (s.wgmma && s.paired_products && on_sm90()) {
+          if (!s.wgmma_rs) return go(yes{}, no{}, yes{}, no{}, no{});
+          return s.wgmma_dq ? go(yes{}, no{}, yes{}, yes{}, yes{}) : go(yes{}, no{}, yes{}, yes{}, no{});
+        }
       }
-      if (s.paired_products && s.hold_kv) return go(yes{}, yes{}, no{}, no{});
-      if (s.paired_products) return go(yes{}, no{}, no{}, no{});
+      if (s.paired_products && s.hold_kv) return go(yes{}, yes{}, no{}, no{}, no{});
+      if (s.paired_products) return go(yes{}, no{}, no{}, no{}, no{});
     }
-    return go(no{}, no{}, no{}, no{});
+    return go(no{}, no{}, no{}, no{}, no{});
   });
 }
 

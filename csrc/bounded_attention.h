@@ -49,10 +49,15 @@ struct BoundedShape {
   bool hold_kv = true;
   // On sm_90 at Dh 64, the backward's Sᵀ and dPᵀ through wgmma (PWM_BOUNDED_WGMMA=0: mma.sync).
   bool wgmma = true;
-  // With it, dV and dK through wgmma too (PWM_BOUNDED_WGMMA_RS=0: mma.sync).
+  // With it, dV and dK through wgmma too (PWM_BOUNDED_WGMMA_RS=0: mma.sync), and with those dQ
+  // (PWM_BOUNDED_WGMMA_DQ=0: mma.sync).
   bool wgmma_rs = true;
-  // The forward through wgmma on sm_90 at Dh 64 (PWM_BOUNDED_WGMMA_FWD=0: mma.sync).
+  bool wgmma_dq = true;
+  // The forward through wgmma on sm_90 at Dh 64 (PWM_BOUNDED_WGMMA_FWD=0: mma.sync), with the
+  // next tile's scores and softmax beside each tile's O += P V (PWM_BOUNDED_FWD_OVERLAP=0: one
+  // product after the other).
   bool wgmma_forward = true;
+  bool forward_overlap = true;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

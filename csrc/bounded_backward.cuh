@@ -27,14 +27,14 @@ struct QueryStep {
 // CTA's kKeys keys of K and V, two query steps (the current one and the next, in flight) and dSᵀ
 // (keys x queries) of two steps: a step writes one while the slower warps may still read the
 // previous step's for dQ, so one barrier a step suffices.
-// kSwizzled (the wgmma kernel, Dh 64): K, V, Q and dO in wgmma's swizzled rows.
+// kSwizzled (the wgmma kernel, Dh 64): K, V, Q, dO and dSᵀ in wgmma's swizzled rows.
 template <int D, int kKeys, bool kSwizzled>
 struct BwdShared {
   using KeyTile = std::conditional_t<kSwizzled, SwizzledTile<kKeys>, Tile<kKeys, D>>;
   using QueryTile = std::conditional_t<kSwizzled, SwizzledTile<kTile>, KTile<D>>;
   KeyTile k, v;
   QueryStep<QueryTile> step[2];
-  Tile<kKeys, kTile> ds[2];
+  std::conditional_t<kSwizzled, SwizzledTile<kKeys>, Tile<kKeys, kTile>> ds[2];
 };
 
 
@@ -98,9 +98,13 @@ constexpr int bwd_threads() { return kKeys * 2; }
 // mma.sync, reading the same tiles.
 // kWgmmaRs (with kWgmma): dV += Pᵀ dO and dK += dSᵀ Q through wgmma too, Pᵀ and dSᵀ from
 // registers, dO and Q read down their rows.
-template <int D, bool kLdsm, int kKeys, bool kPaired, bool kHoldKV, bool kWgmma, bool kWgmmaRs>
+// kWgmmaDq (with kWgmmaRs): dQ = dS K as well, both operands read down the rows of the dSᵀ and K
+// tiles, each warpgroup 32 of the head dim's columns over all the CTA's keys (the warps' dQ
+// shares of the mma.sync path, so the atomics are the same).
+template <int D, bool kLdsm, int kKeys, bool kPaired, bool kHoldKV, bool kWgmma, bool kWgmmaRs, bool kWgmmaDq>
 __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) bounded_backward_kernel(BwdArgs a) {
   static_assert(kWgmma || !kWgmmaRs, "the register-A products come with the wgmma kernel");
+  static_assert(kWgmmaRs || !kWgmmaDq, "dQ through wgmma comes with dV and dK through it");
   static_assert(!kWgmma || (D == 64 && kKeys == 2 * kTile && kPaired && !kHoldKV && kLdsm), "the wgmma kernel's shape");
   constexpr int kN = kTile / 8;  // C tiles across the 64 queries of a step
   constexpr int kDn = D / 8;
@@ -161,7 +165,7 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
     // Into the buffer the previous step read: every warp passed the barrier at that step's end.
     if (next < q_tiles) fetch_step<D, kThreadsB>(sm.step[cur ^ 1], a, next, bh, b, h, tid);
     const auto& st = sm.step[cur];
-    Tile<kKeys, kTile>& sds = sm.ds[end_barrier ? 0 : cur];
+    auto& sds = sm.ds[end_barrier ? 0 : cur];
     const int row0 = qt * kTile;
     // A warp whose 16 keys no row of the step reaches (near the diagonal of a 128-key CTA) has
     // P = 0 there: nothing to add to dK or dV, and zeros for dQ's product (warp-uniform; with
@@ -170,8 +174,8 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
     if (skip_key >= block_max[qt]) {
 #pragma unroll
       for (int j = 0; j < kN; ++j) {
-        *reinterpret_cast<uint32_t*>(&sds.v[n0 + g][j * 8 + 2 * q]) = 0u;
-        *reinterpret_cast<uint32_t*>(&sds.v[n0 + g + 8][j * 8 + 2 * q]) = 0u;
+        *reinterpret_cast<uint32_t*>(sds.addr(n0 + g, j * 8 + 2 * q)) = 0u;
+        *reinterpret_cast<uint32_t*>(sds.addr(n0 + g + 8, j * 8 + 2 * q)) = 0u;
       }
     } else {
       // Pᵀ (this warp's 16 keys x the 64 queries), recomputed from the forward's log-sum-exp, and
@@ -279,24 +283,40 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
       }
 #pragma unroll
       for (int j = 0; j < kN; ++j) {
-        *reinterpret_cast<uint32_t*>(&sds.v[n0 + g][j * 8 + 2 * q]) = pack_f(ds[j][0], ds[j][1]);
-        *reinterpret_cast<uint32_t*>(&sds.v[n0 + g + 8][j * 8 + 2 * q]) = pack_f(ds[j][2], ds[j][3]);
+        *reinterpret_cast<uint32_t*>(sds.addr(n0 + g, j * 8 + 2 * q)) = pack_f(ds[j][0], ds[j][1]);
+        *reinterpret_cast<uint32_t*>(sds.addr(n0 + g + 8, j * 8 + 2 * q)) = pack_f(ds[j][2], ds[j][3]);
       }
     }
     // With one barrier a step, it publishes dSᵀ and the next step's copies, and says that no
     // warp reads this step's Q and dO any more (dQ reads dSᵀ and K only): the step after next
     // may copy into them, and the next step writes the other dSᵀ. A warp cannot write this
     // dSᵀ again before every warp has passed the next step's barrier, after its dQ here.
-    if (!end_barrier) {
-      async_wait_all();
-      if constexpr (kWgmma) wgmma::shared_writes_to_async_proxy();
+    // dSᵀ's stores reach the async proxy before the barrier for dQ's wgmma.
+    if (!end_barrier) async_wait_all();
+    if constexpr (kWgmma) {
+      if (!end_barrier || kWgmmaDq) wgmma::shared_writes_to_async_proxy();
     }
     __syncthreads();
     // dQ (this warp's 16 query rows x its Dh / kSplit columns) += dS K over the CTA's keys:
     // A(m = query, k = key) = dSᵀ[key][query], B(k = key, n = d) = K[key][d0 + d].
     float dq[kDqN][4];
-    zero<kDqN>(dq);
-    mma_ab<kLdsm, D / kSplit, kKeys>(dq, [&](uint32_t p[4], int kk) { a_cols<kLdsm>(p, sds, m0, kk * 16, lane); }, sm.k, lane, d0);
+    if constexpr (kWgmmaDq) {
+      static_assert(kDqN == 4, "each warpgroup's dQ is 64 x 32");
+      // Over the CTA's keys, 16 rows of dSᵀ and K a k-step (2048 bytes); this warpgroup's 32
+      // columns start 64 bytes into K's rows.
+      const uint32_t ds_at = wgmma::shared_addr(sds.addr(0, 0)), k_at = wgmma::shared_addr(sm.k.addr(0, 0)) + 64 * (warp / 4);
+      wgmma::fence();
+#pragma unroll
+      for (int kk = 0; kk < kKeys / 16; ++kk) {
+        wgmma::mma_64x32x16_mn(dq, wgmma::mn_major_desc(ds_at + 2048 * kk), wgmma::mn_major_desc(k_at + 2048 * kk), kk > 0);
+      }
+      wgmma::commit();
+      wgmma::wait<0>();
+      wgmma::hold(dq);
+    } else {
+      zero<kDqN>(dq);
+      mma_ab<kLdsm, D / kSplit, kKeys>(dq, [&](uint32_t p[4], int kk) { a_cols<kLdsm>(p, sds, m0, kk * 16, lane); }, sm.k, lane, d0);
+    }
     const int r_lo = row0 + m0 + g, r_hi = r_lo + 8;
 #pragma unroll
     for (int j = 0; j < kDqN; ++j) add_dq<D>(dqp, r_lo, r_hi, d0 + j * 8 + 2 * q, L, dq[j], q, a.s.vec4_dq);

@@ -45,10 +45,11 @@ struct RowPair {
   float m_lo = -INFINITY, m_hi = -INFINITY, l_lo = 0.f, l_hi = 0.f;
 };
 
-// Masks the scores past each row's bound, rescales the output, and turns the scores into
-// probabilities (in place) for one 16-row tile and a 64-key step at key0.
-template <int kN, int kDn>
-__device__ __forceinline__ void online_softmax(float s[kN][4], float o[kDn][4], RowPair& r, int key0, bool masked, float sl2, int q) {
+// Masks the scores past each row's bound and turns them into probabilities (in place) for one
+// 16-row tile and a 64-key step at key0, updating the rows' running maxima and sums; returns the
+// factors (rows lo, hi) by which the output accumulated so far must be rescaled (`rescale`).
+template <int kN>
+__device__ __forceinline__ float2 softmax_scores(float s[kN][4], RowPair& r, int key0, bool masked, float sl2, int q) {
   if (masked) {
 #pragma unroll
     for (int j = 0; j < kN; ++j) {
@@ -82,13 +83,6 @@ __device__ __forceinline__ void online_softmax(float s[kN][4], float o[kDn][4], 
   r.l_lo *= alpha_lo;
   r.l_hi *= alpha_hi;
 #pragma unroll
-  for (int j = 0; j < kDn; ++j) {
-    o[j][0] *= alpha_lo;
-    o[j][1] *= alpha_lo;
-    o[j][2] *= alpha_hi;
-    o[j][3] *= alpha_hi;
-  }
-#pragma unroll
   for (int j = 0; j < kN; ++j) {
     s[j][0] = exp2_fast(fmaf(s[j][0], sl2, -ms_lo));
     s[j][1] = exp2_fast(fmaf(s[j][1], sl2, -ms_lo));
@@ -97,14 +91,49 @@ __device__ __forceinline__ void online_softmax(float s[kN][4], float o[kDn][4], 
     r.l_lo += s[j][0] + s[j][1];
     r.l_hi += s[j][2] + s[j][3];
   }
+  return make_float2(alpha_lo, alpha_hi);
+}
+
+// The output's rows lo and hi times alpha's two factors.
+template <int kDn>
+__device__ __forceinline__ void rescale(float o[kDn][4], float2 alpha) {
+#pragma unroll
+  for (int j = 0; j < kDn; ++j) {
+    o[j][0] *= alpha.x;
+    o[j][1] *= alpha.x;
+    o[j][2] *= alpha.y;
+    o[j][3] *= alpha.y;
+  }
+}
+
+// One step of the online softmax: the scores' part, then the output's rescale.
+template <int kN, int kDn>
+__device__ __forceinline__ void online_softmax(float s[kN][4], float o[kDn][4], RowPair& r, int key0, bool masked, float sl2, int q) {
+  rescale<kDn>(o, softmax_scores<kN>(s, r, key0, masked, sl2, q));
+}
+
+// The wgmma forward's two products, issued (asynchronous: the caller commits and waits).
+// S = Q Kᵀ: the warpgroup's 64 rows of Q against a tile's 64 keys over the head dim in four
+// k-steps of 16 (32 bytes further along each swizzled row).
+__device__ __forceinline__ void issue_scores(float (&s)[8][4], uint32_t q_at, uint32_t k_at) {
+#pragma unroll
+  for (int kk = 0; kk < 4; ++kk) wgmma::mma_64x64x16(s, wgmma::k_major_desc(q_at + 32 * kk), wgmma::k_major_desc(k_at + 32 * kk), kk > 0);
+}
+// O += P V: P from registers (`pa`, mma.sync's A fragments), V read down its rows, 16 keys a step.
+__device__ __forceinline__ void issue_values(float (&o)[8][4], const uint32_t (&pa)[4][4], uint32_t v_at) {
+#pragma unroll
+  for (int kk = 0; kk < 4; ++kk) wgmma::mma_64x64x16_rs(o, pa[kk], wgmma::mn_major_desc(v_at + 2048 * kk));
 }
 
 // kWgmma (sm_90a, Dh 64, 128 rows of 16-row warps): S = Q Kᵀ and O += P V through the warpgroups'
 // wgmma, each warpgroup 64 rows: Q and K read as K-major tiles, P from registers, V down its rows
 // (the backward's products, csrc/wgmma.cuh); a warpgroup skips a key tile only as a whole.
-template <int D, bool kLdsm, int kRows, int kMt, bool kWgmma>
+// kOverlap (with kWgmma): the next tile's scores are issued with this tile's O += P V, and their
+// softmax runs while the tensor cores work on P V (FlashAttention-3's intra-warpgroup overlap).
+template <int D, bool kLdsm, int kRows, int kMt, bool kWgmma, bool kOverlap>
 __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRows, kMt>()) bounded_forward_kernel(FwdArgs a) {
   static_assert(!kWgmma || (D == 64 && kRows == 2 * kTile && kMt == 1 && kLdsm), "the wgmma kernel's shape");
+  static_assert(kWgmma || !kOverlap, "the overlap is the wgmma kernel's");
   constexpr int kFwdThreads = fwd_threads<kRows, kMt>();
   constexpr int kN = kTile / 8;   // C tiles across the keys of a step
   constexpr int kDn = D / 8;      // C tiles across the head dim
@@ -126,6 +155,8 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
   fetch<D, kRows, kFwdThreads>(sm.q, a.q + b * a.qs.b + h * a.qs.h, a.qs.l, row0, L, tid);
   fetch<D, kTile, kFwdThreads>(sK[0], kp, a.ks.l, 0, L, tid);
   fetch<D, kTile, kFwdThreads>(sV[0], vp, a.vs.l, 0, L, tid);
+  // The overlapped loop issues the scores one tile ahead: key tile 1 comes in with tile 0.
+  if (kOverlap && kTile < L) fetch<D, kTile, kFwdThreads>(sK[1], kp, a.ks.l, kTile, L, tid);
   async_commit();
   if (tid == 0) {
     sm.max_bound = 1;
@@ -174,7 +205,63 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
 #pragma unroll
   for (int t = 0; t < kMt; ++t) zero<kDn>(o[t]);
   const float sl2 = a.s.scale_log2;
-  for (int kt = 0; kt < key_tiles; ++kt) {
+  if constexpr (kOverlap) {
+    // This warpgroup's key tiles (a prefix of the CTA's). Step kt computes O += P_kt V_kt with
+    // S_kt+1 = Q K_kt+1ᵀ issued just before it, so the softmax of S_kt+1 runs beside P_kt V_kt;
+    // O's rescale waits for the product. Each step's barrier publishes K_kt+1 and V_kt (copied in
+    // during the step before) and says that K_kt's and V_kt-1's buffers are free (S_kt and
+    // P_kt-1 V_kt-1 are done): the step copies K_kt+2 and V_kt+1 into them.
+    const int tiles = min(key_tiles, (skip_from + kTile - 1) / kTile);
+    const uint32_t q_at = wgmma::shared_addr(sm.q.addr((warp / 4) * 64, 0));
+    uint32_t pa[kN / 2][4];
+    auto to_probabilities = [&](float (&s)[kN][4]) {
+#pragma unroll
+      for (int kk = 0; kk < kN / 2; ++kk) c_to_a(pa[kk], s[2 * kk], s[2 * kk + 1]);
+    };
+    {
+      float s[kN][4];
+      wgmma::fence();
+      issue_scores(s, q_at, wgmma::shared_addr(sK[0].addr(0, 0)));
+      wgmma::commit();
+      wgmma::wait<0>();
+      wgmma::hold(s);
+      online_softmax<kN, kDn>(s, o[0], rp[0], 0, kTile > warp_min, sl2, q);
+      to_probabilities(s);
+    }
+    for (int kt = 0; kt < key_tiles; ++kt) {
+      // (At kt = 0 the barrier says that both warpgroups' S_0 has read K_0's buffer.)
+      async_wait_all();
+      wgmma::shared_writes_to_async_proxy();
+      __syncthreads();
+      if (kt + 2 < key_tiles) fetch<D, kTile, kFwdThreads>(sK[kt & 1], kp, a.ks.l, (kt + 2) * kTile, L, tid);
+      if (kt + 1 < key_tiles) fetch<D, kTile, kFwdThreads>(sV[(kt + 1) & 1], vp, a.vs.l, (kt + 1) * kTile, L, tid);
+      async_commit();
+      if (kt >= tiles) continue;
+      const bool next = kt + 1 < tiles;
+      const int key1 = (kt + 1) * kTile;
+      float s[kN][4];
+      wgmma::fence();
+      if (next) {
+        issue_scores(s, q_at, wgmma::shared_addr(sK[(kt + 1) & 1].addr(0, 0)));
+        wgmma::commit();
+      }
+      issue_values(o[0], pa, wgmma::shared_addr(sV[kt & 1].addr(0, 0)));
+      wgmma::commit();
+      float2 alpha = make_float2(1.f, 1.f);
+      if (next) {
+        wgmma::wait<1>();
+        wgmma::hold(s);
+        alpha = softmax_scores<kN>(s, rp[0], key1, key1 + kTile > warp_min, sl2, q);
+      }
+      wgmma::wait<0>();
+      wgmma::hold(o[0]);
+      if (next) {
+        rescale<kDn>(o[0], alpha);
+        to_probabilities(s);
+      }
+    }
+  }
+  for (int kt = 0; !kOverlap && kt < key_tiles; ++kt) {
     const int key0 = kt * kTile, cur = kt & 1;
     if (kt + 1 < key_tiles) {
       // The buffer the previous step read: every warp passed the barrier at that step's end.
@@ -188,14 +275,8 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
 #pragma unroll
       for (int t = 0; t < kMt; ++t) zero<kN>(s[t]);
       if constexpr (kWgmma) {
-        // The warpgroup's 64 rows of Q against the tile's 64 keys, over the head dim in four
-        // k-steps of 16 (32 bytes further along each swizzled row).
-        const uint32_t q_at = wgmma::shared_addr(sm.q.addr((warp / 4) * 64, 0)), k_at = wgmma::shared_addr(sK[cur].addr(0, 0));
         wgmma::fence();
-#pragma unroll
-        for (int kk = 0; kk < kDk; ++kk) {
-          wgmma::mma_64x64x16(s[0], wgmma::k_major_desc(q_at + 32 * kk), wgmma::k_major_desc(k_at + 32 * kk), kk > 0);
-        }
+        issue_scores(s[0], wgmma::shared_addr(sm.q.addr((warp / 4) * 64, 0)), wgmma::shared_addr(sK[cur].addr(0, 0)));
         wgmma::commit();
         wgmma::wait<0>();
         wgmma::hold(s[0]);
@@ -209,13 +290,11 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
       for (int t = 0; t < kMt; ++t) online_softmax<kN, kDn>(s[t], o[t], rp[t], key0, masked, sl2, q);
       // O += P V over the step's 64 keys, 16 at a time.
       if constexpr (kWgmma) {
-        const uint32_t v_at = wgmma::shared_addr(sV[cur].addr(0, 0));
         uint32_t pa[kN / 2][4];
 #pragma unroll
         for (int kk = 0; kk < kN / 2; ++kk) c_to_a(pa[kk], s[0][2 * kk], s[0][2 * kk + 1]);
         wgmma::fence();
-#pragma unroll
-        for (int kk = 0; kk < kN / 2; ++kk) wgmma::mma_64x64x16_rs(o[0], pa[kk], wgmma::mn_major_desc(v_at + 2048 * kk));
+        issue_values(o[0], pa, wgmma::shared_addr(sV[cur].addr(0, 0)));
         wgmma::commit();
         wgmma::wait<0>();
         wgmma::hold(o[0]);

@@ -41,9 +41,10 @@ __device__ __forceinline__ void shared_writes_to_async_proxy() {
 
 // Keeps the compiler from moving this thread's reads and writes of the accumulator `c` across
 // the asynchronous product (its registers belong to the tensor cores in between).
-__device__ __forceinline__ void hold(float (&c)[8][4]) {
+template <int N>
+__device__ __forceinline__ void hold(float (&c)[N][4]) {
 #pragma unroll
-  for (int j = 0; j < 8; ++j) {
+  for (int j = 0; j < N; ++j) {
 #pragma unroll
     for (int e = 0; e < 4; ++e) asm volatile("" : "+f"(c[j][e])::"memory");
   }
@@ -99,6 +100,31 @@ __device__ __forceinline__ void mma_64x64x16_rs(float (&c)[8][4], const uint32_t
       "}\n"
       : "+f"(c[0][0]), "+f"(c[0][1]), "+f"(c[0][2]), "+f"(c[0][3]), "+f"(c[1][0]), "+f"(c[1][1]), "+f"(c[1][2]), "+f"(c[1][3]), "+f"(c[2][0]), "+f"(c[2][1]), "+f"(c[2][2]), "+f"(c[2][3]), "+f"(c[3][0]), "+f"(c[3][1]), "+f"(c[3][2]), "+f"(c[3][3]), "+f"(c[4][0]), "+f"(c[4][1]), "+f"(c[4][2]), "+f"(c[4][3]), "+f"(c[5][0]), "+f"(c[5][1]), "+f"(c[5][2]), "+f"(c[5][3]), "+f"(c[6][0]), "+f"(c[6][1]), "+f"(c[6][2]), "+f"(c[6][3]), "+f"(c[7][0]), "+f"(c[7][1]), "+f"(c[7][2]), "+f"(c[7][3])
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(b));
+#else
+  __trap();
+#endif
+}
+
+// c (+)= A B over 16 of k, 64 x 32: A and B both MN-major (A's m and B's n contiguous along the
+// swizzled rows, the contraction down them): dQ = dS K of the backward, with A = dS read from
+// the dSᵀ tile (a row a key, its 64 queries along it) and B = 32 of K's head-dim columns (the
+// descriptor's start 64 bytes into each row for the upper half: the swizzle is a function of
+// the address, as the K-major k-steps' 32-byte offsets rely on too). The accumulator is 16 fp32
+// a thread, mma.sync's C-tile order over 32 columns. `accumulate` false overwrites c.
+__device__ __forceinline__ void mma_64x32x16_mn(float (&c)[4][4], uint64_t a, uint64_t b, bool accumulate) {
+#ifdef PWM_WGMMA_BUILT
+  asm volatile(
+      "{\n"
+      ".reg .pred p;\n"
+      "setp.ne.b32 p, %18, 0;\n"
+      "wgmma.mma_async.sync.aligned.m64n32k16.f32.bf16.bf16 "
+      "{%0, %1, %2, %3, %4, %5, %6, %7, %8, %9, %10, %11, %12, %13, %14, %15}, "
+      "%16, %17, p, 1, 1, 1, 1;\n"
+      "}\n"
+      : "+f"(c[0][0]), "+f"(c[0][1]), "+f"(c[0][2]), "+f"(c[0][3]), "+f"(c[1][0]), "+f"(c[1][1]), "+f"(c[1][2]),
+        "+f"(c[1][3]), "+f"(c[2][0]), "+f"(c[2][1]), "+f"(c[2][2]), "+f"(c[2][3]), "+f"(c[3][0]), "+f"(c[3][1]),
+        "+f"(c[3][2]), "+f"(c[3][3])
+      : "l"(a), "l"(b), "r"(int(accumulate)));
 #else
   __trap();
 #endif
