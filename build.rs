@@ -21,9 +21,10 @@
 //!    the trainer can reduce gradient buckets during backward) against the libtorch headers and
 //!    set `cfg(pwm_grad_hooks)`; without it, `dist.overlap_grad_reduce` reduces after backward.
 //! 7. compile the fused CUDA kernels `csrc/fused_qk.cu`, `csrc/fused_add.cu`, `csrc/fused_adamw.cu`,
-//!    `csrc/bounded_attention.cu`, `csrc/decode_attention.cu`, `csrc/greedy_head.cu`, `csrc/row_gemv.cu`, `csrc/row_mma.cu` with nvcc
+//!    `csrc/bounded_attention.cu`, `csrc/decode_attention.cu`, `csrc/greedy_head.cu`, `csrc/row_gemv.cu`, `csrc/row_mma.cu`,
+//!    `csrc/column_sum.cu`, `csrc/cross_entropy.cu` with nvcc
 //!    (the venv's `nvidia-cuda-nvcc` package, or `$CUDA_HOME/bin/nvcc`) for sm_80 and sm_90a
-//!    (+ PTX), and their wrappers `csrc/fused_ops.cpp` (autograd) and `csrc/decode_ops.cpp` (inference), when libtorch is a CUDA build; link the CUDA runtime libtorch itself
+//!    (+ PTX), and their wrappers `csrc/fused_ops.cpp` and `csrc/cross_entropy_ops.cpp` (autograd) and `csrc/decode_ops.cpp` (inference), when libtorch is a CUDA build; link the CUDA runtime libtorch itself
 //!    loads and set `cfg(pwm_fused_kernels)`. Without nvcc, or with `PWM_NO_FUSED_KERNELS` set,
 //!    a warning, and the model runs the unfused composition of the same ops.
 //! 8. compile `csrc/prefix_attention.cpp` (attention for the PWM mask as two causal flash calls
@@ -67,7 +68,7 @@ fn main() {
     println!("cargo:rustc-check-cfg=cfg(pwm_linear_grad)");
     println!("cargo:rerun-if-changed=csrc/gelu_gemm.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_gelu_gemm)");
-    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_qk_vec.cuh", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/bounded_forward.cuh", "csrc/bounded_backward.cuh", "csrc/wgmma.cuh", "csrc/pdl.cuh", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/row_mma.cu", "csrc/mma_tiles.cuh", "csrc/column_sum.cu", "csrc/column_sum.h", "csrc/multiprocessors.cuh", "csrc/fused_ops.cpp", "csrc/decode_ops.cpp", "csrc/fused_shim.h"] {
+    for f in ["csrc/fused_qk.cu", "csrc/fused_qk.h", "csrc/fused_qk_vec.cuh", "csrc/fused_add.cu", "csrc/fused_add.h", "csrc/fused_adamw.cu", "csrc/fused_adamw.h", "csrc/fused_convert.cuh", "csrc/bounded_attention.cu", "csrc/bounded_attention.h", "csrc/bounded_forward.cuh", "csrc/bounded_backward.cuh", "csrc/wgmma.cuh", "csrc/pdl.cuh", "csrc/decode_attention.cu", "csrc/decode_attention.h", "csrc/greedy_head.cu", "csrc/greedy_head.h", "csrc/row_dot.cuh", "csrc/row_gemv.cu", "csrc/row_gemv.h", "csrc/row_mma.cu", "csrc/mma_tiles.cuh", "csrc/column_sum.cu", "csrc/column_sum.h", "csrc/multiprocessors.cuh", "csrc/fused_ops.cpp", "csrc/decode_ops.cpp", "csrc/fused_shim.h", "csrc/cross_entropy.cu", "csrc/cross_entropy.h", "csrc/cross_entropy_ops.cpp"] {
         println!("cargo:rerun-if-changed={f}");
     }
     println!("cargo:rerun-if-env-changed=PWM_NO_FUSED_KERNELS");
@@ -200,6 +201,16 @@ fn compile_cuda_graph(lib_dir: &Path) {
     }
 }
 
+/// ptxas's C7520 ("wgmma.mma_async instructions are serialized") as a build warning: the kernel
+/// still computes the right thing, but every product waits for the one before, which undoes
+/// the asynchronous wgmma (docs/ATTENTION.md: one round's forward lost 3 % to it unnoticed).
+/// benches/gpu/prepare.sh refuses to stage such a binary.
+fn warn_on_serialized_wgmma(stderr: &[u8]) {
+    for line in String::from_utf8_lossy(stderr).lines().filter(|l| l.contains("C7520")) {
+        println!("cargo:warning=wgmma serialized by ptxas: {}", line.trim());
+    }
+}
+
 /// nvcc: the venv's `nvidia/cu*/bin/nvcc` (pip package `nvidia-cuda-nvcc`), else `$CUDA_HOME`'s,
 /// else /usr/local/cuda's.
 fn find_nvcc(lib_dir: &Path) -> Option<PathBuf> {
@@ -294,13 +305,13 @@ fn compile_fused_kernels(lib_dir: &Path) {
         .arg(&cuda)
         .arg("-o")
         .arg(&archive)
-        .args(["csrc/fused_qk.cu", "csrc/fused_add.cu", "csrc/fused_adamw.cu", "csrc/bounded_attention.cu", "csrc/decode_attention.cu", "csrc/greedy_head.cu", "csrc/row_gemv.cu", "csrc/row_mma.cu", "csrc/column_sum.cu"]);
+        .args(["csrc/fused_qk.cu", "csrc/fused_add.cu", "csrc/fused_adamw.cu", "csrc/bounded_attention.cu", "csrc/decode_attention.cu", "csrc/greedy_head.cu", "csrc/row_gemv.cu", "csrc/row_mma.cu", "csrc/column_sum.cu", "csrc/cross_entropy.cu"]);
     // nvcc's host compiler is `g++` from PATH unless the build names another.
     if let Some(cxx) = std::env::var_os("CXX") {
         cmd.arg("-ccbin").arg(cxx);
     }
     match cmd.output() {
-        Ok(o) if o.status.success() => {}
+        Ok(o) if o.status.success() => warn_on_serialized_wgmma(&o.stderr),
         Ok(o) => {
             let msg = String::from_utf8_lossy(&o.stderr);
             let first = msg.lines().find(|l| !l.trim().is_empty()).unwrap_or("no message");
@@ -312,7 +323,7 @@ fn compile_fused_kernels(lib_dir: &Path) {
             return;
         }
     }
-    if !compile_shim_sources(lib_dir, "fused_ops", &["decode_ops"], "torch/csrc/autograd/custom_function.h", &[cuda], "pwm_fused_kernels", fallback) {
+    if !compile_shim_sources(lib_dir, "fused_ops", &["decode_ops", "cross_entropy_ops"], "torch/csrc/autograd/custom_function.h", &[cuda], "pwm_fused_kernels", fallback) {
         return;
     }
     // After the shim's archive, so the linker resolves the shim's calls into the kernels.

@@ -237,22 +237,22 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
       if (kt + 1 < key_tiles) fetch<D, kTile, kFwdThreads>(sV[(kt + 1) & 1], vp, a.vs.l, (kt + 1) * kTile, L, tid);
       async_commit();
       if (kt >= tiles) continue;
+      // The scores are issued even after the warpgroup's last tile (from a buffer whatever it
+      // holds, and never read): ptxas serializes every wgmma of the kernel when one is issued
+      // or awaited on a path it cannot prove warpgroup-uniform (C7520), which costs far more
+      // than one tile's Q Kᵀ a warpgroup.
       const bool next = kt + 1 < tiles;
       const int key1 = (kt + 1) * kTile;
       float s[kN][4];
       wgmma::fence();
-      if (next) {
-        issue_scores(s, q_at, wgmma::shared_addr(sK[(kt + 1) & 1].addr(0, 0)));
-        wgmma::commit();
-      }
+      issue_scores(s, q_at, wgmma::shared_addr(sK[(kt + 1) & 1].addr(0, 0)));
+      wgmma::commit();
       issue_values(o[0], pa, wgmma::shared_addr(sV[kt & 1].addr(0, 0)));
       wgmma::commit();
+      wgmma::wait<1>();
+      wgmma::hold(s);
       float2 alpha = make_float2(1.f, 1.f);
-      if (next) {
-        wgmma::wait<1>();
-        wgmma::hold(s);
-        alpha = softmax_scores<kN>(s, rp[0], key1, key1 + kTile > warp_min, sl2, q);
-      }
+      if (next) alpha = softmax_scores<kN>(s, rp[0], key1, key1 + kTile > warp_min, sl2, q);
       wgmma::wait<0>();
       wgmma::hold(o[0]);
       if (next) {

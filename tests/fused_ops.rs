@@ -370,3 +370,55 @@ fn the_fused_adamw_step_matches_the_composition() {
         }
     }
 }
+
+/// The fused per-row cross-entropy (`PWM_FUSED_CE`, the default on CUDA) against libtorch's ops
+/// on an fp32 copy (`PWM_FUSED_CE=0`): each row's loss and the logits' gradient under a weighted
+/// sum, with ignored rows, on logits that are the first V columns of a wider buffer (the LM
+/// head's padded rows: the kernels read and write that pitch) and on plain ones, at the paper's
+/// vocabulary and at widths that are not a multiple of 8. The backward must have run the kernel.
+#[test]
+fn the_fused_cross_entropy_matches_the_composition() {
+    use pwm::runtime::cross_entropy;
+    use pwm::sequence::IGNORE_INDEX;
+    let _serial = serial();
+    let Some(device) = kernel_gpu() else { return };
+    let mut bad = Vec::new();
+    for (rows, vocab, pitch) in [(37, 66690, 66696), (5, 50, 50), (3, 1001, 1008), (4, 7, 9), (1, 4096, 4096)] {
+        tch::manual_seed(rows + vocab);
+        let buf = (Tensor::randn([rows, pitch], (Kind::Float, device)) * 4.0).to_kind(Kind::BFloat16);
+        let mut labels = Tensor::randint(vocab, [rows], (Kind::Int64, device));
+        if rows > 2 {
+            labels = labels.index_fill(0, &Tensor::from_slice(&[1i64]).to_device(device), IGNORE_INDEX);
+        }
+        let w = Tensor::rand([rows], (Kind::Float, device)) + 0.5;
+        let run = |fused: bool| {
+            std::env::set_var("PWM_FUSED_CE", if fused { "1" } else { "0" });
+            let leaf = buf.copy().set_requires_grad(true);
+            let ce = pwm::loss::per_row_ce(&leaf.narrow(1, 0, vocab), &labels).unwrap();
+            (&ce * &w).sum(Kind::Float).backward();
+            (ce.detach(), leaf.grad().to_kind(Kind::Float))
+        };
+        let before = cross_entropy::backward_calls();
+        let (ce_fused, grad_fused) = run(true);
+        let calls = cross_entropy::backward_calls() - before;
+        let (ce_ref, grad_ref) = run(false);
+        let ce_err = (&ce_fused - &ce_ref).abs().max().double_value(&[]);
+        let grad_err = (&grad_fused - &grad_ref).abs().max().double_value(&[]);
+        let grad_scale = grad_ref.abs().max().double_value(&[]);
+        let ignored = ce_fused.get(1).double_value(&[]);
+        let case = format!("rows {rows} vocab {vocab} pitch {pitch}");
+        eprintln!("{case}: loss {ce_err:.2e}, grad {grad_err:.2e} of {grad_scale:.2e}, backward kernels {calls}");
+        // fp32 maths on both sides from the same bf16 values; the gradients round to bf16 once each.
+        if ce_err > 2e-4 * (vocab as f64).ln().max(1.0) || grad_err > 8e-3 * grad_scale {
+            bad.push(format!("{case}: loss differs by {ce_err:.2e}, gradient by {grad_err:.2e} (of {grad_scale:.2e})"));
+        }
+        if rows > 2 && ignored != 0.0 {
+            bad.push(format!("{case}: an ignored row's loss is {ignored}"));
+        }
+        if calls != 1 {
+            bad.push(format!("{case}: {calls} fused backward passes, expected 1"));
+        }
+    }
+    std::env::remove_var("PWM_FUSED_CE");
+    assert!(bad.is_empty(), "the fused cross-entropy is off:\n{}", bad.join("\n"));
+}

@@ -7,8 +7,8 @@ cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 # The shims and kernels fall back to the unfused ops when they do not compile (a build
 # warning, not an error): a GPU run must not measure such a binary, so say so and stop.
 cargo build --release --no-default-features --bin pwm --example dist_selftest 2>&1 | tee /tmp/pwm-prepare-build.log
-if grep -E "did not compile|nvcc failed|not found .*; " /tmp/pwm-prepare-build.log; then
-  echo "a shim or the CUDA kernels did not build (above): not staging this binary" >&2
+if grep -E "did not compile|nvcc failed|not found .*; |wgmma serialized" /tmp/pwm-prepare-build.log; then
+  echo "a shim or the CUDA kernels did not build, or ptxas serialized a kernel's wgmma (above): not staging this binary" >&2
   exit 1
 fi
 mkdir -p .device

@@ -2,6 +2,7 @@
 //!
 //! Legend: B batch, L tokens, V vocab, N = B·L.
 
+use crate::runtime::cross_entropy;
 use crate::sequence::IGNORE_INDEX;
 use anyhow::{bail, Result};
 use tch::{Kind, Reduction, Tensor};
@@ -18,8 +19,12 @@ pub fn per_token_ce(logits_BLV: &Tensor, labels_BL: &Tensor) -> Result<Tensor> {
 
 /// Per-row cross-entropy in fp32: `logits_NV` vs `labels_N` → `[N]`, 0 where ignored. The
 /// softmax statistics are fp32 whatever the logits' dtype (bf16 log-probabilities near −11, a
-/// typical value over 66690 ids, are rounded to steps of 0.06).
+/// typical value over 66690 ids, are rounded to steps of 0.06). bf16 logits on CUDA take the
+/// fused kernels ([`cross_entropy`]); elsewhere libtorch's ops on an fp32 copy.
 pub fn per_row_ce(logits_NV: &Tensor, labels_N: &Tensor) -> Result<Tensor> {
+    if cross_entropy::supported(logits_NV, labels_N) {
+        return cross_entropy::cross_entropy_rows(logits_NV, labels_N, IGNORE_INDEX);
+    }
     let logits_NV = logits_NV.f_to_kind(Kind::Float)?;
     let labels_N = labels_N.f_to_kind(Kind::Int64)?;
     Ok(logits_NV.f_cross_entropy_loss(&labels_N, None::<Tensor>, Reduction::None, IGNORE_INDEX, 0.0)?)

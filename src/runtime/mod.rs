@@ -6,9 +6,11 @@
 //! flash kernel [`bounded_attention`]), and the decode steps' split-key attention
 //! ([`decode_attention`]), greedy text head ([`greedy_head`]) and few-row GEMM ([`row_gemv`]),
 //! and the linear layer whose backward accumulates into the flat gradient buffer
-//! ([`linear_grad`]), with the MLP's GELU in its GEMMs' epilogues ([`gelu_gemm`]).
+//! ([`linear_grad`]), with the MLP's GELU in its GEMMs' epilogues ([`gelu_gemm`]), and the
+//! losses' per-row cross-entropy in one kernel each way ([`cross_entropy`]).
 
 pub mod bounded_attention;
+pub mod cross_entropy;
 pub mod cuda_graph;
 pub mod decode_attention;
 pub mod fused_ops;
@@ -37,7 +39,7 @@ pub(crate) fn shim_message(buf: &[u8]) -> String {
 /// `PWM_CUDA_GRAPHS`, `PWM_PACK_MLP`, `PWM_PACK_OUTPUT`, `PWM_DECODE_KERNEL`, `PWM_DECODE_MMA`,
 /// `PWM_DECODE_QKV`, `PWM_DECODE_GELU`, `PWM_RESIDUAL_NORM`, `PWM_TRAIN_RESIDUAL_NORM`,
 /// `PWM_GREEDY_HEAD`, `PWM_ROW_GEMV`, `PWM_GRAD_INTO_SLOT`, `PWM_SHARED_INPUT_GRAD`,
-/// `PWM_SHARED_INPUT_MLP`, `PWM_ALIGN_ROWS` and `PWM_PREFILL_SPANS` default to on,
+/// `PWM_SHARED_INPUT_MLP`, `PWM_ALIGN_ROWS`, `PWM_PREFILL_SPANS` and `PWM_FUSED_CE` default to on,
 /// `PWM_DECODE_ONE_ROW` and `PWM_ROW_MMA` to off (docs/ATTENTION.md). The kernels' own switches
 /// (`PWM_GELU_EPILOGUE`, `PWM_PDL`, `PWM_BIAS_COLUMN_SUM`, ...) are read in `csrc/`.
 pub fn env_switch(name: &str, default: bool) -> bool {
