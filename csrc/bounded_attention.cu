@@ -235,11 +235,11 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
   return with_variant(s, s.wide_backward, [&](auto d, auto ldsm, auto wide) {
     constexpr int D = decltype(d)::value, kKeys = decltype(wide)::value ? 2 * kTile : kTile;
     constexpr bool kLdsm = decltype(ldsm)::value;
-    auto go = [&](auto paired, auto hold, auto wg, auto rs, auto dq) {
-      using Shared = BwdShared<D, kKeys, decltype(wg)::value>;
+    auto go = [&](auto paired, auto hold, auto wg, auto rs, auto dq, auto ahead) {
+      using Shared = BwdShared<D, kKeys, decltype(wg)::value, bwd_steps<decltype(rs)::value>()>;
       const dim3 grid(s.heads, (s.len + kKeys - 1) / kKeys, s.batch);
       return launch(bounded_backward_kernel<D, kLdsm, kKeys, decltype(paired)::value, decltype(hold)::value, decltype(wg)::value,
-                                            decltype(rs)::value, decltype(dq)::value>,
+                                            decltype(rs)::value, decltype(dq)::value, decltype(ahead)::value>,
                     grid, bwd_threads<kKeys>(), int(sizeof(Shared)), static_cast<cudaStream_t>(stream), a);
     };
     using no = std::false_type;
@@ -249,14 +249,16 @@ const char* bounded_attention_backward(const BoundedShape& s, const void* q, Bhl
     if constexpr (kLdsm && kKeys == 2 * kTile) {
       if constexpr (D == 64) {
         if (s.wgmma && s.paired_products && on_sm90()) {
-          if (!s.wgmma_rs) return go(yes{}, no{}, yes{}, no{}, no{});
-          return s.wgmma_dq ? go(yes{}, no{}, yes{}, yes{}, yes{}) : go(yes{}, no{}, yes{}, yes{}, no{});
+          if (!s.wgmma_rs) return go(yes{}, no{}, yes{}, no{}, no{}, no{});
+          if (!s.wgmma_dq) return go(yes{}, no{}, yes{}, yes{}, no{}, no{});
+          // The products ahead need one barrier a step (the kernel).
+          return s.backward_ahead && s.one_barrier ? go(yes{}, no{}, yes{}, yes{}, yes{}, yes{}) : go(yes{}, no{}, yes{}, yes{}, yes{}, no{});
         }
       }
-      if (s.paired_products && s.hold_kv) return go(yes{}, yes{}, no{}, no{}, no{});
-      if (s.paired_products) return go(yes{}, no{}, no{}, no{}, no{});
+      if (s.paired_products && s.hold_kv) return go(yes{}, yes{}, no{}, no{}, no{}, no{});
+      if (s.paired_products) return go(yes{}, no{}, no{}, no{}, no{}, no{});
     }
-    return go(no{}, no{}, no{}, no{}, no{});
+    return go(no{}, no{}, no{}, no{}, no{}, no{});
   });
 }
 

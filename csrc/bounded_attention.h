@@ -53,6 +53,9 @@ struct BoundedShape {
   // (PWM_BOUNDED_WGMMA_DQ=0: mma.sync).
   bool wgmma_rs = true;
   bool wgmma_dq = true;
+  // With dQ through wgmma and one barrier a step, the next step's Sᵀ and dPᵀ issued behind each
+  // step's dQ (PWM_BOUNDED_BWD_AHEAD=0: at the step's own start).
+  bool backward_ahead = true;
   // The forward through wgmma on sm_90 at Dh 64 (PWM_BOUNDED_WGMMA_FWD=0: mma.sync), with the
   // next tile's scores and softmax beside each tile's O += P V (PWM_BOUNDED_FWD_OVERLAP=0: one
   // product after the other).

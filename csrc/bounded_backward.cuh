@@ -24,16 +24,17 @@ struct QueryStep {
 };
 
 // Shared memory of the backward (dynamic: over the 48 KB of static shared memory at Dh 64): the
-// CTA's kKeys keys of K and V, two query steps (the current one and the next, in flight) and dSᵀ
+// CTA's kKeys keys of K and V, kSteps query steps (the current one and the next, in flight; with
+// the wgmma products that read Q and dO asynchronously, a third: see the kernel) and dSᵀ
 // (keys x queries) of two steps: a step writes one while the slower warps may still read the
 // previous step's for dQ, so one barrier a step suffices.
 // kSwizzled (the wgmma kernel, Dh 64): K, V, Q, dO and dSᵀ in wgmma's swizzled rows.
-template <int D, int kKeys, bool kSwizzled>
+template <int D, int kKeys, bool kSwizzled, int kSteps = 2>
 struct BwdShared {
   using KeyTile = std::conditional_t<kSwizzled, SwizzledTile<kKeys>, Tile<kKeys, D>>;
   using QueryTile = std::conditional_t<kSwizzled, SwizzledTile<kTile>, KTile<D>>;
   KeyTile k, v;
-  QueryStep<QueryTile> step[2];
+  QueryStep<QueryTile> step[kSteps];
   std::conditional_t<kSwizzled, SwizzledTile<kKeys>, Tile<kKeys, kTile>> ds[2];
 };
 
@@ -85,6 +86,14 @@ __device__ __forceinline__ void add_dq(float* dqp, int r_lo, int r_hi, int col, 
   if (r_hi < len) atomic_add2(dqp + int64_t(r_hi) * D + col, c[2], c[3]);
 }
 
+// The query-step buffers: two (the step and the next, in flight), or three where dV and dK go
+// through wgmma. Those products read the step's Q and dO asynchronously, and a warpgroup may
+// still be reading them when the other one, past the step's barrier and its own wait, starts
+// the copy of the step after next: that copy goes into a third buffer, which every warpgroup
+// finished reading a step earlier.
+template <bool kWgmmaRs>
+constexpr int bwd_steps() { return kWgmmaRs ? 3 : 2; }
+
 // kKeys keys a CTA, 16 a warp: 128 by default, 64 with PWM_BOUNDED_WIDE_BWD=0. 128: each query
 // step's Q and dO copies and its dQ atomics serve twice the keys (both bound the 64-key kernel
 // by L2 traffic, Nsight Compute, round 29), at one CTA of 8 warps an SM (246 registers, no
@@ -101,7 +110,9 @@ constexpr int bwd_threads() { return kKeys * 2; }
 // kWgmmaDq (with kWgmmaRs): dQ = dS K as well, both operands read down the rows of the dSᵀ and K
 // tiles, each warpgroup 32 of the head dim's columns over all the CTA's keys (the warps' dQ
 // shares of the mma.sync path, so the atomics are the same).
-template <int D, bool kLdsm, int kKeys, bool kPaired, bool kHoldKV, bool kWgmma, bool kWgmmaRs, bool kWgmmaDq>
+// kAhead (with kWgmmaDq, one barrier a step): the next step's Sᵀ and dPᵀ are issued right after
+// this step's dQ, so the tensor cores work on them during dQ's atomics and the loop's turn.
+template <int D, bool kLdsm, int kKeys, bool kPaired, bool kHoldKV, bool kWgmma, bool kWgmmaRs, bool kWgmmaDq, bool kAhead>
 __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) bounded_backward_kernel(BwdArgs a) {
   static_assert(kWgmma || !kWgmmaRs, "the register-A products come with the wgmma kernel");
   static_assert(kWgmmaRs || !kWgmmaDq, "dQ through wgmma comes with dV and dK through it");
@@ -113,7 +124,9 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
   // and Dh / kSplit columns each.
   constexpr int kSplit = kKeys / kTile;
   constexpr int kDqN = kDn / kSplit;
-  auto& sm = dynamic_shared<BwdShared<D, kKeys, kWgmma>, kWgmma>();
+  static_assert(kWgmmaDq || !kAhead, "the products ahead come with dQ through wgmma");
+  constexpr int kSteps = bwd_steps<kWgmmaRs>();
+  auto& sm = dynamic_shared<BwdShared<D, kKeys, kWgmma, kSteps>, kWgmma>();
   const int L = a.s.len, H = a.s.heads;
   // Key tiles in blockIdx.y, the first first (they meet the most query tiles), with the heads in
   // x: the costliest CTAs of a sample launch before the cheaper ones of any head, which shortens
@@ -158,14 +171,43 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
   const float sl2 = a.s.scale_log2;
   float* dqp = a.dq_accum + bh * L * D;
   // The barrier that ends a step (PWM_BOUNDED_ONE_BARRIER=0 restores it): without it, the next
-  // step's copies are awaited before dQ's barrier, which then also publishes them.
-  const bool end_barrier = !a.s.one_barrier;
-  for (int cur = 0; qt < q_tiles; cur ^= 1) {
+  // step's copies are awaited before dQ's barrier, which then also publishes them. The products
+  // ahead read the next step's tiles right after that barrier: they need it (the launcher).
+  const bool end_barrier = !kAhead && !a.s.one_barrier;
+  // Pᵀ and dPᵀ of a step (this warp's 16 keys x the 64 queries): with kAhead, issued by the step
+  // before (the first step's here, before the loop), awaited at the top of the step's turn. The
+  // products are issued whatever the step holds (a step this warpgroup skips, or past the last
+  // one, from a buffer whatever it holds, never read): ptxas serializes every wgmma of a kernel
+  // that issues or awaits one on a path it cannot prove warpgroup-uniform (C7520).
+  float pt[kN][4], ds[kN][4];
+  auto issue_scores = [&](const QueryStep<typename BwdShared<D, kKeys, kWgmma, kSteps>::QueryTile>& st) {
+    const uint32_t k_at = wgmma::shared_addr(sm.k.addr((warp / 4) * 64, 0)), v_at = wgmma::shared_addr(sm.v.addr((warp / 4) * 64, 0));
+    const uint32_t q_at = wgmma::shared_addr(st.q.addr(0, 0)), do_at = wgmma::shared_addr(st.dout.addr(0, 0));
+#pragma unroll
+    for (int kk = 0; kk < D / 16; ++kk) {
+      wgmma::mma_64x64x16(pt, wgmma::k_major_desc(k_at + 32 * kk), wgmma::k_major_desc(q_at + 32 * kk), kk > 0);
+    }
+#pragma unroll
+    for (int kk = 0; kk < D / 16; ++kk) {
+      wgmma::mma_64x64x16(ds, wgmma::k_major_desc(v_at + 32 * kk), wgmma::k_major_desc(do_at + 32 * kk), kk > 0);
+    }
+  };
+  if constexpr (kAhead) {
+    wgmma::fence();
+    issue_scores(sm.step[0]);
+    wgmma::commit();
+  }
+  for (int it = 0; qt < q_tiles; ++it) {
     const int next = next_query_tile(block_max, qt + 1, q_tiles, key0);
-    // Into the buffer the previous step read: every warp passed the barrier at that step's end.
-    if (next < q_tiles) fetch_step<D, kThreadsB>(sm.step[cur ^ 1], a, next, bh, b, h, tid);
-    const auto& st = sm.step[cur];
-    auto& sds = sm.ds[end_barrier ? 0 : cur];
+    // Into the buffer that every warp finished reading (bwd_steps).
+    if (next < q_tiles) fetch_step<D, kThreadsB>(sm.step[(it + 1) % kSteps], a, next, bh, b, h, tid);
+    const auto& st = sm.step[it % kSteps];
+    auto& sds = sm.ds[end_barrier ? 0 : it & 1];
+    if constexpr (kAhead) {
+      wgmma::wait<0>();
+      wgmma::hold(pt);
+      wgmma::hold(ds);
+    }
     const int row0 = qt * kTile;
     // A warp whose 16 keys no row of the step reaches (near the diagonal of a 128-key CTA) has
     // P = 0 there: nothing to add to dK or dV, and zeros for dQ's product (warp-uniform; with
@@ -183,9 +225,10 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
       // another, so that each loop has two independent chains of loads and mmas (the kernel
       // runs 8 warps an SM, and its warps mostly wait on their ldmatrix results: Nsight
       // Compute, round 41); else one product after the other, dV before dPᵀ.
-      float pt[kN][4], ds[kN][4];
-      zero<kN>(pt);
-      zero<kN>(ds);
+      if constexpr (!kWgmma) {
+        zero<kN>(pt);
+        zero<kN>(ds);
+      }
       auto k_rows = [&](uint32_t a[4], int kk) {
         if constexpr (kHoldKV) {
           for (int i = 0; i < 4; ++i) a[i] = kf[kk][i];
@@ -202,20 +245,13 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
       };
       auto p_frag = [&](uint32_t p[4], int kk) { c_to_a(p, pt[2 * kk], pt[2 * kk + 1]); };
       auto ds_frag = [&](uint32_t p[4], int kk) { c_to_a(p, ds[2 * kk], ds[2 * kk + 1]); };
-      if constexpr (kWgmma) {
+      if constexpr (kAhead) {
+        // Issued by the step before, awaited above.
+      } else if constexpr (kWgmma) {
         // This warpgroup's 64 keys against the step's 64 queries, over the head dim in four
         // k-steps of 16 (32 bytes further along each swizzled row).
-        const uint32_t k_at = wgmma::shared_addr(sm.k.addr((warp / 4) * 64, 0)), v_at = wgmma::shared_addr(sm.v.addr((warp / 4) * 64, 0));
-        const uint32_t q_at = wgmma::shared_addr(st.q.addr(0, 0)), do_at = wgmma::shared_addr(st.dout.addr(0, 0));
         wgmma::fence();
-#pragma unroll
-        for (int kk = 0; kk < D / 16; ++kk) {
-          wgmma::mma_64x64x16(pt, wgmma::k_major_desc(k_at + 32 * kk), wgmma::k_major_desc(q_at + 32 * kk), kk > 0);
-        }
-#pragma unroll
-        for (int kk = 0; kk < D / 16; ++kk) {
-          wgmma::mma_64x64x16(ds, wgmma::k_major_desc(v_at + 32 * kk), wgmma::k_major_desc(do_at + 32 * kk), kk > 0);
-        }
+        issue_scores(st);
         wgmma::commit();
         wgmma::wait<0>();
         wgmma::hold(pt);
@@ -311,7 +347,15 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
         wgmma::mma_64x32x16_mn(dq, wgmma::mn_major_desc(ds_at + 2048 * kk), wgmma::mn_major_desc(k_at + 2048 * kk), kk > 0);
       }
       wgmma::commit();
-      wgmma::wait<0>();
+      if constexpr (kAhead) {
+        // The next step's Sᵀ and dPᵀ behind dQ (its tiles landed before this step's barrier);
+        // waiting for all but them leaves them running through the atomics.
+        issue_scores(sm.step[(it + 1) % kSteps]);
+        wgmma::commit();
+        wgmma::wait<1>();
+      } else {
+        wgmma::wait<0>();
+      }
       wgmma::hold(dq);
     } else {
       zero<kDqN>(dq);
@@ -321,9 +365,9 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
 #pragma unroll
     for (int j = 0; j < kDqN; ++j) add_dq<D>(dqp, r_lo, r_hi, d0 + j * 8 + 2 * q, L, dq[j], q, a.s.vec4_dq);
     if constexpr (kWgmmaRs) {
-      // dV and dK of this step are done (and its Q and dO no longer read) before the next
-      // step's copies may overwrite them or its products add to them.
-      wgmma::wait<0>();
+      // dV and dK of this step are done before the next step's products add to them (with
+      // kAhead, the wait above covered them: they were committed before dQ).
+      if constexpr (!kAhead) wgmma::wait<0>();
       wgmma::hold(dv);
       wgmma::hold(dk);
     }
@@ -335,6 +379,8 @@ __global__ void __launch_bounds__(bwd_threads<kKeys>(), kKeys == kTile ? 3 : 1) 
     }
     qt = next;
   }
+  // The products issued past the last step (never read).
+  if constexpr (kAhead) wgmma::wait<0>();
   const float scale = a.s.scale;
   bf16* dkp = a.dk + b * a.dks.b + h * a.dks.h;
   bf16* dvp = a.dv + b * a.dvs.b + h * a.dvs.h;

@@ -315,6 +315,7 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.wgmma = on("PWM_BOUNDED_WGMMA");
     s.wgmma_rs = on("PWM_BOUNDED_WGMMA_RS");
     s.wgmma_dq = on("PWM_BOUNDED_WGMMA_DQ");
+    s.backward_ahead = on("PWM_BOUNDED_BWD_AHEAD");
     s.wgmma_forward = on("PWM_BOUNDED_WGMMA_FWD");
     s.forward_overlap = on("PWM_BOUNDED_FWD_OVERLAP");
     return s;

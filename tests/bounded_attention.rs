@@ -69,10 +69,12 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     // - PWM_BOUNDED_WGMMA_FWD: the forward through wgmma on sm_90 at Dh 64 (ahead of the 32-row
     //   warps), or mma.sync;
     // - PWM_BOUNDED_WGMMA_DQ: with dV and dK through wgmma, dQ too, or mma.sync;
-    // - PWM_BOUNDED_FWD_OVERLAP: the wgmma forward's softmax beside its O += P V, or after it.
+    // - PWM_BOUNDED_FWD_OVERLAP: the wgmma forward's softmax beside its O += P V, or after it;
+    // - PWM_BOUNDED_BWD_AHEAD: with dQ through wgmma, the next step's Sᵀ and dPᵀ issued behind
+    //   dQ, or at the step's start.
     // The first mode is the default (the 32-row warps forced, behind the wgmma forward on sm_90);
     // the others take each alternative at least once.
-    const SWITCHES: [&str; 15] = [
+    const SWITCHES: [&str; 16] = [
         "PWM_BOUNDED_LDMATRIX",
         "PWM_BOUNDED_PREP",
         "PWM_BOUNDED_WIDE_FWD",
@@ -88,18 +90,20 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
         "PWM_BOUNDED_WGMMA_FWD",
         "PWM_BOUNDED_WGMMA_DQ",
         "PWM_BOUNDED_FWD_OVERLAP",
+        "PWM_BOUNDED_BWD_AHEAD",
     ];
     let modes = [
-        "111112111111111",
-        "011111111111111",
-        "100000000000000",
-        "111102111111111",
-        "111112011111111",
-        "111111111110111",
-        "111112000000000",
-        "111110111000000",
-        "111112111100011",
-        "111112111111100",
+        "1111121111111111",
+        "0111111111111111",
+        "1000000000000000",
+        "1111021111111111",
+        "1111120111111111",
+        "1111111111101111",
+        "1111120000000000",
+        "1111101110000000",
+        "1111121111000111",
+        "1111121111111000",
+        "1111121111111110",
     ];
     for mode in modes {
         for (name, value) in SWITCHES.iter().zip(mode.chars()) {

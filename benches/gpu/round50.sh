@@ -1,17 +1,24 @@
 #!/usr/bin/env bash
 # The forward overlap without ptxas's serialization (round 49's kernel waited for every wgmma,
-# C7520), and the fused per-row cross-entropy (PWM_FUSED_CE=0: libtorch's ops on an fp32 copy).
+# C7520), the backward's next scores issued behind dQ (PWM_BOUNDED_BWD_AHEAD=0: at the step's
+# start), and the fused per-row cross-entropy (PWM_FUSED_CE=0: libtorch's ops on an fp32 copy).
 # The bounded and fused-op GPU tests first (a failing part's switch is turned off from there on);
-# one layer's attention against the overlap's switch; both training steps against the fused
+# one layer's attention against the two attention switches; both training steps against the fused
 # cross-entropy's; profiles of both steps (eight files come back: no Nsight Compute this time).
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention", ".device/fused_ops"]> TOTAL_S=450 bash benches/gpu/round50.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 source benches/gpu/capped.sh
-gpu_test bounded_attention 100 12
+gpu_test bounded_attention 100 40
 if ! grep -q "test result: ok" "$OUT/bounded_attention.txt" 2>/dev/null; then
-  echo "== the bounded test did not pass: PWM_BOUNDED_FWD_OVERLAP=0 from here on" | tee -a "$OUT/logs.txt"
-  export PWM_BOUNDED_FWD_OVERLAP=0
+  if grep -q " out: kernel" "$OUT/bounded_attention.txt"; then
+    echo "== the bounded test's outputs are off: PWM_BOUNDED_FWD_OVERLAP=0 from here on" | tee -a "$OUT/logs.txt"
+    export PWM_BOUNDED_FWD_OVERLAP=0
+  fi
+  if grep -q " d[qkv]: kernel" "$OUT/bounded_attention.txt"; then
+    echo "== the bounded test's gradients are off: PWM_BOUNDED_BWD_AHEAD=0 from here on" | tee -a "$OUT/logs.txt"
+    export PWM_BOUNDED_BWD_AHEAD=0
+  fi
 fi
 gpu_test fused_ops 80 30
 if ! grep -q "test result: ok" "$OUT/fused_ops.txt" 2>/dev/null; then
@@ -21,6 +28,7 @@ fi
 ATT=(bench attention --device cuda --size paper)
 run 40 "$PWM" "${ATT[@]}"
 run 40 env PWM_BOUNDED_FWD_OVERLAP=0 "$PWM" "${ATT[@]}"
+run 40 env PWM_BOUNDED_BWD_AHEAD=0 "$PWM" "${ATT[@]}"
 TRAIN=(bench train --device cuda --size paper --steps 10)
 PRETRAIN=(bench pretrain --device cuda --size paper --steps 10)
 run 30 "$PWM" "${TRAIN[@]}"
