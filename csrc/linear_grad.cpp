@@ -63,6 +63,8 @@ namespace {
 std::atomic<int64_t> accumulated_in_place{0};
 // Backward passes of SharedInputLinears (likewise).
 std::atomic<int64_t> shared_input_backwards{0};
+// Padded-row backward passes that took the gradient's own padded storage (padded_gradient).
+std::atomic<int64_t> padded_gradients_in_place{0};
 
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
@@ -195,6 +197,26 @@ at::Tensor zero_padded(const at::Tensor& t, int64_t dim, int64_t size) {
   return out;
 }
 
+// dy2 [rows, out] as the first `out` columns of a [rows, padded] gradient whose other columns
+// are zero. Where dy2 already lies that way in its storage (rows `padded` apart from the
+// storage's start, with room for every padded row: the fused cross-entropy's gradient,
+// csrc/cross_entropy_ops.cpp, which writes the LM head's logits' own pitch), the padded view of
+// that storage, its trailing columns zeroed (they are outside every view of the gradient);
+// else a zero-padded copy (PWM_PADDED_GRAD_IN_PLACE=0 always copies, for the A/B).
+at::Tensor padded_gradient(const at::Tensor& dy2, int64_t padded) {
+  const char* v = std::getenv("PWM_PADDED_GRAD_IN_PLACE");
+  const bool allowed = v == nullptr || std::strcmp(v, "0") != 0;
+  const int64_t rows = dy2.size(0), out = dy2.size(1);
+  const bool in_place = allowed && dy2.dim() == 2 && rows > 0 && dy2.stride(1) == 1 && dy2.stride(0) == padded &&
+                        dy2.storage_offset() == 0 && dy2.has_storage() &&
+                        dy2.storage().nbytes() >= size_t(rows * padded) * dy2.element_size();
+  if (!in_place) return zero_padded(dy2, 1, padded);
+  at::Tensor dy_p = dy2.as_strided({rows, padded}, {padded, 1});
+  dy_p.narrow(1, out, padded - out).zero_();
+  padded_gradients_in_place.fetch_add(1, std::memory_order_relaxed);
+  return dy_p;
+}
+
 struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
   static at::Tensor forward(AutogradContext* ctx, const at::Tensor& x, const at::Tensor& weight,
                             const std::optional<at::Tensor>& bias, int64_t out_align) {
@@ -235,7 +257,7 @@ struct LinearIntoGrad : public torch::autograd::Function<LinearIntoGrad> {
     if (align > 1) {
       // dy with zero columns against the padded weight's zero rows (aligned extents again);
       // dW and db read its first `out` columns, rows `padded` apart.
-      const at::Tensor dy_p = zero_padded(dy2, 1, padded_width(out, align));
+      const at::Tensor dy_p = padded_gradient(dy2, padded_width(out, align));
       if (ctx->needs_input_grad(0)) dx = dy_p.mm(ctx->saved_data["padded_weight"].toTensor()).view(x.sizes());
       dy2 = dy_p.narrow(1, 0, out);
     } else if (ctx->needs_input_grad(0)) {
@@ -385,6 +407,9 @@ int pwm_shared_input_linears(void* x, void* const* weights, void* const* biases,
     return 0;
   });
 }
+
+// How many padded-row backward passes so far took their gradient's own padded storage.
+int64_t pwm_linear_padded_gradients_in_place() { return padded_gradients_in_place.load(std::memory_order_relaxed); }
 
 // How many backward passes so far added dW into the weight's `.grad` in place.
 int64_t pwm_linear_into_grad_count() { return accumulated_in_place.load(std::memory_order_relaxed); }

@@ -422,3 +422,51 @@ fn the_fused_cross_entropy_matches_the_composition() {
     std::env::remove_var("PWM_FUSED_CE");
     assert!(bad.is_empty(), "the fused cross-entropy is off:\n{}", bad.join("\n"));
 }
+
+/// The LM head's padded rows (`linear_grad::linear_with_row_alignment`, rows 8 elements apart)
+/// into the fused cross-entropy, whose gradient then comes back in the logits' own pitch and is
+/// taken in place (`PWM_PADDED_GRAD_IN_PLACE`, the default) rather than copied into a
+/// zero-padded buffer: dx, dW and db against the same head with the copy, and against
+/// libtorch's cross-entropy (`PWM_FUSED_CE=0`), at a width that is not a multiple of 8.
+#[test]
+fn the_lm_head_takes_the_fused_cross_entropy_gradient_in_place() {
+    use pwm::runtime::linear_grad;
+    let _serial = serial();
+    let Some(device) = kernel_gpu() else { return };
+    if !linear_grad::compiled() {
+        eprintln!("skipped: this build has no linear_grad shim");
+        return;
+    }
+    let (rows, k, n) = (300, 256, 4001);
+    tch::manual_seed(17);
+    let bf = (Kind::BFloat16, device);
+    let x = Tensor::randn([rows, k], bf);
+    let w = (Tensor::randn([n, k], (Kind::Float, device)) * 0.05).to_kind(Kind::BFloat16);
+    let b = (Tensor::randn([n], (Kind::Float, device)) * 0.1).to_kind(Kind::BFloat16);
+    let labels = Tensor::randint(n, [rows], (Kind::Int64, device));
+    let run = |fused_ce: bool, in_place: bool| {
+        std::env::set_var("PWM_FUSED_CE", if fused_ce { "1" } else { "0" });
+        std::env::set_var("PWM_PADDED_GRAD_IN_PLACE", if in_place { "1" } else { "0" });
+        let (x, w, b) = (x.detach().set_requires_grad(true), w.detach().set_requires_grad(true), b.detach().set_requires_grad(true));
+        let before = linear_grad::padded_gradients_in_place();
+        let logits = linear_grad::linear_with_row_alignment(&x, &w, Some(&b), 8).unwrap();
+        pwm::loss::per_row_ce(&logits, &labels).unwrap().sum(Kind::Float).backward();
+        let taken = linear_grad::padded_gradients_in_place() - before;
+        ([x.grad(), w.grad(), b.grad()].map(|g| g.to_kind(Kind::Float)), taken)
+    };
+    let (in_place, taken) = run(true, true);
+    let (copied, not_taken) = run(true, false);
+    let (reference, _) = run(false, true);
+    std::env::remove_var("PWM_FUSED_CE");
+    std::env::remove_var("PWM_PADDED_GRAD_IN_PLACE");
+    assert_eq!((taken, not_taken), (1, 0), "the fused gradient taken in place once, and never with the switch off");
+    for (i, what) in ["dx", "dW", "db"].iter().enumerate() {
+        // The same kernels' values either way: the in-place view must change nothing.
+        let same = (&in_place[i] - &copied[i]).abs().max().double_value(&[]);
+        assert_eq!(same, 0.0, "{what}: in place and copied differ by {same:e}");
+        let scale = reference[i].abs().max().double_value(&[]);
+        let err = (&in_place[i] - &reference[i]).abs().max().double_value(&[]);
+        eprintln!("{what}: {err:.2e} from libtorch's cross-entropy (of {scale:.2e})");
+        assert!(err <= 2e-2 * scale, "{what}: {err:e} from libtorch's cross-entropy (of {scale:e})");
+    }
+}

@@ -7,7 +7,8 @@
 //! kernels read the bf16 logits once forward (keeping one fp32 log-sum-exp a row) and once
 //! backward, writing the bf16 gradient with the logits' own row pitch (zeros in the LM head's
 //! padded columns). Both compute in fp32. Labels outside the vocabulary give a NaN loss (the
-//! composition raises a device-side assert): the engine's non-finite check then skips the step.
+//! composition raises a device-side assert): the engine's non-finite check then stops the run
+//! or skips the step (`optim.nonfinite`).
 //!
 //! On unless `PWM_FUSED_CE=0` (the A/B switch); the composition stays the CPU path and the
 //! reference of `tests/fused_ops.rs`.

@@ -36,6 +36,7 @@ mod shim {
         pub fn pwm_linear_grad_use_column_sum(f: *mut c_void);
         pub fn pwm_linear_grad_use_gelu_gemms(forward: *mut c_void, backward: *mut c_void);
         pub fn pwm_bias_sums_in_place() -> i64;
+        pub fn pwm_linear_padded_gradients_in_place() -> i64;
     }
 }
 
@@ -66,6 +67,17 @@ pub fn bias_sums_in_place() -> i64 {
     #[cfg(pwm_linear_grad)]
     // SAFETY: reads an atomic counter.
     return unsafe { shim::pwm_bias_sums_in_place() };
+    #[cfg(not(pwm_linear_grad))]
+    0
+}
+
+/// How many padded-row backward passes (the LM head's) of this process took their gradient's
+/// own padded storage instead of a zero-padded copy (the fused cross-entropy's gradient,
+/// [`super::cross_entropy`]; 0 without the shim).
+pub fn padded_gradients_in_place() -> i64 {
+    #[cfg(pwm_linear_grad)]
+    // SAFETY: reads an atomic counter.
+    return unsafe { shim::pwm_linear_padded_gradients_in_place() };
     #[cfg(not(pwm_linear_grad))]
     0
 }
