@@ -57,10 +57,10 @@ struct BoundedShape {
   // step's dQ (PWM_BOUNDED_BWD_AHEAD=0: at the step's own start).
   bool backward_ahead = true;
   // The forward through wgmma on sm_90 at Dh 64 (PWM_BOUNDED_WGMMA_FWD=0: mma.sync), with the
-  // next tile's scores and softmax beside each tile's O += P V (PWM_BOUNDED_FWD_OVERLAP=0: one
-  // product after the other).
+  // next tile's scores and softmax beside each tile's O += P V where PWM_BOUNDED_FWD_OVERLAP=1
+  // (off by default: slower in round 51's A/B; else one product after the other).
   bool wgmma_forward = true;
-  bool forward_overlap = true;
+  bool forward_overlap = false;
 };
 
 // Forward. q, k, v: bf16 [B, H, L, Dh] with the given strides (rows 16-byte aligned);

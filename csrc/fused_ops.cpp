@@ -317,7 +317,10 @@ struct BoundedAttention : public torch::autograd::Function<BoundedAttention> {
     s.wgmma_dq = on("PWM_BOUNDED_WGMMA_DQ");
     s.backward_ahead = on("PWM_BOUNDED_BWD_AHEAD");
     s.wgmma_forward = on("PWM_BOUNDED_WGMMA_FWD");
-    s.forward_overlap = on("PWM_BOUNDED_FWD_OVERLAP");
+    // Off unless asked for: one layer's attention was 0.920 ms with it and 0.900 without in
+    // round 51's call (H200, benches/RESULTS.md).
+    const char* overlap = std::getenv("PWM_BOUNDED_FWD_OVERLAP");
+    s.forward_overlap = overlap != nullptr && std::strcmp(overlap, "0") != 0;
     return s;
   }
 };

@@ -72,8 +72,9 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
     // - PWM_BOUNDED_FWD_OVERLAP: the wgmma forward's softmax beside its O += P V, or after it;
     // - PWM_BOUNDED_BWD_AHEAD: with dQ through wgmma, the next step's Sᵀ and dPᵀ issued behind
     //   dQ, or at the step's start.
-    // The first mode is the default (the 32-row warps forced, behind the wgmma forward on sm_90);
-    // the others take each alternative at least once.
+    // The first mode is the default but for two switches: the 32-row warps forced (behind the
+    // wgmma forward on sm_90) and the forward overlap on (off by default); the last mode is the
+    // default on sm_90 exactly. The others take each alternative at least once.
     const SWITCHES: [&str; 16] = [
         "PWM_BOUNDED_LDMATRIX",
         "PWM_BOUNDED_PREP",
@@ -104,6 +105,7 @@ fn the_kernel_matches_the_masked_sdpa_forward_and_backward() {
         "1111121111000111",
         "1111121111111000",
         "1111121111111110",
+        "1111111111111101",
     ];
     for mode in modes {
         for (name, value) in SWITCHES.iter().zip(mode.chars()) {

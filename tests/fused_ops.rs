@@ -371,7 +371,7 @@ fn the_fused_adamw_step_matches_the_composition() {
     }
 }
 
-/// The fused per-row cross-entropy (`PWM_FUSED_CE`, the default on CUDA) against libtorch's ops
+/// The fused per-row cross-entropy (`PWM_FUSED_CE=1`) against libtorch's ops
 /// on an fp32 copy (`PWM_FUSED_CE=0`): each row's loss and the logits' gradient under a weighted
 /// sum, with ignored rows, on logits that are the first V columns of a wider buffer (the LM
 /// head's padded rows: the kernels read and write that pitch) and on plain ones, at the paper's
@@ -405,15 +405,18 @@ fn the_fused_cross_entropy_matches_the_composition() {
         let ce_err = (&ce_fused - &ce_ref).abs().max().double_value(&[]);
         let grad_err = (&grad_fused - &grad_ref).abs().max().double_value(&[]);
         let grad_scale = grad_ref.abs().max().double_value(&[]);
-        let ignored = ce_fused.get(1).double_value(&[]);
         let case = format!("rows {rows} vocab {vocab} pitch {pitch}");
         eprintln!("{case}: loss {ce_err:.2e}, grad {grad_err:.2e} of {grad_scale:.2e}, backward kernels {calls}");
         // fp32 maths on both sides from the same bf16 values; the gradients round to bf16 once each.
         if ce_err > 2e-4 * (vocab as f64).ln().max(1.0) || grad_err > 8e-3 * grad_scale {
             bad.push(format!("{case}: loss differs by {ce_err:.2e}, gradient by {grad_err:.2e} (of {grad_scale:.2e})"));
         }
-        if rows > 2 && ignored != 0.0 {
-            bad.push(format!("{case}: an ignored row's loss is {ignored}"));
+        // Row 1 is ignored where there are more than two (round 51 read it in a one-row case too).
+        if rows > 2 {
+            let ignored = ce_fused.get(1).double_value(&[]);
+            if ignored != 0.0 {
+                bad.push(format!("{case}: an ignored row's loss is {ignored}"));
+            }
         }
         if calls != 1 {
             bad.push(format!("{case}: {calls} fused backward passes, expected 1"));
@@ -424,7 +427,7 @@ fn the_fused_cross_entropy_matches_the_composition() {
 }
 
 /// The LM head's padded rows (`linear_grad::linear_with_row_alignment`, rows 8 elements apart)
-/// into the fused cross-entropy, whose gradient then comes back in the logits' own pitch and is
+/// into the fused cross-entropy (`PWM_FUSED_CE=1`), whose gradient then comes back in the logits' own pitch and is
 /// taken in place (`PWM_PADDED_GRAD_IN_PLACE`, the default) rather than copied into a
 /// zero-padded buffer: dx, dW and db against the same head with the copy, and against
 /// libtorch's cross-entropy (`PWM_FUSED_CE=0`), at a width that is not a multiple of 8.

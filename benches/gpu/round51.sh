@@ -5,7 +5,8 @@
 # (PWM_BOUNDED_FWD_OVERLAP=0; round 49's overlap was serialized by ptxas) and the backward's
 # scores ahead (PWM_BOUNDED_BWD_AHEAD=0); both training steps against the fused cross-entropy
 # (PWM_FUSED_CE=0) and against the strongest PyTorch anchors (sparse logits + torch.compile +
-# FlexAttention) in the same call; then planning, forecasting and the profiles.
+# FlexAttention) in the same call, planning and forecasting between them (the pretraining
+# anchor, last, is the first to go when the call's time runs short); then a profile.
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/bounded_attention", ".device/fused_ops", ".device/linear_grad"]> TOTAL_S=570 bash benches/gpu/round51.sh
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
@@ -35,10 +36,10 @@ run 30 "$PWM" "${PRETRAIN[@]}"
 run 30 env PWM_FUSED_CE=0 PWM_PADDED_GRAD_IN_PLACE=0 "$PWM" "${PRETRAIN[@]}"
 run 240 "$PYTHON" $REF train --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex
 run 30 "$PWM" "${TRAIN[@]}"
-run 240 "$PYTHON" $REF pretrain --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex
-run 30 "$PWM" "${PRETRAIN[@]}"
 run 30 "$PWM" bench plan --device cuda --size paper --batch 1
 run 20 "$PWM" bench forecast --device cuda --size paper
+run 240 "$PYTHON" $REF pretrain --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex
+run 30 "$PWM" "${PRETRAIN[@]}"
 # The pretraining step's kernels (the fine-tuning step's are in earlier rounds).
 rm -rf /tmp/profp; run 40 "$PWM" bench pretrain --device cuda --size paper --steps 3 --profile /tmp/profp
 [ -f /tmp/profp/pretrain-step.trace.json ] && "$PYTHON" benches/gpu/trace_ops.py /tmp/profp/pretrain-step.trace.json --top 45 > "$OUT/trace_pretrain.jsonl"

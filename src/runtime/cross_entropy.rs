@@ -10,8 +10,11 @@
 //! composition raises a device-side assert): the engine's non-finite check then stops the run
 //! or skips the step (`optim.nonfinite`).
 //!
-//! On unless `PWM_FUSED_CE=0` (the A/B switch); the composition stays the CPU path and the
-//! reference of `tests/fused_ops.rs`.
+//! Off unless `PWM_FUSED_CE=1`: its GPU test (`tests/fused_ops.rs`) has not passed yet. In
+//! round 51 (benches/RESULTS.md) the LM head's test with it passed (dx, dW and db within 5e-4
+//! of libtorch's cross-entropy), but the per-row test stopped on its own bug (it read row 1 of
+//! a one-row case) before reporting its other cases. The composition stays the CPU path and the
+//! reference of the tests.
 
 use anyhow::{bail, Result};
 use tch::{Kind, Tensor};
@@ -29,7 +32,7 @@ mod shim {
 /// fused kernels, the logits are bf16 `[N, V]` with contiguous columns and the labels `[N]`.
 pub fn supported(logits_NV: &Tensor, labels_N: &Tensor) -> bool {
     let (ls, ts) = (logits_NV.size(), labels_N.size());
-    super::env_switch("PWM_FUSED_CE", true)
+    super::env_switch("PWM_FUSED_CE", false)
         && super::fused_ops::fused_available(logits_NV.device())
         && logits_NV.kind() == Kind::BFloat16
         && ls.len() == 2
