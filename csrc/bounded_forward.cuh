@@ -119,6 +119,12 @@ __device__ __forceinline__ void issue_scores(float (&s)[8][4], uint32_t q_at, ui
 #pragma unroll
   for (int kk = 0; kk < 4; ++kk) wgmma::mma_64x64x16(s, wgmma::k_major_desc(q_at + 32 * kk), wgmma::k_major_desc(k_at + 32 * kk), kk > 0);
 }
+// The probabilities of a step's 64 keys (the scores' C tiles after the softmax) as the A
+// fragments of O += P V, 16 keys each.
+__device__ __forceinline__ void to_a_fragments(uint32_t (&pa)[4][4], const float (&s)[8][4]) {
+#pragma unroll
+  for (int kk = 0; kk < 4; ++kk) c_to_a(pa[kk], s[2 * kk], s[2 * kk + 1]);
+}
 // O += P V: P from registers (`pa`, mma.sync's A fragments), V read down its rows, 16 keys a step.
 __device__ __forceinline__ void issue_values(float (&o)[8][4], const uint32_t (&pa)[4][4], uint32_t v_at) {
 #pragma unroll
@@ -214,10 +220,6 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
     const int tiles = min(key_tiles, (skip_from + kTile - 1) / kTile);
     const uint32_t q_at = wgmma::shared_addr(sm.q.addr((warp / 4) * 64, 0));
     uint32_t pa[kN / 2][4];
-    auto to_probabilities = [&](float (&s)[kN][4]) {
-#pragma unroll
-      for (int kk = 0; kk < kN / 2; ++kk) c_to_a(pa[kk], s[2 * kk], s[2 * kk + 1]);
-    };
     {
       float s[kN][4];
       wgmma::fence();
@@ -226,7 +228,7 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
       wgmma::wait<0>();
       wgmma::hold(s);
       online_softmax<kN, kDn>(s, o[0], rp[0], 0, kTile > warp_min, sl2, q);
-      to_probabilities(s);
+      to_a_fragments(pa, s);
     }
     for (int kt = 0; kt < key_tiles; ++kt) {
       // (At kt = 0 the barrier says that both warpgroups' S_0 has read K_0's buffer.)
@@ -257,7 +259,7 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
       wgmma::hold(o[0]);
       if (next) {
         rescale<kDn>(o[0], alpha);
-        to_probabilities(s);
+        to_a_fragments(pa, s);
       }
     }
   }
@@ -291,8 +293,7 @@ __global__ void __launch_bounds__(fwd_threads<kRows, kMt>(), fwd_min_blocks<kRow
       // O += P V over the step's 64 keys, 16 at a time.
       if constexpr (kWgmma) {
         uint32_t pa[kN / 2][4];
-#pragma unroll
-        for (int kk = 0; kk < kN / 2; ++kk) c_to_a(pa[kk], s[0][2 * kk], s[0][2 * kk + 1]);
+        to_a_fragments(pa, s[0]);
         wgmma::fence();
         issue_values(o[0], pa, wgmma::shared_addr(sV[cur].addr(0, 0)));
         wgmma::commit();

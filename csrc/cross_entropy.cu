@@ -10,6 +10,8 @@
 // each row's padding (the LM head's aligned rows).
 #include "cross_entropy.h"
 
+#include "fused_convert.cuh"
+
 #include <cuda_bf16.h>
 #include <cuda_runtime.h>
 
@@ -40,18 +42,6 @@ __device__ __forceinline__ void add(MaxSum& r, float x) {
     r.m = x;
   } else {
     r.s += __expf(x - r.m);
-  }
-}
-
-// Eight bf16 at a 16-byte aligned address, as fp32.
-__device__ __forceinline__ void load8(const bf16* p, float (&v)[8]) {
-  const uint4 raw = *reinterpret_cast<const uint4*>(p);
-  const __nv_bfloat162* h = reinterpret_cast<const __nv_bfloat162*>(&raw);
-#pragma unroll
-  for (int i = 0; i < 4; ++i) {
-    const float2 f = __bfloat1622float2(h[i]);
-    v[2 * i] = f.x;
-    v[2 * i + 1] = f.y;
   }
 }
 
