@@ -1,5 +1,8 @@
 // CUDA graphs for pwm's decode steps: capture one call of a Rust closure that issues libtorch
-// kernels, then replay it with one launch.
+// kernels, then replay it with one launch. Also the stream plumbing both graphs and the
+// optimizer's pipelined step (src/optim/pipeline.rs) use: markers (events) on the current
+// stream, the current stream waiting for one, and switching libtorch's current stream to a side
+// stream and back.
 //
 // tch 0.24 exposes no `at::cuda::CUDAGraph`, so this shim wraps it the way
 // `torch.cuda.graph` does:
@@ -27,6 +30,8 @@
 #include <cstdint>
 #include <cstring>
 #include <exception>
+#include <map>
+#include <mutex>
 #include <memory>
 #include <string>
 
@@ -138,6 +143,50 @@ void* pwm_stream_marker_record(int device, char* err, size_t err_len) {
 int pwm_stream_marker_wait(void* marker, char* err, size_t err_len) {
   return catching(err, err_len, -1, [&] {
     static_cast<c10::Event*>(marker)->synchronize();
+    return 0;
+  });
+}
+
+// Makes the current stream of the marker's device wait (device-side, the host does not block)
+// for the work queued before the marker.
+int pwm_stream_marker_block_current(void* marker, char* err, size_t err_len) {
+  return catching(err, err_len, -1, [&] {
+    auto* ev = static_cast<c10::Event*>(marker);
+    ev->block(c10::cuda::getCurrentCUDAStream(ev->device_index()).unwrap());
+    return 0;
+  });
+}
+
+// Makes a side stream of CUDA device `device` the current one, after it has waited for the work
+// queued so far on the stream that was current; returns that stream (give it to
+// pwm_side_stream_leave), or null with a message in `err`. The side stream is the same one at
+// every call (one per device, from libtorch's pool of non-blocking streams), so the work issued
+// there runs in order from one call to the next; libtorch's kernels on the current stream run
+// beside it.
+void* pwm_side_stream_enter(int device, char* err, size_t err_len) {
+  return catching<void*>(err, err_len, nullptr, [&]() -> void* {
+    const auto dev = static_cast<c10::DeviceIndex>(device);
+    static std::mutex lock;
+    static std::map<c10::DeviceIndex, c10::Stream> sides;
+    c10::Stream side = [&] {
+      std::lock_guard<std::mutex> guard(lock);
+      auto it = sides.find(dev);
+      if (it == sides.end()) it = sides.emplace(dev, c10::cuda::getStreamFromPool(false, dev).unwrap()).first;
+      return it->second;
+    }();
+    auto previous = std::make_unique<c10::Stream>(c10::cuda::getCurrentCUDAStream(dev).unwrap());
+    stream_wait(side, *previous);
+    c10::cuda::setCurrentCUDAStream(c10::cuda::CUDAStream(side));
+    return previous.release();
+  });
+}
+
+// Makes `previous` (from pwm_side_stream_enter, freed here) the current stream again. It does
+// not wait for the side stream: a marker recorded there says when its work is done.
+int pwm_side_stream_leave(void* previous, char* err, size_t err_len) {
+  std::unique_ptr<c10::Stream> stream(static_cast<c10::Stream*>(previous));
+  return catching(err, err_len, -1, [&] {
+    c10::cuda::setCurrentCUDAStream(c10::cuda::CUDAStream(*stream));
     return 0;
   });
 }

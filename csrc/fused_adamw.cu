@@ -126,12 +126,15 @@ bool vector_aligned(const void* grad, const float* master, const float* m, const
 
 template <typename G, typename P>
 const char* launch(const AdamWScalars& s, const void* grad, float* master, float* m, float* v, void* param_out,
-                   cudaStream_t st) {
-  constexpr int kThreads = 256;
+                   int64_t max_blocks, cudaStream_t st) {
+  // Grid-stride, as csrc/fused_add.cu: enough blocks to fill any card; or, capped (the step
+  // beside the next forward, src/optim/pipeline.rs), few wide blocks, so that each holds one
+  // multiprocessor with enough loads in flight and the rest stay free for the forward's GEMMs.
+  const int kThreads = max_blocks > 0 ? 1024 : 256;
+  const int64_t cap = max_blocks > 0 ? (max_blocks < 65536 ? max_blocks : 65536) : 65536;
   const bool vector = vector_aligned<G, P>(grad, master, m, v, param_out) && adamw_vector_enabled();
-  // Grid-stride, as csrc/fused_add.cu: enough blocks to fill any card.
   const int64_t blocks = ((vector ? s.n / 4 : s.n) + kThreads - 1) / kThreads;
-  const unsigned grid = unsigned(blocks < 1 ? 1 : (blocks < 65536 ? blocks : 65536));
+  const unsigned grid = unsigned(blocks < 1 ? 1 : (blocks < cap ? blocks : cap));
   if (vector) {
     adamw_vec4_kernel<G, P><<<grid, kThreads, 0, st>>>(s, static_cast<const G*>(grad), master, m, v, static_cast<P*>(param_out));
   } else {
@@ -143,11 +146,11 @@ const char* launch(const AdamWScalars& s, const void* grad, float* master, float
 
 template <typename G>
 const char* with_param(int param_dtype, const AdamWScalars& s, const void* grad, float* master, float* m, float* v,
-                       void* param_out, cudaStream_t st) {
+                       void* param_out, int64_t max_blocks, cudaStream_t st) {
   switch (param_dtype) {
-    case 0: return launch<G, float>(s, grad, master, m, v, param_out, st);
-    case 1: return launch<G, __nv_bfloat16>(s, grad, master, m, v, param_out, st);
-    case 2: return launch<G, __half>(s, grad, master, m, v, param_out, st);
+    case 0: return launch<G, float>(s, grad, master, m, v, param_out, max_blocks, st);
+    case 1: return launch<G, __nv_bfloat16>(s, grad, master, m, v, param_out, max_blocks, st);
+    case 2: return launch<G, __half>(s, grad, master, m, v, param_out, max_blocks, st);
     default: return "unsupported parameter dtype (expected fp32, bf16 or fp16)";
   }
 }
@@ -155,13 +158,13 @@ const char* with_param(int param_dtype, const AdamWScalars& s, const void* grad,
 }  // namespace
 
 const char* adamw_step(int grad_dtype, int param_dtype, const AdamWScalars& s, const void* grad, float* master,
-                       float* exp_avg, float* exp_avg_sq, void* param_out, void* stream) {
+                       float* exp_avg, float* exp_avg_sq, void* param_out, int64_t max_blocks, void* stream) {
   if (s.n == 0) return nullptr;
   auto st = static_cast<cudaStream_t>(stream);
   switch (grad_dtype) {
-    case 0: return with_param<float>(param_dtype, s, grad, master, exp_avg, exp_avg_sq, param_out, st);
-    case 1: return with_param<__nv_bfloat16>(param_dtype, s, grad, master, exp_avg, exp_avg_sq, param_out, st);
-    case 2: return with_param<__half>(param_dtype, s, grad, master, exp_avg, exp_avg_sq, param_out, st);
+    case 0: return with_param<float>(param_dtype, s, grad, master, exp_avg, exp_avg_sq, param_out, max_blocks, st);
+    case 1: return with_param<__nv_bfloat16>(param_dtype, s, grad, master, exp_avg, exp_avg_sq, param_out, max_blocks, st);
+    case 2: return with_param<__half>(param_dtype, s, grad, master, exp_avg, exp_avg_sq, param_out, max_blocks, st);
     default: return "unsupported gradient dtype (expected fp32, bf16 or fp16)";
   }
 }

@@ -27,8 +27,10 @@ struct AdamWScalars {
 
 // master, exp_avg, exp_avg_sq: fp32 [n], updated in place; grad: [n] in `grad_dtype`;
 // param_out: [n] in `param_dtype`, the rounded copy of the new master (nullptr when the master
-// is the parameter buffer itself). Returns nullptr, or a static message.
+// is the parameter buffer itself). `max_blocks` > 0 runs the step on at most that many blocks of
+// 1024 threads (one an SM), leaving the other multiprocessors to kernels on other streams; 0
+// fills the card. Returns nullptr, or a static message.
 const char* adamw_step(int grad_dtype, int param_dtype, const AdamWScalars& s, const void* grad, float* master,
-                       float* exp_avg, float* exp_avg_sq, void* param_out, void* stream);
+                       float* exp_avg, float* exp_avg_sq, void* param_out, int64_t max_blocks, void* stream);
 
 }  // namespace pwm_fused

@@ -407,10 +407,11 @@ int pwm_qk_norm_rotary(void* x, void* weight, void* bias, void* cos, void* sin, 
 // One AdamW step over a shard (src/optim/adamw.rs) on `grad` × `grad_scale`: `grad`, `master`, `exp_avg`, `exp_avg_sq` and
 // `param_out` (nullptr when the master is the parameter buffer) are `at::Tensor*` of one length on
 // one CUDA device, contiguous; the moments and the master fp32. Updates them in place on the
-// current stream. Returns 0, or -1 with a message in `err`.
+// current stream, on at most `max_blocks` blocks when > 0 (pwm_fused::adamw_step). Returns 0,
+// or -1 with a message in `err`.
 int pwm_adamw_step(void* grad, void* master, void* exp_avg, void* exp_avg_sq, void* param_out, int64_t decay_end,
                    double lr, double beta1, double beta2, double eps, double weight_decay, double bias_correction1,
-                   double bias_correction2_sqrt, double grad_scale, char* err, size_t err_len) {
+                   double bias_correction2_sqrt, double grad_scale, int64_t max_blocks, char* err, size_t err_len) {
   return guarded(err, err_len, "the fused AdamW step", [&] {
     const at::Tensor& g = *static_cast<at::Tensor*>(grad);
     const at::Tensor& p = *static_cast<at::Tensor*>(master);
@@ -442,7 +443,7 @@ int pwm_adamw_step(void* grad, void* master, void* exp_avg, void* exp_avg_sq, vo
     void* stream = c10::cuda::getCurrentCUDAStream(p.device().index()).stream();
     raise_if(pwm_fused::adamw_step(dtype_code(g), out != nullptr ? dtype_code(*out) : 0, s, g.data_ptr(),
                                    p.data_ptr<float>(), m.data_ptr<float>(), v.data_ptr<float>(),
-                                   out != nullptr ? out->data_ptr() : nullptr, stream),
+                                   out != nullptr ? out->data_ptr() : nullptr, max_blocks, stream),
              "fused AdamW step");
     return 0;
   });

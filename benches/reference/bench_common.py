@@ -43,6 +43,18 @@ def time_steps(device, warmup, steps, f, probe=None):
     return ms
 
 
+def time_back_to_back(device, steps, f):
+    """The mean time (ms) of `steps` runs of `f` back to back, from one synchronised device to
+    the next (after time_steps' warm-up): pwm's `time_back_to_back`, the time a step takes in a
+    run, where nothing forces the device idle between steps."""
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        f()
+    sync(device)
+    return (time.perf_counter() - t0) * 1e3 / max(steps, 1)
+
+
 def host_peak():
     try:
         for line in open("/proc/self/status"):

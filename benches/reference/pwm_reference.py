@@ -38,7 +38,7 @@ import transformers
 from transformers import DynamicCache, PhiConfig, PhiForCausalLM
 
 import bench_common as common
-from bench_common import MemProbe, device_name, median, rounded, sync, time_steps
+from bench_common import MemProbe, device_name, median, rounded, sync, time_back_to_back, time_steps
 from pwm_losses import IGNORE, vocab_losses
 
 SIZES = {
@@ -286,6 +286,7 @@ def training_bench(args, bench, modules, cfg, batch, seq_len, loss_fn, lr, clip,
         last[0] = loss.item()
 
     ms = time_steps(args.device, args.warmup, args.steps, step, probe)
+    back_to_back = time_back_to_back(args.device, args.steps, step)
     n, matmul = param_counts(modules)
     step_ms = median(ms)
     tok_s = batch * seq_len / (step_ms / 1e3)
@@ -298,6 +299,7 @@ def training_bench(args, bench, modules, cfg, batch, seq_len, loss_fn, lr, clip,
                   logits="supervised" if args.sparse_logits else "full",
                   compiled=bool(args.compile), attention=args.attention,
                   steps=args.steps, warmup=args.warmup, step_ms_min=round(min(ms), 3), step_ms_max=round(max(ms), 3),
+                  step_ms_back_to_back=round(back_to_back, 3), tokens_per_s_back_to_back=round(batch * seq_len / (back_to_back / 1e3), 1),
                   loss=round(last[0], 4))
     fields.update(extra)
     fields.update(probe.finish())

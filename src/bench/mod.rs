@@ -367,6 +367,20 @@ pub fn time_steps(ctx: &Ctx, part: &str, probe: Option<&mut cuda_mem::MemProbe>,
     Ok(Timing { ms })
 }
 
+/// The mean time of `ctx.steps` runs of `f` back to back, from one synchronised device to the
+/// next (after `f`'s warm-up in [`time_steps`]): what a step costs in a run, where work one
+/// step leaves in flight (the optimizer beside the next forward, `optim::PipelinedStep`)
+/// overlaps the next; [`time_steps`]' per-step synchronisation hides that.
+pub fn time_back_to_back(ctx: &Ctx, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    ctx.sync();
+    let t0 = Instant::now();
+    for _ in 0..ctx.steps {
+        f()?;
+    }
+    ctx.sync();
+    Ok(t0.elapsed().as_secs_f64() * 1e3 / ctx.steps.max(1) as f64)
+}
+
 /// Runs `f` `n` times under libtorch's profiler, saves the Chrome trace to
 /// `<profile dir>/<bench>-<part>.trace.json` and prints the summary line (`profile` = part).
 fn profile_steps(ctx: &Ctx, part: &str, n: usize, mut f: impl FnMut() -> Result<()>) -> Result<()> {

@@ -25,10 +25,10 @@
 
 use super::cuda_mem::MemProbe;
 use super::flops::{layout, param_counts, train_flops_per_token};
-use super::{emit, merge, round, time_steps, Ctx, Size};
+use super::{emit, merge, round, time_back_to_back, time_steps, Ctx, Size};
 use crate::loss::{dynamic_focal_loss_at, DflConfig};
 use crate::model::{Phi, PhiConfig};
-use crate::optim::{clip_factor, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, SLOT_ALIGN};
+use crate::optim::{clip_factor, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, PipelinedStep, SLOT_ALIGN};
 use crate::planner::config::{FinetuneData, FinetuneSchedule, HeadsConfig, PlanningStyle};
 use crate::planner::example::{collate_examples, ExampleBuilder, PlanningBatch, PlanningExample, ShardFacts};
 use crate::planner::PlannerModel;
@@ -41,6 +41,7 @@ use crate::dist::overlap::OverlapReducer;
 use crate::dist::{all_reduce_buckets, Communicator, NcclComm, SingleProcess};
 use crate::engine::grad_overlap::{backward_reducing, reducer_over};
 use crate::runtime::grad_hooks::GradReadyHooks;
+use crate::runtime::param_gate;
 use anyhow::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -108,6 +109,9 @@ pub struct FlatStep {
     reduce: GradReduce,
     comm: Option<Box<dyn Communicator>>,
     overlap: Option<OverlapReducer>,
+    /// The step beside the next forward (`PWM_OPTIMIZER_OVERLAP=1`, the engine's
+    /// `optim.overlap_next_forward`).
+    pipelined: Option<PipelinedStep>,
 }
 
 impl FlatStep {
@@ -115,7 +119,23 @@ impl FlatStep {
     pub fn new(vars: Vec<(String, Tensor)>, with_optimizer: bool, lr: f64, clip: f64) -> Result<Self> {
         let flat = FlatParams::adopt_padded(vars, default_decay_rule, 1, SLOT_ALIGN)?;
         let opt = with_optimizer.then(|| AdamW::new(adamw_params(), &flat.data, flat.decay_len, 0..flat.used_len(), false));
-        Ok(Self { flat, opt, lr, clip, reduce: GradReduce::None, comm: None, overlap: None })
+        Ok(Self { flat, opt, lr, clip, reduce: GradReduce::None, comm: None, overlap: None, pipelined: None })
+    }
+
+    /// Runs each AdamW step beside the next forward of a model of `layers` decoder layers when
+    /// `PWM_OPTIMIZER_OVERLAP=1` (on `PWM_OPTIMIZER_OVERLAP_SMS` multiprocessors, default the
+    /// config's 40) and the step can: a CUDA device, the fused AdamW.
+    pub fn pipelined_if_asked(mut self, layers: i64) -> Result<Self> {
+        let asked = crate::runtime::env_switch("PWM_OPTIMIZER_OVERLAP", crate::config::OptimConfig::default().overlap_next_forward);
+        let fused = self.opt.as_ref().is_some_and(|o| o.fused) && crate::runtime::fused_ops::fused_available(self.flat.device());
+        if asked && fused {
+            let sms = match std::env::var("PWM_OPTIMIZER_OVERLAP_SMS") {
+                Ok(v) => v.parse::<u32>().map_err(|_| anyhow::anyhow!("PWM_OPTIMIZER_OVERLAP_SMS={v}: expected a count of multiprocessors"))?,
+                Err(_) => crate::config::OptimConfig::default().overlap_sms,
+            };
+            self.pipelined = Some(PipelinedStep::new(&self.flat, layers.max(0) as usize, self.flat.device(), sms)?);
+        }
+        Ok(self)
     }
 
     /// Adds `reduce` to every step, over a one-rank communicator on `device`.
@@ -133,9 +153,13 @@ impl FlatStep {
         Ok(self)
     }
 
-    /// Zeroes the flat gradients (before the forward, as the engine does).
-    pub fn zero(&mut self) {
-        self.flat.zero_grads();
+    /// Zeroes the flat gradients (before the forward, as the engine does; a step still in
+    /// flight beside the forward zeroes them itself) and waits for what the forward reads first.
+    pub fn zero(&mut self) -> Result<()> {
+        if !param_gate::pending() {
+            self.flat.zero_grads();
+        }
+        param_gate::wait_stage(0)
     }
 
     /// Backward of `loss`, then clip and step. Returns the loss, read with the gradient norm
@@ -144,6 +168,7 @@ impl FlatStep {
     /// step. Read after the step, the device idled through that host work (0.7 ms a
     /// fine-tuning step on an H100, round 37's trace).
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<f64> {
+        param_gate::join()?;
         match (&self.comm, &mut self.overlap) {
             (Some(comm), Some(reducer)) => backward_reducing(comm.as_ref(), reducer, &self.flat, loss)?,
             (Some(comm), None) => {
@@ -161,7 +186,11 @@ impl FlatStep {
         // One copy for both values, as the engine reads them.
         let on_device = [grad_norm(&grad), loss.detach().to_kind(Kind::Float)];
         let host = Vec::<f64>::try_from(Tensor::f_stack(&on_device, 0)?.f_to_kind(Kind::Double)?)?;
-        opt.step(self.lr, &grad, clip_factor(host[0], self.clip), &self.flat.data)?;
+        let factor = clip_factor(host[0], self.clip);
+        match &self.pipelined {
+            Some(p) => p.step(opt, self.lr, &grad, factor, &self.flat)?,
+            None => opt.step(self.lr, &grad, factor, &self.flat.data)?,
+        }
         Ok(host[1])
     }
 
@@ -214,6 +243,8 @@ pub fn random_clip(rng: &mut ChaCha8Rng, layout: &VocabLayout, seq: &VideoSeqCon
 fn step_fields(ctx: &Ctx, stepper: &FlatStep, timing: &super::Timing, last_loss: f64) -> Value {
     json!({
         "optimizer": stepper.optimizer_name(),
+        // each AdamW step beside the next forward (PWM_OPTIMIZER_OVERLAP)
+        "optimizer_overlap": stepper.pipelined.is_some(),
         "grad_reduce": stepper.reduce.name(),
         "logits": "supervised",
         // weight gradients added into the flat buffer by their own GEMMs (PWM_GRAD_INTO_SLOT)
@@ -228,6 +259,12 @@ fn step_fields(ctx: &Ctx, stepper: &FlatStep, timing: &super::Timing, last_loss:
         "step_ms_max": round(timing.max(), 3),
         "loss": round(last_loss, 4),
     })
+}
+
+/// The steps run back to back ([`time_back_to_back`]): the time a step takes in a training run,
+/// where one step's optimizer may overlap the next one's forward.
+fn back_to_back_fields(step_ms: f64, tokens: i64) -> Value {
+    json!({ "step_ms_back_to_back": round(step_ms, 3), "tokens_per_s_back_to_back": round(tokens as f64 / (step_ms / 1e3), 1) })
 }
 
 fn training_line(ctx: &Ctx, cfg: &PhiConfig, named: &[(String, Tensor)], batch: i64, seq_len: i64, step_ms: f64, tokens: i64) -> Value {
@@ -278,18 +315,20 @@ pub fn pretrain(ctx: &Ctx) -> Result<()> {
     let vs = var_store(ctx);
     let model = Phi::new(&vs.root(), &cfg)?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 1e-4, 1.0)?.reducing(ctx.grad_reduce, ctx.device)?.unfused_adamw(ctx.unfused_adamw);
+    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 1e-4, 1.0)?.reducing(ctx.grad_reduce, ctx.device)?.unfused_adamw(ctx.unfused_adamw).pipelined_if_asked(cfg.num_layers)?;
     let dfl = DflConfig::default();
     let mut probe = MemProbe::start(ctx.device);
     let mut last_loss = f64::NAN;
-    let timing = time_steps(ctx, "step", Some(&mut probe), || {
-        stepper.zero();
+    let mut step = || {
+        stepper.zero()?;
         let h_BLD = model.forward_batch(&model.embed(&b.ids_BL)?, &b.mask_B1LL, b.prefix.as_ref())?;
         let loss = dynamic_focal_loss_at(&h_BLD, |h| model.lm_head(h), &b.frame_rows, &dfl)?;
         last_loss = stepper.backward_step(&loss)?;
         Ok(())
-    })?;
-    let line = training_line(ctx, &cfg, &named, batch, seq_len, timing.median(), batch * seq_len);
+    };
+    let timing = time_steps(ctx, "step", Some(&mut probe), &mut step)?;
+    let back_to_back = time_back_to_back(ctx, &mut step)?;
+    let line = merge(training_line(ctx, &cfg, &named, batch, seq_len, timing.median(), batch * seq_len), back_to_back_fields(back_to_back, batch * seq_len));
     let extra = json!({
         "frames": frames,
         "context_every": seq.context_every,
@@ -405,18 +444,20 @@ pub fn train(ctx: &Ctx) -> Result<()> {
     let vs = var_store(ctx);
     let model = planner_model(&vs, &cfg, ctx.size, &nl, &layout)?;
     let named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 3e-5, 4.0)?.reducing(ctx.grad_reduce, ctx.device)?.unfused_adamw(ctx.unfused_adamw);
+    let mut stepper = FlatStep::new(named.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), with_optimizer(ctx), 3e-5, 4.0)?.reducing(ctx.grad_reduce, ctx.device)?.unfused_adamw(ctx.unfused_adamw).pipelined_if_asked(cfg.num_layers)?;
     // The schedule's defaults are the nuScenes weights with DFL on.
     let sched = FinetuneSchedule::default();
     let mut probe = MemProbe::start(ctx.device);
     let mut last_loss = f64::NAN;
-    let timing = time_steps(ctx, "step", Some(&mut probe), || {
-        stepper.zero();
+    let mut step = || {
+        stepper.zero()?;
         let loss = planning_losses(&model, &pb, &sched, nl.future)?.total;
         last_loss = stepper.backward_step(&loss)?;
         Ok(())
-    })?;
-    let line = training_line(ctx, &cfg, &named, batch, seq_len, timing.median(), batch * seq_len);
+    };
+    let timing = time_steps(ctx, "step", Some(&mut probe), &mut step)?;
+    let back_to_back = time_back_to_back(ctx, &mut step)?;
+    let line = merge(training_line(ctx, &cfg, &named, batch, seq_len, timing.median(), batch * seq_len), back_to_back_fields(back_to_back, batch * seq_len));
     let extra = json!({
         "layout": "nuscenes",
         "history_frames": nl.history,

@@ -145,6 +145,14 @@ pub struct OptimConfig {
     /// Run each AdamW step as one CUDA kernel where the build has it (`csrc/fused_adamw.cu`);
     /// off: the composition of libtorch ops (the CPU always runs that).
     pub fused: bool,
+    /// Issue each AdamW step on a side stream, a decoder layer at a time, beside the next
+    /// step's forward, which waits for each layer's weights just before it reads them (CUDA,
+    /// the fused step, no ZeRO-1, PWM's own model; elsewhere the plain step). The same values
+    /// bit for bit; docs/ENGINE.md, "The optimizer step beside the next forward".
+    pub overlap_next_forward: bool,
+    /// Multiprocessors the overlapped step takes from the forward (one block of 1024 threads
+    /// each; the first stage, before the forward can start, takes the whole card).
+    pub overlap_sms: u32,
 }
 
 impl Default for OptimConfig {
@@ -165,6 +173,8 @@ impl Default for OptimConfig {
             loss_scale_growth_interval: 1000,
             loss_scale_backoff: 0.5,
             fused: true,
+            overlap_next_forward: false,
+            overlap_sms: 40,
         }
     }
 }

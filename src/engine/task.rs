@@ -48,6 +48,15 @@ pub trait Task {
         anyhow::bail!("this schedule cannot initialise from {}", path.display())
     }
 
+    /// The decoder layers of the model when the task may train with the optimizer step beside
+    /// its next forward (`optim.overlap_next_forward`, `optim::PipelinedStep`): its forward
+    /// reads the parameters only as PWM's model does (what it reads before the first decoder
+    /// layer, then the layers through `runtime::param_gate`'s waits, then the final norm and
+    /// the LM head), and nothing else reads them between steps. None: the plain step.
+    fn overlappable_layers(&self) -> Option<usize> {
+        None
+    }
+
     /// Called after each successful optimizer step (e.g. a GAN discriminator's own step).
     fn after_step(&mut self, _step: u64) -> Result<()> {
         Ok(())

@@ -3,7 +3,7 @@
 //! clip → step ([`Engine::step`]) → log ([`Engine::log_step`]) → evaluate → maybe checkpoint
 //! ([`Engine::maybe_checkpoint`]).
 
-use crate::runtime::{is_set, peak_host_mem_gib, seed_micro_batch};
+use crate::runtime::{is_set, param_gate, peak_host_mem_gib, seed_micro_batch};
 use super::state::{self, TrainerState};
 use super::task::Task;
 use super::throughput::ThroughputWindow;
@@ -14,7 +14,7 @@ use crate::dist::Communicator;
 use crate::file_names::EXTRA_FILE;
 use crate::observe::profiler::ProfileWindow;
 use crate::observe::{peak_tflops, MetricsSink, Progress, StepRecord};
-use crate::optim::{clip_factor, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrCurve, SLOT_ALIGN};
+use crate::optim::{clip_factor, default_decay_rule, grad_norm, AdamW, AdamWParams, FlatParams, LossScaler, LrCurve, PipelinedStep, SLOT_ALIGN};
 use anyhow::{bail, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -60,6 +60,8 @@ struct Training {
     zero1: bool,
     /// `dist.overlap_grad_reduce`: reduces gradient buckets during the last backward of a step.
     overlap: Option<OverlapReducer>,
+    /// `optim.overlap_next_forward`: the step runs beside the next forward.
+    pipelined: Option<PipelinedStep>,
 }
 
 /// This rank's sums over the micro-batches of one step, still on the device.
@@ -91,6 +93,36 @@ fn read_step_values(grad: &Tensor, local: LocalSums) -> Result<(f64, HostSums)> 
     let host = Vec::<f64>::try_from(Tensor::f_stack(&on_device, 0)?.f_to_kind(Kind::Double)?)?;
     let parts = local.parts.into_iter().zip(&host[2..]).map(|((name, (_, n)), &sum)| (name, (sum, n))).collect();
     Ok((host[0], HostSums { loss: host[1], parts, tokens: local.tokens, samples: local.samples, data_wait_s: local.data_wait_s }))
+}
+
+/// The pipelined optimizer step when `optim.overlap_next_forward` asks for it and the run allows
+/// it (a CUDA device with the fused step, no ZeRO-1, a task whose forward waits layer by layer);
+/// otherwise None, saying why when it was asked for. The decision depends only on the config,
+/// the build and the task, so all ranks take the same one.
+fn pipelined_step(cfg: &Config, flat: &FlatParams, zero1: bool, task: &dyn Task) -> Result<Option<PipelinedStep>> {
+    let o = &cfg.optim;
+    if !o.overlap_next_forward {
+        return Ok(None);
+    }
+    let device = flat.device();
+    let why_not = if !device.is_cuda() || !crate::runtime::fused_ops::fused_available(device) {
+        Some("it needs a CUDA device with pwm's fused kernels")
+    } else if !o.fused {
+        Some("it needs the fused AdamW step (optim.fused = true)")
+    } else if zero1 {
+        Some("ZeRO-1 steps one shard and then gathers the parameters")
+    } else if task.overlappable_layers().is_none() {
+        Some("this schedule's forward does not wait for its parameters layer by layer")
+    } else {
+        None
+    };
+    if let Some(why) = why_not {
+        warn!("optim.overlap_next_forward is ignored: {why}; the step runs after backward");
+        return Ok(None);
+    }
+    let layers = task.overlappable_layers().unwrap_or(0);
+    info!(layers, sms = o.overlap_sms, "each optimizer step runs beside the next forward (optim.overlap_next_forward)");
+    PipelinedStep::new(flat, layers, device, o.overlap_sms).map(Some)
 }
 
 /// One finished step, with values averaged (losses) or summed (tokens, samples) over ranks.
@@ -152,6 +184,7 @@ impl Engine<'_> {
             }
         }
         progress.finish();
+        param_gate::join()?;
         if t.ts.step < cfg.train.steps && !outcome.stopped_early {
             outcome.stopped_early = true;
             info!("stopped at step {} (train.stop_at); the same command resumes", t.ts.step);
@@ -198,7 +231,8 @@ impl Engine<'_> {
         info!("{} trainable parameters ({:?}), world size {world}", flat.param_count(), flat.kind());
 
         let overlap = super::grad_overlap::reducer_for(cfg, self.comm, &mut flat, zero1)?;
-        let mut t = Training { flat, opt, ts, zero1, overlap };
+        let pipelined = pipelined_step(cfg, &flat, zero1, task)?;
+        let mut t = Training { flat, opt, ts, zero1, overlap, pipelined };
         match &resume {
             Some(rp) => self.resume(store, rp, &mut t, task)?,
             None => info!("fresh run in {}", self.run_dir.display()),
@@ -286,7 +320,10 @@ impl Engine<'_> {
 
         if self.accept(&mut t.ts, step, out.loss, norm)? {
             let clip = clip_factor(norm, self.cfg.optim.clip_norm);
-            t.opt.step(lr, &grad, unscale * clip, &t.flat.data)?;
+            match &t.pipelined {
+                Some(p) => p.step(&mut t.opt, lr, &grad, unscale * clip, &t.flat)?,
+                None => t.opt.step(lr, &grad, unscale * clip, &t.flat.data)?,
+            }
             if t.zero1 {
                 // Every rank stepped its slice; gather the updated parameters everywhere.
                 crate::dist::all_gather_flat(self.comm, &mut t.flat.data)?;
@@ -305,12 +342,18 @@ impl Engine<'_> {
     /// sums them over ranks, bucket by bucket.
     fn forward_backward(&self, flat: &mut FlatParams, mut overlap: Option<&mut OverlapReducer>, task: &mut dyn Task, step: u64, scale: f64) -> Result<LocalSums> {
         let (accum, rank) = (self.cfg.train.grad_accum, self.comm.rank());
-        flat.zero_grads();
+        // A step still in flight beside this forward zeroes the gradients itself, behind its
+        // reads of them; the forward waits for what it reads before the first layer.
+        if !param_gate::pending() {
+            flat.zero_grads();
+        }
+        param_gate::wait_stage(0)?;
         let mut sums = LocalSums { loss: Tensor::zeros([], (Kind::Float, flat.device())), parts: BTreeMap::new(), tokens: 0, samples: 0, data_wait_s: 0.0 };
         for micro in 0..accum {
             seed_micro_batch(self.cfg.run.seed, step, micro, rank);
             let mb = task.micro_batch(step, micro)?;
             let scaled = &mb.loss * (scale / accum as f64);
+            param_gate::join()?;
             match overlap.as_deref_mut().filter(|_| micro + 1 == accum) {
                 Some(reducer) => super::grad_overlap::backward_reducing(self.comm, reducer, flat, &scaled)?,
                 None => scaled.backward(),
@@ -407,6 +450,7 @@ impl Engine<'_> {
 
     /// The task's evaluation after step `step`, logged and recorded.
     fn evaluate(&self, step: u64, task: &mut dyn Task, mut sink: Option<&mut MetricsSink>) -> Result<BTreeMap<String, f64>> {
+        param_gate::join()?;
         let metrics = task.evaluate(step, sink.as_deref_mut())?;
         if !metrics.is_empty() {
             info!(step, metrics = ?metrics, "eval");
@@ -477,6 +521,7 @@ impl Engine<'_> {
     /// `checkpoint.async_save`) snapshotted now and written in the background; `wait` (the last
     /// step, a preemption) commits it before returning. Returns the directory committed now.
     fn save(&self, store: &CheckpointStore, saver: &mut AsyncSaver, t: &Training, task: &dyn Task, wait: bool) -> Result<Option<PathBuf>> {
+        param_gate::join()?;
         let t0 = Instant::now();
         let rank = self.comm.rank();
         let config_toml = self.cfg.to_toml()?;

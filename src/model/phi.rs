@@ -16,7 +16,7 @@ use crate::model::kv_cache::{ChunkAttention, KvCache};
 use crate::model::layers::{LayerNorm, Linear};
 use crate::model::prefix::PrefixIndex;
 use crate::model::rotary::{self, RotaryAngles};
-use crate::runtime::{fused_ops, greedy_head};
+use crate::runtime::{fused_ops, greedy_head, param_gate};
 use crate::sequence::mask::{additive_mask, masked_value, PrefixLayout};
 use anyhow::{bail, Context, Result};
 use tch::{nn, nn::Init, Kind, Tensor};
@@ -196,18 +196,25 @@ impl Phi {
     /// ([`DecoderLayer::forward_normed`]); otherwise each block normalises its own input.
     fn blocks(&self, x_BLD: &Tensor, angles: &RotaryAngles, mask: Option<&Tensor>, prefix: Option<&PrefixIndex>, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
         let chained = self.cfg.fused_kernels && fused_ops::residual_norm_enabled() && fused_ops::fused_available(x_BLD.device()) && !self.layers.is_empty();
+        // An optimizer step may still be writing later layers' weights beside this forward
+        // (optim::pipeline): each layer waits for its own.
+        param_gate::wait_stage(1)?;
         if !chained {
             let mut x = x_BLD.shallow_clone();
-            for layer in &self.layers {
+            for (i, layer) in self.layers.iter().enumerate() {
+                param_gate::before_layer(i)?;
                 x = layer.forward(&x, angles, mask, prefix, cache.as_deref_mut())?;
             }
+            param_gate::join()?;
             return self.final_layernorm.forward(&x);
         }
         let (mut x, mut h) = (x_BLD.shallow_clone(), self.layers[0].input_norm().forward(x_BLD)?);
         for (i, layer) in self.layers.iter().enumerate() {
+            param_gate::before_layer(i)?;
             let next_norm = self.layers.get(i + 1).map_or(&self.final_layernorm, DecoderLayer::input_norm);
             (x, h) = layer.forward_normed(&x, &h, next_norm, angles, mask, prefix, cache.as_deref_mut())?;
         }
+        param_gate::join()?;
         Ok(h)
     }
 

@@ -85,38 +85,68 @@ impl AdamW {
     /// own over the gradient, about 2 ms at paper size on an H100). `params` is the FULL flat
     /// parameter buffer, whose shard is refreshed from the master afterwards.
     pub fn step(&mut self, lr: f64, grad_shard: &Tensor, grad_scale: f64, params: &Tensor) -> Result<()> {
+        let s = self.begin_step(lr, grad_scale);
+        self.step_part(&s, 0..self.shard.end - self.shard.start, grad_shard, params)
+    }
+
+    /// Counts one step and returns its scalars, for [`Self::step_part`] over parts of the shard
+    /// (`optim::pipeline` steps it a layer at a time). Every element must then be stepped once.
+    pub fn begin_step(&mut self, lr: f64, grad_scale: f64) -> AdamWScalars {
         self.step += 1;
-        let hp = self.hp.clone();
+        let hp = &self.hp;
         let t = self.step as i32;
-        let bias_correction1 = 1.0 - hp.beta1.powi(t);
-        let bias_correction2_sqrt = (1.0 - hp.beta2.powi(t)).sqrt();
-        let step_size = lr / bias_correction1;
-        // Decoupled weight decay on the decayed part of this shard.
         let decay_end = self.decay_len.clamp(self.shard.start, self.shard.end) - self.shard.start;
-        let len = self.shard.end - self.shard.start;
+        AdamWScalars {
+            lr,
+            beta1: hp.beta1,
+            beta2: hp.beta2,
+            eps: hp.eps,
+            weight_decay: hp.weight_decay,
+            bias_correction1: 1.0 - hp.beta1.powi(t),
+            bias_correction2_sqrt: (1.0 - hp.beta2.powi(t)).sqrt(),
+            decay_end,
+            grad_scale,
+            max_blocks: 0,
+        }
+    }
+
+    /// The step of `s` ([`Self::begin_step`]) on elements `part` of the shard (shard-relative):
+    /// `grad_shard` is the whole shard's gradient, `params` the FULL flat parameter buffer.
+    /// Stepping the parts of a partition of the shard gives the whole step's values exactly (the
+    /// update is element-wise).
+    pub fn step_part(&mut self, s: &AdamWScalars, part: Range<i64>, grad_shard: &Tensor, params: &Tensor) -> Result<()> {
+        let (at, len) = (part.start, part.end - part.start);
+        if len <= 0 {
+            return Ok(());
+        }
+        let lr = s.lr;
+        // Decoupled weight decay on the decayed elements of this part.
+        let decay_end = s.decay_end.clamp(part.start, part.end) - part.start;
+        let step_size = lr / s.bias_correction1;
         tch::no_grad(|| -> Result<()> {
-            let mut p = self.master_view(params);
-            if self.fused && fused_ops::adamw_supported(grad_shard, &p) && grad_shard.is_contiguous() {
-                let out = self.master.is_some().then(|| params.narrow(0, self.shard.start, len));
-                let weight_decay = if decay_end > 0 { hp.weight_decay } else { 0.0 };
-                let s = AdamWScalars { lr, beta1: hp.beta1, beta2: hp.beta2, eps: hp.eps, weight_decay, bias_correction1, bias_correction2_sqrt, decay_end, grad_scale };
-                return fused_ops::adamw_step(grad_shard, &p, &self.exp_avg, &self.exp_avg_sq, out.as_ref(), &s);
+            let mut p = self.master_view(params).narrow(0, at, len);
+            let g = grad_shard.narrow(0, at, len);
+            let (mut m, mut v) = (self.exp_avg.narrow(0, at, len), self.exp_avg_sq.narrow(0, at, len));
+            let out = self.master.is_some().then(|| params.narrow(0, self.shard.start + at, len));
+            if self.fused && fused_ops::adamw_supported(&g, &p) && g.is_contiguous() {
+                let weight_decay = if decay_end > 0 { s.weight_decay } else { 0.0 };
+                return fused_ops::adamw_step(&g, &p, &m, &v, out.as_ref(), &AdamWScalars { weight_decay, decay_end, ..*s });
             }
             // In fp32, as the fused kernel multiplies (the factor rounded to fp32 like a Scalar
             // operand of an fp32 op).
-            let g = if grad_shard.kind() == Kind::Float { grad_shard.shallow_clone() } else { grad_shard.to_kind(Kind::Float) };
-            let g = if grad_scale == 1.0 { g } else { g.f_mul_scalar(grad_scale)? };
-            if hp.weight_decay != 0.0 && decay_end > 0 {
-                let _ = p.narrow(0, 0, decay_end).f_mul_scalar_(1.0 - lr * hp.weight_decay)?;
+            let g = if g.kind() == Kind::Float { g } else { g.to_kind(Kind::Float) };
+            let g = if s.grad_scale == 1.0 { g } else { g.f_mul_scalar(s.grad_scale)? };
+            if s.weight_decay != 0.0 && decay_end > 0 {
+                let _ = p.narrow(0, 0, decay_end).f_mul_scalar_(1.0 - lr * s.weight_decay)?;
             }
-            let _ = self.exp_avg.f_lerp_(&g, 1.0 - hp.beta1)?;
-            let _ = self.exp_avg_sq.f_mul_scalar_(hp.beta2)?;
-            let _ = self.exp_avg_sq.f_addcmul_(&(&g * (1.0 - hp.beta2)), &g)?;
-            let mut denom = self.exp_avg_sq.f_sqrt()?.f_div_scalar(bias_correction2_sqrt)?;
-            let _ = denom.f_add_scalar_(hp.eps)?;
-            let _ = p.f_addcdiv_(&(&self.exp_avg * -step_size), &denom)?;
-            if self.master.is_some() {
-                params.narrow(0, self.shard.start, len).f_copy_(&p)?;
+            let _ = m.f_lerp_(&g, 1.0 - s.beta1)?;
+            let _ = v.f_mul_scalar_(s.beta2)?;
+            let _ = v.f_addcmul_(&(&g * (1.0 - s.beta2)), &g)?;
+            let mut denom = v.f_sqrt()?.f_div_scalar(s.bias_correction2_sqrt)?;
+            let _ = denom.f_add_scalar_(s.eps)?;
+            let _ = p.f_addcdiv_(&(&m * -step_size), &denom)?;
+            if let Some(mut out) = out {
+                let _ = out.f_copy_(&p)?;
             }
             Ok(())
         })
@@ -177,5 +207,28 @@ mod tests {
         assert!((master[0] - 0.99).abs() < 1e-5, "{master:?}");
         let p = params.to_kind(Kind::Float).to_device(Device::Cpu);
         assert!((p.double_value(&[0]) - 0.99).abs() < 4e-3);
+    }
+
+    #[test]
+    fn stepping_a_partition_part_by_part_gives_the_whole_step_exactly() {
+        let hp = AdamWParams { beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1 };
+        let init = Tensor::randn([37], (Kind::Float, Device::Cpu)).to_kind(Kind::BFloat16);
+        let (whole_p, parts_p) = (init.copy(), init.copy());
+        // Decay over the first 20 elements: the parts cut through that boundary and not.
+        let mut whole = AdamW::new(hp.clone(), &whole_p, 20, 0..37, false);
+        let mut parts = AdamW::new(hp, &parts_p, 20, 0..37, false);
+        for step in 0..3 {
+            let g = Tensor::randn([37], (Kind::Float, Device::Cpu)).to_kind(Kind::BFloat16);
+            whole.step(1e-2, &g, 0.5, &whole_p).unwrap();
+            let s = parts.begin_step(1e-2, 0.5);
+            // Out of order, as a stage plan may list them.
+            for part in [(13, 29), (0, 13), (29, 37)] {
+                parts.step_part(&s, part.0..part.1, &g, &parts_p).unwrap();
+            }
+            for (a, b, what) in [(&whole_p, &parts_p, "parameters"), (&whole.exp_avg, &parts.exp_avg, "m"), (&whole.exp_avg_sq, &parts.exp_avg_sq, "v")] {
+                assert!(a.equal(b), "step {step}: {what} differ");
+            }
+            assert!(whole.master.as_ref().unwrap().equal(parts.master.as_ref().unwrap()), "step {step}: master differs");
+        }
     }
 }

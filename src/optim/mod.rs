@@ -1,15 +1,18 @@
 //! The framework-owned optimizer: flat parameter buffers, AdamW, the learning-rate curve,
-//! gradient clipping and the fp16 loss scaler.
+//! gradient clipping, the fp16 loss scaler, and the step issued beside the next forward
+//! ([`PipelinedStep`]).
 
 mod adamw;
 mod flat;
 mod scaler;
 mod lr_curve;
+mod pipeline;
 
 pub use adamw::{AdamW, AdamWParams};
 pub use flat::{default_decay_rule, FlatParams, ParamSlot, SLOT_ALIGN};
 pub use scaler::LossScaler;
 pub use lr_curve::{Decay, LrCurve};
+pub use pipeline::{ParamStages, PipelinedStep};
 
 use tch::{Kind, Tensor};
 

@@ -26,6 +26,9 @@ mod shim {
         pub fn pwm_stream_marker_record(device: c_int, err: *mut c_char, err_len: usize) -> *mut c_void;
         pub fn pwm_stream_marker_wait(marker: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
         pub fn pwm_stream_marker_free(marker: *mut c_void);
+        pub fn pwm_stream_marker_block_current(marker: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
+        pub fn pwm_side_stream_enter(device: c_int, err: *mut c_char, err_len: usize) -> *mut c_void;
+        pub fn pwm_side_stream_leave(previous: *mut c_void, err: *mut c_char, err_len: usize) -> c_int;
     }
 }
 
@@ -163,6 +166,66 @@ impl StreamMarker {
     #[cfg(not(pwm_cuda_graphs))]
     pub fn wait(&self) -> Result<()> {
         bail!("this pwm build has no CUDA stream markers")
+    }
+}
+
+impl StreamMarker {
+    /// Makes the current stream wait, on the device, for the work queued before the marker (the
+    /// host does not block).
+    #[cfg(pwm_cuda_graphs)]
+    pub fn block_current(&self) -> Result<()> {
+        // SAFETY: `raw` is a live event from `record`; the shim catches C++ exceptions.
+        status("waiting for a CUDA stream marker on the device", |err, len| unsafe { shim::pwm_stream_marker_block_current(self.raw.as_ptr(), err, len) })
+    }
+
+    #[cfg(not(pwm_cuda_graphs))]
+    pub fn block_current(&self) -> Result<()> {
+        bail!("this pwm build has no CUDA stream markers")
+    }
+}
+
+// SAFETY: a CUDA event may be recorded, waited for and destroyed from any thread.
+#[cfg(pwm_cuda_graphs)]
+unsafe impl Send for StreamMarker {}
+
+/// While alive, libtorch's current stream on one CUDA device is a side stream (the same one at
+/// every [`SideStream::enter`]), which first waited for the work queued so far on the stream it
+/// replaces. Kernels issued meanwhile run beside the ones issued on the main stream afterwards;
+/// a [`StreamMarker`] recorded before the guard drops says when they are done. Dropping it makes
+/// the previous stream current again, without waiting.
+#[derive(Debug)]
+pub struct SideStream {
+    #[cfg(pwm_cuda_graphs)]
+    previous: std::ptr::NonNull<std::ffi::c_void>,
+}
+
+impl SideStream {
+    #[cfg(pwm_cuda_graphs)]
+    pub fn enter(device: usize) -> Result<Self> {
+        let mut err = vec![0u8; 512];
+        // SAFETY: the shim catches every C++ exception and writes at most `err.len()` bytes.
+        let raw = unsafe { shim::pwm_side_stream_enter(device as i32, err.as_mut_ptr() as *mut _, err.len()) };
+        match std::ptr::NonNull::new(raw) {
+            Some(previous) => Ok(Self { previous }),
+            None => bail!("switching to a side CUDA stream failed: {}", super::shim_message(&err)),
+        }
+    }
+
+    #[cfg(not(pwm_cuda_graphs))]
+    pub fn enter(_device: usize) -> Result<Self> {
+        bail!("this pwm build has no CUDA stream shim (csrc/cuda_graph.cpp was not compiled)")
+    }
+}
+
+#[cfg(pwm_cuda_graphs)]
+impl Drop for SideStream {
+    fn drop(&mut self) {
+        let mut err = vec![0u8; 512];
+        // SAFETY: `previous` came from `enter` and is handed back (and freed) once.
+        let rc = unsafe { shim::pwm_side_stream_leave(self.previous.as_ptr(), err.as_mut_ptr() as *mut _, err.len()) };
+        if rc != 0 {
+            tracing::error!("restoring the CUDA stream after a side stream failed: {}", super::shim_message(&err));
+        }
     }
 }
 

@@ -88,6 +88,7 @@ mod shim {
             bias_correction1: f64,
             bias_correction2_sqrt: f64,
             grad_scale: f64,
+            max_blocks: i64,
             err: *mut c_char,
             err_len: usize,
         ) -> c_int;
@@ -413,6 +414,9 @@ pub struct AdamWScalars {
     pub decay_end: i64,
     /// The factor the gradient is multiplied by as it is read (unscaling and clipping).
     pub grad_scale: f64,
+    /// At most this many blocks of 1024 threads (one a multiprocessor) when > 0, leaving the
+    /// rest of the card to other streams (`optim::pipeline`); 0 fills the card.
+    pub max_blocks: i64,
 }
 
 /// Whether [`adamw_step`] takes this gradient and master: a CUDA device with the kernels, an
@@ -439,7 +443,7 @@ pub fn adamw_step(grad: &Tensor, master: &Tensor, exp_avg: &Tensor, exp_avg_sq: 
             shim::pwm_adamw_step(
                 p(grad), p(master), p(exp_avg), p(exp_avg_sq), param_out.map_or(std::ptr::null_mut(), p), s.decay_end,
                 s.lr, s.beta1, s.beta2, s.eps, s.weight_decay, s.bias_correction1, s.bias_correction2_sqrt, s.grad_scale,
-                err.as_mut_ptr() as *mut _, err.len(),
+                s.max_blocks, err.as_mut_ptr() as *mut _, err.len(),
             )
         };
         if rc != 0 {
@@ -474,7 +478,7 @@ mod tests {
         assert!(add3_layer_norm(&x, &x, &x, &n, &n, 1e-5).unwrap_err().to_string().contains("no fused kernels for Cpu"));
         let v = Tensor::zeros([4], (Kind::Float, Device::Cpu));
         assert!(!adamw_supported(&v, &v));
-        let s = AdamWScalars { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, bias_correction1: 0.1, bias_correction2_sqrt: 0.03, decay_end: 0, grad_scale: 1.0 };
+        let s = AdamWScalars { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, bias_correction1: 0.1, bias_correction2_sqrt: 0.03, decay_end: 0, grad_scale: 1.0, max_blocks: 0 };
         assert!(adamw_step(&v, &v, &v, &v, None, &s).unwrap_err().to_string().contains("no fused kernels for Cpu"));
     }
 }

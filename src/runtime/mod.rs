@@ -7,7 +7,8 @@
 //! ([`decode_attention`]), greedy text head ([`greedy_head`]) and few-row GEMM ([`row_gemv`]),
 //! and the linear layer whose backward accumulates into the flat gradient buffer
 //! ([`linear_grad`]), with the MLP's GELU in its GEMMs' epilogues ([`gelu_gemm`]), and the
-//! losses' per-row cross-entropy in one kernel each way ([`cross_entropy`]).
+//! losses' per-row cross-entropy in one kernel each way ([`cross_entropy`]), and the gate that
+//! orders the next forward after an optimizer step still running beside it ([`param_gate`]).
 
 pub mod bounded_attention;
 pub mod cross_entropy;
@@ -18,6 +19,7 @@ pub mod gelu_gemm;
 pub mod grad_hooks;
 pub mod greedy_head;
 pub mod linear_grad;
+pub mod param_gate;
 pub mod prefix_attention;
 pub mod row_gemv;
 

@@ -172,6 +172,12 @@ impl Task for FinetuneTask {
         setup::parameters_of(&self.vs)
     }
 
+    /// The heads read before the decoder layers are stage 0 (`optim::ParamStages`), waited for
+    /// before each micro-batch.
+    fn overlappable_layers(&self) -> Option<usize> {
+        Some(self.planner.phi.config().num_layers.max(0) as usize)
+    }
+
     fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
         let examples = self.loader.next_batch()?;
         let data_wait_s = self.loader.take_wait();

@@ -269,6 +269,11 @@ impl Task for PretrainTask {
         setup::parameters_of(&self.vs)
     }
 
+    /// Every objective of the mix is one pass of the model; evaluation comes after a join.
+    fn overlappable_layers(&self) -> Option<usize> {
+        Some(self.model.config().num_layers.max(0) as usize)
+    }
+
     fn micro_batch(&mut self, _step: u64, _micro: usize) -> Result<MicroBatch> {
         let task = self.mix.next_task();
         let loader = self.loaders.get_mut(&task).expect("a loader per task");
