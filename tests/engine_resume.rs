@@ -48,6 +48,33 @@ fn resume_is_bit_identical_and_loss_falls() {
     assert!(la[23].1 < 0.7 * la[0].1, "loss did not fall: {la:?}");
 }
 
+/// The same in bf16 with PWM's own model, whose linear layers add their weight gradients into
+/// the flat buffer inside the gradient GEMM: the first backward of the resumed process must
+/// take that path too (it once wrote them to temporaries, rounded differently, and the resumed
+/// run parted from the uninterrupted one at its first step). Tiny pretraining on debug shards,
+/// the 3:1:1 mix, a stop at step 4 of 8.
+#[test]
+fn a_bf16_pretraining_run_resumes_bit_identically() {
+    let d = tempfile::tempdir().unwrap();
+    let shards = d.path().join("shards");
+    let tokenize = ["tokenize", "--config", &repo_file("configs/debug/tokenize.toml").display().to_string(), "--set", &format!("data.out={}", shards.display()), "--set", "data.synth.scenes=60", "--set", "logging.progress=false"].map(String::from);
+    ok(pwm().args(&tokenize).output().unwrap());
+    let cfg = repo_file("configs/debug/pretrain.toml");
+    let data = format!("data.shards={}", shards.display());
+    let sets = [data.as_str(), "run.precision=bf16", "train.steps=8", "optim.warmup_steps=2", "train.log_every=1", "train.eval_every=8", "checkpoint.every=4", "data.eval_clips=4", "train.batch_size=4", "logging.progress=false"];
+    let (a, b) = (d.path().join("a"), d.path().join("b"));
+    ok(train(&cfg, &a, &sets));
+    let stop: Vec<&str> = sets.iter().copied().chain(["train.stop_at=4"]).collect();
+    assert!(ok(train(&cfg, &b, &stop)).contains("stopped"));
+    assert!(ok(train(&cfg, &b, &sets)).contains("resumed from"));
+    let (la, lb) = (losses(&a), losses(&b));
+    assert_eq!(la.len(), 8);
+    assert_eq!(la, lb, "bf16 loss sequences differ after the resume");
+    for f in ["model.safetensors", "optim-rank00000.safetensors"] {
+        assert!(ckpt_file(&a, 8, f) == ckpt_file(&b, 8, f), "{f} differs after the bf16 resume");
+    }
+}
+
 /// Starts a run that blocks at `failpoint` during the save of `at_step`, and SIGKILLs it there.
 fn kill_during_save(cfg: &Path, run: &Path, failpoint: &str) {
     let mut child = pwm()

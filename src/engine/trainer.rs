@@ -207,6 +207,14 @@ impl Engine<'_> {
 
         let zero1 = cfg.dist.zero1 && world > 1;
         let mut flat = FlatParams::adopt_padded(task.named_parameters(), default_decay_rule, world as i64, SLOT_ALIGN)?;
+        // Every backward of the run, the first of this process included, then accumulates into
+        // the flat buffer the same way. Bound only after the first backward, that one would
+        // take other kernels (a weight's gradient written to a temporary and copied, instead
+        // of added into its slot by the GEMM: other roundings in bf16), so a resumed run would
+        // part from the uninterrupted one at its first step.
+        if crate::runtime::grad_hooks::GradReadyHooks::available() {
+            flat.preset_grads()?;
+        }
         // Before the first collective whose size depends on the config.
         super::agreement::check_ranks_agree(self.comm, cfg, &flat, &state::layout_digest(&flat))?;
         if resume.is_none() {

@@ -20,7 +20,7 @@ pub fn per_token_ce(logits_BLV: &Tensor, labels_BL: &Tensor) -> Result<Tensor> {
 /// Per-row cross-entropy in fp32: `logits_NV` vs `labels_N` → `[N]`, 0 where ignored. The
 /// softmax statistics are fp32 whatever the logits' dtype (bf16 log-probabilities near −11, a
 /// typical value over 66690 ids, are rounded to steps of 0.06). bf16 logits on CUDA take the
-/// fused kernels ([`cross_entropy`]) where `PWM_FUSED_CE=1`; elsewhere libtorch's ops on an
+/// fused kernels ([`cross_entropy`]) unless `PWM_FUSED_CE=0`; elsewhere libtorch's ops on an
 /// fp32 copy.
 pub fn per_row_ce(logits_NV: &Tensor, labels_N: &Tensor) -> Result<Tensor> {
     if cross_entropy::supported(logits_NV, labels_N) {

@@ -10,11 +10,12 @@
 //! composition raises a device-side assert): the engine's non-finite check then stops the run
 //! or skips the step (`optim.nonfinite`).
 //!
-//! Off unless `PWM_FUSED_CE=1`: its GPU test (`tests/fused_ops.rs`) has not passed yet. In
-//! round 51 (benches/RESULTS.md) the LM head's test with it passed (dx, dW and db within 5e-4
-//! of libtorch's cross-entropy), but the per-row test stopped on its own bug (it read row 1 of
-//! a one-row case) before reporting its other cases. The composition stays the CPU path and the
-//! reference of the tests.
+//! On by default (`PWM_FUSED_CE=0` turns it off). Its GPU test (`tests/fused_ops.rs`) passed on
+//! an H100 in round 52 (benches/RESULTS.md): per-row losses within 1e-6 and gradients within
+//! 6e-8 of the composition over five shapes, the LM head's dx, dW and db within 5e-4 of
+//! libtorch's cross-entropy; it took 1.6 ms off the fine-tuning step and 2.5 ms off the
+//! pretraining step in that call. The composition stays the CPU path and the reference of the
+//! tests.
 
 use anyhow::{bail, Result};
 use tch::{Kind, Tensor};
@@ -32,7 +33,7 @@ mod shim {
 /// fused kernels, the logits are bf16 `[N, V]` with contiguous columns and the labels `[N]`.
 pub fn supported(logits_NV: &Tensor, labels_N: &Tensor) -> bool {
     let (ls, ts) = (logits_NV.size(), labels_N.size());
-    super::env_switch("PWM_FUSED_CE", false)
+    super::env_switch("PWM_FUSED_CE", true)
         && super::fused_ops::fused_available(logits_NV.device())
         && logits_NV.kind() == Kind::BFloat16
         && ls.len() == 2
