@@ -66,11 +66,17 @@ def load(path):
 
 def merge(inputs, card, commit):
     have = load(RESULTS)
-    seen = {json.dumps(d, sort_keys=True) for d in have}
-    today = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
+    # A line's identity leaves out its `run` (which merge assigns), so a file merged twice adds nothing.
+    same_line = lambda d: json.dumps({k: v for k, v in d.items() if k != "run"}, sort_keys=True)
+    seen = {same_line(d) for d in have}
+    now = datetime.datetime.now(datetime.timezone.utc)
+    today = now.strftime("%Y-%m-%d")
     added = 0
     with open(RESULTS, "a") as f:
         for path in inputs:
+            # One input file is one device call: its lines share a `run`, which is what lets the
+            # tables prefer pwm and anchor lines of the same call (see `render`).
+            run = f"{now.strftime('%Y-%m-%dT%H:%M:%SZ')} {os.path.basename(path)}"
             for d in load(path):
                 # Profile summaries (`pwm bench --profile`) are not results: they stay with their traces.
                 if "bench" not in d or "impl" not in d or "profile" in d:
@@ -79,10 +85,11 @@ def merge(inputs, card, commit):
                 if not d.get("commit") or d["commit"] == "unknown":
                     d["commit"] = commit or git_commit()
                 d.setdefault("card", card or d.get("device") or "unknown")
-                key = json.dumps(d, sort_keys=True)
+                key = same_line(d)
                 if key in seen:
                     continue
                 seen.add(key)
+                d.setdefault("run", run)
                 f.write(json.dumps(d) + "\n")
                 added += 1
     print(f"{added} new line(s) in {os.path.relpath(RESULTS)}")
@@ -170,6 +177,12 @@ def kind(d):
                  # and the LM head's logits in 16-byte aligned rows, the default from round 25
                  # (PWM_ALIGN_ROWS=0: rows of 66 690 elements; older lines lack the field)
                  ("unaligned-rows", d.get("aligned_rows") is False and d.get("grad_into_slot") is True),
+                 # the losses' fused cross-entropy, the default from round 53 (PWM_FUSED_CE=0:
+                 # libtorch's log-softmax on an fp32 copy; older binaries ran that by default)
+                 ("no-fused-ce", "PWM_FUSED_CE=0" in args),
+                 # the optimizer step beside the next forward (opt-in: PWM_OPTIMIZER_OVERLAP=1,
+                 # optim.overlap_next_forward)
+                 ("optimizer-overlap", d.get("optimizer_overlap") is True),
                  # libtorch's GEMMs autotuned by TunableOp (an environment switch of libtorch)
                  ("tunableop", "PYTORCH_TUNABLEOP_ENABLED=1" in args)]
         return " ".join([d.get("impl", "?")] + [name for name, on in flags if on])
