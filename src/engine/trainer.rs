@@ -214,6 +214,8 @@ impl Engine<'_> {
         // part from the uninterrupted one at its first step.
         if crate::runtime::grad_hooks::GradReadyHooks::available() {
             flat.preset_grads()?;
+        } else if crate::runtime::linear_grad::enabled() && flat.kind() != Kind::Float {
+            warn!("this build has no gradient-hook shim (csrc/grad_hooks.cpp): a resumed {:?} run will not be bit-identical to an uninterrupted one", flat.kind());
         }
         // Before the first collective whose size depends on the config.
         super::agreement::check_ranks_agree(self.comm, cfg, &flat, &state::layout_digest(&flat))?;
