@@ -49,6 +49,16 @@ fn status(what: &str, call: impl FnOnce(*mut std::ffi::c_char, usize) -> std::ff
     Ok(())
 }
 
+/// Runs a shim entry point that returns a handle, or null with a message in its `err` buffer.
+#[cfg(pwm_cuda_graphs)]
+fn handle(what: &str, call: impl FnOnce(*mut std::ffi::c_char, usize) -> *mut std::ffi::c_void) -> Result<std::ptr::NonNull<std::ffi::c_void>> {
+    let mut err = vec![0u8; 512];
+    match std::ptr::NonNull::new(call(err.as_mut_ptr() as *mut _, err.len())) {
+        Some(raw) => Ok(raw),
+        None => bail!("{what} failed: {}", super::shim_message(&err)),
+    }
+}
+
 /// What the trampoline hands the shim: the closure and where its error goes.
 #[cfg(pwm_cuda_graphs)]
 struct StepCtx<'a> {
@@ -142,13 +152,9 @@ impl StreamMarker {
     /// Records a marker on the current stream of CUDA device `device`.
     #[cfg(pwm_cuda_graphs)]
     pub fn record(device: usize) -> Result<Self> {
-        let mut err = vec![0u8; 512];
-        // SAFETY: the shim catches every C++ exception and writes at most `err.len()` bytes.
-        let raw = unsafe { shim::pwm_stream_marker_record(device as i32, err.as_mut_ptr() as *mut _, err.len()) };
-        match std::ptr::NonNull::new(raw) {
-            Some(raw) => Ok(Self { raw }),
-            None => bail!("recording a CUDA stream marker failed: {}", super::shim_message(&err)),
-        }
+        // SAFETY: the shim catches every C++ exception and writes at most `len` bytes.
+        let raw = handle("recording a CUDA stream marker", |err, len| unsafe { shim::pwm_stream_marker_record(device as i32, err, len) })?;
+        Ok(Self { raw })
     }
 
     #[cfg(not(pwm_cuda_graphs))]
@@ -167,9 +173,7 @@ impl StreamMarker {
     pub fn wait(&self) -> Result<()> {
         bail!("this pwm build has no CUDA stream markers")
     }
-}
 
-impl StreamMarker {
     /// Makes the current stream wait, on the device, for the work queued before the marker (the
     /// host does not block).
     #[cfg(pwm_cuda_graphs)]
@@ -202,13 +206,9 @@ pub struct SideStream {
 impl SideStream {
     #[cfg(pwm_cuda_graphs)]
     pub fn enter(device: usize) -> Result<Self> {
-        let mut err = vec![0u8; 512];
-        // SAFETY: the shim catches every C++ exception and writes at most `err.len()` bytes.
-        let raw = unsafe { shim::pwm_side_stream_enter(device as i32, err.as_mut_ptr() as *mut _, err.len()) };
-        match std::ptr::NonNull::new(raw) {
-            Some(previous) => Ok(Self { previous }),
-            None => bail!("switching to a side CUDA stream failed: {}", super::shim_message(&err)),
-        }
+        // SAFETY: the shim catches every C++ exception and writes at most `len` bytes.
+        let previous = handle("switching to a side CUDA stream", |err, len| unsafe { shim::pwm_side_stream_enter(device as i32, err, len) })?;
+        Ok(Self { previous })
     }
 
     #[cfg(not(pwm_cuda_graphs))]
