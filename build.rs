@@ -65,6 +65,7 @@ fn main() {
     println!("cargo:rerun-if-changed=csrc/prefix_attention.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_prefix_attention)");
     println!("cargo:rerun-if-changed=csrc/linear_grad.cpp");
+    println!("cargo:rerun-if-changed=csrc/deferred_zero.h");
     println!("cargo:rustc-check-cfg=cfg(pwm_linear_grad)");
     println!("cargo:rerun-if-changed=csrc/gelu_gemm.cpp");
     println!("cargo:rustc-check-cfg=cfg(pwm_gelu_gemm)");

@@ -22,6 +22,9 @@
 // the epilogues of cuBLASLt's GEMMs on CUDA (csrc/gelu_gemm.cpp, handed over like the column
 // sums) instead of two passes of their own over the [rows, F] activations.
 //
+// A gradient the engine registered as deferred (csrc/deferred_zero.h: it skipped zeroing it) is
+// overwritten by its first GEMM of the step (beta = 0) instead of added into.
+//
 // Where the weight has no `.grad` yet (the first backward, before the engine binds the flat
 // buffer) or one of another dtype, shape or layout, the backward returns dW and autograd
 // accumulates it as usual.
@@ -37,6 +40,7 @@
 //
 // Only ATen calls: builds against CPU and CUDA libtorch alike. Every entry point catches all
 // C++ exceptions and reports them as a message and status -1.
+#include "deferred_zero.h"
 #include "shim_error.h"
 
 #include <torch/csrc/autograd/custom_function.h>
@@ -65,6 +69,8 @@ std::atomic<int64_t> accumulated_in_place{0};
 std::atomic<int64_t> shared_input_backwards{0};
 // Padded-row backward passes that took the gradient's own padded storage (padded_gradient).
 std::atomic<int64_t> padded_gradients_in_place{0};
+// In-place gradient writes that overwrote a deferred gradient (beta = 0; for the tests).
+std::atomic<int64_t> deferred_overwrites{0};
 
 using torch::autograd::AutogradContext;
 using torch::autograd::variable_list;
@@ -131,16 +137,24 @@ bool accumulable(const at::Tensor& grad, const at::Tensor& weight, const at::Ten
 // as an sm80 CUTLASS kernel at about half their rate (1.5 ms a fine-tuning step on an H100,
 // benches/RESULTS.md round 41). The leading part keeps dy2's and grad's 16-byte aligned
 // starts. PWM_WGRAD_SPLIT=0 keeps one GEMM.
-void add_weight_grad(at::Tensor& grad, const at::Tensor& dy2, const at::Tensor& x2) {
+void add_weight_grad(at::Tensor& grad, const at::Tensor& dy2, const at::Tensor& x2, double beta) {
   const char* v = std::getenv("PWM_WGRAD_SPLIT");
   const bool split = v == nullptr || std::strcmp(v, "0") != 0;
   const int64_t out = grad.size(0), head = out / 8 * 8;
   if (!split || !dy2.is_cuda() || head == out || head == 0) {
-    grad.addmm_(dy2.t(), x2);
+    grad.addmm_(dy2.t(), x2, beta);
     return;
   }
-  grad.narrow(0, 0, head).addmm_(dy2.narrow(1, 0, head).t(), x2);
-  grad.narrow(0, head, out - head).addmm_(dy2.narrow(1, head, out - head).t(), x2);
+  grad.narrow(0, 0, head).addmm_(dy2.narrow(1, 0, head).t(), x2, beta);
+  grad.narrow(0, head, out - head).addmm_(dy2.narrow(1, head, out - head).t(), x2, beta);
+}
+
+// Whether the in-place write about to go into `grad` overwrites it (a deferred gradient's first
+// write of the step), counted for the tests.
+bool overwrites(const at::Tensor& grad) {
+  const bool first = deferred_zero::overwrite(grad);
+  if (first) deferred_overwrites.fetch_add(1, std::memory_order_relaxed);
+  return first;
 }
 
 // dW = dy2ᵀ x2 of the parameter `param` ([rows, out] and [rows, in] operands): added into its
@@ -148,8 +162,11 @@ void add_weight_grad(at::Tensor& grad, const at::Tensor& dy2, const at::Tensor& 
 // else returned for autograd to accumulate.
 at::Tensor weight_grad(const at::Tensor& param, const at::Tensor& dy2, const at::Tensor& x2) {
   at::Tensor grad = param.grad();
-  if (!accumulable(grad, param, dy2)) return dy2.t().mm(x2);
-  add_weight_grad(grad, dy2, x2);
+  if (!accumulable(grad, param, dy2)) {
+    deferred_zero::before_autograd_adds(grad);
+    return dy2.t().mm(x2);
+  }
+  add_weight_grad(grad, dy2, x2, overwrites(grad) ? 0.0 : 1.0);
   accumulated_in_place.fetch_add(1, std::memory_order_relaxed);
   return at::Tensor();
 }
@@ -162,15 +179,24 @@ at::Tensor bias_grad(const at::Tensor& param, const at::Tensor& dy2) {
   if (sum != nullptr && dy2.is_cuda()) {
     at::Tensor grad = param.grad();
     if (accumulable(grad, param, dy2)) {
-      if (sum(dy2, grad, true)) {
+      // Only a deferred gradient's first write overwrites; the kernel either writes or declines
+      // having done nothing, so a decline leaves the registration to the fallback below.
+      const bool first = deferred_zero::overwrite(grad);
+      if (sum(dy2, grad, !first)) {
+        if (first) deferred_overwrites.fetch_add(1, std::memory_order_relaxed);
         bias_sums_in_place.fetch_add(1, std::memory_order_relaxed);
         return at::Tensor();
       }
+      if (first) grad.zero_();
     } else {
       at::Tensor db = at::empty({dy2.size(1)}, dy2.options());
-      if (sum(dy2, db, false)) return db;
+      if (sum(dy2, db, false)) {
+        deferred_zero::before_autograd_adds(grad);
+        return db;
+      }
     }
   }
+  deferred_zero::before_autograd_adds(param.grad());
   return dy2.sum(0);
 }
 
@@ -178,8 +204,15 @@ at::Tensor bias_grad(const at::Tensor& param, const at::Tensor& dy2) {
 // `.grad` in place where that can take it (an undefined result), else returned.
 at::Tensor bias_grad_formed(const at::Tensor& param, const at::Tensor& db) {
   at::Tensor grad = param.grad();
-  if (!accumulable(grad, param, db)) return db;
-  grad.add_(db);
+  if (!accumulable(grad, param, db)) {
+    deferred_zero::before_autograd_adds(grad);
+    return db;
+  }
+  if (overwrites(grad)) {
+    grad.copy_(db);
+  } else {
+    grad.add_(db);
+  }
   return at::Tensor();
 }
 
@@ -423,6 +456,31 @@ void pwm_linear_grad_use_gelu_gemms(void* forward, void* backward) {
   gelu_linear.store(reinterpret_cast<GeluLinear>(forward), std::memory_order_release);
   dgelu_linear.store(reinterpret_cast<DgeluLinear>(backward), std::memory_order_release);
 }
+
+// Registers the `n` gradients `grads` (`at::Tensor*` each, views into a flat gradient buffer)
+// for the coming step, each deferred (csrc/deferred_zero.h: its first in-place write overwrites)
+// where `defer[i]` is non-zero. Returns 0, or -1 with a message in `err`.
+int pwm_grad_zero_watch(void* const* grads, const uint8_t* defer, size_t n, char* err, size_t err_len) {
+  return guarded(err, err_len, "deferred gradient zeroing", [&] {
+    for (size_t i = 0; i < n; ++i) deferred_zero::watch(*static_cast<at::Tensor*>(grads[i]), defer[i] != 0);
+    return 0;
+  });
+}
+
+// After a backward: zeroes the watched gradients among `grads` that are still deferred (nothing
+// wrote them), unregisters all of them and sets `in_place[i]` to whether gradient i was written
+// this step, only in place by this shim. `*zeroed` counts the zeroed ones. Returns 0, or -1
+// with a message in `err`.
+int pwm_grad_zero_settle(void* const* grads, uint8_t* in_place, size_t n, int64_t* zeroed, char* err, size_t err_len) {
+  return guarded(err, err_len, "deferred gradient zeroing", [&] {
+    *zeroed = 0;
+    for (size_t i = 0; i < n; ++i) in_place[i] = deferred_zero::settle(*static_cast<at::Tensor*>(grads[i]), zeroed) ? 1 : 0;
+    return 0;
+  });
+}
+
+// How many in-place gradient writes so far overwrote a deferred gradient (beta = 0).
+int64_t pwm_grad_zero_overwrites() { return deferred_overwrites.load(std::memory_order_relaxed); }
 
 // How many bias gradients the column-sum kernel added into `.grad` in place so far.
 int64_t pwm_bias_sums_in_place() { return bias_sums_in_place.load(std::memory_order_relaxed); }

@@ -170,14 +170,16 @@ impl FlatStep {
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<f64> {
         param_gate::join()?;
         match (&self.comm, &mut self.overlap) {
-            (Some(comm), Some(reducer)) => backward_reducing(comm.as_ref(), reducer, &self.flat, loss)?,
+            (Some(comm), Some(reducer)) => backward_reducing(comm.as_ref(), reducer, &mut self.flat, loss)?,
             (Some(comm), None) => {
                 loss.backward();
+                self.flat.settle_grads()?;
                 self.flat.bind_grads();
                 all_reduce_buckets(comm.as_ref(), &mut self.flat.grad, BUCKET_BYTES)?;
             }
             _ => {
                 loss.backward();
+                self.flat.settle_grads()?;
                 self.flat.bind_grads();
             }
         }

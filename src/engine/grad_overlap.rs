@@ -42,7 +42,7 @@ pub fn reducer_over(flat: &mut FlatParams, bucket_bytes: usize) -> Result<Overla
 
 /// `loss.backward()` with each gradient bucket all-reduced (summed over ranks) as soon as all
 /// its parameters have their gradient; what is left is reduced when backward returns.
-pub fn backward_reducing(comm: &dyn Communicator, reducer: &mut OverlapReducer, flat: &FlatParams, loss: &Tensor) -> Result<()> {
+pub fn backward_reducing(comm: &dyn Communicator, reducer: &mut OverlapReducer, flat: &mut FlatParams, loss: &Tensor) -> Result<()> {
     let mut pass = reducer.pass(comm, &flat.grad)?;
     let hooks = GradReadyHooks::install(flat.slots.iter().map(|s| &s.var).collect(), |i| pass.param_ready(i))?;
     loss.backward();
@@ -51,6 +51,9 @@ pub fn backward_reducing(comm: &dyn Communicator, reducer: &mut OverlapReducer, 
     if panicked {
         bail!("a gradient hook panicked during backward");
     }
+    // A deferred gradient nothing wrote holds the last step's values until settled, and its
+    // bucket (never complete during backward) is reduced by `finish` below.
+    flat.settle_grads()?;
     let (completion, report) = pass.finish()?;
     reducer.after_pass(comm, &completion)?;
     // The first pass only learns backward's order; the second is the first that overlaps.

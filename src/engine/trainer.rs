@@ -368,6 +368,7 @@ impl Engine<'_> {
                 Some(reducer) => super::grad_overlap::backward_reducing(self.comm, reducer, flat, &scaled)?,
                 None => scaled.backward(),
             }
+            flat.settle_grads()?;
             flat.bind_grads();
             sums.loss += mb.loss.detach().to_kind(Kind::Float);
             for (k, v) in mb.parts {

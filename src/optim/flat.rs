@@ -10,6 +10,7 @@
 //! first backward each `.grad()` is re-pointed into the flat gradient buffer with
 //! `set_source_tensor_`, after which autograd accumulates straight into it.
 
+use super::deferred_zero::{self, DeferredZero};
 use anyhow::{bail, Result};
 use tch::{Device, Kind, Tensor};
 
@@ -58,6 +59,9 @@ pub struct FlatParams {
     /// Elements `[0, decay_len)` are weight-decayed (holes included: they stay zero).
     pub decay_len: i64,
     grads_bound: bool,
+    /// Which gradients the GEMMs overwrite instead of the step's zeroing (made once the
+    /// gradients are bound, when [`deferred_zero::enabled`]).
+    deferred: Option<DeferredZero>,
 }
 
 /// The usual rule (nanoGPT, torchtitan): tensors of fewer than two dimensions (biases, norm
@@ -114,7 +118,7 @@ impl FlatParams {
             }
         });
         let grad = Tensor::zeros([total], (kind, device));
-        Ok(Self { slots, data, grad, param_count: numels.iter().sum(), used_len, decay_len, grads_bound: false })
+        Ok(Self { slots, data, grad, param_count: numels.iter().sum(), used_len, decay_len, grads_bound: false, deferred: None })
     }
 
     /// Number of trainable elements.
@@ -211,11 +215,40 @@ impl FlatParams {
         self.slots.iter().map(|s| s.offset as usize..(s.offset + s.numel) as usize).collect()
     }
 
-    /// Zeroes every gradient at once (one kernel over the flat buffer).
+    /// Zeroes the gradients before a step's first backward: every one at once (one kernel over
+    /// the flat buffer), or, once the gradients are bound and [`deferred_zero::enabled`], all but
+    /// those the GEMMs overwrite ([`deferred_zero`]; the caller then calls [`Self::settle_grads`]
+    /// after each backward).
     pub fn zero_grads(&mut self) {
+        if self.grads_bound && deferred_zero::enabled() {
+            let (grad, slots) = (&self.grad, &self.slots);
+            let deferred = self.deferred.get_or_insert_with(|| DeferredZero::new(grad, slots));
+            match deferred.begin_step(grad, slots) {
+                Ok(()) => return,
+                Err(e) => {
+                    tracing::warn!("deferred gradient zeroing failed, zeroing every gradient from now on: {e:#}");
+                    self.deferred = None;
+                }
+            }
+        }
         tch::no_grad(|| {
             let _ = self.grad.zero_();
         });
+    }
+
+    /// After each backward: zeroes the deferred gradients that no GEMM wrote (see
+    /// [`Self::zero_grads`]); nothing to do when none are deferred. Call it before anything
+    /// reads the gradients (the norm, the reduction over ranks, the optimizer).
+    pub fn settle_grads(&mut self) -> Result<()> {
+        if let Some(d) = &mut self.deferred {
+            d.settle()?;
+        }
+        Ok(())
+    }
+
+    /// How many slots the next step leaves to their GEMMs instead of zeroing them.
+    pub fn deferred_slots(&self) -> usize {
+        self.deferred.as_ref().map_or(0, |d| d.deferred_slots())
     }
 
     /// The named views of the parameters (for saving model weights under their keys).

@@ -3,6 +3,7 @@
 //! ([`PipelinedStep`]).
 
 mod adamw;
+pub mod deferred_zero;
 mod flat;
 mod scaler;
 mod lr_curve;

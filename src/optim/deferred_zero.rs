@@ -1,0 +1,176 @@
+//! Zeroing only the gradients that no GEMM overwrites.
+//!
+//! Each step starts by zeroing the flat gradient buffer, and at the paper size nearly all of it
+//! (3 GB of bf16, 0.88 ms of an H100's step: benches/RESULTS.md, round 52) holds weight
+//! gradients that `runtime::linear_grad`'s GEMMs then add into. Here the slots those GEMMs
+//! wrote, only in place, in the last step are *deferred* instead: `csrc/deferred_zero.h`
+//! registers them, the first GEMM of the step that writes each one overwrites it (beta = 0, the
+//! same sum rounded once), and [`DeferredZero::settle`], after each backward, zeroes the
+//! deferred slots nothing wrote (a head a task did not use). Every other slot (norms,
+//! embeddings, the small biases, anything autograd accumulates) is zeroed as before, in a few
+//! runs of the buffer.
+//!
+//! Only a caller that settles after every backward defers anything: a registration found still
+//! open at the next step's start is settled then and teaches nothing, so such a caller keeps
+//! eager zeroing. `PWM_DEFER_GRAD_ZERO=0` zeroes everything eagerly (the A/B of
+//! benches/RESULTS.md).
+
+use super::flat::ParamSlot;
+use crate::runtime::{env_switch, linear_grad};
+use anyhow::Result;
+use tch::Tensor;
+
+/// Slots smaller than this are zeroed with their neighbours rather than deferred: a memset per
+/// small bias would cost more launches than its bytes.
+const MIN_DEFERRED: i64 = 1 << 16;
+
+/// Whether steps defer the zeroing of their GEMM-written gradients: the linear-grad shim is in
+/// use and `PWM_DEFER_GRAD_ZERO` is not `0`.
+pub fn enabled() -> bool {
+    linear_grad::enabled() && env_switch("PWM_DEFER_GRAD_ZERO", true)
+}
+
+/// The deferral state of one flat gradient buffer whose slots are all bound.
+#[derive(Debug)]
+pub struct DeferredZero {
+    /// Each slot's gradient view (the `.grad` the model's variable holds), made once.
+    views: Vec<Tensor>,
+    /// Whether each slot was written this step only in place by the shim, as of the last settle.
+    in_place: Vec<bool>,
+    /// A registration is open (begun, not yet settled).
+    open: bool,
+}
+
+impl DeferredZero {
+    pub fn new(grad: &Tensor, slots: &[ParamSlot]) -> Self {
+        let views = slots.iter().map(|s| grad.narrow(0, s.offset, s.numel).view(s.shape.as_slice())).collect();
+        Self { views, in_place: vec![false; slots.len()], open: false }
+    }
+
+    /// Starts a step: zeroes every slot that is not deferred (runs of neighbouring slots, with
+    /// the holes between them, in one memset each) and registers the deferred ones.
+    pub fn begin_step(&mut self, grad: &Tensor, slots: &[ParamSlot]) -> Result<()> {
+        if self.open {
+            // The caller did not settle after its backward: it gets eager zeroing from now on.
+            self.settle()?;
+            self.in_place.iter_mut().for_each(|w| *w = false);
+        }
+        let defer: Vec<bool> = slots.iter().zip(&self.in_place).map(|(s, &w)| w && s.numel >= MIN_DEFERRED).collect();
+        tch::no_grad(|| {
+            let mut i = 0;
+            while i < slots.len() {
+                if defer[i] {
+                    i += 1;
+                    continue;
+                }
+                let mut j = i;
+                while j + 1 < slots.len() && !defer[j + 1] {
+                    j += 1;
+                }
+                let (start, end) = (slots[i].offset, slots[j].offset + slots[j].numel);
+                let _ = grad.narrow(0, start, end - start).zero_();
+                i = j + 1;
+            }
+        });
+        shim::watch(&self.views, &defer)?;
+        self.open = true;
+        Ok(())
+    }
+
+    /// After a backward: zeroes the deferred slots nothing wrote and learns which slots to defer
+    /// next step. Returns how many it zeroed. Does nothing when no registration is open.
+    pub fn settle(&mut self) -> Result<i64> {
+        if !self.open {
+            return Ok(0);
+        }
+        self.open = false;
+        let (in_place, zeroed) = shim::settle(&self.views)?;
+        self.in_place = in_place;
+        Ok(zeroed)
+    }
+
+    /// How many slots the next step defers (for the tests and the logs).
+    pub fn deferred_slots(&self) -> usize {
+        self.in_place.iter().filter(|&&w| w).count()
+    }
+}
+
+impl Drop for DeferredZero {
+    /// Unregisters an open registration: the shim's entries hold the views, and with them the
+    /// whole gradient buffer.
+    fn drop(&mut self) {
+        if let Err(e) = self.settle() {
+            tracing::warn!("deferred gradient zeroing: {e:#}");
+        }
+    }
+}
+
+/// How many in-place gradient writes of this process overwrote a deferred gradient (0 without
+/// the shim): what tests assert to know the deferral ran.
+pub fn overwrites() -> i64 {
+    shim::overwrites()
+}
+
+#[cfg(pwm_linear_grad)]
+mod shim {
+    use anyhow::{bail, Result};
+    use std::ffi::{c_char, c_int, c_void};
+    use tch::Tensor;
+
+    extern "C" {
+        fn pwm_grad_zero_watch(grads: *const *mut c_void, defer: *const u8, n: usize, err: *mut c_char, err_len: usize) -> c_int;
+        fn pwm_grad_zero_settle(grads: *const *mut c_void, in_place: *mut u8, n: usize, zeroed: *mut i64, err: *mut c_char, err_len: usize) -> c_int;
+        fn pwm_grad_zero_overwrites() -> i64;
+    }
+
+    fn handles(views: &[Tensor]) -> Vec<*mut c_void> {
+        views.iter().map(|t| t.as_ptr() as *mut c_void).collect()
+    }
+
+    pub fn watch(views: &[Tensor], defer: &[bool]) -> Result<()> {
+        let (ptrs, flags): (Vec<_>, Vec<u8>) = (handles(views), defer.iter().map(|&d| d as u8).collect());
+        let mut err = [0u8; 512];
+        // SAFETY: live tensor handles the shim keeps shallow copies of; `flags` has one entry each.
+        let rc = unsafe { pwm_grad_zero_watch(ptrs.as_ptr(), flags.as_ptr(), ptrs.len(), err.as_mut_ptr() as *mut _, err.len()) };
+        if rc != 0 {
+            bail!("{}", crate::runtime::shim_message(&err));
+        }
+        Ok(())
+    }
+
+    pub fn settle(views: &[Tensor]) -> Result<(Vec<bool>, i64)> {
+        let ptrs = handles(views);
+        let (mut in_place, mut zeroed) = (vec![0u8; ptrs.len()], 0i64);
+        let mut err = [0u8; 512];
+        // SAFETY: live tensor handles; `in_place` has one entry each for the shim to write.
+        let rc = unsafe { pwm_grad_zero_settle(ptrs.as_ptr(), in_place.as_mut_ptr(), ptrs.len(), &mut zeroed, err.as_mut_ptr() as *mut _, err.len()) };
+        if rc != 0 {
+            bail!("{}", crate::runtime::shim_message(&err));
+        }
+        Ok((in_place.into_iter().map(|w| w != 0).collect(), zeroed))
+    }
+
+    pub fn overwrites() -> i64 {
+        // SAFETY: reads an atomic counter.
+        unsafe { pwm_grad_zero_overwrites() }
+    }
+}
+
+#[cfg(not(pwm_linear_grad))]
+mod shim {
+    use anyhow::{bail, Result};
+    use tch::Tensor;
+
+    // Unreachable: `enabled` is false without the shim.
+    pub fn watch(_views: &[Tensor], _defer: &[bool]) -> Result<()> {
+        bail!("deferred gradient zeroing needs the linear-grad shim (csrc/linear_grad.cpp did not compile)")
+    }
+
+    pub fn settle(views: &[Tensor]) -> Result<(Vec<bool>, i64)> {
+        Ok((vec![false; views.len()], 0))
+    }
+
+    pub fn overwrites() -> i64 {
+        0
+    }
+}
