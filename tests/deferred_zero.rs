@@ -31,7 +31,7 @@ struct Run {
 
 fn train(defer: bool, device: Device, kind: Kind) -> Run {
     std::env::set_var("PWM_DEFER_GRAD_ZERO", if defer { "1" } else { "0" });
-    // Weights of at least 2^16 elements: smaller slots are zeroed with their neighbours.
+    // Runs of written-in-place slots of at least 2^16 elements are deferred; the layers' weights make one.
     let cfg = PhiConfig { vocab_size: 96, hidden_size: 256, num_layers: 2, num_heads: 4, intermediate_size: 1024, rotary_dim: 8, max_position_embeddings: 64, ..PhiConfig::paper() };
     tch::manual_seed(11);
     let mut vs = nn::VarStore::new(device);

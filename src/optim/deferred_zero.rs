@@ -20,9 +20,12 @@ use crate::runtime::{env_switch, linear_grad};
 use anyhow::Result;
 use tch::Tensor;
 
-/// Slots smaller than this are zeroed with their neighbours rather than deferred: a memset per
-/// small bias would cost more launches than its bytes.
-const MIN_DEFERRED: i64 = 1 << 16;
+/// A run of neighbouring deferrable slots spanning fewer elements than this is zeroed with its
+/// neighbours rather than deferred: where it sits between slots that must be zeroed (the paper
+/// model's biases between its norms) it would split their memset in two, and a launch costs
+/// more than memsetting a few hundred KB. The layers' weights lie next to each other in the
+/// buffer (decayed slots first, in name order): one long run.
+const MIN_DEFERRED_RUN: i64 = 1 << 16;
 
 /// Whether steps defer the zeroing of their GEMM-written gradients: the linear-grad shim is in
 /// use and `PWM_DEFER_GRAD_ZERO` is not `0`.
@@ -39,12 +42,14 @@ pub struct DeferredZero {
     in_place: Vec<bool>,
     /// A registration is open (begun, not yet settled).
     open: bool,
+    /// The first step that deferred anything was logged.
+    announced: bool,
 }
 
 impl DeferredZero {
     pub fn new(grad: &Tensor, slots: &[ParamSlot]) -> Self {
         let views = slots.iter().map(|s| grad.narrow(0, s.offset, s.numel).view(s.shape.as_slice())).collect();
-        Self { views, in_place: vec![false; slots.len()], open: false }
+        Self { views, in_place: vec![false; slots.len()], open: false, announced: false }
     }
 
     /// Starts a step: zeroes every slot that is not deferred (runs of neighbouring slots, with
@@ -55,7 +60,18 @@ impl DeferredZero {
             self.settle()?;
             self.in_place.iter_mut().for_each(|w| *w = false);
         }
-        let defer: Vec<bool> = slots.iter().zip(&self.in_place).map(|(s, &w)| w && s.numel >= MIN_DEFERRED).collect();
+        let defer = worth_deferring(slots, &self.in_place);
+        if !self.announced && defer.contains(&true) {
+            self.announced = true;
+            let elements: i64 = slots.iter().zip(&defer).filter(|(_, &d)| d).map(|(s, _)| s.numel).sum();
+            let total: i64 = slots.iter().map(|s| s.numel).sum();
+            tracing::info!(
+                slots = defer.iter().filter(|&&d| d).count(),
+                of = slots.len(),
+                share = format!("{:.1} %", 100.0 * elements as f64 / total.max(1) as f64),
+                "gradients their GEMMs overwrite are no longer zeroed before each step (PWM_DEFER_GRAD_ZERO=0: zero all)"
+            );
+        }
         tch::no_grad(|| {
             let mut i = 0;
             while i < slots.len() {
@@ -105,10 +121,54 @@ impl Drop for DeferredZero {
     }
 }
 
+/// Which of `slots` to defer, given which may be (`deferrable`): the runs of neighbouring
+/// deferrable slots spanning at least [`MIN_DEFERRED_RUN`] elements.
+fn worth_deferring(slots: &[ParamSlot], deferrable: &[bool]) -> Vec<bool> {
+    let mut defer = deferrable.to_vec();
+    let mut i = 0;
+    while i < slots.len() {
+        if !deferrable[i] {
+            i += 1;
+            continue;
+        }
+        let mut j = i;
+        while j + 1 < slots.len() && deferrable[j + 1] {
+            j += 1;
+        }
+        if slots[j].offset + slots[j].numel - slots[i].offset < MIN_DEFERRED_RUN {
+            defer[i..=j].iter_mut().for_each(|d| *d = false);
+        }
+        i = j + 1;
+    }
+    defer
+}
+
 /// How many in-place gradient writes of this process overwrote a deferred gradient (0 without
 /// the shim): what tests assert to know the deferral ran.
 pub fn overwrites() -> i64 {
     shim::overwrites()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn slot(offset: i64, numel: i64) -> ParamSlot {
+        ParamSlot { name: format!("s{offset}"), offset, numel, shape: vec![numel], decay: true, var: Tensor::zeros([1], (tch::Kind::Float, tch::Device::Cpu)) }
+    }
+
+    #[test]
+    fn short_runs_of_deferrable_slots_are_zeroed_with_their_neighbours() {
+        let big = MIN_DEFERRED_RUN;
+        // [small deferrable, norm, big deferrable, two smalls that together reach the minimum, norm]
+        let slots = [slot(0, 100), slot(128, 10), slot(192, big), slot(192 + big, big / 2), slot(192 + big + big / 2, big / 2), slot(192 + 2 * big, 10)];
+        let deferrable = [true, false, true, false, true, false];
+        assert_eq!(worth_deferring(&slots, &deferrable), vec![false, false, true, false, false, false]);
+        let deferrable = [true, false, true, true, true, false];
+        assert_eq!(worth_deferring(&slots, &deferrable), vec![false, false, true, true, true, false]);
+        let deferrable = [false, false, false, true, true, false];
+        assert_eq!(worth_deferring(&slots, &deferrable), vec![false, false, false, true, true, false]);
+    }
 }
 
 #[cfg(pwm_linear_grad)]

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# The fifteenth session's calls, on the binary with deferred gradient zeroing on by default (the
+# weight-gradient GEMMs overwrite their slots; only the rest of the flat buffer is zeroed):
+#   `train`: the GPU tests (tests/deferred_zero.rs in bf16, and tests/bounded_attention.rs with
+#   its twelfth mode, the exact default, never yet run on a GPU), the fine-tuning step with the
+#   deferral against PWM_DEFER_GRAD_ZERO=0 (interleaved, twice each), the strongest PyTorch
+#   anchor in the same call, planning, forecasting, and the trainer on the GPU
+#   (trainer_overlap.sh: with the deferral the overlap-off run must still log what the
+#   overlap-on run and the resumed run log);
+#   `pretrain`: the pretraining step the same way, its anchor, and the fine-tuning profile.
+#   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/deferred_zero", ".device/bounded_attention"]> TOTAL_S=570 bash benches/gpu/round54.sh train
+set -uo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+MODE="${1:?usage: round54.sh train|pretrain}"
+source benches/gpu/capped.sh
+REF=benches/reference/pwm_reference.py
+ON=(env PWM_DEFER_GRAD_ZERO=1)
+OFF=(env PWM_DEFER_GRAD_ZERO=0)
+case "$MODE" in
+  train)
+    gpu_test deferred_zero 40 12
+    gpu_test bounded_attention 70 30
+    STEP=(bench train --device cuda --size paper --steps 10)
+    ANCHOR=("$PYTHON" $REF train --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex)
+    ;;
+  pretrain)
+    STEP=(bench pretrain --device cuda --size paper --steps 10)
+    ANCHOR=("$PYTHON" $REF pretrain --device cuda --size paper --commit "$COMMIT" --sparse-logits --compile --attention flex)
+    ;;
+  *) echo "unknown mode $MODE" >&2; exit 2 ;;
+esac
+run 30 "${ON[@]}" "$PWM" "${STEP[@]}"
+run 30 "${OFF[@]}" "$PWM" "${STEP[@]}"
+run 200 "${ANCHOR[@]}"
+run 30 "${ON[@]}" "$PWM" "${STEP[@]}"
+run 30 "${OFF[@]}" "$PWM" "${STEP[@]}"
+if [ "$MODE" = train ]; then
+  run 30 "$PWM" bench plan --device cuda --size paper --batch 1
+  run 20 "$PWM" bench forecast --device cuda --size paper
+  [ "$(left)" -gt 40 ] && timeout "$(left)" bash benches/gpu/trainer_overlap.sh > "$OUT/trainer_overlap.txt" 2>&1
+else
+  run 30 "${ON[@]}" "$PWM" "${STEP[@]}"
+  profile_train 45
+fi
+ls -la "$OUT"
