@@ -41,7 +41,8 @@ pub(crate) fn shim_message(buf: &[u8]) -> String {
 /// `PWM_CUDA_GRAPHS`, `PWM_PACK_MLP`, `PWM_PACK_OUTPUT`, `PWM_DECODE_KERNEL`, `PWM_DECODE_MMA`,
 /// `PWM_DECODE_QKV`, `PWM_DECODE_GELU`, `PWM_RESIDUAL_NORM`, `PWM_TRAIN_RESIDUAL_NORM`,
 /// `PWM_GREEDY_HEAD`, `PWM_ROW_GEMV`, `PWM_GRAD_INTO_SLOT`, `PWM_SHARED_INPUT_GRAD`,
-/// `PWM_SHARED_INPUT_MLP`, `PWM_ALIGN_ROWS`, `PWM_PREFILL_SPANS` and `PWM_FUSED_CE` default to
+/// `PWM_SHARED_INPUT_MLP`, `PWM_ALIGN_ROWS`, `PWM_PREFILL_SPANS`, `PWM_FUSED_CE` and
+/// `PWM_DEFER_GRAD_ZERO` default to
 /// on, `PWM_DECODE_ONE_ROW` and `PWM_ROW_MMA` to off (docs/ATTENTION.md). The kernels' own switches
 /// (`PWM_GELU_EPILOGUE`, `PWM_PDL`, `PWM_BIAS_COLUMN_SUM`, ...) are read in `csrc/`.
 pub fn env_switch(name: &str, default: bool) -> bool {
