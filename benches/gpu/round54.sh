@@ -7,7 +7,7 @@
 #   anchor in the same call, planning, forecasting, and the trainer on the GPU
 #   (trainer_overlap.sh: with the deferral the overlap-off run must still log what the
 #   overlap-on run and the resumed run log);
-#   `pretrain`: the pretraining step the same way, its anchor, and the fine-tuning profile.
+#   `pretrain`: the pretraining step the same way, its anchor, and its profile.
 #   benches/gpu/prepare.sh && <device run, carry [".device/pwm", ".device/deferred_zero", ".device/bounded_attention"]> TOTAL_S=570 bash benches/gpu/round54.sh train
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
@@ -40,6 +40,12 @@ if [ "$MODE" = train ]; then
   [ "$(left)" -gt 40 ] && timeout "$(left)" bash benches/gpu/trainer_overlap.sh > "$OUT/trainer_overlap.txt" 2>&1
 else
   run 30 "${ON[@]}" "$PWM" "${STEP[@]}"
-  profile_train 45
+  # Where the pretraining step's time goes now (kernels by operator, idle gaps).
+  rm -rf /tmp/profp; run 50 "$PWM" bench pretrain --device cuda --size paper --steps 3 --profile /tmp/profp
+  t=/tmp/profp/pretrain-step.trace.json
+  if [ -f "$t" ]; then
+    "$PYTHON" benches/gpu/trace_ops.py "$t" --top 45 > "$OUT/trace_pretrain.jsonl"
+    "$PYTHON" benches/gpu/gaps.py "$t" --marker adamw --top 12 > "$OUT/gaps_pretrain.jsonl"
+  fi
 fi
 ls -la "$OUT"
