@@ -180,6 +180,9 @@ def kind(d):
                  # the losses' fused cross-entropy, the default from round 53 (PWM_FUSED_CE=0:
                  # libtorch's log-softmax on an fp32 copy; older binaries ran that by default)
                  ("no-fused-ce", "PWM_FUSED_CE=0" in args),
+                 # gradients their GEMMs overwrite left unzeroed, the default from round 54
+                 # (PWM_DEFER_GRAD_ZERO=0: the whole buffer zeroed before each step)
+                 ("eager-grad-zero", "PWM_DEFER_GRAD_ZERO=0" in args),
                  # the optimizer step beside the next forward (opt-in: PWM_OPTIMIZER_OVERLAP=1,
                  # optim.overlap_next_forward)
                  ("optimizer-overlap", d.get("optimizer_overlap") is True),

@@ -22,7 +22,7 @@
 // the epilogues of cuBLASLt's GEMMs on CUDA (csrc/gelu_gemm.cpp, handed over like the column
 // sums) instead of two passes of their own over the [rows, F] activations.
 //
-// A gradient the engine registered as deferred (csrc/deferred_zero.h: it skipped zeroing it) is
+// A gradient the engine registered for the step (csrc/deferred_zero.h: deferred, or zeroed) is
 // overwritten by its first GEMM of the step (beta = 0) instead of added into.
 //
 // Where the weight has no `.grad` yet (the first backward, before the engine binds the flat
@@ -69,7 +69,7 @@ std::atomic<int64_t> accumulated_in_place{0};
 std::atomic<int64_t> shared_input_backwards{0};
 // Padded-row backward passes that took the gradient's own padded storage (padded_gradient).
 std::atomic<int64_t> padded_gradients_in_place{0};
-// In-place gradient writes that overwrote a deferred gradient (beta = 0; for the tests).
+// In-place gradient writes that overwrote a registered gradient (beta = 0; for the tests).
 std::atomic<int64_t> deferred_overwrites{0};
 
 using torch::autograd::AutogradContext;
@@ -149,8 +149,8 @@ void add_weight_grad(at::Tensor& grad, const at::Tensor& dy2, const at::Tensor& 
   grad.narrow(0, head, out - head).addmm_(dy2.narrow(1, head, out - head).t(), x2, beta);
 }
 
-// Whether the in-place write about to go into `grad` overwrites it (a deferred gradient's first
-// write of the step), counted for the tests.
+// Whether the in-place write about to go into `grad` overwrites it (a registered gradient's
+// first write of the step), counted for the tests.
 bool overwrites(const at::Tensor& grad) {
   const bool first = deferred_zero::overwrite(grad);
   if (first) deferred_overwrites.fetch_add(1, std::memory_order_relaxed);
@@ -179,7 +179,7 @@ at::Tensor bias_grad(const at::Tensor& param, const at::Tensor& dy2) {
   if (sum != nullptr && dy2.is_cuda()) {
     at::Tensor grad = param.grad();
     if (accumulable(grad, param, dy2)) {
-      // Only a deferred gradient's first write overwrites; the kernel either writes or declines
+      // Only a registered gradient's first write overwrites; the kernel either writes or declines
       // having done nothing, so a decline leaves the registration to the fallback below.
       const bool first = deferred_zero::overwrite(grad);
       if (sum(dy2, grad, !first)) {
@@ -479,7 +479,7 @@ int pwm_grad_zero_settle(void* const* grads, uint8_t* in_place, size_t n, int64_
   });
 }
 
-// How many in-place gradient writes so far overwrote a deferred gradient (beta = 0).
+// How many in-place gradient writes so far overwrote a registered gradient (beta = 0).
 int64_t pwm_grad_zero_overwrites() { return deferred_overwrites.load(std::memory_order_relaxed); }
 
 // How many bias gradients the column-sum kernel added into `.grad` in place so far.

@@ -10,6 +10,12 @@
 //! embeddings, the small biases, anything autograd accumulates) is zeroed as before, in a few
 //! runs of the buffer.
 //!
+//! Every slot is registered, deferred or not, and the first in-place write of a step overwrites
+//! a registered slot either way (the same sum, and the same cuBLAS kernels, which are chosen
+//! by beta): the first step after a start or a resume, which zeroes every slot since nothing
+//! is learned yet, runs the kernels of every later step, so a resumed run stays bit for bit on
+//! the uninterrupted one.
+//!
 //! Only a caller that settles after every backward defers anything: a registration found still
 //! open at the next step's start is settled then and teaches nothing, so such a caller keeps
 //! eager zeroing. `PWM_DEFER_GRAD_ZERO=0` zeroes everything eagerly (the A/B of
