@@ -134,6 +134,7 @@ impl FlatStep {
                 Err(_) => crate::config::OptimConfig::default().overlap_sms,
             };
             self.pipelined = Some(PipelinedStep::new(&self.flat, layers.max(0) as usize, self.flat.device(), sms)?);
+            self.flat.zero_eagerly();
         }
         Ok(self)
     }

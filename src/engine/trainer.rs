@@ -242,6 +242,10 @@ impl Engine<'_> {
 
         let overlap = super::grad_overlap::reducer_for(cfg, self.comm, &mut flat, zero1)?;
         let pipelined = pipelined_step(cfg, &flat, zero1, task)?;
+        if pipelined.is_some() {
+            // Its step zeroes the gradients; the GEMMs then add in every step alike.
+            flat.zero_eagerly();
+        }
         let mut t = Training { flat, opt, ts, zero1, overlap, pipelined };
         match &resume {
             Some(rp) => self.resume(store, rp, &mut t, task)?,

@@ -62,6 +62,8 @@ pub struct FlatParams {
     /// Which gradients the GEMMs overwrite instead of the step's zeroing (made once the
     /// gradients are bound, when [`deferred_zero::enabled`]).
     deferred: Option<DeferredZero>,
+    /// Whether [`Self::zero_grads`] may defer at all (see [`Self::zero_eagerly`]).
+    may_defer: bool,
 }
 
 /// The usual rule (nanoGPT, torchtitan): tensors of fewer than two dimensions (biases, norm
@@ -118,7 +120,7 @@ impl FlatParams {
             }
         });
         let grad = Tensor::zeros([total], (kind, device));
-        Ok(Self { slots, data, grad, param_count: numels.iter().sum(), used_len, decay_len, grads_bound: false, deferred: None })
+        Ok(Self { slots, data, grad, param_count: numels.iter().sum(), used_len, decay_len, grads_bound: false, deferred: None, may_defer: true })
     }
 
     /// Number of trainable elements.
@@ -220,7 +222,7 @@ impl FlatParams {
     /// those the GEMMs overwrite ([`deferred_zero`]; the caller then calls [`Self::settle_grads`]
     /// after each backward).
     pub fn zero_grads(&mut self) {
-        if self.grads_bound && deferred_zero::enabled() {
+        if self.grads_bound && self.may_defer && deferred_zero::enabled() {
             let (grad, slots) = (&self.grad, &self.slots);
             let deferred = self.deferred.get_or_insert_with(|| DeferredZero::new(grad, slots));
             match deferred.begin_step(grad, slots) {
@@ -244,6 +246,20 @@ impl FlatParams {
             d.settle()?;
         }
         Ok(())
+    }
+
+    /// Zeroes every gradient before every step from now on (no deferral). For a run whose
+    /// optimizer step zeroes the gradients itself beside the next forward
+    /// (`optim::PipelinedStep`): its GEMMs add (beta = 1) in every step, also in the first one
+    /// after a resume, which zeroes here, so a resumed run runs the kernels of the
+    /// uninterrupted one.
+    pub fn zero_eagerly(&mut self) {
+        self.may_defer = false;
+        if let Some(mut d) = self.deferred.take() {
+            if let Err(e) = d.settle() {
+                tracing::warn!("deferred gradient zeroing: {e:#}");
+            }
+        }
     }
 
     /// How many slots the next step leaves to their GEMMs instead of zeroing them.
