@@ -520,8 +520,11 @@ fn prefix_attention_gives_the_mask_paths_loss_and_gradients() {
     let (loss_prefix, g_prefix) = run(crate::config::AttentionKernel::Prefix);
     assert!(crate::runtime::prefix_attention::compiled(), "this test needs the prefix-attention shim");
     assert!((loss_mask - loss_prefix).abs() <= 1e-5 * loss_mask.abs().max(1.0), "loss {loss_mask} vs {loss_prefix}");
+    // fp32 summed in another order: the small qk-LayerNorm biases' gradients part by up to about
+    // 1.3e-5 of their largest element on some draws of the inputs (the suite's threads share
+    // libtorch's generator, so the draw varies from run to run); a wrong mask parts by O(1).
     for ((name, gm), (_, gp)) in g_mask.iter().zip(&g_prefix) {
-        assert!(max_rel(gp, gm) < 1e-5, "{name}: relative gradient difference {:e}", max_rel(gp, gm));
+        assert!(max_rel(gp, gm) < 1e-4, "{name}: relative gradient difference {:e}", max_rel(gp, gm));
     }
     // The comparison can fail: plain causal attention (the spans ignored) changes the loss.
     let causal = crate::sequence::PrefixLayout { len: l, spans: vec![vec![], vec![]] };
