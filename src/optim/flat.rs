@@ -229,7 +229,7 @@ impl FlatParams {
                 Ok(()) => return,
                 Err(e) => {
                     tracing::warn!("deferred gradient zeroing failed, zeroing every gradient from now on: {e:#}");
-                    self.deferred = None;
+                    self.zero_eagerly();
                 }
             }
         }
