@@ -59,7 +59,8 @@ impl DeferredZero {
     }
 
     /// Starts a step: zeroes every slot that is not deferred (runs of neighbouring slots, with
-    /// the holes between them, in one memset each) and registers the deferred ones.
+    /// the holes between them, in one memset each) and registers every slot, marking the
+    /// deferred ones.
     pub fn begin_step(&mut self, grad: &Tensor, slots: &[ParamSlot]) -> Result<()> {
         if self.open {
             // The caller did not settle after its backward: it gets eager zeroing from now on.
@@ -79,19 +80,9 @@ impl DeferredZero {
             );
         }
         tch::no_grad(|| {
-            let mut i = 0;
-            while i < slots.len() {
-                if defer[i] {
-                    i += 1;
-                    continue;
-                }
-                let mut j = i;
-                while j + 1 < slots.len() && !defer[j + 1] {
-                    j += 1;
-                }
+            for (i, j) in runs(&defer, false) {
                 let (start, end) = (slots[i].offset, slots[j].offset + slots[j].numel);
                 let _ = grad.narrow(0, start, end - start).zero_();
-                i = j + 1;
             }
         });
         shim::watch(&self.views, &defer)?;
@@ -131,26 +122,35 @@ impl Drop for DeferredZero {
 /// deferrable slots spanning at least [`MIN_DEFERRED_RUN`] elements.
 fn worth_deferring(slots: &[ParamSlot], deferrable: &[bool]) -> Vec<bool> {
     let mut defer = deferrable.to_vec();
-    let mut i = 0;
-    while i < slots.len() {
-        if !deferrable[i] {
-            i += 1;
-            continue;
-        }
-        let mut j = i;
-        while j + 1 < slots.len() && deferrable[j + 1] {
-            j += 1;
-        }
+    for (i, j) in runs(deferrable, true) {
         if slots[j].offset + slots[j].numel - slots[i].offset < MIN_DEFERRED_RUN {
             defer[i..=j].iter_mut().for_each(|d| *d = false);
         }
-        i = j + 1;
     }
     defer
 }
 
-/// How many in-place gradient writes of this process overwrote a deferred gradient (0 without
-/// the shim): what tests assert to know the deferral ran.
+/// The maximal runs `(first, last)` of neighbouring indices whose flag is `want`.
+fn runs(flags: &[bool], want: bool) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < flags.len() {
+        if flags[i] != want {
+            i += 1;
+            continue;
+        }
+        let mut j = i;
+        while j + 1 < flags.len() && flags[j + 1] == want {
+            j += 1;
+        }
+        out.push((i, j));
+        i = j + 1;
+    }
+    out
+}
+
+/// How many in-place gradient writes of this process overwrote a registered gradient (beta = 0;
+/// 0 without the shim): what tests assert to know the deferral ran.
 pub fn overwrites() -> i64 {
     shim::overwrites()
 }
@@ -174,6 +174,14 @@ mod tests {
         assert_eq!(worth_deferring(&slots, &deferrable), vec![false, false, true, true, true, false]);
         let deferrable = [false, false, false, true, true, false];
         assert_eq!(worth_deferring(&slots, &deferrable), vec![false, false, false, true, true, false]);
+    }
+
+    #[test]
+    fn runs_are_the_maximal_stretches_of_one_flag() {
+        let flags = [true, true, false, true, false, false];
+        assert_eq!(runs(&flags, true), vec![(0, 1), (3, 3)]);
+        assert_eq!(runs(&flags, false), vec![(2, 2), (4, 5)]);
+        assert!(runs(&[], true).is_empty());
     }
 }
 
